@@ -1,0 +1,5 @@
+import sys
+
+from pointsss.cli.main import main
+
+sys.exit(main())

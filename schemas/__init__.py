@@ -1,0 +1,1 @@
+"""JSON Schemas of pointsss records, installed as package data (pointsss.schemas)."""
