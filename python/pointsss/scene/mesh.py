@@ -1,0 +1,41 @@
+"""The triangle mesh that the scene reader hands to lighting, sampling and rays."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class MeshInstance:
+    """One mesh in world space at one time code, triangulated.
+
+    prim_path: the mesh prim; for a native instance the instance proxy path,
+        for a point-instancer instance "<instancer path>[<index>]/<proto path>".
+    points: (V,3) float64 world positions, scene units.
+    triangles: (T,3) int32 indices into points, counter-clockwise seen from the
+        front side (the prim's ``orientation`` already applied).
+    normals: (T,3,3) float32 unit world normals per triangle corner, front side.
+    material: an SSS material description (pointsss.scene.materials.SSSMaterial)
+        or None for geometry that only occludes.
+    group: scatter group; SSS meshes with the same group scatter into each other.
+    """
+
+    prim_path: str
+    points: np.ndarray
+    triangles: np.ndarray
+    normals: np.ndarray
+    material: Any | None = None
+    group: str = ""
+    purpose: str = "default"
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def is_sss(self) -> bool:
+        return self.material is not None
+
+    def triangle_areas(self) -> np.ndarray:
+        p = self.points[self.triangles]
+        return 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
