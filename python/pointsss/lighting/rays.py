@@ -1,0 +1,204 @@
+"""Ray queries against all geometry of a shot, through Embree (embreex).
+
+One Embree scene holds every mesh handed in (SSS or not), so that shadow rays
+see every occluder of the stage. Embree works in float32; the scene is rebased
+around the centre of its bounds in float64 before the cast, so a character
+1e5 units from the origin keeps the precision it would have at the origin.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from pointsss.errors import InputError
+
+# Relative self-intersection offset: 2^-16 of the coordinate magnitude, about
+# 500 float32 ulps, well above Embree's intersection error and well below any
+# feature size a shot resolves.
+RELATIVE_OFFSET = 2.0**-16
+
+# Embree's "no hit" distance when tfar is infinite.
+_EMBREE_FAR = np.float32(1e37)
+
+
+def _as_points(name: str, a: Any, m: int | None = None) -> np.ndarray:
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.ndim == 1 and arr.shape == (3,):
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise InputError(f"{name} must have shape (M, 3), got {arr.shape}")
+    if m is not None and arr.shape[0] != m:
+        raise InputError(f"{name} has {arr.shape[0]} rows, expected {m} (one per ray)")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        raise InputError(f"{name} holds a non-finite value at index {int(np.argmax(bad))}")
+    return arr
+
+
+def _as_per_ray(name: str, a: Any, m: int, *, allow_inf: bool) -> np.ndarray:
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(m, float(arr))
+    if arr.shape != (m,):
+        raise InputError(f"{name} must be a scalar or have shape ({m},), got {arr.shape}")
+    bad = np.isnan(arr) | (arr < 0) | (~allow_inf & np.isinf(arr))
+    if bad.any():
+        raise InputError(f"{name} holds a bad value {arr[np.argmax(bad)]} at index {int(np.argmax(bad))}: "
+                         "distances must be finite and non-negative")
+    return arr
+
+
+def offset_origins(points: Any, normals: Any, origin: Any = None, min_offset: float = 0.0) -> np.ndarray:
+    """Move ray origins off their surface along `normals` to avoid self-hits.
+
+    The offset is RELATIVE_OFFSET × the largest coordinate magnitude of the
+    point relative to `origin` (the frame Embree works in; world origin if
+    None), and at least `min_offset` scene units, so it grows with the float32
+    spacing of the coordinates. Normals need not be unit; zero normals give no
+    offset. Returns float64 (M,3).
+    """
+    p = _as_points("points", points)
+    n = _as_points("normals", normals, p.shape[0])
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    unit = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+    rel = p if origin is None else p - np.asarray(origin, dtype=np.float64)
+    eps = np.maximum(RELATIVE_OFFSET * np.abs(rel).max(axis=1, initial=0.0), float(min_offset))
+    return p + unit * eps[:, None]
+
+
+class RayScene:
+    """An Embree scene of all the meshes of a shot (pointsss.scene.mesh.MeshInstance).
+
+    `occluded` answers shadow rays; `intersect` finds the first hit (camera
+    rays). Ray directions need not be unit: distances t are in units of the
+    direction's length, as in Embree.
+    """
+
+    def __init__(self, meshes: Sequence[Any]):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        self.meshes = list(meshes)
+        pts, tris, offs = [], [], [0]
+        vbase = 0
+        for i, m in enumerate(self.meshes):
+            p = np.asarray(m.points, dtype=np.float64)
+            t = np.asarray(m.triangles)
+            if p.ndim != 2 or p.shape[1] != 3:
+                raise InputError(f"mesh {i} ({m.prim_path}): points must have shape (V, 3), got {p.shape}")
+            if t.size and (t.ndim != 2 or t.shape[1] != 3):
+                raise InputError(f"mesh {i} ({m.prim_path}): triangles must have shape (T, 3), got {t.shape}")
+            t = t.reshape(-1, 3).astype(np.int64)
+            if t.size and (t.min() < 0 or t.max() >= p.shape[0]):
+                raise InputError(f"mesh {i} ({m.prim_path}): a triangle index lies outside its {p.shape[0]} points")
+            if not np.isfinite(p).all():
+                bad = int(np.argmax(~np.isfinite(p).all(axis=1)))
+                raise InputError(f"mesh {i} ({m.prim_path}): points hold a non-finite value at index {bad}")
+            pts.append(p)
+            tris.append(t + vbase)
+            vbase += p.shape[0]
+            offs.append(offs[-1] + t.shape[0])
+        self._tri_offsets = np.asarray(offs, dtype=np.int64)
+        self._points = np.concatenate(pts) if pts else np.zeros((0, 3))
+        self._tris = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+        self.n_triangles = int(self._tris.shape[0])
+        used = self._points[np.unique(self._tris)] if self.n_triangles else np.zeros((1, 3))
+        lo, hi = used.min(axis=0), used.max(axis=0)
+        self.origin = 0.5 * (lo + hi)  # float64 rebase centre
+        self.extent = float((hi - lo).max())
+        local = used - self.origin
+        # Vertex magnitudes set Embree's error: offsets are never smaller than this.
+        self.min_offset = RELATIVE_OFFSET * float(np.abs(local).max(initial=0.0))
+        self._embree = None
+        if self.n_triangles:
+            self._embree = rtcore_scene.EmbreeScene(robust=True)
+            verts = np.ascontiguousarray((self._points - self.origin).astype(np.float32))
+            TriangleMesh(self._embree, verts, np.ascontiguousarray(self._tris.astype(np.int32)))
+
+    # -- helpers -------------------------------------------------------------------------------
+
+    def offset_origins(self, points: Any, normals: Any) -> np.ndarray:
+        """offset_origins() in this scene's float32 frame (its rebase centre and vertex scale)."""
+        return offset_origins(points, normals, origin=self.origin, min_offset=self.min_offset)
+
+    def _prepare(self, origins: Any, dirs: Any, tnear: Any, tfar: Any):
+        o = _as_points("origins", origins)
+        m = o.shape[0]
+        d = np.asarray(dirs, dtype=np.float64)
+        if d.shape == (3,):
+            d = np.broadcast_to(d, (m, 3))
+        d = _as_points("dirs", d, m)
+        zero = ~(np.abs(d) > 0).any(axis=1)
+        if zero.any():
+            raise InputError(f"dirs holds a zero direction at index {int(np.argmax(zero))}")
+        tn = _as_per_ray("tnear", tnear, m, allow_inf=False)
+        tf = _as_per_ray("tfar", tfar, m, allow_inf=True)
+        start = o + d * tn[:, None] - self.origin
+        span = tf - tn
+        return (np.ascontiguousarray(start.astype(np.float32)), np.ascontiguousarray(d.astype(np.float32)),
+                tn, span)
+
+    @staticmethod
+    def _embree_far(span: np.ndarray) -> np.ndarray:
+        f = np.minimum(span, float(_EMBREE_FAR)).astype(np.float32)
+        return np.ascontiguousarray(f)
+
+    # -- queries -------------------------------------------------------------------------------
+
+    def occluded(self, origins: Any, dirs: Any, tfar: Any = np.inf, tnear: Any = 0.0) -> np.ndarray:
+        """True where the segment origin + t·dir, tnear < t < tfar, hits any triangle. (M,) bool."""
+        o, d, _, span = self._prepare(origins, dirs, tnear, tfar)
+        out = np.zeros(o.shape[0], dtype=bool)
+        live = span > 0
+        if self._embree is None or not live.any():
+            return out
+        idx = np.flatnonzero(live)
+        hit = self._embree.run(o[idx], d[idx], dists=self._embree_far(span[idx]), query="OCCLUDED")
+        out[idx] = np.asarray(hit) != -1
+        return out
+
+    def intersect(self, origins: Any, dirs: Any, tnear: Any = 0.0, tfar: Any = np.inf) -> dict[str, np.ndarray]:
+        """First hit of each ray.
+
+        Returns dict: t (M,) f64 (inf for misses), mesh (M,) int32 index into
+        the meshes list (-1 for misses), prim (M,) int32 triangle index in that
+        mesh (-1), u, v (M,) f64 barycentrics (hit = (1-u-v)·p0 + u·p1 + v·p2),
+        ng (M,3) f64 unit geometric normals of the hit triangle, facing the
+        side its counter-clockwise winding makes the front (zero for misses).
+        """
+        o, d, tn, span = self._prepare(origins, dirs, tnear, tfar)
+        m = o.shape[0]
+        res = {
+            "t": np.full(m, np.inf),
+            "mesh": np.full(m, -1, np.int32),
+            "prim": np.full(m, -1, np.int32),
+            "u": np.zeros(m),
+            "v": np.zeros(m),
+            "ng": np.zeros((m, 3)),
+        }
+        live = span > 0
+        if self._embree is None or not live.any():
+            return res
+        idx = np.flatnonzero(live)
+        r = self._embree.run(o[idx], d[idx], dists=self._embree_far(span[idx]), query="INTERSECT", output=1)
+        gprim = np.asarray(r["primID"]).astype(np.int64)
+        hit = (np.asarray(r["geomID"]) != -1) & (gprim >= 0)
+        hidx, gp = idx[hit], gprim[hit]
+        res["t"][hidx] = tn[hidx] + np.asarray(r["tfar"], dtype=np.float64)[hit]
+        mesh = np.searchsorted(self._tri_offsets, gp, side="right") - 1
+        res["mesh"][hidx] = mesh
+        res["prim"][hidx] = gp - self._tri_offsets[mesh]
+        res["u"][hidx] = np.asarray(r["u"], dtype=np.float64)[hit]
+        res["v"][hidx] = np.asarray(r["v"], dtype=np.float64)[hit]
+        tri = self._points[self._tris[gp]]
+        ng = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        ln = np.linalg.norm(ng, axis=1, keepdims=True)
+        res["ng"][hidx] = np.divide(ng, ln, out=np.zeros_like(ng), where=ln > 0)
+        return res
+
+
+# The name docs/architecture.md first gave this class.
+Occluder = RayScene
