@@ -1,0 +1,160 @@
+"""The PointCloud.1 manifest: what a cloud store holds, for which stage and frame.
+
+A manifest is a JSON object (``CLOUD/manifest.json``) validated by
+``schemas/pointcloud.schema.json``. Its ``id`` is a content hash: the SHA-256 of
+the canonical JSON of everything except ``id``, ``created`` and ``timings``, so
+two bakes of the same stage, frame and settings that give the same bytes get
+the same id, and an evaluation can tell a stale cloud from a current one.
+
+The stage is identified by its path as given and by ``stage.hash``, a hash of
+every layer the stage composed (root layer, sublayers, references and
+payloads, as the resolver found them), so editing any of them is detected.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from ..errors import CloudError, InputError, NotFoundError
+from ..schema import validate
+
+SCHEMA = "PointCloud.1"
+MANIFEST_NAME = "manifest.json"
+
+# A manifest that claims more than this is refused before anything is allocated:
+# 2^32 points is ~100 GiB in memory, far beyond any one frame's cloud.
+MAX_POINTS = 2**32
+MAX_CHUNKS = 2**24
+MAX_GROUPS = 2**20
+# manifest.json itself is small; a huge one is hostile or broken
+MAX_MANIFEST_BYTES = 64 * 2**20
+
+# keys that do not take part in the content hash
+_UNHASHED = ("id", "created", "timings")
+
+
+def _canonical(record: dict[str, Any]) -> bytes:
+    body = {k: v for k, v in record.items() if k not in _UNHASHED}
+    return json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+def manifest_id(record: dict[str, Any]) -> str:
+    """Content hash of a manifest (hex SHA-256, ignoring id, created and timings)."""
+    return hashlib.sha256(_canonical(record)).hexdigest()
+
+
+def stage_layers(stage: Any) -> list[dict[str, str]]:
+    """Every layer a Usd.Stage composed, with a SHA-256 of its content.
+
+    File layers are hashed from the bytes on disk (their resolved path);
+    anonymous and in-memory layers from their exported text. The session layer
+    is left out: it is not part of the shot.
+    """
+    session = stage.GetSessionLayer()
+    out = []
+    for layer in stage.GetUsedLayers():
+        if session is not None and layer.identifier == session.identifier:
+            continue
+        real = layer.realPath
+        h = hashlib.sha256()
+        if real and os.path.isfile(real):
+            with open(real, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+        else:
+            h.update(layer.ExportToString().encode())
+        out.append({"identifier": layer.identifier if not layer.anonymous else "anon", "hash": h.hexdigest()})
+    out.sort(key=lambda d: (d["identifier"], d["hash"]))
+    return out
+
+
+def stage_hash(stage: Any) -> str:
+    """One SHA-256 over the content of every layer of the stage, as resolved."""
+    h = hashlib.sha256()
+    for entry in stage_layers(stage):
+        h.update(entry["hash"].encode())
+    return h.hexdigest()
+
+
+def new_manifest(*, stage_path: str = "", stage_hash: str | None = None, frame: float = 0.0,
+                 time_code: float | None = None, meters_per_unit: float = 1.0,
+                 groups: list[dict[str, Any]] | None = None, settings: dict[str, Any] | None = None,
+                 timings: dict[str, float] | None = None, skipped: list[dict[str, str]] | None = None) -> dict[str, Any]:
+    """A manifest without its store section; ``write_cloud`` completes it."""
+    from .. import __version__
+
+    return {
+        "schema": SCHEMA,
+        "stage": {"path": str(stage_path), "hash": stage_hash},
+        "frame": float(frame),
+        "time_code": float(frame if time_code is None else time_code),
+        "units": {"meters_per_unit": float(meters_per_unit)},
+        "groups": list(groups or []),
+        "settings": dict(settings or {}),
+        "software": {"pointsss": __version__},
+        "timings": dict(timings or {}),
+        "skipped": list(skipped or []),
+    }
+
+
+def finish_manifest(record: dict[str, Any]) -> dict[str, Any]:
+    """Stamp ``created`` and ``id``, validate, and return the record."""
+    rec = json.loads(json.dumps(record, default=_jsonable))
+    rec["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    rec["id"] = manifest_id(rec)
+    validate_manifest(rec, what="cloud manifest")
+    return rec
+
+
+def _jsonable(o: Any) -> Any:
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"cannot store {type(o).__name__} in a cloud manifest")
+
+
+def validate_manifest(record: Any, *, what: str = "cloud manifest") -> None:
+    """Schema check, then the sanity limits the schema cannot express."""
+    try:
+        validate(record, "PointCloud", what=what)
+    except InputError as err:
+        raise CloudError(str(err)) from err
+    counts = record["counts"]
+    n, s, chunks = counts["points"], counts["chunk_size"], counts["chunks"]
+    if n > MAX_POINTS:
+        raise CloudError(f"{what} claims {n} points (more than {MAX_POINTS}): refusing to read it; re-run the bake")
+    if chunks > MAX_CHUNKS or len(record["groups"]) > MAX_GROUPS:
+        raise CloudError(f"{what} claims {chunks} chunks and {len(record['groups'])} groups: refusing to read it")
+    expect = math.ceil(n / s) if n else 0
+    if chunks != expect:
+        raise CloudError(f"{what} is inconsistent: {n} points in chunks of {s} make {expect} chunks, not {chunks}")
+    if sum(g.get("count", 0) for g in record["groups"]) not in (0, n):
+        raise CloudError(f"{what} is inconsistent: its group counts do not add up to {n} points")
+
+
+def load_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read and validate ``CLOUD/manifest.json`` (or a manifest file itself)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / MANIFEST_NAME
+    try:
+        size = p.stat().st_size
+    except FileNotFoundError as err:
+        raise NotFoundError(f"cloud manifest {p} does not exist: is {p.parent} a cloud store? bake it first") from err
+    if size > MAX_MANIFEST_BYTES:
+        raise CloudError(f"cloud manifest {p} is {size} bytes, too large to be a manifest: re-run the bake")
+    try:
+        rec = json.loads(p.read_bytes())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CloudError(f"cloud manifest {p} is not valid JSON ({err}): re-run the bake") from err
+    validate_manifest(rec, what=f"cloud manifest {p}")
+    if rec["id"] != manifest_id(rec):
+        raise CloudError(f"cloud manifest {p} does not match its id (edited or damaged): re-run the bake")
+    return rec

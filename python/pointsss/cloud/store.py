@@ -1,0 +1,560 @@
+"""The cloud store: a PointCloud and its tree as a sharded, checksummed Zarr v3 group.
+
+Layout of ``CLOUD/`` (see docs/architecture.md, "Tree arrays" and "Cloud store")::
+
+    manifest.json              PointCloud.1, written last
+    zarr.json                  the group
+    position normal area irradiance group                 one row per point
+    node_lo node_hi node_centroid node_area node_irradiance node_group   one row per node
+    top_*  origin  meta  chunk_box  chunk_bounds          small, one chunk each
+
+Per-point arrays use the cloud's chunks (``chunk_size`` points) as Zarr inner
+chunks and per-node arrays the chunks' node blocks (``nodes_per_chunk`` rows),
+so cloud chunk c is inner chunk c of every per-point and per-node array. Inner
+chunks are packed ``chunks_per_shard`` to a shard file (the sharding codec),
+each compressed and followed by its CRC32C; the shard index carries its own
+CRC32C. A partial load reads only the inner chunks it needs.
+
+Codecs (``codec=``):
+
+- ``"lossless"``: every array as it is in memory; a round trip is bit-exact.
+- ``"quantized"``: positions and node boxes/centroids as uint16 relative to
+  their chunk's box (node lows rounded down and highs up, so a decoded box
+  still holds its decoded points); normals octahedral, 2 × uint16; areas and
+  irradiance log-quantised to uint16 (relative error ≤ half a step, the step
+  being at most 1e-3 in ln, so < 0.05 %; exact zeros stay zero). Group ids,
+  top tree, origin and the chunk index are stored exactly.
+
+Both then use Blosc (zstd, bit-shuffle) per inner chunk; docs/performance.md
+("Cloud store") has the bytes per point each option measured.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from ..atomic import atomic_directory
+from ..errors import CloudError, InputError, NotFoundError
+from .manifest import MANIFEST_NAME, finish_manifest, load_manifest
+
+CODECS = ("quantized", "lossless")
+COMPRESSORS = ("zstd", "lz4", "none")
+DEFAULT_CHUNKS_PER_SHARD = 32
+
+POINT_ARRAYS = ("position", "normal", "area", "irradiance", "group")
+NODE_ARRAYS = ("node_lo", "node_hi", "node_centroid", "node_area", "node_irradiance", "node_group")
+TOP_ARRAYS = ("top_lo", "top_hi", "top_centroid", "top_area", "top_irradiance", "top_group")
+# dtype and trailing shape of each tree array in memory
+LAYOUT: dict[str, tuple[str, tuple[int, ...]]] = {
+    "position": ("float32", (3,)), "normal": ("float32", (3,)), "area": ("float32", ()),
+    "irradiance": ("float32", (3,)), "group": ("int32", ()),
+    "node_lo": ("float32", (3,)), "node_hi": ("float32", (3,)), "node_centroid": ("float32", (3,)),
+    "node_area": ("float32", ()), "node_irradiance": ("float32", (3,)), "node_group": ("int32", ()),
+    "top_lo": ("float32", (3,)), "top_hi": ("float32", (3,)), "top_centroid": ("float32", (3,)),
+    "top_area": ("float32", ()), "top_irradiance": ("float32", (3,)), "top_group": ("int32", ()),
+}
+# quantized encoding of each array ("raw" otherwise)
+QUANTIZED = {
+    "position": "chunk_uint16", "node_lo": "chunk_uint16", "node_hi": "chunk_uint16",
+    "node_centroid": "chunk_uint16", "normal": "octahedral_uint16", "area": "log_uint16",
+    "irradiance": "log_uint16", "node_area": "log_uint16", "node_irradiance": "log_uint16",
+}
+Q16 = 65535
+# largest step in ln for log_uint16: relative error ≤ LOG_STEP_MAX / 2
+LOG_STEP_MAX = 1e-3
+EMPTY_GROUP = -2
+
+
+# --------------------------------------------------------------------------- encodings
+
+def _chunk_rows(n_rows: int, rows_per_chunk: int) -> np.ndarray:
+    return np.arange(n_rows, dtype=np.int64) // rows_per_chunk
+
+
+def encode_chunk_uint16(x: np.ndarray, box: np.ndarray, chunk_of_row: np.ndarray, rounding: str = "round") -> np.ndarray:
+    """(R,3) f32 -> (R,3) uint16 relative to each row's chunk box (n_chunks,2,3)."""
+    lo = box[chunk_of_row, 0].astype(np.float64)
+    ext = box[chunk_of_row, 1].astype(np.float64) - lo
+    safe = np.where(ext > 0, ext, 1.0)
+    t = (x.astype(np.float64) - lo) / safe * Q16
+    t = {"round": np.rint, "floor": np.floor, "ceil": np.ceil}[rounding](t)
+    t = np.where(ext > 0, t, 0.0)
+    return np.clip(t, 0, Q16).astype(np.uint16)
+
+
+def decode_chunk_uint16(q: np.ndarray, box: np.ndarray, chunk_of_row: np.ndarray) -> np.ndarray:
+    lo = box[chunk_of_row, 0].astype(np.float64)
+    ext = box[chunk_of_row, 1].astype(np.float64) - lo
+    return (lo + q.astype(np.float64) * (ext / Q16)).astype(np.float32)
+
+
+def encode_octahedral(n: np.ndarray) -> np.ndarray:
+    """Unit normals (R,3) -> (R,2) uint16 on the octahedral map."""
+    n = n.astype(np.float64)
+    l1 = np.abs(n).sum(axis=1, keepdims=True)
+    n = n / np.where(l1 > 0, l1, 1.0)
+    x, y, z = n[:, 0], n[:, 1], n[:, 2]
+    sx = np.where(x >= 0, 1.0, -1.0)
+    sy = np.where(y >= 0, 1.0, -1.0)
+    fx = np.where(z < 0, (1 - np.abs(y)) * sx, x)
+    fy = np.where(z < 0, (1 - np.abs(x)) * sy, y)
+    uv = np.stack([fx, fy], axis=1)
+    return np.clip(np.rint((uv * 0.5 + 0.5) * Q16), 0, Q16).astype(np.uint16)
+
+
+def decode_octahedral(q: np.ndarray) -> np.ndarray:
+    uv = q.astype(np.float64) / Q16 * 2.0 - 1.0
+    x, y = uv[:, 0], uv[:, 1]
+    z = 1.0 - np.abs(x) - np.abs(y)
+    t = np.clip(-z, 0.0, None)
+    x = x - np.where(x >= 0, t, -t)
+    y = y - np.where(y >= 0, t, -t)
+    n = np.stack([x, y, z], axis=1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    return n.astype(np.float32)
+
+
+def log_params(x: np.ndarray) -> dict[str, float]:
+    pos = x[x > 0]
+    if pos.size == 0:
+        return {"log_min": 0.0, "log_step": LOG_STEP_MAX}
+    lmax = float(np.log(pos.max(), dtype=np.float64))
+    lmin = max(float(np.log(pos.min(), dtype=np.float64)), lmax - LOG_STEP_MAX * (Q16 - 1))
+    step = max((lmax - lmin) / (Q16 - 1), 1e-12)
+    return {"log_min": lmin, "log_step": step}
+
+
+def encode_log_uint16(x: np.ndarray, params: dict[str, float]) -> np.ndarray:
+    """Non-negative values -> uint16; 0 stays code 0, the rest on a log grid."""
+    x64 = x.astype(np.float64)
+    with np.errstate(divide="ignore"):
+        t = (np.log(np.where(x64 > 0, x64, 1.0)) - params["log_min"]) / params["log_step"]
+    code = np.clip(np.rint(t), 0, Q16 - 1) + 1
+    return np.where(x64 > 0, code, 0).astype(np.uint16)
+
+
+def decode_log_uint16(q: np.ndarray, params: dict[str, float]) -> np.ndarray:
+    v = np.exp(params["log_min"] + (q.astype(np.float64) - 1) * params["log_step"])
+    return np.where(q > 0, v, 0.0).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- zarr plumbing
+
+def _compressors(name: str) -> list[Any]:
+    from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
+
+    if name == "none":
+        return [Crc32cCodec()]
+    return [BloscCodec(cname=name, clevel=5, shuffle=BloscShuffle.bitshuffle), Crc32cCodec()]
+
+
+def _counting_store(path: Path):
+    from zarr.storage import LocalStore, WrapperStore
+
+    counter = [0]
+
+    class CountingStore(WrapperStore):
+        """Counts the bytes zarr reads (shared by copies zarr makes of the store)."""
+
+        async def get(self, key, prototype, byte_range=None):  # type: ignore[override]
+            buf = await self._store.get(key, prototype, byte_range)
+            if buf is not None:
+                counter[0] += len(buf)
+            return buf
+
+        async def get_partial_values(self, prototype, key_ranges):  # type: ignore[override]
+            bufs = await self._store.get_partial_values(prototype, key_ranges)
+            counter[0] += sum(len(b) for b in bufs if b is not None)
+            return bufs
+
+    return CountingStore(LocalStore(str(path), read_only=True)), counter
+
+
+def _crc32c_file(path: Path) -> str:
+    import crc32c
+
+    value = 0
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            value = crc32c.crc32c(block, value)
+    return f"{value:08x}"
+
+
+def _frame_text(frame: Any) -> str:
+    f = float(frame)
+    return str(int(f)) if f.is_integer() else f"{f:g}"
+
+
+# --------------------------------------------------------------------------- write
+
+def _check_arrays(arrays: dict[str, np.ndarray]) -> tuple[int, int, int, int, int]:
+    for key in ("origin", "meta", *LAYOUT):
+        if key not in arrays:
+            raise InputError(f"tree arrays lack {key!r}: pass cloud.to_arrays()")
+    n, s, leaf, n_chunks = (int(v) for v in np.asarray(arrays["meta"]).reshape(-1)[:4])
+    k = int(arrays["node_area"].shape[0]) // max(n_chunks, 1) if n_chunks else 2 * (s // max(leaf, 1)) - 1
+    for name, (dtype, tail) in LAYOUT.items():
+        a = np.asarray(arrays[name])
+        rows = n if name in POINT_ARRAYS else n_chunks * k if name in NODE_ARRAYS else None
+        if a.dtype != np.dtype(dtype) or a.shape[1:] != tail or (rows is not None and a.shape[0] != rows):
+            raise InputError(f"tree array {name!r} has shape {a.shape} {a.dtype}, expected ({rows}, {tail}) {dtype}")
+    if n_chunks != (math.ceil(n / s) if n else 0):
+        raise InputError(f"tree meta {list(arrays['meta'])} is inconsistent: {n} points in chunks of {s}")
+    return n, s, leaf, n_chunks, k
+
+
+def _encode(name: str, a: np.ndarray, codec: str, box: np.ndarray, rows_per_chunk: int,
+            node_group: np.ndarray | None) -> tuple[np.ndarray, str, dict[str, Any]]:
+    enc = QUANTIZED.get(name, "raw") if codec == "quantized" else "raw"
+    if enc == "raw" or a.shape[0] == 0:
+        return a, "raw", {}
+    if enc == "chunk_uint16":
+        rows = _chunk_rows(a.shape[0], rows_per_chunk)
+        params: dict[str, Any] = {}
+        valid = np.ones(a.shape[0], bool)
+        if node_group is not None:
+            empty = node_group == EMPTY_GROUP
+            if empty.any():
+                fill = a[empty]
+                same = (fill == fill[0]) | (np.isnan(fill) & np.isnan(fill[0]))
+                if not same.all():
+                    return a, "raw", {}
+                # as text: empty nodes may hold ±inf or NaN, which JSON cannot
+                params["empty"] = [repr(float(v)) for v in fill[0]]
+                valid = ~empty
+        sub = a[valid]
+        if not np.isfinite(sub).all():
+            return a, "raw", {}
+        rounding = {"node_lo": "floor", "node_hi": "ceil"}.get(name, "round")
+        q = np.zeros(a.shape, np.uint16)
+        q[valid] = encode_chunk_uint16(sub, box, rows[valid], rounding)
+        return q, enc, params
+    if enc == "octahedral_uint16":
+        if not np.isfinite(a).all():
+            return a, "raw", {}
+        return encode_octahedral(a), enc, {}
+    # log_uint16
+    if not np.isfinite(a).all() or (a < 0).any():
+        return a, "raw", {}
+    params = log_params(a)
+    return encode_log_uint16(a, params), enc, params
+
+
+def _decode(name: str, q: np.ndarray, enc: str, params: dict[str, Any], box: np.ndarray,
+            chunk_of_row: np.ndarray, node_group: np.ndarray | None) -> np.ndarray:
+    if enc == "raw":
+        return q
+    if enc == "chunk_uint16":
+        out = decode_chunk_uint16(q, box, chunk_of_row)
+        if "empty" in params and node_group is not None:
+            fill = np.array([float(v) for v in params["empty"]], np.float32)
+            out[node_group == EMPTY_GROUP] = fill
+        return out
+    if enc == "octahedral_uint16":
+        return decode_octahedral(q)
+    return decode_log_uint16(q, params)
+
+
+def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, Any], *,
+                codec: str = "quantized", compressor: str = "zstd",
+                chunks_per_shard: int = DEFAULT_CHUNKS_PER_SHARD) -> dict[str, Any]:
+    """Write ``cloud`` (a PointCloud, or its ``to_arrays()`` dict) to the store ``path``.
+
+    ``manifest`` is a manifest without its store section (see
+    ``pointsss.cloud.manifest.new_manifest``); counts, origin, store and id are
+    filled in here. The write is atomic: the store appears under ``path`` only
+    when complete. Returns the finished manifest.
+    """
+    import zarr
+
+    if codec not in CODECS:
+        raise InputError(f"unknown cloud codec {codec!r}: expected one of {', '.join(CODECS)}")
+    if compressor not in COMPRESSORS:
+        raise InputError(f"unknown compressor {compressor!r}: expected one of {', '.join(COMPRESSORS)}")
+    if chunks_per_shard < 1:
+        raise InputError(f"chunks_per_shard must be ≥ 1, got {chunks_per_shard}")
+    arrays = cloud if isinstance(cloud, dict) else cloud.to_arrays()
+    arrays = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
+    n, s, leaf, n_chunks, k = _check_arrays(arrays)
+    origin = np.asarray(arrays["origin"], np.float64).reshape(3)
+
+    # each chunk's box (origin-relative f32), from its root node; this is the
+    # frame the quantised positions are relative to
+    if n_chunks:
+        box = np.stack([arrays["node_lo"][::k], arrays["node_hi"][::k]], axis=1).astype(np.float32)
+    else:
+        box = np.zeros((0, 2, 3), np.float32)
+    bounds = getattr(cloud, "chunk_bounds", None) if not isinstance(cloud, dict) else arrays.get("chunk_bounds")
+    if bounds is None:
+        bounds = origin + box.astype(np.float64)
+    bounds = np.asarray(bounds, np.float64).reshape(n_chunks, 2, 3)
+
+    out = Path(path)
+    store_info: dict[str, Any] = {"format": "zarr3", "codec": codec, "compressor": compressor,
+                                  "chunks_per_shard": int(chunks_per_shard), "arrays": {}, "files": {},
+                                  "bytes_on_disk": 0}
+    with atomic_directory(out) as tmp:
+        root = zarr.open_group(str(tmp), mode="w", zarr_format=3,
+                               attributes={"pointsss": {"schema": "PointCloud.1", "codec": codec}})
+        small = {"origin": origin, "meta": np.asarray(arrays["meta"], np.int64).reshape(-1)[:4],
+                 "chunk_box": box, "chunk_bounds": bounds}
+        small.update({name: arrays[name] for name in TOP_ARRAYS})
+        for name, a in small.items():
+            arr = root.create_array(name, shape=a.shape, dtype=a.dtype, chunks=tuple(max(d, 1) for d in a.shape),
+                                    compressors=_compressors(compressor), config={"write_empty_chunks": True})
+            if a.size:
+                arr[...] = a
+            store_info["arrays"][name] = {"encoding": "raw", "dtype": str(a.dtype), "shape": list(a.shape), "bytes": 0}
+        node_group = arrays["node_group"]
+        for name in (*POINT_ARRAYS, *NODE_ARRAYS):
+            a = arrays[name]
+            rows_per_chunk = s if name in POINT_ARRAYS else k
+            q, enc, params = _encode(name, a, codec, box, rows_per_chunk,
+                                     node_group if name in NODE_ARRAYS else None)
+            inner = (rows_per_chunk, *q.shape[1:])
+            shard = (rows_per_chunk * chunks_per_shard, *q.shape[1:])
+            arr = root.create_array(name, shape=q.shape, dtype=q.dtype, chunks=inner, shards=shard,
+                                    compressors=_compressors(compressor), config={"write_empty_chunks": True},
+                                    attributes={"encoding": enc, "params": params})
+            if q.shape[0]:
+                arr[...] = q
+            store_info["arrays"][name] = {"encoding": enc, "dtype": str(q.dtype), "shape": list(q.shape),
+                                          "bytes": 0, "params": params}
+        for f in sorted(p for p in tmp.rglob("*") if p.is_file()):
+            rel = f.relative_to(tmp).as_posix()
+            size = f.stat().st_size
+            store_info["files"][rel] = {"bytes": size, "crc32c": _crc32c_file(f)}
+            top = rel.split("/", 1)[0]
+            if top in store_info["arrays"]:
+                store_info["arrays"][top]["bytes"] += size
+        store_info["bytes_on_disk"] = sum(v["bytes"] for v in store_info["files"].values())
+
+        rec = dict(manifest)
+        rec["counts"] = {**dict(rec.get("counts") or {}), "points": n, "chunks": n_chunks, "chunk_size": s,
+                         "leaf_size": leaf, "nodes_per_chunk": k}
+        rec["origin"] = origin.tolist()
+        rec["store"] = store_info
+        rec.setdefault("settings", {})["codec"] = codec
+        rec = finish_manifest(rec)
+        import json
+
+        (tmp / MANIFEST_NAME).write_text(json.dumps(rec, indent=2, sort_keys=True) + "\n")
+    return rec
+
+
+# --------------------------------------------------------------------------- read
+
+class CloudStore:
+    """An opened cloud store: manifest, chunk index, partial and full loads."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        import zarr
+
+        self.path = Path(path)
+        if not self.path.exists():
+            raise NotFoundError(f"cloud store {self.path} does not exist: bake it first (pointsss bake)")
+        if not self.path.is_dir():
+            raise CloudError(f"{self.path} is not a cloud store (not a directory)")
+        self.manifest = load_manifest(self.path)
+        c = self.manifest["counts"]
+        self.n_points, self.chunk_size = int(c["points"]), int(c["chunk_size"])
+        self.n_chunks, self.nodes_per_chunk = int(c["chunks"]), int(c["nodes_per_chunk"])
+        self.leaf_size = int(c["leaf_size"])
+        self._info = self.manifest["store"]
+        self._frame = _frame_text(self.manifest["frame"])
+        self._store, self._counter = _counting_store(self.path)
+        self.chunks_read = 0
+        self._check_files(self._info["files"], quick=True)
+        try:
+            self._root = zarr.open_group(self._store, mode="r", zarr_format=3)
+        except Exception as err:  # noqa: BLE001 - any zarr failure is a damaged store
+            raise CloudError(f"cloud store {self.path} cannot be opened ({err}): {self._rerun}") from err
+        self._arrays: dict[str, Any] = {}
+        for name, spec in self._info["arrays"].items():
+            self._arrays[name] = self._open_array(name, spec)
+        small = {name: self._read_whole(name) for name in ("origin", "meta", "chunk_box", "chunk_bounds", *TOP_ARRAYS)}
+        self._small = small
+        meta = small["meta"]
+        if [int(v) for v in meta] != [self.n_points, self.chunk_size, self.leaf_size, self.n_chunks]:
+            raise CloudError(f"cloud store {self.path}: meta {meta.tolist()} disagrees with its manifest: {self._rerun}")
+
+    # -- helpers
+    @property
+    def _rerun(self) -> str:
+        return f"re-run the bake for frame {self._frame}"
+
+    @property
+    def bytes_read(self) -> int:
+        return int(self._counter[0])
+
+    def _open_array(self, name: str, spec: dict[str, Any]):
+        try:
+            arr = self._root[name]
+        except Exception as err:  # noqa: BLE001
+            raise CloudError(f"cloud array {name} is missing or unreadable in {self.path}: {self._rerun}") from err
+        expect_shape = tuple(spec["shape"])
+        rows = {**{n: self.n_points for n in POINT_ARRAYS}, **{n: self.n_chunks * self.nodes_per_chunk for n in NODE_ARRAYS}}
+        if name in rows and (not expect_shape or expect_shape[0] != rows[name]):
+            raise CloudError(f"cloud array {name} has {expect_shape} rows, the manifest implies {rows[name]}: {self._rerun}")
+        if tuple(arr.shape) != expect_shape or str(arr.dtype) != spec["dtype"]:
+            raise CloudError(f"cloud array {name} is {tuple(arr.shape)} {arr.dtype}, the manifest says "
+                             f"{expect_shape} {spec['dtype']}: {self._rerun}")
+        if name in LAYOUT:
+            dtype, tail = LAYOUT[name]
+            enc = spec["encoding"]
+            want_dtype = dtype if enc == "raw" else "uint16"
+            want_tail = (2,) if enc == "octahedral_uint16" else tail
+            if spec["dtype"] != want_dtype or expect_shape[1:] != want_tail:
+                raise CloudError(f"cloud array {name} is {expect_shape} {spec['dtype']}, which encoding {enc} "
+                                 f"cannot hold: {self._rerun}")
+        return arr
+
+    def _check_files(self, files: dict[str, Any], *, quick: bool, only: Iterable[str] | None = None) -> list[str]:
+        """Missing or wrong-sized files (and, unless quick, wrong CRC32C); raise on the first when quick."""
+        problems = []
+        keys = files if only is None else [k for k in only if k in files]
+        for rel in keys:
+            want = files[rel]
+            p = self.path / rel
+            try:
+                size = p.stat().st_size
+            except FileNotFoundError:
+                problems.append(f"cloud chunk {rel} is missing")
+                continue
+            if size != want["bytes"]:
+                problems.append(f"cloud chunk {rel} is truncated or overwritten ({size} bytes, expected {want['bytes']})")
+                continue
+            if not quick and _crc32c_file(p) != want["crc32c"]:
+                problems.append(f"cloud chunk {rel} failed its checksum")
+        if quick and problems:
+            raise CloudError(f"{problems[0]}: {self._rerun}")
+        return problems
+
+    def _shard_key(self, name: str, chunk: int) -> str:
+        cps = int(self._info["chunks_per_shard"])
+        nd = len(self._info["arrays"][name]["shape"])
+        return f"{name}/c/{chunk // cps}" + "/0" * (nd - 1)
+
+    def _read_whole(self, name: str) -> np.ndarray:
+        spec = self._info["arrays"][name]
+        try:
+            return np.asarray(self._arrays[name][...]) if math.prod(spec["shape"]) else np.zeros(spec["shape"], spec["dtype"])
+        except Exception as err:  # noqa: BLE001
+            raise CloudError(f"cloud array {name} failed its checksum or cannot be decoded ({err}): {self._rerun}") from err
+
+    def _read_rows(self, name: str, ids: np.ndarray, rows_per_chunk: int) -> np.ndarray:
+        """Rows of the inner chunks ``ids`` of array ``name``, in that order."""
+        arr = self._arrays[name]
+        total = arr.shape[0]
+        touched = sorted({self._shard_key(name, int(c)) for c in ids})
+        self._check_files(self._info["files"], quick=True, only=touched)
+        parts = []
+        # contiguous runs of ids read in one call each
+        start = 0
+        while start < len(ids):
+            end = start + 1
+            while end < len(ids) and ids[end] == ids[end - 1] + 1:
+                end += 1
+            a, b = int(ids[start]) * rows_per_chunk, min(int(ids[end - 1] + 1) * rows_per_chunk, total)
+            try:
+                parts.append(np.asarray(arr[a:b]))
+            except Exception:  # noqa: BLE001 - find the damaged chunk
+                for c in ids[start:end]:
+                    lo, hi = int(c) * rows_per_chunk, min(int(c + 1) * rows_per_chunk, total)
+                    try:
+                        arr[lo:hi]
+                    except Exception as err:  # noqa: BLE001
+                        raise CloudError(f"cloud chunk {self._shard_key(name, int(c))} (chunk {int(c)} of {name}) "
+                                         f"failed its checksum: {self._rerun}") from err
+                raise CloudError(f"cloud array {name} cannot be decoded: {self._rerun}")
+            start = end
+        if not parts:
+            return np.zeros((0, *arr.shape[1:]), arr.dtype)
+        return np.concatenate(parts, axis=0)
+
+    # -- public
+    @property
+    def chunk_bounds(self) -> np.ndarray:
+        """(n_chunks, 2, 3) float64 world bounds (lo, hi) of each chunk."""
+        return self._small["chunk_bounds"]
+
+    @property
+    def origin(self) -> np.ndarray:
+        return self._small["origin"]
+
+    def select_chunks(self, lo: Any, hi: Any, margin: float = 0.0) -> np.ndarray:
+        """Ids of the chunks whose bounds come within ``margin`` of the box [lo, hi] (world)."""
+        lo = np.asarray(lo, np.float64).reshape(3) - float(margin)
+        hi = np.asarray(hi, np.float64).reshape(3) + float(margin)
+        b = self.chunk_bounds
+        hit = np.all((b[:, 0] <= hi) & (b[:, 1] >= lo), axis=1)
+        return np.nonzero(hit)[0].astype(np.int64)
+
+    def read_arrays(self, chunk_ids: Iterable[int] | None = None) -> dict[str, np.ndarray]:
+        """The tree arrays (decoded), for all chunks or only ``chunk_ids`` (in that order)."""
+        full = chunk_ids is None
+        ids = np.arange(self.n_chunks, dtype=np.int64) if full else np.asarray(list(chunk_ids), np.int64).reshape(-1)
+        if ids.size and (ids.min() < 0 or ids.max() >= self.n_chunks):
+            raise InputError(f"chunk ids must lie in [0, {self.n_chunks}), got {ids.min()}..{ids.max()}")
+        if not full and len(np.unique(ids)) != len(ids):
+            raise InputError("chunk ids must not repeat")
+        box = self._small["chunk_box"]
+        k, s = self.nodes_per_chunk, self.chunk_size
+        out: dict[str, np.ndarray] = {"origin": self._small["origin"], "meta": self._small["meta"]}
+        out.update({name: self._small[name] for name in TOP_ARRAYS})
+        point_chunk = np.concatenate([np.full(min(s, self.n_points - c * s), c, np.int64) for c in ids]) if ids.size else np.zeros(0, np.int64)
+        node_chunk = np.repeat(ids, k)
+        node_group = self._read_rows("node_group", ids, k)
+        for name, rows_per_chunk, chunk_of_row in (
+                [(n, s, point_chunk) for n in POINT_ARRAYS] + [(n, k, node_chunk) for n in NODE_ARRAYS]):
+            spec = self._info["arrays"][name]
+            q = node_group if name == "node_group" else self._read_rows(name, ids, rows_per_chunk)
+            out[name] = _decode(name, q, spec["encoding"], spec.get("params", {}), box, chunk_of_row,
+                                node_group if name in NODE_ARRAYS else None)
+        self.chunks_read += int(ids.size)
+        return out
+
+    def load(self, chunk_ids: Iterable[int] | None = None):
+        """A PointCloud of the whole store, or of ``chunk_ids`` only (plus the top tree)."""
+        from .pointcloud import PointCloud
+
+        ids = None if chunk_ids is None else np.asarray(list(chunk_ids), np.int64).reshape(-1)
+        arrays = self.read_arrays(ids)
+        try:
+            return PointCloud.from_arrays(arrays, chunk_ids=ids)
+        except (ValueError, TypeError) as err:
+            raise CloudError(f"cloud store {self.path} holds arrays the core rejects ({err}): {self._rerun}") from err
+
+    def check(self) -> list[str]:
+        """Every integrity problem found (files, sizes, CRC32C, inner-chunk checksums); [] when sound."""
+        problems = self._check_files(self._info["files"], quick=False)
+        if problems:
+            return problems
+        saved = self._counter[0]
+        try:
+            for name in (*POINT_ARRAYS, *NODE_ARRAYS):
+                rows = self.chunk_size if name in POINT_ARRAYS else self.nodes_per_chunk
+                try:
+                    self._read_rows(name, np.arange(self.n_chunks, dtype=np.int64), rows)
+                except CloudError as err:
+                    problems.append(str(err))
+        finally:
+            self._counter[0] = saved
+        return problems
+
+    def verify(self) -> None:
+        """Raise CloudError naming the first damaged chunk, if any."""
+        problems = self.check()
+        if problems:
+            msg = problems[0]
+            raise CloudError(msg if "re-run" in msg else f"{msg}: {self._rerun}")
+
+
+def open_cloud(path: str | os.PathLike[str]) -> CloudStore:
+    """Open a cloud store for reading (the manifest is validated, nothing large is read)."""
+    return CloudStore(path)
