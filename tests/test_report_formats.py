@@ -204,7 +204,7 @@ def test_what_changed_since_the_last_run(tmp_path: Path) -> None:
     assert third["changes"] == second["changes"]
     text = render_table(third, rich_terminal=False, file=io.StringIO())
     assert "What changed since the last report" in text
-    assert "+0.1 M points (+100.0 %)" in text
+    assert "+0.100 M points (+100.0 %)" in text
 
 
 def test_rich_table_on_a_terminal(tmp_path: Path) -> None:

@@ -665,7 +665,7 @@ def tone_map(rgb: Any, exposure_scale: float) -> Any:
 
 
 def exposure_for(images: Sequence[Any]) -> float:
-    """One scale for all frames of a shot (so flicker shows): the 99th percentile of the lit pixels maps to ~0.8."""
+    """One scale for all frames of a shot (so flicker shows): the 99th percentile of the lit pixels maps to sRGB ~0.8."""
     import numpy as np
 
     vals = [img[img > 0] for img in images if img is not None and img.size]
@@ -673,7 +673,7 @@ def exposure_for(images: Sequence[Any]) -> float:
     if not vals:
         return 1.0
     p99 = float(np.percentile(np.concatenate(vals), 99))
-    return 4.0 / p99 if p99 > 0 else 1.0  # x/(1+x) = 0.8 at x = 4
+    return 1.5 / p99 if p99 > 0 else 1.0  # x/(1+x) = 0.6 at x = 1.5: sRGB 0.8, highlights kept
 
 
 def png_base64(rgb_or_gray: Any) -> str:
@@ -734,7 +734,7 @@ def cost_plot_base64(report: dict[str, Any]) -> str:
     ax2.set_ylim(bottom=0)
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, loc="upper left", fontsize=8)
+    ax.legend(h1 + h2, l1 + l2, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, fontsize=8, frameon=False)
     return _fig_base64(fig)
 
 
@@ -829,7 +829,7 @@ def render_html(report: dict[str, Any], root: str | os.PathLike[str], *, extra_s
         label = (f"{entry['shot']} " if len(report["shots"]) > 1 else "") + f"frame {_frame_label(entry['frame'])}"
         parts.append(f'<div class="frame"><div><b>{html.escape(label)}</b></div>')
         if entry["thumbnail"]:
-            parts.append(f'<img class="thumbnail" alt="{html.escape(label)} thumbnail" src="data:image/png;base64,{entry["thumbnail"]}">')
+            parts.append(f'<img class="thumbnail" alt="{html.escape(label)} thumbnail" width="320" src="data:image/png;base64,{entry["thumbnail"]}">')
         if entry["heat_map"]:
             parts.append(f'<img class="heatmap" alt="{html.escape(label)} nodes visited" width="320" src="data:image/png;base64,{entry["heat_map"]}">')
         for note in entry["notes"]:
