@@ -1,0 +1,368 @@
+"""Subsurface materials read from a USD material binding.
+
+usd-core's Sdr registry knows neither the MaterialX ``ND_*`` node ids nor the
+RenderMan ``Pxr*`` ids, so the surface shader's inputs are read by name. The
+forms recognised (first match wins):
+
+1. Explicit physical coefficients on the Material prim:
+   ``pointsss:sigma_a`` and ``pointsss:sigma_s_prime`` (color3, per mm),
+   ``pointsss:eta`` (default 1.4), ``pointsss:profile`` = dipole|burley
+   (default dipole).
+2. MaterialX standard_surface (``ND_standard_surface_surfaceshader``):
+   ``subsurface`` > 0, ``subsurface_color`` (color3, the albedo),
+   ``subsurface_radius`` (color3) × ``subsurface_scale`` (float) = the mean
+   free path per channel, in scene units.
+3. OpenPBR (``ND_open_pbr_surface_surfaceshader``): ``subsurface_weight`` > 0,
+   ``subsurface_color``, ``subsurface_radius`` (float) ×
+   ``subsurface_radius_scale`` (color3), in scene units.
+4. RenderMan PxrSurface: ``subsurfaceGain`` > 0, ``subsurfaceColor``,
+   ``subsurfaceDmfp`` (float, mm) × ``subsurfaceDmfpColor`` (color3).
+
+Artist forms (2–4) default to the Burley (normalized diffusion) profile; the
+Material prim's ``pointsss:profile`` and ``pointsss:eta`` override profile
+and η on any form. η otherwise comes from ``specular_IOR`` /
+``specular_ior`` where authored, else 1.4.
+
+All lengths in an SSSMaterial are in scene units: per-mm values are converted
+with the stage's ``metersPerUnit``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pointsss.errors import InputError
+
+DEFAULT_ETA = 1.4
+PROFILE_KINDS = ("dipole", "burley")
+
+STANDARD_SURFACE_ID = "ND_standard_surface_surfaceshader"
+OPENPBR_ID = "ND_open_pbr_surface_surfaceshader"
+PXR_SURFACE_ID = "PxrSurface"
+
+MM_PER_METER = 1000.0
+
+
+def mm_to_scene_units(length_mm, meters_per_unit: float):
+    """A length in mm expressed in scene units."""
+    return np.asarray(length_mm, dtype=np.float64) / (MM_PER_METER * meters_per_unit)
+
+
+@dataclass
+class SSSMaterial:
+    """A subsurface material in scene units.
+
+    source: the form it came from: "physical", "standard_surface", "openpbr", "pxr_surface".
+    material_path: the USD Material prim.
+    profile_kind: "dipole" or "burley".
+    albedo, mfp: (3,) diffuse albedo in [0, 1] and mean free path (scene units),
+        for the artist forms; None for the physical form.
+    sigma_a, sigma_s_prime: (3,) per scene unit, for the physical form; None otherwise.
+    eta: relative index of refraction.
+    weight: the subsurface weight / gain as authored (1 for the physical form).
+    """
+
+    source: str
+    profile_kind: str
+    eta: float = DEFAULT_ETA
+    albedo: np.ndarray | None = None
+    mfp: np.ndarray | None = None
+    sigma_a: np.ndarray | None = None
+    sigma_s_prime: np.ndarray | None = None
+    weight: float = 1.0
+    material_path: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        where = f"material {self.material_path or '<unnamed>'}"
+        if self.profile_kind not in PROFILE_KINDS:
+            raise InputError(f"{where}: pointsss:profile must be one of {PROFILE_KINDS}, "
+                             f"not {self.profile_kind!r}")
+        self.eta = _check_scalar(self.eta, where, "eta", lo=1e-3)
+        self.weight = _check_scalar(self.weight, where, "weight", lo=0.0)
+        for name in ("albedo", "mfp", "sigma_a", "sigma_s_prime"):
+            v = getattr(self, name)
+            if v is not None:
+                setattr(self, name, _check_color(v, where, name))
+        if self.sigma_a is not None or self.sigma_s_prime is not None:
+            if self.sigma_a is None or self.sigma_s_prime is None:
+                raise InputError(f"{where}: pointsss:sigma_a and pointsss:sigma_s_prime must both be authored")
+        elif self.albedo is None or self.mfp is None:
+            raise InputError(f"{where}: needs albedo and mfp, or sigma_a and sigma_s_prime")
+        if self.albedo is not None and (np.any(self.albedo < 0.0) or np.any(self.albedo > 1.0)):
+            raise InputError(f"{where}: subsurface colour (albedo) {self.albedo.tolist()} lies outside [0, 1]; "
+                             "clamp it in the look")
+        if self.mfp is not None and np.any(self.mfp <= 0.0):
+            raise InputError(f"{where}: subsurface radius (mean free path) {self.mfp.tolist()} must be > 0 "
+                             "in every channel")
+        if self.sigma_s_prime is not None and np.any(self.sigma_a + self.sigma_s_prime <= 0.0):
+            raise InputError(f"{where}: sigma_a + sigma_s_prime must be > 0 in every channel")
+
+    # -- profile ---------------------------------------------------------
+
+    def make_profile(self):
+        """The pointsss profile (Dipole or Burley) in scene units."""
+        from pointsss import profiles
+
+        if self.profile_kind == "dipole":
+            if self.sigma_a is not None:
+                return profiles.Dipole(tuple(self.sigma_a), tuple(self.sigma_s_prime), self.eta)
+            return profiles.Dipole.from_albedo_mfp(tuple(self.albedo), tuple(self.mfp), self.eta)
+        if self.albedo is None:
+            albedo, mfp = _dipole_albedo_mfp(self.sigma_a, self.sigma_s_prime, self.eta)
+        else:
+            albedo, mfp = self.albedo, self.mfp
+        return profiles.Burley(tuple(albedo), tuple(mfp), eta=self.eta)
+
+    @property
+    def mean_free_path(self) -> np.ndarray:
+        """(3,) mean free path 1/σtr in scene units, whichever form."""
+        if self.mfp is not None:
+            return self.mfp
+        sigma_t = self.sigma_a + self.sigma_s_prime
+        return 1.0 / np.sqrt(3.0 * self.sigma_a * sigma_t)
+
+    # -- serialisation ---------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"source": self.source, "profile_kind": self.profile_kind,
+                             "eta": float(self.eta), "weight": float(self.weight),
+                             "material_path": self.material_path}
+        for name in ("albedo", "mfp", "sigma_a", "sigma_s_prime"):
+            v = getattr(self, name)
+            d[name] = None if v is None else [float(x) for x in v]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SSSMaterial:
+        try:
+            return cls(source=str(d["source"]), profile_kind=str(d["profile_kind"]), eta=d.get("eta", DEFAULT_ETA),
+                       albedo=d.get("albedo"), mfp=d.get("mfp"), sigma_a=d.get("sigma_a"),
+                       sigma_s_prime=d.get("sigma_s_prime"), weight=d.get("weight", 1.0),
+                       material_path=str(d.get("material_path", "")))
+        except KeyError as e:
+            raise InputError(f"SSS material record lacks {e.args[0]!r}") from None
+
+
+def _check_scalar(v, where: str, name: str, lo: float) -> float:
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: {name} must be a number, not {v!r}") from None
+    if not math.isfinite(x) or x < lo:
+        raise InputError(f"{where}: {name} = {x} must be finite and >= {lo}")
+    return x
+
+
+def _check_color(v, where: str, name: str) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64)
+    if a.ndim == 0:
+        a = np.full(3, float(a))
+    if a.shape != (3,):
+        raise InputError(f"{where}: {name} must have 3 channels, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{where}: {name} {a.tolist()} is not finite")
+    if np.any(a < 0.0):
+        raise InputError(f"{where}: {name} {a.tolist()} is negative")
+    return a
+
+
+def _dipole_albedo_mfp(sigma_a: np.ndarray, sigma_s_prime: np.ndarray, eta: float):
+    """Total diffuse reflectance and 1/σtr of a dipole (JMLH 2001), for handing
+    physical coefficients to the Burley profile."""
+    sigma_t = sigma_a + sigma_s_prime
+    alpha_p = sigma_s_prime / sigma_t
+    fdr = -1.440 / eta**2 + 0.710 / eta + 0.668 + 0.0636 * eta
+    a = (1.0 + fdr) / (1.0 - fdr)
+    root = np.sqrt(3.0 * (1.0 - alpha_p))
+    albedo = 0.5 * alpha_p * (1.0 + np.exp(-4.0 / 3.0 * a * root)) * np.exp(-root)
+    mfp = 1.0 / np.sqrt(3.0 * sigma_a * sigma_t)
+    return albedo, mfp
+
+
+# ---------------------------------------------------------------------------
+# USD side
+
+
+def _attr_value(prim, name: str, time):
+    attr = prim.GetAttribute(name)
+    if not attr or not attr.HasAuthoredValue():
+        return None
+    return attr.Get(time)
+
+
+def _input_value(shader, name: str, time):
+    """A shader input's value, following connections to other shaders'
+    authored defaults; None when unauthored."""
+    inp = shader.GetInput(name)
+    if not inp:
+        return None
+    attrs = inp.GetValueProducingAttributes()
+    if attrs:
+        v = attrs[0].Get(time)
+        if v is not None:
+            return v
+    return None
+
+
+def _surface_shaders(material):
+    """The shaders behind the material's surface outputs, one per render
+    context (``outputs:surface``, ``outputs:mtlx:surface``, ``outputs:ri:surface``...),
+    following node-graph connections."""
+    out = []
+    seen = set()
+    for output in material.GetSurfaceOutputs():
+        parts = output.GetBaseName().split(":")
+        context = parts[0] if len(parts) > 1 else ""
+        shader, _name, _kind = material.ComputeSurfaceSource(context)
+        if shader and shader.GetPath() not in seen:
+            seen.add(shader.GetPath())
+            out.append(shader)
+    return out
+
+
+def _shader_id(shader) -> str:
+    sid = shader.GetShaderId()
+    if sid:
+        return str(sid)
+    return ""
+
+
+def _vec(v) -> np.ndarray | None:
+    if v is None:
+        return None
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    return np.full(3, a[0]) if a.size == 1 else a
+
+
+def read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | None:
+    """The SSSMaterial of a UsdShade.Material, or None when it carries no
+    subsurface. Raises InputError for invalid values, naming the prim and input."""
+    prim = material.GetPrim()
+    mpath = str(prim.GetPath())
+    profile_override = _attr_value(prim, "pointsss:profile", time)
+    eta_override = _attr_value(prim, "pointsss:eta", time)
+    if profile_override is not None:
+        profile_override = str(profile_override)
+
+    sa = _attr_value(prim, "pointsss:sigma_a", time)
+    ss = _attr_value(prim, "pointsss:sigma_s_prime", time)
+    if sa is not None or ss is not None:
+        per_mm = 1.0 / mm_to_scene_units(1.0, meters_per_unit)  # mm per scene unit
+        sa_v = _checked_input(sa, mpath, "pointsss:sigma_a")
+        ss_v = _checked_input(ss, mpath, "pointsss:sigma_s_prime")
+        return SSSMaterial(source="physical", profile_kind=profile_override or "dipole",
+                           eta=DEFAULT_ETA if eta_override is None else eta_override,
+                           sigma_a=None if sa_v is None else sa_v * per_mm,
+                           sigma_s_prime=None if ss_v is None else ss_v * per_mm,
+                           material_path=mpath)
+
+    for shader in _surface_shaders(material):
+        sid = _shader_id(shader)
+        spath = str(shader.GetPath())
+        names = {i.GetBaseName() for i in shader.GetInputs()}
+        if sid == STANDARD_SURFACE_ID or (not sid and "subsurface_scale" in names):
+            weight = _input_value(shader, "subsurface", time)
+            if weight is None or float(weight) <= 0.0:
+                continue
+            color = _vec(_input_value(shader, "subsurface_color", time))
+            radius = _vec(_input_value(shader, "subsurface_radius", time))
+            scale = _input_value(shader, "subsurface_scale", time)
+            ior = _input_value(shader, "specular_IOR", time)
+            color = np.ones(3) if color is None else color
+            radius = np.ones(3) if radius is None else radius  # MaterialX defaults
+            scale = 1.0 if scale is None else float(scale)
+            _checked_input(radius, spath, "subsurface_radius")
+            _checked_input(scale, spath, "subsurface_scale")
+            return SSSMaterial(source="standard_surface", profile_kind=profile_override or "burley",
+                               eta=_eta(eta_override, ior), albedo=_checked_input(color, spath, "subsurface_color"),
+                               mfp=radius * scale, weight=float(weight), material_path=mpath,
+                               extra={"shader": spath})
+        if sid == OPENPBR_ID or (not sid and "subsurface_radius_scale" in names):
+            weight = _input_value(shader, "subsurface_weight", time)
+            if weight is None or float(weight) <= 0.0:
+                continue
+            color = _vec(_input_value(shader, "subsurface_color", time))
+            radius = _input_value(shader, "subsurface_radius", time)
+            rscale = _vec(_input_value(shader, "subsurface_radius_scale", time))
+            ior = _input_value(shader, "specular_ior", time)
+            color = np.array([0.8, 0.8, 0.8]) if color is None else color  # OpenPBR defaults
+            radius = 1.0 if radius is None else float(radius)
+            rscale = np.array([1.0, 0.5, 0.25]) if rscale is None else rscale
+            _checked_input(radius, spath, "subsurface_radius")
+            _checked_input(rscale, spath, "subsurface_radius_scale")
+            return SSSMaterial(source="openpbr", profile_kind=profile_override or "burley",
+                               eta=_eta(eta_override, ior), albedo=_checked_input(color, spath, "subsurface_color"),
+                               mfp=radius * rscale, weight=float(weight), material_path=mpath,
+                               extra={"shader": spath})
+        if sid == PXR_SURFACE_ID or (not sid and "subsurfaceDmfp" in names):
+            gain = _input_value(shader, "subsurfaceGain", time)
+            if gain is None or float(gain) <= 0.0:
+                continue
+            color = _vec(_input_value(shader, "subsurfaceColor", time))
+            dmfp = _input_value(shader, "subsurfaceDmfp", time)
+            dcolor = _vec(_input_value(shader, "subsurfaceDmfpColor", time))
+            color = np.array([0.830, 0.791, 0.753]) if color is None else color  # PxrSurface defaults
+            dmfp = 10.0 if dmfp is None else float(dmfp)
+            dcolor = np.array([0.851, 0.557, 0.395]) if dcolor is None else dcolor
+            _checked_input(dmfp, spath, "subsurfaceDmfp")
+            _checked_input(dcolor, spath, "subsurfaceDmfpColor")
+            return SSSMaterial(source="pxr_surface", profile_kind=profile_override or "burley",
+                               eta=_eta(eta_override, None), albedo=_checked_input(color, spath, "subsurfaceColor"),
+                               mfp=mm_to_scene_units(dmfp * dcolor, meters_per_unit), weight=float(gain),
+                               material_path=mpath, extra={"shader": spath})
+    return None
+
+
+def _eta(override, ior) -> float:
+    if override is not None:
+        return float(override)
+    if ior is not None:
+        return float(ior)
+    return DEFAULT_ETA
+
+
+def _checked_input(v, where: str, name: str):
+    """Finite, non-negative values, else an InputError naming prim and input."""
+    if v is None:
+        return None
+    a = np.asarray(v, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{where}: input {name} = {a.tolist()} is not finite")
+    if np.any(a < 0.0):
+        raise InputError(f"{where}: input {name} = {a.tolist()} is negative")
+    if a.ndim == 0:
+        return float(a)
+    return _vec(a)
+
+
+class MaterialCache:
+    """Resolves bound materials once per Material prim."""
+
+    def __init__(self, time, meters_per_unit: float):
+        self.time = time
+        self.meters_per_unit = meters_per_unit
+        self._by_path: dict[str, SSSMaterial | None] = {}
+
+    def bound_material_path(self, prim) -> str | None:
+        from pxr import UsdShade
+
+        # the "full" purpose falls back to the all-purpose binding
+        mat, _rel = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial(UsdShade.Tokens.full)
+        return str(mat.GetPath()) if mat else None
+
+    def for_prim(self, prim) -> tuple[SSSMaterial | None, str | None]:
+        """(SSS material or None, bound material path or None)."""
+        from pxr import UsdShade
+
+        path = self.bound_material_path(prim)
+        if path is None:
+            return None, None
+        if path not in self._by_path:
+            mat = UsdShade.Material(prim.GetStage().GetPrimAtPath(path))
+            self._by_path[path] = read_sss_material(mat, self.time, self.meters_per_unit)
+        return self._by_path[path], path

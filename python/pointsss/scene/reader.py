@@ -1,0 +1,442 @@
+"""Reading the renderable meshes of a stage at one time code.
+
+``load_scene`` walks the stage (instance proxies included, so that each
+native instance is its own mesh with its own transform), expands
+UsdGeomPointInstancers, and returns every renderable mesh in world space,
+triangulated, with per-corner normals and its subsurface material (None for
+geometry that only occludes). What is not returned, or returned only as an
+occluder, is listed in ``Scene.skipped`` with the reason.
+
+Rules followed (USD's own where it has one):
+
+- Transforms: UsdGeom.XformCache at the time code; values between samples
+  are interpolated and held outside them, as USD's attribute reads do.
+- Visibility: UsdGeomImageable.ComputeVisibility; invisible prims are skipped.
+- Purpose: UsdGeomImageable.ComputePurpose; only ``purposes`` (default
+  ``default`` and ``render``) are kept; ``guide``/``proxy`` are skipped.
+- Prims below a PointInstancer are prototypes: they are drawn only through
+  the instancer, one MeshInstance per instance, named
+  ``<instancer>[<index>]/<prototype-relative path>``. Instances hidden by
+  ``invisibleIds`` or the mask are skipped.
+- ``subdivisionScheme`` catmullClark (the USD default when unauthored) and
+  loop are refined (pointsss.scene.subdiv) before triangulation, and normals
+  come from the refined surface; ``none`` and ``bilinear`` are used as they
+  are, with authored normals when present.
+- ``orientation = leftHanded`` reverses the winding so that every triangle
+  is counter-clockwise seen from its front; so does a mirroring transform.
+- Scatter groups: ``primvars:pointsss:group`` (string primvar, inherited) or
+  the attribute ``pointsss:group`` on the prim or an ancestor; otherwise each
+  mesh (each instance) is its own group, named by its prim path.
+- Only UsdGeomMesh is read; implicit gprims (Sphere, Cube, ...) are listed as
+  skipped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pointsss.errors import StageError
+from pointsss.scene import geometry as geo
+from pointsss.scene import subdiv as sd
+from pointsss.scene.materials import MaterialCache
+from pointsss.scene.mesh import MeshInstance
+
+DEFAULT_PURPOSES = ("default", "render")
+
+
+@dataclass
+class Scene:
+    """The renderable meshes of a stage at one time code.
+
+    meshes: every renderable mesh (SSS ones and occluders).
+    skipped: what is not baked, as dicts with at least ``prim`` and ``reason``;
+        entries with ``"occluder": True`` are meshes without a subsurface
+        material (still in ``meshes``, they occlude light and camera rays);
+        entries with ``"dropped_triangles"`` name a mesh that lost degenerate
+        triangles (also still in ``meshes``).
+    meters_per_unit, up_axis: stage metadata.
+    time: the time code read.
+    """
+
+    meshes: list[MeshInstance]
+    skipped: list[dict[str, Any]]
+    meters_per_unit: float
+    up_axis: str
+    time: float
+    stage_path: str = ""
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def sss_meshes(self) -> list[MeshInstance]:
+        return [m for m in self.meshes if m.material is not None]
+
+    def groups(self) -> dict[str, list[str]]:
+        """Scatter group name -> the SSS prim paths it covers, sorted by name."""
+        out: dict[str, list[str]] = {}
+        for m in self.sss_meshes:
+            out.setdefault(m.group, []).append(m.prim_path)
+        return dict(sorted(out.items()))
+
+    def bounds(self, sss_only: bool = False) -> np.ndarray | None:
+        """(2,3) world bounds (lo, hi) of the meshes, or None when there are none."""
+        ms = self.sss_meshes if sss_only else self.meshes
+        if not ms:
+            return None
+        lo = np.min([m.points[np.unique(m.triangles)].min(axis=0) for m in ms], axis=0)
+        hi = np.max([m.points[np.unique(m.triangles)].max(axis=0) for m in ms], axis=0)
+        return np.stack([lo, hi])
+
+
+class _Skip(Exception):
+    pass
+
+
+@dataclass
+class _LocalMesh:
+    points: np.ndarray      # (V,3) f64, prim-local
+    triangles: np.ndarray   # (T,3) i64, CCW from the front in local space
+    normals: np.ndarray | None  # (T,3,3) authored per-corner normals (local) or None: compute smooth
+    info: dict[str, Any]
+
+
+def _time_code(time):
+    from pxr import Usd
+
+    if time is None:
+        return Usd.TimeCode.Default()
+    if isinstance(time, Usd.TimeCode):
+        return time
+    return Usd.TimeCode(float(time))
+
+
+def _authored_normals(mesh, tc):
+    """(values (N,3), interpolation) of primvars:normals (precedence) or normals."""
+    from pxr import UsdGeom
+
+    pv = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("normals")
+    if pv and pv.HasAuthoredValue():
+        vals = pv.ComputeFlattened(tc)
+        if vals is not None and len(vals):
+            return np.asarray(vals, dtype=np.float64).reshape(-1, 3), str(pv.GetInterpolation())
+    attr = mesh.GetNormalsAttr()
+    if attr and attr.HasAuthoredValue():
+        vals = attr.Get(tc)
+        if vals is not None and len(vals):
+            return np.asarray(vals, dtype=np.float64).reshape(-1, 3), str(mesh.GetNormalsInterpolation())
+    return None, None
+
+
+def _corner_normals(vals, interp, corners, face, tris, counts):
+    """Authored normals per triangle corner (T,3,3), or None with a reason."""
+    n_faces = len(counts)
+    if interp == "constant":
+        if len(vals) < 1:
+            return None, "constant normals empty"
+        return np.broadcast_to(vals[0], corners.shape + (3,)).copy(), None
+    if interp == "uniform":
+        if len(vals) != n_faces:
+            return None, f"uniform normals: {len(vals)} values for {n_faces} faces"
+        return np.repeat(vals[face][:, None, :], 3, axis=1), None
+    if interp in ("vertex", "varying"):
+        if len(vals) <= int(tris.max(initial=-1)):
+            return None, f"{interp} normals: {len(vals)} values for {int(tris.max(initial=-1)) + 1} points"
+        return vals[tris], None
+    if interp == "faceVarying":
+        if len(vals) != int(counts.sum()):
+            return None, f"faceVarying normals: {len(vals)} values for {int(counts.sum())} face-vertices"
+        return vals[corners], None
+    return None, f"normals interpolation {interp!r} not understood"
+
+
+def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
+    prim = mesh.GetPrim()
+    pts = mesh.GetPointsAttr().Get(tc)
+    if pts is None or len(pts) == 0:
+        raise _Skip("no points")
+    points = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+    counts_v = mesh.GetFaceVertexCountsAttr().Get(tc)
+    idx_v = mesh.GetFaceVertexIndicesAttr().Get(tc)
+    if counts_v is None or idx_v is None or len(counts_v) == 0:
+        raise _Skip("no faces")
+    counts = np.asarray(counts_v, dtype=np.int64)
+    indices = np.asarray(idx_v, dtype=np.int64)
+    if np.any(counts < 0) or int(counts.sum()) != len(indices):
+        raise _Skip(f"invalid topology: faceVertexCounts sum to {int(counts.sum())} but there are "
+                    f"{len(indices)} faceVertexIndices")
+    if len(indices) and (indices.min() < 0 or indices.max() >= len(points)):
+        raise _Skip(f"invalid topology: a face-vertex index lies outside the {len(points)} points")
+    if not np.all(np.isfinite(points)):
+        raise _Skip("points are not finite (NaN or inf)")
+    holes_v = mesh.GetHoleIndicesAttr().Get(tc)
+    holes = np.asarray(holes_v, dtype=np.int64) if holes_v is not None else np.zeros(0, np.int64)
+    scheme = str(mesh.GetSubdivisionSchemeAttr().Get() or "catmullClark")
+    orientation = str(mesh.GetOrientationAttr().Get(tc) or "rightHanded")
+    info: dict[str, Any] = {"subdivision_scheme": scheme, "orientation": orientation,
+                            "cage_faces": int(len(counts))}
+    # degenerate polygons (< 3 vertices) never make a triangle
+    small = int(np.count_nonzero(counts < 3))
+    authored = None
+    if scheme in (sd.CATMULL_CLARK, sd.LOOP):
+        if subdiv_level is not None:
+            level = int(subdiv_level)
+        else:
+            local_spacing = None if spacing is None else float(spacing) / max(scale, 1e-300)
+            level = sd.level_for_spacing(points, counts, indices, local_spacing)
+        boundary = str(mesh.GetInterpolateBoundaryAttr().Get(tc) or "edgeAndCorner")
+        hole = np.zeros(len(counts), bool)
+        hole[holes[(holes >= 0) & (holes < len(counts))]] = True
+        # polygons with < 3 vertices do not take part in the refinement
+        keep_f = counts >= 3
+        if not keep_f.all():
+            fmask = np.repeat(keep_f, counts)
+            counts_r, indices_r, hole = counts[keep_f], indices[fmask], hole[keep_f]
+        else:
+            counts_r, indices_r = counts, indices
+        refined = sd.refine(sd.Polygons(points, counts_r, indices_r, hole), scheme, level, boundary=boundary)
+        corners, _face = geo.triangulate(refined.counts, refined.indices)
+        points = refined.points
+        tris = refined.indices[corners]
+        info["subdiv_level"] = level
+        if _authored_normals(mesh, tc)[0] is not None:
+            info["normals"] = "authored normals ignored on a subdivision surface; computed from the refined surface"
+        else:
+            info["normals"] = "smooth, from the refined surface"
+    else:
+        corners, face = geo.triangulate(counts, indices, holes)
+        tris = indices[corners]
+        vals, interp = _authored_normals(mesh, tc)
+        if vals is not None:
+            authored, why = _corner_normals(vals, interp, corners, face, tris, counts)
+            info["normals"] = f"authored ({interp})" if authored is not None else f"smooth ({why})"
+        else:
+            info["normals"] = "smooth"
+    if orientation == "leftHanded":
+        tris = tris[:, [0, 2, 1]]
+        if authored is not None:
+            authored = authored[:, [0, 2, 1]]
+    info["small_faces"] = small
+    del prim
+    return _LocalMesh(points, tris, authored, info)
+
+
+def _finish(local: _LocalMesh, m: np.ndarray):
+    """World points, triangles, per-corner normals and the dropped count."""
+    points = geo.transform_points(local.points, m)
+    tris = local.triangles
+    normals = local.normals
+    if np.linalg.det(m[:3, :3]) < 0.0:  # a mirror swaps front and back of the winding
+        tris = tris[:, [0, 2, 1]]
+        if normals is not None:
+            normals = normals[:, [0, 2, 1]]
+    bad = geo.degenerate_mask(points, tris)
+    dropped = int(np.count_nonzero(bad))
+    if dropped:
+        tris = tris[~bad]
+        if normals is not None:
+            normals = normals[~bad]
+    if len(tris) == 0:
+        return points, tris, None, dropped
+    fn = geo.normalize(geo.face_normals(points, tris))
+    if normals is None:
+        corner_n = geo.smooth_corner_normals(points, tris)
+    else:
+        corner_n = geo.transform_normals(normals, m)
+        corner_n = geo.normalize(corner_n, np.repeat(fn[:, None, :], 3, axis=1))
+    return points, tris, corner_n.astype(np.float32), dropped
+
+
+def _authored_group(prim) -> str | None:
+    from pxr import UsdGeom
+
+    pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance("pointsss:group")
+    if pv and pv.HasAuthoredValue():
+        v = pv.Get()
+        if v:
+            return str(v)
+    p = prim
+    while p and not p.IsPseudoRoot():
+        a = p.GetAttribute("pointsss:group")
+        if a and a.HasAuthoredValue():
+            v = a.Get()
+            if v:
+                return str(v)
+        p = p.GetParent()
+    return None
+
+
+def _m(gf_matrix) -> np.ndarray:
+    return np.array(gf_matrix, dtype=np.float64).reshape(4, 4)
+
+
+def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | None = None,
+               spacing: float | None = None) -> Scene:
+    """Every renderable mesh of ``stage`` at ``time`` (a time code / frame), in
+    world space. ``subdiv_level`` fixes the refinement level of subdivision
+    meshes; otherwise it follows from ``spacing`` (scene units): refined until
+    the edges fall below two spacings, at least 1 and at most 4 levels, 2
+    when neither is given."""
+    from pxr import Usd, UsdGeom
+
+    if stage is None:
+        raise StageError("load_scene needs an open stage")
+    if subdiv_level is not None and not (0 <= int(subdiv_level) <= sd.MAX_LEVEL):
+        raise StageError(f"subdiv_level must be in [0, {sd.MAX_LEVEL}], not {subdiv_level}")
+    tc = _time_code(time)
+    mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
+    up = str(UsdGeom.GetStageUpAxis(stage))
+    xcache = UsdGeom.XformCache(tc)
+    mats = MaterialCache(tc, mpu)
+    purposes = tuple(str(p) for p in purposes)
+    meshes: list[MeshInstance] = []
+    skipped: list[dict[str, Any]] = []
+
+    def vis_purpose_skip(prim) -> str | None:
+        img = UsdGeom.Imageable(prim)
+        if img.ComputeVisibility(tc) == UsdGeom.Tokens.invisible:
+            return "invisible"
+        purpose = str(img.ComputePurpose())
+        if purpose not in purposes:
+            return f"purpose {purpose} (not in {list(purposes)})"
+        return None
+
+    def add(path, prim, local, m, group, purpose, extra=None):
+        points, tris, normals, dropped = _finish(local, m)
+        material, mat_path = mats.for_prim(prim)
+        info = dict(local.info, source_prim=str(prim.GetPath()), material_binding=mat_path)
+        if extra:
+            info.update(extra)
+        if dropped:
+            info["dropped_triangles"] = dropped
+        if len(tris) == 0:
+            skipped.append({"prim": path, "reason": f"no triangles left ({dropped} degenerate dropped)"})
+            return
+        if dropped:
+            skipped.append({"prim": path, "reason": f"{dropped} degenerate triangles dropped (zero area or "
+                                                    "repeated vertex)", "dropped_triangles": dropped})
+        if material is None:
+            why = "no material bound" if mat_path is None else f"material {mat_path} has no subsurface"
+            skipped.append({"prim": path, "reason": f"{why}: occluder only", "occluder": True})
+        meshes.append(MeshInstance(prim_path=path, points=points, triangles=tris.astype(np.int32),
+                                   normals=normals, material=material, group=group or path,
+                                   purpose=purpose, info=info))
+
+    def scale_of(m) -> float:
+        return float(abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)) or 1.0
+
+    it = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
+    for prim in it:
+        if prim.IsA(UsdGeom.PointInstancer):
+            it.PruneChildren()
+            why = vis_purpose_skip(prim)
+            if why:
+                skipped.append({"prim": str(prim.GetPath()), "reason": why})
+                continue
+            _point_instancer(stage, prim, tc, xcache, purposes, subdiv_level, spacing, add, skipped, scale_of)
+            continue
+        if not prim.IsA(UsdGeom.Gprim):
+            continue
+        path = str(prim.GetPath())
+        if not prim.IsA(UsdGeom.Mesh):
+            skipped.append({"prim": path, "reason": f"{prim.GetTypeName()} is not a Mesh: pointsss reads "
+                                                    "UsdGeomMesh only"})
+            continue
+        why = vis_purpose_skip(prim)
+        if why:
+            skipped.append({"prim": path, "reason": why})
+            continue
+        m = _m(xcache.GetLocalToWorldTransform(prim))
+        try:
+            local = _read_local_mesh(UsdGeom.Mesh(prim), tc, subdiv_level=subdiv_level, spacing=spacing,
+                                     scale=scale_of(m))
+        except _Skip as e:
+            skipped.append({"prim": path, "reason": str(e)})
+            continue
+        add(path, prim, local, m, _authored_group(prim), str(UsdGeom.Imageable(prim).ComputePurpose()))
+    return Scene(meshes=meshes, skipped=skipped, meters_per_unit=mpu, up_axis=up,
+                 time=float(tc.GetValue()) if not tc.IsDefault() else float("nan"),
+                 stage_path=str(stage.GetRootLayer().identifier),
+                 settings={"purposes": list(purposes), "subdiv_level": subdiv_level, "spacing": spacing})
+
+
+def _point_instancer(stage, prim, tc, xcache, purposes, subdiv_level, spacing, add, skipped, scale_of) -> None:
+    from pxr import Usd, UsdGeom
+
+    inst = UsdGeom.PointInstancer(prim)
+    ipath = str(prim.GetPath())
+    protos = inst.GetPrototypesRel().GetForwardedTargets()
+    proto_idx = inst.GetProtoIndicesAttr().Get(tc)
+    if not protos or proto_idx is None or len(proto_idx) == 0:
+        skipped.append({"prim": ipath, "reason": "point instancer without prototypes or instances"})
+        return
+    proto_idx = np.asarray(proto_idx, dtype=np.int64)
+    xforms = inst.ComputeInstanceTransformsAtTime(tc, tc, UsdGeom.PointInstancer.IncludeProtoXform,
+                                                  UsdGeom.PointInstancer.IgnoreMask)
+    if xforms is None or len(xforms) != len(proto_idx):
+        skipped.append({"prim": ipath, "reason": "point instancer: instance transforms could not be computed "
+                                                 "(positions and protoIndices disagree)"})
+        return
+    mask = inst.ComputeMaskAtTime(tc)
+    mask = np.ones(len(proto_idx), bool) if mask is None or len(mask) == 0 else np.asarray(mask, bool)
+    world = _m(xcache.GetLocalToWorldTransform(prim))
+    inst_group = _authored_group(prim)
+    # each prototype's meshes read once, in prototype-root space
+    proto_meshes: list[list[tuple[str, Any, Any, np.ndarray, str | None, str]]] = []
+    for j, target in enumerate(protos):
+        root = stage.GetPrimAtPath(target)
+        entries = []
+        if not root:
+            skipped.append({"prim": f"{ipath} prototype {j}", "reason": f"prototype {target} does not exist"})
+            proto_meshes.append(entries)
+            continue
+        parent_path = root.GetPath().GetParentPath()
+        rng = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies(Usd.PrimAllPrimsPredicate)))
+        for p in rng:
+            if p.IsA(UsdGeom.PointInstancer):
+                rng.PruneChildren()
+                skipped.append({"prim": str(p.GetPath()), "reason": "nested point instancer inside a prototype "
+                                                                    "is not supported"})
+                continue
+            if not p.IsA(UsdGeom.Mesh):
+                continue
+            img = UsdGeom.Imageable(p)
+            if img.ComputeVisibility(tc) == UsdGeom.Tokens.invisible:
+                skipped.append({"prim": str(p.GetPath()), "reason": "invisible prototype mesh"})
+                continue
+            purpose = str(img.ComputePurpose())
+            if purpose not in purposes:
+                skipped.append({"prim": str(p.GetPath()), "reason": f"prototype purpose {purpose}"})
+                continue
+            rel = np.eye(4) if p == root else _m(xcache.ComputeRelativeTransform(p, root)[0])
+            scale = scale_of(rel @ world)
+            try:
+                local = _read_local_mesh(UsdGeom.Mesh(p), tc, subdiv_level=subdiv_level, spacing=spacing,
+                                         scale=scale)
+            except _Skip as e:
+                skipped.append({"prim": str(p.GetPath()), "reason": str(e)})
+                continue
+            name = str(p.GetPath().MakeRelativePath(parent_path))
+            entries.append((name, p, local, rel, _authored_group(p) or inst_group, purpose))
+        proto_meshes.append(entries)
+    hidden = 0
+    for i, (j, xf) in enumerate(zip(proto_idx, xforms, strict=True)):
+        if not mask[i]:
+            hidden += 1
+            continue
+        if j < 0 or j >= len(protos):
+            skipped.append({"prim": f"{ipath}[{i}]", "reason": f"protoIndex {int(j)} out of range"})
+            continue
+        inst_m = _m(xf) @ world
+        for name, p, local, rel, group, purpose in proto_meshes[j]:
+            add(f"{ipath}[{i}]/{name}", p, local, rel @ inst_m, group, purpose,
+                extra={"instancer": ipath, "instance": i, "prototype": str(protos[j])})
+    if hidden:
+        skipped.append({"prim": ipath, "reason": f"{hidden} instances hidden (invisibleIds or mask)",
+                        "hidden_instances": hidden})
+
+
+def collect_meshes(stage, time, **kwargs) -> list[MeshInstance]:
+    """``load_scene(stage, time, **kwargs).meshes``."""
+    return load_scene(stage, time, **kwargs).meshes

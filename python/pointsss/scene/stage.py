@@ -1,0 +1,118 @@
+"""Opening a USD stage the way a pipeline expects.
+
+- A path that exists relative to the working directory (or absolutely) is
+  opened as a file; anything else is handed to USD's asset resolver, and the
+  stage gets the resolver context USD makes for its own root layer.
+- Every payload is loaded (``Usd.Stage.LoadAll``).
+- Variant selections are honoured as authored. ``variants`` overrides some for
+  this process only: the selections are authored in the stage's session layer,
+  never in the input layers, and nothing is saved.
+"""
+
+from __future__ import annotations
+
+import os
+
+from pointsss.errors import NotFoundError, StageError
+
+
+def _resolve(path: str) -> str:
+    from pxr import Ar
+
+    if os.path.exists(path):
+        if os.path.isdir(path):
+            raise NotFoundError(f"stage {path!r} is a directory, not a USD layer")
+        return os.path.abspath(path)
+    resolved = str(Ar.GetResolver().Resolve(path))
+    if not resolved:
+        raise NotFoundError(f"stage {path!r} not found: no such file relative to {os.getcwd()!r}, "
+                            "and USD's asset resolver does not resolve it")
+    return path
+
+
+def open_stage(path: str | os.PathLike, variants: dict[str, str] | None = None):
+    """Open ``path`` with all payloads loaded, applying ``variants`` overrides.
+
+    ``variants`` maps a variant set to a selection. A key ``"set"`` applies to
+    every prim that has a variant set of that name; ``"/Prim/Path{set}"`` or
+    ``"/Prim/Path:set"`` to one prim. Raises NotFoundError for a missing stage
+    or a variant set no prim has, StageError for an unreadable layer or a
+    variant name the set does not offer.
+    """
+    from pxr import Tf, Usd
+
+    path = os.fspath(path)
+    if not path:
+        raise NotFoundError("no stage path given")
+    target = _resolve(path)
+    try:
+        stage = Usd.Stage.Open(target, Usd.Stage.LoadAll)
+    except Tf.ErrorException as e:
+        msg = " ".join(str(e).split())
+        raise StageError(f"cannot read stage {path!r}: {msg[:400]}") from None
+    if stage is None:
+        raise StageError(f"cannot read stage {path!r}: USD could not open it as a layer")
+    if variants:
+        apply_variants(stage, variants)
+    return stage
+
+
+def _parse_variant_key(key: str) -> tuple[str | None, str]:
+    if key.startswith("/"):
+        if key.endswith("}") and "{" in key:
+            prim, vset = key[:-1].split("{", 1)
+            return prim, vset
+        if ":" in key:
+            prim, vset = key.rsplit(":", 1)
+            return prim, vset
+        raise StageError(f"variant override {key!r}: give '/Prim/Path{{set}}', '/Prim/Path:set' or a bare set name")
+    return None, key
+
+
+def apply_variants(stage, variants: dict[str, str]) -> None:
+    """Author variant selections in the session layer (see open_stage)."""
+    from pxr import Usd
+
+    with Usd.EditContext(stage, stage.GetSessionLayer()):
+        for key, name in variants.items():
+            prim_path, vset_name = _parse_variant_key(str(key))
+            name = str(name)
+            if prim_path is not None:
+                prim = stage.GetPrimAtPath(prim_path)
+                if not prim:
+                    raise NotFoundError(f"variant override {key}={name}: no prim {prim_path!r} on the stage")
+                if not prim.GetVariantSets().HasVariantSet(vset_name):
+                    have = prim.GetVariantSets().GetNames()
+                    raise NotFoundError(f"variant override {key}={name}: prim {prim_path} has no variant set "
+                                        f"{vset_name!r} (it has {have})")
+                _select(prim, vset_name, name, key)
+                continue
+            hits = 0
+            # a selection can bring in prims with more variant sets: repeat until nothing changes
+            done: set[str] = set()
+            for _ in range(8):
+                changed = False
+                for prim in stage.Traverse(Usd.TraverseInstanceProxies(Usd.PrimAllPrimsPredicate)):
+                    if prim.IsInstanceProxy():
+                        continue
+                    p = str(prim.GetPath())
+                    if p in done or not prim.HasVariantSets():
+                        continue
+                    if prim.GetVariantSets().HasVariantSet(vset_name):
+                        done.add(p)
+                        _select(prim, vset_name, name, key)
+                        hits += 1
+                        changed = True
+                if not changed:
+                    break
+            if hits == 0:
+                raise NotFoundError(f"variant override {key}={name}: no prim on the stage has a variant set "
+                                    f"named {vset_name!r}")
+
+
+def _select(prim, vset_name: str, name: str, key: str) -> None:
+    vset = prim.GetVariantSets().GetVariantSet(vset_name)
+    options = list(vset.GetVariantNames())
+    if name not in options:
+        raise StageError(f"variant override {key}={name}: set {vset_name!r} on {prim.GetPath()} offers {options}")
+    vset.SetVariantSelection(name)
