@@ -1,0 +1,173 @@
+"""EvaluateService: thin adapters over ``pointsss.evaluate.evaluate_tile`` and
+``pointsss.Integrator``."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import grpc
+import numpy as np
+
+from pointsss.errors import InputError
+
+from .._rpc import evaluate_pb2, evaluate_pb2_grpc
+from .._work import Cancelled, Job, accepts, filter_kwargs
+from ..arrays import from_message, to_message
+from ..errors import abort
+from ..limits import Roots
+from .cache import CloudCache
+
+# EvaluatePoints works through a batch in chunks of this many points, checking
+# between chunks whether the caller is still there.
+POINTS_CHUNK = 16384
+
+
+def integrator_settings(msg: "evaluate_pb2.IntegratorSettings") -> dict[str, Any]:
+    return {name: getattr(msg, name) for name in ("disk", "k", "disk_scale", "max_solid_angle", "weight")
+            if msg.HasField(name)}
+
+
+def _json_object(text: str, what: str) -> dict[str, Any]:
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise InputError(f"{what} is not JSON: {err}") from err
+    if not isinstance(value, dict):
+        raise InputError(f"{what} must be a JSON object")
+    return value
+
+
+def fresnel_transmittance(eta: float, cos_theta: np.ndarray) -> np.ndarray:
+    """F_t = 1 - F_r, unpolarised dielectric Fresnel from outside into a medium of ``eta``."""
+    try:
+        from pointsss.lighting import fresnel_transmittance as shared  # same model as the evaluator
+
+        return np.asarray(shared(eta, cos_theta), dtype=np.float64)
+    except ImportError:
+        pass
+    cos_i = np.clip(np.abs(cos_theta), 0.0, 1.0)
+    sin_t2 = (1.0 - cos_i * cos_i) / (eta * eta)
+    cos_t = np.sqrt(np.maximum(0.0, 1.0 - sin_t2))
+    rs = (cos_i - eta * cos_t) / (cos_i + eta * cos_t)
+    rp = (eta * cos_i - cos_t) / (eta * cos_i + cos_t)
+    return 1.0 - 0.5 * (rs * rs + rp * rp)
+
+
+class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
+    def __init__(self, roots: Roots, cache: CloudCache | None = None) -> None:
+        self.roots = roots
+        self.cache = cache or CloudCache()
+
+    # -- EvaluateTile --------------------------------------------------------
+    def EvaluateTile(self, request: "evaluate_pb2.EvaluateTileRequest",
+                     context: grpc.ServicerContext) -> "evaluate_pb2.EvaluateTileResponse":
+        try:
+            stage = self.roots.resolve(request.stage_uri, "stage")
+            cloud = self.roots.resolve(request.cloud_uri, "cloud")
+            out = self.roots.resolve(request.out_uri, "tile output")
+            from pointsss.evaluate import evaluate_tile
+
+            if request.tiles.columns < 1 or request.tiles.rows < 1:
+                raise InputError(f"tiles must be at least 1x1, got {request.tiles.columns}x{request.tiles.rows}")
+            kwargs = _json_object(request.settings_json, "settings_json")
+            kwargs.update(integrator_settings(request.integrator))
+            if request.HasField("spp"):
+                kwargs["spp"] = request.spp
+            if request.allow_stale_cloud:
+                kwargs["allow_stale_cloud"] = True
+            kwargs = filter_kwargs(evaluate_tile, kwargs)
+            job = Job(context)
+            if accepts(evaluate_tile, "progress"):
+                kwargs["progress"] = job.progress
+            tiles = (int(request.tiles.columns), int(request.tiles.rows))
+            for kind, value in job.run(lambda: evaluate_tile(str(stage), request.frame, str(cloud),
+                                                             int(request.tile_index), tiles, str(out), **kwargs)):
+                if kind == "result":
+                    return evaluate_pb2.EvaluateTileResponse(tile_uri=str(out),
+                                                             stats_json=json.dumps(value, sort_keys=True))
+            context.abort(grpc.StatusCode.CANCELLED, "the client cancelled the call")
+        except Exception as err:  # noqa: BLE001 - every failure becomes a status code
+            abort(context, err)
+        raise AssertionError("unreachable")
+
+    # -- EvaluatePoints ------------------------------------------------------
+    def EvaluatePoints(self, request: "evaluate_pb2.EvaluatePointsRequest",
+                       context: grpc.ServicerContext) -> "evaluate_pb2.EvaluatePointsResponse":
+        try:
+            return self._evaluate_points(request, context)
+        except Exception as err:  # noqa: BLE001 - every failure becomes a status code
+            abort(context, err)
+
+    def _integrator(self, entry: dict[str, Any], group: int, settings: dict[str, Any]) -> Any:
+        from pointsss import Integrator
+
+        key = (group, tuple(sorted(settings.items())))
+        with entry["lock"]:
+            integ = entry["integrators"].get(key)
+            if integ is None:
+                profiles = entry["profiles"]
+                if group not in profiles:
+                    raise InputError(f"group {group} is not in cloud {entry['manifest'].get('id', '')[:12]}: "
+                                     f"it holds groups {sorted(profiles)}")
+                integ = Integrator(entry["cloud"], profiles[group], **settings)
+                entry["integrators"][key] = integ
+            return integ
+
+    def _evaluate_points(self, request: "evaluate_pb2.EvaluatePointsRequest",
+                         context: grpc.ServicerContext) -> "evaluate_pb2.EvaluatePointsResponse":
+        path = self.roots.resolve(request.cloud_uri, "cloud")
+        positions = from_message(request.positions, "positions", dtype="<f8", shape=(None, 3))
+        m = positions.shape[0]
+        normals = from_message(request.normals, "normals", dtype="<f4", shape=(m, 3))
+        irradiance = from_message(request.irradiance, "irradiance", dtype="<f4", shape=(m, 3))
+        if request.HasField("groups"):
+            groups = from_message(request.groups, "groups", dtype="<i4", shape=(m,))
+        else:
+            groups = np.zeros(m, dtype=np.int32)
+        radiance = request.quantity == evaluate_pb2.QUANTITY_RADIANCE
+        directions = None
+        if radiance:
+            if not request.HasField("directions"):
+                raise InputError("radiance needs directions (unit vectors towards the viewer, (M,3) float32)")
+            directions = from_message(request.directions, "directions", dtype="<f4", shape=(m, 3))
+        settings = integrator_settings(request.integrator)
+        entry = self.cache.get(path)
+
+        values = np.zeros((m, 3), dtype=np.float64)
+        terms = {"local": np.zeros((m, 3), np.float32), "global": np.zeros((m, 3), np.float32),
+                 "alpha": np.zeros(m, np.float32), "nodes": np.zeros(m, np.int32)} if request.terms else None
+        for group in np.unique(groups):
+            integ = self._integrator(entry, int(group), settings)
+            index = np.flatnonzero(groups == group)
+            for start in range(0, index.size, POINTS_CHUNK):
+                if not context.is_active():
+                    raise Cancelled("the client cancelled the call")
+                sel = index[start:start + POINTS_CHUNK]
+                args = (positions[sel], np.ascontiguousarray(normals[sel]), np.ascontiguousarray(irradiance[sel]),
+                        np.ascontiguousarray(groups[sel]))
+                if terms is not None:
+                    got = integ.exitance_terms(*args)
+                    exitance = np.asarray(got["exitance"])
+                    terms["local"][sel] = got["local"]
+                    terms["global"][sel] = got["global"]
+                    terms["alpha"][sel] = got["alpha"]
+                    terms["nodes"][sel] = got["nodes"]
+                else:
+                    exitance = np.asarray(integ.exitance(*args))
+                if radiance:
+                    assert directions is not None
+                    eta = float(getattr(entry["profiles"][int(group)], "eta", 1.3))
+                    cos = np.einsum("ij,ij->i", normals[sel].astype(np.float64), directions[sel].astype(np.float64))
+                    exitance = exitance * (fresnel_transmittance(eta, cos) / np.pi)[:, None]
+                values[sel] = exitance
+        response = evaluate_pb2.EvaluatePointsResponse(values=to_message(values),
+                                                       manifest_id=str(entry["manifest"].get("id", "")))
+        if terms is not None:
+            response.local_term.CopyFrom(to_message(terms["local"], "<f4"))
+            response.global_term.CopyFrom(to_message(terms["global"], "<f4"))
+            response.alpha.CopyFrom(to_message(terms["alpha"], "<f4"))
+            response.nodes.CopyFrom(to_message(terms["nodes"], "<i4"))
+        return response

@@ -1,0 +1,118 @@
+"""Starting a pointsss gRPC server: bake or evaluate, with health, auth and limits."""
+
+from __future__ import annotations
+
+import signal
+import threading
+from concurrent import futures
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+
+from pointsss.errors import InputError, OutputError
+
+from ._rpc import bake_pb2, bake_pb2_grpc, evaluate_pb2, evaluate_pb2_grpc
+from .auth import TokenInterceptor, server_credentials
+from .limits import Roots, max_message_bytes
+
+KINDS = ("bake", "evaluate")
+DEFAULT_HOST = "127.0.0.1"
+SERVICE_NAMES = {
+    "bake": bake_pb2.DESCRIPTOR.services_by_name["BakeService"].full_name,
+    "evaluate": evaluate_pb2.DESCRIPTOR.services_by_name["EvaluateService"].full_name,
+}
+
+
+@dataclass
+class ServerConfig:
+    kind: str
+    port: int = 0
+    host: str = DEFAULT_HOST
+    token: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    max_request_mb: float | None = None
+    roots: list[str] = field(default_factory=list)
+    threads: int = 8
+    cache_clouds: int = 4
+
+
+@dataclass
+class RunningServer:
+    server: grpc.Server
+    port: int
+    kind: str
+    health: health.HealthServicer
+    servicer: object
+
+    @property
+    def address(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    def stop(self, grace: float | None = 1.0) -> None:
+        self.health.enter_graceful_shutdown()
+        self.server.stop(grace).wait()
+
+
+def start_server(config: ServerConfig) -> RunningServer:
+    """Build, bind and start a server; returns once it accepts calls."""
+    if config.kind not in KINDS:
+        raise InputError(f"unknown service {config.kind!r}: choose one of {', '.join(KINDS)}")
+    if not 0 <= config.port <= 65535:
+        raise InputError(f"--port must be in 0..65535, got {config.port}")
+    roots = Roots(config.roots)
+    limit = max_message_bytes(config.max_request_mb)
+    interceptors = [TokenInterceptor(config.token)] if config.token else []
+    options = [("grpc.max_receive_message_length", limit),
+               ("grpc.max_send_message_length", max(limit, 256 * 1024 * 1024)),
+               ("grpc.so_reuseport", 0)]
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=max(1, config.threads),
+                                                    thread_name_prefix=f"pointsss-{config.kind}"),
+                         interceptors=interceptors, options=options)
+    servicer: object
+    if config.kind == "bake":
+        from .bake.servicer import BakeServicer
+
+        servicer = BakeServicer(roots)
+        bake_pb2_grpc.add_BakeServiceServicer_to_server(servicer, server)
+    else:
+        from .evaluate.cache import CloudCache
+        from .evaluate.servicer import EvaluateServicer
+
+        servicer = EvaluateServicer(roots, CloudCache(config.cache_clouds))
+        evaluate_pb2_grpc.add_EvaluateServiceServicer_to_server(servicer, server)
+    health_servicer = health.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    address = f"{config.host}:{config.port}"
+    credentials = server_credentials(config.tls_cert, config.tls_key)
+    try:
+        port = server.add_secure_port(address, credentials) if credentials else server.add_insecure_port(address)
+    except RuntimeError as err:
+        raise OutputError(f"cannot listen on {address}: {err}") from err
+    if port == 0:
+        raise OutputError(f"cannot listen on {address}: the port is taken or the host is not local")
+    server.start()
+    for name in ("", SERVICE_NAMES[config.kind]):
+        health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+    return RunningServer(server, port, config.kind, health_servicer, servicer)
+
+
+def serve_forever(config: ServerConfig, *, ready: "Iterable[object] | None" = None) -> int:
+    """Run until SIGINT/SIGTERM; prints one line with the address when ready."""
+    running = start_server(config)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    scheme = "tls" if config.tls_cert else "insecure"
+    print(f"pointsss {config.kind} service listening on {config.host}:{running.port} ({scheme}"
+          f"{', token' if config.token else ''}; roots: {', '.join(str(r) for r in Roots(config.roots).roots)})",
+          flush=True)
+    stop.wait()
+    running.stop(grace=5.0)
+    return 0
