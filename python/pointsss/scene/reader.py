@@ -276,14 +276,14 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
     """Every renderable mesh of ``stage`` at ``time`` (a time code / frame), in
     world space. ``subdiv_level`` fixes the refinement level of subdivision
     meshes; otherwise it follows from ``spacing`` (scene units): refined until
-    the edges fall below two spacings, at least 1 and at most 4 levels, 2
-    when neither is given."""
+    the edges fall below two spacings, at least 1 and at most 4 levels, 3
+    when neither is given (see pointsss.scene.subdiv for the accuracy)."""
     from pxr import Usd, UsdGeom
 
     if stage is None:
         raise StageError("load_scene needs an open stage")
-    if subdiv_level is not None and not (0 <= int(subdiv_level) <= sd.MAX_LEVEL):
-        raise StageError(f"subdiv_level must be in [0, {sd.MAX_LEVEL}], not {subdiv_level}")
+    if subdiv_level is not None and not (0 <= int(subdiv_level) <= sd.MAX_SCENE_LEVEL):
+        raise StageError(f"subdiv_level must be in [0, {sd.MAX_SCENE_LEVEL}], not {subdiv_level}")
     tc = _time_code(time)
     mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
     up = str(UsdGeom.GetStageUpAxis(stage))

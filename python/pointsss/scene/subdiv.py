@@ -23,9 +23,17 @@ Not implemented: creases and corners with sharpness (``creaseIndices``,
 interpolation, and the non-uniform (feature-adaptive) refinement OpenSubdiv
 does. Sharp features are therefore rounded off.
 
-Accuracy (tests/test_scene_subdiv.py; docs/scene.md): the surface area of a
-Catmull-Clark cube refined to level L with limit projection, against level 7:
-L=1 -1.4 %, L=2 -0.36 %, L=3 -0.09 %, L=4 -0.02 % — the error falls 4× per level.
+Accuracy (measured; tests/test_scene_subdiv.py, docs/scene.md): surface area
+of a Catmull-Clark cube (side 2) refined to level L, against level 8:
+
+    L                      1        2        3        4        5        6
+    with limit projection  -11.7 %  -3.2 %   -0.83 %  -0.21 %  -0.05 %  -0.012 %
+    without                +25.3 %  +5.8 %   +1.4 %   +0.35 %  +0.09 %  +0.023 %
+
+The error falls 4× per level (the flat triangles between limit points are
+chords of the surface). A cube cage is the hardest case: a production cage,
+whose faces are already small against its curvature, is far closer at the
+same level.
 """
 
 from __future__ import annotations
@@ -34,7 +42,8 @@ import numpy as np
 
 CATMULL_CLARK = "catmullClark"
 LOOP = "loop"
-MAX_LEVEL = 6
+MAX_LEVEL = 8  # refine() accepts up to this; load_scene allows MAX_SCENE_LEVEL
+MAX_SCENE_LEVEL = 6
 
 
 class Polygons:
@@ -276,7 +285,7 @@ def refine(mesh: Polygons, scheme: str, level: int, *, boundary: str = "edgeAndC
 
 def level_for_spacing(points: np.ndarray, counts: np.ndarray, indices: np.ndarray, spacing: float | None, *,
                       edges_per_spacing: float = 2.0, min_level: int = 1, max_level: int = 4,
-                      default_level: int = 2) -> int:
+                      default_level: int = 3) -> int:
     """The refinement level at which the refined edges (cage edges / 2^L) fall
     below ``edges_per_spacing`` sample spacings, within [min_level, max_level];
     ``default_level`` when no spacing is given."""

@@ -1,0 +1,136 @@
+"""Opening stages: paths, the resolver, payloads, variants and their overrides."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from pxr import UsdGeom
+
+import scenes
+from pointsss.errors import NotFoundError, StageError
+from pointsss.scene import load_scene, open_stage
+
+
+def _asset(path):
+    """An asset layer /Asset with a variant set "size" = small | big; each
+    variant holds an SSS plane of a different size, named after the variant."""
+    stage = scenes.make_stage(path)
+    asset = UsdGeom.Xform.Define(stage, "/Asset")
+    stage.SetDefaultPrim(asset.GetPrim())
+    mat = scenes.add_sss_material(stage, "/Asset/Looks/SSS", "standard_surface")
+    vset = asset.GetPrim().GetVariantSets().AddVariantSet("size")
+    for name, size in (("small", 1.0), ("big", 4.0)):
+        vset.AddVariant(name)
+        vset.SetVariantSelection(name)
+        with vset.GetVariantEditContext():
+            scenes.add_plane(stage, f"/Asset/Geo_{name}", size, material=mat)
+    vset.SetVariantSelection("small")
+    stage.GetRootLayer().Save()
+
+
+def _shot(tmp_path, selection="big"):
+    """shot.usda references set.usda, which payloads asset.usda; the shot
+    selects ``selection`` on the referenced asset."""
+    _asset(tmp_path / "asset.usda")
+    set_stage = scenes.make_stage(tmp_path / "set.usda")
+    holder = set_stage.DefinePrim("/World/Holder", "Xform")
+    holder.GetPayloads().AddPayload("./asset.usda")
+    set_stage.GetRootLayer().Save()
+    shot = scenes.make_stage(tmp_path / "shot.usda")
+    ref = shot.DefinePrim("/World/Hero", "Xform")
+    ref.GetReferences().AddReference("./set.usda", "/World/Holder")
+    ref.GetVariantSets().GetVariantSet("size").SetVariantSelection(selection)
+    UsdGeom.Xformable(ref).AddTranslateOp().Set((0.0, 0.0, 3.0))
+    shot.GetRootLayer().Save()
+    return tmp_path / "shot.usda"
+
+
+def _areas(scene):
+    return {m.prim_path: float(m.triangle_areas().sum()) for m in scene.meshes}
+
+
+def test_payloaded_referenced_variant_selected_loads(tmp_path):
+    shot = _shot(tmp_path, "big")
+    stage = open_stage(shot)
+    scene = load_scene(stage, 1)
+    assert _areas(scene) == {"/World/Hero/Geo_big": pytest.approx(16.0)}
+    m = scene.meshes[0]
+    assert m.is_sss
+    assert np.allclose(m.points[:, 2], 3.0)  # the shot's transform on the referenced asset
+
+
+def test_variant_override_only_in_session_layer(tmp_path):
+    shot = _shot(tmp_path, "big")
+    before = {p: (tmp_path / p).read_bytes() for p in ("shot.usda", "set.usda", "asset.usda")}
+    stage = open_stage(str(shot), variants={"size": "small"})
+    assert _areas(load_scene(stage, 1)) == {"/World/Hero/Geo_small": pytest.approx(1.0)}
+    assert stage.GetSessionLayer().GetPrimAtPath("/World/Hero").variantSelections["size"] == "small"
+    stage.Save()  # even a save must not carry the override into the inputs
+    after = {p: (tmp_path / p).read_bytes() for p in before}
+    assert after == before
+    # a per-prim key works too, and the authored selection stays the default
+    stage2 = open_stage(str(shot), variants={"/World/Hero{size}": "small"})
+    assert list(_areas(load_scene(stage2, 1))) == ["/World/Hero/Geo_small"]
+    assert list(_areas(load_scene(open_stage(shot), 1))) == ["/World/Hero/Geo_big"]
+
+
+def test_variant_override_errors(tmp_path):
+    shot = _shot(tmp_path)
+    with pytest.raises(StageError, match=r"offers \['big', 'small'\]"):
+        open_stage(shot, variants={"size": "huge"})
+    with pytest.raises(NotFoundError, match="no prim on the stage has a variant set named 'lod'"):
+        open_stage(shot, variants={"lod": "high"})
+    with pytest.raises(NotFoundError, match="no prim '/World/Nope'"):
+        open_stage(shot, variants={"/World/Nope{size}": "big"})
+
+
+def test_payload_loaded_and_relative_path_from_cwd(tmp_path, monkeypatch):
+    shot = _shot(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    stage = open_stage("shot.usda")
+    assert stage.GetPrimAtPath("/World/Hero").IsLoaded()
+    assert len(load_scene(stage, 1).meshes) == 1
+    assert os.path.samefile(stage.GetRootLayer().realPath, shot)
+
+
+def test_asset_path_through_resolver(tmp_path, monkeypatch):
+    """A search-path asset path that is no file under the working directory
+    is opened through USD's resolver, and its own relative references resolve."""
+    from pxr import Ar
+
+    (tmp_path / "assets").mkdir()
+    shot = _shot(tmp_path / "assets")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    Ar.DefaultResolver.SetDefaultSearchPath([str(shot.parent)])
+    try:
+        stage = open_stage("shot.usda")
+        assert list(_areas(load_scene(stage, 1))) == ["/World/Hero/Geo_big"]
+    finally:
+        Ar.DefaultResolver.SetDefaultSearchPath([])
+    with pytest.raises(NotFoundError, match="asset resolver does not resolve it"):
+        open_stage("shot.usda")
+    with pytest.raises(NotFoundError, match="not found"):
+        open_stage(tmp_path / "missing" / "shot.usda")
+
+
+def test_bad_stage_errors(tmp_path):
+    bad = tmp_path / "broken.usda"
+    bad.write_text("#usda 1.0\ndef Xform \"World\" {\n  this is not usd\n")
+    with pytest.raises(StageError, match="cannot read stage"):
+        open_stage(bad)
+    with pytest.raises(NotFoundError, match="is a directory"):
+        open_stage(tmp_path)
+    with pytest.raises(NotFoundError):
+        open_stage("")
+
+
+def test_metadata_kept(tmp_path):
+    p = scenes.make_plane_stage(tmp_path / "cm.usda", meters_per_unit=0.01)
+    scene = load_scene(open_stage(p), 1)
+    assert scene.meters_per_unit == pytest.approx(0.01)
+    assert scene.up_axis == "Z"
+    assert scene.time == 1.0
