@@ -8,9 +8,12 @@
 """
 
 from pointsss.lighting.fresnel import fresnel_transmittance, fresnel_transmittance_hemispherical
+from pointsss.lighting.lights import Light, LightRig
 from pointsss.lighting.rays import RELATIVE_OFFSET, Occluder, RayScene, offset_origins
 
 __all__ = [
+    "Light",
+    "LightRig",
     "RELATIVE_OFFSET",
     "Occluder",
     "RayScene",
