@@ -1,0 +1,29 @@
+"""``pointsss assemble TILE.exr... --out FRAME.exr``: stitch tiles into the frame."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "assemble",
+        help="stitch tile EXRs into the frame EXR",
+        description="Stitch the tile EXRs of one frame into the frame EXR (same layers and metadata). Fails, naming "
+                    "them, on missing, overlapping or mismatched tiles (another frame, cloud, display window or "
+                    "channels). Writes FRAME.stats.json beside the frame.",
+    )
+    p.add_argument("tiles", nargs="+", metavar="TILE.exr", help="the tiles of one frame")
+    p.add_argument("--out", required=True, metavar="FRAME.exr", help="the frame EXR to write")
+    p.add_argument("--no-time-metadata", action="store_true",
+                   help="leave the tile wall times out of the header (same inputs give the same bytes)")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from pointsss.evaluate.assemble import assemble
+
+    rec = assemble(args.tiles, args.out, time_metadata=not args.no_time_metadata)
+    print(f"assembled {rec['counts']['tiles']} tiles, {rec['counts']['pixels']} pixels -> {args.out}")
+    return 0

@@ -1,0 +1,78 @@
+"""Array-level pieces of tile shading: hit attributes, radiance, pixel filtering.
+
+Files, USD and the cloud store stay in tile.py; these take arrays and return
+arrays.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+INV_PI = 1.0 / np.pi
+
+
+def hit_positions(origins: np.ndarray, dirs: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """World hit points origin + t·dir (float64)."""
+    return np.asarray(origins, np.float64) + np.asarray(dirs, np.float64) * np.asarray(t, np.float64)[:, None]
+
+
+def hit_positions_on_triangles(meshes: Sequence[Any], mesh: np.ndarray, prim: np.ndarray,
+                               u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Hit points rebuilt from barycentrics on the float64 triangles, so that
+    they lie on the surface to float64 precision whatever the ray length."""
+    out = np.zeros((len(mesh), 3))
+    for mi in np.unique(mesh):
+        sel = np.flatnonzero(mesh == mi)
+        m = meshes[int(mi)]
+        tri = np.asarray(m.triangles)[prim[sel]]
+        p = np.asarray(m.points, np.float64)
+        w0 = (1.0 - u[sel] - v[sel])[:, None]
+        out[sel] = w0 * p[tri[:, 0]] + u[sel, None] * p[tri[:, 1]] + v[sel, None] * p[tri[:, 2]]
+    return out
+
+
+def shading_normals(meshes: Sequence[Any], mesh: np.ndarray, prim: np.ndarray, u: np.ndarray,
+                    v: np.ndarray, ng: np.ndarray | None = None) -> np.ndarray:
+    """Unit shading normals interpolated from each mesh's per-corner normals
+    (MeshInstance.normals, (T,3,3)); falls back to the geometric normal where
+    the interpolated one vanishes."""
+    out = np.zeros((len(mesh), 3))
+    for mi in np.unique(mesh):
+        sel = np.flatnonzero(mesh == mi)
+        corner = np.asarray(meshes[int(mi)].normals, np.float64)[prim[sel]]  # (S,3,3)
+        w0 = (1.0 - u[sel] - v[sel])[:, None]
+        out[sel] = w0 * corner[:, 0] + u[sel, None] * corner[:, 1] + v[sel, None] * corner[:, 2]
+    length = np.linalg.norm(out, axis=1, keepdims=True)
+    good = length[:, 0] > 1e-12
+    out[good] /= length[good]
+    if ng is not None and (~good).any():
+        out[~good] = np.asarray(ng, np.float64)[~good]
+    return out
+
+
+def radiance_from_exitance(exitance: np.ndarray, eta: np.ndarray, cos_out: np.ndarray) -> np.ndarray:
+    """L_o = F_t(η, ω_o)/π · M (JMLH 2001), per channel. ``cos_out`` is the
+    cosine between the shading normal and the direction to the eye."""
+    from ..lighting.fresnel import fresnel_transmittance
+
+    ft = fresnel_transmittance(np.asarray(eta, np.float64), np.asarray(cos_out, np.float64))
+    return np.asarray(exitance, np.float64) * (ft * INV_PI)[:, None]
+
+
+def filter_to_pixels(pixel: np.ndarray, weights: np.ndarray, values: np.ndarray, n_pixels: int) -> np.ndarray:
+    """Box-filter sample values into pixels: Σ w·value per pixel, float64.
+
+    Sums run in sample order within each pixel, so a pixel gets the same
+    bits whatever tile (batch) it was shaded in.
+    """
+    vals = np.asarray(values, np.float64)
+    if vals.ndim == 1:
+        vals = vals[:, None]
+    out = np.zeros((n_pixels, vals.shape[1]))
+    w = np.asarray(weights, np.float64)
+    for c in range(vals.shape[1]):
+        out[:, c] = np.bincount(pixel, weights=w * vals[:, c], minlength=n_pixels)
+    return out

@@ -1,0 +1,375 @@
+"""Evaluate one frame tile: camera rays, E(x), the disk-corrected integrator, an EXR.
+
+A tile reads the top of the cloud's tree and only the chunks whose bounds come
+within the profile radius (plus the k-nearest-neighbour reach) of its shading
+points, so its memory follows the tile, not the shot.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError, NotFoundError, OutputError, StaleCloudError
+from ..stats.record import StatsRecorder, peak_rss_bytes
+from .exr import CHANNELS, write_exr
+from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
+                      shading_normals)
+
+#: Shading points handed to the integrator at once: bounds the per-batch
+#: arrays and gives the progress bar its steps.
+BATCH = 1 << 16
+
+#: How far past the k-th neighbour estimate the first chunk selection reaches;
+#: a tile whose k-th neighbour lies further out is re-read with a wider margin.
+KNN_REACH_FACTOR = 2.0
+
+Progress = Callable[[str, int, int], None]
+
+
+def stats_path_for(out: str | os.PathLike[str]) -> Path:
+    """TILE.exr -> TILE.stats.json."""
+    p = Path(out)
+    name = p.name[:-4] if p.name.lower().endswith(".exr") else p.name
+    return p.with_name(name + ".stats.json")
+
+
+def check_cloud_matches(manifest: dict[str, Any], stage: Any, frame: float, *, allow_stale: bool = False,
+                        cloud_path: str = "") -> list[str]:
+    """Compare a cloud's manifest with the stage and frame being evaluated.
+
+    Returns the mismatches (empty when current); raises StaleCloudError on
+    any unless ``allow_stale``.
+    """
+    from ..cloud.manifest import stage_hash
+
+    problems = []
+    want = manifest.get("stage", {}).get("hash")
+    have = stage_hash(stage)
+    if want != have:
+        problems.append(f"it was baked from another version of the stage (stage hash {str(want)[:12]}…, "
+                        f"the stage now hashes to {have[:12]}…)")
+    if not math.isclose(float(manifest.get("frame", math.nan)), float(frame), rel_tol=0.0, abs_tol=1e-9):
+        problems.append(f"it was baked for frame {manifest.get('frame')}, not frame {frame}")
+    if problems and not allow_stale:
+        raise StaleCloudError(f"cloud {cloud_path} is stale: " + "; ".join(problems)
+                              + ": re-run the bake, or pass --allow-stale-cloud to use it anyway")
+    return problems
+
+
+def _group_lookup(manifest: dict[str, Any]) -> tuple[dict[str, int], dict[str, int]]:
+    by_name, by_prim = {}, {}
+    for g in manifest.get("groups", []):
+        by_name[str(g["name"])] = int(g["id"])
+        for p in g.get("prims", []):
+            by_prim[str(p)] = int(g["id"])
+    return by_name, by_prim
+
+
+def _group_profile(group: dict[str, Any], fallback_material: Any) -> Any:
+    """The profile a group was baked with (its manifest record), else the mesh's material."""
+    prof = group.get("profile") if group else None
+    if prof:
+        from ..profiles import profile_from_dict
+
+        return profile_from_dict(prof)
+    mat = group.get("material") if group else None
+    if mat:
+        from ..scene.materials import SSSMaterial
+
+        return SSSMaterial.from_dict(mat).make_profile()
+    return fallback_material.make_profile()
+
+
+def _spacing_hint(manifest: dict[str, Any]) -> float:
+    """Typical distance between cloud points (scene units), from the manifest."""
+    s = manifest.get("settings", {})
+    for key in ("spacing", "spacing_scene_units", "target_spacing"):
+        v = s.get(key)
+        if isinstance(v, (int, float)) and v > 0:
+            return float(v)
+    # Fall back to the mean area per point.
+    area = sum(float(g.get("area", 0.0)) for g in manifest.get("groups", []))
+    n = int(manifest.get("counts", {}).get("points", 0))
+    return math.sqrt(area / n) if area > 0 and n > 0 else 0.0
+
+
+def _integrator_kwargs(disk: bool, k: int | None, disk_scale: float | None, max_solid_angle: float | None) -> dict:
+    kw: dict[str, Any] = {"disk": bool(disk)}
+    if k is not None:
+        if int(k) < 1:
+            raise InputError(f"k {k} must be at least 1")
+        kw["k"] = int(k)
+    if disk_scale is not None:
+        if not float(disk_scale) > 0:
+            raise InputError(f"disk scale {disk_scale} must be positive")
+        kw["disk_scale"] = float(disk_scale)
+    if max_solid_angle is not None:
+        if not float(max_solid_angle) > 0:
+            raise InputError(f"max solid angle {max_solid_angle} must be positive")
+        kw["max_solid_angle"] = float(max_solid_angle)
+    return kw
+
+
+def _check_out(out: str | os.PathLike[str]) -> Path:
+    p = Path(out)
+    if p.is_dir():
+        raise OutputError(f"cannot write tile {p}: it is a directory")
+    parent = p.parent if str(p.parent) else Path(".")
+    probe = parent
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not os.access(probe, os.W_OK):
+        raise OutputError(f"cannot write {p}: {probe} is not writable")
+    return p
+
+
+def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: str | os.PathLike[str],
+                  tile_index: int, tiles: tuple[int, int] = (1, 1), out: str | os.PathLike[str] = "tile.exr", *,
+                  spp: int = 1, disk: bool = True, k: int | None = None, disk_scale: float | None = None,
+                  max_solid_angle: float | None = None, camera: str | None = None,
+                  resolution: str | tuple[int, int] | None = None, allow_stale_cloud: bool = False,
+                  light_samples: int | None = None, threads: int = 0, time_metadata: bool = True,
+                  stats_out: str | os.PathLike[str] | None = None,
+                  progress: Progress | None = None) -> dict[str, Any]:
+    """Render the SSS radiance of tile ``tile_index`` of ``tiles`` = (columns,
+    rows) into the EXR ``out``, with its Stats.1 record beside it
+    (``TILE.stats.json``, or ``stats_out``). Returns the record.
+
+    ``time_metadata=False`` leaves the wall time out of the EXR header, so
+    that re-running the tile gives the same bytes.
+    """
+    from .. import __version__
+    from ..cloud.store import open_cloud
+    from ..scene import load_scene, open_stage
+    from ..scene.camera import parse_tiles, resolve_camera, tile_window
+
+    t_start = time.perf_counter()
+    out = _check_out(out)
+    tiles = parse_tiles(tiles)
+    spp = int(spp)
+    if spp < 1:
+        raise InputError(f"spp {spp} must be at least 1")
+    ikw = _integrator_kwargs(disk, k, disk_scale, max_solid_angle)
+    report = progress or (lambda phase, done, total: None)
+
+    cloud_path = Path(cloud_path)
+    if not cloud_path.exists():
+        raise NotFoundError(f"cloud {cloud_path} does not exist: bake frame {frame} first (pointsss bake)")
+    settings = {"spp": spp, **ikw, "tiles": list(tiles), "tile": int(tile_index), "camera": camera,
+                "resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
+                "allow_stale_cloud": bool(allow_stale_cloud), "light_samples": light_samples}
+    rec = StatsRecorder("tile", str(stage_path), float(frame), settings=settings)
+
+    with rec.phase("store_read"):
+        store = open_cloud(cloud_path)
+    manifest = store.manifest
+    stage = open_stage(str(stage_path))
+    stale = check_cloud_matches(manifest, stage, frame, allow_stale=allow_stale_cloud, cloud_path=str(cloud_path))
+    time_code = float(manifest.get("time_code", frame)) if not stale else float(frame)
+
+    cam = resolve_camera(stage, time_code, camera, resolution)
+    window = tile_window(int(tile_index), tiles, cam.resolution)
+    x0, y0, x1, y1 = window
+    tw, th = x1 - x0, y1 - y0
+    n_pix = tw * th
+    rec.tile = {"index": int(tile_index), "tiles": list(tiles), "window": list(window)}
+    rec.settings["camera"] = cam.path
+    rec.settings["resolution"] = list(cam.resolution)
+
+    from ..lighting import LightRig, RayScene
+
+    scene = load_scene(stage, time_code)
+    meshes = list(scene.meshes)
+    report("camera_rays", 0, 1)
+    with rec.phase("camera_rays"):
+        ray_scene = RayScene(meshes)
+        origins, dirs, pixel, weights = cam.generate_rays(window, spp)
+        tfar = cam.ray_tfar(dirs)
+        hit = ray_scene.intersect(origins, dirs, tnear=0.0, tfar=tfar)
+    report("camera_rays", 1, 1)
+    n_rays = len(pixel)
+    hit_mesh = hit["mesh"]
+    is_hit = hit_mesh >= 0
+    sss_mesh = np.array([m.is_sss for m in meshes] + [False], dtype=bool)  # index -1 -> False
+    is_sss = is_hit & sss_mesh[hit_mesh]
+    sidx = np.flatnonzero(is_sss)
+
+    by_name, by_prim = _group_lookup(manifest)
+    groups_meta = {int(g["id"]): g for g in manifest.get("groups", [])}
+    mesh_group = np.full(len(meshes) + 1, -1, np.int64)
+    unbaked = []
+    for i, m in enumerate(meshes):
+        if not m.is_sss:
+            continue
+        gid = by_name.get(m.group, by_prim.get(m.prim_path, -1))
+        mesh_group[i] = gid
+        if gid < 0:
+            unbaked.append(m.prim_path)
+    for path in unbaked:
+        rec.skipped.append({"prim": path, "reason": "SSS mesh with no group in the cloud (not baked): shaded black"})
+
+    # Shading points: hits on SSS meshes whose group the cloud holds.
+    sgroup = mesh_group[hit_mesh[sidx]]
+    keep = sgroup >= 0
+    sidx, sgroup = sidx[keep], sgroup[keep]
+    n_sp = len(sidx)
+    rec.count("pixels", n_pix)
+    rec.count("camera_rays", n_rays)
+    rec.count("shading_points", n_sp)
+
+    channels = np.zeros((n_rays, 15 - 1))  # everything but A, per sample
+    total_missing = 0
+    loaded_chunks = 0
+    cloud_nbytes = 0
+    if n_sp:
+        mi, pr = hit_mesh[sidx], hit["prim"][sidx]
+        uu, vv = hit["u"][sidx], hit["v"][sidx]
+        with rec.phase("camera_rays"):
+            pos = hit_positions_on_triangles(meshes, mi, pr, uu, vv)
+            nrm = shading_normals(meshes, mi, pr, uu, vv, hit["ng"][sidx])
+        eta_of_mesh = np.array([float(m.material.eta) if m.is_sss else 1.0 for m in meshes])
+        eta = eta_of_mesh[mi]
+        rig = LightRig.from_stage(stage, time_code)
+        ls = light_samples if light_samples is not None else manifest.get("settings", {}).get("light_samples")
+        irr_kw = {"samples": int(ls)} if ls else {}
+        E = np.zeros((n_sp, 3))
+        with rec.phase("irradiance"):
+            for e in np.unique(eta):
+                sel = np.flatnonzero(eta == e)
+                for b in range(0, len(sel), BATCH):
+                    part = sel[b:b + BATCH]
+                    E[part] = rig.irradiance(pos[part], nrm[part].astype(np.float32), float(e), ray_scene, **irr_kw)
+                    report("irradiance", b + len(part), len(sel))
+
+        # Chunks within reach of this tile's shading points, per group.
+        spacing = _spacing_hint(manifest)
+        knn_k = ikw.get("k", 10)
+        reach = KNN_REACH_FACTOR * spacing * math.sqrt(max(knn_k, 1) / math.pi) if spacing > 0 else 0.0
+        profiles: dict[int, Any] = {}
+        margins: dict[int, float] = {}
+        for g in np.unique(sgroup):
+            first_mesh = meshes[int(mi[np.argmax(sgroup == g)])]
+            profiles[int(g)] = _group_profile(groups_meta.get(int(g), {}), first_mesh.material)
+            margins[int(g)] = float(profiles[int(g)].max_radius)
+
+        result = None
+        extra = 0.0
+        for _attempt in range(4):
+            with rec.phase("store_read"):
+                ids = set()
+                for g in profiles:
+                    p = pos[sgroup == g]
+                    ids.update(int(c) for c in store.select_chunks(p.min(axis=0), p.max(axis=0),
+                                                                   max(margins[g], reach + extra)))
+                ids = np.array(sorted(ids), dtype=np.int64)
+                cloud = store.load(ids)
+            loaded_chunks = len(ids)
+            cloud_nbytes = max(cloud_nbytes, int(getattr(cloud, "nbytes", 0)))
+            result = _integrate(cloud, profiles, ikw, pos, nrm, E, sgroup, threads, rec, report)
+            # k-NN correctness: the k-th neighbour must lie inside the loaded reach.
+            if not ikw["disk"] or loaded_chunks == store.n_chunks:
+                break
+            dk = result["alpha"] / ikw.get("disk_scale", _default_disk_scale(cloud, profiles))
+            need = max((float(dk[sgroup == g].max(initial=0.0)) - max(margins[g], reach + extra)) for g in profiles)
+            if need <= 0:
+                break
+            extra = max(2.0 * (reach + extra), reach + extra + 2.0 * need)
+            del cloud
+        total_missing = int(result["missing"])
+        L = radiance_from_exitance(result["exitance"], eta, np.abs(np.einsum("ij,ij->i", nrm, -dirs[sidx])))
+        # per sample: RGB, E, alpha, local, global, nodes
+        channels[sidx, 0:3] = L
+        channels[sidx, 3:6] = E
+        channels[sidx, 6] = result["alpha"]
+        channels[sidx, 7:10] = result["local"]
+        channels[sidx, 10:13] = result["global"]
+        channels[sidx, 13] = result["nodes"]
+        rec.count("nodes_visited", int(np.sum(result["nodes"])))
+        rec.count("missing_chunk_visits", total_missing)
+
+    pix = filter_to_pixels(pixel, weights, channels, n_pix)
+    cover = filter_to_pixels(pixel, weights, is_hit.astype(np.float64), n_pix)[:, 0]
+    planes = {}
+    order = ["R", "G", "B"] + list(CHANNELS[4:])
+    for c, name in enumerate(order):
+        planes[name] = pix[:, c].reshape(th, tw)
+    planes["A"] = cover.reshape(th, tw)
+
+    rec.disk.update(bytes_read=store.bytes_read, chunks_read=store.chunks_read, chunks_total=store.n_chunks)
+    rec.memory["cloud_bytes"] = cloud_nbytes
+    rec.counts.setdefault("nodes_visited", 0)
+    elapsed = time.perf_counter() - t_start
+    meta = {
+        "version": __version__,
+        "manifest_id": manifest["id"],
+        "stage": str(stage_path),
+        "frame": f"{float(frame):g}",
+        "time_code": f"{time_code:g}",
+        "camera": cam.path,
+        "tile": json.dumps({"index": int(tile_index), "tiles": list(tiles), "window": list(window)}),
+        "settings": json.dumps(_settings_for_meta(rec.settings), sort_keys=True),
+        "stale_cloud": "; ".join(stale) if stale else "",
+    }
+    if time_metadata:
+        meta["time_s"] = float(elapsed)
+    with rec.phase("exr_write"):
+        size = write_exr(out, planes, window, cam.resolution, meta)
+    rec.disk["bytes_written"] = size
+    rec.outputs.append(str(out))
+    rec.memory["peak_rss_bytes"] = peak_rss_bytes()
+    return rec.write(stats_out if stats_out is not None else stats_path_for(out))
+
+
+def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in settings.items() if k != "tile"}
+
+
+def _default_disk_scale(cloud: Any, profiles: dict[int, Any]) -> float:
+    from ..integrator import Integrator
+
+    prof = next(iter(profiles.values()))
+    return float(getattr(Integrator(cloud, prof), "disk_scale", 1.0))
+
+
+def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray, nrm: np.ndarray,
+               E: np.ndarray, sgroup: np.ndarray, threads: int, rec: StatsRecorder,
+               report: Progress) -> dict[str, np.ndarray]:
+    """exitance_terms per group with that group's profile; one dict for all points."""
+    from ..integrator import Integrator
+
+    n = len(pos)
+    res = {"exitance": np.zeros((n, 3)), "local": np.zeros((n, 3)), "global": np.zeros((n, 3)),
+           "alpha": np.zeros(n), "nodes": np.zeros(n, np.int64), "missing": 0}
+    done = 0
+    for g, prof in profiles.items():
+        integ = Integrator(cloud, prof, threads=threads, **ikw)
+        sel = np.flatnonzero(sgroup == g)
+        for b in range(0, len(sel), BATCH):
+            part = sel[b:b + BATCH]
+            wall0, cpu0 = time.perf_counter(), time.process_time()
+            terms = integ.exitance_terms(pos[part], nrm[part].astype(np.float32), E[part].astype(np.float32),
+                                         np.full(len(part), g, np.int32))
+            wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+            split = terms.get("timings") if isinstance(terms, dict) else None
+            if isinstance(split, dict) and "knn_s" in split:
+                frac = float(split["knn_s"]) / max(float(split["knn_s"]) + float(split.get("traversal_s", 0.0)), 1e-30)
+                rec.timer.add("knn", wall * frac, cpu * frac)
+                rec.timer.add("traversal", wall * (1 - frac), cpu * (1 - frac))
+            else:
+                rec.timer.add("traversal", wall, cpu)
+            for key in ("exitance", "local", "global"):
+                res[key][part] = terms[key]
+            res["alpha"][part] = terms["alpha"]
+            res["nodes"][part] = terms["nodes"]
+            res["missing"] += int(np.sum(terms.get("missing", 0)))
+            done += len(part)
+            report("traversal", done, n)
+    return res
