@@ -59,7 +59,7 @@ class Job:
     def progress(self, *args: Any, **kwargs: Any) -> None:
         """Progress callback handed to the in-process function.
 
-        Accepts ``(phase, fraction, message)`` positionally or by name, or a
+        Accepts ``(phase, done, total)``, ``(phase, fraction, message)`` or a
         single fraction; raises ``Cancelled`` once the caller has gone.
         """
         if self.cancel.is_set():
@@ -68,10 +68,15 @@ class Job:
         values = list(args)
         if values and isinstance(values[0], str):
             phase = values.pop(0)
-        if values and isinstance(values[0], (int, float)):
-            fraction = float(values.pop(0))
-        if values and isinstance(values[0], str):
-            message = values.pop(0)
+        numbers = [float(v) for v in values if isinstance(v, (int, float))]
+        if len(numbers) >= 2:  # (phase, done, total)
+            fraction = numbers[0] / numbers[1] if numbers[1] > 0 else 1.0
+            message = f"{phase} {numbers[0]:g}/{numbers[1]:g}"
+        elif numbers:
+            fraction = numbers[0]
+        texts = [v for v in values if isinstance(v, str)]
+        if texts:
+            message = texts[0]
         phase = str(kwargs.get("phase", phase))
         fraction = float(kwargs.get("fraction", fraction) or 0.0)
         message = str(kwargs.get("message", message) or "")

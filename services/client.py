@@ -148,7 +148,8 @@ class EvaluateClient(_Client):
 
     def evaluate_tile(self, stage_path: str | os.PathLike[str], frame: float, cloud_path: str | os.PathLike[str],
                       tile_index: int, tiles: Sequence[int], out: str | os.PathLike[str], *,
-                      spp: int | None = None, allow_stale_cloud: bool = False, **settings: Any) -> dict[str, Any]:
+                      spp: int | None = None, allow_stale_cloud: bool = False,
+                      stats_out: str | os.PathLike[str] | None = None, **settings: Any) -> dict[str, Any]:
         """Render one tile on the worker; returns its Stats.1 record."""
         integ = {k: settings.pop(k) for k in _INTEGRATOR_KEYS if k in settings}
         columns, rows = (int(t) for t in tiles)
@@ -156,7 +157,8 @@ class EvaluateClient(_Client):
             stage_uri=os.fspath(stage_path), frame=float(frame), cloud_uri=os.fspath(cloud_path),
             tile_index=int(tile_index), tiles=common_pb2.Tiles(columns=columns, rows=rows), out_uri=os.fspath(out),
             integrator=_integrator_message(**integ), allow_stale_cloud=bool(allow_stale_cloud),
-            settings_json=json.dumps(settings) if settings else "")
+            settings_json=json.dumps(settings) if settings else "",
+            stats_uri=os.fspath(stats_out) if stats_out is not None else "")
         if spp is not None:
             request.spp = int(spp)
         reply = self._call(self.stub.EvaluateTile, request, f"tile {tile_index} of frame {frame:g}")
@@ -270,57 +272,101 @@ def _distribute_tiles(workers: list[_Worker], tile_ids: Iterable[int],
         raise UnavailableError("tiles were left unrendered", grpc.StatusCode.UNAVAILABLE)
 
 
-def render_via_services(stage_path: str | os.PathLike[str], frames: Iterable[float], out_dir: str | os.PathLike[str],
-                        *, bake_service: str, workers: Sequence[str], tiles: Sequence[int] = (2, 2),
-                        token: str | None = None, tls_ca: str | None = None, max_failures: int = 2,
-                        bake_settings: dict[str, Any] | None = None, progress: Callable[[str], None] | None = None,
-                        **settings: Any) -> list[Path]:
-    """``pointsss render`` through running services: bake on ``bake_service``,
-    tiles spread over ``workers`` (a tile whose worker dies is re-run on
-    another), assembly and stats here. The output layout is the in-process
-    render's (see pointsss.evaluate.layout), and the files are the same.
+_BAKE_KEYS = ("spacing", "samples_per_mfp", "seed", "camera", "resolution")
+_TILE_KEYS = ("spp", "disk", "k", "disk_scale", "max_solid_angle", "camera", "resolution", "allow_stale_cloud",
+              "time_metadata", "threads", "light_samples")
 
-    Paths are sent as absolute paths: the services must see ``out_dir`` and
-    the stage at the same paths (a shared volume) and have them in their roots.
+
+def _jsonable_setting(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def render_via_services(stage_path: str | os.PathLike[str], frames: Any, out_dir: str | os.PathLike[str],
+                        *, bake_service: str, workers: Sequence[str], tiles: Any = (2, 2),
+                        token: str | None = None, tls_ca: str | None = None, max_failures: int = 2,
+                        bake_options: dict[str, Any] | None = None,
+                        progress: Callable[[str, int, int], None] | None = None,
+                        **settings: Any) -> list[Path]:
+    """``pointsss render`` through running services; returns the frame paths.
+
+    Bakes each frame on ``bake_service``, spreads its tiles over ``workers``
+    (a tile whose worker dies or cannot be reached is re-run on another),
+    assembles here and writes the stats: the same files, in the same layout,
+    as the in-process ``pointsss.evaluate.render`` with the same settings
+    (``spp``, ``disk``, ``k``, ``disk_scale``, ``max_solid_angle``, ``camera``,
+    ``resolution``, ``spacing``, ``samples_per_mfp``, ``seed``,
+    ``allow_stale_cloud``, ``time_metadata``).
+
+    Paths go to the services as absolute paths: they must see the stage and
+    ``out_dir`` at the same paths (a shared volume) inside their roots.
     """
     from pointsss.evaluate import assemble
-    from pointsss.evaluate import layout
+    from pointsss.evaluate.render import frame_path, frame_record, parse_frames
+    from pointsss.scene.camera import parse_tiles
+    from pointsss.stats.record import write_stats
 
     if not workers:
         raise InputError("render through services needs at least one worker (--workers HOST:PORT,...)")
-    columns, rows = (int(t) for t in tiles)
-    if columns < 1 or rows < 1:
-        raise InputError(f"tiles must be at least 1x1, got {columns}x{rows}")
-    stage = Path(os.path.abspath(os.fspath(stage_path)))
+    unknown = sorted(set(settings) - set(_BAKE_KEYS) - set(_TILE_KEYS))
+    if unknown:
+        raise InputError(f"unknown render setting(s) {', '.join(unknown)}")
+    settings = {k: v for k, v in settings.items() if v is not None}
+    grid = parse_tiles(tiles)
+    frame_list = parse_frames(frames)
+    n_tiles = grid[0] * grid[1]
+    stage = os.path.abspath(os.fspath(stage_path)) if "://" not in os.fspath(stage_path) else os.fspath(stage_path)
     out = Path(os.path.abspath(os.fspath(out_dir)))
-    bake_kwargs = dict(bake_settings or {})
-    for key in ("spacing", "samples_per_mfp", "seed"):
-        if key in settings:
-            bake_kwargs[key] = settings.pop(key)
-    say = progress or (lambda line: None)
+    out.mkdir(parents=True, exist_ok=True)
+    bake_settings = {k: _jsonable_setting(v) for k, v in settings.items() if k in _BAKE_KEYS}
+    bake_settings.update(bake_options or {})
+    tile_settings = {k: _jsonable_setting(v) for k, v in settings.items() if k in _TILE_KEYS}
+    record_settings = {"tiles": list(grid), "services": {"bake": bake_service, "workers": list(workers)},
+                       **tile_settings, **bake_settings}
+    time_metadata = bool(settings.get("time_metadata", True))
+    report = progress or (lambda what, done, total: None)
+    total = len(frame_list) * (n_tiles + 2)
+    done = 0
+    lock = threading.Lock()
+
+    def step(what: str) -> None:
+        nonlocal done
+        with lock:
+            done += 1
+            report(what, done, total)
+
     frame_paths: list[Path] = []
     with BakeClient(bake_service, token=token, tls_ca=tls_ca) as baker:
         pool = [_Worker(parse_target(w), EvaluateClient(w, token=token, tls_ca=tls_ca, retries=0)) for w in workers]
         try:
-            for frame in frames:
-                cloud = layout.cloud_path(out, stage, frame)
-                say(f"frame {frame:g}: bake on {baker.target}")
-                baked = baker.bake(stage, frame, cloud, **bake_kwargs)
-                n_tiles = columns * rows
-                tile_paths = [layout.tile_path(out, stage, frame, i, (columns, rows)) for i in range(n_tiles)]
-                tile_stats: dict[int, dict[str, Any]] = {}
+            for frame in frame_list:
+                cloud = out / "clouds" / f"{frame:04d}"
+                tdir = out / "tiles" / f"{frame:04d}"
+                sdir = out / "stats" / f"{frame:04d}"
+                sdir.mkdir(parents=True, exist_ok=True)
+                tdir.mkdir(parents=True, exist_ok=True)
+                baked = baker.bake(stage, frame, cloud, **bake_settings)
+                write_stats(sdir / "bake.stats.json", baked.stats)
+                records: list[dict[str, Any]] = [baked.stats]
+                step(f"bake {frame}")
+                tile_paths = [tdir / f"tile.{i}.exr" for i in range(n_tiles)]
+                tile_records: dict[int, dict[str, Any]] = {}
 
-                def run(worker: _Worker, tile: int) -> None:
-                    tile_stats[tile] = worker.client.evaluate_tile(stage, frame, baked.path, tile, (columns, rows),
-                                                                   tile_paths[tile], **dict(settings))
-                    say(f"frame {frame:g}: tile {tile} done on {worker.target}")
+                def run(worker: _Worker, tile: int, frame: int = frame, cloud: Path = cloud,
+                        sdir: Path = sdir, tile_paths: list[Path] = tile_paths,
+                        tile_records: dict[int, dict[str, Any]] = tile_records) -> None:
+                    tile_records[tile] = worker.client.evaluate_tile(
+                        stage, frame, cloud, tile, grid, tile_paths[tile],
+                        stats_out=str(sdir / f"tile.{tile}.stats.json"), **tile_settings)
+                    step(f"tile {frame}")
 
-                _distribute_tiles(pool, range(n_tiles), run, max_failures=max_failures,
-                                  backoff_s=DEFAULT_BACKOFF_S)
-                frame_path = layout.frame_path(out, stage, frame)
-                assemble(tile_paths, frame_path)
-                frame_paths.append(frame_path)
-                say(f"frame {frame:g}: assembled {frame_path}")
+                _distribute_tiles(pool, range(n_tiles), run, max_failures=max_failures, backoff_s=DEFAULT_BACKOFF_S)
+                records.extend(tile_records[i] for i in range(n_tiles))
+                path = frame_path(out, stage, frame)
+                records.append(assemble([str(p) for p in tile_paths], str(path), time_metadata=time_metadata,
+                                        stats_out=str(sdir / "assemble.stats.json")))
+                step(f"assemble {frame}")
+                write_stats(sdir / "frame.stats.json", frame_record(stage, frame, records, path, record_settings))
+                frame_paths.append(path)
         finally:
             for w in pool:
                 w.client.close()

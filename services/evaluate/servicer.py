@@ -73,6 +73,11 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
             if request.tiles.columns < 1 or request.tiles.rows < 1:
                 raise InputError(f"tiles must be at least 1x1, got {request.tiles.columns}x{request.tiles.rows}")
             kwargs = _json_object(request.settings_json, "settings_json")
+            for reserved in ("stats_out", "out", "progress", "stage_path", "cloud_path", "frame", "tile_index", "tiles"):
+                if reserved in kwargs:
+                    raise InputError(f"settings_json may not set {reserved!r}: it has its own request field")
+            if request.stats_uri:
+                kwargs["stats_out"] = str(self.roots.resolve(request.stats_uri, "tile stats output"))
             kwargs.update(integrator_settings(request.integrator))
             if request.HasField("spp"):
                 kwargs["spp"] = request.spp
