@@ -7,4 +7,17 @@ try:
 except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0"
 
-__all__ = ["__version__"]
+from pointsss.cloud.pointcloud import PointCloud
+from pointsss.integrator import Integrator, brute_force_exitance
+from pointsss.profiles import Burley, Dipole, profile_from_dict
+
+__all__ = [
+    "__version__",
+    # numerical core
+    "Burley",
+    "Dipole",
+    "Integrator",
+    "PointCloud",
+    "brute_force_exitance",
+    "profile_from_dict",
+]

@@ -1,0 +1,48 @@
+// The hierarchical point-cloud integrator of DESIGN §1: the plain sum of eq. (1)
+// by tree traversal, and the disk-corrected split of eq. (2). Plus the exact
+// brute-force sum used as the reference.
+#pragma once
+
+#include <cstdint>
+
+#include "pointsss/point_tree.h"
+#include "pointsss/profile.h"
+
+namespace pointsss {
+
+struct IntegratorSettings {
+    bool disk = true;
+    int k = 10;                    // neighbours for alpha
+    double disk_scale = 1.0;       // alpha = disk_scale * distance to k-th neighbour
+    double max_solid_angle = 0.1;  // accept a node when area / |x - c|^2 < this (steradians)
+    Weight weight = Weight::Smoothstep;
+    int threads = 0;
+    int criterion = 1;  // node acceptance rule, see integrator.cpp
+};
+
+struct Queries {
+    const double *points = nullptr;      // (m,3) world
+    const float *irradiance = nullptr;   // (m,3) E(x), Fresnel-transmitted
+    const int32_t *groups = nullptr;     // (m,) or null: every cloud point counts
+    int64_t m = 0;
+};
+
+// Outputs, each (m,3) or (m,); any may be null except exitance.
+struct Results {
+    double *exitance = nullptr;
+    double *local = nullptr;
+    double *global = nullptr;
+    double *alpha = nullptr;
+    int64_t *nodes = nullptr;
+    int64_t *missing = nullptr;
+};
+
+void integrate(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,
+               const Queries &queries, const Results &out);
+
+// Exact sum over every present point of the query's group: Rd(r) E A, with
+// rd_point's own-disk average for r inside a sample's disk.
+void brute_force(const PointTree &tree, const Profile &profile, const Queries &queries, double *exitance,
+                 int threads);
+
+}  // namespace pointsss

@@ -1,0 +1,92 @@
+// Diffusion profiles Rd(r) per RGB channel: the JMLH 2001 dipole and
+// Christensen & Burley 2015 normalized diffusion, with the local-term table of
+// eq. (2) (DESIGN §1): T(alpha) = 2 pi Int_0^alpha wbar(r/alpha) Rd(r) r dr.
+// Units: coefficients per scene unit, radii in scene units.
+#pragma once
+
+#include <array>
+#include <cstdint>
+#include <vector>
+
+namespace pointsss {
+
+enum class ProfileKind : int { Dipole = 0, Burley = 1 };
+
+// The blending weight w(t), t = r / alpha: 0 at 0, 1 for t >= 1.
+// None is the unweighted cumulative integral (w == 0 inside the disk).
+enum class Weight : int { None = 0, Smoothstep = 1, Smootherstep = 2 };
+
+inline double weight_value(Weight w, double t) {
+    if (t >= 1.0) return 1.0;
+    if (t <= 0.0) return 0.0;
+    switch (w) {
+        case Weight::Smoothstep: return t * t * (3.0 - 2.0 * t);
+        case Weight::Smootherstep: return t * t * t * (t * (6.0 * t - 15.0) + 10.0);
+        default: return 0.0;
+    }
+}
+
+// One channel's constants, precomputed from the parameters.
+struct Channel {
+    // inputs
+    double sigma_a = 0, sigma_s_prime = 0;  // dipole, per scene unit
+    double albedo = 0, mfp = 0;             // burley (mfp in scene units)
+    // dipole derived (JMLH 2001): reduced albedo, transport coefficient, source depths
+    double alpha_prime = 0, sigma_tr = 0, zr = 0, zv = 0;
+    // burley derived: shape factor s and prefactor A s / (8 pi l)
+    double s = 0, burley_scale = 0;
+    double total = 0;         // Int Rd 2 pi r dr
+    double length = 1;        // table length scale: 1/sigma_tr (dipole) or mfp (burley)
+    double radius = 0;        // all but kEnergyTail of `total` lies within
+    bool null = false;        // Rd == 0 everywhere
+};
+
+class Profile {
+public:
+    static constexpr double kEnergyTail = 1e-4;
+    // table span, in alpha / length, and density (points per decade)
+    static constexpr double kTableLog10Lo = -7.0;
+    static constexpr double kTableLog10Hi = 4.0;
+    static constexpr int kTablePerDecade = 256;
+
+    static Profile dipole(const std::array<double, 3> &sigma_a,
+                          const std::array<double, 3> &sigma_s_prime, double eta);
+    static Profile burley(const std::array<double, 3> &albedo, const std::array<double, 3> &mfp,
+                          double eta);
+
+    ProfileKind kind() const { return kind_; }
+    double eta() const { return eta_; }
+    const Channel &channel(int c) const { return ch_[c]; }
+
+    // Rd(r) of channel c; +inf at r = 0 for Burley.
+    double rd(double r, int c) const;
+    // Rd of a point sample of area `area` seen from distance r: inside the
+    // sample's own disk (r^2 < area/pi) the disk average of Rd, so that a
+    // coincident point gives a finite answer.
+    double rd_point(double r, double area, int c) const;
+    double total(int c) const { return ch_[c].total; }
+    double radius(int c) const { return ch_[c].radius; }
+    double max_radius() const;
+    // T(alpha) of eq. (2) from the table.
+    double local_term(double alpha, int c, Weight w) const;
+
+private:
+    void build_tables();
+    ProfileKind kind_ = ProfileKind::Dipole;
+    double eta_ = 1.3;
+    std::array<Channel, 3> ch_{};
+    int n_table_ = 0;
+    double du_ = 0;  // natural-log step of the table
+    // ln T per weight and channel, n_table_ values each
+    std::vector<double> log_table_[3][3];
+    double small_power_ = 2.0;  // T ~ alpha^p as alpha -> 0
+};
+
+// Fresnel diffuse reflectance fit (JMLH 2001, after Egan & Hilgeman).
+double fresnel_diffuse_reflectance(double eta);
+// The dipole's total diffuse reflectance for reduced albedo alpha' (JMLH 2001).
+double dipole_total_reflectance(double alpha_prime, double eta);
+// Inverse of dipole_total_reflectance in alpha' (Jensen & Buehler 2002).
+double dipole_alpha_prime_from_albedo(double albedo, double eta);
+
+}  // namespace pointsss

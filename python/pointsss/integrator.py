@@ -1,0 +1,126 @@
+"""The hierarchical point-cloud integrator (DESIGN §1, eqs. 1 and 2).
+
+``Integrator(cloud, profile).exitance(points, normals, irradiance)`` gives the
+radiant exitance M(x) (no Fresnel, same units as the irradiance) at shading
+points: with ``disk=True`` the disk-corrected split of eq. (2), with
+``disk=False`` the plain tree sum of eq. (1). ``brute_force_exitance`` is the
+exact sum, without tree or disk.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from pointsss import _core
+from pointsss.cloud.pointcloud import PointCloud, _as_array, _groups, _threads
+from pointsss.errors import InputError
+from pointsss.profiles import WEIGHTS, Profile
+
+#: alpha = DEFAULT_DISK_SCALE x the distance to the k-th neighbour (docs/defaults.md)
+DEFAULT_DISK_SCALE = 1.5
+#: a node stands for its points when area / distance^2 is below this, sr (docs/defaults.md)
+DEFAULT_MAX_SOLID_ANGLE = 0.1
+#: neighbours that set alpha
+DEFAULT_K = 10
+
+
+class Integrator:
+    """Evaluates M(x) over a PointCloud with a profile.
+
+    disk: disk-corrected (eq. 2) or plain (eq. 1). k, disk_scale: the disk
+    radius alpha = disk_scale x distance to the k-th nearest cloud point of the
+    shading point's group. max_solid_angle (steradians): the error criterion.
+    weight: "smoothstep" or "smootherstep". threads: 0 = all cores. Results do
+    not depend on the thread count.
+    """
+
+    def __init__(self, cloud: PointCloud, profile: Profile, disk: bool = True, k: int = DEFAULT_K,
+                 disk_scale: float = DEFAULT_DISK_SCALE, max_solid_angle: float = DEFAULT_MAX_SOLID_ANGLE,
+                 weight: str = "smoothstep", threads: int = 0) -> None:
+        if not isinstance(cloud, PointCloud):
+            raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
+        if not isinstance(profile, Profile):
+            raise InputError(f"profile must be a pointsss Dipole or Burley, got {type(profile).__name__}")
+        if weight not in ("smoothstep", "smootherstep"):
+            raise InputError(f"weight must be 'smoothstep' or 'smootherstep', got {weight!r}")
+        kk = int(k)
+        if kk < 1:
+            raise InputError(f"k must be >= 1, got {kk}")
+        ds = float(disk_scale)
+        if not (np.isfinite(ds) and ds > 0):
+            raise InputError(f"disk_scale must be > 0, got {disk_scale}")
+        eps = float(max_solid_angle)
+        if not (np.isfinite(eps) and eps >= 0):
+            raise InputError(f"max_solid_angle must be >= 0 steradians, got {max_solid_angle}")
+        self.cloud = cloud
+        self.profile = profile
+        self.disk = bool(disk)
+        self.k = kk
+        self.disk_scale = ds
+        self.max_solid_angle = eps
+        self.weight = weight
+        self.threads = _threads(threads)
+        s = _core.IntegratorSettings()
+        s.disk = self.disk
+        s.k = kk
+        s.disk_scale = ds
+        s.max_solid_angle = eps
+        s.weight = WEIGHTS[weight]
+        s.threads = self.threads
+        self._settings = s
+
+    def settings(self) -> dict[str, Any]:
+        """The settings, for stats records."""
+        return {"disk": self.disk, "k": self.k, "disk_scale": self.disk_scale,
+                "max_solid_angle": self.max_solid_angle, "weight": self.weight}
+
+    def exitance_terms(self, points: Any, normals: Any, irradiance: Any, groups: Any = None) -> dict[str, np.ndarray]:
+        """M(x) and its parts at shading points.
+
+        points (M,3) world; normals (M,3) (checked, not used by the sum);
+        irradiance (M,3) >= 0, E(x) at the shading points; groups (M,) or None.
+        Returns exitance, local, global (M,3) float64; alpha (M,) float64 in
+        scene units (0 for the plain method); nodes (M,) int64 visited;
+        missing (M,) int64 absent chunks that the traversal needed.
+        """
+        pts = _as_array(points, "points", np.float64, 3)
+        m = pts.shape[0]
+        _as_array(normals, "normals", np.float32, 3, rows=m)
+        irr = _as_array(irradiance, "irradiance", np.float32, 3, rows=m, nonnegative=True)
+        grp = _groups(groups, m)
+        out = {
+            "exitance": np.empty((m, 3), np.float64),
+            "local": np.empty((m, 3), np.float64),
+            "global": np.empty((m, 3), np.float64),
+            "alpha": np.empty(m, np.float64),
+            "nodes": np.empty(m, np.int64),
+            "missing": np.empty(m, np.int64),
+        }
+        _core.integrate(self.cloud._tree, self.profile._core_profile, self._settings, pts, irr, grp,
+                        out["exitance"], out["local"], out["global"], out["alpha"], out["nodes"], out["missing"])
+        return out
+
+    def exitance(self, points: Any, normals: Any, irradiance: Any, groups: Any = None) -> np.ndarray:
+        """M(x) at shading points, (M,3) float64 (see exitance_terms)."""
+        return self.exitance_terms(points, normals, irradiance, groups)["exitance"]
+
+
+def brute_force_exitance(cloud: PointCloud, profile: Profile, points: Any, groups: Any = None, *,
+                         threads: int = 0) -> np.ndarray:
+    """The exact sum of Rd(|x - p_i|) E_i A_i over every cloud point of the
+    query's group, O(M N). Inside a sample's own disk (|x - p_i|^2 < A_i/pi)
+    Rd is averaged over that disk, so coincident points stay finite."""
+    if not isinstance(cloud, PointCloud):
+        raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
+    if not isinstance(profile, Profile):
+        raise InputError(f"profile must be a pointsss Dipole or Burley, got {type(profile).__name__}")
+    pts = _as_array(points, "points", np.float64, 3)
+    grp = _groups(groups, pts.shape[0])
+    out = np.empty((pts.shape[0], 3), np.float64)
+    _core.brute_force(cloud._tree, profile._core_profile, pts, grp, out, _threads(threads))
+    return out
+
+
+__all__ = ["DEFAULT_DISK_SCALE", "DEFAULT_K", "DEFAULT_MAX_SOLID_ANGLE", "Integrator", "brute_force_exitance"]

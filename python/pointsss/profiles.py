@@ -1,0 +1,228 @@
+"""Diffusion profiles: the dipole (Jensen et al. 2001) and normalized diffusion
+(Christensen & Burley 2015).
+
+Units: coefficients per scene unit, radii and mean free paths in scene units.
+Every quantity is per RGB channel. ``rd`` and ``local_term`` return float64
+arrays of shape (len(r), 3).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+from pointsss import _core
+from pointsss.errors import InputError
+
+WEIGHTS = {"none": 0, "smoothstep": 1, "smootherstep": 2}
+DEFAULT_ETA = 1.3
+
+
+def _rgb(value: float | Sequence[float], name: str) -> tuple[float, float, float]:
+    arr = np.asarray(value, dtype=object)
+    if arr.ndim == 0:
+        vals = [value, value, value]
+    else:
+        vals = list(np.asarray(value).reshape(-1))
+    if len(vals) != 3:
+        raise InputError(f"{name} must be one number or three (R, G, B), got {len(vals)} values")
+    out = []
+    for i, v in enumerate(vals):
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise InputError(f"{name}[{i}] is not a number: {v!r}") from None
+        if not math.isfinite(f):
+            raise InputError(f"{name}[{i}] is not finite ({f})")
+        out.append(f)
+    return out[0], out[1], out[2]
+
+
+def _eta(eta: float) -> float:
+    try:
+        e = float(eta)
+    except (TypeError, ValueError):
+        raise InputError(f"eta is not a number: {eta!r}") from None
+    if not (math.isfinite(e) and 1.0 <= e <= 3.0):
+        raise InputError(f"eta must lie in [1, 3], got {e}")
+    return e
+
+
+def _weight_code(weight: str) -> int:
+    try:
+        return WEIGHTS[weight]
+    except KeyError:
+        raise InputError(f"unknown weight {weight!r}: use one of {sorted(WEIGHTS)}") from None
+
+
+def _radii(r: Any, name: str) -> np.ndarray:
+    arr = np.ascontiguousarray(np.asarray(r, dtype=np.float64).reshape(-1))
+    bad = np.flatnonzero(~(np.isfinite(arr) | (arr == np.inf)) | (arr < 0))
+    if bad.size:
+        raise InputError(f"{name}[{bad[0]}] = {arr[bad[0]]} is not a radius >= 0")
+    return arr
+
+
+class Profile:
+    """Base of the profiles: the shared per-channel API over the C++ table."""
+
+    kind = ""
+    _core_profile: Any
+
+    @property
+    def eta(self) -> float:
+        """Relative index of refraction of the medium."""
+        return float(self._core_profile.eta)
+
+    @property
+    def max_radius(self) -> float:
+        """Largest of radius() over the channels, in scene units."""
+        return float(self._core_profile.max_radius)
+
+    def rd(self, r: Any) -> np.ndarray:
+        """Rd at radii r (scene units), per scene unit squared: (len(r), 3)."""
+        arr = _radii(r, "r")
+        out = np.empty((arr.size, 3), dtype=np.float64)
+        self._core_profile.rd_into(arr, out)
+        return out
+
+    def total_reflectance(self) -> np.ndarray:
+        """The integral of Rd over the plane, per channel (closed form): (3,)."""
+        return np.asarray(self._core_profile.total(), dtype=np.float64)
+
+    def radius(self) -> np.ndarray:
+        """Radius holding all but 1e-4 of the total reflectance, per channel: (3,)."""
+        return np.asarray(self._core_profile.radius(), dtype=np.float64)
+
+    def local_term(self, alpha: Any, weight: str = "smoothstep") -> np.ndarray:
+        """T(alpha) = 2 pi Int_0^alpha (1 - w(r/alpha)) Rd(r) r dr of eq. (2), from the table.
+
+        ``weight="none"`` gives the plain cumulative integral 2 pi Int_0^alpha Rd r dr.
+        """
+        arr = _radii(alpha, "alpha")
+        out = np.empty((arr.size, 3), dtype=np.float64)
+        self._core_profile.local_term_into(arr, _weight_code(weight), out)
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.to_dict()})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Profile) and self.to_dict() == other.to_dict()
+
+    def __hash__(self) -> int:
+        return hash(repr(self.to_dict()))
+
+
+class Dipole(Profile):
+    """The classical dipole of Jensen, Marschner, Levoy & Hanrahan 2001.
+
+    sigma_a, sigma_s_prime: absorption and reduced scattering coefficients per
+    channel, per scene unit (sigma_a > 0). eta: relative index of refraction.
+    """
+
+    kind = "dipole"
+
+    def __init__(self, sigma_a: float | Sequence[float], sigma_s_prime: float | Sequence[float],
+                 eta: float = DEFAULT_ETA) -> None:
+        sa = _rgb(sigma_a, "sigma_a")
+        ss = _rgb(sigma_s_prime, "sigma_s_prime")
+        for i in range(3):
+            if not sa[i] > 0:
+                raise InputError(f"sigma_a[{i}] must be > 0 (per scene unit), got {sa[i]}")
+            if not ss[i] >= 0:
+                raise InputError(f"sigma_s_prime[{i}] must be >= 0 (per scene unit), got {ss[i]}")
+        self.sigma_a = np.asarray(sa)
+        self.sigma_s_prime = np.asarray(ss)
+        self._core_profile = _core.Profile.dipole(sa, ss, _eta(eta))
+
+    @classmethod
+    def from_albedo_mfp(cls, albedo: float | Sequence[float], mfp: float | Sequence[float],
+                        eta: float = DEFAULT_ETA) -> "Dipole":
+        """The dipole whose total diffuse reflectance is `albedo` and whose
+        mean free path 1/sigma_tr is `mfp` (scene units), per channel
+        (Jensen & Buehler 2002): the total formula is inverted for alpha'."""
+        alb = _rgb(albedo, "albedo")
+        ell = _rgb(mfp, "mfp")
+        e = _eta(eta)
+        sa, ss = [], []
+        for i in range(3):
+            if not 0.0 < alb[i] < 1.0:
+                raise InputError(f"albedo[{i}] must lie in (0, 1), got {alb[i]}")
+            if not ell[i] > 0:
+                raise InputError(f"mfp[{i}] must be > 0 (scene units), got {ell[i]}")
+            ap = _core.dipole_alpha_prime_from_albedo(alb[i], e)
+            sigma_tr = 1.0 / ell[i]
+            sigma_t_prime = sigma_tr / math.sqrt(3.0 * (1.0 - ap))
+            ss.append(ap * sigma_t_prime)
+            sa.append(sigma_t_prime - ap * sigma_t_prime)
+        return cls(sa, ss, e)
+
+    @property
+    def sigma_tr(self) -> np.ndarray:
+        """Effective transport coefficient sqrt(3 sigma_a sigma_t'), per scene unit."""
+        return np.asarray(self._core_profile.sigma_tr())
+
+    @property
+    def alpha_prime(self) -> np.ndarray:
+        """Reduced albedo sigma_s' / sigma_t'."""
+        return np.asarray(self._core_profile.alpha_prime())
+
+    @property
+    def mfp(self) -> np.ndarray:
+        """Mean free path 1/sigma_tr in scene units."""
+        return 1.0 / self.sigma_tr
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": "dipole", "sigma_a": [float(v) for v in self.sigma_a],
+                "sigma_s_prime": [float(v) for v in self.sigma_s_prime], "eta": self.eta}
+
+
+class Burley(Profile):
+    """Normalized diffusion (Christensen & Burley 2015), R(r) = A s (e^(-s r/l) +
+    e^(-s r/(3 l))) / (8 pi l r), with s fitted for diffuse surface transmission.
+
+    albedo: the total reflectance A per channel, in [0, 1). mfp: l, scene units.
+    """
+
+    kind = "burley"
+
+    def __init__(self, albedo: float | Sequence[float], mfp: float | Sequence[float], *,
+                 eta: float = DEFAULT_ETA) -> None:
+        alb = _rgb(albedo, "albedo")
+        ell = _rgb(mfp, "mfp")
+        for i in range(3):
+            if not 0.0 <= alb[i] < 1.0:
+                raise InputError(f"albedo[{i}] must lie in [0, 1), got {alb[i]}")
+            if not ell[i] > 0:
+                raise InputError(f"mfp[{i}] must be > 0 (scene units), got {ell[i]}")
+        self.albedo = np.asarray(alb)
+        self.mfp = np.asarray(ell)
+        self._core_profile = _core.Profile.burley(alb, ell, _eta(eta))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": "burley", "albedo": [float(v) for v in self.albedo],
+                "mfp": [float(v) for v in self.mfp], "eta": self.eta}
+
+
+def profile_from_dict(d: dict[str, Any]) -> Profile:
+    """The inverse of Profile.to_dict()."""
+    if not isinstance(d, dict) or "kind" not in d:
+        raise InputError("a profile record must be a dict with a 'kind' of 'dipole' or 'burley'")
+    kind = d["kind"]
+    try:
+        if kind == "dipole":
+            return Dipole(d["sigma_a"], d["sigma_s_prime"], d.get("eta", DEFAULT_ETA))
+        if kind == "burley":
+            return Burley(d["albedo"], d["mfp"], eta=d.get("eta", DEFAULT_ETA))
+    except KeyError as err:
+        raise InputError(f"profile record of kind {kind!r} lacks {err.args[0]!r}") from None
+    raise InputError(f"unknown profile kind {kind!r}: use 'dipole' or 'burley'")
+
+
+__all__ = ["Burley", "Dipole", "Profile", "profile_from_dict", "WEIGHTS"]

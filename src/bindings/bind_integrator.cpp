@@ -1,0 +1,82 @@
+// Bindings for pointsss/integrator.h.
+#include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
+#include <nanobind/stl/optional.h>
+
+#include <optional>
+#include <stdexcept>
+
+#include "pointsss/integrator.h"
+
+namespace nb = nanobind;
+using namespace pointsss;
+
+namespace {
+template <class T>
+using In = nb::ndarray<const T, nb::c_contig, nb::device::cpu>;
+template <class T>
+using Out = nb::ndarray<T, nb::c_contig, nb::device::cpu>;
+
+Queries make_queries(const In<double> &points, const In<float> *irradiance, const std::optional<In<int32_t>> &groups) {
+    Queries q;
+    q.m = int64_t(points.size() / 3);
+    q.points = points.data();
+    if (irradiance) {
+        if (irradiance->size() != size_t(3 * q.m)) throw std::invalid_argument("irradiance length");
+        q.irradiance = irradiance->data();
+    }
+    if (groups) {
+        if (groups->size() != size_t(q.m)) throw std::invalid_argument("groups length");
+        q.groups = groups->data();
+    }
+    return q;
+}
+}  // namespace
+
+void bind_integrator(nb::module_ &m) {
+    nb::class_<IntegratorSettings>(m, "IntegratorSettings")
+        .def(nb::init<>())
+        .def_rw("disk", &IntegratorSettings::disk)
+        .def_rw("k", &IntegratorSettings::k)
+        .def_rw("disk_scale", &IntegratorSettings::disk_scale)
+        .def_rw("max_solid_angle", &IntegratorSettings::max_solid_angle)
+        .def_prop_rw(
+            "weight", [](const IntegratorSettings &s) { return static_cast<int>(s.weight); },
+            [](IntegratorSettings &s, int w) {
+                if (w < 0 || w > 2) throw std::invalid_argument("unknown weight");
+                s.weight = static_cast<Weight>(w);
+            })
+        .def_rw("threads", &IntegratorSettings::threads)
+        .def_rw("criterion", &IntegratorSettings::criterion);
+
+    m.def(
+        "integrate",
+        [](const PointTree &tree, const Profile &profile, const IntegratorSettings &settings, In<double> points,
+           In<float> irradiance, std::optional<In<int32_t>> groups, Out<double> exitance, Out<double> local,
+           Out<double> global, Out<double> alpha, Out<int64_t> nodes, Out<int64_t> missing) {
+            Queries q = make_queries(points, &irradiance, groups);
+            const size_t m3 = size_t(3 * q.m), m1 = size_t(q.m);
+            if (exitance.size() != m3 || local.size() != m3 || global.size() != m3 || alpha.size() != m1 ||
+                nodes.size() != m1 || missing.size() != m1)
+                throw std::invalid_argument("integrate: output arrays have the wrong size");
+            Results r{exitance.data(), local.data(), global.data(), alpha.data(), nodes.data(), missing.data()};
+            nb::gil_scoped_release release;
+            integrate(tree, profile, settings, q, r);
+        },
+        nb::arg("tree"), nb::arg("profile"), nb::arg("settings"), nb::arg("points"), nb::arg("irradiance"),
+        nb::arg("groups").none(), nb::arg("exitance"), nb::arg("local"), nb::arg("global_"), nb::arg("alpha"),
+        nb::arg("nodes"), nb::arg("missing"));
+
+    m.def(
+        "brute_force",
+        [](const PointTree &tree, const Profile &profile, In<double> points, std::optional<In<int32_t>> groups,
+           Out<double> exitance, int threads) {
+            Queries q = make_queries(points, nullptr, groups);
+            if (exitance.size() != size_t(3 * q.m)) throw std::invalid_argument("brute_force: output size");
+            double *out = exitance.data();
+            nb::gil_scoped_release release;
+            brute_force(tree, profile, q, out, threads);
+        },
+        nb::arg("tree"), nb::arg("profile"), nb::arg("points"), nb::arg("groups").none(), nb::arg("exitance"),
+        nb::arg("threads"));
+}

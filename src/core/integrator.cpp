@@ -1,0 +1,187 @@
+#include "pointsss/integrator.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+#include "pointsss/parallel.h"
+
+namespace pointsss {
+
+namespace {
+
+constexpr int64_t kQueryBlock = 64;  // queries per work item
+
+inline double box_dist2(const double q[3], const float *lo, const float *hi) {
+    double d2 = 0;
+    for (int i = 0; i < 3; ++i) {
+        const double d = std::max({double(lo[i]) - q[i], 0.0, q[i] - double(hi[i])});
+        d2 += d * d;
+    }
+    return d2;
+}
+
+inline double dist2(const double q[3], const float *p) {
+    double d2 = 0;
+    for (int i = 0; i < 3; ++i) {
+        const double d = double(p[i]) - q[i];
+        d2 += d * d;
+    }
+    return d2;
+}
+
+struct Traversal {
+    const PointTree &tree;
+    const Profile &profile;
+    const IntegratorSettings &settings;
+    std::vector<int64_t> stack;
+    std::vector<double> knn_dist;
+    std::vector<int64_t> knn_index;
+
+    // global term for query q (relative to origin) of group g with disk radius alpha
+    void run(const double q[3], int32_t g, double alpha, double sum[3], int64_t &visited, int64_t &missing) {
+        const int64_t top_count = 2 * tree.top_leaves - 1;
+        const int64_t K = tree.nodes_per_chunk;
+        const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
+        const double radius = profile.max_radius();
+        const double r2_cull = radius * radius;
+        const double a2 = alpha * alpha;
+        const bool disk = settings.disk && alpha > 0;
+        const double eps = settings.max_solid_angle;
+        auto admissible = [&](int32_t ng) {
+            return ng != kGroupEmpty && (g < 0 || ng == kGroupMixed || ng == g);
+        };
+        stack.clear();
+        if (admissible(tree.top.group[0])) stack.push_back(0);
+        while (!stack.empty()) {
+            const int64_t id = stack.back();
+            stack.pop_back();
+            const bool is_top = id < top_count;
+            const NodeArrays &na = is_top ? tree.top : tree.nodes;
+            const int64_t j = is_top ? id : id - top_count;
+            ++visited;
+            const double bd2 = box_dist2(q, &na.lo[3 * j], &na.hi[3 * j]);
+            if (bd2 > r2_cull) continue;  // all of it beyond the profile's radius
+            const int32_t ng = na.group[j];
+            const bool pure = g < 0 || ng == g;
+            // a node may stand for its points when x lies outside its box, the
+            // box does not reach into the disk, and it subtends a small solid angle
+            if (pure && bd2 > a2 && bd2 > 0.0) {
+                const double d2 = dist2(q, &na.centroid[3 * j]);
+                const double node_area = na.area[j];
+                bool ok;
+                if (settings.criterion == 0) ok = node_area < eps * d2;
+                else if (settings.criterion == 1) ok = node_area < eps * bd2;
+                else {
+                    double diag2 = 0;
+                    for (int a = 0; a < 3; ++a) { const double e = double(na.hi[3*j+a]) - na.lo[3*j+a]; diag2 += e * e; }
+                    ok = node_area < eps * d2 && diag2 < eps * d2;
+                }
+                if (ok) {
+                    const double r = std::sqrt(d2);
+                    const double w = disk ? weight_value(settings.weight, r / alpha) : 1.0;
+                    for (int c = 0; c < 3; ++c)
+                        sum[c] += w * profile.rd(r, c) * double(na.irradiance[3 * j + c]) * node_area;
+                    continue;
+                }
+            }
+            if (is_top) {
+                if (id >= tree.top_leaves - 1) {
+                    const int64_t chunk = id - (tree.top_leaves - 1);
+                    const int64_t s = chunk < tree.n_chunks ? tree.chunk_slot[chunk] : -1;
+                    if (s < 0) { ++missing; continue; }
+                    stack.push_back(top_count + s * K);
+                } else {
+                    for (int64_t child = 2 * id + 1; child <= 2 * id + 2; ++child)
+                        if (admissible(tree.top.group[child])) stack.push_back(child);
+                }
+                continue;
+            }
+            const int64_t s = j / K, local = j % K;
+            if (local >= first_leaf) {
+                const int64_t l = local - first_leaf;
+                const int64_t count = tree.chunk_count(tree.slot_chunk[s]);
+                const int64_t b = tree.slot_offset[s] + l * tree.leaf_size;
+                const int64_t e = tree.slot_offset[s] + std::min((l + 1) * tree.leaf_size, count);
+                for (int64_t p = b; p < e; ++p) {
+                    if (g >= 0 && tree.group[p] != g) continue;
+                    const double a = tree.area[p];
+                    if (!(a > 0.0)) continue;
+                    const double d2 = dist2(q, &tree.position[3 * p]);
+                    if (d2 > r2_cull) continue;
+                    const double r = std::sqrt(d2);
+                    const double w = disk ? weight_value(settings.weight, r / alpha) : 1.0;
+                    if (w == 0.0) continue;
+                    for (int c = 0; c < 3; ++c)
+                        sum[c] += w * profile.rd_point(r, a, c) * double(tree.irradiance[3 * p + c]) * a;
+                }
+                continue;
+            }
+            for (int64_t child = 2 * local + 1; child <= 2 * local + 2; ++child)
+                if (admissible(tree.nodes.group[s * K + child])) stack.push_back(top_count + s * K + child);
+        }
+    }
+};
+
+}  // namespace
+
+void integrate(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,
+               const Queries &queries, const Results &out) {
+    const int k = std::max(1, settings.k);
+    parallel_for(queries.m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
+        Traversal tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k)};
+        tr.stack.reserve(256);
+        for (int64_t i = b; i < e; ++i) {
+            double q[3];
+            for (int a = 0; a < 3; ++a) q[a] = queries.points[3 * i + a] - tree.origin[a];
+            const int32_t g = queries.groups ? queries.groups[i] : -1;
+            double alpha = 0.0;
+            if (settings.disk) {
+                tree.knn(q, k, g, tr.knn_dist.data(), tr.knn_index.data());
+                // fewer than k neighbours: the farthest one there is
+                double kth = 0.0;
+                for (int m = 0; m < k; ++m)
+                    if (tr.knn_index[m] >= 0) kth = tr.knn_dist[m];
+                alpha = settings.disk_scale * kth;
+            }
+            double local[3] = {0, 0, 0}, global[3] = {0, 0, 0};
+            if (settings.disk && alpha > 0)
+                for (int c = 0; c < 3; ++c)
+                    local[c] = double(queries.irradiance[3 * i + c]) * profile.local_term(alpha, c, settings.weight);
+            int64_t visited = 0, missing = 0;
+            tr.run(q, g, alpha, global, visited, missing);
+            for (int c = 0; c < 3; ++c) {
+                out.exitance[3 * i + c] = local[c] + global[c];
+                if (out.local) out.local[3 * i + c] = local[c];
+                if (out.global) out.global[3 * i + c] = global[c];
+            }
+            if (out.alpha) out.alpha[i] = alpha;
+            if (out.nodes) out.nodes[i] = visited;
+            if (out.missing) out.missing[i] = missing;
+        }
+    });
+}
+
+void brute_force(const PointTree &tree, const Profile &profile, const Queries &queries, double *exitance,
+                 int threads) {
+    const int64_t n = tree.n_local();
+    parallel_for(queries.m, 16, threads, [&](int64_t b, int64_t e) {
+        for (int64_t i = b; i < e; ++i) {
+            double q[3];
+            for (int a = 0; a < 3; ++a) q[a] = queries.points[3 * i + a] - tree.origin[a];
+            const int32_t g = queries.groups ? queries.groups[i] : -1;
+            double sum[3] = {0, 0, 0};
+            for (int64_t p = 0; p < n; ++p) {
+                if (g >= 0 && tree.group[p] != g) continue;
+                const double a = tree.area[p];
+                if (!(a > 0.0)) continue;
+                const double r = std::sqrt(dist2(q, &tree.position[3 * p]));
+                for (int c = 0; c < 3; ++c) sum[c] += profile.rd_point(r, a, c) * double(tree.irradiance[3 * p + c]) * a;
+            }
+            for (int c = 0; c < 3; ++c) exitance[3 * i + c] = sum[c];
+        }
+    });
+}
+
+}  // namespace pointsss
