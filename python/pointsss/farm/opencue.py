@@ -1,0 +1,85 @@
+"""The shot job for OpenCue, built with pyoutline.
+
+Layers: ``bake`` over the frame range; one ``evaluate_t<i>`` layer per tile
+over the same range, each frame waiting on that frame's bake
+(frame-by-frame); ``assemble`` over the range, waiting frame-by-frame on
+every tile layer. The frame number is OpenCue's ``#IFRAME#`` token.
+
+``write_job(spec, job_dir)`` serialises the outline to the OpenCue XML job
+spec (``job_dir/job.xml``) without a Cuebot; ``submit(spec)`` launches it on
+the Cuebot that the OpenCue client configuration (or CUEBOT_HOSTS) names.
+Serialising writes pyoutline's session under $HOME/.opencue/sessions (the
+``outline.cfg`` session_dir).
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+from pathlib import Path
+from typing import Any
+
+from ..atomic import write_bytes_atomic
+from ..errors import OutputError
+from .job import JobSpec
+
+XML_NAME = "job.xml"
+
+
+def _command(spec: JobSpec, kind: str, tile: int | None = None) -> str:
+    argv = [spec.python, *spec.task_argv(kind, frame="#IFRAME#", tile=None if tile is None else str(tile))]
+    # #IFRAME# must stay unquoted for OpenCue to substitute it; nothing else in argv is a token.
+    return " ".join(a if a == "#IFRAME#" else shlex.quote(a) for a in argv)
+
+
+def build_outline(spec: JobSpec) -> Any:
+    """The pyoutline Outline of the job (layers and frame-by-frame dependencies)."""
+    import outline
+    from outline.depend import DependType
+    from outline.modules.shell import Shell
+
+    ol = outline.Outline(spec.name, frame_range=spec.frames_expr, shot=spec.shot, show=spec.show,
+                         name_unique=False)
+    bake = Shell("bake", command=_command(spec, "bake"), range=spec.frames_expr, chunk=1, threadable=True)
+    ol.add_layer(bake)
+    tile_layers = []
+    for i in range(spec.n_tiles):
+        layer = Shell(f"evaluate_t{i:03d}", command=_command(spec, "evaluate", i), range=spec.frames_expr,
+                      chunk=1, threadable=True)
+        layer.depend_on(bake, DependType.FrameByFrame)
+        ol.add_layer(layer)
+        tile_layers.append(layer)
+    assemble = Shell("assemble", command=_command(spec, "assemble"), range=spec.frames_expr, chunk=1)
+    for layer in tile_layers:
+        assemble.depend_on(layer, DependType.FrameByFrame)
+    ol.add_layer(assemble)
+    return ol
+
+
+def serialize(spec: JobSpec) -> str:
+    """The OpenCue XML job spec (cjsl DTD), made without a Cuebot."""
+    from outline.cuerun import OutlineLauncher
+
+    launcher = OutlineLauncher(build_outline(spec), priority=spec.priority, nomail=True)
+    return launcher.serialize(use_pycuerun=False)
+
+
+def write_job(spec: JobSpec, job_dir: str | os.PathLike[str]) -> dict[str, Path]:
+    out = Path(os.path.abspath(os.fspath(job_dir)))
+    xml = serialize(spec)
+    path = out / XML_NAME
+    write_bytes_atomic(path, xml.encode())
+    return {"xml": path}
+
+
+def submit(spec: JobSpec) -> list[str]:
+    """Launch the job on the configured Cuebot; returns the job names."""
+    from outline.cuerun import OutlineLauncher
+
+    launcher = OutlineLauncher(build_outline(spec), priority=spec.priority, nomail=True)
+    try:
+        jobs = launcher.launch(use_pycuerun=False)
+    except Exception as err:  # noqa: BLE001 - opencue raises its own connection errors
+        raise OutputError(f"cannot submit to OpenCue: {type(err).__name__}: {err}; set CUEBOT_HOSTS or the "
+                          "OpenCue client configuration to your Cuebot, or submit job.xml with cueadmin") from err
+    return [j.name() for j in jobs]

@@ -1,0 +1,239 @@
+"""One farm task: ``python -m pointsss.farm.task bake|evaluate|assemble ...``.
+
+Each task writes into the render layout of ``pointsss render`` under
+``--out-dir`` (clouds/<frame>/, tiles/<frame>/tile.<i>.exr,
+stats/<frame>/*.stats.json, <stage stem>.<frame>.exr), so that
+``pointsss report`` reads a farm job like a local render.
+
+Tasks are idempotent: every output is written atomically, and a re-run gives
+the same bytes (EXR headers carry no wall time). With ``--resume`` a task
+whose output exists and whose inputs are unchanged is skipped: each task
+records the fingerprint of its inputs (stage content, upstream cloud
+manifest or tile bytes, settings, pointsss version) in
+``tasks/<name>.json``, written after its output.
+
+Exit codes are the pointsss CLI's: 0 done (or skipped), 2 bad input, 3 bad
+stage, 4 missing input, 5 damaged cloud, 6 unwritable output, 70 internal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from ..atomic import write_bytes_atomic
+from ..errors import InputError, PointsssError
+from .job import BAKE_SETTINGS, TILE_SETTINGS
+
+EXIT_INTERNAL = 70
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _stage_fingerprint(stage: str) -> str:
+    p = Path(stage)
+    return _sha256_file(p) if p.is_file() else stage
+
+
+def _fingerprint(**parts: Any) -> str:
+    from .. import __version__
+
+    blob = json.dumps({"pointsss": __version__, **parts}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+class Layout:
+    def __init__(self, out_dir: str, stage: str, frame: int) -> None:
+        from ..evaluate.render import frame_path
+
+        self.out = Path(out_dir)
+        self.frame = frame
+        tag = f"{frame:04d}"
+        self.cloud = self.out / "clouds" / tag
+        self.tiles = self.out / "tiles" / tag
+        self.stats = self.out / "stats" / tag
+        self.frame_exr = frame_path(self.out, stage, frame)
+        self.tasks = self.out / "tasks"
+
+    def tile(self, i: int) -> Path:
+        return self.tiles / f"tile.{i}.exr"
+
+    def record(self, name: str) -> Path:
+        return self.tasks / f"{name}.json"
+
+
+def _skip(record: Path, fingerprint: str, outputs: Sequence[Path]) -> bool:
+    if not record.exists() or not all(p.exists() for p in outputs):
+        return False
+    try:
+        return json.loads(record.read_text()).get("fingerprint") == fingerprint
+    except (OSError, ValueError):
+        return False
+
+
+def _done(record: Path, fingerprint: str, outputs: Sequence[Path], extra: dict[str, Any] | None = None) -> None:
+    body = {"fingerprint": fingerprint, "outputs": [str(p) for p in outputs], **(extra or {})}
+    write_bytes_atomic(record, (json.dumps(body, indent=2, sort_keys=True) + "\n").encode())
+
+
+def _cloud_manifest_id(cloud: Path) -> str:
+    from ..cloud.store import open_cloud
+
+    return str(open_cloud(str(cloud)).manifest.get("id", ""))
+
+
+def run_bake(args: argparse.Namespace, settings: dict[str, Any]) -> str:
+    from ..bake import bake
+    from ..evaluate.render import _bake_kwargs
+    from ..stats.record import write_stats
+
+    lay = Layout(args.out_dir, args.stage, args.frame)
+    kw = {k: v for k, v in settings.items() if k in BAKE_SETTINGS}
+    fp = _fingerprint(task="bake", stage=_stage_fingerprint(args.stage), frame=args.frame, settings=kw)
+    record = lay.record(f"bake.{args.frame:04d}")
+    stats_path = lay.stats / "bake.stats.json"
+    if args.resume and _skip(record, fp, [lay.cloud, stats_path]):
+        return f"skipped bake of frame {args.frame}: {lay.cloud} is up to date"
+    lay.stats.mkdir(parents=True, exist_ok=True)
+    result = bake(args.stage, args.frame, str(lay.cloud), **_bake_kwargs(bake, kw))
+    write_stats(stats_path, dict(result.stats))
+    _done(record, fp, [lay.cloud, stats_path], {"manifest_id": str(result.manifest.get("id", ""))})
+    return f"baked frame {args.frame} into {lay.cloud}"
+
+
+def run_evaluate(args: argparse.Namespace, settings: dict[str, Any]) -> str:
+    from ..evaluate import evaluate_tile
+
+    if args.tile is None:
+        raise InputError("evaluate needs --tile")
+    lay = Layout(args.out_dir, args.stage, args.frame)
+    kw = {k: v for k, v in settings.items() if k in TILE_SETTINGS}
+    kw["time_metadata"] = False  # same bytes on every run
+    fp = _fingerprint(task="evaluate", stage=_stage_fingerprint(args.stage), frame=args.frame,
+                      cloud=_cloud_manifest_id(lay.cloud), tile=args.tile, tiles=args.tiles, settings=kw)
+    out = lay.tile(args.tile)
+    stats_path = lay.stats / f"tile.{args.tile}.stats.json"
+    record = lay.record(f"evaluate.{args.frame:04d}.{args.tile}")
+    if args.resume and _skip(record, fp, [out, stats_path]):
+        return f"skipped tile {args.tile} of frame {args.frame}: {out} is up to date"
+    lay.tiles.mkdir(parents=True, exist_ok=True)
+    lay.stats.mkdir(parents=True, exist_ok=True)
+    evaluate_tile(args.stage, args.frame, str(lay.cloud), args.tile, args.tiles, str(out),
+                  stats_out=str(stats_path), **kw)
+    _done(record, fp, [out, stats_path])
+    return f"rendered tile {args.tile} of frame {args.frame} into {out}"
+
+
+def run_assemble(args: argparse.Namespace, settings: dict[str, Any]) -> str:
+    from ..evaluate import assemble
+    from ..evaluate.render import frame_record
+    from ..stats.record import load_stats, write_stats
+
+    lay = Layout(args.out_dir, args.stage, args.frame)
+    columns, rows = args.tiles
+    tiles = [lay.tile(i) for i in range(columns * rows)]
+    missing = [str(t) for t in tiles if not t.exists()]
+    if missing:
+        from ..errors import NotFoundError
+
+        raise NotFoundError(f"frame {args.frame} is missing {len(missing)} tile(s), first {missing[0]}: "
+                            "re-run its evaluate tasks")
+    fp = _fingerprint(task="assemble", tiles=[_sha256_file(t) for t in tiles])
+    record = lay.record(f"assemble.{args.frame:04d}")
+    frame_stats = lay.stats / "frame.stats.json"
+    if args.resume and _skip(record, fp, [lay.frame_exr, frame_stats]):
+        message = f"skipped assembly of frame {args.frame}: {lay.frame_exr} is up to date"
+    else:
+        rec = assemble([str(t) for t in tiles], str(lay.frame_exr), time_metadata=False,
+                       stats_out=str(lay.stats / "assemble.stats.json"))
+        records = [load_stats(lay.stats / "bake.stats.json")]
+        records += [load_stats(lay.stats / f"tile.{i}.stats.json") for i in range(len(tiles))]
+        records.append(rec)
+        job_settings = {"tiles": [columns, rows], **settings}
+        write_stats(frame_stats, frame_record(args.stage, args.frame, records, lay.frame_exr, job_settings))
+        _done(record, fp, [lay.frame_exr, frame_stats])
+        message = f"assembled frame {args.frame} into {lay.frame_exr}"
+    if args.report:
+        from ..stats.report import write_report
+
+        write_report(str(lay.out), "md", str(lay.out / "report.md"), save=False)
+        write_report(str(lay.out), "html", None, save=True)
+        message += f"; report in {lay.out / 'report.html'}"
+    return message
+
+
+RUNNERS: dict[str, Callable[[argparse.Namespace, dict[str, Any]], str]] = {
+    "bake": run_bake, "evaluate": run_evaluate, "assemble": run_assemble}
+
+
+def _bool(text: str) -> bool:
+    value = str(text).strip().lower()
+    if value in ("1", "true", "yes", "on"):
+        return True
+    if value in ("0", "false", "no", "off", ""):
+        return False
+    raise argparse.ArgumentTypeError(f"{text!r} is not true or false")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from ..scene.camera import parse_tiles
+
+    p = argparse.ArgumentParser(prog="python -m pointsss.farm.task", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("kind", choices=sorted(RUNNERS))
+    p.add_argument("--stage", required=True, help="USD stage (absolute path or asset path)")
+    p.add_argument("--frame", type=int, required=True)
+    p.add_argument("--tiles", type=parse_tiles, required=True, help="COLUMNSxROWS")
+    p.add_argument("--tile", type=int, default=None, help="tile index (evaluate)")
+    p.add_argument("--out-dir", required=True, help="the job's output folder (render layout)")
+    p.add_argument("--settings", default="{}", help="JSON object of bake and tile settings")
+    p.add_argument("--resume", type=_bool, nargs="?", const=True, default=False,
+                   help="skip when the output exists and its inputs are unchanged")
+    p.add_argument("--report", type=_bool, nargs="?", const=True, default=True,
+                   help="assemble: refresh report.md and report.html in --out-dir (default true)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exit_:
+        return int(exit_.code or 0)
+    t0 = time.perf_counter()
+    label = f"pointsss task {args.kind} frame {args.frame}" + (f" tile {args.tile}" if args.tile is not None else "")
+    print(f"{label}: starting on {os.uname().nodename}", flush=True)
+    try:
+        try:
+            settings = json.loads(args.settings)
+        except json.JSONDecodeError as err:
+            raise InputError(f"--settings is not JSON: {err}") from err
+        if not isinstance(settings, dict):
+            raise InputError("--settings must be a JSON object")
+        message = RUNNERS[args.kind](args, settings)
+    except PointsssError as err:
+        print(f"{label}: error: {err}", file=sys.stderr, flush=True)
+        return err.exit_code
+    except Exception as err:  # noqa: BLE001 - one line for the wrangler, the traceback for the log
+        import traceback
+
+        traceback.print_exc()
+        print(f"{label}: internal error: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+        return EXIT_INTERNAL
+    print(f"{label}: {message} ({time.perf_counter() - t0:.1f} s)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
