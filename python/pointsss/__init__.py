@@ -10,6 +10,7 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 from pointsss.cloud.pointcloud import PointCloud
 from pointsss.integrator import Integrator, brute_force_exitance
 from pointsss.profiles import Burley, Dipole, profile_from_dict
+import pointsss.bake  # noqa: E402 - callable: pointsss.bake(...) runs pointsss.bake.bake(...)
 
 __all__ = [
     "__version__",
@@ -20,4 +21,6 @@ __all__ = [
     "PointCloud",
     "brute_force_exitance",
     "profile_from_dict",
+    # pipeline
+    "bake",
 ]
