@@ -352,7 +352,9 @@ def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, An
 class CloudStore:
     """An opened cloud store: manifest, chunk index, partial and full loads."""
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, strict: bool = True) -> None:
+        """``strict=False`` opens a store with damaged shard files (for ``inspect``): loads
+        then fail on the damaged chunks, and ``check()`` lists every problem."""
         import zarr
 
         self.path = Path(path)
@@ -369,7 +371,8 @@ class CloudStore:
         self._frame = _frame_text(self.manifest["frame"])
         self._store, self._counter = _counting_store(self.path)
         self.chunks_read = 0
-        self._check_files(self._info["files"], quick=True)
+        if strict:
+            self._check_files(self._info["files"], quick=True)
         try:
             self._root = zarr.open_group(self._store, mode="r", zarr_format=3)
         except Exception as err:  # noqa: BLE001 - any zarr failure is a damaged store
@@ -555,6 +558,6 @@ class CloudStore:
             raise CloudError(msg if "re-run" in msg else f"{msg}: {self._rerun}")
 
 
-def open_cloud(path: str | os.PathLike[str]) -> CloudStore:
+def open_cloud(path: str | os.PathLike[str], *, strict: bool = True) -> CloudStore:
     """Open a cloud store for reading (the manifest is validated, nothing large is read)."""
-    return CloudStore(path)
+    return CloudStore(path, strict=strict)

@@ -1,0 +1,105 @@
+"""``pointsss bake SHOT.usd --frame F --out CLOUD``: sample and light the SSS surfaces of one frame."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _variant(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key or not value:
+        raise argparse.ArgumentTypeError(f"--variant takes SET=NAME (or /Prim{{set}}=NAME), got {text!r}")
+    return key, value
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "bake",
+        help="bake the irradiance point cloud of one frame",
+        description="Sample the surfaces of SHOT that carry a subsurface material, light the samples "
+                    "(Fresnel-transmitted irradiance, Embree shadows against all geometry) and write the cloud "
+                    "store CLOUD with its manifest, a USD sidecar layer CLOUD/pointsss.usda and the stats record "
+                    "CLOUD/bake.stats.json. Nothing is written next to SHOT.",
+    )
+    p.add_argument("stage", metavar="SHOT.usd", help="stage path (relative to the working directory) or asset path")
+    p.add_argument("--frame", required=True, type=float, help="frame (USD time code)")
+    p.add_argument("--out", required=True, metavar="CLOUD", help="the cloud store directory to write")
+    density = p.add_mutually_exclusive_group()
+    density.add_argument("--spacing", type=float, help="target sample spacing, scene units")
+    density.add_argument("--samples-per-mfp", type=float, metavar="K",
+                         help="samples per mean free path: spacing = shortest mfp / K (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    p.add_argument("--camera", metavar="PATH", help="culling camera prim (default: the render settings' camera)")
+    p.add_argument("--resolution", metavar="WxH", help="resolution for the culling camera's aspect ratio")
+    p.add_argument("--no-cull", action="store_true", help="keep samples the camera cannot see")
+    p.add_argument("--variant", action="append", type=_variant, default=[], metavar="SET=NAME",
+                   help="override a variant selection for this bake (repeatable)")
+    p.add_argument("--subdiv-level", type=int, metavar="L", help="refinement level of subdivision meshes")
+    p.add_argument("--purpose", action="append", choices=("default", "render", "proxy", "guide"),
+                   help="purposes to bake (repeatable; default: default and render)")
+    p.add_argument("--codec", choices=("quantized", "lossless"), default="quantized",
+                   help="store codec (default quantized: irradiance within 0.05 %%)")
+    p.add_argument("--light-samples", type=int, default=16, help="samples per area/dome light (default 16)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no table")
+    p.set_defaults(func=run)
+    return p
+
+
+def _fmt_bytes(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if abs(n) < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000.0
+    return f"{n:.1f} GB"
+
+
+def summary_rows(stats: dict) -> list[tuple[str, str]]:
+    ph = stats["phases"]
+    n = stats["counts"].get("samples", 0)
+    mem = stats["memory"].get("cloud_bytes", 0)
+    disk = stats["disk"].get("bytes_on_disk", 0)
+    per = (lambda b: f" ({b / n:.1f} B/point)") if n else (lambda b: "")
+    return [
+        ("samples", f"{n:,}"),
+        ("time to sample", f"{ph.get('sampling', {}).get('wall_s', 0.0):.2f} s"),
+        ("time to light", f"{ph.get('lighting', {}).get('wall_s', 0.0):.2f} s"),
+        ("bytes in memory", _fmt_bytes(mem) + per(mem)),
+        ("bytes on disk", _fmt_bytes(disk) + per(disk)),
+    ]
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from pointsss.bake import bake
+
+    err = Console(stderr=True)
+    kwargs = dict(spacing=args.spacing, samples_per_mfp=args.samples_per_mfp, seed=args.seed, camera=args.camera,
+                  resolution=args.resolution, variants=dict(args.variant) or None, subdiv_level=args.subdiv_level,
+                  purposes=args.purpose, codec=args.codec, light_samples=args.light_samples, cull=not args.no_cull)
+    if err.is_terminal and not args.quiet:
+        with Progress(TextColumn("{task.description:<12}"), BarColumn(), TextColumn("{task.fields[msg]}"),
+                      TimeElapsedColumn(), console=err, transient=False) as bar:
+            tasks: dict[str, int] = {}
+
+            def progress(phase: str, fraction: float, message: str) -> None:
+                if phase not in tasks:
+                    tasks[phase] = bar.add_task(phase, total=1.0, msg="")
+                bar.update(tasks[phase], completed=float(fraction), msg=message)
+
+            result = bake(args.stage, args.frame, args.out, progress=progress, **kwargs)
+    else:
+        result = bake(args.stage, args.frame, args.out, **kwargs)
+    for w in result.warnings:
+        print(f"pointsss bake: warning: {w}", file=sys.stderr)
+    if not args.quiet:
+        table = Table(title=f"bake {args.stage} frame {args.frame:g} -> {args.out}")
+        table.add_column("")
+        table.add_column("", justify="right")
+        for k, v in summary_rows(result.stats):
+            table.add_row(k, v)
+        Console().print(table)
+    return 0

@@ -1,0 +1,318 @@
+"""The bake: a USD shot and a frame in, a lit point cloud store out.
+
+    open stage -> load the scene at the frame's time code -> SSS meshes
+    -> sample each (scatter group by group) -> cull what the camera cannot see
+    (plus the group's profile radius) -> light (Fresnel-transmitted E, Embree
+    shadows against all geometry) -> PointCloud -> cloud store
+    -> sidecar layer CLOUD/pointsss.usda -> Stats.1 record CLOUD/bake.stats.json
+
+Density: ``spacing`` (scene units) or ``samples_per_mfp`` K, giving spacing =
+(shortest mean free path over the baked groups and channels) / K. With
+neither, K = DEFAULT_SAMPLES_PER_MFP = 1: one sample per mean free path, half
+the spacing (2 mfp) at which the disk-corrected integrator is tested to stay
+under 2 % error (docs/performance.md, "Bake").
+
+Nothing is written next to the input stage, and nothing into its layers:
+variant overrides live in the session layer of this process only.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ..errors import InputError, StageError
+
+DEFAULT_SAMPLES_PER_MFP = 1.0
+DEFAULT_LIGHT_SAMPLES = 16
+# a bake refusing to start beats one that fills the machine: ~4 GB of cloud at ~64 B/point
+MAX_SAMPLES = 64_000_000
+STATS_NAME = "bake.stats.json"
+
+Progress = Callable[[str, float, str], None]
+
+
+@dataclass
+class BakeResult:
+    """What a bake produced: the store's path, its manifest and the Stats.1 record."""
+
+    path: Path
+    manifest: dict[str, Any]
+    stats: dict[str, Any]
+    warnings: list[str] = field(default_factory=list)
+
+
+def _frame_text(frame: float) -> str:
+    f = float(frame)
+    return str(int(f)) if f.is_integer() else f"{f:g}"
+
+
+def _check_frame(stage: Any, frame: float) -> list[str]:
+    """Warnings for a frame outside the stage's authored time range (values are held, as USD does)."""
+    if not stage.HasAuthoredTimeCodeRange():
+        return []
+    start, end = float(stage.GetStartTimeCode()), float(stage.GetEndTimeCode())
+    if start <= frame <= end:
+        return []
+    return [f"frame {_frame_text(frame)} lies outside the stage's time range {_frame_text(start)}-"
+            f"{_frame_text(end)}: time-sampled values are held at the nearest sample, as USD does"]
+
+
+def _degenerate_sss(stage: Any, scene: Any, time_code: float) -> None:
+    """An SSS mesh with no usable triangle left is an error, not a silent skip."""
+    from ..scene.materials import MaterialCache
+
+    cache = None
+    for s in scene.skipped:
+        if not str(s.get("reason", "")).startswith("no triangles left"):
+            continue
+        prim = stage.GetPrimAtPath(s["prim"]) if s["prim"].startswith("/") and "[" not in s["prim"] else None
+        if prim is None or not prim:
+            continue
+        cache = cache or MaterialCache(time_code, float(scene.meters_per_unit))
+        material, _ = cache.for_prim(prim)
+        if material is not None:
+            raise StageError(f"mesh {s['prim']} has a subsurface material but only degenerate triangles "
+                             "(zero area or repeated vertices): fix the mesh or unbind its material")
+
+
+def _camera(stage: Any, time_code: float, camera: str | None, resolution: Any) -> Any:
+    """The culling camera: the one asked for, else the stage's render settings', else None."""
+    from ..errors import InputError as _InputError
+    from ..scene.camera import resolve_camera
+
+    if camera is None:
+        try:
+            return resolve_camera(stage, time_code, None, resolution)
+        except _InputError:
+            return None
+    # a camera given without a resolution still culls: the frustum needs only an aspect ratio,
+    # so fall back to the aperture's own aspect when no resolution is known
+    try:
+        return resolve_camera(stage, time_code, camera, resolution)
+    except _InputError:
+        from pxr import Sdf, Usd, UsdGeom
+
+        prim = stage.GetPrimAtPath(Sdf.Path(camera)) if Sdf.Path.IsValidPathString(camera) else None
+        if prim and prim.IsA(UsdGeom.Camera):
+            gf = UsdGeom.Camera(prim).GetCamera(Usd.TimeCode(time_code))
+            w = 1000
+            h = max(1, int(round(w * gf.verticalAperture / max(gf.horizontalAperture, 1e-9))))
+            return resolve_camera(stage, time_code, camera, (w, h))
+        raise
+
+
+def _spacing(groups: dict[str, dict[str, Any]], spacing: float | None, samples_per_mfp: float | None) -> tuple[float, dict[str, Any]]:
+    if spacing is not None and samples_per_mfp is not None:
+        raise InputError("give --spacing or --samples-per-mfp, not both")
+    mfp_min = min(float(np.min(g["material"].mean_free_path)) for g in groups.values())
+    if spacing is not None:
+        s = float(spacing)
+        if not (math.isfinite(s) and s > 0):
+            raise InputError(f"spacing must be a positive number of scene units, got {spacing}")
+        return s, {"spacing": s, "samples_per_mfp": mfp_min / s, "density_from": "spacing", "mfp_min": mfp_min}
+    k = DEFAULT_SAMPLES_PER_MFP if samples_per_mfp is None else float(samples_per_mfp)
+    if not (math.isfinite(k) and k > 0):
+        raise InputError(f"samples per mean free path must be positive, got {samples_per_mfp}")
+    try:
+        from .sampling import spacing_from_mfp
+
+        s = float(spacing_from_mfp(mfp_min, k))
+    except ImportError:  # pragma: no cover - sampling always ships with the bake
+        s = mfp_min / k
+    return s, {"spacing": s, "samples_per_mfp": k, "density_from": "samples_per_mfp", "mfp_min": mfp_min}
+
+
+def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLike[str], *,
+         spacing: float | None = None, samples_per_mfp: float | None = None, seed: int = 0,
+         camera: str | None = None, resolution: Any = None, variants: dict[str, str] | None = None,
+         subdiv_level: int | None = None, purposes: Any = None, codec: str = "quantized",
+         light_samples: int = DEFAULT_LIGHT_SAMPLES, chunk_size: int = 4096, leaf_size: int = 8,
+         cull: bool = True, progress: Progress | None = None) -> BakeResult:
+    """Bake frame ``frame`` of the stage ``stage_path`` into the cloud store ``out``.
+
+    ``camera`` (a prim path) and ``resolution`` pick the culling camera; by
+    default the stage's UsdRender settings, and no culling without one.
+    ``variants`` overrides variant selections (set -> name). ``purposes``
+    defaults to ("default", "render"). Returns a BakeResult.
+    """
+    from .. import __version__
+    from ..cloud import PointCloud
+    from ..cloud.manifest import new_manifest, stage_hash, stage_layers
+    from ..cloud.store import CODECS, write_cloud
+    from ..lighting import LightRig, RayScene
+    from ..scene import DEFAULT_PURPOSES, load_scene, open_stage
+    from ..stats import StatsRecorder
+    from ..usd_out.sidecar import write_sidecar
+    from .sampling import sample_surface
+
+    report: Progress = progress or (lambda phase, fraction, message: None)
+    t0 = time.perf_counter()
+    try:
+        frame = float(frame)
+    except (TypeError, ValueError):
+        raise InputError(f"frame must be a number, got {frame!r}") from None
+    if not math.isfinite(frame):
+        raise InputError(f"frame must be finite, got {frame}")
+    if codec not in CODECS:
+        raise InputError(f"unknown cloud codec {codec!r}: expected one of {', '.join(CODECS)}")
+    light_samples = int(light_samples)
+    if light_samples < 1:
+        raise InputError(f"light samples must be ≥ 1, got {light_samples}")
+    seed = int(seed)
+    out = Path(out)
+    stage_text = os.fspath(stage_path)
+    purposes = tuple(purposes) if purposes else DEFAULT_PURPOSES
+    settings: dict[str, Any] = {"seed": seed, "codec": codec, "light_samples": light_samples,
+                                "variants": dict(variants or {}), "subdiv_level": subdiv_level,
+                                "purposes": list(purposes), "chunk_size": int(chunk_size),
+                                "leaf_size": int(leaf_size)}
+    rec = StatsRecorder("bake", stage_text, frame, settings=settings)
+
+    report("scene", 0.0, f"opening {stage_text}")
+    with rec.phase("scene"):
+        stage = open_stage(stage_text, variants=variants)
+        warnings = _check_frame(stage, frame)
+        time_code = frame
+        # subdivision follows the requested spacing when one is given; with samples per mfp the
+        # spacing is only known after the materials are read, so the scene's default level is used
+        scene = load_scene(stage, time_code, purposes=purposes, subdiv_level=subdiv_level, spacing=spacing)
+        _degenerate_sss(stage, scene, time_code)
+    for s in scene.skipped:
+        if s.get("dropped_triangles"):
+            warnings.append(f"{s['prim']}: {s['reason']}")
+    sss = scene.sss_meshes
+    if not sss:
+        raise StageError(f"stage {stage_text!r} has no mesh with a subsurface material bound at frame "
+                         f"{_frame_text(frame)}: nothing to bake (bind a material with subsurface > 0, or check "
+                         "visibility, purpose and variants)")
+
+    # scatter groups, in name order: id -> name, prims, material, profile
+    names = sorted({m.group for m in sss})
+    group_id = {name: i for i, name in enumerate(names)}
+    groups: dict[str, dict[str, Any]] = {}
+    for m in sss:
+        g = groups.setdefault(m.group, {"id": group_id[m.group], "name": m.group, "prims": [], "material": m.material})
+        g["prims"].append(m.prim_path)
+        if m.material.to_dict() != g["material"].to_dict():
+            g.setdefault("materials", sorted({g["material"].material_path}))
+            g["materials"] = sorted(set(g["materials"]) | {m.material.material_path})
+    for g in groups.values():
+        g["profile_obj"] = g["material"].make_profile()
+
+    step, density = _spacing(groups, spacing, samples_per_mfp)
+    settings.update(density)
+    sss_area = float(sum(m.triangle_areas().sum() for m in sss))
+    expect = sss_area / (step * step)
+    if expect > MAX_SAMPLES:
+        raise InputError(f"spacing {step:.4g} scene units over {sss_area:.4g} square units of SSS surface would "
+                         f"make ~{expect:.3g} samples (limit {MAX_SAMPLES:.3g}): pass a larger --spacing or fewer "
+                         "--samples-per-mfp")
+
+    # sampling: deterministic for the seed, independent of the camera
+    report("sampling", 0.0, f"{len(sss)} meshes, spacing {step:.4g}")
+    with rec.phase("sampling"):
+        smp = sample_surface(sss, step, seed)
+    positions = np.asarray(smp.positions, np.float64)
+    normals = np.asarray(smp.normals, np.float32)
+    areas = np.asarray(smp.areas, np.float32)
+    mesh_index = np.asarray(smp.mesh_index, np.int64)
+    sampled = int(len(areas))
+    mesh_group = np.array([group_id[m.group] for m in sss], np.int32)
+    sample_group = mesh_group[mesh_index] if sampled else np.zeros(0, np.int32)
+    rec.count("samples_drawn", sampled)
+    report("sampling", 1.0, f"{sampled} samples")
+
+    # camera culling, with each group's profile radius as the margin
+    cam = _camera(stage, time_code, camera, resolution) if cull else None
+    keep = np.ones(sampled, bool)
+    if cam is not None and sampled:
+        with rec.phase("culling"):
+            for g in groups.values():
+                sel = sample_group == g["id"]
+                if sel.any():
+                    margin = float(g["profile_obj"].max_radius)
+                    keep[sel] = cam.in_frustum(positions[sel], margin=margin)
+        settings["camera"] = cam.path
+        culled = np.bincount(mesh_index[~keep], minlength=len(sss))
+        for i, n_cut in enumerate(culled):
+            if n_cut:
+                rec.skipped.append({"prim": sss[i].prim_path,
+                                    "reason": f"{int(n_cut)} of {int(np.sum(mesh_index == i))} samples outside the "
+                                              f"view of {cam.path} plus the profile radius"})
+        rec.count("samples_culled", int((~keep).sum()))
+    else:
+        settings["camera"] = None
+    positions, normals, areas = positions[keep], normals[keep], areas[keep]
+    sample_group, mesh_index = sample_group[keep], mesh_index[keep]
+    n = int(len(areas))
+    for s in scene.skipped:
+        rec.skipped.append({"prim": str(s["prim"]), "reason": str(s["reason"])})
+
+    # lighting: every mesh occludes
+    report("lighting", 0.0, f"{n} points")
+    with rec.phase("lighting"):
+        rig = LightRig.from_stage(stage, time_code, meters_per_unit=scene.meters_per_unit)
+        for w in getattr(rig, "warnings", []):
+            warnings.append(f"{w.get('prim', '')}: {w.get('warning', '')}")
+        if len(rig) == 0:
+            warnings.append("the stage has no UsdLux light: every point gets zero irradiance")
+        eta_of_group = np.array([groups[name]["material"].eta for name in names], np.float64)
+        irradiance = np.zeros((n, 3), np.float32)
+        if n and len(rig):
+            ray_scene = RayScene(scene.meshes)
+            batch = max(1, 262144 // light_samples)
+            for lo in range(0, n, batch):
+                hi = min(n, lo + batch)
+                irradiance[lo:hi] = rig.irradiance(positions[lo:hi], normals[lo:hi], eta_of_group[sample_group[lo:hi]],
+                                                   ray_scene, samples=light_samples)
+                report("lighting", hi / n, f"{hi}/{n} points")
+    report("lighting", 1.0, f"{n} points lit")
+
+    with rec.phase("tree_build"):
+        cloud = PointCloud(positions, normals, areas, irradiance, sample_group, leaf_size=leaf_size,
+                           chunk_size=chunk_size)
+    counts = np.bincount(cloud.groups, minlength=len(names)) if n else np.zeros(len(names), np.int64)
+    group_area = np.bincount(cloud.groups, cloud.areas.astype(np.float64), minlength=len(names)) if n else counts * 0.0
+    manifest_groups = []
+    for name in names:
+        g = groups[name]
+        entry = {"id": g["id"], "name": name, "prims": sorted(g["prims"]), "count": int(counts[g["id"]]),
+                 "area": float(group_area[g["id"]]), "material": g["material"].to_dict(),
+                 "profile": g["profile_obj"].to_dict()}
+        if "materials" in g:
+            entry["materials"] = g["materials"]
+        manifest_groups.append(entry)
+
+    layers = stage_layers(stage)
+    man = new_manifest(stage_path=stage_text, stage_hash=stage_hash(stage),
+                       frame=frame, time_code=time_code, meters_per_unit=scene.meters_per_unit,
+                       groups=manifest_groups, settings={**settings, "camera": settings.get("camera")},
+                       timings={k: v["wall_s"] for k, v in rec.timer.phases.items()},
+                       skipped=[{"prim": s["prim"], "reason": s["reason"]} for s in rec.skipped])
+    man["stage"]["layers"] = layers
+    man["units"]["up_axis"] = scene.up_axis if scene.up_axis in ("Y", "Z") else "Y"
+    man["counts"] = {"samples_drawn": sampled, "samples_culled": sampled - n}
+    man["software"] = {"pointsss": __version__, **{k: v for k, v in rec.record()["versions"].items()}}
+
+    report("store_write", 0.0, str(out))
+    with rec.phase("store_write"):
+        manifest = write_cloud(out, cloud, man, codec=codec)
+        write_sidecar(out, manifest)
+    report("store_write", 1.0, f"{manifest['store']['bytes_on_disk']} bytes")
+
+    rec.count("samples", n)
+    rec.memory["cloud_bytes"] = int(cloud.nbytes)
+    rec.disk["bytes_on_disk"] = int(manifest["store"]["bytes_on_disk"])
+    rec.disk["chunks_total"] = int(manifest["counts"]["chunks"])
+    rec.settings.update({"manifest_id": manifest["id"], "warnings": warnings,
+                         "wall_s_total": time.perf_counter() - t0})
+    rec.outputs = [str(out), str(out / "pointsss.usda")]
+    stats = rec.write(out / STATS_NAME)
+    return BakeResult(path=out, manifest=manifest, stats=stats, warnings=warnings)
