@@ -7,7 +7,7 @@ import pytest
 from scipy import stats
 from scipy.spatial import Delaunay, cKDTree
 
-import pointsss.bake.sampling as sampling
+from pointsss.bake import sampling
 from pointsss.bake.sampling import sample_surface, spacing_from_mfp
 from pointsss.errors import InputError
 from pointsss.scene.mesh import MeshInstance
