@@ -184,6 +184,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     rec.settings["camera"] = cam.path
     rec.settings["resolution"] = list(cam.resolution)
 
+    from ..integrator import DEFAULT_DISK_SCALE
     from ..lighting import LightRig, RayScene
 
     scene = load_scene(stage, time_code)
@@ -277,7 +278,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             # k-NN correctness: the k-th neighbour must lie inside the loaded reach.
             if not ikw["disk"] or loaded_chunks == store.n_chunks:
                 break
-            dk = result["alpha"] / ikw.get("disk_scale", _default_disk_scale(cloud, profiles))
+            dk = result["alpha"] / ikw.get("disk_scale", DEFAULT_DISK_SCALE)
             need = max((float(dk[sgroup == g].max(initial=0.0)) - max(margins[g], reach + extra)) for g in profiles)
             if need <= 0:
                 break
@@ -330,13 +331,6 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
 
 def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in settings.items() if k != "tile"}
-
-
-def _default_disk_scale(cloud: Any, profiles: dict[int, Any]) -> float:
-    from ..integrator import Integrator
-
-    prof = next(iter(profiles.values()))
-    return float(getattr(Integrator(cloud, prof), "disk_scale", 1.0))
 
 
 def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray, nrm: np.ndarray,

@@ -1,0 +1,92 @@
+"""``pointsss evaluate SHOT.usd --frame F --cloud CLOUD --tile I --tiles CxR --out TILE.exr``."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+import time
+from typing import Any, Callable, Iterator
+
+
+def add_shading_options(p: argparse.ArgumentParser) -> None:
+    """The options evaluate and render share."""
+    g = p.add_argument_group("shading")
+    g.add_argument("--spp", type=int, default=1, help="camera samples per pixel, stratified, box filter (default 1)")
+    g.add_argument("--disk", dest="disk", action="store_true", default=True,
+                   help="disk-corrected integrator (the default)")
+    g.add_argument("--no-disk", dest="disk", action="store_false", help="the plain hierarchical sum instead")
+    g.add_argument("--disk-scale", type=float, default=None, metavar="S",
+                   help="disk radius = S x distance to the k-th neighbour (default: the core's)")
+    g.add_argument("--k", type=int, default=None, help="neighbours that set the disk radius (default 10)")
+    g.add_argument("--max-solid-angle", type=float, default=None, metavar="E",
+                   help="tree error criterion, steradians (default: the core's)")
+    g.add_argument("--camera", default=None, metavar="PATH",
+                   help="camera prim, when the stage's render settings name none (or to override them)")
+    g.add_argument("--resolution", default=None, metavar="WxH",
+                   help="image size, when the stage's render settings give none (or to override them)")
+    g.add_argument("--allow-stale-cloud", action="store_true",
+                   help="use a cloud baked from another version of the stage or another frame")
+    g.add_argument("--no-time-metadata", action="store_true",
+                   help="leave wall times out of EXR headers, so that a re-run gives the same bytes")
+
+
+def shading_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    return {"spp": args.spp, "disk": args.disk, "disk_scale": args.disk_scale, "k": args.k,
+            "max_solid_angle": args.max_solid_angle, "camera": args.camera, "resolution": args.resolution,
+            "allow_stale_cloud": args.allow_stale_cloud, "time_metadata": not args.no_time_metadata}
+
+
+@contextlib.contextmanager
+def progress_bar(description: str) -> Iterator[Callable[[str, int, int], None]]:
+    """A rich progress bar on a terminal; nothing otherwise."""
+    if not sys.stderr.isatty():
+        yield lambda phase, done, total: None
+        return
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[phase]}"),
+                  TimeElapsedColumn(), transient=True) as bar:
+        task = bar.add_task(description, total=1.0, phase="")
+
+        def update(phase: str, done: int, total: int) -> None:
+            bar.update(task, completed=(done / total) if total else 1.0, phase=phase.replace("_", " "))
+
+        yield update
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "evaluate",
+        help="render the SSS of one frame tile from a baked cloud into an EXR",
+        description="Trace camera rays for one tile, compute E(x) at the SSS hits with the bake's lighting, "
+                    "integrate the cloud (disk-corrected by default) and write a float EXR: RGBA radiance plus "
+                    "sss_irradiance, sss_alpha, sss_local, sss_global and sss_nodes layers. Reads only the cloud "
+                    "chunks the tile needs. Writes TILE.stats.json beside the tile.",
+    )
+    p.add_argument("stage", metavar="SHOT.usd", help="the shot (a path or an asset path)")
+    p.add_argument("--frame", type=float, required=True, help="the frame (USD time code)")
+    p.add_argument("--cloud", required=True, help="the cloud store baked for this frame")
+    p.add_argument("--tile", type=int, required=True, metavar="I", help="tile index, row-major from the top-left")
+    p.add_argument("--tiles", default="1x1", metavar="CxR", help="columns x rows of the tiling (default 1x1)")
+    p.add_argument("--out", required=True, metavar="TILE.exr", help="the tile EXR to write")
+    add_shading_options(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from pointsss.evaluate.tile import evaluate_tile
+
+    t0 = time.perf_counter()
+    with progress_bar(f"tile {args.tile}") as update:
+        rec = evaluate_tile(args.stage, args.frame, args.cloud, args.tile, args.tiles, args.out,
+                            progress=update, **shading_kwargs(args))
+    wall = time.perf_counter() - t0
+    n = rec["counts"].get("shading_points", 0)
+    nodes = rec["counts"].get("nodes_visited", 0)
+    mb = rec["disk"].get("bytes_read", 0) / 1e6
+    print(f"tile {args.tile} -> {args.out}: {wall:.2f} s, shading points {n}, "
+          f"{(nodes / n) if n else 0.0:.1f} nodes/point, {mb:.2f} MB read "
+          f"({rec['disk'].get('chunks_read', 0)} of {rec['disk'].get('chunks_total', 0)} chunks)")
+    return 0
