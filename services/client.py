@@ -211,7 +211,8 @@ class _Worker:
 
 
 def _distribute_tiles(workers: list[_Worker], tile_ids: Iterable[int],
-                      run: Callable[[_Worker, int], None], *, max_failures: int, backoff_s: float) -> None:
+                      run: Callable[[_Worker, int], None], *, max_failures: int, backoff_s: float,
+                      on_retry: Callable[[_Worker, int, BaseException], None] | None = None) -> None:
     """Run every tile once on some worker; a tile whose worker fails with
     UNAVAILABLE goes back in the queue for another worker."""
     pending: "queue.Queue[int]" = queue.Queue()
@@ -235,9 +236,11 @@ def _distribute_tiles(workers: list[_Worker], tile_ids: Iterable[int],
                 continue
             try:
                 run(worker, tile)
-            except UnavailableError:
+            except UnavailableError as err:
                 pending.put(tile)
                 worker.failures += 1
+                if on_retry is not None:
+                    on_retry(worker, tile, err)
                 if worker.failures >= max_failures:
                     with lock:
                         alive.discard(worker.target)
@@ -359,7 +362,12 @@ def render_via_services(stage_path: str | os.PathLike[str], frames: Any, out_dir
                         stats_out=str(sdir / f"tile.{tile}.stats.json"), **tile_settings)
                     step(f"tile {frame}")
 
-                _distribute_tiles(pool, range(n_tiles), run, max_failures=max_failures, backoff_s=DEFAULT_BACKOFF_S)
+                def retry(worker: _Worker, tile: int, err: BaseException, frame: int = frame) -> None:
+                    with lock:
+                        report(f"retry tile {tile} of frame {frame}: worker {worker.target} failed ({err})", done, total)
+
+                _distribute_tiles(pool, range(n_tiles), run, max_failures=max_failures, backoff_s=DEFAULT_BACKOFF_S,
+                                  on_retry=retry)
                 records.extend(tile_records[i] for i in range(n_tiles))
                 path = frame_path(out, stage, frame)
                 records.append(assemble([str(p) for p in tile_paths], str(path), time_metadata=time_metadata,

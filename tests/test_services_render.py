@@ -1,0 +1,171 @@
+"""A whole shot through real gRPC servers on loopback, against the in-process render."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+import numpy as np
+import pytest
+
+from pointsss.errors import InputError, NotFoundError, StaleCloudError
+from pointsss.services.client import BakeClient, EvaluateClient, render_via_services
+from pointsss.services.local import spawn
+from scenes import make_plane_stage
+
+RES = (32, 24)
+CAMERA = "/World/Camera"
+SETTINGS = dict(resolution=RES, camera=CAMERA, spacing=0.1, time_metadata=False)
+MATERIAL = dict(color=(0.8, 0.5, 0.3), radius=(1.0, 0.5, 0.25), scale=0.2)
+TOKEN = "render-test-token"
+
+
+@pytest.fixture(scope="module")
+def shot(tmp_path_factory):
+    root = tmp_path_factory.mktemp("services-root")
+    stage = make_plane_stage(root / "shot.usda", size=4.0, material_kwargs=MATERIAL)
+    return root, stage
+
+
+@pytest.fixture(scope="module")
+def local_render(shot):
+    from pointsss.evaluate import render
+
+    root, stage = shot
+    frames = render(stage, "1-2", root / "local", tiles=(2, 2), jobs=1, **SETTINGS)
+    return root / "local", frames
+
+
+@pytest.fixture(scope="module")
+def services(shot):
+    root, _ = shot
+    servers = [spawn("bake", roots=[root], token=TOKEN), spawn("evaluate", roots=[root], token=TOKEN),
+               spawn("evaluate", roots=[root], token=TOKEN)]
+    try:
+        yield servers
+    finally:
+        for s in servers:
+            s.stop()
+
+
+def _files(base):
+    return sorted(p.relative_to(base) for p in base.rglob("*.exr"))
+
+
+def test_frames_through_grpc_equal_the_in_process_render_bit_for_bit(shot, local_render, services):
+    root, stage = shot
+    local_dir, local_frames = local_render
+    bake, w1, w2 = services
+    out = root / "remote"
+    frames = render_via_services(stage, "1-2", out, bake_service=bake.address, workers=[w1.address, w2.address],
+                                 tiles=(2, 2), token=TOKEN, **SETTINGS)
+    assert [p.name for p in frames] == [p.name for p in local_frames] == ["shot.0001.exr", "shot.0002.exr"]
+    assert _files(out) == _files(local_dir)
+    assert len(_files(out)) == 2 + 2 * 4
+    for rel in _files(out):
+        assert (out / rel).read_bytes() == (local_dir / rel).read_bytes(), rel
+    for frame in ("0001", "0002"):
+        for name in ("bake", "tile.0", "tile.3", "assemble", "frame"):
+            assert (out / "stats" / frame / f"{name}.stats.json").is_file()
+    # the clouds hold the same points: same manifest id
+    from pointsss.cloud.store import open_cloud
+
+    assert open_cloud(str(out / "clouds" / "0001")).manifest["id"] == \
+        open_cloud(str(local_dir / "clouds" / "0001")).manifest["id"]
+
+
+def test_killed_worker_mid_job_its_tile_is_rendered_elsewhere(shot, local_render, services):
+    root, stage = shot
+    local_dir, _ = local_render
+    bake, good, _ = services
+    victim = spawn("evaluate", roots=[root], token=TOKEN)
+    events: list[str] = []
+    tiles_done = threading.Semaphore(0)
+
+    def progress(what, done, total):
+        events.append(what)
+        if what.startswith("tile"):
+            tiles_done.release()
+
+    # Frozen, the victim accepts its first tile and never answers: the call is in flight.
+    os.kill(victim.process.pid, signal.SIGSTOP)
+    result: dict[str, object] = {}
+
+    def go():
+        try:
+            result["frames"] = render_via_services(stage, "1", root / "killed", bake_service=bake.address,
+                                                   workers=[victim.address, good.address], tiles=(2, 2),
+                                                   token=TOKEN, progress=progress, **SETTINGS)
+        except BaseException as err:  # noqa: BLE001 - reported below
+            result["error"] = err
+
+    th = threading.Thread(target=go)
+    th.start()
+    try:
+        for _ in range(3):  # the good worker renders the other three tiles
+            assert tiles_done.acquire(timeout=120)
+    finally:
+        victim.kill()  # SIGKILL mid-call
+    th.join(timeout=120)
+    assert not th.is_alive()
+    assert "error" not in result, result.get("error")
+    assert victim.process.returncode == -signal.SIGKILL
+    retries = [e for e in events if e.startswith("retry")]
+    assert retries and victim.address in retries[0]
+    assert sum(e.startswith("tile") for e in events) == 4
+    frame = root / "killed" / "shot.0001.exr"
+    assert frame.read_bytes() == (local_dir / "shot.0001.exr").read_bytes()
+
+
+def test_evaluate_points_matches_the_in_process_integrator(shot, local_render, services):
+    from pointsss import Integrator, profile_from_dict
+    from pointsss.cloud.store import open_cloud
+
+    root, _ = shot
+    local_dir, _ = local_render
+    _, worker, _ = services
+    cloud_path = local_dir / "clouds" / "0001"
+    store = open_cloud(str(cloud_path))
+    cloud = store.load()
+    group = store.manifest["groups"][0]
+    rng = np.random.default_rng(7)
+    m = 500
+    pos = np.column_stack([rng.uniform(-1.5, 1.5, (m, 2)), np.zeros(m)])
+    nrm = np.tile(np.float32([0, 0, 1]), (m, 1))
+    irr = rng.uniform(0.5, 2.0, (m, 3)).astype(np.float32)
+    grp = np.full(m, group["id"], np.int32)
+    for disk in (True, False):
+        want = Integrator(cloud, profile_from_dict(group["profile"]), disk=disk).exitance(pos, nrm, irr, grp)
+        with EvaluateClient(worker.address, token=TOKEN) as client:
+            got = client.evaluate_points(cloud_path, pos, nrm, irr, grp, disk=disk)
+            terms = client.evaluate_points(cloud_path, pos, nrm, irr, grp, disk=disk, terms=True)
+        assert got.shape == (m, 3)
+        assert np.array_equal(got, np.asarray(want, dtype=np.float64))
+        assert np.array_equal(terms["values"], got)
+        assert np.all(terms["nodes"] > 0)
+    assert float(np.mean(got)) > 0.0
+    # radiance = F_t / pi * M: at normal incidence it is a fixed fraction of exitance
+    with EvaluateClient(worker.address, token=TOKEN) as client:
+        rad = client.evaluate_points(cloud_path, pos, nrm, irr, grp, disk=False, quantity="radiance",
+                                     directions=nrm)
+    ratio = rad / got
+    assert np.allclose(ratio, ratio.flat[0]) and 0.0 < ratio.flat[0] < 1.0 / np.pi
+
+
+def test_service_errors_come_back_typed(shot, local_render, services):
+    root, stage = shot
+    local_dir, _ = local_render
+    bake, worker, _ = services
+    cloud1 = local_dir / "clouds" / "0001"
+    with EvaluateClient(worker.address, token=TOKEN) as client:
+        with pytest.raises(InputError, match="tile"):
+            client.evaluate_tile(stage, 1, cloud1, 9, (2, 2), root / "e" / "t.exr", resolution=RES, camera=CAMERA)
+        with pytest.raises(NotFoundError):
+            client.evaluate_tile(stage, 1, root / "no-cloud", 0, (2, 2), root / "e" / "t.exr",
+                                 resolution=RES, camera=CAMERA)
+        with pytest.raises(StaleCloudError):  # the cloud of frame 1, evaluated at frame 2
+            client.evaluate_tile(stage, 2, cloud1, 0, (2, 2), root / "e" / "t.exr", resolution=RES, camera=CAMERA)
+    with BakeClient(bake.address, token=TOKEN) as client:
+        with pytest.raises(NotFoundError):
+            client.bake(root / "missing.usda", 1, root / "e" / "cloud")
