@@ -179,3 +179,25 @@ def test_refine_rejects_bad_level():
     p, c, i = scenes.box_arrays()
     with pytest.raises(ValueError, match="subdivision level"):
         sd.refine(sd.Polygons(p, c, i), sd.CATMULL_CLARK, -1)
+
+
+@pytest.mark.parametrize("scheme", [sd.CATMULL_CLARK, sd.LOOP])
+def test_tracked_edges_match_recomputed(scheme):
+    """The edge table carried from level to level equals one built from scratch."""
+    pts, counts, idx = scenes.plane_arrays(2.0, 3)  # with a boundary
+    mesh = sd.Polygons(pts, counts, idx)
+    if scheme == sd.LOOP:
+        tri, _ = sd.fan_triangles(mesh.counts, mesh.indices)
+        mesh = sd.Polygons(pts, [3] * len(tri), mesh.indices[tri].ravel())
+    step = sd.catmull_clark_step if scheme == sd.CATMULL_CLARK else sd.loop_step
+    for _ in range(2):
+        mesh = step(mesh)
+        e_c, ends, faces = mesh.edges
+        fresh = sd.Polygons(mesh.points, mesh.counts, mesh.indices)
+        e2, ends2, faces2 = fresh.edge_table()
+        key = np.sort(ends, axis=1)
+        order = np.lexsort((key[:, 1], key[:, 0]))
+        assert np.array_equal(key[order], ends2) and np.array_equal(faces[order], faces2)
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        assert np.array_equal(rank[e_c], e2)

@@ -28,27 +28,38 @@ def triangulate(counts: np.ndarray, indices: np.ndarray, hole_faces=None):
     return corners, face
 
 
-def degenerate_mask(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
-    """True for triangles with a repeated vertex or (numerically) zero area."""
-    dup = (tris[:, 0] == tris[:, 1]) | (tris[:, 1] == tris[:, 2]) | (tris[:, 0] == tris[:, 2])
-    p = points[tris]
-    e1 = p[:, 1] - p[:, 0]
-    e2 = p[:, 2] - p[:, 0]
-    cross2 = np.einsum("ij,ij->i", np.cross(e1, e2), np.cross(e1, e2))
-    longest2 = np.max(np.stack([np.einsum("ij,ij->i", e, e) for e in (e1, e2, p[:, 2] - p[:, 1])]), axis=0)
-    tiny = cross2 <= (DEGENERATE_RELATIVE_AREA * longest2) ** 2 * 4.0
-    bad = ~np.all(np.isfinite(p.reshape(len(p), -1)), axis=1)
-    return dup | tiny | bad | (longest2 == 0.0)
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (N,3) arrays (faster than np.cross for large N)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
 
 
 def face_normals(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
     """Unnormalised (area × 2) normals of CCW triangles."""
-    p = points[tris]
-    return np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    p0 = points[tris[:, 0]]
+    return cross(points[tris[:, 1]] - p0, points[tris[:, 2]] - p0)
+
+
+def degenerate_mask(points: np.ndarray, tris: np.ndarray, fn: np.ndarray | None = None) -> np.ndarray:
+    """True for triangles with a repeated vertex or (numerically) zero area:
+    area below DEGENERATE_RELATIVE_AREA × the squared longest edge."""
+    dup = (tris[:, 0] == tris[:, 1]) | (tris[:, 1] == tris[:, 2]) | (tris[:, 0] == tris[:, 2])
+    p0, p1, p2 = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
+    if fn is None:
+        fn = cross(p1 - p0, p2 - p0)
+    cross2 = np.einsum("ij,ij->i", fn, fn)
+    longest2 = np.maximum(np.maximum(np.einsum("ij,ij->i", p1 - p0, p1 - p0), np.einsum("ij,ij->i", p2 - p0, p2 - p0)),
+                          np.einsum("ij,ij->i", p2 - p1, p2 - p1))
+    tiny = cross2 <= (2.0 * DEGENERATE_RELATIVE_AREA * longest2) ** 2
+    bad = ~(np.isfinite(cross2) & np.isfinite(longest2))
+    return dup | tiny | bad | (longest2 == 0.0)
 
 
 def normalize(v: np.ndarray, fallback: np.ndarray | None = None) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    n = np.sqrt(np.einsum("...i,...i->...", v, v))[..., None]
     ok = n > 0
     out = np.divide(v, n, out=np.zeros_like(v), where=ok)
     if fallback is not None:
@@ -56,22 +67,29 @@ def normalize(v: np.ndarray, fallback: np.ndarray | None = None) -> np.ndarray:
     return out
 
 
-def smooth_vertex_normals(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+def smooth_vertex_normals(points: np.ndarray, tris: np.ndarray, fn: np.ndarray | None = None) -> np.ndarray:
     """Area-weighted vertex normals (V,3), unit; zero for unused vertices."""
-    fn = face_normals(points, tris)
+    if fn is None:
+        fn = face_normals(points, tris)
     acc = np.zeros((len(points), 3))
-    for k in range(3):
-        for c in range(3):
-            acc[:, c] += np.bincount(tris[:, k], weights=fn[:, c], minlength=len(points))
+    flat = tris.ravel()
+    rep = np.repeat(fn, 3, axis=0)
+    for c in range(3):
+        acc[:, c] = np.bincount(flat, weights=rep[:, c], minlength=len(points))
     return normalize(acc)
 
 
-def smooth_corner_normals(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+def smooth_corner_normals(points: np.ndarray, tris: np.ndarray, fn: np.ndarray | None = None) -> np.ndarray:
     """(T,3,3) per-corner smooth normals; a corner whose vertex normal vanishes
     (e.g. two opposite faces) takes its triangle's normal."""
-    vn = smooth_vertex_normals(points, tris)[tris]
-    fn = normalize(face_normals(points, tris))
-    return normalize(vn, np.repeat(fn[:, None, :], 3, axis=1))
+    if fn is None:
+        fn = face_normals(points, tris)
+    vn = smooth_vertex_normals(points, tris, fn)[tris]
+    bad = ~np.any(vn != 0.0, axis=2)
+    if bad.any():
+        unit = normalize(fn)
+        vn[bad] = np.repeat(unit[:, None, :], 3, axis=1)[bad]
+    return vn
 
 
 def transform_points(points: np.ndarray, m: np.ndarray) -> np.ndarray:

@@ -231,20 +231,20 @@ def _finish(local: _LocalMesh, m: np.ndarray):
         tris = tris[:, [0, 2, 1]]
         if normals is not None:
             normals = normals[:, [0, 2, 1]]
-    bad = geo.degenerate_mask(points, tris)
+    fn = geo.face_normals(points, tris)
+    bad = geo.degenerate_mask(points, tris, fn)
     dropped = int(np.count_nonzero(bad))
     if dropped:
-        tris = tris[~bad]
+        tris, fn = tris[~bad], fn[~bad]
         if normals is not None:
             normals = normals[~bad]
     if len(tris) == 0:
         return points, tris, None, dropped
-    fn = geo.normalize(geo.face_normals(points, tris))
     if normals is None:
-        corner_n = geo.smooth_corner_normals(points, tris)
+        corner_n = geo.smooth_corner_normals(points, tris, fn)
     else:
         corner_n = geo.transform_normals(normals, m)
-        corner_n = geo.normalize(corner_n, np.repeat(fn[:, None, :], 3, axis=1))
+        corner_n = geo.normalize(corner_n, np.repeat(geo.normalize(fn)[:, None, :], 3, axis=1))
     return points, tris, corner_n.astype(np.float32), dropped
 
 

@@ -48,21 +48,37 @@ MAX_SCENE_LEVEL = 6
 
 class Polygons:
     """A polygon mesh as flat arrays: points (V,3) f64, counts (F,) i64,
-    indices (sum counts,) i64, hole (F,) bool."""
+    indices (sum counts,) i64, hole (F,) bool. ``edges``, when known (after a
+    refinement step), is (edge id per corner (sum counts,), ends (E,2), faces
+    per edge (E,)) for the corner edges indices[c] -> indices[next c]."""
 
-    def __init__(self, points, counts, indices, hole=None):
+    def __init__(self, points, counts, indices, hole=None, edges=None):
         self.points = np.asarray(points, dtype=np.float64)
         self.counts = np.asarray(counts, dtype=np.int64)
         self.indices = np.asarray(indices, dtype=np.int64)
         self.hole = np.zeros(len(self.counts), bool) if hole is None else np.asarray(hole, bool)
+        self.edges = edges
 
     @property
     def starts(self) -> np.ndarray:
         return np.concatenate([[0], np.cumsum(self.counts)[:-1]]).astype(np.int64)
 
+    def edge_table(self):
+        """(edge id per corner, ends (E,2), faces per edge (E,)), computed once."""
+        if self.edges is None:
+            _face, nxt, _prv = _corner_topology(self.counts)
+            self.edges = _edges(self.indices, self.indices[nxt], len(self.points))
+        return self.edges
+
 
 def _corner_topology(counts: np.ndarray):
     """face id, next-corner index and previous-corner index for each corner."""
+    counts = np.asarray(counts, dtype=np.int64)
+    if len(counts) and np.all(counts == counts[0]):  # all quads or all triangles: no ragged bookkeeping
+        k = int(counts[0])
+        c = np.arange(len(counts) * k, dtype=np.int64).reshape(-1, k)
+        face = np.repeat(np.arange(len(counts), dtype=np.int64), k)
+        return face, np.roll(c, -1, axis=1).ravel(), np.roll(c, 1, axis=1).ravel()
     n = int(counts.sum())
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     face = np.repeat(np.arange(len(counts)), counts)
@@ -80,7 +96,22 @@ def _edges(v0: np.ndarray, v1: np.ndarray, n_points: int):
     key = lo * np.int64(n_points) + hi
     uniq, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
     ends = np.stack([uniq // n_points, uniq % n_points], axis=1)
-    return inv, ends, cnt
+    return inv.reshape(-1), ends, cnt
+
+
+def _half(e: np.ndarray, v: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """The id of the child of old edge e that touches old vertex v (children 2e, 2e+1)."""
+    return 2 * e + (ends[e, 0] != v)
+
+
+def _split_edges(ends: np.ndarray, faces: np.ndarray, nv: int):
+    """Children of each old edge a-b with edge point m = nv + e: (a, m), (m, b)."""
+    e = np.arange(len(ends), dtype=np.int64)
+    m = nv + e
+    child = np.empty((2 * len(ends), 2), dtype=np.int64)
+    child[0::2, 0], child[0::2, 1] = ends[:, 0], m
+    child[1::2, 0], child[1::2, 1] = m, ends[:, 1]
+    return child, np.repeat(faces, 2)
 
 
 def _scatter_add(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
@@ -91,12 +122,24 @@ def _scatter_add(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray
                     axis=1)
 
 
-def _boundary_info(ends: np.ndarray, edge_faces: np.ndarray, n_points: int):
-    """Per vertex: number of boundary edges, and the sum of boundary neighbours."""
-    b = edge_faces == 1
-    be = ends[b]
-    nb = np.bincount(be.ravel(), minlength=n_points)
-    return b, nb, be
+def _boundary_sums(p: np.ndarray, ends: np.ndarray, edge_faces: np.ndarray):
+    """Per vertex: number of boundary edges, and the sum of its boundary neighbours."""
+    nv = len(p)
+    be = ends[edge_faces == 1]
+    nb = np.bincount(be.ravel(), minlength=nv)
+    bsum = _scatter_add(be.ravel(), p[be[:, ::-1].ravel()], nv)
+    return nb, bsum
+
+
+def _pinned(nb, valence, n_faces_v, ends, edge_faces, boundary):
+    """Vertices that stay where they are: non-manifold ones, unused points and
+    (edgeAndCorner) corners, i.e. boundary vertices of a single face."""
+    nv = len(nb)
+    keep = (nb > 2) | (valence == 0) | (n_faces_v == 0)
+    keep |= np.bincount(ends[edge_faces > 2].ravel(), minlength=nv) > 0
+    if boundary != "edgeOnly":
+        keep |= (nb > 0) & (n_faces_v == 1)
+    return keep
 
 
 def catmull_clark_step(mesh: Polygons, boundary: str = "edgeAndCorner") -> Polygons:
@@ -106,38 +149,40 @@ def catmull_clark_step(mesh: Polygons, boundary: str = "edgeAndCorner") -> Polyg
     counts, idx = mesh.counts, mesh.indices
     nf = len(counts)
     face, nxt, prv = _corner_topology(counts)
+    e_of_c, ends, edge_faces = mesh.edge_table()
+    ne = len(ends)
     # face points
     fp = _scatter_add(face, p[idx], nf) / counts[:, None]
-    # edges: corner c is the edge idx[c] -> idx[nxt[c]]
-    e_of_c, ends, edge_faces = _edges(idx, idx[nxt], nv)
-    ne = len(ends)
+    # edge points: (a + b + adjacent face points) / (2 + faces); boundary edges: midpoints
     mid = 0.5 * (p[ends[:, 0]] + p[ends[:, 1]])
     fsum = _scatter_add(e_of_c, fp[face], ne)
-    boundary_edge = edge_faces == 1
-    ep = np.where(boundary_edge[:, None], mid,
+    ep = np.where((edge_faces == 1)[:, None], mid,
                   (p[ends[:, 0]] + p[ends[:, 1]] + fsum) / (2.0 + edge_faces)[:, None])
-    # vertex points
+    # vertex points: (F + 2R + (n - 3) P) / n; boundary: 3/4 P + 1/8 (a + b)
     n_faces_v = np.bincount(idx, minlength=nv).astype(np.float64)
-    f_avg = _scatter_add(idx, fp[face], nv)
     valence = np.bincount(ends.ravel(), minlength=nv).astype(np.float64)
     r_sum = _scatter_add(ends.ravel(), np.repeat(mid, 2, axis=0), nv)
     with np.errstate(invalid="ignore", divide="ignore"):
-        f_avg = f_avg / n_faces_v[:, None]
+        f_avg = _scatter_add(idx, fp[face], nv) / n_faces_v[:, None]
         r_avg = r_sum / valence[:, None]
         vp = (f_avg + 2.0 * r_avg + (valence - 3.0)[:, None] * p) / valence[:, None]
-    _b, nb, be = _boundary_info(ends, edge_faces, nv)
-    bsum = _scatter_add(be.ravel(), p[be[:, ::-1].ravel()], nv)
-    on_boundary = nb > 0
-    vp = np.where(on_boundary[:, None], 0.75 * p + 0.125 * bsum, vp)
-    keep = (nb > 2) | (valence == 0)  # non-manifold boundary vertices and unused points stay put
-    if boundary != "edgeOnly":
-        keep |= on_boundary & (n_faces_v == 1)  # corners of edgeAndCorner
-    vp = np.where(keep[:, None], p, vp)
-    # new mesh: vertex points [0,nv), edge points [nv, nv+ne), face points after
+    nb, bsum = _boundary_sums(p, ends, edge_faces)
+    vp = np.where((nb > 0)[:, None], 0.75 * p + 0.125 * bsum, vp)
+    vp = np.where(_pinned(nb, valence, n_faces_v, ends, edge_faces, boundary)[:, None], p, vp)
+    # new mesh: vertex points [0,nv), edge points [nv, nv+ne), face points after;
+    # the quad of old corner c is (v_c, e_c, f, e_prev)
     new_p = np.concatenate([vp, ep, fp])
-    c = np.arange(len(idx))
-    quads = np.stack([idx, nv + e_of_c[c], nv + ne + face, nv + e_of_c[prv]], axis=1)
-    return Polygons(new_p, np.full(len(quads), 4), quads.ravel(), mesh.hole[face])
+    v = idx
+    quads = np.stack([v, nv + e_of_c, nv + ne + face, nv + e_of_c[prv]], axis=1)
+    # its edges: half of e_c at v, inner (e_c, f), inner (f, e_prev), half of e_prev at v
+    c = np.arange(len(idx), dtype=np.int64)
+    new_e = np.stack([_half(e_of_c, v, ends), 2 * ne + c, 2 * ne + prv, _half(e_of_c[prv], v, ends)], axis=1)
+    split, split_faces = _split_edges(ends, edge_faces, nv)
+    inner = np.stack([nv + e_of_c, nv + ne + face], axis=1)
+    new_ends = np.concatenate([split, inner])
+    new_faces = np.concatenate([split_faces, np.full(len(idx), 2, dtype=split_faces.dtype)])
+    return Polygons(new_p, np.full(len(quads), 4), quads.ravel(), mesh.hole[face],
+                    edges=(new_e.ravel(), new_ends, new_faces))
 
 
 def catmull_clark_limit(mesh: Polygons, boundary: str = "edgeAndCorner") -> np.ndarray:
@@ -150,45 +195,41 @@ def catmull_clark_limit(mesh: Polygons, boundary: str = "edgeAndCorner") -> np.n
     nv = len(p)
     q = mesh.indices.reshape(-1, 4)
     n_faces_v = np.bincount(q.ravel(), minlength=nv).astype(np.float64)
-    # corner k of quad: edge neighbours k±1, diagonal k+2
-    e_sum = np.zeros_like(p)
+    _e, ends, edge_faces = mesh.edge_table()
+    n = np.bincount(ends.ravel(), minlength=nv).astype(np.float64)
+    # edge neighbours once each, over the unique edges; diagonals once per quad
+    e_sum = _scatter_add(ends.ravel(), p[ends[:, ::-1].ravel()], nv)
     d_sum = np.zeros_like(p)
     for k in range(4):
-        v = q[:, k]
-        e_sum += _scatter_add(v, p[q[:, (k + 1) % 4]] + p[q[:, (k + 3) % 4]], nv)
-        d_sum += _scatter_add(v, p[q[:, (k + 2) % 4]], nv)
-    # each edge neighbour is counted once per adjacent face (twice inside)
-    counts = np.full(len(q), 4)
-    face, nxt, _prv = _corner_topology(counts)
-    idx = mesh.indices
-    _e, ends, edge_faces = _edges(idx, idx[nxt], nv)
-    valence = np.bincount(ends.ravel(), minlength=nv).astype(np.float64)
-    n = valence
+        d_sum += _scatter_add(q[:, k], p[q[:, (k + 2) % 4]], nv)
     with np.errstate(invalid="ignore", divide="ignore"):
-        lim = (n[:, None] ** 2 * p + 4.0 * (0.5 * e_sum) + d_sum) / (n * (n + 5.0))[:, None]
-    _b, nb, be = _boundary_info(ends, edge_faces, nv)
-    bsum = _scatter_add(be.ravel(), p[be[:, ::-1].ravel()], nv)
-    on_boundary = nb > 0
-    lim = np.where(on_boundary[:, None], (4.0 * p + bsum) / 6.0, lim)
-    keep = (nb > 2) | (valence == 0) | (n_faces_v == 0)
-    # interior non-manifold edges (shared by > 2 faces) break the mask: keep those vertices
-    bad = np.bincount(ends[edge_faces > 2].ravel(), minlength=nv) > 0
-    keep |= bad
-    if boundary != "edgeOnly":
-        keep |= on_boundary & (n_faces_v == 1)
-    return np.where(keep[:, None], p, lim)
+        lim = (n[:, None] ** 2 * p + 4.0 * e_sum + d_sum) / (n * (n + 5.0))[:, None]
+    nb, bsum = _boundary_sums(p, ends, edge_faces)
+    lim = np.where((nb > 0)[:, None], (4.0 * p + bsum) / 6.0, lim)
+    return np.where(_pinned(nb, n, n_faces_v, ends, edge_faces, boundary)[:, None], p, lim)
 
 
 def fan_triangles(counts: np.ndarray, indices: np.ndarray):
     """Fan triangulation: (corner index triples (T,3), face of each triangle)."""
     counts = np.asarray(counts, dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    if len(counts) and np.all(counts == counts[0]) and counts[0] >= 3:
+        k = int(counts[0])
+        s = np.repeat(starts, k - 2)
+        j = np.tile(np.arange(1, k - 1, dtype=np.int64), len(counts))
+        return np.stack([s, s + j, s + j + 1], axis=1), np.repeat(np.arange(len(counts)), k - 2)
     ntri = np.maximum(counts - 2, 0)
     face = np.repeat(np.arange(len(counts)), ntri)
     first = np.concatenate([[0], np.cumsum(ntri)[:-1]]).astype(np.int64)
     k = np.arange(int(ntri.sum())) - first[face] + 1
     s = starts[face]
     return np.stack([s, s + k, s + k + 1], axis=1), face
+
+
+def _loop_beta(n: np.ndarray) -> np.ndarray:
+    """Loop's vertex weight: (5/8 − (3/8 + 1/4 cos(2π/n))²) / n."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (0.625 - (0.375 + 0.25 * np.cos(2.0 * np.pi / n)) ** 2) / n
 
 
 def loop_step(mesh: Polygons, boundary: str = "edgeAndCorner") -> Polygons:
@@ -198,39 +239,47 @@ def loop_step(mesh: Polygons, boundary: str = "edgeAndCorner") -> Polygons:
     t = mesh.indices.reshape(-1, 3)
     nt = len(t)
     # corner edges: (a,b), (b,c), (c,a) with opposite vertex c, a, b
-    v0 = t.ravel()
-    v1 = t[:, [1, 2, 0]].ravel()
     opp = t[:, [2, 0, 1]].ravel()
-    e_of_c, ends, edge_faces = _edges(v0, v1, nv)
+    e_of_c, ends, edge_faces = mesh.edge_table()
     ne = len(ends)
+    # edge points: 3/8 (a + b) + 1/8 (c + d); boundary: midpoints
     opp_sum = _scatter_add(e_of_c, p[opp], ne)
     a, b = p[ends[:, 0]], p[ends[:, 1]]
-    interior = edge_faces == 2
-    ep = np.where(interior[:, None], 0.375 * (a + b) + 0.125 * opp_sum, 0.5 * (a + b))
+    ep = np.where((edge_faces == 2)[:, None], 0.375 * (a + b) + 0.125 * opp_sum, 0.5 * (a + b))
+    # vertex points: (1 − nβ) P + β Σ neighbours; boundary: 3/4 P + 1/8 (a + b)
     n = np.bincount(ends.ravel(), minlength=nv).astype(np.float64)
     nsum = _scatter_add(ends.ravel(), p[ends[:, ::-1].ravel()], nv)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        beta = (0.625 - (0.375 + 0.25 * np.cos(2.0 * np.pi / n)) ** 2) / n
-        vp = (1.0 - n * beta)[:, None] * p + beta[:, None] * nsum
-    _b, nb, be = _boundary_info(ends, edge_faces, nv)
-    bsum = _scatter_add(be.ravel(), p[be[:, ::-1].ravel()], nv)
-    on_boundary = nb > 0
-    vp = np.where(on_boundary[:, None], 0.75 * p + 0.125 * bsum, vp)
-    n_faces_v = np.bincount(v0, minlength=nv)
-    keep = (nb > 2) | (n == 0) | (np.bincount(ends[edge_faces > 2].ravel(), minlength=nv) > 0)
-    if boundary != "edgeOnly":
-        keep |= on_boundary & (n_faces_v == 1)
-    vp = np.where(keep[:, None], p, vp)
+    beta = _loop_beta(n)
+    vp = (1.0 - n * beta)[:, None] * p + beta[:, None] * nsum
+    nb, bsum = _boundary_sums(p, ends, edge_faces)
+    vp = np.where((nb > 0)[:, None], 0.75 * p + 0.125 * bsum, vp)
+    n_faces_v = np.bincount(t.ravel(), minlength=nv)
+    vp = np.where(_pinned(nb, n, n_faces_v, ends, edge_faces, boundary)[:, None], p, vp)
     new_p = np.concatenate([vp, ep])
-    e = (nv + e_of_c).reshape(nt, 3)  # e[:,0] = ab, e[:,1] = bc, e[:,2] = ca
+    e = e_of_c.reshape(nt, 3)  # e[:,0] = ab, e[:,1] = bc, e[:,2] = ca
+    m = nv + e
     tris = np.concatenate([
-        np.stack([t[:, 0], e[:, 0], e[:, 2]], 1),
-        np.stack([e[:, 0], t[:, 1], e[:, 1]], 1),
-        np.stack([e[:, 2], e[:, 1], t[:, 2]], 1),
-        np.stack([e[:, 0], e[:, 1], e[:, 2]], 1),
+        np.stack([t[:, 0], m[:, 0], m[:, 2]], 1),
+        np.stack([m[:, 0], t[:, 1], m[:, 1]], 1),
+        np.stack([m[:, 2], m[:, 1], t[:, 2]], 1),
+        np.stack([m[:, 0], m[:, 1], m[:, 2]], 1),
     ])
-    hole = np.tile(mesh.hole, 4)
-    return Polygons(new_p, np.full(len(tris), 3), tris.ravel(), hole)
+    # edges of the children: halves of the old edges, and the 3 inner edges
+    # of each old triangle: k=0 (ab, bc), k=1 (bc, ca), k=2 (ca, ab)
+    inner = 2 * ne + 3 * np.arange(nt, dtype=np.int64)[:, None] + np.arange(3)
+    h = lambda k, v: _half(e[:, k], t[:, v], ends)  # noqa: E731 - half of edge k at corner v
+    new_e = np.concatenate([
+        np.stack([h(0, 0), inner[:, 2], h(2, 0)], 1),
+        np.stack([h(0, 1), h(1, 1), inner[:, 0]], 1),
+        np.stack([inner[:, 1], h(1, 2), h(2, 2)], 1),
+        np.stack([inner[:, 0], inner[:, 1], inner[:, 2]], 1),
+    ])
+    split, split_faces = _split_edges(ends, edge_faces, nv)
+    inner_ends = np.stack([m[:, [0, 1]], m[:, [1, 2]], m[:, [2, 0]]], axis=1).reshape(-1, 2)
+    new_ends = np.concatenate([split, inner_ends])
+    new_faces = np.concatenate([split_faces, np.full(3 * nt, 2, dtype=split_faces.dtype)])
+    return Polygons(new_p, np.full(len(tris), 3), tris.ravel(), np.tile(mesh.hole, 4),
+                    edges=(new_e.ravel(), new_ends, new_faces))
 
 
 def loop_limit(mesh: Polygons, boundary: str = "edgeAndCorner") -> np.ndarray:
@@ -239,24 +288,16 @@ def loop_limit(mesh: Polygons, boundary: str = "edgeAndCorner") -> np.ndarray:
     p = mesh.points
     nv = len(p)
     t = mesh.indices.reshape(-1, 3)
-    v0 = t.ravel()
-    v1 = t[:, [1, 2, 0]].ravel()
-    _e, ends, edge_faces = _edges(v0, v1, nv)
+    _e, ends, edge_faces = mesh.edge_table()
     n = np.bincount(ends.ravel(), minlength=nv).astype(np.float64)
     nsum = _scatter_add(ends.ravel(), p[ends[:, ::-1].ravel()], nv)
     with np.errstate(invalid="ignore", divide="ignore"):
-        beta = (0.625 - (0.375 + 0.25 * np.cos(2.0 * np.pi / n)) ** 2) / n
-        chi = 1.0 / (3.0 / (8.0 * beta) + n)
+        chi = 1.0 / (3.0 / (8.0 * _loop_beta(n)) + n)
         lim = (1.0 - n * chi)[:, None] * p + chi[:, None] * nsum
-    _b, nb, be = _boundary_info(ends, edge_faces, nv)
-    bsum = _scatter_add(be.ravel(), p[be[:, ::-1].ravel()], nv)
-    on_boundary = nb > 0
-    lim = np.where(on_boundary[:, None], (4.0 * p + bsum) / 6.0, lim)
-    n_faces_v = np.bincount(v0, minlength=nv)
-    keep = (nb > 2) | (n == 0) | (np.bincount(ends[edge_faces > 2].ravel(), minlength=nv) > 0)
-    if boundary != "edgeOnly":
-        keep |= on_boundary & (n_faces_v == 1)
-    return np.where(keep[:, None], p, lim)
+    nb, bsum = _boundary_sums(p, ends, edge_faces)
+    lim = np.where((nb > 0)[:, None], (4.0 * p + bsum) / 6.0, lim)
+    n_faces_v = np.bincount(t.ravel(), minlength=nv)
+    return np.where(_pinned(nb, n, n_faces_v, ends, edge_faces, boundary)[:, None], p, lim)
 
 
 def refine(mesh: Polygons, scheme: str, level: int, *, boundary: str = "edgeAndCorner",
