@@ -304,10 +304,16 @@ class LightRig:
                  tfar: Any) -> np.ndarray:
         if ray_scene is None or not light.shadows or origins.shape[0] == 0:
             return np.ones(origins.shape[0], dtype=bool)
+        if hasattr(ray_scene, "_occluded_unchecked"):
+            return ~ray_scene._occluded_unchecked(origins, dirs, tfar)
         return ~ray_scene.occluded(origins, dirs, tfar)
 
     def _origins(self, ray_scene: Any, p: np.ndarray, n: np.ndarray) -> np.ndarray:
-        return p if ray_scene is None else ray_scene.offset_origins(p, n)
+        if ray_scene is None:
+            return p
+        if hasattr(ray_scene, "_offset_unchecked"):
+            return ray_scene._offset_unchecked(p, n)
+        return ray_scene.offset_origins(p, n)
 
     def _light_irradiance(self, li: int, light: Light, p: np.ndarray, n: np.ndarray, eta: np.ndarray,
                           ray_scene: Any, samples: int) -> np.ndarray:
@@ -445,5 +451,5 @@ class LightRig:
             return vis
         origins = self._origins(ray_scene, p, n)[rows]
         far = np.inf if np.isscalar(tfar) else np.broadcast_to(tfar, live.shape)[rows, cols]
-        vis[rows, cols] = ~ray_scene.occluded(origins, d[rows, cols], far)
+        vis[rows, cols] = self._visible(ray_scene, light, origins, d[rows, cols], far)
         return vis

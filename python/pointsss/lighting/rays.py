@@ -146,6 +146,24 @@ class RayScene:
         f = np.minimum(span, float(_EMBREE_FAR)).astype(np.float32)
         return np.ascontiguousarray(f)
 
+    def _offset_unchecked(self, p: np.ndarray, unit_n: np.ndarray) -> np.ndarray:
+        """offset_origins() for validated float64 points and unit normals (the lighting hot path)."""
+        eps = np.abs(p - self.origin).max(axis=1)
+        eps *= RELATIVE_OFFSET
+        np.maximum(eps, self.min_offset, out=eps)
+        return p + unit_n * eps[:, None]
+
+    def _occluded_unchecked(self, origins: np.ndarray, dirs: np.ndarray, tfar: Any) -> np.ndarray:
+        """occluded() for validated float64 origins, non-zero dirs and tfar >= 0 (scalar or (M,))."""
+        m = origins.shape[0]
+        if self._embree is None or m == 0:
+            return np.zeros(m, dtype=bool)
+        o = np.ascontiguousarray((origins - self.origin).astype(np.float32))
+        d = np.ascontiguousarray(np.broadcast_to(dirs, (m, 3)).astype(np.float32))
+        far = np.ascontiguousarray(np.minimum(np.broadcast_to(np.asarray(tfar, np.float64), (m,)),
+                                              float(_EMBREE_FAR)).astype(np.float32))
+        return np.asarray(self._embree.run(o, d, dists=far, query="OCCLUDED")) != -1
+
     # -- queries -------------------------------------------------------------------------------
 
     def occluded(self, origins: Any, dirs: Any, tfar: Any = np.inf, tnear: Any = 0.0) -> np.ndarray:
