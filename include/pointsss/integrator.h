@@ -13,11 +13,10 @@ namespace pointsss {
 struct IntegratorSettings {
     bool disk = true;
     int k = 10;                    // neighbours for alpha
-    double disk_scale = 1.0;       // alpha = disk_scale * distance to k-th neighbour
-    double max_solid_angle = 0.1;  // accept a node when area / |x - c|^2 < this (steradians)
+    double disk_scale = 2.0;       // alpha = disk_scale * distance to k-th neighbour
+    double max_solid_angle = 0.05;  // accept a node when area / d_box^2 < this (steradians)
     Weight weight = Weight::Smoothstep;
     int threads = 0;
-    int criterion = 1;  // node acceptance rule, see integrator.cpp
 };
 
 struct Queries {

@@ -46,8 +46,7 @@ void bind_integrator(nb::module_ &m) {
                 if (w < 0 || w > 2) throw std::invalid_argument("unknown weight");
                 s.weight = static_cast<Weight>(w);
             })
-        .def_rw("threads", &IntegratorSettings::threads)
-        .def_rw("criterion", &IntegratorSettings::criterion);
+        .def_rw("threads", &IntegratorSettings::threads);
 
     m.def(
         "integrate",

@@ -65,20 +65,15 @@ struct Traversal {
             if (bd2 > r2_cull) continue;  // all of it beyond the profile's radius
             const int32_t ng = na.group[j];
             const bool pure = g < 0 || ng == g;
-            // a node may stand for its points when x lies outside its box, the
-            // box does not reach into the disk, and it subtends a small solid angle
+            // A node may stand for its points when x lies outside its box, the
+            // box does not reach into the disk, and it subtends a small solid
+            // angle. The solid angle takes the distance to the box, not to the
+            // centroid: an index-midpoint node of a Morton order can be a long
+            // sliver whose near end is much closer than its centroid.
             if (pure && bd2 > a2 && bd2 > 0.0) {
                 const double d2 = dist2(q, &na.centroid[3 * j]);
                 const double node_area = na.area[j];
-                bool ok;
-                if (settings.criterion == 0) ok = node_area < eps * d2;
-                else if (settings.criterion == 1) ok = node_area < eps * bd2;
-                else {
-                    double diag2 = 0;
-                    for (int a = 0; a < 3; ++a) { const double e = double(na.hi[3*j+a]) - na.lo[3*j+a]; diag2 += e * e; }
-                    ok = node_area < eps * d2 && diag2 < eps * d2;
-                }
-                if (ok) {
+                if (node_area < eps * bd2) {
                     const double r = std::sqrt(d2);
                     const double w = disk ? weight_value(settings.weight, r / alpha) : 1.0;
                     for (int c = 0; c < 3; ++c)

@@ -1,0 +1,192 @@
+"""Numerical-core benchmark and defaults study.
+
+    python bench/bench_core.py defaults            # the study behind docs/defaults.md
+    python bench/bench_core.py perf --sizes 1e5 1e6 1e7 [--threads 1 2]
+
+Prints its figures, the machine and the command. Speed figures always come
+with their error against the brute-force sum (on a subsample).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+
+import numpy as np
+from scipy import integrate
+
+from pointsss import Dipole, Integrator, PointCloud, brute_force_exitance
+
+SKIN1 = Dipole((0.032, 0.17, 0.48), (0.74, 0.88, 1.01), 1.3)  # JMLH 2001, per mm
+BLUE = 2
+
+
+def machine() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        model = next((ln.split(":", 1)[1].strip() for ln in out.splitlines() if ln.startswith("Model name")), "?")
+    except (OSError, subprocess.CalledProcessError):
+        model = platform.processor() or "?"
+    return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def header() -> None:
+    print(f"# machine: {machine()}")
+    print(f"# command: python {' '.join(sys.argv)}")
+
+
+# -- analytic cases -----------------------------------------------------------
+
+def jittered_plane(spacing: float, half: float, rng) -> np.ndarray:
+    n = int(math.ceil(half / spacing))
+    g = np.arange(-n, n + 1) * spacing
+    x, y = np.meshgrid(g, g)
+    p = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    p[:, :2] += rng.uniform(-0.5, 0.5, (len(p), 2)) * spacing
+    return p
+
+
+def shadow_reference(profile, c: int, xs: np.ndarray) -> np.ndarray:
+    radius = profile.radius()[c]
+
+    def line(u: float) -> float:
+        return 2 * integrate.quad(lambda y: profile.rd([math.hypot(u, y)])[0, c], 0, 2 * radius,
+                                  points=[0.05 * radius, 0.2 * radius], limit=200, epsrel=1e-9)[0]
+
+    out = []
+    for x in xs:
+        tail = integrate.quad(line, abs(x), 2 * radius, points=[abs(x) + 0.05 * radius], limit=200, epsrel=1e-8)[0]
+        out.append(tail if x >= 0 else profile.total_reflectance()[c] - tail)
+    return np.asarray(out)
+
+
+def lit_sphere(n: int, radius: float, rng):
+    v = rng.normal(size=(n, 3))
+    v /= np.linalg.norm(v, axis=1)[:, None]
+    area = np.full(n, 4 * math.pi * radius * radius / n)
+    e = np.clip(v[:, :1], 0, None) * np.array([1.0, 0.8, 0.6])
+    return v * radius, v, area, e
+
+
+def rel_rms(value, ref) -> float:
+    return float(np.sqrt(np.mean((value - ref) ** 2)) / np.sqrt(np.mean(ref**2)))
+
+
+def study_defaults(args) -> None:
+    header()
+    rng = np.random.default_rng(1)
+    mfp = 1.0 / SKIN1.sigma_tr[BLUE]
+    exact = SKIN1.total_reflectance()[BLUE]
+    scales = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0)
+    print("\n## uniform plane, skin1 blue, jittered grid: relative RMSE against E * total (k = 10)")
+    print("spacing/mfp | plain | " + " | ".join(f"disk x{s}" for s in scales))
+    for sp in (0.25, 0.5, 1.0, 2.0, 4.0):
+        h = sp * mfp
+        p = jittered_plane(h, SKIN1.radius()[BLUE] + 3 * h, rng)
+        cloud = PointCloud(p, np.tile([0, 0, 1.0], (len(p), 1)), np.full(len(p), h * h), np.ones((len(p), 3)))
+        q = np.column_stack([rng.uniform(-3 * h, 3 * h, (500, 2)), np.zeros(500)])
+        nq, eq = np.tile([0, 0, 1.0], (500, 1)), np.ones((500, 3))
+        row = [Integrator(cloud, SKIN1, disk=False, max_solid_angle=0.0).exitance(q, nq, eq)[:, BLUE]]
+        row += [Integrator(cloud, SKIN1, disk_scale=s, max_solid_angle=0.0).exitance(q, nq, eq)[:, BLUE] for s in scales]
+        print(f"{sp} | " + " | ".join(f"{np.sqrt(np.mean((m / exact - 1) ** 2)):.4f}" for m in row))
+    print("\n## k at spacing 2 mfp, disk_scale 2 / (k/10)^0.5 (same alpha on average)")
+    h = 2 * mfp
+    p = jittered_plane(h, SKIN1.radius()[BLUE] + 3 * h, rng)
+    cloud = PointCloud(p, np.tile([0, 0, 1.0], (len(p), 1)), np.full(len(p), h * h), np.ones((len(p), 3)))
+    q = np.column_stack([rng.uniform(-3 * h, 3 * h, (500, 2)), np.zeros(500)])
+    for k in (4, 10, 20, 40):
+        m = Integrator(cloud, SKIN1, k=k, disk_scale=2.0 / math.sqrt(k / 10), max_solid_angle=0.0).exitance(
+            q, np.tile([0, 0, 1.0], (500, 1)), np.ones((500, 3)))[:, BLUE]
+        print(f"k={k}: {np.sqrt(np.mean((m / exact - 1) ** 2)):.4f}")
+
+    print("\n## shadow edge, skin1 blue: RMSE / lit level over x in [-3, 3] mfp")
+    print("spacing/mfp | plain | " + " | ".join(f"disk x{s}" for s in scales))
+    xs = np.linspace(-3 * mfp, 3 * mfp, 41)
+    ref = shadow_reference(SKIN1, BLUE, xs)
+    for sp in (0.5, 1.0, 2.0):
+        h = sp * mfp
+        errs = {}
+        for trial in range(3):
+            p = jittered_plane(h, SKIN1.radius()[BLUE] + 3 * h, rng)
+            e = np.where(p[:, :1] < 0, 1.0, 0.0) * np.ones(3)
+            cloud = PointCloud(p, np.tile([0, 0, 1.0], (len(p), 1)), np.full(len(p), h * h), e)
+            q = np.column_stack([xs, rng.uniform(-h, h, xs.size), np.zeros(xs.size)])
+            ex = np.where(xs < 0, 1.0, 0.0)[:, None] * np.ones(3)
+            nq = np.tile([0, 0, 1.0], (xs.size, 1))
+            runs = [("plain", Integrator(cloud, SKIN1, disk=False, max_solid_angle=0.0))]
+            runs += [(s, Integrator(cloud, SKIN1, disk_scale=s, max_solid_angle=0.0)) for s in scales]
+            for key, it in runs:
+                m = it.exitance(q, nq, ex)[:, BLUE]
+                errs.setdefault(key, []).append(np.mean((m - ref) ** 2))
+        print(f"{sp} | " + " | ".join(f"{math.sqrt(np.mean(v)) / exact:.4f}" for v in errs.values()))
+
+    print("\n## tree error against brute force, sphere r = 20 mm, 40k points, skin1: relative RMS, nodes/query")
+    p, n, a, e = lit_sphere(40000, 20.0, rng)
+    cloud = PointCloud(p, n, a, e)
+    sel = rng.choice(len(p), 300, replace=False)
+    q = p[sel]
+    ref_plain = brute_force_exitance(cloud, SKIN1, q)
+    ref_disk = Integrator(cloud, SKIN1, max_solid_angle=0.0).exitance(q, n[sel], e[sel])
+    print("max_solid_angle | plain error | plain nodes | disk error | disk nodes")
+    for eps in (0.01, 0.03, 0.1, 0.2, 0.3, 0.5, 1.0):
+        tp = Integrator(cloud, SKIN1, disk=False, max_solid_angle=eps).exitance_terms(q, n[sel], e[sel])
+        td = Integrator(cloud, SKIN1, max_solid_angle=eps).exitance_terms(q, n[sel], e[sel])
+        print(f"{eps} | {rel_rms(tp['exitance'], ref_plain):.4f} | {tp['nodes'].mean():.0f} | "
+              f"{rel_rms(td['exitance'], ref_disk):.4f} | {td['nodes'].mean():.0f}")
+
+
+# -- performance ----------------------------------------------------------------
+
+def perf(args) -> None:
+    header()
+    rng = np.random.default_rng(2)
+    radius = 100.0  # mm: a head-sized sphere of skin1, lit from +x
+    print(f"# sphere r = {radius} mm of skin1 (JMLH 2001), lit from one side; shading points = cloud points + jitter")
+    print("N | build s | build Mpts/s | bytes/pt | threads | method | shading pts/s | tree error | nodes/query")
+    for size in args.sizes:
+        n = int(float(size))
+        p, nrm, area, e = lit_sphere(n, radius, rng)
+        m = min(args.queries, n)
+        sel = rng.choice(n, m, replace=False)
+        q = p[sel] + rng.normal(scale=1e-3, size=(m, 3))
+        builds = {}
+        for t in args.threads:
+            t0 = time.perf_counter()
+            cloud = PointCloud(p, nrm, area, e, threads=t)
+            builds[t] = time.perf_counter() - t0
+        sub = rng.choice(m, min(args.check, m), replace=False)
+        ref_plain = brute_force_exitance(cloud, SKIN1, q[sub])
+        ref_disk = Integrator(cloud, SKIN1, max_solid_angle=0.0).exitance(q[sub], nrm[sel][sub], e[sel][sub])
+        for t in args.threads:
+            for disk in (False, True):
+                it = Integrator(cloud, SKIN1, disk=disk, threads=t)
+                it.exitance(q[:1000], nrm[sel][:1000], e[sel][:1000])  # warm
+                t0 = time.perf_counter()
+                out = it.exitance_terms(q, nrm[sel], e[sel])
+                dt = time.perf_counter() - t0
+                err = rel_rms(out["exitance"][sub], ref_disk if disk else ref_plain)
+                print(f"{n:.0e} | {builds[t]:.3f} | {n / builds[t] / 1e6:.2f} | {cloud.nbytes / n:.1f} | {t} | "
+                      f"{'disk' if disk else 'plain'} | {m / dt:,.0f} | {err:.4f} | {out['nodes'].mean():.0f}")
+        del cloud
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="what", required=True)
+    sub.add_parser("defaults")
+    pp = sub.add_parser("perf")
+    pp.add_argument("--sizes", nargs="+", default=["1e5", "1e6", "1e7"])
+    pp.add_argument("--threads", nargs="+", type=int, default=[1, 2])
+    pp.add_argument("--queries", type=int, default=200000)
+    pp.add_argument("--check", type=int, default=200, help="queries checked against brute force")
+    args = ap.parse_args()
+    {"defaults": study_defaults, "perf": perf}[args.what](args)
+
+
+if __name__ == "__main__":
+    main()
