@@ -1,0 +1,70 @@
+"""``pointsss render SHOT.usd --frames A-B --out DIR``: bake, tiles and assembly on this machine
+(or through running services with --bake-service / --workers)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from pointsss.cli.evaluate import add_shading_options, progress_bar, shading_kwargs
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "render",
+        help="render a shot's SSS on this machine: bake, every tile and assembly per frame",
+        description="For each frame: bake the cloud, evaluate every tile in parallel worker processes and assemble "
+                    "the frame as DIR/<stage name>.<frame:04d>.exr. Clouds go to DIR/clouds/, tiles to DIR/tiles/ "
+                    "and Stats.1 records to DIR/stats/. Needs nothing running beforehand; with --bake-service and "
+                    "--workers the same work goes through running gRPC services instead.",
+    )
+    p.add_argument("stage", metavar="SHOT.usd", help="the shot (a path or an asset path)")
+    p.add_argument("--frames", required=True, metavar="A-B", help="frames: 1001-1010, 1, or 1,3,5-7 (A-BxN steps by N)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--tiles", default="2x2", metavar="CxR", help="columns x rows of tiles per frame (default 2x2)")
+    p.add_argument("--jobs", type=int, default=None, metavar="N", help="worker processes (default: the CPU count)")
+    b = p.add_argument_group("bake")
+    b.add_argument("--spacing", type=float, default=None, metavar="S", help="sample spacing, scene units")
+    b.add_argument("--samples-per-mfp", type=float, default=None, metavar="K",
+                   help="samples per mean free path (instead of --spacing)")
+    b.add_argument("--seed", type=int, default=None, help="sampling seed (default 0)")
+    add_shading_options(p)
+    s = p.add_argument_group("services")
+    s.add_argument("--bake-service", default=None, metavar="HOST:PORT", help="a running pointsss bake service")
+    s.add_argument("--workers", default=None, metavar="HOST:PORT,...", help="running pointsss evaluate services")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from pointsss.errors import InputError, PointsssError
+
+    settings = shading_kwargs(args)
+    bake_settings = {"spacing": args.spacing, "samples_per_mfp": args.samples_per_mfp, "seed": args.seed}
+    t0 = time.perf_counter()
+    if args.bake_service or args.workers:
+        if not (args.bake_service and args.workers):
+            raise InputError("--bake-service and --workers go together: give both, or neither to render locally")
+        try:
+            from pointsss.services.client import render_via_services
+        except ImportError as err:
+            raise PointsssError(f"rendering through services is not available in this installation ({err}): "
+                                "render locally without --bake-service/--workers") from None
+        from pointsss.scene.camera import parse_tiles
+
+        workers = [w.strip() for w in args.workers.split(",") if w.strip()]
+        frames = render_via_services(args.stage, args.frames, args.out, bake_service=args.bake_service,
+                                     workers=workers, tiles=parse_tiles(args.tiles),
+                                     bake_options={k: v for k, v in bake_settings.items() if v is not None},
+                                     **{k: v for k, v in settings.items() if v is not None})
+    else:
+        from pointsss.evaluate.render import render
+
+        with progress_bar("render") as update:
+            frames = render(args.stage, args.frames, args.out, tiles=args.tiles, jobs=args.jobs, progress=update,
+                            **bake_settings, **settings)
+    wall = time.perf_counter() - t0
+    for f in frames:
+        print(f)
+    print(f"rendered {len(frames)} frame{'s' if len(frames) != 1 else ''} in {wall:.1f} s -> {args.out}")
+    return 0

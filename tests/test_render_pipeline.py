@@ -1,0 +1,145 @@
+"""The whole pipeline on this machine: bake, tiles in worker processes, assembly."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pointsss.cli.main import main as cli_main
+from pointsss.errors import InputError
+from pointsss.evaluate.exr import CHANNELS, read_exr
+from pointsss.evaluate.render import frame_path, parse_frames, render
+from pointsss.evaluate.tile import evaluate_tile
+from scenes import add_camera, add_distant_light, add_plane, add_sss_material, make_stage
+
+ILLUMINANCE = 2.0
+RES = (24, 16)
+SHADING = dict(disk_scale=3.0, k=16)
+
+
+def uniform_plane_stage(path):
+    """A 16-unit SSS plane under a sun straight down, camera 10 units above:
+    the view (7.2 x 4.8 units) plus the red profile's reach (2.4 units) stays
+    inside the plane, so every pixel sees an infinite uniformly lit plane."""
+    stage = make_stage(path)
+    mat = add_sss_material(stage, "/World/Looks/SSS", "standard_surface", color=(0.8, 0.5, 0.3),
+                           radius=(1.0, 0.5, 0.25), scale=0.1)
+    add_plane(stage, "/World/Plane", 16.0, 1, material=mat)
+    add_distant_light(stage, "/World/Sun", direction=(0.0, 0.0, -1.0), intensity=ILLUMINANCE)
+    add_camera(stage, "/World/Camera", position=(0.0, 0.0, 10.0))
+    stage.GetRootLayer().Save()
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    d = tmp_path_factory.mktemp("render")
+    stage = uniform_plane_stage(d / "shot.usda")
+    out = d / "out"
+    # 0.05 units = 2 mean free paths of the blue channel; smooth lighting,
+    # so the wider disk (disk_scale 3, k 16) that suits it
+    frames = render(stage, "1-2", out, tiles=(2, 2), spp=1, spacing=0.05, camera="/World/Camera",
+                    resolution=RES, jobs=2, **SHADING)
+    return d, stage, out, frames
+
+
+def test_uniform_plane_matches_the_closed_form_through_camera_rays_and_fresnel(rendered):
+    from pointsss.lighting import fresnel_transmittance
+    from pointsss.scene import open_stage
+    from pointsss.scene.camera import resolve_camera
+    from pointsss.scene import load_scene
+
+    d, stage_path, out, frames = rendered
+    img = read_exr(frames[0])
+    stage = open_stage(stage_path)
+    mat = load_scene(stage, 1.0).sss_meshes[0].material
+    prof = mat.make_profile()
+    eta = mat.eta
+    # E = illuminance · cos θi · F_t(η, cos θi); M = E · ∫Rd; L = F_t(η, ω_o)/π · M
+    e = ILLUMINANCE * fresnel_transmittance(eta, 1.0)
+    cam = resolve_camera(stage, 1.0, "/World/Camera", RES)
+    _, dirs, _, _ = cam.generate_rays(None, 1)
+    cos_o = -dirs[:, 2]
+    want = (fresnel_transmittance(eta, cos_o) / np.pi)[:, None] * e * prof.total_reflectance()[None, :]
+    got = np.stack([img.channels[c] for c in "RGB"], -1).reshape(-1, 3)
+    rel = got / want - 1.0
+    # measured: RMSE 0.24 / 0.27 / 0.66 %, mean -0.22 / 0.16 / 0.42 %, max 0.4 / 1.0 / 2.6 % (R / G / B)
+    rmse = np.sqrt(np.mean(rel**2, axis=0))
+    assert np.all(rmse < 0.01), rmse
+    assert np.all(np.abs(rel.mean(axis=0)) < 0.01), rel.mean(axis=0)
+    assert np.abs(rel).max() < 0.04, np.abs(rel).max(axis=0)
+    np.testing.assert_allclose(img.channels["sss_irradiance.G"], e, rtol=1e-5)
+    assert np.all(img.channels["A"] == 1.0)
+
+
+def test_render_layout_and_frame_stats(rendered):
+    d, stage_path, out, frames = rendered
+    assert frames == [out / "shot.0001.exr", out / "shot.0002.exr"]
+    assert frame_path(out, stage_path, 1) == frames[0]
+    for f in (1, 2):
+        assert (out / "clouds" / f"{f:04d}" / "manifest.json").is_file()
+        assert sorted(p.name for p in (out / "tiles" / f"{f:04d}").glob("*.exr")) == [f"tile.{i}.exr" for i in range(4)]
+        sdir = out / "stats" / f"{f:04d}"
+        names = sorted(p.name for p in sdir.glob("*.stats.json"))
+        assert names == ["assemble.stats.json", "bake.stats.json", "frame.stats.json",
+                         *[f"tile.{i}.stats.json" for i in range(4)]]
+        frame = json.loads((sdir / "frame.stats.json").read_text())
+        tiles = [json.loads((sdir / f"tile.{i}.stats.json").read_text()) for i in range(4)]
+        bake = json.loads((sdir / "bake.stats.json").read_text())
+        assert frame["kind"] == "frame" and frame["frame"] == f
+        assert frame["counts"]["shading_points"] == sum(t["counts"]["shading_points"] for t in tiles) == RES[0] * RES[1]
+        assert frame["counts"]["samples"] == bake["counts"]["samples"] > 0
+        assert frame["disk"]["bytes_read"] == sum(t["disk"]["bytes_read"] for t in tiles) + \
+            json.loads((sdir / "assemble.stats.json").read_text())["disk"]["bytes_read"]
+        wall = sum(t["phases"]["traversal"]["wall_s"] for t in tiles)
+        assert frame["phases"]["traversal"]["wall_s"] == pytest.approx(wall)
+        assert "sampling" in frame["phases"] and "exr_write" in frame["phases"]
+        assert frame["outputs"] == [str(out / f"shot.{f:04d}.exr")]
+
+
+def test_rendered_frame_equals_one_full_frame_tile_bit_for_bit(rendered, tmp_path):
+    d, stage_path, out, frames = rendered
+    evaluate_tile(stage_path, 1, out / "clouds" / "0001", 0, (1, 1), tmp_path / "full.exr", camera="/World/Camera",
+                  resolution=RES, **SHADING)
+    full, frame = read_exr(tmp_path / "full.exr"), read_exr(frames[0])
+    for name in CHANNELS:
+        assert full.channels[name].tobytes() == frame.channels[name].tobytes(), name
+    # a static stage: both frames bake the same cloud and give the same pixels
+    other = read_exr(frames[1])
+    assert all(other.channels[n].tobytes() == frame.channels[n].tobytes() for n in CHANNELS)
+
+
+def test_parse_frames():
+    assert parse_frames("1001-1003") == [1001, 1002, 1003]
+    assert parse_frames("1") == [1]
+    assert parse_frames("1,3,5-7") == [1, 3, 5, 6, 7]
+    assert parse_frames("1-9x4") == [1, 5, 9]
+    for bad in ("", "a-b", "5-1", "1-3x0", "1--2"):
+        with pytest.raises(InputError, match="frame"):
+            parse_frames(bad)
+
+
+def test_cli_render_one_frame(tmp_path, capsys):
+    stage = uniform_plane_stage(tmp_path / "plate.usda")
+    code = cli_main(["render", stage, "--frames", "7", "--out", str(tmp_path / "out"), "--tiles", "1x2",
+                     "--jobs", "1", "--spacing", "0.1", "--resolution", "12x8", "--camera", "/World/Camera",
+                     "--no-disk"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert (tmp_path / "out" / "plate.0007.exr").is_file()
+    assert "rendered 1 frame" in captured.out
+    img = read_exr(tmp_path / "out" / "plate.0007.exr")
+    assert img.data_window == (0, 0, 12, 8)
+    assert json.loads(img.metadata["pointsss:settings"])["disk"] is False
+
+
+def test_cli_render_errors(tmp_path, capsys):
+    assert cli_main(["render", str(tmp_path / "nope.usda"), "--frames", "1", "--out", str(tmp_path / "o")]) != 0
+    assert "does not exist" in capsys.readouterr().err
+    stage = uniform_plane_stage(tmp_path / "p.usda")
+    assert cli_main(["render", stage, "--frames", "3-1", "--out", str(tmp_path / "o")]) == 2
+    assert "ends before it starts" in capsys.readouterr().err
+    assert cli_main(["render", stage, "--frames", "1", "--out", str(tmp_path / "o"), "--workers", "h:1"]) == 2
+    assert "--bake-service and --workers go together" in capsys.readouterr().err
