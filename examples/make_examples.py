@@ -329,7 +329,7 @@ def sphere(out: Path) -> Path:
     mat = physical_material(stage, "/World/Looks/Skin1", SKIN1["sigma_a"], SKIN1["sigma_s_prime"], SKIN_ETA)
     bind(uv_sphere(stage, "/World/Sphere", 4.0, (0.0, 0.0, 0.0)), mat)
     sun(stage, "/World/Sun", rotate_y_deg=90.0)  # emits along -x: lights the +x side
-    camera(stage, "/World/Camera", position=(0.0, -30.0, 0.0), look_at=(0.0, 0.0, 0.0), focal_length=50.0)
+    camera(stage, "/World/Camera", position=(0.0, -20.0, 0.0), look_at=(0.0, 0.0, 0.0), focal_length=50.0)
     render_settings(stage, "/World/Camera")
     stage.GetRootLayer().Save()
     return path

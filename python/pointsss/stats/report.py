@@ -456,7 +456,7 @@ def table_cells(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     body = []
     for row in report["rows"]:
         body.append(([row["shot"]] if many_shots else []) + [_frame_label(row["frame"])] + [_cell(c, row) for c in COLUMNS])
-    body.append(([""] if many_shots else []) + [f"Total ({report['totals']['frames']} frames)"]
+    body.append(([""] if many_shots else []) + [f"Total ({report['totals']['frames']} frame{'' if report['totals']['frames'] == 1 else 's'})"]
                 + [_cell(c, report["totals"], total=True) for c in COLUMNS])
     return header, body
 
