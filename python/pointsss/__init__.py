@@ -11,6 +11,7 @@ from pointsss.cloud.pointcloud import PointCloud
 from pointsss.integrator import Integrator, brute_force_exitance
 from pointsss.profiles import Burley, Dipole, profile_from_dict
 import pointsss.bake  # noqa: E402 - callable: pointsss.bake(...) runs pointsss.bake.bake(...)
+from pointsss.evaluate.render import assemble, evaluate_tile, render
 
 __all__ = [
     "__version__",
@@ -23,4 +24,7 @@ __all__ = [
     "profile_from_dict",
     # pipeline
     "bake",
+    "evaluate_tile",
+    "assemble",
+    "render",
 ]
