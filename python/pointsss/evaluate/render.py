@@ -24,6 +24,10 @@ from typing import Any, Callable
 
 from ..errors import InputError, NotFoundError
 from ..stats.record import StatsRecorder, write_stats
+from .assemble import assemble
+from .tile import evaluate_tile
+
+__all__ = ["assemble", "evaluate_tile", "frame_path", "frame_record", "parse_frames", "render"]
 
 _RANGE = re.compile(r"^\s*(-?\d+)\s*(?:-\s*(-?\d+)\s*(?:[x:]\s*(\d+))?)?\s*$")
 
@@ -73,7 +77,7 @@ def _bake_kwargs(bake_fn: Callable[..., Any], settings: dict[str, Any]) -> dict[
 
 def _bake_job(stage_path: str, frame: int, cloud_dir: str, bake_settings: dict[str, Any],
               stats_path: str) -> dict[str, Any]:
-    from ..bake import bake
+    from ..bake.bake import bake
 
     result = bake(stage_path, frame, cloud_dir, **_bake_kwargs(bake, bake_settings))
     stats = dict(result.stats)
@@ -83,14 +87,10 @@ def _bake_job(stage_path: str, frame: int, cloud_dir: str, bake_settings: dict[s
 
 def _tile_job(stage_path: str, frame: int, cloud_dir: str, index: int, tiles: tuple[int, int], out: str,
               stats_path: str, tile_settings: dict[str, Any]) -> dict[str, Any]:
-    from .tile import evaluate_tile
-
     return evaluate_tile(stage_path, frame, cloud_dir, index, tiles, out, stats_out=stats_path, **tile_settings)
 
 
 def _assemble_job(tile_paths: list[str], out: str, stats_path: str, time_metadata: bool) -> dict[str, Any]:
-    from .assemble import assemble
-
     return assemble(tile_paths, out, time_metadata=time_metadata, stats_out=stats_path)
 
 
