@@ -88,9 +88,14 @@ def encode_chunk_uint16(x: np.ndarray, box: np.ndarray, chunk_of_row: np.ndarray
 
 
 def decode_chunk_uint16(q: np.ndarray, box: np.ndarray, chunk_of_row: np.ndarray) -> np.ndarray:
-    lo = box[chunk_of_row, 0].astype(np.float64)
-    ext = box[chunk_of_row, 1].astype(np.float64) - lo
-    return (lo + q.astype(np.float64) * (ext / Q16)).astype(np.float32)
+    # float32 throughout: the uint16 grid is far coarser than float32's rounding, and the
+    # formula is monotone in q, so decoded points stay inside their decoded node boxes
+    lo = box[:, 0].astype(np.float32)
+    step = ((box[:, 1].astype(np.float64) - box[:, 0]) / Q16).astype(np.float32)
+    out = q.astype(np.float32)
+    out *= step[chunk_of_row]
+    out += lo[chunk_of_row]
+    return out
 
 
 def encode_octahedral(n: np.ndarray) -> np.ndarray:
@@ -108,15 +113,15 @@ def encode_octahedral(n: np.ndarray) -> np.ndarray:
 
 
 def decode_octahedral(q: np.ndarray) -> np.ndarray:
-    uv = q.astype(np.float64) / Q16 * 2.0 - 1.0
+    uv = q.astype(np.float32) * np.float32(2.0 / Q16) - np.float32(1.0)
     x, y = uv[:, 0], uv[:, 1]
     z = 1.0 - np.abs(x) - np.abs(y)
     t = np.clip(-z, 0.0, None)
     x = x - np.where(x >= 0, t, -t)
     y = y - np.where(y >= 0, t, -t)
     n = np.stack([x, y, z], axis=1)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    return n.astype(np.float32)
+    n /= np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
+    return n
 
 
 def log_params(x: np.ndarray) -> dict[str, float]:
@@ -378,6 +383,7 @@ class CloudStore:
         except Exception as err:  # noqa: BLE001 - any zarr failure is a damaged store
             raise CloudError(f"cloud store {self.path} cannot be opened ({err}): {self._rerun}") from err
         self._arrays: dict[str, Any] = {}
+        self._layouts: dict[str, dict[str, Any] | None] = {}
         for name, spec in self._info["arrays"].items():
             self._arrays[name] = self._open_array(name, spec)
         small = {name: self._read_whole(name) for name in ("origin", "meta", "chunk_box", "chunk_bounds", *TOP_ARRAYS)}
@@ -450,8 +456,103 @@ class CloudStore:
         except Exception as err:  # noqa: BLE001
             raise CloudError(f"cloud array {name} failed its checksum or cannot be decoded ({err}): {self._rerun}") from err
 
+    def _direct_layout(self, name: str, rows_per_chunk: int) -> dict[str, Any] | None:
+        """The shard layout of ``name`` when it is the one write_cloud makes, else None (read via zarr)."""
+        cached = self._layouts.get(name)
+        if cached is not None or name in self._layouts:
+            return cached
+        layout = None
+        try:
+            meta = self._arrays[name].metadata
+            (shard_codec,) = meta.codecs
+            from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ShardingCodec
+
+            inner = list(shard_codec.codecs)
+            index = list(shard_codec.index_codecs)
+            ok = (isinstance(shard_codec, ShardingCodec) and str(shard_codec.index_location.value) == "end"
+                  and tuple(shard_codec.chunk_shape)[0] == rows_per_chunk
+                  and isinstance(inner[0], BytesCodec) and isinstance(inner[-1], Crc32cCodec)
+                  and len(inner) in (2, 3) and (len(inner) == 2 or isinstance(inner[1], BloscCodec))
+                  and len(index) == 2 and isinstance(index[0], BytesCodec) and isinstance(index[1], Crc32cCodec)
+                  and (inner[0].endian is None or str(inner[0].endian.value) == "little"))
+            if ok:
+                shard_rows = int(meta.chunk_grid.chunk_shape[0])
+                layout = {"chunk_shape": tuple(int(v) for v in shard_codec.chunk_shape),
+                          "per_shard": shard_rows // rows_per_chunk, "blosc": len(inner) == 3,
+                          "dtype": np.dtype(str(self._info["arrays"][name]["dtype"])).newbyteorder("<")}
+        except Exception:  # noqa: BLE001 - anything unexpected: let zarr read it
+            layout = None
+        self._layouts[name] = layout
+        return layout
+
+    def _read_direct(self, name: str, ids: np.ndarray, rows_per_chunk: int, layout: dict[str, Any]) -> np.ndarray:
+        """Read inner chunks straight from the shard files (zarr v3 sharding, index at the end),
+        verifying the index and each chunk's CRC32C: far less overhead per chunk than zarr's
+        generic path, and a range read of only the inner chunks asked for."""
+        import crc32c
+        from numcodecs import Blosc
+
+        arr = self._arrays[name]
+        total = int(arr.shape[0])
+        per = layout["per_shard"]
+        tail = layout["chunk_shape"][1:]
+        dtype = layout["dtype"]
+        index_bytes = per * 16 + 4
+        blosc = Blosc() if layout["blosc"] else None
+        out = np.empty((sum(min(rows_per_chunk, total - int(c) * rows_per_chunk) for c in ids), *tail), dtype.newbyteorder("="))
+        order = np.argsort(ids, kind="stable")
+        starts = np.concatenate([[0], np.cumsum([min(rows_per_chunk, total - int(c) * rows_per_chunk) for c in ids])])
+        fh = None
+        shard_open = -1
+        index = None
+        try:
+            for pos in order:
+                c = int(ids[pos])
+                shard, inner = divmod(c, per)
+                key = self._shard_key(name, c)
+                where = f"cloud chunk {key} (chunk {c} of {name})"
+                if shard != shard_open:
+                    if fh is not None:
+                        fh.close()
+                    try:
+                        fh = open(self.path / key, "rb")
+                    except FileNotFoundError:
+                        raise CloudError(f"cloud chunk {key} is missing: {self._rerun}") from None
+                    size = os.fstat(fh.fileno()).st_size
+                    if size < index_bytes:
+                        raise CloudError(f"cloud chunk {key} is truncated ({size} bytes): {self._rerun}")
+                    fh.seek(size - index_bytes)
+                    raw = fh.read(index_bytes)
+                    self._counter[0] += len(raw)
+                    if crc32c.crc32c(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
+                        raise CloudError(f"cloud chunk {key} failed its checksum (shard index): {self._rerun}")
+                    index = np.frombuffer(raw[:-4], dtype="<u8").reshape(per, 2)
+                    shard_open, shard_size = shard, size
+                off, length = (int(v) for v in index[inner])
+                if off == 2**64 - 1 or length < 4 or off + length > shard_size:
+                    raise CloudError(f"{where} is missing from its shard: {self._rerun}")
+                fh.seek(off)
+                buf = fh.read(length)
+                self._counter[0] += len(buf)
+                if crc32c.crc32c(buf[:-4]) != int.from_bytes(buf[-4:], "little"):
+                    raise CloudError(f"{where} failed its checksum: {self._rerun}")
+                try:
+                    data = blosc.decode(buf[:-4]) if blosc is not None else buf[:-4]
+                    block = np.frombuffer(data, dtype=dtype).reshape(layout["chunk_shape"])
+                except Exception as err:  # noqa: BLE001
+                    raise CloudError(f"{where} cannot be decoded ({err}): {self._rerun}") from err
+                rows = starts[pos + 1] - starts[pos]
+                out[starts[pos]:starts[pos + 1]] = block[:rows]
+        finally:
+            if fh is not None:
+                fh.close()
+        return out
+
     def _read_rows(self, name: str, ids: np.ndarray, rows_per_chunk: int) -> np.ndarray:
         """Rows of the inner chunks ``ids`` of array ``name``, in that order."""
+        layout = self._direct_layout(name, rows_per_chunk)
+        if layout is not None:
+            return self._read_direct(name, ids, rows_per_chunk, layout)
         arr = self._arrays[name]
         total = arr.shape[0]
         touched = sorted({self._shard_key(name, int(c)) for c in ids})
