@@ -33,7 +33,8 @@ def _as_array(value: Any, name: str, dtype: Any, columns: int | None, *, finite:
         raise InputError(f"{name} must be a real numeric array, got dtype {arr.dtype}")
     if np.issubdtype(np.dtype(dtype), np.integer) and not np.issubdtype(arr.dtype, np.integer):
         raise InputError(f"{name} must hold integers, got dtype {arr.dtype}")
-    want = (rows if rows is not None else "N",) + ((columns,) if columns else ())
+    want = "(" + ", ".join([str(rows) if rows is not None else "N"] + ([str(columns)] if columns else [])) + \
+        ("," if not columns else "") + ")"
     if columns:
         if arr.ndim != 2 or arr.shape[1] != columns:
             raise InputError(f"{name} must have shape {want}, got {arr.shape}")
@@ -51,12 +52,12 @@ def _as_array(value: Any, name: str, dtype: Any, columns: int | None, *, finite:
         if neg.any():
             idx = int(np.flatnonzero(neg.reshape(arr.shape[0], -1).any(axis=1))[0])
             raise InputError(f"{name}[{idx}] is negative ({arr[idx]})")
-    out = np.ascontiguousarray(arr, dtype=dtype)
-    if finite and out.dtype == np.float32 and arr.dtype != np.float32:
-        ok = np.isfinite(out)
-        if not ok.all():
-            idx = int(np.flatnonzero(ok.reshape(arr.shape[0], -1).all(axis=1) == False)[0])  # noqa: E712
+    if np.dtype(dtype) == np.float32 and arr.dtype.itemsize > 4 and arr.size:
+        big = np.abs(arr) > np.finfo(np.float32).max
+        if big.any():
+            idx = int(np.flatnonzero(big.reshape(arr.shape[0], -1).any(axis=1))[0])
             raise InputError(f"{name}[{idx}] overflows float32 ({arr[idx]})")
+    out = np.ascontiguousarray(arr, dtype=dtype)
     return out
 
 
