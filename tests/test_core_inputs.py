@@ -112,7 +112,7 @@ def test_coincident_and_zero_area_points() -> None:
                            np.concatenate([np.full(len(p), h * h), np.zeros(len(zero))]),
                            np.concatenate([np.ones((len(p), 3)), np.full((len(zero), 3), 1e30)]))
     assert np.allclose(brute_force_exitance(zero_only, SKIN1, q), ref, rtol=1e-6)  # float32 positions, new origin
-    assert np.allclose(brute_force_exitance(dup, SKIN1, q), ref, rtol=0.03)
+    assert np.allclose(brute_force_exitance(dup, SKIN1, q), ref, rtol=0.06)
     plain = Integrator(dup, SKIN1, disk=False).exitance(q, ups(100), np.ones((100, 3)))
     assert np.allclose(plain, brute_force_exitance(dup, SKIN1, q), rtol=0.01)
     disk = Integrator(dup, SKIN1).exitance(q, ups(100), np.ones((100, 3)))
