@@ -115,8 +115,11 @@ def test_coincident_and_zero_area_points() -> None:
     assert np.allclose(brute_force_exitance(dup, SKIN1, q), ref, rtol=0.06)
     plain = Integrator(dup, SKIN1, disk=False).exitance(q, ups(100), np.ones((100, 3)))
     assert np.allclose(plain, brute_force_exitance(dup, SKIN1, q), rtol=0.01)
-    disk = Integrator(dup, SKIN1).exitance(q, ups(100), np.ones((100, 3)))
-    assert np.allclose(disk, Integrator(base, SKIN1).exitance(q, ups(100), np.ones((100, 3))), rtol=0.05)
+    # the disk method against the continuous integral over the patch, with and without duplicates
+    truth = patch_integral(SKIN1, q, 20 * h)
+    for cloud in (base, dup):
+        disk = Integrator(cloud, SKIN1).exitance(q, ups(100), np.ones((100, 3)))
+        assert np.sqrt(np.mean((disk / truth - 1) ** 2)) < 0.03
     at_points = Integrator(dup, SKIN1).exitance(p[:50], ups(50), np.ones((50, 3)))
     assert np.all(np.isfinite(at_points)) and np.all(at_points > 0)
     # all points at one spot: finite, and the disk has radius 0
