@@ -28,14 +28,18 @@ def check(address: str, service: str = "", timeout_s: float = 3.0, tls_ca: str |
     return reply.status == health_pb2.HealthCheckResponse.SERVING
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m pointsss.services.healthcheck", description=__doc__)
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, required=True)
     parser.add_argument("--service", default="", help="service name to check (default: the whole server)")
     parser.add_argument("--timeout", type=float, default=3.0)
     parser.add_argument("--tls-ca", default=None, help="CA file when the server uses TLS ('' for system roots)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     ok = check(f"{args.host}:{args.port}", args.service, args.timeout, args.tls_ca)
     print("SERVING" if ok else "NOT SERVING")
     return 0 if ok else 1
