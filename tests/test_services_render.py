@@ -169,3 +169,23 @@ def test_service_errors_come_back_typed(shot, local_render, services):
     with BakeClient(bake.address, token=TOKEN) as client:
         with pytest.raises(NotFoundError):
             client.bake(root / "missing.usda", 1, root / "e" / "cloud")
+
+
+def test_cli_render_through_services(shot, local_render, services, monkeypatch, capsys):
+    from pointsss.cli.main import main as cli_main
+
+    root, stage = shot
+    local_dir, _ = local_render
+    bake, w1, w2 = services
+    monkeypatch.setenv("POINTSSS_TOKEN", TOKEN)
+    code = cli_main(["render", stage, "--frames", "2", "--tiles", "2x2", "--out", str(root / "cli"),
+                     "--bake-service", bake.address, "--workers", f"{w1.address},{w2.address}",
+                     "--resolution", "32x24", "--camera", CAMERA, "--spacing", "0.1", "--no-time-metadata"])
+    assert code == 0, capsys.readouterr().err
+    assert (root / "cli" / "shot.0002.exr").read_bytes() == (local_dir / "shot.0002.exr").read_bytes()
+    monkeypatch.setenv("POINTSSS_TOKEN", "not-the-token")
+    code = cli_main(["render", stage, "--frames", "2", "--tiles", "2x2", "--out", str(root / "cli2"),
+                     "--bake-service", bake.address, "--workers", w1.address,
+                     "--resolution", "32x24", "--camera", CAMERA])
+    assert code == 7  # UnauthenticatedError's exit code
+    assert "wrong token" in capsys.readouterr().err
