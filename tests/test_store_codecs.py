@@ -189,9 +189,17 @@ def test_truncated_and_missing_shards(tmp_path, arrays):
     p.write_bytes(p.read_bytes()[:10])
     with pytest.raises(CloudError, match=r"cloud chunk position/c/2/0 is truncated.*re-run the bake for frame 1012"):
         st.open_cloud(tmp_path / "c")
+    # opened without the up-front size check (as inspect does), the read itself catches it
+    lenient = st.open_cloud(tmp_path / "c", strict=False)
+    lenient.read_arrays([0, 1])
+    with pytest.raises(CloudError, match=r"cloud chunk position/c/2/0 is truncated"):
+        lenient.read_arrays([8])
+    assert any("position/c/2/0 is truncated" in p for p in lenient.check())
     p.unlink()
     with pytest.raises(CloudError, match=r"position/c/2/0 is missing"):
         st.open_cloud(tmp_path / "c")
+    with pytest.raises(CloudError, match=r"position/c/2/0 is missing"):
+        st.open_cloud(tmp_path / "c", strict=False).read_arrays([9])
 
 
 def test_edited_manifest_and_absurd_counts_are_refused(tmp_path, arrays):
