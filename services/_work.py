@@ -10,12 +10,17 @@ from __future__ import annotations
 
 import inspect
 import queue
+import sys
 import threading
 from typing import Any, Callable, Iterator
 
 import grpc
 
 POLL_S = 0.05
+
+
+def log(line: str) -> None:
+    print(f"pointsss service: {line}", file=sys.stderr, flush=True)
 
 
 class Cancelled(Exception):
@@ -50,8 +55,9 @@ def filter_kwargs(func: Callable[..., Any], kwargs: dict[str, Any]) -> dict[str,
 class Job:
     """One call's work in a thread, with progress events and cancellation."""
 
-    def __init__(self, context: grpc.ServicerContext) -> None:
+    def __init__(self, context: grpc.ServicerContext, what: str = "call") -> None:
         self.context = context
+        self.what = what
         self.cancel = threading.Event()
         self.events: "queue.Queue[tuple[str, Any]]" = queue.Queue()
         context.add_callback(self.cancel.set)
@@ -99,6 +105,8 @@ class Job:
         while True:
             if not self.context.is_active():
                 self.cancel.set()
+                thread.join()  # the work stops at its next progress check
+                log(f"{self.what}: cancelled by the client")
                 return
             try:
                 kind, value = self.events.get(timeout=POLL_S)
@@ -106,6 +114,7 @@ class Job:
                 continue
             if kind == "error":
                 if isinstance(value, Cancelled):
+                    log(f"{self.what}: cancelled by the client")
                     return
                 raise value
             yield kind, value

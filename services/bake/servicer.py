@@ -47,7 +47,7 @@ class BakeServicer(bake_pb2_grpc.BakeServiceServicer):
             out = self.roots.resolve(request.cloud_uri, "cloud")
             bake = bake_function()
             kwargs = filter_kwargs(bake, _settings(request))
-            job = Job(context)
+            job = Job(context, f"bake of {request.stage_uri} frame {request.frame:g}")
             if accepts(bake, "progress"):
                 kwargs["progress"] = job.progress
             for kind, value in job.run(lambda: bake(str(stage), request.frame, str(out), **kwargs)):

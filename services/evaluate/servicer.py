@@ -84,7 +84,7 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
             if request.allow_stale_cloud:
                 kwargs["allow_stale_cloud"] = True
             kwargs = filter_kwargs(evaluate_tile, kwargs)
-            job = Job(context)
+            job = Job(context, f"tile {request.tile_index} of {request.stage_uri} frame {request.frame:g}")
             if accepts(evaluate_tile, "progress"):
                 kwargs["progress"] = job.progress
             tiles = (int(request.tiles.columns), int(request.tiles.rows))
