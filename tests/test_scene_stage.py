@@ -134,3 +134,19 @@ def test_metadata_kept(tmp_path):
     assert scene.meters_per_unit == pytest.approx(0.01)
     assert scene.up_axis == "Z"
     assert scene.time == 1.0
+
+
+def test_missing_sublayer_or_reference_is_an_error(tmp_path):
+    stage = scenes.make_stage(tmp_path / "shot.usda")
+    stage.GetRootLayer().subLayerPaths.append("./lighting_missing.usda")
+    scenes.add_plane(stage, "/World/P", material=scenes.add_sss_material(stage))
+    stage.DefinePrim("/World/Prop").GetReferences().AddReference("./prop_missing.usda")
+    stage.GetRootLayer().Save()
+    with pytest.raises(StageError, match=r"incomplete: .*prop_missing.usda.*lighting_missing.usda|"
+                                         r"incomplete: .*lighting_missing.usda.*prop_missing.usda"):
+        open_stage(tmp_path / "shot.usda")
+    stage = open_stage(tmp_path / "shot.usda", allow_missing_assets=True)
+    scene = load_scene(stage, 1)
+    assert len(scene.sss_meshes) == 1
+    problems = [s["reason"] for s in scene.skipped if s.get("composition")]
+    assert len(problems) == 2 and all(p.startswith("missing asset: ") for p in problems)

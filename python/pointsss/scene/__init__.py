@@ -11,7 +11,7 @@ The camera and render settings live in pointsss.scene.camera.
 from pointsss.scene.materials import SSSMaterial, read_sss_material
 from pointsss.scene.mesh import MeshInstance
 from pointsss.scene.reader import DEFAULT_PURPOSES, Scene, collect_meshes, load_scene
-from pointsss.scene.stage import apply_variants, open_stage
+from pointsss.scene.stage import apply_variants, composition_problems, open_stage
 
 __all__ = [
     "DEFAULT_PURPOSES",
@@ -20,6 +20,7 @@ __all__ = [
     "Scene",
     "apply_variants",
     "collect_meshes",
+    "composition_problems",
     "load_scene",
     "open_stage",
     "read_sss_material",

@@ -355,6 +355,11 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             skipped.append({"prim": path, "reason": str(e)})
             continue
         add(path, prim, local, m, _authored_group(prim), str(UsdGeom.Imageable(prim).ComputePurpose()))
+    from pointsss.scene.stage import composition_problems
+
+    for kind, msg in composition_problems(stage):
+        skipped.append({"prim": str(stage.GetRootLayer().identifier), "reason": f"{kind}: {msg}",
+                        "composition": True})
     return Scene(meshes=meshes, skipped=skipped, meters_per_unit=mpu, up_axis=up,
                  time=float(tc.GetValue()) if not tc.IsDefault() else float("nan"),
                  stage_path=str(stage.GetRootLayer().identifier),

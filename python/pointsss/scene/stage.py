@@ -30,8 +30,14 @@ def _resolve(path: str) -> str:
     return path
 
 
-def open_stage(path: str | os.PathLike, variants: dict[str, str] | None = None):
+def open_stage(path: str | os.PathLike, variants: dict[str, str] | None = None, *,
+               allow_missing_assets: bool = False):
     """Open ``path`` with all payloads loaded, applying ``variants`` overrides.
+
+    A sublayer, reference or payload whose file cannot be found or read makes
+    the stage incomplete: that raises StageError naming the asset and where it
+    was introduced, unless ``allow_missing_assets`` (then the problems are
+    listed by composition_problems and in load_scene's ``skipped``).
 
     ``variants`` maps a variant set to a selection. A key ``"set"`` applies to
     every prim that has a variant set of that name; ``"/Prim/Path{set}"`` or
@@ -54,7 +60,25 @@ def open_stage(path: str | os.PathLike, variants: dict[str, str] | None = None):
         raise StageError(f"cannot read stage {path!r}: USD could not open it as a layer")
     if variants:
         apply_variants(stage, variants)
+    if not allow_missing_assets:
+        missing = [msg for kind, msg in composition_problems(stage) if kind == "missing asset"]
+        if missing:
+            more = f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""
+            raise StageError(f"stage {path!r} is incomplete: " + "; ".join(missing[:3]) + more
+                             + ": fix the asset paths or the search path")
     return stage
+
+
+def composition_problems(stage) -> list[tuple[str, str]]:
+    """(kind, message) for each composition error of the stage; kind is
+    "missing asset" for sublayers, references and payloads that cannot be
+    opened, else "composition"."""
+    out = []
+    for err in stage.GetCompositionErrors():
+        kind = str(getattr(err, "errorType", ""))
+        missing = kind.endswith(("InvalidAssetPath", "InvalidSublayerPath", "MutedAssetPath"))
+        out.append(("missing asset" if missing else "composition", " ".join(str(err).split())))
+    return out
 
 
 def _parse_variant_key(key: str) -> tuple[str | None, str]:
