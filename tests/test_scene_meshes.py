@@ -236,6 +236,8 @@ def test_degenerate_triangles_dropped_with_reason():
     reasons = _reasons(scene)
     assert "3 degenerate triangles dropped" in reasons["/World/D"]
     assert reasons["/World/AllBad"] == "no triangles left (1 degenerate dropped)"
+    (bad,) = [s for s in scene.skipped if s["prim"] == "/World/AllBad"]
+    assert bad["sss"] is False and bad["material_binding"] is None
     assert np.all(np.isfinite(m.normals))
 
 

@@ -56,7 +56,9 @@ class Scene:
         entries with ``"occluder": True`` are meshes without a subsurface
         material (still in ``meshes``, they occlude light and camera rays);
         entries with ``"dropped_triangles"`` name a mesh that lost degenerate
-        triangles (also still in ``meshes``).
+        triangles (also still in ``meshes``); a mesh with no triangles left has
+        ``"sss"`` (whether its bound material has subsurface) and
+        ``"material_binding"``.
     meters_per_unit, up_axis: stage metadata.
     time: the time code read.
     """
@@ -311,7 +313,8 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
         if dropped:
             info["dropped_triangles"] = dropped
         if len(tris) == 0:
-            skipped.append({"prim": path, "reason": f"no triangles left ({dropped} degenerate dropped)"})
+            skipped.append({"prim": path, "reason": f"no triangles left ({dropped} degenerate dropped)",
+                            "material_binding": mat_path, "sss": material is not None})
             return
         if dropped:
             skipped.append({"prim": path, "reason": f"{dropped} degenerate triangles dropped (zero area or "
