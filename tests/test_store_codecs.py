@@ -310,3 +310,18 @@ def test_bad_arguments(tmp_path, arrays):
         st.open_cloud(tmp_path / "d")
     with pytest.raises(OutputError, match="cannot write"):
         st.write_cloud(tmp_path / "f" / "c", arrays, manifest())
+
+
+@pytest.mark.parametrize("codec", ["lossless", "quantized"])
+def test_the_store_is_plain_zarr_v3(tmp_path, arrays, codec):
+    """Any zarr v3 reader gets the same arrays as the store's own reader (the shards follow the spec)."""
+    import zarr
+
+    st.write_cloud(tmp_path / "c", arrays, manifest(), codec=codec, chunks_per_shard=3, compressor="lz4")
+    ours = st.open_cloud(tmp_path / "c")
+    group = zarr.open_group(str(tmp_path / "c"), mode="r")
+    for name in (*st.POINT_ARRAYS, *st.NODE_ARRAYS):
+        rows = 64 if name in st.POINT_ARRAYS else 15
+        raw = ours._read_rows(name, np.arange(16), rows)
+        assert np.array_equal(np.asarray(group[name][...]), raw), name
+        assert group[name].attrs["encoding"] == ours.manifest["store"]["arrays"][name]["encoding"]

@@ -265,6 +265,50 @@ def _decode(name: str, q: np.ndarray, enc: str, params: dict[str, Any], box: np.
     return decode_log_uint16(q, params)
 
 
+def _write_shards(array_dir: Path, q: np.ndarray, rows_per_chunk: int, chunks_per_shard: int,
+                  compressor: str) -> None:
+    """Write the shard files of one array as the zarr v3 sharding codec lays them out.
+
+    Each inner chunk (``rows_per_chunk`` rows, the last padded with the fill value 0) is
+    Blosc-compressed (bit-shuffle, typesize = the item size) and followed by its CRC32C
+    (4 bytes, little endian); the shard ends with its index, (offset, nbytes) uint64 little
+    endian per inner chunk, and the index's CRC32C. zarr's generic writer does the same,
+    with a per-chunk overhead that dominated a bake's time.
+    """
+    import crc32c
+    from numcodecs import Blosc
+
+    codec = None if compressor == "none" else Blosc(cname=compressor, clevel=5, shuffle=Blosc.BITSHUFFLE)
+    n = q.shape[0]
+    n_inner = -(-n // rows_per_chunk)
+    n_shards = -(-n_inner // chunks_per_shard)
+    q = np.ascontiguousarray(q, dtype=q.dtype.newbyteorder("<"))
+    trailing = "/0" * (q.ndim - 1)
+    for shard in range(n_shards):
+        parts: list[bytes] = []
+        index = np.full((chunks_per_shard, 2), np.iinfo(np.uint64).max, np.uint64)
+        offset = 0
+        for j in range(chunks_per_shard):
+            c = shard * chunks_per_shard + j
+            if c >= n_inner:
+                break
+            block = q[c * rows_per_chunk:(c + 1) * rows_per_chunk]
+            if block.shape[0] < rows_per_chunk:
+                pad = np.zeros((rows_per_chunk, *q.shape[1:]), q.dtype)
+                pad[:block.shape[0]] = block
+                block = pad
+            data = bytes(codec.encode(np.ascontiguousarray(block))) if codec is not None else block.tobytes()
+            data += crc32c.crc32c(data).to_bytes(4, "little")
+            index[j] = (offset, len(data))
+            offset += len(data)
+            parts.append(data)
+        raw_index = index.astype("<u8").tobytes()
+        parts.append(raw_index + crc32c.crc32c(raw_index).to_bytes(4, "little"))
+        path = array_dir / f"c/{shard}{trailing}"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"".join(parts))
+
+
 def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, Any], *,
                 codec: str = "quantized", compressor: str = "zstd",
                 chunks_per_shard: int = DEFAULT_CHUNKS_PER_SHARD) -> dict[str, Any]:
@@ -323,11 +367,12 @@ def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, An
                                      node_group if name in NODE_ARRAYS else None)
             inner = (rows_per_chunk, *q.shape[1:])
             shard = (rows_per_chunk * chunks_per_shard, *q.shape[1:])
-            arr = root.create_array(name, shape=q.shape, dtype=q.dtype, chunks=inner, shards=shard,
-                                    compressors=_compressors(compressor), config={"write_empty_chunks": True},
-                                    attributes={"encoding": enc, "params": params})
+            # zarr writes the array's metadata; the shards are written here, to the same spec
+            root.create_array(name, shape=q.shape, dtype=q.dtype, chunks=inner, shards=shard,
+                              compressors=_compressors(compressor), config={"write_empty_chunks": True},
+                              attributes={"encoding": enc, "params": params}, fill_value=0)
             if q.shape[0]:
-                arr[...] = q
+                _write_shards(tmp / name, q, rows_per_chunk, chunks_per_shard, compressor)
             store_info["arrays"][name] = {"encoding": enc, "dtype": str(q.dtype), "shape": list(q.shape),
                                           "bytes": 0, "params": params}
         for f in sorted(p for p in tmp.rglob("*") if p.is_file()):
