@@ -376,3 +376,39 @@ def test_bad_arguments():
     with pytest.raises(StageError, match="open stage"):
         load_scene(None, 1)
     assert load_scene(stage, Usd.TimeCode.Default()).meshes == []
+
+
+def test_point_instancer_time_sampled_positions_held():
+    stage = scenes.make_stage()
+    inst = UsdGeom.PointInstancer.Define(stage, "/World/Scatter")
+    scenes.add_plane(stage, "/World/Scatter/Protos/P", 1.0)
+    inst.CreatePrototypesRel().SetTargets([Sdf.Path("/World/Scatter/Protos/P")])
+    inst.CreateProtoIndicesAttr(Vt.IntArray([0, 0]))
+    pos = inst.CreatePositionsAttr()
+    pos.Set(Vt.Vec3fArray([Gf.Vec3f(0, 0, 0), Gf.Vec3f(0, 3, 0)]), 1)
+    pos.Set(Vt.Vec3fArray([Gf.Vec3f(2, 0, 0), Gf.Vec3f(2, 3, 0)]), 3)
+
+    def centres(t):
+        return {m.prim_path: m.points.mean(axis=0) for m in load_scene(stage, t).meshes}
+
+    assert np.allclose(centres(2)["/World/Scatter[1]/P"], [1, 3, 0])
+    assert np.allclose(centres(10)["/World/Scatter[0]/P"], [2, 0, 0])
+    assert np.allclose(centres(-5)["/World/Scatter[0]/P"], [0, 0, 0])
+
+
+def test_native_instance_material_bound_on_instance_root():
+    stage = scenes.make_stage()
+    sss = scenes.add_sss_material(stage, "/World/Looks/SSS")
+    proto = stage.DefinePrim("/World/Proto", "Xform")
+    scenes.add_plane(stage, "/World/Proto/Geo", 1.0)
+    for i in range(2):
+        p = stage.DefinePrim(f"/World/I{i}", "Xform")
+        p.GetReferences().AddInternalReference(proto.GetPath())
+        p.SetInstanceable(True)
+        UsdGeom.Xformable(p).AddTranslateOp().Set(Gf.Vec3d(0, 0, 5 * i))
+    scenes.bind_material(stage.GetPrimAtPath("/World/I1"), sss)
+    ms = _by_path(load_scene(stage, 1))
+    # /World/Proto itself is a plain (non-instanced) mesh as well
+    assert set(ms) == {"/World/Proto/Geo", "/World/I0/Geo", "/World/I1/Geo"}
+    assert ms["/World/I0/Geo"].material is None and ms["/World/I1/Geo"].material is not None
+    assert np.allclose(ms["/World/I1/Geo"].points[:, 2], 5.0)
