@@ -78,13 +78,17 @@ def _chunk_rows(n_rows: int, rows_per_chunk: int) -> np.ndarray:
 
 def encode_chunk_uint16(x: np.ndarray, box: np.ndarray, chunk_of_row: np.ndarray, rounding: str = "round") -> np.ndarray:
     """(R,3) f32 -> (R,3) uint16 relative to each row's chunk box (n_chunks,2,3)."""
-    lo = box[chunk_of_row, 0].astype(np.float64)
-    ext = box[chunk_of_row, 1].astype(np.float64) - lo
-    safe = np.where(ext > 0, ext, 1.0)
-    t = (x.astype(np.float64) - lo) / safe * Q16
-    t = {"round": np.rint, "floor": np.floor, "ceil": np.ceil}[rounding](t)
-    t = np.where(ext > 0, t, 0.0)
-    return np.clip(t, 0, Q16).astype(np.uint16)
+    # float32, per chunk scale gathered per row; rounding in float32 is monotone, so a
+    # point's code never falls below its box's floored low code (nor above the ceiled high)
+    lo = box[:, 0].astype(np.float32)
+    ext = box[:, 1].astype(np.float64) - box[:, 0]
+    inv = np.where(ext > 0, Q16 / np.where(ext > 0, ext, 1.0), 0.0).astype(np.float32)
+    t = x.astype(np.float32, copy=True)
+    t -= lo[chunk_of_row]
+    t *= inv[chunk_of_row]
+    {"round": np.rint, "floor": np.floor, "ceil": np.ceil}[rounding](t, out=t)
+    np.clip(t, 0, Q16, out=t)
+    return t.astype(np.uint16)
 
 
 def decode_chunk_uint16(q: np.ndarray, box: np.ndarray, chunk_of_row: np.ndarray) -> np.ndarray:
