@@ -65,8 +65,12 @@ class LocalServer:
 
 
 def spawn(kind: str, *, roots: Sequence[str | os.PathLike[str]] = (), token: str | None = None,
-          args: Sequence[str] = (), env: dict[str, str] | None = None, timeout_s: float = 60.0) -> LocalServer:
-    """Start ``pointsss serve KIND`` on a free loopback port and wait until it is SERVING."""
+          args: Sequence[str] = (), env: dict[str, str] | None = None, timeout_s: float = 60.0,
+          tls_ca: str | None = None) -> LocalServer:
+    """Start ``pointsss serve KIND`` on a free loopback port and wait until it is SERVING.
+
+    ``tls_ca``: the CA to check a TLS server's certificate with (pass
+    ``--tls-cert``/``--tls-key`` in ``args``)."""
     from .healthcheck import check
 
     cmd = [sys.executable, "-m", "pointsss.cli", "serve", kind, "--port", "0"]
@@ -104,7 +108,7 @@ def spawn(kind: str, *, roots: Sequence[str | os.PathLike[str]] = (), token: str
         raise OutputError(f"pointsss serve {kind} did not start: {' | '.join(log[-5:]) or 'no output'}")
     server = LocalServer(proc, str(found["host"]), int(found["port"]), log, thread)  # type: ignore[arg-type]
     deadline = time.monotonic() + timeout_s
-    while not check(server.address, timeout_s=2.0):
+    while not check(server.address, timeout_s=2.0, tls_ca=tls_ca):
         if proc.poll() is not None or time.monotonic() > deadline:
             server.kill()
             raise OutputError(f"pointsss serve {kind} is not SERVING: {' | '.join(log[-5:])}")

@@ -189,3 +189,19 @@ def test_cli_render_through_services(shot, local_render, services, monkeypatch, 
                      "--resolution", "32x24", "--camera", CAMERA])
     assert code == 7  # UnauthenticatedError's exit code
     assert "wrong token" in capsys.readouterr().err
+
+
+def test_cloud_cache_is_a_bounded_lru(local_render):
+    from pointsss.services.evaluate.cache import CloudCache
+
+    local_dir, _ = local_render
+    c1, c2 = local_dir / "clouds" / "0001", local_dir / "clouds" / "0002"
+    cache = CloudCache(capacity=1)
+    first = cache.get(c1)
+    assert cache.get(c1) is first and cache.loads == 1  # a hit loads nothing
+    second = cache.get(c2)
+    assert len(cache) == 1 and cache.loads == 2 and second["manifest"]["frame"] == 2
+    assert cache.get(c1) is not first and cache.loads == 3  # c1 was evicted
+    assert first["cloud"].n_points == second["cloud"].n_points > 0
+    with pytest.raises(InputError):
+        CloudCache(capacity=0)

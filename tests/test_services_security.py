@@ -128,3 +128,36 @@ def test_parse_target():
     for bad in ("host", "host:", ":80", "host:99999"):
         with pytest.raises(InputError):
             parse_target(bad)
+
+
+def test_tls_server_answers_tls_clients_only(tmp_path):
+    import shutil
+    import subprocess
+
+    from pointsss.services.healthcheck import check
+
+    openssl = shutil.which("openssl")
+    if openssl is None:
+        pytest.skip("openssl is needed to make a test certificate")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run([openssl, "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
+                    "-days", "1", "-subj", "/CN=localhost", "-addext", "subjectAltName=IP:127.0.0.1,DNS:localhost"],
+                   check=True, capture_output=True)
+    with spawn("evaluate", roots=[tmp_path], args=["--tls-cert", str(cert), "--tls-key", str(key)],
+               tls_ca=str(cert)) as srv:
+        assert check(srv.address, tls_ca=str(cert))
+        assert not check(srv.address, timeout_s=1.0)  # plaintext is refused
+        with EvaluateClient(srv.address, token="", tls_ca=str(cert)) as client:
+            with pytest.raises(NotFoundError):
+                client.evaluate_points("no-cloud", *_points(2))
+        with EvaluateClient(srv.address, token="", retries=0) as plain:
+            with pytest.raises(service_errors.UnavailableError):
+                plain.evaluate_points("no-cloud", *_points(2))
+
+
+def test_no_generated_code_in_the_source_tree():
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    generated = [p for base in ("python", "services", "proto", "cli") for p in (repo / base).rglob("*_pb2*.py*")]
+    assert generated == [], "gRPC code is generated at build time, never kept in the source tree"
