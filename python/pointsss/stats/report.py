@@ -694,8 +694,8 @@ def _fig_base64(fig: Any) -> str:
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
-def heat_map_base64(nodes: Any, title: str) -> str:
-    """Nodes visited per pixel as a colour-mapped PNG with a colour bar."""
+def heat_map_base64(nodes: Any, title: str, label: str = "nodes visited per pixel") -> str:
+    """Nodes visited per pixel (or any per-pixel figure) as a colour-mapped PNG with a colour bar."""
     import numpy as np
     from matplotlib.figure import Figure
 
@@ -706,7 +706,7 @@ def heat_map_base64(nodes: Any, title: str) -> str:
     im = ax.imshow(nodes, cmap="inferno", vmin=0.0, vmax=max(vmax, 1e-9), interpolation="nearest")
     ax.set_axis_off()
     ax.set_title(title, fontsize=9)
-    fig.colorbar(im, ax=ax, shrink=0.8, label="nodes visited per pixel")
+    fig.colorbar(im, ax=ax, shrink=0.8, label=label)
     return _fig_base64(fig)
 
 

@@ -1,0 +1,66 @@
+"""``pointsss study SHOT.usd --frame F --out DIR``: speed against error of densities and integrator settings."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pointsss.stats.study import (DEFAULT_REFERENCE_DENSITY, DEFAULT_REFERENCE_MAX_SOLID_ANGLE, STUDY_HTML, STUDY_JSON,
+                                  parse_float_list, render_study_table, run_study)
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "study",
+        help="speed against error: sweep cloud density, disk on/off, disk_scale and max_solid_angle against a dense reference",
+        description="Render a reference from a cloud --reference-density times denser than the base density (plain "
+                    "method, tight tree), then sweep density (fractions of the reference's), disk off and on, "
+                    "disk_scale and max_solid_angle. For each setting: bake and evaluation time, bytes on disk, "
+                    "relative RMSE / 99th percentile / max error over the SSS pixels, and flicker when --frames is "
+                    "given. Writes DIR/study.json (Study.1) and DIR/study.html, prints the table and the verdict: at "
+                    "about 1/10 the samples, is the disk-corrected image within the error of the plain method at "
+                    "full density?",
+    )
+    p.add_argument("stage", metavar="SHOT.usd")
+    p.add_argument("--frame", required=True, type=float, help="the frame whose error is measured")
+    p.add_argument("--frames", metavar="A-B", help="also render these frames (cloud re-sampled per frame) to measure flicker")
+    p.add_argument("--out", required=True, metavar="DIR", help="study directory (study.json, study.html, frames/)")
+    p.add_argument("--reference-density", type=float, default=DEFAULT_REFERENCE_DENSITY,
+                   help=f"reference cloud density, times the base density (default {DEFAULT_REFERENCE_DENSITY:g})")
+    p.add_argument("--reference-max-solid-angle", type=float, default=DEFAULT_REFERENCE_MAX_SOLID_ANGLE,
+                   help=f"tree error criterion of the reference, steradians (default {DEFAULT_REFERENCE_MAX_SOLID_ANGLE:g})")
+    p.add_argument("--densities", default="1,0.5,0.25,0.125,0.0833",
+                   help="densities to sweep, as fractions of the reference's (default 1,0.5,0.25,0.125,0.0833; 1/12 works too)")
+    p.add_argument("--disk-scales", help="disk_scale values for the disk method (default: the integrator's)")
+    p.add_argument("--max-solid-angles", help="max_solid_angle values, steradians (default: the integrator's)")
+    density = p.add_mutually_exclusive_group()
+    density.add_argument("--spacing", type=float, help="base sample spacing, scene units (default: the bake's)")
+    density.add_argument("--samples-per-mfp", type=float, help="base density in samples per mean free path")
+    p.add_argument("--seed", type=int, default=0, help="seed of the reference cloud; the sweep's clouds use others")
+    p.add_argument("--spp", type=int, default=1, help="camera samples per pixel (default 1)")
+    p.add_argument("--threads", type=int, default=0, help="integrator threads (default: all cores)")
+    p.add_argument("--keep-clouds", action="store_true", help="keep the study's cloud stores under DIR/clouds/")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from pointsss.evaluate import parse_frames
+
+    frames = parse_frames(args.frames) if args.frames else None
+    err = sys.stderr
+    on_tty = bool(getattr(err, "isatty", lambda: False)())
+    record = run_study(
+        args.stage, args.frame, args.out, frames=frames, reference_density=args.reference_density,
+        densities=parse_float_list(args.densities, "--densities"),
+        disk_scales=parse_float_list(args.disk_scales, "--disk-scales"),
+        max_solid_angles=parse_float_list(args.max_solid_angles, "--max-solid-angles"),
+        reference_max_solid_angle=args.reference_max_solid_angle, spacing=args.spacing,
+        samples_per_mfp=args.samples_per_mfp, seed=args.seed, spp=args.spp, threads=args.threads,
+        keep_clouds=args.keep_clouds, progress=(lambda msg: print(f"study: {msg}", file=err)) if on_tty else None)
+    text = render_study_table(record)
+    if not sys.stdout.isatty():
+        sys.stdout.write(text)
+    print(record["verdict"]["text"])
+    print(f"wrote {args.out}/{STUDY_JSON} and {args.out}/{STUDY_HTML}")
+    return 0
