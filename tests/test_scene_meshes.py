@@ -412,3 +412,28 @@ def test_native_instance_material_bound_on_instance_root():
     assert set(ms) == {"/World/Proto/Geo", "/World/I0/Geo", "/World/I1/Geo"}
     assert ms["/World/I0/Geo"].material is None and ms["/World/I1/Geo"].material is not None
     assert np.allclose(ms["/World/I1/Geo"].points[:, 2], 5.0)
+
+
+def test_concave_polygons_triangulated_without_folds():
+    from pointsss.scene.subdiv import fan_triangles
+
+    stage = scenes.make_stage()
+    # an L-shaped hexagon (area 3) listed from a vertex whose fan folds over
+    ell = np.array([[0, 0, 0], [2, 0, 0], [2, 1, 0], [1, 1, 0], [1, 2, 0], [0, 2, 0]], dtype=float)
+    ell_order = [4, 5, 0, 1, 2, 3]
+    # a dart (arrowhead) quad of area 1.5 with its reflex vertex second in the list
+    dart = np.array([[0, 0, 0], [2, 1, 0], [0, 2, 0], [0.5, 1, 0]])
+    dart_order = [2, 3, 0, 1]
+    for pts, order in ((ell, ell_order), (dart, dart_order)):  # the plain fan would fold
+        c, _ = fan_triangles([len(order)], order)
+        t = np.asarray(order)[c]
+        n = np.cross(pts[t[:, 1]] - pts[t[:, 0]], pts[t[:, 2]] - pts[t[:, 0]])
+        assert np.any(n[:, 2] < 0)
+    scenes.add_mesh(stage, "/World/L", ell, [6], ell_order)
+    scenes.add_mesh(stage, "/World/Dart", dart, [4], dart_order)
+    ms = _by_path(load_scene(stage, 1))
+    for name, area, ntri in (("/World/L", 3.0, 4), ("/World/Dart", 1.5, 2)):
+        m = ms[name]
+        assert len(m.triangles) == ntri
+        assert np.allclose(_face_normals(m), [0, 0, 1]), name
+        assert m.triangle_areas().sum() == pytest.approx(area), name

@@ -10,15 +10,21 @@ from pointsss.scene.subdiv import fan_triangles
 DEGENERATE_RELATIVE_AREA = 1e-12
 
 
-def triangulate(counts: np.ndarray, indices: np.ndarray, hole_faces=None):
-    """Fan-triangulate polygons given as USD face-vertex counts and indices.
+def triangulate(counts: np.ndarray, indices: np.ndarray, hole_faces=None, points: np.ndarray | None = None):
+    """Triangulate polygons given as USD face-vertex counts and indices.
 
     Returns (corners (T,3) int64 positions in ``indices`` of each triangle's
     corners, face (T,) int64 the polygon of each triangle). Faces with fewer
-    than 3 vertices and hole faces give no triangle. Fans are exact for convex
-    polygons; a concave polygon may get overlapping triangles.
+    than 3 vertices and hole faces give no triangle. Convex faces are fanned.
+    With ``points``, concave faces are handled too: a concave quad is split
+    along the diagonal through its reflex vertex, and a concave n-gon is ear
+    clipped in its best-fit plane (a self-intersecting face falls back to a fan).
     """
+    counts = np.asarray(counts, dtype=np.int64)
+    indices = np.asarray(indices, dtype=np.int64)
     corners, face = fan_triangles(counts, indices)
+    if points is not None and len(corners):
+        corners = _fix_concave(points, counts, indices, corners, face)
     if hole_faces is not None and len(hole_faces):
         hole = np.zeros(len(counts), bool)
         hf = np.asarray(hole_faces, dtype=np.int64)
@@ -26,6 +32,87 @@ def triangulate(counts: np.ndarray, indices: np.ndarray, hole_faces=None):
         keep = ~hole[face]
         corners, face = corners[keep], face[keep]
     return corners, face
+
+
+def _newell(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Newell's polygon normals (F,3), length = 2 × area for planar faces."""
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    face = np.repeat(np.arange(len(counts)), counts)
+    local = np.arange(len(indices)) - starts[face]
+    nxt = np.where(local + 1 == counts[face], starts[face], np.arange(len(indices)) + 1)
+    a, b = points[indices], points[indices[nxt]]
+    term = np.stack([(a[:, 1] - b[:, 1]) * (a[:, 2] + b[:, 2]),
+                     (a[:, 2] - b[:, 2]) * (a[:, 0] + b[:, 0]),
+                     (a[:, 0] - b[:, 0]) * (a[:, 1] + b[:, 1])], axis=1)
+    return np.stack([np.bincount(face, weights=term[:, k], minlength=len(counts)) for k in range(3)], axis=1)
+
+
+def _fix_concave(points, counts, indices, corners, face):
+    """Re-triangulate the faces whose fan folds over (see triangulate)."""
+    tri = indices[corners]
+    fn = face_normals(points, tri)
+    big = counts[face] > 3
+    if not big.any():
+        return corners
+    newell = _newell(points, counts, indices)
+    folded = big & (np.einsum("ij,ij->i", fn, newell[face]) < 0.0)
+    if not folded.any():
+        return corners
+    bad_faces = np.unique(face[folded])
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    first = np.concatenate([[0], np.cumsum(np.maximum(counts - 2, 0))[:-1]]).astype(np.int64)
+    corners = corners.copy()
+    for f in bad_faces:
+        n, s = int(counts[f]), int(starts[f])
+        local = _ear_clip(points[indices[s:s + n]], newell[f])
+        if local is not None:
+            corners[first[f]:first[f] + n - 2] = s + local
+    return corners
+
+
+def _ear_clip(poly: np.ndarray, normal: np.ndarray) -> np.ndarray | None:
+    """Ear clipping of one simple polygon (n,3) whose front is ``normal``:
+    (n-2, 3) local vertex triples, CCW about the normal; None if it is not simple."""
+    n = len(poly)
+    axis = int(np.argmax(np.abs(normal)))
+    u, v = [(1, 2), (2, 0), (0, 1)][axis]
+    xy = poly[:, [u, v]]
+    if normal[axis] < 0:
+        xy = xy[:, ::-1]  # keep the polygon counter-clockwise in the projection
+    remaining = list(range(n))
+    out = []
+
+    def cross2(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    guard = 0
+    while len(remaining) > 3 and guard < n * n:
+        guard += 1
+        m = len(remaining)
+        for k in range(m):
+            i0, i1, i2 = remaining[k - 1], remaining[k], remaining[(k + 1) % m]
+            a, b, c = xy[i0], xy[i1], xy[i2]
+            if cross2(a, b, c) <= 0.0:
+                continue  # reflex or flat corner: not an ear
+            inside = False
+            for j in remaining:
+                if j in (i0, i1, i2):
+                    continue
+                pnt = xy[j]
+                if cross2(a, b, pnt) >= 0 and cross2(b, c, pnt) >= 0 and cross2(c, a, pnt) >= 0:
+                    inside = True
+                    break
+            if not inside:
+                out.append((i0, i1, i2))
+                remaining.pop(k)
+                break
+        else:
+            return None
+    if len(remaining) == 3:
+        out.append(tuple(remaining))
+    if len(out) != n - 2:
+        return None
+    return np.asarray(out, dtype=np.int64)
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

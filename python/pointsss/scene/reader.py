@@ -207,7 +207,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
         else:
             info["normals"] = "smooth, from the refined surface"
     else:
-        corners, face = geo.triangulate(counts, indices, holes)
+        corners, face = geo.triangulate(counts, indices, holes, points)
         tris = indices[corners]
         vals, interp = _authored_normals(mesh, tc)
         if vals is not None:
