@@ -28,8 +28,9 @@ def register(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     p.add_argument("--shot", default=os.environ.get("SHOT") or None, help="shot name (default $SHOT or the stage name)")
     p.add_argument("--python", default=sys.executable,
                    help="Python interpreter with pointsss installed on the farm nodes (default: this one)")
-    p.add_argument("--no-resume", action="store_true",
-                   help="re-run every task even when its output is up to date")
+    p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
+                   help="tasks skip work whose output exists and whose inputs (stage, upstream cloud or tiles, "
+                        "settings) are unchanged (default: on; --no-resume re-runs everything)")
     p.add_argument("--priority", type=int, default=50, help="OpenCue job priority (default 50)")
     p.add_argument("--submit", action="store_true",
                    help="also submit: openjd with the Deadline Cloud CLI (deadline bundle submit), opencue to the "
@@ -66,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     spec = JobSpec(stage=args.stage, frames=parse_frames(args.frames), tiles=parse_tiles(args.tiles),
                    output_dir=Path(args.output_dir) if args.output_dir else job_dir / "output",
                    show=args.show, shot=args.shot or "", python=args.python, settings=settings,
-                   resume=not args.no_resume, priority=args.priority)
+                   resume=args.resume, priority=args.priority)
     if args.farm == "openjd":
         from pointsss.farm import openjd
 

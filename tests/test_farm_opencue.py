@@ -79,6 +79,12 @@ def test_cli_submit_opencue_writes_the_xml(stage, tmp_path, capsys):
     validate_dtd(xml)
     assert ET.parse(xml).getroot().find("job").find("layers").find("layer").findtext("range") == "1,3"
     assert "job.xml" in capsys.readouterr().out
+    cmd = ET.parse(xml).getroot().find("job").find("layers").find("layer").findtext("cmd")
+    assert "--resume=true" in cmd
+    assert cli_main(["submit", str(stage), "--frames", "1", "--farm", "opencue", "--out", str(tmp_path / "job2"),
+                     "--no-resume"]) == 0
+    cmd = ET.parse(tmp_path / "job2" / "job.xml").getroot().find("job").find("layers").find("layer").findtext("cmd")
+    assert "--resume=false" in cmd
 
 
 def test_bad_submissions_are_clear(stage, tmp_path, capsys):
