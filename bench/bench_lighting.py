@@ -80,6 +80,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--samples", type=int, default=16, help="directions per point for sampled lights")
     ap.add_argument("--error-points", type=int, default=2000)
+    ap.add_argument("--sampled-points", type=int, default=200_000,
+                    help="points lit by the sampled light types (rates are per point, so fewer suffice)")
     args = ap.parse_args()
 
     sphere = uv_sphere(256, 400)
@@ -87,9 +89,10 @@ def main() -> int:
     spacing = math.sqrt(area / args.points)
     print(f"machine: {machine()}")
     print(f"command: python bench/bench_lighting.py --points {args.points} --repeats {args.repeats} "
-          f"--samples {args.samples}")
+          f"--samples {args.samples} --sampled-points {args.sampled_points}")
     print(f"scene: sphere {sphere.triangles.shape[0]} triangles + ground plane; spacing {spacing:.3e}")
 
+    sample_surface([sphere], spacing, seed=1)  # warm-up: page in the arrays once
     t_s, smp = timed(lambda: sample_surface([sphere], spacing, seed=1), args.repeats)
     n = len(smp)
     mean, sd = rate(n, t_s)
@@ -122,14 +125,16 @@ def main() -> int:
     figures = {}
     for name, light, spp in cases:
         rig = LightRig([light])
-        t, e = timed(lambda: rig.irradiance(pts, nrm, 1.4, scene, samples=spp), args.repeats)
-        # shadow rays actually traced: count the rays of a point that faces the light at least partly
-        lit_pts = float((e[:, 0] > 0).sum())
-        pm, ps = rate(n, t)
-        rm, rs = rate(lit_pts * spp, t)
+        k = n if spp == 1 else min(n, args.sampled_points)
+        rig.irradiance(pts[:1000], nrm[:1000], 1.4, scene, samples=spp)  # warm-up
+        before = scene.rays_traced
+        t, _ = timed(lambda: rig.irradiance(pts[:k], nrm[:k], 1.4, scene, samples=spp), args.repeats)
+        rays = (scene.rays_traced - before) / args.repeats  # rays traced per run (facing samples only)
+        pm, ps = rate(k, t)
+        rm, rs = rate(rays, t)
         if spp > 1:
             ref = rig.irradiance(pts[sub], nrm[sub], 1.4, scene, samples=1024)[:, 0].astype(np.float64)
-            est = e[sub, 0].astype(np.float64)
+            est = rig.irradiance(pts[sub], nrm[sub], 1.4, scene, samples=spp)[:, 0].astype(np.float64)
             err = math.sqrt(np.mean((est - ref) ** 2)) / max(float(np.mean(ref)), 1e-30)
         else:
             err = 0.0

@@ -317,3 +317,22 @@ def test_bad_input_names_the_array():
         rig.irradiance(np.zeros((2, 2)), np.tile(UP, (2, 1)), 1.4)
     with pytest.raises(InputError, match="unknown kind"):
         Light("cylinder", [1, 1, 1])
+
+
+def test_same_irradiance_whatever_the_thread_count():
+    scene = RayScene([quad_mesh(-1, 1, -1, 1, 1.0)], threads=2)
+    rig = LightRig([Light("sphere", [1.0] * 3, at(0.5, 0, 3), radius=0.7), Light("distant", [1.0] * 3, rot_x(30))])
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-3, 3, (40000, 3)) * [1, 1, 0]
+    n = np.tile(UP, (40000, 1))
+    one = rig.irradiance(pts, n, 1.4, scene, samples=4, threads=1)
+    two = rig.irradiance(pts, n, 1.4, scene, samples=4, threads=2)
+    np.testing.assert_array_equal(one, two)
+    assert (one[:, 0] == 0).any() and (one[:, 0] > 0).any()
+    # RayScene's own batches split over threads give the same answers too
+    d = np.tile([0.1, 0.2, 1.0], (40000, 1))
+    single = RayScene([quad_mesh(-1, 1, -1, 1, 1.0)], threads=1)
+    np.testing.assert_array_equal(scene.occluded(pts, d), single.occluded(pts, d))
+    h2, h1 = scene.intersect(pts, d), single.intersect(pts, d)
+    for key in ("t", "mesh", "prim", "u", "v", "ng"):
+        np.testing.assert_array_equal(h2[key], h1[key])

@@ -172,3 +172,13 @@ def test_spacing_from_mfp_and_bad_input():
         sample_surface(bad, 0.1, 0)
     with pytest.raises(InputError, match="triangle"):
         sample_surface((np.zeros((3, 3)), np.array([[0, 1, 5]])), 0.1, 0)
+
+
+def test_same_samples_whatever_the_thread_count(monkeypatch):
+    monkeypatch.setattr(sampling, "_CHUNK", 500)
+    m = uv_sphere(1.0)
+    one = sample_surface(m, 0.01, 4, threads=1)
+    two = sample_surface(m, 0.01, 4, threads=2)
+    assert len(one) > 5 * 500
+    for f in ("positions", "normals", "areas", "mesh_index", "triangle"):
+        np.testing.assert_array_equal(getattr(one, f), getattr(two, f))

@@ -27,6 +27,7 @@ import numpy as np
 
 from pointsss.errors import InputError
 from pointsss.lighting.qmc import hash_combine, mix64, string_hash, unit_floats
+from pointsss.lighting.rays import parallel_slices
 
 # Golden-ratio conjugate: the Kronecker step of the second coordinate.
 _GOLDEN_STEP = (math.sqrt(5.0) - 1.0) / 2.0
@@ -130,12 +131,13 @@ def _check(i: int, m: _Mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]
     return p, t, n
 
 
-def sample_surface(meshes: Any, spacing: float, seed: int = 0) -> Samples:
+def sample_surface(meshes: Any, spacing: float, seed: int = 0, *, threads: int = 0) -> Samples:
     """Area-uniform stratified samples about `spacing` scene units apart (one per spacing² of area).
 
     meshes: a MeshInstance, a list of them, or (points, triangles[, normals]).
     Every mesh with area gets at least one sample; the areas of a mesh's
-    samples sum to its area. Deterministic for a seed.
+    samples sum to its area. Deterministic for a seed, whatever the thread
+    count (threads: 0 for every available core).
     """
     spacing = float(spacing)
     if not (math.isfinite(spacing) and spacing > 0):
@@ -164,11 +166,15 @@ def sample_surface(meshes: Any, spacing: float, seed: int = 0) -> Samples:
         # per-triangle data for p = v2 + b0 (v0 − v2) + b1 (v1 − v2)
         e0, e1 = v0 - v2, v1 - v2
         geo = (cross / np.maximum(2.0 * area, np.finfo(np.float64).tiny)[:, None]).astype(np.float32)
+        n0 = n1 = n2 = None
+        n0 = n1 = n2 = None
         if n is not None:
             n2 = n[:, 2].astype(np.float32)
             n0, n1 = n[:, 0].astype(np.float32) - n2, n[:, 1].astype(np.float32) - n2
-        for lo in range(0, count, _CHUNK):
-            k = np.arange(lo, min(count, lo + _CHUNK), dtype=np.int64)
+
+        # one pass per slice of samples; the closure runs to completion inside this iteration
+        def run(lo: int, hi: int) -> tuple[np.ndarray, ...]:
+            k = np.arange(lo, hi, dtype=np.int64)
             s = (k + phi) * h
             tri = np.minimum(np.searchsorted(cum, s, side="right"), t.shape[0] - 1)
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -200,8 +206,10 @@ def sample_surface(meshes: Any, spacing: float, seed: int = 0) -> Samples:
                 nrm /= np.where(bad, 1.0, ln)[:, None]
                 if bad.any():
                     nrm[bad] = geo[tri[bad]]
-            parts.append((pos, nrm, np.full(k.size, h, np.float32), np.full(k.size, i, np.int32),
-                          tri.astype(np.int32)))
+            return (pos, nrm, np.full(k.size, h, np.float32), np.full(k.size, i, np.int32),
+                    tri.astype(np.int32))
+
+        parts.extend(parallel_slices(count, threads, run, min_size=_CHUNK, max_size=_CHUNK))
     if not parts:
         return Samples(np.zeros((0, 3)), np.zeros((0, 3), np.float32), np.zeros(0, np.float32),
                        np.zeros(0, np.int32), np.zeros(0, np.int32))

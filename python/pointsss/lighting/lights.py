@@ -37,6 +37,7 @@ import numpy as np
 from pointsss.errors import InputError, StageError
 from pointsss.lighting.fresnel import fresnel_transmittance, fresnel_transmittance_hemispherical
 from pointsss.lighting.qmc import mix64, position_hash, rotated_points, string_hash, unit_floats
+from pointsss.lighting.rays import parallel_slices
 
 KINDS = ("distant", "sphere", "rect", "disk", "dome")
 
@@ -254,14 +255,15 @@ class LightRig:
     # -- irradiance ----------------------------------------------------------------------------
 
     def irradiance(self, points: Any, normals: Any, eta: Any = 1.0, ray_scene: Any = None, *,
-                   samples: int = 16) -> np.ndarray:
+                   samples: int = 16, threads: int = 0) -> np.ndarray:
         """Fresnel-transmitted irradiance E at surface points. (M,3) float32.
 
         points (M,3) world, normals (M,3) front-facing (normalised here),
         eta scalar or (M,) relative index of the medium below the surface,
         ray_scene: a RayScene for shadows, or None for no occlusion, samples:
-        directions per point for each area, dome or finite-angle distant light.
-        A point facing away from a light gets nothing from it; zero normals
+        directions per point for each area, dome or finite-angle distant light,
+        threads: 0 for every available core. The result does not depend on
+        the thread count or on the other points of the batch. A point facing away from a light gets nothing from it; zero normals
         get 0. The result never holds NaN.
         """
         p = np.asarray(points, dtype=np.float64)
@@ -285,15 +287,17 @@ class LightRig:
         if samples < 1:
             raise InputError(f"samples must be >= 1, got {samples}")
         out = np.zeros((m, 3), dtype=np.float32)
-        chunk = max(1, _RAYS_PER_CHUNK // samples)
-        for lo in range(0, m, chunk):
-            hi = min(m, lo + chunk)
+
+        def run(lo: int, hi: int) -> None:
             acc = np.zeros((hi - lo, 3))
             nn = _unit(n[lo:hi])
             for li, light in enumerate(self.lights):
                 acc += self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], ray_scene, samples)
             acc[~np.isfinite(acc)] = 0.0
             out[lo:hi] = np.clip(acc, 0.0, _F32_MAX)
+
+        per_chunk = max(1, _RAYS_PER_CHUNK // samples)
+        parallel_slices(m, threads, run, min_size=max(1, min(per_chunk, 1 << 14)), max_size=per_chunk)
         return out
 
     def _shifts(self, li: int, light: Light, p: np.ndarray) -> np.ndarray:

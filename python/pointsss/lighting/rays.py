@@ -8,7 +8,10 @@ around the centre of its bounds in float64 before the cast, so a character
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import os
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -22,6 +25,35 @@ RELATIVE_OFFSET = 2.0**-16
 
 # Embree's "no hit" distance when tfar is infinite.
 _EMBREE_FAR = np.float32(1e37)
+
+# Batches smaller than this run on the calling thread.
+_PARALLEL_MIN_RAYS = 1 << 15
+
+
+def available_threads() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def parallel_slices(m: int, threads: int, fn: Callable[[int, int], Any], min_size: int = _PARALLEL_MIN_RAYS,
+                    max_size: int | None = None) -> list[Any]:
+    """Run fn(lo, hi) over contiguous slices of range(m) on `threads` threads; results in slice order.
+
+    Each slice is independent, so results do not depend on the thread count.
+    embreex and numpy release the GIL in their loops, so threads run in parallel.
+    """
+    threads = available_threads() if threads <= 0 else threads
+    size = max(min_size, -(-m // max(1, threads)))
+    if max_size is not None:
+        size = max(1, min(size, max_size))
+    bounds = [(lo, min(m, lo + size)) for lo in range(0, m, size)]
+    if threads == 1 or len(bounds) <= 1:
+        return [fn(lo, hi) for lo, hi in bounds]
+    with ThreadPoolExecutor(max_workers=min(threads, len(bounds))) as pool:
+        return list(pool.map(lambda b: fn(*b), bounds))
 
 
 def _as_points(name: str, a: Any, m: int | None = None) -> np.ndarray:
@@ -77,7 +109,7 @@ class RayScene:
     direction's length, as in Embree.
     """
 
-    def __init__(self, meshes: Sequence[Any]):
+    def __init__(self, meshes: Sequence[Any], threads: int = 0):
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
@@ -112,6 +144,9 @@ class RayScene:
         local = used - self.origin
         # Vertex magnitudes set Embree's error: offsets are never smaller than this.
         self.min_offset = RELATIVE_OFFSET * float(np.abs(local).max(initial=0.0))
+        self.threads = int(threads)  # 0: every core this process may use
+        self.rays_traced = 0  # rays handed to Embree so far (for stats)
+        self._count_lock = threading.Lock()
         self._embree = None
         if self.n_triangles:
             self._embree = rtcore_scene.EmbreeScene(robust=True)
@@ -162,7 +197,12 @@ class RayScene:
         d = np.ascontiguousarray(np.broadcast_to(dirs, (m, 3)).astype(np.float32))
         far = np.ascontiguousarray(np.minimum(np.broadcast_to(np.asarray(tfar, np.float64), (m,)),
                                               float(_EMBREE_FAR)).astype(np.float32))
+        self._count(m)
         return np.asarray(self._embree.run(o, d, dists=far, query="OCCLUDED")) != -1
+
+    def _count(self, n: int) -> None:
+        with self._count_lock:
+            self.rays_traced += int(n)
 
     # -- queries -------------------------------------------------------------------------------
 
@@ -174,8 +214,15 @@ class RayScene:
         if self._embree is None or not live.any():
             return out
         idx = np.flatnonzero(live)
-        hit = self._embree.run(o[idx], d[idx], dists=self._embree_far(span[idx]), query="OCCLUDED")
-        out[idx] = np.asarray(hit) != -1
+        self._count(idx.size)
+        far = self._embree_far(span[idx])
+        o, d = o[idx], d[idx]
+
+        def run(lo: int, hi: int) -> np.ndarray:
+            return np.asarray(self._embree.run(o[lo:hi], d[lo:hi], dists=far[lo:hi].copy(), query="OCCLUDED"))
+
+        hit = np.concatenate(parallel_slices(idx.size, self.threads, run))
+        out[idx] = hit != -1
         return out
 
     def intersect(self, origins: Any, dirs: Any, tnear: Any = 0.0, tfar: Any = np.inf) -> dict[str, np.ndarray]:
@@ -201,7 +248,16 @@ class RayScene:
         if self._embree is None or not live.any():
             return res
         idx = np.flatnonzero(live)
-        r = self._embree.run(o[idx], d[idx], dists=self._embree_far(span[idx]), query="INTERSECT", output=1)
+        self._count(idx.size)
+        far = self._embree_far(span[idx])
+        o, d = o[idx], d[idx]
+
+        def run(lo: int, hi: int) -> dict[str, np.ndarray]:
+            return self._embree.run(o[lo:hi], d[lo:hi], dists=far[lo:hi].copy(), query="INTERSECT", output=1)
+
+        parts = parallel_slices(idx.size, self.threads, run)
+        r = {key: np.concatenate([np.asarray(part[key]) for part in parts]) for key in ("primID", "geomID", "tfar",
+                                                                                         "u", "v")}
         gprim = np.asarray(r["primID"]).astype(np.int64)
         hit = (np.asarray(r["geomID"]) != -1) & (gprim >= 0)
         hidx, gp = idx[hit], gprim[hit]
