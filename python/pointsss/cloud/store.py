@@ -45,6 +45,9 @@ from .manifest import MANIFEST_NAME, finish_manifest, load_manifest
 CODECS = ("quantized", "lossless")
 COMPRESSORS = ("zstd", "lz4", "none")
 DEFAULT_CHUNKS_PER_SHARD = 32
+# Blosc levels: blosc's zstd level 2 is zstd level 3, half the time of level 5 for +1.7 % bytes
+# on a baked cloud (docs/performance.md, "Cloud store"); lz4's level barely matters
+CLEVEL = {"zstd": 2, "lz4": 5}
 
 POINT_ARRAYS = ("position", "normal", "area", "irradiance", "group")
 NODE_ARRAYS = ("node_lo", "node_hi", "node_centroid", "node_area", "node_irradiance", "node_group")
@@ -159,7 +162,7 @@ def _compressors(name: str) -> list[Any]:
 
     if name == "none":
         return [Crc32cCodec()]
-    return [BloscCodec(cname=name, clevel=5, shuffle=BloscShuffle.bitshuffle), Crc32cCodec()]
+    return [BloscCodec(cname=name, clevel=CLEVEL[name], shuffle=BloscShuffle.bitshuffle), Crc32cCodec()]
 
 
 def _counting_store(path: Path):
@@ -282,7 +285,7 @@ def _write_shards(array_dir: Path, q: np.ndarray, rows_per_chunk: int, chunks_pe
     import crc32c
     from numcodecs import Blosc
 
-    codec = None if compressor == "none" else Blosc(cname=compressor, clevel=5, shuffle=Blosc.BITSHUFFLE)
+    codec = None if compressor == "none" else Blosc(cname=compressor, clevel=CLEVEL[compressor], shuffle=Blosc.BITSHUFFLE)
     n = q.shape[0]
     n_inner = -(-n // rows_per_chunk)
     n_shards = -(-n_inner // chunks_per_shard)
