@@ -149,3 +149,16 @@ def test_make_profile(tmp_path):
     assert np.allclose(dp.mfp, ph.mean_free_path, rtol=1e-9)
     ph.profile_kind = "burley"  # physical coefficients into a Burley profile: same albedo as the dipole
     assert np.allclose(ph.make_profile().total_reflectance(), dp.total_reflectance(), rtol=1e-3)
+
+
+def test_textured_input_uses_its_fallback_and_says_so():
+    stage = scenes.make_stage()
+    mat = scenes.add_sss_material(stage, "/World/Looks/SSS", "standard_surface", color=(0.6, 0.4, 0.2))
+    tex = UsdShade.Shader.Define(stage, "/World/Looks/SSS/Tex")
+    tex.CreateIdAttr("ND_image_color3")
+    out = tex.CreateOutput("out", Sdf.ValueTypeNames.Color3f)
+    surf = UsdShade.Shader(stage.GetPrimAtPath("/World/Looks/SSS/Surface"))
+    surf.GetInput("subsurface_color").ConnectToSource(out)  # keeps its authored value as the fallback
+    m = read_sss_material(mat, 1, 1.0)
+    assert np.allclose(m.albedo, [0.6, 0.4, 0.2])
+    assert m.extra["textured_inputs"] == ["subsurface_color"]

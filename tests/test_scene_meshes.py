@@ -10,7 +10,7 @@ import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 import scenes
-from pointsss.errors import StageError
+from pointsss.errors import InputError, StageError
 from pointsss.scene import load_scene, open_stage
 
 
@@ -376,6 +376,10 @@ def test_bad_arguments():
     with pytest.raises(StageError, match="open stage"):
         load_scene(None, 1)
     assert load_scene(stage, Usd.TimeCode.Default()).meshes == []
+    with pytest.raises(InputError, match="time code must be a number"):
+        load_scene(stage, "frame one")
+    with pytest.raises(InputError, match="finite"):
+        load_scene(stage, float("nan"))
 
 
 def test_point_instancer_time_sampled_positions_held():

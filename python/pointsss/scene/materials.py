@@ -195,15 +195,25 @@ def _attr_value(prim, name: str, time):
     return attr.Get(time)
 
 
-def _input_value(shader, name: str, time):
-    """A shader input's value, following connections to other shaders'
-    authored defaults; None when unauthored."""
+def _input_value(shader, name: str, time, textured: list[str] | None = None):
+    """A shader input's value, following connections to interface inputs and
+    other shaders' authored values; None when unauthored. An input driven by
+    another node's output (a texture) has no single value: its own authored
+    value is used as the fallback, and its name is added to ``textured``."""
+    from pxr import UsdShade
+
     inp = shader.GetInput(name)
     if not inp:
         return None
     attrs = inp.GetValueProducingAttributes()
     if attrs:
-        v = attrs[0].Get(time)
+        src = attrs[0]
+        if UsdShade.Utils.GetType(src.GetName()) == UsdShade.AttributeType.Output:
+            if textured is not None:
+                textured.append(name)
+            attr = inp.GetAttr()
+            return attr.Get(time) if attr.HasAuthoredValue() else None
+        v = src.Get(time)
         if v is not None:
             return v
     return None
@@ -265,14 +275,15 @@ def read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | N
         sid = _shader_id(shader)
         spath = str(shader.GetPath())
         names = {i.GetBaseName() for i in shader.GetInputs()}
+        tex: list[str] = []
         if sid == STANDARD_SURFACE_ID or (not sid and "subsurface_scale" in names):
-            weight = _input_value(shader, "subsurface", time)
+            weight = _input_value(shader, "subsurface", time, tex)
             if weight is None or float(weight) <= 0.0:
                 continue
-            color = _vec(_input_value(shader, "subsurface_color", time))
-            radius = _vec(_input_value(shader, "subsurface_radius", time))
-            scale = _input_value(shader, "subsurface_scale", time)
-            ior = _input_value(shader, "specular_IOR", time)
+            color = _vec(_input_value(shader, "subsurface_color", time, tex))
+            radius = _vec(_input_value(shader, "subsurface_radius", time, tex))
+            scale = _input_value(shader, "subsurface_scale", time, tex)
+            ior = _input_value(shader, "specular_IOR", time, tex)
             color = np.ones(3) if color is None else color
             radius = np.ones(3) if radius is None else radius  # MaterialX defaults
             scale = 1.0 if scale is None else float(scale)
@@ -281,15 +292,15 @@ def read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | N
             return SSSMaterial(source="standard_surface", profile_kind=profile_override or "burley",
                                eta=_eta(eta_override, ior), albedo=_checked_input(color, spath, "subsurface_color"),
                                mfp=radius * scale, weight=float(weight), material_path=mpath,
-                               extra={"shader": spath})
+                               extra=_extra(spath, tex))
         if sid == OPENPBR_ID or (not sid and "subsurface_radius_scale" in names):
-            weight = _input_value(shader, "subsurface_weight", time)
+            weight = _input_value(shader, "subsurface_weight", time, tex)
             if weight is None or float(weight) <= 0.0:
                 continue
-            color = _vec(_input_value(shader, "subsurface_color", time))
-            radius = _input_value(shader, "subsurface_radius", time)
-            rscale = _vec(_input_value(shader, "subsurface_radius_scale", time))
-            ior = _input_value(shader, "specular_ior", time)
+            color = _vec(_input_value(shader, "subsurface_color", time, tex))
+            radius = _input_value(shader, "subsurface_radius", time, tex)
+            rscale = _vec(_input_value(shader, "subsurface_radius_scale", time, tex))
+            ior = _input_value(shader, "specular_ior", time, tex)
             color = np.array([0.8, 0.8, 0.8]) if color is None else color  # OpenPBR defaults
             radius = 1.0 if radius is None else float(radius)
             rscale = np.array([1.0, 0.5, 0.25]) if rscale is None else rscale
@@ -298,14 +309,14 @@ def read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | N
             return SSSMaterial(source="openpbr", profile_kind=profile_override or "burley",
                                eta=_eta(eta_override, ior), albedo=_checked_input(color, spath, "subsurface_color"),
                                mfp=radius * rscale, weight=float(weight), material_path=mpath,
-                               extra={"shader": spath})
+                               extra=_extra(spath, tex))
         if sid == PXR_SURFACE_ID or (not sid and "subsurfaceDmfp" in names):
-            gain = _input_value(shader, "subsurfaceGain", time)
+            gain = _input_value(shader, "subsurfaceGain", time, tex)
             if gain is None or float(gain) <= 0.0:
                 continue
-            color = _vec(_input_value(shader, "subsurfaceColor", time))
-            dmfp = _input_value(shader, "subsurfaceDmfp", time)
-            dcolor = _vec(_input_value(shader, "subsurfaceDmfpColor", time))
+            color = _vec(_input_value(shader, "subsurfaceColor", time, tex))
+            dmfp = _input_value(shader, "subsurfaceDmfp", time, tex)
+            dcolor = _vec(_input_value(shader, "subsurfaceDmfpColor", time, tex))
             color = np.array([0.830, 0.791, 0.753]) if color is None else color  # PxrSurface defaults
             dmfp = 10.0 if dmfp is None else float(dmfp)
             dcolor = np.array([0.851, 0.557, 0.395]) if dcolor is None else dcolor
@@ -314,8 +325,15 @@ def read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | N
             return SSSMaterial(source="pxr_surface", profile_kind=profile_override or "burley",
                                eta=_eta(eta_override, None), albedo=_checked_input(color, spath, "subsurfaceColor"),
                                mfp=mm_to_scene_units(dmfp * dcolor, meters_per_unit), weight=float(gain),
-                               material_path=mpath, extra={"shader": spath})
+                               material_path=mpath, extra=_extra(spath, tex))
     return None
+
+
+def _extra(shader_path: str, textured: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {"shader": shader_path}
+    if textured:
+        out["textured_inputs"] = sorted(set(textured))  # constant fallbacks used; textures are not read
+    return out
 
 
 def _eta(override, ior) -> float:

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from pointsss.errors import StageError
+from pointsss.errors import InputError, StageError
 from pointsss.scene import geometry as geo
 from pointsss.scene import subdiv as sd
 from pointsss.scene.materials import MaterialCache
@@ -111,7 +111,13 @@ def _time_code(time):
         return Usd.TimeCode.Default()
     if isinstance(time, Usd.TimeCode):
         return time
-    return Usd.TimeCode(float(time))
+    try:
+        t = float(time)
+    except (TypeError, ValueError):
+        raise InputError(f"time code must be a number (a frame), not {time!r}") from None
+    if not np.isfinite(t):
+        raise InputError(f"time code must be finite, not {t}")
+    return Usd.TimeCode(t)
 
 
 def _authored_normals(mesh, tc):
