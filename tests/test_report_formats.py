@@ -191,20 +191,32 @@ def test_what_changed_since_the_last_run(tmp_path: Path) -> None:
     make_fake_render(tmp_path, samples=(100_000, 100_000, 100_000))
     first = write_report(tmp_path, "json", stdout=io.StringIO())
     assert first["changes"] == [] and (tmp_path / "report.json").is_file()
-    # The shot is re-rendered at a higher density, with a fourth frame.
-    make_fake_render(tmp_path, frames=(1001, 1002, 1003, 1004), samples=(200_000, 100_000, 100_000, 50_000))
+    # A farm job adds a frame: nothing that was there changed, so nothing is reported as changed.
+    make_fake_render(tmp_path, frames=(1004,), samples=(50_000,))
+    assert write_report(tmp_path, "json", stdout=io.StringIO())["changes"] == []
+    # The shot is re-rendered, frame 1001 at twice the density; frame 1003 is gone.
+    for p in (tmp_path / "stats").glob("shot.1003.*"):
+        p.unlink()
+    make_fake_render(tmp_path, frames=(1001, 1002), samples=(200_000, 100_000))
     second = write_report(tmp_path, "json", stdout=io.StringIO())
     by_frame = {c["frame"]: c for c in second["changes"]}
-    assert by_frame[1004]["status"] == "new"
-    assert by_frame[1001]["status"] == "changed"
+    assert set(by_frame) == {1001, 1002, 1003}
+    assert by_frame[1003]["status"] == "removed"
+    assert by_frame[1002]["status"] in ("changed", "unchanged")  # new records with the same numbers (but peak RSS)
     assert by_frame[1001]["metrics"]["samples"] == {"previous": 100_000, "current": 200_000, "delta": 100_000, "relative": 1.0}
     assert by_frame[1001]["metrics"]["disk_bytes"]["delta"] == 14 * 100_000
+    assert by_frame[1002]["metrics"]["samples"]["delta"] == 0
     # Reporting again without a new render keeps the comparison with the run before.
     third = write_report(tmp_path, "json", stdout=io.StringIO())
-    assert third["changes"] == second["changes"]
+    assert [c for c in third["changes"] if c["status"] != "removed"] == [c for c in second["changes"] if c["status"] != "removed"]
     text = render_table(third, rich_terminal=False, file=io.StringIO())
-    assert "What changed since the last report" in text
+    assert "What changed since the last run" in text
     assert "+0.100 M points (+100.0 %)" in text
+    # Re-rendering frame 1001 once more compares it with the second run, not the first.
+    make_fake_render(tmp_path, frames=(1001,), samples=(300_000,))
+    fourth = write_report(tmp_path, "json", stdout=io.StringIO())
+    (ch,) = [c for c in fourth["changes"] if c["frame"] == 1001]
+    assert ch["metrics"]["samples"]["previous"] == 200_000 and ch["metrics"]["samples"]["current"] == 300_000
 
 
 def test_rich_table_on_a_terminal(tmp_path: Path) -> None:

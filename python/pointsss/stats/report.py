@@ -204,6 +204,7 @@ def frame_rows(records: list[tuple[Path, dict[str, Any]]], root: str | os.PathLi
             rendering_s, shading, nodes = 0.0, 0, 0
 
         peak = max(int(r["memory"].get("peak_rss_bytes", 0)) for _, r in recs)
+        digest = _digest(sorted(recs, key=lambda pr: str(pr[0])), base)
         image = _find_frame_image(shot, frame, recs, base)
         stages = sorted({r["stage"] for _, r in recs})
         rows.append({
@@ -222,6 +223,7 @@ def frame_rows(records: list[tuple[Path, dict[str, Any]]], root: str | os.PathLi
             "nodes_per_point": (nodes / shading) if shading else 0.0,
             "tiles": len(tile_recs),
             "records": len(recs),
+            "digest": digest,
             "image": str(image.relative_to(base)) if image is not None and image.is_relative_to(base) else (str(image) if image else None),
             "settings": _merged_settings(bake, tile_recs),
         })
@@ -276,29 +278,60 @@ def load_previous(root: str | os.PathLike[str]) -> dict[str, Any] | None:
     return prev
 
 
-def compare(current: Sequence[dict[str, Any]], previous: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per-frame deltas of the CHANGE_KEYS between two row lists; frames added or removed are flagged."""
-    prev_by = {(r["shot"], float(r["frame"])): r for r in previous}
-    cur_by = {(r["shot"], float(r["frame"])): r for r in current}
-    out = []
-    for key in sorted(set(prev_by) | set(cur_by)):
-        cur, prev = cur_by.get(key), prev_by.get(key)
-        entry: dict[str, Any] = {"shot": key[0], "frame": key[1]}
-        if prev is None:
-            entry["status"] = "new"
-        elif cur is None:
-            entry["status"] = "removed"
+def frame_key(row: dict[str, Any]) -> str:
+    return f"{row['shot']}|{float(row['frame'])!r}"
+
+
+def baselines(rows: Sequence[dict[str, Any]], previous: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
+    """Per frame, what it looked like in the last report that showed it different (its records changed since).
+
+    A frame whose records are the ones the previous report saw keeps that
+    report's baseline, so reporting twice, or a farm job adding frames one by
+    one, does not erase the comparison with the run before. A frame the
+    previous report did not have gets none.
+    """
+    if not previous:
+        return {}
+    prev_rows = {frame_key(r): r for r in previous.get("rows", []) if isinstance(r, dict) and "shot" in r and "frame" in r}
+    prev_base = previous.get("baselines") or {}
+    out: dict[str, dict[str, Any]] = {}
+    for row in rows:
+        k = frame_key(row)
+        p = prev_rows.get(k)
+        if p is None:
+            continue
+        if p.get("digest") == row["digest"]:
+            if isinstance(prev_base.get(k), dict):
+                out[k] = prev_base[k]
         else:
-            entry["status"] = "changed"
-            entry["metrics"] = {}
-            for k in CHANGE_KEYS:
-                a, b = float(prev.get(k, 0) or 0), float(cur.get(k, 0) or 0)
-                entry["metrics"][k] = {"previous": a, "current": b, "delta": b - a,
-                                       "relative": ((b - a) / a) if a else (0.0 if b == a else None)}
-            if all(m["delta"] == 0 for m in entry["metrics"].values()):
-                entry["status"] = "unchanged"
-        out.append(entry)
+            out[k] = {"created": previous.get("created"),
+                      "row": {key: p.get(key) for key in ("shot", "frame", "digest", *CHANGE_KEYS)}}
     return out
+
+
+def compare(rows: Sequence[dict[str, Any]], base: dict[str, dict[str, Any]],
+            previous: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """Per-frame deltas of the CHANGE_KEYS against each frame's baseline; frames gone since ``previous`` are flagged."""
+    out = []
+    for row in rows:
+        b = base.get(frame_key(row))
+        if b is None:
+            continue
+        prev = b["row"]
+        entry: dict[str, Any] = {"shot": row["shot"], "frame": row["frame"], "since": b.get("created"),
+                                 "status": "changed", "metrics": {}}
+        for k in CHANGE_KEYS:
+            x, y = float(prev.get(k, 0) or 0), float(row.get(k, 0) or 0)
+            entry["metrics"][k] = {"previous": x, "current": y, "delta": y - x,
+                                   "relative": ((y - x) / x) if x else (0.0 if y == x else None)}
+        if all(m["delta"] == 0 for m in entry["metrics"].values()):
+            entry["status"] = "unchanged"
+        out.append(entry)
+    current = {frame_key(r) for r in rows}
+    for p in (previous or {}).get("rows", []):
+        if isinstance(p, dict) and "shot" in p and "frame" in p and frame_key(p) not in current:
+            out.append({"shot": p["shot"], "frame": p["frame"], "since": previous.get("created"), "status": "removed"})
+    return sorted(out, key=lambda e: (e["shot"], float(e["frame"])))
 
 
 # --------------------------------------------------------------------------- closed-form checks
@@ -366,9 +399,8 @@ def build_report(root: str | os.PathLike[str], *, previous: dict[str, Any] | Non
     """The report dict of every Stats.1 record under ``root``.
 
     ``previous`` (a Report.1 dict) is what "changed since the last run" compares
-    against; by default it is ``root``/report.json when present. A report.json
-    that already describes exactly these records keeps its own baseline, so that
-    re-running the report does not erase the comparison.
+    against; by default it is ``root``/report.json when present (see
+    ``baselines`` for how each frame's baseline is kept).
     """
     base = Path(root)
     records = collect_records(base)
@@ -376,13 +408,7 @@ def build_report(root: str | os.PathLike[str], *, previous: dict[str, Any] | Non
     digest = _digest(records, base)
     if previous is None and use_previous_file:
         previous = load_previous(base)
-    baseline = None
-    if previous is not None:
-        if previous.get("digest") == digest:
-            baseline = previous.get("baseline")
-        else:
-            baseline = {"created": previous.get("created"), "rows": previous.get("rows", []),
-                        "totals": previous.get("totals", {})}
+    base_rows = baselines(rows, previous)
     shots = sorted({r["shot"] for r in rows})
     report: dict[str, Any] = {
         "schema": REPORT_SCHEMA,
@@ -398,8 +424,8 @@ def build_report(root: str | os.PathLike[str], *, previous: dict[str, Any] | Non
         "digest": digest,
         "versions": _versions(records),
         "checks": closed_form_checks(rows, base),
-        "baseline": baseline,
-        "changes": compare(rows, baseline["rows"]) if baseline else [],
+        "baselines": base_rows,
+        "changes": compare(rows, base_rows, previous),
     }
     return report
 
@@ -500,10 +526,10 @@ def _delta_text(key: str, m: dict[str, Any]) -> str:
 
 
 def change_cells(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    header = ["Shot", "Frame", "Status"] + [COLUMN_BY_KEY[k].header + " Δ" for k in CHANGE_KEYS]
+    header = ["Shot", "Frame", "Status", "Since"] + [COLUMN_BY_KEY[k].header + " Δ" for k in CHANGE_KEYS]
     body = []
     for ch in report["changes"]:
-        cells = [ch["shot"], _frame_label(ch["frame"]), ch["status"]]
+        cells = [ch["shot"], _frame_label(ch["frame"]), ch["status"], str(ch.get("since") or "-")]
         if "metrics" in ch:
             cells += [_delta_text(k, ch["metrics"][k]) for k in CHANGE_KEYS]
         else:
@@ -513,8 +539,7 @@ def change_cells(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
 
 
 def _changes_intro(report: dict[str, Any]) -> str:
-    when = (report.get("baseline") or {}).get("created") or "an earlier run"
-    return f"What changed since the last report ({when}):"
+    return "What changed since the last run (each frame against the last report that showed it before it changed):"
 
 
 def render_table(report: dict[str, Any], *, rich_terminal: bool | None = None, file: Any = None) -> str:
