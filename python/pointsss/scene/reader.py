@@ -160,7 +160,6 @@ def _corner_normals(vals, interp, corners, face, tris, counts):
 
 
 def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
-    prim = mesh.GetPrim()
     pts = mesh.GetPointsAttr().Get(tc)
     if pts is None or len(pts) == 0:
         raise _Skip("no points")
@@ -226,7 +225,6 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
         if authored is not None:
             authored = authored[:, [0, 2, 1]]
     info["small_faces"] = small
-    del prim
     return _LocalMesh(points, tris, authored, info)
 
 
