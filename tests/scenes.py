@@ -2,7 +2,8 @@
 
 Import from a test as ``from scenes import make_plane_stage`` (pytest puts
 tests/ on sys.path) or ``from tests.scenes import ...``. Every function writes
-only where it is told; stages are built with pxr only, nothing from pointsss.
+only where it is told; stages are built with pxr only (catmull_clark_limit_area
+alone uses pointsss.scene.subdiv).
 
 Conventions: scene units, ``upAxis`` Z by default so that a plane at z = 0
 faces +Z and a default camera (looking down -Z) sees it from above. Meshes get
@@ -449,3 +450,106 @@ def make_two_group_stage(path: str | os.PathLike, *, size: float = 4.0, gap: flo
     add_camera(stage, "/World/Camera", position=(0.0, 0.0, 20.0))
     stage.GetRootLayer().Save()
     return str(path)
+
+
+# ---------------------------------------------------------------------------
+# production-style stages (payloads, variants, instancing, subdivision)
+
+
+def make_variant_shot(directory: str | os.PathLike, *, selection: str = "big",
+                      sizes: dict[str, float] | None = None, offset: Vec3 = (0.0, 0.0, 3.0)) -> str:
+    """Write asset.usda, set.usda and shot.usda under ``directory`` and
+    return the shot's path.
+
+    asset.usda: /Asset with variant set "size" (default {"small": 1, "big": 4}),
+    each variant an SSS plane /Asset/Geo_<name> of that side, facing +Z; the
+    asset's own selection is "small". set.usda payloads the asset on
+    /World/Holder. shot.usda references set.usda's /World/Holder as
+    /World/Hero, translated by ``offset``, and selects ``selection``. A sun
+    from +Z and a camera at z = 20 looking down are in the shot.
+    """
+    d = os.fspath(directory)
+    sizes = sizes or {"small": 1.0, "big": 4.0}
+    stage = make_stage(os.path.join(d, "asset.usda"))
+    asset = UsdGeom.Xform.Define(stage, "/Asset")
+    stage.SetDefaultPrim(asset.GetPrim())
+    mat = add_sss_material(stage, "/Asset/Looks/SSS", "standard_surface")
+    vset = asset.GetPrim().GetVariantSets().AddVariantSet("size")
+    for name, size in sizes.items():
+        vset.AddVariant(name)
+        vset.SetVariantSelection(name)
+        with vset.GetVariantEditContext():
+            add_plane(stage, f"/Asset/Geo_{name}", size, material=mat)
+    vset.SetVariantSelection(next(iter(sizes)))
+    stage.GetRootLayer().Save()
+    set_stage = make_stage(os.path.join(d, "set.usda"))
+    set_stage.DefinePrim("/World/Holder", "Xform").GetPayloads().AddPayload("./asset.usda")
+    set_stage.GetRootLayer().Save()
+    shot = make_stage(os.path.join(d, "shot.usda"))
+    hero = shot.DefinePrim("/World/Hero", "Xform")
+    hero.GetReferences().AddReference("./set.usda", "/World/Holder")
+    hero.GetVariantSets().GetVariantSet("size").SetVariantSelection(selection)
+    _set_translate(UsdGeom.Xformable(hero), offset)
+    add_distant_light(shot, "/World/Sun")
+    add_camera(shot, "/World/Camera", position=(0.0, 0.0, 20.0))
+    shot.GetRootLayer().Save()
+    return os.path.join(d, "shot.usda")
+
+
+#: where make_instancing_stage puts its instances (world positions of each instance's origin)
+NATIVE_INSTANCE_OFFSETS = ((0.0, 0.0, 0.0), (10.0, 0.0, 0.0), (0.0, 20.0, 5.0))
+POINT_INSTANCE_POSITIONS = ((-10.0, -10.0, 0.0), (-5.0, -10.0, 0.0), (-10.0, -5.0, 0.0), (-5.0, -5.0, 0.0))
+
+
+def make_instancing_stage(path: str | os.PathLike, *, size: float = 1.0) -> str:
+    """Save a stage with 3 native instances /World/Rock{0,1,2} of a class
+    prototype holding an SSS plane "Geo" (side ``size``), at
+    NATIVE_INSTANCE_OFFSETS, and a PointInstancer /World/Scatter with 4
+    instances of an SSS plane prototype at POINT_INSTANCE_POSITIONS. The
+    meshes read as /World/Rock<i>/Geo and /World/Scatter[<i>]/Pebble. Every
+    plane faces +Z; a sun from +Z lights them."""
+    stage = make_stage(path)
+    mat = add_sss_material(stage, "/World/Looks/SSS", "standard_surface")
+    protos = stage.DefinePrim("/World/Protos", "Xform")
+    protos.SetSpecifier(Sdf.SpecifierClass)
+    rock = stage.DefinePrim("/World/Protos/Rock", "Xform")
+    add_plane(stage, "/World/Protos/Rock/Geo", size, material=mat)
+    for i, off in enumerate(NATIVE_INSTANCE_OFFSETS):
+        p = stage.DefinePrim(f"/World/Rock{i}", "Xform")
+        p.GetInherits().AddInherit(rock.GetPath())
+        p.SetInstanceable(True)
+        _set_translate(UsdGeom.Xformable(p), off)
+    inst = UsdGeom.PointInstancer.Define(stage, "/World/Scatter")
+    add_plane(stage, "/World/Scatter/Protos/Pebble", size, material=mat)
+    inst.CreatePrototypesRel().SetTargets([Sdf.Path("/World/Scatter/Protos/Pebble")])
+    inst.CreateProtoIndicesAttr(Vt.IntArray([0] * len(POINT_INSTANCE_POSITIONS)))
+    inst.CreatePositionsAttr(Vt.Vec3fArray([Gf.Vec3f(*map(float, p)) for p in POINT_INSTANCE_POSITIONS]))
+    add_distant_light(stage, "/World/Sun")
+    stage.GetRootLayer().Save()
+    return str(path)
+
+
+def make_subdiv_cube_stage(path: str | os.PathLike, *, size: float = 2.0, scheme: str | None = None,
+                           form: str = "standard_surface") -> str:
+    """Save a stage with an SSS cube cage /World/Cube whose subdivisionScheme
+    is left unauthored (USD's default, catmullClark) unless ``scheme`` is given,
+    lit by a sun from +Z."""
+    stage = make_stage(path)
+    mat = add_sss_material(stage, "/World/Looks/SSS", form)
+    add_box(stage, "/World/Cube", size, subdivision_scheme=scheme, material=mat)
+    add_distant_light(stage, "/World/Sun")
+    stage.GetRootLayer().Save()
+    return str(path)
+
+
+def catmull_clark_limit_area(size: float = 2.0, level: int = 6) -> float:
+    """The limit-surface area of a Catmull-Clark cube cage of side ``size``,
+    by dense refinement (level 6 is within 0.02 % of level 8)."""
+    from pointsss.scene import subdiv
+
+    p, c, i = box_arrays(size)
+    m = subdiv.refine(subdiv.Polygons(p, c, i), subdiv.CATMULL_CLARK, level)
+    corners, _ = subdiv.fan_triangles(m.counts, m.indices)
+    t = m.indices[corners]
+    q = m.points
+    return float(0.5 * np.linalg.norm(np.cross(q[t[:, 1]] - q[t[:, 0]], q[t[:, 2]] - q[t[:, 0]]), axis=1).sum())

@@ -441,3 +441,13 @@ def test_concave_polygons_triangulated_without_folds():
         assert len(m.triangles) == ntri
         assert np.allclose(_face_normals(m), [0, 0, 1]), name
         assert m.triangle_areas().sum() == pytest.approx(area), name
+
+
+def test_instancing_helper_stage(tmp_path):
+    scene = load_scene(open_stage(scenes.make_instancing_stage(tmp_path / "i.usda")), 1)
+    ms = _by_path(scene)
+    for i, off in enumerate(scenes.NATIVE_INSTANCE_OFFSETS):
+        assert np.allclose(ms[f"/World/Rock{i}/Geo"].points.mean(axis=0), off)
+    for i, pos in enumerate(scenes.POINT_INSTANCE_POSITIONS):
+        assert np.allclose(ms[f"/World/Scatter[{i}]/Pebble"].points.mean(axis=0), pos)
+    assert len(ms) == 7 and len(scene.groups()) == 7

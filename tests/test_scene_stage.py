@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,38 +14,8 @@ from pointsss.errors import NotFoundError, StageError
 from pointsss.scene import load_scene, open_stage
 
 
-def _asset(path):
-    """An asset layer /Asset with a variant set "size" = small | big; each
-    variant holds an SSS plane of a different size, named after the variant."""
-    stage = scenes.make_stage(path)
-    asset = UsdGeom.Xform.Define(stage, "/Asset")
-    stage.SetDefaultPrim(asset.GetPrim())
-    mat = scenes.add_sss_material(stage, "/Asset/Looks/SSS", "standard_surface")
-    vset = asset.GetPrim().GetVariantSets().AddVariantSet("size")
-    for name, size in (("small", 1.0), ("big", 4.0)):
-        vset.AddVariant(name)
-        vset.SetVariantSelection(name)
-        with vset.GetVariantEditContext():
-            scenes.add_plane(stage, f"/Asset/Geo_{name}", size, material=mat)
-    vset.SetVariantSelection("small")
-    stage.GetRootLayer().Save()
-
-
-def _shot(tmp_path, selection="big"):
-    """shot.usda references set.usda, which payloads asset.usda; the shot
-    selects ``selection`` on the referenced asset."""
-    _asset(tmp_path / "asset.usda")
-    set_stage = scenes.make_stage(tmp_path / "set.usda")
-    holder = set_stage.DefinePrim("/World/Holder", "Xform")
-    holder.GetPayloads().AddPayload("./asset.usda")
-    set_stage.GetRootLayer().Save()
-    shot = scenes.make_stage(tmp_path / "shot.usda")
-    ref = shot.DefinePrim("/World/Hero", "Xform")
-    ref.GetReferences().AddReference("./set.usda", "/World/Holder")
-    ref.GetVariantSets().GetVariantSet("size").SetVariantSelection(selection)
-    UsdGeom.Xformable(ref).AddTranslateOp().Set((0.0, 0.0, 3.0))
-    shot.GetRootLayer().Save()
-    return tmp_path / "shot.usda"
+def _shot(directory, selection="big"):
+    return Path(scenes.make_variant_shot(directory, selection=selection))
 
 
 def _areas(scene):

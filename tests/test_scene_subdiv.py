@@ -201,3 +201,14 @@ def test_tracked_edges_match_recomputed(scheme):
         rank = np.empty_like(order)
         rank[order] = np.arange(len(order))
         assert np.array_equal(rank[e_c], e2)
+
+
+def test_subdiv_cube_helper_stage(tmp_path):
+    from pointsss.scene import open_stage
+
+    stage = open_stage(scenes.make_subdiv_cube_stage(tmp_path / "c.usda"))
+    m = load_scene(stage, 1, subdiv_level=3).meshes[0]
+    assert m.is_sss and m.info["subdivision_scheme"] == "catmullClark"
+    assert m.triangle_areas().sum() == pytest.approx(scenes.catmull_clark_limit_area(), rel=0.02)
+    assert scenes.catmull_clark_limit_area(level=6) == pytest.approx(scenes.catmull_clark_limit_area(level=7),
+                                                                      rel=2e-4)
