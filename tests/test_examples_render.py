@@ -86,6 +86,11 @@ def test_plane_examples_match_their_closed_form(name: str, tmp_path: Path) -> No
     text = render_table(report, rich_terminal=False, file=io.StringIO())
     assert "closed form check" in text and "measured" in text
     if name == "lit_plane":
+        # The HTML report of a real render: a thumbnail and the sss_nodes heat map from the frame EXR.
+        from pointsss.stats.report import frame_images
+
+        (images,) = frame_images(report, tmp_path)
+        assert images["thumbnail"] and images["heat_map"] and images["notes"] == []
         # The lit plane is uniform: every pixel, not only the window's mean, is the closed form.
         rgba, _ = read_exr_channels(tmp_path / f"{name}.0001.exr", ("R", "G", "B", "A"))
         rel = np.abs(rgba[..., :3] / np.asarray(check["closed_form"]) - 1.0)
