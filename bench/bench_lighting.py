@@ -47,14 +47,24 @@ def ground() -> MeshInstance:
     return MeshInstance("/ground", p, np.array([[0, 1, 2], [0, 2, 3]], np.int32), np.zeros((2, 3, 3), np.float32))
 
 
+CPU_TIMES: list[float] = []  # CPU seconds of the last timed() call, per repeat
+
+
 def timed(fn, repeats: int):
-    times = []
+    times, cpu = [], []
     out = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         out = fn()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    CPU_TIMES[:] = cpu
     return np.array(times), out
+
+
+def cpu_rate(n: float) -> str:
+    mean, sd = rate(n, np.array(CPU_TIMES))
+    return f"{mean / 1e6:.2f} ± {sd / 1e6:.2f}"
 
 
 def rate(n: float, times: np.ndarray) -> tuple[float, float]:
@@ -90,13 +100,15 @@ def main() -> int:
     print(f"machine: {machine()}")
     print(f"command: python bench/bench_lighting.py --points {args.points} --repeats {args.repeats} "
           f"--samples {args.samples} --sampled-points {args.sampled_points}")
+    print(f"load average at start (1, 5, 15 min): {', '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    print(f"threads: {len(os.sched_getaffinity(0))} (all available); rates: wall-clock, and per CPU-second in []")
     print(f"scene: sphere {sphere.triangles.shape[0]} triangles + ground plane; spacing {spacing:.3e}")
 
     sample_surface([sphere], spacing, seed=1)  # warm-up: page in the arrays once
     t_s, smp = timed(lambda: sample_surface([sphere], spacing, seed=1), args.repeats)
     n = len(smp)
     mean, sd = rate(n, t_s)
-    print(f"sampling: {n} points, {mean / 1e6:.2f} ± {sd / 1e6:.2f} M points/s")
+    print(f"sampling: {n} points, {mean / 1e6:.2f} ± {sd / 1e6:.2f} M points/s [{cpu_rate(n)} per CPU-s]")
 
     t_b, scene = timed(lambda: RayScene([sphere, ground()]), max(1, args.repeats // 2))
     print(f"ray scene build: {t_b.mean():.3f} ± {t_b.std():.3f} s")
@@ -121,7 +133,7 @@ def main() -> int:
     pts, nrm = smp.positions, smp.normals
     rng = np.random.default_rng(0)
     sub = rng.choice(n, size=min(args.error_points, n), replace=False)
-    print(f"{'light':<20} {'M points lit/s':>18} {'M shadow rays/s':>18} {'E rel. RMS err':>15}")
+    print(f"{'light':<20} {'M points lit/s':>14} {'[per CPU-s]':>14} {'M shadow rays/s':>16} {'E rel. RMS err':>15}")
     figures = {}
     for name, light, spp in cases:
         rig = LightRig([light])
@@ -132,6 +144,7 @@ def main() -> int:
         rays = (scene.rays_traced - before) / args.repeats  # rays traced per run (facing samples only)
         pm, ps = rate(k, t)
         rm, rs = rate(rays, t)
+        per_cpu = cpu_rate(k)
         if spp > 1:
             ref = rig.irradiance(pts[sub], nrm[sub], 1.4, scene, samples=1024)[:, 0].astype(np.float64)
             est = rig.irradiance(pts[sub], nrm[sub], 1.4, scene, samples=spp)[:, 0].astype(np.float64)
@@ -139,13 +152,16 @@ def main() -> int:
         else:
             err = 0.0
         figures[name] = (pm, ps)
-        print(f"{name:<20} {pm / 1e6:>10.2f} ± {ps / 1e6:<5.2f} {rm / 1e6:>10.2f} ± {rs / 1e6:<5.2f} {err:>14.2e}")
+        print(f"{name:<20} {pm / 1e6:>7.2f} ± {ps / 1e6:<5.2f} [{per_cpu:>11}] {rm / 1e6:>8.2f} ± {rs / 1e6:<5.2f} "
+              f"{err:>14.2e}")
 
     rig = LightRig([cases[0][1]])
     t_all, _ = timed(lambda: rig.irradiance(*(lambda s: (s.positions, s.normals))(sample_surface([sphere], spacing, 1)),
                                              1.4, scene), args.repeats)
     m_all, s_all = rate(n, t_all)
-    print(f"sampled + lit (distant angle 0): {m_all / 1e6:.2f} ± {s_all / 1e6:.2f} M points/s")
+    print(f"sampled + lit (distant angle 0): {m_all / 1e6:.2f} ± {s_all / 1e6:.2f} M points/s "
+          f"[{cpu_rate(n)} per CPU-s]")
+    print(f"load average at end (1, 5, 15 min): {', '.join(f'{x:.1f}' for x in os.getloadavg())}")
     return 0
 
 
