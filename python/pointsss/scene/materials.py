@@ -365,6 +365,7 @@ class MaterialCache:
         self.time = time
         self.meters_per_unit = meters_per_unit
         self._by_path: dict[str, SSSMaterial | None] = {}
+        self._by_prim: dict[str, tuple[SSSMaterial | None, str | None]] = {}
 
     def bound_material_path(self, prim) -> str | None:
         from pxr import UsdShade
@@ -377,10 +378,15 @@ class MaterialCache:
         """(SSS material or None, bound material path or None)."""
         from pxr import UsdShade
 
+        key = str(prim.GetPath())
+        if key in self._by_prim:  # point-instancer prototypes are asked once per instance
+            return self._by_prim[key]
         path = self.bound_material_path(prim)
         if path is None:
+            self._by_prim[key] = (None, None)
             return None, None
         if path not in self._by_path:
             mat = UsdShade.Material(prim.GetStage().GetPrimAtPath(path))
             self._by_path[path] = read_sss_material(mat, self.time, self.meters_per_unit)
+        self._by_prim[key] = (self._by_path[path], path)
         return self._by_path[path], path

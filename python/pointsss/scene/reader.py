@@ -102,6 +102,28 @@ class _LocalMesh:
     triangles: np.ndarray   # (T,3) i64, CCW from the front in local space
     normals: np.ndarray | None  # (T,3,3) authored per-corner normals (local) or None: compute smooth
     info: dict[str, Any]
+    _similar: tuple | None = None  # (triangles, unit corner normals, dropped) in local space, computed once
+
+    def similar_parts(self):
+        """What every similarity transform (rotation, uniform scale, mirror,
+        translation) of this mesh shares: which triangles are degenerate, and
+        the corner normals up to that rotation. Computed once, for instancing."""
+        if self._similar is None:
+            tris = self.triangles
+            fn = geo.face_normals(self.points, tris)
+            bad = geo.degenerate_mask(self.points, tris, fn)
+            normals = self.normals
+            if bad.any():
+                tris, fn = tris[~bad], fn[~bad]
+                normals = None if normals is None else normals[~bad]
+            if len(tris) == 0:
+                corner = None
+            elif normals is None:
+                corner = geo.smooth_corner_normals(self.points, tris, fn)
+            else:
+                corner = geo.normalize(normals, np.repeat(geo.normalize(fn)[:, None, :], 3, axis=1))
+            self._similar = (tris, corner, int(np.count_nonzero(bad)))
+        return self._similar
 
 
 def _time_code(time):
@@ -228,9 +250,29 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
     return _LocalMesh(points, tris, authored, info)
 
 
+def _is_similarity(a: np.ndarray) -> bool:
+    """True for a 3×3 (row-vector) matrix that is a rotation times a uniform,
+    non-zero scale, possibly mirrored."""
+    det = abs(float(np.linalg.det(a)))
+    if not np.isfinite(det) or det < 1e-300:
+        return False
+    s2 = det ** (2.0 / 3.0)
+    return bool(np.allclose(a @ a.T, s2 * np.eye(3), rtol=0.0, atol=1e-9 * s2))
+
+
 def _finish(local: _LocalMesh, m: np.ndarray):
     """World points, triangles, per-corner normals and the dropped count."""
     points = geo.transform_points(local.points, m)
+    a = m[:3, :3]
+    if _is_similarity(a):
+        # angles and area ratios are kept: reuse the local degenerate test and normals
+        tris, corner, dropped = local.similar_parts()
+        if corner is None:
+            return points, tris, None, dropped
+        corner_n = geo.normalize((corner.reshape(-1, 3) @ a)).reshape(corner.shape)
+        if np.linalg.det(a) < 0.0:  # a mirror swaps front and back of the winding
+            tris, corner_n = tris[:, [0, 2, 1]], corner_n[:, [0, 2, 1]]
+        return points, tris, corner_n.astype(np.float32), dropped
     tris = local.triangles
     normals = local.normals
     if np.linalg.det(m[:3, :3]) < 0.0:  # a mirror swaps front and back of the winding
