@@ -336,3 +336,12 @@ def test_same_irradiance_whatever_the_thread_count():
     h2, h1 = scene.intersect(pts, d), single.intersect(pts, d)
     for key in ("t", "mesh", "prim", "u", "v", "ng"):
         np.testing.assert_array_equal(h2[key], h1[key])
+
+
+def test_mirrored_area_light_still_shines_along_its_minus_z():
+    mirror = at(0, 0, 3)
+    mirror[0, 0] = -1.0  # scale x by −1: cross(width, height) flips, the emission side must not
+    for kind in ("rect", "disk"):
+        plain = LightRig([Light(kind, [1.0] * 3, at(0, 0, 3))]).irradiance(ORIGIN, UP, 1.0, samples=64)[0, 0]
+        flipped = LightRig([Light(kind, [1.0] * 3, mirror)]).irradiance(ORIGIN, UP, 1.0, samples=64)[0, 0]
+        assert plain > 0 and flipped == pytest.approx(plain, rel=1e-2)

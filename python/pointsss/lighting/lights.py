@@ -415,7 +415,10 @@ class LightRig:
                 area = math.pi * np.linalg.norm(np.cross(ex, ey))
             if area == 0.0:
                 return out
-            n_l = _unit(np.cross(ex, ey))  # local +Z; the light shines along -Z
+            # the emitter plane's normal on the side of local +Z (the light shines along -Z, mirrored or not)
+            n_l = _unit(np.cross(ex, ey))
+            if float(n_l @ (np.array([0.0, 0.0, 1.0]) @ M3)) < 0:
+                n_l = -n_l
             radiance = light.rgb / (area * mpu2) if light.normalize else light.rgb
             idx = np.flatnonzero(facing & (((p - T) @ n_l) < 0))
             if idx.size == 0:
