@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -53,6 +54,7 @@ def test_plane_bake_counts_areas_and_closed_form_irradiance(tmp_path):
     # the sidecar points at the store and names the manifest
     side = read_sidecar(tmp_path / "cloud")
     assert side["manifestId"] == m["id"] and side["frame"] == 1001.0
+    assert os.path.samefile(side["stage"], stage) and side["stageAsGiven"] == stage
     assert side["groups"][0]["prims"] == ["/World/Plane"]
 
 

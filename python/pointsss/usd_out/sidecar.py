@@ -6,7 +6,8 @@ A pipeline finds a frame's bake through USD by opening that layer. Its
     asset    pointsss:cloud         @./@                 the store (relative to the layer)
     asset    pointsss:manifest      @./manifest.json@
     string   pointsss:manifestId    content hash of the manifest
-    asset    pointsss:stage         the stage as given to the bake
+    asset    pointsss:stage         the stage (absolute when it was a file path)
+    string   pointsss:stageAsGiven  the stage path as given to the bake
     string   pointsss:stageHash
     double   pointsss:frame, pointsss:timeCode
     string   pointsss:codec;  int64 pointsss:points
@@ -59,7 +60,12 @@ def sidecar_text(manifest: dict[str, Any]) -> str:
     attr(prim, "cloud", Sdf.ValueTypeNames.Asset, Sdf.AssetPath("./"))
     attr(prim, "manifest", Sdf.ValueTypeNames.Asset, Sdf.AssetPath("./manifest.json"))
     attr(prim, "manifestId", Sdf.ValueTypeNames.String, manifest["id"])
-    attr(prim, "stage", Sdf.ValueTypeNames.Asset, Sdf.AssetPath(manifest["stage"]["path"]))
+    # a stage given as a file path relative to the bake's working directory would resolve against
+    # this layer's folder instead: record it absolute, and the path as given beside it
+    given = manifest["stage"]["path"]
+    stage_asset = os.path.abspath(given) if given and os.path.isfile(given) else given
+    attr(prim, "stage", Sdf.ValueTypeNames.Asset, Sdf.AssetPath(stage_asset))
+    attr(prim, "stageAsGiven", Sdf.ValueTypeNames.String, given)
     attr(prim, "stageHash", Sdf.ValueTypeNames.String, manifest["stage"].get("hash") or "")
     attr(prim, "frame", Sdf.ValueTypeNames.Double, float(manifest["frame"]))
     attr(prim, "timeCode", Sdf.ValueTypeNames.Double, float(manifest["time_code"]))
