@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     for w in result.warnings:
         print(f"pointsss bake: warning: {w}", file=sys.stderr)
     if not args.quiet:
-        table = Table(title=f"bake {args.stage} frame {args.frame:g} -> {args.out}")
+        table = Table(title=f"bake {args.stage} frame {args.frame:g} -> {args.out}", show_header=False)
         table.add_column("")
         table.add_column("", justify="right")
         for k, v in summary_rows(result.stats):

@@ -184,6 +184,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
         # spacing is only known after the materials are read, so the scene's default level is used
         scene = load_scene(stage, time_code, purposes=purposes, subdiv_level=subdiv_level, spacing=spacing)
         _degenerate_sss(stage, scene, time_code)
+    report("scene", 1.0, f"{len(scene.meshes)} meshes")
     for s in scene.skipped:
         if s.get("dropped_triangles"):
             warnings.append(f"{s['prim']}: {s['reason']}")
