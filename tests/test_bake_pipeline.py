@@ -189,3 +189,23 @@ def test_frame_outside_the_time_range_is_held_with_a_warning(tmp_path):
     assert mid.warnings == []
     assert np.allclose(open_cloud(mid.path).load().positions[:, 2], 2.5)
     assert json.loads((tmp_path / "mid" / "manifest.json").read_text())["time_code"] == 1005.5
+
+
+def test_occluder_casts_its_shadow_into_the_cloud(tmp_path):
+    from scenes import make_occluded_plane_stage
+
+    stage = make_occluded_plane_stage(tmp_path / "occluded.usda", size=10.0, box_size=2.0, box_height=2.0,
+                                      camera=False)
+    res = pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.1)
+    cloud = open_cloud(res.path).load()
+    assert res.manifest["groups"][0]["prims"] == ["/World/Plane"]  # the box occludes, it is not baked
+    assert any(s["prim"] == "/World/Occluder" and "occluder" in s["reason"] for s in res.stats["skipped"])
+    p = cloud.positions
+    under = np.all(np.abs(p[:, :2]) < 0.95, axis=1)
+    clear = np.any(np.abs(p[:, :2]) > 1.05, axis=1)
+    eta = res.manifest["groups"][0]["material"]["eta"]
+    assert np.all(cloud.irradiance[under] == 0)
+    np.testing.assert_allclose(cloud.irradiance[clear], float(fresnel_transmittance(eta, 1.0)), rtol=1e-3)
+    # the shadow's area is the box's footprint
+    dark = float(cloud.areas[np.all(cloud.irradiance == 0, axis=1)].astype(np.float64).sum())
+    assert abs(dark - 4.0) < 0.25
