@@ -209,3 +209,23 @@ def test_occluder_casts_its_shadow_into_the_cloud(tmp_path):
     # the shadow's area is the box's footprint
     dark = float(cloud.areas[np.all(cloud.irradiance == 0, axis=1)].astype(np.float64).sum())
     assert abs(dark - 4.0) < 0.25
+
+
+def test_a_failed_bake_leaves_no_cloud_and_keeps_the_old_one(tmp_path, monkeypatch):
+    import pointsss.usd_out.sidecar as sidecar
+
+    stage = make_plane_stage(tmp_path / "plane.usda", size=2.0, camera=False)
+    old = pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.2)
+
+    def broken(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(sidecar, "write_sidecar", broken)
+    with pytest.raises(OSError):
+        pointsss.bake(stage, 1, tmp_path / "new", spacing=0.2)
+    with pytest.raises(OSError):
+        pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.1)
+    assert not (tmp_path / "new").exists()
+    assert open_cloud(tmp_path / "cloud").manifest["id"] == old.manifest["id"]
+    assert load_stats(tmp_path / "cloud" / "bake.stats.json") == old.stats
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cloud", "plane.usda"]

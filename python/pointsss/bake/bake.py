@@ -303,17 +303,24 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     man["software"] = {"pointsss": __version__, **{k: v for k, v in rec.record()["versions"].items()}}
 
     report("store_write", 0.0, str(out))
-    with rec.phase("store_write"):
-        manifest = write_cloud(out, cloud, man, codec=codec)
-        write_sidecar(out, manifest)
-    report("store_write", 1.0, f"{manifest['store']['bytes_on_disk']} bytes")
-
     rec.count("samples", n)
     rec.memory["cloud_bytes"] = int(cloud.nbytes)
-    rec.disk["bytes_on_disk"] = int(manifest["store"]["bytes_on_disk"])
-    rec.disk["chunks_total"] = int(manifest["counts"]["chunks"])
-    rec.settings.update({"manifest_id": manifest["id"], "warnings": warnings,
-                         "wall_s_total": time.perf_counter() - t0})
     rec.outputs = [str(out), str(out / "pointsss.usda")]
-    stats = rec.write(out / STATS_NAME)
+    written: dict[str, Any] = {}
+    w0, c0 = time.perf_counter(), time.process_time()
+
+    def finalize(tmp: Path, manifest: dict[str, Any]) -> None:
+        # the sidecar and the stats go in before the store is renamed into place, so that a
+        # bake killed at any point leaves all of CLOUD or none of it
+        write_sidecar(tmp, manifest)
+        rec.timer.add("store_write", time.perf_counter() - w0, time.process_time() - c0)
+        rec.disk["bytes_on_disk"] = int(manifest["store"]["bytes_on_disk"])
+        rec.disk["chunks_total"] = int(manifest["counts"]["chunks"])
+        rec.settings.update({"manifest_id": manifest["id"], "warnings": warnings,
+                             "wall_s_total": time.perf_counter() - t0})
+        written["stats"] = rec.write(tmp / STATS_NAME)
+
+    manifest = write_cloud(out, cloud, man, codec=codec, finalize=finalize)
+    report("store_write", 1.0, f"{manifest['store']['bytes_on_disk']} bytes")
+    stats = written["stats"]
     return BakeResult(path=out, manifest=manifest, stats=stats, warnings=warnings)

@@ -318,8 +318,13 @@ def _write_shards(array_dir: Path, q: np.ndarray, rows_per_chunk: int, chunks_pe
 
 def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, Any], *,
                 codec: str = "quantized", compressor: str = "zstd",
-                chunks_per_shard: int = DEFAULT_CHUNKS_PER_SHARD) -> dict[str, Any]:
+                chunks_per_shard: int = DEFAULT_CHUNKS_PER_SHARD,
+                finalize: Any = None) -> dict[str, Any]:
     """Write ``cloud`` (a PointCloud, or its ``to_arrays()`` dict) to the store ``path``.
+
+    ``finalize(tmp_dir, manifest)``, when given, runs after the manifest is written and
+    before the store is moved into place, to add files (the bake's sidecar and stats) that
+    must appear together with it.
 
     ``manifest`` is a manifest without its store section (see
     ``pointsss.cloud.manifest.new_manifest``); counts, origin, store and id are
@@ -401,6 +406,8 @@ def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, An
         import json
 
         (tmp / MANIFEST_NAME).write_text(json.dumps(rec, indent=2, sort_keys=True) + "\n")
+        if finalize is not None:
+            finalize(tmp, rec)
     return rec
 
 
