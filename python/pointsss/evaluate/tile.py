@@ -137,6 +137,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                   max_solid_angle: float | None = None, camera: str | None = None,
                   resolution: str | tuple[int, int] | None = None, allow_stale_cloud: bool = False,
                   light_samples: int | None = None, threads: int = 0, time_metadata: bool = True,
+                  time_knn: bool = False,
                   stats_out: str | os.PathLike[str] | None = None,
                   progress: Progress | None = None) -> dict[str, Any]:
     """Render the SSS radiance of tile ``tile_index`` of ``tiles`` = (columns,
@@ -145,6 +146,11 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
 
     ``time_metadata=False`` leaves the wall time out of the EXR header, so
     that re-running the tile gives the same bytes.
+
+    The core runs the k-NN search and the traversal in one call, so the
+    ``traversal`` phase includes the k-NN search; with ``time_knn`` the same
+    k-NN query is also run on its own and timed as ``knn`` (costing that time
+    once more), and ``traversal`` is the integrator's time less that.
     """
     from .. import __version__
     from ..cloud.store import open_cloud
@@ -164,6 +170,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     if not cloud_path.exists():
         raise NotFoundError(f"cloud {cloud_path} does not exist: bake frame {frame} first (pointsss bake)")
     settings = {"spp": spp, **ikw, "tiles": list(tiles), "tile": int(tile_index), "camera": camera,
+                "knn_timed_apart": bool(time_knn),
                 "resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
                 "allow_stale_cloud": bool(allow_stale_cloud), "light_samples": light_samples}
     rec = StatsRecorder("tile", str(stage_path), float(frame), settings=settings)
@@ -171,8 +178,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     with rec.phase("store_read"):
         store = open_cloud(cloud_path)
     manifest = store.manifest
-    stage = open_stage(str(stage_path))
-    stale = check_cloud_matches(manifest, stage, frame, allow_stale=allow_stale_cloud, cloud_path=str(cloud_path))
+    with rec.phase("scene"):
+        stage = open_stage(str(stage_path))
+        stale = check_cloud_matches(manifest, stage, frame, allow_stale=allow_stale_cloud,
+                                    cloud_path=str(cloud_path))
     time_code = float(manifest.get("time_code", frame)) if not stale else float(frame)
 
     cam = resolve_camera(stage, time_code, camera, resolution)
@@ -187,7 +196,9 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     from ..integrator import DEFAULT_DISK_SCALE
     from ..lighting import LightRig, RayScene
 
-    scene = load_scene(stage, time_code)
+    with rec.phase("scene"):
+        scene = load_scene(stage, time_code)
+        rig = LightRig.from_stage(stage, time_code)
     meshes = list(scene.meshes)
     report("camera_rays", 0, 1)
     with rec.phase("camera_rays"):
@@ -238,7 +249,6 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             nrm = shading_normals(meshes, mi, pr, uu, vv, hit["ng"][sidx])
         eta_of_mesh = np.array([float(m.material.eta) if m.is_sss else 1.0 for m in meshes])
         eta = eta_of_mesh[mi]
-        rig = LightRig.from_stage(stage, time_code)
         ls = light_samples if light_samples is not None else manifest.get("settings", {}).get("light_samples")
         irr_kw = {"samples": int(ls)} if ls else {}
         E = np.zeros((n_sp, 3))
@@ -274,7 +284,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                 cloud = store.load(ids)
             loaded_chunks = len(ids)
             cloud_nbytes = max(cloud_nbytes, int(getattr(cloud, "nbytes", 0)))
-            result = _integrate(cloud, profiles, ikw, pos, nrm, E, sgroup, threads, rec, report)
+            result = _integrate(cloud, profiles, ikw, pos, nrm, E, sgroup, threads, rec, report, time_knn)
             # k-NN correctness: the k-th neighbour must lie inside the loaded reach.
             if not ikw["disk"] or loaded_chunks == store.n_chunks:
                 break
@@ -335,7 +345,7 @@ def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:
 
 def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray, nrm: np.ndarray,
                E: np.ndarray, sgroup: np.ndarray, threads: int, rec: StatsRecorder,
-               report: Progress) -> dict[str, np.ndarray]:
+               report: Progress, time_knn: bool = False) -> dict[str, np.ndarray]:
     """exitance_terms per group with that group's profile; one dict for all points."""
     from ..integrator import Integrator
 
@@ -348,17 +358,17 @@ def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: n
         sel = np.flatnonzero(sgroup == g)
         for b in range(0, len(sel), BATCH):
             part = sel[b:b + BATCH]
+            gpart = np.full(len(part), g, np.int32)
+            knn_wall = knn_cpu = 0.0
+            if time_knn and ikw["disk"]:
+                wall0, cpu0 = time.perf_counter(), time.process_time()
+                cloud.knn(pos[part], integ.k, gpart, threads=threads)
+                knn_wall, knn_cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+                rec.timer.add("knn", knn_wall, knn_cpu)
             wall0, cpu0 = time.perf_counter(), time.process_time()
-            terms = integ.exitance_terms(pos[part], nrm[part].astype(np.float32), E[part].astype(np.float32),
-                                         np.full(len(part), g, np.int32))
+            terms = integ.exitance_terms(pos[part], nrm[part].astype(np.float32), E[part].astype(np.float32), gpart)
             wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-            split = terms.get("timings") if isinstance(terms, dict) else None
-            if isinstance(split, dict) and "knn_s" in split:
-                frac = float(split["knn_s"]) / max(float(split["knn_s"]) + float(split.get("traversal_s", 0.0)), 1e-30)
-                rec.timer.add("knn", wall * frac, cpu * frac)
-                rec.timer.add("traversal", wall * (1 - frac), cpu * (1 - frac))
-            else:
-                rec.timer.add("traversal", wall, cpu)
+            rec.timer.add("traversal", wall - knn_wall, cpu - knn_cpu)
             for key in ("exitance", "local", "global"):
                 res[key][part] = terms[key]
             res["alpha"][part] = terms["alpha"]
