@@ -54,6 +54,8 @@ def describe(path: str) -> dict[str, Any]:
         "integrity": {"ok": not problems, "problems": problems,
                       "files_checked": len(m["store"]["files"])},
         "origin": np.asarray(store.origin).tolist(),
+        # the whole manifest, less the per-file checksum list (its count is under integrity)
+        "manifest": {**m, "store": {k: v for k, v in m["store"].items() if k != "files"}},
     }
 
 

@@ -57,6 +57,8 @@ def test_inspect_json_and_table(shot, tmp_path, capsys):
     lo, hi = info["bounds"]
     assert lo[0] == pytest.approx(-2, abs=0.1) and hi[1] == pytest.approx(2, abs=0.1)
     assert set(info["arrays"]) >= {"position", "normal", "area", "irradiance", "group", "node_lo"}
+    assert info["manifest"]["id"] == info["id"] and info["manifest"]["schema"] == "PointCloud.1"
+    assert info["manifest"]["groups"][0]["profile"]["kind"] == info["groups"][0]["profile"]
     code, out, _ = run_cli(capsys, "inspect", tmp_path / "cloud")
     assert code == 0 and "integrity: ok" in out and "irradiance" in out and "/World/Plane" in out
     # damage one shard: inspect reports it and exits non-zero, naming the chunk
