@@ -125,6 +125,7 @@ def main() -> int:
     cases = [
         ("distant angle 0", Light("distant", [1.0] * 3, tilt, angle_deg=0.0), 1),
         ("distant angle 0.53", Light("distant", [1.0] * 3, tilt, angle_deg=0.53), args.samples),
+        ("distant angle 5", Light("distant", [1.0] * 3, tilt, angle_deg=5.0), args.samples),
         ("sphere r 0.5", Light("sphere", [1.0] * 3, at(2, 1, 3), radius=0.5), args.samples),
         ("rect 1x1", Light("rect", [1.0] * 3, at(0, 0, 4)), args.samples),
         ("disk r 0.5", Light("disk", [1.0] * 3, at(0, 0, 4)), args.samples),
@@ -137,7 +138,8 @@ def main() -> int:
     figures = {}
     for name, light, spp in cases:
         rig = LightRig([light])
-        k = n if spp == 1 else min(n, args.sampled_points)
+        one_ray = spp == 1 or (light.kind == "distant" and light.angle_deg < rig.narrow_cone_deg)
+        k = n if one_ray else min(n, args.sampled_points)
         rig.irradiance(pts[:1000], nrm[:1000], 1.4, scene, samples=spp)  # warm-up
         before = scene.rays_traced
         t, _ = timed(lambda: rig.irradiance(pts[:k], nrm[:k], 1.4, scene, samples=spp), args.repeats)
@@ -146,7 +148,9 @@ def main() -> int:
         rm, rs = rate(rays, t)
         per_cpu = cpu_rate(k)
         if spp > 1:
-            ref = rig.irradiance(pts[sub], nrm[sub], 1.4, scene, samples=1024)[:, 0].astype(np.float64)
+            ref_rig = LightRig([light])
+            ref_rig.narrow_cone_deg = 0.0  # the reference samples every cone, however narrow
+            ref = ref_rig.irradiance(pts[sub], nrm[sub], 1.4, scene, samples=1024)[:, 0].astype(np.float64)
             est = rig.irradiance(pts[sub], nrm[sub], 1.4, scene, samples=spp)[:, 0].astype(np.float64)
             err = math.sqrt(np.mean((est - ref) ** 2)) / max(float(np.mean(ref)), 1e-30)
         else:

@@ -345,3 +345,21 @@ def test_mirrored_area_light_still_shines_along_its_minus_z():
         plain = LightRig([Light(kind, [1.0] * 3, at(0, 0, 3))]).irradiance(ORIGIN, UP, 1.0, samples=64)[0, 0]
         flipped = LightRig([Light(kind, [1.0] * 3, mirror)]).irradiance(ORIGIN, UP, 1.0, samples=64)[0, 0]
         assert plain > 0 and flipped == pytest.approx(plain, rel=1e-2)
+
+
+def test_narrow_sun_one_ray_penumbra_and_exact_lit_value():
+    # the 0.53° fallback sun: lit points get the axis value exactly, the penumbra is as wide as the cone says
+    occ = quad_mesh(-10, 10, 0, 10, 1.0)
+    scene = RayScene([occ])
+    rig = LightRig([Light("distant", [1.0] * 3, np.eye(4), angle_deg=0.53)])
+    ys = np.linspace(-0.05, 0.05, 2001)
+    pts = np.column_stack([np.zeros_like(ys), ys, np.zeros_like(ys)])
+    before = scene.rays_traced
+    e = rig.irradiance(pts, np.tile(UP, (ys.size, 1)), 1.5, scene, samples=16)[:, 0]
+    assert scene.rays_traced - before == ys.size  # one ray per point
+    half_width = math.tan(math.radians(0.53 / 2)) * 1.0
+    np.testing.assert_allclose(e[ys < -half_width - 1e-4], Ft(1.5, 1.0), rtol=1e-6)
+    assert np.all(e[ys > half_width + 1e-4] == 0)
+    pen = (ys > -half_width) & (ys < half_width)
+    lit_fraction = (e[pen] > 0).mean()
+    assert 0.3 < lit_fraction < 0.7  # dithered penumbra, half lit on average

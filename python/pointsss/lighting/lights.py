@@ -19,6 +19,8 @@ Embree shadow rays against all geometry (RayScene). Area lights, the cone of a
 distant light and the dome are integrated with a Hammersley set under a
 Cranley–Patterson rotation seeded by a hash of the quantised world position,
 so a point gets the same E in every frame and in bake and evaluation alike.
+Distant lights narrower than NARROW_CONE_DEG (the sun) take one jittered
+shadow ray per point instead of `samples`.
 
 Not modelled (recorded as warnings when authored): ShapingAPI (cone, focus,
 IES), light filters, light linking, textures on Dome and Rect lights (their
@@ -45,6 +47,11 @@ KINDS = ("distant", "sphere", "rect", "disk", "dome")
 # sample rotation: fine enough to decorrelate neighbours, coarse enough that a
 # shading point found by a float32 camera ray lands in its bake point's cell.
 SEED_QUANTUM_M = 1e-4
+
+# Distant lights narrower than this (angular diameter, degrees; the sun is 0.53) take one
+# shadow ray per point, jittered within the cone, and their unshadowed E on the cone's axis:
+# over such a cone F_t·cos θ varies by under 1e-4 of itself away from grazing.
+NARROW_CONE_DEG = 1.0
 
 # Shadow rays towards an area light stop this fraction short of it, so that
 # geometry lying on the emitter (a lamp's own shade) does not shadow it.
@@ -153,6 +160,7 @@ class LightRig:
         self.meters_per_unit = float(meters_per_unit)
         self.warnings: list[dict[str, str]] = list(warnings or [])
         self.seed_quantum = SEED_QUANTUM_M / self.meters_per_unit  # scene units
+        self.narrow_cone_deg = NARROW_CONE_DEG
 
     def __len__(self) -> int:
         return len(self.lights)
@@ -332,13 +340,21 @@ class LightRig:
         if light.kind == "distant":
             w = _unit(np.array([0.0, 0.0, 1.0]) @ M3)  # towards the light (it shines along -Z)
             half = math.radians(min(light.angle_deg, 360.0)) / 2.0
-            if half <= 0.0:
+            if half <= 0.0 or light.angle_deg < self.narrow_cone_deg:
+                # parallel light, or a cone so narrow that F_t·cos is constant over it: the
+                # unshadowed E is exact on the axis, and one shadow ray, jittered within the cone
+                # by the point's seed, resolves the penumbra
                 c = n @ w
                 idx = np.flatnonzero(facing & (c > 0))
                 if idx.size == 0:
                     return out
-                vis = self._visible(ray_scene, light, self._origins(ray_scene, p[idx], n[idx]),
-                                    np.broadcast_to(w, (idx.size, 3)), np.inf)
+                if half > 0.0:
+                    u = rotated_points(1, self._shifts(li, light, p[idx]))
+                    dirs, _ = _cone_dirs(np.broadcast_to(w, (idx.size, 3)), np.full(idx.size, math.cos(half)), u)
+                    dirs = dirs[:, 0]
+                else:
+                    dirs = np.broadcast_to(w, (idx.size, 3))
+                vis = self._visible(ray_scene, light, self._origins(ray_scene, p[idx], n[idx]), dirs, np.inf)
                 out[idx] = light.rgb * (c[idx] * fresnel_transmittance(eta[idx], c[idx]) * vis)[:, None]
                 return out
             cos_max = math.cos(half)
