@@ -41,6 +41,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--codec", choices=("quantized", "lossless"), default="quantized",
                    help="store codec (default quantized: irradiance within 0.05 %%)")
     p.add_argument("--light-samples", type=int, default=16, help="samples per area/dome light (default 16)")
+    p.add_argument("--strict-geometry", action="store_true",
+                   help="fail on any degenerate triangle of an SSS mesh (default: drop them with a warning)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no table")
     p.set_defaults(func=run)
     return p
@@ -79,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
     err = Console(stderr=True)
     kwargs = dict(spacing=args.spacing, samples_per_mfp=args.samples_per_mfp, seed=args.seed, camera=args.camera,
                   resolution=args.resolution, variants=dict(args.variant) or None, subdiv_level=args.subdiv_level,
-                  purposes=args.purpose, codec=args.codec, light_samples=args.light_samples, cull=not args.no_cull)
+                  purposes=args.purpose, codec=args.codec, light_samples=args.light_samples, cull=not args.no_cull,
+                  strict_geometry=args.strict_geometry)
     if err.is_terminal and not args.quiet:
         with Progress(TextColumn("{task.description:<12}"), BarColumn(), TextColumn("{task.fields[msg]}"),
                       TimeElapsedColumn(), console=err, transient=False) as bar:

@@ -109,6 +109,17 @@ def test_cli_errors_are_one_line_and_non_zero(tmp_path, capsys):
     deg.GetRootLayer().Save()
     code, _, err = run_cli(capsys, "bake", tmp_path / "deg.usda", "--frame", 1, "--out", tmp_path / "c")
     _one_line_error(code, err, "/World/Flat has a subsurface material but only degenerate triangles")
+    # one good and one zero-area triangle: dropped with a warning, or an error under --strict-geometry
+    part = make_stage(tmp_path / "part.usda")
+    add_mesh(part, "/World/Part", [(0, 0, 0), (1, 0, 0), (0, 1, 0), (2, 0, 0)], [3, 3], [0, 1, 2, 0, 1, 3],
+             material=add_sss_material(part, "/World/Looks/SSS"))
+    part.GetRootLayer().Save()
+    code, _, err = run_cli(capsys, "bake", tmp_path / "part.usda", "--frame", 1, "--out", tmp_path / "p",
+                           "--spacing", 0.05, "--quiet")
+    assert code == 0 and "warning: /World/Part: 1 degenerate triangles dropped" in err
+    code, _, err = run_cli(capsys, "bake", tmp_path / "part.usda", "--frame", 1, "--out", tmp_path / "c",
+                           "--strict-geometry")
+    _one_line_error(code, err, "mesh /World/Part has 1 degenerate triangles")
     (tmp_path / "broken.usda").write_text("#usda 1.0\n(\n this is not usd\n")
     code, _, err = run_cli(capsys, "bake", tmp_path / "broken.usda", "--frame", 1, "--out", tmp_path / "c")
     _one_line_error(code, err, "cannot read stage")

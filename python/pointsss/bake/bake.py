@@ -134,13 +134,15 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
          camera: str | None = None, resolution: Any = None, variants: dict[str, str] | None = None,
          subdiv_level: int | None = None, purposes: Any = None, codec: str = "quantized",
          light_samples: int = DEFAULT_LIGHT_SAMPLES, chunk_size: int = 4096, leaf_size: int = 8,
-         cull: bool = True, progress: Progress | None = None) -> BakeResult:
+         cull: bool = True, strict_geometry: bool = False, progress: Progress | None = None) -> BakeResult:
     """Bake frame ``frame`` of the stage ``stage_path`` into the cloud store ``out``.
 
     ``camera`` (a prim path) and ``resolution`` pick the culling camera; by
     default the stage's UsdRender settings, and no culling without one.
     ``variants`` overrides variant selections (set -> name). ``purposes``
-    defaults to ("default", "render"). Returns a BakeResult.
+    defaults to ("default", "render"). An SSS mesh left with no usable triangle is an
+    error; one that only loses some degenerate triangles is baked with a warning, or is an
+    error with ``strict_geometry``. Returns a BakeResult.
     """
     from .. import __version__
     from ..cloud import PointCloud
@@ -170,6 +172,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     stage_text = os.fspath(stage_path)
     purposes = tuple(purposes) if purposes else DEFAULT_PURPOSES
     settings: dict[str, Any] = {"seed": seed, "codec": codec, "light_samples": light_samples,
+                                "strict_geometry": bool(strict_geometry),
                                 "variants": dict(variants or {}), "subdiv_level": subdiv_level,
                                 "purposes": list(purposes), "chunk_size": int(chunk_size),
                                 "leaf_size": int(leaf_size)}
@@ -185,8 +188,12 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
         scene = load_scene(stage, time_code, purposes=purposes, subdiv_level=subdiv_level, spacing=spacing)
         _degenerate_sss(stage, scene, time_code)
     report("scene", 1.0, f"{len(scene.meshes)} meshes")
+    sss_paths = {m.prim_path for m in scene.sss_meshes}
     for s in scene.skipped:
         if s.get("dropped_triangles"):
+            if strict_geometry and s["prim"] in sss_paths:
+                raise StageError(f"mesh {s['prim']} has {s['dropped_triangles']} degenerate triangles (zero area "
+                                 "or repeated vertices): fix the mesh, or bake without --strict-geometry to drop them")
             warnings.append(f"{s['prim']}: {s['reason']}")
     sss = scene.sss_meshes
     if not sss:
