@@ -57,8 +57,8 @@ NARROW_CONE_DEG = 1.0
 # geometry lying on the emitter (a lamp's own shade) does not shadow it.
 _SHADOW_SHORTEN = 1e-4
 
-# Rays per chunk bound the memory of one pass (about 200 bytes per ray).
-_RAYS_PER_CHUNK = 1 << 20
+# Rays per pass bound the memory of one thread's pass (about 250 bytes per ray: ~30 MB).
+_RAYS_PER_CHUNK = 1 << 17
 
 _F32_MAX = float(np.finfo(np.float32).max)
 
