@@ -34,39 +34,29 @@ def triangulate(counts: np.ndarray, indices: np.ndarray, hole_faces=None, points
     return corners, face
 
 
-def _newell(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
-    """Newell's polygon normals (F,3), length = 2 × area for planar faces."""
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-    face = np.repeat(np.arange(len(counts)), counts)
-    local = np.arange(len(indices)) - starts[face]
-    nxt = np.where(local + 1 == counts[face], starts[face], np.arange(len(indices)) + 1)
-    a, b = points[indices], points[indices[nxt]]
-    term = np.stack([(a[:, 1] - b[:, 1]) * (a[:, 2] + b[:, 2]),
-                     (a[:, 2] - b[:, 2]) * (a[:, 0] + b[:, 0]),
-                     (a[:, 0] - b[:, 0]) * (a[:, 1] + b[:, 1])], axis=1)
-    return np.stack([np.bincount(face, weights=term[:, k], minlength=len(counts)) for k in range(3)], axis=1)
-
-
 def _fix_concave(points, counts, indices, corners, face):
     """Re-triangulate the faces whose fan folds over (see triangulate)."""
-    tri = indices[corners]
-    fn = face_normals(points, tri)
     big = counts[face] > 3
     if not big.any():
         return corners
-    newell = _newell(points, counts, indices)
-    folded = big & (np.einsum("ij,ij->i", fn, newell[face]) < 0.0)
+    sel = np.nonzero(big)[0]
+    tri = indices[corners[sel]]
+    fn = face_normals(points, tri)
+    # the fan's normals add up to the polygon's vector area (Newell's normal)
+    f = face[sel]
+    area_vec = np.stack([np.bincount(f, weights=fn[:, k], minlength=len(counts)) for k in range(3)], axis=1)
+    folded = np.einsum("ij,ij->i", fn, area_vec[f]) < 0.0
     if not folded.any():
         return corners
-    bad_faces = np.unique(face[folded])
+    bad_faces = np.unique(f[folded])
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     first = np.concatenate([[0], np.cumsum(np.maximum(counts - 2, 0))[:-1]]).astype(np.int64)
     corners = corners.copy()
-    for f in bad_faces:
-        n, s = int(counts[f]), int(starts[f])
-        local = _ear_clip(points[indices[s:s + n]], newell[f])
+    for b in bad_faces:
+        n, s = int(counts[b]), int(starts[b])
+        local = _ear_clip(points[indices[s:s + n]], area_vec[b])
         if local is not None:
-            corners[first[f]:first[f] + n - 2] = s + local
+            corners[first[b]:first[b] + n - 2] = s + local
     return corners
 
 
