@@ -451,3 +451,25 @@ def test_instancing_helper_stage(tmp_path):
     for i, pos in enumerate(scenes.POINT_INSTANCE_POSITIONS):
         assert np.allclose(ms[f"/World/Scatter[{i}]/Pebble"].points.mean(axis=0), pos)
     assert len(ms) == 7 and len(scene.groups()) == 7
+
+
+def test_point_instancer_prototypes_under_invisible_class_holder():
+    """Prototypes kept out of normal traversal (a "class" holder made invisible)
+    are still drawn through the instancer; a prototype's own visibility and
+    purpose count."""
+    stage = scenes.make_stage()
+    holder = UsdGeom.Scope.Define(stage, "/World/Protos")
+    holder.GetPrim().SetSpecifier(Sdf.SpecifierClass)
+    holder.CreateVisibilityAttr("invisible")
+    scenes.add_plane(stage, "/World/Protos/Leaf", 1.0)
+    scenes.add_plane(stage, "/World/Protos/Hidden", 1.0, visibility="invisible")
+    scenes.add_plane(stage, "/World/Protos/Guide", 1.0, purpose="guide")
+    inst = UsdGeom.PointInstancer.Define(stage, "/World/Tree")
+    inst.CreatePrototypesRel().SetTargets([Sdf.Path(f"/World/Protos/{n}") for n in ("Leaf", "Hidden", "Guide")])
+    inst.CreateProtoIndicesAttr(Vt.IntArray([0, 1, 2, 0]))
+    inst.CreatePositionsAttr(Vt.Vec3fArray([Gf.Vec3f(i, 0, 0) for i in range(4)]))
+    scene = load_scene(stage, 1)
+    assert sorted(_by_path(scene)) == ["/World/Tree[0]/Leaf", "/World/Tree[3]/Leaf"]
+    r = _reasons(scene)
+    assert r["/World/Protos/Hidden"] == "invisible prototype mesh"
+    assert r["/World/Protos/Guide"] == "prototype purpose guide"

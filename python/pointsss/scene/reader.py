@@ -436,6 +436,7 @@ def _point_instancer(stage, prim, tc, xcache, purposes, subdiv_level, spacing, a
     mask = np.ones(len(proto_idx), bool) if mask is None or len(mask) == 0 else np.asarray(mask, bool)
     world = _m(xcache.GetLocalToWorldTransform(prim))
     inst_group = _authored_group(prim)
+    inst_purpose = str(UsdGeom.Imageable(prim).ComputePurpose())
     # each prototype's meshes read once, in prototype-root space
     proto_meshes: list[list[tuple[str, Any, Any, np.ndarray, str | None, str]]] = []
     for j, target in enumerate(protos):
@@ -446,7 +447,8 @@ def _point_instancer(stage, prim, tc, xcache, purposes, subdiv_level, spacing, a
             proto_meshes.append(entries)
             continue
         parent_path = root.GetPath().GetParentPath()
-        rng = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies(Usd.PrimAllPrimsPredicate)))
+        # prototypes often sit under an "over" or "class" parent: defined-ness and abstractness don't matter
+        rng = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies(Usd.PrimIsActive & Usd.PrimIsLoaded)))
         for p in rng:
             if p.IsA(UsdGeom.PointInstancer):
                 rng.PruneChildren()
@@ -455,11 +457,11 @@ def _point_instancer(stage, prim, tc, xcache, purposes, subdiv_level, spacing, a
                 continue
             if not p.IsA(UsdGeom.Mesh):
                 continue
-            img = UsdGeom.Imageable(p)
-            if img.ComputeVisibility(tc) == UsdGeom.Tokens.invisible:
+            vis, own_purpose = _within_prototype(p, root, tc)
+            if vis == UsdGeom.Tokens.invisible:
                 skipped.append({"prim": str(p.GetPath()), "reason": "invisible prototype mesh"})
                 continue
-            purpose = str(img.ComputePurpose())
+            purpose = own_purpose or inst_purpose
             if purpose not in purposes:
                 skipped.append({"prim": str(p.GetPath()), "reason": f"prototype purpose {purpose}"})
                 continue
@@ -489,6 +491,31 @@ def _point_instancer(stage, prim, tc, xcache, purposes, subdiv_level, spacing, a
     if hidden:
         skipped.append({"prim": ipath, "reason": f"{hidden} instances hidden (invisibleIds or mask)",
                         "hidden_instances": hidden})
+
+
+def _within_prototype(prim, root, tc) -> tuple[str, str | None]:
+    """Visibility and purpose of a prototype mesh, judged from the mesh up to
+    its prototype root only (the prototype is drawn where the instancer is, so
+    the ancestors above the root, often an invisible or "class" holder, don't
+    count): ("invisible" or "inherited", the nearest authored purpose or None)."""
+    from pxr import UsdGeom
+
+    visibility = UsdGeom.Tokens.inherited
+    purpose = None
+    p = prim
+    while p:
+        img = UsdGeom.Imageable(p)
+        if img:
+            v = img.GetVisibilityAttr().Get(tc)
+            if v == UsdGeom.Tokens.invisible:
+                visibility = UsdGeom.Tokens.invisible
+            pa = img.GetPurposeAttr()
+            if purpose is None and pa.HasAuthoredValue():
+                purpose = str(pa.Get())
+        if p == root:
+            break
+        p = p.GetParent()
+    return str(visibility), purpose
 
 
 def collect_meshes(stage, time, **kwargs) -> list[MeshInstance]:
