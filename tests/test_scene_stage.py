@@ -121,3 +121,20 @@ def test_missing_sublayer_or_reference_is_an_error(tmp_path):
     assert len(scene.sss_meshes) == 1
     problems = [s["reason"] for s in scene.skipped if s.get("composition")]
     assert len(problems) == 2 and all(p.startswith("missing asset: ") for p in problems)
+
+
+def test_reopen_after_the_file_changed_reads_the_new_file(tmp_path):
+    path = scenes.make_plane_stage(tmp_path / "p.usda", size=2.0)
+    first = open_stage(path)  # kept alive: USD would hand back this copy of the layer
+    assert _areas(load_scene(first, 1)) == {"/World/Plane": pytest.approx(4.0)}
+    scenes.make_plane_stage(tmp_path / "p2.usda", size=6.0)
+    os.replace(tmp_path / "p2.usda", path)
+    second = open_stage(path)
+    assert _areas(load_scene(second, 1)) == {"/World/Plane": pytest.approx(36.0)}
+    # a stage with unsaved edits is left alone
+    stage = scenes.make_stage(tmp_path / "edited.usda")
+    stage.GetRootLayer().Save()
+    scenes.add_plane(stage, "/World/Unsaved", 1.0)
+    again = open_stage(tmp_path / "edited.usda")
+    assert "/World/Unsaved" in _areas(load_scene(again, 1))
+    del first

@@ -51,8 +51,12 @@ def open_stage(path: str | os.PathLike, variants: dict[str, str] | None = None, 
     if not path:
         raise NotFoundError("no stage path given")
     target = _resolve(path)
+    from pxr import Sdf
+
+    already = {layer.identifier for layer in Sdf.Layer.GetLoadedLayers()}
     try:
         stage = Usd.Stage.Open(target, Usd.Stage.LoadAll)
+        _refresh_layers(stage, already)
     except Tf.ErrorException as e:
         msg = " ".join(str(e).split())
         raise StageError(f"cannot read stage {path!r}: {msg[:400]}") from None
@@ -79,6 +83,19 @@ def composition_problems(stage) -> list[tuple[str, str]]:
         missing = kind.endswith(("InvalidAssetPath", "InvalidSublayerPath", "MutedAssetPath"))
         out.append(("missing asset" if missing else "composition", " ".join(str(err).split())))
     return out
+
+
+def _refresh_layers(stage, already: set[str]) -> None:
+    """USD keeps a layer in memory while anything holds it, and a later open
+    gets that copy even when the file has changed since. Layers that were
+    already open, and have no unsaved edits, are reloaded (a no-op when the
+    file is unchanged), so a long-lived process reads what is on disk."""
+    stale = [layer for layer in stage.GetUsedLayers()
+             if layer.identifier in already and not layer.anonymous and not layer.dirty]
+    if stale:
+        from pxr import Sdf
+
+        Sdf.Layer.ReloadLayers(set(stale))
 
 
 def _parse_variant_key(key: str) -> tuple[str | None, str]:
