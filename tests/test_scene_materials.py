@@ -112,6 +112,7 @@ def test_material_through_node_graph_output():
     ("openpbr", {"scale": float("nan")}, r"/World/Looks/SSS/Surface: input subsurface_radius .*not finite"),
     ("pxr", {"radius": (0.0, 1.0, 1.0)}, r"material /World/Looks/SSS: subsurface radius .* must be > 0"),
     ("physical", {"sigma_a": (-1.0, 0.1, 0.1)}, r"/World/Looks/SSS: input pointsss:sigma_a .*negative"),
+    ("physical", {"sigma_a": (0.0, 0.1, 0.1)}, r"pointsss:sigma_a \[0.0, .*must be > 0"),
     ("standard_surface", {"profile": "gaussian"}, r"pointsss:profile must be one of"),
     ("standard_surface", {"eta": 0.0}, r"material /World/Looks/SSS: eta = 0.0"),
 ])

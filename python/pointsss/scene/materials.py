@@ -99,8 +99,9 @@ class SSSMaterial:
         if self.mfp is not None and np.any(self.mfp <= 0.0):
             raise InputError(f"{where}: subsurface radius (mean free path) {self.mfp.tolist()} must be > 0 "
                              "in every channel")
-        if self.sigma_s_prime is not None and np.any(self.sigma_a + self.sigma_s_prime <= 0.0):
-            raise InputError(f"{where}: sigma_a + sigma_s_prime must be > 0 in every channel")
+        if self.sigma_a is not None and np.any(self.sigma_a <= 0.0):
+            raise InputError(f"{where}: pointsss:sigma_a {self.sigma_a.tolist()} must be > 0 in every channel "
+                             "(a medium that absorbs nothing has no finite diffusion length)")
 
     # -- profile ---------------------------------------------------------
 
