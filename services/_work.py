@@ -102,21 +102,29 @@ class Job:
 
         thread = threading.Thread(target=target, name="pointsss-call", daemon=True)
         thread.start()
-        while True:
-            if not self.context.is_active():
-                self.cancel.set()
-                thread.join()  # the work stops at its next progress check
-                log(f"{self.what}: cancelled by the client")
-                return
-            try:
-                kind, value = self.events.get(timeout=POLL_S)
-            except queue.Empty:
-                continue
-            if kind == "error":
-                if isinstance(value, Cancelled):
-                    log(f"{self.what}: cancelled by the client")
+        try:
+            while True:
+                if not self.context.is_active():
+                    self._stopped(thread)
                     return
-                raise value
-            yield kind, value
-            if kind == "result":
-                return
+                try:
+                    kind, value = self.events.get(timeout=POLL_S)
+                except queue.Empty:
+                    continue
+                if kind == "error":
+                    # the work may wrap our Cancelled in its own error: the flag tells
+                    if isinstance(value, Cancelled) or self.cancel.is_set():
+                        self._stopped(thread)
+                        return
+                    raise value
+                yield kind, value
+                if kind == "result":
+                    return
+        except GeneratorExit:  # gRPC closed a streaming call that the client cancelled
+            self._stopped(thread)
+            raise
+
+    def _stopped(self, thread: threading.Thread) -> None:
+        self.cancel.set()
+        thread.join()  # the work stops at its next progress check
+        log(f"{self.what}: cancelled by the client")

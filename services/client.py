@@ -30,6 +30,11 @@ RETRY_CODES = (grpc.StatusCode.UNAVAILABLE,)
 DEFAULT_RETRIES = 4
 DEFAULT_BACKOFF_S = 0.25
 MAX_MESSAGE_BYTES = 256 * 1024 * 1024
+# A server that stops answering keepalive pings (a frozen or powered-off
+# machine sends no reset) fails its calls with UNAVAILABLE after about
+# KEEPALIVE_S + KEEPALIVE_TIMEOUT_S, instead of hanging them forever.
+KEEPALIVE_S = 20.0
+KEEPALIVE_TIMEOUT_S = 10.0
 
 
 def parse_target(target: str) -> str:
@@ -43,10 +48,14 @@ def parse_target(target: str) -> str:
     return text
 
 
-def _channel(target: str, tls_ca: str | None) -> grpc.Channel:
+def _channel(target: str, tls_ca: str | None, keepalive_s: float = KEEPALIVE_S) -> grpc.Channel:
     options = [("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
                ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-               ("grpc.enable_retries", 0)]
+               ("grpc.enable_retries", 0),
+               ("grpc.keepalive_time_ms", int(keepalive_s * 1000)),
+               ("grpc.keepalive_timeout_ms", int(min(KEEPALIVE_TIMEOUT_S, keepalive_s) * 1000)),
+               ("grpc.http2.ping_timeout_ms", int(min(KEEPALIVE_TIMEOUT_S, keepalive_s) * 1000)),
+               ("grpc.http2.max_pings_without_data", 0)]
     if tls_ca is not None:
         return grpc.secure_channel(target, channel_credentials(tls_ca or None), options=options)
     return grpc.insecure_channel(target, options=options)
@@ -55,13 +64,13 @@ def _channel(target: str, tls_ca: str | None) -> grpc.Channel:
 class _Client:
     def __init__(self, target: str, *, token: str | None = None, tls_ca: str | None = None,
                  retries: int = DEFAULT_RETRIES, backoff_s: float = DEFAULT_BACKOFF_S,
-                 timeout_s: float | None = None) -> None:
+                 timeout_s: float | None = None, keepalive_s: float = KEEPALIVE_S) -> None:
         self.target = parse_target(target)
         self.token = token if token is not None else load_token()
         self.retries = max(0, int(retries))
         self.backoff_s = float(backoff_s)
         self.timeout_s = timeout_s
-        self.channel = _channel(self.target, tls_ca)
+        self.channel = _channel(self.target, tls_ca, keepalive_s)
 
     def close(self) -> None:
         self.channel.close()
@@ -289,7 +298,7 @@ def render_via_services(stage_path: str | os.PathLike[str], frames: Any, out_dir
                         token: str | None = None, tls_ca: str | None = None, max_failures: int = 2,
                         bake_options: dict[str, Any] | None = None,
                         progress: Callable[[str, int, int], None] | None = None,
-                        **settings: Any) -> list[Path]:
+                        keepalive_s: float = KEEPALIVE_S, **settings: Any) -> list[Path]:
     """``pointsss render`` through running services; returns the frame paths.
 
     Bakes each frame on ``bake_service``, spreads its tiles over ``workers``
@@ -338,8 +347,9 @@ def render_via_services(stage_path: str | os.PathLike[str], frames: Any, out_dir
             report(what, done, total)
 
     frame_paths: list[Path] = []
-    with BakeClient(bake_service, token=token, tls_ca=tls_ca) as baker:
-        pool = [_Worker(parse_target(w), EvaluateClient(w, token=token, tls_ca=tls_ca, retries=0)) for w in workers]
+    with BakeClient(bake_service, token=token, tls_ca=tls_ca, keepalive_s=keepalive_s) as baker:
+        pool = [_Worker(parse_target(w), EvaluateClient(w, token=token, tls_ca=tls_ca, retries=0,
+                                                        keepalive_s=keepalive_s)) for w in workers]
         try:
             for frame in frame_list:
                 cloud = out / "clouds" / f"{frame:04d}"

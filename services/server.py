@@ -67,7 +67,11 @@ def start_server(config: ServerConfig) -> RunningServer:
     interceptors = [TokenInterceptor(config.token)] if config.token else []
     options = [("grpc.max_receive_message_length", limit),
                ("grpc.max_send_message_length", max(limit, 256 * 1024 * 1024)),
-               ("grpc.so_reuseport", 0)]
+               ("grpc.so_reuseport", 0),
+               # clients ping during long calls to notice a dead server: allow it
+               ("grpc.keepalive_permit_without_calls", 1),
+               ("grpc.http2.min_ping_interval_without_data_ms", 1000),
+               ("grpc.http2.max_ping_strikes", 0)]
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=max(1, config.threads),
                                                     thread_name_prefix=f"pointsss-{config.kind}"),
                          interceptors=interceptors, options=options)

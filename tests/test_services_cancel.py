@@ -27,8 +27,34 @@ def test_cancelled_bake_stops_and_leaves_no_cloud(tmp_path):
             assert info.value.code() == grpc.StatusCode.CANCELLED
         deadline = time.monotonic() + 60
         while not any("cancelled by the client" in line for line in server.log):
-            assert time.monotonic() < deadline, server.log[-5:]
+            assert time.monotonic() < deadline, (server.log[-5:], (tmp_path / "cloud").exists())
             time.sleep(0.05)
         assert any("bake of" in line and "cancelled" in line for line in server.log)
     assert not (tmp_path / "cloud").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".pointsss-tmp-")]
+
+
+def test_a_frozen_server_fails_the_call_instead_of_hanging_it(tmp_path):
+    import os
+    import signal
+
+    from pointsss.services.client import BakeClient
+    from pointsss.services.errors import UnavailableError
+
+    stage = make_plane_stage(tmp_path / "big.usda", size=8.0, camera=False)
+    server = spawn("bake", roots=[tmp_path])
+    frozen = []
+
+    def freeze(phase, fraction, message):
+        if not frozen:  # the call is established and the bake under way: the machine stops answering
+            os.kill(server.process.pid, signal.SIGSTOP)
+            frozen.append(time.monotonic())
+
+    try:
+        with BakeClient(server.address, token="", retries=0, keepalive_s=1.0) as client:
+            with pytest.raises(UnavailableError):
+                client.bake(stage, 1, "cloud", spacing=0.01, progress=freeze)
+        assert frozen and time.monotonic() - frozen[0] < 30
+    finally:
+        os.kill(server.process.pid, signal.SIGCONT)
+        server.kill()

@@ -50,16 +50,20 @@ class BakeServicer(bake_pb2_grpc.BakeServiceServicer):
             job = Job(context, f"bake of {request.stage_uri} frame {request.frame:g}")
             if accepts(bake, "progress"):
                 kwargs["progress"] = job.progress
-            for kind, value in job.run(lambda: bake(str(stage), request.frame, str(out), **kwargs)):
-                if kind == "progress":
-                    phase, fraction, message = value
-                    yield bake_pb2.BakeResponse(progress=common_pb2.Progress(phase=phase, fraction=fraction,
-                                                                             message=message))
-                else:
-                    manifest = dict(value.manifest)
-                    yield bake_pb2.BakeResponse(result=bake_pb2.BakeResult(
-                        cloud_uri=str(value.path), manifest_id=str(manifest.get("id", "")),
-                        manifest_json=json.dumps(manifest, sort_keys=True),
-                        stats_json=json.dumps(value.stats, sort_keys=True)))
+            events = job.run(lambda: bake(str(stage), request.frame, str(out), **kwargs))
+            try:
+                for kind, value in events:
+                    if kind == "progress":
+                        phase, fraction, message = value
+                        yield bake_pb2.BakeResponse(progress=common_pb2.Progress(phase=phase, fraction=fraction,
+                                                                                 message=message))
+                    else:
+                        manifest = dict(value.manifest)
+                        yield bake_pb2.BakeResponse(result=bake_pb2.BakeResult(
+                            cloud_uri=str(value.path), manifest_id=str(manifest.get("id", "")),
+                            manifest_json=json.dumps(manifest, sort_keys=True),
+                            stats_json=json.dumps(value.stats, sort_keys=True)))
+            finally:
+                events.close()  # a cancelled stream stops the bake, not only the stream
         except Exception as err:  # noqa: BLE001 - every failure becomes a status code
             abort(context, err)
