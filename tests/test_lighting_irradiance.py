@@ -363,3 +363,38 @@ def test_narrow_sun_one_ray_penumbra_and_exact_lit_value():
     pen = (ys > -half_width) & (ys < half_width)
     lit_fraction = (e[pen] > 0).mean()
     assert 0.3 < lit_fraction < 0.7  # dithered penumbra, half lit on average
+
+
+@pytest.mark.parametrize("kind", ["rect", "sphere"])
+def test_closed_form_ratio_estimator_is_exact_unshadowed(kind):
+    # rect: Lambert's polygon formula; sphere: π sin²θs cos θ — both scaled by the sampled Fresnel fraction
+    matrix = rot_x(-20, (0.4, 1.0, 2.5))
+    light = Light(kind, [1.0] * 3, matrix, width=1.5, height=0.7, radius=0.6)
+    p, n = np.array([[0.1, -0.2, 0.0]]), np.array([[0.0, 0.3, 0.954]]) / np.linalg.norm([0.0, 0.3, 0.954])
+    e4 = LightRig([light]).irradiance(p, n, 1.0, samples=4)[0, 0]
+    if kind == "rect":
+        m3, c = matrix[:3, :3], matrix[3, :3]
+        ex, ey = np.array([0.75, 0, 0]) @ m3, np.array([0, 0.35, 0]) @ m3
+        n_l = np.cross(ex, ey) / np.linalg.norm(np.cross(ex, ey))
+        ref = area_light_quadrature("rect", c, ex, ey, n_l, 1.0, p[0], n[0], 1.0)
+    else:
+        v = matrix[3, :3] - p[0]
+        d = np.linalg.norm(v)
+        ref = math.pi * (0.6 / d) ** 2 * (v / d) @ n[0]
+    assert e4 == pytest.approx(ref, rel=1e-5)
+    # with Fresnel the ratio is sampled, but F_t varies little over the light
+    e16 = LightRig([light]).irradiance(p, n, 1.5, samples=16)[0, 0]
+    e_ref = LightRig([light]).irradiance(p, n, 1.5, samples=4096)[0, 0]
+    assert e16 == pytest.approx(e_ref, rel=2e-3)
+
+
+def test_ratio_estimator_unbiased_under_partial_shadow():
+    scene = RayScene([quad_mesh(-5, 0.0, -5, 5, 1.0)])  # half-plane blocker between receivers and light
+    rig = LightRig([Light("rect", [1.0] * 3, at(0, 0, 2), width=2.0, height=2.0)])
+    rng = np.random.default_rng(9)
+    pts = np.column_stack([rng.uniform(-0.5, 0.5, 400), rng.uniform(-0.5, 0.5, 400), np.zeros(400)])
+    n = np.tile(UP, (400, 1))
+    e16 = rig.irradiance(pts, n, 1.3, scene, samples=16)[:, 0]
+    e_ref = rig.irradiance(pts, n, 1.3, scene, samples=2048)[:, 0]
+    assert e16.mean() == pytest.approx(e_ref.mean(), rel=5e-3)
+    assert np.sqrt(np.mean((e16 - e_ref) ** 2)) / e_ref.mean() < 0.05
