@@ -81,5 +81,5 @@ def submit(spec: JobSpec) -> list[str]:
         jobs = launcher.launch(use_pycuerun=False)
     except Exception as err:  # noqa: BLE001 - opencue raises its own connection errors
         raise OutputError(f"cannot submit to OpenCue: {type(err).__name__}: {err}; set CUEBOT_HOSTS or the "
-                          "OpenCue client configuration to your Cuebot, or submit job.xml with cueadmin") from err
+                          "OpenCue client configuration to your Cuebot, or launch job.xml later with opencue.api.launchSpec") from err
     return [j.name() for j in jobs]
