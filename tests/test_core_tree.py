@@ -160,3 +160,25 @@ def test_chunk_size_is_rounded_to_leaf_times_power_of_two() -> None:
 def test_nbytes_per_point_is_under_64() -> None:
     _, c = random_cloud(200000, seed=6)
     assert c.nbytes / c.n_points <= 64
+
+
+def test_both_orderings_agree_and_kd_nodes_are_compact() -> None:
+    (p, nrm, a, e, g), kd = random_cloud(30000, seed=7, groups=2)
+    morton = PointCloud(p, nrm, a, e, g, ordering="morton")
+    q = p[:200] + 0.01
+    d0, i0 = kd.knn(q, 6, groups=g[:200])
+    d1, i1 = morton.knn(q, 6, groups=g[:200])
+    assert np.allclose(d0, d1, atol=1e-6)
+    ref = brute_force_exitance(kd, SKIN1, q, groups=g[:200])
+    for c in (kd, morton):
+        got = Integrator(c, SKIN1, disk=False).exitance(q, nrm[:200], e[:200], g[:200])
+        assert np.sqrt(np.mean((got - ref) ** 2) / np.mean(ref**2)) < 0.01
+    # kd nodes: the summed box diagonals of the leaves are smaller than Morton's
+    def leaf_extent(c: PointCloud) -> float:
+        arr = c.to_arrays()
+        live = arr["node_group"] != -2
+        return float(np.linalg.norm(arr["node_hi"][live] - arr["node_lo"][live], axis=1).sum())
+    assert leaf_extent(kd) < leaf_extent(morton)
+    assert np.all(np.diff(kd.groups) >= 0) and np.all(np.diff(morton.groups) >= 0)
+    with pytest.raises(InputError, match="ordering"):
+        PointCloud(p, nrm, a, e, ordering="hilbert")

@@ -39,7 +39,7 @@ struct BuildInput {
 class PointTree {
 public:
     // Sorts, chunks and aggregates. chunk_size is rounded up to leaf_size * 2^d.
-    static PointTree build(const BuildInput &in, int64_t leaf_size, int64_t chunk_size, int threads);
+    static PointTree build(const BuildInput &in, int64_t leaf_size, int64_t chunk_size, int threads, int ordering = 1);
 
     // geometry of the layout
     int64_t n_total = 0;        // points of the whole cloud (meta[0])

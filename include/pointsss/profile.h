@@ -4,8 +4,10 @@
 // Units: coefficients per scene unit, radii in scene units.
 #pragma once
 
+#include <algorithm>
 #include <array>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 namespace pointsss {
@@ -70,6 +72,35 @@ public:
     // T(alpha) of eq. (2) from the table.
     double local_term(double alpha, int c, Weight w) const;
 
+    // Fast Rd of all three channels at squared distance s, from a table
+    // indexed by the float bits of s (kRdStepsPerOctave nodes per octave of
+    // s, linear in s between them; relative error ~3e-5). 0 beyond the
+    // largest radius; constant below kRdTableLo lengths.
+    void rd_fast(double s, double out[3]) const {
+        if (!(s < rd_s_max_)) { out[0] = out[1] = out[2] = 0.0; return; }
+        const float *t;
+        const double f = rd_locate(s, t, 3);
+        for (int c = 0; c < 3; ++c) out[c] = t[c] + f * (t[3 + c] - t[c]);
+    }
+    // The same plus F'(s) and F''(s) of F(s) = Rd(sqrt(s)), for the
+    // second-order estimate of a node's mean Rd.
+    void rd_fast_derivatives(double s, double f[3], double df[3], double ddf[3]) const {
+        if (!(s < rd_s_max_)) {
+            for (int c = 0; c < 3; ++c) f[c] = df[c] = ddf[c] = 0.0;
+            return;
+        }
+        const float *t;
+        const double w = rd_locate(s, t, 9);
+        for (int c = 0; c < 3; ++c) {
+            f[c] = t[c] + w * (t[9 + c] - t[c]);
+            df[c] = t[3 + c] + w * (t[12 + c] - t[3 + c]);
+            ddf[c] = t[6 + c] + w * (t[15 + c] - t[6 + c]);
+        }
+    }
+    double rd_s_max() const { return rd_s_max_; }
+    static constexpr int kRdMantissaBits = 7;  // 128 nodes per octave of s
+    static constexpr double kRdTableLo = 1e-5;
+
 private:
     void build_tables();
     ProfileKind kind_ = ProfileKind::Dipole;
@@ -80,6 +111,25 @@ private:
     // ln T per weight and channel, n_table_ values each
     std::vector<double> log_table_[3][3];
     double small_power_ = 2.0;  // T ~ alpha^p as alpha -> 0
+
+    void build_rd_table();
+    // index and interpolation weight of s in the Rd tables
+    double rd_locate(double s, const float *&row, int stride) const {
+        const float sf = static_cast<float>(s);
+        uint32_t bits;
+        std::memcpy(&bits, &sf, sizeof bits);
+        const int64_t u = std::max<int64_t>(0, int64_t(bits) - int64_t(rd_bits0_));
+        const int64_t i = std::min<int64_t>(u >> kRdShift, rd_n_ - 2);
+        row = (stride == 3 ? rd_f_.data() : rd_fd_.data()) + stride * i;
+        if (u >> kRdShift > rd_n_ - 2) return 1.0;
+        return double(u & ((int64_t(1) << kRdShift) - 1)) * (1.0 / double(int64_t(1) << kRdShift));
+    }
+    static constexpr int kRdShift = 23 - kRdMantissaBits;
+    uint32_t rd_bits0_ = 0;
+    int64_t rd_n_ = 0;
+    double rd_s_max_ = 0.0;
+    std::vector<float> rd_f_;   // 3 per node: F
+    std::vector<float> rd_fd_;  // 9 per node: F, F', F''
 };
 
 // Fresnel diffuse reflectance fit (JMLH 2001, after Egan & Hilgeman).

@@ -44,7 +44,7 @@ void bind_point_tree(nb::module_ &m) {
         .def_static(
             "build",
             [](In<double> positions, In<float> normals, In<float> areas, In<float> irradiance,
-               std::optional<In<int32_t>> groups, int64_t leaf_size, int64_t chunk_size, int threads) {
+               std::optional<In<int32_t>> groups, int64_t leaf_size, int64_t chunk_size, int threads, int ordering) {
                 BuildInput in;
                 in.n = static_cast<int64_t>(areas.shape(0));
                 if (positions.size() != size_t(3 * in.n) || normals.size() != size_t(3 * in.n) ||
@@ -59,10 +59,10 @@ void bind_point_tree(nb::module_ &m) {
                     in.groups = groups->data();
                 }
                 nb::gil_scoped_release release;
-                return PointTree::build(in, leaf_size, chunk_size, threads);
+                return PointTree::build(in, leaf_size, chunk_size, threads, ordering);
             },
             nb::arg("positions"), nb::arg("normals"), nb::arg("areas"), nb::arg("irradiance"),
-            nb::arg("groups").none(), nb::arg("leaf_size"), nb::arg("chunk_size"), nb::arg("threads"))
+            nb::arg("groups").none(), nb::arg("leaf_size"), nb::arg("chunk_size"), nb::arg("threads"), nb::arg("ordering") = 1)
         .def_static(
             "from_arrays",
             [](std::array<double, 3> origin, std::array<int64_t, 4> meta, std::vector<int64_t> chunk_ids,

@@ -31,6 +31,8 @@ inline double dist2(const double q[3], const float *p) {
     return d2;
 }
 
+constexpr double kPi = 3.14159265358979323846;
+
 struct Traversal {
     const PointTree &tree;
     const Profile &profile;
@@ -39,6 +41,29 @@ struct Traversal {
     std::vector<double> knn_dist;
     std::vector<int64_t> knn_index;
 
+    // A node's contribution: its area times its irradiance times the mean of
+    // Rd over its points, to second order about the centroid with the points
+    // taken as spread uniformly over the box: with F(s) = Rd(sqrt(s)) and
+    // d = c - x, mean F ~ F + F' tr(C) + 2 F'' d.C.d, C = diag(extent^2 / 12).
+    void add_node(const double q[3], const NodeArrays &na, int64_t j, double d2, double sum[3]) const {
+        double f[3], df[3], ddf[3];
+        profile.rd_fast_derivatives(d2, f, df, ddf);
+        double tr = 0.0, dcd = 0.0;
+        for (int a = 0; a < 3; ++a) {
+            const double ext = double(na.hi[3 * j + a]) - double(na.lo[3 * j + a]);
+            const double var = ext * ext * (1.0 / 12.0);
+            const double d = double(na.centroid[3 * j + a]) - q[a];
+            tr += var;
+            dcd += d * d * var;
+        }
+        const double area = na.area[j];
+        for (int c = 0; c < 3; ++c) {
+            // the correction stays a correction: at most the value itself either way
+            const double corr = std::max(-f[c], std::min(f[c], df[c] * tr + 2.0 * ddf[c] * dcd));
+            sum[c] += (f[c] + corr) * double(na.irradiance[3 * j + c]) * area;
+        }
+    }
+
     // global term for query q (relative to origin) of group g with disk radius alpha
     void run(const double q[3], int32_t g, double alpha, double sum[3], int64_t &visited, int64_t &missing) {
         const int64_t top_count = 2 * tree.top_leaves - 1;
@@ -46,6 +71,7 @@ struct Traversal {
         const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
         const double radius = profile.max_radius();
         const double r2_cull = radius * radius;
+        const double s_max = profile.rd_s_max();
         const double a2 = alpha * alpha;
         const bool disk = settings.disk && alpha > 0;
         const double eps = settings.max_solid_angle;
@@ -74,10 +100,7 @@ struct Traversal {
                 const double d2 = dist2(q, &na.centroid[3 * j]);
                 const double node_area = na.area[j];
                 if (node_area < eps * bd2) {
-                    const double r = std::sqrt(d2);
-                    const double w = disk ? weight_value(settings.weight, r / alpha) : 1.0;
-                    for (int c = 0; c < 3; ++c)
-                        sum[c] += w * profile.rd(r, c) * double(na.irradiance[3 * j + c]) * node_area;
+                    add_node(q, na, j, d2, sum);
                     continue;
                 }
             }
@@ -104,12 +127,21 @@ struct Traversal {
                     const double a = tree.area[p];
                     if (!(a > 0.0)) continue;
                     const double d2 = dist2(q, &tree.position[3 * p]);
-                    if (d2 > r2_cull) continue;
-                    const double r = std::sqrt(d2);
-                    const double w = disk ? weight_value(settings.weight, r / alpha) : 1.0;
-                    if (w == 0.0) continue;
-                    for (int c = 0; c < 3; ++c)
-                        sum[c] += w * profile.rd_point(r, a, c) * double(tree.irradiance[3 * p + c]) * a;
+                    if (d2 >= s_max) continue;
+                    double w = 1.0;
+                    if (disk && d2 < a2) {
+                        w = weight_value(settings.weight, std::sqrt(d2) / alpha);
+                        if (w == 0.0) continue;
+                    }
+                    double rd[3];
+                    if (d2 * kPi < a) {
+                        // inside the sample's own disk: its mean Rd
+                        for (int c = 0; c < 3; ++c) rd[c] = profile.rd_point(std::sqrt(d2), a, c);
+                    } else {
+                        profile.rd_fast(d2, rd);
+                    }
+                    const float *e_p = &tree.irradiance[3 * p];
+                    for (int c = 0; c < 3; ++c) sum[c] += w * rd[c] * double(e_p[c]) * a;
                 }
                 continue;
             }

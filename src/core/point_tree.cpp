@@ -70,6 +70,64 @@ void parallel_sort(std::vector<SortKey> &keys, int threads) {
     if (src != &keys) keys.swap(buffer);
 }
 
+// A point during the spatial split: position relative to the origin.
+struct SplitItem {
+    float p[3];
+    uint32_t group;
+    uint32_t index;
+};
+
+// Reorders items[lo, hi) (nominal range [lo, lo + size), clipped to n) so
+// that every index-midpoint split of the tree layout is a spatial median
+// split: first by group, then along the longest axis of the range's box.
+// Every node of the implicit trees then covers a compact box.
+void split_range(std::vector<SplitItem> &items, int64_t lo, int64_t size, int64_t leaf, int spawn_depth) {
+    const int64_t n = static_cast<int64_t>(items.size());
+    const int64_t hi = std::min(lo + size, n);
+    if (hi - lo <= leaf || size <= leaf) {
+        // a leaf's points: grouped, so that the whole order is group-major
+        std::sort(items.begin() + lo, items.begin() + std::max(lo, hi),
+                  [](const SplitItem &x, const SplitItem &y) { return x.group < y.group; });
+        return;
+    }
+    const int64_t mid = lo + size / 2;
+    if (mid < hi) {
+        float bmin[3] = {items[lo].p[0], items[lo].p[1], items[lo].p[2]};
+        float bmax[3] = {bmin[0], bmin[1], bmin[2]};
+        uint32_t gmin = items[lo].group, gmax = gmin;
+        for (int64_t i = lo + 1; i < hi; ++i) {
+            for (int a = 0; a < 3; ++a) {
+                bmin[a] = std::min(bmin[a], items[i].p[a]);
+                bmax[a] = std::max(bmax[a], items[i].p[a]);
+            }
+            gmin = std::min(gmin, items[i].group);
+            gmax = std::max(gmax, items[i].group);
+        }
+        int axis = 0;
+        for (int a = 1; a < 3; ++a)
+            if (bmax[a] - bmin[a] > bmax[axis] - bmin[axis]) axis = a;
+        // nth_element is deterministic for a given input, so ties need no
+        // tie-break for the result to be the same whatever the thread count
+        auto first = items.begin() + lo, nth = items.begin() + mid, last = items.begin() + hi;
+        if (gmin == gmax) {
+            std::nth_element(first, nth, last,
+                             [axis](const SplitItem &x, const SplitItem &y) { return x.p[axis] < y.p[axis]; });
+        } else {
+            std::nth_element(first, nth, last, [axis](const SplitItem &x, const SplitItem &y) {
+                return x.group != y.group ? x.group < y.group : x.p[axis] < y.p[axis];
+            });
+        }
+    }
+    if (spawn_depth > 0 && mid < hi && hi - lo > (1 << 15)) {
+        std::thread left([&] { split_range(items, lo, size / 2, leaf, spawn_depth - 1); });
+        split_range(items, mid, size / 2, leaf, spawn_depth - 1);
+        left.join();
+    } else {
+        split_range(items, lo, size / 2, leaf, 0);
+        if (mid < hi) split_range(items, mid, size / 2, leaf, 0);
+    }
+}
+
 // Aggregate sums of a node, kept in double while building.
 struct Acc {
     double area = 0, ea[3] = {0, 0, 0};
@@ -197,7 +255,7 @@ void PointTree::set_slots(const std::vector<int64_t> &chunk_ids) {
     }
 }
 
-PointTree PointTree::build(const BuildInput &in, int64_t leaf_size, int64_t chunk_size, int threads) {
+PointTree PointTree::build(const BuildInput &in, int64_t leaf_size, int64_t chunk_size, int threads, int ordering) {
     if (leaf_size < 1) throw std::invalid_argument("leaf_size must be >= 1");
     if (in.n >= (int64_t(1) << 32)) throw std::invalid_argument("at most 2^32 - 1 points per cloud");
     int64_t chunk = leaf_size;
@@ -234,19 +292,40 @@ PointTree PointTree::build(const BuildInput &in, int64_t leaf_size, int64_t chun
     const double extent = std::max({hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]});
     const double scale = extent > 0 ? double((1u << kMortonBits) - 1) / extent : 0.0;
 
+    // the order: per point (group, source index)
     std::vector<SortKey> keys(n);
-    parallel_for(n, 1 << 16, threads, [&](int64_t b, int64_t e) {
-        for (int64_t i = b; i < e; ++i) {
-            uint64_t code = 0;
-            for (int a = 0; a < 3; ++a) {
-                const double q = (in.positions[3 * i + a] - lo[a]) * scale;
-                const uint64_t v = static_cast<uint64_t>(std::min(std::max(q, 0.0), double((1u << kMortonBits) - 1)));
-                code |= spread_bits(v) << a;
+    if (ordering == 0) {
+        // (group, Morton code)
+        parallel_for(n, 1 << 16, threads, [&](int64_t b, int64_t e) {
+            for (int64_t i = b; i < e; ++i) {
+                uint64_t code = 0;
+                for (int a = 0; a < 3; ++a) {
+                    const double q = (in.positions[3 * i + a] - lo[a]) * scale;
+                    const uint64_t v =
+                        static_cast<uint64_t>(std::min(std::max(q, 0.0), double((1u << kMortonBits) - 1)));
+                    code |= spread_bits(v) << a;
+                }
+                keys[i] = SortKey{code, in.groups ? static_cast<uint32_t>(in.groups[i]) : 0u, static_cast<uint32_t>(i)};
             }
-            keys[i] = SortKey{code, in.groups ? static_cast<uint32_t>(in.groups[i]) : 0u, static_cast<uint32_t>(i)};
-        }
-    });
-    parallel_sort(keys, threads);
+        });
+        parallel_sort(keys, threads);
+    } else {
+        // group first, then spatial median splits at every index midpoint of the layout
+        std::vector<SplitItem> items(n);
+        parallel_for(n, 1 << 16, threads, [&](int64_t b, int64_t e) {
+            for (int64_t i = b; i < e; ++i) {
+                for (int a = 0; a < 3; ++a) items[i].p[a] = static_cast<float>(in.positions[3 * i + a] - t.origin[a]);
+                items[i].group = in.groups ? static_cast<uint32_t>(in.groups[i]) : 0u;
+                items[i].index = static_cast<uint32_t>(i);
+            }
+        });
+        int spawn = 0;
+        while ((1 << spawn) < resolve_threads(threads)) ++spawn;
+        split_range(items, 0, t.chunk_size * t.top_leaves, leaf_size, spawn);
+        parallel_for(n, 1 << 16, threads, [&](int64_t b, int64_t e) {
+            for (int64_t i = b; i < e; ++i) keys[i] = SortKey{0, items[i].group, items[i].index};
+        });
+    }
 
     t.position.resize(3 * n);
     t.normal.resize(3 * n);

@@ -185,6 +185,39 @@ void Profile::build_tables() {
         frac = std::min(1.0, std::max(0.0, frac));
         ch.radius = ch.length * std::exp(u0 + (i + frac) * du_);
     }
+    build_rd_table();
+}
+
+void Profile::build_rd_table() {
+    double length = ch_[0].length;
+    for (int c = 1; c < 3; ++c) length = std::min(length, ch_[c].length);
+    const double s_lo = (kRdTableLo * length) * (kRdTableLo * length);
+    rd_s_max_ = max_radius() * max_radius();
+    const float s_lo_f = static_cast<float>(s_lo);
+    std::memcpy(&rd_bits0_, &s_lo_f, sizeof rd_bits0_);
+    rd_bits0_ &= ~((uint32_t(1) << kRdShift) - 1);  // start on a node
+    // nodes up to and past s_max
+    const float s_max_f = static_cast<float>(rd_s_max_);
+    uint32_t bits_max;
+    std::memcpy(&bits_max, &s_max_f, sizeof bits_max);
+    rd_n_ = std::max<int64_t>(2, ((int64_t(bits_max) - int64_t(rd_bits0_)) >> kRdShift) + 2);
+    rd_f_.assign(3 * rd_n_, 0.0f);
+    rd_fd_.assign(9 * rd_n_, 0.0f);
+    constexpr double kStep = 1e-3;  // relative step of the finite differences
+    for (int64_t i = 0; i < rd_n_; ++i) {
+        const uint32_t bits = rd_bits0_ + static_cast<uint32_t>(i << kRdShift);
+        float sf;
+        std::memcpy(&sf, &bits, sizeof sf);
+        const double s = sf;
+        for (int c = 0; c < 3; ++c) {
+            const double f0 = rd(std::sqrt(s), c);
+            const double fp = rd(std::sqrt(s * (1 + kStep)), c), fm = rd(std::sqrt(s * (1 - kStep)), c);
+            rd_f_[3 * i + c] = static_cast<float>(f0);
+            rd_fd_[9 * i + c] = static_cast<float>(f0);
+            rd_fd_[9 * i + 3 + c] = static_cast<float>((fp - fm) / (2 * s * kStep));
+            rd_fd_[9 * i + 6 + c] = static_cast<float>((fp - 2 * f0 + fm) / (s * kStep * s * kStep));
+        }
+    }
 }
 
 double Profile::local_term(double alpha, int c, Weight w) const {

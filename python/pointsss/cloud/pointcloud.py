@@ -21,6 +21,10 @@ NODE_FIELDS = ("lo", "hi", "centroid", "area", "irradiance", "group")
 NODE_ARRAYS = tuple(f"node_{f}" for f in NODE_FIELDS)
 TOP_ARRAYS = tuple(f"top_{f}" for f in NODE_FIELDS)
 ARRAY_NAMES = ("origin", "meta") + POINT_ARRAYS + NODE_ARRAYS + TOP_ARRAYS
+#: point orders: "kd" (group, then a spatial median split at every index
+#: midpoint of the tree layout: compact nodes, the default) or "morton"
+#: (group, then Morton code of the position)
+ORDERINGS = {"morton": 0, "kd": 1}
 
 
 def _as_array(value: Any, name: str, dtype: Any, columns: int | None, *, finite: bool = True,
@@ -87,11 +91,14 @@ class PointCloud:
     positions (N,3) world units; normals (N,3) unit; areas (N,) >= 0 in scene
     units squared; irradiance (N,3) >= 0 (Fresnel-transmitted); groups (N,)
     int >= 0 or None (all in group 0). The cloud keeps the points sorted by
-    (group, Morton code); ``order`` maps them back: sorted[i] = input[order[i]].
+    group, then spatially (``ordering``, see ORDERINGS); ``order`` maps them
+    back: sorted[i] = input[order[i]]. leaf_size: points per tree leaf;
+    chunk_size: points per chunk, rounded up to leaf_size * 2^d; threads: 0 =
+    all cores (the result does not depend on it).
     """
 
     def __init__(self, positions: Any, normals: Any, areas: Any, irradiance: Any, groups: Any = None, *,
-                 leaf_size: int = 8, chunk_size: int = 4096, threads: int = 0) -> None:
+                 leaf_size: int = 8, chunk_size: int = 4096, threads: int = 0, ordering: str = "kd") -> None:
         pos = _as_array(positions, "positions", np.float64, 3)
         n = pos.shape[0]
         nrm = _as_array(normals, "normals", np.float32, 3, rows=n)
@@ -104,7 +111,10 @@ class PointCloud:
         chunk = int(chunk_size)
         if chunk < leaf:
             raise InputError(f"chunk_size ({chunk}) must be >= leaf_size ({leaf})")
-        self._tree = _core.PointTree.build(pos, nrm, area, irr, grp, leaf, chunk, _threads(threads))
+        if ordering not in ORDERINGS:
+            raise InputError(f"ordering must be one of {sorted(ORDERINGS)}, got {ordering!r}")
+        self._tree = _core.PointTree.build(pos, nrm, area, irr, grp, leaf, chunk, _threads(threads),
+                                           ORDERINGS[ordering])
         self._partial = False
 
     @classmethod
