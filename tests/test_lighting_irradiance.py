@@ -365,7 +365,7 @@ def test_narrow_sun_one_ray_penumbra_and_exact_lit_value():
     assert 0.3 < lit_fraction < 0.7  # dithered penumbra, half lit on average
 
 
-@pytest.mark.parametrize("kind", ["rect", "sphere"])
+@pytest.mark.parametrize("kind", ["rect", "sphere", "disk"])
 def test_closed_form_ratio_estimator_is_exact_unshadowed(kind):
     # rect: Lambert's polygon formula; sphere: π sin²θs cos θ — both scaled by the sampled Fresnel fraction
     matrix = rot_x(-20, (0.4, 1.0, 2.5))
@@ -377,6 +377,11 @@ def test_closed_form_ratio_estimator_is_exact_unshadowed(kind):
         ex, ey = np.array([0.75, 0, 0]) @ m3, np.array([0, 0.35, 0]) @ m3
         n_l = np.cross(ex, ey) / np.linalg.norm(np.cross(ex, ey))
         ref = area_light_quadrature("rect", c, ex, ey, n_l, 1.0, p[0], n[0], 1.0)
+    elif kind == "disk":
+        m3, c = matrix[:3, :3], matrix[3, :3]
+        ex, ey = np.array([0.6, 0, 0]) @ m3, np.array([0, 0.6, 0]) @ m3
+        n_l = np.cross(ex, ey) / np.linalg.norm(np.cross(ex, ey))
+        ref = area_light_quadrature("disk", c, ex, ey, n_l, 1.0, p[0], n[0], 1.0)
     else:
         v = matrix[3, :3] - p[0]
         d = np.linalg.norm(v)
