@@ -255,3 +255,33 @@ def test_cli_evaluate_prints_a_closing_line(plane, tmp_path, capsys):
     assert code == 0
     assert "shading points 768" in out and "nodes/point" in out and "read" in out
     assert json.loads(read_exr(tmp_path / "t.exr").metadata["pointsss:settings"])["disk"] is False
+
+
+def test_tile_reads_the_same_chunks_when_the_cloud_grows_out_of_view(tmp_path):
+    """A second SSS plane, 50 units away and 9x the area of the first, makes
+    the cloud 10x larger; the tile reads about what it read before (the
+    Morton order, and so the chunking, follows the whole cloud's bounds)."""
+    small = plane_stage(tmp_path / "small.usda", size=6.0, scale=0.05)
+    big = plane_stage(tmp_path / "big.usda", size=6.0, scale=0.05)
+    from pxr import Usd
+    from pointsss.evaluate.exr import read_exr as _read
+    from scenes import add_plane as _add_plane
+
+    stage = Usd.Stage.Open(big)
+    from pxr import UsdShade
+
+    mat = UsdShade.Material(stage.GetPrimAtPath("/World/Looks/SSS"))
+    _add_plane(stage, "/World/Far", 18.0, 1, center=(50.0, 0.0, 0.0), material=mat)
+    stage.GetRootLayer().Save()
+    grid_cloud(small, 1.0, tmp_path / "c_small", 0.1)
+    grid_cloud(big, 1.0, tmp_path / "c_big", 0.1)
+    a = _run(small, tmp_path / "c_small", tmp_path / "a.exr", index=0, tiles=(2, 2))
+    b = _run(big, tmp_path / "c_big", tmp_path / "b.exr", index=0, tiles=(2, 2))
+    assert b["disk"]["chunks_total"] >= 9 * a["disk"]["chunks_total"]
+    assert a["disk"]["chunks_read"] < a["disk"]["chunks_total"]
+    assert b["disk"]["chunks_read"] <= 1.3 * a["disk"]["chunks_read"]
+    assert b["memory"]["cloud_bytes"] <= 1.3 * a["memory"]["cloud_bytes"]
+    assert b["disk"]["bytes_read"] <= 1.3 * a["disk"]["bytes_read"]
+    for n in ("R", "G", "B"):
+        np.testing.assert_allclose(_read(tmp_path / "b.exr").channels[n], _read(tmp_path / "a.exr").channels[n],
+                                   rtol=0.02)

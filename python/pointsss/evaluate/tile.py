@@ -126,6 +126,8 @@ def _check_out(out: str | os.PathLike[str]) -> Path:
     probe = parent
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent
+    if not probe.is_dir():
+        raise OutputError(f"cannot write {p}: {probe} is a file, not a directory")
     if not os.access(probe, os.W_OK):
         raise OutputError(f"cannot write {p}: {probe} is not writable")
     return p
