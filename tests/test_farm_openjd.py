@@ -128,6 +128,27 @@ def test_task_rerun_gives_the_same_bytes_and_resume_follows_inputs(tmp_path, cap
     assert "skipped" not in capsys.readouterr().out
     assert farm_task.main(["assemble", *common_other, "--resume", "--report=false"]) == 0
     assert (tmp_path / "out" / "sh020.0001.exr").is_file()
+    capsys.readouterr()
+    assert farm_task.main(["bake", *common_other, "--resume"]) == 0
+    assert "skipped" in capsys.readouterr().out
+    # a change in a layer the stage references (not the root file) makes the bake stale
+    from pxr import Sdf, Usd
+
+    lights = tmp_path / "lights.usda"
+    layer = Sdf.Layer.CreateNew(str(lights))
+    layer.Save()
+    root_stage = Usd.Stage.Open(stage)
+    root_stage.GetRootLayer().subLayerPaths.append(str(lights))
+    root_stage.GetRootLayer().Save()
+    assert farm_task.main(["bake", *common_other, "--resume"]) == 0
+    capsys.readouterr()
+    assert farm_task.main(["bake", *common_other, "--resume"]) == 0
+    assert "skipped" in capsys.readouterr().out
+    sub = Usd.Stage.Open(str(lights))
+    sub.OverridePrim("/World/Sun").CreateAttribute("inputs:intensity", Sdf.ValueTypeNames.Float).Set(3.0)
+    sub.GetRootLayer().Save()
+    assert farm_task.main(["bake", *common_other, "--resume"]) == 0
+    assert "skipped" not in capsys.readouterr().out
 
 
 def test_task_errors_exit_with_their_codes(tmp_path, capsys):

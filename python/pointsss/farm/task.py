@@ -43,8 +43,17 @@ def _sha256_file(path: Path) -> str:
 
 
 def _stage_fingerprint(stage: str) -> str:
-    p = Path(stage)
-    return _sha256_file(p) if p.is_file() else stage
+    """The content of every layer the stage composes (sublayers, references,
+    payloads), as the cloud manifest hashes it; the root file when the stage
+    cannot be opened (the task then fails with the reader's own message)."""
+    try:
+        from ..cloud.manifest import stage_hash
+        from ..scene import open_stage
+
+        return stage_hash(open_stage(stage))
+    except Exception:  # noqa: BLE001 - the bake itself reports a bad stage clearly
+        p = Path(stage)
+        return _sha256_file(p) if p.is_file() else stage
 
 
 def _fingerprint(**parts: Any) -> str:
@@ -94,6 +103,13 @@ def _cloud_manifest_id(cloud: Path) -> str:
     return str(open_cloud(str(cloud)).manifest.get("id", ""))
 
 
+def _cloud_manifest_id_or_none(cloud: Path) -> str | None:
+    try:
+        return _cloud_manifest_id(cloud)
+    except (PointsssError, OSError, ValueError):
+        return None
+
+
 def run_bake(args: argparse.Namespace, settings: dict[str, Any]) -> str:
     from ..bake import bake
     from ..evaluate.render import _bake_kwargs
@@ -104,7 +120,8 @@ def run_bake(args: argparse.Namespace, settings: dict[str, Any]) -> str:
     fp = _fingerprint(task="bake", stage=_stage_fingerprint(args.stage), frame=args.frame, settings=kw)
     record = lay.record(f"bake.{args.frame:04d}")
     stats_path = lay.stats / "bake.stats.json"
-    if args.resume and _skip(record, fp, [lay.cloud, stats_path]):
+    if args.resume and _skip(record, fp, [lay.cloud, stats_path]) and \
+            json.loads(record.read_text()).get("manifest_id") == _cloud_manifest_id_or_none(lay.cloud):
         return f"skipped bake of frame {args.frame}: {lay.cloud} is up to date"
     lay.stats.mkdir(parents=True, exist_ok=True)
     result = bake(args.stage, args.frame, str(lay.cloud), **_bake_kwargs(bake, kw))
