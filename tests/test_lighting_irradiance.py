@@ -29,6 +29,15 @@ def at(x, y, z, scale=1.0):
     return m
 
 
+def gauss_legendre_2d(f, a0, a1, b0, b1, n=300):
+    """∫∫ f(a, b) da db by an n×n Gauss–Legendre product rule; f takes broadcast arrays."""
+    x, w = np.polynomial.legendre.leggauss(n)
+    a = 0.5 * (a1 - a0) * x + 0.5 * (a1 + a0)
+    b = 0.5 * (b1 - b0) * x + 0.5 * (b1 + b0)
+    wa, wb = 0.5 * (a1 - a0) * w, 0.5 * (b1 - b0) * w
+    return float(np.sum(wa[:, None] * wb[None, :] * f(a[:, None], b[None, :])))
+
+
 def quad_mesh(x0, x1, y0, y1, z, path="/occ", up=True):
     p = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], float)
     t = np.array([[0, 1, 2], [0, 2, 3]] if up else [[0, 2, 1], [0, 3, 2]], np.int32)
@@ -77,12 +86,13 @@ def test_distant_cone_across_the_horizon_against_quadrature():
     t1 = np.array([1.0, 0.0, 0.0])
     t2 = np.cross(w, t1)
 
-    def f(phi, a):
-        d = math.cos(a) * w + math.sin(a) * (math.cos(phi) * t1 + math.sin(phi) * t2)
-        c = max(d[2], 0.0)
-        return Ft(eta, c) * c * math.sin(a)
+    def f(a, phi):  # vectorised over the quadrature grid
+        d = (np.cos(a)[..., None] * w + np.sin(a)[..., None] * (np.cos(phi)[..., None] * t1
+                                                                + np.sin(phi)[..., None] * t2))
+        c = np.clip(d[..., 2], 0.0, None)
+        return Ft(eta, c) * c * np.sin(a)
 
-    ref, _ = integrate.dblquad(f, 0, h, 0, 2 * math.pi, epsabs=1e-10)
+    ref = gauss_legendre_2d(f, 0, h, 0, 2 * math.pi)
     ref /= math.pi * math.sin(h) ** 2
     assert e == pytest.approx(ref, rel=5e-3)
 
@@ -111,12 +121,13 @@ def test_sphere_light_with_fresnel_and_horizon_against_quadrature():
     t1 = np.array([0.0, 1.0, 0.0])
     t2 = np.cross(w, t1)
 
-    def f(phi, a):  # directions in the cone the sphere subtends, clipped at the horizon
-        v = math.cos(a) * w + math.sin(a) * (math.cos(phi) * t1 + math.sin(phi) * t2)
-        c = max(v[2], 0.0)
-        return Ft(eta, c) * c * math.sin(a)
+    def f(a, phi):  # directions in the cone the sphere subtends, clipped at the horizon
+        v = (np.cos(a)[..., None] * w + np.sin(a)[..., None] * (np.cos(phi)[..., None] * t1
+                                                                + np.sin(phi)[..., None] * t2))
+        c = np.clip(v[..., 2], 0.0, None)
+        return Ft(eta, c) * c * np.sin(a)
 
-    ref, _ = integrate.dblquad(f, 0, math.asin(r / d), 0, 2 * math.pi, epsabs=1e-10)
+    ref = gauss_legendre_2d(f, 0, math.asin(r / d), 0, 2 * math.pi)
     assert e == pytest.approx(ref, rel=1e-2)
 
 
