@@ -54,11 +54,15 @@ def _installed_is_stale(proto_root: Path | None) -> bool:
     """In a source checkout: is the built code older than a .proto beside it?"""
     if proto_root is None:
         return False
-    spec = importlib.util.find_spec("pointsss.rpc.v1.common_pb2")
-    if spec is None or not spec.origin:
+    try:
+        names = [f"{s}_pb2" for s in _STEMS] + [f"{s}_pb2_grpc" for s in _STEMS]
+        specs = [importlib.util.find_spec(f"pointsss.rpc.v1.{n}") for n in names]
+        if any(spec is None or not spec.origin for spec in specs):
+            return True
+        built = min(Path(spec.origin).stat().st_mtime for spec in specs)  # type: ignore[union-attr]
+        return any(p.stat().st_mtime > built for p in (proto_root / "pointsss" / "rpc" / "v1").glob("*.proto"))
+    except (ImportError, OSError):  # missing, or being reinstalled right now
         return True
-    built = Path(spec.origin).stat().st_mtime
-    return any(p.stat().st_mtime > built for p in (proto_root / "pointsss" / "rpc" / "v1").glob("*.proto"))
 
 
 def _load_all() -> dict[str, ModuleType]:
@@ -67,7 +71,7 @@ def _load_all() -> dict[str, ModuleType]:
     if not _installed_is_stale(proto_root):
         try:
             return {n: importlib.import_module(f"pointsss.rpc.v1.{n}") for n in names}
-        except ImportError:
+        except (ImportError, OSError):
             if proto_root is None:
                 raise ImportError("pointsss.rpc.v1 generated code is missing: reinstall pointsss") from None
     assert proto_root is not None
