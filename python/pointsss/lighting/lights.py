@@ -22,7 +22,7 @@ so a point gets the same E in every frame and in bake and evaluation alike.
 Distant lights narrower than NARROW_CONE_DEG (the sun) take one jittered
 shadow ray per point instead of `samples`. Where the unshadowed, Fresnel-free
 integral has a closed form (a RectLight by Lambert's polygon formula, a
-DiskLight by the same formula on its equal-area 32-gon, a SphereLight wholly
+DiskLight by the same formula on its equal-area 16-gon, a SphereLight wholly
 above the horizon, the uniform dome), the samples only
 estimate the ratio Σ w·F_t·V / Σ w that scales it, so unshadowed points are
 exact at η = 1 and nearly noise-free otherwise.
@@ -67,9 +67,9 @@ _RAYS_PER_CHUNK = 1 << 17
 
 _F32_MAX = float(np.finfo(np.float32).max)
 
-# The unit disk as a regular 32-gon of the same area (vertex radius √(π / (16 sin(π/16)))), for
-# Lambert's formula: its cosine-weighted solid angle is within 3e-6 of the disk's, even close up.
-_DISK_SIDES = 32
+# The unit disk as a regular 16-gon of the same area (vertex radius √(π / (8 sin(π/8)))), for
+# Lambert's formula: its cosine-weighted solid angle is within 4e-5 of the disk's, even close up.
+_DISK_SIDES = 16
 _DISK_POLYGON = (math.sqrt(math.pi / (_DISK_SIDES / 2 * math.sin(2 * math.pi / _DISK_SIDES)))
                  * np.column_stack([np.cos((np.arange(_DISK_SIDES) + 0.5) * 2 * math.pi / _DISK_SIDES),
                                     np.sin((np.arange(_DISK_SIDES) + 0.5) * 2 * math.pi / _DISK_SIDES)]))
@@ -169,10 +169,12 @@ def _polygon_irradiance(corners: np.ndarray, p: np.ndarray, n: np.ndarray) -> np
     below a point's tangent plane (the formula needs the polygon clipped there).
     """
     v = _unit(corners[None, :, :] - p[:, None, :])  # (k,c,3)
-    w = np.roll(v, -1, axis=1)
-    gamma = np.arccos(np.clip(np.einsum("ijk,ijk->ij", v, w), -1.0, 1.0))
-    edge_n = _unit(np.cross(v, w))
-    total = 0.5 * np.abs(np.einsum("ij,ijk,ik->i", gamma, edge_n, n))
+    c = np.cross(v, np.roll(v, -1, axis=1))
+    sin_g = np.sqrt(np.einsum("ijk,ijk->ij", c, c))
+    gamma = np.arctan2(sin_g, np.einsum("ijk,ijk->ij", v, np.roll(v, -1, axis=1)))  # edge angles
+    # each edge adds γ · (n · unit(v_i × v_i+1)) = γ / sin γ · (n · (v_i × v_i+1))
+    scale = np.divide(gamma, sin_g, out=np.ones_like(gamma), where=sin_g > 0)
+    total = 0.5 * np.abs(np.einsum("ij,ijk,ik->i", scale, c, n))
     above = (np.einsum("ijk,ik->ij", v, n) > 0).all(axis=1)
     return np.where(above, total, np.nan)
 
@@ -486,7 +488,7 @@ class LightRig:
             if light.kind == "rect":
                 exact = _polygon_irradiance(T + np.array([-ex - ey, ex - ey, ex + ey, ey - ex]), p[idx], n[idx])
             else:
-                # the disk (an ellipse under scale) as the 32-gon of equal area: within 3e-6 of it
+                # the disk (an ellipse under scale) as the 16-gon of equal area: within 4e-5 of it
                 exact = _polygon_irradiance(T + _DISK_POLYGON[:, :1] * ex + _DISK_POLYGON[:, 1:] * ey, p[idx], n[idx])
 
         # shared tail for sampled directions d (k,samples,3) with per-sample weight factors
