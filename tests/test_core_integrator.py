@@ -225,9 +225,14 @@ def test_groups_gather_only_their_own_points() -> None:
     only_a = PointCloud(a, ups(len(a)), np.full(len(a), 0.25), np.ones((len(a), 3)))
     q = centre_queries(1.0, 40, rng)
     for disk in (True, False):
+        # with every node opened the two sums are the same up to float rounding
+        grouped = Integrator(cloud, SKIN1, disk=disk, max_solid_angle=0).exitance(
+            q, ups(40), np.ones((40, 3)), groups=np.zeros(40, int))
+        alone = Integrator(only_a, SKIN1, disk=disk, max_solid_angle=0).exitance(q, ups(40), np.ones((40, 3)))
+        assert np.allclose(grouped, alone, rtol=1e-5)
+        # and with the default criterion, within the tree error
         grouped = Integrator(cloud, SKIN1, disk=disk).exitance(q, ups(40), np.ones((40, 3)), groups=np.zeros(40, int))
-        alone = Integrator(only_a, SKIN1, disk=disk).exitance(q, ups(40), np.ones((40, 3)))
-        assert np.allclose(grouped, alone, rtol=1e-4)
+        assert np.allclose(grouped, alone, rtol=0.01)
         mixed = Integrator(cloud, SKIN1, disk=disk).exitance(q, ups(40), np.ones((40, 3)))
         assert np.all(mixed > 2 * alone)
     ref = brute_force_exitance(only_a, SKIN1, q)

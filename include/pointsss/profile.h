@@ -74,7 +74,7 @@ public:
 
     // Fast Rd of all three channels at squared distance s, from a table
     // indexed by the float bits of s (kRdStepsPerOctave nodes per octave of
-    // s, linear in s between them; relative error ~3e-5). 0 beyond the
+    // s, linear in s between them; relative error ~1e-4). 0 beyond the
     // largest radius; constant below kRdTableLo lengths.
     void rd_fast(double s, double out[3]) const {
         if (!(s < rd_s_max_)) { out[0] = out[1] = out[2] = 0.0; return; }
@@ -98,8 +98,8 @@ public:
         }
     }
     double rd_s_max() const { return rd_s_max_; }
-    static constexpr int kRdMantissaBits = 7;  // 128 nodes per octave of s
-    static constexpr double kRdTableLo = 1e-5;
+    static constexpr int kRdMantissaBits = 6;  // 64 nodes per octave of s
+    static constexpr double kRdTableLo = 1e-4;
 
 private:
     void build_tables();

@@ -16,7 +16,8 @@ constexpr int64_t kQueryBlock = 64;  // queries per work item
 inline double box_dist2(const double q[3], const float *lo, const float *hi) {
     double d2 = 0;
     for (int i = 0; i < 3; ++i) {
-        const double d = std::max({double(lo[i]) - q[i], 0.0, q[i] - double(hi[i])});
+        const double below = double(lo[i]) - q[i], above = q[i] - double(hi[i]);
+        const double d = below > 0 ? below : (above > 0 ? above : 0.0);
         d2 += d * d;
     }
     return d2;

@@ -190,7 +190,8 @@ struct Acc {
 inline double box_dist2(const double q[3], const float *lo, const float *hi) {
     double d2 = 0;
     for (int i = 0; i < 3; ++i) {
-        const double d = std::max({double(lo[i]) - q[i], 0.0, q[i] - double(hi[i])});
+        const double below = double(lo[i]) - q[i], above = q[i] - double(hi[i]);
+        const double d = below > 0 ? below : (above > 0 ? above : 0.0);
         d2 += d * d;
     }
     return d2;
@@ -396,21 +397,26 @@ PointTree PointTree::build(const BuildInput &in, int64_t leaf_size, int64_t chun
 }
 
 void PointTree::knn(const double q[3], int k, int32_t g, double *dist, int64_t *index) const {
-    std::vector<double> best_d2(k, std::numeric_limits<double>::infinity());
-    std::vector<int64_t> best_i(k, -1);
     if (k <= 0) return;
+    // dist holds squared distances while searching, ascending
+    for (int m = 0; m < k; ++m) {
+        dist[m] = std::numeric_limits<double>::infinity();
+        index[m] = -1;
+    }
     const int64_t top_count = 2 * top_leaves - 1;
     const int64_t K = nodes_per_chunk;
     const int64_t first_leaf = (int64_t(1) << depth) - 1;
     struct Item { int64_t id; double d2; };
-    std::vector<Item> stack;
-    stack.reserve(128);
+    // depth-first: at most one pending sibling per level
+    constexpr int kStack = 160;
+    Item stack[kStack];
+    int top_n = 0;
     auto admissible = [&](int32_t ng) { return ng != kGroupEmpty && (g < 0 || ng == kGroupMixed || ng == g); };
-    if (admissible(top.group[0])) stack.push_back({0, box_dist2(q, &top.lo[0], &top.hi[0])});
-    while (!stack.empty()) {
-        const Item it = stack.back();
-        stack.pop_back();
-        if (it.d2 > best_d2[k - 1]) continue;
+    if (admissible(top.group[0])) stack[top_n++] = {0, box_dist2(q, &top.lo[0], &top.hi[0])};
+    while (top_n > 0) {
+        const Item it = stack[--top_n];
+        double worst = dist[k - 1];
+        if (it.d2 > worst) continue;
         int64_t children[2];
         int n_children = 0;
         if (it.id < top_count) {
@@ -439,15 +445,16 @@ void PointTree::knn(const double q[3], int k, int32_t g, double *dist, int64_t *
                         const double d = double(position[3 * p + a]) - q[a];
                         d2 += d * d;
                     }
-                    if (d2 >= best_d2[k - 1]) continue;
+                    if (d2 >= worst) continue;
                     int m = k - 1;
-                    while (m > 0 && best_d2[m - 1] > d2) {
-                        best_d2[m] = best_d2[m - 1];
-                        best_i[m] = best_i[m - 1];
+                    while (m > 0 && dist[m - 1] > d2) {
+                        dist[m] = dist[m - 1];
+                        index[m] = index[m - 1];
                         --m;
                     }
-                    best_d2[m] = d2;
-                    best_i[m] = p;
+                    dist[m] = d2;
+                    index[m] = p;
+                    worst = dist[k - 1];
                 }
                 continue;
             }
@@ -462,17 +469,14 @@ void PointTree::knn(const double q[3], int k, int32_t g, double *dist, int64_t *
             const int64_t j = id < top_count ? id : id - top_count;
             if (!admissible(na.group[j])) continue;
             const double d2 = box_dist2(q, &na.lo[3 * j], &na.hi[3 * j]);
-            if (d2 > best_d2[k - 1]) continue;
+            if (d2 > worst) continue;
             pushed[n_pushed++] = {id, d2};
         }
         // nearer child on top of the stack
         if (n_pushed == 2 && pushed[0].d2 < pushed[1].d2) std::swap(pushed[0], pushed[1]);
-        for (int ci = 0; ci < n_pushed; ++ci) stack.push_back(pushed[ci]);
+        for (int ci = 0; ci < n_pushed && top_n < kStack; ++ci) stack[top_n++] = pushed[ci];
     }
-    for (int m = 0; m < k; ++m) {
-        dist[m] = std::sqrt(best_d2[m]);
-        index[m] = best_i[m];
-    }
+    for (int m = 0; m < k; ++m) dist[m] = std::sqrt(dist[m]);
 }
 
 }  // namespace pointsss
