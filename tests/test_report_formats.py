@@ -153,11 +153,17 @@ def test_json_table_csv_round_trip_same_numbers(tmp_path: Path) -> None:
 def test_markdown_has_the_table_with_units(tmp_path: Path) -> None:
     make_fake_render(tmp_path)
     md = render_md(build_report(tmp_path))
-    lines = [ln for ln in md.splitlines() if ln.startswith("|")]
+    blocks = [b.splitlines() for b in md.split("\n\n")]
+    lines = next(b for b in blocks if b and b[0].startswith("| Frame"))
     assert lines[0].startswith("| Frame | Samples | Memory | Disk | Point sampling | Rendering | Total")
     assert len(lines) == 2 + 3 + 1  # header, rule, 3 frames, totals
     assert "M points" in lines[2] and " MB" in lines[2] and " s |" in lines[2]
     assert lines[-1].startswith("| **Total (3 frames)**")
+    # Where the time went: every phase the records hold, wall and CPU with units.
+    phases = next(b for b in blocks if b and b[0].startswith("| Phase"))
+    assert [ln.split("|")[1].strip() for ln in phases[2:]] == ["sampling", "lighting", "store write", "camera rays",
+                                                              "irradiance", "knn", "traversal", "assemble"]
+    assert "| sampling | 7.500 s | 7.500 s | 29.5 % |" in md  # 1.5 + 2.5 + 3.5 s over the three bakes
 
 
 def test_cli_writes_each_text_format_to_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

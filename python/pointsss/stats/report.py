@@ -226,8 +226,48 @@ def frame_rows(records: list[tuple[Path, dict[str, Any]]], root: str | os.PathLi
             "digest": digest,
             "image": str(image.relative_to(base)) if image is not None and image.is_relative_to(base) else (str(image) if image else None),
             "settings": _merged_settings(bake, tile_recs),
+            "phases": _phase_sums([r for r in (bake, *tile_recs, *assembles) if r is not None]
+                                  or ([frame_rec] if frame_rec else [])),
+            "bytes_read": sum(int(r["disk"].get("bytes_read", 0)) for r in tile_recs),
+            "chunks_read": sum(int(r["disk"].get("chunks_read", 0)) for r in tile_recs),
         })
     return rows
+
+
+def _phase_sums(recs: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Wall and CPU seconds per phase, summed over a frame's tasks."""
+    out: dict[str, dict[str, float]] = {}
+    for rec in recs:
+        for name, ph in rec.get("phases", {}).items():
+            e = out.setdefault(name, {"wall_s": 0.0, "cpu_s": 0.0})
+            e["wall_s"] += float(ph["wall_s"])
+            e["cpu_s"] += float(ph["cpu_s"])
+    return out
+
+
+#: The order phases are shown in (DESIGN's phase names); others follow alphabetically.
+PHASE_ORDER = ("sampling", "lighting", "store_write", "store_read", "camera_rays", "irradiance", "knn", "traversal",
+               "exr_write", "assemble")
+
+
+def phase_cells(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    """Where the time went: wall and CPU seconds per phase over all frames (each frame's are in the JSON)."""
+    tot: dict[str, dict[str, float]] = {}
+    for r in report["rows"]:
+        for n, ph in r.get("phases", {}).items():
+            e = tot.setdefault(n, {"wall_s": 0.0, "cpu_s": 0.0})
+            e["wall_s"] += ph["wall_s"]
+            e["cpu_s"] += ph["cpu_s"]
+    order = [n for n in PHASE_ORDER if n in tot] + sorted(set(tot) - set(PHASE_ORDER))
+    all_wall = sum(e["wall_s"] for e in tot.values())
+    header = ["Phase", "Wall", "CPU", "Share of wall"]
+    body = [[n.replace("_", " "), f"{fmt_number(tot[n]['wall_s'])} s", f"{fmt_number(tot[n]['cpu_s'])} s",
+             f"{100 * tot[n]['wall_s'] / all_wall:.1f} %" if all_wall else "-"] for n in order]
+    read = sum(int(r.get("bytes_read", 0)) for r in report["rows"])
+    chunks = sum(int(r.get("chunks_read", 0)) for r in report["rows"])
+    if read or chunks:
+        body.append(["cloud read by tiles", f"{fmt_number(read / MEGA)} MB", f"{chunks} chunks", ""])
+    return header, body
 
 
 def _merged_settings(bake: dict[str, Any] | None, tiles: list[dict[str, Any]]) -> dict[str, Any]:
@@ -546,6 +586,10 @@ def render_table(report: dict[str, Any], *, rich_terminal: bool | None = None, f
     """The per-shot table as text. On a terminal it is printed with rich and the plain text is returned."""
     header, body = table_cells(report)
     plain = [_title(report), "", _plain_table(header, body)]
+    ph_header, ph_body = phase_cells(report)
+    if ph_body:
+        plain += ["", "Where the time went (all frames, every task):",
+                  _plain_table(ph_header, ph_body + [[""] * len(ph_header)]).rstrip()]
     if report["checks"]:
         plain += ["", *_checks_lines(report)]
     if report["changes"]:
@@ -570,6 +614,14 @@ def render_table(report: dict[str, Any], *, rich_terminal: bool | None = None, f
             table.add_row(*r)
         table.add_row(*body[-1], style="bold", end_section=True)
         console.print(table)
+        ph_header, ph_body = phase_cells(report)
+        if ph_body:
+            ph_table = Table(title="Where the time went (all frames, every task)")
+            for i, h in enumerate(ph_header):
+                ph_table.add_column(h, justify="left" if i == 0 else "right")
+            for r in ph_body:
+                ph_table.add_row(*r)
+            console.print(ph_table)
         for line in _checks_lines(report):
             console.print(line, markup=False, highlight=False)
         if report["changes"]:
@@ -601,6 +653,10 @@ def render_md(report: dict[str, Any]) -> str:
     body = body[:-1] + [[f"**{c}**" if c else c for c in body[-1]]]
     out = [f"# {_title(report)}", "", line(header), "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|",
            *(line(r) for r in body)]
+    ph_header, ph_body = phase_cells(report)
+    if ph_body:
+        out += ["", "Where the time went (all frames, every task):", "", line(ph_header),
+                "|" + "|".join(["---"] + ["---:"] * (len(ph_header) - 1)) + "|", *(line(r) for r in ph_body)]
     if report["checks"]:
         out += ["", *(f"- {s}" for s in _checks_lines(report))]
     if report["changes"]:
@@ -846,6 +902,12 @@ def render_html(report: dict[str, Any], root: str | os.PathLike[str], *, extra_s
     if report["changes"]:
         ch_header, ch_body = change_cells(report)
         parts += [f"<h2>{html.escape(_changes_intro(report))}</h2>", _html_table(ch_header, ch_body, cls="changes")]
+    ph_header, ph_body = phase_cells(report)
+    if ph_body:
+        parts += ["<h2>Where the time went</h2>",
+                  '<p class="meta">Wall and CPU seconds per phase, summed over every frame\'s bake, tiles and '
+                  "assembly (CPU above wall: the phase ran threads); and what the tiles read of the clouds.</p>",
+                  _html_table(ph_header, ph_body, cls="phases")]
     parts.append("<h2>Frames</h2>")
     parts.append('<p class="meta">Thumbnails: SSS radiance, one exposure for the whole shot, tone-mapped to sRGB. '
                  "Heat maps: tree nodes visited per pixel (the cost of each pixel).</p>")
