@@ -58,7 +58,7 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=250, help="grid quads per side")
     ap.add_argument("--instances", type=int, default=10000, help="point-instancer instances")
     a = ap.parse_args()
-    print(f"machine: {machine()}")
+    print(f"machine: {machine()}; load average at start {os.getloadavg()[0]:.1f}")
     print(f"command: python bench/bench_scene.py --repeats {a.repeats} --resolution {a.resolution} "
           f"--instances {a.instances}")
     n = a.resolution
@@ -93,6 +93,7 @@ def main() -> None:
     ref = area(sd.refine(sd.Polygons(p, c, i), sd.CATMULL_CLARK, 8))
     row_l = [area(sd.refine(sd.Polygons(p, c, i), sd.CATMULL_CLARK, L)) / ref - 1 for L in range(1, 7)]
     row_n = [area(sd.refine(sd.Polygons(p, c, i), sd.CATMULL_CLARK, L, limit=False)) / ref - 1 for L in range(1, 7)]
+    print(f"load average at end {os.getloadavg()[0]:.1f}")
     print("Catmull-Clark cube area error vs level 8, levels 1..6:")
     print("  with limit projection: " + "  ".join(f"{100 * e:+.3f} %" for e in row_l))
     print("  without:               " + "  ".join(f"{100 * e:+.3f} %" for e in row_n))
