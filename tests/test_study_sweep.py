@@ -106,6 +106,7 @@ def test_verdict_line_is_printed_with_its_numbers(study) -> None:
     disk_rmse = 100 * _by_label(record)["d=1/12 disk s=2"]["error"]["rel_rmse"]
     assert f"relative RMSE {disk_rmse:.2f} %" in lines[0]
     assert ("YES, within" in lines[0]) is v["answer"]
+    assert f"flicker {100 * _by_label(record)['d=1/12 disk s=2']['flicker']:.3g} %" in lines[0]
     assert "d=1/12 disk s=2" in stdout and "Rel. RMSE" in stdout  # the table came first
 
 

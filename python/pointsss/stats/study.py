@@ -420,7 +420,10 @@ def verdict(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         + (f" ({how})" if how else "")
         + f"; bake {disk['bake_s']:.2f} s and evaluation {disk['evaluate_s']:.2f} s against "
         f"{plain['bake_s']:.2f} s and {plain['evaluate_s']:.2f} s, {disk['bytes_on_disk'] / 1e6:.3f} MB on disk "
-        f"against {plain['bytes_on_disk'] / 1e6:.3f} MB.")
+        f"against {plain['bytes_on_disk'] / 1e6:.3f} MB"
+        + (f"; flicker {100 * disk['flicker']:.3g} % against {100 * plain['flicker']:.3g} %"
+           if disk.get("flicker") is not None and plain.get("flicker") is not None else "")
+        + ".")
     return {"answer": bool(within), "text": text, "disk_setting": disk["label"], "plain_setting": plain["label"],
             "samples_ratio": ratio}
 
