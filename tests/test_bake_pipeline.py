@@ -229,3 +229,29 @@ def test_a_failed_bake_leaves_no_cloud_and_keeps_the_old_one(tmp_path, monkeypat
     assert open_cloud(tmp_path / "cloud").manifest["id"] == old.manifest["id"]
     assert load_stats(tmp_path / "cloud" / "bake.stats.json") == old.stats
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cloud", "plane.usda"]
+
+
+def test_baked_plane_gives_the_closed_form_exitance(tmp_path):
+    """Bake (default density: one sample per mfp) -> store -> core: M = E * total reflectance away from the
+    edges, within the disk method's error at this density; the quantized store changes M by < 0.1 %."""
+    from pointsss import Integrator
+
+    stage = make_plane_stage(tmp_path / "plane.usda", size=4.0, camera=False,
+                             material_kwargs={"radius": (1.0, 1.0, 1.0), "scale": 0.05})
+    out = {}
+    for codec in ("quantized", "lossless"):
+        res = pointsss.bake(stage, 1, tmp_path / codec, codec=codec)
+        assert res.manifest["settings"]["spacing"] == pytest.approx(0.05)
+        cloud = open_cloud(res.path).load()
+        profile = pointsss.profile_from_dict(res.manifest["groups"][0]["profile"])
+        radius = float(profile.max_radius)
+        assert radius < 1.5
+        inner = np.all(np.abs(cloud.positions[:, :2]) < 2.0 - radius, axis=1)
+        q, n, e = cloud.positions[inner][::7], cloud.normals[inner][::7], cloud.irradiance[inner][::7]
+        out[codec] = (Integrator(cloud, profile).exitance(q, n, e), e * profile.total_reflectance())
+    m, expect = out["quantized"]
+    assert len(m) > 50
+    rel = m / expect - 1
+    assert np.sqrt(np.mean(rel**2)) < 0.02 and np.abs(rel).max() < 0.03
+    m_lossless, _ = out["lossless"]
+    assert np.abs(m / m_lossless - 1).max() < 1e-3
