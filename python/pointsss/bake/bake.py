@@ -108,10 +108,10 @@ def _camera(stage: Any, time_code: float, camera: str | None, resolution: Any) -
         raise
 
 
-def _spacing(groups: dict[str, dict[str, Any]], spacing: float | None, samples_per_mfp: float | None) -> tuple[float, dict[str, Any]]:
+def _spacing(meshes: list[Any], spacing: float | None, samples_per_mfp: float | None) -> tuple[float, dict[str, Any]]:
     if spacing is not None and samples_per_mfp is not None:
         raise InputError("give --spacing or --samples-per-mfp, not both")
-    mfp_min = min(float(np.min(g["material"].mean_free_path)) for g in groups.values())
+    mfp_min = min(float(np.min(m.material.mean_free_path)) for m in meshes)
     if spacing is not None:
         s = float(spacing)
         if not (math.isfinite(s) and s > 0):
@@ -214,7 +214,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     for g in groups.values():
         g["profile_obj"] = g["material"].make_profile()
 
-    step, density = _spacing(groups, spacing, samples_per_mfp)
+    step, density = _spacing(sss, spacing, samples_per_mfp)
     settings.update(density)
     sss_area = float(sum(m.triangle_areas().sum() for m in sss))
     expect = sss_area / (step * step)
