@@ -473,3 +473,27 @@ def test_point_instancer_prototypes_under_invisible_class_holder():
     r = _reasons(scene)
     assert r["/World/Protos/Hidden"] == "invisible prototype mesh"
     assert r["/World/Protos/Guide"] == "prototype purpose guide"
+
+
+def test_nested_point_instancers():
+    """A tree instancer whose prototype holds a leaf instancer: every leaf at
+    outer × inner transform, named by both indices."""
+    stage = scenes.make_stage()
+    outer = UsdGeom.PointInstancer.Define(stage, "/World/Forest")
+    tree = UsdGeom.Xform.Define(stage, "/World/Forest/Protos/Tree")
+    inner = UsdGeom.PointInstancer.Define(stage, "/World/Forest/Protos/Tree/Leaves")
+    inner.AddTranslateOp().Set(Gf.Vec3d(0, 0, 2))
+    scenes.add_plane(stage, "/World/Forest/Protos/Tree/Leaves/Protos/Leaf", 0.5)
+    inner.CreatePrototypesRel().SetTargets([Sdf.Path("/World/Forest/Protos/Tree/Leaves/Protos/Leaf")])
+    inner.CreateProtoIndicesAttr(Vt.IntArray([0, 0]))
+    inner.CreatePositionsAttr(Vt.Vec3fArray([Gf.Vec3f(0, 0, 0), Gf.Vec3f(1, 0, 0)]))
+    outer.CreatePrototypesRel().SetTargets([tree.GetPath()])
+    outer.CreateProtoIndicesAttr(Vt.IntArray([0, 0, 0]))
+    outer.CreatePositionsAttr(Vt.Vec3fArray([Gf.Vec3f(10 * i, 0, 0) for i in range(3)]))
+    ms = _by_path(load_scene(stage, 1))
+    assert len(ms) == 6
+    for i in range(3):
+        for j in range(2):
+            m = ms[f"/World/Forest[{i}]/Tree/Leaves[{j}]/Leaf"]
+            assert np.allclose(m.points.mean(axis=0), [10 * i + j, 0, 2])
+            assert m.info["instance"] == i and m.info["nested"]["instance"] == j

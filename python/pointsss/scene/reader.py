@@ -17,7 +17,8 @@ Rules followed (USD's own where it has one):
 - Prims below a PointInstancer are prototypes: they are drawn only through
   the instancer, one MeshInstance per instance, named
   ``<instancer>[<index>]/<prototype-relative path>``. Instances hidden by
-  ``invisibleIds`` or the mask are skipped.
+  ``invisibleIds`` or the mask are skipped. Instancers nested in prototypes
+  are expanded (up to MAX_INSTANCER_DEPTH deep).
 - ``subdivisionScheme`` catmullClark (the USD default when unauthored) and
   loop are refined (pointsss.scene.subdiv) before triangulation, and normals
   come from the refined surface; ``none`` and ``bilinear`` are used as they
@@ -415,7 +416,28 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
                  settings={"purposes": list(purposes), "subdiv_level": subdiv_level, "spacing": spacing})
 
 
+MAX_INSTANCER_DEPTH = 4
+
+
 def _point_instancer(stage, prim, tc, xcache, purposes, subdiv_level, spacing, add, skipped, scale_of) -> None:
+    """Add one mesh per instance of the PointInstancer ``prim`` (and of any
+    instancers nested in its prototypes)."""
+    from pxr import UsdGeom
+
+    ipath = str(prim.GetPath())
+    world = _m(xcache.GetLocalToWorldTransform(prim))
+    entries = _instancer_entries(stage, prim, tc, xcache, purposes, subdiv_level, spacing, skipped,
+                                 scale_of(world), inherited_group=None,
+                                 inherited_purpose=str(UsdGeom.Imageable(prim).ComputePurpose()), depth=0)
+    for suffix, p, local, rel, group, purpose, extra in entries:
+        add(f"{ipath}{suffix}", p, local, rel @ world, group, purpose, extra=extra)
+
+
+def _instancer_entries(stage, prim, tc, xcache, purposes, subdiv_level, spacing, skipped, world_scale, *,
+                       inherited_group, inherited_purpose, depth):
+    """The instances of PointInstancer ``prim`` as (name suffix "[i]/<path>",
+    mesh prim, local mesh, transform into the instancer's space, authored group
+    or None, purpose, info) with each prototype's meshes read once."""
     from pxr import Usd, UsdGeom
 
     inst = UsdGeom.PointInstancer(prim)
@@ -424,58 +446,65 @@ def _point_instancer(stage, prim, tc, xcache, purposes, subdiv_level, spacing, a
     proto_idx = inst.GetProtoIndicesAttr().Get(tc)
     if not protos or proto_idx is None or len(proto_idx) == 0:
         skipped.append({"prim": ipath, "reason": "point instancer without prototypes or instances"})
-        return
+        return []
     proto_idx = np.asarray(proto_idx, dtype=np.int64)
     xforms = inst.ComputeInstanceTransformsAtTime(tc, tc, UsdGeom.PointInstancer.IncludeProtoXform,
                                                   UsdGeom.PointInstancer.IgnoreMask)
     if xforms is None or len(xforms) != len(proto_idx):
         skipped.append({"prim": ipath, "reason": "point instancer: instance transforms could not be computed "
                                                  "(positions and protoIndices disagree)"})
-        return
+        return []
     mask = inst.ComputeMaskAtTime(tc)
     mask = np.ones(len(proto_idx), bool) if mask is None or len(mask) == 0 else np.asarray(mask, bool)
-    world = _m(xcache.GetLocalToWorldTransform(prim))
-    inst_group = _authored_group(prim)
-    inst_purpose = str(UsdGeom.Imageable(prim).ComputePurpose())
-    # each prototype's meshes read once, in prototype-root space
-    proto_meshes: list[list[tuple[str, Any, Any, np.ndarray, str | None, str]]] = []
+    inst_group = _authored_group(prim) or inherited_group
+    # each prototype's meshes read once, in the prototype root's parent space
+    proto_entries: list[list[tuple]] = []
     for j, target in enumerate(protos):
         root = stage.GetPrimAtPath(target)
-        entries = []
+        entries: list[tuple] = []
+        proto_entries.append(entries)
         if not root:
             skipped.append({"prim": f"{ipath} prototype {j}", "reason": f"prototype {target} does not exist"})
-            proto_meshes.append(entries)
             continue
         parent_path = root.GetPath().GetParentPath()
         # prototypes often sit under an "over" or "class" parent: defined-ness and abstractness don't matter
         rng = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies(Usd.PrimIsActive & Usd.PrimIsLoaded)))
         for p in rng:
-            if p.IsA(UsdGeom.PointInstancer):
+            is_instancer = p.IsA(UsdGeom.PointInstancer)
+            if not is_instancer and not p.IsA(UsdGeom.Mesh):
+                continue
+            if is_instancer:
                 rng.PruneChildren()
-                skipped.append({"prim": str(p.GetPath()), "reason": "nested point instancer inside a prototype "
-                                                                    "is not supported"})
-                continue
-            if not p.IsA(UsdGeom.Mesh):
-                continue
             vis, own_purpose = _within_prototype(p, root, tc)
             if vis == UsdGeom.Tokens.invisible:
-                skipped.append({"prim": str(p.GetPath()), "reason": "invisible prototype mesh"})
+                skipped.append({"prim": str(p.GetPath()), "reason": "invisible prototype "
+                                + ("instancer" if is_instancer else "mesh")})
                 continue
-            purpose = own_purpose or inst_purpose
+            purpose = own_purpose or inherited_purpose
+            rel = np.eye(4) if p == root else _m(xcache.ComputeRelativeTransform(p, root)[0])
+            name = str(p.GetPath().MakeRelativePath(parent_path))
+            if is_instancer:
+                if depth + 1 >= MAX_INSTANCER_DEPTH:
+                    skipped.append({"prim": str(p.GetPath()), "reason": f"point instancers nested deeper than "
+                                                                        f"{MAX_INSTANCER_DEPTH} are not read"})
+                    continue
+                inner = _instancer_entries(stage, p, tc, xcache, purposes, subdiv_level, spacing, skipped,
+                                           world_scale, inherited_group=inst_group, inherited_purpose=purpose,
+                                           depth=depth + 1)
+                for suffix, q, local, qrel, group, qpurpose, extra in inner:
+                    entries.append((f"{name}{suffix}", q, local, qrel @ rel, group, qpurpose, extra))
+                continue
             if purpose not in purposes:
                 skipped.append({"prim": str(p.GetPath()), "reason": f"prototype purpose {purpose}"})
                 continue
-            rel = np.eye(4) if p == root else _m(xcache.ComputeRelativeTransform(p, root)[0])
-            scale = scale_of(rel @ world)
             try:
                 local = _read_local_mesh(UsdGeom.Mesh(p), tc, subdiv_level=subdiv_level, spacing=spacing,
-                                         scale=scale)
+                                         scale=world_scale * _scale(rel))
             except _Skip as e:
                 skipped.append({"prim": str(p.GetPath()), "reason": str(e)})
                 continue
-            name = str(p.GetPath().MakeRelativePath(parent_path))
-            entries.append((name, p, local, rel, _authored_group(p) or inst_group, purpose))
-        proto_meshes.append(entries)
+            entries.append((name, p, local, rel, _authored_group(p) or inst_group, purpose, {}))
+    out = []
     hidden = 0
     for i, (j, xf) in enumerate(zip(proto_idx, xforms, strict=True)):
         if not mask[i]:
@@ -484,13 +513,20 @@ def _point_instancer(stage, prim, tc, xcache, purposes, subdiv_level, spacing, a
         if j < 0 or j >= len(protos):
             skipped.append({"prim": f"{ipath}[{i}]", "reason": f"protoIndex {int(j)} out of range"})
             continue
-        inst_m = _m(xf) @ world
-        for name, p, local, rel, group, purpose in proto_meshes[j]:
-            add(f"{ipath}[{i}]/{name}", p, local, rel @ inst_m, group, purpose,
-                extra={"instancer": ipath, "instance": i, "prototype": str(protos[j])})
+        inst_m = _m(xf)
+        for name, p, local, rel, group, purpose, extra in proto_entries[j]:
+            info = {"instancer": ipath, "instance": i, "prototype": str(protos[j])}
+            if extra:  # an inner instancer's own record, kept under "nested"
+                info["nested"] = extra
+            out.append((f"[{i}]/{name}", p, local, rel @ inst_m, group, purpose, info))
     if hidden:
         skipped.append({"prim": ipath, "reason": f"{hidden} instances hidden (invisibleIds or mask)",
                         "hidden_instances": hidden})
+    return out
+
+
+def _scale(m: np.ndarray) -> float:
+    return float(abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)) or 1.0
 
 
 def _within_prototype(prim, root, tc) -> tuple[str, str | None]:
