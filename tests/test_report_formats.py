@@ -206,12 +206,14 @@ def test_what_changed_since_the_last_run(tmp_path: Path) -> None:
     make_fake_render(tmp_path, frames=(1001, 1002), samples=(200_000, 100_000))
     second = write_report(tmp_path, "json", stdout=io.StringIO())
     by_frame = {c["frame"]: c for c in second["changes"]}
-    assert set(by_frame) == {1001, 1002, 1003}
+    # (Frame 1002's new records may be byte-identical to the old ones, created within the same second: then
+    # it did not change at all and is not listed.)
+    assert {1001, 1003} <= set(by_frame) <= {1001, 1002, 1003}
     assert by_frame[1003]["status"] == "removed"
-    assert by_frame[1002]["status"] in ("changed", "unchanged")  # new records with the same numbers (but peak RSS)
     assert by_frame[1001]["metrics"]["samples"] == {"previous": 100_000, "current": 200_000, "delta": 100_000, "relative": 1.0}
     assert by_frame[1001]["metrics"]["disk_bytes"]["delta"] == 14 * 100_000
-    assert by_frame[1002]["metrics"]["samples"]["delta"] == 0
+    if 1002 in by_frame:
+        assert by_frame[1002]["metrics"]["samples"]["delta"] == 0
     # Reporting again without a new render keeps the comparison with the run before.
     third = write_report(tmp_path, "json", stdout=io.StringIO())
     assert [c for c in third["changes"] if c["status"] != "removed"] == [c for c in second["changes"] if c["status"] != "removed"]
@@ -265,3 +267,32 @@ def test_malformed_stats_names_the_file_and_the_schema_problem(tmp_path: Path, c
     bad.write_text("{not json")
     with pytest.raises(CloudError, match="is not valid JSON"):
         build_report(tmp_path)
+
+
+def test_two_shots_in_one_directory_get_a_shot_column(tmp_path: Path) -> None:
+    make_fake_render(tmp_path, frames=(1001,), samples=(10_000,))
+    make_fake_render(tmp_path / "other", frames=(1001, 1002), samples=(20_000, 30_000), stage=str(tmp_path / "hero.usda"))
+    report = build_report(tmp_path)
+    assert [(r["shot"], r["frame"]) for r in report["rows"]] == [("hero", 1001), ("hero", 1002), ("shot", 1001)]
+    header, body = table_cells(report)
+    assert header[:2] == ["Shot", "Frame"] and body[0][:2] == ["hero", "1001"]
+    assert report["totals"]["samples"] == 60_000
+
+
+def test_a_frame_record_alone_still_gives_a_row(tmp_path: Path) -> None:
+    rec = StatsRecorder("frame", str(tmp_path / "shot.usda"), 7)
+    for name, s in (("sampling", 1.0), ("lighting", 2.0), ("store_write", 0.5), ("camera_rays", 0.25), ("traversal", 4.0)):
+        rec.timer.add(name, s, s)
+    rec.count("samples", 2_000_000)
+    rec.count("shading_points", 1000)
+    rec.count("nodes_visited", 50_000)
+    rec.memory["cloud_bytes"] = 64_000_000
+    rec.disk["bytes_on_disk"] = 30_000_000
+    rec.write(tmp_path / "stats" / "frame.stats.json")
+    (row,) = build_report(tmp_path)["rows"]
+    assert (row["samples"], row["memory_bytes"], row["disk_bytes"]) == (2_000_000, 64_000_000, 30_000_000)
+    assert row["sampling_s"] == pytest.approx(3.5) and row["rendering_s"] == pytest.approx(4.25)
+    assert row["nodes_per_point"] == pytest.approx(50.0)
+    assert row["image"] is None
+    _, body = table_cells(build_report(tmp_path))
+    assert body[0][:4] == ["7", "2.000 M points", "64.00 MB", "30.00 MB"]
