@@ -144,35 +144,67 @@ def study_defaults(args) -> None:
 
 def perf(args) -> None:
     header()
+    print(f"# load average at start: {os.getloadavg()[0]:.1f} (other work on the machine inflates wall times;"
+          " the CPU-time rates are per busy core)")
     rng = np.random.default_rng(2)
+    # profile construction, tables included
+    reps = 50
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        Dipole((0.032, 0.17, 0.48), (0.74, 0.88, 1.01), 1.3)
+    dipole_ms = (time.perf_counter() - t0) / reps * 1e3
+    from pointsss import Burley
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        Burley((0.4, 0.5, 0.6), (1.0, 2.0, 3.0))
+    burley_ms = (time.perf_counter() - t0) / reps * 1e3
+    print(f"# profile with its tables built in: dipole {dipole_ms:.2f} ms, burley {burley_ms:.2f} ms")
     radius = 100.0  # mm: a head-sized sphere of skin1, lit from +x
-    print(f"# sphere r = {radius} mm of skin1 (JMLH 2001), lit from one side; shading points = cloud points + jitter")
-    print("N | build s | build Mpts/s | bytes/pt | threads | method | shading pts/s | tree error | nodes/query")
+    print(f"# sphere r = {radius:g} mm of skin1 (JMLH 2001, per mm), lit from one side (E = max(0, n.x));")
+    print("# shading points: cloud points in tree order, jittered by 1 um (coherent, as a tile's pixels are);")
+    print("# error: relative RMS against brute_force_exitance (plain) or the same method with every node"
+          " opened (disk), on a random subsample; defaults k = 10, disk_scale = 2, max_solid_angle = 0.3, leaf_size = 16")
+    print("\nN | threads | build wall s | build M pts/s (wall) | build M pts/s per core (CPU) | bytes/pt")
+    rows = []
     for size in args.sizes:
         n = int(float(size))
         p, nrm, area, e = lit_sphere(n, radius, rng)
-        m = min(args.queries, n)
-        sel = rng.choice(n, m, replace=False)
-        q = p[sel] + rng.normal(scale=1e-3, size=(m, 3))
-        builds = {}
+        cloud = None
         for t in args.threads:
-            t0 = time.perf_counter()
+            del cloud
+            cpu0, t0 = time.process_time(), time.perf_counter()
             cloud = PointCloud(p, nrm, area, e, threads=t)
-            builds[t] = time.perf_counter() - t0
-        sub = rng.choice(m, min(args.check, m), replace=False)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+            print(f"{n:.0e} | {t} | {wall:.3f} | {n / wall / 1e6:.2f} | {n / cpu / 1e6 * t:.2f} | "
+                  f"{cloud.nbytes / n:.1f}")
+        m = min(args.queries, n)
+        start = rng.integers(0, n - m + 1)
+        idx = cloud.order[start:start + m]
+        q = p[idx] + rng.normal(scale=1e-3, size=(m, 3))
+        qn, qe = nrm[idx], e[idx]
+        sub = rng.choice(m, min(args.check, m, max(40, int(4e8 // n))), replace=False)  # brute force is O(N) each
         ref_plain = brute_force_exitance(cloud, SKIN1, q[sub])
-        ref_disk = Integrator(cloud, SKIN1, max_solid_angle=0.0).exitance(q[sub], nrm[sel][sub], e[sel][sub])
+        ref_disk = Integrator(cloud, SKIN1, max_solid_angle=0.0).exitance(q[sub], qn[sub], qe[sub])
         for t in args.threads:
             for disk in (False, True):
                 it = Integrator(cloud, SKIN1, disk=disk, threads=t)
-                it.exitance(q[:1000], nrm[sel][:1000], e[sel][:1000])  # warm
-                t0 = time.perf_counter()
-                out = it.exitance_terms(q, nrm[sel], e[sel])
-                dt = time.perf_counter() - t0
+                it.exitance(q[:1000], qn[:1000], qe[:1000])  # warm
+                cpu0, t0 = time.process_time(), time.perf_counter()
+                out = it.exitance_terms(q, qn, qe)
+                wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
                 err = rel_rms(out["exitance"][sub], ref_disk if disk else ref_plain)
-                print(f"{n:.0e} | {builds[t]:.3f} | {n / builds[t] / 1e6:.2f} | {cloud.nbytes / n:.1f} | {t} | "
-                      f"{'disk' if disk else 'plain'} | {m / dt:,.0f} | {err:.4f} | {out['nodes'].mean():.0f}")
-        del cloud
+                rows.append(f"{n:.0e} | {t} | {'disk' if disk else 'plain'} | {m / wall:,.0f} | {m / cpu * t:,.0f} | "
+                            f"{err:.4f} | {out['nodes'].mean():.0f}")
+        if args.random_order:
+            sel = rng.choice(n, m, replace=False)
+            it = Integrator(cloud, SKIN1, threads=1)
+            cpu0 = time.process_time()
+            it.exitance(p[sel], nrm[sel], e[sel])
+            rows.append(f"{n:.0e} | 1 | disk, random order | - | {m / (time.process_time() - cpu0):,.0f} | - | -")
+        del cloud, p, nrm, area, e
+    print("\nN | threads | method | shading pts/s (wall) | shading pts/s per core x threads (CPU) | tree error | nodes/query")
+    for r in rows:
+        print(r)
 
 
 def main() -> None:
@@ -184,6 +216,7 @@ def main() -> None:
     pp.add_argument("--threads", nargs="+", type=int, default=[1, 2])
     pp.add_argument("--queries", type=int, default=200000)
     pp.add_argument("--check", type=int, default=200, help="queries checked against brute force")
+    pp.add_argument("--random-order", action="store_true", help="also time shading points in random order")
     args = ap.parse_args()
     {"defaults": study_defaults, "perf": perf}[args.what](args)
 

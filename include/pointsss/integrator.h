@@ -14,7 +14,7 @@ struct IntegratorSettings {
     bool disk = true;
     int k = 10;                    // neighbours for alpha
     double disk_scale = 2.0;       // alpha = disk_scale * distance to k-th neighbour
-    double max_solid_angle = 0.2;  // accept a node when area / d_box^2 < this (steradians)
+    double max_solid_angle = 0.3;  // accept a node when area / d_box^2 < this (steradians)
     Weight weight = Weight::Smoothstep;
     int threads = 0;
 };

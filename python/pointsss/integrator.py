@@ -21,7 +21,7 @@ from pointsss.profiles import WEIGHTS, Profile
 #: alpha = DEFAULT_DISK_SCALE x the distance to the k-th neighbour (docs/defaults.md)
 DEFAULT_DISK_SCALE = 2.0
 #: a node stands for its points when area / (distance to its box)^2 is below this, sr (docs/defaults.md)
-DEFAULT_MAX_SOLID_ANGLE = 0.2
+DEFAULT_MAX_SOLID_ANGLE = 0.3
 #: neighbours that set alpha
 DEFAULT_K = 10
 

@@ -98,7 +98,7 @@ class PointCloud:
     """
 
     def __init__(self, positions: Any, normals: Any, areas: Any, irradiance: Any, groups: Any = None, *,
-                 leaf_size: int = 8, chunk_size: int = 4096, threads: int = 0, ordering: str = "kd") -> None:
+                 leaf_size: int = 16, chunk_size: int = 4096, threads: int = 0, ordering: str = "kd") -> None:
         pos = _as_array(positions, "positions", np.float64, 3)
         n = pos.shape[0]
         nrm = _as_array(normals, "normals", np.float32, 3, rows=n)
