@@ -116,7 +116,7 @@ def test_tile_outputs_layers_stats_and_reads_only_nearby_chunks(plane, tmp_path)
     assert rec == st and rec["kind"] == "tile" and rec["tile"]["window"] == [16, 12, 32, 24]
     assert rec["counts"]["shading_points"] == 16 * 12 and rec["counts"]["pixels"] == 16 * 12
     assert rec["counts"]["nodes_visited"] > 0
-    for phase in ("camera_rays", "irradiance", "traversal", "store_read", "exr_write"):
+    for phase in ("camera_rays", "irradiance", "knn", "traversal", "store_read", "exr_write"):
         assert phase in rec["phases"]
     # the tile sees 3.6 x 2.4 units of the plane, plus the profile's reach
     assert 0 < rec["disk"]["chunks_read"] < rec["disk"]["chunks_total"]

@@ -139,7 +139,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                   max_solid_angle: float | None = None, camera: str | None = None,
                   resolution: str | tuple[int, int] | None = None, allow_stale_cloud: bool = False,
                   light_samples: int | None = None, threads: int = 0, time_metadata: bool = True,
-                  time_knn: bool = False,
+                  time_knn: bool = True,
                   stats_out: str | os.PathLike[str] | None = None,
                   progress: Progress | None = None) -> dict[str, Any]:
     """Render the SSS radiance of tile ``tile_index`` of ``tiles`` = (columns,
@@ -149,10 +149,12 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     ``time_metadata=False`` leaves the wall time out of the EXR header, so
     that re-running the tile gives the same bytes.
 
-    The core runs the k-NN search and the traversal in one call, so the
-    ``traversal`` phase includes the k-NN search; with ``time_knn`` the same
-    k-NN query is also run on its own and timed as ``knn`` (costing that time
-    once more), and ``traversal`` is the integrator's time less that.
+    The core runs the k-NN search and the traversal in one call. With
+    ``time_knn`` (the default) the same k-NN query is also run on its own and
+    timed as the ``knn`` phase (it costs that time once more, 2–4 % of a
+    tile in bench/bench_evaluate.py), and ``traversal`` is the integrator's
+    time less that; with ``time_knn=False`` ``traversal`` includes the k-NN
+    search and there is no ``knn`` phase.
     """
     from .. import __version__
     from ..cloud.store import open_cloud
