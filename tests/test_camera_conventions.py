@@ -163,3 +163,19 @@ def test_camera_and_resolution_errors():
         parse_tiles("2by2")
     with pytest.raises(InputError, match="does not fit"):
         tile_window(0, (20, 1), (10, 10))
+
+
+def test_orthographic_aperture_offsets_are_tenths_of_a_unit():
+    # a 20-tenth (2 unit) horizontal offset on a 10-unit-wide window moves the
+    # image's centre 2 units right: the world point under the old centre
+    # lands 20 % of the width left of the new centre
+    stage = _stage_with_camera(position=(0.0, 0.0, 50.0), projection="orthographic",
+                               horizontal_aperture=100.0, vertical_aperture=50.0)
+    cam_prim = UsdGeom.Camera(stage.GetPrimAtPath("/World/Camera"))
+    cam_prim.CreateHorizontalApertureOffsetAttr(20.0)
+    cam_prim.CreateVerticalApertureOffsetAttr(-5.0)
+    cam = resolve_camera(stage, 0.0, "/World/Camera", "200x100")
+    px, _ = cam.project(np.array([[0.0, 0.0, 0.0], [2.0, -0.5, 0.0]]))
+    np.testing.assert_allclose(px, [[60.0, 40.0], [100.0, 50.0]], atol=1e-9)
+    o, d, _, _ = cam.generate_rays((100, 50, 101, 51), 1)
+    np.testing.assert_allclose(o[0, :2], [2.025, -0.525], atol=1e-12)
