@@ -9,6 +9,7 @@ are in test_render_pipeline.py.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -285,3 +286,19 @@ def test_tile_reads_the_same_chunks_when_the_cloud_grows_out_of_view(tmp_path):
     for n in ("R", "G", "B"):
         np.testing.assert_allclose(_read(tmp_path / "b.exr").channels[n], _read(tmp_path / "a.exr").channels[n],
                                    rtol=0.02)
+
+
+def test_installed_script_reports_a_missing_cloud(plane, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    d, stage = plane
+    exe = shutil.which("pointsss", path=str(Path(sys.executable).parent))
+    cmd = [exe] if exe else [sys.executable, "-m", "pointsss.cli"]
+    proc = subprocess.run([*cmd, "evaluate", stage, "--frame", "1", "--cloud", str(tmp_path / "none"), "--tile", "0",
+                           "--tiles", "1x1", "--out", str(tmp_path / "t.exr"), "--resolution", "32x24",
+                           "--camera", "/World/Camera"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == NotFoundError.exit_code
+    assert "does not exist" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "t.exr").exists()
