@@ -154,6 +154,8 @@ def load_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
         rec = json.loads(p.read_bytes())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise CloudError(f"cloud manifest {p} is not valid JSON ({err}): re-run the bake") from err
+    except RecursionError:
+        raise CloudError(f"cloud manifest {p} is nested too deeply to be a manifest: re-run the bake") from None
     validate_manifest(rec, what=f"cloud manifest {p}")
     if rec["id"] != manifest_id(rec):
         raise CloudError(f"cloud manifest {p} does not match its id (edited or damaged): re-run the bake")
