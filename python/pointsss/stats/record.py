@@ -130,13 +130,15 @@ def write_stats(path: str | os.PathLike[str], record: dict[str, Any]) -> None:
 def load_stats(path: str | os.PathLike[str]) -> dict[str, Any]:
     p = Path(path)
     try:
-        text = p.read_text()
+        text = p.read_bytes()
     except FileNotFoundError as err:
         raise NotFoundError(f"stats file {p} does not exist") from err
     try:
         rec = json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise CloudError(f"stats file {p} is not valid JSON: {err}") from err
+    except RecursionError:
+        raise CloudError(f"stats file {p} is nested too deeply to be a stats record") from None
     try:
         validate(rec, "Stats", what=f"stats file {p}")
     except InputError as err:
