@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import scenes
+from pxr import UsdGeom
 from pointsss.scene import load_scene
 from pointsss.scene import subdiv as sd
 
@@ -212,3 +213,52 @@ def test_subdiv_cube_helper_stage(tmp_path):
     assert m.triangle_areas().sum() == pytest.approx(scenes.catmull_clark_limit_area(), rel=0.02)
     assert scenes.catmull_clark_limit_area(level=6) == pytest.approx(scenes.catmull_clark_limit_area(level=7),
                                                                       rel=2e-4)
+
+
+def _cube_edges():
+    _p, _c, i = scenes.box_arrays(2.0)
+    q = np.asarray(i).reshape(-1, 4)
+    return np.unique(np.sort(np.stack([q, np.roll(q, -1, axis=1)], -1).reshape(-1, 2), axis=1), axis=0)
+
+
+def test_creases_sharpen_the_cube_monotonically():
+    from pxr import Vt
+
+    edges = _cube_edges()
+    areas = []
+    for sharp in (0.0, 0.5, 1.0, 2.0, 10.0):
+        stage = _cube_stage()
+        mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Cube"))
+        mesh.CreateCreaseIndicesAttr(Vt.IntArray([int(v) for v in edges.ravel()]))
+        mesh.CreateCreaseLengthsAttr(Vt.IntArray([2] * len(edges)))
+        mesh.CreateCreaseSharpnessesAttr(Vt.FloatArray([sharp] * len(edges)))
+        m = load_scene(stage, 1, subdiv_level=3).meshes[0]
+        areas.append(m.triangle_areas().sum())
+        if sharp >= 10.0:  # infinitely sharp: the cage itself
+            assert m.info["creases"] == 12
+            assert np.abs(m.points).max() == pytest.approx(1.0)
+    assert areas == sorted(areas) and areas[-1] == pytest.approx(24.0) and areas[0] < 20.0
+
+
+def test_crease_chain_and_per_edge_sharpness_and_corners():
+    pairs, sharp, corner = sd.crease_pairs_from_usd([0, 1, 2, 5, 6], [3, 2], [2.0, 10.0], [4], [10.0], 8)
+    assert pairs.tolist() == [[0, 1], [1, 2], [5, 6]] and sharp.tolist() == [2.0, 2.0, 10.0]
+    assert corner[4] >= sd.SHARPNESS_INFINITE and np.count_nonzero(corner) == 1  # infinitely sharp
+    pairs, sharp, _ = sd.crease_pairs_from_usd([0, 1, 2], [3], [1.0, 3.0], None, None, 8)  # per edge
+    assert sharp.tolist() == [1.0, 3.0]
+    pairs, _, _ = sd.crease_pairs_from_usd([0, 1, 99], [3], [1.0], None, None, 8)  # out of range dropped
+    assert pairs.tolist() == [[0, 1]]
+    # infinitely sharp corners keep the cube's corners in place
+    p, c, i = scenes.box_arrays(2.0)
+    m = sd.refine(sd.Polygons(p, c, i, corner=np.full(8, 10.0)), sd.CATMULL_CLARK, 3)
+    assert all(np.any(np.all(np.isclose(m.points, v), axis=1)) for v in p)
+
+
+def test_loop_crease_keeps_tetrahedron_edges_straight():
+    v = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=float)
+    f = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]])
+    pairs = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+    m = sd.refine(sd.Polygons(v, [3] * 4, f.ravel(), crease_pairs=pairs, crease_sharpness=np.full(6, 10.0)),
+                  sd.LOOP, 3)
+    # all edges and corners sharp: the tetrahedron's faces stay flat, its area unchanged
+    assert _poly_area(m) == pytest.approx(_area(v, f), rel=1e-9)

@@ -225,7 +225,16 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
             counts_r, indices_r, hole = counts[keep_f], indices[fmask], hole[keep_f]
         else:
             counts_r, indices_r = counts, indices
-        refined = sd.refine(sd.Polygons(points, counts_r, indices_r, hole), scheme, level, boundary=boundary)
+        pairs, sharpness, corner = sd.crease_pairs_from_usd(
+            mesh.GetCreaseIndicesAttr().Get(tc), mesh.GetCreaseLengthsAttr().Get(tc),
+            mesh.GetCreaseSharpnessesAttr().Get(tc), mesh.GetCornerIndicesAttr().Get(tc),
+            mesh.GetCornerSharpnessesAttr().Get(tc), len(points))
+        if len(pairs) or np.any(corner > 0):
+            info["creases"] = int(len(pairs))
+            info["corners"] = int(np.count_nonzero(corner > 0))
+        refined = sd.refine(sd.Polygons(points, counts_r, indices_r, hole, crease_pairs=pairs,
+                                        crease_sharpness=sharpness, corner=corner),
+                            scheme, level, boundary=boundary)
         corners, _face = geo.triangulate(refined.counts, refined.indices)
         points = refined.points
         tris = refined.indices[corners]

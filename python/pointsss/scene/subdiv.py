@@ -18,10 +18,19 @@ What is implemented:
   standard limit masks), so the refined vertices lie on the limit surface
   and only the flat triangles between them differ from it.
 
-Not implemented: creases and corners with sharpness (``creaseIndices``,
-``cornerIndices``), ``triangleSubdivisionRule = smooth``, face-varying
+- Creases (``creaseIndices`` / ``creaseLengths`` / ``creaseSharpnesses``,
+  per crease or per edge) and corners (``cornerIndices`` /
+  ``cornerSharpnesses``): an edge of sharpness s ≥ 1 is refined with the
+  sharp rules (edge point at the midpoint; a vertex on two sharp edges moves
+  along the crease, on more it stays put), its children get s − 1; a
+  sharpness below 1 blends the smooth and sharp rules linearly (the simple
+  rules of DeRose et al. 1998, not OpenSubdiv's Chaikin crease smoothing).
+  USD's sharpness 10 is infinitely sharp. In the limit projection a crease
+  with less than 1/2 sharpness left counts as smooth.
+
+Not implemented: ``triangleSubdivisionRule = smooth``, face-varying
 interpolation, and the non-uniform (feature-adaptive) refinement OpenSubdiv
-does. Sharp features are therefore rounded off.
+does.
 
 Accuracy (measured; tests/test_scene_subdiv.py, docs/scene.md): surface area
 of a Catmull-Clark cube (side 2) refined to level L, against level 8:
@@ -46,18 +55,33 @@ MAX_LEVEL = 8  # refine() accepts up to this; load_scene allows MAX_SCENE_LEVEL
 MAX_SCENE_LEVEL = 6
 
 
+#: USD's sharpness at and above which a crease or corner is infinitely sharp
+SHARPNESS_INFINITE = 10.0
+_SHARP_BIG = 1e30  # stands for an infinitely sharp edge in arithmetic
+
+
 class Polygons:
     """A polygon mesh as flat arrays: points (V,3) f64, counts (F,) i64,
     indices (sum counts,) i64, hole (F,) bool. ``edges``, when known (after a
     refinement step), is (edge id per corner (sum counts,), ends (E,2), faces
-    per edge (E,)) for the corner edges indices[c] -> indices[next c]."""
+    per edge (E,)) for the corner edges indices[c] -> indices[next c].
 
-    def __init__(self, points, counts, indices, hole=None, edges=None):
+    Creases: ``crease_pairs`` (K,2) vertex pairs with ``crease_sharpness``
+    (K,), or, after a step, ``sharpness`` (E,) aligned with the edge table.
+    ``corner`` (V,) is the corner sharpness of each vertex. USD sharpness
+    ≥ SHARPNESS_INFINITE is infinitely sharp."""
+
+    def __init__(self, points, counts, indices, hole=None, edges=None, *, crease_pairs=None,
+                 crease_sharpness=None, sharpness=None, corner=None):
         self.points = np.asarray(points, dtype=np.float64)
         self.counts = np.asarray(counts, dtype=np.int64)
         self.indices = np.asarray(indices, dtype=np.int64)
         self.hole = np.zeros(len(self.counts), bool) if hole is None else np.asarray(hole, bool)
         self.edges = edges
+        self.crease_pairs = None if crease_pairs is None else np.asarray(crease_pairs, np.int64).reshape(-1, 2)
+        self.crease_sharpness = None if crease_sharpness is None else np.asarray(crease_sharpness, np.float64)
+        self._sharpness = None if sharpness is None else np.asarray(sharpness, np.float64)
+        self.corner = None if corner is None else np.asarray(corner, np.float64)
 
     @property
     def starts(self) -> np.ndarray:
@@ -69,6 +93,64 @@ class Polygons:
             _face, nxt, _prv = _corner_topology(self.counts)
             self.edges = _edges(self.indices, self.indices[nxt], len(self.points))
         return self.edges
+
+    def edge_sharpness(self) -> np.ndarray:
+        """(E,) crease sharpness per edge of the edge table (0 = smooth)."""
+        if self._sharpness is None:
+            _e, ends, _f = self.edge_table()
+            sharp = np.zeros(len(ends))
+            if self.crease_pairs is not None and len(self.crease_pairs):
+                nv = np.int64(len(self.points))
+                key = ends[:, 0] * nv + ends[:, 1]  # sorted: _edges returns unique keys in order
+                pk = np.minimum(self.crease_pairs[:, 0], self.crease_pairs[:, 1]) * nv \
+                    + np.maximum(self.crease_pairs[:, 0], self.crease_pairs[:, 1])
+                pos = np.clip(np.searchsorted(key, pk), 0, max(len(key) - 1, 0))
+                found = (len(key) > 0) & (key[pos] == pk) if len(key) else np.zeros(len(pk), bool)
+                np.maximum.at(sharp, pos[found], _usd_sharpness(self.crease_sharpness[found]))
+            self._sharpness = sharp
+        return self._sharpness
+
+    def vertex_corner(self) -> np.ndarray:
+        return np.zeros(len(self.points)) if self.corner is None else self.corner
+
+
+def _usd_sharpness(s: np.ndarray) -> np.ndarray:
+    s = np.asarray(s, dtype=np.float64)
+    return np.where(s >= SHARPNESS_INFINITE, _SHARP_BIG, np.maximum(s, 0.0))
+
+
+def crease_pairs_from_usd(crease_indices, crease_lengths, crease_sharpnesses, corner_indices, corner_sharpnesses,
+                          n_points: int):
+    """USD's crease and corner attributes as (pairs (K,2), sharpness (K,),
+    corner (V,)). Creases are vertex chains of creaseLengths vertices; their
+    sharpness is one per crease or one per edge. Malformed entries are dropped."""
+    idx = np.asarray(crease_indices if crease_indices is not None else [], dtype=np.int64)
+    lengths = np.asarray(crease_lengths if crease_lengths is not None else [], dtype=np.int64)
+    sharp = np.asarray(crease_sharpnesses if crease_sharpnesses is not None else [], dtype=np.float64)
+    pairs, values = [], []
+    if len(lengths) and lengths.min() >= 0 and lengths.sum() == len(idx):
+        n_edges = int(np.maximum(lengths - 1, 0).sum())
+        per_edge = len(sharp) == n_edges and len(sharp) != len(lengths)
+        if per_edge or len(sharp) == len(lengths):
+            start = 0
+            k = 0
+            for c, length in enumerate(lengths):
+                chain = idx[start:start + length]
+                for a, b in zip(chain[:-1], chain[1:], strict=True):
+                    pairs.append((a, b))
+                    values.append(sharp[k] if per_edge else sharp[c])
+                    k += 1
+                start += length
+    pairs_a = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    values_a = np.asarray(values, dtype=np.float64)
+    ok = np.all((pairs_a >= 0) & (pairs_a < n_points), axis=1) & (pairs_a[:, 0] != pairs_a[:, 1])
+    corner = np.zeros(n_points)
+    ci = np.asarray(corner_indices if corner_indices is not None else [], dtype=np.int64)
+    cs = np.asarray(corner_sharpnesses if corner_sharpnesses is not None else [], dtype=np.float64)
+    if len(ci) and len(ci) == len(cs):
+        good = (ci >= 0) & (ci < n_points)
+        np.maximum.at(corner, ci[good], _usd_sharpness(cs[good]))
+    return pairs_a[ok], values_a[ok], corner
 
 
 def _corner_topology(counts: np.ndarray):
@@ -122,15 +204,6 @@ def _scatter_add(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray
                     axis=1)
 
 
-def _boundary_sums(p: np.ndarray, ends: np.ndarray, edge_faces: np.ndarray):
-    """Per vertex: number of boundary edges, and the sum of its boundary neighbours."""
-    nv = len(p)
-    be = ends[edge_faces == 1]
-    nb = np.bincount(be.ravel(), minlength=nv)
-    bsum = _scatter_add(be.ravel(), p[be[:, ::-1].ravel()], nv)
-    return nb, bsum
-
-
 def _pinned(nb, valence, n_faces_v, ends, edge_faces, boundary):
     """Vertices that stay where they are: non-manifold ones, unused points and
     (edgeAndCorner) corners, i.e. boundary vertices of a single face."""
@@ -140,6 +213,45 @@ def _pinned(nb, valence, n_faces_v, ends, edge_faces, boundary):
     if boundary != "edgeOnly":
         keep |= (nb > 0) & (n_faces_v == 1)
     return keep
+
+
+def _sharp_rules(mesh: Polygons, p: np.ndarray, ends: np.ndarray, edge_faces: np.ndarray):
+    """Per-edge sharpness with boundary edges infinitely sharp (E,), and per
+    vertex: number of sharp incident edges, sum of the neighbours across them,
+    and the mean sharpness of those edges."""
+    nv = len(p)
+    s_eff = np.where(edge_faces == 1, _SHARP_BIG, mesh.edge_sharpness())
+    sharp = s_eff > 0.0
+    se = ends[sharp]
+    k = np.bincount(se.ravel(), minlength=nv)
+    nsum = _scatter_add(se.ravel(), p[se[:, ::-1].ravel()], nv)
+    ssum = np.bincount(se.ravel(), weights=np.repeat(np.minimum(s_eff[sharp], _SHARP_BIG), 2), minlength=nv)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        savg = np.where(k > 0, ssum / np.maximum(k, 1), 0.0)
+    return s_eff, k, nsum, savg
+
+
+def _apply_vertex_sharpness(p, smooth, k, nsum, savg, corner):
+    """Crease (2 sharp edges: 3/4 P + 1/8 (a + b)) and corner (> 2, or a corner
+    sharpness: P) rules, blended with the smooth rule for sharpness below 1."""
+    crease = 0.75 * p + 0.125 * nsum
+    rule = np.where((k == 2)[:, None], crease, np.where((k > 2)[:, None], p, smooth))
+    w = np.where(k >= 2, np.clip(savg, 0.0, 1.0), 0.0)[:, None]
+    out = smooth + w * (rule - smooth)
+    wc = np.clip(corner, 0.0, 1.0)[:, None]
+    return out + wc * (p - out)
+
+
+def _children_sharpness(s: np.ndarray, n_inner: int) -> np.ndarray:
+    """Sharpness of the edges after a step: each half of an old edge keeps
+    s − 1 (infinite stays infinite), new inner edges are smooth."""
+    child = np.where(s >= _SHARP_BIG, _SHARP_BIG, np.maximum(s - 1.0, 0.0))
+    return np.concatenate([np.repeat(child, 2), np.zeros(n_inner)])
+
+
+def _children_corner(corner: np.ndarray, n_new: int) -> np.ndarray:
+    c = np.where(corner >= _SHARP_BIG, _SHARP_BIG, np.maximum(corner - 1.0, 0.0))
+    return np.concatenate([c, np.zeros(n_new)])
 
 
 def catmull_clark_step(mesh: Polygons, boundary: str = "edgeAndCorner") -> Polygons:
@@ -153,12 +265,14 @@ def catmull_clark_step(mesh: Polygons, boundary: str = "edgeAndCorner") -> Polyg
     ne = len(ends)
     # face points
     fp = _scatter_add(face, p[idx], nf) / counts[:, None]
-    # edge points: (a + b + adjacent face points) / (2 + faces); boundary edges: midpoints
+    # edge points: (a + b + adjacent face points) / (2 + faces); boundary and
+    # sharp edges: midpoints; semi-sharp: in between
+    s_eff, k, nsum, savg = _sharp_rules(mesh, p, ends, edge_faces)
     mid = 0.5 * (p[ends[:, 0]] + p[ends[:, 1]])
     fsum = _scatter_add(e_of_c, fp[face], ne)
-    ep = np.where((edge_faces == 1)[:, None], mid,
-                  (p[ends[:, 0]] + p[ends[:, 1]] + fsum) / (2.0 + edge_faces)[:, None])
-    # vertex points: (F + 2R + (n - 3) P) / n; boundary: 3/4 P + 1/8 (a + b)
+    smooth_ep = (p[ends[:, 0]] + p[ends[:, 1]] + fsum) / (2.0 + edge_faces)[:, None]
+    ep = smooth_ep + np.clip(s_eff, 0.0, 1.0)[:, None] * (mid - smooth_ep)
+    # vertex points: (F + 2R + (n - 3) P) / n; creases and boundaries: 3/4 P + 1/8 (a + b)
     n_faces_v = np.bincount(idx, minlength=nv).astype(np.float64)
     valence = np.bincount(ends.ravel(), minlength=nv).astype(np.float64)
     r_sum = _scatter_add(ends.ravel(), np.repeat(mid, 2, axis=0), nv)
@@ -166,8 +280,8 @@ def catmull_clark_step(mesh: Polygons, boundary: str = "edgeAndCorner") -> Polyg
         f_avg = _scatter_add(idx, fp[face], nv) / n_faces_v[:, None]
         r_avg = r_sum / valence[:, None]
         vp = (f_avg + 2.0 * r_avg + (valence - 3.0)[:, None] * p) / valence[:, None]
-    nb, bsum = _boundary_sums(p, ends, edge_faces)
-    vp = np.where((nb > 0)[:, None], 0.75 * p + 0.125 * bsum, vp)
+    vp = _apply_vertex_sharpness(p, vp, k, nsum, savg, mesh.vertex_corner())
+    nb = np.bincount(ends[edge_faces == 1].ravel(), minlength=nv)
     vp = np.where(_pinned(nb, valence, n_faces_v, ends, edge_faces, boundary)[:, None], p, vp)
     # new mesh: vertex points [0,nv), edge points [nv, nv+ne), face points after;
     # the quad of old corner c is (v_c, e_c, f, e_prev)
@@ -182,7 +296,9 @@ def catmull_clark_step(mesh: Polygons, boundary: str = "edgeAndCorner") -> Polyg
     new_ends = np.concatenate([split, inner])
     new_faces = np.concatenate([split_faces, np.full(len(idx), 2, dtype=split_faces.dtype)])
     return Polygons(new_p, np.full(len(quads), 4), quads.ravel(), mesh.hole[face],
-                    edges=(new_e.ravel(), new_ends, new_faces))
+                    edges=(new_e.ravel(), new_ends, new_faces),
+                    sharpness=_children_sharpness(mesh.edge_sharpness(), len(idx)),
+                    corner=_children_corner(mesh.vertex_corner(), ne + nf))
 
 
 def catmull_clark_limit(mesh: Polygons, boundary: str = "edgeAndCorner") -> np.ndarray:
@@ -204,9 +320,20 @@ def catmull_clark_limit(mesh: Polygons, boundary: str = "edgeAndCorner") -> np.n
         d_sum += _scatter_add(q[:, k], p[q[:, (k + 2) % 4]], nv)
     with np.errstate(invalid="ignore", divide="ignore"):
         lim = (n[:, None] ** 2 * p + 4.0 * e_sum + d_sum) / (n * (n + 5.0))[:, None]
-    nb, bsum = _boundary_sums(p, ends, edge_faces)
-    lim = np.where((nb > 0)[:, None], (4.0 * p + bsum) / 6.0, lim)
+    lim = _limit_sharpness(mesh, p, ends, edge_faces, lim)
+    nb = np.bincount(ends[edge_faces == 1].ravel(), minlength=nv)
     return np.where(_pinned(nb, n, n_faces_v, ends, edge_faces, boundary)[:, None], p, lim)
+
+
+def _limit_sharpness(mesh, p, ends, edge_faces, smooth_limit):
+    """Limit positions on creases and boundaries, (a + 4P + b) / 6, and at
+    corners, P. Sharpness left below 1/2 at the last level counts as smooth
+    (an approximation for semi-sharp creases)."""
+    _s, k, nsum, savg = _sharp_rules(mesh, p, ends, edge_faces)
+    sharp = savg >= 0.5
+    lim = np.where(((k == 2) & sharp)[:, None], (4.0 * p + nsum) / 6.0, smooth_limit)
+    lim = np.where(((k > 2) & sharp)[:, None], p, lim)
+    return np.where((mesh.vertex_corner() >= 0.5)[:, None], p, lim)
 
 
 def fan_triangles(counts: np.ndarray, indices: np.ndarray):
@@ -243,16 +370,18 @@ def loop_step(mesh: Polygons, boundary: str = "edgeAndCorner") -> Polygons:
     e_of_c, ends, edge_faces = mesh.edge_table()
     ne = len(ends)
     # edge points: 3/8 (a + b) + 1/8 (c + d); boundary: midpoints
+    s_eff, k, ksum, savg = _sharp_rules(mesh, p, ends, edge_faces)
     opp_sum = _scatter_add(e_of_c, p[opp], ne)
     a, b = p[ends[:, 0]], p[ends[:, 1]]
-    ep = np.where((edge_faces == 2)[:, None], 0.375 * (a + b) + 0.125 * opp_sum, 0.5 * (a + b))
-    # vertex points: (1 − nβ) P + β Σ neighbours; boundary: 3/4 P + 1/8 (a + b)
+    smooth_ep = np.where((edge_faces == 2)[:, None], 0.375 * (a + b) + 0.125 * opp_sum, 0.5 * (a + b))
+    ep = smooth_ep + np.clip(s_eff, 0.0, 1.0)[:, None] * (0.5 * (a + b) - smooth_ep)
+    # vertex points: (1 − nβ) P + β Σ neighbours; creases and boundaries: 3/4 P + 1/8 (a + b)
     n = np.bincount(ends.ravel(), minlength=nv).astype(np.float64)
     nsum = _scatter_add(ends.ravel(), p[ends[:, ::-1].ravel()], nv)
     beta = _loop_beta(n)
     vp = (1.0 - n * beta)[:, None] * p + beta[:, None] * nsum
-    nb, bsum = _boundary_sums(p, ends, edge_faces)
-    vp = np.where((nb > 0)[:, None], 0.75 * p + 0.125 * bsum, vp)
+    vp = _apply_vertex_sharpness(p, vp, k, ksum, savg, mesh.vertex_corner())
+    nb = np.bincount(ends[edge_faces == 1].ravel(), minlength=nv)
     n_faces_v = np.bincount(t.ravel(), minlength=nv)
     vp = np.where(_pinned(nb, n, n_faces_v, ends, edge_faces, boundary)[:, None], p, vp)
     new_p = np.concatenate([vp, ep])
@@ -279,7 +408,9 @@ def loop_step(mesh: Polygons, boundary: str = "edgeAndCorner") -> Polygons:
     new_ends = np.concatenate([split, inner_ends])
     new_faces = np.concatenate([split_faces, np.full(3 * nt, 2, dtype=split_faces.dtype)])
     return Polygons(new_p, np.full(len(tris), 3), tris.ravel(), np.tile(mesh.hole, 4),
-                    edges=(new_e.ravel(), new_ends, new_faces))
+                    edges=(new_e.ravel(), new_ends, new_faces),
+                    sharpness=_children_sharpness(mesh.edge_sharpness(), 3 * nt),
+                    corner=_children_corner(mesh.vertex_corner(), ne))
 
 
 def loop_limit(mesh: Polygons, boundary: str = "edgeAndCorner") -> np.ndarray:
@@ -294,8 +425,8 @@ def loop_limit(mesh: Polygons, boundary: str = "edgeAndCorner") -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         chi = 1.0 / (3.0 / (8.0 * _loop_beta(n)) + n)
         lim = (1.0 - n * chi)[:, None] * p + chi[:, None] * nsum
-    nb, bsum = _boundary_sums(p, ends, edge_faces)
-    lim = np.where((nb > 0)[:, None], (4.0 * p + bsum) / 6.0, lim)
+    lim = _limit_sharpness(mesh, p, ends, edge_faces, lim)
+    nb = np.bincount(ends[edge_faces == 1].ravel(), minlength=nv)
     n_faces_v = np.bincount(t.ravel(), minlength=nv)
     return np.where(_pinned(nb, n, n_faces_v, ends, edge_faces, boundary)[:, None], p, lim)
 
@@ -310,7 +441,9 @@ def refine(mesh: Polygons, scheme: str, level: int, *, boundary: str = "edgeAndC
         raise ValueError(f"subdivision level must be in [0, {MAX_LEVEL}], not {level}")
     if scheme == LOOP and np.any(mesh.counts != 3):
         tri, face = fan_triangles(mesh.counts, mesh.indices)
-        mesh = Polygons(mesh.points, np.full(len(tri), 3), mesh.indices[tri].ravel(), mesh.hole[face])
+        mesh = Polygons(mesh.points, np.full(len(tri), 3), mesh.indices[tri].ravel(), mesh.hole[face],
+                        crease_pairs=mesh.crease_pairs, crease_sharpness=mesh.crease_sharpness,
+                        corner=mesh.corner)
     step = {CATMULL_CLARK: catmull_clark_step, LOOP: loop_step}[scheme]
     for _ in range(level):
         mesh = step(mesh, boundary)
