@@ -302,3 +302,31 @@ def test_installed_script_reports_a_missing_cloud(plane, tmp_path):
     assert proc.returncode == NotFoundError.exit_code
     assert "does not exist" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "t.exr").exists()
+
+
+def test_non_sss_hits_and_misses_are_black_with_alpha_coverage(tmp_path):
+    """A 3-unit SSS plane (the view is 7.2 x 4.8), a non-SSS box over its
+    centre: misses have A = 0, the box A = 1 and no radiance, the plane both."""
+    from scenes import add_box
+
+    stage = make_stage(tmp_path / "mixed.usda")
+    mat = add_sss_material(stage, "/World/Looks/SSS", "standard_surface", **{**MATERIAL, "scale": 0.05})
+    plain = add_sss_material(stage, "/World/Looks/Plain", "plain")
+    add_plane(stage, "/World/Plane", 3.0, 1, material=mat)
+    add_box(stage, "/World/Box", (0.6, 0.6, 0.2), (0.0, 0.0, 0.5), material=plain)
+    add_distant_light(stage, "/World/Sun", direction=(0.0, 0.0, -1.0), intensity=2.0)
+    add_camera(stage, "/World/Camera", position=(0.0, 0.0, 10.0))
+    stage.GetRootLayer().Save()
+    path = str(tmp_path / "mixed.usda")
+    grid_cloud(path, 1.0, tmp_path / "cloud", 0.05)
+    st = evaluate_tile(path, 1.0, tmp_path / "cloud", 0, (1, 1), tmp_path / "t.exr", resolution=(36, 24),
+                       camera="/World/Camera")
+    img = read_exr(tmp_path / "t.exr")
+    a, r = img.channels["A"], img.channels["R"]
+    # pixel (18, 12) is the box, (1, 1) a miss, (12, 12) the plane (x = -1.1 units)
+    assert a[12, 18] == 1.0 and r[12, 18] == 0.0 and img.channels["sss_irradiance.R"][12, 18] == 0.0
+    assert a[1, 1] == 0.0 and r[1, 1] == 0.0
+    assert a[12, 12] == 1.0 and r[12, 12] > 0.0
+    plane_px = int(np.sum(r > 0))
+    assert st["counts"]["shading_points"] == plane_px
+    assert 0 < plane_px < int(np.sum(a == 1.0)) < 36 * 24
