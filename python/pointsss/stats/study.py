@@ -54,8 +54,8 @@ STUDY_HTML = "study.html"
 
 DEFAULT_REFERENCE_DENSITY = 12.0
 DEFAULT_DENSITIES = (1.0, 0.5, 0.25, 0.125, 1.0 / 12.0)
-#: Reference traversal (steradians): 10x tighter than the integrator's default of 0.05, whose tree error is
-#: under 1 % (docs/performance.md), so the reference's own tree error stays well under the errors measured.
+#: Reference traversal (steradians): far tighter than the integrator's default, so that the reference's own
+#: tree error stays well under the errors measured (docs/performance.md, "Speed against error").
 DEFAULT_REFERENCE_MAX_SOLID_ANGLE = 0.005
 #: The verdict compares the disk method at the density nearest this fraction of the reference's.
 VERDICT_FRACTION = 0.1
