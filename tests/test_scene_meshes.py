@@ -248,6 +248,7 @@ def test_broken_topology_skipped_not_raised():
     nan = scenes.add_mesh(stage, "/World/NaN", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [3], [0, 1, 2])
     nan.GetPointsAttr().Set(Vt.Vec3fArray([Gf.Vec3f(0, 0, 0), Gf.Vec3f(float("nan"), 0, 0), Gf.Vec3f(0, 1, 0)]))
     UsdGeom.Mesh.Define(stage, "/World/Empty")
+    scenes.add_mesh(stage, "/World/Lines", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [2, 1], [0, 1, 2])
     scene = load_scene(stage, 1)
     assert scene.meshes == []
     r = _reasons(scene)
@@ -255,6 +256,7 @@ def test_broken_topology_skipped_not_raised():
     assert "sum to 4 but there are 3" in r["/World/Short"]
     assert "not finite" in r["/World/NaN"]
     assert r["/World/Empty"] == "no points"
+    assert r["/World/Lines"] == "no triangles (every face is a hole or has fewer than 3 vertices)"
 
 
 def test_invisible_and_proxy_skipped_with_reasons():
@@ -371,7 +373,7 @@ def test_group_on_instancer_shared_by_instances():
 
 def test_bad_arguments():
     stage = scenes.make_stage()
-    with pytest.raises(StageError, match="subdiv_level"):
+    with pytest.raises(InputError, match="subdiv_level"):
         load_scene(stage, 1, subdiv_level=9)
     with pytest.raises(StageError, match="open stage"):
         load_scene(None, 1)

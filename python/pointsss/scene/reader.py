@@ -341,7 +341,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
     if stage is None:
         raise StageError("load_scene needs an open stage")
     if subdiv_level is not None and not (0 <= int(subdiv_level) <= sd.MAX_SCENE_LEVEL):
-        raise StageError(f"subdiv_level must be in [0, {sd.MAX_SCENE_LEVEL}], not {subdiv_level}")
+        raise InputError(f"subdiv_level must be in [0, {sd.MAX_SCENE_LEVEL}], not {subdiv_level}")
     tc = _time_code(time)
     mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
     up = str(UsdGeom.GetStageUpAxis(stage))
@@ -369,7 +369,9 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
         if dropped:
             info["dropped_triangles"] = dropped
         if len(tris) == 0:
-            skipped.append({"prim": path, "reason": f"no triangles left ({dropped} degenerate dropped)",
+            why = (f"no triangles left ({dropped} degenerate dropped)" if dropped else
+                   "no triangles (every face is a hole or has fewer than 3 vertices)")
+            skipped.append({"prim": path, "reason": why,
                             "material_binding": mat_path, "sss": material is not None})
             return
         if dropped:
