@@ -143,3 +143,14 @@ def test_cli_render_errors(tmp_path, capsys):
     assert "ends before it starts" in capsys.readouterr().err
     assert cli_main(["render", stage, "--frames", "1", "--out", str(tmp_path / "o"), "--workers", "h:1"]) == 2
     assert "--bake-service and --workers go together" in capsys.readouterr().err
+
+
+def test_render_twice_without_time_metadata_gives_the_same_bytes(tmp_path):
+    stage = uniform_plane_stage(tmp_path / "again.usda")
+    kw = dict(tiles=(2, 1), spacing=0.1, camera="/World/Camera", resolution=(12, 8), jobs=1, time_metadata=False)
+    (a,) = render(stage, "3", tmp_path / "a", **kw)
+    (b,) = render(stage, "3", tmp_path / "b", **kw)
+    assert a.read_bytes() == b.read_bytes()
+    for i in range(2):
+        ta = (tmp_path / "a" / "tiles" / "0003" / f"tile.{i}.exr").read_bytes()
+        assert ta == (tmp_path / "b" / "tiles" / "0003" / f"tile.{i}.exr").read_bytes()
