@@ -164,7 +164,7 @@ def perf(args) -> None:
     print("# shading points: cloud points in tree order, jittered by 1 um (coherent, as a tile's pixels are);")
     print("# error: relative RMS against brute_force_exitance (plain) or the same method with every node"
           " opened (disk), on a random subsample; defaults k = 10, disk_scale = 2, max_solid_angle = 0.3, leaf_size = 16")
-    print("\nN | threads | build wall s | build M pts/s (wall) | build M pts/s per core (CPU) | bytes/pt")
+    print("\nN | threads | build wall s | build M pts/s (wall) | build M pts/s (CPU-time rate x threads) | bytes/pt")
     rows = []
     for size in args.sizes:
         n = int(float(size))
