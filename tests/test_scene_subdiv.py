@@ -262,3 +262,15 @@ def test_loop_crease_keeps_tetrahedron_edges_straight():
                   sd.LOOP, 3)
     # all edges and corners sharp: the tetrahedron's faces stay flat, its area unchanged
     assert _poly_area(m) == pytest.approx(_area(v, f), rel=1e-9)
+
+
+def test_refinement_face_budget(monkeypatch):
+    assert sd.refined_faces([4] * 6, sd.CATMULL_CLARK, 3) == 24 * 16
+    assert sd.refined_faces([3] * 20, sd.LOOP, 2) == 320
+    assert sd.capped_level([4] * 6, sd.CATMULL_CLARK, 4, budget=400) == 3
+    monkeypatch.setattr(sd, "MAX_REFINED_FACES", 24 * 4)  # a cube may then go to level 2 only
+    scene = load_scene(_cube_stage(), 1, subdiv_level=4)
+    m = scene.meshes[0]
+    assert m.info["subdiv_level"] == 2 and len(m.triangles) == 2 * 96
+    assert m.info["subdiv_level_capped"] == {"asked": 4, "used": 2, "max_faces": 96}
+    assert any("refined to level 2" in s["reason"] for s in scene.skipped)

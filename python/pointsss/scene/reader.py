@@ -215,6 +215,10 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
         else:
             local_spacing = None if spacing is None else float(spacing) / max(scale, 1e-300)
             level = sd.level_for_spacing(points, counts, indices, local_spacing)
+        capped = sd.capped_level(counts[counts >= 3], scheme, level)
+        if capped < level:
+            info["subdiv_level_capped"] = {"asked": level, "used": capped, "max_faces": int(sd.MAX_REFINED_FACES)}
+            level = capped
         boundary = str(mesh.GetInterpolateBoundaryAttr().Get(tc) or "edgeAndCorner")
         hole = np.zeros(len(counts), bool)
         hole[holes[(holes >= 0) & (holes < len(counts))]] = True
@@ -377,6 +381,11 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
         if dropped:
             skipped.append({"prim": path, "reason": f"{dropped} degenerate triangles dropped (zero area or "
                                                     "repeated vertex)", "dropped_triangles": dropped})
+        cap = local.info.get("subdiv_level_capped")
+        if cap:
+            skipped.append({"prim": path, "reason": f"subdivision level {cap['asked']} would make more than "
+                                                    f"{cap['max_faces']} faces: refined to level {cap['used']}",
+                            "subdiv_level_capped": cap})
         if material is None:
             why = "no material bound" if mat_path is None else f"material {mat_path} has no subsurface"
             skipped.append({"prim": path, "reason": f"{why}: occluder only", "occluder": True})

@@ -457,6 +457,29 @@ def refine(mesh: Polygons, scheme: str, level: int, *, boundary: str = "edgeAndC
     return mesh
 
 
+#: refinement never makes more faces than this per mesh (about 3 GB of arrays at the last level)
+MAX_REFINED_FACES = 16_000_000
+
+
+def refined_faces(counts: np.ndarray, scheme: str, level: int) -> int:
+    """How many faces ``level`` refinement steps make from the cage ``counts``."""
+    counts = np.asarray(counts, dtype=np.int64)
+    if level <= 0:
+        return int(len(counts))
+    if scheme == LOOP:
+        return int(np.maximum(counts - 2, 0).sum()) * 4 ** level
+    return int(counts.sum()) * 4 ** (level - 1)
+
+
+def capped_level(counts: np.ndarray, scheme: str, level: int, budget: int | None = None) -> int:
+    """The highest level ≤ ``level`` whose refinement stays within ``budget``
+    faces (MAX_REFINED_FACES by default)."""
+    budget = MAX_REFINED_FACES if budget is None else budget
+    while level > 0 and refined_faces(counts, scheme, level) > budget:
+        level -= 1
+    return level
+
+
 def level_for_spacing(points: np.ndarray, counts: np.ndarray, indices: np.ndarray, spacing: float | None, *,
                       edges_per_spacing: float = 2.0, min_level: int = 1, max_level: int = 4,
                       default_level: int = 3) -> int:
