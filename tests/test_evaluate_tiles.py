@@ -330,3 +330,15 @@ def test_non_sss_hits_and_misses_are_black_with_alpha_coverage(tmp_path):
     plane_px = int(np.sum(r > 0))
     assert st["counts"]["shading_points"] == plane_px
     assert 0 < plane_px < int(np.sum(a == 1.0)) < 36 * 24
+
+
+def test_a_worker_reads_the_stage_once_per_frame_and_the_result_does_not_change(plane, tmp_path):
+    from pointsss.evaluate.tile import SCENE_CACHE
+
+    d, stage = plane
+    SCENE_CACHE.clear()
+    hits = SCENE_CACHE.hits
+    _run(stage, d / "cloud", tmp_path / "a.exr", index=0, tiles=(2, 1), time_metadata=False)
+    _run(stage, d / "cloud", tmp_path / "b.exr", index=0, tiles=(2, 1), time_metadata=False)
+    assert SCENE_CACHE.hits == hits + 1
+    assert (tmp_path / "a.exr").read_bytes() == (tmp_path / "b.exr").read_bytes()

@@ -34,6 +34,46 @@ KNN_REACH_FACTOR = 2.0
 Progress = Callable[[str, int, int], None]
 
 
+class SceneCache:
+    """The last few (scene, light rig, ray scene) a process built, keyed by
+    the stage's content hash and time code, so that a long-lived worker (a
+    render() pool process, an evaluate service) shading several tiles of one
+    frame reads and triangulates the stage and builds its Embree scene once.
+    A stage edited on disk hashes differently and is read again."""
+
+    def __init__(self, capacity: int = 2) -> None:
+        import collections
+        import threading
+
+        self.capacity = capacity
+        self._lock = threading.Lock()
+        self._entries: collections.OrderedDict = collections.OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key: tuple, build: Callable[[], tuple]) -> tuple:
+        with self._lock:
+            if key in self._entries:
+                self._entries.move_to_end(key)
+                self.hits += 1
+                return self._entries[key]
+        value = build()
+        with self._lock:
+            self.misses += 1
+            self._entries[key] = value
+            self._entries.move_to_end(key)
+            while len(self._entries) > self.capacity:
+                self._entries.popitem(last=False)
+        return value
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()
+
+
+SCENE_CACHE = SceneCache()
+
+
 def stats_path_for(out: str | os.PathLike[str]) -> Path:
     """TILE.exr -> TILE.stats.json."""
     p = Path(out)
@@ -42,7 +82,7 @@ def stats_path_for(out: str | os.PathLike[str]) -> Path:
 
 
 def check_cloud_matches(manifest: dict[str, Any], stage: Any, frame: float, *, allow_stale: bool = False,
-                        cloud_path: str = "") -> list[str]:
+                        cloud_path: str = "", digest: str | None = None) -> list[str]:
     """Compare a cloud's manifest with the stage and frame being evaluated.
 
     Returns the mismatches (empty when current); raises StaleCloudError on
@@ -52,7 +92,7 @@ def check_cloud_matches(manifest: dict[str, Any], stage: Any, frame: float, *, a
 
     problems = []
     want = manifest.get("stage", {}).get("hash")
-    have = stage_hash(stage)
+    have = digest if digest is not None else stage_hash(stage)
     if want != have:
         problems.append(f"it was baked from another version of the stage (stage hash {str(want)[:12]}…, "
                         f"the stage now hashes to {have[:12]}…)")
@@ -182,10 +222,13 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     with rec.phase("store_read"):
         store = open_cloud(cloud_path)
     manifest = store.manifest
+    from ..cloud.manifest import stage_hash
+
     with rec.phase("scene"):
         stage = open_stage(str(stage_path))
+        digest = stage_hash(stage)
         stale = check_cloud_matches(manifest, stage, frame, allow_stale=allow_stale_cloud,
-                                    cloud_path=str(cloud_path))
+                                    cloud_path=str(cloud_path), digest=digest)
     time_code = float(manifest.get("time_code", frame)) if not stale else float(frame)
 
     cam = resolve_camera(stage, time_code, camera, resolution)
@@ -200,13 +243,15 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     from ..integrator import DEFAULT_DISK_SCALE
     from ..lighting import LightRig, RayScene
 
-    with rec.phase("scene"):
+    def build() -> tuple:
         scene = load_scene(stage, time_code)
-        rig = LightRig.from_stage(stage, time_code)
+        return scene, LightRig.from_stage(stage, time_code), RayScene(scene.meshes)
+
+    with rec.phase("scene"):
+        scene, rig, ray_scene = SCENE_CACHE.get((digest, time_code), build)
     meshes = list(scene.meshes)
     report("camera_rays", 0, 1)
     with rec.phase("camera_rays"):
-        ray_scene = RayScene(meshes)
         origins, dirs, pixel, weights = cam.generate_rays(window, spp)
         tfar = cam.ray_tfar(dirs)
         hit = ray_scene.intersect(origins, dirs, tnear=0.0, tfar=tfar)
