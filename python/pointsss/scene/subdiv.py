@@ -457,7 +457,7 @@ def refine(mesh: Polygons, scheme: str, level: int, *, boundary: str = "edgeAndC
     return mesh
 
 
-#: refinement never makes more faces than this per mesh (about 3 GB of arrays at the last level)
+#: refinement never makes more faces than this per mesh (32 M triangles: 1.2 GB of corner normals alone)
 MAX_REFINED_FACES = 16_000_000
 
 
