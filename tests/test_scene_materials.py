@@ -127,6 +127,7 @@ def test_dict_round_trip_json(tmp_path):
         d = json.loads(json.dumps(m.to_dict()))
         back = SSSMaterial.from_dict(d)
         assert back.to_dict() == m.to_dict()
+        assert (form == "standard_surface") == (d.get("extra", {}).get("shader") == "/World/Looks/SSS/Surface")
     with pytest.raises(InputError, match="lacks 'source'"):
         SSSMaterial.from_dict({"profile_kind": "burley"})
     with pytest.raises(InputError, match="needs albedo and mfp"):

@@ -136,6 +136,8 @@ class SSSMaterial:
         for name in ("albedo", "mfp", "sigma_a", "sigma_s_prime"):
             v = getattr(self, name)
             d[name] = None if v is None else [float(x) for x in v]
+        if self.extra:
+            d["extra"] = {str(k): (list(v) if isinstance(v, (list, tuple)) else str(v)) for k, v in self.extra.items()}
         return d
 
     @classmethod
@@ -144,7 +146,7 @@ class SSSMaterial:
             return cls(source=str(d["source"]), profile_kind=str(d["profile_kind"]), eta=d.get("eta", DEFAULT_ETA),
                        albedo=d.get("albedo"), mfp=d.get("mfp"), sigma_a=d.get("sigma_a"),
                        sigma_s_prime=d.get("sigma_s_prime"), weight=d.get("weight", 1.0),
-                       material_path=str(d.get("material_path", "")))
+                       material_path=str(d.get("material_path", "")), extra=dict(d.get("extra") or {}))
         except KeyError as e:
             raise InputError(f"SSS material record lacks {e.args[0]!r}") from None
 
