@@ -414,3 +414,10 @@ def test_ratio_estimator_unbiased_under_partial_shadow():
     e_ref = rig.irradiance(pts, n, 1.3, scene, samples=2048)[:, 0]
     assert e16.mean() == pytest.approx(e_ref.mean(), rel=5e-3)
     assert np.sqrt(np.mean((e16 - e_ref) ** 2)) / e_ref.mean() < 0.05
+
+
+def test_empty_batch_and_huge_coordinates():
+    rig = LightRig([Light("sphere", [1.0] * 3, at(0, 0, 3), radius=1.0), Light("distant", [1.0] * 3, np.eye(4))])
+    assert rig.irradiance(np.zeros((0, 3)), np.zeros((0, 3)), 1.4).shape == (0, 3)
+    far = rig.irradiance(np.array([[1e300, 0, 0]]), UP, 1.4)
+    assert np.isfinite(far).all() and far[0, 0] == pytest.approx(Ft(1.4, 1.0), rel=1e-6)

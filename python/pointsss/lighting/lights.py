@@ -315,7 +315,7 @@ class LightRig:
         if e.shape != (m,):
             raise InputError(f"eta must be a scalar or have shape ({m},), got {e.shape}")
         for name, arr in (("points", p), ("normals", n), ("eta", e)):
-            bad = ~np.isfinite(arr.reshape(m, -1)).all(axis=1)
+            bad = ~np.isfinite(arr.reshape(m, -1 if m else 1)).all(axis=1)
             if bad.any():
                 raise InputError(f"{name} holds a non-finite value at index {int(np.argmax(bad))}")
         if (e <= 0).any():
@@ -328,8 +328,10 @@ class LightRig:
         def run(lo: int, hi: int) -> None:
             acc = np.zeros((hi - lo, 3))
             nn = _unit(n[lo:hi])
-            for li, light in enumerate(self.lights):
-                acc += self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], ray_scene, samples)
+            # absurd magnitudes (1e300) may overflow on the way; such terms are zeroed below
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+                for li, light in enumerate(self.lights):
+                    acc += self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], ray_scene, samples)
             acc[~np.isfinite(acc)] = 0.0
             out[lo:hi] = np.clip(acc, 0.0, _F32_MAX)
 

@@ -49,7 +49,8 @@ def unit_floats(h: np.ndarray) -> np.ndarray:
 
 def position_hash(points: np.ndarray, quantum: float, salt: int = 0) -> np.ndarray:
     """Hash of positions quantised to a grid of `quantum` scene units. (M,) uint64."""
-    q = np.floor(np.asarray(points, dtype=np.float64) / quantum).astype(np.int64).view(np.uint64)
+    with np.errstate(invalid="ignore", over="ignore"):  # absurd magnitudes hash to something, never raise
+        q = np.floor(np.asarray(points, dtype=np.float64) / quantum).astype(np.int64).view(np.uint64)
     h = np.full(q.shape[0], np.uint64(salt & 0xFFFFFFFFFFFFFFFF), dtype=np.uint64)
     for axis in range(3):
         h = hash_combine(h, q[:, axis])
