@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdRender
+from pxr import Gf, Sdf, UsdGeom, UsdRender
 
 from pointsss.errors import InputError, NotFoundError, StageError
 from pointsss.scene.camera import (conform_aperture, parse_resolution, parse_tiles, pixel_samples,

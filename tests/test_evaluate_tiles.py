@@ -156,7 +156,6 @@ def test_disk_beats_plain_at_low_density_against_a_dense_brute_force_reference(t
     """At 2 mean free paths between samples the plain sum is splotchy; the
     disk-corrected one stays near the dense reference."""
     stage = plane_stage(tmp_path / "edge.usda", half_shadow=True)
-    from pointsss.cloud.store import open_cloud
     from pointsss.integrator import brute_force_exitance
     from pointsss.scene import load_scene, open_stage
 
@@ -198,7 +197,7 @@ def test_disk_beats_plain_at_low_density_against_a_dense_brute_force_reference(t
         return np.array(out)
 
     e_disk, e_plain = rel_rmse(tmp_path / "disk.exr"), rel_rmse(tmp_path / "plain.exr")
-    # measured: disk 0.026 / 0.063 / 0.146, plain 0.063 / 0.159 / 0.323 (R / G / B)
+    # measured: disk 0.027 / 0.061 / 0.141, plain 0.062 / 0.159 / 0.322 (R / G / B)
     assert np.all(e_disk < 0.6 * e_plain), (e_disk, e_plain)
     assert e_disk[2] < 0.2 < 0.25 < e_plain[2], (e_disk, e_plain)
 

@@ -65,7 +65,7 @@ def test_uniform_plane_matches_the_closed_form_through_camera_rays_and_fresnel(r
     want = (fresnel_transmittance(eta, cos_o) / np.pi)[:, None] * e * prof.total_reflectance()[None, :]
     got = np.stack([img.channels[c] for c in "RGB"], -1).reshape(-1, 3)
     rel = got / want - 1.0
-    # measured: RMSE 0.24 / 0.27 / 0.66 %, mean -0.22 / 0.16 / 0.42 %, max 0.4 / 1.0 / 2.6 % (R / G / B)
+    # measured: RMSE 0.12 / 0.25 / 0.66 %, mean -0.08 / 0.13 / 0.42 %, max 0.3 / 0.9 / 2.6 % (R / G / B)
     rmse = np.sqrt(np.mean(rel**2, axis=0))
     assert np.all(rmse < 0.01), rmse
     assert np.all(np.abs(rel.mean(axis=0)) < 0.01), rel.mean(axis=0)

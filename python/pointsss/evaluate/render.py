@@ -19,10 +19,11 @@ import multiprocessing
 import os
 import re
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any, Callable
 
-from ..errors import InputError, NotFoundError
+from ..errors import InputError, NotFoundError, PointsssError
 from ..stats.record import StatsRecorder, write_stats
 from .assemble import assemble
 from .tile import evaluate_tile
@@ -129,7 +130,9 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
     """Bake, evaluate every tile and assemble each frame; returns the frame paths.
 
     ``jobs`` worker processes (default: the CPU count) share the cores; each
-    tile's integrator gets cpu_count // jobs threads.
+    tile's integrator gets cpu_count // jobs threads. The workers are spawned
+    processes, which import the caller's main module: a script calling
+    render() must do so under ``if __name__ == "__main__":``.
     """
     from ..scene.camera import parse_tiles
 
@@ -178,7 +181,14 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
                 finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
                 for fut in finished:
                     kind, f, index = pending.pop(fut)
-                    rec = fut.result()  # re-raises the worker's error, typed
+                    try:
+                        rec = fut.result()  # re-raises the worker's error, typed
+                    except BrokenProcessPool as err:
+                        raise PointsssError(
+                            f"a worker process died during the {kind} of frame {f} ({err}); if pointsss.render() "
+                            "is called from a script, call it under `if __name__ == \"__main__\":` (worker "
+                            "processes are spawned and import the main module); otherwise the machine may be out "
+                            "of memory: try fewer --jobs") from None
                     records[f].append(rec)
                     done_tasks += 1
                     report(f"{kind} {f}", done_tasks, total_tasks)

@@ -286,7 +286,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     rec.count("camera_rays", n_rays)
     rec.count("shading_points", n_sp)
 
-    channels = np.zeros((n_rays, 15 - 1))  # everything but A, per sample
+    channels = np.zeros((n_rays, len(CHANNELS) - 1))  # everything but A, per sample
     total_missing = 0
     loaded_chunks = 0
     cloud_nbytes = 0
