@@ -4,14 +4,18 @@ Emission follows the UsdLux text (LightAPI): the scalar emission is
 ``intensity · 2^exposure``, times ``color``, times the blackbody colour of
 ``colorTemperature`` when ``enableColorTemperature`` is on. For Sphere, Rect
 and Disk lights that is radiance; ``normalize`` divides it by the light's
-world-space surface area, taken in square metres (``metersPerUnit``), so the
-power a light sends does not change with its size or with the stage's units.
+world-space surface area (4πr² for a sphere, πr² for a disk, width·height for
+a rect, after the light's transform), taken in square metres
+(``metersPerUnit``), so the power a light sends does not change with its size
+or with the stage's units (that unit choice is pointsss's reading of "world
+space"). A SphereLight with ``treatAsPoint`` is a point of the same power as
+its sphere: intensity L·πr² (with ``normalize``: the r → 0 limit, L/4 per m²).
 
-The DistantLight's emission is the illuminance at normal incidence (as the
-normalised UsdLux definition, and the way most renderers read the 50000
-fallback): ``angle`` spreads that illuminance over a cone of directions of
-angular diameter ``angle`` with uniform radiance, so softening a sun does not
-change how bright it is. ``normalize`` therefore has no effect on it.
+The DistantLight's emission is taken as the illuminance at normal incidence,
+with or without ``normalize`` (UsdLux gives that meaning to a normalised
+DistantLight; renderers differ on the unnormalised one): ``angle`` spreads it
+over a cone of angular diameter ``angle`` with uniform radiance, so softening
+a sun does not change how bright it is.
 
 The irradiance is the Fresnel-transmitted one of DESIGN §2:
 E(x) = ∫ F_t(η, ω_i) L_i(ω_i) V(x, ω_i) cos θ_i dω_i, with visibility V from
