@@ -16,7 +16,7 @@ from scenes import add_camera, add_distant_light, add_plane, add_sss_material, m
 
 ILLUMINANCE = 2.0
 RES = (24, 16)
-SHADING = dict(disk_scale=3.0, k=16)
+SHADING = dict(disk_scale=3.0, k=16, spp=4)
 
 
 def uniform_plane_stage(path):
@@ -38,9 +38,9 @@ def rendered(tmp_path_factory):
     d = tmp_path_factory.mktemp("render")
     stage = uniform_plane_stage(d / "shot.usda")
     out = d / "out"
-    # 0.05 units = 2 mean free paths of the blue channel; smooth lighting,
+    # 0.025 units = 1 mean free path of the blue channel; smooth lighting,
     # so the wider disk (disk_scale 3, k 16) that suits it
-    frames = render(stage, "1-2", out, tiles=(2, 2), spp=1, spacing=0.05, camera="/World/Camera",
+    frames = render(stage, "1-2", out, tiles=(2, 2), spacing=0.025, camera="/World/Camera",
                     resolution=RES, jobs=2, **SHADING)
     return d, stage, out, frames
 
@@ -60,16 +60,15 @@ def test_uniform_plane_matches_the_closed_form_through_camera_rays_and_fresnel(r
     # E = illuminance · cos θi · F_t(η, cos θi); M = E · ∫Rd; L = F_t(η, ω_o)/π · M
     e = ILLUMINANCE * fresnel_transmittance(eta, 1.0)
     cam = resolve_camera(stage, 1.0, "/World/Camera", RES)
-    _, dirs, _, _ = cam.generate_rays(None, 1)
-    cos_o = -dirs[:, 2]
-    want = (fresnel_transmittance(eta, cos_o) / np.pi)[:, None] * e * prof.total_reflectance()[None, :]
+    _, dirs, pixel, weights = cam.generate_rays(None, SHADING["spp"])
+    # the box filter of F_t(η, ω_o) over each pixel's camera rays
+    ft = np.bincount(pixel, weights=weights * fresnel_transmittance(eta, -dirs[:, 2]))
+    want = (ft / np.pi)[:, None] * e * prof.total_reflectance()[None, :]
     got = np.stack([img.channels[c] for c in "RGB"], -1).reshape(-1, 3)
     rel = got / want - 1.0
-    # measured: RMSE 0.12 / 0.25 / 0.66 %, mean -0.08 / 0.13 / 0.42 %, max 0.3 / 0.9 / 2.6 % (R / G / B)
-    rmse = np.sqrt(np.mean(rel**2, axis=0))
-    assert np.all(rmse < 0.01), rmse
-    assert np.all(np.abs(rel.mean(axis=0)) < 0.01), rel.mean(axis=0)
-    assert np.abs(rel).max() < 0.04, np.abs(rel).max(axis=0)
+    # measured: every pixel within 0.25 / 0.2 / 0.72 % (R / G / B); mean -0.14 / -0.04 / 0.21 %
+    assert np.abs(rel).max() < 0.01, np.abs(rel).max(axis=0)
+    assert np.all(np.abs(rel.mean(axis=0)) < 0.005), rel.mean(axis=0)
     np.testing.assert_allclose(img.channels["sss_irradiance.G"], e, rtol=1e-5)
     assert np.all(img.channels["A"] == 1.0)
 
@@ -89,7 +88,8 @@ def test_render_layout_and_frame_stats(rendered):
         tiles = [json.loads((sdir / f"tile.{i}.stats.json").read_text()) for i in range(4)]
         bake = json.loads((sdir / "bake.stats.json").read_text())
         assert frame["kind"] == "frame" and frame["frame"] == f
-        assert frame["counts"]["shading_points"] == sum(t["counts"]["shading_points"] for t in tiles) == RES[0] * RES[1]
+        assert frame["counts"]["shading_points"] == sum(t["counts"]["shading_points"] for t in tiles) \
+            == RES[0] * RES[1] * SHADING["spp"]
         assert frame["counts"]["samples"] == bake["counts"]["samples"] > 0
         assert frame["disk"]["bytes_read"] == sum(t["disk"]["bytes_read"] for t in tiles) + \
             json.loads((sdir / "assemble.stats.json").read_text())["disk"]["bytes_read"]
