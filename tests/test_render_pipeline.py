@@ -154,3 +154,27 @@ def test_render_twice_without_time_metadata_gives_the_same_bytes(tmp_path):
     for i in range(2):
         ta = (tmp_path / "a" / "tiles" / "0003" / f"tile.{i}.exr").read_bytes()
         assert ta == (tmp_path / "b" / "tiles" / "0003" / f"tile.{i}.exr").read_bytes()
+
+
+def test_two_group_stage_renders_every_plane_and_its_tiles_match(tmp_path):
+    """Planes A and B share the group "skin", C is its own: each is shaded
+    with its group's cloud points, the gaps stay empty."""
+    from scenes import make_two_group_stage
+
+    stage = make_two_group_stage(tmp_path / "groups.usda")
+    (frame,) = render(stage, "1", tmp_path / "out", tiles=(3, 1), spacing=0.1, camera="/World/Camera",
+                      resolution=(36, 24), jobs=2)
+    img = read_exr(frame)
+    r, a = img.channels["R"], img.channels["A"]
+    # the camera at z = 20 sees x in [-7.2, 7.2], 0.4 units per pixel: plane centres at
+    # columns 5 (A), 18 (B), 30 (C); column 11 (x = -2.6) and 24 (x = 2.6) fall in the gaps
+    for col in (5, 18, 30):
+        assert a[12, col] == 1.0 and r[12, col] > 0.0, col
+    for col in (11, 24):
+        assert a[12, col] == 0.0 and r[12, col] == 0.0, col
+    manifest = json.loads((tmp_path / "out" / "clouds" / "0001" / "manifest.json").read_text())
+    assert sorted(g["name"] for g in manifest["groups"]) == ["/World/C", "skin"]
+    evaluate_tile(stage, 1, tmp_path / "out" / "clouds" / "0001", 0, (1, 1), tmp_path / "full.exr",
+                  camera="/World/Camera", resolution=(36, 24))
+    full = read_exr(tmp_path / "full.exr")
+    assert all(full.channels[n].tobytes() == img.channels[n].tobytes() for n in CHANNELS)
