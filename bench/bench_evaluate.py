@@ -219,6 +219,10 @@ def main() -> None:
     ap.add_argument("--tiles-per-spp", default="0",
                     help="how many tiles (centre first) to run at each spp, e.g. 4,2,1; 0 = every tile")
     ap.add_argument("--refine", type=int, default=4, help="reference spacing = bench spacing / REFINE")
+    ap.add_argument("--render-spp", default="", help="also time pointsss.render of the whole frame at these spp, "
+                                                     "e.g. 1 (bake + every tile in --jobs workers + assembly)")
+    ap.add_argument("--jobs", type=int, default=None, help="render workers (default: the CPU count)")
+    ap.add_argument("--skip-tiles", action="store_true", help="skip the per-tile runs, error and memory parts")
     ap.add_argument("--out", default=None, help="work directory (default: a temporary one)")
     args = ap.parse_args()
 
@@ -242,6 +246,24 @@ def main() -> None:
     print(f"scene: UV sphere, {n_tri} triangles; frame {res[0]}x{res[1]}, tiles {tiles[0]}x{tiles[1]}")
     print(f"cloud: {n_points} points, {b.manifest['counts']['chunks']} chunks, "
           f"{b.stats['disk']['bytes_on_disk'] / 1e6:.1f} MB on disk, bake {bake_s:.1f} s\n")
+
+    if args.render_spp:
+        from pointsss.evaluate.render import render
+
+        print("| spp | frame shading points | render wall s (bake + tiles + assembly) | points/s | tiles, jobs |")
+        print("|---|---|---|---|---|")
+        for spp in (int(v) for v in args.render_spp.split(",")):
+            t0 = time.perf_counter()
+            (frame,) = render(stage, "1", work / f"render{spp}", tiles=tiles, spp=spp, camera="/World/Camera",
+                              resolution=res, jobs=args.jobs)
+            secs = time.perf_counter() - t0
+            rec = json.loads((work / f"render{spp}" / "stats" / "0001" / "frame.stats.json").read_text())
+            pts = rec["counts"]["shading_points"]
+            print(f"| {spp} | {pts} | {secs:.0f} | {pts / secs / 1e3:.1f} k | {tiles[0]}x{tiles[1]}, "
+                  f"{args.jobs or os.cpu_count()} |")
+        print()
+    if args.skip_tiles:
+        return
 
     n_tiles = tiles[0] * tiles[1]
     frame_hits = count_hits(stage, res)
