@@ -9,6 +9,9 @@ void bind_integrator(nb::module_ &m);
 
 NB_MODULE(_core, m) {
     m.doc() = "pointsss numerical core (private: use the names exported by pointsss)";
+    // Profiles held by module-level constants outlive the interpreter's last
+    // collection; nanobind would report them as leaks at every exit.
+    nb::set_leak_warnings(false);
     bind_profile(m);
     bind_point_tree(m);
     bind_integrator(m);

@@ -70,6 +70,7 @@ struct Traversal {
         const int64_t top_count = 2 * tree.top_leaves - 1;
         const int64_t K = tree.nodes_per_chunk;
         const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
+        const int level_bits = tree.depth + 1;  // K + 1 == 1 << level_bits
         const double radius = profile.max_radius();
         const double r2_cull = radius * radius;
         const double s_max = profile.rd_s_max();
@@ -86,7 +87,10 @@ struct Traversal {
             stack.pop_back();
             const bool is_top = id < top_count;
             const NodeArrays &na = is_top ? tree.top : tree.nodes;
-            const int64_t j = is_top ? id : id - top_count;
+            // chunk nodes are numbered top_count + slot * 2^(depth+1) + local, so
+            // that slot and local index come from a shift and a mask
+            const int64_t gj = id - top_count;
+            const int64_t j = is_top ? id : (gj >> level_bits) * K + (gj & K);
             ++visited;
             const double bd2 = box_dist2(q, &na.lo[3 * j], &na.hi[3 * j]);
             if (bd2 > r2_cull) continue;  // all of it beyond the profile's radius
@@ -110,14 +114,14 @@ struct Traversal {
                     const int64_t chunk = id - (tree.top_leaves - 1);
                     const int64_t s = chunk < tree.n_chunks ? tree.chunk_slot[chunk] : -1;
                     if (s < 0) { ++missing; continue; }
-                    stack.push_back(top_count + s * K);
+                    stack.push_back(top_count + (s << level_bits));
                 } else {
                     for (int64_t child = 2 * id + 1; child <= 2 * id + 2; ++child)
                         if (admissible(tree.top.group[child])) stack.push_back(child);
                 }
                 continue;
             }
-            const int64_t s = j / K, local = j % K;
+            const int64_t s = gj >> level_bits, local = gj & K;
             if (local >= first_leaf) {
                 const int64_t l = local - first_leaf;
                 const int64_t count = tree.chunk_count(tree.slot_chunk[s]);
@@ -147,7 +151,7 @@ struct Traversal {
                 continue;
             }
             for (int64_t child = 2 * local + 1; child <= 2 * local + 2; ++child)
-                if (admissible(tree.nodes.group[s * K + child])) stack.push_back(top_count + s * K + child);
+                if (admissible(tree.nodes.group[s * K + child])) stack.push_back(top_count + (s << level_bits) + child);
         }
     }
 };
