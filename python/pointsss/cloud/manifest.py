@@ -150,8 +150,11 @@ def load_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise NotFoundError(f"cloud manifest {p} does not exist: is {p.parent} a cloud store? bake it first") from err
     if size > MAX_MANIFEST_BYTES:
         raise CloudError(f"cloud manifest {p} is {size} bytes, too large to be a manifest: re-run the bake")
+    def no_constant(name: str) -> None:
+        raise CloudError(f"cloud manifest {p} holds {name}, which is not a JSON number: re-run the bake")
+
     try:
-        rec = json.loads(p.read_bytes())
+        rec = json.loads(p.read_bytes(), parse_constant=no_constant)
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise CloudError(f"cloud manifest {p} is not valid JSON ({err}): re-run the bake") from err
     except RecursionError:
