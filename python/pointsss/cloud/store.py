@@ -475,6 +475,9 @@ class CloudStore:
         if name in LAYOUT:
             dtype, tail = LAYOUT[name]
             enc = spec["encoding"]
+            if enc not in ("raw", QUANTIZED.get(name)):
+                raise CloudError(f"cloud array {name} claims encoding {enc}, which pointsss never uses for it: "
+                                 f"{self._rerun}")
             want_dtype = dtype if enc == "raw" else "uint16"
             want_tail = (2,) if enc == "octahedral_uint16" else tail
             if spec["dtype"] != want_dtype or expect_shape[1:] != want_tail:
