@@ -147,8 +147,10 @@ def _delays(rng: np.random.Generator, run_s: float) -> np.ndarray:
 def _summary(name: str, rows: list[dict]) -> None:
     killed = sum(r["killed"] for r in rows)
     mid = sum(bool(r["tmp_left"]) for r in rows)
+    gone = sum(r["pre"] and not r["final_after_kill"] for r in rows)
     print(f"\n{name}: {len(rows)} runs, {killed} killed, {mid} killed mid-write (temporary left), "
-          f"{sum(r['final_after_kill'] for r in rows)} with a complete output already in place")
+          f"{sum(r['final_after_kill'] for r in rows)} with a complete output under the final name after the kill, "
+          f"{gone} of {sum(r['pre'] for r in rows)} replacing an earlier output left none there until the re-run")
 
 
 @pytest.mark.slow
@@ -176,7 +178,8 @@ def test_sigkilled_bake_leaves_no_partial_store_and_reruns_to_the_same_bytes(zyg
         assert r2["rc"] == 0, r2
         open_cloud(cloud).verify()
         assert _cloud_content(cloud) == want
-        rows.append({"killed": r["killed"], "tmp_left": tmp_left, "final_after_kill": final_after_kill})
+        rows.append({"killed": r["killed"], "tmp_left": tmp_left, "final_after_kill": final_after_kill,
+                     "pre": bool(run % 2)})
     _summary("bake", rows)
     assert sum(r["killed"] for r in rows) >= 1
 
@@ -206,7 +209,8 @@ def test_sigkilled_tile_leaves_no_partial_exr_and_reruns_to_the_same_bytes(zygot
         assert r2["rc"] == 0, r2
         assert tile.read_bytes() == want
         assert load_stats(stats)["kind"] == "tile"
-        rows.append({"killed": r["killed"], "tmp_left": tmp_left, "final_after_kill": final_after_kill})
+        rows.append({"killed": r["killed"], "tmp_left": tmp_left, "final_after_kill": final_after_kill,
+                     "pre": bool(run % 2)})
     _summary("evaluate", rows)
     assert sum(r["killed"] for r in rows) >= 1
 
@@ -232,7 +236,8 @@ def test_sigkilled_assembly_leaves_no_partial_frame_and_reruns_to_the_same_bytes
         r2 = zygote.run("assemble", **_asm_kwargs(ref["tiles"], frame))
         assert r2["rc"] == 0, r2
         assert frame.read_bytes() == want
-        rows.append({"killed": r["killed"], "tmp_left": tmp_left, "final_after_kill": final_after_kill})
+        rows.append({"killed": r["killed"], "tmp_left": tmp_left, "final_after_kill": final_after_kill,
+                     "pre": bool(run % 2)})
     _summary("assemble", rows)
     assert sum(r["killed"] for r in rows) >= 1
 

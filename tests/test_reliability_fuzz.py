@@ -192,6 +192,24 @@ def test_wrong_dtypes_shapes_and_counts_in_a_consistent_manifest_are_refused(sto
         shutil.rmtree(path.parent)
 
 
+@pytest.mark.parametrize("name,encoding", [("area", "chunk_uint16"), ("irradiance", "octahedral_uint16"),
+                                           ("normal", "log_uint16"), ("group", "log_uint16")])
+def test_kept_regression_an_encoding_foreign_to_its_array_is_refused(store_dir, name, encoding):
+    """Found by the fuzzer: a re-signed manifest giving ``area`` the position
+    encoding made the decoder raise a numpy broadcast ValueError."""
+    path = _copy(store_dir)
+    try:
+        rec = json.loads((path / MANIFEST_NAME).read_text())
+        rec["store"]["arrays"][name]["encoding"] = encoding
+        _rewrite_manifest(path, rec)
+        with pytest.raises(PointsssError) as info:
+            _read_all(path)
+        _clear_error(info.value)
+        assert name in str(info.value)
+    finally:
+        shutil.rmtree(path.parent)
+
+
 @pytest.mark.parametrize("points", [10**12, 2**32 + 1, 2**31])
 def test_absurd_point_counts_are_refused_before_any_allocation(store_dir, points):
     path = _copy(store_dir)
@@ -214,6 +232,7 @@ def test_absurd_point_counts_are_refused_before_any_allocation(store_dir, points
             tracemalloc.stop()
         _clear_error(info.value)
         assert peak < 16 * 2**20, f"a manifest claiming {points} points made the reader allocate {peak} bytes"
+        print(f"\n{points} points claimed: refused with peak traced allocation {peak / 2**20:.2f} MiB: {info.value}")
     finally:
         shutil.rmtree(path.parent)
 
@@ -228,6 +247,7 @@ def test_absurd_point_counts_are_refused_before_any_allocation(store_dir, points
 @example(raw=b"[" * 100000)
 @example(raw=b'{"a": 1e999}')
 @example(raw=b"NaN")
+@example(raw=b'{"settings": {"codec": Infinity}}')
 def test_manifest_parser_on_arbitrary_bytes(tmp_path, raw):
     p = tmp_path / "manifest.json"
     p.write_bytes(raw)
@@ -275,7 +295,10 @@ def test_manifest_parser_on_mutated_manifests(store_dir, tmp_path, data):
     except Exception as err:  # noqa: BLE001 - judged below
         _clear_error(err)
     else:
-        assert resign or got == rec  # an unsigned edit never passes
+        # an unsigned edit passes only where the id does not reach (id, created, timings)
+        unhashed = ("id", "created", "timings")
+        assert resign or {k: v for k, v in got.items() if k not in unhashed} == \
+            {k: v for k, v in rec.items() if k not in unhashed}
 
 
 @pytest.fixture(scope="module")
