@@ -210,11 +210,16 @@ def test_kept_regression_an_encoding_foreign_to_its_array_is_refused(store_dir, 
         shutil.rmtree(path.parent)
 
 
-@pytest.mark.parametrize("points", [10**12, 2**32 + 1, 2**31])
-def test_absurd_point_counts_are_refused_before_any_allocation(store_dir, points):
+@pytest.mark.parametrize("points,chunk_size", [(10**12, None), (2**32 + 1, None), (2**31, None), (2**32, 4096),
+                                               (10**9, 2**20)])
+def test_absurd_point_counts_are_refused_before_any_allocation(store_dir, points, chunk_size):
+    """Counts re-signed into the manifest, consistent with each other (chunks =
+    ceil(points / chunk_size), per-point array shapes), but not with the files."""
     path = _copy(store_dir)
     try:
         rec = json.loads((path / MANIFEST_NAME).read_text())
+        if chunk_size is not None:
+            rec["counts"]["chunk_size"] = chunk_size
         s = rec["counts"]["chunk_size"]
         rec["counts"]["points"] = points
         rec["counts"]["chunks"] = -(-points // s)
