@@ -162,8 +162,8 @@ def perf(args) -> None:
     radius = 100.0  # mm: a head-sized sphere of skin1, lit from +x
     print(f"# sphere r = {radius:g} mm of skin1 (JMLH 2001, per mm), lit from one side (E = max(0, n.x));")
     print("# shading points: cloud points in tree order, jittered by 1 um (coherent, as a tile's pixels are);")
-    print("# error: relative RMS against brute_force_exitance (plain) or the same method with every node"
-          " opened (disk), on a random subsample; defaults k = 10, disk_scale = 2, max_solid_angle = 0.3, leaf_size = 16")
+    print("# error: relative RMS over random points of the whole sphere against brute_force_exitance (plain)"
+          " or the same method with every node opened (disk); defaults k = 10, disk_scale = 2, max_solid_angle = 0.3, leaf_size = 16")
     print("\nN | threads | build wall s | build M pts/s (wall) | build M pts/s (CPU-time rate x threads) | bytes/pt")
     rows = []
     for size in args.sizes:
@@ -182,9 +182,11 @@ def perf(args) -> None:
         idx = cloud.order[start:start + m]
         q = p[idx] + rng.normal(scale=1e-3, size=(m, 3))
         qn, qe = nrm[idx], e[idx]
-        sub = rng.choice(m, min(args.check, m, max(40, int(4e8 // n))), replace=False)  # brute force is O(N) each
-        ref_plain = brute_force_exitance(cloud, SKIN1, q[sub])
-        ref_disk = Integrator(cloud, SKIN1, max_solid_angle=0.0).exitance(q[sub], qn[sub], qe[sub])
+        # tree error over the whole sphere (a random subsample; brute force is O(N) per point)
+        check = rng.choice(n, min(args.check, n, max(50, int(4e8 // n))), replace=False)
+        cq = p[check] + rng.normal(scale=1e-3, size=(check.size, 3))
+        ref_plain = brute_force_exitance(cloud, SKIN1, cq)
+        ref_disk = Integrator(cloud, SKIN1, max_solid_angle=0.0).exitance(cq, nrm[check], e[check])
         for t in args.threads:
             for disk in (False, True):
                 it = Integrator(cloud, SKIN1, disk=disk, threads=t)
@@ -192,7 +194,7 @@ def perf(args) -> None:
                 cpu0, t0 = time.process_time(), time.perf_counter()
                 out = it.exitance_terms(q, qn, qe)
                 wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
-                err = rel_rms(out["exitance"][sub], ref_disk if disk else ref_plain)
+                err = rel_rms(it.exitance(cq, nrm[check], e[check]), ref_disk if disk else ref_plain)
                 rows.append(f"{n:.0e} | {t} | {'disk' if disk else 'plain'} | {m / wall:,.0f} | {m / cpu * t:,.0f} | "
                             f"{err:.4f} | {out['nodes'].mean():.0f}")
         if args.random_order:
