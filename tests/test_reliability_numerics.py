@@ -24,9 +24,10 @@ SPACING = 0.05
 CAMERA = "/World/Camera"
 # Measured on this jittered plane (spacing 0.05, 300 interior queries): the disk
 # method's mean over the queries reaches 1.040 × the bound and its pointwise
-# max 1.196 × (both at mfp 0.01, a spacing of 5 mean free paths), where the exact plain sum over the same samples (brute force)
-# reaches 1.033 × (mean) and 3.0 × (pointwise): the excess over 1 is the
-# sampling of the area by discrete points, not energy the method invents.
+# max 1.196 × (Dipole, mfp 0.1, albedo 0.999, η 2; Burley: 1.034 × and 1.186 ×
+# at mfp 0.01), where the exact plain sum over the same samples (brute force)
+# reaches 1.063 × (mean) and 3.0 × (pointwise) at mfp 1e-4: the excess over 1
+# is the sampling of the area by discrete points, not energy the method invents.
 # The bound is asserted for the disk-corrected method (the default); the plain
 # method is held to the exact plain sum instead.
 MEAN_TOL = 1.05
