@@ -121,11 +121,15 @@ def read_exr(path: str | os.PathLike[str]) -> ExrImage:
             chans = {name: np.array(c.pixels, dtype=np.float32, copy=True) for name, c in f.channels().items()}
     except (RuntimeError, OSError, ValueError) as err:
         raise CloudError(f"{p} is not a readable OpenEXR file: {err}") from err
-    lo, hi = hdr["dataWindow"]
-    dlo, dhi = hdr["displayWindow"]
+    try:
+        lo, hi = hdr["dataWindow"]
+        dlo, dhi = hdr["displayWindow"]
+        meta = {k: (v if isinstance(v, (str, float, int)) else str(v)) for k, v in hdr.items()
+                if k.startswith(META_PREFIX)}
+    except (KeyError, TypeError, ValueError) as err:  # a damaged header (e.g. a string that is not UTF-8)
+        raise CloudError(f"{p} has a damaged OpenEXR header ({type(err).__name__}: {err}): re-render it") from err
     if int(dlo[0]) != 0 or int(dlo[1]) != 0:
         raise InputError(f"{p}: display window starts at {tuple(int(v) for v in dlo)}, pointsss expects (0, 0)")
-    meta = {k: (v if isinstance(v, (str, float, int)) else str(v)) for k, v in hdr.items() if k.startswith(META_PREFIX)}
     return ExrImage(channels=chans,
                     data_window=(int(lo[0]), int(lo[1]), int(hi[0]) + 1, int(hi[1]) + 1),
                     display=(int(dhi[0]) + 1, int(dhi[1]) + 1), metadata=meta, path=str(p))
