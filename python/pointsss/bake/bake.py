@@ -186,6 +186,8 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
         # subdivision follows the requested spacing when one is given; with samples per mfp the
         # spacing is only known after the materials are read, so the scene's default level is used
         scene = load_scene(stage, time_code, purposes=purposes, subdiv_level=subdiv_level, spacing=spacing)
+        # the evaluation re-reads the stage with exactly these, so both see the same refined surfaces
+        settings["scene"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in scene.settings.items()}
         _degenerate_sss(stage, scene, time_code)
     report("scene", 1.0, f"{len(scene.meshes)} meshes")
     sss_paths = {m.prim_path for m in scene.sss_meshes}

@@ -225,7 +225,11 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     from ..cloud.manifest import stage_hash
 
     with rec.phase("scene"):
-        stage = open_stage(str(stage_path))
+        # read the stage as the bake did: its variant overrides and scene settings (subdivision, purposes)
+        baked = manifest.get("settings") or {}
+        variants = baked.get("variants") or None
+        scene_kw = {k: (tuple(v) if k == "purposes" else v) for k, v in (baked.get("scene") or {}).items()}
+        stage = open_stage(str(stage_path), variants=variants)
         digest = stage_hash(stage)
         stale = check_cloud_matches(manifest, stage, frame, allow_stale=allow_stale_cloud,
                                     cloud_path=str(cloud_path), digest=digest)
@@ -244,11 +248,11 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     from ..lighting import LightRig, RayScene
 
     def build() -> tuple:
-        scene = load_scene(stage, time_code)
+        scene = load_scene(stage, time_code, **scene_kw)
         return scene, LightRig.from_stage(stage, time_code), RayScene(scene.meshes)
 
     with rec.phase("scene"):
-        scene, rig, ray_scene = SCENE_CACHE.get((digest, time_code), build)
+        scene, rig, ray_scene = SCENE_CACHE.get((digest, time_code, repr(sorted(scene_kw.items())), repr(variants)), build)
     meshes = list(scene.meshes)
     report("camera_rays", 0, 1)
     with rec.phase("camera_rays"):
