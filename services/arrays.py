@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from pointsss.errors import InputError
@@ -28,7 +30,7 @@ def from_message(msg: "common_pb2.Array", name: str, *, dtype: str, shape: tuple
         want = "x".join("M" if s is None else str(s) for s in shape)
         raise InputError(f"{name}: shape {got_shape} does not match ({want})")
     dt = np.dtype(msg.dtype)
-    count = int(np.prod(got_shape)) if got_shape else 1
+    count = math.prod(got_shape)  # Python ints: a hostile shape cannot wrap around to match the data
     if len(msg.data) != count * dt.itemsize:
         raise InputError(f"{name}: {len(msg.data)} bytes do not hold shape {got_shape} of {msg.dtype}")
     a = np.frombuffer(msg.data, dtype=dt).reshape(got_shape)
