@@ -480,3 +480,84 @@ def test_roots_confine_every_path(tmp_path_factory, parts, absolute):
     else:
         assert real.is_relative_to(root.resolve())
         assert "outside" not in real.parts
+
+
+# --------------------------------------------------------------------------- tiles and service arrays
+
+@pytest.fixture(scope="module")
+def rendered_tiles(tmp_path_factory):
+    import pointsss
+    from pointsss.evaluate import assemble, evaluate_tile
+    from pointsss.evaluate.exr import read_exr
+
+    from scenes import make_plane_stage
+
+    base = tmp_path_factory.mktemp("fuzz_tiles")
+    stage = make_plane_stage(base / "plane.usda", size=2.0)
+    pointsss.bake(stage, 1, base / "cloud", spacing=0.2, seed=1, camera="/World/Camera")
+    tiles = []
+    for i in range(4):
+        tiles.append(base / f"tile.{i}.exr")
+        evaluate_tile(stage, 1, base / "cloud", i, (2, 2), tiles[-1], camera="/World/Camera", resolution=(16, 16),
+                      time_metadata=False)
+    assemble(tiles, base / "frame.exr", time_metadata=False)
+    return tiles, read_exr(base / "frame.exr")
+
+
+@FUZZ
+@given(data=st.data())
+def test_damaged_tiles_are_refused_by_assemble_or_change_no_pixel(rendered_tiles, data):
+    """A tile flipped or truncated on its way to the assembler: a clear error,
+    or (a flip in a part of the header nothing reads) the very same frame —
+    never a wrong image."""
+    from pointsss.evaluate import assemble
+    from pointsss.evaluate.exr import read_exr
+
+    tiles, ref = rendered_tiles
+    work = Path(tempfile.mkdtemp(prefix="fuzz-tiles-", dir=tiles[0].parent))
+    try:
+        paths = [shutil.copy(t, work / t.name) for t in tiles]
+        victim = Path(paths[data.draw(st.integers(0, 3), label="tile")])
+        raw = bytearray(victim.read_bytes())
+        if data.draw(st.booleans(), label="truncate"):
+            raw = raw[:data.draw(st.integers(0, len(raw) - 1), label="keep")]
+        else:
+            for _ in range(data.draw(st.integers(1, 3), label="flips")):
+                raw[data.draw(st.integers(0, len(raw) - 1), label="offset")] ^= data.draw(st.integers(1, 255))
+        victim.write_bytes(bytes(raw))
+        try:
+            assemble(paths, work / "frame.exr", time_metadata=False)
+        except Exception as err:  # noqa: BLE001 - judged below
+            _clear_error(err)
+            assert not (work / "frame.exr").exists()
+        else:
+            got = read_exr(work / "frame.exr")
+            for name, plane in ref.channels.items():
+                assert np.array_equal(got.channels[name], plane, equal_nan=True), f"{name} changed silently"
+    finally:
+        shutil.rmtree(work)
+
+
+@FUZZ
+@given(dtype=st.sampled_from(["<f8", "<f4", "<i4", "<i8", "|u1", ">f8", "float64", "", "<U8", "O"]),
+       shape=st.lists(st.one_of(st.integers(0, 8), st.integers(0, 2**64 - 1)), max_size=3),
+       data=st.binary(max_size=200))
+@example(dtype="<f8", shape=[6148914691236517206, 3], data=b"\0" * 16)  # 3·that wraps to 2 in 64 bits
+@example(dtype="<f8", shape=[2**63, 3], data=b"")
+@example(dtype="<f8", shape=[0, 3], data=b"")
+def test_service_array_messages_decode_or_are_invalid_argument(dtype, shape, data):
+    """The Array message (dtype, shape, raw bytes) every gRPC request carries:
+    decoded to exactly the shape asked for, or an InputError (INVALID_ARGUMENT)."""
+    from pointsss.errors import InputError
+    from pointsss.services._rpc import common_pb2
+    from pointsss.services.arrays import from_message
+
+    msg = common_pb2.Array(dtype=dtype, shape=shape, data=data)
+    try:
+        a = from_message(msg, "positions", dtype="<f8", shape=(None, 3))
+    except Exception as err:  # noqa: BLE001 - judged below
+        _clear_error(err)
+        assert isinstance(err, InputError) and "positions" in str(err)
+    else:
+        assert a.ndim == 2 and a.shape[1] == 3 and a.dtype == np.float64
+        assert a.nbytes <= 8 * len(data)
