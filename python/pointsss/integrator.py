@@ -24,6 +24,8 @@ DEFAULT_DISK_SCALE = 2.0
 DEFAULT_MAX_SOLID_ANGLE = 0.3
 #: neighbours that set alpha
 DEFAULT_K = 10
+# neighbours per shading point: a larger k is refused before the core allocates k per point
+MAX_K = 1024
 
 
 class Integrator:
@@ -46,8 +48,8 @@ class Integrator:
         if weight not in ("smoothstep", "smootherstep"):
             raise InputError(f"weight must be 'smoothstep' or 'smootherstep', got {weight!r}")
         kk = int(k)
-        if kk < 1:
-            raise InputError(f"k must be >= 1, got {kk}")
+        if not 1 <= kk <= MAX_K:
+            raise InputError(f"k must be between 1 and {MAX_K}, got {kk}")
         ds = float(disk_scale)
         if not (np.isfinite(ds) and ds > 0):
             raise InputError(f"disk_scale must be > 0, got {disk_scale}")
