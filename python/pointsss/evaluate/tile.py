@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, NotFoundError, OutputError, StaleCloudError
+from ..integrator import MAX_K
 from ..stats.record import StatsRecorder, peak_rss_bytes
 from .exr import CHANNELS, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
@@ -30,6 +31,11 @@ BATCH = 1 << 16
 #: How far past the k-th neighbour estimate the first chunk selection reaches;
 #: a tile whose k-th neighbour lies further out is re-read with a wider margin.
 KNN_REACH_FACTOR = 2.0
+# Limits on what one tile may ask for, so that a mistyped or hostile argument is
+# refused before anything is allocated: camera samples per pixel, neighbours
+# per shading point, and shading points (pixels x spp) per tile.
+MAX_SPP = 1024
+MAX_TILE_SHADING_POINTS = 1 << 27
 
 Progress = Callable[[str, int, int], None]
 
@@ -144,8 +150,8 @@ def _spacing_hint(manifest: dict[str, Any]) -> float:
 def _integrator_kwargs(disk: bool, k: int | None, disk_scale: float | None, max_solid_angle: float | None) -> dict:
     kw: dict[str, Any] = {"disk": bool(disk)}
     if k is not None:
-        if int(k) < 1:
-            raise InputError(f"k {k} must be at least 1")
+        if not 1 <= int(k) <= MAX_K:
+            raise InputError(f"k {k} must be between 1 and {MAX_K}")
         kw["k"] = int(k)
     if disk_scale is not None:
         if not float(disk_scale) > 0:
@@ -205,8 +211,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     out = _check_out(out)
     tiles = parse_tiles(tiles)
     spp = int(spp)
-    if spp < 1:
-        raise InputError(f"spp {spp} must be at least 1")
+    if spp < 1 or spp > MAX_SPP:
+        raise InputError(f"spp {spp} must be between 1 and {MAX_SPP}")
     ikw = _integrator_kwargs(disk, k, disk_scale, max_solid_angle)
     report = progress or (lambda phase, done, total: None)
 
@@ -240,6 +246,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     x0, y0, x1, y1 = window
     tw, th = x1 - x0, y1 - y0
     n_pix = tw * th
+    if n_pix * spp > MAX_TILE_SHADING_POINTS:
+        raise InputError(f"tile {tile_index} of {tiles[0]}x{tiles[1]} is {tw}x{th} pixels at {spp} spp, "
+                         f"{n_pix * spp} shading points, more than one tile may take ({MAX_TILE_SHADING_POINTS}): "
+                         "use more tiles or fewer samples per pixel")
     rec.tile = {"index": int(tile_index), "tiles": list(tiles), "window": list(window)}
     rec.settings["camera"] = cam.path
     rec.settings["resolution"] = list(cam.resolution)
