@@ -561,3 +561,47 @@ def test_service_array_messages_decode_or_are_invalid_argument(dtype, shape, dat
     else:
         assert a.ndim == 2 and a.shape[1] == 3 and a.dtype == np.float64
         assert a.nbytes <= 8 * len(data)
+
+
+@pytest.mark.parametrize("change", [{"spp": 10**9}, {"spp": 0}, {"k": 2**31}, {"k": 2**40}, {"k": 0},
+                                    {"resolution": (200000, 200000)}, {"resolution": (0, 16)},
+                                    {"resolution": (-4, 4)}, {"tiles": (2**20, 1)}, {"tile_index": 2**40},
+                                    {"tile_index": -1}, {"disk_scale": float("nan")}, {"max_solid_angle": -1.0}])
+def test_hostile_tile_arguments_are_refused_before_allocating(rendered_tiles, tmp_path, change):
+    """Found by this suite: spp = 1e9, k = 2^30 or a 200000² one-tile frame
+    went on to allocate 7–300 GiB (MemoryError); k >= 2^31 reached the core
+    binding as a TypeError."""
+    from pointsss.errors import InputError
+    from pointsss.evaluate import evaluate_tile
+
+    base = rendered_tiles[0][0].parent
+    args = {"tile_index": 0, "tiles": (1, 1), "spp": 1, "resolution": (16, 16), **change}
+    tracemalloc.start()
+    try:
+        with pytest.raises(InputError) as info:
+            evaluate_tile(base / "plane.usda", 1, base / "cloud", args.pop("tile_index"), args.pop("tiles"),
+                          tmp_path / "tile.exr", camera="/World/Camera", time_metadata=False, **args)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    _clear_error(info.value)
+    assert peak < 64 * 2**20, peak
+    assert not (tmp_path / "tile.exr").exists()
+
+
+def test_hostile_integrator_settings_through_the_service_are_invalid_argument(rendered_tiles):
+    from pointsss.errors import InputError
+    from pointsss.services.client import EvaluateClient
+    from pointsss.services.local import spawn
+
+    base = rendered_tiles[0][0].parent
+    m = 4
+    pts = (np.zeros((m, 3)), np.tile(np.float32([0, 0, 1]), (m, 1)), np.ones((m, 3), np.float32))
+    with spawn("evaluate", roots=[base]) as server, EvaluateClient(server.address, token="", retries=0) as client:
+        for bad in ({"k": 2**32 - 1}, {"k": 2**30}, {"disk_scale": -1.0}, {"max_solid_angle": float("nan")},
+                    {"weight": "no-such-weight"}):
+            with pytest.raises(InputError) as info:
+                client.evaluate_points("cloud", *pts, **bad)
+            _clear_error(info.value)
+            assert "internal error" not in str(info.value)
+        assert client.evaluate_points("cloud", *pts).shape == (m, 3)  # and it still serves
