@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, example, given, settings, strategies as st
+from hypothesis import HealthCheck, assume, event, example, given, settings, strategies as st
 
 from pointsss.cloud.manifest import MANIFEST_NAME, load_manifest, manifest_id, new_manifest
 from pointsss.cloud.store import open_cloud, write_cloud
@@ -110,7 +110,9 @@ def test_flipped_bytes_in_any_store_file_are_caught_or_harmless(store_dir, refer
             got = _read_all(path)
         except Exception as err:  # noqa: BLE001 - judged below
             _clear_error(err)
+            event("flip caught")
         else:
+            event("flip harmless")
             # a flip that changed nothing the reader relies on (JSON whitespace,
             # an attribute zarr ignores) must give exactly the original arrays
             assert _same(got, reference_arrays), f"flip in {rel} went undetected and changed the data"
@@ -530,7 +532,9 @@ def test_damaged_tiles_are_refused_by_assemble_or_change_no_pixel(rendered_tiles
         except Exception as err:  # noqa: BLE001 - judged below
             _clear_error(err)
             assert not (work / "frame.exr").exists()
+            event("damaged tile refused")
         else:
+            event("damaged tile assembled")
             got = read_exr(work / "frame.exr")
             for name, plane in ref.channels.items():
                 assert np.array_equal(got.channels[name], plane, equal_nan=True), f"{name} changed silently"
