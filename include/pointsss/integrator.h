@@ -10,12 +10,19 @@
 
 namespace pointsss {
 
+// How the disk radius follows the cloud's local density.
+enum class AlphaMode : int {
+    KthDistance = 0,     // Langlands & Mertens: disk_scale x distance to the k-th neighbour
+    NeighbourArea = 1,   // disk_scale x radius of a disk whose area is the k neighbours' total area
+};
+
 struct IntegratorSettings {
     bool disk = true;
     int k = 10;                    // neighbours for alpha
     double disk_scale = 2.0;       // alpha = disk_scale * distance to k-th neighbour
     double max_solid_angle = 0.3;  // accept a node when area / d_box^2 < this (steradians)
     Weight weight = Weight::Smoothstep;
+    AlphaMode alpha_mode = AlphaMode::KthDistance;
     int threads = 0;
 };
 

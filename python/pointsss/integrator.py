@@ -24,6 +24,10 @@ DEFAULT_DISK_SCALE = 2.0
 DEFAULT_MAX_SOLID_ANGLE = 0.3
 #: neighbours that set alpha
 DEFAULT_K = 10
+#: how alpha follows the local density: "distance" (the k-th neighbour's, as Langlands & Mertens)
+#: or "area" (the radius of a disk holding the k neighbours' total area); docs/defaults.md
+ALPHA_MODES = {"distance": 0, "area": 1}
+DEFAULT_ALPHA = "distance"
 # neighbours per shading point: a larger k is refused before the core allocates k per point
 MAX_K = 1024
 
@@ -34,19 +38,24 @@ class Integrator:
     disk: disk-corrected (eq. 2) or plain (eq. 1). k, disk_scale: the disk
     radius alpha = disk_scale x distance to the k-th nearest cloud point of the
     shading point's group. max_solid_angle (steradians): the error criterion.
-    weight: "smoothstep" or "smootherstep". threads: 0 = all cores. Results do
-    not depend on the thread count.
+    weight: "smoothstep" or "smootherstep". alpha: "distance" (the k-th
+    neighbour's distance, as published) or "area" (sqrt(sum of the k
+    neighbours' areas / pi), which does not pass through a sample and so does
+    not bias the global sum). threads: 0 = all cores. Results do not depend on
+    the thread count.
     """
 
     def __init__(self, cloud: PointCloud, profile: Profile, disk: bool = True, k: int = DEFAULT_K,
                  disk_scale: float = DEFAULT_DISK_SCALE, max_solid_angle: float = DEFAULT_MAX_SOLID_ANGLE,
-                 weight: str = "smoothstep", threads: int = 0) -> None:
+                 weight: str = "smoothstep", threads: int = 0, alpha: str = DEFAULT_ALPHA) -> None:
         if not isinstance(cloud, PointCloud):
             raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
         if not isinstance(profile, Profile):
             raise InputError(f"profile must be a pointsss Dipole or Burley, got {type(profile).__name__}")
         if weight not in ("smoothstep", "smootherstep"):
             raise InputError(f"weight must be 'smoothstep' or 'smootherstep', got {weight!r}")
+        if alpha not in ALPHA_MODES:
+            raise InputError(f"alpha must be one of {sorted(ALPHA_MODES)}, got {alpha!r}")
         kk = int(k)
         if not 1 <= kk <= MAX_K:
             raise InputError(f"k must be between 1 and {MAX_K}, got {kk}")
@@ -63,6 +72,7 @@ class Integrator:
         self.disk_scale = ds
         self.max_solid_angle = eps
         self.weight = weight
+        self.alpha = alpha
         self.threads = _threads(threads)
         s = _core.IntegratorSettings()
         s.disk = self.disk
@@ -70,13 +80,14 @@ class Integrator:
         s.disk_scale = ds
         s.max_solid_angle = eps
         s.weight = WEIGHTS[weight]
+        s.alpha_mode = ALPHA_MODES[alpha]
         s.threads = self.threads
         self._settings = s
 
     def settings(self) -> dict[str, Any]:
         """The settings, for stats records."""
         return {"disk": self.disk, "k": self.k, "disk_scale": self.disk_scale,
-                "max_solid_angle": self.max_solid_angle, "weight": self.weight}
+                "max_solid_angle": self.max_solid_angle, "weight": self.weight, "alpha": self.alpha}
 
     def exitance_terms(self, points: Any, normals: Any, irradiance: Any, groups: Any = None) -> dict[str, np.ndarray]:
         """M(x) and its parts at shading points.

@@ -46,6 +46,12 @@ void bind_integrator(nb::module_ &m) {
                 if (w < 0 || w > 2) throw std::invalid_argument("unknown weight");
                 s.weight = static_cast<Weight>(w);
             })
+        .def_prop_rw(
+            "alpha_mode", [](const IntegratorSettings &s) { return static_cast<int>(s.alpha_mode); },
+            [](IntegratorSettings &s, int a) {
+                if (a < 0 || a > 1) throw std::invalid_argument("unknown alpha mode");
+                s.alpha_mode = static_cast<AlphaMode>(a);
+            })
         .def_rw("threads", &IntegratorSettings::threads);
 
     m.def(

@@ -139,8 +139,10 @@ struct Traversal {
                         if (w == 0.0) continue;
                     }
                     double rd[3];
-                    if (d2 * kPi < a) {
-                        // inside the sample's own disk: its mean Rd
+                    if (d2 * kPi < a && w == 1.0) {
+                        // inside the sample's own disk: its mean Rd. Not inside the local
+                        // term's disk, where w already tames Rd at r -> 0 and the mean
+                        // (dominated by r ~ 0, where w ~ 0) would overcount w Rd.
                         for (int c = 0; c < 3; ++c) rd[c] = profile.rd_point(std::sqrt(d2), a, c);
                     } else {
                         profile.rd_fast(d2, rd);
@@ -172,10 +174,18 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
             if (settings.disk) {
                 tree.knn(q, k, g, tr.knn_dist.data(), tr.knn_index.data());
                 // fewer than k neighbours: the farthest one there is
-                double kth = 0.0;
+                double kth = 0.0, area = 0.0;
                 for (int m = 0; m < k; ++m)
-                    if (tr.knn_index[m] >= 0) kth = tr.knn_dist[m];
-                alpha = settings.disk_scale * kth;
+                    if (tr.knn_index[m] >= 0) {
+                        kth = tr.knn_dist[m];
+                        area += double(tree.area[tr.knn_index[m]]);
+                    }
+                // The k-th distance passes through a sample, so the disk's edge is correlated with the
+                // points the global term sums; the neighbours' area gives the same scale without that.
+                const double scale = settings.alpha_mode == AlphaMode::NeighbourArea && area > 0.0
+                                         ? std::sqrt(area / kPi)
+                                         : kth;
+                alpha = settings.disk_scale * scale;
             }
             double local[3] = {0, 0, 0}, global[3] = {0, 0, 0};
             if (settings.disk && alpha > 0)
