@@ -133,7 +133,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
          spacing: float | None = None, samples_per_mfp: float | None = None, seed: int = 0,
          camera: str | None = None, resolution: Any = None, variants: dict[str, str] | None = None,
          subdiv_level: int | None = None, purposes: Any = None, codec: str = "quantized",
-         light_samples: int = DEFAULT_LIGHT_SAMPLES, chunk_size: int = 4096, leaf_size: int = 8,
+         light_samples: int = DEFAULT_LIGHT_SAMPLES, chunk_size: int = 4096, leaf_size: int = 16,
          cull: bool = True, strict_geometry: bool = False, progress: Progress | None = None) -> BakeResult:
     """Bake frame ``frame`` of the stage ``stage_path`` into the cloud store ``out``.
 
