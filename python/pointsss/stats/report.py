@@ -109,7 +109,17 @@ def collect_records(root: str | os.PathLike[str]) -> list[tuple[Path, dict[str, 
     if not files:
         raise NotFoundError(
             f"no Stats.1 records (*{STATS_SUFFIX}) under {root}: run `pointsss render SHOT.usd --frames A-B --out {root}` first")
-    return [(path, load_stats(path)) for path in files]
+    # A render keeps a copy of each bake's record beside the cloud and under stats/:
+    # the same record twice is one task, counted once.
+    records: list[tuple[Path, dict[str, Any]]] = []
+    seen: set[str] = set()
+    for path in files:
+        rec = load_stats(path)
+        key = json.dumps(rec, sort_keys=True)
+        if key not in seen:
+            seen.add(key)
+            records.append((path, rec))
+    return records
 
 
 def _phase_wall(rec: dict[str, Any], names: Iterable[str] | None = None) -> float:
