@@ -88,8 +88,10 @@ def test_client_that_disconnects_cancels_its_work_and_the_server_carries_on(shot
             with pytest.raises(ServiceError) as info:
                 impatient.evaluate_tile(shot["stage"], 1, shot["cloud"], 0, (1, 1), out, **LONG_TILE)
         assert info.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
+        gone = time.monotonic()
         # the server notices the caller has gone and stops that work
         assert _wait_for(lambda: any("cancelled by the client" in line for line in worker.log), 60)
+        print(f"\nwork stopped {time.monotonic() - gone:.1f} s after the client's deadline")
         assert not out.exists()
         # and answers the next caller in full
         small = shot["base"] / "after" / "tile.0.exr"
