@@ -21,6 +21,9 @@ def add_shading_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--k", type=int, default=None, help="neighbours that set the disk radius (default 10)")
     g.add_argument("--max-solid-angle", type=float, default=None, metavar="E",
                    help="tree error criterion, steradians (default: the core's)")
+    g.add_argument("--edge-samples", type=int, default=None, metavar="N",
+                   help="light-model samples per disk that straddles a lighting edge, correcting the local term's "
+                        "constant-E assumption (default 64; 0 turns the correction off)")
     g.add_argument("--camera", default=None, metavar="PATH",
                    help="camera prim, when the stage's render settings name none (or to override them)")
     g.add_argument("--resolution", default=None, metavar="WxH",
@@ -34,7 +37,8 @@ def add_shading_options(p: argparse.ArgumentParser) -> None:
 def shading_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return {"spp": args.spp, "disk": args.disk, "disk_scale": args.disk_scale, "k": args.k,
             "max_solid_angle": args.max_solid_angle, "camera": args.camera, "resolution": args.resolution,
-            "allow_stale_cloud": args.allow_stale_cloud, "time_metadata": not args.no_time_metadata}
+            "allow_stale_cloud": args.allow_stale_cloud, "time_metadata": not args.no_time_metadata,
+            **({"edge_samples": args.edge_samples} if args.edge_samples is not None else {})}
 
 
 @contextlib.contextmanager

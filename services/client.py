@@ -286,7 +286,7 @@ def _distribute_tiles(workers: list[_Worker], tile_ids: Iterable[int],
 
 _BAKE_KEYS = ("spacing", "samples_per_mfp", "seed", "camera", "resolution")
 _TILE_KEYS = ("spp", "disk", "k", "disk_scale", "max_solid_angle", "camera", "resolution", "allow_stale_cloud",
-              "time_metadata", "threads", "light_samples")
+              "time_metadata", "threads", "light_samples", "edge_samples")
 
 
 def _jsonable_setting(value: Any) -> Any:

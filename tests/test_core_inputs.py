@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from pointsss import Burley, Dipole, Integrator, PointCloud, brute_force_exitance
 from pointsss.errors import InputError
+from pointsss.integrator import DEFAULT_DISK_SCALE
 
 SKIN1 = Dipole((0.032, 0.17, 0.48), (0.74, 0.88, 1.01), 1.3)
 UP = (0.0, 0.0, 1.0)
@@ -135,7 +136,7 @@ def test_k_above_n_empty_cloud_and_one_point() -> None:
     few = cloud_of(grid(1.0, 2, rng), 1.0)  # 4 points
     t = Integrator(few, SKIN1, k=10).exitance_terms([[0.3, 0.2, 0.0]], ups(1), np.ones((1, 3)))
     dist, _ = few.knn([[0.3, 0.2, 0.0]], 4)
-    assert t["alpha"][0] == pytest.approx(2.0 * dist[0, -1])
+    assert t["alpha"][0] == pytest.approx(DEFAULT_DISK_SCALE * dist[0, -1])
     assert np.all(np.isfinite(t["exitance"]))
     empty = PointCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
     assert empty.n_points == 0 and empty.n_chunks == 0

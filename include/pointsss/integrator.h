@@ -19,7 +19,7 @@ enum class AlphaMode : int {
 struct IntegratorSettings {
     bool disk = true;
     int k = 10;                    // neighbours for alpha
-    double disk_scale = 2.0;       // alpha = disk_scale * distance to k-th neighbour
+    double disk_scale = 3.0;       // alpha = disk_scale * distance to k-th neighbour
     double max_solid_angle = 0.3;  // accept a node when area / d_box^2 < this (steradians)
     Weight weight = Weight::Smoothstep;
     AlphaMode alpha_mode = AlphaMode::KthDistance;
@@ -41,6 +41,8 @@ struct Results {
     double *alpha = nullptr;
     int64_t *nodes = nullptr;
     int64_t *missing = nullptr;
+    // max over cloud points inside the disk of |sum E_i - sum E(x)| / max(sum E_i, sum E(x))
+    double *spread = nullptr;
 };
 
 void integrate(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,

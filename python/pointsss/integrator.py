@@ -19,7 +19,7 @@ from pointsss.errors import InputError
 from pointsss.profiles import WEIGHTS, Profile
 
 #: alpha = DEFAULT_DISK_SCALE x the distance to the k-th neighbour (docs/defaults.md)
-DEFAULT_DISK_SCALE = 2.0
+DEFAULT_DISK_SCALE = 3.0
 #: a node stands for its points when area / (distance to its box)^2 is below this, sr (docs/defaults.md)
 DEFAULT_MAX_SOLID_ANGLE = 0.3
 #: neighbours that set alpha
@@ -96,7 +96,10 @@ class Integrator:
         irradiance (M,3) >= 0, E(x) at the shading points; groups (M,) or None.
         Returns exitance, local, global (M,3) float64; alpha (M,) float64 in
         scene units (0 for the plain method); nodes (M,) int64 visited;
-        missing (M,) int64 absent chunks that the traversal needed.
+        missing (M,) int64 absent chunks that the traversal needed; spread (M,)
+        float64 in [0, 1], how far the cloud's irradiance inside the disk strays
+        from E(x) (max of |sum E_i - sum E(x)| / max of the two; 0 for the plain
+        method), which flags disks whose constant-E local term is off.
         """
         pts = _as_array(points, "points", np.float64, 3)
         m = pts.shape[0]
@@ -110,9 +113,10 @@ class Integrator:
             "alpha": np.empty(m, np.float64),
             "nodes": np.empty(m, np.int64),
             "missing": np.empty(m, np.int64),
+            "spread": np.empty(m, np.float64),
         }
         _core.integrate(self.cloud._tree, self.profile._core_profile, self._settings, pts, irr, grp,
-                        out["exitance"], out["local"], out["global"], out["alpha"], out["nodes"], out["missing"])
+                        out["exitance"], out["local"], out["global"], out["alpha"], out["nodes"], out["missing"], out["spread"])
         return out
 
     def exitance(self, points: Any, normals: Any, irradiance: Any, groups: Any = None) -> np.ndarray:

@@ -66,7 +66,8 @@ struct Traversal {
     }
 
     // global term for query q (relative to origin) of group g with disk radius alpha
-    void run(const double q[3], int32_t g, double alpha, double sum[3], int64_t &visited, int64_t &missing) {
+    void run(const double q[3], int32_t g, double alpha, double sum[3], int64_t &visited, int64_t &missing,
+             double ex_sum, double &spread) {
         const int64_t top_count = 2 * tree.top_leaves - 1;
         const int64_t K = tree.nodes_per_chunk;
         const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
@@ -135,6 +136,12 @@ struct Traversal {
                     if (d2 >= s_max) continue;
                     double w = 1.0;
                     if (disk && d2 < a2) {
+                        // how far the irradiance inside the disk strays from E(x): where it
+                        // does, the local term's constant-E assumption does not hold
+                        const float *e_in = &tree.irradiance[3 * p];
+                        const double e_sum = double(e_in[0]) + double(e_in[1]) + double(e_in[2]);
+                        const double top = std::max(e_sum, ex_sum);
+                        if (top > 0.0) spread = std::max(spread, std::fabs(e_sum - ex_sum) / top);
                         w = weight_value(settings.weight, std::sqrt(d2) / alpha);
                         if (w == 0.0) continue;
                     }
@@ -192,7 +199,9 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
                 for (int c = 0; c < 3; ++c)
                     local[c] = double(queries.irradiance[3 * i + c]) * profile.local_term(alpha, c, settings.weight);
             int64_t visited = 0, missing = 0;
-            tr.run(q, g, alpha, global, visited, missing);
+            double spread = 0.0;
+            const float *ex = &queries.irradiance[3 * i];
+            tr.run(q, g, alpha, global, visited, missing, double(ex[0]) + double(ex[1]) + double(ex[2]), spread);
             for (int c = 0; c < 3; ++c) {
                 out.exitance[3 * i + c] = local[c] + global[c];
                 if (out.local) out.local[3 * i + c] = local[c];
@@ -201,6 +210,7 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
             if (out.alpha) out.alpha[i] = alpha;
             if (out.nodes) out.nodes[i] = visited;
             if (out.missing) out.missing[i] = missing;
+            if (out.spread) out.spread[i] = spread;
         }
     });
 }

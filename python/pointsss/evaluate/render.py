@@ -125,7 +125,7 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
            disk_scale: float | None = None, max_solid_angle: float | None = None, camera: str | None = None,
            resolution: str | tuple[int, int] | None = None, spacing: float | None = None,
            samples_per_mfp: float | None = None, seed: int | None = None, allow_stale_cloud: bool = False,
-           time_metadata: bool = True, jobs: int | None = None, bake_options: dict[str, Any] | None = None,
+           time_metadata: bool = True, edge_samples: int | None = None, jobs: int | None = None, bake_options: dict[str, Any] | None = None,
            progress: Callable[[str, int, int], None] | None = None) -> list[Path]:
     """Bake, evaluate every tile and assemble each frame; returns the frame paths.
 
@@ -155,7 +155,8 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
                      "resolution": resolution, **(bake_options or {})}
     tile_settings = {"spp": spp, "disk": disk, "k": k, "disk_scale": disk_scale, "max_solid_angle": max_solid_angle,
                      "camera": camera, "resolution": resolution, "allow_stale_cloud": allow_stale_cloud,
-                     "threads": threads, "time_metadata": time_metadata}
+                     "threads": threads, "time_metadata": time_metadata,
+                     **({"edge_samples": int(edge_samples)} if edge_samples is not None else {})}
     settings = {"tiles": list(tiles), "jobs": jobs, **{k_: v for k_, v in tile_settings.items() if k_ != "threads"},
                 **{k_: v for k_, v in bake_settings.items() if v is not None}}
 

@@ -20,6 +20,7 @@ import numpy as np
 from ..errors import InputError, NotFoundError, OutputError, StaleCloudError
 from ..integrator import MAX_K
 from ..stats.record import StatsRecorder, peak_rss_bytes
+from .edge import DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD, local_edge_correction
 from .exr import CHANNELS, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
@@ -185,7 +186,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                   max_solid_angle: float | None = None, camera: str | None = None,
                   resolution: str | tuple[int, int] | None = None, allow_stale_cloud: bool = False,
                   light_samples: int | None = None, threads: int = 0, time_metadata: bool = True,
-                  time_knn: bool = True,
+                  time_knn: bool = True, edge_samples: int = DEFAULT_EDGE_SAMPLES,
+                  edge_threshold: float = DEFAULT_EDGE_THRESHOLD,
                   stats_out: str | os.PathLike[str] | None = None,
                   progress: Progress | None = None) -> dict[str, Any]:
     """Render the SSS radiance of tile ``tile_index`` of ``tiles`` = (columns,
@@ -214,6 +216,11 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     if spp < 1 or spp > MAX_SPP:
         raise InputError(f"spp {spp} must be between 1 and {MAX_SPP}")
     ikw = _integrator_kwargs(disk, k, disk_scale, max_solid_angle)
+    edge_samples = int(edge_samples)
+    if edge_samples < 0:
+        raise InputError(f"edge samples {edge_samples} must be >= 0 (0 turns the shadow-edge correction off)")
+    if not 0.0 <= float(edge_threshold) <= 1.0:
+        raise InputError(f"edge threshold {edge_threshold} must lie in [0, 1]")
     report = progress or (lambda phase, done, total: None)
 
     cloud_path = Path(cloud_path)
@@ -222,7 +229,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     settings = {"spp": spp, **ikw, "tiles": list(tiles), "tile": int(tile_index), "camera": camera,
                 "knn_timed_apart": bool(time_knn),
                 "resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
-                "allow_stale_cloud": bool(allow_stale_cloud), "light_samples": light_samples}
+                "allow_stale_cloud": bool(allow_stale_cloud), "light_samples": light_samples,
+                "edge_samples": edge_samples if disk else 0, "edge_threshold": float(edge_threshold)}
     rec = StatsRecorder("tile", str(stage_path), float(frame), settings=settings)
 
     with rec.phase("store_read"):
@@ -357,6 +365,11 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                 break
             extra = max(2.0 * (reach + extra), reach + extra + 2.0 * need)
             del cloud
+        if ikw["disk"] and edge_samples > 0:
+            with rec.phase("edge_correction"):
+                corrected = _correct_edges(result, profiles, ikw, pos, nrm, E, eta, sgroup, edge_threshold,
+                                           edge_samples, rig, ray_scene, irr_kw)
+            rec.count("edge_corrected_points", corrected)
         total_missing = int(result["missing"])
         L = radiance_from_exitance(result["exitance"], eta, np.abs(np.einsum("ij,ij->i", nrm, -dirs[sidx])))
         # per sample: RGB, E, alpha, local, global, nodes
@@ -402,6 +415,32 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     return rec.write(stats_out if stats_out is not None else stats_path_for(out))
 
 
+def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray,
+                   nrm: np.ndarray, E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, threshold: float,
+                   samples: int, rig: Any, ray_scene: Any, irr_kw: dict[str, Any]) -> int:
+    """Add the shadow-edge correction of the local term (evaluate/edge.py) in place; returns points corrected."""
+    flagged = result["spread"] > threshold
+    count = 0
+    weight = ikw.get("weight", "smoothstep")
+    for g, prof in profiles.items():
+        for e in np.unique(eta[flagged & (sgroup == g)]):
+            sel = np.flatnonzero(flagged & (sgroup == g) & (eta == e))
+            for b in range(0, len(sel), BATCH):
+                part = sel[b:b + BATCH]
+
+                def irradiance_at(p: np.ndarray, n: np.ndarray, _e: float = float(e)) -> np.ndarray:
+                    return rig.irradiance(p, n.astype(np.float32), _e, ray_scene, **irr_kw)
+
+                corr = local_edge_correction(prof, result["alpha"][part], pos[part], nrm[part], E[part],
+                                             irradiance_at, samples=samples, weight=weight)
+                # the corrected local term is an energy: never below zero
+                local = np.maximum(result["local"][part] + corr, 0.0)
+                result["exitance"][part] += local - result["local"][part]
+                result["local"][part] = local
+                count += len(part)
+    return count
+
+
 def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in settings.items() if k != "tile"}
 
@@ -414,7 +453,7 @@ def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: n
 
     n = len(pos)
     res = {"exitance": np.zeros((n, 3)), "local": np.zeros((n, 3)), "global": np.zeros((n, 3)),
-           "alpha": np.zeros(n), "nodes": np.zeros(n, np.int64), "missing": 0}
+           "alpha": np.zeros(n), "nodes": np.zeros(n, np.int64), "spread": np.zeros(n), "missing": 0}
     done = 0
     for g, prof in profiles.items():
         integ = Integrator(cloud, prof, threads=threads, **ikw)
@@ -436,6 +475,7 @@ def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: n
                 res[key][part] = terms[key]
             res["alpha"][part] = terms["alpha"]
             res["nodes"][part] = terms["nodes"]
+            res["spread"][part] = terms["spread"]
             res["missing"] += int(np.sum(terms.get("missing", 0)))
             done += len(part)
             report("traversal", done, n)

@@ -16,7 +16,7 @@ from ..errors import InputError, NotFoundError
 # Settings a task passes on, by the task that takes them.
 BAKE_SETTINGS = ("spacing", "samples_per_mfp", "seed", "camera", "resolution")
 TILE_SETTINGS = ("spp", "disk", "k", "disk_scale", "max_solid_angle", "camera", "resolution", "allow_stale_cloud",
-                 "light_samples", "threads")
+                 "light_samples", "threads", "edge_samples")
 _NAME_SAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 
 

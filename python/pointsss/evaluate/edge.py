@@ -1,0 +1,115 @@
+"""The local term across lighting edges.
+
+Eq. (2) takes the irradiance inside the disk to be E(x), which is exact under
+smooth light and wrong within α of a shadow edge. Where the cloud says that
+the irradiance inside the disk strays from E(x) (the integrator's ``spread``),
+the evaluator, which can light any point at full resolution, adds
+
+    ΔL_c(x) = 2π ∫_0^α w̄(r/α) Rd_c(r) (E_c(x + r·u(φ)) − E_c(x)) r dr dφ / 2π
+
+estimated with ``samples`` points on the tangent disk. The estimate is a
+control variate on the exact constant-E term: it is 0 where E is constant,
+and it needs no cloud points, so it adds no sampling noise from the cloud.
+
+Radii are drawn from the mixture over channels of each channel's
+normalised 2π r Rd(r) on [0, α] (inverse CDF from the profile's cumulative
+table), angles from a rotated Hammersley set seeded by the shading point's
+position, so the same pixel always gets the same samples.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from ..lighting.qmc import position_hash, rotated_points, unit_floats
+
+#: disks whose cloud irradiance strays by more than this fraction from E(x) get the correction
+DEFAULT_EDGE_THRESHOLD = 0.02
+#: tangent-disk points per corrected shading point (a multiple of 3: one stratum per channel)
+DEFAULT_EDGE_SAMPLES = 64
+# points of the inverse-CDF table, log-spaced in radius
+_TABLE_POINTS = 512
+# position quantum for the per-point rotation, as a fraction of the disk radius
+_SEED_QUANTUM = 1e-3
+
+IrradianceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def _wbar(t: np.ndarray, weight: str) -> np.ndarray:
+    t = np.clip(t, 0.0, 1.0)
+    if weight == "smootherstep":
+        return 1.0 - t * t * t * (t * (6.0 * t - 15.0) + 10.0)
+    return 1.0 - t * t * (3.0 - 2.0 * t)
+
+
+def _tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+    helper = np.where(np.abs(n[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    t = np.cross(n, helper)
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+    return t, np.cross(n, t)
+
+
+class _RadialTable:
+    """Inverse of F_c(r) = 2π ∫_0^r Rd_c(s) s ds, per channel, on a log grid."""
+
+    def __init__(self, profile) -> None:
+        r_max = float(profile.max_radius)
+        self.r = np.concatenate([[0.0], np.geomspace(r_max * 1e-7, r_max, _TABLE_POINTS)])
+        self.F = np.vstack([np.zeros((1, 3)), np.asarray(profile.local_term(self.r[1:], weight="none"))])
+        self.F = np.maximum.accumulate(self.F, axis=0)  # monotone for np.interp
+        self.profile = profile
+
+    def cdf(self, r: np.ndarray) -> np.ndarray:
+        return np.stack([np.interp(r, self.r, self.F[:, c]) for c in range(3)], axis=-1)
+
+    def inverse(self, u: np.ndarray, c: int) -> np.ndarray:
+        return np.interp(u, self.F[:, c], self.r)
+
+
+def local_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                          e_x: np.ndarray, irradiance_at: IrradianceFn, *, samples: int = DEFAULT_EDGE_SAMPLES,
+                          weight: str = "smoothstep") -> np.ndarray:
+    """ΔL (M,3) to add to the local term at shading points with disk radius alpha (M,).
+
+    irradiance_at(points (K,3), normals (K,3)) -> (K,3) must be the same light
+    model that gave e_x (M,3) at ``points``.
+    """
+    m = len(alpha)
+    out = np.zeros((m, 3))
+    if m == 0 or samples <= 0:
+        return out
+    n_s = max(3, int(samples) - int(samples) % 3)
+    table = _RadialTable(profile)
+    alpha = np.asarray(alpha, np.float64)
+    f_alpha = table.cdf(alpha)  # (M,3) energy of each channel inside the disk
+    ok = np.all(f_alpha > 0, axis=1) & (alpha > 0)
+    if not np.any(ok):
+        return out
+    idx = np.flatnonzero(ok)
+    a, fa = alpha[idx], f_alpha[idx]
+    seeds = position_hash(points[idx], quantum=float(np.min(a)) * _SEED_QUANTUM, salt=0x5EED)
+    shift = np.column_stack([unit_floats(seeds), unit_floats(seeds ^ np.uint64(0x9E3779B97F4A7C15))])
+    uv = rotated_points(n_s, shift)  # (K, n_s, 2)
+    radii = np.empty((len(idx), n_s))
+    for j in range(n_s):  # sample j follows channel j % 3's radial density
+        c = j % 3
+        radii[:, j] = table.inverse(uv[:, j, 0] * fa[:, c], c)
+    phi = 2.0 * np.pi * uv[:, :, 1]
+    t, b = _tangent_frames(np.asarray(normals, np.float64)[idx])
+    offs = radii[..., None] * (np.cos(phi)[..., None] * t[:, None, :] + np.sin(phi)[..., None] * b[:, None, :])
+    xs = (np.asarray(points, np.float64)[idx][:, None, :] + offs).reshape(-1, 3)
+    ns = np.repeat(np.asarray(normals, np.float64)[idx], n_s, axis=0)
+    e_s = np.asarray(irradiance_at(xs, ns), np.float64).reshape(len(idx), n_s, 3)
+    # mixture pdf of r: (1/3) Σ_c f_c(r) / F_c(α), with f_c = 2π r Rd_c(r)
+    rd = np.asarray(profile.rd(radii.ravel()), np.float64).reshape(len(idx), n_s, 3)
+    f = 2.0 * np.pi * radii[..., None] * rd
+    pdf = np.mean(f / fa[:, None, :], axis=2)
+    wb = _wbar(radii / a[:, None], weight)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(pdf[..., None] > 0, f / pdf[..., None], 0.0)
+    de = e_s - np.asarray(e_x, np.float64)[idx][:, None, :]
+    out[idx] = np.sum(wb[..., None] * ratio * de, axis=1) / n_s
+    return np.where(np.isfinite(out), out, 0.0)
