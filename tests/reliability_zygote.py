@@ -5,12 +5,14 @@ Started as ``python tests/reliability_zygote.py``. It imports pointsss once
 (so that a task starts in milliseconds, not the seconds an interpreter and
 usd-core take), then reads one JSON request per line on stdin::
 
-    {"op": "bake" | "evaluate" | "assemble", "kwargs": {...}, "kill_after": 0.12 | null}
+    {"op": "bake" | "evaluate" | "assemble" | "task", "kwargs": {...}, "kill_after": 0.12 | null}
 
 For each it forks a child that runs the task and exits 0 (1 on a pointsss
 error, printed to stderr, 2 on anything else). The zygote sends the child
 SIGKILL after ``kill_after`` seconds if it is still running, and answers one
 JSON line: ``{"killed": bool, "rc": int, "elapsed": float, "signal": int}``.
+``task`` runs ``python -m pointsss.farm.task`` in-process with
+``kwargs["argv"]`` and exits with its code.
 
 The zygote itself never runs a task, so it stays single-threaded and forking
 it is safe.
@@ -40,12 +42,24 @@ def _run(op: str, kwargs: dict) -> None:
         evaluate_tile(**kwargs)
     elif op == "assemble":
         assemble(**kwargs)
+    elif op == "task":  # a farm task, exactly as the job runs it
+        from pointsss.farm.task import main as task_main
+
+        code = task_main(kwargs["argv"])
+        if code:
+            sys.stderr.flush()
+            os._exit(code)
     else:
         raise ValueError(f"unknown op {op!r}")
 
 
 def _child(op: str, kwargs: dict) -> None:
     from pointsss.errors import PointsssError
+
+    # stdout carries the zygote's answers: the task's own output goes to stderr
+    sys.stdout.flush()
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
 
     code = 0
     try:

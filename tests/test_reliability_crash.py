@@ -242,6 +242,81 @@ def test_sigkilled_assembly_leaves_no_partial_frame_and_reruns_to_the_same_bytes
     assert sum(r["killed"] for r in rows) >= 1
 
 
+# --------------------------------------------------------------------------- farm tasks and --resume
+
+FARM_RUNS = 12
+TASKS = ["bake", "evaluate:0", "evaluate:1", "evaluate:2", "evaluate:3", "assemble"]
+
+
+def _task_argv(stage, out_dir, task: str, resume: bool) -> list[str]:
+    kind, _, tile = task.partition(":")
+    settings = {"spacing": 0.2, "seed": 3, "camera": CAMERA, "resolution": list(RESOLUTION)}
+    argv = [kind, "--stage", str(stage), "--frame", "1", "--tiles", "2x2", "--out-dir", str(out_dir),
+            "--settings", json.dumps(settings), "--report", "false", "--resume", "true" if resume else "false"]
+    return argv + (["--tile", tile] if tile else [])
+
+
+def _task_outputs(out_dir: Path, task: str) -> list[Path]:
+    kind, _, tile = task.partition(":")
+    stats, tasks = out_dir / "stats" / "0001", out_dir / "tasks"
+    if kind == "bake":
+        return [out_dir / "clouds" / "0001", stats / "bake.stats.json", tasks / "bake.0001.json"]
+    if kind == "evaluate":
+        return [out_dir / "tiles" / "0001" / f"tile.{tile}.exr", stats / f"tile.{tile}.stats.json",
+                tasks / f"evaluate.0001.{tile}.json"]
+    return [out_dir / "shot.0001.exr", stats / "frame.stats.json", stats / "assemble.stats.json",
+            tasks / "assemble.0001.json"]
+
+
+@pytest.fixture(scope="module")
+def farm_ref(zygote, ref, tmp_path_factory):
+    base = tmp_path_factory.mktemp("farm_ref")
+    stage = shutil.copy(ref["stage"], base / "shot.usda")
+    job = base / "job"
+    times = {}
+    for task in TASKS:
+        r = zygote.run("task", argv=_task_argv(stage, job, task, resume=False))
+        assert r["rc"] == 0, (task, r)
+        times[task] = r["elapsed"]
+    return {"stage": stage, "job": job, "times": times, "frame": (job / "shot.0001.exr").read_bytes(),
+            "tiles": [(job / "tiles" / "0001" / f"tile.{i}.exr").read_bytes() for i in range(4)]}
+
+
+@pytest.mark.slow
+def test_sigkilled_farm_task_is_redone_by_resume_never_skipped(zygote, farm_ref, tmp_path):
+    """A farm task killed before it finished has no task record (it is written
+    after the outputs), so the retried job with --resume redoes it and skips
+    the rest; the frame comes out byte for byte as the uninterrupted job's."""
+    rng = np.random.default_rng(SEED + 3)
+    redone = skipped = killed = 0
+    for run in range(FARM_RUNS):
+        job = tmp_path / f"run{run}" / "job"
+        shutil.copytree(farm_ref["job"], job)
+        victim = TASKS[int(rng.integers(len(TASKS)))]
+        for p in _task_outputs(job, victim):  # the victim has not run yet
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+        delay = float(rng.uniform(0.0, 1.1 * farm_ref["times"][victim]))
+        r = zygote.run("task", kill_after=delay, argv=_task_argv(farm_ref["stage"], job, victim, resume=True))
+        assert r["killed"] or r["rc"] == 0, r
+        killed += r["killed"]
+        untouched = {t: _task_outputs(job, t)[0].stat().st_mtime_ns for t in TASKS if t != victim}
+        for task in TASKS:  # the farm retries the whole job with --resume
+            r2 = zygote.run("task", argv=_task_argv(farm_ref["stage"], job, task, resume=True))
+            assert r2["rc"] == 0, (victim, task, r2)
+        # the tasks that had finished were skipped, not redone
+        assert {t: _task_outputs(job, t)[0].stat().st_mtime_ns for t in untouched} == untouched, victim
+        skipped += len(untouched)
+        for i in range(4):
+            assert (job / "tiles" / "0001" / f"tile.{i}.exr").read_bytes() == farm_ref["tiles"][i], (victim, i)
+        assert (job / "shot.0001.exr").read_bytes() == farm_ref["frame"], victim
+        record = _task_outputs(job, victim)[-1]
+        assert json.loads(record.read_text())["fingerprint"]
+        redone += 1
+    print(f"\nfarm tasks: {FARM_RUNS} runs, {killed} victims killed, each job retried with --resume to the "
+          f"reference bytes ({skipped} finished tasks skipped, {redone} victims redone)")
+    assert killed >= 1 and redone == FARM_RUNS
+
+
 # --------------------------------------------------------------------------- full disk
 
 @pytest.fixture
