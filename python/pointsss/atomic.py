@@ -59,6 +59,9 @@ def atomic_file(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path
             os.fsync(fh.fileno())
         os.replace(tmp, final)
         _fsync_dir(parent)
+    except OutputError:  # already says what and where: not wrapped twice
+        tmp.unlink(missing_ok=True)
+        raise
     except OSError as err:
         tmp.unlink(missing_ok=True)
         raise _output_error(final, err) from err
@@ -99,6 +102,9 @@ def atomic_directory(path: str | os.PathLike[str], *, replace: bool = True) -> I
         else:
             os.replace(tmp, final)
         _fsync_dir(parent)
+    except OutputError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     except OSError as err:
         shutil.rmtree(tmp, ignore_errors=True)
         raise _output_error(final, err) from err
