@@ -370,4 +370,5 @@ def test_full_disk_tile_and_frame_are_a_clear_enospc_and_leave_nothing(ref, smal
         else:
             assemble(**_asm_kwargs(ref["tiles"], out))
     assert "no space left on device" in str(info.value).lower()
+    assert str(info.value).count("cannot write") <= 1, str(info.value)  # said once, not wrapped twice
     assert sorted(p.name for p in small_disk.iterdir()) == ["filler"]
