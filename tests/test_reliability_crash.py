@@ -372,3 +372,14 @@ def test_full_disk_tile_and_frame_are_a_clear_enospc_and_leave_nothing(ref, smal
     assert "no space left on device" in str(info.value).lower()
     assert str(info.value).count("cannot write") <= 1, str(info.value)  # said once, not wrapped twice
     assert sorted(p.name for p in small_disk.iterdir()) == ["filler"]
+
+
+def test_full_disk_on_the_command_line_is_one_line_and_exit_6(ref, small_disk, capsys):
+    from pointsss.cli.main import main
+
+    code = main(["bake", str(ref["stage"]), "--frame", "1", "--out", str(small_disk / "cloud"), "--spacing", "0.2",
+                 "--camera", CAMERA, "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == 6
+    assert len(err.splitlines()) == 1 and "no space left on device" in err.lower() and "Traceback" not in err
+    assert sorted(p.name for p in small_disk.iterdir()) == []
