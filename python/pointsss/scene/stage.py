@@ -58,7 +58,10 @@ def open_stage(path: str | os.PathLike, variants: dict[str, str] | None = None, 
         stage = Usd.Stage.Open(target, Usd.Stage.LoadAll)
         _refresh_layers(stage, already)
     except Tf.ErrorException as e:
-        msg = " ".join(str(e).split())
+        try:
+            msg = " ".join(str(e).split())
+        except UnicodeDecodeError:  # USD quotes the damaged bytes, which are not UTF-8
+            msg = "USD could not parse it, and its error text is not UTF-8 either: is the file damaged?"
         raise StageError(f"cannot read stage {path!r}: {msg[:400]}") from None
     if stage is None:
         raise StageError(f"cannot read stage {path!r}: USD could not open it as a layer")
