@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from pointsss.errors import InputError, StageError
+from pointsss.errors import InputError, PointsssError, StageError
 from pointsss.scene import geometry as geo
 from pointsss.scene import subdiv as sd
 from pointsss.scene.materials import MaterialCache
@@ -424,6 +424,11 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
         except _Skip as e:
             skipped.append({"prim": path, "reason": str(e)})
             continue
+        except PointsssError:
+            raise
+        except (TypeError, ValueError) as e:  # e.g. points of a type name USD does not know
+            raise StageError(f"mesh {path} holds a value pointsss cannot read ({type(e).__name__}: {e}): "
+                             "is the layer damaged? fix or re-export it") from e
         add(path, prim, local, m, _authored_group(prim), str(UsdGeom.Imageable(prim).ComputePurpose()))
     from pointsss.scene.stage import composition_problems
 
