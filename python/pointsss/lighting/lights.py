@@ -206,7 +206,7 @@ class LightRig:
     @classmethod
     def from_stage(cls, stage: Any, time: Any = None, meters_per_unit: float | None = None) -> LightRig:
         """Read every active, visible UsdLux light of `stage` at time code `time` (default: Default)."""
-        from pxr import Usd, UsdGeom, UsdLux
+        from pxr import Sdf, Usd, UsdGeom, UsdLux
 
         if stage is None:
             raise StageError("no stage given to LightRig.from_stage")
@@ -244,7 +244,13 @@ class LightRig:
 
             def get(attr: Any, default: Any) -> Any:
                 v = attr.Get(tc) if attr else None
-                return default if v is None else v
+                if v is None:
+                    return default
+                if isinstance(v, (Sdf.UnregisteredValue, str)) and not isinstance(default, str):
+                    # a damaged or hand-edited layer: an unknown type name, or text where a number goes
+                    raise StageError(f"{attr.GetPath()} holds {type(v).__name__} {str(v)[:60]!r}, not a "
+                                     f"{attr.GetTypeName() or 'known type'} value: fix the stage")
+                return v
 
             intensity = float(get(api.GetIntensityAttr(), 1.0))
             exposure = float(get(api.GetExposureAttr(), 0.0))
