@@ -354,7 +354,8 @@ def test_report_over_a_mutated_stats_record_is_a_report_or_a_clear_error(stats_r
 
 
 def test_kept_regression_inputs_replay(tmp_path, stats_record):
-    """Every input kept in tests/regressions/ (a crash once) is now a clear error or a report."""
+    """Every input kept in tests/regressions/ (a crash once) is now a clear error or a report:
+    manifests and stats records, and damaged stages (a bake of each is a StageError)."""
     from pointsss.stats.record import load_stats
     from pointsss.stats.report import build_report, render_csv
 
@@ -377,6 +378,15 @@ def test_kept_regression_inputs_replay(tmp_path, stats_record):
                 load_manifest(case)
             except Exception as err:  # noqa: BLE001
                 _clear_error(err)
+
+    stages = sorted(REGRESSIONS.glob("stage.*.usda"))
+    assert stages
+    import pointsss
+
+    for case in stages:
+        with pytest.raises(PointsssError) as info:
+            pointsss.bake(case, 1, tmp_path / f"cloud-{case.stem}", spacing=0.2, camera="/World/Camera")
+        _clear_error(info.value)
 
 
 # --------------------------------------------------------------------------- job and tile arguments
@@ -609,3 +619,31 @@ def test_hostile_integrator_settings_through_the_service_are_invalid_argument(re
             _clear_error(info.value)
             assert "internal error" not in str(info.value)
         assert client.evaluate_points("cloud", *pts).shape == (m, 3)  # and it still serves
+
+
+@settings(FUZZ, max_examples=max(10, EXAMPLES // 3))
+@given(cut=st.floats(0.0, 1.0, exclude_max=True) | st.none(),
+       changes=st.lists(st.tuples(st.floats(0.0, 1.0, exclude_max=True), st.integers(0, 255)), min_size=1,
+                        max_size=3))
+def test_damaged_stages_are_a_clear_error_or_bake(rendered_tiles, tmp_path_factory, cut, changes):
+    """A shot layer damaged on its way to the farm (cut short, or up to three
+    bytes replaced): the bake fails with a pointsss error, or bakes what is left."""
+    import pointsss
+
+    raw = bytearray((rendered_tiles[0][0].parent / "plane.usda").read_bytes())
+    if cut is not None:
+        raw = raw[:int(cut * len(raw))]
+    else:
+        for where, byte in changes:
+            raw[int(where * len(raw))] = byte
+    work = tmp_path_factory.mktemp("stage")
+    (work / "shot.usda").write_bytes(bytes(raw))
+    try:
+        pointsss.bake(work / "shot.usda", 1, work / "cloud", spacing=0.2, camera="/World/Camera")
+    except Exception as err:  # noqa: BLE001 - judged below
+        _clear_error(err)
+        event(type(err).__name__)
+        assert not (work / "cloud").exists()
+    else:
+        event("baked")
+        open_cloud(work / "cloud").verify()
