@@ -125,6 +125,31 @@ def study_defaults(args) -> None:
                 errs.setdefault(key, []).append(np.mean((m - ref) ** 2))
         print(f"{sp} | " + " | ".join(f"{math.sqrt(np.mean(v)) / exact:.4f}" for v in errs.values()))
 
+    print("\n## shadow edge with the evaluator's edge correction (pointsss.evaluate.edge, 64 samples),")
+    print("## same cases: RMSE / lit level over x in [-3, 3] mfp")
+    from pointsss.evaluate.edge import DEFAULT_EDGE_THRESHOLD, local_edge_correction
+
+    def step(pts, _normals):
+        return np.where(pts[:, :1] < 0, 1.0, 0.0) * np.ones(3)
+
+    print("spacing/mfp | " + " | ".join(f"disk x{s}" for s in scales))
+    for sp in (0.5, 1.0, 2.0, 3.5):
+        h = sp * mfp
+        errs = {}
+        for trial in range(3):
+            p = jittered_plane(h, SKIN1.radius()[BLUE] + 3 * h, rng)
+            cloud = PointCloud(p, np.tile([0, 0, 1.0], (len(p), 1)), np.full(len(p), h * h), step(p, None))
+            q = np.column_stack([xs, rng.uniform(-h, h, xs.size), np.zeros(xs.size)])
+            ex, nq = step(q, None), np.tile([0, 0, 1.0], (xs.size, 1))
+            for s_ in scales:
+                t = Integrator(cloud, SKIN1, disk_scale=s_, max_solid_angle=0.0).exitance_terms(q, nq, ex)
+                f = t["spread"] > DEFAULT_EDGE_THRESHOLD
+                corr = np.zeros((xs.size, 3))
+                corr[f] = local_edge_correction(SKIN1, t["alpha"][f], q[f], nq[f], ex[f], step, samples=64)
+                m = t["global"][:, BLUE] + np.maximum(t["local"][:, BLUE] + corr[:, BLUE], 0.0)
+                errs.setdefault(s_, []).append(np.mean((m - ref) ** 2))
+        print(f"{sp} | " + " | ".join(f"{math.sqrt(np.mean(v)) / exact:.4f}" for v in errs.values()))
+
     print("\n## tree error against brute force, sphere r = 20 mm, 40k points, skin1: relative RMS, nodes/query")
     p, n, a, e = lit_sphere(40000, 20.0, rng)
     cloud = PointCloud(p, n, a, e)
