@@ -158,3 +158,35 @@ def test_no_server_at_all_is_a_clear_retryable_error(shot):
             client.bake(shot["stage"], 1, shot["base"] / "nowhere", spacing=0.1)
     assert "127.0.0.1:1" in str(info.value)
     assert not (shot["base"] / "nowhere").exists()
+
+
+def test_only_worker_restarted_during_a_render_fails_retryably_then_the_rerun_matches_local(shot, tmp_path):
+    """`pointsss render --workers` with its one worker killed after the bake:
+    the render ends with a clear, retryable UnavailableError; with the worker
+    restarted on the same port, re-running the render completes and gives the
+    same frame, byte for byte, as the in-process render."""
+    from pointsss.evaluate import render
+    from pointsss.services.client import render_via_services
+
+    settings = {"camera": CAMERA, "resolution": (32, 32), "spacing": 0.1, "seed": 1, "time_metadata": False}
+    local = render(shot["stage"], "1", tmp_path / "local", tiles=(2, 2), jobs=1, **settings)
+    out = shot["base"] / "restart-render"
+    with spawn("bake", roots=[shot["base"]]) as baker:
+        worker = spawn("evaluate", roots=[shot["base"]])
+        port = worker.port
+        try:
+            def kill_after_bake(what: str, done: int, total: int) -> None:
+                if what.startswith("bake") and worker.process.poll() is None:
+                    worker.kill()
+
+            with pytest.raises(UnavailableError) as info:
+                render_via_services(shot["stage"], "1", out, bake_service=baker.address, workers=[worker.address],
+                                    tiles=(2, 2), token="", progress=kill_after_bake, **settings)
+            assert "unavailable" in str(info.value) and "re-run" in str(info.value)
+            assert not (out / "plane.0001.exr").exists()
+            worker = spawn("evaluate", roots=[shot["base"]], args=["--port", str(port)])
+            frames = render_via_services(shot["stage"], "1", out, bake_service=baker.address,
+                                         workers=[worker.address], tiles=(2, 2), token="", **settings)
+        finally:
+            worker.stop()
+    assert frames[0].read_bytes() == local[0].read_bytes()
