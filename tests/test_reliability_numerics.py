@@ -22,16 +22,17 @@ ALBEDOS = (0.001, 0.5, 0.999)
 ETAS = (1.0, 1.5, 2.0)
 SPACING = 0.05
 CAMERA = "/World/Camera"
-# Measured on this jittered plane (spacing 0.05, 300 interior queries): the disk
-# method's mean over the queries reaches 1.040 × the bound and its pointwise
-# max 1.196 × (Dipole, mfp 0.1, albedo 0.999, η 2; Burley: 1.034 × and 1.186 ×
-# at mfp 0.01), where the exact plain sum over the same samples (brute force)
-# reaches 1.063 × (mean) and 3.0 × (pointwise) at mfp 1e-4: the excess over 1
-# is the sampling of the area by discrete points, not energy the method invents.
-# The bound is asserted for the disk-corrected method (the default); the plain
-# method is held to the exact plain sum instead.
-MEAN_TOL = 1.05
-POINT_TOL = 1.25
+# Measured on this jittered plane (spacing 0.05, 300 interior queries) with the
+# current core: the disk method's mean over the queries reaches 1.0003 × the
+# bound and its pointwise max 1.017 × (Dipole, mfp 0.01, albedo 0.001, η 2;
+# Burley: 1.0001 × and 1.007 ×), where the exact plain sum over the same
+# samples (brute force) reaches 1.063 × (mean) and 3.0 × (pointwise) at mfp
+# 1e-4: the plain sum's excess is the sampling of the area by discrete points.
+# (Before the core's unbiased global term, the disk method reached 1.040 × and
+# 1.196 × here.) The bound is asserted for the disk-corrected method (the
+# default); the plain method is held to the exact plain sum instead.
+MEAN_TOL = 1.01
+POINT_TOL = 1.05
 
 
 def _plane_cloud(offset: float, rng: np.random.Generator):
