@@ -85,6 +85,10 @@ def _threads(threads: Any) -> int:
     return t
 
 
+#: largest (points x k) a knn query may return: 2^28 entries, 4 GiB of distances and indices
+MAX_KNN_ENTRIES = 1 << 28
+
+
 class PointCloud:
     """Irradiance samples {p_i, n_i, A_i, E_i, g_i} and their tree.
 
@@ -218,6 +222,10 @@ class PointCloud:
         kk = int(k)
         if kk < 1:
             raise InputError(f"k must be >= 1, got {kk}")
+        # the answer is (M,k) doubles and int64s: refuse what cannot be held before allocating it
+        if pts.shape[0] * kk > MAX_KNN_ENTRIES:
+            raise InputError(f"knn of {pts.shape[0]} points with k = {kk} would return {pts.shape[0] * kk} "
+                             f"neighbours (limit {MAX_KNN_ENTRIES}): query in batches or with a smaller k")
         grp = _groups(groups, pts.shape[0])
         dist = np.empty((pts.shape[0], kk), dtype=np.float64)
         index = np.empty((pts.shape[0], kk), dtype=np.int64)

@@ -27,6 +27,8 @@ from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_fro
 
 #: Shading points handed to the integrator at once: bounds the per-batch
 #: arrays and gives the progress bar its steps.
+#: camera rays traced per call (between progress reports)
+RAY_BATCH = 1 << 18
 BATCH = 1 << 16
 
 #: How far past the k-th neighbour estimate the first chunk selection reaches;
@@ -276,7 +278,14 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     with rec.phase("camera_rays"):
         origins, dirs, pixel, weights = cam.generate_rays(window, spp)
         tfar = cam.ray_tfar(dirs)
-        hit = ray_scene.intersect(origins, dirs, tnear=0.0, tfar=tfar)
+        # in slices, with a progress report after each: a service checks there whether its caller is still there
+        parts = []
+        for b in range(0, len(dirs), RAY_BATCH):
+            sl = slice(b, b + RAY_BATCH)
+            parts.append(ray_scene.intersect(origins[sl], dirs[sl], tnear=0.0, tfar=tfar[sl]))
+            report("camera_rays", min(b + RAY_BATCH, len(dirs)), len(dirs))
+        hit = {key: np.concatenate([p_[key] for p_ in parts]) for key in parts[0]} if parts else \
+            ray_scene.intersect(origins, dirs, tnear=0.0, tfar=tfar)
     report("camera_rays", 1, 1)
     n_rays = len(pixel)
     hit_mesh = hit["mesh"]
