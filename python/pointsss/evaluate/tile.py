@@ -381,6 +381,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             rec.count("edge_corrected_points", corrected)
         total_missing = int(result["missing"])
         L = radiance_from_exitance(result["exitance"], eta, np.abs(np.einsum("ij,ij->i", nrm, -dirs[sidx])))
+        # the material's subsurface weight (standard_surface subsurface, OpenPBR subsurface_weight,
+        # PxrSurface subsurfaceGain) scales the lobe; the exitance AOVs stay unweighted
+        weight_of_mesh = np.array([float(getattr(m.material, "weight", 1.0)) if m.is_sss else 0.0 for m in meshes])
+        L = L * weight_of_mesh[mi][:, None]
         # per sample: RGB, E, alpha, local, global, nodes
         channels[sidx, 0:3] = L
         channels[sidx, 3:6] = E
