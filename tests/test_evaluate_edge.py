@@ -70,3 +70,33 @@ def test_edge_correction_on_the_edge_removes_half_the_local_term() -> None:
 
 def _step_at_zero_lit_left(p: np.ndarray, n: np.ndarray) -> np.ndarray:
     return np.where(p[:, :1] <= 0, 1.0, 0.0) * np.ones(3)
+
+
+def test_edge_correction_adds_no_pattern_on_a_faceted_sphere(tmp_path) -> None:
+    # Under smooth light on a coarse UV sphere the correction must stay small:
+    # tangent-disk samples are moved onto the surface before they are lit, so
+    # none starts under a facet and shadows itself (which drew the mesh's grid).
+    import OpenImageIO as oiio
+
+    import pointsss
+    from scenes import make_sphere_stage
+
+    stage = make_sphere_stage(tmp_path / "sphere.usda", radius=1.0, n_lat=12, n_lon=24,
+                              light_direction=(-1.0, 0.0, -1.0))
+    cloud = tmp_path / "cloud"
+    pointsss.bake(stage, 1, cloud, spacing=0.03)
+    layers = {}
+    for samples in (0, 64):
+        out = tmp_path / f"tile{samples}.exr"
+        pointsss.evaluate_tile(stage, 1, cloud, 0, (1, 1), out, camera="/World/Camera", resolution=(64, 64),
+                               edge_samples=samples, time_metadata=False)
+        buf = oiio.ImageBuf(str(out))
+        names = list(buf.spec().channelnames)
+        px = buf.get_pixels(oiio.FLOAT)
+        layers[samples] = (px[..., names.index("sss_local.R")], px[..., names.index("sss_irradiance.R")])
+    local0, e = layers[0]
+    local64, _ = layers[64]
+    lit = e > 0.5 * e.max()  # the lit cap, away from the terminator
+    assert lit.sum() > 50
+    rel = np.abs(local64[lit] / local0[lit] - 1.0)
+    assert np.percentile(rel, 99) < 0.03, np.percentile(rel, [50, 99, 100])

@@ -35,6 +35,9 @@ _TABLE_POINTS = 512
 _SEED_QUANTUM = 1e-3
 
 IrradianceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+#: surface_at(points (K,3), normals (K,3), heights (K,)) -> (points, normals, valid (K,) bool): the
+#: surface point under each tangent-disk point (a ray down the normal from ``heights`` above it)
+SurfaceFn = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
 def _wbar(t: np.ndarray, weight: str) -> np.ndarray:
@@ -71,11 +74,15 @@ class _RadialTable:
 
 def local_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
                           e_x: np.ndarray, irradiance_at: IrradianceFn, *, samples: int = DEFAULT_EDGE_SAMPLES,
-                          weight: str = "smoothstep") -> np.ndarray:
+                          weight: str = "smoothstep", surface_at: SurfaceFn | None = None) -> np.ndarray:
     """ΔL (M,3) to add to the local term at shading points with disk radius alpha (M,).
 
     irradiance_at(points (K,3), normals (K,3)) -> (K,3) must be the same light
-    model that gave e_x (M,3) at ``points``.
+    model that gave e_x (M,3) at ``points``. surface_at, when given, moves each
+    tangent-disk sample onto the surface (with its own normal) before it is
+    lit: on a curved or faceted mesh a tangent-plane point can lie under the
+    surface, where its shadow ray would hit the mesh itself. Samples it
+    cannot place count as lit like x.
     """
     m = len(alpha)
     out = np.zeros((m, 3))
@@ -102,7 +109,11 @@ def local_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normal
     offs = radii[..., None] * (np.cos(phi)[..., None] * t[:, None, :] + np.sin(phi)[..., None] * b[:, None, :])
     xs = (np.asarray(points, np.float64)[idx][:, None, :] + offs).reshape(-1, 3)
     ns = np.repeat(np.asarray(normals, np.float64)[idx], n_s, axis=0)
+    valid = np.ones(len(xs), bool)
+    if surface_at is not None:
+        xs, ns, valid = surface_at(xs, ns, np.maximum(radii.ravel(), 1e-12))
     e_s = np.asarray(irradiance_at(xs, ns), np.float64).reshape(len(idx), n_s, 3)
+    e_s = np.where(valid.reshape(len(idx), n_s, 1), e_s, np.asarray(e_x, np.float64)[idx][:, None, :])
     # mixture pdf of r: (1/3) Σ_c f_c(r) / F_c(α), with f_c = 2π r Rd_c(r)
     rd = np.asarray(profile.rd(radii.ravel()), np.float64).reshape(len(idx), n_s, 3)
     f = 2.0 * np.pi * radii[..., None] * rd

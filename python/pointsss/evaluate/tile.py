@@ -377,7 +377,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         if ikw["disk"] and edge_samples > 0:
             with rec.phase("edge_correction"):
                 corrected = _correct_edges(result, profiles, ikw, pos, nrm, E, eta, sgroup, edge_threshold,
-                                           edge_samples, rig, ray_scene, irr_kw)
+                                           edge_samples, rig, ray_scene, irr_kw, meshes, mesh_group)
             rec.count("edge_corrected_points", corrected)
         total_missing = int(result["missing"])
         L = radiance_from_exitance(result["exitance"], eta, np.abs(np.einsum("ij,ij->i", nrm, -dirs[sidx])))
@@ -428,9 +428,29 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     return rec.write(stats_out if stats_out is not None else stats_path_for(out))
 
 
+def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int, meshes: list, mesh_group: np.ndarray,
+                   ray_scene: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The point of the shading point's own scatter group under each tangent-disk point.
+
+    A ray from h above the point, down the normal, over 2h; a hit on any
+    other surface (or none) leaves the sample invalid.
+    """
+    origins = p + n * h[:, None]
+    hit = ray_scene.intersect(origins, -n, tnear=0.0, tfar=2.0 * h)
+    mi = hit["mesh"]
+    valid = (mi >= 0) & (mesh_group[np.where(mi >= 0, mi, len(meshes))] == group)
+    out_p, out_n = p.copy(), n.copy()
+    if np.any(valid):
+        v = np.flatnonzero(valid)
+        out_p[v] = hit_positions_on_triangles(meshes, mi[v], hit["prim"][v], hit["u"][v], hit["v"][v])
+        out_n[v] = shading_normals(meshes, mi[v], hit["prim"][v], hit["u"][v], hit["v"][v], hit["ng"][v])
+    return out_p, out_n, valid
+
+
 def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray,
                    nrm: np.ndarray, E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, threshold: float,
-                   samples: int, rig: Any, ray_scene: Any, irr_kw: dict[str, Any]) -> int:
+                   samples: int, rig: Any, ray_scene: Any, irr_kw: dict[str, Any], meshes: list,
+                   mesh_group: np.ndarray) -> int:
     """Add the shadow-edge correction of the local term (evaluate/edge.py) in place; returns points corrected."""
     flagged = result["spread"] > threshold
     count = 0
@@ -444,8 +464,11 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
                 def irradiance_at(p: np.ndarray, n: np.ndarray, _e: float = float(e)) -> np.ndarray:
                     return rig.irradiance(p, n.astype(np.float32), _e, ray_scene, **irr_kw)
 
+                def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, _g: int = int(g)):
+                    return _surface_under(p, n, h, _g, meshes, mesh_group, ray_scene)
+
                 corr = local_edge_correction(prof, result["alpha"][part], pos[part], nrm[part], E[part],
-                                             irradiance_at, samples=samples, weight=weight)
+                                             irradiance_at, samples=samples, weight=weight, surface_at=surface_at)
                 # the corrected local term is an energy: never below zero
                 local = np.maximum(result["local"][part] + corr, 0.0)
                 result["exitance"][part] += local - result["local"][part]
