@@ -35,7 +35,7 @@ def main() -> None:
     from pxr import Usd
 
     import scenes
-    from bench_store import machine
+    from _machine import machine
 
     from pointsss.bake import bake
 

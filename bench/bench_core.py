@@ -21,18 +21,12 @@ import numpy as np
 from scipy import integrate
 
 from pointsss import Dipole, Integrator, PointCloud, brute_force_exitance
+from _machine import machine  # noqa: E402 - bench/ is the script's own folder
 
 SKIN1 = Dipole((0.032, 0.17, 0.48), (0.74, 0.88, 1.01), 1.3)  # JMLH 2001, per mm
 BLUE = 2
 
 
-def machine() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        model = next((ln.split(":", 1)[1].strip() for ln in out.splitlines() if ln.startswith("Model name")), "?")
-    except (OSError, subprocess.CalledProcessError):
-        model = platform.processor() or "?"
-    return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def header() -> None:

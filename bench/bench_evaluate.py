@@ -33,6 +33,8 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
 
+from _machine import machine  # noqa: E402 - bench/ is the script's own folder
+
 TILE_RUNNER = r"""
 import json, sys
 from pointsss.evaluate.tile import evaluate_tile
@@ -47,13 +49,6 @@ print(json.dumps(rec))
 """
 
 
-def machine() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        model = next((ln.split(":", 1)[1].strip() for ln in out.splitlines() if ln.startswith("Model name")), "?")
-    except (OSError, subprocess.CalledProcessError):
-        model = platform.processor() or "?"
-    return f"{model}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}"
 
 
 def sphere_lat_lon(triangles: int) -> tuple[int, int]:

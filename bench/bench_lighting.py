@@ -25,6 +25,7 @@ import numpy as np
 from pointsss.bake.sampling import sample_surface
 from pointsss.lighting import Light, LightRig, RayScene
 from pointsss.scene.mesh import MeshInstance
+from _machine import machine  # noqa: E402 - bench/ is the script's own folder
 
 
 def uv_sphere(n_lat: int, n_lon: int) -> MeshInstance:
@@ -72,16 +73,6 @@ def rate(n: float, times: np.ndarray) -> tuple[float, float]:
     return float(r.mean()), float(r.std(ddof=1) if r.size > 1 else 0.0)
 
 
-def machine() -> str:
-    model = platform.processor() or "unknown"
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                model = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} logical CPUs visible, Python {platform.python_version()}"
 
 
 def main() -> int:

@@ -28,18 +28,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _machine import machine  # noqa: E402 - bench/ is the script's own folder
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 
-def machine() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        model = next((ln.split(":", 1)[1].strip() for ln in out.splitlines() if ln.startswith("Model name")), "?")
-    except OSError:
-        model = platform.processor() or "?"
-    return (f"{model}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}, "
-            f"load average {os.getloadavg()[0]:.1f}")
 
 
 def call_points(call_id: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

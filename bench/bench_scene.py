@@ -24,15 +24,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 import scenes  # noqa: E402
 from pointsss.scene import load_scene  # noqa: E402
 from pointsss.scene import subdiv as sd  # noqa: E402
+from _machine import machine  # noqa: E402 - bench/ is the script's own folder
 
 
-def machine() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
-        model = next((ln.split(":", 1)[1].strip() for ln in out.splitlines() if ln.startswith("Model name")), "")
-    except OSError:
-        model = platform.processor()
-    return f"{model or platform.machine()}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}"
 
 
 def timed(fn, repeats):

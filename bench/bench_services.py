@@ -23,18 +23,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _machine import machine  # noqa: E402 - bench/ is the script's own folder
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 
-def machine() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        model = next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")), "")
-    except OSError:
-        model = platform.processor()
-    load = os.getloadavg()[0]
-    return f"{model}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}, load average {load:.1f}"
 
 
 def timed(fn, repeats: int) -> tuple[float, float]:

@@ -25,19 +25,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _machine import machine  # noqa: E402 - bench/ is the script's own folder
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 
-def machine() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        model = next((ln.split(":", 1)[1].strip() for ln in out.splitlines() if ln.startswith("Model name")), "?")
-    except OSError:
-        model = platform.processor() or "?"
-    import os
-
-    return f"{model}, {os.cpu_count()} logical cores, Python {platform.python_version()}"
 
 
 def main() -> None:
