@@ -28,7 +28,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _machine import machine  # noqa: E402 - bench/ is the script's own folder
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # also when a test loads this file by path
+from _machine import machine  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
