@@ -111,10 +111,9 @@ def wall(rec: dict, phase: str) -> float:
 
 
 def tile_seconds(rec: dict) -> float:
-    """The tile's cost: the sum of its phases. With time_knn, ``knn`` is the
-    k-NN query timed on its own and ``traversal`` the integrator's time less
-    that, so the sum counts the k-NN search once (process start-up and
-    imports are not counted)."""
+    """The tile's cost: the sum of its phases. With time_knn, ``knn`` and
+    ``traversal`` split the integrator's one call, so the sum counts the k-NN
+    search once (process start-up and imports are not counted)."""
     return sum(v["wall_s"] for v in rec["phases"].values())
 
 

@@ -43,6 +43,9 @@ struct Results {
     int64_t *missing = nullptr;
     // max over cloud points inside the disk of |sum E_i - sum E(x)| / max(sum E_i, sum E(x))
     double *spread = nullptr;
+    // seconds spent per query in the k-NN search and in all (timing only: never part of a result)
+    double *knn_seconds = nullptr;
+    double *query_seconds = nullptr;
 };
 
 void integrate(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,

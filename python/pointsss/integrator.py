@@ -89,7 +89,8 @@ class Integrator:
         return {"disk": self.disk, "k": self.k, "disk_scale": self.disk_scale,
                 "max_solid_angle": self.max_solid_angle, "weight": self.weight, "alpha": self.alpha}
 
-    def exitance_terms(self, points: Any, normals: Any, irradiance: Any, groups: Any = None) -> dict[str, np.ndarray]:
+    def exitance_terms(self, points: Any, normals: Any, irradiance: Any, groups: Any = None, *,
+                       timing: bool = False) -> dict[str, np.ndarray]:
         """M(x) and its parts at shading points.
 
         points (M,3) world; normals (M,3) (checked, not used by the sum);
@@ -99,7 +100,10 @@ class Integrator:
         missing (M,) int64 absent chunks that the traversal needed; spread (M,)
         float64 in [0, 1], how far the cloud's irradiance inside the disk strays
         from E(x) (max of |sum E_i - sum E(x)| / max of the two; 0 for the plain
-        method), which flags disks whose constant-E local term is off.
+        method), which flags disks whose constant-E local term is off. With
+        ``timing``, also knn_s and query_s (M,) float64: seconds each query
+        spent in its k-NN search and in all (for stats; they vary run to run,
+        unlike everything else here).
         """
         pts = _as_array(points, "points", np.float64, 3)
         m = pts.shape[0]
@@ -114,9 +118,13 @@ class Integrator:
             "nodes": np.empty(m, np.int64),
             "missing": np.empty(m, np.int64),
             "spread": np.empty(m, np.float64),
+            "knn_s": np.empty(m, np.float64),
+            "query_s": np.empty(m, np.float64),
         }
         _core.integrate(self.cloud._tree, self.profile._core_profile, self._settings, pts, irr, grp,
-                        out["exitance"], out["local"], out["global"], out["alpha"], out["nodes"], out["missing"], out["spread"])
+                        out["exitance"], out["local"], out["global"], out["alpha"], out["nodes"], out["missing"], out["spread"], out["knn_s"], out["query_s"])
+        if not timing:
+            del out["knn_s"], out["query_s"]
         return out
 
     def exitance(self, points: Any, normals: Any, irradiance: Any, groups: Any = None) -> np.ndarray:

@@ -1,6 +1,7 @@
 #include "pointsss/integrator.h"
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <limits>
 #include <vector>
@@ -177,9 +178,14 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
             double q[3];
             for (int a = 0; a < 3; ++a) q[a] = queries.points[3 * i + a] - tree.origin[a];
             const int32_t g = queries.groups ? queries.groups[i] : -1;
+            using Clock = std::chrono::steady_clock;
+            const auto t_query = Clock::now();
             double alpha = 0.0;
             if (settings.disk) {
+                const auto t_knn = Clock::now();
                 tree.knn(q, k, g, tr.knn_dist.data(), tr.knn_index.data());
+                if (out.knn_seconds)
+                    out.knn_seconds[i] = std::chrono::duration<double>(Clock::now() - t_knn).count();
                 // fewer than k neighbours: the farthest one there is
                 double kth = 0.0, area = 0.0;
                 for (int m = 0; m < k; ++m)
@@ -211,6 +217,9 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
             if (out.nodes) out.nodes[i] = visited;
             if (out.missing) out.missing[i] = missing;
             if (out.spread) out.spread[i] = spread;
+            if (out.knn_seconds && !settings.disk) out.knn_seconds[i] = 0.0;
+            if (out.query_seconds)
+                out.query_seconds[i] = std::chrono::duration<double>(Clock::now() - t_query).count();
         }
     });
 }

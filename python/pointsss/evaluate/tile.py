@@ -199,12 +199,11 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     ``time_metadata=False`` leaves the wall time out of the EXR header, so
     that re-running the tile gives the same bytes.
 
-    The core runs the k-NN search and the traversal in one call. With
-    ``time_knn`` (the default) the same k-NN query is also run on its own and
-    timed as the ``knn`` phase (it costs that time once more, 2–4 % of a
-    tile in bench/bench_evaluate.py), and ``traversal`` is the integrator's
-    time less that; with ``time_knn=False`` ``traversal`` includes the k-NN
-    search and there is no ``knn`` phase.
+    The core runs the k-NN search and the traversal in one call and times
+    each query's k-NN search inside it. With ``time_knn`` (the default) the
+    call's wall and CPU time are split between the ``knn`` and ``traversal``
+    phases in that proportion; with ``time_knn=False`` ``traversal`` includes
+    the k-NN search and there is no ``knn`` phase.
     """
     from .. import __version__
     from ..cloud.store import open_cloud
@@ -497,16 +496,16 @@ def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: n
         for b in range(0, len(sel), BATCH):
             part = sel[b:b + BATCH]
             gpart = np.full(len(part), g, np.int32)
-            knn_wall = knn_cpu = 0.0
-            if time_knn and ikw["disk"]:
-                wall0, cpu0 = time.perf_counter(), time.process_time()
-                cloud.knn(pos[part], integ.k, gpart, threads=threads)
-                knn_wall, knn_cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-                rec.timer.add("knn", knn_wall, knn_cpu)
             wall0, cpu0 = time.perf_counter(), time.process_time()
-            terms = integ.exitance_terms(pos[part], nrm[part].astype(np.float32), E[part].astype(np.float32), gpart)
+            terms = integ.exitance_terms(pos[part], nrm[part].astype(np.float32), E[part].astype(np.float32), gpart,
+                                         timing=True)
             wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-            rec.timer.add("traversal", wall - knn_wall, cpu - knn_cpu)
+            # the core's own per-query timing says what share of the call was the k-NN search
+            query_s = float(np.sum(terms["query_s"]))
+            share = float(np.sum(terms["knn_s"])) / query_s if time_knn and ikw["disk"] and query_s > 0 else 0.0
+            if time_knn and ikw["disk"]:
+                rec.timer.add("knn", wall * share, cpu * share)
+            rec.timer.add("traversal", wall * (1.0 - share), cpu * (1.0 - share))
             for key in ("exitance", "local", "global"):
                 res[key][part] = terms[key]
             res["alpha"][part] = terms["alpha"]
