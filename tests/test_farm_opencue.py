@@ -15,7 +15,7 @@ from pointsss.farm import JobSpec, compact_frames
 from pointsss.farm import opencue
 
 REPO = Path(__file__).resolve().parents[1]
-DTD = REPO.parent / "shared" / "vendor" / "opencue" / "cjsl-1.15.dtd"
+DTD = Path(__file__).resolve().parent / "vendor" / "opencue" / "cjsl-1.15.dtd"
 
 
 def validate_dtd(xml_path: Path) -> None:
