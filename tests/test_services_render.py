@@ -145,12 +145,27 @@ def test_evaluate_points_matches_the_in_process_integrator(shot, local_render, s
         assert np.array_equal(terms["values"], got)
         assert np.all(terms["nodes"] > 0)
     assert float(np.mean(got)) > 0.0
-    # radiance = F_t / pi * M: at normal incidence it is a fixed fraction of exitance
+    # radiance = F_t(eta, cos w_o) / pi * M per point, over views from the normal to grazing
+    theta = np.linspace(0.0, np.radians(88.0), m)
+    dirs = np.column_stack([np.sin(theta), np.zeros(m), np.cos(theta)]).astype(np.float32)
     with EvaluateClient(worker.address, token=TOKEN) as client:
         rad = client.evaluate_points(cloud_path, pos, nrm, irr, grp, disk=False, quantity="radiance",
-                                     directions=nrm)
+                                     directions=dirs)
+    eta = float(group["profile"].get("eta", 1.3))
+    cos_i = np.einsum("ij,ij->i", nrm.astype(np.float64), dirs.astype(np.float64))
     ratio = rad / got
-    assert np.allclose(ratio, ratio.flat[0]) and 0.0 < ratio.flat[0] < 1.0 / np.pi
+    want = _fresnel_transmittance_reference(eta, cos_i)[:, None] / np.pi
+    np.testing.assert_allclose(ratio, np.broadcast_to(want, ratio.shape), rtol=1e-6)
+    assert want.max() / want.min() > 1.05  # the views span a real change of F_t
+
+
+def _fresnel_transmittance_reference(eta: float, cos_i: np.ndarray) -> np.ndarray:
+    """1 - unpolarised dielectric Fresnel reflectance (Born & Wolf), written out here."""
+    sin_t2 = (1.0 - cos_i**2) / eta**2
+    cos_t = np.sqrt(1.0 - sin_t2)
+    rs = (cos_i - eta * cos_t) / (cos_i + eta * cos_t)
+    rp = (eta * cos_i - cos_t) / (eta * cos_i + cos_t)
+    return 1.0 - 0.5 * (rs**2 + rp**2)
 
 
 def test_service_errors_come_back_typed(shot, local_render, services):

@@ -10,6 +10,7 @@ import grpc
 import numpy as np
 
 from pointsss.errors import InputError
+from pointsss.evaluate.shading import radiance_from_exitance
 
 from .._rpc import evaluate_pb2, evaluate_pb2_grpc
 from .._work import Cancelled, Job, accepts, filter_kwargs
@@ -38,22 +39,6 @@ def _json_object(text: str, what: str) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise InputError(f"{what} must be a JSON object")
     return value
-
-
-def fresnel_transmittance(eta: float, cos_theta: np.ndarray) -> np.ndarray:
-    """F_t = 1 - F_r, unpolarised dielectric Fresnel from outside into a medium of ``eta``."""
-    try:
-        from pointsss.lighting import fresnel_transmittance as shared  # same model as the evaluator
-
-        return np.asarray(shared(eta, cos_theta), dtype=np.float64)
-    except ImportError:
-        pass
-    cos_i = np.clip(np.abs(cos_theta), 0.0, 1.0)
-    sin_t2 = (1.0 - cos_i * cos_i) / (eta * eta)
-    cos_t = np.sqrt(np.maximum(0.0, 1.0 - sin_t2))
-    rs = (cos_i - eta * cos_t) / (cos_i + eta * cos_t)
-    rp = (eta * cos_i - cos_t) / (eta * cos_i + cos_t)
-    return 1.0 - 0.5 * (rs * rs + rp * rp)
 
 
 class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
@@ -166,7 +151,7 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
                     assert directions is not None
                     eta = float(getattr(entry["profiles"][int(group)], "eta", 1.3))
                     cos = np.einsum("ij,ij->i", normals[sel].astype(np.float64), directions[sel].astype(np.float64))
-                    exitance = exitance * (fresnel_transmittance(eta, cos) / np.pi)[:, None]
+                    exitance = radiance_from_exitance(exitance, np.full(sel.size, eta), cos)
                 values[sel] = exitance
         response = evaluate_pb2.EvaluatePointsResponse(values=to_message(values),
                                                        manifest_id=str(entry["manifest"].get("id", "")))
