@@ -101,7 +101,7 @@ def test_dockerfile_is_multistage_non_root_with_health_and_real_sources(kind):
     assert hc[hc.index("--port") + 1] == str(args.port)
 
 
-def test_compose_starts_both_services_with_a_shared_volume_and_renders_a_sample():
+def test_compose_wires_both_services_and_a_sample_render_to_one_shared_volume():
     doc = yaml.safe_load((DOCKER / "compose.yaml").read_text())
     services = doc["services"]
     built: dict[str, str] = {}
