@@ -82,7 +82,7 @@ def test_plane_examples_match_their_closed_form(name: str, tmp_path: Path) -> No
     _render(name, tmp_path)
     report = build_report(tmp_path)
     (check,) = report["checks"]
-    assert check["max_relative_error"] < 0.02, check
+    assert check["max_relative_error"] < 0.005, check  # measured: 0.14 %
     text = render_table(report, rich_terminal=False, file=io.StringIO())
     assert "closed form check" in text and "measured" in text
     if name == "lit_plane":
@@ -94,7 +94,7 @@ def test_plane_examples_match_their_closed_form(name: str, tmp_path: Path) -> No
         # The lit plane is uniform: every pixel, not only the window's mean, is the closed form.
         rgba, _ = read_exr_channels(tmp_path / f"{name}.0001.exr", ("R", "G", "B", "A"))
         rel = np.abs(rgba[..., :3] / np.asarray(check["closed_form"]) - 1.0)
-        assert float(np.percentile(rel, 99)) < 0.03
+        assert float(np.percentile(rel, 99)) < 0.01  # measured: 0.62 %
 
 
 def test_shadow_edge_falls_across_the_edge(tmp_path: Path) -> None:
