@@ -70,7 +70,7 @@ def _degenerate_sss(stage: Any, scene: Any, time_code: float) -> None:
 
     cache = None
     for s in scene.skipped:
-        if not str(s.get("reason", "")).startswith("no triangles left"):
+        if not str(s.get("reason", "")).startswith("no triangles left") or s.get("bad_faces"):
             continue
         prim = stage.GetPrimAtPath(s["prim"]) if s["prim"].startswith("/") and "[" not in s["prim"] else None
         if prim is None or not prim:
@@ -80,6 +80,32 @@ def _degenerate_sss(stage: Any, scene: Any, time_code: float) -> None:
         if material is not None:
             raise StageError(f"mesh {s['prim']} has a subsurface material but only degenerate triangles "
                              "(zero area or repeated vertices): fix the mesh or unbind its material")
+
+
+def _bad_geometry(scene: Any, strict: bool) -> list[str]:
+    """Warnings for the meshes that lost faces to bad geometry (non-finite
+    points, indices outside the points, face counts < 3, negative, absurd or
+    running past the indices); with ``strict`` the first is an error."""
+    out = []
+    for s in scene.skipped:
+        if not (s.get("bad_faces") or s.get("unused_face_vertex_indices")):
+            continue
+        if strict:
+            raise StageError(f"mesh {s['prim']} has bad geometry: {s['reason']}: fix the mesh, or bake without "
+                             "--strict-geometry to drop those faces")
+        out.append(f"{s['prim']}: {s['reason']}")
+    return out
+
+
+def _no_sss_left(scene: Any, stage_text: str, frame: float) -> None:
+    """With no SSS mesh left, say so when meshes with a subsurface material were there but dropped whole."""
+    lost = [s for s in scene.skipped if s.get("sss")]
+    if not lost:
+        return
+    listed = "; ".join(f"{s['prim']} ({s['reason']})" for s in lost[:3])
+    more = f" (and {len(lost) - 3} more)" if len(lost) > 3 else ""
+    raise StageError(f"stage {stage_text!r} at frame {_frame_text(frame)}: every mesh with a subsurface material "
+                     f"was dropped for bad geometry: {listed}{more}: fix or re-export those meshes")
 
 
 def _camera(stage: Any, time_code: float, camera: str | None, resolution: Any) -> Any:
@@ -191,6 +217,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
         _degenerate_sss(stage, scene, time_code)
     report("scene", 1.0, f"{len(scene.meshes)} meshes")
     sss_paths = {m.prim_path for m in scene.sss_meshes}
+    warnings += _bad_geometry(scene, strict_geometry)
     for s in scene.skipped:
         if s.get("dropped_triangles"):
             if strict_geometry and s["prim"] in sss_paths:
@@ -199,6 +226,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
             warnings.append(f"{s['prim']}: {s['reason']}")
     sss = scene.sss_meshes
     if not sss:
+        _no_sss_left(scene, stage_text, frame)
         raise StageError(f"stage {stage_text!r} has no mesh with a subsurface material bound at frame "
                          f"{_frame_text(frame)}: nothing to bake (bind a material with subsurface > 0, or check "
                          "visibility, purpose and variants)")

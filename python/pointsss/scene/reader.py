@@ -34,6 +34,7 @@ Rules followed (USD's own where it has one):
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -42,6 +43,7 @@ import numpy as np
 from pointsss.errors import InputError, PointsssError, StageError
 from pointsss.scene import geometry as geo
 from pointsss.scene import subdiv as sd
+from pointsss.scene import topology as topo
 from pointsss.scene.materials import MaterialCache
 from pointsss.scene.mesh import MeshInstance
 
@@ -160,9 +162,9 @@ def _authored_normals(mesh, tc):
     return None, None
 
 
-def _corner_normals(vals, interp, corners, face, tris, counts):
-    """Authored normals per triangle corner (T,3,3), or None with a reason."""
-    n_faces = len(counts)
+def _corner_normals(vals, interp, corners, face, tris, n_faces, n_corners):
+    """Authored normals per triangle corner (T,3,3), or None with a reason.
+    ``corners`` and ``face`` index the authored faceVertexIndices and faces."""
     if interp == "constant":
         if len(vals) < 1:
             return None, "constant normals empty"
@@ -176,59 +178,114 @@ def _corner_normals(vals, interp, corners, face, tris, counts):
             return None, f"{interp} normals: {len(vals)} values for {int(tris.max(initial=-1)) + 1} points"
         return vals[tris], None
     if interp == "faceVarying":
-        if len(vals) != int(counts.sum()):
-            return None, f"faceVarying normals: {len(vals)} values for {int(counts.sum())} face-vertices"
+        if len(vals) != n_corners:
+            return None, f"faceVarying normals: {len(vals)} values for {n_corners} face-vertices"
         return vals[corners], None
     return None, f"normals interpolation {interp!r} not understood"
 
 
+def _layer_of(attr, tc) -> str:
+    """The layer that holds ``attr``'s value at ``tc`` (for messages)."""
+    try:
+        stack = attr.GetPropertyStack(tc)
+        if stack:
+            return str(stack[0].layer.identifier)
+    except Exception:  # noqa: BLE001 - only for a message; USD raises its own types
+        pass
+    return str(attr.GetStage().GetRootLayer().identifier)
+
+
+def _read_array(attr, tc, limit: int):
+    """An array attribute's value at ``tc`` (None when unauthored). A value USD
+    cannot unpack, or one larger than ``limit``, is a StageError naming the
+    attribute and its layer: a damaged layer, never a crash or a huge copy."""
+    from pxr import Tf
+
+    try:
+        value = attr.Get(tc)
+    except Tf.ErrorException as e:
+        raise StageError(f"{attr.GetPath()} cannot be read from {_layer_of(attr, tc)}: "
+                         f"{_tf_text(e)}: is the layer damaged? fix or re-export it") from None
+    if value is not None and len(value) > limit:
+        raise StageError(f"{attr.GetPath()} holds {len(value)} values (in {_layer_of(attr, tc)}), more than the "
+                         f"{limit} one mesh may have: is the layer damaged? fix or re-export it")
+    return value
+
+
+def _tf_text(err) -> str:
+    try:
+        text = " ".join(str(err).split())
+    except UnicodeDecodeError:
+        return "USD could not unpack the value"
+    # USD's messages start with the C++ function; the part after the file and line says what happened
+    quoted = re.findall(r" in file \S+ : '(.*?)'(?= Error in|$)", text)
+    return (quoted[0] if quoted else text)[:300]
+
+
+def _drop_faces(points, counts, indices):
+    """Check the faces (pointsss.scene.topology) and keep the drawable ones:
+    (points with the unreferenced non-finite ones zeroed, kept counts, kept
+    indices, kept face ids (into the authored faces), kept corner ids (into
+    the authored faceVertexIndices), the FaceCheck)."""
+    check = topo.check_faces(points, counts, indices)
+    if not check.problems:
+        return points, counts, indices, np.arange(len(counts)), np.arange(len(indices)), check
+    corner = check.corner_mask(len(indices))
+    face_ids = np.flatnonzero(check.keep)
+    corner_ids = np.flatnonzero(corner)
+    bad_pts = ~np.isfinite(points).all(axis=1)
+    if bad_pts.any():  # only dropped faces use them: keep every later step finite
+        points = points.copy()
+        points[bad_pts] = 0.0
+    return points, counts[check.keep], indices[corner], face_ids, corner_ids, check
+
+
 def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
-    pts = mesh.GetPointsAttr().Get(tc)
+    pts = _read_array(mesh.GetPointsAttr(), tc, topo.MAX_MESH_POINTS)
     if pts is None or len(pts) == 0:
         raise _Skip("no points")
     points = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
-    counts_v = mesh.GetFaceVertexCountsAttr().Get(tc)
-    idx_v = mesh.GetFaceVertexIndicesAttr().Get(tc)
+    counts_v = _read_array(mesh.GetFaceVertexCountsAttr(), tc, topo.MAX_MESH_FACE_VERTICES)
+    idx_v = _read_array(mesh.GetFaceVertexIndicesAttr(), tc, topo.MAX_MESH_FACE_VERTICES)
     if counts_v is None or idx_v is None or len(counts_v) == 0:
         raise _Skip("no faces")
     counts = np.asarray(counts_v, dtype=np.int64)
     indices = np.asarray(idx_v, dtype=np.int64)
-    if np.any(counts < 0) or int(counts.sum()) != len(indices):
-        raise _Skip(f"invalid topology: faceVertexCounts sum to {int(counts.sum())} but there are "
-                    f"{len(indices)} faceVertexIndices")
-    if len(indices) and (indices.min() < 0 or indices.max() >= len(points)):
-        raise _Skip(f"invalid topology: a face-vertex index lies outside the {len(points)} points")
-    if not np.all(np.isfinite(points)):
-        raise _Skip("points are not finite (NaN or inf)")
+    n_faces, n_corners = len(counts), len(indices)
+    small = int(np.count_nonzero(counts < 3))
+    points, counts, indices, face_ids, corner_ids, check = _drop_faces(points, counts, indices)
     holes_v = mesh.GetHoleIndicesAttr().Get(tc)
     holes = np.asarray(holes_v, dtype=np.int64) if holes_v is not None else np.zeros(0, np.int64)
+    if len(face_ids) != n_faces:  # hole indices name authored faces: renumber them over the kept ones
+        new_id = np.full(n_faces, -1, np.int64)
+        new_id[face_ids] = np.arange(len(face_ids))
+        holes = new_id[holes[(holes >= 0) & (holes < n_faces)]]
+        holes = holes[holes >= 0]
     scheme = str(mesh.GetSubdivisionSchemeAttr().Get() or "catmullClark")
     orientation = str(mesh.GetOrientationAttr().Get(tc) or "rightHanded")
     info: dict[str, Any] = {"subdivision_scheme": scheme, "orientation": orientation,
-                            "cage_faces": int(len(counts))}
-    # degenerate polygons (< 3 vertices) never make a triangle
-    small = int(np.count_nonzero(counts < 3))
+                            "cage_faces": int(n_faces)}
+    if check.problems:
+        info["bad_faces"] = dict(check.problems)
+    if check.unused_indices:
+        info["unused_face_vertex_indices"] = int(check.unused_indices)
     authored = None
-    if scheme in (sd.CATMULL_CLARK, sd.LOOP):
+    if len(counts) == 0:
+        tris = np.zeros((0, 3), np.int64)
+        info["normals"] = "none (no face left)"
+    elif scheme in (sd.CATMULL_CLARK, sd.LOOP):
         if subdiv_level is not None:
             level = int(subdiv_level)
         else:
             local_spacing = None if spacing is None else float(spacing) / max(scale, 1e-300)
             level = sd.level_for_spacing(points, counts, indices, local_spacing)
-        capped = sd.capped_level(counts[counts >= 3], scheme, level)
+        capped = sd.capped_level(counts, scheme, level)
         if capped < level:
             info["subdiv_level_capped"] = {"asked": level, "used": capped, "max_faces": int(sd.MAX_REFINED_FACES)}
             level = capped
         boundary = str(mesh.GetInterpolateBoundaryAttr().Get(tc) or "edgeAndCorner")
         hole = np.zeros(len(counts), bool)
         hole[holes[(holes >= 0) & (holes < len(counts))]] = True
-        # polygons with < 3 vertices do not take part in the refinement
-        keep_f = counts >= 3
-        if not keep_f.all():
-            fmask = np.repeat(keep_f, counts)
-            counts_r, indices_r, hole = counts[keep_f], indices[fmask], hole[keep_f]
-        else:
-            counts_r, indices_r = counts, indices
         pairs, sharpness, corner = sd.crease_pairs_from_usd(
             mesh.GetCreaseIndicesAttr().Get(tc), mesh.GetCreaseLengthsAttr().Get(tc),
             mesh.GetCreaseSharpnessesAttr().Get(tc), mesh.GetCornerIndicesAttr().Get(tc),
@@ -236,7 +293,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
         if len(pairs) or np.any(corner > 0):
             info["creases"] = int(len(pairs))
             info["corners"] = int(np.count_nonzero(corner > 0))
-        refined = sd.refine(sd.Polygons(points, counts_r, indices_r, hole, crease_pairs=pairs,
+        refined = sd.refine(sd.Polygons(points, counts, indices, hole, crease_pairs=pairs,
                                         crease_sharpness=sharpness, corner=corner),
                             scheme, level, boundary=boundary)
         corners, _face = geo.triangulate(refined.counts, refined.indices)
@@ -252,7 +309,8 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
         tris = indices[corners]
         vals, interp = _authored_normals(mesh, tc)
         if vals is not None:
-            authored, why = _corner_normals(vals, interp, corners, face, tris, counts)
+            authored, why = _corner_normals(vals, interp, corner_ids[corners], face_ids[face], tris,
+                                            n_faces, n_corners)
             info["normals"] = f"authored ({interp})" if authored is not None else f"smooth ({why})"
         else:
             info["normals"] = "smooth"
@@ -340,7 +398,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
     meshes; otherwise it follows from ``spacing`` (scene units): refined until
     the edges fall below two spacings, at least 1 and at most 4 levels, 3
     when neither is given (see pointsss.scene.subdiv for the accuracy)."""
-    from pxr import Usd, UsdGeom
+    from pxr import Tf, Usd, UsdGeom
 
     if stage is None:
         raise StageError("load_scene needs an open stage")
@@ -364,6 +422,8 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             return f"purpose {purpose} (not in {list(purposes)})"
         return None
 
+    reported_bad: set[str] = set()
+
     def add(path, prim, local, m, group, purpose, extra=None):
         points, tris, normals, dropped = _finish(local, m)
         material, mat_path = mats.for_prim(prim)
@@ -372,12 +432,27 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             info.update(extra)
         if dropped:
             info["dropped_triangles"] = dropped
+        bad = local.info.get("bad_faces")
         if len(tris) == 0:
-            why = (f"no triangles left ({dropped} degenerate dropped)" if dropped else
-                   "no triangles (every face is a hole or has fewer than 3 vertices)")
-            skipped.append({"prim": path, "reason": why,
-                            "material_binding": mat_path, "sss": material is not None})
+            if bad and set(bad) != {topo.FEWER_THAN_3}:
+                why = f"no triangles left: {topo.describe(bad)}"
+                if dropped:
+                    why += f", {dropped} degenerate triangles dropped"
+            elif dropped:
+                why = f"no triangles left ({dropped} degenerate dropped)"
+            else:
+                why = "no triangles (every face is a hole or has fewer than 3 vertices)"
+            entry = {"prim": path, "reason": why, "material_binding": mat_path, "sss": material is not None}
+            if bad:
+                entry["bad_faces"] = dict(bad)
+                entry["dropped_faces"] = int(sum(bad.values()))
+            skipped.append(entry)
             return
+        source = str(prim.GetPath())
+        if (bad or local.info.get("unused_face_vertex_indices")) and source not in reported_bad:
+            # once per mesh prim, however many point-instancer instances draw it
+            reported_bad.add(source)
+            skipped.append(_bad_face_entry(source, local.info, material is not None))
         if dropped:
             skipped.append({"prim": path, "reason": f"{dropped} degenerate triangles dropped (zero area or "
                                                     "repeated vertex)", "dropped_triangles": dropped})
@@ -396,40 +471,47 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
     def scale_of(m) -> float:
         return float(abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)) or 1.0
 
-    it = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
-    for prim in it:
+    def read_prim(prim, it) -> None:
         if prim.IsA(UsdGeom.PointInstancer):
             it.PruneChildren()
             why = vis_purpose_skip(prim)
             if why:
                 skipped.append({"prim": str(prim.GetPath()), "reason": why})
-                continue
+                return
             _point_instancer(stage, prim, tc, xcache, purposes, subdiv_level, spacing, add, skipped, scale_of)
-            continue
+            return
         if not prim.IsA(UsdGeom.Gprim):
-            continue
+            return
         path = str(prim.GetPath())
         if not prim.IsA(UsdGeom.Mesh):
             skipped.append({"prim": path, "reason": f"{prim.GetTypeName()} is not a Mesh: pointsss reads "
                                                     "UsdGeomMesh only"})
-            continue
+            return
         why = vis_purpose_skip(prim)
         if why:
             skipped.append({"prim": path, "reason": why})
-            continue
+            return
         m = _m(xcache.GetLocalToWorldTransform(prim))
         try:
             local = _read_local_mesh(UsdGeom.Mesh(prim), tc, subdiv_level=subdiv_level, spacing=spacing,
                                      scale=scale_of(m))
         except _Skip as e:
-            skipped.append({"prim": path, "reason": str(e)})
-            continue
+            skipped.append(_skip_entry(path, str(e), prim, mats))
+            return
         except PointsssError:
             raise
         except (TypeError, ValueError) as e:  # e.g. points of a type name USD does not know
             raise StageError(f"mesh {path} holds a value pointsss cannot read ({type(e).__name__}: {e}): "
                              "is the layer damaged? fix or re-export it") from e
         add(path, prim, local, m, _authored_group(prim), str(UsdGeom.Imageable(prim).ComputePurpose()))
+
+    it = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
+    for prim in it:
+        try:
+            read_prim(prim, it)
+        except Tf.ErrorException as e:  # a value USD cannot unpack: a damaged layer
+            raise StageError(f"prim {prim.GetPath()} cannot be read from {stage.GetRootLayer().identifier}: "
+                             f"{_tf_text(e)}: is the layer damaged? fix or re-export it") from None
     from pointsss.scene.stage import composition_problems
 
     for kind, msg in composition_problems(stage):
@@ -439,6 +521,26 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
                  time=float(tc.GetValue()) if not tc.IsDefault() else float("nan"),
                  stage_path=str(stage.GetRootLayer().identifier),
                  settings={"purposes": list(purposes), "subdiv_level": subdiv_level, "spacing": spacing})
+
+
+def _skip_entry(path: str, reason: str, prim, mats) -> dict[str, Any]:
+    """A mesh not read at all, with its material binding (so that a bake can
+    tell an SSS mesh lost to damage from an occluder)."""
+    material, mat_path = mats.for_prim(prim)
+    return {"prim": path, "reason": reason, "material_binding": mat_path, "sss": material is not None}
+
+
+def _bad_face_entry(prim_path: str, info: dict[str, Any], sss: bool) -> dict[str, Any]:
+    """The skipped record of a mesh that lost faces to damage but keeps the rest."""
+    bad = dict(info.get("bad_faces") or {})
+    parts = [topo.describe(bad)] if bad else []
+    unused = int(info.get("unused_face_vertex_indices") or 0)
+    if unused:
+        parts.append(f"{unused} faceVertexIndices past the last face unused (faceVertexCounts sum short)")
+    kept = int(info.get("cage_faces", 0)) - int(sum(bad.values()))
+    return {"prim": prim_path, "reason": "; ".join(parts) + f"; the other {kept} faces are kept",
+            "bad_faces": bad, "dropped_faces": int(sum(bad.values())), "unused_face_vertex_indices": unused,
+            "sss": sss}
 
 
 MAX_INSTANCER_DEPTH = 4
@@ -463,7 +565,7 @@ def _instancer_entries(stage, prim, tc, xcache, purposes, subdiv_level, spacing,
     """The instances of PointInstancer ``prim`` as (name suffix "[i]/<path>",
     mesh prim, local mesh, transform into the instancer's space, authored group
     or None, purpose, info) with each prototype's meshes read once."""
-    from pxr import Usd, UsdGeom
+    from pxr import Tf, Usd, UsdGeom
 
     inst = UsdGeom.PointInstancer(prim)
     ipath = str(prim.GetPath())
@@ -528,6 +630,9 @@ def _instancer_entries(stage, prim, tc, xcache, purposes, subdiv_level, spacing,
             except _Skip as e:
                 skipped.append({"prim": str(p.GetPath()), "reason": str(e)})
                 continue
+            except Tf.ErrorException as e:
+                raise StageError(f"mesh {p.GetPath()} cannot be read from {stage.GetRootLayer().identifier}: "
+                                 f"{_tf_text(e)}: is the layer damaged? fix or re-export it") from None
             entries.append((name, p, local, rel, _authored_group(p) or inst_group, purpose, {}))
     out = []
     hidden = 0
