@@ -19,6 +19,13 @@ from pointsss.errors import InputError
 WEIGHTS = {"none": 0, "smoothstep": 1, "smootherstep": 2}
 DEFAULT_ETA = 1.3
 
+#: Mean free paths and profile radii pointsss evaluates, scene units. The
+#: integrator squares distances in float32 (largest 3.4e38): a profile reaching
+#: beyond 1e18 scene units would overflow there and shade NaN, and a mean free
+#: path below 1e-18 has coefficients (1/mfp) whose squares overflow the same way.
+MIN_LENGTH = 1e-18
+MAX_LENGTH = 1e18
+
 
 def _rgb(value: float | Sequence[float], name: str) -> tuple[float, float, float]:
     arr = np.asarray(value, dtype=object)
@@ -109,6 +116,20 @@ class Profile:
     def to_dict(self) -> dict[str, Any]:
         raise NotImplementedError
 
+    def _check_range(self, mfp: np.ndarray) -> None:
+        """The derived lengths and coefficients must be finite and within [MIN_LENGTH, MAX_LENGTH]."""
+        radius = np.asarray(self._core_profile.radius(), dtype=np.float64)
+        total = np.asarray(self._core_profile.total(), dtype=np.float64)
+        mfp = np.asarray(mfp, dtype=np.float64)
+        if not (np.isfinite(mfp).all() and np.isfinite(radius).all() and np.isfinite(total).all()):
+            raise InputError(f"{self.kind} profile: derived mean free path {mfp.tolist()}, radius {radius.tolist()} "
+                             f"or total reflectance {total.tolist()} is not finite (the coefficients overflow)")
+        if mfp.min() < MIN_LENGTH or max(mfp.max(), radius.max()) > MAX_LENGTH:
+            raise InputError(f"{self.kind} profile: mean free path {[float(f'{v:.4g}') for v in mfp]} and radius "
+                             f"{[float(f'{v:.4g}') for v in radius]} scene units leave the range pointsss evaluates "
+                             f"({MIN_LENGTH:g} to {MAX_LENGTH:g}; beyond it squared distances and coefficients "
+                             "overflow float32)")
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.to_dict()})"
 
@@ -140,6 +161,8 @@ class Dipole(Profile):
         self.sigma_a = np.asarray(sa)
         self.sigma_s_prime = np.asarray(ss)
         self._core_profile = _core.Profile.dipole(sa, ss, _eta(eta))
+        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+            self._check_range(1.0 / np.asarray(self._core_profile.sigma_tr(), dtype=np.float64))
 
     @classmethod
     def from_albedo_mfp(cls, albedo: float | Sequence[float], mfp: float | Sequence[float],
@@ -204,6 +227,7 @@ class Burley(Profile):
         self.albedo = np.asarray(alb)
         self.mfp = np.asarray(ell)
         self._core_profile = _core.Profile.burley(alb, ell, _eta(eta))
+        self._check_range(self.mfp)
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": "burley", "albedo": [float(v) for v in self.albedo],

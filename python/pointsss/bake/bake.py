@@ -127,7 +127,13 @@ def _camera(stage: Any, time_code: float, camera: str | None, resolution: Any) -
 
         prim = stage.GetPrimAtPath(Sdf.Path(camera)) if Sdf.Path.IsValidPathString(camera) else None
         if prim and prim.IsA(UsdGeom.Camera):
+            from pxr import Gf
+
+            from ..scene.camera import check_lens
+
             gf = UsdGeom.Camera(prim).GetCamera(Usd.TimeCode(time_code))
+            check_lens(str(prim.GetPath()), time_code, "orthographic" if gf.projection == Gf.Camera.Orthographic
+                       else "perspective", gf)
             w = 1000
             h = max(1, int(round(w * gf.verticalAperture / max(gf.horizontalAperture, 1e-9))))
             return resolve_camera(stage, time_code, camera, (w, h))

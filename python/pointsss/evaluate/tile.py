@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError, NotFoundError, OutputError, StaleCloudError
+from ..errors import InputError, NotFoundError, OutputError, StageError, StaleCloudError
 from ..integrator import MAX_K
 from ..stats.record import StatsRecorder, peak_rss_bytes
 from .edge import DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD, local_edge_correction
@@ -384,6 +384,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         # PxrSurface subsurfaceGain) scales the lobe; the exitance AOVs stay unweighted
         weight_of_mesh = np.array([float(getattr(m.material, "weight", 1.0)) if m.is_sss else 0.0 for m in meshes])
         L = L * weight_of_mesh[mi][:, None]
+        _check_radiance(L, result, pos, rig)
         # per sample: RGB, E, alpha, local, global, nodes
         channels[sidx, 0:3] = L
         channels[sidx, 3:6] = E
@@ -474,6 +475,21 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
                 result["local"][part] = local
                 count += len(part)
     return count
+
+
+def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarray, rig: Any) -> None:
+    """Radiance (and the exitance behind it) that is not finite or leaves the float32 range
+    of the EXR is an error naming the lights, never NaN or saturated pixels."""
+    f32_max = float(np.finfo(np.float32).max)
+    for name, arr in (("exitance", result["exitance"]), ("radiance", L)):
+        bad = ~np.isfinite(arr) | (np.abs(arr) > f32_max)
+        if bad.any():
+            row = int(np.flatnonzero(bad.any(axis=1))[0])
+            lights = ", ".join(light.prim_path or light.kind for light in rig.lights[:4]) or "none"
+            what = "is not finite" if not np.isfinite(arr[bad]).all() else f"exceeds the float32 range ({f32_max:.3g})"
+            raise StageError(f"the SSS {name} {what} at {int(bad.any(axis=1).sum())} shading points (e.g. at "
+                             f"{pos[row].tolist()}) under light(s) {lights}: check their intensity and exposure, and "
+                             "the subsurface radius of the material there")
 
 
 def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:

@@ -109,6 +109,12 @@ class Light:
         self.matrix = np.asarray(self.matrix, dtype=np.float64).reshape(4, 4)
         if not (np.isfinite(self.rgb).all() and np.isfinite(self.matrix).all()):
             raise InputError(f"light {self.prim_path or '?'}: emission or transform is not finite")
+        if (self.rgb < 0).any():
+            raise InputError(f"light {self.prim_path or '?'}: emission {self.rgb.tolist()} is negative: a light "
+                             "cannot take light away (use intensity 0 to switch it off)")
+        if (self.rgb > _F32_MAX).any():
+            raise InputError(f"light {self.prim_path or '?'}: emission {self.rgb.tolist()} exceeds the float32 range "
+                             f"({_F32_MAX:.3g}) irradiance is stored in")
         for name in ("angle_deg", "radius", "width", "height"):
             if not math.isfinite(getattr(self, name)) or getattr(self, name) < 0:
                 raise InputError(f"light {self.prim_path or '?'}: {name} must be finite and >= 0")
@@ -125,6 +131,44 @@ class Light:
         if self.kind == "rect":
             d["width"], d["height"] = self.width, self.height
         return d
+
+
+#: The smallest positive normal float32: an emission that rounds below it is black in the cloud.
+_F32_TINY = float(np.finfo(np.float32).tiny)
+
+
+def _emission(path: str, tc: Any, intensity: float, exposure: float, color: np.ndarray,
+              temperature: float | None) -> np.ndarray:
+    """intensity · 2^exposure · color (· blackbody(temperature)), or a StageError naming the
+    light and the input when a value is not finite, negative, or the product leaves the
+    float32 range the irradiance is stored in (too bright, or so dim that it rounds to black)."""
+    from pxr import UsdLux
+
+    where = f"light {path} at time {tc}"
+    for name, v in (("inputs:intensity", intensity), ("inputs:exposure", exposure)):
+        if not math.isfinite(v):
+            raise StageError(f"{where}: {name} = {v} is not finite")
+    if intensity < 0:
+        raise StageError(f"{where}: inputs:intensity = {intensity:g} is negative: a light cannot take light away "
+                         "(use intensity 0 to switch it off)")
+    if color.shape != (3,) or not np.isfinite(color).all() or (color < 0).any():
+        raise StageError(f"{where}: inputs:color = {color.tolist()} must be three finite values >= 0")
+    rgb = color.astype(np.float64)
+    if temperature is not None:
+        if not (math.isfinite(temperature) and temperature > 0):
+            raise StageError(f"{where}: inputs:colorTemperature = {temperature:g} must be a positive number of kelvin")
+        rgb = rgb * np.array(UsdLux.BlackbodyTemperatureAsRgb(temperature), dtype=np.float64)
+    scale = intensity * math.pow(2.0, exposure) if exposure < 1024 else math.inf
+    peak = float(rgb.max()) * scale if intensity > 0 and rgb.max() > 0 else 0.0
+    if peak > _F32_MAX:
+        raise StageError(f"{where}: intensity {intensity:g} · 2^exposure (inputs:exposure = {exposure:g}) · color "
+                         f"= {peak:.3g} exceeds the float32 range ({_F32_MAX:.3g}) irradiance is stored in: lower "
+                         "the exposure or the intensity")
+    if intensity > 0 and rgb.max() > 0 and peak < _F32_TINY:
+        raise StageError(f"{where}: intensity {intensity:g} · 2^exposure (inputs:exposure = {exposure:g}) · color "
+                         f"= {peak:.3g} is below the smallest float32 ({_F32_TINY:.3g}): the light would be black; "
+                         "raise the exposure, or set intensity 0 to switch it off")
+    return rgb * scale
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -181,6 +225,19 @@ def _polygon_irradiance(corners: np.ndarray, p: np.ndarray, n: np.ndarray) -> np
     total = 0.5 * np.abs(np.einsum("ij,ijk,ik->i", scale, c, n))
     above = (np.einsum("ijk,ik->ij", v, n) > 0).all(axis=1)
     return np.where(above, total, np.nan)
+
+
+def _check_irradiance(e: np.ndarray, points: np.ndarray, lights: list[Light]) -> None:
+    """Irradiance that is not finite or leaves float32 is a StageError naming the light(s)."""
+    bad = ~np.isfinite(e) | (e > _F32_MAX)
+    if not bad.any():
+        return
+    rows = np.flatnonzero(bad.any(axis=1))
+    names = ", ".join(light.prim_path or light.kind for light in lights[:4]) + (" ..." if len(lights) > 4 else "")
+    what = "is not finite" if not np.isfinite(e[bad]).all() else f"exceeds the float32 range ({_F32_MAX:.3g})"
+    raise StageError(f"irradiance from light{'s' if len(lights) > 1 else ''} {names} {what} at {len(rows)} "
+                     f"point{'s' if len(rows) != 1 else ''} (e.g. at {points[rows[0]].tolist()}): check "
+                     "intensity, exposure, size and normalize")
 
 
 class LightRig:
@@ -255,10 +312,10 @@ class LightRig:
             intensity = float(get(api.GetIntensityAttr(), 1.0))
             exposure = float(get(api.GetExposureAttr(), 0.0))
             color = np.array(get(api.GetColorAttr(), (1.0, 1.0, 1.0)), dtype=np.float64)
-            rgb = intensity * 2.0**exposure * color
+            temp = None
             if bool(get(api.GetEnableColorTemperatureAttr(), False)):
                 temp = float(get(api.GetColorTemperatureAttr(), 6500.0))
-                rgb = rgb * np.array(UsdLux.BlackbodyTemperatureAsRgb(temp), dtype=np.float64)
+            rgb = _emission(str(prim.GetPath()), tc, intensity, exposure, color, temp)
             normalize = bool(get(api.GetNormalizeAttr(), False))
             shadows = True
             sh = prim.GetAttribute("inputs:shadow:enable")
@@ -338,12 +395,13 @@ class LightRig:
         def run(lo: int, hi: int) -> None:
             acc = np.zeros((hi - lo, 3))
             nn = _unit(n[lo:hi])
-            # absurd magnitudes (1e300) may overflow on the way; such terms are zeroed below
             with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
                 for li, light in enumerate(self.lights):
-                    acc += self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], ray_scene, samples)
-            acc[~np.isfinite(acc)] = 0.0
-            out[lo:hi] = np.clip(acc, 0.0, _F32_MAX)
+                    part = self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], ray_scene, samples)
+                    _check_irradiance(part, p[lo:hi], [light])
+                    acc += part
+            _check_irradiance(acc, p[lo:hi], self.lights)
+            out[lo:hi] = np.clip(acc, 0.0, None)
 
         per_chunk = max(1, _RAYS_PER_CHUNK // samples)
         parallel_slices(m, threads, run, min_size=max(1, min(per_chunk, 1 << 14)), max_size=per_chunk)

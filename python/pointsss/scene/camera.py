@@ -307,6 +307,31 @@ def conform_aperture(aperture: tuple[float, float], resolution: tuple[int, int],
     return (ha, ha / image_aspect), pixel_aspect
 
 
+def check_lens(path: str, time: float, projection: str, gf) -> None:
+    """A StageError naming the camera when an aperture or (perspective) the focal
+    length is not a positive finite number, or the clipping range is not finite
+    and increasing: such a camera has no image, and conforming the aperture to
+    the resolution would otherwise paper over a zero one."""
+    where = f"camera {path} at time {time:g}"
+    values = [("horizontalAperture", gf.horizontalAperture), ("verticalAperture", gf.verticalAperture)]
+    if projection == "perspective":
+        values.append(("focalLength", gf.focalLength))
+    for name, v in values:
+        v = float(v)
+        if not (np.isfinite(v) and v > 0):
+            raise StageError(f"{where}: {name} = {v:g} must be a positive number (tenths of a scene unit)")
+    for name, v in (("horizontalApertureOffset", gf.horizontalApertureOffset),
+                    ("verticalApertureOffset", gf.verticalApertureOffset)):
+        if not np.isfinite(float(v)):
+            raise StageError(f"{where}: {name} = {float(v):g} is not finite")
+    near, far = float(gf.clippingRange.min), float(gf.clippingRange.max)
+    if not (np.isfinite(near) and np.isfinite(far) and near < far):
+        raise StageError(f"{where}: clippingRange ({near:g}, {far:g}) must be two finite numbers, near < far")
+    m = np.array(gf.transform, dtype=np.float64)
+    if not np.isfinite(m).all() or abs(float(np.linalg.det(m[:3, :3]))) == 0.0:
+        raise StageError(f"{where}: its transform is not finite or not invertible")
+
+
 def _render_settings(stage):
     from pxr import Sdf, UsdRender
 
@@ -363,6 +388,7 @@ def resolve_camera(stage, time: float, camera_path: str | None = None,
         raise StageError(f"{cam_path} is a {prim.GetTypeName() or 'typeless prim'}, not a UsdGeom.Camera")
     gf = UsdGeom.Camera(prim).GetCamera(Usd.TimeCode(time))
     projection = "orthographic" if gf.projection == Gf.Camera.Orthographic else "perspective"
+    check_lens(str(prim.GetPath()), time, projection, gf)
     aperture, pixel_aspect = conform_aperture((gf.horizontalAperture, gf.verticalAperture), res, pixel_aspect, policy)
     clip = gf.clippingRange
     m = np.array(gf.transform, dtype=np.float64).reshape(4, 4)

@@ -254,7 +254,16 @@ def _vec(v) -> np.ndarray | None:
 
 def read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | None:
     """The SSSMaterial of a UsdShade.Material, or None when it carries no
-    subsurface. Raises InputError for invalid values, naming the prim and input."""
+    subsurface. Raises InputError for invalid values, naming the prim and
+    input, also when the values are valid but the profile they make is not
+    (coefficients that overflow, lengths outside profiles.MIN_LENGTH..MAX_LENGTH)."""
+    found = _read_sss_material(material, time, meters_per_unit)
+    if found is not None:
+        check_profile(found)
+    return found
+
+
+def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | None:
     prim = material.GetPrim()
     mpath = str(prim.GetPath())
     profile_override = _attr_value(prim, "pointsss:profile", time)
@@ -330,6 +339,36 @@ def read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | N
                                mfp=mm_to_scene_units(dmfp * dcolor, meters_per_unit), weight=float(gain),
                                material_path=mpath, extra=_extra(spath, tex))
     return None
+
+
+#: The authored inputs behind a material's mean free path, per form.
+PROFILE_INPUTS = {"physical": "pointsss:sigma_a and pointsss:sigma_s_prime",
+                  "standard_surface": "subsurface_radius × subsurface_scale",
+                  "openpbr": "subsurface_radius × subsurface_radius_scale",
+                  "pxr_surface": "subsurfaceDmfp × subsurfaceDmfpColor"}
+
+
+#: The authored input behind a material's albedo, per form.
+ALBEDO_INPUTS = {"physical": "pointsss:sigma_a and pointsss:sigma_s_prime", "standard_surface": "subsurface_color",
+                 "openpbr": "subsurface_color", "pxr_surface": "subsurfaceColor"}
+
+
+def check_profile(material: SSSMaterial):
+    """The material's profile, or an InputError naming the material, its
+    shader and the inputs the profile comes from when it cannot be built."""
+    try:
+        return material.make_profile()
+    except InputError as err:
+        where = material.extra.get("shader") or material.material_path or "<unnamed>"
+        if str(err).startswith("albedo"):
+            inputs = ALBEDO_INPUTS.get(material.source, "subsurface colour")
+            got = f" (albedo {material.albedo.tolist()})" if material.albedo is not None else ""
+        else:
+            inputs = PROFILE_INPUTS.get(material.source, "subsurface inputs")
+            mfp = material.mfp.tolist() if material.mfp is not None else None
+            got = f" (mean free path {[float(f'{v:.4g}') for v in mfp]} scene units)" if mfp else ""
+        raise InputError(f"material {material.material_path}: {where} inputs {inputs}{got} make no usable "
+                         f"profile: {err}") from None
 
 
 def _extra(shader_path: str, textured: list[str]) -> dict[str, Any]:
