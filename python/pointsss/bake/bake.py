@@ -49,8 +49,9 @@ class BakeResult:
 
 
 def _frame_text(frame: float) -> str:
-    f = float(frame)
-    return str(int(f)) if f.is_integer() else f"{f:g}"
+    from ..scene.timecode import frame_label
+
+    return frame_label(frame)
 
 
 def _check_frame(stage: Any, frame: float) -> list[str]:
@@ -188,12 +189,9 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
 
     report: Progress = progress or (lambda phase, fraction, message: None)
     t0 = time.perf_counter()
-    try:
-        frame = float(frame)
-    except (TypeError, ValueError):
-        raise InputError(f"frame must be a number, got {frame!r}") from None
-    if not math.isfinite(frame):
-        raise InputError(f"frame must be finite, got {frame}")
+    from ..scene.timecode import exact_frame
+
+    frame = exact_frame(frame)
     if codec not in CODECS:
         raise InputError(f"unknown cloud codec {codec!r}: expected one of {', '.join(CODECS)}")
     light_samples = int(light_samples)

@@ -18,12 +18,14 @@ import inspect
 import multiprocessing
 import os
 import re
+import sys
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any, Callable
 
 from ..errors import InputError, NotFoundError, PointsssError
+from ..scene.timecode import exact_frame
 from ..stats.record import StatsRecorder, write_stats
 from .assemble import assemble
 from .tile import evaluate_tile
@@ -54,6 +56,8 @@ def parse_frames(spec: str | int | list[int] | tuple[int, ...]) -> list[int]:
         a = int(m.group(1))
         b = int(m.group(2)) if m.group(2) is not None else a
         step = int(m.group(3)) if m.group(3) is not None else 1
+        for f in (a, b):
+            exact_frame(f, f"frame range {text!r}: frame")
         if b < a:
             raise InputError(f"frame range {part.strip()!r} ends before it starts")
         if step < 1:
@@ -195,6 +199,8 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
                     report(f"{kind} {f}", done_tasks, total_tasks)
                     cloud, tdir, sdir = dirs(f)
                     if kind == "bake":
+                        for w in (rec.get("settings") or {}).get("warnings") or []:
+                            print(f"pointsss render: warning: frame {f}: {w}", file=sys.stderr)
                         tdir.mkdir(parents=True, exist_ok=True)
                         tiles_left[f] = n_tiles
                         for i in range(n_tiles):

@@ -19,6 +19,7 @@ import numpy as np
 
 from ..errors import InputError, NotFoundError, OutputError, StageError, StaleCloudError
 from ..integrator import MAX_K
+from ..scene.timecode import exact_frame, frame_label
 from ..stats.record import StatsRecorder, peak_rss_bytes
 from .edge import DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD, local_edge_correction
 from .exr import CHANNELS, write_exr
@@ -211,6 +212,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     from ..scene.camera import parse_tiles, resolve_camera, tile_window
 
     t_start = time.perf_counter()
+    frame = exact_frame(frame)
     out = _check_out(out)
     tiles = parse_tiles(tiles)
     spp = int(spp)
@@ -411,8 +413,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         "version": __version__,
         "manifest_id": manifest["id"],
         "stage": str(stage_path),
-        "frame": f"{float(frame):g}",
-        "time_code": f"{time_code:g}",
+        "frame": frame_label(frame),
+        "time_code": frame_label(time_code),
         "camera": cam.path,
         "tile": json.dumps({"index": int(tile_index), "tiles": list(tiles), "window": list(window)}),
         "settings": json.dumps(_settings_for_meta(rec.settings), sort_keys=True),

@@ -136,13 +136,9 @@ def _time_code(time):
         return Usd.TimeCode.Default()
     if isinstance(time, Usd.TimeCode):
         return time
-    try:
-        t = float(time)
-    except (TypeError, ValueError):
-        raise InputError(f"time code must be a number (a frame), not {time!r}") from None
-    if not np.isfinite(t):
-        raise InputError(f"time code must be finite, not {t}")
-    return Usd.TimeCode(t)
+    from pointsss.scene.timecode import exact_frame
+
+    return Usd.TimeCode(exact_frame(time, "time code"))
 
 
 def _authored_normals(mesh, tc):

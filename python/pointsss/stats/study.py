@@ -238,7 +238,7 @@ class _Runner:
              seed: int) -> dict[str, Any]:
         from ..bake import bake
 
-        cloud = self.out / "clouds" / name / (f"{int(frame):04d}" if float(frame).is_integer() else f"{frame:g}")
+        cloud = self.out / "clouds" / name / _frame_name(frame)
         kwargs: dict[str, Any] = {"seed": int(seed), **self.bake_options}
         if spacing is not None:
             kwargs["spacing"] = float(spacing)
@@ -258,7 +258,7 @@ class _Runner:
         from ..evaluate import evaluate_tile
 
         frame_dir = self.out / "frames" / name
-        exr = frame_dir / f"{Path(self.stage).name.split('.')[0] or 'shot'}.{int(frame):04d}.exr"
+        exr = frame_dir / f"{Path(self.stage).name.split('.')[0] or 'shot'}.{_frame_name(frame)}.exr"
         self.say(f"evaluate {name} frame {frame:g}")
         t0 = time.perf_counter()
         evaluate_tile(self.stage, frame, cloud, 0, (1, 1), exr, spp=self.spp, disk=disk, disk_scale=disk_scale,
@@ -275,6 +275,14 @@ class _Runner:
 
 def _mean(xs: Sequence[float]) -> float:
     return float(sum(xs) / len(xs)) if xs else 0.0
+
+
+def _frame_name(frame: float) -> str:
+    """A whole frame as 4 digits (1001, 0007), a subframe by its shortest exact decimal (1001.0625):
+    two frames never share a file name."""
+    from ..scene.timecode import frame_label
+
+    return f"{int(frame):04d}" if float(frame).is_integer() else frame_label(frame)
 
 
 def run_study(stage_path: str | os.PathLike[str], frame: float, out_dir: str | os.PathLike[str], *,
