@@ -263,7 +263,7 @@ class LightRig:
     @classmethod
     def from_stage(cls, stage: Any, time: Any = None, meters_per_unit: float | None = None) -> LightRig:
         """Read every active, visible UsdLux light of `stage` at time code `time` (default: Default)."""
-        from pxr import Sdf, Usd, UsdGeom, UsdLux
+        from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux
 
         if stage is None:
             raise StageError("no stage given to LightRig.from_stage")
@@ -277,83 +277,93 @@ class LightRig:
         def warn(prim: Any, msg: str) -> None:
             warnings.append({"prim": str(prim.GetPath()), "warning": msg})
 
-        for prim in stage.Traverse():
-            if not prim.HasAPI(UsdLux.LightAPI):
-                continue
-            if prim.IsA(UsdGeom.Imageable) and UsdGeom.Imageable(prim).ComputeVisibility(tc) == UsdGeom.Tokens.invisible:
-                warn(prim, "light is invisible: skipped")
-                continue
-            if prim.IsA(UsdLux.DistantLight):
-                kind = "distant"
-            elif prim.IsA(UsdLux.SphereLight):
-                kind = "sphere"
-            elif prim.IsA(UsdLux.RectLight):
-                kind = "rect"
-            elif prim.IsA(UsdLux.DiskLight):
-                kind = "disk"
-            elif prim.IsA(UsdLux.DomeLight):
-                kind = "dome"
-            else:
-                what = prim.GetTypeName() or "an untyped prim with LightAPI"
-                warn(prim, f"light type {what} is not supported: skipped")
-                continue
-            api = UsdLux.LightAPI(prim)
+        prim = None
+        try:
+            for prim in stage.Traverse():
+                if not prim.HasAPI(UsdLux.LightAPI):
+                    continue
+                if prim.IsA(UsdGeom.Imageable) and UsdGeom.Imageable(prim).ComputeVisibility(tc) == UsdGeom.Tokens.invisible:
+                    warn(prim, "light is invisible: skipped")
+                    continue
+                if prim.IsA(UsdLux.DistantLight):
+                    kind = "distant"
+                elif prim.IsA(UsdLux.SphereLight):
+                    kind = "sphere"
+                elif prim.IsA(UsdLux.RectLight):
+                    kind = "rect"
+                elif prim.IsA(UsdLux.DiskLight):
+                    kind = "disk"
+                elif prim.IsA(UsdLux.DomeLight):
+                    kind = "dome"
+                else:
+                    what = prim.GetTypeName() or "an untyped prim with LightAPI"
+                    warn(prim, f"light type {what} is not supported: skipped")
+                    continue
+                api = UsdLux.LightAPI(prim)
 
-            def get(attr: Any, default: Any) -> Any:
-                v = attr.Get(tc) if attr else None
-                if v is None:
-                    return default
-                if isinstance(v, (Sdf.UnregisteredValue, str)) and not isinstance(default, str):
-                    # a damaged or hand-edited layer: an unknown type name, or text where a number goes
-                    raise StageError(f"{attr.GetPath()} holds {type(v).__name__} {str(v)[:60]!r}, not a "
-                                     f"{attr.GetTypeName() or 'known type'} value: fix the stage")
-                return v
+                def get(attr: Any, default: Any) -> Any:
+                    v = attr.Get(tc) if attr else None
+                    if v is None:
+                        return default
+                    if isinstance(v, (Sdf.UnregisteredValue, str)) and not isinstance(default, str):
+                        # a damaged or hand-edited layer: an unknown type name, or text where a number goes
+                        raise StageError(f"{attr.GetPath()} holds {type(v).__name__} {str(v)[:60]!r}, not a "
+                                         f"{attr.GetTypeName() or 'known type'} value: fix the stage")
+                    return v
 
-            intensity = float(get(api.GetIntensityAttr(), 1.0))
-            exposure = float(get(api.GetExposureAttr(), 0.0))
-            color = np.array(get(api.GetColorAttr(), (1.0, 1.0, 1.0)), dtype=np.float64)
-            temp = None
-            if bool(get(api.GetEnableColorTemperatureAttr(), False)):
-                temp = float(get(api.GetColorTemperatureAttr(), 6500.0))
-            rgb = _emission(str(prim.GetPath()), tc, intensity, exposure, color, temp)
-            normalize = bool(get(api.GetNormalizeAttr(), False))
-            shadows = True
-            sh = prim.GetAttribute("inputs:shadow:enable")
-            if sh and sh.HasAuthoredValue() and sh.Get(tc) is False:
-                shadows = False
-            if prim.HasAPI(UsdLux.ShapingAPI) and any(
-                    a.HasAuthoredValue() for a in prim.GetAttributes() if a.GetName().startswith("inputs:shaping:")):
-                warn(prim, "ShapingAPI (cone, focus, IES) is ignored: the light emits unshaped")
-            if api.GetFiltersRel() and api.GetFiltersRel().GetTargets():
-                warn(prim, "light filters are ignored")
-            link = UsdLux.LightAPI(prim).GetLightLinkCollectionAPI()
-            if link and (link.GetIncludesRel().GetTargets() or link.GetExcludesRel().GetTargets()):
-                warn(prim, "light linking is ignored: the light illuminates all geometry")
-            matrix = np.array(cache.GetLocalToWorldTransform(prim), dtype=np.float64)
-            kw: dict[str, Any] = {}
-            if kind == "distant":
-                kw["angle_deg"] = float(get(UsdLux.DistantLight(prim).GetAngleAttr(), 0.53))
-            elif kind == "sphere":
-                s = UsdLux.SphereLight(prim)
-                kw["radius"] = float(get(s.GetRadiusAttr(), 0.5))
-                kw["treat_as_point"] = bool(get(s.GetTreatAsPointAttr(), False))
-            elif kind == "rect":
-                r = UsdLux.RectLight(prim)
-                kw["width"] = float(get(r.GetWidthAttr(), 1.0))
-                kw["height"] = float(get(r.GetHeightAttr(), 1.0))
-                tex = get(r.GetTextureFileAttr(), None)
-                if tex is not None and getattr(tex, "path", ""):
-                    warn(prim, f"RectLight texture {tex.path} is not supported: its uniform colour is used")
-            elif kind == "disk":
-                kw["radius"] = float(get(UsdLux.DiskLight(prim).GetRadiusAttr(), 0.5))
-            elif kind == "dome":
-                tex = get(UsdLux.DomeLight(prim).GetTextureFileAttr(), None)
-                if tex is not None and getattr(tex, "path", ""):
-                    warn(prim, f"DomeLight texture {tex.path} is not supported: its uniform colour is used")
+                intensity = float(get(api.GetIntensityAttr(), 1.0))
+                exposure = float(get(api.GetExposureAttr(), 0.0))
+                color = np.array(get(api.GetColorAttr(), (1.0, 1.0, 1.0)), dtype=np.float64)
+                temp = None
+                if bool(get(api.GetEnableColorTemperatureAttr(), False)):
+                    temp = float(get(api.GetColorTemperatureAttr(), 6500.0))
+                rgb = _emission(str(prim.GetPath()), tc, intensity, exposure, color, temp)
+                normalize = bool(get(api.GetNormalizeAttr(), False))
+                shadows = True
+                sh = prim.GetAttribute("inputs:shadow:enable")
+                if sh and sh.HasAuthoredValue() and sh.Get(tc) is False:
+                    shadows = False
+                if prim.HasAPI(UsdLux.ShapingAPI) and any(
+                        a.HasAuthoredValue() for a in prim.GetAttributes() if a.GetName().startswith("inputs:shaping:")):
+                    warn(prim, "ShapingAPI (cone, focus, IES) is ignored: the light emits unshaped")
+                if api.GetFiltersRel() and api.GetFiltersRel().GetTargets():
+                    warn(prim, "light filters are ignored")
+                link = UsdLux.LightAPI(prim).GetLightLinkCollectionAPI()
+                if link and (link.GetIncludesRel().GetTargets() or link.GetExcludesRel().GetTargets()):
+                    warn(prim, "light linking is ignored: the light illuminates all geometry")
+                matrix = np.array(cache.GetLocalToWorldTransform(prim), dtype=np.float64)
+                kw: dict[str, Any] = {}
+                if kind == "distant":
+                    kw["angle_deg"] = float(get(UsdLux.DistantLight(prim).GetAngleAttr(), 0.53))
+                elif kind == "sphere":
+                    s = UsdLux.SphereLight(prim)
+                    kw["radius"] = float(get(s.GetRadiusAttr(), 0.5))
+                    kw["treat_as_point"] = bool(get(s.GetTreatAsPointAttr(), False))
+                elif kind == "rect":
+                    r = UsdLux.RectLight(prim)
+                    kw["width"] = float(get(r.GetWidthAttr(), 1.0))
+                    kw["height"] = float(get(r.GetHeightAttr(), 1.0))
+                    tex = get(r.GetTextureFileAttr(), None)
+                    if tex is not None and getattr(tex, "path", ""):
+                        warn(prim, f"RectLight texture {tex.path} is not supported: its uniform colour is used")
+                elif kind == "disk":
+                    kw["radius"] = float(get(UsdLux.DiskLight(prim).GetRadiusAttr(), 0.5))
+                elif kind == "dome":
+                    tex = get(UsdLux.DomeLight(prim).GetTextureFileAttr(), None)
+                    if tex is not None and getattr(tex, "path", ""):
+                        warn(prim, f"DomeLight texture {tex.path} is not supported: its uniform colour is used")
+                try:
+                    lights.append(Light(kind, rgb, matrix, str(prim.GetPath()), normalize=normalize, shadows=shadows, **kw))
+                except InputError as err:
+                    raise StageError(f"light {prim.GetPath()} at time {tc}: {err}") from err
+        except Tf.ErrorException as e:  # a value USD cannot unpack: a damaged layer
             try:
-                lights.append(Light(kind, rgb, matrix, str(prim.GetPath()), normalize=normalize, shadows=shadows, **kw))
-            except InputError as err:
-                raise StageError(f"light {prim.GetPath()} at time {tc}: {err}") from err
+                text = " ".join(str(e).split())
+            except UnicodeDecodeError:
+                text = "USD could not unpack a value"
+            raise StageError(f"light {prim.GetPath() if prim else '?'} cannot be read from "
+                             f"{stage.GetRootLayer().identifier}: {text[-300:]}: is the layer damaged? fix or "
+                             "re-export it") from None
         return cls(lights, mpu, warnings)
 
     # -- irradiance ----------------------------------------------------------------------------

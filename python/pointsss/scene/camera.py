@@ -352,7 +352,7 @@ def resolve_camera(stage, time: float, camera_path: str | None = None,
     settings (stage metadata ``renderSettingsPrimPath``) say; one of the two
     sources must give each.
     """
-    from pxr import Gf, Sdf, Usd, UsdGeom
+    from pxr import Gf, Sdf, Tf, Usd, UsdGeom
 
     settings = _render_settings(stage)
     pixel_aspect, policy = 1.0, "expandAperture"
@@ -386,7 +386,11 @@ def resolve_camera(stage, time: float, camera_path: str | None = None,
         raise NotFoundError(f"camera {cam_path} does not exist on the stage: check --camera or the render settings")
     if not prim.IsA(UsdGeom.Camera):
         raise StageError(f"{cam_path} is a {prim.GetTypeName() or 'typeless prim'}, not a UsdGeom.Camera")
-    gf = UsdGeom.Camera(prim).GetCamera(Usd.TimeCode(time))
+    try:
+        gf = UsdGeom.Camera(prim).GetCamera(Usd.TimeCode(time))
+    except Tf.ErrorException as e:  # a value USD cannot unpack: a damaged layer
+        raise StageError(f"camera {prim.GetPath()} cannot be read from {stage.GetRootLayer().identifier}: "
+                         f"{' '.join(str(e).split())[-300:]}: is the layer damaged? fix or re-export it") from None
     projection = "orthographic" if gf.projection == Gf.Camera.Orthographic else "perspective"
     check_lens(str(prim.GetPath()), time, projection, gf)
     aperture, pixel_aspect = conform_aperture((gf.horizontalAperture, gf.verticalAperture), res, pixel_aspect, policy)
