@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import resource
 import struct
 import subprocess
 import sys
@@ -21,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 import pointsss
 from pointsss.cli.main import main
-from pointsss.errors import InputError, PointsssError, StageError
+from pointsss.errors import InputError, StageError
 from pointsss.scene import load_scene
 from pointsss.scene import topology as topo
 from pointsss.scene.timecode import MAX_EXACT_FRAME, exact_frame, frame_label
@@ -244,15 +243,21 @@ def test_a_usdc_with_a_patched_array_count_is_a_stage_error(tmp_path, attr, coun
 
 def test_a_patched_usdc_through_the_cli_exits_3_with_little_memory(tmp_path):
     path = _usdc_with_patched_count(tmp_path, "points", 2**40)
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    r = subprocess.run([sys.executable, "-m", "pointsss.cli", "bake", str(path), "--frame", "1", "--out",
+    # the command in a fresh process that reports its own peak resident memory last
+    code = ("import resource, sys\n"
+            "from pointsss.cli.main import main\n"
+            "rc = main(sys.argv[1:])\n"
+            "print('peak_kib', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
+            "sys.exit(rc)\n")
+    r = subprocess.run([sys.executable, "-c", code, "bake", str(path), "--frame", "1", "--out",
                         str(tmp_path / "cloud"), "--spacing", "0.1", "--quiet"], capture_output=True, text=True,
                        timeout=300)
-    peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     assert r.returncode == 3, r.stderr
     line = [x for x in r.stderr.splitlines() if x.startswith("pointsss bake:")]
     assert len(line) == 1 and "/World/M.points cannot be read from" in line[0] and "internal error" not in r.stderr
-    assert max(peak_kib, before) < 2 * 2**20, peak_kib  # KiB: under 2 GiB, nothing sized by the patched count
+    peak_kib = int(r.stderr.split("peak_kib")[-1].split()[0])
+    assert peak_kib < 2 * 2**20, peak_kib  # under 2 GiB: nothing sized by the patched count
+    assert not (tmp_path / "cloud").exists()
 
 
 # --------------------------------------------------------------------------- profiles
@@ -543,3 +548,23 @@ def test_render_prints_the_bakes_warnings(tmp_path, capfd):
            spacing=0.2)
     err = capfd.readouterr().err
     assert "pointsss render: warning: frame 1: /World/Damaged: 1 face dropped" in err
+
+
+@pytest.mark.parametrize("interp", ["uniform", "faceVarying"])
+def test_authored_normals_follow_the_kept_faces(interp):
+    """Normals authored per face or per face-vertex index the authored faces: after a bad face
+    is dropped, each kept face still gets its own."""
+    pts, counts, idx = _grid(2)  # 4 quads
+    idx[0] = 99  # face 0 is bad
+    tilt = np.array([[0.0, 0.6, 0.8], [0.6, 0.0, 0.8], [0.0, -0.6, 0.8], [-0.6, 0.0, 0.8]])
+    normals = tilt if interp == "uniform" else np.repeat(tilt, 4, axis=0)
+    stage = make_stage()
+    add_mesh(stage, "/World/M", pts, counts, idx, normals=normals, normals_interpolation=interp)
+    (m,) = load_scene(stage, 1).meshes
+    assert m.info["normals"] == f"authored ({interp})"
+    assert len(m.triangles) == 6
+    centroids = m.points[m.triangles].mean(axis=1)
+    for tri, c in zip(m.normals, centroids, strict=True):
+        face = int(c[0] > 0) + 2 * int(c[1] > 0)  # the grid's quads in row-major order
+        assert face != 0
+        assert np.allclose(tri, tilt[face], atol=1e-6), (face, tri)
