@@ -42,7 +42,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="store codec (default quantized: irradiance within 0.05 %%)")
     p.add_argument("--light-samples", type=int, default=16, help="samples per area/dome light (default 16)")
     p.add_argument("--strict-geometry", action="store_true",
-                   help="fail on any degenerate triangle of an SSS mesh (default: drop them with a warning)")
+                   help="fail on any degenerate triangle of an SSS mesh, and on any bad face (NaN point, index "
+                        "out of range, bad vertex count) of any mesh (default: drop them with a warning)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no table")
     p.set_defaults(func=run)
     return p

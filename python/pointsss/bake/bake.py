@@ -175,7 +175,10 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     ``variants`` overrides variant selections (set -> name). ``purposes``
     defaults to ("default", "render"). An SSS mesh left with no usable triangle is an
     error; one that only loses some degenerate triangles is baked with a warning, or is an
-    error with ``strict_geometry``. Returns a BakeResult.
+    error with ``strict_geometry``. Faces of any mesh dropped for bad geometry (non-finite
+    points, indices outside the points, bad vertex counts) are a warning naming the mesh,
+    the count and the reason, or an error with ``strict_geometry``; when every SSS mesh
+    was dropped whole the error lists them. Returns a BakeResult.
     """
     from .. import __version__
     from ..cloud import PointCloud
