@@ -49,8 +49,9 @@ class BakeResult:
 
 
 def _frame_text(frame: float) -> str:
-    f = float(frame)
-    return str(int(f)) if f.is_integer() else f"{f:g}"
+    from ..scene.timecode import frame_label
+
+    return frame_label(frame)
 
 
 def _check_frame(stage: Any, frame: float) -> list[str]:
@@ -70,7 +71,7 @@ def _degenerate_sss(stage: Any, scene: Any, time_code: float) -> None:
 
     cache = None
     for s in scene.skipped:
-        if not str(s.get("reason", "")).startswith("no triangles left"):
+        if not str(s.get("reason", "")).startswith("no triangles left") or s.get("bad_faces"):
             continue
         prim = stage.GetPrimAtPath(s["prim"]) if s["prim"].startswith("/") and "[" not in s["prim"] else None
         if prim is None or not prim:
@@ -80,6 +81,32 @@ def _degenerate_sss(stage: Any, scene: Any, time_code: float) -> None:
         if material is not None:
             raise StageError(f"mesh {s['prim']} has a subsurface material but only degenerate triangles "
                              "(zero area or repeated vertices): fix the mesh or unbind its material")
+
+
+def _bad_geometry(scene: Any, strict: bool) -> list[str]:
+    """Warnings for the meshes that lost faces to bad geometry (non-finite
+    points, indices outside the points, face counts < 3, negative, absurd or
+    running past the indices); with ``strict`` the first is an error."""
+    out = []
+    for s in scene.skipped:
+        if not (s.get("bad_faces") or s.get("unused_face_vertex_indices")):
+            continue
+        if strict:
+            raise StageError(f"mesh {s['prim']} has bad geometry: {s['reason']}: fix the mesh, or bake without "
+                             "--strict-geometry to drop those faces")
+        out.append(f"{s['prim']}: {s['reason']}")
+    return out
+
+
+def _no_sss_left(scene: Any, stage_text: str, frame: float) -> None:
+    """With no SSS mesh left, say so when meshes with a subsurface material were there but dropped whole."""
+    lost = [s for s in scene.skipped if s.get("sss")]
+    if not lost:
+        return
+    listed = "; ".join(f"{s['prim']} ({s['reason']})" for s in lost[:3])
+    more = f" (and {len(lost) - 3} more)" if len(lost) > 3 else ""
+    raise StageError(f"stage {stage_text!r} at frame {_frame_text(frame)}: every mesh with a subsurface material "
+                     f"was dropped for bad geometry: {listed}{more}: fix or re-export those meshes")
 
 
 def _camera(stage: Any, time_code: float, camera: str | None, resolution: Any) -> Any:
@@ -101,7 +128,13 @@ def _camera(stage: Any, time_code: float, camera: str | None, resolution: Any) -
 
         prim = stage.GetPrimAtPath(Sdf.Path(camera)) if Sdf.Path.IsValidPathString(camera) else None
         if prim and prim.IsA(UsdGeom.Camera):
+            from pxr import Gf
+
+            from ..scene.camera import check_lens
+
             gf = UsdGeom.Camera(prim).GetCamera(Usd.TimeCode(time_code))
+            check_lens(str(prim.GetPath()), time_code, "orthographic" if gf.projection == Gf.Camera.Orthographic
+                       else "perspective", gf)
             w = 1000
             h = max(1, int(round(w * gf.verticalAperture / max(gf.horizontalAperture, 1e-9))))
             return resolve_camera(stage, time_code, camera, (w, h))
@@ -142,7 +175,10 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     ``variants`` overrides variant selections (set -> name). ``purposes``
     defaults to ("default", "render"). An SSS mesh left with no usable triangle is an
     error; one that only loses some degenerate triangles is baked with a warning, or is an
-    error with ``strict_geometry``. Returns a BakeResult.
+    error with ``strict_geometry``. Faces of any mesh dropped for bad geometry (non-finite
+    points, indices outside the points, bad vertex counts) are a warning naming the mesh,
+    the count and the reason, or an error with ``strict_geometry``; when every SSS mesh
+    was dropped whole the error lists them. Returns a BakeResult.
     """
     from .. import __version__
     from ..cloud import PointCloud
@@ -156,12 +192,9 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
 
     report: Progress = progress or (lambda phase, fraction, message: None)
     t0 = time.perf_counter()
-    try:
-        frame = float(frame)
-    except (TypeError, ValueError):
-        raise InputError(f"frame must be a number, got {frame!r}") from None
-    if not math.isfinite(frame):
-        raise InputError(f"frame must be finite, got {frame}")
+    from ..scene.timecode import exact_frame
+
+    frame = exact_frame(frame)
     if codec not in CODECS:
         raise InputError(f"unknown cloud codec {codec!r}: expected one of {', '.join(CODECS)}")
     light_samples = int(light_samples)
@@ -191,6 +224,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
         _degenerate_sss(stage, scene, time_code)
     report("scene", 1.0, f"{len(scene.meshes)} meshes")
     sss_paths = {m.prim_path for m in scene.sss_meshes}
+    warnings += _bad_geometry(scene, strict_geometry)
     for s in scene.skipped:
         if s.get("dropped_triangles"):
             if strict_geometry and s["prim"] in sss_paths:
@@ -199,6 +233,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
             warnings.append(f"{s['prim']}: {s['reason']}")
     sss = scene.sss_meshes
     if not sss:
+        _no_sss_left(scene, stage_text, frame)
         raise StageError(f"stage {stage_text!r} has no mesh with a subsurface material bound at frame "
                          f"{_frame_text(frame)}: nothing to bake (bind a material with subsurface > 0, or check "
                          "visibility, purpose and variants)")
