@@ -23,7 +23,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from pointsss.evaluate.assemble import assemble
+    from pointsss.validate import check_output_file
 
+    check_output_file(args.out, "--out")
     rec = assemble(args.tiles, args.out, time_metadata=not args.no_time_metadata)
     print(f"assembled {rec['counts']['tiles']} tiles, {rec['counts']['pixels']} pixels -> {args.out}")
     return 0

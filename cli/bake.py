@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from pointsss import limits
+
 
 def _variant(text: str) -> tuple[str, str]:
     key, sep, value = text.partition("=")
@@ -23,24 +25,24 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                     "CLOUD/bake.stats.json. Nothing is written next to SHOT.",
     )
     p.add_argument("stage", metavar="SHOT.usd", help="stage path (relative to the working directory) or asset path")
-    p.add_argument("--frame", required=True, type=float, help="frame (USD time code)")
+    p.add_argument("--frame", required=True, type=limits.arg("frame"), help="frame (USD time code)")
     p.add_argument("--out", required=True, metavar="CLOUD", help="the cloud store directory to write")
     density = p.add_mutually_exclusive_group()
-    density.add_argument("--spacing", type=float, help="target sample spacing, scene units")
-    density.add_argument("--samples-per-mfp", type=float, metavar="K",
+    density.add_argument("--spacing", type=limits.arg("spacing"), help="target sample spacing, scene units")
+    density.add_argument("--samples-per-mfp", type=limits.arg("samples_per_mfp"), metavar="K",
                          help="samples per mean free path: spacing = shortest mfp / K (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    p.add_argument("--seed", type=limits.arg("seed"), default=0, help="sampling seed (default 0)")
     p.add_argument("--camera", metavar="PATH", help="culling camera prim (default: the render settings' camera)")
-    p.add_argument("--resolution", metavar="WxH", help="resolution for the culling camera's aspect ratio")
+    p.add_argument("--resolution", type=limits.resolution_arg(), metavar="WxH", help="resolution for the culling camera's aspect ratio")
     p.add_argument("--no-cull", action="store_true", help="keep samples the camera cannot see")
     p.add_argument("--variant", action="append", type=_variant, default=[], metavar="SET=NAME",
                    help="override a variant selection for this bake (repeatable)")
-    p.add_argument("--subdiv-level", type=int, metavar="L", help="refinement level of subdivision meshes")
+    p.add_argument("--subdiv-level", type=limits.arg("subdiv_level"), metavar="L", help="refinement level of subdivision meshes")
     p.add_argument("--purpose", action="append", choices=("default", "render", "proxy", "guide"),
                    help="purposes to bake (repeatable; default: default and render)")
     p.add_argument("--codec", choices=("quantized", "lossless"), default="quantized",
                    help="store codec (default quantized: irradiance within 0.05 %%)")
-    p.add_argument("--light-samples", type=int, default=16, help="samples per area/dome light (default 16)")
+    p.add_argument("--light-samples", type=limits.arg("light_samples"), default=16, help="samples per area/dome light (default 16)")
     p.add_argument("--strict-geometry", action="store_true",
                    help="fail on any degenerate triangle of an SSS mesh (default: drop them with a warning)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no table")

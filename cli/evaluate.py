@@ -8,25 +8,27 @@ import sys
 import time
 from typing import Any, Callable, Iterator
 
+from pointsss import limits
+
 
 def add_shading_options(p: argparse.ArgumentParser) -> None:
     """The options evaluate and render share."""
     g = p.add_argument_group("shading")
-    g.add_argument("--spp", type=int, default=1, help="camera samples per pixel, stratified, box filter (default 1)")
+    g.add_argument("--spp", type=limits.arg("spp"), default=1, help="camera samples per pixel, stratified, box filter (default 1)")
     g.add_argument("--disk", dest="disk", action="store_true", default=True,
                    help="disk-corrected integrator (the default)")
     g.add_argument("--no-disk", dest="disk", action="store_false", help="the plain hierarchical sum instead")
-    g.add_argument("--disk-scale", type=float, default=None, metavar="S",
+    g.add_argument("--disk-scale", type=limits.arg("disk_scale"), default=None, metavar="S",
                    help="disk radius = S x distance to the k-th neighbour (default: the core's)")
-    g.add_argument("--k", type=int, default=None, help="neighbours that set the disk radius (default 10)")
-    g.add_argument("--max-solid-angle", type=float, default=None, metavar="E",
+    g.add_argument("--k", type=limits.arg("k"), default=None, help="neighbours that set the disk radius (default 10)")
+    g.add_argument("--max-solid-angle", type=limits.arg("max_solid_angle"), default=None, metavar="E",
                    help="tree error criterion, steradians (default: the core's)")
-    g.add_argument("--edge-samples", type=int, default=None, metavar="N",
+    g.add_argument("--edge-samples", type=limits.arg("edge_samples"), default=None, metavar="N",
                    help="light-model samples per disk that straddles a lighting edge, correcting the local term's "
                         "constant-E assumption (default 64; 0 turns the correction off)")
     g.add_argument("--camera", default=None, metavar="PATH",
                    help="camera prim, when the stage's render settings name none (or to override them)")
-    g.add_argument("--resolution", default=None, metavar="WxH",
+    g.add_argument("--resolution", type=limits.resolution_arg(), default=None, metavar="WxH",
                    help="image size, when the stage's render settings give none (or to override them)")
     g.add_argument("--allow-stale-cloud", action="store_true",
                    help="use a cloud baked from another version of the stage or another frame")
@@ -69,10 +71,10 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                     "chunks the tile needs. Writes TILE.stats.json beside the tile.",
     )
     p.add_argument("stage", metavar="SHOT.usd", help="the shot (a path or an asset path)")
-    p.add_argument("--frame", type=float, required=True, help="the frame (USD time code)")
+    p.add_argument("--frame", type=limits.arg("frame"), required=True, help="the frame (USD time code)")
     p.add_argument("--cloud", required=True, help="the cloud store baked for this frame")
-    p.add_argument("--tile", type=int, required=True, metavar="I", help="tile index, row-major from the top-left")
-    p.add_argument("--tiles", default="1x1", metavar="CxR", help="columns x rows of the tiling (default 1x1)")
+    p.add_argument("--tile", type=limits.arg("tile"), required=True, metavar="I", help="tile index, row-major from the top-left")
+    p.add_argument("--tiles", type=limits.tiles_arg(), default="1x1", metavar="CxR", help="columns x rows of the tiling (default 1x1)")
     p.add_argument("--out", required=True, metavar="TILE.exr", help="the tile EXR to write")
     add_shading_options(p)
     p.set_defaults(func=run)
@@ -81,7 +83,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from pointsss.evaluate.tile import evaluate_tile
+    from pointsss.validate import check_output_file
 
+    check_output_file(args.out, "--out")
     t0 = time.perf_counter()
     with progress_bar(f"tile {args.tile}") as update:
         rec = evaluate_tile(args.stage, args.frame, args.cloud, args.tile, args.tiles, args.out,

@@ -2,9 +2,10 @@
 
 A subcommand module defines ``register(subparsers) -> argparse.ArgumentParser``
 and sets ``func`` (taking the parsed args, returning an exit code) as the
-parser default. Errors raised on purpose (``PointsssError``) print one line and
-exit with their code; anything else prints one line too, with the traceback
-only under ``--debug``.
+parser default. A bad option prints one line and exits 2 (numbers are checked by
+the table of ``pointsss.limits``). Errors raised on purpose (``PointsssError``)
+print one line and exit with their code; anything else prints one line too,
+with the traceback only under ``--debug``.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import importlib
 import importlib.util
 import sys
 import traceback
-from typing import Sequence
+from typing import NoReturn, Sequence
 
 # subcommand name -> module under pointsss.cli
 COMMANDS = {
@@ -31,12 +32,21 @@ COMMANDS = {
 }
 
 EXIT_INTERNAL = 70
+EXIT_USAGE = 2
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with a one-line error: ``pointsss render: error: argument --spp: ...`` and exit 2
+    (the usage is one ``--help`` away, not printed above every mistake)."""
+
+    def error(self, message: str) -> "NoReturn":  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}; see {self.prog} --help\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
     from pointsss import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="pointsss",
         description="Bake irradiance point clouds from USD shots and evaluate disk-corrected subsurface scattering per tile.",
     )
@@ -55,7 +65,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pointsss.errors import PointsssError
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as stop:  # a usage error (its line is printed) or --help / --version: the code, returned
+        code = 0 if stop.code is None else stop.code
+        return code if isinstance(code, int) else EXIT_USAGE
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2

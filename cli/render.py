@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import time
 
+from pointsss import limits
 from pointsss.cli.evaluate import add_shading_options, progress_bar, shading_kwargs
 
 
@@ -19,15 +20,15 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                     "--workers the same work goes through running gRPC services instead.",
     )
     p.add_argument("stage", metavar="SHOT.usd", help="the shot (a path or an asset path)")
-    p.add_argument("--frames", required=True, metavar="A-B", help="frames: 1001-1010, 1, or 1,3,5-7 (A-BxN steps by N)")
+    p.add_argument("--frames", type=limits.frames_arg(), required=True, metavar="A-B", help="frames: 1001-1010, 1, or 1,3,5-7 (A-BxN steps by N)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    p.add_argument("--tiles", default="2x2", metavar="CxR", help="columns x rows of tiles per frame (default 2x2)")
-    p.add_argument("--jobs", type=int, default=None, metavar="N", help="worker processes (default: the CPU count)")
+    p.add_argument("--tiles", type=limits.tiles_arg(), default="2x2", metavar="CxR", help="columns x rows of tiles per frame (default 2x2)")
+    p.add_argument("--jobs", type=limits.arg("jobs"), default=None, metavar="N", help="worker processes (default: the CPU count)")
     b = p.add_argument_group("bake")
-    b.add_argument("--spacing", type=float, default=None, metavar="S", help="sample spacing, scene units")
-    b.add_argument("--samples-per-mfp", type=float, default=None, metavar="K",
+    b.add_argument("--spacing", type=limits.arg("spacing"), default=None, metavar="S", help="sample spacing, scene units")
+    b.add_argument("--samples-per-mfp", type=limits.arg("samples_per_mfp"), default=None, metavar="K",
                    help="samples per mean free path (instead of --spacing)")
-    b.add_argument("--seed", type=int, default=None, help="sampling seed (default 0)")
+    b.add_argument("--seed", type=limits.arg("seed"), default=None, help="sampling seed (default 0)")
     add_shading_options(p)
     s = p.add_argument_group("services")
     s.add_argument("--bake-service", default=None, metavar="HOST:PORT", help="a running pointsss bake service")
@@ -50,8 +51,14 @@ def run(args: argparse.Namespace) -> int:
         except ImportError as err:
             raise PointsssError(f"rendering through services is not available in this installation ({err}): "
                                 "render locally without --bake-service/--workers") from None
+        from pointsss.evaluate.render import parse_frames
         from pointsss.scene.camera import parse_tiles
+        from pointsss.validate import check_output_dir, check_shot
 
+        # the same checks as a local render, before the first bake is sent
+        check_shot(args.stage, parse_frames(args.frames), camera=args.camera, resolution=args.resolution,
+                   tiles=args.tiles, settings={**settings, **bake_settings}, need_sss=True)
+        check_output_dir(args.out, "--out")
         workers = [w.strip() for w in args.workers.split(",") if w.strip()]
         frames = render_via_services(args.stage, args.frames, args.out, bake_service=args.bake_service,
                                      workers=workers, tiles=parse_tiles(args.tiles),

@@ -25,5 +25,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.output:
+        from pointsss.validate import check_output_file
+
+        check_output_file(args.output, "--output")
     write_report(args.dir, args.format, args.output, save=not args.no_save)
     return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from pointsss.errors import InputError
+from pointsss import limits
 
 
 def register(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> argparse.ArgumentParser:
@@ -13,20 +13,20 @@ def register(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") 
         description="Run the bake service or an evaluation worker as a long-lived gRPC server "
                     "(contracts: proto/pointsss/rpc/v1). Standard gRPC health checking is served too.")
     p.add_argument("service", choices=["bake", "evaluate"], help="which service to run")
-    p.add_argument("--port", type=int, required=True, help="TCP port to listen on (0: any free port)")
+    p.add_argument("--port", type=limits.arg("port"), required=True, help="TCP port to listen on (0: any free port)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1; 0.0.0.0 or [::] to serve other machines)")
     p.add_argument("--token-file", default=None,
                    help="file holding the shared secret clients must send (default: $POINTSSS_TOKEN, else none)")
     p.add_argument("--tls-cert", default=None, help="PEM certificate chain for TLS")
     p.add_argument("--tls-key", default=None, help="PEM private key for TLS")
-    p.add_argument("--max-request-mb", type=float, default=None,
+    p.add_argument("--max-request-mb", type=limits.arg("max_request_mb"), default=None,
                    help="largest request accepted, in MB (default 64); larger ones get RESOURCE_EXHAUSTED")
     p.add_argument("--root", action="append", default=None, metavar="DIR",
                    help="folder the service may read stages and clouds from and write into (repeatable; "
                         "default: the working directory); relative request paths are taken from the first")
-    p.add_argument("--threads", type=int, default=8, help="concurrent calls served (default 8)")
-    p.add_argument("--cache-clouds", type=int, default=4,
+    p.add_argument("--threads", type=limits.arg("server_threads"), default=8, help="concurrent calls served (default 8)")
+    p.add_argument("--cache-clouds", type=limits.arg("cache_clouds"), default=4,
                    help="evaluate: clouds kept open for EvaluatePoints (LRU, default 4)")
     p.set_defaults(func=run)
     return p
@@ -36,8 +36,6 @@ def run(args: argparse.Namespace) -> int:
     from pointsss.services.auth import load_token
     from pointsss.services.server import ServerConfig, serve_forever
 
-    if args.threads < 1:
-        raise InputError(f"--threads must be at least 1, got {args.threads}")
     config = ServerConfig(kind=args.service, port=args.port, host=args.host,
                           token=load_token(args.token_file), tls_cert=args.tls_cert, tls_key=args.tls_key,
                           max_request_mb=args.max_request_mb, roots=list(args.root or []), threads=args.threads,

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from pointsss import limits
+
 from pointsss.stats.study import (DEFAULT_REFERENCE_DENSITY, DEFAULT_REFERENCE_MAX_SOLID_ANGLE, STUDY_HTML, STUDY_JSON,
                                   parse_float_list, render_study_table, run_study)
 
@@ -22,23 +24,23 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                     "full density?",
     )
     p.add_argument("stage", metavar="SHOT.usd")
-    p.add_argument("--frame", required=True, type=float, help="the frame whose error is measured")
-    p.add_argument("--frames", metavar="A-B", help="also render these frames (cloud re-sampled per frame) to measure flicker")
+    p.add_argument("--frame", required=True, type=limits.arg("frame"), help="the frame whose error is measured")
+    p.add_argument("--frames", type=limits.frames_arg(), metavar="A-B", help="also render these frames (cloud re-sampled per frame) to measure flicker")
     p.add_argument("--out", required=True, metavar="DIR", help="study directory (study.json, study.html, frames/)")
-    p.add_argument("--reference-density", type=float, default=DEFAULT_REFERENCE_DENSITY,
+    p.add_argument("--reference-density", type=limits.arg("reference_density"), default=DEFAULT_REFERENCE_DENSITY,
                    help=f"reference cloud density, times the base density (default {DEFAULT_REFERENCE_DENSITY:g})")
-    p.add_argument("--reference-max-solid-angle", type=float, default=DEFAULT_REFERENCE_MAX_SOLID_ANGLE,
+    p.add_argument("--reference-max-solid-angle", type=limits.arg("reference_max_solid_angle"), default=DEFAULT_REFERENCE_MAX_SOLID_ANGLE,
                    help=f"tree error criterion of the reference, steradians (default {DEFAULT_REFERENCE_MAX_SOLID_ANGLE:g})")
-    p.add_argument("--densities", default="1,0.5,0.25,0.125,0.0833",
+    p.add_argument("--densities", type=limits.list_arg("density"), default="1,0.5,0.25,0.125,0.0833",
                    help="densities to sweep, as fractions of the reference's (default 1,0.5,0.25,0.125,0.0833; 1/12 works too)")
-    p.add_argument("--disk-scales", help="disk_scale values for the disk method (default: the integrator's)")
-    p.add_argument("--max-solid-angles", help="max_solid_angle values, steradians (default: the integrator's)")
+    p.add_argument("--disk-scales", type=limits.list_arg("disk_scale"), help="disk_scale values for the disk method (default: the integrator's)")
+    p.add_argument("--max-solid-angles", type=limits.list_arg("max_solid_angle"), help="max_solid_angle values, steradians (default: the integrator's)")
     density = p.add_mutually_exclusive_group()
-    density.add_argument("--spacing", type=float, help="base sample spacing, scene units (default: the bake's)")
-    density.add_argument("--samples-per-mfp", type=float, help="base density in samples per mean free path")
-    p.add_argument("--seed", type=int, default=0, help="seed of the reference cloud; the sweep's clouds use others")
-    p.add_argument("--spp", type=int, default=1, help="camera samples per pixel (default 1)")
-    p.add_argument("--threads", type=int, default=0, help="integrator threads (default: all cores)")
+    density.add_argument("--spacing", type=limits.arg("spacing"), help="base sample spacing, scene units (default: the bake's)")
+    density.add_argument("--samples-per-mfp", type=limits.arg("samples_per_mfp"), help="base density in samples per mean free path")
+    p.add_argument("--seed", type=limits.arg("seed"), default=0, help="seed of the reference cloud; the sweep's clouds use others")
+    p.add_argument("--spp", type=limits.arg("spp"), default=1, help="camera samples per pixel (default 1)")
+    p.add_argument("--threads", type=limits.arg("threads"), default=0, help="integrator threads (default: all cores)")
     p.add_argument("--keep-clouds", action="store_true", help="keep the study's cloud stores under DIR/clouds/")
     p.set_defaults(func=run)
     return p
@@ -46,7 +48,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from pointsss.evaluate import parse_frames
+    from pointsss.validate import check_output_dir
 
+    check_output_dir(args.out, "--out")
     frames = parse_frames(args.frames) if args.frames else None
     err = sys.stderr
     on_tty = bool(getattr(err, "isatty", lambda: False)())

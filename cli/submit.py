@@ -6,7 +6,7 @@ import argparse
 import os
 import sys
 
-from pointsss.errors import InputError
+from pointsss import limits
 
 
 def register(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> argparse.ArgumentParser:
@@ -17,8 +17,8 @@ def register(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") 
                     "(openjd run JOBDIR/template.yaml -p file://JOBDIR/params.json runs it as submitted; the "
                     "folder is a Deadline Cloud job bundle). opencue: JOBDIR/job.xml, the OpenCue job spec.")
     p.add_argument("stage", metavar="SHOT.usd", help="the USD shot")
-    p.add_argument("--frames", required=True, help="frames, e.g. 1001-1010, 1001,1005 or 1001-1010x2")
-    p.add_argument("--tiles", default="2x2", help="tile grid COLUMNSxROWS (default 2x2)")
+    p.add_argument("--frames", type=limits.frames_arg(), required=True, help="frames, e.g. 1001-1010, 1001,1005 or 1001-1010x2")
+    p.add_argument("--tiles", type=limits.tiles_arg(), default="2x2", help="tile grid COLUMNSxROWS (default 2x2)")
     p.add_argument("--farm", choices=["openjd", "opencue"], required=True, help="farm description to write")
     p.add_argument("--out", required=True, metavar="JOBDIR", help="folder for the job files")
     p.add_argument("--output-dir", default=None,
@@ -31,22 +31,22 @@ def register(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
                    help="tasks skip work whose output exists and whose inputs (stage, upstream cloud or tiles, "
                         "settings) are unchanged (default: on; --no-resume re-runs everything)")
-    p.add_argument("--priority", type=int, default=50, help="OpenCue job priority (default 50)")
+    p.add_argument("--priority", type=limits.arg("priority"), default=50, help="OpenCue job priority (default 50)")
     p.add_argument("--submit", action="store_true",
                    help="also submit: openjd with the Deadline Cloud CLI (deadline bundle submit), opencue to the "
                         "configured Cuebot")
     g = p.add_argument_group("render settings (passed to the tasks)")
-    g.add_argument("--spacing", type=float, default=None, help="bake: target sample spacing, scene units")
-    g.add_argument("--samples-per-mfp", type=float, default=None, help="bake: samples per mean free path")
-    g.add_argument("--seed", type=int, default=None, help="bake: sampling seed")
+    g.add_argument("--spacing", type=limits.arg("spacing"), default=None, help="bake: target sample spacing, scene units")
+    g.add_argument("--samples-per-mfp", type=limits.arg("samples_per_mfp"), default=None, help="bake: samples per mean free path")
+    g.add_argument("--seed", type=limits.arg("seed"), default=None, help="bake: sampling seed")
     g.add_argument("--camera", default=None, help="camera prim path")
-    g.add_argument("--resolution", default=None, help="image size WIDTHxHEIGHT")
-    g.add_argument("--spp", type=int, default=None, help="evaluate: samples per pixel")
+    g.add_argument("--resolution", type=limits.resolution_arg(), default=None, help="image size WIDTHxHEIGHT")
+    g.add_argument("--spp", type=limits.arg("spp"), default=None, help="evaluate: samples per pixel")
     g.add_argument("--disk", dest="disk", action="store_true", default=None, help="evaluate: disk correction on")
     g.add_argument("--no-disk", dest="disk", action="store_false", help="evaluate: disk correction off")
-    g.add_argument("--disk-scale", type=float, default=None)
-    g.add_argument("--k", type=int, default=None)
-    g.add_argument("--max-solid-angle", type=float, default=None)
+    g.add_argument("--disk-scale", type=limits.arg("disk_scale"), default=None)
+    g.add_argument("--k", type=limits.arg("k"), default=None)
+    g.add_argument("--max-solid-angle", type=limits.arg("max_solid_angle"), default=None)
     p.set_defaults(func=run)
     return p
 
@@ -57,10 +57,9 @@ def run(args: argparse.Namespace) -> int:
     from pointsss.evaluate.render import parse_frames
     from pointsss.farm import JobSpec
     from pointsss.scene.camera import parse_tiles
+    from pointsss.validate import check_output_dir
 
-    job_dir = Path(args.out)
-    if job_dir.exists() and not job_dir.is_dir():
-        raise InputError(f"--out {job_dir} exists and is not a folder")
+    job_dir = check_output_dir(args.out, "--out")
     settings = {"spacing": args.spacing, "samples_per_mfp": args.samples_per_mfp, "seed": args.seed,
                 "camera": args.camera, "resolution": args.resolution, "spp": args.spp, "disk": args.disk,
                 "disk_scale": args.disk_scale, "k": args.k, "max_solid_angle": args.max_solid_angle}
@@ -68,6 +67,9 @@ def run(args: argparse.Namespace) -> int:
                    output_dir=Path(args.output_dir) if args.output_dir else job_dir / "output",
                    show=args.show, shot=args.shot or "", python=args.python, settings=settings,
                    resume=args.resume, priority=args.priority)
+    # the stage, its SSS meshes, the camera, the image and the tiling: before any job file is written
+    spec.check_shot()
+    check_output_dir(spec.output_dir, "--output-dir")
     if args.farm == "openjd":
         from pointsss.farm import openjd
 

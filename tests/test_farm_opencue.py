@@ -8,11 +8,13 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
+from pxr import Gf, Usd, UsdRender
 
 from pointsss.cli.main import main as cli_main
 from pointsss.errors import InputError, NotFoundError
 from pointsss.farm import JobSpec, compact_frames
 from pointsss.farm import opencue
+from scenes import make_plane_stage
 
 REPO = Path(__file__).resolve().parents[1]
 DTD = REPO.parent / "shared" / "vendor" / "opencue" / "cjsl-1.15.dtd"
@@ -42,7 +44,14 @@ def stage(tmp_path, monkeypatch):
     monkeypatch.setenv("HOME", str(tmp_path / "home"))  # pyoutline writes its session under $HOME/.opencue
     path = tmp_path / "shots" / "sh010.usda"
     path.parent.mkdir()
-    path.write_text("#usda 1.0\n")
+    # a real shot (an SSS plane, a camera, render settings): submit checks the stage before writing a job
+    make_plane_stage(path, size=4.0)
+    stage = Usd.Stage.Open(str(path))
+    settings = UsdRender.Settings.Define(stage, "/Render/Settings")
+    settings.CreateCameraRel().SetTargets(["/World/Camera"])
+    settings.CreateResolutionAttr(Gf.Vec2i(32, 24))
+    stage.SetMetadata("renderSettingsPrimPath", "/Render/Settings")
+    stage.GetRootLayer().Save()
     return path
 
 

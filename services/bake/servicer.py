@@ -8,6 +8,7 @@ from typing import Any, Iterator
 import grpc
 
 from pointsss.errors import InputError
+from pointsss.limits import check, check_settings
 
 from .._rpc import bake_pb2, bake_pb2_grpc, common_pb2
 from .._work import Job, accepts, filter_kwargs
@@ -28,7 +29,9 @@ def _settings(request: "bake_pb2.BakeRequest") -> dict[str, Any]:
     for name in ("spacing", "samples_per_mfp", "seed"):
         if request.HasField(name):
             out[name] = getattr(request, name)
-    return out
+    # every number by the limits table, before the bake allocates anything
+    check("frame", request.frame, "frame")
+    return check_settings(out, "settings_json")
 
 
 def bake_function() -> Any:

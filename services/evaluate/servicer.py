@@ -10,6 +10,7 @@ import grpc
 import numpy as np
 
 from pointsss.errors import InputError
+from pointsss.limits import check, check_settings, parse_tiles
 
 from .._rpc import evaluate_pb2, evaluate_pb2_grpc
 from .._work import Cancelled, Job, accepts, filter_kwargs
@@ -70,8 +71,8 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
             out = self.roots.resolve(request.out_uri, "tile output")
             from pointsss.evaluate import evaluate_tile
 
-            if request.tiles.columns < 1 or request.tiles.rows < 1:
-                raise InputError(f"tiles must be at least 1x1, got {request.tiles.columns}x{request.tiles.rows}")
+            parse_tiles((request.tiles.columns, request.tiles.rows))
+            check("tile", request.tile_index, "tile_index")
             kwargs = _json_object(request.settings_json, "settings_json")
             for reserved in ("stats_out", "out", "progress", "stage_path", "cloud_path", "frame", "tile_index", "tiles"):
                 if reserved in kwargs:
@@ -83,7 +84,8 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
                 kwargs["spp"] = request.spp
             if request.allow_stale_cloud:
                 kwargs["allow_stale_cloud"] = True
-            kwargs = filter_kwargs(evaluate_tile, kwargs)
+            # every number by the limits table, before the tile allocates anything
+            kwargs = filter_kwargs(evaluate_tile, check_settings(kwargs, "settings"))
             job = Job(context, f"tile {request.tile_index} of {request.stage_uri} frame {request.frame:g}")
             if accepts(evaluate_tile, "progress"):
                 kwargs["progress"] = job.progress

@@ -28,11 +28,12 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import InputError, StageError
+from ..limits import MAX_CLOUD_POINTS, check_settings
 
 DEFAULT_SAMPLES_PER_MFP = 1.0
 DEFAULT_LIGHT_SAMPLES = 16
 # a bake refusing to start beats one that fills the machine: ~4 GB of cloud at ~64 B/point
-MAX_SAMPLES = 64_000_000
+MAX_SAMPLES = MAX_CLOUD_POINTS
 STATS_NAME = "bake.stats.json"
 
 Progress = Callable[[str, float, str], None]
@@ -154,21 +155,22 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     from ..usd_out.sidecar import write_sidecar
     from .sampling import sample_surface
 
+    from ..validate import check_output_dir, check_shot
+
     report: Progress = progress or (lambda phase, fraction, message: None)
     t0 = time.perf_counter()
-    try:
-        frame = float(frame)
-    except (TypeError, ValueError):
-        raise InputError(f"frame must be a number, got {frame!r}") from None
-    if not math.isfinite(frame):
-        raise InputError(f"frame must be finite, got {frame}")
+    if isinstance(frame, str):
+        raise InputError(f"frame must be a number, got {frame!r}")
     if codec not in CODECS:
         raise InputError(f"unknown cloud codec {codec!r}: expected one of {', '.join(CODECS)}")
-    light_samples = int(light_samples)
-    if light_samples < 1:
-        raise InputError(f"light samples must be ≥ 1, got {light_samples}")
-    seed = int(seed)
-    out = Path(out)
+    # every number by the limits table, and the output, before the stage is read
+    numbers = check_settings({"frame": frame, "spacing": spacing, "samples_per_mfp": samples_per_mfp, "seed": seed,
+                              "light_samples": light_samples, "subdiv_level": subdiv_level,
+                              "chunk_size": chunk_size, "leaf_size": leaf_size})
+    frame, light_samples, seed = float(numbers["frame"]), numbers["light_samples"], numbers["seed"]
+    spacing, samples_per_mfp, subdiv_level = numbers["spacing"], numbers["samples_per_mfp"], numbers["subdiv_level"]
+    chunk_size, leaf_size = numbers["chunk_size"], numbers["leaf_size"]
+    out = check_output_dir(out, "cloud", inside=False)
     stage_text = os.fspath(stage_path)
     purposes = tuple(purposes) if purposes else DEFAULT_PURPOSES
     settings: dict[str, Any] = {"seed": seed, "codec": codec, "light_samples": light_samples,
@@ -181,6 +183,8 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     report("scene", 0.0, f"opening {stage_text}")
     with rec.phase("scene"):
         stage = open_stage(stage_text, variants=variants)
+        # a culling camera or resolution that is wrong fails here, before the scene is read
+        check_shot(stage, [frame], camera=camera, resolution=resolution, need_camera=False)
         warnings = _check_frame(stage, frame)
         time_code = frame
         # subdivision follows the requested spacing when one is given; with samples per mfp the
@@ -219,7 +223,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     step, density = _spacing(sss, spacing, samples_per_mfp)
     settings.update(density)
     sss_area = float(sum(m.triangle_areas().sum() for m in sss))
-    expect = sss_area / (step * step)
+    expect = sss_area / (step * step) if step * step > 0 else math.inf
     if expect > MAX_SAMPLES:
         raise InputError(f"spacing {step:.4g} scene units over {sss_area:.4g} square units of SSS surface would "
                          f"make ~{expect:.3g} samples (limit {MAX_SAMPLES:.3g}): pass a larger --spacing or fewer "

@@ -17,51 +17,18 @@ from __future__ import annotations
 import inspect
 import multiprocessing
 import os
-import re
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any, Callable
 
-from ..errors import InputError, NotFoundError, PointsssError
+from ..errors import NotFoundError, PointsssError
+from ..limits import MAX_FRAMES, check, parse_frames
 from ..stats.record import StatsRecorder, write_stats
 from .assemble import assemble
 from .tile import evaluate_tile
 
-__all__ = ["assemble", "evaluate_tile", "frame_path", "frame_record", "parse_frames", "render"]
-
-_RANGE = re.compile(r"^\s*(-?\d+)\s*(?:-\s*(-?\d+)\s*(?:[x:]\s*(\d+))?)?\s*$")
-
-#: Most frames a range may expand to; a typo like 1-1000000 fails here, not
-#: after a million bakes were queued.
-MAX_FRAMES = 100_000
-
-
-def parse_frames(spec: str | int | list[int] | tuple[int, ...]) -> list[int]:
-    """``"1001-1010"``, ``"1"``, ``"1,3,5-7"``, ``"1-9x2"`` (step) -> sorted unique frames."""
-    if isinstance(spec, int):
-        return [spec]
-    if isinstance(spec, (list, tuple)):
-        return sorted({int(f) for f in spec})
-    frames: set[int] = set()
-    text = str(spec).strip()
-    if not text:
-        raise InputError("no frames given: use e.g. 1001-1010, 1 or 1,3,5-7")
-    for part in text.split(","):
-        m = _RANGE.match(part)
-        if not m:
-            raise InputError(f"frame range {part.strip()!r} (in {text!r}) is not A, A-B or A-BxSTEP")
-        a = int(m.group(1))
-        b = int(m.group(2)) if m.group(2) is not None else a
-        step = int(m.group(3)) if m.group(3) is not None else 1
-        if b < a:
-            raise InputError(f"frame range {part.strip()!r} ends before it starts")
-        if step < 1:
-            raise InputError(f"frame range {part.strip()!r} has step {step}: it must be at least 1")
-        if (b - a) // step + 1 + len(frames) > MAX_FRAMES:
-            raise InputError(f"frame range {text!r} expands to more than {MAX_FRAMES} frames")
-        frames.update(range(a, b + 1, step))
-    return sorted(frames)
+__all__ = ["MAX_FRAMES", "assemble", "evaluate_tile", "frame_path", "frame_record", "parse_frames", "render"]
 
 
 def frame_path(out_dir: str | os.PathLike[str], stage_path: str | os.PathLike[str], frame: int) -> Path:
@@ -134,18 +101,23 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
     processes, which import the caller's main module: a script calling
     render() must do so under ``if __name__ == "__main__":``.
     """
-    from ..scene.camera import parse_tiles
+    from ..validate import check_output_dir, check_shot
 
     stage_path = str(stage_path)
     if "://" not in stage_path and not Path(stage_path).exists():
         raise NotFoundError(f"stage {stage_path} does not exist")
     frame_list = parse_frames(frames)
-    tiles = parse_tiles(tiles)
-    n_tiles = tiles[0] * tiles[1]
     cpus = os.cpu_count() or 1
-    jobs = int(jobs) if jobs else cpus
-    if jobs < 1:
-        raise InputError(f"--jobs {jobs} must be at least 1")
+    jobs = check("jobs", jobs) if jobs is not None else cpus
+    # everything a frame needs is checked before the first bake: numbers, stage, camera, tiling, output
+    shot = check_shot(stage_path, frame_list, camera=camera, resolution=resolution, tiles=tiles, need_sss=True,
+                      variants=(bake_options or {}).get("variants"), purposes=(bake_options or {}).get("purposes"),
+                      settings={"spp": spp, "k": k, "disk_scale": disk_scale, "max_solid_angle": max_solid_angle,
+                                "edge_samples": edge_samples, "spacing": spacing, "samples_per_mfp": samples_per_mfp,
+                                "seed": seed, **(bake_options or {})})
+    check_output_dir(out_dir)
+    tiles = shot.tiles
+    n_tiles = tiles[0] * tiles[1]
     threads = max(1, cpus // jobs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

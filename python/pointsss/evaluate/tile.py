@@ -19,6 +19,7 @@ import numpy as np
 
 from ..errors import InputError, NotFoundError, OutputError, StaleCloudError
 from ..integrator import MAX_K
+from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_settings
 from ..stats.record import StatsRecorder, peak_rss_bytes
 from .edge import DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD, local_edge_correction
 from .exr import CHANNELS, write_exr
@@ -36,9 +37,8 @@ BATCH = 1 << 16
 KNN_REACH_FACTOR = 2.0
 # Limits on what one tile may ask for, so that a mistyped or hostile argument is
 # refused before anything is allocated: camera samples per pixel, neighbours
-# per shading point, and shading points (pixels x spp) per tile.
-MAX_SPP = 1024
-MAX_TILE_SHADING_POINTS = 1 << 27
+# per shading point, and shading points (pixels x spp) per tile (pointsss.limits).
+MAX_SPP = int(LIMITS["spp"].hi)
 
 Progress = Callable[[str, int, int], None]
 
@@ -208,20 +208,19 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     from .. import __version__
     from ..cloud.store import open_cloud
     from ..scene import load_scene, open_stage
-    from ..scene.camera import parse_tiles, resolve_camera, tile_window
+    from ..scene.camera import parse_tiles, tile_window
+
+    from ..validate import check_shot
 
     t_start = time.perf_counter()
     out = _check_out(out)
     tiles = parse_tiles(tiles)
-    spp = int(spp)
-    if spp < 1 or spp > MAX_SPP:
-        raise InputError(f"spp {spp} must be between 1 and {MAX_SPP}")
-    ikw = _integrator_kwargs(disk, k, disk_scale, max_solid_angle)
-    edge_samples = int(edge_samples)
-    if edge_samples < 0:
-        raise InputError(f"edge samples {edge_samples} must be >= 0 (0 turns the shadow-edge correction off)")
-    if not 0.0 <= float(edge_threshold) <= 1.0:
-        raise InputError(f"edge threshold {edge_threshold} must lie in [0, 1]")
+    # every number by the limits table, before the cloud or the stage is read
+    numbers = check_settings({"frame": frame, "tile": tile_index, "spp": spp, "k": k, "disk_scale": disk_scale,
+                              "max_solid_angle": max_solid_angle, "light_samples": light_samples,
+                              "threads": threads, "edge_samples": edge_samples, "edge_threshold": edge_threshold})
+    spp, edge_samples, light_samples = numbers["spp"], numbers["edge_samples"], numbers["light_samples"]
+    ikw = _integrator_kwargs(disk, numbers["k"], numbers["disk_scale"], numbers["max_solid_angle"])
     report = progress or (lambda phase, done, total: None)
 
     cloud_path = Path(cloud_path)
@@ -250,7 +249,9 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                                     cloud_path=str(cloud_path), digest=digest)
     time_code = float(manifest.get("time_code", frame)) if not stale else float(frame)
 
-    cam = resolve_camera(stage, time_code, camera, resolution)
+    # the camera, the image and the tiling, before the scene is read
+    cam = check_shot(stage, [time_code], camera=camera, resolution=resolution, tiles=tiles,
+                     tile_index=int(tile_index), settings={"spp": spp}).camera
     window = tile_window(int(tile_index), tiles, cam.resolution)
     x0, y0, x1, y1 = window
     tw, th = x1 - x0, y1 - y0
@@ -454,11 +455,13 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
     flagged = result["spread"] > threshold
     count = 0
     weight = ikw.get("weight", "smoothstep")
+    # points per batch: a fixed number of samples (points x samples), so memory does not grow with ``samples``
+    batch = max(1, min(BATCH, EDGE_SAMPLE_BATCH // max(1, samples)))
     for g, prof in profiles.items():
         for e in np.unique(eta[flagged & (sgroup == g)]):
             sel = np.flatnonzero(flagged & (sgroup == g) & (eta == e))
-            for b in range(0, len(sel), BATCH):
-                part = sel[b:b + BATCH]
+            for b in range(0, len(sel), batch):
+                part = sel[b:b + batch]
 
                 def irradiance_at(p: np.ndarray, n: np.ndarray, _e: float = float(e)) -> np.ndarray:
                     return rig.irradiance(p, n.astype(np.float32), _e, ray_scene, **irr_kw)

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError, NotFoundError
+from ..limits import check, check_settings, parse_frames, parse_tiles
 
 # Settings a task passes on, by the task that takes them.
 BAKE_SETTINGS = ("spacing", "samples_per_mfp", "seed", "camera", "resolution")
@@ -61,18 +62,27 @@ class JobSpec:
         self.output_dir = Path(os.path.abspath(os.fspath(self.output_dir)))
         if not self.frames:
             raise InputError("no frames to submit: pass --frames, e.g. 1001-1010")
-        self.frames = sorted({int(f) for f in self.frames})
-        columns, rows = (int(t) for t in self.tiles)
-        if columns < 1 or rows < 1:
-            raise InputError(f"tiles must be at least 1x1, got {columns}x{rows}")
-        self.tiles = (columns, rows)
+        self.frames = parse_frames(list(self.frames))
+        self.tiles = parse_tiles(self.tiles)
+        self.priority = check("priority", self.priority)
         if not self.shot:
             self.shot = Path(stage_text).name.split(".")[0] or "shot"
         unknown = sorted(set(self.settings) - set(BAKE_SETTINGS) - set(TILE_SETTINGS))
         if unknown:
             raise InputError(f"unknown job setting(s) {', '.join(unknown)}")
-        self.settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.settings.items()
-                         if v is not None}
+        # numbers by the limits table; resolution and tiles are checked but passed on as given
+        checked = {**check_settings(self.settings), **{k: v for k, v in self.settings.items()
+                                                       if k in ("resolution", "tiles")}}
+        self.settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in checked.items() if v is not None}
+
+    def check_shot(self) -> None:
+        """Open the stage and check, before a job is written, what every task will need: a mesh with
+        a subsurface material, the camera, the resolution and the tiling against the image (pointsss.validate)."""
+        from ..validate import check_shot
+
+        check_shot(self.stage, [float(self.frames[0])], camera=self.settings.get("camera"),
+                   resolution=self.settings.get("resolution"), tiles=self.tiles, settings=self.settings,
+                   need_sss=True)
 
     @property
     def n_tiles(self) -> int:

@@ -29,6 +29,7 @@ from typing import Any, Callable, Sequence
 
 from ..atomic import write_bytes_atomic
 from ..errors import InputError, PointsssError
+from ..limits import check_settings
 from .job import BAKE_SETTINGS, TILE_SETTINGS
 
 EXIT_INTERNAL = 70
@@ -205,15 +206,15 @@ def _bool(text: str) -> bool:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ..scene.camera import parse_tiles
+    from .. import limits
 
     p = argparse.ArgumentParser(prog="python -m pointsss.farm.task", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("kind", choices=sorted(RUNNERS))
     p.add_argument("--stage", required=True, help="USD stage (absolute path or asset path)")
-    p.add_argument("--frame", type=int, required=True)
-    p.add_argument("--tiles", type=parse_tiles, required=True, help="COLUMNSxROWS")
-    p.add_argument("--tile", type=int, default=None, help="tile index (evaluate)")
+    p.add_argument("--frame", type=limits.whole_frame_arg(), required=True)
+    p.add_argument("--tiles", type=limits.tiles_arg(), required=True, help="COLUMNSxROWS")
+    p.add_argument("--tile", type=limits.arg("tile"), default=None, help="tile index (evaluate)")
     p.add_argument("--out-dir", required=True, help="the job's output folder (render layout)")
     p.add_argument("--settings", default="{}", help="JSON object of bake and tile settings")
     p.add_argument("--resume", type=_bool, nargs="?", const=True, default=False,
@@ -238,6 +239,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise InputError(f"--settings is not JSON: {err}") from err
         if not isinstance(settings, dict):
             raise InputError("--settings must be a JSON object")
+        check_settings(settings, "--settings")
         message = RUNNERS[args.kind](args, settings)
     except PointsssError as err:
         print(f"{label}: error: {err}", file=sys.stderr, flush=True)
