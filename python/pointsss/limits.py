@@ -62,6 +62,8 @@ EDGE_SAMPLE_BATCH = 1 << 22
 MAX_LIST_VALUES = 64
 #: Frame numbers (and time codes) pointsss accepts.
 MAX_FRAME_NUMBER = 1_000_000_000
+#: Seeds are 32-bit: 0 to SEED_SPAN - 1 (seeds derived from one wrap around).
+SEED_SPAN = 1 << 32
 
 
 @dataclass(frozen=True)
@@ -162,7 +164,7 @@ LIMITS: dict[str, Limit] = _table(
     Limit("spacing", float, 1e-9, 1e9, "the sample spacing, in scene units",
           "the bake also refuses more than 64 M samples over the SSS area"),
     Limit("samples_per_mfp", float, 1e-3, 1e3, "samples per mean free path"),
-    Limit("seed", int, 0, 2**32 - 1, "the sampling seed"),
+    Limit("seed", int, 0, SEED_SPAN - 1, "the sampling seed"),
     Limit("light_samples", int, 1, 4096, "light samples per area or dome light and point",
           "time grows as light_samples x points; lighting runs in fixed-size batches"),
     Limit("subdiv_level", int, 0, 6, "the subdivision refinement level",

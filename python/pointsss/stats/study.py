@@ -46,6 +46,7 @@ import numpy as np
 
 from ..atomic import write_bytes_atomic
 from ..errors import InputError, NotFoundError
+from ..limits import SEED_SPAN
 from ..schema import validate
 from .report import exposure_for, fmt_number, png_base64, read_exr_channels, tone_map
 
@@ -239,7 +240,8 @@ class _Runner:
         from ..bake import bake
 
         cloud = self.out / "clouds" / name / (f"{int(frame):04d}" if float(frame).is_integer() else f"{frame:g}")
-        kwargs: dict[str, Any] = {"seed": int(seed), **self.bake_options}
+        # the sweep's seeds are offsets from the user's: wrapped into the seed range
+        kwargs: dict[str, Any] = {"seed": int(seed) % SEED_SPAN, **self.bake_options}
         if spacing is not None:
             kwargs["spacing"] = float(spacing)
         elif samples_per_mfp is not None:
