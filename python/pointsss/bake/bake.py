@@ -153,14 +153,11 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     from ..scene import DEFAULT_PURPOSES, load_scene, open_stage
     from ..stats import StatsRecorder
     from ..usd_out.sidecar import write_sidecar
-    from .sampling import sample_surface
-
     from ..validate import check_output_dir, check_shot
+    from .sampling import sample_surface
 
     report: Progress = progress or (lambda phase, fraction, message: None)
     t0 = time.perf_counter()
-    if isinstance(frame, str):
-        raise InputError(f"frame must be a number, got {frame!r}")
     if codec not in CODECS:
         raise InputError(f"unknown cloud codec {codec!r}: expected one of {', '.join(CODECS)}")
     # every number by the limits table, and the output, before the stage is read

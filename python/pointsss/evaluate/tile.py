@@ -209,7 +209,6 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     from ..cloud.store import open_cloud
     from ..scene import load_scene, open_stage
     from ..scene.camera import parse_tiles, tile_window
-
     from ..validate import check_shot
 
     t_start = time.perf_counter()
