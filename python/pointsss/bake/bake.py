@@ -158,6 +158,10 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
 
     report: Progress = progress or (lambda phase, fraction, message: None)
     t0 = time.perf_counter()
+    try:
+        frame = float(frame)
+    except (TypeError, ValueError):
+        raise InputError(f"frame must be a number, got {frame!r}") from None
     if codec not in CODECS:
         raise InputError(f"unknown cloud codec {codec!r}: expected one of {', '.join(CODECS)}")
     # every number by the limits table, and the output, before the stage is read
