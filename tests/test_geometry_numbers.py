@@ -415,13 +415,16 @@ def test_huge_frames_through_the_cli_and_frame_ranges(tmp_path, capsys):
     from pointsss.evaluate.render import parse_frames
 
     shot = _lit_plane(tmp_path, {})
+    # the CLI and frame ranges hold frames to the documented +-1e9 (pointsss.limits); the
+    # library's own exact-time-code rule (above) is the wider one
     code, _, err = run_cli(capsys, "bake", shot, "--frame", str(2**63 - 1), "--out", tmp_path / "cloud", "--quiet")
-    assert code == 2 and "lies beyond ±2^53" in err
-    with pytest.raises(InputError, match=r"frame range '9223372036854775807': frame 9223372036854775807 lies"):
+    assert code == 2 and "--frame" in err and "out of range" in err
+    with pytest.raises(InputError, match=r"frames '9223372036854775807': frame 9223372036854775807 is out of range"):
         parse_frames("9223372036854775807")
-    with pytest.raises(InputError, match="lies beyond"):
+    with pytest.raises(InputError, match="out of range"):
         parse_frames(f"1-{2**53 + 2}x{2**52}")
-    assert parse_frames(f"{2**53}") == [2**53]
+    assert parse_frames("1000000000") == [10**9]
+    assert not (tmp_path / "cloud").exists()
 
 
 def test_frame_labels_never_merge_two_frames():
