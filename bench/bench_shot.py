@@ -60,6 +60,7 @@ METERS_PER_UNIT = 0.01
 MARBLE_RADIUS = (1.0, 0.5, 0.25)
 MARBLE_SCALE = 0.16
 BOARD_SQUARE = 4.0
+TABLE_QUADS = 16
 #: the 32 pieces of a chess set, back rank first
 CHESS_SET = ["rook", "knight", "bishop", "queen", "king", "bishop", "knight", "rook"] + ["pawn"] * 8
 
@@ -170,12 +171,12 @@ def write_board_asset(path: Path) -> int:
     _marble, ebony = _materials(stage, "/Board")
     side = 8 * BOARD_SQUARE
     add_plane(stage, "/Board/Squares", side, 8, center=(0.0, 0.0, 0.01), material=ebony)
-    add_box(stage, "/Board/Frame", (side + 3.0, side + 3.0, 1.5), (0.0, 0.0, -0.75), subdivision_scheme=None,
-            material=ebony)
-    add_box(stage, "/Board/Table", (4 * side, 3 * side, 3.0), (0.0, 0.0, -3.0), subdivision_scheme=None,
-            material=ebony)
+    add_box(stage, "/Board/Frame", (side + 3.0, side + 3.0, 1.5), (0.0, 0.0, -0.75), material=ebony)
+    # a flat Catmull-Clark grid stays flat when refined: a subdivision occluder that looks like a table top
+    add_plane(stage, "/Board/Table", (4 * side, 3 * side), TABLE_QUADS, center=(0.0, 0.0, -1.5),
+              subdivision_scheme=None, material=ebony)
     stage.GetRootLayer().Save()
-    return 64 + 6 + 6
+    return 64 + 6 + TABLE_QUADS * TABLE_QUADS
 
 
 def _instance(stage, path: str, asset: Path, look: str, translate, rotate_z: float = 0.0):
@@ -278,7 +279,7 @@ def build_shot(directory: str | os.PathLike, *, kind: str = "chess", pieces: int
             info["sss_instances"] += protos[j][1] == "marble"
         info["instances"] += captured
         prototypes.update(protos)
-        target, distance = (0.0, 0.0, 3.0), 60.0
+        target, distance = (0.0, 2.0, 0.0), 80.0
     elif kind == "still-life":
         inst = UsdGeom.PointInstancer.Define(stage, "/World/Scatter")
         protos = [("candle", "marble"), ("pebble", "ebony")]

@@ -137,7 +137,13 @@ class RayScene:
         self._points = np.concatenate(pts) if pts else np.zeros((0, 3))
         self._tris = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
         self.n_triangles = int(self._tris.shape[0])
-        used = self._points[np.unique(self._tris)] if self.n_triangles else np.zeros((1, 3))
+        if self.n_triangles:
+            # a mask, not np.unique: the same vertices without sorting or hashing every corner of the shot
+            mask = np.zeros(len(self._points), bool)
+            mask[self._tris.ravel()] = True
+            used = self._points[mask]
+        else:
+            used = np.zeros((1, 3))
         lo, hi = used.min(axis=0), used.max(axis=0)
         self.origin = 0.5 * (lo + hi)  # float64 rebase centre
         self.extent = float((hi - lo).max())

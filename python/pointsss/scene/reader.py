@@ -123,7 +123,10 @@ class _LocalMesh:
                 corner = geo.smooth_corner_normals(self.points, tris, fn)
             else:
                 corner = geo.normalize(normals, np.repeat(geo.normalize(fn)[:, None, :], 3, axis=1))
-            self._similar = (tris, corner, int(np.count_nonzero(bad)))
+            # float32 and int32 as MeshInstance keeps them: every instance shares these arrays or
+            # transforms them without a conversion
+            corner = None if corner is None else corner.astype(np.float32)
+            self._similar = (tris.astype(np.int32), corner, int(np.count_nonzero(bad)))
         return self._similar
 
 
@@ -283,10 +286,13 @@ def _finish(local: _LocalMesh, m: np.ndarray):
         tris, corner, dropped = local.similar_parts()
         if corner is None:
             return points, tris, None, dropped
-        corner_n = geo.normalize((corner.reshape(-1, 3) @ a)).reshape(corner.shape)
-        if np.linalg.det(a) < 0.0:  # a mirror swaps front and back of the winding
+        # a / scale is orthogonal, so it keeps the unit corner normals unit: no renormalisation
+        det = float(np.linalg.det(a))
+        rotation = (a / (abs(det) ** (1.0 / 3.0))).astype(np.float32)
+        corner_n = (corner.reshape(-1, 3) @ rotation).reshape(corner.shape)
+        if det < 0.0:  # a mirror swaps front and back of the winding
             tris, corner_n = tris[:, [0, 2, 1]], corner_n[:, [0, 2, 1]]
-        return points, tris, corner_n.astype(np.float32), dropped
+        return points, tris, corner_n, dropped
     tris = local.triangles
     normals = local.normals
     if np.linalg.det(m[:3, :3]) < 0.0:  # a mirror swaps front and back of the winding
@@ -389,12 +395,26 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
         if material is None:
             why = "no material bound" if mat_path is None else f"material {mat_path} has no subsurface"
             skipped.append({"prim": path, "reason": f"{why}: occluder only", "occluder": True})
-        meshes.append(MeshInstance(prim_path=path, points=points, triangles=tris.astype(np.int32),
+        meshes.append(MeshInstance(prim_path=path, points=points, triangles=tris.astype(np.int32, copy=False),
                                    normals=normals, material=material, group=group or path,
                                    purpose=purpose, info=info))
 
     def scale_of(m) -> float:
         return float(abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)) or 1.0
+
+    # native instances of one prototype share its mesh: read and refine it once, not once per instance
+    shared: dict[tuple, _LocalMesh] = {}
+
+    def read_shared(prim, m) -> _LocalMesh:
+        scale = scale_of(m)
+        if not prim.IsInstanceProxy():
+            return _read_local_mesh(UsdGeom.Mesh(prim), tc, subdiv_level=subdiv_level, spacing=spacing, scale=scale)
+        # the refinement level follows the spacing in the mesh's own units, so that is part of the key
+        key = (str(prim.GetPrimInPrototype().GetPath()), None if spacing is None else float(spacing) / scale)
+        if key not in shared:
+            shared[key] = _read_local_mesh(UsdGeom.Mesh(prim), tc, subdiv_level=subdiv_level, spacing=spacing,
+                                           scale=scale)
+        return shared[key]
 
     it = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
     for prim in it:
@@ -419,8 +439,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             continue
         m = _m(xcache.GetLocalToWorldTransform(prim))
         try:
-            local = _read_local_mesh(UsdGeom.Mesh(prim), tc, subdiv_level=subdiv_level, spacing=spacing,
-                                     scale=scale_of(m))
+            local = read_shared(prim, m)
         except _Skip as e:
             skipped.append({"prim": path, "reason": str(e)})
             continue
