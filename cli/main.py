@@ -16,34 +16,66 @@ import sys
 import traceback
 from typing import Sequence
 
-# subcommand name -> module under pointsss.cli
+# subcommand name -> (module under pointsss.cli, its one-line help as the module registers it). Only the
+# subcommand a command line names is imported and registered, so that `pointsss --help` and every task
+# start without the other subcommands' imports; tests/test_bench_shot.py checks that these lines match.
 COMMANDS = {
-    "render": "render",
-    "bake": "bake",
-    "evaluate": "evaluate",
-    "assemble": "assemble",
-    "submit": "submit",
-    "serve": "serve",
-    "report": "report",
-    "study": "study",
-    "inspect": "inspect_cloud",
-    "export-points": "export_points",
+    "render": ("render", "render a shot's SSS on this machine: bake, every tile and assembly per frame"),
+    "bake": ("bake", "bake the irradiance point cloud of one frame"),
+    "evaluate": ("evaluate", "render the SSS of one frame tile from a baked cloud into an EXR"),
+    "assemble": ("assemble", "stitch tile EXRs into the frame EXR"),
+    "submit": ("submit", "write a farm job for a shot (Open Job Description or OpenCue), and optionally submit it"),
+    "serve": ("serve", "run the bake service or an evaluation worker as a gRPC server"),
+    "report": ("report", "per-shot table of samples, memory, disk and time (table, json, csv, md or html)"),
+    "study": ("study", "speed against error: sweep cloud density, disk on/off, disk_scale and max_solid_angle "
+                       "against a dense reference"),
+    "inspect": ("inspect_cloud", "print a cloud store's manifest, groups, bounds, bytes per attribute and integrity"),
+    "export-points": ("export_points", "write a UsdGeomPoints preview of a cloud (for usdview)"),
 }
 
 EXIT_INTERNAL = 70
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from pointsss import __version__
+class _VersionAction(argparse.Action):
+    """--version, reading the installed version only when asked (importlib.metadata is not free)."""
 
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS, **kwargs: object) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS,
+                         help="show the version and exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
+                 option_string: str | None = None) -> None:
+        from pointsss import __version__
+
+        print(f"pointsss {__version__}")
+        parser.exit()
+
+
+def _named_command(argv: Sequence[str]) -> str | None:
+    """The subcommand of a command line: its first argument that is not an option."""
+    for arg in argv:
+        if arg == "--":
+            return None
+        if not arg.startswith("-"):
+            return arg
+    return None
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The ``pointsss`` parser. With ``argv``, only the subcommand it names is imported and
+    registered in full (the others are listed by name and help line); without, every one is."""
     parser = argparse.ArgumentParser(
         prog="pointsss",
         description="Bake irradiance point clouds from USD shots and evaluate disk-corrected subsurface scattering per tile.",
     )
-    parser.add_argument("--version", action="version", version=f"pointsss {__version__}")
+    parser.add_argument("--version", action=_VersionAction)
     parser.add_argument("--debug", action="store_true", help="print tracebacks of unexpected errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, module in COMMANDS.items():
+    wanted = None if argv is None else _named_command(argv)
+    for name, (module, summary) in COMMANDS.items():
+        if argv is not None and name != wanted:
+            sub.add_parser(name, help=summary, add_help=False)
+            continue
         full = f"pointsss.cli.{module}"
         if importlib.util.find_spec(full) is None:
             continue
@@ -54,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     from pointsss.errors import PointsssError
 
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)

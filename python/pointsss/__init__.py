@@ -1,17 +1,29 @@
-"""pointsss: point-based subsurface scattering for render farms."""
+"""pointsss: point-based subsurface scattering for render farms.
 
-from importlib.metadata import PackageNotFoundError, version as _version
+The public names (DESIGN §4) are imported on first use (PEP 562), so that
+``import pointsss`` and a farm task that only checks its inputs do not pay
+for numpy, the numerical core, USD or Zarr before they need them.
+"""
 
-try:
-    __version__ = _version("pointsss")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0.0.0"
+from __future__ import annotations
 
-from pointsss.cloud.pointcloud import PointCloud
-from pointsss.integrator import Integrator, brute_force_exitance
-from pointsss.profiles import Burley, Dipole, profile_from_dict
-import pointsss.bake  # noqa: E402 - callable: pointsss.bake(...) runs pointsss.bake.bake(...)
-from pointsss.evaluate.render import assemble, evaluate_tile, render
+import importlib
+from typing import TYPE_CHECKING, Any
+
+# public name -> (module, attribute in it; None: the module itself)
+_LAZY: dict[str, tuple[str, str | None]] = {
+    "Burley": ("pointsss.profiles", "Burley"),
+    "Dipole": ("pointsss.profiles", "Dipole"),
+    "profile_from_dict": ("pointsss.profiles", "profile_from_dict"),
+    "Integrator": ("pointsss.integrator", "Integrator"),
+    "brute_force_exitance": ("pointsss.integrator", "brute_force_exitance"),
+    "PointCloud": ("pointsss.cloud.pointcloud", "PointCloud"),
+    # callable: pointsss.bake(...) runs pointsss.bake.bake(...)
+    "bake": ("pointsss.bake", None),
+    "evaluate_tile": ("pointsss.evaluate.render", "evaluate_tile"),
+    "assemble": ("pointsss.evaluate.render", "assemble"),
+    "render": ("pointsss.evaluate.render", "render"),
+}
 
 __all__ = [
     "__version__",
@@ -28,3 +40,38 @@ __all__ = [
     "assemble",
     "render",
 ]
+
+if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
+    import pointsss.bake as bake
+    from pointsss.cloud.pointcloud import PointCloud
+    from pointsss.evaluate.render import assemble, evaluate_tile, render
+    from pointsss.integrator import Integrator, brute_force_exitance
+    from pointsss.profiles import Burley, Dipole, profile_from_dict
+
+    __version__: str
+
+
+def _package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("pointsss")
+    except PackageNotFoundError:  # pragma: no cover - running from a source tree
+        return "0.0.0"
+
+
+def __getattr__(name: str) -> Any:
+    if name == "__version__":
+        value: Any = _package_version()
+    elif name in _LAZY:
+        module, attr = _LAZY[name]
+        mod = importlib.import_module(module)
+        value = mod if attr is None else getattr(mod, attr)
+    else:
+        raise AttributeError(f"module 'pointsss' has no attribute {name!r}")
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

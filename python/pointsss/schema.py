@@ -12,8 +12,6 @@ import json
 from importlib import resources
 from typing import Any
 
-import jsonschema
-
 from .errors import InputError
 
 # schema name -> file in schemas/
@@ -30,15 +28,28 @@ def load_schema(name: str) -> dict[str, Any]:
         raise InputError(f"unknown record schema {name!r}: expected one of {sorted(SCHEMA_FILES)}")
     text = resources.files("pointsss.schemas").joinpath(SCHEMA_FILES[name]).read_text()
     schema = json.loads(text)
-    jsonschema.Draft202012Validator.check_schema(schema)
+    _validator_class().check_schema(schema)
     return schema
+
+
+@functools.cache
+def _validator_class() -> Any:
+    # imported on first use: jsonschema (and referencing, rpds, attrs) cost a task ~0.1 s of start-up
+    import jsonschema
+
+    return jsonschema.Draft202012Validator
+
+
+@functools.cache
+def _validator(name: str) -> Any:
+    return _validator_class()(load_schema(name))
 
 
 def validate(record: Any, name: str, *, what: str = "record") -> None:
     """Raise InputError unless ``record`` conforms to schema ``name``."""
     if not isinstance(record, dict):
         raise InputError(f"{what} is not a JSON object (got {type(record).__name__})")
-    validator = jsonschema.Draft202012Validator(load_schema(name))
+    validator = _validator(name)
     errors = sorted(validator.iter_errors(record), key=lambda e: list(e.absolute_path))
     if errors:
         err = errors[0]

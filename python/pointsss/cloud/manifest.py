@@ -163,3 +163,48 @@ def load_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
     if rec["id"] != manifest_id(rec):
         raise CloudError(f"cloud manifest {p} does not match its id (edited or damaged): re-run the bake")
     return rec
+
+
+def store_file_problems(root: str | os.PathLike[str], files: dict[str, Any], only: Any = None) -> list[str]:
+    """The files of a store (manifest ``store.files``: relative path -> {"bytes", ...}) that are
+    missing or do not have their recorded size; ``only`` limits the check to those keys."""
+    problems = []
+    keys = files if only is None else [k for k in only if k in files]
+    for rel in keys:
+        want = files[rel]
+        p = Path(root) / rel
+        try:
+            size = p.stat().st_size
+        except FileNotFoundError:
+            problems.append(f"cloud chunk {rel} is missing")
+            continue
+        if size != want["bytes"]:
+            problems.append(f"cloud chunk {rel} is truncated or overwritten ({size} bytes, expected {want['bytes']})")
+    return problems
+
+
+def check_store_files(root: str | os.PathLike[str], manifest: dict[str, Any]) -> None:
+    """Raise CloudError naming the first missing or resized file of the store at ``root``."""
+    problems = store_file_problems(root, manifest["store"]["files"])
+    if problems:
+        f = float(manifest["frame"])
+        raise CloudError(f"{problems[0]}: re-run the bake for frame {int(f) if f.is_integer() else f'{f:g}'}")
+
+
+def load_manifest_if_sealed(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """``CLOUD/manifest.json`` without the schema check when its id still matches its content: the bake
+    validated it before sealing it with that id, so a task that only compares ids (a resumed farm task)
+    need not load jsonschema. Anything else (unreadable, not JSON, edited) gets load_manifest's checks
+    and its errors."""
+    p = Path(path)
+    p = p / MANIFEST_NAME if p.is_dir() else p
+    try:
+        if p.stat().st_size <= MAX_MANIFEST_BYTES:
+            rec = json.loads(p.read_bytes())
+            if (isinstance(rec, dict) and isinstance(rec.get("store", {}).get("files"), dict)
+                    and all(isinstance(f, dict) and isinstance(f.get("bytes"), int) for f in rec["store"]["files"].values())
+                    and rec.get("id") == manifest_id(rec)):
+                return rec
+    except (OSError, ValueError, TypeError, AttributeError, RecursionError):
+        pass
+    return load_manifest(path)

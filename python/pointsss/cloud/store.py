@@ -40,7 +40,7 @@ import numpy as np
 
 from ..atomic import atomic_directory
 from ..errors import CloudError, InputError, NotFoundError
-from .manifest import MANIFEST_NAME, finish_manifest, load_manifest
+from .manifest import MANIFEST_NAME, finish_manifest, load_manifest, store_file_problems
 
 CODECS = ("quantized", "lossless")
 COMPRESSORS = ("zstd", "lz4", "none")
@@ -488,19 +488,10 @@ class CloudStore:
     def _check_files(self, files: dict[str, Any], *, quick: bool, only: Iterable[str] | None = None) -> list[str]:
         """Missing or wrong-sized files (and, unless quick, wrong CRC32C); raise on the first when quick."""
         problems = []
-        keys = files if only is None else [k for k in only if k in files]
-        for rel in keys:
-            want = files[rel]
-            p = self.path / rel
-            try:
-                size = p.stat().st_size
-            except FileNotFoundError:
-                problems.append(f"cloud chunk {rel} is missing")
-                continue
-            if size != want["bytes"]:
-                problems.append(f"cloud chunk {rel} is truncated or overwritten ({size} bytes, expected {want['bytes']})")
-                continue
-            if not quick and _crc32c_file(p) != want["crc32c"]:
+        for rel in files if only is None else [k for k in only if k in files]:
+            wrong_size = store_file_problems(self.path, files, [rel])
+            problems += wrong_size
+            if not wrong_size and not quick and _crc32c_file(self.path / rel) != files[rel]["crc32c"]:
                 problems.append(f"cloud chunk {rel} failed its checksum")
         if quick and problems:
             raise CloudError(f"{problems[0]}: {self._rerun}")

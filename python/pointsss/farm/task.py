@@ -65,16 +65,21 @@ def _fingerprint(**parts: Any) -> str:
 
 class Layout:
     def __init__(self, out_dir: str, stage: str, frame: int) -> None:
-        from ..evaluate.render import frame_path
-
         self.out = Path(out_dir)
         self.frame = frame
+        self.stage = stage
         tag = f"{frame:04d}"
         self.cloud = self.out / "clouds" / tag
         self.tiles = self.out / "tiles" / tag
         self.stats = self.out / "stats" / tag
-        self.frame_exr = frame_path(self.out, stage, frame)
         self.tasks = self.out / "tasks"
+
+    @property
+    def frame_exr(self) -> Path:
+        # only the assembly needs it: importing the render module costs a bake or tile task start-up time
+        from ..evaluate.render import frame_path
+
+        return frame_path(self.out, self.stage, self.frame)
 
     def tile(self, i: int) -> Path:
         return self.tiles / f"tile.{i}.exr"
@@ -98,9 +103,13 @@ def _done(record: Path, fingerprint: str, outputs: Sequence[Path], extra: dict[s
 
 
 def _cloud_manifest_id(cloud: Path) -> str:
-    from ..cloud.store import open_cloud
+    """The id of the cloud's manifest, once the manifest is valid and every file it lists has its size:
+    the checks opening the store makes first, without loading Zarr and numpy."""
+    from ..cloud.manifest import check_store_files, load_manifest_if_sealed
 
-    return str(open_cloud(str(cloud)).manifest.get("id", ""))
+    manifest = load_manifest_if_sealed(cloud)
+    check_store_files(cloud, manifest)
+    return str(manifest.get("id", ""))
 
 
 def _cloud_manifest_id_or_none(cloud: Path) -> str | None:
@@ -111,10 +120,6 @@ def _cloud_manifest_id_or_none(cloud: Path) -> str | None:
 
 
 def run_bake(args: argparse.Namespace, settings: dict[str, Any]) -> str:
-    from ..bake import bake
-    from ..evaluate.render import _bake_kwargs
-    from ..stats.record import write_stats
-
     lay = Layout(args.out_dir, args.stage, args.frame)
     kw = {k: v for k, v in settings.items() if k in BAKE_SETTINGS}
     fp = _fingerprint(task="bake", stage=_stage_fingerprint(args.stage), frame=args.frame, settings=kw)
@@ -123,6 +128,11 @@ def run_bake(args: argparse.Namespace, settings: dict[str, Any]) -> str:
     if args.resume and _skip(record, fp, [lay.cloud, stats_path]) and \
             json.loads(record.read_text()).get("manifest_id") == _cloud_manifest_id_or_none(lay.cloud):
         return f"skipped bake of frame {args.frame}: {lay.cloud} is up to date"
+    # imported past the resume check: a skipped task loads neither numpy nor the core
+    from ..bake import bake
+    from ..evaluate.render import _bake_kwargs
+    from ..stats.record import write_stats
+
     lay.stats.mkdir(parents=True, exist_ok=True)
     result = bake(args.stage, args.frame, str(lay.cloud), **_bake_kwargs(bake, kw))
     write_stats(stats_path, dict(result.stats))
@@ -131,8 +141,6 @@ def run_bake(args: argparse.Namespace, settings: dict[str, Any]) -> str:
 
 
 def run_evaluate(args: argparse.Namespace, settings: dict[str, Any]) -> str:
-    from ..evaluate import evaluate_tile
-
     if args.tile is None:
         raise InputError("evaluate needs --tile")
     lay = Layout(args.out_dir, args.stage, args.frame)
@@ -145,6 +153,8 @@ def run_evaluate(args: argparse.Namespace, settings: dict[str, Any]) -> str:
     record = lay.record(f"evaluate.{args.frame:04d}.{args.tile}")
     if args.resume and _skip(record, fp, [out, stats_path]):
         return f"skipped tile {args.tile} of frame {args.frame}: {out} is up to date"
+    from ..evaluate import evaluate_tile
+
     lay.tiles.mkdir(parents=True, exist_ok=True)
     lay.stats.mkdir(parents=True, exist_ok=True)
     evaluate_tile(args.stage, args.frame, str(lay.cloud), args.tile, args.tiles, str(out),
@@ -205,7 +215,7 @@ def _bool(text: str) -> bool:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ..scene.camera import parse_tiles
+    from ..scene.tiling import parse_tiles
 
     p = argparse.ArgumentParser(prog="python -m pointsss.farm.task", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)

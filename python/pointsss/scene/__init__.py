@@ -5,13 +5,22 @@
     Scene.meshes / .sss_meshes / .skipped / .meters_per_unit / .up_axis / .time / .groups()
     MeshInstance (pointsss.scene.mesh), SSSMaterial (pointsss.scene.materials)
 
-The camera and render settings live in pointsss.scene.camera.
+The camera and render settings live in pointsss.scene.camera. The names are
+imported on first use, so that opening a stage (pxr only) does not load the
+mesh reader's numpy code, and ``pointsss.scene.camera`` does not load the reader.
 """
 
-from pointsss.scene.materials import SSSMaterial, read_sss_material
-from pointsss.scene.mesh import MeshInstance
-from pointsss.scene.reader import DEFAULT_PURPOSES, Scene, collect_meshes, load_scene
-from pointsss.scene.stage import apply_variants, composition_problems, open_stage
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_LAZY = {
+    "SSSMaterial": "materials", "read_sss_material": "materials",
+    "MeshInstance": "mesh",
+    "DEFAULT_PURPOSES": "reader", "Scene": "reader", "collect_meshes": "reader", "load_scene": "reader",
+    "apply_variants": "stage", "composition_problems": "stage", "open_stage": "stage",
+}
 
 __all__ = [
     "DEFAULT_PURPOSES",
@@ -25,3 +34,15 @@ __all__ = [
     "open_stage",
     "read_sss_material",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
