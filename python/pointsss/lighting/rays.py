@@ -26,6 +26,9 @@ RELATIVE_OFFSET = 2.0**-16
 # Embree's "no hit" distance when tfar is infinite.
 _EMBREE_FAR = np.float32(1e37)
 
+# Embree indexes vertices with 32-bit integers.
+_MAX_VERTICES = 2**31 - 1
+
 # Batches smaller than this run on the calling thread.
 _PARALLEL_MIN_RAYS = 1 << 15
 
@@ -129,13 +132,17 @@ class RayScene:
             if not np.isfinite(p).all():
                 bad = int(np.argmax(~np.isfinite(p).all(axis=1)))
                 raise InputError(f"mesh {i} ({m.prim_path}): points hold a non-finite value at index {bad}")
+            if vbase + p.shape[0] > _MAX_VERTICES:
+                raise InputError(f"the shot has more than {_MAX_VERTICES} vertices (at mesh {i}, {m.prim_path}): "
+                                 "more than one Embree scene can index; lower the subdivision level")
             pts.append(p)
-            tris.append(t + vbase)
+            # int32, as Embree takes them: half the memory of int64 on a shot of tens of millions of triangles
+            tris.append((t + vbase).astype(np.int32))
             vbase += p.shape[0]
             offs.append(offs[-1] + t.shape[0])
         self._tri_offsets = np.asarray(offs, dtype=np.int64)
         self._points = np.concatenate(pts) if pts else np.zeros((0, 3))
-        self._tris = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+        self._tris = np.concatenate(tris) if tris else np.zeros((0, 3), np.int32)
         self.n_triangles = int(self._tris.shape[0])
         if self.n_triangles:
             # a mask, not np.unique: the same vertices without sorting or hashing every corner of the shot
@@ -157,7 +164,7 @@ class RayScene:
         if self.n_triangles:
             self._embree = rtcore_scene.EmbreeScene(robust=True)
             verts = np.ascontiguousarray((self._points - self.origin).astype(np.float32))
-            TriangleMesh(self._embree, verts, np.ascontiguousarray(self._tris.astype(np.int32)))
+            TriangleMesh(self._embree, verts, np.ascontiguousarray(self._tris))
 
     # -- helpers -------------------------------------------------------------------------------
 
