@@ -92,6 +92,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2
+    from pointsss.stats.record import book_process_startup
+
+    book_process_startup()  # the tile or bake record this command writes shows its start-up as a phase
     try:
         code = args.func(args)
         return int(code or 0)

@@ -151,6 +151,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     from ..lighting import LightRig, RayScene
     from ..scene import DEFAULT_PURPOSES, load_scene, open_stage
     from ..stats import StatsRecorder
+    from ..stats.record import process_startup
     from ..usd_out.sidecar import write_sidecar
     from .sampling import sample_surface
 
@@ -177,6 +178,9 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
                                 "purposes": list(purposes), "chunk_size": int(chunk_size),
                                 "leaf_size": int(leaf_size)}
     rec = StatsRecorder("bake", stage_text, frame, settings=settings)
+    startup = process_startup()
+    if startup:
+        rec.timer.add("startup", *startup)
 
     report("scene", 0.0, f"opening {stage_text}")
     with rec.phase("scene"):

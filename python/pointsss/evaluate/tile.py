@@ -19,7 +19,7 @@ import numpy as np
 
 from ..errors import InputError, NotFoundError, OutputError, StaleCloudError
 from ..integrator import MAX_K
-from ..stats.record import StatsRecorder, peak_rss_bytes
+from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD, local_edge_correction
 from .exr import CHANNELS, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
@@ -233,6 +233,9 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                 "allow_stale_cloud": bool(allow_stale_cloud), "light_samples": light_samples,
                 "edge_samples": edge_samples if disk else 0, "edge_threshold": float(edge_threshold)}
     rec = StatsRecorder("tile", str(stage_path), float(frame), settings=settings)
+    startup = process_startup()
+    if startup:
+        rec.timer.add("startup", *startup)
 
     with rec.phase("store_read"):
         store = open_cloud(cloud_path)
@@ -267,11 +270,16 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     from ..lighting import LightRig, RayScene
 
     def build() -> tuple:
-        scene = load_scene(stage, time_code, **scene_kw)
-        return scene, LightRig.from_stage(stage, time_code), RayScene(scene.meshes)
+        with rec.phase("scene"):
+            scene = load_scene(stage, time_code, **scene_kw)
+            rig = LightRig.from_stage(stage, time_code)
+        # Embree's scene and its BVH (built now rather than by the first camera ray)
+        with rec.phase("ray_scene"):
+            ray_scene = RayScene(scene.meshes)
+            ray_scene.commit()
+        return scene, rig, ray_scene
 
-    with rec.phase("scene"):
-        scene, rig, ray_scene = SCENE_CACHE.get((digest, time_code, repr(sorted(scene_kw.items())), repr(variants)), build)
+    scene, rig, ray_scene = SCENE_CACHE.get((digest, time_code, repr(sorted(scene_kw.items())), repr(variants)), build)
     meshes = list(scene.meshes)
     report("camera_rays", 0, 1)
     with rec.phase("camera_rays"):

@@ -248,6 +248,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise InputError(f"--settings is not JSON: {err}") from err
         if not isinstance(settings, dict):
             raise InputError("--settings must be a JSON object")
+        from ..stats.record import book_process_startup
+
+        book_process_startup()
         message = RUNNERS[args.kind](args, settings)
     except PointsssError as err:
         print(f"{label}: error: {err}", file=sys.stderr, flush=True)

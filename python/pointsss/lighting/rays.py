@@ -166,6 +166,12 @@ class RayScene:
             verts = np.ascontiguousarray((self._points - self.origin).astype(np.float32))
             TriangleMesh(self._embree, verts, np.ascontiguousarray(self._tris))
 
+    def commit(self) -> None:
+        """Build Embree's BVH now; otherwise the first query builds it."""
+        if self._embree is not None:
+            empty = np.zeros((0, 3), np.float32)
+            self._embree.run(empty, empty, query="OCCLUDED")
+
     # -- helpers -------------------------------------------------------------------------------
 
     def offset_origins(self, points: Any, normals: Any) -> np.ndarray:

@@ -39,6 +39,34 @@ def peak_rss_bytes() -> int:
     return int(kib) * (1 if sys.platform == "darwin" else 1024)
 
 
+_startup_booked = False
+
+
+def book_process_startup() -> None:
+    """Called by a command-line entry point (the ``pointsss`` command, a farm task): the next
+    record that asks for process_startup() gets this process's start-up time as a phase."""
+    global _startup_booked
+    _startup_booked = True
+
+
+def process_startup() -> tuple[float, float] | None:
+    """(wall, CPU) seconds from this process's start until now (interpreter start,
+    imports, argument parsing: what a task costs before its work begins), once
+    after book_process_startup(); None otherwise, so that a long-lived process
+    (a service, a render pool worker) books no start-up into its tiles."""
+    global _startup_booked
+    if not _startup_booked:
+        return None
+    _startup_booked = False
+    try:
+        import psutil
+
+        wall = max(0.0, time.time() - psutil.Process().create_time())
+    except Exception:  # noqa: BLE001 - no process table: no start-up phase
+        return None
+    return wall, time.process_time()
+
+
 def versions() -> dict[str, str]:
     from importlib.metadata import PackageNotFoundError, version
 
