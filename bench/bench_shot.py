@@ -279,7 +279,7 @@ def build_shot(directory: str | os.PathLike, *, kind: str = "chess", pieces: int
             info["sss_instances"] += protos[j][1] == "marble"
         info["instances"] += captured
         prototypes.update(protos)
-        target, distance = (0.0, 2.0, 0.0), 80.0
+        target, distance = (0.0, 2.0, 0.0), 66.0
     elif kind == "still-life":
         inst = UsdGeom.PointInstancer.Define(stage, "/World/Scatter")
         protos = [("candle", "marble"), ("pebble", "ebony")]
