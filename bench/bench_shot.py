@@ -375,7 +375,7 @@ def print_run(run: dict[str, Any]) -> None:
         for k in sorted(phases, key=lambda p: -phases[p]):
             print(f"| {k} | {phases[k]:.2f} | {walls[k]:.2f} | {100 * phases[k] / proc['cpu_s']:.0f} |")
         rest = proc["cpu_s"] - counted
-        print(f"| outside every phase (start-up, imports, set-up, record) | {rest:.2f} | | "
+        print(f"| outside every phase (set-up between phases, record writing) | {rest:.2f} | | "
               f"{100 * rest / proc['cpu_s']:.0f} |")
     tile = run["tile_rec"]
     n = int(tile["counts"]["shading_points"])
