@@ -53,7 +53,7 @@ def open_stage(path: str | os.PathLike, variants: dict[str, str] | None = None, 
     target = _resolve(path)
     from pxr import Sdf
 
-    already = {layer.identifier for layer in Sdf.Layer.GetLoadedLayers()}
+    already = _loaded_layer_identifiers()
     try:
         stage = Usd.Stage.Open(target, Usd.Stage.LoadAll)
         _refresh_layers(stage, already)
@@ -85,6 +85,20 @@ def composition_problems(stage) -> list[tuple[str, str]]:
         kind = str(getattr(err, "errorType", ""))
         missing = kind.endswith(("InvalidAssetPath", "InvalidSublayerPath", "MutedAssetPath"))
         out.append(("missing asset" if missing else "composition", " ".join(str(err).split())))
+    return out
+
+
+def _loaded_layer_identifiers() -> set[str]:
+    """Identifiers of the layers in memory now. A layer released while the list is
+    built comes back as an expired handle, whose attributes raise: it is left out."""
+    from pxr import Sdf
+
+    out = set()
+    for layer in Sdf.Layer.GetLoadedLayers():
+        try:
+            out.add(layer.identifier)
+        except Exception:  # noqa: BLE001 - Boost.Python raises its own ArgumentError on an expired handle
+            continue
     return out
 
 
