@@ -8,6 +8,7 @@ from typing import Any, Iterator
 import grpc
 
 from pointsss.errors import InputError
+from pointsss.outputs import check_cloud_path
 
 from .._rpc import bake_pb2, bake_pb2_grpc, common_pb2
 from .._work import Job, accepts, filter_kwargs
@@ -45,6 +46,7 @@ class BakeServicer(bake_pb2_grpc.BakeServiceServicer):
         try:
             stage = self.roots.resolve(request.stage_uri, "stage")
             out = self.roots.resolve(request.cloud_uri, "cloud")
+            check_cloud_path(out, stage, roots=self.roots.roots)
             bake = bake_function()
             kwargs = filter_kwargs(bake, _settings(request))
             job = Job(context, f"bake of {request.stage_uri} frame {request.frame:g}")

@@ -145,10 +145,12 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     error with ``strict_geometry``. Returns a BakeResult.
     """
     from .. import __version__
+    from ..atomic import check_output
     from ..cloud import PointCloud
     from ..cloud.manifest import new_manifest, stage_hash, stage_layers
     from ..cloud.store import CODECS, write_cloud
     from ..lighting import LightRig, RayScene
+    from ..outputs import CLOUD, check_cloud_path, stage_files
     from ..scene import DEFAULT_PURPOSES, load_scene, open_stage
     from ..stats import StatsRecorder
     from ..usd_out.sidecar import write_sidecar
@@ -170,6 +172,9 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     seed = int(seed)
     out = Path(out)
     stage_text = os.fspath(stage_path)
+    # the output rule, before any work: the cloud may replace only an earlier cloud, never the shot
+    check_cloud_path(out, stage_text)
+    check_output(out, CLOUD)
     purposes = tuple(purposes) if purposes else DEFAULT_PURPOSES
     settings: dict[str, Any] = {"seed": seed, "codec": codec, "light_samples": light_samples,
                                 "strict_geometry": bool(strict_geometry),
@@ -181,6 +186,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     report("scene", 0.0, f"opening {stage_text}")
     with rec.phase("scene"):
         stage = open_stage(stage_text, variants=variants)
+        check_cloud_path(out, stage_text, layers=stage_files(stage))
         warnings = _check_frame(stage, frame)
         time_code = frame
         # subdivision follows the requested spacing when one is given; with samples per mfp the

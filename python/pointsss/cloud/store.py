@@ -40,6 +40,7 @@ import numpy as np
 
 from ..atomic import atomic_directory
 from ..errors import CloudError, InputError, NotFoundError
+from ..outputs import CLOUD
 from .manifest import MANIFEST_NAME, finish_manifest, load_manifest
 
 CODECS = ("quantized", "lossless")
@@ -359,7 +360,7 @@ def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, An
     store_info: dict[str, Any] = {"format": "zarr3", "codec": codec, "compressor": compressor,
                                   "chunks_per_shard": int(chunks_per_shard), "arrays": {}, "files": {},
                                   "bytes_on_disk": 0}
-    with atomic_directory(out) as tmp:
+    with atomic_directory(out, ours=CLOUD) as tmp:
         root = zarr.open_group(str(tmp), mode="w", zarr_format=3,
                                attributes={"pointsss": {"schema": "PointCloud.1", "codec": codec}})
         small = {"origin": origin, "meta": np.asarray(arrays["meta"], np.int64).reshape(-1)[:4],

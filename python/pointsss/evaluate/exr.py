@@ -18,6 +18,7 @@ import numpy as np
 
 from ..atomic import atomic_file
 from ..errors import CloudError, InputError, NotFoundError, OutputError
+from ..outputs import EXR
 
 #: Channel names in the order pointsss writes them: RGBA radiance, then AOV layers.
 CHANNELS = (
@@ -95,9 +96,7 @@ def write_exr(path: str | os.PathLike[str], channels: dict[str, np.ndarray], dat
         else:
             header[k] = str(value)
     target = Path(path)
-    if target.is_dir():
-        raise OutputError(f"cannot write {target}: it is a directory")
-    with atomic_file(target, suffix=".exr") as tmp:
+    with atomic_file(target, suffix=".exr", ours=EXR) as tmp:
         try:
             with OpenEXR.File(header, planes) as f:
                 f.write(str(tmp))

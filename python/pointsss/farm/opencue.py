@@ -21,6 +21,7 @@ from typing import Any
 
 from ..atomic import write_bytes_atomic
 from ..errors import OutputError
+from ..outputs import JOB
 from .job import JobSpec
 
 XML_NAME = "job.xml"
@@ -68,7 +69,7 @@ def write_job(spec: JobSpec, job_dir: str | os.PathLike[str]) -> dict[str, Path]
     out = Path(os.path.abspath(os.fspath(job_dir)))
     xml = serialize(spec)
     path = out / XML_NAME
-    write_bytes_atomic(path, xml.encode())
+    write_bytes_atomic(path, xml.encode(), ours=JOB)
     return {"xml": path}
 
 

@@ -27,6 +27,7 @@ import yaml
 
 from ..atomic import write_bytes_atomic
 from ..errors import InputError, OutputError
+from ..outputs import JOB
 from .job import JobSpec, task_argv
 
 SPEC_VERSION = "jobtemplate-2023-09"
@@ -135,10 +136,10 @@ def write_job(spec: JobSpec, job_dir: str | os.PathLike[str]) -> dict[str, Path]
     text = header + yaml.safe_dump(template(spec, out), sort_keys=False, width=120)
     values = parameter_values(spec)
     paths = {"template": out / TEMPLATE_NAME, "params": out / PARAMS_NAME, "bundle_params": out / BUNDLE_PARAMS_NAME}
-    write_bytes_atomic(paths["template"], text.encode())
-    write_bytes_atomic(paths["params"], (json.dumps(values, indent=2) + "\n").encode())
+    write_bytes_atomic(paths["template"], text.encode(), ours=JOB)
+    write_bytes_atomic(paths["params"], (json.dumps(values, indent=2) + "\n").encode(), ours=JOB)
     bundle = {"parameterValues": [{"name": k, "value": v} for k, v in values.items()]}
-    write_bytes_atomic(paths["bundle_params"], yaml.safe_dump(bundle, sort_keys=False).encode())
+    write_bytes_atomic(paths["bundle_params"], yaml.safe_dump(bundle, sort_keys=False).encode(), ours=JOB)
     return paths
 
 

@@ -29,6 +29,7 @@ from typing import Any, Callable, Sequence
 
 from ..atomic import write_bytes_atomic
 from ..errors import InputError, PointsssError
+from ..outputs import TASK_RECORD
 from .job import BAKE_SETTINGS, TILE_SETTINGS
 
 EXIT_INTERNAL = 70
@@ -94,7 +95,7 @@ def _skip(record: Path, fingerprint: str, outputs: Sequence[Path]) -> bool:
 
 def _done(record: Path, fingerprint: str, outputs: Sequence[Path], extra: dict[str, Any] | None = None) -> None:
     body = {"fingerprint": fingerprint, "outputs": [str(p) for p in outputs], **(extra or {})}
-    write_bytes_atomic(record, (json.dumps(body, indent=2, sort_keys=True) + "\n").encode())
+    write_bytes_atomic(record, (json.dumps(body, indent=2, sort_keys=True) + "\n").encode(), ours=TASK_RECORD)
 
 
 def _cloud_manifest_id(cloud: Path) -> str:

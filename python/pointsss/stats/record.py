@@ -18,6 +18,7 @@ from typing import Any, Iterator
 
 from ..atomic import write_bytes_atomic
 from ..errors import CloudError, InputError, NotFoundError
+from ..outputs import STATS
 from ..schema import validate
 
 
@@ -136,7 +137,7 @@ def _jsonable(value: Any) -> Any:
 
 def write_stats(path: str | os.PathLike[str], record: dict[str, Any]) -> None:
     validate(record, "Stats", what=f"stats record for {path}")
-    write_bytes_atomic(path, (json.dumps(record, indent=2, sort_keys=True) + "\n").encode())
+    write_bytes_atomic(path, (json.dumps(record, indent=2, sort_keys=True) + "\n").encode(), ours=STATS)
 
 
 def load_stats(path: str | os.PathLike[str]) -> dict[str, Any]:

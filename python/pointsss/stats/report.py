@@ -37,6 +37,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from ..atomic import TMP_PREFIX, write_bytes_atomic
 from ..errors import CloudError, InputError, NotFoundError
+from ..outputs import REPORT
 from .record import load_stats
 
 REPORT_SCHEMA = "Report.1"
@@ -491,7 +492,7 @@ def _versions(records: list[tuple[Path, dict[str, Any]]]) -> dict[str, str]:
 def save_report_json(report: dict[str, Any], root: str | os.PathLike[str]) -> Path:
     """Write ``root``/report.json (atomically): the baseline of the next run's comparison."""
     path = Path(root) / REPORT_JSON
-    write_bytes_atomic(path, (json.dumps(report, indent=2, sort_keys=True) + "\n").encode())
+    write_bytes_atomic(path, (json.dumps(report, indent=2, sort_keys=True) + "\n").encode(), ours=REPORT)
     return path
 
 
@@ -962,7 +963,7 @@ def write_report(root: str | os.PathLike[str], fmt: str = "table", output: str |
         sections = [study_html_section(rec, path.parent) for path, rec in find_study_records(base)]
         text = render_html(report, base, extra_sections=sections)
         target = Path(output) if output else base / REPORT_HTML
-        write_bytes_atomic(target, text.encode("utf-8"))
+        write_bytes_atomic(target, text.encode("utf-8"), ours=REPORT)
         print(f"wrote {target}", file=out)
     else:
         renderers: dict[str, Callable[[dict[str, Any]], str]] = {"json": render_json, "csv": render_csv, "md": render_md}
@@ -976,7 +977,7 @@ def write_report(root: str | os.PathLike[str], fmt: str = "table", output: str |
         else:
             text = renderers[fmt](report)
         if output:
-            write_bytes_atomic(output, text.encode("utf-8"))
+            write_bytes_atomic(output, text.encode("utf-8"), ours=REPORT)
         elif fmt != "table":
             out.write(text)
     if save:

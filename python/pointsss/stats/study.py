@@ -46,6 +46,7 @@ import numpy as np
 
 from ..atomic import write_bytes_atomic
 from ..errors import InputError, NotFoundError
+from ..outputs import STUDY
 from ..schema import validate
 from .report import exposure_for, fmt_number, png_base64, read_exr_channels, tone_map
 
@@ -386,8 +387,8 @@ def run_study(stage_path: str | os.PathLike[str], frame: float, out_dir: str | o
         "versions": versions(),
     }
     validate(record, "Study", what="study record")
-    write_bytes_atomic(out / STUDY_JSON, (json.dumps(record, indent=2, sort_keys=True) + "\n").encode())
-    write_bytes_atomic(out / STUDY_HTML, render_study_html(record, out).encode("utf-8"))
+    write_bytes_atomic(out / STUDY_JSON, (json.dumps(record, indent=2, sort_keys=True) + "\n").encode(), ours=STUDY)
+    write_bytes_atomic(out / STUDY_HTML, render_study_html(record, out).encode("utf-8"), ours=STUDY)
     return record
 
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..atomic import atomic_file
 from ..errors import InputError
+from ..outputs import PREVIEW
 
 COLOR_MODES = ("tonemapped", "raw")
 # Rec. 709 luminance weights
@@ -142,7 +143,7 @@ def export_points(cloud_path: str | os.PathLike[str], out: str | os.PathLike[str
     prim.SetCustomDataByKey("pointsss:manifestId", store.manifest["id"])
     prim.SetCustomDataByKey("pointsss:displayColor", color)
     prim.SetCustomDataByKey("pointsss:voxel", float(d["voxel"]))
-    with atomic_file(out, suffix=out.suffix) as tmp:
+    with atomic_file(out, suffix=out.suffix, ours=PREVIEW) as tmp:
         if not layer.Export(str(tmp)):
             raise InputError(f"USD could not write the preview {out}")
     return {"path": str(out), "points": n, "source_points": int(len(arrays["area"])), "voxel": d["voxel"],

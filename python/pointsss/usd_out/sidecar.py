@@ -27,6 +27,7 @@ from typing import Any
 
 from ..atomic import write_bytes_atomic
 from ..errors import CloudError, NotFoundError
+from ..outputs import SIDECAR
 
 SIDECAR_NAME = "pointsss.usda"
 PRIM_PATH = "/PointsssBake"
@@ -85,7 +86,7 @@ def sidecar_text(manifest: dict[str, Any]) -> str:
 def write_sidecar(cloud_dir: str | os.PathLike[str], manifest: dict[str, Any]) -> Path:
     """Write ``CLOUD/pointsss.usda`` atomically; returns its path."""
     path = Path(cloud_dir) / SIDECAR_NAME
-    write_bytes_atomic(path, sidecar_text(manifest).encode())
+    write_bytes_atomic(path, sidecar_text(manifest).encode(), ours=SIDECAR)
     return path
 
 
