@@ -100,7 +100,7 @@ def check_output(path: str | os.PathLike[str], ours: Ours | None) -> bool:
     if ours.kind == "dir" and not is_dir:
         raise _refuse(p, f"it is a file, not {ours.description}")
     if ours.kind == "file" and not stat.S_ISREG(st.st_mode):
-        raise _refuse(p, f"it is {'a folder' if is_dir else 'not a regular file'}, not {ours.description}")
+        raise _refuse(p, f"it is {'a directory' if is_dir else 'not a regular file'}, not {ours.description}")
     if ours.kind == "dir" and _is_empty_dir(p):
         return True
     try:
@@ -315,7 +315,8 @@ def _swap_directory(tmp: Path, final: Path) -> None:
                               f"as {old}; rename it to {final.name}") from err
         raise
     _fsync_dir(parent)
-    shutil.rmtree(old, ignore_errors=True)  # what is left is dead once this process ends: a later write removes it
+    with contextlib.suppress(OSError):  # the new one is in place; what is left is removed by a later write
+        shutil.rmtree(old)
 
 
 @contextlib.contextmanager

@@ -164,7 +164,7 @@ def is_preview(path: str | os.PathLike[str]) -> bool:
     return _usd_layer_has(Path(path), "/PointsssPreview")
 
 
-CLOUD = Ours("a pointsss cloud store (a folder with a PointCloud.1 manifest.json)", is_cloud_store, "dir")
+CLOUD = Ours("a pointsss cloud store (a directory with a PointCloud.1 manifest.json)", is_cloud_store, "dir")
 EXR = Ours("an EXR written by pointsss (one with pointsss: header attributes)", is_pointsss_exr)
 STATS = Ours("a pointsss Stats.1 record", is_stats_record)
 REPORT = Ours("a pointsss report", is_report_file)
@@ -205,6 +205,14 @@ def check_cloud_path(cloud: str | os.PathLike[str], stage: str | os.PathLike[str
     real = _real(cloud)
     if real == Path(real.anchor):
         raise OutputError(f"cloud path {cloud} is the filesystem root: choose a folder of its own for the cloud")
+    for root in roots:
+        r = _real(root)
+        if r == real:
+            raise OutputError(f"cloud path {cloud} is the root {r} of this service: writing the cloud there would "
+                              "replace everything under it; choose a folder inside the root")
+        if _within(r, real):
+            raise OutputError(f"cloud path {cloud} holds the root {r} of this service: writing the cloud there "
+                              "would replace everything under it; choose a folder inside the root")
     shot = []
     if stage is not None and "://" not in os.fspath(stage) and os.path.isfile(stage):
         shot.append((os.fspath(stage), _real(stage)))
@@ -214,12 +222,4 @@ def check_cloud_path(cloud: str | os.PathLike[str], stage: str | os.PathLike[str
             which = "is" if path == real else "holds"
             raise OutputError(f"cloud path {cloud} {which} the stage file {given}: writing the cloud there would "
                               "replace the shot; choose a cloud folder outside the stage's files")
-    for root in roots:
-        r = _real(root)
-        if r == real:
-            raise OutputError(f"cloud path {cloud} is the root {r} of this service: writing the cloud there would "
-                              "replace everything under it; choose a folder inside the root")
-        if _within(r, real):
-            raise OutputError(f"cloud path {cloud} holds the root {r} of this service: writing the cloud there "
-                              "would replace everything under it; choose a folder inside the root")
     return real

@@ -25,7 +25,7 @@ from typing import Any
 
 import yaml
 
-from ..atomic import write_bytes_atomic
+from ..atomic import check_output, write_bytes_atomic
 from ..errors import InputError, OutputError
 from ..outputs import JOB
 from .job import JobSpec, task_argv
@@ -136,6 +136,8 @@ def write_job(spec: JobSpec, job_dir: str | os.PathLike[str]) -> dict[str, Path]
     text = header + yaml.safe_dump(template(spec, out), sort_keys=False, width=120)
     values = parameter_values(spec)
     paths = {"template": out / TEMPLATE_NAME, "params": out / PARAMS_NAME, "bundle_params": out / BUNDLE_PARAMS_NAME}
+    for path in paths.values():  # all three are checked before any is written
+        check_output(path, JOB)
     write_bytes_atomic(paths["template"], text.encode(), ours=JOB)
     write_bytes_atomic(paths["params"], (json.dumps(values, indent=2) + "\n").encode(), ours=JOB)
     bundle = {"parameterValues": [{"name": k, "value": v} for k, v in values.items()]}
