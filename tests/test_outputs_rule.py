@@ -426,12 +426,14 @@ FS_STEPS = ("mkdir", "open", "fsync", "rename", "replace", "chmod")
 class Faults:
     """Stand-ins for the os and shutil modules of pointsss.atomic that fail the n-th filesystem step."""
 
-    def __init__(self, fail_at: int | None = None) -> None:
+    def __init__(self, fail_at: int | None = None, *, flush: bool = True) -> None:
+        """``flush=False``: fsync is recorded but the disk is not flushed (a sweep of hundreds of replaces)."""
         self.fail_at, self.calls, self.events = fail_at, 0, []
         self.os = types.SimpleNamespace(**{k: getattr(os, k) for k in dir(os) if not k.startswith("__")})
         self.shutil = types.SimpleNamespace(rmtree=self._step("rmtree", __import__("shutil").rmtree))
         for name in FS_STEPS:
-            setattr(self.os, name, self._step(name, getattr(os, name)))
+            real = getattr(os, name) if flush or name != "fsync" else (lambda fd: None)
+            setattr(self.os, name, self._step(name, real))
         self.os.path = os.path
 
     def _step(self, name, real):
@@ -451,39 +453,61 @@ class Faults:
         monkeypatch.setattr(atomic, "shutil", self.shutil)
 
 
-def test_a_fault_at_any_step_of_a_store_replace_leaves_the_old_store_whole(tmp_path, monkeypatch):
-    template = tmp_path / "template"
-    st.write_cloud(template, small_cloud(seed=2), new_manifest(frame=1), chunks_per_shard=64)
-    final = tmp_path / "work" / "cloud"
-    st.write_cloud(final, small_cloud(seed=1), new_manifest(frame=1), chunks_per_shard=64)
-    old = snapshot(final)
-    new = snapshot(template)
+def _replace_store(final: Path, template: Path, faults: Faults, monkeypatch) -> None:
     import shutil
 
-    failures = 0
-    for i in range(10_000):
-        faults = Faults(fail_at=i)
-        with monkeypatch.context() as m:
-            faults.install(m)
-            try:
-                with atomic_directory(final, ours=CLOUD) as tmp:
-                    shutil.copytree(template, tmp, dirs_exist_ok=True)
-            except OutputError:
-                failures += 1
-                assert snapshot(final) == old, f"old store damaged by a fault at step {i}: {faults.events[-1]}"
-                continue
-        if faults.calls <= i:  # no step left to fail: the replace went through
-            break
+    with monkeypatch.context() as m:
+        faults.install(m)
+        with atomic_directory(final, ours=CLOUD) as tmp:
+            shutil.copytree(template, tmp, dirs_exist_ok=True)
+
+
+def test_a_fault_at_any_step_of_a_store_replace_leaves_the_old_store_whole(tmp_path, monkeypatch):
+    import shutil
+
+    template, baked_before = tmp_path / "template", tmp_path / "before"
+    st.write_cloud(template, small_cloud(seed=2), new_manifest(frame=1), chunks_per_shard=64)
+    st.write_cloud(baked_before, small_cloud(seed=1), new_manifest(frame=1), chunks_per_shard=64)
+    final = tmp_path / "work" / "cloud"
+    shutil.copytree(baked_before, final)
+    old, new = snapshot(final), snapshot(template)
+
+    def restore() -> None:
+        shutil.rmtree(final)
+        shutil.copytree(baked_before, final)
+        for name in temps(final.parent):  # an old store whose removal was the failed step
+            shutil.rmtree(final.parent / name)
+
+    # the steps of one replace, in order; syncing the store's files is one step per file and folder, of
+    # which the first and last few are failed (each of them alike: an fsync of something inside the temporary)
+    probe = Faults(flush=False)
+    _replace_store(final, template, probe, monkeypatch)
+    restore()
+    tmp = next(Path(e[1][0]) for e in probe.events if e[0] == "mkdir")
+    inside = [n for n, e in enumerate(probe.events)
+              if e[0] in ("open", "fsync") and Path(e[1] if e[0] == "fsync" else e[1][0]).is_relative_to(tmp)
+              and Path(e[1] if e[0] == "fsync" else e[1][0]) != tmp]
+    assert len(inside) > 100  # every file and folder of the store is synced
+    steps = [n for n in range(len(probe.events)) if n not in inside[4:-4]]
+    assert {e[0] for e in probe.events} >= {"mkdir", "open", "fsync", "rename", "rmtree"}
+
+    failed = []
+    for i in steps:
+        faults = Faults(fail_at=i, flush=False)
+        try:
+            _replace_store(final, template, faults, monkeypatch)
+        except OutputError:
+            failed.append(probe.events[i][0])
+            assert snapshot(final) == old, f"old store damaged by a fault at step {i}: {probe.events[i]}"
+            assert temps(final.parent) == [], i
+            continue
         # a fault after the swap (the parent's fsync, removing the old store) is no failure
-        assert snapshot(final) == new, f"step {i}: {faults.events[-1]}"
-        st.write_cloud(final, small_cloud(seed=1), new_manifest(frame=1), chunks_per_shard=64)
-        old = snapshot(final)
-    else:
-        pytest.fail("the replace never ran out of steps")
-    assert failures > 50  # every file and folder of the store is synced: each is a step
+        assert snapshot(final) == new, f"step {i}: {probe.events[i]}"
+        assert all("-old-" in name for name in temps(final.parent))
+        restore()
+    assert {"mkdir", "open", "fsync", "rename"} <= set(failed)
+    _replace_store(final, template, Faults(), monkeypatch)
     assert snapshot(final) == new and st.open_cloud(final).check() == []
-    # all a fault can leave is an old store whose removal failed after the swap (a later process removes it)
-    assert all("-old-" in name for name in temps(final.parent))
 
 
 @pytest.mark.parametrize("step", ["rename", "rmtree", "fsync"])
@@ -545,7 +569,7 @@ def test_a_fault_at_any_step_of_a_file_replace_leaves_the_old_file(tmp_path, mon
         write(path, {})
         old = path.read_bytes()
         for i in range(1000):
-            faults = Faults(fail_at=i)
+            faults = Faults(fail_at=i, flush=False)
             with monkeypatch.context() as m:
                 faults.install(m)
                 try:
