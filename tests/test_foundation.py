@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from pointsss.atomic import TMP_PREFIX, atomic_directory, atomic_file
+from pointsss.atomic import TMP_PREFIX, Ours, atomic_directory, atomic_file
 from pointsss.errors import InputError
 from pointsss.schema import validate
 from pointsss.stats import StatsRecorder, load_stats, write_stats
@@ -27,10 +27,11 @@ def test_atomic_file_leaves_nothing_on_failure(tmp_path: Path) -> None:
 
 def test_atomic_directory_replaces_only_when_complete(tmp_path: Path) -> None:
     target = tmp_path / "store"
-    with atomic_directory(target) as tmp:
+    ours = Ours("a test store", lambda p: (p / "a").is_file(), "dir")
+    with atomic_directory(target, ours=ours) as tmp:
         (tmp / "a").write_text("1")
     with pytest.raises(RuntimeError):
-        with atomic_directory(target) as tmp:
+        with atomic_directory(target, ours=ours) as tmp:
             (tmp / "a").write_text("2")
             raise RuntimeError("killed")
     assert (target / "a").read_text() == "1"
