@@ -428,7 +428,9 @@ class Faults:
 
     def __init__(self, fail_at: int | None = None, *, flush: bool = True) -> None:
         """``flush=False``: fsync is recorded but the disk is not flushed (a sweep of hundreds of replaces)."""
-        self.fail_at, self.calls, self.events = fail_at, 0, []
+        import threading
+
+        self.fail_at, self.calls, self.events, self._lock = fail_at, 0, [], threading.Lock()
         self.os = types.SimpleNamespace(**{k: getattr(os, k) for k in dir(os) if not k.startswith("__")})
         self.shutil = types.SimpleNamespace(rmtree=self._step("rmtree", __import__("shutil").rmtree))
         for name in FS_STEPS:
@@ -438,7 +440,8 @@ class Faults:
 
     def _step(self, name, real):
         def call(*args, **kwargs):
-            n, self.calls = self.calls, self.calls + 1
+            with self._lock:  # a store's files are synced from several threads
+                n, self.calls = self.calls, self.calls + 1
             if n == self.fail_at:
                 self.events.append((name, "FAILED", args))
                 raise OSError(5, f"injected fault at {name}")
