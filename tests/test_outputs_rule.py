@@ -440,15 +440,13 @@ class Faults:
 
     def _step(self, name, real):
         def call(*args, **kwargs):
-            with self._lock:  # a store's files are synced from several threads
-                n, self.calls = self.calls, self.calls + 1
-            if n == self.fail_at:
-                self.events.append((name, "FAILED", args))
-                raise OSError(5, f"injected fault at {name}")
-            out = real(*args, **kwargs)
             where = os.readlink(f"/proc/self/fd/{args[0]}") if name == "fsync" else (args[:2] if args else ())
-            self.events.append((name, where, out))
-            return out
+            with self._lock:  # a store's files are synced from several threads: events[n] is call n
+                n, self.calls = self.calls, self.calls + 1
+                self.events.append((name, where))
+            if n == self.fail_at:
+                raise OSError(5, f"injected fault at {name}")
+            return real(*args, **kwargs)
         return call
 
     def install(self, monkeypatch) -> None:
@@ -514,7 +512,7 @@ def test_a_fault_at_any_step_of_a_store_replace_leaves_the_old_store_whole(tmp_p
 
 
 @pytest.mark.parametrize("step", ["rename", "rmtree", "fsync"])
-def test_a_fault_during_a_real_bake_replace_keeps_the_baked_store(step, tmp_path, monkeypatch):
+def test_a_fault_during_a_real_store_write_keeps_the_earlier_store(step, tmp_path, monkeypatch):
     final = tmp_path / "cloud"
     st.write_cloud(final, small_cloud(seed=1), new_manifest(frame=1), chunks_per_shard=64)
     old = snapshot(final)
@@ -525,7 +523,7 @@ def test_a_fault_during_a_real_bake_replace_keeps_the_baked_store(step, tmp_path
     with monkeypatch.context() as m:
         probe.install(m)
         st.write_cloud(tmp_path / "probe", small_cloud(seed=3), new_manifest(frame=1), chunks_per_shard=64)
-    index = [n for n, (name, *_rest) in enumerate(probe.events) if name == step]
+    index = [n for n, (name, _where) in enumerate(probe.events) if name == step]
     fail_at = index[-1] if step == "rmtree" else index[0]
     faults = Faults(fail_at=fail_at)
     with monkeypatch.context() as m:
