@@ -127,7 +127,10 @@ def test_bake_onto_a_foreign_folder_or_file_is_refused_with_nothing_moved(baked,
     for out in (comp, notes, comp / "plates"):
         assert cli("bake", baked["stage"], "--frame", 1, "--out", out, "--quiet", "--spacing", 0.25) == 6
         err = capsys.readouterr().err
-        assert f"refusing to replace {out}" in err and "nothing was moved or deleted" in err
+        if out == notes:  # refused earlier, by the check that --out names a folder
+            assert f"cloud {out} is a file, not a folder" in err
+        else:
+            assert f"refusing to replace {out}" in err and "nothing was moved or deleted" in err
         assert snapshot(tmp_path) == before
 
 
