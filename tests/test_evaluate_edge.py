@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from pointsss import Integrator, PointCloud
-from pointsss.evaluate.edge import DEFAULT_EDGE_THRESHOLD, local_edge_correction
+from pointsss.evaluate.edge import DEFAULT_EDGE_THRESHOLD, edge_flags, local_edge_correction
 from test_core_integrator import BLUE, SKIN1, jittered_plane, shadow_edge_reference, ups
 
 
@@ -36,7 +36,7 @@ def test_edge_correction_beats_plain_and_uncorrected_disk(spacing_mfp: float) ->
         ex = _step(q, None)
         plain = Integrator(cloud, SKIN1, disk=False).exitance(q, ups(xs.size), ex)[:, BLUE]
         terms = Integrator(cloud, SKIN1).exitance_terms(q, ups(xs.size), ex)
-        flagged = terms["spread"] > DEFAULT_EDGE_THRESHOLD
+        flagged = edge_flags(SKIN1, terms["alpha"], terms["residual"], terms["exitance"], DEFAULT_EDGE_THRESHOLD)
         assert flagged[np.abs(xs) < 0.5 * mfp].all()  # the points at the edge are flagged
         corr = np.zeros((xs.size, 3))
         corr[flagged] = local_edge_correction(SKIN1, terms["alpha"][flagged], q[flagged], ups(int(flagged.sum())),
@@ -100,3 +100,75 @@ def test_edge_correction_adds_no_pattern_on_a_faceted_sphere(tmp_path) -> None:
     assert lit.sum() > 50
     rel = np.abs(local64[lit] / local0[lit] - 1.0)
     assert np.percentile(rel, 99) < 0.03, np.percentile(rel, [50, 99, 100])
+
+
+def _plane_terms(light, spacing_mfp: float = 1.0, n: int = 200, seed: int = 13):
+    rng = np.random.default_rng(seed)
+    mfp = 1.0 / SKIN1.sigma_tr[BLUE]
+    h = spacing_mfp * mfp
+    half = SKIN1.radius()[BLUE] + 3 * h
+    p = jittered_plane(h, half, rng)
+    cloud = PointCloud(p, ups(len(p)), np.full(len(p), h * h), light(p, None))
+    q = np.column_stack([rng.uniform(-half / 3, half / 3, (n, 2)), np.zeros(n)])
+    return q, Integrator(cloud, SKIN1).exitance_terms(q, ups(n), light(q, None))
+
+
+def test_a_gradient_of_the_light_flags_nothing() -> None:
+    # a linear ramp integrates to zero over the disk: the old spread test flagged every point of it
+    def ramp(p, n):
+        return (2.0 + 0.02 * p[:, :1]) * np.ones(3)
+
+    q, terms = _plane_terms(ramp)
+    assert np.all(terms["spread"] > 0.02)
+    flagged = edge_flags(SKIN1, terms["alpha"], terms["residual"], terms["exitance"])
+    assert not flagged.any()
+
+
+def test_a_step_is_flagged_only_within_reach_of_its_disk() -> None:
+    q, terms = _plane_terms(_step)
+    flagged = edge_flags(SKIN1, terms["alpha"], terms["residual"], terms["exitance"])
+    near = np.abs(q[:, 0]) < 0.5 * terms["alpha"]
+    far = np.abs(q[:, 0]) > terms["alpha"]
+    assert flagged[near].all() and not flagged[far].any()
+
+
+def _tile_counts(stage, cloud, out, **kw) -> dict:
+    import pointsss
+
+    rec = pointsss.evaluate_tile(stage, 1, cloud, 0, (1, 1), out, camera="/World/Camera", resolution=(64, 64),
+                                 time_metadata=False, **kw)
+    return rec["counts"]
+
+
+def test_a_smooth_sphere_costs_almost_no_correction(tmp_path) -> None:
+    # cosine falloff over a sphere under one sun, no occluder: before the residual test every
+    # shading point was corrected (46 529 of 46 688 in a 1080p tile); now only the terminator's band
+    import pointsss
+    from scenes import make_sphere_stage
+
+    stage = make_sphere_stage(tmp_path / "sphere.usda", radius=1.0, n_lat=48, n_lon=96,
+                              light_direction=(-1.0, 0.0, -1.0), material_kwargs={"scale": 0.05})
+    pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.02)
+    counts = _tile_counts(stage, tmp_path / "cloud", tmp_path / "a.exr")
+    assert 0 < counts["edge_corrected_points"] < 0.15 * counts["shading_points"], counts
+    # rays: per corrected point, each disk sample one ray onto the surface and one to the sun
+    assert counts["edge_rays"] <= counts["edge_corrected_points"] * 64 * 2, counts
+
+
+def test_edge_rays_follow_the_light_samples_per_disk_point(tmp_path) -> None:
+    # one sun, a dome: a disk point costs a surface ray, a sun ray and light_samples dome rays
+    import pointsss
+    from pxr import Usd
+    from scenes import add_dome_light, make_occluded_plane_stage
+
+    stage = make_occluded_plane_stage(tmp_path / "plane.usda", size=10.0, material_kwargs={"scale": 0.05})
+    s = Usd.Stage.Open(stage)
+    add_dome_light(s, intensity=0.2)
+    s.GetRootLayer().Save()
+    pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.05)
+    one = _tile_counts(stage, tmp_path / "cloud", tmp_path / "a.exr", edge_samples=24, edge_light_samples=1)
+    four = _tile_counts(stage, tmp_path / "cloud", tmp_path / "b.exr", edge_samples=24, edge_light_samples=4)
+    n = one["edge_corrected_points"]
+    assert n > 0 and four["edge_corrected_points"] == n
+    assert one["edge_rays"] <= n * 24 * (1 + 1 + 1)
+    assert four["edge_rays"] > one["edge_rays"] and four["edge_rays"] <= n * 24 * (1 + 1 + 4)

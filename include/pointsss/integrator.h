@@ -46,6 +46,9 @@ struct Results {
     // seconds spent per query in the k-NN search and in all (timing only: never part of a result)
     double *knn_seconds = nullptr;
     double *query_seconds = nullptr;
+    // RMS, weighted by the local term's share 1 - w(r / alpha), of the cloud's summed irradiance
+    // inside the disk about the least-squares plane through sum E(x) (absolute, in irradiance units)
+    double *residual = nullptr;
 };
 
 void integrate(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,

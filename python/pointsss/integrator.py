@@ -100,7 +100,12 @@ class Integrator:
         missing (M,) int64 absent chunks that the traversal needed; spread (M,)
         float64 in [0, 1], how far the cloud's irradiance inside the disk strays
         from E(x) (max of |sum E_i - sum E(x)| / max of the two; 0 for the plain
-        method), which flags disks whose constant-E local term is off. With
+        method), which flags disks whose constant-E local term is off;
+        residual (M,) float64, the RMS (weighted by 1 - w(r/alpha), the local
+        term's share) of the cloud's summed irradiance inside the disk about
+        the least-squares plane through the sum of E(x): a gradient integrates
+        to zero over the disk, so only this part can change the local term
+        (absolute, in irradiance units; 0 for the plain method). With
         ``timing``, also knn_s and query_s (M,) float64: seconds each query
         spent in its k-NN search and in all (for stats; they vary run to run,
         unlike everything else here).
@@ -118,11 +123,13 @@ class Integrator:
             "nodes": np.empty(m, np.int64),
             "missing": np.empty(m, np.int64),
             "spread": np.empty(m, np.float64),
+            "residual": np.empty(m, np.float64),
             "knn_s": np.empty(m, np.float64),
             "query_s": np.empty(m, np.float64),
         }
         _core.integrate(self.cloud._tree, self.profile._core_profile, self._settings, pts, irr, grp,
-                        out["exitance"], out["local"], out["global"], out["alpha"], out["nodes"], out["missing"], out["spread"], out["knn_s"], out["query_s"])
+                        out["exitance"], out["local"], out["global"], out["alpha"], out["nodes"], out["missing"], out["spread"], out["knn_s"], out["query_s"],
+                        out["residual"])
         if not timing:
             del out["knn_s"], out["query_s"]
         return out

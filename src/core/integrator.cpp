@@ -35,6 +35,54 @@ inline double dist2(const double q[3], const float *p) {
 
 constexpr double kPi = 3.14159265358979323846;
 
+// Moments of the cloud's summed irradiance inside the disk about E(x), each point
+// weighted by v = 1 - w (the local term's share): enough for the weighted
+// least-squares plane through E(x) and its residual, in one pass.
+struct DiskMoments {
+    double v = 0.0;         // sum v
+    double dd[6] = {};      // sum v d d^T (xx, xy, xz, yy, yz, zz), d = p - x
+    double de[3] = {};      // sum v d (e - e_x)
+    double ee = 0.0;        // sum v (e - e_x)^2
+
+    void add(const double d[3], double de_x, double weight) {
+        v += weight;
+        dd[0] += weight * d[0] * d[0];
+        dd[1] += weight * d[0] * d[1];
+        dd[2] += weight * d[0] * d[2];
+        dd[3] += weight * d[1] * d[1];
+        dd[4] += weight * d[1] * d[2];
+        dd[5] += weight * d[2] * d[2];
+        for (int a = 0; a < 3; ++a) de[a] += weight * d[a] * de_x;
+        ee += weight * de_x * de_x;
+    }
+
+    // RMS residual of e - e_x about the best plane g.d through E(x): a gradient
+    // integrates to zero over the disk, so only what is left can change the local term.
+    double residual() const {
+        if (!(v > 0.0)) return 0.0;
+        // a small ridge keeps the solve finite on a flat disk, where d_z = 0
+        const double ridge = 1e-9 * (dd[0] + dd[3] + dd[5]) + 1e-300;
+        const double a00 = dd[0] + ridge, a01 = dd[1], a02 = dd[2], a11 = dd[3] + ridge, a12 = dd[4],
+                     a22 = dd[5] + ridge;
+        // Cholesky of the symmetric positive definite 3x3
+        const double l00 = std::sqrt(a00);
+        const double l10 = a01 / l00, l20 = a02 / l00;
+        const double t11 = a11 - l10 * l10;
+        if (!(t11 > 0.0)) return std::sqrt(std::max(ee, 0.0) / v);
+        const double l11 = std::sqrt(t11);
+        const double l21 = (a12 - l20 * l10) / l11;
+        const double t22 = a22 - l20 * l20 - l21 * l21;
+        if (!(t22 > 0.0)) return std::sqrt(std::max(ee, 0.0) / v);
+        const double l22 = std::sqrt(t22);
+        // explained part b^T A^-1 b = |L^-1 b|^2
+        const double y0 = de[0] / l00;
+        const double y1 = (de[1] - l10 * y0) / l11;
+        const double y2 = (de[2] - l20 * y0 - l21 * y1) / l22;
+        const double rss = ee - (y0 * y0 + y1 * y1 + y2 * y2);
+        return std::sqrt(std::max(rss, 0.0) / v);
+    }
+};
+
 struct Traversal {
     const PointTree &tree;
     const Profile &profile;
@@ -68,7 +116,7 @@ struct Traversal {
 
     // global term for query q (relative to origin) of group g with disk radius alpha
     void run(const double q[3], int32_t g, double alpha, double sum[3], int64_t &visited, int64_t &missing,
-             double ex_sum, double &spread) {
+             double ex_sum, double &spread, DiskMoments &moments) {
         const int64_t top_count = 2 * tree.top_leaves - 1;
         const int64_t K = tree.nodes_per_chunk;
         const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
@@ -144,6 +192,10 @@ struct Traversal {
                         const double top = std::max(e_sum, ex_sum);
                         if (top > 0.0) spread = std::max(spread, std::fabs(e_sum - ex_sum) / top);
                         w = weight_value(settings.weight, std::sqrt(d2) / alpha);
+                        const double d[3] = {double(tree.position[3 * p]) - q[0],
+                                             double(tree.position[3 * p + 1]) - q[1],
+                                             double(tree.position[3 * p + 2]) - q[2]};
+                        moments.add(d, e_sum - ex_sum, 1.0 - w);
                         if (w == 0.0) continue;
                     }
                     double rd[3];
@@ -206,8 +258,10 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
                     local[c] = double(queries.irradiance[3 * i + c]) * profile.local_term(alpha, c, settings.weight);
             int64_t visited = 0, missing = 0;
             double spread = 0.0;
+            DiskMoments moments;
             const float *ex = &queries.irradiance[3 * i];
-            tr.run(q, g, alpha, global, visited, missing, double(ex[0]) + double(ex[1]) + double(ex[2]), spread);
+            tr.run(q, g, alpha, global, visited, missing, double(ex[0]) + double(ex[1]) + double(ex[2]), spread,
+                   moments);
             for (int c = 0; c < 3; ++c) {
                 out.exitance[3 * i + c] = local[c] + global[c];
                 if (out.local) out.local[3 * i + c] = local[c];
@@ -217,6 +271,7 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
             if (out.nodes) out.nodes[i] = visited;
             if (out.missing) out.missing[i] = missing;
             if (out.spread) out.spread[i] = spread;
+            if (out.residual) out.residual[i] = moments.residual();
             if (out.knn_seconds && !settings.disk) out.knn_seconds[i] = 0.0;
             if (out.query_seconds)
                 out.query_seconds[i] = std::chrono::duration<double>(Clock::now() - t_query).count();

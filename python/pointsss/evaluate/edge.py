@@ -11,10 +11,19 @@ estimated with ``samples`` points on the tangent disk. The estimate is a
 control variate on the exact constant-E term: it is 0 where E is constant,
 and it needs no cloud points, so it adds no sampling noise from the cloud.
 
+Which points get it (``edge_flags``): a gradient of E integrates to zero
+over the disk, so only what the cloud's irradiance inside the disk does
+beyond the best plane through E(x) can change the local term (the core's
+``residual``). A point is corrected where that residual, times the local
+term's share of the profile, could move its exitance by more than
+``threshold`` of itself: a hard or soft shadow's edge, a terminator, not the
+cosine falloff of a lit sphere.
+
 Radii are drawn from the mixture over channels of each channel's
 normalised 2π r Rd(r) on [0, α] (inverse CDF from the profile's cumulative
 table), angles from a rotated Hammersley set seeded by the shading point's
-position, so the same pixel always gets the same samples.
+position on a fixed grid (``seed_quantum``), so the same pixel gets the same
+samples in every tiling, batch and frame.
 """
 
 from __future__ import annotations
@@ -25,14 +34,18 @@ import numpy as np
 
 from ..lighting.qmc import position_hash, rotated_points, unit_floats
 
-#: disks whose cloud irradiance strays by more than this fraction from E(x) get the correction
-DEFAULT_EDGE_THRESHOLD = 0.02
+#: points whose exitance the cloud's irradiance, beyond a plane through E(x), could move by
+#: more than this fraction of itself get the correction (edge_flags)
+DEFAULT_EDGE_THRESHOLD = 0.01
 #: tangent-disk points per corrected shading point (a multiple of 3: one stratum per channel)
 DEFAULT_EDGE_SAMPLES = 64
+#: light-model directions per area light, dome or wide distant light at each tangent-disk point
+DEFAULT_EDGE_LIGHT_SAMPLES = 1
 # points of the inverse-CDF table, log-spaced in radius
 _TABLE_POINTS = 512
-# position quantum for the per-point rotation, as a fraction of the disk radius
-_SEED_QUANTUM = 1e-3
+# grid (scene units) on which a shading point's position seeds its rotation, when the caller
+# gives none: a fixed grid, so that a point's samples depend on nothing but the point
+DEFAULT_SEED_QUANTUM = 1e-4
 
 IrradianceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 #: surface_at(points (K,3), normals (K,3), heights (K,)) -> (points, normals, valid (K,) bool): the
@@ -72,9 +85,34 @@ class _RadialTable:
         return np.interp(u, self.F[:, c], self.r)
 
 
+def edge_flags(profile, alpha: np.ndarray, residual: np.ndarray, exitance: np.ndarray,
+               threshold: float = DEFAULT_EDGE_THRESHOLD, weight: str = "smoothstep") -> np.ndarray:
+    """Which shading points need the correction: (M,) bool.
+
+    alpha (M,) disk radii, residual (M,) the core's RMS residual of the summed
+    cloud irradiance inside the disk about the plane through E(x), exitance
+    (M,3) the uncorrected M(x). The local term's share T_c(α) times the
+    residual bounds, in the mean over the disk, how far the correction can
+    move the summed exitance; a point is flagged where that exceeds
+    ``threshold`` of the exitance itself.
+    """
+    alpha = np.asarray(alpha, np.float64)
+    residual = np.asarray(residual, np.float64)
+    out = np.zeros(len(alpha), bool)
+    live = np.flatnonzero((residual > 0) & (alpha > 0))
+    if live.size == 0:
+        return out
+    share = np.mean(np.asarray(profile.local_term(alpha[live], weight=weight), np.float64), axis=1)
+    change = share * residual[live]
+    total = np.sum(np.asarray(exitance, np.float64)[live], axis=1)
+    out[live] = change > float(threshold) * total
+    return out
+
+
 def local_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
                           e_x: np.ndarray, irradiance_at: IrradianceFn, *, samples: int = DEFAULT_EDGE_SAMPLES,
-                          weight: str = "smoothstep", surface_at: SurfaceFn | None = None) -> np.ndarray:
+                          weight: str = "smoothstep", surface_at: SurfaceFn | None = None,
+                          seed_quantum: float = DEFAULT_SEED_QUANTUM) -> np.ndarray:
     """ΔL (M,3) to add to the local term at shading points with disk radius alpha (M,).
 
     irradiance_at(points (K,3), normals (K,3)) -> (K,3) must be the same light
@@ -82,7 +120,8 @@ def local_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normal
     tangent-disk sample onto the surface (with its own normal) before it is
     lit: on a curved or faceted mesh a tangent-plane point can lie under the
     surface, where its shadow ray would hit the mesh itself. Samples it
-    cannot place count as lit like x.
+    cannot place count as lit like x. seed_quantum (scene units) is the grid
+    on which a point's position seeds its samples' rotation.
     """
     m = len(alpha)
     out = np.zeros((m, 3))
@@ -97,7 +136,7 @@ def local_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normal
         return out
     idx = np.flatnonzero(ok)
     a, fa = alpha[idx], f_alpha[idx]
-    seeds = position_hash(points[idx], quantum=float(np.min(a)) * _SEED_QUANTUM, salt=0x5EED)
+    seeds = position_hash(np.asarray(points, np.float64)[idx], quantum=float(seed_quantum), salt=0x5EED)
     shift = np.column_stack([unit_floats(seeds), unit_floats(seeds ^ np.uint64(0x9E3779B97F4A7C15))])
     uv = rotated_points(n_s, shift)  # (K, n_s, 2)
     radii = np.empty((len(idx), n_s))
