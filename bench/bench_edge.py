@@ -12,9 +12,12 @@ Runs, each a fresh evaluate_tile (its Stats.1 record gives the phase CPU and
 the counts):
 
 - ``off``: no correction (``edge_samples=0``), eq. (2) as published;
-- each ``--settings`` entry ``samples/light_samples/threshold``;
-- ``reference``: every disk with a residual corrected (threshold 0) with
-  ``--ref-samples`` disk points of ``--ref-light-samples`` light directions.
+- each ``--settings`` entry ``method/samples/light_samples/threshold``
+  (method ``line`` or ``disk``, see evaluate_tile's edge_method);
+- ``reference``: every disk with a residual corrected (threshold 0) by the
+  Monte Carlo estimate over the whole disk (method ``disk``, no assumption
+  on the light's shape) with ``--ref-samples`` disk points of
+  ``--ref-light-samples`` light directions.
 
 The error of each run is the relative RMSE of its RGB against the reference
 over SSS pixels (per pixel and channel, floor 1 % of the reference's mean), and
@@ -92,9 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--spacing", type=float, default=0.008, help="bake spacing (0.008: ~200 k points)")
     ap.add_argument("--resolution", default="200x200")
-    ap.add_argument("--settings", default="64/1/0.005",
-                    help="comma list of edge samples/light samples/threshold to time")
-    ap.add_argument("--ref-samples", type=int, default=768)
+    ap.add_argument("--settings", default="line/14/1/0.01,disk/64/1/0.01",
+                    help="comma list of method/edge samples/light samples/threshold to time")
+    ap.add_argument("--ref-samples", type=int, default=192)
     ap.add_argument("--ref-light-samples", type=int, default=16)
     ap.add_argument("--keep", help="work folder to keep (default: a temporary one)")
     args = ap.parse_args(argv)
@@ -113,12 +116,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# bake: {time.perf_counter() - t0:.1f} s wall" + (f", {n_points} cloud points" if n_points else ""))
 
     ref = run(stage, work / "cloud", work / "ref.exr", res, edge_samples=args.ref_samples,
-              edge_light_samples=args.ref_light_samples, edge_threshold=0.0)
+              edge_light_samples=args.ref_light_samples, edge_threshold=0.0, edge_method="disk")
     ref_rgb, mask = read_rgb(work / "ref.exr")
     rows = [("off", dict(edge_samples=0))]
     for s in args.settings.split(","):
-        n, ls, th = s.split("/")
-        rows.append((s, dict(edge_samples=int(n), edge_light_samples=int(ls), edge_threshold=float(th))))
+        method, n, ls, th = s.split("/")
+        rows.append((s, dict(edge_method=method, edge_samples=int(n), edge_light_samples=int(ls),
+                             edge_threshold=float(th))))
     off_err = None
     print(f"# shading points: {ref['counts']['shading_points']}; reference: {args.ref_samples} disk points x "
           f"{args.ref_light_samples} light directions at every disk with a residual "

@@ -19,13 +19,14 @@ from scenes import add_box, add_sss_material, make_sphere_stage
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 
-def _frame(stage: str, cloud: Path, tiles: tuple[int, int], out: Path, resolution: tuple[int, int]) -> tuple[Path, int]:
+def _frame(stage: str, cloud: Path, tiles: tuple[int, int], out: Path, resolution: tuple[int, int],
+           method: str = "line") -> tuple[Path, int]:
     """Evaluate every tile of ``tiles`` and assemble them; returns the frame and the points corrected."""
     paths, corrected = [], 0
     for i in range(tiles[0] * tiles[1]):
         p = out / f"t{tiles[0]}x{tiles[1]}_{i}.exr"
         rec = evaluate_tile(stage, 1, cloud, i, tiles, p, camera="/World/Camera", resolution=resolution,
-                            time_metadata=False)
+                            time_metadata=False, edge_method=method)
         corrected += rec["counts"].get("edge_corrected_points", 0)
         paths.append(p)
     frame = out / f"frame{tiles[0]}x{tiles[1]}.exr"
@@ -68,14 +69,15 @@ def occluded_sphere(tmp_path_factory):
     return stage, d / "cloud"
 
 
-@pytest.mark.parametrize("scene", ["shadow_edge", "occluded_sphere"])
-def test_any_tiling_assembles_to_the_one_tile_frame_with_the_edge_correction_on(scene, request, tmp_path):
+@pytest.mark.parametrize("scene,method", [("shadow_edge", "line"), ("occluded_sphere", "line"),
+                                          ("occluded_sphere", "disk")])
+def test_any_tiling_assembles_to_the_one_tile_frame_with_the_edge_correction_on(scene, method, request, tmp_path):
     stage, cloud = request.getfixturevalue(scene)
     res = (48, 36)
-    full, corrected = _frame(stage, cloud, (1, 1), tmp_path, res)
+    full, corrected = _frame(stage, cloud, (1, 1), tmp_path, res, method)
     assert corrected > 0  # the correction ran: the shadow's edge is in view
     for tiles in ((2, 2), (3, 2)):
-        frame, n = _frame(stage, cloud, tiles, tmp_path, res)
+        frame, n = _frame(stage, cloud, tiles, tmp_path, res, method)
         assert n == corrected
         _assert_same_pixels(full, frame)
 

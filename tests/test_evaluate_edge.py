@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from pointsss import Integrator, PointCloud
-from pointsss.evaluate.edge import DEFAULT_EDGE_THRESHOLD, edge_flags, local_edge_correction
+from pointsss.evaluate.edge import DEFAULT_EDGE_THRESHOLD, edge_flags, line_edge_correction, local_edge_correction
 from test_core_integrator import BLUE, SKIN1, jittered_plane, shadow_edge_reference, ups
 
 
@@ -36,7 +36,7 @@ def test_edge_correction_beats_plain_and_uncorrected_disk(spacing_mfp: float) ->
         ex = _step(q, None)
         plain = Integrator(cloud, SKIN1, disk=False).exitance(q, ups(xs.size), ex)[:, BLUE]
         terms = Integrator(cloud, SKIN1).exitance_terms(q, ups(xs.size), ex)
-        flagged = edge_flags(SKIN1, terms["alpha"], terms["residual"], terms["exitance"], DEFAULT_EDGE_THRESHOLD)
+        flagged = edge_flags(SKIN1, terms["alpha"], terms["residual_mean"], terms["exitance"], DEFAULT_EDGE_THRESHOLD)
         assert flagged[np.abs(xs) < 0.5 * mfp].all()  # the points at the edge are flagged
         corr = np.zeros((xs.size, 3))
         corr[flagged] = local_edge_correction(SKIN1, terms["alpha"][flagged], q[flagged], ups(int(flagged.sum())),
@@ -120,13 +120,14 @@ def test_a_gradient_of_the_light_flags_nothing() -> None:
 
     q, terms = _plane_terms(ramp)
     assert np.all(terms["spread"] > 0.02)
-    flagged = edge_flags(SKIN1, terms["alpha"], terms["residual"], terms["exitance"])
+    np.testing.assert_allclose(terms["gradient"][:, 0], 3 * 0.02, rtol=1e-3)  # summed over channels
+    flagged = edge_flags(SKIN1, terms["alpha"], terms["residual_mean"], terms["exitance"])
     assert not flagged.any()
 
 
 def test_a_step_is_flagged_only_within_reach_of_its_disk() -> None:
     q, terms = _plane_terms(_step)
-    flagged = edge_flags(SKIN1, terms["alpha"], terms["residual"], terms["exitance"])
+    flagged = edge_flags(SKIN1, terms["alpha"], terms["residual_mean"], terms["exitance"])
     near = np.abs(q[:, 0]) < 0.5 * terms["alpha"]
     far = np.abs(q[:, 0]) > terms["alpha"]
     assert flagged[near].all() and not flagged[far].any()
@@ -151,8 +152,8 @@ def test_a_smooth_sphere_costs_almost_no_correction(tmp_path) -> None:
     pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.02)
     counts = _tile_counts(stage, tmp_path / "cloud", tmp_path / "a.exr")
     assert 0 < counts["edge_corrected_points"] < 0.15 * counts["shading_points"], counts
-    # rays: per corrected point, each disk sample one ray onto the surface and one to the sun
-    assert counts["edge_rays"] <= counts["edge_corrected_points"] * 64 * 2, counts
+    # rays: per corrected point, each light-model point one ray onto the surface and one to the sun
+    assert counts["edge_rays"] <= counts["edge_corrected_points"] * 14 * 2, counts
 
 
 def test_edge_rays_follow_the_light_samples_per_disk_point(tmp_path) -> None:
@@ -168,7 +169,57 @@ def test_edge_rays_follow_the_light_samples_per_disk_point(tmp_path) -> None:
     pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.05)
     one = _tile_counts(stage, tmp_path / "cloud", tmp_path / "a.exr", edge_samples=24, edge_light_samples=1)
     four = _tile_counts(stage, tmp_path / "cloud", tmp_path / "b.exr", edge_samples=24, edge_light_samples=4)
+    disk = _tile_counts(stage, tmp_path / "cloud", tmp_path / "c.exr", edge_samples=24, edge_light_samples=1,
+                        edge_method="disk")
     n = one["edge_corrected_points"]
     assert n > 0 and four["edge_corrected_points"] == n
     assert one["edge_rays"] <= n * 24 * (1 + 1 + 1)
     assert four["edge_rays"] > one["edge_rays"] and four["edge_rays"] <= n * 24 * (1 + 1 + 4)
+    # the line model refines only where the light jumps; the disk estimate lights all 24 points
+    assert disk["edge_corrected_points"] == n and one["edge_rays"] < disk["edge_rays"] <= n * 24 * 3
+
+
+@pytest.mark.parametrize("spacing_mfp", [0.5, 1.0, 3.5])
+def test_the_line_model_beats_the_disk_estimate_at_a_straight_edge(spacing_mfp: float) -> None:
+    # 14 light-model points on the line against 64 on the disk, same flags, 1D quadrature reference
+    rng = np.random.default_rng(21)
+    mfp = 1.0 / SKIN1.sigma_tr[BLUE]
+    h = spacing_mfp * mfp
+    half = SKIN1.radius()[BLUE] + 3 * h
+    xs = np.linspace(-3 * mfp, 3 * mfp, 61)
+    ref = shadow_edge_reference(SKIN1, BLUE, xs)
+    peak = SKIN1.total_reflectance()[BLUE]
+    errs: dict[str, list[float]] = {"off": [], "disk": [], "line": []}
+    for trial in range(3):
+        p = jittered_plane(h, half, rng)
+        cloud = PointCloud(p, ups(len(p)), np.full(len(p), h * h), _step(p, None))
+        q = np.column_stack([xs, rng.uniform(-half / 2, half / 2, xs.size), np.zeros(xs.size)])
+        ex = _step(q, None)
+        terms = Integrator(cloud, SKIN1).exitance_terms(q, ups(xs.size), ex)
+        f = edge_flags(SKIN1, terms["alpha"], terms["residual_mean"], terms["exitance"])
+        k = int(f.sum())
+        corr = {"off": np.zeros((k, 3)),
+                "disk": local_edge_correction(SKIN1, terms["alpha"][f], q[f], ups(k), ex[f], _step, samples=64),
+                "line": line_edge_correction(SKIN1, terms["alpha"][f], q[f], ups(k), ex[f], _step,
+                                             gradient=terms["gradient"][f])}
+        for key, c in corr.items():
+            local = terms["local"][:, BLUE].copy()
+            local[f] = np.maximum(local[f] + c[:, BLUE], 0.0)
+            errs[key].append(float(np.sqrt(np.mean((terms["global"][:, BLUE] + local - ref) ** 2)) / peak))
+    mean = {k: float(np.mean(v)) for k, v in errs.items()}
+    assert mean["line"] < 0.01 and mean["line"] < mean["disk"] < 0.2 * mean["off"], mean
+
+
+def test_the_line_model_on_the_edge_removes_half_the_local_term() -> None:
+    alpha = np.array([3.0 / SKIN1.sigma_tr[BLUE]])
+    corr = line_edge_correction(SKIN1, alpha, np.zeros((1, 3)), ups(1), np.ones((1, 3)), _step_at_zero_lit_left,
+                                gradient=np.array([[-1.0, 0.0, 0.0]]))
+    np.testing.assert_allclose(corr[0], -0.5 * SKIN1.local_term(alpha)[0], rtol=0.02)
+
+
+def test_the_line_model_is_zero_under_uniform_light_and_needs_no_gradient() -> None:
+    rng = np.random.default_rng(22)
+    q = np.column_stack([rng.uniform(-1, 1, (20, 2)), np.zeros(20)])
+    corr = line_edge_correction(SKIN1, np.full(20, 0.8), q, ups(20), np.ones((20, 3)),
+                                lambda p, n: np.ones((len(p), 3)))
+    np.testing.assert_array_equal(corr, 0.0)

@@ -49,6 +49,10 @@ struct Results {
     // RMS, weighted by the local term's share 1 - w(r / alpha), of the cloud's summed irradiance
     // inside the disk about the least-squares plane through sum E(x) (absolute, in irradiance units)
     double *residual = nullptr;
+    // (m,3) that plane's gradient, world axes, summed irradiance per scene unit
+    double *gradient = nullptr;
+    // the same weighted mean (not RMS) of the residual: the part that does not cancel over the disk
+    double *residual_mean = nullptr;
 };
 
 void integrate(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,

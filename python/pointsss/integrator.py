@@ -105,7 +105,10 @@ class Integrator:
         term's share) of the cloud's summed irradiance inside the disk about
         the least-squares plane through the sum of E(x): a gradient integrates
         to zero over the disk, so only this part can change the local term
-        (absolute, in irradiance units; 0 for the plain method). With
+        (absolute, in irradiance units; 0 for the plain method); gradient
+        (M,3) float64, that plane's gradient (world axes, per scene unit);
+        residual_mean (M,) float64, the same weighted mean (not RMS) of the
+        residual, the part of it that does not cancel over the disk. With
         ``timing``, also knn_s and query_s (M,) float64: seconds each query
         spent in its k-NN search and in all (for stats; they vary run to run,
         unlike everything else here).
@@ -124,12 +127,14 @@ class Integrator:
             "missing": np.empty(m, np.int64),
             "spread": np.empty(m, np.float64),
             "residual": np.empty(m, np.float64),
+            "gradient": np.empty((m, 3), np.float64),
+            "residual_mean": np.empty(m, np.float64),
             "knn_s": np.empty(m, np.float64),
             "query_s": np.empty(m, np.float64),
         }
         _core.integrate(self.cloud._tree, self.profile._core_profile, self._settings, pts, irr, grp,
                         out["exitance"], out["local"], out["global"], out["alpha"], out["nodes"], out["missing"], out["spread"], out["knn_s"], out["query_s"],
-                        out["residual"])
+                        out["residual"], out["gradient"], out["residual_mean"])
         if not timing:
             del out["knn_s"], out["query_s"]
         return out

@@ -59,22 +59,26 @@ void bind_integrator(nb::module_ &m) {
         [](const PointTree &tree, const Profile &profile, const IntegratorSettings &settings, In<double> points,
            In<float> irradiance, std::optional<In<int32_t>> groups, Out<double> exitance, Out<double> local,
            Out<double> global, Out<double> alpha, Out<int64_t> nodes, Out<int64_t> missing, Out<double> spread,
-           Out<double> knn_seconds, Out<double> query_seconds, Out<double> residual) {
+           Out<double> knn_seconds, Out<double> query_seconds, Out<double> residual,
+           Out<double> gradient, Out<double> residual_mean) {
             Queries q = make_queries(points, &irradiance, groups);
             const size_t m3 = size_t(3 * q.m), m1 = size_t(q.m);
             if (exitance.size() != m3 || local.size() != m3 || global.size() != m3 || alpha.size() != m1 ||
                 nodes.size() != m1 || missing.size() != m1 || spread.size() != m1 ||
-                knn_seconds.size() != m1 || query_seconds.size() != m1 || residual.size() != m1)
+                knn_seconds.size() != m1 || query_seconds.size() != m1 || residual.size() != m1 ||
+                gradient.size() != m3 || residual_mean.size() != m1)
                 throw std::invalid_argument("integrate: output arrays have the wrong size");
             Results r{exitance.data(), local.data(), global.data(), alpha.data(), nodes.data(), missing.data(),
-                      spread.data(), knn_seconds.data(), query_seconds.data(), residual.data()};
+                      spread.data(), knn_seconds.data(), query_seconds.data(), residual.data(),
+                      gradient.data(), residual_mean.data()};
             nb::gil_scoped_release release;
             integrate(tree, profile, settings, q, r);
         },
         nb::arg("tree"), nb::arg("profile"), nb::arg("settings"), nb::arg("points"), nb::arg("irradiance"),
         nb::arg("groups").none(), nb::arg("exitance"), nb::arg("local"), nb::arg("global_"), nb::arg("alpha"),
         nb::arg("nodes"), nb::arg("missing"), nb::arg("spread"),
-        nb::arg("knn_seconds"), nb::arg("query_seconds"), nb::arg("residual"));
+        nb::arg("knn_seconds"), nb::arg("query_seconds"), nb::arg("residual"), nb::arg("gradient"),
+        nb::arg("residual_mean"));
 
     m.def(
         "brute_force",

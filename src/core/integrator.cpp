@@ -40,12 +40,16 @@ constexpr double kPi = 3.14159265358979323846;
 // least-squares plane through E(x) and its residual, in one pass.
 struct DiskMoments {
     double v = 0.0;         // sum v
-    double dd[6] = {};      // sum v d d^T (xx, xy, xz, yy, yz, zz), d = p - x
+    double d1[3] = {};      // sum v d, d = p - x
+    double dd[6] = {};      // sum v d d^T (xx, xy, xz, yy, yz, zz)
     double de[3] = {};      // sum v d (e - e_x)
+    double e1 = 0.0;        // sum v (e - e_x)
     double ee = 0.0;        // sum v (e - e_x)^2
 
     void add(const double d[3], double de_x, double weight) {
         v += weight;
+        e1 += weight * de_x;
+        for (int a = 0; a < 3; ++a) d1[a] += weight * d[a];
         dd[0] += weight * d[0] * d[0];
         dd[1] += weight * d[0] * d[1];
         dd[2] += weight * d[0] * d[2];
@@ -56,10 +60,15 @@ struct DiskMoments {
         ee += weight * de_x * de_x;
     }
 
-    // RMS residual of e - e_x about the best plane g.d through E(x): a gradient
-    // integrates to zero over the disk, so only what is left can change the local term.
-    double residual() const {
+    // The best plane g.d through E(x) (g, per unit length, summed over channels) and the RMS
+    // residual about it: a gradient integrates to zero over the disk, so only what is left can
+    // change the local term. mean: the residual's weighted mean, what of it does not cancel.
+    double fit(double g[3], double &mean) const {
+        g[0] = g[1] = g[2] = 0.0;
+        mean = 0.0;
         if (!(v > 0.0)) return 0.0;
+        mean = e1 / v;
+        const double plain = std::sqrt(std::max(ee, 0.0) / v);
         // a small ridge keeps the solve finite on a flat disk, where d_z = 0
         const double ridge = 1e-9 * (dd[0] + dd[3] + dd[5]) + 1e-300;
         const double a00 = dd[0] + ridge, a01 = dd[1], a02 = dd[2], a11 = dd[3] + ridge, a12 = dd[4],
@@ -68,16 +77,20 @@ struct DiskMoments {
         const double l00 = std::sqrt(a00);
         const double l10 = a01 / l00, l20 = a02 / l00;
         const double t11 = a11 - l10 * l10;
-        if (!(t11 > 0.0)) return std::sqrt(std::max(ee, 0.0) / v);
+        if (!(t11 > 0.0)) return plain;
         const double l11 = std::sqrt(t11);
         const double l21 = (a12 - l20 * l10) / l11;
         const double t22 = a22 - l20 * l20 - l21 * l21;
-        if (!(t22 > 0.0)) return std::sqrt(std::max(ee, 0.0) / v);
+        if (!(t22 > 0.0)) return plain;
         const double l22 = std::sqrt(t22);
-        // explained part b^T A^-1 b = |L^-1 b|^2
+        // L y = b, then L^T g = y; the explained part b^T A^-1 b = |y|^2
         const double y0 = de[0] / l00;
         const double y1 = (de[1] - l10 * y0) / l11;
         const double y2 = (de[2] - l20 * y0 - l21 * y1) / l22;
+        g[2] = y2 / l22;
+        g[1] = (y1 - l21 * g[2]) / l11;
+        g[0] = (y0 - l10 * g[1] - l20 * g[2]) / l00;
+        mean = (e1 - g[0] * d1[0] - g[1] * d1[1] - g[2] * d1[2]) / v;
         const double rss = ee - (y0 * y0 + y1 * y1 + y2 * y2);
         return std::sqrt(std::max(rss, 0.0) / v);
     }
@@ -271,7 +284,12 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
             if (out.nodes) out.nodes[i] = visited;
             if (out.missing) out.missing[i] = missing;
             if (out.spread) out.spread[i] = spread;
-            if (out.residual) out.residual[i] = moments.residual();
+            double gradient[3], residual_mean = 0.0;
+            const double residual = moments.fit(gradient, residual_mean);
+            if (out.residual) out.residual[i] = residual;
+            if (out.residual_mean) out.residual_mean[i] = residual_mean;
+            if (out.gradient)
+                for (int a = 0; a < 3; ++a) out.gradient[3 * i + a] = gradient[a];
             if (out.knn_seconds && !settings.disk) out.knn_seconds[i] = 0.0;
             if (out.query_seconds)
                 out.query_seconds[i] = std::chrono::duration<double>(Clock::now() - t_query).count();

@@ -14,10 +14,10 @@ and it needs no cloud points, so it adds no sampling noise from the cloud.
 Which points get it (``edge_flags``): a gradient of E integrates to zero
 over the disk, so only what the cloud's irradiance inside the disk does
 beyond the best plane through E(x) can change the local term (the core's
-``residual``). A point is corrected where that residual, times the local
-term's share of the profile, could move its exitance by more than
-``threshold`` of itself: a hard or soft shadow's edge, a terminator, not the
-cosine falloff of a lit sphere.
+``residual_mean``, whose mean also cancels the cloud's sampling noise). A
+point is corrected where that residual, times the local term, could move
+its exitance by more than ``threshold`` of itself: a shadow's edge, a
+terminator, not the cosine falloff of a lit sphere nor a noisy penumbra.
 
 Radii are drawn from the mixture over channels of each channel's
 normalised 2π r Rd(r) on [0, α] (inverse CDF from the profile's cumulative
@@ -36,11 +36,16 @@ from ..lighting.qmc import position_hash, rotated_points, unit_floats
 
 #: points whose exitance the cloud's irradiance, beyond a plane through E(x), could move by
 #: more than this fraction of itself get the correction (edge_flags)
-DEFAULT_EDGE_THRESHOLD = 0.01
-#: tangent-disk points per corrected shading point (a multiple of 3: one stratum per channel)
-DEFAULT_EDGE_SAMPLES = 64
+DEFAULT_EDGE_THRESHOLD = 0.02
+#: light-model points per corrected shading point: on the line (method "line", of which
+#: DEFAULT_LINE_REFINE placed where the light jumps) or on the disk (method "disk", a multiple of 3)
+DEFAULT_EDGE_SAMPLES = 14
+#: "line": the light as a function of one coordinate, along the cloud's gradient (line_edge_correction);
+#: "disk": a Monte Carlo estimate over the whole disk (local_edge_correction)
+EDGE_METHODS = ("line", "disk")
+DEFAULT_EDGE_METHOD = "line"
 #: light-model directions per area light, dome or wide distant light at each tangent-disk point
-DEFAULT_EDGE_LIGHT_SAMPLES = 1
+DEFAULT_EDGE_LIGHT_SAMPLES = 4
 # points of the inverse-CDF table, log-spaced in radius
 _TABLE_POINTS = 512
 # grid (scene units) on which a shading point's position seeds its rotation, when the caller
@@ -89,15 +94,17 @@ def edge_flags(profile, alpha: np.ndarray, residual: np.ndarray, exitance: np.nd
                threshold: float = DEFAULT_EDGE_THRESHOLD, weight: str = "smoothstep") -> np.ndarray:
     """Which shading points need the correction: (M,) bool.
 
-    alpha (M,) disk radii, residual (M,) the core's RMS residual of the summed
-    cloud irradiance inside the disk about the plane through E(x), exitance
-    (M,3) the uncorrected M(x). The local term's share T_c(α) times the
-    residual bounds, in the mean over the disk, how far the correction can
-    move the summed exitance; a point is flagged where that exceeds
-    ``threshold`` of the exitance itself.
+    alpha (M,) disk radii, residual (M,) the core's ``residual_mean``: the
+    mean, weighted by the local term's share 1 − w(r/α), of the summed cloud
+    irradiance inside the disk less the plane through E(x) that fits it best;
+    exitance (M,3) the uncorrected M(x). A gradient cancels over the disk, and
+    so does the cloud's sampling noise in the mean; what is left, times the
+    local term T_c(α), estimates how far the correction moves the summed
+    exitance. A point is flagged where that exceeds ``threshold`` of the
+    exitance itself.
     """
     alpha = np.asarray(alpha, np.float64)
-    residual = np.asarray(residual, np.float64)
+    residual = np.abs(np.asarray(residual, np.float64))
     out = np.zeros(len(alpha), bool)
     live = np.flatnonzero((residual > 0) & (alpha > 0))
     if live.size == 0:
@@ -162,4 +169,136 @@ def local_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normal
         ratio = np.where(pdf[..., None] > 0, f / pdf[..., None], 0.0)
     de = e_s - np.asarray(e_x, np.float64)[idx][:, None, :]
     out[idx] = np.sum(wb[..., None] * ratio * de, axis=1) / n_s
+    return np.where(np.isfinite(out), out, 0.0)
+
+
+# -- the line model ------------------------------------------------------------------------------
+
+#: light-model points on the line through x along the cloud's gradient
+DEFAULT_LINE_PROBES = 8
+#: extra points, one per round, where the line's light jumps across the heaviest interval
+DEFAULT_LINE_REFINE = 6
+# the strip-mass table: radial cells of the disk, geometric in r/α (the weight 2π r Rd peaks near
+# x), and points t = s/α = v|v| of the line, v evenly spaced (dense near x, as the strips' weight is)
+_LINE_CELLS = np.concatenate([[0.0], np.geomspace(1e-4, 1.0, 48)])
+_LINE_NODES = 0.5 * (_LINE_CELLS[1:] + _LINE_CELLS[:-1])
+_LINE_GRID = 65
+_LINE_V = np.linspace(-1.0, 1.0, _LINE_GRID)
+# share of the circle of radius node·α whose coordinate along the line is below t·α: (grid, nodes)
+_LINE_BELOW = 1.0 - np.arccos(np.clip((_LINE_V * np.abs(_LINE_V))[:, None] / _LINE_NODES[None, :], -1.0, 1.0)) / np.pi
+
+
+def _strip_table(table: _RadialTable, profile, alpha: np.ndarray, weight: str) -> np.ndarray:
+    """C_c(s) (M, _LINE_GRID, 3): the local term's weight 2π w̄ Rd r over the part of the disk
+    whose coordinate along a line through x is below s, on the grid of s/α over [-1, 1]."""
+    m = len(alpha)
+    cum = table.cdf((alpha[:, None] * _LINE_CELLS[None, :]).ravel()).reshape(m, len(_LINE_CELLS), 3)
+    mass = np.diff(cum, axis=1) * _wbar(_LINE_NODES, weight)[None, :, None]  # (M, cells, 3)
+    total = np.asarray(profile.local_term(alpha, weight=weight), np.float64)
+    have = mass.sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mass *= np.where(have > 0, total / have, 0.0)[:, None, :]
+    return np.einsum("mnc,gn->mgc", mass, _LINE_BELOW)
+
+
+def _strip_below(c_table: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """C(s) (M, P, 3) at t = s / α (M, P) in [-1, 1], by linear interpolation of the table in v."""
+    t = np.clip(t, -1.0, 1.0)
+    x = (np.sign(t) * np.sqrt(np.abs(t)) + 1.0) * 0.5 * (_LINE_GRID - 1)
+    i = np.minimum(np.floor(x).astype(np.int64), _LINE_GRID - 2)
+    f = (x - i)[..., None]
+    rows = np.arange(len(c_table))[:, None]
+    return c_table[rows, i] * (1.0 - f) + c_table[rows, i + 1] * f
+
+
+def _line_directions(normals: np.ndarray, gradient: np.ndarray | None) -> np.ndarray:
+    """Unit tangent directions along the cloud's gradient (a tangent of the frame where it has none)."""
+    n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+    t, _ = _tangent_frames(n)
+    if gradient is None:
+        return t
+    g = np.asarray(gradient, np.float64)
+    g = g - np.einsum("ij,ij->i", g, n)[:, None] * n
+    norm = np.linalg.norm(g, axis=1, keepdims=True)
+    return np.where(norm > 0, g / np.maximum(norm, 1e-300), t)
+
+
+def line_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                         e_x: np.ndarray, irradiance_at: IrradianceFn, *, gradient: np.ndarray | None = None,
+                         probes: int = DEFAULT_LINE_PROBES, refine: int = DEFAULT_LINE_REFINE,
+                         weight: str = "smoothstep", surface_at: SurfaceFn | None = None) -> np.ndarray:
+    """ΔL (M,3) as local_edge_correction, with the light taken to vary only along one line.
+
+    The light inside the disk is modelled as a function of the coordinate s
+    along the cloud's gradient (``gradient`` (M,3), the core's): a straight
+    shadow edge, a terminator, a smooth falloff. E is read from the light
+    model at ``probes`` points of that line (midpoints of equal steps over
+    [-α, α]) and at x, and ``refine`` more, one per round, inside the
+    interval whose jump of E times strip weight is largest; between them E is
+    the nearest point's. Each point stands for the strip of the disk nearest
+    it, whose weight ∫ w̄ Rd dA comes from a table of the disk's strips, so
+    ΔL = Σ_j (E_j − E(x)) · weight of strip j. No random numbers: the result
+    depends on the shading point alone.
+    """
+    m = len(alpha)
+    out = np.zeros((m, 3))
+    if m == 0:
+        return out
+    alpha = np.asarray(alpha, np.float64)
+    table = _RadialTable(profile)
+    ok = np.all(table.cdf(alpha) > 0, axis=1) & (alpha > 0)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return out
+    a = alpha[idx]
+    p = np.asarray(points, np.float64)[idx]
+    nrm = np.asarray(normals, np.float64)[idx]
+    ex = np.asarray(e_x, np.float64)[idx]
+    u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
+    c_table = _strip_table(table, profile, a, weight)
+
+    def light(t: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """E at the surface points under x + t·α·u for rows (K,) and t (K,)."""
+        s = t * a[rows]
+        xs = p[rows] + s[:, None] * u[rows]
+        ns = nrm[rows]
+        valid = np.ones(len(rows), bool)
+        if surface_at is not None:
+            xs, ns, valid = surface_at(xs, ns, np.maximum(np.abs(s), 1e-12))
+        e = np.asarray(irradiance_at(xs, ns), np.float64)
+        return np.where(valid[:, None], e, ex[rows])
+
+    k = len(idx)
+    n_p = max(2, int(probes))
+    t0 = -1.0 + (2.0 * np.arange(n_p) + 1.0) / n_p
+    ts = np.concatenate([t0, [0.0]])
+    t_all = np.tile(ts, (k, 1))
+    rows = np.repeat(np.arange(k), n_p)
+    e_all = np.empty((k, n_p + 1, 3))
+    e_all[:, :n_p] = light(np.tile(t0, k), rows).reshape(k, n_p, 3)
+    e_all[:, n_p] = ex
+    for _ in range(max(0, int(refine))):
+        order = np.argsort(t_all, axis=1, kind="stable")
+        t_sorted = np.take_along_axis(t_all, order, axis=1)
+        e_sum = np.take_along_axis(e_all.sum(axis=2), order, axis=1)
+        jump = np.abs(np.diff(e_sum, axis=1))
+        weight_between = np.diff(_strip_below(c_table, t_sorted).sum(axis=2), axis=1)
+        score = jump * weight_between
+        j = np.argmax(score, axis=1)
+        live = np.flatnonzero(score[np.arange(k), j] > 0)
+        t_new = np.zeros(k)
+        e_new = ex.copy()
+        if live.size:
+            t_new[live] = 0.5 * (t_sorted[live, j[live]] + t_sorted[live, j[live] + 1])
+            e_new[live] = light(t_new[live], live)
+        # points with nothing to refine get a copy of x (weightless: it shares x's place)
+        t_all = np.concatenate([t_all, t_new[:, None]], axis=1)
+        e_all = np.concatenate([e_all, e_new[:, None, :]], axis=1)
+    order = np.argsort(t_all, axis=1, kind="stable")
+    t_sorted = np.take_along_axis(t_all, order, axis=1)
+    e_sorted = np.take_along_axis(e_all, order[..., None], axis=1)
+    bounds = np.concatenate([np.full((k, 1), -1.0), 0.5 * (t_sorted[:, 1:] + t_sorted[:, :-1]),
+                             np.full((k, 1), 1.0)], axis=1)
+    strip = np.diff(_strip_below(c_table, bounds), axis=1)  # (k, P, 3)
+    out[idx] = np.sum((e_sorted - ex[:, None, :]) * strip, axis=1)
     return np.where(np.isfinite(out), out, 0.0)

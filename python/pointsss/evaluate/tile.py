@@ -20,8 +20,8 @@ import numpy as np
 from ..errors import InputError, NotFoundError, OutputError, StaleCloudError
 from ..integrator import MAX_K
 from ..stats.record import StatsRecorder, peak_rss_bytes
-from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD, edge_flags,
-                   local_edge_correction)
+from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
+                   DEFAULT_LINE_REFINE, EDGE_METHODS, edge_flags, line_edge_correction, local_edge_correction)
 from .exr import CHANNELS, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
@@ -191,7 +191,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                   light_samples: int | None = None, threads: int = 0, time_metadata: bool = True,
                   time_knn: bool = True, edge_samples: int = DEFAULT_EDGE_SAMPLES,
                   edge_threshold: float = DEFAULT_EDGE_THRESHOLD,
-                  edge_light_samples: int = DEFAULT_EDGE_LIGHT_SAMPLES,
+                  edge_light_samples: int = DEFAULT_EDGE_LIGHT_SAMPLES, edge_method: str = DEFAULT_EDGE_METHOD,
                   stats_out: str | os.PathLike[str] | None = None,
                   progress: Progress | None = None) -> dict[str, Any]:
     """Render the SSS radiance of tile ``tile_index`` of ``tiles`` = (columns,
@@ -227,6 +227,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     edge_light_samples = int(edge_light_samples)
     if edge_light_samples < 1:
         raise InputError(f"edge light samples {edge_light_samples} must be >= 1")
+    if edge_method not in EDGE_METHODS:
+        raise InputError(f"edge method {edge_method!r} is not one of {', '.join(EDGE_METHODS)}")
     report = progress or (lambda phase, done, total: None)
 
     cloud_path = Path(cloud_path)
@@ -237,7 +239,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                 "resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
                 "allow_stale_cloud": bool(allow_stale_cloud), "light_samples": light_samples,
                 "edge_samples": edge_samples if disk else 0, "edge_threshold": float(edge_threshold),
-                "edge_light_samples": edge_light_samples}
+                "edge_light_samples": edge_light_samples, "edge_method": edge_method}
     rec = StatsRecorder("tile", str(stage_path), float(frame), settings=settings)
 
     with rec.phase("store_read"):
@@ -383,7 +385,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             rays0 = ray_scene.rays_traced
             with rec.phase("edge_correction"):
                 corrected = _correct_edges(result, profiles, ikw, pos, nrm, E, eta, sgroup, edge_threshold,
-                                           edge_samples, edge_light_samples, rig, ray_scene, meshes, mesh_group)
+                                           edge_samples, edge_light_samples, rig, ray_scene, meshes, mesh_group,
+                                           edge_method)
             rec.count("edge_corrected_points", corrected)
             rec.count("edge_rays", ray_scene.rays_traced - rays0)
         total_missing = int(result["missing"])
@@ -456,23 +459,26 @@ def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int, mesh
 
 def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray,
                    nrm: np.ndarray, E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, threshold: float, samples: int,
-                   light_samples: int, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray) -> int:
+                   light_samples: int, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
+                   method: str = DEFAULT_EDGE_METHOD) -> int:
     """Add the shadow-edge correction of the local term (evaluate/edge.py) in place; returns points corrected.
 
-    The tangent-disk points are lit with ``light_samples`` directions per
-    light: the correction is a control variate on the local term, and the
-    mean over the disk points averages their light-sampling noise. E(x) on
-    the other side of E(y) − E(x) is the shading point's own (the local
-    term's), whose noise is not averaged. Everything a point gets depends on
-    that point alone, so any tiling gives the same pixels.
+    ``method`` "line" (edge.line_edge_correction: ``samples`` light-model
+    points on the line along the cloud's gradient, the last
+    DEFAULT_LINE_REFINE of them where the light jumps) or "disk"
+    (edge.local_edge_correction: ``samples`` points on the disk). Each point
+    is lit with ``light_samples`` directions per light; E(x) on the other
+    side of E(y) − E(x) is the shading point's own (the local term's).
+    Everything a point gets depends on that point alone, so any tiling gives
+    the same pixels.
     """
     count = 0
     weight = ikw.get("weight", "smoothstep")
     flagged = np.zeros(len(pos), bool)
     for g, prof in profiles.items():
         sel = np.flatnonzero(sgroup == g)
-        flagged[sel] = edge_flags(prof, result["alpha"][sel], result["residual"][sel], result["exitance"][sel],
-                                  threshold, weight)
+        flagged[sel] = edge_flags(prof, result["alpha"][sel], result["residual_mean"][sel],
+                                  result["exitance"][sel], threshold, weight)
     for g, prof in profiles.items():
         for e in np.unique(eta[flagged & (sgroup == g)]):
             sel = np.flatnonzero(flagged & (sgroup == g) & (eta == e))
@@ -485,9 +491,16 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
                 def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, _g: int = int(g)):
                     return _surface_under(p, n, h, _g, meshes, mesh_group, ray_scene)
 
-                corr = local_edge_correction(prof, result["alpha"][part], pos[part], nrm[part], E[part],
-                                             irradiance_at, samples=samples, weight=weight, surface_at=surface_at,
-                                             seed_quantum=rig.seed_quantum)
+                if method == "line":
+                    refine = min(DEFAULT_LINE_REFINE, samples // 2)
+                    corr = line_edge_correction(prof, result["alpha"][part], pos[part], nrm[part], E[part],
+                                                irradiance_at, gradient=result["gradient"][part],
+                                                probes=max(2, samples - refine), refine=refine, weight=weight,
+                                                surface_at=surface_at)
+                else:
+                    corr = local_edge_correction(prof, result["alpha"][part], pos[part], nrm[part], E[part],
+                                                 irradiance_at, samples=samples, weight=weight,
+                                                 surface_at=surface_at, seed_quantum=rig.seed_quantum)
                 # the corrected local term is an energy: never below zero
                 local = np.maximum(result["local"][part] + corr, 0.0)
                 result["exitance"][part] += local - result["local"][part]
@@ -508,7 +521,8 @@ def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: n
 
     n = len(pos)
     res = {"exitance": np.zeros((n, 3)), "local": np.zeros((n, 3)), "global": np.zeros((n, 3)),
-           "alpha": np.zeros(n), "nodes": np.zeros(n, np.int64), "spread": np.zeros(n), "residual": np.zeros(n),
+           "alpha": np.zeros(n), "nodes": np.zeros(n, np.int64), "spread": np.zeros(n), "residual_mean": np.zeros(n),
+           "gradient": np.zeros((n, 3)),
            "missing": 0}
     done = 0
     for g, prof in profiles.items():
@@ -532,7 +546,8 @@ def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: n
             res["alpha"][part] = terms["alpha"]
             res["nodes"][part] = terms["nodes"]
             res["spread"][part] = terms["spread"]
-            res["residual"][part] = terms["residual"]
+            res["residual_mean"][part] = terms["residual_mean"]
+            res["gradient"][part] = terms["gradient"]
             res["missing"] += int(np.sum(terms.get("missing", 0)))
             done += len(part)
             report("traversal", done, n)
