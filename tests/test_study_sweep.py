@@ -86,12 +86,17 @@ def test_denser_means_lower_error_and_less_flicker(study) -> None:
         rows = [s[f"d={d} {method}"] for d in ("1", "1/4", "1/12")]
         for key in ("rel_rmse", "p99"):
             values = [r["error"][key] for r in rows]
-            assert values[0] < values[1] < values[2], (method, key, values)
+            if method == "plain":
+                assert values[0] < values[1] < values[2], (method, key, values)
+            else:
+                # with the local term corrected at the edge from the light model, the sparse disk images stay
+                # near the dense one's error (its floor here), and below the plain method's at their density
+                plain = [s[f"d={d} plain"]["error"][key] for d in ("1/4", "1/12")]
+                assert values[1] < plain[0] and values[2] < plain[1], (method, key, values, plain)
+                assert max(values) < 1.5 * values[0], (method, key, values)
         assert rows[0]["flicker"] < rows[2]["flicker"], method
         assert rows[0]["bytes_on_disk"] > rows[1]["bytes_on_disk"] > rows[2]["bytes_on_disk"]
-    # Re-sampled every frame, the sparse plain image flickers; the disk correction holds it still. (Its error
-    # is not lower here: every pixel of this frame lies within 4 units of the shadow edge, where the local
-    # term's constant-E disk is the method's known bias.)
+    # Re-sampled every frame, the sparse plain image flickers; the disk correction holds it still.
     assert s["d=1/12 disk s=2"]["flicker"] < 0.5 * s["d=1/12 plain"]["flicker"]
 
 
