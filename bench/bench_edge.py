@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# shading points: {ref['counts']['shading_points']}; reference: {args.ref_samples} disk points x "
           f"{args.ref_light_samples} light directions at every disk with a residual "
           f"({ref['counts'].get('edge_corrected_points', 0)} points)")
-    print("setting | core CPU s (k-NN + traversal) | edge CPU s | edge / traversal | corrected points | edge rays | "
+    print("setting | core CPU s (k-NN + traversal) | edge CPU s | edge / core | corrected points | edge rays | "
           "rel. RMSE vs reference | kept")
     for name, kw in rows:
         out = work / f"run_{len(name)}_{abs(hash(name)) % 10**8}.exr"
