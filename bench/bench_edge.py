@@ -129,8 +129,8 @@ def main(argv: list[str] | None = None) -> int:
           f"({ref['counts'].get('edge_corrected_points', 0)} points)")
     print("setting | core CPU s (k-NN + traversal) | edge CPU s | edge / core | corrected points | edge rays | "
           "rel. RMSE vs reference | kept")
-    for name, kw in rows:
-        out = work / f"run_{len(name)}_{abs(hash(name)) % 10**8}.exr"
+    for i, (name, kw) in enumerate(rows):
+        out = work / f"run{i}.exr"
         rec = run(stage, work / "cloud", out, res, **kw)
         rgb, _ = read_rgb(out)
         err = rel_rmse(rgb, ref_rgb, mask)

@@ -22,8 +22,8 @@ def add_shading_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-solid-angle", type=float, default=None, metavar="E",
                    help="tree error criterion, steradians (default: the core's)")
     g.add_argument("--edge-samples", type=int, default=None, metavar="N",
-                   help="light-model samples per disk that straddles a lighting edge, correcting the local term's "
-                        "constant-E assumption (default 64; 0 turns the correction off)")
+                   help="light-model points per disk that straddles a lighting edge, correcting the local term's "
+                        "constant-E assumption (default 14; 0 turns the correction off)")
     g.add_argument("--camera", default=None, metavar="PATH",
                    help="camera prim, when the stage's render settings name none (or to override them)")
     g.add_argument("--resolution", default=None, metavar="WxH",
