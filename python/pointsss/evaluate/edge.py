@@ -2,13 +2,12 @@
 
 Eq. (2) takes the irradiance inside the disk to be E(x), which is exact under
 smooth light and wrong within α of a shadow edge. Where the cloud says that
-the irradiance inside the disk strays from E(x) (the integrator's ``spread``),
-the evaluator, which can light any point at full resolution, adds
+the light inside the disk is not a plane through E(x), the evaluator, which
+can light any point at full resolution, adds
 
     ΔL_c(x) = 2π ∫_0^α w̄(r/α) Rd_c(r) (E_c(x + r·u(φ)) − E_c(x)) r dr dφ / 2π
 
-estimated with ``samples`` points on the tangent disk. The estimate is a
-control variate on the exact constant-E term: it is 0 where E is constant,
+a control variate on the exact constant-E term: it is 0 where E is constant,
 and it needs no cloud points, so it adds no sampling noise from the cloud.
 
 Which points get it (``edge_flags``): a gradient of E integrates to zero
@@ -19,11 +18,22 @@ point is corrected where that residual, times the local term, could move
 its exitance by more than ``threshold`` of itself: a shadow's edge, a
 terminator, not the cosine falloff of a lit sphere nor a noisy penumbra.
 
-Radii are drawn from the mixture over channels of each channel's
-normalised 2π r Rd(r) on [0, α] (inverse CDF from the profile's cumulative
-table), angles from a rotated Hammersley set seeded by the shading point's
-position on a fixed grid (``seed_quantum``), so the same pixel gets the same
-samples in every tiling, batch and frame.
+Two estimates of ΔL:
+
+- ``line_edge_correction`` (the default): the light taken to vary along one
+  direction inside the disk, the cloud's gradient (the core's ``gradient``).
+  It is read from the light model at points of that line, more of them where
+  it jumps, and each point's strip of the disk is weighted exactly. There are
+  no random numbers, and 14 points place a hard edge to α/256.
+- ``local_edge_correction``: a Monte Carlo estimate over the whole disk, with
+  no assumption on the light's shape. Radii are drawn from the mixture over
+  channels of each channel's normalised 2π r Rd(r) on [0, α] (inverse CDF
+  from the profile's cumulative table). Angles come from a rotated Hammersley
+  set, seeded by the shading point's position on a fixed grid
+  (``seed_quantum``).
+
+Either way a point's correction depends on that point alone, so every
+tiling, batch and frame gives the same pixel.
 """
 
 from __future__ import annotations
@@ -185,7 +195,8 @@ _LINE_NODES = 0.5 * (_LINE_CELLS[1:] + _LINE_CELLS[:-1])
 _LINE_GRID = 65
 _LINE_V = np.linspace(-1.0, 1.0, _LINE_GRID)
 # share of the circle of radius node·α whose coordinate along the line is below t·α: (grid, nodes)
-_LINE_BELOW = 1.0 - np.arccos(np.clip((_LINE_V * np.abs(_LINE_V))[:, None] / _LINE_NODES[None, :], -1.0, 1.0)) / np.pi
+_LINE_BELOW = 1.0 - np.arccos(np.clip((_LINE_V * np.abs(_LINE_V))[:, None] / _LINE_NODES[None, :],
+                                       -1.0, 1.0)) / np.pi
 
 
 def _strip_table(table: _RadialTable, profile, alpha: np.ndarray, weight: str) -> np.ndarray:
