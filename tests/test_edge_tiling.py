@@ -108,3 +108,15 @@ def test_a_points_correction_does_not_depend_on_the_rest_of_its_batch():
     batch = local_edge_correction(SKIN1, alpha, q, ups(3), step(q, None), step)
     assert alone[0].tobytes() == batch[0].tobytes()
     assert np.all(alone[0] > 0)  # x dark, part of its disk lit
+
+
+@pytest.mark.parametrize("kw,words", [({"edge_light_samples": 0}, "edge light samples 0"),
+                                      ({"edge_method": "grid"}, "edge method 'grid'"),
+                                      ({"edge_threshold": 2.0}, "edge threshold 2.0")])
+def test_bad_edge_settings_are_refused_with_a_clear_error(shadow_edge, tmp_path, kw, words):
+    from pointsss.errors import InputError
+
+    stage, cloud = shadow_edge
+    with pytest.raises(InputError, match=words):
+        evaluate_tile(stage, 1, cloud, 0, (1, 1), tmp_path / "t.exr", resolution=(8, 6), **kw)
+    assert not (tmp_path / "t.exr").exists()
