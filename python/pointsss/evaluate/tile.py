@@ -22,7 +22,8 @@ from ..integrator import MAX_K
 from ..scene.timecode import exact_frame, frame_label
 from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_settings
 from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
-from .edge import DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD, local_edge_correction
+from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
+                   DEFAULT_LINE_REFINE, EDGE_METHODS, edge_flags, line_edge_correction, local_edge_correction)
 from .exr import CHANNELS, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
@@ -191,6 +192,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                   light_samples: int | None = None, threads: int = 0, time_metadata: bool = True,
                   time_knn: bool = True, edge_samples: int = DEFAULT_EDGE_SAMPLES,
                   edge_threshold: float = DEFAULT_EDGE_THRESHOLD,
+                  edge_light_samples: int = DEFAULT_EDGE_LIGHT_SAMPLES, edge_method: str = DEFAULT_EDGE_METHOD,
                   stats_out: str | os.PathLike[str] | None = None,
                   progress: Progress | None = None) -> dict[str, Any]:
     """Render the SSS radiance of tile ``tile_index`` of ``tiles`` = (columns,
@@ -219,9 +221,13 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     # every number by the limits table, before the cloud or the stage is read
     numbers = check_settings({"frame": frame, "tile": tile_index, "spp": spp, "k": k, "disk_scale": disk_scale,
                               "max_solid_angle": max_solid_angle, "light_samples": light_samples,
-                              "threads": threads, "edge_samples": edge_samples, "edge_threshold": edge_threshold})
+                              "threads": threads, "edge_samples": edge_samples, "edge_threshold": edge_threshold,
+                              "edge_light_samples": edge_light_samples})
     spp, edge_samples, light_samples = numbers["spp"], numbers["edge_samples"], numbers["light_samples"]
+    edge_light_samples = numbers["edge_light_samples"]
     ikw = _integrator_kwargs(disk, numbers["k"], numbers["disk_scale"], numbers["max_solid_angle"])
+    if edge_method not in EDGE_METHODS:
+        raise InputError(f"edge method {edge_method!r} is not one of {', '.join(EDGE_METHODS)}")
     report = progress or (lambda phase, done, total: None)
 
     cloud_path = Path(cloud_path)
@@ -231,7 +237,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                 "knn_timed_apart": bool(time_knn),
                 "resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
                 "allow_stale_cloud": bool(allow_stale_cloud), "light_samples": light_samples,
-                "edge_samples": edge_samples if disk else 0, "edge_threshold": float(edge_threshold)}
+                "edge_samples": edge_samples if disk else 0, "edge_threshold": float(edge_threshold),
+                "edge_light_samples": edge_light_samples, "edge_method": edge_method}
     rec = StatsRecorder("tile", str(stage_path), float(frame), settings=settings)
     startup = process_startup()
     if startup:
@@ -384,10 +391,13 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             extra = max(2.0 * (reach + extra), reach + extra + 2.0 * need)
             del cloud
         if ikw["disk"] and edge_samples > 0:
+            rays0 = ray_scene.rays_traced
             with rec.phase("edge_correction"):
                 corrected = _correct_edges(result, profiles, ikw, pos, nrm, E, eta, sgroup, edge_threshold,
-                                           edge_samples, rig, ray_scene, irr_kw, meshes, mesh_group)
+                                           edge_samples, edge_light_samples, rig, ray_scene, meshes, mesh_group,
+                                           edge_method)
             rec.count("edge_corrected_points", corrected)
+            rec.count("edge_rays", ray_scene.rays_traced - rays0)
         total_missing = int(result["missing"])
         L = radiance_from_exitance(result["exitance"], eta, np.abs(np.einsum("ij,ij->i", nrm, -dirs[sidx])))
         # the material's subsurface weight (standard_surface subsurface, OpenPBR subsurface_weight,
@@ -458,15 +468,30 @@ def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int, mesh
 
 
 def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray,
-                   nrm: np.ndarray, E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, threshold: float,
-                   samples: int, rig: Any, ray_scene: Any, irr_kw: dict[str, Any], meshes: list,
-                   mesh_group: np.ndarray) -> int:
-    """Add the shadow-edge correction of the local term (evaluate/edge.py) in place; returns points corrected."""
-    flagged = result["spread"] > threshold
+                   nrm: np.ndarray, E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, threshold: float, samples: int,
+                   light_samples: int, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
+                   method: str = DEFAULT_EDGE_METHOD) -> int:
+    """Add the shadow-edge correction of the local term (evaluate/edge.py) in place; returns points corrected.
+
+    ``method`` "line" (edge.line_edge_correction: ``samples`` light-model
+    points on the line along the cloud's gradient, the last
+    DEFAULT_LINE_REFINE of them where the light jumps) or "disk"
+    (edge.local_edge_correction: ``samples`` points on the disk). Each point
+    is lit with ``light_samples`` directions per light; E(x) on the other
+    side of E(y) − E(x) is the shading point's own (the local term's).
+    Everything a point gets depends on that point alone, so any tiling gives
+    the same pixels.
+    """
     count = 0
     weight = ikw.get("weight", "smoothstep")
-    # points per batch: a fixed number of samples (points x samples), so memory does not grow with ``samples``
-    batch = max(1, min(BATCH, EDGE_SAMPLE_BATCH // max(1, samples)))
+    flagged = np.zeros(len(pos), bool)
+    for g, prof in profiles.items():
+        sel = np.flatnonzero(sgroup == g)
+        flagged[sel] = edge_flags(prof, result["alpha"][sel], result["residual_mean"][sel],
+                                  result["exitance"][sel], threshold, weight)
+    # points per batch: a fixed number of light samples (points x samples x light samples), so memory does
+    # not grow with the sample counts
+    batch = max(1, min(BATCH, EDGE_SAMPLE_BATCH // max(1, samples * light_samples)))
     for g, prof in profiles.items():
         for e in np.unique(eta[flagged & (sgroup == g)]):
             sel = np.flatnonzero(flagged & (sgroup == g) & (eta == e))
@@ -474,13 +499,21 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
                 part = sel[b:b + batch]
 
                 def irradiance_at(p: np.ndarray, n: np.ndarray, _e: float = float(e)) -> np.ndarray:
-                    return rig.irradiance(p, n.astype(np.float32), _e, ray_scene, **irr_kw)
+                    return rig.irradiance(p, n.astype(np.float32), _e, ray_scene, samples=light_samples)
 
                 def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, _g: int = int(g)):
                     return _surface_under(p, n, h, _g, meshes, mesh_group, ray_scene)
 
-                corr = local_edge_correction(prof, result["alpha"][part], pos[part], nrm[part], E[part],
-                                             irradiance_at, samples=samples, weight=weight, surface_at=surface_at)
+                if method == "line":
+                    refine = min(DEFAULT_LINE_REFINE, samples // 2)
+                    corr = line_edge_correction(prof, result["alpha"][part], pos[part], nrm[part], E[part],
+                                                irradiance_at, gradient=result["gradient"][part],
+                                                probes=max(2, samples - refine), refine=refine, weight=weight,
+                                                surface_at=surface_at)
+                else:
+                    corr = local_edge_correction(prof, result["alpha"][part], pos[part], nrm[part], E[part],
+                                                 irradiance_at, samples=samples, weight=weight,
+                                                 surface_at=surface_at, seed_quantum=rig.seed_quantum)
                 # the corrected local term is an energy: never below zero
                 local = np.maximum(result["local"][part] + corr, 0.0)
                 result["exitance"][part] += local - result["local"][part]
@@ -516,7 +549,9 @@ def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: n
 
     n = len(pos)
     res = {"exitance": np.zeros((n, 3)), "local": np.zeros((n, 3)), "global": np.zeros((n, 3)),
-           "alpha": np.zeros(n), "nodes": np.zeros(n, np.int64), "spread": np.zeros(n), "missing": 0}
+           "alpha": np.zeros(n), "nodes": np.zeros(n, np.int64), "spread": np.zeros(n), "residual_mean": np.zeros(n),
+           "gradient": np.zeros((n, 3)),
+           "missing": 0}
     done = 0
     for g, prof in profiles.items():
         integ = Integrator(cloud, prof, threads=threads, **ikw)
@@ -539,6 +574,8 @@ def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: n
             res["alpha"][part] = terms["alpha"]
             res["nodes"][part] = terms["nodes"]
             res["spread"][part] = terms["spread"]
+            res["residual_mean"][part] = terms["residual_mean"]
+            res["gradient"][part] = terms["gradient"]
             res["missing"] += int(np.sum(terms.get("missing", 0)))
             done += len(part)
             report("traversal", done, n)
