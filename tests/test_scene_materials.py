@@ -25,7 +25,8 @@ def test_standard_surface(tmp_path):
     m = _material(tmp_path, "standard_surface", color=(0.9, 0.6, 0.4), radius=(1.0, 0.5, 0.2), scale=0.1)
     assert m.source == "standard_surface" and m.profile_kind == "burley"
     assert np.allclose(m.albedo, [0.9, 0.6, 0.4]) and np.allclose(m.mfp, [0.1, 0.05, 0.02])
-    assert m.eta == pytest.approx(1.4) and m.weight == 1.0
+    # η unauthored: the standard_surface node definition's specular_IOR default
+    assert m.eta == pytest.approx(1.5) and m.weight == 1.0
     assert m.material_path == "/World/Looks/SSS"
 
 
@@ -110,7 +111,9 @@ def test_material_through_node_graph_output():
     ("standard_surface", {"radius": (1.0, -0.5, 1.0)}, r"/World/Looks/SSS/Surface: input subsurface_radius"),
     ("standard_surface", {"color": (1.5, 0.5, 0.5)}, r"material /World/Looks/SSS: .*outside \[0, 1\]"),
     ("openpbr", {"scale": float("nan")}, r"/World/Looks/SSS/Surface: input subsurface_radius .*not finite"),
-    ("pxr", {"radius": (0.0, 1.0, 1.0)}, r"material /World/Looks/SSS: subsurface radius .* must be > 0"),
+    # one zero channel is local diffuse (accepted); zero in every channel has no subsurface at all
+    ("pxr", {"radius": (0.0, 0.0, 0.0)}, r"material /World/Looks/SSS: subsurfaceDmfp × subsurfaceDmfpColor .* is 0 "
+                                          r"in every channel"),
     ("physical", {"sigma_a": (-1.0, 0.1, 0.1)}, r"/World/Looks/SSS: input pointsss:sigma_a .*negative"),
     ("physical", {"sigma_a": (0.0, 0.1, 0.1)}, r"pointsss:sigma_a \[0.0, .*must be > 0"),
     ("standard_surface", {"profile": "gaussian"}, r"pointsss:profile must be one of"),
@@ -140,7 +143,7 @@ def test_make_profile(tmp_path):
     p = m.make_profile()
     assert isinstance(p, profiles.Burley)
     assert np.allclose(p.total_reflectance(), [0.8, 0.5, 0.3], rtol=1e-3)
-    assert p.eta == pytest.approx(1.4)
+    assert p.eta == pytest.approx(1.5)  # standard_surface's specular_IOR default
     m.profile_kind = "dipole"
     d = m.make_profile()
     assert isinstance(d, profiles.Dipole)

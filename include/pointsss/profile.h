@@ -41,6 +41,9 @@ struct Channel {
     double length = 1;        // table length scale: 1/sigma_tr (dipole) or mfp (burley)
     double radius = 0;        // all but kEnergyTail of `total` lies within
     bool null = false;        // Rd == 0 everywhere
+    // no transport (zero mean free path): the light leaves where it entered, so
+    // M = total * E(x) exactly; Rd is a delta at r = 0 that no point sum sees
+    bool local = false;
 };
 
 class Profile {
@@ -51,16 +54,21 @@ public:
     static constexpr double kTableLog10Hi = 4.0;
     static constexpr int kTablePerDecade = 256;
 
+    // A channel with local_albedo[c] >= 0 has no transport (see Channel::local)
+    // and that total reflectance; its sigma_a and sigma_s_prime are ignored.
     static Profile dipole(const std::array<double, 3> &sigma_a,
-                          const std::array<double, 3> &sigma_s_prime, double eta);
+                          const std::array<double, 3> &sigma_s_prime, double eta,
+                          const std::array<double, 3> &local_albedo = {-1.0, -1.0, -1.0});
+    // mfp[c] == 0 makes channel c local (see Channel::local).
     static Profile burley(const std::array<double, 3> &albedo, const std::array<double, 3> &mfp,
                           double eta);
 
     ProfileKind kind() const { return kind_; }
     double eta() const { return eta_; }
     const Channel &channel(int c) const { return ch_[c]; }
+    bool is_local(int c) const { return ch_[c].local; }
 
-    // Rd(r) of channel c; +inf at r = 0 for Burley.
+    // Rd(r) of channel c; +inf at r = 0 for Burley; 0 for a local channel.
     double rd(double r, int c) const;
     // Rd of a point sample of area `area` seen from distance r: inside the
     // sample's own disk (r^2 < area/pi) the disk average of Rd, so that a
@@ -69,7 +77,7 @@ public:
     double total(int c) const { return ch_[c].total; }
     double radius(int c) const { return ch_[c].radius; }
     double max_radius() const;
-    // T(alpha) of eq. (2) from the table.
+    // T(alpha) of eq. (2) from the table; a local channel's total for any alpha > 0.
     double local_term(double alpha, int c, Weight w) const;
 
     // Fast Rd of all three channels at squared distance s, from a table

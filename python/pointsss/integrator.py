@@ -133,18 +133,22 @@ class Integrator:
 
 
 def brute_force_exitance(cloud: PointCloud, profile: Profile, points: Any, groups: Any = None, *,
-                         threads: int = 0) -> np.ndarray:
+                         threads: int = 0, irradiance: Any = None) -> np.ndarray:
     """The exact sum of Rd(|x - p_i|) E_i A_i over every cloud point of the
     query's group, O(M N). Inside a sample's own disk (|x - p_i|^2 < A_i/pi)
-    Rd is averaged over that disk, so coincident points stay finite."""
+    Rd is averaged over that disk, so coincident points stay finite. A channel
+    without transport (``profile.local``) gives total x E(x) from
+    ``irradiance`` (M,3), or 0 when it is not given."""
     if not isinstance(cloud, PointCloud):
         raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
     if not isinstance(profile, Profile):
         raise InputError(f"profile must be a pointsss Dipole or Burley, got {type(profile).__name__}")
     pts = _as_array(points, "points", np.float64, 3)
     grp = _groups(groups, pts.shape[0])
+    irr = None if irradiance is None else _as_array(irradiance, "irradiance", np.float32, 3, rows=pts.shape[0],
+                                                   nonnegative=True)
     out = np.empty((pts.shape[0], 3), np.float64)
-    _core.brute_force(cloud._tree, profile._core_profile, pts, grp, out, _threads(threads))
+    _core.brute_force(cloud._tree, profile._core_profile, pts, grp, out, _threads(threads), irr)
     return out
 
 

@@ -26,6 +26,12 @@ DEFAULT_ETA = 1.3
 MIN_LENGTH = 1e-18
 MAX_LENGTH = 1e18
 
+#: The largest albedo (total diffuse reflectance) a profile takes. Burley's fit
+#: and the dipole's inversion need A < 1: an albedo of 1 reflects all the light
+#: (no absorption, an infinite diffusion length), so the scene reader clamps
+#: authored albedos in (MAX_ALBEDO, 1] to MAX_ALBEDO and records the clamp.
+MAX_ALBEDO = 0.999
+
 
 def _rgb(value: float | Sequence[float], name: str) -> tuple[float, float, float]:
     arr = np.asarray(value, dtype=object)
@@ -57,6 +63,25 @@ def _eta(eta: float) -> float:
     return e
 
 
+def _local_albedo(local_albedo: Any) -> tuple[float, float, float]:
+    """Per channel the local channel's albedo, or -1 for a channel with transport."""
+    if local_albedo is None:
+        return (-1.0, -1.0, -1.0)
+    vals = list(local_albedo)
+    if len(vals) != 3:
+        raise InputError(f"local_albedo must have 3 entries (None or an albedo), got {len(vals)}")
+    out = []
+    for i, v in enumerate(vals):
+        if v is None:
+            out.append(-1.0)
+            continue
+        f = _rgb(v, f"local_albedo[{i}]")[0]
+        if not 0.0 <= f < 1.0:
+            raise InputError(f"local_albedo[{i}] must lie in [0, 1), got {f}")
+        out.append(f)
+    return out[0], out[1], out[2]
+
+
 def _weight_code(weight: str) -> int:
     try:
         return WEIGHTS[weight]
@@ -82,6 +107,12 @@ class Profile:
     def eta(self) -> float:
         """Relative index of refraction of the medium."""
         return float(self._core_profile.eta)
+
+    @property
+    def local(self) -> np.ndarray:
+        """(3,) bool: channels without transport (mean free path 0). Such a
+        channel is local diffuse: M = total reflectance x E(x) exactly, no point sum."""
+        return np.asarray(self._core_profile.local(), dtype=bool)
 
     @property
     def max_radius(self) -> float:
@@ -120,7 +151,10 @@ class Profile:
         """The derived lengths and coefficients must be finite and within [MIN_LENGTH, MAX_LENGTH]."""
         radius = np.asarray(self._core_profile.radius(), dtype=np.float64)
         total = np.asarray(self._core_profile.total(), dtype=np.float64)
-        mfp = np.asarray(mfp, dtype=np.float64)
+        mfp = np.asarray(mfp, dtype=np.float64)[~self.local]  # local channels have no length
+        radius = radius[~self.local]
+        if not mfp.size:
+            return
         if not (np.isfinite(mfp).all() and np.isfinite(radius).all() and np.isfinite(total).all()):
             raise InputError(f"{self.kind} profile: derived mean free path {mfp.tolist()}, radius {radius.tolist()} "
                              f"or total reflectance {total.tolist()} is not finite (the coefficients overflow)")
@@ -145,22 +179,29 @@ class Dipole(Profile):
 
     sigma_a, sigma_s_prime: absorption and reduced scattering coefficients per
     channel, per scene unit (sigma_a > 0). eta: relative index of refraction.
+    local_albedo: None, or per channel None or an albedo in [0, 1): that
+    channel has no transport (mean free path 0) and is local diffuse with that
+    total reflectance; its sigma_a and sigma_s_prime are ignored (0 by convention).
     """
 
     kind = "dipole"
 
     def __init__(self, sigma_a: float | Sequence[float], sigma_s_prime: float | Sequence[float],
-                 eta: float = DEFAULT_ETA) -> None:
+                 eta: float = DEFAULT_ETA, *, local_albedo: Sequence[float | None] | None = None) -> None:
         sa = _rgb(sigma_a, "sigma_a")
         ss = _rgb(sigma_s_prime, "sigma_s_prime")
+        loc = _local_albedo(local_albedo)
         for i in range(3):
+            if loc[i] >= 0:
+                continue
             if not sa[i] > 0:
                 raise InputError(f"sigma_a[{i}] must be > 0 (per scene unit), got {sa[i]}")
             if not ss[i] >= 0:
                 raise InputError(f"sigma_s_prime[{i}] must be >= 0 (per scene unit), got {ss[i]}")
-        self.sigma_a = np.asarray(sa)
-        self.sigma_s_prime = np.asarray(ss)
-        self._core_profile = _core.Profile.dipole(sa, ss, _eta(eta))
+        self.sigma_a = np.where(np.asarray(loc) >= 0, 0.0, sa)
+        self.sigma_s_prime = np.where(np.asarray(loc) >= 0, 0.0, ss)
+        self.local_albedo = loc
+        self._core_profile = _core.Profile.dipole(tuple(self.sigma_a), tuple(self.sigma_s_prime), _eta(eta), loc)
         with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
             self._check_range(1.0 / np.asarray(self._core_profile.sigma_tr(), dtype=np.float64))
 
@@ -169,22 +210,30 @@ class Dipole(Profile):
                         eta: float = DEFAULT_ETA) -> "Dipole":
         """The dipole whose total diffuse reflectance is `albedo` and whose
         mean free path 1/sigma_tr is `mfp` (scene units), per channel
-        (Jensen & Buehler 2002): the total formula is inverted for alpha'."""
+        (Jensen & Buehler 2002): the total formula is inverted for alpha'.
+        A channel with mfp 0 has no transport (see ``local_albedo``); one with
+        albedo 0 reflects nothing."""
         alb = _rgb(albedo, "albedo")
         ell = _rgb(mfp, "mfp")
         e = _eta(eta)
         sa, ss = [], []
+        loc: list[float | None] = [None, None, None]
         for i in range(3):
-            if not 0.0 < alb[i] < 1.0:
-                raise InputError(f"albedo[{i}] must lie in (0, 1), got {alb[i]}")
-            if not ell[i] > 0:
-                raise InputError(f"mfp[{i}] must be > 0 (scene units), got {ell[i]}")
+            if not 0.0 <= alb[i] < 1.0:
+                raise InputError(f"albedo[{i}] must lie in [0, 1), got {alb[i]}")
+            if not ell[i] >= 0:
+                raise InputError(f"mfp[{i}] must be >= 0 (scene units), got {ell[i]}")
+            if ell[i] == 0.0:
+                loc[i] = alb[i]
+                sa.append(0.0)
+                ss.append(0.0)
+                continue
             ap = _core.dipole_alpha_prime_from_albedo(alb[i], e)
             sigma_tr = 1.0 / ell[i]
             sigma_t_prime = sigma_tr / math.sqrt(3.0 * (1.0 - ap))
             ss.append(ap * sigma_t_prime)
             sa.append(sigma_t_prime - ap * sigma_t_prime)
-        return cls(sa, ss, e)
+        return cls(sa, ss, e, local_albedo=loc if any(v is not None for v in loc) else None)
 
     @property
     def sigma_tr(self) -> np.ndarray:
@@ -198,19 +247,24 @@ class Dipole(Profile):
 
     @property
     def mfp(self) -> np.ndarray:
-        """Mean free path 1/sigma_tr in scene units."""
-        return 1.0 / self.sigma_tr
+        """Mean free path 1/sigma_tr in scene units (0 for a local channel)."""
+        with np.errstate(divide="ignore"):
+            return np.where(self.local, 0.0, 1.0 / self.sigma_tr)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": "dipole", "sigma_a": [float(v) for v in self.sigma_a],
-                "sigma_s_prime": [float(v) for v in self.sigma_s_prime], "eta": self.eta}
+        d = {"kind": "dipole", "sigma_a": [float(v) for v in self.sigma_a],
+             "sigma_s_prime": [float(v) for v in self.sigma_s_prime], "eta": self.eta}
+        if any(v >= 0 for v in self.local_albedo):
+            d["local_albedo"] = [float(v) if v >= 0 else None for v in self.local_albedo]
+        return d
 
 
 class Burley(Profile):
     """Normalized diffusion (Christensen & Burley 2015), R(r) = A s (e^(-s r/l) +
     e^(-s r/(3 l))) / (8 pi l r), with s fitted for diffuse surface transmission.
 
-    albedo: the total reflectance A per channel, in [0, 1). mfp: l, scene units.
+    albedo: the total reflectance A per channel, in [0, 1). mfp: l, scene units;
+    a channel with mfp 0 has no transport and is local diffuse (M = A E(x)).
     """
 
     kind = "burley"
@@ -222,8 +276,8 @@ class Burley(Profile):
         for i in range(3):
             if not 0.0 <= alb[i] < 1.0:
                 raise InputError(f"albedo[{i}] must lie in [0, 1), got {alb[i]}")
-            if not ell[i] > 0:
-                raise InputError(f"mfp[{i}] must be > 0 (scene units), got {ell[i]}")
+            if not ell[i] >= 0:
+                raise InputError(f"mfp[{i}] must be >= 0 (scene units), got {ell[i]}")
         self.albedo = np.asarray(alb)
         self.mfp = np.asarray(ell)
         self._core_profile = _core.Profile.burley(alb, ell, _eta(eta))
@@ -241,7 +295,8 @@ def profile_from_dict(d: dict[str, Any]) -> Profile:
     kind = d["kind"]
     try:
         if kind == "dipole":
-            return Dipole(d["sigma_a"], d["sigma_s_prime"], d.get("eta", DEFAULT_ETA))
+            return Dipole(d["sigma_a"], d["sigma_s_prime"], d.get("eta", DEFAULT_ETA),
+                          local_albedo=d.get("local_albedo"))
         if kind == "burley":
             return Burley(d["albedo"], d["mfp"], eta=d.get("eta", DEFAULT_ETA))
     except KeyError as err:
@@ -249,4 +304,4 @@ def profile_from_dict(d: dict[str, Any]) -> Profile:
     raise InputError(f"unknown profile kind {kind!r}: use 'dipole' or 'burley'")
 
 
-__all__ = ["Burley", "Dipole", "Profile", "profile_from_dict", "WEIGHTS"]
+__all__ = ["Burley", "Dipole", "MAX_ALBEDO", "Profile", "profile_from_dict", "WEIGHTS"]

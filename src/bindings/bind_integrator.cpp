@@ -79,13 +79,13 @@ void bind_integrator(nb::module_ &m) {
     m.def(
         "brute_force",
         [](const PointTree &tree, const Profile &profile, In<double> points, std::optional<In<int32_t>> groups,
-           Out<double> exitance, int threads) {
-            Queries q = make_queries(points, nullptr, groups);
+           Out<double> exitance, int threads, std::optional<In<float>> irradiance) {
+            Queries q = make_queries(points, irradiance ? &*irradiance : nullptr, groups);
             if (exitance.size() != size_t(3 * q.m)) throw std::invalid_argument("brute_force: output size");
             double *out = exitance.data();
             nb::gil_scoped_release release;
             brute_force(tree, profile, q, out, threads);
         },
         nb::arg("tree"), nb::arg("profile"), nb::arg("points"), nb::arg("groups").none(), nb::arg("exitance"),
-        nb::arg("threads"));
+        nb::arg("threads"), nb::arg("irradiance").none() = nb::none());
 }

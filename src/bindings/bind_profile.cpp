@@ -13,11 +13,13 @@ using Out3 = nb::ndarray<double, nb::shape<-1, 3>, nb::c_contig, nb::device::cpu
 
 void bind_profile(nb::module_ &m) {
     nb::class_<Profile>(m, "Profile", "Diffusion profile Rd(r) per RGB channel (units: per scene unit)")
-        .def_static("dipole", &Profile::dipole, nb::arg("sigma_a"), nb::arg("sigma_s_prime"), nb::arg("eta"))
+        .def_static("dipole", &Profile::dipole, nb::arg("sigma_a"), nb::arg("sigma_s_prime"), nb::arg("eta"),
+                    nb::arg("local_albedo") = std::array<double, 3>{-1.0, -1.0, -1.0})
         .def_static("burley", &Profile::burley, nb::arg("albedo"), nb::arg("mfp"), nb::arg("eta"))
         .def_prop_ro("kind", [](const Profile &p) { return static_cast<int>(p.kind()); })
         .def_prop_ro("eta", &Profile::eta)
         .def_prop_ro("max_radius", &Profile::max_radius)
+        .def("local", [](const Profile &p) { return std::array<bool, 3>{p.is_local(0), p.is_local(1), p.is_local(2)}; })
         .def("total", [](const Profile &p) { return std::array<double, 3>{p.total(0), p.total(1), p.total(2)}; })
         .def("radius", [](const Profile &p) { return std::array<double, 3>{p.radius(0), p.radius(1), p.radius(2)}; })
         .def("sigma_tr", [](const Profile &p) {

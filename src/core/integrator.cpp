@@ -204,6 +204,9 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
             if (settings.disk && alpha > 0)
                 for (int c = 0; c < 3; ++c)
                     local[c] = double(queries.irradiance[3 * i + c]) * profile.local_term(alpha, c, settings.weight);
+            // a channel without transport is local diffuse, with or without the disk: M = total E(x)
+            for (int c = 0; c < 3; ++c)
+                if (profile.is_local(c)) local[c] = double(queries.irradiance[3 * i + c]) * profile.total(c);
             int64_t visited = 0, missing = 0;
             double spread = 0.0;
             const float *ex = &queries.irradiance[3 * i];
@@ -240,7 +243,12 @@ void brute_force(const PointTree &tree, const Profile &profile, const Queries &q
                 const double r = std::sqrt(dist2(q, &tree.position[3 * p]));
                 for (int c = 0; c < 3; ++c) sum[c] += profile.rd_point(r, a, c) * double(tree.irradiance[3 * p + c]) * a;
             }
-            for (int c = 0; c < 3; ++c) exitance[3 * i + c] = sum[c];
+            for (int c = 0; c < 3; ++c) {
+                // a channel without transport: exactly total E(x), when E(x) is given
+                if (profile.is_local(c))
+                    sum[c] = queries.irradiance ? profile.total(c) * double(queries.irradiance[3 * i + c]) : 0.0;
+                exitance[3 * i + c] = sum[c];
+            }
         }
     });
 }

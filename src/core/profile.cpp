@@ -45,7 +45,7 @@ double dipole_alpha_prime_from_albedo(double albedo, double eta) {
 }
 
 Profile Profile::dipole(const std::array<double, 3> &sigma_a, const std::array<double, 3> &sigma_s_prime,
-                        double eta) {
+                        double eta, const std::array<double, 3> &local_albedo) {
     Profile p;
     p.kind_ = ProfileKind::Dipole;
     p.eta_ = eta;
@@ -54,6 +54,14 @@ Profile Profile::dipole(const std::array<double, 3> &sigma_a, const std::array<d
     const double a = (1.0 + fdr) / (1.0 - fdr);
     for (int c = 0; c < 3; ++c) {
         Channel &ch = p.ch_[c];
+        if (local_albedo[c] >= 0.0) {
+            if (!(local_albedo[c] < 1.0)) throw std::invalid_argument("dipole: a local channel needs albedo < 1");
+            ch.local = true;
+            ch.albedo = ch.total = local_albedo[c];
+            ch.null = !(ch.total > 0.0);
+            ch.length = 0.0;
+            continue;
+        }
         ch.sigma_a = sigma_a[c];
         ch.sigma_s_prime = sigma_s_prime[c];
         if (!(ch.sigma_a > 0.0) || !(ch.sigma_s_prime >= 0.0))
@@ -80,8 +88,15 @@ Profile Profile::burley(const std::array<double, 3> &albedo, const std::array<do
         Channel &ch = p.ch_[c];
         ch.albedo = albedo[c];
         ch.mfp = mfp[c];
-        if (!(ch.albedo >= 0.0 && ch.albedo < 1.0) || !(ch.mfp > 0.0))
-            throw std::invalid_argument("burley needs 0 <= albedo < 1 and mfp > 0");
+        if (!(ch.albedo >= 0.0 && ch.albedo < 1.0) || !(ch.mfp >= 0.0))
+            throw std::invalid_argument("burley needs 0 <= albedo < 1 and mfp >= 0");
+        if (ch.mfp == 0.0) {
+            ch.local = true;
+            ch.total = ch.albedo;
+            ch.null = !(ch.albedo > 0.0);
+            ch.length = 0.0;
+            continue;
+        }
         // Christensen & Burley 2015, fit for diffuse surface transmission
         const double d = ch.albedo - 0.8;
         ch.s = 1.9 - ch.albedo + 3.5 * d * d;
@@ -96,7 +111,7 @@ Profile Profile::burley(const std::array<double, 3> &albedo, const std::array<do
 
 double Profile::rd(double r, int c) const {
     const Channel &ch = ch_[c];
-    if (ch.null) return 0.0;
+    if (ch.null || ch.local) return 0.0;
     if (kind_ == ProfileKind::Dipole) {
         const double r2 = r * r;
         const double dr = std::sqrt(r2 + ch.zr * ch.zr);
@@ -112,6 +127,7 @@ double Profile::rd(double r, int c) const {
 }
 
 double Profile::rd_point(double r, double area, int c) const {
+    if (ch_[c].local) return 0.0;
     if (area > 0.0 && r * r * kPi < area) {
         const double rho = std::sqrt(area / kPi);
         return local_term(rho, c, Weight::None) / area;
@@ -131,7 +147,7 @@ void Profile::build_tables() {
     for (int c = 0; c < 3; ++c) {
         Channel &ch = ch_[c];
         for (int w = 0; w < 3; ++w) log_table_[w][c].assign(n_table_, 0.0);
-        if (ch.null) { ch.radius = 0.0; continue; }
+        if (ch.null || ch.local) { ch.radius = 0.0; continue; }
         // Rd(r) r^k without the 1/r singularity of Burley
         auto rd_r = [&](double r) {
             if (kind_ == ProfileKind::Burley) {
@@ -189,8 +205,11 @@ void Profile::build_tables() {
 }
 
 void Profile::build_rd_table() {
-    double length = ch_[0].length;
-    for (int c = 1; c < 3; ++c) length = std::min(length, ch_[c].length);
+    // the shortest transport length; local channels have none (and no Rd to tabulate)
+    double length = std::numeric_limits<double>::infinity();
+    for (int c = 0; c < 3; ++c)
+        if (!ch_[c].local) length = std::min(length, ch_[c].length);
+    if (!std::isfinite(length)) length = 1.0;
     const double s_lo = (kRdTableLo * length) * (kRdTableLo * length);
     rd_s_max_ = max_radius() * max_radius();
     const float s_lo_f = static_cast<float>(s_lo);
@@ -223,6 +242,7 @@ void Profile::build_rd_table() {
 double Profile::local_term(double alpha, int c, Weight w) const {
     const Channel &ch = ch_[c];
     if (ch.null || !(alpha > 0.0)) return 0.0;
+    if (ch.local) return ch.total;  // the delta at r = 0 lies inside every disk, where wbar = 1
     const std::vector<double> &lt = log_table_[static_cast<int>(w)][c];
     if (std::isinf(alpha)) return std::exp(lt.back());
     const double u = (std::log(alpha / ch.length) - kTableLog10Lo * std::log(10.0)) / du_;

@@ -144,7 +144,7 @@ def _camera(stage: Any, time_code: float, camera: str | None, resolution: Any) -
 def _spacing(meshes: list[Any], spacing: float | None, samples_per_mfp: float | None) -> tuple[float, dict[str, Any]]:
     if spacing is not None and samples_per_mfp is not None:
         raise InputError("give --spacing or --samples-per-mfp, not both")
-    mfp_min = min(float(np.min(m.material.mean_free_path)) for m in meshes)
+    mfp_min = min(m.material.shortest_mfp for m in meshes)  # a channel without transport needs no samples
     if spacing is not None:
         s = float(spacing)
         if not (math.isfinite(s) and s > 0):
@@ -250,6 +250,8 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
             g["materials"] = sorted(set(g["materials"]) | {m.material.material_path})
     for g in groups.values():
         g["profile_obj"] = g["material"].make_profile()
+        warnings += g["material"].clamp_warnings()
+    warnings += [f"{s['prim']}: {s['reason']}" for s in scene.skipped if s.get("binding")]
 
     step, density = _spacing(sss, spacing, samples_per_mfp)
     settings.update(density)
@@ -333,6 +335,8 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
                  "profile": g["profile_obj"].to_dict()}
         if "materials" in g:
             entry["materials"] = g["materials"]
+        if g["material"].clamped:  # which input, as authored and as used
+            entry["clamped"] = [dict(c) for c in g["material"].clamped]
         manifest_groups.append(entry)
 
     layers = stage_layers(stage)

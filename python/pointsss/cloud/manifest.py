@@ -53,15 +53,20 @@ def stage_layers(stage: Any) -> list[dict[str, str]]:
     """Every layer a Usd.Stage composed, with a SHA-256 of its content.
 
     File layers are hashed from the bytes on disk (their resolved path);
-    anonymous and in-memory layers from their exported text. The session layer
+    anonymous and in-memory layers from their exported text, except the
+    stand-ins pointsss builds for .mtlx documents (and the layers naming them),
+    which are hashed from the files they stand in for. The session layer
     is left out: it is not part of the shot.
     """
+    from pointsss.scene.mtlx import stand_in_origin
+
     session = stage.GetSessionLayer()
     out = []
     for layer in stage.GetUsedLayers():
         if session is not None and layer.identifier == session.identifier:
             continue
-        real = layer.realPath
+        origin = stand_in_origin(layer)  # an in-memory stand-in for a .mtlx or a layer naming one
+        real = origin or layer.realPath
         h = hashlib.sha256()
         if real and os.path.isfile(real):
             with open(real, "rb") as fh:
@@ -69,7 +74,8 @@ def stage_layers(stage: Any) -> list[dict[str, str]]:
                     h.update(block)
         else:
             h.update(layer.ExportToString().encode())
-        out.append({"identifier": layer.identifier if not layer.anonymous else "anon", "hash": h.hexdigest()})
+        name = origin or (layer.identifier if not layer.anonymous else "anon")
+        out.append({"identifier": name, "hash": h.hexdigest()})
     out.sort(key=lambda d: (d["identifier"], d["hash"]))
     return out
 

@@ -21,7 +21,15 @@ forms recognised (first match wins):
 Artist forms (2–4) default to the Burley (normalized diffusion) profile; the
 Material prim's ``pointsss:profile`` and ``pointsss:eta`` override profile
 and η on any form. η otherwise comes from ``specular_IOR`` /
-``specular_ior`` where authored, else 1.4.
+``specular_ior``. Unauthored inputs of forms 2 and 3 take the node
+definition's default from MaterialX's standard library (η 1.5, subsurface
+radius, scale, weight and colour); PxrSurface's defaults are RenderMan's
+(η 1.4, which PxrSurface has no input for), and the physical form's η is 1.4.
+
+Real material values: a channel whose mean free path is 0 has no transport
+and is shaded as local diffuse (M = albedo · E, pointsss.profiles); an
+albedo in (MAX_ALBEDO, 1] is clamped to MAX_ALBEDO and the clamp recorded
+in ``SSSMaterial.clamped`` (and so in the cloud manifest).
 
 All lengths in an SSSMaterial are in scene units: per-mm values are converted
 with the stage's ``metersPerUnit``.
@@ -36,7 +44,10 @@ from typing import Any
 import numpy as np
 
 from pointsss.errors import InputError
+from pointsss.profiles import MAX_ALBEDO
+from pointsss.scene.mtlx import nodedef_defaults
 
+#: η of the physical form and of PxrSurface (which has no IOR input for its subsurface lobe)
 DEFAULT_ETA = 1.4
 PROFILE_KINDS = ("dipole", "burley")
 
@@ -76,6 +87,8 @@ class SSSMaterial:
     weight: float = 1.0
     material_path: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    #: clamps applied to authored values: {"input", "original", "clamped"} each
+    clamped: list[dict[str, Any]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         where = f"material {self.material_path or '<unnamed>'}"
@@ -94,14 +107,29 @@ class SSSMaterial:
         elif self.albedo is None or self.mfp is None:
             raise InputError(f"{where}: needs albedo and mfp, or sigma_a and sigma_s_prime")
         if self.albedo is not None and (np.any(self.albedo < 0.0) or np.any(self.albedo > 1.0)):
-            raise InputError(f"{where}: subsurface colour (albedo) {self.albedo.tolist()} lies outside [0, 1]; "
-                             "clamp it in the look")
-        if self.mfp is not None and np.any(self.mfp <= 0.0):
-            raise InputError(f"{where}: subsurface radius (mean free path) {self.mfp.tolist()} must be > 0 "
-                             "in every channel")
+            raise InputError(f"{where}: {ALBEDO_INPUTS.get(self.source, 'subsurface colour')} (albedo) "
+                             f"{self.albedo.tolist()} lies outside [0, 1]; clamp it in the look")
+        if self.albedo is not None and np.any(self.albedo > MAX_ALBEDO):
+            self._clamp_albedo()
+        if self.mfp is not None and not np.any(self.mfp > 0.0):
+            raise InputError(f"{where}: {PROFILE_INPUTS.get(self.source, 'subsurface radius')} (mean free path) "
+                             f"{self.mfp.tolist()} is 0 in every channel: no light travels under the surface; "
+                             "give a radius, or set the subsurface weight to 0 for a plain diffuse material")
         if self.sigma_a is not None and np.any(self.sigma_a <= 0.0):
             raise InputError(f"{where}: pointsss:sigma_a {self.sigma_a.tolist()} must be > 0 in every channel "
                              "(a medium that absorbs nothing has no finite diffusion length)")
+
+    def _clamp_albedo(self) -> None:
+        """Albedo 1 reflects all light, which no profile takes: clamp to MAX_ALBEDO, recorded."""
+        original = [float(v) for v in self.albedo]
+        self.albedo = np.minimum(self.albedo, MAX_ALBEDO)
+        self.clamped.append({"input": ALBEDO_INPUTS.get(self.source, "subsurface colour"), "original": original,
+                             "clamped": [float(v) for v in self.albedo]})
+
+    def clamp_warnings(self) -> list[str]:
+        """One line per clamp, naming the material and input."""
+        return [f"material {self.material_path}: {c['input']} {c['original']} clamped to {c['clamped']} "
+                f"(an albedo of 1 absorbs nothing; the profiles take at most {MAX_ALBEDO})" for c in self.clamped]
 
     # -- profile ---------------------------------------------------------
 
@@ -121,11 +149,18 @@ class SSSMaterial:
 
     @property
     def mean_free_path(self) -> np.ndarray:
-        """(3,) mean free path 1/σtr in scene units, whichever form."""
+        """(3,) mean free path 1/σtr in scene units, whichever form (0 in a channel without transport)."""
         if self.mfp is not None:
             return self.mfp
         sigma_t = self.sigma_a + self.sigma_s_prime
         return 1.0 / np.sqrt(3.0 * self.sigma_a * sigma_t)
+
+    @property
+    def shortest_mfp(self) -> float:
+        """The smallest non-zero mean free path, scene units: the one sample density follows
+        (a channel without transport is local diffuse and needs no samples)."""
+        mfp = self.mean_free_path
+        return float(np.min(mfp[mfp > 0.0]))
 
     # -- serialisation ---------------------------------------------------
 
@@ -138,6 +173,8 @@ class SSSMaterial:
             d[name] = None if v is None else [float(x) for x in v]
         if self.extra:
             d["extra"] = {str(k): (list(v) if isinstance(v, (list, tuple)) else str(v)) for k, v in self.extra.items()}
+        if self.clamped:
+            d["clamped"] = [dict(c) for c in self.clamped]
         return d
 
     @classmethod
@@ -146,7 +183,8 @@ class SSSMaterial:
             return cls(source=str(d["source"]), profile_kind=str(d["profile_kind"]), eta=d.get("eta", DEFAULT_ETA),
                        albedo=d.get("albedo"), mfp=d.get("mfp"), sigma_a=d.get("sigma_a"),
                        sigma_s_prime=d.get("sigma_s_prime"), weight=d.get("weight", 1.0),
-                       material_path=str(d.get("material_path", "")), extra=dict(d.get("extra") or {}))
+                       material_path=str(d.get("material_path", "")), extra=dict(d.get("extra") or {}),
+                       clamped=[dict(c) for c in d.get("clamped") or []])
         except KeyError as e:
             raise InputError(f"SSS material record lacks {e.args[0]!r}") from None
 
@@ -198,7 +236,7 @@ def _attr_value(prim, name: str, time):
     return attr.Get(time)
 
 
-def _input_value(shader, name: str, time, textured: list[str] | None = None):
+def _input_value(shader, name: str, time, textured: list[str] | None = None, report: list[str] | None = None):
     """A shader input's value, following connections to interface inputs and
     other shaders' authored values; None when unauthored. An input driven by
     another node's output (a texture) has no single value: its own authored
@@ -214,12 +252,26 @@ def _input_value(shader, name: str, time, textured: list[str] | None = None):
         if UsdShade.Utils.GetType(src.GetName()) == UsdShade.AttributeType.Output:
             if textured is not None:
                 textured.append(name)
+                if report is not None:
+                    report.append(f"{name}: ignored (textures not read yet): driven by {_describe_source(src)}")
             attr = inp.GetAttr()
             return attr.Get(time) if attr.HasAuthoredValue() else None
         v = src.Get(time)
         if v is not None:
             return v
     return None
+
+
+def _describe_source(attr) -> str:
+    """The node behind a texture-driven input, with its file when it is an image node."""
+    prim = attr.GetPrim()
+    sid = prim.GetAttribute("info:id").Get() if prim.HasAttribute("info:id") else None
+    text = f"{prim.GetPath()}" + (f" ({sid})" if sid else "")
+    f = prim.GetAttribute("inputs:file")
+    if f and f.HasAuthoredValue():
+        v = f.Get()
+        text += f", file {getattr(v, 'path', v)}"
+    return text
 
 
 def _surface_shaders(material):
@@ -288,47 +340,47 @@ def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | 
         spath = str(shader.GetPath())
         names = {i.GetBaseName() for i in shader.GetInputs()}
         tex: list[str] = []
+        report: list[str] = []
+
+        def value(name, default_from=None):
+            v = _input_value(shader, name, time, tex, report)
+            if v is None and default_from is not None:
+                v = nodedef_defaults(default_from).get(name)  # the node definition's default
+            return v
+
         if sid == STANDARD_SURFACE_ID or (not sid and "subsurface_scale" in names):
-            weight = _input_value(shader, "subsurface", time, tex)
+            nd = STANDARD_SURFACE_ID
+            weight = value("subsurface", nd)
             if weight is None or float(weight) <= 0.0:
                 continue
-            color = _vec(_input_value(shader, "subsurface_color", time, tex))
-            radius = _vec(_input_value(shader, "subsurface_radius", time, tex))
-            scale = _input_value(shader, "subsurface_scale", time, tex)
-            ior = _input_value(shader, "specular_IOR", time, tex)
-            color = np.ones(3) if color is None else color
-            radius = np.ones(3) if radius is None else radius  # MaterialX defaults
-            scale = 1.0 if scale is None else float(scale)
-            _checked_input(radius, spath, "subsurface_radius")
-            _checked_input(scale, spath, "subsurface_scale")
+            color = _vec(value("subsurface_color", nd))
+            radius = _checked_input(_vec(value("subsurface_radius", nd)), spath, "subsurface_radius")
+            scale = _checked_input(value("subsurface_scale", nd), spath, "subsurface_scale")
             return SSSMaterial(source="standard_surface", profile_kind=profile_override or "burley",
-                               eta=_eta(eta_override, ior), albedo=_checked_input(color, spath, "subsurface_color"),
+                               eta=_eta(eta_override, value("specular_IOR", nd)),
+                               albedo=_checked_input(color, spath, "subsurface_color"),
                                mfp=radius * scale, weight=float(weight), material_path=mpath,
-                               extra=_extra(spath, tex))
+                               extra=_extra(spath, tex, report))
         if sid == OPENPBR_ID or (not sid and "subsurface_radius_scale" in names):
-            weight = _input_value(shader, "subsurface_weight", time, tex)
+            nd = OPENPBR_ID
+            weight = value("subsurface_weight", nd)
             if weight is None or float(weight) <= 0.0:
                 continue
-            color = _vec(_input_value(shader, "subsurface_color", time, tex))
-            radius = _input_value(shader, "subsurface_radius", time, tex)
-            rscale = _vec(_input_value(shader, "subsurface_radius_scale", time, tex))
-            ior = _input_value(shader, "specular_ior", time, tex)
-            color = np.array([0.8, 0.8, 0.8]) if color is None else color  # OpenPBR defaults
-            radius = 1.0 if radius is None else float(radius)
-            rscale = np.array([1.0, 0.5, 0.25]) if rscale is None else rscale
-            _checked_input(radius, spath, "subsurface_radius")
-            _checked_input(rscale, spath, "subsurface_radius_scale")
+            color = _vec(value("subsurface_color", nd))
+            radius = _checked_input(value("subsurface_radius", nd), spath, "subsurface_radius")
+            rscale = _checked_input(_vec(value("subsurface_radius_scale", nd)), spath, "subsurface_radius_scale")
             return SSSMaterial(source="openpbr", profile_kind=profile_override or "burley",
-                               eta=_eta(eta_override, ior), albedo=_checked_input(color, spath, "subsurface_color"),
+                               eta=_eta(eta_override, value("specular_ior", nd)),
+                               albedo=_checked_input(color, spath, "subsurface_color"),
                                mfp=radius * rscale, weight=float(weight), material_path=mpath,
-                               extra=_extra(spath, tex))
+                               extra=_extra(spath, tex, report))
         if sid == PXR_SURFACE_ID or (not sid and "subsurfaceDmfp" in names):
-            gain = _input_value(shader, "subsurfaceGain", time, tex)
+            gain = value("subsurfaceGain")
             if gain is None or float(gain) <= 0.0:
                 continue
-            color = _vec(_input_value(shader, "subsurfaceColor", time, tex))
-            dmfp = _input_value(shader, "subsurfaceDmfp", time, tex)
-            dcolor = _vec(_input_value(shader, "subsurfaceDmfpColor", time, tex))
+            color = _vec(value("subsurfaceColor"))
+            dmfp = value("subsurfaceDmfp")
+            dcolor = _vec(value("subsurfaceDmfpColor"))
             color = np.array([0.830, 0.791, 0.753]) if color is None else color  # PxrSurface defaults
             dmfp = 10.0 if dmfp is None else float(dmfp)
             dcolor = np.array([0.851, 0.557, 0.395]) if dcolor is None else dcolor
@@ -337,7 +389,7 @@ def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | 
             return SSSMaterial(source="pxr_surface", profile_kind=profile_override or "burley",
                                eta=_eta(eta_override, None), albedo=_checked_input(color, spath, "subsurfaceColor"),
                                mfp=mm_to_scene_units(dmfp * dcolor, meters_per_unit), weight=float(gain),
-                               material_path=mpath, extra=_extra(spath, tex))
+                               material_path=mpath, extra=_extra(spath, tex, report))
     return None
 
 
@@ -371,10 +423,12 @@ def check_profile(material: SSSMaterial):
                          f"profile: {err}") from None
 
 
-def _extra(shader_path: str, textured: list[str]) -> dict[str, Any]:
+def _extra(shader_path: str, textured: list[str], report: list[str] | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"shader": shader_path}
     if textured:
         out["textured_inputs"] = sorted(set(textured))  # constant fallbacks used; textures are not read
+    if report:
+        out["read_report"] = sorted(set(report))
     return out
 
 

@@ -180,15 +180,22 @@ def _corner_normals(vals, interp, corners, face, tris, n_faces, n_corners):
     return None, f"normals interpolation {interp!r} not understood"
 
 
+def _layer_name(layer) -> str:
+    """A layer's name for messages: the file behind a .mtlx stand-in (pointsss.scene.mtlx)."""
+    from pointsss.scene.mtlx import stand_in_origin
+
+    return stand_in_origin(layer) or str(layer.identifier)
+
+
 def _layer_of(attr, tc) -> str:
     """The layer that holds ``attr``'s value at ``tc`` (for messages)."""
     try:
         stack = attr.GetPropertyStack(tc)
         if stack:
-            return str(stack[0].layer.identifier)
+            return _layer_name(stack[0].layer)
     except Exception:  # noqa: BLE001 - only for a message; USD raises its own types
         pass
-    return str(attr.GetStage().GetRootLayer().identifier)
+    return _layer_name(attr.GetStage().GetRootLayer())
 
 
 def _read_array(attr, tc, limit: int):
@@ -506,16 +513,16 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
         try:
             read_prim(prim, it)
         except Tf.ErrorException as e:  # a value USD cannot unpack: a damaged layer
-            raise StageError(f"prim {prim.GetPath()} cannot be read from {stage.GetRootLayer().identifier}: "
+            raise StageError(f"prim {prim.GetPath()} cannot be read from {_layer_name(stage.GetRootLayer())}: "
                              f"{_tf_text(e)}: is the layer damaged? fix or re-export it") from None
     from pointsss.scene.stage import composition_problems
 
     for kind, msg in composition_problems(stage):
-        skipped.append({"prim": str(stage.GetRootLayer().identifier), "reason": f"{kind}: {msg}",
+        skipped.append({"prim": _layer_name(stage.GetRootLayer()), "reason": f"{kind}: {msg}",
                         "composition": True})
     return Scene(meshes=meshes, skipped=skipped, meters_per_unit=mpu, up_axis=up,
                  time=float(tc.GetValue()) if not tc.IsDefault() else float("nan"),
-                 stage_path=str(stage.GetRootLayer().identifier),
+                 stage_path=_layer_name(stage.GetRootLayer()),
                  settings={"purposes": list(purposes), "subdiv_level": subdiv_level, "spacing": spacing})
 
 
@@ -627,7 +634,7 @@ def _instancer_entries(stage, prim, tc, xcache, purposes, subdiv_level, spacing,
                 skipped.append({"prim": str(p.GetPath()), "reason": str(e)})
                 continue
             except Tf.ErrorException as e:
-                raise StageError(f"mesh {p.GetPath()} cannot be read from {stage.GetRootLayer().identifier}: "
+                raise StageError(f"mesh {p.GetPath()} cannot be read from {_layer_name(stage.GetRootLayer())}: "
                                  f"{_tf_text(e)}: is the layer damaged? fix or re-export it") from None
             entries.append((name, p, local, rel, _authored_group(p) or inst_group, purpose, {}))
     out = []

@@ -4,6 +4,10 @@
   opened as a file; anything else is handed to USD's asset resolver, and the
   stage gets the resolver context USD makes for its own root layer.
 - Every payload is loaded (``Usd.Stage.LoadAll``).
+- MaterialX documents (``.mtlx`` sublayers, references, payloads) are read
+  with the MaterialX library and composed from in-memory UsdShade layers
+  (pointsss.scene.mtlx): usd-core has no usdMtlx plugin. The stage's root
+  layer is then an anonymous copy of the file's.
 - Variant selections are honoured as authored. ``variants`` overrides some for
   this process only: the selections are authored in the stage's session layer,
   never in the input layers, and nothing is saved.
@@ -45,7 +49,9 @@ def open_stage(path: str | os.PathLike, variants: dict[str, str] | None = None, 
     or a variant set no prim has, StageError for an unreadable layer or a
     variant name the set does not offer.
     """
-    from pxr import Tf, Usd
+    from pxr import Ar, Tf, Usd
+
+    from pointsss.scene.mtlx import redirected_root
 
     path = os.fspath(path)
     if not path:
@@ -55,7 +61,13 @@ def open_stage(path: str | os.PathLike, variants: dict[str, str] | None = None, 
 
     already = {layer.identifier for layer in Sdf.Layer.GetLoadedLayers()}
     try:
-        stage = Usd.Stage.Open(target, Usd.Stage.LoadAll)
+        # .mtlx sublayers, references and payloads: MaterialX-built stand-ins (pointsss.scene.mtlx)
+        root = redirected_root(target, already)
+        if root is None:
+            stage = Usd.Stage.Open(target, Usd.Stage.LoadAll)
+        else:
+            context = Ar.GetResolver().CreateDefaultContextForAsset(target)
+            stage = Usd.Stage.Open(root, context, Usd.Stage.LoadAll)
         _refresh_layers(stage, already)
     except Tf.ErrorException as e:
         try:
