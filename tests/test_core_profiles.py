@@ -184,7 +184,8 @@ def test_profile_dict_round_trip() -> None:
         (lambda: Dipole(0.1, [1, 1, float("nan")]), "sigma_s_prime[2]"),
         (lambda: Dipole(0.1, [1, 1]), "sigma_s_prime"),
         (lambda: Dipole.from_albedo_mfp(1.2, 1.0), "albedo[0]"),
-        (lambda: Dipole.from_albedo_mfp(0.5, [1, 0, 1]), "mfp[1]"),
+        # mfp 0 is a channel without transport (local diffuse): only a negative one is refused
+        (lambda: Dipole.from_albedo_mfp(0.5, [1, -1, 1]), "mfp[1]"),
         (lambda: Burley(0.5, 1.0, eta=0.5), "eta"),
         (lambda: Burley([0.5, 1.0, 0.5], 1.0), "albedo[1]"),
         (lambda: profile_from_dict({"kind": "gaussian"}), "gaussian"),
