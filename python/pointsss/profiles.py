@@ -228,7 +228,8 @@ class Dipole(Profile):
                 sa.append(0.0)
                 ss.append(0.0)
                 continue
-            ap = _core.dipole_alpha_prime_from_albedo(alb[i], e)
+            # albedo 0: no scattering at all (the inversion would stop at a tiny alpha' > 0)
+            ap = 0.0 if alb[i] == 0.0 else _core.dipole_alpha_prime_from_albedo(alb[i], e)
             sigma_tr = 1.0 / ell[i]
             sigma_t_prime = sigma_tr / math.sqrt(3.0 * (1.0 - ap))
             ss.append(ap * sigma_t_prime)

@@ -454,35 +454,158 @@ def _checked_input(v, where: str, name: str):
     return _vec(a)
 
 
+@dataclass
+class FacePart:
+    """The faces of a mesh bound to one material (GeomSubset material bindings).
+
+    main: the mesh's own binding (faces in no subset, and subsets resolving to
+        the same material); name: the first subset's name for the others;
+    faces: (F,) bool over the authored faces; subsets: the GeomSubset paths;
+    group: ``pointsss:group`` authored on the subset itself, or None.
+    """
+
+    main: bool
+    name: str
+    material: SSSMaterial | None
+    material_path: str | None
+    faces: np.ndarray
+    subsets: list[str]
+    group: str | None = None
+
+
+MATERIAL_BIND = "materialBind"
+
+
 class MaterialCache:
-    """Resolves bound materials once per Material prim."""
+    """Resolves bound materials once per Material prim, the way USD does:
+    ``ComputeBoundMaterial`` with the ``full`` purpose, falling back to the
+    all-purpose binding (binding strength, collection bindings and inherited
+    bindings included), and GeomSubsets of the ``materialBind`` family.
+    Binding cases pointsss does not follow are listed in ``warnings`` (dicts
+    with ``prim``, ``reason`` and ``"binding": True``), once per prim."""
 
     def __init__(self, time, meters_per_unit: float):
         self.time = time
         self.meters_per_unit = meters_per_unit
+        self.warnings: list[dict[str, Any]] = []
+        self._warned: set[tuple[str, str]] = set()
         self._by_path: dict[str, SSSMaterial | None] = {}
         self._by_prim: dict[str, tuple[SSSMaterial | None, str | None]] = {}
+        self._parts: dict[str, list[FacePart] | None] = {}
+
+    def _warn(self, prim_path: str, reason: str) -> None:
+        if (prim_path, reason) not in self._warned:
+            self._warned.add((prim_path, reason))
+            self.warnings.append({"prim": prim_path, "reason": reason, "binding": True})
 
     def bound_material_path(self, prim) -> str | None:
         from pxr import UsdShade
 
+        api = UsdShade.MaterialBindingAPI(prim)
         # the "full" purpose falls back to the all-purpose binding
-        mat, _rel = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial(UsdShade.Tokens.full)
-        return str(mat.GetPath()) if mat else None
+        mat, _rel = api.ComputeBoundMaterial(UsdShade.Tokens.full)
+        if mat:
+            return str(mat.GetPath())
+        self._check_unbound(prim, api)
+        return None
+
+    def _check_unbound(self, prim, api) -> None:
+        """Warnings for bindings that exist but do not bind a material for the final render."""
+        from pxr import UsdShade
+
+        path = str(prim.GetPath())
+        for purpose in (UsdShade.Tokens.allPurpose, UsdShade.Tokens.full):
+            rel = api.GetDirectBindingRel(purpose)
+            targets = rel.GetTargets() if rel else []
+            if targets and not UsdShade.Material(prim.GetStage().GetPrimAtPath(targets[0])):
+                self._warn(path, f"material binding {rel.GetName()} targets {targets[0]}, which is not a "
+                                 "Material: the mesh is an occluder")
+        preview, _rel = api.ComputeBoundMaterial(UsdShade.Tokens.preview)
+        if preview:
+            self._warn(path, f"material {preview.GetPath()} is bound for the preview purpose only, which the "
+                             "final render does not use: the mesh is an occluder")
+
+    def _material(self, path: str) -> SSSMaterial | None:
+        from pxr import UsdShade
+
+        if path not in self._by_path:
+            mat = UsdShade.Material(self._stage.GetPrimAtPath(path))
+            self._by_path[path] = read_sss_material(mat, self.time, self.meters_per_unit)
+        return self._by_path[path]
 
     def for_prim(self, prim) -> tuple[SSSMaterial | None, str | None]:
         """(SSS material or None, bound material path or None)."""
-        from pxr import UsdShade
-
         key = str(prim.GetPath())
         if key in self._by_prim:  # point-instancer prototypes are asked once per instance
             return self._by_prim[key]
+        self._stage = prim.GetStage()
         path = self.bound_material_path(prim)
-        if path is None:
-            self._by_prim[key] = (None, None)
-            return None, None
-        if path not in self._by_path:
-            mat = UsdShade.Material(prim.GetStage().GetPrimAtPath(path))
-            self._by_path[path] = read_sss_material(mat, self.time, self.meters_per_unit)
-        self._by_prim[key] = (self._by_path[path], path)
-        return self._by_path[path], path
+        self._by_prim[key] = (None, None) if path is None else (self._material(path), path)
+        return self._by_prim[key]
+
+    def face_parts(self, prim, n_faces: int) -> list[FacePart] | None:
+        """The mesh's faces split by material when GeomSubsets of the
+        ``materialBind`` family bind other materials than the mesh's own, else
+        None (the whole mesh has the mesh's binding). Overlapping subsets: the
+        first (in USD's order) wins, with a warning."""
+        key = str(prim.GetPath())
+        if key not in self._parts:
+            self._parts[key] = self._face_parts(prim, int(n_faces))
+        return self._parts[key]
+
+    def _face_parts(self, prim, n_faces: int) -> list[FacePart] | None:
+        from pxr import UsdGeom, UsdShade
+
+        self._stage = prim.GetStage()
+        subsets = UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(prim))
+        if not subsets:
+            return None
+        main_material, main_path = self.for_prim(prim)
+        owner = np.full(n_faces, -1, np.int64)  # which part each face belongs to
+        parts = [FacePart(True, prim.GetName(), main_material, main_path, np.zeros(n_faces, bool), [])]
+        by_path: dict[str | None, int] = {main_path: 0}
+        for s in subsets:
+            spath = str(s.GetPath())
+            family = str(s.GetFamilyNameAttr().Get() or "")
+            binds = any(r.HasAuthoredTargets() for r in s.GetPrim().GetRelationships()
+                        if r.GetName().startswith("material:binding"))
+            if family != MATERIAL_BIND:
+                if binds:
+                    self._warn(spath, f"GeomSubset binds a material but its familyName is {family!r}, not "
+                                      f"{MATERIAL_BIND!r}: USD ignores the binding, and so does pointsss")
+                continue
+            element = str(s.GetElementTypeAttr().Get() or "face")
+            if element != "face":
+                self._warn(spath, f"GeomSubset of elementType {element!r}: material bindings are read for faces "
+                                  "only; this subset is ignored")
+                continue
+            idx = s.GetIndicesAttr().Get(self.time)
+            idx = np.asarray(idx if idx is not None else [], dtype=np.int64)
+            bad = (idx < 0) | (idx >= n_faces)
+            if bad.any():
+                self._warn(spath, f"GeomSubset has {int(bad.sum())} face indices outside the mesh's {n_faces} "
+                                  "faces: those are ignored")
+                idx = idx[~bad]
+            taken = owner[idx] >= 0
+            if taken.any():
+                self._warn(spath, f"GeomSubset shares {int(taken.sum())} faces with an earlier materialBind "
+                                  "subset (the family should not overlap): the earlier subset's material is used")
+                idx = idx[~taken]
+            mat_obj = UsdShade.MaterialBindingAPI(s.GetPrim()).ComputeBoundMaterial(UsdShade.Tokens.full)[0]
+            mpath = str(mat_obj.GetPath()) if mat_obj else None
+            if mpath is None:
+                self._check_unbound(s.GetPrim(), UsdShade.MaterialBindingAPI(s.GetPrim()))
+            if mpath not in by_path:
+                by_path[mpath] = len(parts)
+                group = s.GetPrim().GetAttribute("pointsss:group")
+                parts.append(FacePart(False, s.GetPrim().GetName(), None if mpath is None else self._material(mpath),
+                                      mpath, np.zeros(n_faces, bool), [],
+                                      str(group.Get()) if group and group.HasAuthoredValue() else None))
+            j = by_path[mpath]
+            owner[idx] = j
+            parts[j].subsets.append(spath)
+        if len(parts) == 1:
+            return None  # every subset resolves to the mesh's own material
+        for j, part in enumerate(parts):
+            part.faces = owner == j if j else owner <= 0
+        return parts

@@ -105,7 +105,8 @@ class _LocalMesh:
     triangles: np.ndarray   # (T,3) i64, CCW from the front in local space
     normals: np.ndarray | None  # (T,3,3) authored per-corner normals (local) or None: compute smooth
     info: dict[str, Any]
-    _similar: tuple | None = None  # (triangles, unit corner normals, dropped) in local space, computed once
+    tri_face: np.ndarray | None = None  # (T,) authored (cage) face of each triangle, for GeomSubsets
+    _similar: tuple | None = None  # (triangles, unit corner normals, dropped, kept) in local space, computed once
 
     def similar_parts(self):
         """What every similarity transform (rotation, uniform scale, mirror,
@@ -115,6 +116,7 @@ class _LocalMesh:
             tris = self.triangles
             fn = geo.face_normals(self.points, tris)
             bad = geo.degenerate_mask(self.points, tris, fn)
+            kept = np.flatnonzero(~bad)
             normals = self.normals
             if bad.any():
                 tris, fn = tris[~bad], fn[~bad]
@@ -125,7 +127,7 @@ class _LocalMesh:
                 corner = geo.smooth_corner_normals(self.points, tris, fn)
             else:
                 corner = geo.normalize(normals, np.repeat(geo.normalize(fn)[:, None, :], 3, axis=1))
-            self._similar = (tris, corner, int(np.count_nonzero(bad)))
+            self._similar = (tris, corner, int(np.count_nonzero(bad)), kept)
         return self._similar
 
 
@@ -275,6 +277,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
     authored = None
     if len(counts) == 0:
         tris = np.zeros((0, 3), np.int64)
+        tri_face = np.zeros(0, np.int64)
         info["normals"] = "none (no face left)"
     elif scheme in (sd.CATMULL_CLARK, sd.LOOP):
         if subdiv_level is not None:
@@ -302,6 +305,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
         corners, _face = geo.triangulate(refined.counts, refined.indices)
         points = refined.points
         tris = refined.indices[corners]
+        tri_face = face_ids[refined.face_parent[_face]]
         info["subdiv_level"] = level
         if _authored_normals(mesh, tc)[0] is not None:
             info["normals"] = "authored normals ignored on a subdivision surface; computed from the refined surface"
@@ -310,6 +314,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
     else:
         corners, face = geo.triangulate(counts, indices, holes, points)
         tris = indices[corners]
+        tri_face = face_ids[face]
         vals, interp = _authored_normals(mesh, tc)
         if vals is not None:
             authored, why = _corner_normals(vals, interp, corner_ids[corners], face_ids[face], tris,
@@ -322,7 +327,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
         if authored is not None:
             authored = authored[:, [0, 2, 1]]
     info["small_faces"] = small
-    return _LocalMesh(points, tris, authored, info)
+    return _LocalMesh(points, tris, authored, info, tri_face=tri_face)
 
 
 def _is_similarity(a: np.ndarray) -> bool:
@@ -336,18 +341,19 @@ def _is_similarity(a: np.ndarray) -> bool:
 
 
 def _finish(local: _LocalMesh, m: np.ndarray):
-    """World points, triangles, per-corner normals and the dropped count."""
+    """World points, triangles, per-corner normals, the dropped count and the
+    kept triangles' indices into ``local.triangles``."""
     points = geo.transform_points(local.points, m)
     a = m[:3, :3]
     if _is_similarity(a):
         # angles and area ratios are kept: reuse the local degenerate test and normals
-        tris, corner, dropped = local.similar_parts()
+        tris, corner, dropped, kept = local.similar_parts()
         if corner is None:
-            return points, tris, None, dropped
+            return points, tris, None, dropped, kept
         corner_n = geo.normalize((corner.reshape(-1, 3) @ a)).reshape(corner.shape)
         if np.linalg.det(a) < 0.0:  # a mirror swaps front and back of the winding
             tris, corner_n = tris[:, [0, 2, 1]], corner_n[:, [0, 2, 1]]
-        return points, tris, corner_n.astype(np.float32), dropped
+        return points, tris, corner_n.astype(np.float32), dropped, kept
     tris = local.triangles
     normals = local.normals
     if np.linalg.det(m[:3, :3]) < 0.0:  # a mirror swaps front and back of the winding
@@ -357,18 +363,19 @@ def _finish(local: _LocalMesh, m: np.ndarray):
     fn = geo.face_normals(points, tris)
     bad = geo.degenerate_mask(points, tris, fn)
     dropped = int(np.count_nonzero(bad))
+    kept = np.flatnonzero(~bad)
     if dropped:
         tris, fn = tris[~bad], fn[~bad]
         if normals is not None:
             normals = normals[~bad]
     if len(tris) == 0:
-        return points, tris, None, dropped
+        return points, tris, None, dropped, kept
     if normals is None:
         corner_n = geo.smooth_corner_normals(points, tris, fn)
     else:
         corner_n = geo.transform_normals(normals, m)
         corner_n = geo.normalize(corner_n, np.repeat(geo.normalize(fn)[:, None, :], 3, axis=1))
-    return points, tris, corner_n.astype(np.float32), dropped
+    return points, tris, corner_n.astype(np.float32), dropped, kept
 
 
 def _authored_group(prim) -> str | None:
@@ -428,8 +435,11 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
     reported_bad: set[str] = set()
 
     def add(path, prim, local, m, group, purpose, extra=None):
-        points, tris, normals, dropped = _finish(local, m)
+        points, tris, normals, dropped, kept = _finish(local, m)
+        parts = mats.face_parts(prim, int(local.info.get("cage_faces", 0)))
         material, mat_path = mats.for_prim(prim)
+        if parts is not None and any(p.material is not None for p in parts):
+            material = next(p.material for p in parts if p.material is not None)  # "has SSS" for the records
         info = dict(local.info, source_prim=str(prim.GetPath()), material_binding=mat_path)
         if extra:
             info.update(extra)
@@ -464,12 +474,39 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             skipped.append({"prim": path, "reason": f"subdivision level {cap['asked']} would make more than "
                                                     f"{cap['max_faces']} faces: refined to level {cap['used']}",
                             "subdiv_level_capped": cap})
+        if parts is not None:
+            _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, info)
+            return
         if material is None:
             why = "no material bound" if mat_path is None else f"material {mat_path} has no subsurface"
             skipped.append({"prim": path, "reason": f"{why}: occluder only", "occluder": True})
         meshes.append(MeshInstance(prim_path=path, points=points, triangles=tris.astype(np.int32),
                                    normals=normals, material=material, group=group or path,
                                    purpose=purpose, info=info))
+
+    def _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, mesh_info):
+        """A mesh with GeomSubset material bindings: one MeshInstance per bound
+        material, holding the triangles of the faces bound to it."""
+        tri_face = local.tri_face[kept]
+        for part in parts:
+            sel = part.faces[tri_face]
+            if not sel.any():
+                continue
+            used, inverse = np.unique(tris[sel], return_inverse=True)
+            name = path if part.main else f"{path}/{part.name}"
+            info = dict(mesh_info, material_binding=part.material_path, geom_subsets=list(part.subsets))
+            if part.main:
+                part_group = group or path
+            else:  # a subset with its own material scatters on its own, unless it names a group
+                part_group = part.group or f"{group or path}/{part.name}"
+            if part.material is None:
+                why = ("no material bound" if part.material_path is None
+                       else f"material {part.material_path} has no subsurface")
+                skipped.append({"prim": name, "reason": f"{why}: occluder only", "occluder": True})
+            meshes.append(MeshInstance(prim_path=name, points=points[used],
+                                       triangles=inverse.reshape(-1, 3).astype(np.int32),
+                                       normals=None if normals is None else normals[sel], material=part.material,
+                                       group=part_group, purpose=purpose, info=info))
 
     def scale_of(m) -> float:
         return float(abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)) or 1.0
@@ -517,6 +554,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
                              f"{_tf_text(e)}: is the layer damaged? fix or re-export it") from None
     from pointsss.scene.stage import composition_problems
 
+    skipped.extend(mats.warnings)
     for kind, msg in composition_problems(stage):
         skipped.append({"prim": _layer_name(stage.GetRootLayer()), "reason": f"{kind}: {msg}",
                         "composition": True})

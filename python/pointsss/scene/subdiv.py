@@ -435,17 +435,23 @@ def refine(mesh: Polygons, scheme: str, level: int, *, boundary: str = "edgeAndC
            limit: bool = True) -> Polygons:
     """Refine ``level`` times with ``scheme`` ("catmullClark" or "loop"), then
     (``limit``) move the vertices to the limit surface. Level 0 returns the
-    cage (as triangles for loop) untouched. Hole faces are dropped."""
+    cage (as triangles for loop) untouched. Hole faces are dropped. The
+    result's ``face_parent`` (F,) gives the cage face each refined face came
+    from (for GeomSubsets, which name cage faces)."""
     level = int(level)
     if level < 0 or level > MAX_LEVEL:
         raise ValueError(f"subdivision level must be in [0, {MAX_LEVEL}], not {level}")
+    parent = np.arange(len(mesh.counts), dtype=np.int64)
     if scheme == LOOP and np.any(mesh.counts != 3):
         tri, face = fan_triangles(mesh.counts, mesh.indices)
         mesh = Polygons(mesh.points, np.full(len(tri), 3), mesh.indices[tri].ravel(), mesh.hole[face],
                         crease_pairs=mesh.crease_pairs, crease_sharpness=mesh.crease_sharpness,
                         corner=mesh.corner)
+        parent = parent[face]
     step = {CATMULL_CLARK: catmull_clark_step, LOOP: loop_step}[scheme]
     for _ in range(level):
+        # Catmull-Clark makes one quad per corner, in corner order; Loop four blocks of the triangles
+        parent = np.repeat(parent, mesh.counts) if scheme == CATMULL_CLARK else np.tile(parent, 4)
         mesh = step(mesh, boundary)
     if limit and level > 0:
         lim = (catmull_clark_limit if scheme == CATMULL_CLARK else loop_limit)(mesh, boundary)
@@ -454,6 +460,8 @@ def refine(mesh: Polygons, scheme: str, level: int, *, boundary: str = "edgeAndC
         keep = ~mesh.hole
         face = np.repeat(np.arange(len(mesh.counts)), mesh.counts)
         mesh = Polygons(mesh.points, mesh.counts[keep], mesh.indices[keep[face]])
+        parent = parent[keep]
+    mesh.face_parent = parent
     return mesh
 
 
