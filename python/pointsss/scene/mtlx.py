@@ -374,6 +374,10 @@ def redirected_root(path: str, already: set[str] | None = None):
     before they are read). Raises StageError naming a .mtlx that MaterialX
     cannot read."""
     _release_unused()
+    if is_mtlx(path):  # a MaterialX document opened as the stage itself
+        layer = document_layer(path)
+        _HELD[layer.identifier] = []
+        return layer
     redirect = _Redirector(already or set())
     root = redirect.open(path)
     if root is None:
