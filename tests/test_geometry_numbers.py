@@ -501,10 +501,15 @@ def test_albedo_near_0_and_1_renders_finite_and_bounded(tmp_path, albedo, profil
     assert rgb[img.channels["A"] == 1.0].mean() > 0.5 * bound.mean()
 
 
-def test_albedo_of_exactly_1_is_an_error_naming_the_material_and_colour(tmp_path):
-    with pytest.raises(InputError) as info:
-        _render(tmp_path, "white", color=(1.0, 1.0, 1.0))
-    assert str(info.value).startswith("material /World/Looks/SSS: /World/Looks/SSS/Surface inputs subsurface_color")
+def test_albedo_of_exactly_1_is_clamped_recorded_and_renders_finite(tmp_path):
+    # real materials author subsurface_color 1.0: it is clamped to the profiles' largest albedo, with the
+    # clamp in the manifest and a warning naming the material and input (it used to be refused)
+    baked, rgb, e, img = _render(tmp_path, "white", color=(1.0, 1.0, 1.0))
+    group = baked.manifest["groups"][0]
+    assert group["clamped"] == [{"input": "subsurface_color", "original": [1.0, 1.0, 1.0],
+                                 "clamped": [0.999, 0.999, 0.999]}]
+    assert any(w.startswith("material /World/Looks/SSS: subsurface_color") for w in baked.warnings)
+    _finite_bounded(baked, rgb, e, img)
 
 
 def test_a_plane_1e7_from_the_origin_renders_like_the_plane_at_the_origin(tmp_path):

@@ -196,6 +196,7 @@ def _one_shader_material(form: str, **inputs):
     mat = UsdShade.Material.Define(stage, "/World/Looks/M")
     sh = UsdShade.Shader.Define(stage, "/World/Looks/M/Surface")
     sh.CreateIdAttr({"standard_surface": "ND_standard_surface_surfaceshader",
+                     "standard_surface_100": "ND_standard_surface_surfaceshader_100",
                      "openpbr": "ND_open_pbr_surface_surfaceshader", "pxr": "PxrSurface"}[form])
     for name, v in inputs.items():
         sh.CreateInput(name, Sdf.ValueTypeNames.Float).Set(float(v))
@@ -215,6 +216,9 @@ def test_unauthored_inputs_take_the_node_definition_defaults():
     np.testing.assert_allclose(pbr.mfp, [1.0, 0.5, 0.25])
     np.testing.assert_allclose(pbr.albedo, [0.8] * 3)
     assert _one_shader_material("standard_surface") is None  # subsurface defaults to 0
+    # an asset written against standard_surface 1.0.0 names the versioned nodedef: same reading
+    old = _one_shader_material("standard_surface_100", subsurface=1.0, subsurface_scale=0.5)
+    assert old.eta == pytest.approx(1.5) and np.allclose(old.mfp, 0.5)
     assert _one_shader_material("openpbr", specular_ior=1.33, subsurface_weight=1.0).eta == pytest.approx(1.33)
     # PxrSurface keeps RenderMan's defaults and pointsss's η 1.4
     pxr = _one_shader_material("pxr", subsurfaceGain=1.0)

@@ -262,6 +262,16 @@ def _input_value(shader, name: str, time, textured: list[str] | None = None, rep
     return None
 
 
+def _nodedef_default(nodedef: str, name: str):
+    """The default of input ``name`` in MaterialX's node definition ``nodedef``
+    (the unversioned definition when the library lacks that version)."""
+    try:
+        return nodedef_defaults(nodedef).get(name)
+    except KeyError:
+        base = STANDARD_SURFACE_ID if nodedef.startswith(STANDARD_SURFACE_ID) else OPENPBR_ID
+        return nodedef_defaults(base).get(name)
+
+
 def _describe_source(attr) -> str:
     """The node behind a texture-driven input, with its file when it is an image node."""
     prim = attr.GetPrim()
@@ -345,11 +355,11 @@ def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | 
         def value(name, default_from=None):
             v = _input_value(shader, name, time, tex, report)
             if v is None and default_from is not None:
-                v = nodedef_defaults(default_from).get(name)  # the node definition's default
+                v = _nodedef_default(default_from, name)
             return v
 
-        if sid == STANDARD_SURFACE_ID or (not sid and "subsurface_scale" in names):
-            nd = STANDARD_SURFACE_ID
+        if sid.startswith(STANDARD_SURFACE_ID) or (not sid and "subsurface_scale" in names):
+            nd = sid or STANDARD_SURFACE_ID  # a versioned nodedef (..._100) has its own defaults
             weight = value("subsurface", nd)
             if weight is None or float(weight) <= 0.0:
                 continue
@@ -361,8 +371,8 @@ def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | 
                                albedo=_checked_input(color, spath, "subsurface_color"),
                                mfp=radius * scale, weight=float(weight), material_path=mpath,
                                extra=_extra(spath, tex, report))
-        if sid == OPENPBR_ID or (not sid and "subsurface_radius_scale" in names):
-            nd = OPENPBR_ID
+        if sid.startswith(OPENPBR_ID) or (not sid and "subsurface_radius_scale" in names):
+            nd = sid or OPENPBR_ID
             weight = value("subsurface_weight", nd)
             if weight is None or float(weight) <= 0.0:
                 continue
