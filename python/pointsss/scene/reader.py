@@ -30,6 +30,13 @@ Rules followed (USD's own where it has one):
   mesh (each instance) is its own group, named by its prim path.
 - Only UsdGeomMesh is read; implicit gprims (Sphere, Cube, ...) are listed as
   skipped.
+- Material bindings: ComputeBoundMaterial (full purpose, falling back to
+  all-purpose; strength, collections, inheritance). GeomSubsets of the
+  ``materialBind`` family split a mesh by material (MaterialCache.face_parts):
+  the faces of a subset bound to another material become the mesh
+  ``<mesh>/<subset>``, an occluder for a non-SSS material, else its own group
+  ``<mesh group>/<subset>`` (or the subset's own ``pointsss:group``).
+  Binding cases not followed are ``skipped`` entries with ``"binding": True``.
 """
 
 from __future__ import annotations
