@@ -167,6 +167,34 @@ def test_mtlx_reached_through_a_referenced_usd_layer(tmp_path):
     assert scene.stage_path == str(tmp_path / "shot.usda")
 
 
+def test_mtlx_in_a_variant_selected_after_opening(tmp_path):
+    """A .mtlx named only inside a variant that is not selected when the stage opens:
+    the built layer is kept for when a variant override selects it."""
+    import gc
+
+    write_skin_mtlx(tmp_path / "skin.mtlx")
+    stage = scenes.make_stage(tmp_path / "shot.usda")
+    looks = stage.DefinePrim("/World/Looks")
+    vset = looks.GetVariantSets().AddVariantSet("look")
+    vset.AddVariant("none")
+    vset.AddVariant("skin")
+    vset.SetVariantSelection("skin")
+    with vset.GetVariantEditContext():
+        looks.GetReferences().AddReference("./skin.mtlx", "/MaterialX")
+    vset.SetVariantSelection("none")
+    plane = scenes.add_plane(stage, "/World/Geo", 2.0)
+    UsdShade.MaterialBindingAPI.Apply(plane.GetPrim())
+    plane.GetPrim().CreateRelationship("material:binding").SetTargets(["/World/Looks/Materials/M_skin"])
+    stage.GetRootLayer().Save()
+    opened = open_stage(str(tmp_path / "shot.usda"))
+    gc.collect()
+    assert load_scene(opened, 1).sss_meshes == []
+    from pointsss.scene import apply_variants
+
+    apply_variants(opened, {"look": "skin"})
+    assert [m.prim_path for m in load_scene(opened, 1).sss_meshes] == ["/World/Geo"]
+
+
 def test_unreadable_mtlx_names_the_file_and_materialx_message(tmp_path):
     (tmp_path / "bad.mtlx").write_text('<?xml version="1.0"?>\n<materialx version="1.39">\n  <nodegraph name="x"\n')
     stage = scenes.make_stage(tmp_path / "shot.usda")

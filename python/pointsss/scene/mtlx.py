@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
 from typing import Any
 
 from pointsss.errors import StageError
@@ -39,6 +40,7 @@ _ORIGINS: dict[str, str] = {}
 # root stand-in identifier -> the other stand-ins its stage may compose. A stage holds its root
 # layer but only the layers it has composed so far: a variant switched later may need another.
 _HELD: dict[str, list[Any]] = {}
+_LOCK = threading.Lock()  # services open stages from several threads
 
 
 def _mx():
@@ -376,7 +378,8 @@ def redirected_root(path: str, already: set[str] | None = None):
     _release_unused()
     if is_mtlx(path):  # a MaterialX document opened as the stage itself
         layer = document_layer(path)
-        _HELD[layer.identifier] = []
+        with _LOCK:
+            _HELD[layer.identifier] = []
         return layer
     redirect = _Redirector(already or set())
     root = redirect.open(path)
@@ -384,8 +387,9 @@ def redirected_root(path: str, already: set[str] | None = None):
         return None
     stand_in = redirect.layer(root)
     if stand_in is not None:
-        _HELD[stand_in.identifier] = [lay for lay in redirect.done.values() if lay is not None] \
-            + list(redirect.docs.values())
+        with _LOCK:
+            _HELD[stand_in.identifier] = [lay for lay in redirect.done.values() if lay is not None] \
+                + list(redirect.docs.values())
     return stand_in
 
 
@@ -393,8 +397,8 @@ def _release_unused() -> None:
     """Let go of the stand-ins of stages that are gone (their root stand-in no longer exists)."""
     from pxr import Sdf
 
-    for ident in [i for i in _HELD if Sdf.Layer.Find(i) is None]:
-        del _HELD[ident]
-    alive = {lay.identifier for lay in Sdf.Layer.GetLoadedLayers() if lay.anonymous}
-    for ident in [i for i in _ORIGINS if i not in alive]:
-        del _ORIGINS[ident]
+    with _LOCK:
+        for ident in [i for i in list(_HELD) if Sdf.Layer.Find(i) is None]:
+            _HELD.pop(ident, None)
+        for ident in [i for i in list(_ORIGINS) if Sdf.Layer.Find(i) is None]:
+            _ORIGINS.pop(ident, None)
