@@ -128,8 +128,12 @@ class SSSMaterial:
 
     def clamp_warnings(self) -> list[str]:
         """One line per clamp, naming the material and input."""
-        return [f"material {self.material_path}: {c['input']} {c['original']} clamped to {c['clamped']} "
-                f"(an albedo of 1 absorbs nothing; the profiles take at most {MAX_ALBEDO})" for c in self.clamped]
+        def short(v):
+            return [float(f"{x:.4g}") for x in v]
+
+        return [f"material {self.material_path}: {c['input']} {short(c['original'])} clamped to "
+                f"{short(c['clamped'])} (an albedo of 1 absorbs nothing; the profiles take at most {MAX_ALBEDO})"
+                for c in self.clamped]
 
     # -- profile ---------------------------------------------------------
 
