@@ -21,7 +21,15 @@ forms recognised (first match wins):
 Artist forms (2–4) default to the Burley (normalized diffusion) profile; the
 Material prim's ``pointsss:profile`` and ``pointsss:eta`` override profile
 and η on any form. η otherwise comes from ``specular_IOR`` /
-``specular_ior`` where authored, else 1.4.
+``specular_ior``. Unauthored inputs of forms 2 and 3 take the node
+definition's default from MaterialX's standard library (η 1.5, subsurface
+radius, scale, weight and colour); PxrSurface's defaults are RenderMan's
+(η 1.4, which PxrSurface has no input for), and the physical form's η is 1.4.
+
+Real material values: a channel whose mean free path is 0 has no transport
+and is shaded as local diffuse (M = albedo · E, pointsss.profiles); an
+albedo in (MAX_ALBEDO, 1] is clamped to MAX_ALBEDO and the clamp recorded
+in ``SSSMaterial.clamped`` (and so in the cloud manifest).
 
 All lengths in an SSSMaterial are in scene units: per-mm values are converted
 with the stage's ``metersPerUnit``.
@@ -36,7 +44,10 @@ from typing import Any
 import numpy as np
 
 from pointsss.errors import InputError
+from pointsss.profiles import MAX_ALBEDO
+from pointsss.scene.mtlx import nodedef_defaults
 
+#: η of the physical form and of PxrSurface (which has no IOR input for its subsurface lobe)
 DEFAULT_ETA = 1.4
 PROFILE_KINDS = ("dipole", "burley")
 
@@ -76,6 +87,8 @@ class SSSMaterial:
     weight: float = 1.0
     material_path: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    #: clamps applied to authored values: {"input", "original", "clamped"} each
+    clamped: list[dict[str, Any]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         where = f"material {self.material_path or '<unnamed>'}"
@@ -94,14 +107,33 @@ class SSSMaterial:
         elif self.albedo is None or self.mfp is None:
             raise InputError(f"{where}: needs albedo and mfp, or sigma_a and sigma_s_prime")
         if self.albedo is not None and (np.any(self.albedo < 0.0) or np.any(self.albedo > 1.0)):
-            raise InputError(f"{where}: subsurface colour (albedo) {self.albedo.tolist()} lies outside [0, 1]; "
-                             "clamp it in the look")
-        if self.mfp is not None and np.any(self.mfp <= 0.0):
-            raise InputError(f"{where}: subsurface radius (mean free path) {self.mfp.tolist()} must be > 0 "
-                             "in every channel")
+            raise InputError(f"{where}: {ALBEDO_INPUTS.get(self.source, 'subsurface colour')} (albedo) "
+                             f"{self.albedo.tolist()} lies outside [0, 1]; clamp it in the look")
+        if self.albedo is not None and np.any(self.albedo > MAX_ALBEDO):
+            self._clamp_albedo()
+        if self.mfp is not None and not np.any(self.mfp > 0.0):
+            raise InputError(f"{where}: {PROFILE_INPUTS.get(self.source, 'subsurface radius')} (mean free path) "
+                             f"{self.mfp.tolist()} is 0 in every channel: no light travels under the surface; "
+                             "give a radius, or set the subsurface weight to 0 for a plain diffuse material")
         if self.sigma_a is not None and np.any(self.sigma_a <= 0.0):
             raise InputError(f"{where}: pointsss:sigma_a {self.sigma_a.tolist()} must be > 0 in every channel "
                              "(a medium that absorbs nothing has no finite diffusion length)")
+
+    def _clamp_albedo(self) -> None:
+        """Albedo 1 reflects all light, which no profile takes: clamp to MAX_ALBEDO, recorded."""
+        original = [float(v) for v in self.albedo]
+        self.albedo = np.minimum(self.albedo, MAX_ALBEDO)
+        self.clamped.append({"input": ALBEDO_INPUTS.get(self.source, "subsurface colour"), "original": original,
+                             "clamped": [float(v) for v in self.albedo]})
+
+    def clamp_warnings(self) -> list[str]:
+        """One line per clamp, naming the material and input."""
+        def short(v):
+            return [float(f"{x:.4g}") for x in v]
+
+        return [f"material {self.material_path}: {c['input']} {short(c['original'])} clamped to "
+                f"{short(c['clamped'])} (an albedo of 1 absorbs nothing; the profiles take at most {MAX_ALBEDO})"
+                for c in self.clamped]
 
     # -- profile ---------------------------------------------------------
 
@@ -121,11 +153,18 @@ class SSSMaterial:
 
     @property
     def mean_free_path(self) -> np.ndarray:
-        """(3,) mean free path 1/σtr in scene units, whichever form."""
+        """(3,) mean free path 1/σtr in scene units, whichever form (0 in a channel without transport)."""
         if self.mfp is not None:
             return self.mfp
         sigma_t = self.sigma_a + self.sigma_s_prime
         return 1.0 / np.sqrt(3.0 * self.sigma_a * sigma_t)
+
+    @property
+    def shortest_mfp(self) -> float:
+        """The smallest non-zero mean free path, scene units: the one sample density follows
+        (a channel without transport is local diffuse and needs no samples)."""
+        mfp = self.mean_free_path
+        return float(np.min(mfp[mfp > 0.0]))
 
     # -- serialisation ---------------------------------------------------
 
@@ -138,6 +177,8 @@ class SSSMaterial:
             d[name] = None if v is None else [float(x) for x in v]
         if self.extra:
             d["extra"] = {str(k): (list(v) if isinstance(v, (list, tuple)) else str(v)) for k, v in self.extra.items()}
+        if self.clamped:
+            d["clamped"] = [dict(c) for c in self.clamped]
         return d
 
     @classmethod
@@ -146,7 +187,8 @@ class SSSMaterial:
             return cls(source=str(d["source"]), profile_kind=str(d["profile_kind"]), eta=d.get("eta", DEFAULT_ETA),
                        albedo=d.get("albedo"), mfp=d.get("mfp"), sigma_a=d.get("sigma_a"),
                        sigma_s_prime=d.get("sigma_s_prime"), weight=d.get("weight", 1.0),
-                       material_path=str(d.get("material_path", "")), extra=dict(d.get("extra") or {}))
+                       material_path=str(d.get("material_path", "")), extra=dict(d.get("extra") or {}),
+                       clamped=[dict(c) for c in d.get("clamped") or []])
         except KeyError as e:
             raise InputError(f"SSS material record lacks {e.args[0]!r}") from None
 
@@ -198,7 +240,7 @@ def _attr_value(prim, name: str, time):
     return attr.Get(time)
 
 
-def _input_value(shader, name: str, time, textured: list[str] | None = None):
+def _input_value(shader, name: str, time, textured: list[str] | None = None, report: list[str] | None = None):
     """A shader input's value, following connections to interface inputs and
     other shaders' authored values; None when unauthored. An input driven by
     another node's output (a texture) has no single value: its own authored
@@ -214,12 +256,36 @@ def _input_value(shader, name: str, time, textured: list[str] | None = None):
         if UsdShade.Utils.GetType(src.GetName()) == UsdShade.AttributeType.Output:
             if textured is not None:
                 textured.append(name)
+                if report is not None:
+                    report.append(f"{name}: ignored (textures not read yet): driven by {_describe_source(src)}")
             attr = inp.GetAttr()
             return attr.Get(time) if attr.HasAuthoredValue() else None
         v = src.Get(time)
         if v is not None:
             return v
     return None
+
+
+def _nodedef_default(nodedef: str, name: str):
+    """The default of input ``name`` in MaterialX's node definition ``nodedef``
+    (the unversioned definition when the library lacks that version)."""
+    try:
+        return nodedef_defaults(nodedef).get(name)
+    except KeyError:
+        base = STANDARD_SURFACE_ID if nodedef.startswith(STANDARD_SURFACE_ID) else OPENPBR_ID
+        return nodedef_defaults(base).get(name)
+
+
+def _describe_source(attr) -> str:
+    """The node behind a texture-driven input, with its file when it is an image node."""
+    prim = attr.GetPrim()
+    sid = prim.GetAttribute("info:id").Get() if prim.HasAttribute("info:id") else None
+    text = f"{prim.GetPath()}" + (f" ({sid})" if sid else "")
+    f = prim.GetAttribute("inputs:file")
+    if f and f.HasAuthoredValue():
+        v = f.Get()
+        text += f", file {getattr(v, 'path', v)}"
+    return text
 
 
 def _surface_shaders(material):
@@ -288,47 +354,47 @@ def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | 
         spath = str(shader.GetPath())
         names = {i.GetBaseName() for i in shader.GetInputs()}
         tex: list[str] = []
-        if sid == STANDARD_SURFACE_ID or (not sid and "subsurface_scale" in names):
-            weight = _input_value(shader, "subsurface", time, tex)
+        report: list[str] = []
+
+        def value(name, default_from=None):
+            v = _input_value(shader, name, time, tex, report)
+            if v is None and default_from is not None:
+                v = _nodedef_default(default_from, name)
+            return v
+
+        if sid.startswith(STANDARD_SURFACE_ID) or (not sid and "subsurface_scale" in names):
+            nd = sid or STANDARD_SURFACE_ID  # a versioned nodedef (..._100) has its own defaults
+            weight = value("subsurface", nd)
             if weight is None or float(weight) <= 0.0:
                 continue
-            color = _vec(_input_value(shader, "subsurface_color", time, tex))
-            radius = _vec(_input_value(shader, "subsurface_radius", time, tex))
-            scale = _input_value(shader, "subsurface_scale", time, tex)
-            ior = _input_value(shader, "specular_IOR", time, tex)
-            color = np.ones(3) if color is None else color
-            radius = np.ones(3) if radius is None else radius  # MaterialX defaults
-            scale = 1.0 if scale is None else float(scale)
-            _checked_input(radius, spath, "subsurface_radius")
-            _checked_input(scale, spath, "subsurface_scale")
+            color = _vec(value("subsurface_color", nd))
+            radius = _checked_input(_vec(value("subsurface_radius", nd)), spath, "subsurface_radius")
+            scale = _checked_input(value("subsurface_scale", nd), spath, "subsurface_scale")
             return SSSMaterial(source="standard_surface", profile_kind=profile_override or "burley",
-                               eta=_eta(eta_override, ior), albedo=_checked_input(color, spath, "subsurface_color"),
+                               eta=_eta(eta_override, value("specular_IOR", nd)),
+                               albedo=_checked_input(color, spath, "subsurface_color"),
                                mfp=radius * scale, weight=float(weight), material_path=mpath,
-                               extra=_extra(spath, tex))
-        if sid == OPENPBR_ID or (not sid and "subsurface_radius_scale" in names):
-            weight = _input_value(shader, "subsurface_weight", time, tex)
+                               extra=_extra(spath, tex, report))
+        if sid.startswith(OPENPBR_ID) or (not sid and "subsurface_radius_scale" in names):
+            nd = sid or OPENPBR_ID
+            weight = value("subsurface_weight", nd)
             if weight is None or float(weight) <= 0.0:
                 continue
-            color = _vec(_input_value(shader, "subsurface_color", time, tex))
-            radius = _input_value(shader, "subsurface_radius", time, tex)
-            rscale = _vec(_input_value(shader, "subsurface_radius_scale", time, tex))
-            ior = _input_value(shader, "specular_ior", time, tex)
-            color = np.array([0.8, 0.8, 0.8]) if color is None else color  # OpenPBR defaults
-            radius = 1.0 if radius is None else float(radius)
-            rscale = np.array([1.0, 0.5, 0.25]) if rscale is None else rscale
-            _checked_input(radius, spath, "subsurface_radius")
-            _checked_input(rscale, spath, "subsurface_radius_scale")
+            color = _vec(value("subsurface_color", nd))
+            radius = _checked_input(value("subsurface_radius", nd), spath, "subsurface_radius")
+            rscale = _checked_input(_vec(value("subsurface_radius_scale", nd)), spath, "subsurface_radius_scale")
             return SSSMaterial(source="openpbr", profile_kind=profile_override or "burley",
-                               eta=_eta(eta_override, ior), albedo=_checked_input(color, spath, "subsurface_color"),
+                               eta=_eta(eta_override, value("specular_ior", nd)),
+                               albedo=_checked_input(color, spath, "subsurface_color"),
                                mfp=radius * rscale, weight=float(weight), material_path=mpath,
-                               extra=_extra(spath, tex))
+                               extra=_extra(spath, tex, report))
         if sid == PXR_SURFACE_ID or (not sid and "subsurfaceDmfp" in names):
-            gain = _input_value(shader, "subsurfaceGain", time, tex)
+            gain = value("subsurfaceGain")
             if gain is None or float(gain) <= 0.0:
                 continue
-            color = _vec(_input_value(shader, "subsurfaceColor", time, tex))
-            dmfp = _input_value(shader, "subsurfaceDmfp", time, tex)
-            dcolor = _vec(_input_value(shader, "subsurfaceDmfpColor", time, tex))
+            color = _vec(value("subsurfaceColor"))
+            dmfp = value("subsurfaceDmfp")
+            dcolor = _vec(value("subsurfaceDmfpColor"))
             color = np.array([0.830, 0.791, 0.753]) if color is None else color  # PxrSurface defaults
             dmfp = 10.0 if dmfp is None else float(dmfp)
             dcolor = np.array([0.851, 0.557, 0.395]) if dcolor is None else dcolor
@@ -337,7 +403,7 @@ def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | 
             return SSSMaterial(source="pxr_surface", profile_kind=profile_override or "burley",
                                eta=_eta(eta_override, None), albedo=_checked_input(color, spath, "subsurfaceColor"),
                                mfp=mm_to_scene_units(dmfp * dcolor, meters_per_unit), weight=float(gain),
-                               material_path=mpath, extra=_extra(spath, tex))
+                               material_path=mpath, extra=_extra(spath, tex, report))
     return None
 
 
@@ -371,10 +437,12 @@ def check_profile(material: SSSMaterial):
                          f"profile: {err}") from None
 
 
-def _extra(shader_path: str, textured: list[str]) -> dict[str, Any]:
+def _extra(shader_path: str, textured: list[str], report: list[str] | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"shader": shader_path}
     if textured:
         out["textured_inputs"] = sorted(set(textured))  # constant fallbacks used; textures are not read
+    if report:
+        out["read_report"] = sorted(set(report))
     return out
 
 
@@ -400,35 +468,158 @@ def _checked_input(v, where: str, name: str):
     return _vec(a)
 
 
+@dataclass
+class FacePart:
+    """The faces of a mesh bound to one material (GeomSubset material bindings).
+
+    main: the mesh's own binding (faces in no subset, and subsets resolving to
+        the same material); name: the first subset's name for the others;
+    faces: (F,) bool over the authored faces; subsets: the GeomSubset paths;
+    group: ``pointsss:group`` authored on the subset itself, or None.
+    """
+
+    main: bool
+    name: str
+    material: SSSMaterial | None
+    material_path: str | None
+    faces: np.ndarray
+    subsets: list[str]
+    group: str | None = None
+
+
+MATERIAL_BIND = "materialBind"
+
+
 class MaterialCache:
-    """Resolves bound materials once per Material prim."""
+    """Resolves bound materials once per Material prim, the way USD does:
+    ``ComputeBoundMaterial`` with the ``full`` purpose, falling back to the
+    all-purpose binding (binding strength, collection bindings and inherited
+    bindings included), and GeomSubsets of the ``materialBind`` family.
+    Binding cases pointsss does not follow are listed in ``warnings`` (dicts
+    with ``prim``, ``reason`` and ``"binding": True``), once per prim."""
 
     def __init__(self, time, meters_per_unit: float):
         self.time = time
         self.meters_per_unit = meters_per_unit
+        self.warnings: list[dict[str, Any]] = []
+        self._warned: set[tuple[str, str]] = set()
         self._by_path: dict[str, SSSMaterial | None] = {}
         self._by_prim: dict[str, tuple[SSSMaterial | None, str | None]] = {}
+        self._parts: dict[str, list[FacePart] | None] = {}
+
+    def _warn(self, prim_path: str, reason: str) -> None:
+        if (prim_path, reason) not in self._warned:
+            self._warned.add((prim_path, reason))
+            self.warnings.append({"prim": prim_path, "reason": reason, "binding": True})
 
     def bound_material_path(self, prim) -> str | None:
         from pxr import UsdShade
 
+        api = UsdShade.MaterialBindingAPI(prim)
         # the "full" purpose falls back to the all-purpose binding
-        mat, _rel = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial(UsdShade.Tokens.full)
-        return str(mat.GetPath()) if mat else None
+        mat, _rel = api.ComputeBoundMaterial(UsdShade.Tokens.full)
+        if mat:
+            return str(mat.GetPath())
+        self._check_unbound(prim, api)
+        return None
+
+    def _check_unbound(self, prim, api) -> None:
+        """Warnings for bindings that exist but do not bind a material for the final render."""
+        from pxr import UsdShade
+
+        path = str(prim.GetPath())
+        for purpose in (UsdShade.Tokens.allPurpose, UsdShade.Tokens.full):
+            rel = api.GetDirectBindingRel(purpose)
+            targets = rel.GetTargets() if rel else []
+            if targets and not UsdShade.Material(prim.GetStage().GetPrimAtPath(targets[0])):
+                self._warn(path, f"material binding {rel.GetName()} targets {targets[0]}, which is not a "
+                                 "Material: the mesh is an occluder")
+        preview, _rel = api.ComputeBoundMaterial(UsdShade.Tokens.preview)
+        if preview:
+            self._warn(path, f"material {preview.GetPath()} is bound for the preview purpose only, which the "
+                             "final render does not use: the mesh is an occluder")
+
+    def _material(self, path: str) -> SSSMaterial | None:
+        from pxr import UsdShade
+
+        if path not in self._by_path:
+            mat = UsdShade.Material(self._stage.GetPrimAtPath(path))
+            self._by_path[path] = read_sss_material(mat, self.time, self.meters_per_unit)
+        return self._by_path[path]
 
     def for_prim(self, prim) -> tuple[SSSMaterial | None, str | None]:
         """(SSS material or None, bound material path or None)."""
-        from pxr import UsdShade
-
         key = str(prim.GetPath())
         if key in self._by_prim:  # point-instancer prototypes are asked once per instance
             return self._by_prim[key]
+        self._stage = prim.GetStage()
         path = self.bound_material_path(prim)
-        if path is None:
-            self._by_prim[key] = (None, None)
-            return None, None
-        if path not in self._by_path:
-            mat = UsdShade.Material(prim.GetStage().GetPrimAtPath(path))
-            self._by_path[path] = read_sss_material(mat, self.time, self.meters_per_unit)
-        self._by_prim[key] = (self._by_path[path], path)
-        return self._by_path[path], path
+        self._by_prim[key] = (None, None) if path is None else (self._material(path), path)
+        return self._by_prim[key]
+
+    def face_parts(self, prim, n_faces: int) -> list[FacePart] | None:
+        """The mesh's faces split by material when GeomSubsets of the
+        ``materialBind`` family bind other materials than the mesh's own, else
+        None (the whole mesh has the mesh's binding). Overlapping subsets: the
+        first (in USD's order) wins, with a warning."""
+        key = str(prim.GetPath())
+        if key not in self._parts:
+            self._parts[key] = self._face_parts(prim, int(n_faces))
+        return self._parts[key]
+
+    def _face_parts(self, prim, n_faces: int) -> list[FacePart] | None:
+        from pxr import UsdGeom, UsdShade
+
+        self._stage = prim.GetStage()
+        subsets = UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(prim))
+        if not subsets:
+            return None
+        main_material, main_path = self.for_prim(prim)
+        owner = np.full(n_faces, -1, np.int64)  # which part each face belongs to
+        parts = [FacePart(True, prim.GetName(), main_material, main_path, np.zeros(n_faces, bool), [])]
+        by_path: dict[str | None, int] = {main_path: 0}
+        for s in subsets:
+            spath = str(s.GetPath())
+            family = str(s.GetFamilyNameAttr().Get() or "")
+            binds = any(r.HasAuthoredTargets() for r in s.GetPrim().GetRelationships()
+                        if r.GetName().startswith("material:binding"))
+            if family != MATERIAL_BIND:
+                if binds:
+                    self._warn(spath, f"GeomSubset binds a material but its familyName is {family!r}, not "
+                                      f"{MATERIAL_BIND!r}: USD ignores the binding, and so does pointsss")
+                continue
+            element = str(s.GetElementTypeAttr().Get() or "face")
+            if element != "face":
+                self._warn(spath, f"GeomSubset of elementType {element!r}: material bindings are read for faces "
+                                  "only; this subset is ignored")
+                continue
+            idx = s.GetIndicesAttr().Get(self.time)
+            idx = np.asarray(idx if idx is not None else [], dtype=np.int64)
+            bad = (idx < 0) | (idx >= n_faces)
+            if bad.any():
+                self._warn(spath, f"GeomSubset has {int(bad.sum())} face indices outside the mesh's {n_faces} "
+                                  "faces: those are ignored")
+                idx = idx[~bad]
+            taken = owner[idx] >= 0
+            if taken.any():
+                self._warn(spath, f"GeomSubset shares {int(taken.sum())} faces with an earlier materialBind "
+                                  "subset (the family should not overlap): the earlier subset's material is used")
+                idx = idx[~taken]
+            mat_obj = UsdShade.MaterialBindingAPI(s.GetPrim()).ComputeBoundMaterial(UsdShade.Tokens.full)[0]
+            mpath = str(mat_obj.GetPath()) if mat_obj else None
+            if mpath is None:
+                self._check_unbound(s.GetPrim(), UsdShade.MaterialBindingAPI(s.GetPrim()))
+            if mpath not in by_path:
+                by_path[mpath] = len(parts)
+                group = s.GetPrim().GetAttribute("pointsss:group")
+                parts.append(FacePart(False, s.GetPrim().GetName(), None if mpath is None else self._material(mpath),
+                                      mpath, np.zeros(n_faces, bool), [],
+                                      str(group.Get()) if group and group.HasAuthoredValue() else None))
+            j = by_path[mpath]
+            owner[idx] = j
+            parts[j].subsets.append(spath)
+        if len(parts) == 1:
+            return None  # every subset resolves to the mesh's own material
+        for j, part in enumerate(parts):
+            part.faces = owner == j if j else owner <= 0
+        return parts

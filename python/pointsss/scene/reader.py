@@ -30,6 +30,13 @@ Rules followed (USD's own where it has one):
   mesh (each instance) is its own group, named by its prim path.
 - Only UsdGeomMesh is read; implicit gprims (Sphere, Cube, ...) are listed as
   skipped.
+- Material bindings: ComputeBoundMaterial (full purpose, falling back to
+  all-purpose; strength, collections, inheritance). GeomSubsets of the
+  ``materialBind`` family split a mesh by material (MaterialCache.face_parts):
+  the faces of a subset bound to another material become the mesh
+  ``<mesh>/<subset>``, an occluder for a non-SSS material, else its own group
+  ``<mesh group>/<subset>`` (or the subset's own ``pointsss:group``).
+  Binding cases not followed are ``skipped`` entries with ``"binding": True``.
 """
 
 from __future__ import annotations
@@ -105,7 +112,8 @@ class _LocalMesh:
     triangles: np.ndarray   # (T,3) i64, CCW from the front in local space
     normals: np.ndarray | None  # (T,3,3) authored per-corner normals (local) or None: compute smooth
     info: dict[str, Any]
-    _similar: tuple | None = None  # (triangles, unit corner normals, dropped) in local space, computed once
+    tri_face: np.ndarray | None = None  # (T,) authored (cage) face of each triangle, for GeomSubsets
+    _similar: tuple | None = None  # (triangles, unit corner normals, dropped, kept) in local space, computed once
 
     def similar_parts(self):
         """What every similarity transform (rotation, uniform scale, mirror,
@@ -115,6 +123,7 @@ class _LocalMesh:
             tris = self.triangles
             fn = geo.face_normals(self.points, tris)
             bad = geo.degenerate_mask(self.points, tris, fn)
+            kept = np.flatnonzero(~bad)
             normals = self.normals
             if bad.any():
                 tris, fn = tris[~bad], fn[~bad]
@@ -128,7 +137,7 @@ class _LocalMesh:
             # float32 and int32 as MeshInstance keeps them: every instance shares these arrays or
             # transforms them without a conversion
             corner = None if corner is None else corner.astype(np.float32)
-            self._similar = (tris.astype(np.int32), corner, int(np.count_nonzero(bad)))
+            self._similar = (tris.astype(np.int32), corner, int(np.count_nonzero(bad)), kept)
         return self._similar
 
 
@@ -183,15 +192,22 @@ def _corner_normals(vals, interp, corners, face, tris, n_faces, n_corners):
     return None, f"normals interpolation {interp!r} not understood"
 
 
+def _layer_name(layer) -> str:
+    """A layer's name for messages: the file behind a .mtlx stand-in (pointsss.scene.mtlx)."""
+    from pointsss.scene.mtlx import stand_in_origin
+
+    return stand_in_origin(layer) or str(layer.identifier)
+
+
 def _layer_of(attr, tc) -> str:
     """The layer that holds ``attr``'s value at ``tc`` (for messages)."""
     try:
         stack = attr.GetPropertyStack(tc)
         if stack:
-            return str(stack[0].layer.identifier)
+            return _layer_name(stack[0].layer)
     except Exception:  # noqa: BLE001 - only for a message; USD raises its own types
         pass
-    return str(attr.GetStage().GetRootLayer().identifier)
+    return _layer_name(attr.GetStage().GetRootLayer())
 
 
 def _read_array(attr, tc, limit: int):
@@ -271,6 +287,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
     authored = None
     if len(counts) == 0:
         tris = np.zeros((0, 3), np.int64)
+        tri_face = np.zeros(0, np.int64)
         info["normals"] = "none (no face left)"
     elif scheme in (sd.CATMULL_CLARK, sd.LOOP):
         if subdiv_level is not None:
@@ -298,6 +315,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
         corners, _face = geo.triangulate(refined.counts, refined.indices)
         points = refined.points
         tris = refined.indices[corners]
+        tri_face = face_ids[refined.face_parent[_face]]
         info["subdiv_level"] = level
         if _authored_normals(mesh, tc)[0] is not None:
             info["normals"] = "authored normals ignored on a subdivision surface; computed from the refined surface"
@@ -306,6 +324,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
     else:
         corners, face = geo.triangulate(counts, indices, holes, points)
         tris = indices[corners]
+        tri_face = face_ids[face]
         vals, interp = _authored_normals(mesh, tc)
         if vals is not None:
             authored, why = _corner_normals(vals, interp, corner_ids[corners], face_ids[face], tris,
@@ -318,7 +337,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
         if authored is not None:
             authored = authored[:, [0, 2, 1]]
     info["small_faces"] = small
-    return _LocalMesh(points, tris, authored, info)
+    return _LocalMesh(points, tris, authored, info, tri_face=tri_face)
 
 
 def _is_similarity(a: np.ndarray) -> bool:
@@ -332,21 +351,22 @@ def _is_similarity(a: np.ndarray) -> bool:
 
 
 def _finish(local: _LocalMesh, m: np.ndarray):
-    """World points, triangles, per-corner normals and the dropped count."""
+    """World points, triangles, per-corner normals, the dropped count and the
+    kept triangles' indices into ``local.triangles``."""
     points = geo.transform_points(local.points, m)
     a = m[:3, :3]
     if _is_similarity(a):
         # angles and area ratios are kept: reuse the local degenerate test and normals
-        tris, corner, dropped = local.similar_parts()
+        tris, corner, dropped, kept = local.similar_parts()
         if corner is None:
-            return points, tris, None, dropped
+            return points, tris, None, dropped, kept
         # a / scale is orthogonal, so it keeps the unit corner normals unit: no renormalisation
         det = float(np.linalg.det(a))
         rotation = (a / (abs(det) ** (1.0 / 3.0))).astype(np.float32)
         corner_n = (corner.reshape(-1, 3) @ rotation).reshape(corner.shape)
         if det < 0.0:  # a mirror swaps front and back of the winding
             tris, corner_n = tris[:, [0, 2, 1]], corner_n[:, [0, 2, 1]]
-        return points, tris, corner_n, dropped
+        return points, tris, corner_n, dropped, kept
     tris = local.triangles
     normals = local.normals
     if np.linalg.det(m[:3, :3]) < 0.0:  # a mirror swaps front and back of the winding
@@ -356,18 +376,19 @@ def _finish(local: _LocalMesh, m: np.ndarray):
     fn = geo.face_normals(points, tris)
     bad = geo.degenerate_mask(points, tris, fn)
     dropped = int(np.count_nonzero(bad))
+    kept = np.flatnonzero(~bad)
     if dropped:
         tris, fn = tris[~bad], fn[~bad]
         if normals is not None:
             normals = normals[~bad]
     if len(tris) == 0:
-        return points, tris, None, dropped
+        return points, tris, None, dropped, kept
     if normals is None:
         corner_n = geo.smooth_corner_normals(points, tris, fn)
     else:
         corner_n = geo.transform_normals(normals, m)
         corner_n = geo.normalize(corner_n, np.repeat(geo.normalize(fn)[:, None, :], 3, axis=1))
-    return points, tris, corner_n.astype(np.float32), dropped
+    return points, tris, corner_n.astype(np.float32), dropped, kept
 
 
 def _authored_group(prim) -> str | None:
@@ -427,8 +448,11 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
     reported_bad: set[str] = set()
 
     def add(path, prim, local, m, group, purpose, extra=None):
-        points, tris, normals, dropped = _finish(local, m)
+        points, tris, normals, dropped, kept = _finish(local, m)
+        parts = mats.face_parts(prim, int(local.info.get("cage_faces", 0)))
         material, mat_path = mats.for_prim(prim)
+        if parts is not None and any(p.material is not None for p in parts):
+            material = next(p.material for p in parts if p.material is not None)  # "has SSS" for the records
         info = dict(local.info, source_prim=str(prim.GetPath()), material_binding=mat_path)
         if extra:
             info.update(extra)
@@ -463,12 +487,39 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             skipped.append({"prim": path, "reason": f"subdivision level {cap['asked']} would make more than "
                                                     f"{cap['max_faces']} faces: refined to level {cap['used']}",
                             "subdiv_level_capped": cap})
+        if parts is not None:
+            _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, info)
+            return
         if material is None:
             why = "no material bound" if mat_path is None else f"material {mat_path} has no subsurface"
             skipped.append({"prim": path, "reason": f"{why}: occluder only", "occluder": True})
         meshes.append(MeshInstance(prim_path=path, points=points, triangles=tris.astype(np.int32, copy=False),
                                    normals=normals, material=material, group=group or path,
                                    purpose=purpose, info=info))
+
+    def _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, mesh_info):
+        """A mesh with GeomSubset material bindings: one MeshInstance per bound
+        material, holding the triangles of the faces bound to it."""
+        tri_face = local.tri_face[kept]
+        for part in parts:
+            sel = part.faces[tri_face]
+            if not sel.any():
+                continue
+            used, inverse = np.unique(tris[sel], return_inverse=True)
+            name = path if part.main else f"{path}/{part.name}"
+            info = dict(mesh_info, material_binding=part.material_path, geom_subsets=list(part.subsets))
+            if part.main:
+                part_group = group or path
+            else:  # a subset with its own material scatters on its own, unless it names a group
+                part_group = part.group or f"{group or path}/{part.name}"
+            if part.material is None:
+                why = ("no material bound" if part.material_path is None
+                       else f"material {part.material_path} has no subsurface")
+                skipped.append({"prim": name, "reason": f"{why}: occluder only", "occluder": True})
+            meshes.append(MeshInstance(prim_path=name, points=points[used],
+                                       triangles=inverse.reshape(-1, 3).astype(np.int32),
+                                       normals=None if normals is None else normals[sel], material=part.material,
+                                       group=part_group, purpose=purpose, info=info))
 
     def scale_of(m) -> float:
         return float(abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)) or 1.0
@@ -525,16 +576,17 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
         try:
             read_prim(prim, it)
         except Tf.ErrorException as e:  # a value USD cannot unpack: a damaged layer
-            raise StageError(f"prim {prim.GetPath()} cannot be read from {stage.GetRootLayer().identifier}: "
+            raise StageError(f"prim {prim.GetPath()} cannot be read from {_layer_name(stage.GetRootLayer())}: "
                              f"{_tf_text(e)}: is the layer damaged? fix or re-export it") from None
     from pointsss.scene.stage import composition_problems
 
+    skipped.extend(mats.warnings)
     for kind, msg in composition_problems(stage):
-        skipped.append({"prim": str(stage.GetRootLayer().identifier), "reason": f"{kind}: {msg}",
+        skipped.append({"prim": _layer_name(stage.GetRootLayer()), "reason": f"{kind}: {msg}",
                         "composition": True})
     return Scene(meshes=meshes, skipped=skipped, meters_per_unit=mpu, up_axis=up,
                  time=float(tc.GetValue()) if not tc.IsDefault() else float("nan"),
-                 stage_path=str(stage.GetRootLayer().identifier),
+                 stage_path=_layer_name(stage.GetRootLayer()),
                  settings={"purposes": list(purposes), "subdiv_level": subdiv_level, "spacing": spacing})
 
 
@@ -646,7 +698,7 @@ def _instancer_entries(stage, prim, tc, xcache, purposes, subdiv_level, spacing,
                 skipped.append({"prim": str(p.GetPath()), "reason": str(e)})
                 continue
             except Tf.ErrorException as e:
-                raise StageError(f"mesh {p.GetPath()} cannot be read from {stage.GetRootLayer().identifier}: "
+                raise StageError(f"mesh {p.GetPath()} cannot be read from {_layer_name(stage.GetRootLayer())}: "
                                  f"{_tf_text(e)}: is the layer damaged? fix or re-export it") from None
             entries.append((name, p, local, rel, _authored_group(p) or inst_group, purpose, {}))
     out = []
