@@ -110,9 +110,9 @@ def test_a_points_correction_does_not_depend_on_the_rest_of_its_batch():
     assert np.all(alone[0] > 0)  # x dark, part of its disk lit
 
 
-@pytest.mark.parametrize("kw,words", [({"edge_light_samples": 0}, "edge light samples 0"),
+@pytest.mark.parametrize("kw,words", [({"edge_light_samples": 0}, "edge_light_samples 0 is out of range"),
                                       ({"edge_method": "grid"}, "edge method 'grid'"),
-                                      ({"edge_threshold": 2.0}, "edge threshold 2.0")])
+                                      ({"edge_threshold": 2.0}, "edge_threshold 2.0 is out of range")])
 def test_bad_edge_settings_are_refused_with_a_clear_error(shadow_edge, tmp_path, kw, words):
     from pointsss.errors import InputError
 
