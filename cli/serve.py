@@ -25,7 +25,12 @@ def register(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     p.add_argument("--root", action="append", default=None, metavar="DIR",
                    help="folder the service may read stages and clouds from and write into (repeatable; "
                         "default: the working directory); relative request paths are taken from the first")
-    p.add_argument("--threads", type=limits.arg("server_threads"), default=8, help="concurrent calls served (default 8)")
+    p.add_argument("--threads", type=limits.arg("server_threads"), default=8,
+                   help="calls served at once (default 8); one more gets RESOURCE_EXHAUSTED. Health checks "
+                        "have threads of their own")
+    p.add_argument("--grace", type=limits.arg("grace"), default=5.0, metavar="SECONDS",
+                   help="on SIGTERM/SIGINT, how long running calls may go on before they are cancelled and "
+                        "the server exits (default 5)")
     p.add_argument("--cache-clouds", type=limits.arg("cache_clouds"), default=4,
                    help="evaluate: clouds kept open for EvaluatePoints (LRU, default 4)")
     p.set_defaults(func=run)
@@ -39,5 +44,5 @@ def run(args: argparse.Namespace) -> int:
     config = ServerConfig(kind=args.service, port=args.port, host=args.host,
                           token=load_token(args.token_file), tls_cert=args.tls_cert, tls_key=args.tls_key,
                           max_request_mb=args.max_request_mb, roots=list(args.root or []), threads=args.threads,
-                          cache_clouds=args.cache_clouds)
+                          cache_clouds=args.cache_clouds, grace_s=args.grace)
     return serve_forever(config)

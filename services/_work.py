@@ -8,6 +8,7 @@ its next check, between chunks of work.
 
 from __future__ import annotations
 
+import datetime
 import inspect
 import queue
 import sys
@@ -17,10 +18,15 @@ from typing import Any, Callable, Iterator
 import grpc
 
 POLL_S = 0.05
+_LOG_LOCK = threading.Lock()
 
 
-def log(line: str) -> None:
-    print(f"pointsss service: {line}", file=sys.stderr, flush=True)
+def log(line: str, kind: str = "service") -> None:
+    """One line on stderr, stamped with the time (ISO 8601, UTC, milliseconds)."""
+    stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="milliseconds")
+    with _LOG_LOCK:  # lines of calls ending together do not mix
+        sys.stderr.write(f"{stamp} pointsss {kind}: {line}\n")
+        sys.stderr.flush()
 
 
 class Cancelled(Exception):
@@ -100,6 +106,7 @@ class Job:
             except BaseException as err:  # noqa: BLE001 - handed to the call's thread
                 self.events.put(("error", err))
 
+        delivered = False
         thread = threading.Thread(target=target, name="pointsss-call", daemon=True)
         thread.start()
         try:
@@ -117,11 +124,14 @@ class Job:
                         self._stopped(thread)
                         return
                     raise value
+                if kind == "result":
+                    delivered = True
                 yield kind, value
                 if kind == "result":
                     return
-        except GeneratorExit:  # gRPC closed a streaming call that the client cancelled
-            self._stopped(thread)
+        except GeneratorExit:  # closed early: the client cancelled, or the caller took the result
+            if not delivered:
+                self._stopped(thread)
             raise
 
     def _stopped(self, thread: threading.Thread) -> None:

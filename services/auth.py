@@ -1,7 +1,8 @@
 """Shared-secret tokens and TLS for the pointsss services.
 
-A client sends ``authorization: Bearer <token>`` in the call metadata. A
-server started with a token refuses any other call with UNAUTHENTICATED.
+A client sends ``authorization: Bearer <token>`` in the call metadata, once.
+A server started with a token refuses any other call with UNAUTHENTICATED:
+no token, a wrong one, or more than one ``authorization`` entry.
 Health checks are exempt, so that orchestrators (docker, Kubernetes) can probe
 a server without the secret.
 """
@@ -62,11 +63,12 @@ class TokenInterceptor(grpc.ServerInterceptor):
                           handler_call_details: grpc.HandlerCallDetails) -> grpc.RpcMethodHandler:
         if handler_call_details.method.startswith(_EXEMPT_PREFIX):
             return continuation(handler_call_details)
-        sent = b""
-        for key, value in handler_call_details.invocation_metadata or ():
-            if key == METADATA_KEY:
-                sent = value.encode() if isinstance(value, str) else value
-        if sent and hmac.compare_digest(sent, self._expected):
+        sent = [value.encode() if isinstance(value, str) else value
+                for key, value in handler_call_details.invocation_metadata or () if key.lower() == METADATA_KEY]
+        if len(sent) > 1:
+            return _deny(f"{len(sent)} authorization headers: send the shared secret once, as one "
+                         "'authorization: Bearer <token>'")
+        if sent and hmac.compare_digest(sent[0], self._expected):
             return continuation(handler_call_details)
         reason = "wrong token" if sent else "no token"
         return _deny(f"{reason}: send the shared secret as 'authorization: Bearer <token>' "

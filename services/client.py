@@ -2,7 +2,8 @@
 
 Failed calls raise the same pointsss exceptions the in-process functions
 raise (the server sends the class; see services/errors.py). Calls that find
-no server (UNAVAILABLE) are retried with exponential backoff.
+no server (UNAVAILABLE), or a server busy with as many calls as it takes,
+are retried with exponential backoff.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pointsss.errors import InputError, PointsssError
 from ._rpc import bake_pb2, bake_pb2_grpc, common_pb2, evaluate_pb2, evaluate_pb2_grpc
 from .arrays import from_message, to_message
 from .auth import call_metadata, channel_credentials, load_token
-from .errors import UnavailableError, from_rpc_error
+from .errors import ServerBusyError, UnavailableError, from_rpc_error
 
 RETRY_CODES = (grpc.StatusCode.UNAVAILABLE,)
 DEFAULT_RETRIES = 4
@@ -35,6 +36,12 @@ MAX_MESSAGE_BYTES = 256 * 1024 * 1024
 # KEEPALIVE_S + KEEPALIVE_TIMEOUT_S, instead of hanging them forever.
 KEEPALIVE_S = 20.0
 KEEPALIVE_TIMEOUT_S = 10.0
+
+
+def _short(path: Any, limit: int = 200) -> str:
+    """A path for an error message, shortened when it is very long."""
+    text = os.fspath(path) if isinstance(path, (str, os.PathLike)) else str(path)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
 def parse_target(target: str) -> str:
@@ -87,11 +94,12 @@ class _Client:
             try:
                 return method(request, metadata=call_metadata(self.token), timeout=self.timeout_s)
             except grpc.RpcError as err:
-                if err.code() in RETRY_CODES and attempt < self.retries:
+                exc = from_rpc_error(err, f"{what} at {self.target}")
+                if (err.code() in RETRY_CODES or isinstance(exc, ServerBusyError)) and attempt < self.retries:
                     time.sleep(self.backoff_s * (2 ** attempt))
                     attempt += 1
                     continue
-                raise from_rpc_error(err, f"{what} at {self.target}") from None
+                raise exc from None
 
 
 @dataclass
@@ -122,18 +130,21 @@ class BakeClient(_Client):
             request.seed = int(seed)
 
         def stream(req: Any, **kw: Any) -> ServiceBakeResult:
-            for message in self.stub.Bake(req, **kw):
+            result = None
+            for message in self.stub.Bake(req, **kw):  # read to the end: the call ends OK, not cancelled
                 if message.HasField("progress"):
                     if progress is not None:
                         p = message.progress
                         progress(p.phase, p.fraction, p.message)
-                else:
+                elif result is None:
                     r = message.result
-                    return ServiceBakeResult(Path(r.cloud_uri), json.loads(r.manifest_json or "{}"),
-                                             json.loads(r.stats_json or "{}"), r.manifest_id)
+                    result = ServiceBakeResult(Path(r.cloud_uri), json.loads(r.manifest_json or "{}"),
+                                               json.loads(r.stats_json or "{}"), r.manifest_id)
+            if result is not None:
+                return result
             raise UnavailableError(f"bake at {self.target} ended without a result", grpc.StatusCode.UNAVAILABLE)
 
-        return self._call(stream, request, f"bake of {stage_path} frame {frame:g}")
+        return self._call(stream, request, f"bake of {_short(stage_path)} frame {frame:g}")
 
 
 def _integrator_message(disk: bool | None = None, k: int | None = None, disk_scale: float | None = None,
@@ -196,7 +207,7 @@ class EvaluateClient(_Client):
             request.groups.CopyFrom(to_message(groups, "<i4"))
         if directions is not None:
             request.directions.CopyFrom(to_message(directions, "<f4"))
-        reply = self._call(self.stub.EvaluatePoints, request, f"EvaluatePoints on {cloud_path}")
+        reply = self._call(self.stub.EvaluatePoints, request, f"EvaluatePoints on {_short(cloud_path)}")
         m = int(np.asarray(positions).shape[0]) if np.ndim(positions) else 0
         values = from_message(reply.values, "values", dtype=reply.values.dtype or "<f8", shape=(m, 3))
         if not terms:
@@ -245,7 +256,7 @@ def _distribute_tiles(workers: list[_Worker], tile_ids: Iterable[int],
                 continue
             try:
                 run(worker, tile)
-            except UnavailableError as err:
+            except (UnavailableError, ServerBusyError) as err:  # the tile goes to another worker
                 pending.put(tile)
                 worker.failures += 1
                 if on_retry is not None:

@@ -46,6 +46,10 @@ class ResourceExhaustedError(_errors.InputError):
     grpc_code = "RESOURCE_EXHAUSTED"
 
 
+class ServerBusyError(ResourceExhaustedError):
+    """The server already runs as many calls as it takes (``--threads``): retry later or elsewhere."""
+
+
 class UnavailableError(ServiceError):
     """No service answered at the address (down, restarting, unreachable)."""
 
@@ -59,7 +63,7 @@ class CancelledError(ServiceError):
 
 
 _CLASSES.update({c.__name__: c for c in (ServiceError, UnauthenticatedError, ResourceExhaustedError,
-                                         UnavailableError, CancelledError)})
+                                         ServerBusyError, UnavailableError, CancelledError)})
 
 # Status code -> the class a client raises when no class name came back.
 _BY_CODE: dict[grpc.StatusCode, type[_errors.PointsssError]] = {
@@ -79,6 +83,10 @@ def status_code(err: BaseException) -> grpc.StatusCode:
     """The status code a server answers ``err`` with."""
     if isinstance(err, _errors.PointsssError):
         return getattr(grpc.StatusCode, err.grpc_code, grpc.StatusCode.INTERNAL)
+    from ._work import Cancelled
+
+    if isinstance(err, Cancelled):
+        return grpc.StatusCode.CANCELLED
     if isinstance(err, FileNotFoundError):
         return grpc.StatusCode.NOT_FOUND
     if isinstance(err, PermissionError):
@@ -92,6 +100,8 @@ def status_code(err: BaseException) -> grpc.StatusCode:
 
 def abort(context: grpc.ServicerContext, err: BaseException) -> NoReturn:
     """End the call with the status of ``err``; never returns."""
+    if context.code() not in (None, grpc.StatusCode.OK):  # ``err`` is gRPC's own abort: keep its status
+        raise err
     code = status_code(err)
     name = type(err).__name__ if isinstance(err, _errors.PointsssError) else ""
     if name:

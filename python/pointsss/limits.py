@@ -200,6 +200,7 @@ LIMITS: dict[str, Limit] = _table(
     Limit("port", int, 0, 65_535, "the TCP port (0: any free port)"),
     Limit("server_threads", int, 1, 256, "concurrent calls served", option="--threads"),
     Limit("cache_clouds", int, 1, 64, "clouds kept open", "each open cloud holds its tree in memory"),
+    Limit("grace", float, 0.0, 3600.0, "seconds running calls may go on after SIGTERM", option="--grace"),
     Limit("max_request_mb", float, 0.0, 2047.0, "the largest request, in MB", "gRPC messages stay under 2 GiB",
           lo_open=True),
     # study

@@ -31,15 +31,18 @@ class CloudCache:
             stamp = 0
         return str(path), float(stamp)
 
-    def get(self, path: Path) -> dict[str, Any]:
-        """``{"cloud", "manifest", "profiles": {group id: profile}, "integrators": {}}``."""
+    def get(self, path: Path, source: str | None = None) -> dict[str, Any]:
+        """``{"cloud", "manifest", "profiles": {group id: profile}, "integrators": {}}``.
+
+        ``source``: where to read the cloud ``path`` from when it is not cached (a path
+        through a folder the caller holds open)."""
         key = self._key(path)
         with self._lock:
             entry = self._entries.get(key)
             if entry is not None:
                 self._entries.move_to_end(key)
                 return entry
-        entry = self._open(path)
+        entry = self._open(Path(source) if source else path)
         with self._lock:
             self._entries[key] = entry
             self._entries.move_to_end(key)

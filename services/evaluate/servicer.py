@@ -17,7 +17,8 @@ from .._rpc import evaluate_pb2, evaluate_pb2_grpc
 from .._work import Cancelled, Job, accepts, filter_kwargs
 from ..arrays import from_message, to_message
 from ..errors import abort
-from ..limits import Roots
+from ..limits import Roots, check_request, parse_settings
+from ..outputs import ConfinedDir
 from .cache import CloudCache
 
 # EvaluatePoints works through a batch in chunks of this many points, checking
@@ -31,15 +32,13 @@ def integrator_settings(msg: "evaluate_pb2.IntegratorSettings") -> dict[str, Any
 
 
 def _json_object(text: str, what: str) -> dict[str, Any]:
-    if not text:
-        return {}
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise InputError(f"{what} is not JSON: {err}") from err
-    if not isinstance(value, dict):
-        raise InputError(f"{what} must be a JSON object")
-    return value
+    return parse_settings(text, what)
+
+
+def _unproc_error(err: BaseException, folders: tuple[ConfinedDir, ...]) -> BaseException:
+    for folder in folders:
+        folder.unproc_error(err)
+    return err
 
 
 class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
@@ -51,10 +50,13 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
     def EvaluateTile(self, request: "evaluate_pb2.EvaluateTileRequest",
                      context: grpc.ServicerContext) -> "evaluate_pb2.EvaluateTileResponse":
         try:
+            check_request(request)
             stage = self.roots.resolve(request.stage_uri, "stage")
             cloud = self.roots.resolve(request.cloud_uri, "cloud")
             out = self.roots.resolve(request.out_uri, "tile output")
+            stats = self.roots.resolve(request.stats_uri, "tile stats output") if request.stats_uri else None
             from pointsss.evaluate import evaluate_tile
+            from pointsss.evaluate.tile import stats_path_for
 
             parse_tiles((request.tiles.columns, request.tiles.rows))
             check("tile", request.tile_index, "tile_index")
@@ -62,8 +64,6 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
             for reserved in ("stats_out", "out", "progress", "stage_path", "cloud_path", "frame", "tile_index", "tiles"):
                 if reserved in kwargs:
                     raise InputError(f"settings_json may not set {reserved!r}: it has its own request field")
-            if request.stats_uri:
-                kwargs["stats_out"] = str(self.roots.resolve(request.stats_uri, "tile stats output"))
             kwargs.update(integrator_settings(request.integrator))
             if request.HasField("spp"):
                 kwargs["spp"] = request.spp
@@ -71,19 +71,51 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
                 kwargs["allow_stale_cloud"] = True
             # every number by the limits table, before the tile allocates anything
             kwargs = filter_kwargs(evaluate_tile, check_settings(kwargs, "settings"))
-            job = Job(context, f"tile {request.tile_index} of {request.stage_uri} frame {request.frame:g}")
-            if accepts(evaluate_tile, "progress"):
-                kwargs["progress"] = job.progress
-            tiles = (int(request.tiles.columns), int(request.tiles.rows))
-            for kind, value in job.run(lambda: evaluate_tile(str(stage), request.frame, str(cloud),
-                                                             int(request.tile_index), tiles, str(out), **kwargs)):
-                if kind == "result":
-                    return evaluate_pb2.EvaluateTileResponse(tile_uri=str(out),
-                                                             stats_json=json.dumps(value, sort_keys=True))
-            context.abort(grpc.StatusCode.CANCELLED, "the client cancelled the call")
+            stats = stats or stats_path_for(out)
+            with ConfinedDir(self.roots, cloud, create=False, what="cloud") as cloud_dir, \
+                    ConfinedDir(self.roots, out.parent) as tile_dir, ConfinedDir(self.roots, stats.parent) as stats_dir:
+                held = (cloud_dir, tile_dir, stats_dir)
+                kwargs["stats_out"] = stats_dir.path(stats.name)
+                try:
+                    value = self._run_tile(context, request, kwargs, stage, cloud_dir.here(), tile_dir.path(out.name))
+                except Exception as err:  # noqa: BLE001 - its message names paths through the held folders
+                    raise _unproc_error(err, held) from None
+                if value is None:
+                    context.abort(grpc.StatusCode.CANCELLED, "the client cancelled the call")
+                stats_dir.fix_json_file(stats.name, (tile_dir, cloud_dir))
+                tile_dir.check_in_place()
+                stats_dir.check_in_place()
+                record = json.dumps(value, sort_keys=True)
+                for folder in held:
+                    record = folder.unproc(record, in_json=True)
+                return evaluate_pb2.EvaluateTileResponse(tile_uri=str(out), stats_json=record)
         except Exception as err:  # noqa: BLE001 - every failure becomes a status code
             abort(context, err)
         raise AssertionError("unreachable")
+
+    def _run_tile(self, context: grpc.ServicerContext, request: "evaluate_pb2.EvaluateTileRequest",
+                  kwargs: dict[str, Any], stage: Any, cloud: Any, out: str) -> Any:
+        """The tile's stats record, or None when the caller went away."""
+        from pointsss.evaluate import evaluate_tile
+        from pointsss.scene.layers import open_confined_stage
+
+        job = Job(context, f"tile {request.tile_index} of {request.stage_uri} frame {request.frame:g}")
+        if accepts(evaluate_tile, "progress"):
+            kwargs["progress"] = job.progress
+        tiles = (int(request.tiles.columns), int(request.tiles.rows))
+
+        def work() -> Any:
+            checked = open_confined_stage(stage, self.roots.roots)  # held open during the tile
+            try:
+                return evaluate_tile(str(stage), request.frame, str(cloud), int(request.tile_index), tiles, out,
+                                     **kwargs)
+            finally:
+                del checked
+
+        for kind, value in job.run(work):
+            if kind == "result":
+                return value
+        return None
 
     # -- EvaluatePoints ------------------------------------------------------
     def EvaluatePoints(self, request: "evaluate_pb2.EvaluatePointsRequest",
@@ -110,6 +142,7 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
 
     def _evaluate_points(self, request: "evaluate_pb2.EvaluatePointsRequest",
                          context: grpc.ServicerContext) -> "evaluate_pb2.EvaluatePointsResponse":
+        check_request(request)
         path = self.roots.resolve(request.cloud_uri, "cloud")
         positions = from_message(request.positions, "positions", dtype="<f8", shape=(None, 3))
         m = positions.shape[0]
@@ -126,7 +159,11 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
                 raise InputError("radiance needs directions (unit vectors towards the viewer, (M,3) float32)")
             directions = from_message(request.directions, "directions", dtype="<f4", shape=(m, 3))
         settings = integrator_settings(request.integrator)
-        entry = self.cache.get(path)
+        with ConfinedDir(self.roots, path, create=False, what="cloud") as cloud_dir:
+            try:
+                entry = self.cache.get(path, source=cloud_dir.here())
+            except Exception as err:  # noqa: BLE001 - its message names paths through the held folder
+                raise _unproc_error(err, (cloud_dir,)) from None
 
         values = np.zeros((m, 3), dtype=np.float64)
         terms = {"local": np.zeros((m, 3), np.float32), "global": np.zeros((m, 3), np.float32),

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -41,7 +42,7 @@ import numpy as np
 from ..atomic import atomic_directory
 from ..errors import CloudError, InputError, NotFoundError
 from ..outputs import CLOUD
-from .manifest import MANIFEST_NAME, finish_manifest, load_manifest, store_file_problems
+from .manifest import MANIFEST_NAME, finish_manifest, load_manifest
 
 CODECS = ("quantized", "lossless")
 COMPRESSORS = ("zstd", "lz4", "none")
@@ -166,21 +167,27 @@ def _compressors(name: str) -> list[Any]:
     return [BloscCodec(cname=name, clevel=CLEVEL[name], shuffle=BloscShuffle.bitshuffle), Crc32cCodec()]
 
 
-def _counting_store(path: Path):
+def _counting_store(path: Path, guard: Any = None):
     from zarr.storage import LocalStore, WrapperStore
 
     counter = [0]
+    check = guard or (lambda key: None)
 
     class CountingStore(WrapperStore):
-        """Counts the bytes zarr reads (shared by copies zarr makes of the store)."""
+        """Counts the bytes zarr reads (shared by copies zarr makes of the store); ``guard(key)``
+        runs before each read and raises for a file that may not be read."""
 
         async def get(self, key, prototype, byte_range=None):  # type: ignore[override]
+            check(key)
             buf = await self._store.get(key, prototype, byte_range)
             if buf is not None:
                 counter[0] += len(buf)
             return buf
 
         async def get_partial_values(self, prototype, key_ranges):  # type: ignore[override]
+            key_ranges = list(key_ranges)
+            for key, _ in key_ranges:
+                check(key)
             bufs = await self._store.get_partial_values(prototype, key_ranges)
             counter[0] += sum(len(b) for b in bufs if b is not None)
             return bufs
@@ -427,6 +434,11 @@ class CloudStore:
             raise NotFoundError(f"cloud store {self.path} does not exist: bake it first (pointsss bake)")
         if not self.path.is_dir():
             raise CloudError(f"{self.path} is not a cloud store (not a directory)")
+        self._real = Path(os.path.realpath(self.path))
+        self._frame = "?"
+        if self._confined(MANIFEST_NAME) is None:
+            raise NotFoundError(f"cloud manifest {self.path / MANIFEST_NAME} does not exist: is {self.path} a "
+                                "cloud store? bake it first")
         self.manifest = load_manifest(self.path)
         c = self.manifest["counts"]
         self.n_points, self.chunk_size = int(c["points"]), int(c["chunk_size"])
@@ -434,7 +446,7 @@ class CloudStore:
         self.leaf_size = int(c["leaf_size"])
         self._info = self.manifest["store"]
         self._frame = _frame_text(self.manifest["frame"])
-        self._store, self._counter = _counting_store(self.path)
+        self._store, self._counter = _counting_store(self.path, self._confined)
         self.chunks_read = 0
         if strict:
             self._check_files(self._info["files"], quick=True)
@@ -486,13 +498,50 @@ class CloudStore:
                                  f"cannot hold: {self._rerun}")
         return arr
 
+    def _confined(self, rel: str) -> Path | None:
+        """The real path of the store's file ``rel`` once it is known to be a regular file inside
+        the store; None when there is no such file. A name that leaves the store (absolute, ``..``,
+        or a link leading out) or that is not a regular file raises CloudError, and nothing is said
+        of what lies outside."""
+        parts = rel.split("/")
+        if not rel or "\x00" in rel or rel.startswith("/") or any(p in ("", ".", "..") for p in parts):
+            raise CloudError(f"cloud store {self.path} names the file {rel[:200]!r}, which is not a path inside "
+                             f"the store: {self._rerun}")
+        real = Path(os.path.realpath(self._real / rel))
+        if not real.is_relative_to(self._real):
+            raise CloudError(f"cloud file {rel} of {self.path} is a link that leads outside the store: {self._rerun}")
+        try:
+            mode = os.stat(real).st_mode
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+        if not stat.S_ISREG(mode):
+            raise CloudError(f"cloud file {rel} of {self.path} is not a regular file: {self._rerun}")
+        return real
+
     def _check_files(self, files: dict[str, Any], *, quick: bool, only: Iterable[str] | None = None) -> list[str]:
         """Missing or wrong-sized files (and, unless quick, wrong CRC32C); raise on the first when quick."""
         problems = []
-        for rel in files if only is None else [k for k in only if k in files]:
-            wrong_size = store_file_problems(self.path, files, [rel])
-            problems += wrong_size
-            if not wrong_size and not quick and _crc32c_file(self.path / rel) != files[rel]["crc32c"]:
+        keys = files if only is None else [k for k in only if k in files]
+        for rel in keys:
+            want = files[rel]
+            try:
+                p = self._confined(rel)
+            except CloudError as err:
+                if quick:
+                    raise
+                problems.append(str(err))
+                continue
+            try:
+                if p is None:
+                    raise FileNotFoundError(rel)
+                size = p.stat().st_size
+            except FileNotFoundError:
+                problems.append(f"cloud chunk {rel} is missing")
+                continue
+            if size != want["bytes"]:
+                problems.append(f"cloud chunk {rel} is truncated or overwritten ({size} bytes, expected {want['bytes']})")
+                continue
+            if not quick and _crc32c_file(p) != want["crc32c"]:
                 problems.append(f"cloud chunk {rel} failed its checksum")
         if quick and problems:
             raise CloudError(f"{problems[0]}: {self._rerun}")
@@ -569,9 +618,18 @@ class CloudStore:
                     if fh is not None:
                         fh.close()
                     try:
-                        fh = open(self.path / key, "rb")
-                    except FileNotFoundError:
+                        real = self._confined(key)
+                        if real is None:
+                            raise FileNotFoundError(key)
+                        # no following a link swapped in since the check, no blocking on a FIFO
+                        fd = os.open(real, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+                        fh = os.fdopen(fd, "rb")
+                        if not stat.S_ISREG(os.fstat(fd).st_mode):
+                            raise CloudError(f"cloud file {key} of {self.path} is not a regular file: {self._rerun}")
+                    except (FileNotFoundError, NotADirectoryError):
                         raise CloudError(f"cloud chunk {key} is missing: {self._rerun}") from None
+                    except OSError as err:
+                        raise CloudError(f"cloud chunk {key} cannot be read ({err.strerror}): {self._rerun}") from None
                     size = os.fstat(fh.fileno()).st_size
                     if size < index_bytes:
                         raise CloudError(f"cloud chunk {key} is truncated ({size} bytes): {self._rerun}")

@@ -1,0 +1,295 @@
+"""Opening a stage whose every file must lie inside given folders.
+
+``open_confined_stage(path, roots)`` walks the layer graph of the stage with
+Sdf before anything is composed: a layer is opened only once its resolved
+real path (symlinks followed) lies inside one of ``roots`` and is a regular
+file. The walk follows sublayers, references, payloads (in every variant) and
+value clips (asset lists, manifests and templates), and checks every
+asset-valued attribute (texture files and the like: defaults and time
+samples) and every other external file a layer names. Only then is the stage
+composed from the layers already opened, and every layer the composition used
+is checked once more.
+
+A file outside the roots is refused with PermissionDeniedError, which names
+the asset path as authored and the layer that authors it (never where a link
+leads, nor whether such a file exists); a FIFO, device or folder where a
+layer should be, with InputError, before it is opened. A missing layer inside
+the roots is left to the composition to report (see ``open_stage``).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import stat
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+from pointsss.errors import InputError, NotFoundError, PermissionDeniedError, StageError
+
+# legacy clip metadata, before the "clips" dictionary
+_LEGACY_CLIP_FIELDS = ("clipAssetPaths", "clipManifestAssetPath", "clipTemplateAssetPath")
+_URI_SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]+:")
+
+
+@dataclass
+class ConfinedStage:
+    """A composed stage and the layers it was checked with (kept open while held)."""
+
+    stage: Any
+    layers: list[Any] = field(default_factory=list)
+    assets: list[str] = field(default_factory=list)
+
+
+def _inside(real: Path, roots: list[Path]) -> bool:
+    return any(real == r or real.is_relative_to(r) for r in roots)
+
+
+def _show(text: str, limit: int = 200) -> str:
+    return repr(text) if len(text) <= limit else f"{text[:limit]!r}..."
+
+
+class _Walk:
+    def __init__(self, roots: list[Path]) -> None:
+        self.roots = roots
+        self.layers: dict[str, Any] = {}
+        self.assets: set[str] = set()
+        self.queue: list[tuple[str, str, str]] = []
+
+    # -- naming things in errors without saying where links lead
+    def _name(self, layer: Any) -> str:
+        real = Path(layer.realPath) if layer.realPath else None
+        if real is not None:
+            for root in self.roots:
+                if real == root or real.is_relative_to(root):
+                    return str(real.relative_to(root)) or real.name
+        return layer.identifier
+
+    def _deny(self, what: str, authored: str, why: str = "lies outside the roots this service may use") -> PermissionDeniedError:
+        return PermissionDeniedError(f"the {what} is {_show(authored)}, which {why} ({', '.join(map(str, self.roots))}): "
+                                     "keep every layer and asset of the stage inside them, or start the "
+                                     "server with another --root")
+
+    def check(self, identifier: str, what: str, authored: str, *, layer: bool) -> str | None:
+        """The resolved path of ``identifier`` once it is known to be allowed; None when it resolves to nothing."""
+        from pxr import Ar, Sdf
+
+        if authored.lstrip().startswith("`"):
+            raise self._deny(what, authored, "is a variable expression, which cannot be checked against the roots")
+        path, _args = Sdf.Layer.SplitIdentifier(identifier)
+        if Ar.IsPackageRelativePath(path):
+            path = Ar.SplitPackageRelativePathOuter(path)[0]
+        resolved = str(Ar.GetResolver().Resolve(path)) if path else ""
+        candidates = [p for p in (path if os.path.isabs(path) else "", resolved) if p]
+        if not candidates:
+            if _URI_SCHEME.match(path) and not os.path.isabs(path):
+                raise self._deny(what, authored, "is not a file path")
+            return None  # not found anywhere: nothing will be read
+        for candidate in candidates:
+            if not _inside(Path(os.path.realpath(candidate)), self.roots):
+                raise self._deny(what, authored)
+        if not resolved:
+            return None
+        if layer:
+            try:
+                mode = os.stat(resolved).st_mode
+            except OSError:
+                return None
+            if not stat.S_ISREG(mode):
+                raise InputError(f"the {what} is {_show(authored)}, which is not a regular file (a folder, FIFO "
+                                 "or device): a layer must be a file")
+        return resolved
+
+    # -- the walk
+    def add_layer(self, identifier: str, what: str, authored: str) -> None:
+        self.queue.append((identifier, what, authored))
+
+    def run(self) -> None:
+        from pxr import Sdf, Tf
+
+        while self.queue:
+            identifier, what, authored = self.queue.pop(0)
+            resolved = self.check(identifier, what, authored, layer=True)
+            if resolved is None:
+                continue
+            key = os.path.realpath(resolved)
+            if key in self.layers:
+                continue
+            try:
+                layer = Sdf.Layer.Find(identifier)
+                if layer is not None and not layer.dirty:
+                    layer.Reload()  # a long-lived process holds it: check what is on disk now
+                else:
+                    layer = Sdf.Layer.FindOrOpen(identifier)
+            except Tf.ErrorException as err:
+                msg = " ".join(str(err).split())[:400]
+                raise StageError(f"cannot read the {what}, {_show(authored)}: {msg}") from None
+            if layer is None:
+                raise StageError(f"cannot read the {what}, {_show(authored)}: USD could not open it as a layer")
+            self.layers[key] = layer
+            self._follow(layer)
+
+    def _follow(self, layer: Any) -> None:
+        name = self._name(layer)
+        specs = _specs(layer)
+        for sub in layer.subLayerPaths:
+            self.add_layer(layer.ComputeAbsolutePath(sub), f"sublayer of {name}", sub)
+        for kind, spec_path, asset in _prim_arcs(layer, specs):
+            self.add_layer(layer.ComputeAbsolutePath(asset), f"{kind} on {spec_path} in {name}", asset)
+        for spec_path, template in _clip_templates(layer, specs):
+            self._template(layer, spec_path, template, name)
+        for asset in layer.GetCompositionAssetDependencies():  # anything the lists above missed
+            self.add_layer(layer.ComputeAbsolutePath(asset), f"composition arc in {name}", asset)
+        for spec_path, asset in _asset_values(layer, specs):
+            resolved = self.check(layer.ComputeAbsolutePath(asset), f"asset on {spec_path} in {name}", asset,
+                                  layer=False)
+            if resolved:
+                self.assets.add(resolved)
+        for asset in layer.GetExternalAssetDependencies():
+            resolved = self.check(layer.ComputeAbsolutePath(asset), f"external file of {name}", asset, layer=False)
+            if resolved:
+                self.assets.add(resolved)
+
+    def _template(self, layer: Any, spec_path: str, template: str, name: str) -> None:
+        """Template clips: the folder of the template must be inside, and each file it matches is walked."""
+        what = f"clip template on {spec_path} in {name}"
+        anchored = layer.ComputeAbsolutePath(template)
+        folder = os.path.dirname(anchored)
+        if template.lstrip().startswith("`") or not os.path.isabs(folder):
+            raise self._deny(what, template, "cannot be checked against the roots")
+        if not _inside(Path(os.path.realpath(folder)), self.roots):
+            raise self._deny(what, template)
+        pattern = re.compile("^" + re.sub(r"(#+)(\\\.#+)?", r"\\d+(\\.\\d+)?", re.escape(os.path.basename(anchored)))
+                             + "$")
+        try:
+            names = sorted(e.name for e in os.scandir(folder) if pattern.match(e.name))
+        except OSError:
+            return
+        for match in names:
+            self.add_layer(os.path.join(folder, match), what, template)
+
+
+def _specs(layer: Any) -> list[Any]:
+    """The paths of every spec of ``layer`` (variants included)."""
+    paths: list[Any] = []
+    layer.Traverse(layer.pseudoRoot.path, paths.append)
+    return paths
+
+
+def _prim_arcs(layer: Any, specs: list[Any]) -> Iterator[tuple[str, str, str]]:
+    """("reference" | "payload" | "clip" | "clip manifest", prim path, asset path) authored in ``layer``."""
+    for path in specs:
+        if not (path.IsPrimPath() or path.IsPrimVariantSelectionPath()):
+            continue
+        spec = layer.GetPrimAtPath(path)
+        if spec is None:
+            continue
+        for kind, listop in (("reference", spec.referenceList), ("payload", spec.payloadList)):
+            for item in _list_items(listop):
+                if item.assetPath:
+                    yield kind, str(path), item.assetPath
+        for kind, asset in _clip_assets(spec):
+            yield kind, str(path), asset
+
+
+def _list_items(listop: Any) -> Iterable[Any]:
+    items: list[Any] = []
+    for name in ("explicitItems", "addedItems", "prependedItems", "appendedItems", "orderedItems"):
+        items.extend(getattr(listop, name, []) or [])
+    return items
+
+
+def _clip_sets(spec: Any) -> Iterator[dict[str, Any]]:
+    if spec.HasInfo("clips"):
+        for value in dict(spec.GetInfo("clips")).values():
+            if isinstance(value, dict):
+                yield value
+    legacy = {f: spec.GetInfo(f) for f in _LEGACY_CLIP_FIELDS if spec.HasInfo(f)}
+    if legacy:
+        yield {"assetPaths": legacy.get("clipAssetPaths", []),
+               "manifestAssetPath": legacy.get("clipManifestAssetPath"),
+               "templateAssetPath": legacy.get("clipTemplateAssetPath")}
+
+
+def _asset_text(value: Any) -> str:
+    return str(getattr(value, "path", value) or "")
+
+
+def _clip_assets(spec: Any) -> Iterator[tuple[str, str]]:
+    for clip_set in _clip_sets(spec):
+        for asset in clip_set.get("assetPaths") or []:
+            if _asset_text(asset):
+                yield "clip", _asset_text(asset)
+        manifest = _asset_text(clip_set.get("manifestAssetPath"))
+        if manifest:
+            yield "clip manifest", manifest
+
+
+def _clip_templates(layer: Any, specs: list[Any]) -> Iterator[tuple[str, str]]:
+    for path in specs:
+        if not (path.IsPrimPath() or path.IsPrimVariantSelectionPath()):
+            continue
+        spec = layer.GetPrimAtPath(path)
+        if spec is None:
+            continue
+        for clip_set in _clip_sets(spec):
+            template = _asset_text(clip_set.get("templateAssetPath"))
+            if template:
+                yield str(path), template
+
+
+def _asset_values(layer: Any, specs: list[Any]) -> Iterator[tuple[str, str]]:
+    """(attribute path, asset path) for each asset-valued default and time sample in ``layer``."""
+    from pxr import Sdf
+
+    asset_types = {Sdf.ValueTypeNames.Asset, Sdf.ValueTypeNames.AssetArray}
+    for path in specs:
+        if not path.IsPropertyPath():
+            continue
+        spec = layer.GetAttributeAtPath(path)
+        if spec is None or spec.typeName not in asset_types:
+            continue
+        values = [spec.default] if spec.HasDefaultValue() else []
+        values += [layer.QueryTimeSample(path, t) for t in layer.ListTimeSamplesForPath(path)]
+        for value in values:
+            items = [value] if isinstance(value, (str, Sdf.AssetPath)) else list(value or [])
+            for item in items:
+                text = _asset_text(item)
+                if text:
+                    yield str(path), text
+
+
+def open_confined_stage(path: str | os.PathLike[str], roots: Iterable[str | os.PathLike[str]]) -> ConfinedStage:
+    """Check every layer and asset of the stage ``path`` against ``roots``, then compose it.
+
+    ``roots`` are folders; symlinks in them and in every path are resolved
+    before the check. Raises PermissionDeniedError for anything outside,
+    InputError for a layer that is not a regular file, NotFoundError when the
+    stage itself does not exist, StageError when a layer cannot be parsed.
+    """
+    from pxr import Ar, Usd
+
+    real_roots = [Path(os.path.realpath(r)) for r in roots]
+    text = os.fspath(path)
+    walk = _Walk(real_roots)
+    identifier = os.path.abspath(text)
+    if not _inside(Path(os.path.realpath(identifier)), real_roots):
+        raise walk._deny("stage", text)
+    if not os.path.lexists(identifier):
+        raise NotFoundError(f"stage {_show(text)} does not exist")
+    context = Ar.GetResolver().CreateDefaultContextForAsset(identifier)
+    with Ar.ResolverContextBinder(context):
+        walk.add_layer(identifier, "stage", text)
+        walk.run()
+        root = next(iter(walk.layers.values()), None)
+        if root is None:
+            raise NotFoundError(f"stage {_show(text)} does not exist")
+        stage = Usd.Stage.Open(root, Usd.Stage.LoadAll)
+    for used in stage.GetUsedLayers():
+        if used.anonymous:
+            continue
+        if not (used.realPath and _inside(Path(os.path.realpath(used.realPath)), real_roots)):
+            raise PermissionDeniedError(f"stage {_show(text)} composes a layer from outside the roots this "
+                                        f"service may use ({', '.join(map(str, real_roots))})")
+    return ConfinedStage(stage, list(walk.layers.values()), sorted(walk.assets))
