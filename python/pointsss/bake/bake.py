@@ -6,11 +6,17 @@
     shadows against all geometry) -> PointCloud -> cloud store
     -> sidecar layer CLOUD/pointsss.usda -> Stats.1 record CLOUD/bake.stats.json
 
-Density: ``spacing`` (scene units) or ``samples_per_mfp`` K, giving spacing =
-(shortest mean free path over the baked groups and channels) / K. With
-neither, K = DEFAULT_SAMPLES_PER_MFP = 1: one sample per mean free path, half
-the spacing (2 mfp) at which the disk-corrected integrator is tested to stay
-under 2 % error (docs/performance.md, "Bake").
+Density, per scatter group (pointsss.bake.density, docs/defaults.md "Bake
+density and refinement"): ``spacing`` (scene units) for every group, or
+``samples_per_mfp`` K, giving the group's spacing = (the group's own shortest
+mean free path over channels) / K. With neither, K = DEFAULT_SAMPLES_PER_MFP
+= 1: one sample per mean free path, half the spacing (2 mfp) at which the
+disk-corrected integrator is tested to stay under 2 % error
+(docs/performance.md, "Bake"). With a camera, K-based spacings are capped at
+CAMERA_CAP_PIXELS of the pixel footprint at the group's nearest distance.
+Subdivision meshes are refined as far as their group's spacing (SSS) or
+their facet error (occluders) needs, decided on the cages before anything
+is refined.
 
 Nothing is written next to the input stage, and nothing into its layers:
 variant overrides live in the session layer of this process only.
@@ -28,8 +34,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import InputError, StageError
-
-DEFAULT_SAMPLES_PER_MFP = 1.0
+from .density import DEFAULT_SAMPLES_PER_MFP, DensityPlan, group_densities, plan_density
 DEFAULT_LIGHT_SAMPLES = 16
 # a bake refusing to start beats one that fills the machine: ~4 GB of cloud at ~64 B/point
 MAX_SAMPLES = 64_000_000
@@ -108,25 +113,57 @@ def _camera(stage: Any, time_code: float, camera: str | None, resolution: Any) -
         raise
 
 
-def _spacing(meshes: list[Any], spacing: float | None, samples_per_mfp: float | None) -> tuple[float, dict[str, Any]]:
-    if spacing is not None and samples_per_mfp is not None:
-        raise InputError("give --spacing or --samples-per-mfp, not both")
-    mfp_min = min(float(np.min(m.material.mean_free_path)) for m in meshes)
+def _spacing(plan: DensityPlan, spacing: float | None, samples_per_mfp: float | None) -> dict[str, Any]:
+    """The bake's density settings: the finest group spacing (the cloud's
+    ``spacing`` for readers that know one), K, the shot's shortest mfp."""
+    mfp_min = min(float(g["mfp_min"]) for g in plan.groups.values())
+    froms = sorted({g["from"] for g in plan.groups.values()})
+    out = {"spacing": plan.finest, "density_from": "spacing" if spacing is not None else "samples_per_mfp",
+           "mfp_min": mfp_min, "spacing_from": froms}
     if spacing is not None:
-        s = float(spacing)
-        if not (math.isfinite(s) and s > 0):
-            raise InputError(f"spacing must be a positive number of scene units, got {spacing}")
-        return s, {"spacing": s, "samples_per_mfp": mfp_min / s, "density_from": "spacing", "mfp_min": mfp_min}
-    k = DEFAULT_SAMPLES_PER_MFP if samples_per_mfp is None else float(samples_per_mfp)
-    if not (math.isfinite(k) and k > 0):
-        raise InputError(f"samples per mean free path must be positive, got {samples_per_mfp}")
-    try:
-        from .sampling import spacing_from_mfp
+        out["samples_per_mfp"] = mfp_min / float(spacing)
+    else:
+        out["samples_per_mfp"] = DEFAULT_SAMPLES_PER_MFP if samples_per_mfp is None else float(samples_per_mfp)
+    return out
 
-        s = float(spacing_from_mfp(mfp_min, k))
-    except ImportError:  # pragma: no cover - sampling always ships with the bake
-        s = mfp_min / k
-    return s, {"spacing": s, "samples_per_mfp": k, "density_from": "samples_per_mfp", "mfp_min": mfp_min}
+
+def _check_budget(sss: list[Any], plan: DensityPlan) -> None:
+    """Refuse a bake whose samples would not fit, naming the spacing that would."""
+    area = {name: 0.0 for name in plan.groups}
+    for m in sss:
+        area[m.group] += float(m.triangle_areas().sum())
+    expect = sum(a / plan.spacing(name) ** 2 for name, a in area.items())
+    if expect > MAX_SAMPLES:
+        total = sum(area.values())
+        fit = math.sqrt(total / MAX_SAMPLES)
+        raise InputError(f"spacing {plan.finest:.4g} scene units over {total:.4g} square units of SSS surface would "
+                         f"make ~{expect:.3g} samples (limit {MAX_SAMPLES:.3g}): pass --spacing {fit:.3g} or more, "
+                         "fewer --samples-per-mfp, or a camera (render settings or --camera) to cap the density")
+
+
+def _load_planned(stage: Any, time_code: float, cam: Any, *, purposes: Any, subdiv_level: int | None,
+                  spacing: float | None, samples_per_mfp: float | None, camera_cap: bool) -> tuple[Any, DensityPlan]:
+    """The scene refined as the density plan says, and the plan (made on the cages)."""
+    from ..scene import load_scene
+
+    if subdiv_level is not None:
+        scene = load_scene(stage, time_code, purposes=purposes, subdiv_level=subdiv_level, spacing=spacing)
+        groups = group_densities(scene.sss_meshes, cam, spacing=spacing, samples_per_mfp=samples_per_mfp,
+                                 camera_cap=camera_cap)
+        return scene, DensityPlan(groups=groups)
+    cages = load_scene(stage, time_code, purposes=purposes, subdiv_level=0, cage_stats=True)
+    plan = plan_density(cages, cam, spacing=spacing, samples_per_mfp=samples_per_mfp, camera_cap=camera_cap)
+    if not plan.levels:  # nothing to refine: the cages are the scene
+        cages.settings = {**cages.settings, "subdiv_level": None, "spacing": spacing}
+        return cages, plan
+    del cages
+    scene = load_scene(stage, time_code, purposes=purposes, spacing=spacing,
+                       subdiv_levels={k: int(v) for k, v in sorted(plan.levels.items())})
+    missing = {m.group for m in scene.sss_meshes} - set(plan.groups)
+    if missing:  # a group only the refined surfaces have (degenerate cage): from its refined meshes
+        plan.groups.update(group_densities([m for m in scene.sss_meshes if m.group in missing], cam,
+                                           spacing=spacing, samples_per_mfp=samples_per_mfp, camera_cap=camera_cap))
+    return scene, plan
 
 
 def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLike[str], *,
@@ -134,7 +171,8 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
          camera: str | None = None, resolution: Any = None, variants: dict[str, str] | None = None,
          subdiv_level: int | None = None, purposes: Any = None, codec: str = "quantized",
          light_samples: int = DEFAULT_LIGHT_SAMPLES, chunk_size: int = 4096, leaf_size: int = 16,
-         cull: bool = True, strict_geometry: bool = False, progress: Progress | None = None) -> BakeResult:
+         cull: bool = True, strict_geometry: bool = False, camera_cap: bool = True,
+         progress: Progress | None = None) -> BakeResult:
     """Bake frame ``frame`` of the stage ``stage_path`` into the cloud store ``out``.
 
     ``camera`` (a prim path) and ``resolution`` pick the culling camera; by
@@ -142,14 +180,15 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     ``variants`` overrides variant selections (set -> name). ``purposes``
     defaults to ("default", "render"). An SSS mesh left with no usable triangle is an
     error; one that only loses some degenerate triangles is baked with a warning, or is an
-    error with ``strict_geometry``. Returns a BakeResult.
+    error with ``strict_geometry``. ``camera_cap=False`` samples every group at its
+    material's density even where the camera cannot resolve it. Returns a BakeResult.
     """
     from .. import __version__
     from ..cloud import PointCloud
     from ..cloud.manifest import new_manifest, stage_hash, stage_layers
     from ..cloud.store import CODECS, write_cloud
     from ..lighting import LightRig, RayScene
-    from ..scene import DEFAULT_PURPOSES, load_scene, open_stage
+    from ..scene import DEFAULT_PURPOSES, open_stage
     from ..stats import StatsRecorder
     from ..usd_out.sidecar import write_sidecar
     from .sampling import sample_surface
@@ -172,7 +211,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     stage_text = os.fspath(stage_path)
     purposes = tuple(purposes) if purposes else DEFAULT_PURPOSES
     settings: dict[str, Any] = {"seed": seed, "codec": codec, "light_samples": light_samples,
-                                "strict_geometry": bool(strict_geometry),
+                                "strict_geometry": bool(strict_geometry), "camera_cap": bool(camera_cap),
                                 "variants": dict(variants or {}), "subdiv_level": subdiv_level,
                                 "purposes": list(purposes), "chunk_size": int(chunk_size),
                                 "leaf_size": int(leaf_size)}
@@ -183,9 +222,10 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
         stage = open_stage(stage_text, variants=variants)
         warnings = _check_frame(stage, frame)
         time_code = frame
-        # subdivision follows the requested spacing when one is given; with samples per mfp the
-        # spacing is only known after the materials are read, so the scene's default level is used
-        scene = load_scene(stage, time_code, purposes=purposes, subdiv_level=subdiv_level, spacing=spacing)
+        # the camera caps the density and the refinement, so it is known before the scene is read
+        cam = _camera(stage, time_code, camera, resolution) if (cull or camera_cap) else None
+        scene, plan = _load_planned(stage, time_code, cam, purposes=purposes, subdiv_level=subdiv_level,
+                                    spacing=spacing, samples_per_mfp=samples_per_mfp, camera_cap=camera_cap)
         # the evaluation re-reads the stage with exactly these, so both see the same refined surfaces
         settings["scene"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in scene.settings.items()}
         _degenerate_sss(stage, scene, time_code)
@@ -216,19 +256,14 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     for g in groups.values():
         g["profile_obj"] = g["material"].make_profile()
 
-    step, density = _spacing(sss, spacing, samples_per_mfp)
-    settings.update(density)
-    sss_area = float(sum(m.triangle_areas().sum() for m in sss))
-    expect = sss_area / (step * step)
-    if expect > MAX_SAMPLES:
-        raise InputError(f"spacing {step:.4g} scene units over {sss_area:.4g} square units of SSS surface would "
-                         f"make ~{expect:.3g} samples (limit {MAX_SAMPLES:.3g}): pass a larger --spacing or fewer "
-                         "--samples-per-mfp")
+    settings.update(_spacing(plan, spacing, samples_per_mfp))
+    settings["refinement"] = plan.refinement
+    _check_budget(sss, plan)
 
-    # sampling: deterministic for the seed, independent of the camera
-    report("sampling", 0.0, f"{len(sss)} meshes, spacing {step:.4g}")
+    # sampling: deterministic for the seed; each group at its own spacing
+    report("sampling", 0.0, f"{len(sss)} meshes, spacing {plan.finest:.4g} and up")
     with rec.phase("sampling"):
-        smp = sample_surface(sss, step, seed)
+        smp = sample_surface(sss, [plan.spacing(m.group) for m in sss], seed)
     positions = np.asarray(smp.positions, np.float64)
     normals = np.asarray(smp.normals, np.float32)
     areas = np.asarray(smp.areas, np.float32)
@@ -240,9 +275,8 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     report("sampling", 1.0, f"{sampled} samples")
 
     # camera culling, with each group's profile radius as the margin
-    cam = _camera(stage, time_code, camera, resolution) if cull else None
     keep = np.ones(sampled, bool)
-    if cam is not None and sampled:
+    if cull and cam is not None and sampled:
         with rec.phase("culling"):
             for g in groups.values():
                 sel = sample_group == g["id"]
@@ -295,7 +329,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
         g = groups[name]
         entry = {"id": g["id"], "name": name, "prims": sorted(g["prims"]), "count": int(counts[g["id"]]),
                  "area": float(group_area[g["id"]]), "material": g["material"].to_dict(),
-                 "profile": g["profile_obj"].to_dict()}
+                 "profile": g["profile_obj"].to_dict(), "density": plan.groups[name]}
         if "materials" in g:
             entry["materials"] = g["materials"]
         manifest_groups.append(entry)

@@ -131,21 +131,32 @@ def _check(i: int, m: _Mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]
     return p, t, n
 
 
-def sample_surface(meshes: Any, spacing: float, seed: int = 0, *, threads: int = 0) -> Samples:
+def _spacings(spacing: Any, n: int) -> list[float]:
+    """One spacing per mesh from a number or a sequence of n numbers."""
+    values = [spacing] * n if np.ndim(spacing) == 0 else list(np.asarray(spacing, dtype=np.float64).ravel())
+    if len(values) != n:
+        raise InputError(f"spacing: {len(values)} values for {n} meshes")
+    for v in values:
+        if not (math.isfinite(float(v)) and float(v) > 0):
+            raise InputError(f"spacing must be positive and finite (scene units), got {v}")
+    return [float(v) for v in values]
+
+
+def sample_surface(meshes: Any, spacing: Any, seed: int = 0, *, threads: int = 0) -> Samples:
     """Area-uniform stratified samples about `spacing` scene units apart (one per spacing² of area).
 
     meshes: a MeshInstance, a list of them, or (points, triangles[, normals]).
-    Every mesh with area gets at least one sample; the areas of a mesh's
-    samples sum to its area. Deterministic for a seed, whatever the thread
-    count (threads: 0 for every available core).
+    spacing: one number for every mesh, or one per mesh (groups of different
+    densities). Every mesh with area gets at least one sample; the areas of a
+    mesh's samples sum to its area. Deterministic for a seed, whatever the
+    thread count (threads: 0 for every available core).
     """
-    spacing = float(spacing)
-    if not (math.isfinite(spacing) and spacing > 0):
-        raise InputError(f"spacing must be positive and finite (scene units), got {spacing}")
-    cell = spacing * spacing
+    mesh_list = _as_meshes(meshes)
+    spacings = _spacings(spacing, len(mesh_list))
     parts: list[tuple[np.ndarray, ...]] = []
     seed_hash = mix64(np.array([np.uint64(int(seed) & 0xFFFFFFFFFFFFFFFF)]))
-    for i, mesh in enumerate(_as_meshes(meshes)):
+    for i, mesh in enumerate(mesh_list):
+        cell = spacings[i] * spacings[i]
         p, t, n = _check(i, mesh)
         if t.shape[0] == 0:
             continue
@@ -159,7 +170,7 @@ def sample_surface(meshes: Any, spacing: float, seed: int = 0, *, threads: int =
         count = max(1, int(round(total / cell)))
         h = total / count
         if count > 2**31 - 1:
-            raise InputError(f"mesh {i} ({mesh.prim_path}): {count} samples at spacing {spacing} is too many")
+            raise InputError(f"mesh {i} ({mesh.prim_path}): {count} samples at spacing {spacings[i]} is too many")
         cum_prev = np.concatenate([[0.0], cum[:-1]])
         mesh_hash = hash_combine(seed_hash, np.uint64(string_hash(mesh.prim_path)))
         phi = float(unit_floats(mesh_hash)[0])

@@ -150,6 +150,12 @@ def _spacing_hint(manifest: dict[str, Any]) -> float:
     return math.sqrt(area / n) if area > 0 and n > 0 else 0.0
 
 
+def _group_spacing(group: dict[str, Any], fallback: float) -> float:
+    """A group's own sample spacing (its manifest entry's density), else the cloud's."""
+    v = (group.get("density") or {}).get("spacing")
+    return float(v) if isinstance(v, (int, float)) and v > 0 else fallback
+
+
 def _integrator_kwargs(disk: bool, k: int | None, disk_scale: float | None, max_solid_angle: float | None) -> dict:
     kw: dict[str, Any] = {"disk": bool(disk)}
     if k is not None:
@@ -342,13 +348,16 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         # Chunks within reach of this tile's shading points, per group.
         spacing = _spacing_hint(manifest)
         knn_k = ikw.get("k", 10)
-        reach = KNN_REACH_FACTOR * spacing * math.sqrt(max(knn_k, 1) / math.pi) if spacing > 0 else 0.0
         profiles: dict[int, Any] = {}
         margins: dict[int, float] = {}
+        reaches: dict[int, float] = {}  # groups are baked at densities of their own: each its k-NN reach
         for g in np.unique(sgroup):
             first_mesh = meshes[int(mi[np.argmax(sgroup == g)])]
             profiles[int(g)] = _group_profile(groups_meta.get(int(g), {}), first_mesh.material)
             margins[int(g)] = float(profiles[int(g)].max_radius)
+            s_g = _group_spacing(groups_meta.get(int(g), {}), spacing)
+            reaches[int(g)] = KNN_REACH_FACTOR * s_g * math.sqrt(max(knn_k, 1) / math.pi) if s_g > 0 else 0.0
+        reach = max(reaches.values(), default=0.0)
 
         result = None
         extra = 0.0
@@ -358,7 +367,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                 for g in profiles:
                     p = pos[sgroup == g]
                     ids.update(int(c) for c in store.select_chunks(p.min(axis=0), p.max(axis=0),
-                                                                   max(margins[g], reach + extra)))
+                                                                   max(margins[g], reaches[g] + extra)))
                 ids = np.array(sorted(ids), dtype=np.int64)
                 cloud = store.load(ids)
             loaded_chunks = len(ids)
@@ -368,7 +377,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             if not ikw["disk"] or loaded_chunks == store.n_chunks:
                 break
             dk = result["alpha"] / ikw.get("disk_scale", DEFAULT_DISK_SCALE)
-            need = max((float(dk[sgroup == g].max(initial=0.0)) - max(margins[g], reach + extra)) for g in profiles)
+            need = max((float(dk[sgroup == g].max(initial=0.0)) - max(margins[g], reaches[g] + extra))
+                       for g in profiles)
             if need <= 0:
                 break
             extra = max(2.0 * (reach + extra), reach + extra + 2.0 * need)

@@ -182,7 +182,7 @@ def _corner_normals(vals, interp, corners, face, tris, counts):
     return None, f"normals interpolation {interp!r} not understood"
 
 
-def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
+def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False) -> _LocalMesh:
     pts = mesh.GetPointsAttr().Get(tc)
     if pts is None or len(pts) == 0:
         raise _Skip("no points")
@@ -236,9 +236,13 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale) -> _LocalMesh:
         if len(pairs) or np.any(corner > 0):
             info["creases"] = int(len(pairs))
             info["corners"] = int(np.count_nonzero(corner > 0))
-        refined = sd.refine(sd.Polygons(points, counts_r, indices_r, hole, crease_pairs=pairs,
-                                        crease_sharpness=sharpness, corner=corner),
-                            scheme, level, boundary=boundary)
+        cage = sd.Polygons(points, counts_r, indices_r, hole, crease_pairs=pairs, crease_sharpness=sharpness,
+                           corner=corner)
+        if cage_stats:
+            # what the bake's density plan needs to choose this mesh's level (local units)
+            info["cage"] = {"edge_p90": sd.edge_length_p90(points, counts_r, indices_r),
+                            "limit_distance": sd.limit_distance(cage, scheme, boundary=boundary)}
+        refined = sd.refine(cage, scheme, level, boundary=boundary)
         corners, _face = geo.triangulate(refined.counts, refined.indices)
         points = refined.points
         tris = refined.indices[corners]
@@ -334,12 +338,21 @@ def _m(gf_matrix) -> np.ndarray:
 
 
 def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | None = None,
-               spacing: float | None = None) -> Scene:
+               spacing: float | None = None, subdiv_levels: dict[str, int] | None = None,
+               cage_stats: bool = False) -> Scene:
     """Every renderable mesh of ``stage`` at ``time`` (a time code / frame), in
     world space. ``subdiv_level`` fixes the refinement level of subdivision
     meshes; otherwise it follows from ``spacing`` (scene units): refined until
     the edges fall below two spacings, at least 1 and at most 4 levels, 3
-    when neither is given (see pointsss.scene.subdiv for the accuracy)."""
+    when neither is given (see pointsss.scene.subdiv for the accuracy).
+
+    ``subdiv_levels`` maps a mesh prim's path (a prototype's own path for
+    the instances of a PointInstancer) to its level, ahead of both rules: the
+    bake's density plan (pointsss.bake.density) chooses one per mesh, and the
+    evaluation reads the stage again with the same map. ``cage_stats`` records
+    in each subdivision mesh's ``info["cage"]`` its cage's 90th-percentile
+    edge and the distance of its level-1 control points from the limit
+    surface (local units) and the world scale of its transform."""
     from pxr import Usd, UsdGeom
 
     if stage is None:
@@ -354,6 +367,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
     purposes = tuple(str(p) for p in purposes)
     meshes: list[MeshInstance] = []
     skipped: list[dict[str, Any]] = []
+    levels = _level_map(subdiv_levels, subdiv_level)
 
     def vis_purpose_skip(prim) -> str | None:
         img = UsdGeom.Imageable(prim)
@@ -368,6 +382,8 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
         points, tris, normals, dropped = _finish(local, m)
         material, mat_path = mats.for_prim(prim)
         info = dict(local.info, source_prim=str(prim.GetPath()), material_binding=mat_path)
+        if "cage" in info:
+            info["cage"] = dict(info["cage"], world_scale=scale_of(m))
         if extra:
             info.update(extra)
         if dropped:
@@ -404,7 +420,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             if why:
                 skipped.append({"prim": str(prim.GetPath()), "reason": why})
                 continue
-            _point_instancer(stage, prim, tc, xcache, purposes, subdiv_level, spacing, add, skipped, scale_of)
+            _point_instancer(stage, prim, tc, xcache, purposes, levels, spacing, add, skipped, scale_of, cage_stats)
             continue
         if not prim.IsA(UsdGeom.Gprim):
             continue
@@ -419,8 +435,8 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             continue
         m = _m(xcache.GetLocalToWorldTransform(prim))
         try:
-            local = _read_local_mesh(UsdGeom.Mesh(prim), tc, subdiv_level=subdiv_level, spacing=spacing,
-                                     scale=scale_of(m))
+            local = _read_local_mesh(UsdGeom.Mesh(prim), tc, subdiv_level=levels(path), spacing=spacing,
+                                     scale=scale_of(m), cage_stats=cage_stats)
         except _Skip as e:
             skipped.append({"prim": path, "reason": str(e)})
             continue
@@ -438,27 +454,38 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
     return Scene(meshes=meshes, skipped=skipped, meters_per_unit=mpu, up_axis=up,
                  time=float(tc.GetValue()) if not tc.IsDefault() else float("nan"),
                  stage_path=str(stage.GetRootLayer().identifier),
-                 settings={"purposes": list(purposes), "subdiv_level": subdiv_level, "spacing": spacing})
+                 settings={"purposes": list(purposes), "subdiv_level": subdiv_level, "spacing": spacing,
+                           **({"subdiv_levels": dict(subdiv_levels)} if subdiv_levels is not None else {})})
+
+
+def _level_map(subdiv_levels: dict[str, int] | None, subdiv_level: int | None):
+    """prim path -> the level asked for it: the map's entry, else ``subdiv_level`` (None: by spacing)."""
+    table = {}
+    for path, level in (subdiv_levels or {}).items():
+        if not (isinstance(level, int) and 0 <= level <= sd.MAX_SCENE_LEVEL):
+            raise InputError(f"subdivision level {level!r} for {path} must be an integer in [0, {sd.MAX_SCENE_LEVEL}]")
+        table[str(path)] = int(level)
+    return lambda path: table.get(path, subdiv_level)
 
 
 MAX_INSTANCER_DEPTH = 4
 
 
-def _point_instancer(stage, prim, tc, xcache, purposes, subdiv_level, spacing, add, skipped, scale_of) -> None:
+def _point_instancer(stage, prim, tc, xcache, purposes, levels, spacing, add, skipped, scale_of, cage_stats) -> None:
     """Add one mesh per instance of the PointInstancer ``prim`` (and of any
     instancers nested in its prototypes)."""
     from pxr import UsdGeom
 
     ipath = str(prim.GetPath())
     world = _m(xcache.GetLocalToWorldTransform(prim))
-    entries = _instancer_entries(stage, prim, tc, xcache, purposes, subdiv_level, spacing, skipped,
-                                 scale_of(world), inherited_group=None,
+    entries = _instancer_entries(stage, prim, tc, xcache, purposes, levels, spacing, skipped,
+                                 scale_of(world), cage_stats, inherited_group=None,
                                  inherited_purpose=str(UsdGeom.Imageable(prim).ComputePurpose()), depth=0)
     for suffix, p, local, rel, group, purpose, extra in entries:
         add(f"{ipath}{suffix}", p, local, rel @ world, group, purpose, extra=extra)
 
 
-def _instancer_entries(stage, prim, tc, xcache, purposes, subdiv_level, spacing, skipped, world_scale, *,
+def _instancer_entries(stage, prim, tc, xcache, purposes, levels, spacing, skipped, world_scale, cage_stats, *,
                        inherited_group, inherited_purpose, depth):
     """The instances of PointInstancer ``prim`` as (name suffix "[i]/<path>",
     mesh prim, local mesh, transform into the instancer's space, authored group
@@ -513,8 +540,9 @@ def _instancer_entries(stage, prim, tc, xcache, purposes, subdiv_level, spacing,
                     skipped.append({"prim": str(p.GetPath()), "reason": f"point instancers nested deeper than "
                                                                         f"{MAX_INSTANCER_DEPTH} are not read"})
                     continue
-                inner = _instancer_entries(stage, p, tc, xcache, purposes, subdiv_level, spacing, skipped,
-                                           world_scale, inherited_group=inst_group, inherited_purpose=purpose,
+                inner = _instancer_entries(stage, p, tc, xcache, purposes, levels, spacing, skipped,
+                                           world_scale, cage_stats, inherited_group=inst_group,
+                                           inherited_purpose=purpose,
                                            depth=depth + 1)
                 for suffix, q, local, qrel, group, qpurpose, extra in inner:
                     entries.append((f"{name}{suffix}", q, local, qrel @ rel, group, qpurpose, extra))
@@ -523,8 +551,8 @@ def _instancer_entries(stage, prim, tc, xcache, purposes, subdiv_level, spacing,
                 skipped.append({"prim": str(p.GetPath()), "reason": f"prototype purpose {purpose}"})
                 continue
             try:
-                local = _read_local_mesh(UsdGeom.Mesh(p), tc, subdiv_level=subdiv_level, spacing=spacing,
-                                         scale=world_scale * _scale(rel))
+                local = _read_local_mesh(UsdGeom.Mesh(p), tc, subdiv_level=levels(str(p.GetPath())),
+                                         spacing=spacing, scale=world_scale * _scale(rel), cage_stats=cage_stats)
             except _Skip as e:
                 skipped.append({"prim": str(p.GetPath()), "reason": str(e)})
                 continue

@@ -439,11 +439,7 @@ def refine(mesh: Polygons, scheme: str, level: int, *, boundary: str = "edgeAndC
     level = int(level)
     if level < 0 or level > MAX_LEVEL:
         raise ValueError(f"subdivision level must be in [0, {MAX_LEVEL}], not {level}")
-    if scheme == LOOP and np.any(mesh.counts != 3):
-        tri, face = fan_triangles(mesh.counts, mesh.indices)
-        mesh = Polygons(mesh.points, np.full(len(tri), 3), mesh.indices[tri].ravel(), mesh.hole[face],
-                        crease_pairs=mesh.crease_pairs, crease_sharpness=mesh.crease_sharpness,
-                        corner=mesh.corner)
+    mesh = _loop_ready(mesh, scheme)
     step = {CATMULL_CLARK: catmull_clark_step, LOOP: loop_step}[scheme]
     for _ in range(level):
         mesh = step(mesh, boundary)
@@ -455,6 +451,66 @@ def refine(mesh: Polygons, scheme: str, level: int, *, boundary: str = "edgeAndC
         face = np.repeat(np.arange(len(mesh.counts)), mesh.counts)
         mesh = Polygons(mesh.points, mesh.counts[keep], mesh.indices[keep[face]])
     return mesh
+
+
+def _loop_ready(mesh: Polygons, scheme: str) -> Polygons:
+    """Loop refines triangles: other polygons are fan-triangulated first."""
+    if scheme != LOOP or not np.any(mesh.counts != 3):
+        return mesh
+    tri, face = fan_triangles(mesh.counts, mesh.indices)
+    return Polygons(mesh.points, np.full(len(tri), 3), mesh.indices[tri].ravel(), mesh.hole[face],
+                    crease_pairs=mesh.crease_pairs, crease_sharpness=mesh.crease_sharpness, corner=mesh.corner)
+
+
+def limit_distance(mesh: Polygons, scheme: str, *, boundary: str = "edgeAndCorner") -> float:
+    """The largest distance between a vertex of one refinement step and its
+    limit position (units of the mesh's points): how far the level-1 control
+    mesh lies from the limit surface. It falls about 4x per further level, as
+    the chord error does (see the table above), so the facet error of level L
+    is about ``limit_distance * 4**(1 - L)`` (facet_error)."""
+    if len(mesh.counts) == 0:
+        return 0.0
+    one = {CATMULL_CLARK: catmull_clark_step, LOOP: loop_step}[scheme](_loop_ready(mesh, scheme), boundary)
+    lim = (catmull_clark_limit if scheme == CATMULL_CLARK else loop_limit)(one, boundary)
+    d = np.linalg.norm(lim - one.points, axis=1)
+    d = d[np.isfinite(d)]
+    return float(d.max()) if d.size else 0.0
+
+
+def facet_error(limit_distance_1: float, level: int) -> float:
+    """Estimated distance between the flat triangles of refinement level
+    ``level`` and the limit surface, from ``limit_distance`` (level 1's)."""
+    return float(limit_distance_1) * 4.0 ** (1 - int(level))
+
+
+def level_for_facet_error(limit_distance_1: float, tolerance: float, *, max_level: int = 3) -> int:
+    """The lowest level in [0, max_level] whose facet_error is within ``tolerance``."""
+    if not (np.isfinite(tolerance) and tolerance > 0):
+        return int(max_level)
+    for level in range(int(max_level) + 1):
+        if facet_error(limit_distance_1, level) <= tolerance:
+            return level
+    return int(max_level)
+
+
+def edge_length_p90(points: np.ndarray, counts: np.ndarray, indices: np.ndarray) -> float:
+    """The 90th percentile of the polygon edge lengths (units of the points); 0 for no edges."""
+    counts = np.asarray(counts, dtype=np.int64)
+    idx = np.asarray(indices, dtype=np.int64)
+    if len(idx) == 0:
+        return 0.0
+    _face, nxt, _prv = _corner_topology(counts)
+    return float(np.percentile(np.linalg.norm(points[idx[nxt]] - points[idx], axis=1), 90))
+
+
+def level_for_edge(edge: float, spacing: float, *, edges_per_spacing: float = 2.0, min_level: int = 1,
+                   max_level: int = 4) -> int:
+    """The level at which an edge of length ``edge`` (halved per level) falls
+    within ``edges_per_spacing`` spacings, within [min_level, max_level]."""
+    target = edges_per_spacing * float(spacing)
+    if not (np.isfinite(target) and target > 0) or edge <= target:
+        return int(min_level)
+    return int(np.clip(np.ceil(np.log2(edge / target)), min_level, max_level))
 
 
 #: refinement never makes more faces than this per mesh (32 M triangles: 1.2 GB of corner normals alone)
@@ -488,14 +544,7 @@ def level_for_spacing(points: np.ndarray, counts: np.ndarray, indices: np.ndarra
     ``default_level`` when no spacing is given."""
     if spacing is None or not np.isfinite(spacing) or spacing <= 0:
         return default_level
-    counts = np.asarray(counts, dtype=np.int64)
-    _face, nxt, _prv = _corner_topology(counts)
-    idx = np.asarray(indices, dtype=np.int64)
-    if len(idx) == 0:
+    if len(indices) == 0:
         return min_level
-    lengths = np.linalg.norm(points[idx[nxt]] - points[idx], axis=1)
-    edge = float(np.percentile(lengths, 90))
-    target = edges_per_spacing * float(spacing)
-    if edge <= target:
-        return min_level
-    return int(np.clip(np.ceil(np.log2(edge / target)), min_level, max_level))
+    return level_for_edge(edge_length_p90(points, counts, indices), spacing, edges_per_spacing=edges_per_spacing,
+                          min_level=min_level, max_level=max_level)
