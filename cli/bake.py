@@ -28,11 +28,14 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     density = p.add_mutually_exclusive_group()
     density.add_argument("--spacing", type=float, help="target sample spacing, scene units")
     density.add_argument("--samples-per-mfp", type=float, metavar="K",
-                         help="samples per mean free path: spacing = shortest mfp / K (default 1)")
+                         help="samples per mean free path: each group's spacing = its shortest mfp / K (default 1)")
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--camera", metavar="PATH", help="culling camera prim (default: the render settings' camera)")
     p.add_argument("--resolution", metavar="WxH", help="resolution for the culling camera's aspect ratio")
     p.add_argument("--no-cull", action="store_true", help="keep samples the camera cannot see")
+    p.add_argument("--no-camera-cap", action="store_true",
+                   help="sample every group at its material's density even where it is finer than half a pixel "
+                        "of the camera (default: capped; docs/defaults.md)")
     p.add_argument("--variant", action="append", type=_variant, default=[], metavar="SET=NAME",
                    help="override a variant selection for this bake (repeatable)")
     p.add_argument("--subdiv-level", type=int, metavar="L", help="refinement level of subdivision meshes")
@@ -82,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     kwargs = dict(spacing=args.spacing, samples_per_mfp=args.samples_per_mfp, seed=args.seed, camera=args.camera,
                   resolution=args.resolution, variants=dict(args.variant) or None, subdiv_level=args.subdiv_level,
                   purposes=args.purpose, codec=args.codec, light_samples=args.light_samples, cull=not args.no_cull,
-                  strict_geometry=args.strict_geometry)
+                  strict_geometry=args.strict_geometry, camera_cap=not args.no_camera_cap)
     if err.is_terminal and not args.quiet:
         with Progress(TextColumn("{task.description:<12}"), BarColumn(), TextColumn("{task.fields[msg]}"),
                       TimeElapsedColumn(), console=err, transient=False) as bar:

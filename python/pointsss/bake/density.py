@@ -11,10 +11,11 @@ Model only what the shot needs (docs/defaults.md, "Bake density and refinement")
   frame's time code. A user ``spacing`` is never capped.
 - A subdivision SSS mesh is refined until its edges fall within
   EDGES_PER_SPACING of its group's spacing (at least SSS_MIN_LEVEL, at most
-  SSS_MAX_LEVEL levels).
+  SSS_MAX_LEVEL levels) and, with a camera, until its facet error is within
+  FACET_PIXELS of the pixel footprint where it stands (its silhouette).
 - A subdivision occluder (no SSS material) is refined to the lowest level
   whose estimated facet error (pointsss.scene.subdiv.facet_error) is within
-  OCCLUDER_FACET_PIXELS of the pixel footprint where it stands and within
+  FACET_PIXELS of the pixel footprint where it stands and within
   the finest SSS spacing of the shot, where its shadows fall; never past
   OCCLUDER_MAX_LEVEL (the scene reader's default level).
 
@@ -38,8 +39,8 @@ from ..scene import subdiv as sd
 DEFAULT_SAMPLES_PER_MFP = 1.0
 #: the cloud is never finer than this fraction of a pixel's footprint at the group's nearest distance
 CAMERA_CAP_PIXELS = 0.5
-#: an occluder's facet error target, in pixels of footprint where it stands
-OCCLUDER_FACET_PIXELS = 0.5
+#: a refined mesh's facet error target, in pixels of footprint where it stands
+FACET_PIXELS = 0.5
 #: occluders are never refined further than the reader's default level
 OCCLUDER_MAX_LEVEL = 3
 #: SSS meshes: refined edges within this many spacings, in [SSS_MIN_LEVEL, SSS_MAX_LEVEL]
@@ -157,19 +158,20 @@ def refinement_levels(cage_meshes: list[Any], groups: dict[str, dict[str, Any]],
         if not cage:
             continue
         scale = float(cage.get("world_scale", 1.0))
+        limit_distance = float(cage["limit_distance"]) * scale
+        seen = math.inf
+        if camera is not None:
+            lo, hi = mesh_bounds(m)
+            seen = FACET_PIXELS * pixel_footprint(camera, nearest_distance(camera.position, lo, hi))
         if m.material is not None and m.group in groups:
             edge = float(cage["edge_p90"]) * scale
             level = sd.level_for_edge(edge, float(groups[m.group]["spacing"]), edges_per_spacing=EDGES_PER_SPACING,
                                       min_level=SSS_MIN_LEVEL, max_level=SSS_MAX_LEVEL)
+            if math.isfinite(seen):
+                level = max(level, sd.level_for_facet_error(limit_distance, seen, max_level=SSS_MAX_LEVEL))
             kind = "sss"
         else:
-            tolerance = finest
-            if camera is not None:
-                lo, hi = mesh_bounds(m)
-                seen = OCCLUDER_FACET_PIXELS * pixel_footprint(camera, nearest_distance(camera.position, lo, hi))
-                tolerance = min(tolerance, seen) if seen > 0 else tolerance
-            level = sd.level_for_facet_error(float(cage["limit_distance"]) * scale, tolerance,
-                                             max_level=OCCLUDER_MAX_LEVEL)
+            level = sd.level_for_facet_error(limit_distance, min(finest, seen), max_level=OCCLUDER_MAX_LEVEL)
             kind = "occluders"
         key = str(m.info.get("source_prim", m.prim_path))
         levels[key] = max(level, levels.get(key, 0))
