@@ -238,7 +238,9 @@ def main(argv: list[str] | None = None) -> None:
     m.add_argument("--pointsss-src", default="", help="import pointsss from this python/ folder")
     m.add_argument("--keep", action="store_true", help="keep the temporary stage and cloud")
     e = sub.add_parser("error", help="error of today's density and of the camera-capped default")
-    e.add_argument("--shots", nargs="*", default=None)
+    e.add_argument("--shots", nargs="*", default=None, choices=SHOTS)
+    e.add_argument("--cap-pixels", nargs="+", type=float, default=[0.5],
+                   help="camera cap factors to try (pixels; the shipped default is 0.5)")
     args = ap.parse_args(argv)
     if args.study == "memory":
         memory(args)
@@ -246,8 +248,122 @@ def main(argv: list[str] | None = None) -> None:
         error(args)
 
 
-def error(args: argparse.Namespace) -> None:  # filled in below
-    raise SystemExit("error study: not yet written")
+def build_far_sphere(path: Path) -> Path:
+    """An SSS sphere (r 5 cm, mfp 1.0 / 0.6 / 0.4 mm) 1 m from a 320x320 camera: 0.5 px is 2.7x its mfp."""
+    from pxr import Gf, Sdf, UsdGeom, UsdRender
+
+    import scenes
+
+    st = scenes.make_stage(path, meters_per_unit=1.0)
+    mat = scenes.add_sss_material(st, "/World/Looks/Wax", "pxr", radius=(1.0, 0.6, 0.4), scale=1.0)
+    scenes.add_sphere(st, "/World/Ball", 0.05, n_lat=48, n_lon=96, material=mat)
+    scenes.add_distant_light(st, "/World/Sun", direction=(-1.0, 0.0, -0.3), intensity=3.0)
+    scenes.add_camera(st, "/World/Camera", position=(0.0, 0.0, 1.0), clipping_range=(0.01, 100.0))
+    settings = UsdRender.Settings.Define(st, "/Render/Settings")
+    settings.CreateCameraRel().SetTargets([Sdf.Path("/World/Camera")])
+    settings.CreateResolutionAttr(Gf.Vec2i(320, 320))
+    st.SetMetadata("renderSettingsPrimPath", "/Render/Settings")
+    assert UsdGeom.GetStageMetersPerUnit(st) == 1.0
+    st.GetRootLayer().Save()
+    return path
+
+
+def build_shader_ball(path: Path) -> Path:
+    """The shader ball that today's default refuses: r 5.5 (m), mfp 0.325 mm, 320x320 from 40 m."""
+    from pxr import Gf, Sdf, UsdRender
+
+    import scenes
+
+    st = scenes.make_stage(path, meters_per_unit=1.0)
+    mat = scenes.add_sss_material(st, "/World/Looks/Skin", "pxr", radius=(1.0, 1.0, 1.0), scale=0.325)
+    scenes.add_sphere(st, "/World/Ball", 5.5, n_lat=48, n_lon=96, material=mat)
+    scenes.add_distant_light(st, "/World/Sun", direction=(-1.0, 0.0, -1.0))
+    scenes.add_camera(st, "/World/Camera", position=(0.0, 0.0, 40.0))
+    settings = UsdRender.Settings.Define(st, "/Render/Settings")
+    settings.CreateCameraRel().SetTargets([Sdf.Path("/World/Camera")])
+    settings.CreateResolutionAttr(Gf.Vec2i(320, 320))
+    st.SetMetadata("renderSettingsPrimPath", "/Render/Settings")
+    st.GetRootLayer().Save()
+    return path
+
+
+SHOTS = ("lit_plane", "shadow_edge", "sphere", "multi_group", "far_sphere", "shader_ball")
+
+
+def _shot(name: str, work: Path) -> Path:
+    if name == "far_sphere":
+        return build_far_sphere(work / "far_sphere.usda")
+    if name == "shader_ball":
+        return build_shader_ball(work / "shader_ball.usda")
+    return ROOT / "examples" / f"{name}.usda"
+
+
+def _render(stage: Path, out: Path, **bake_kw) -> dict:
+    import time
+
+    from pointsss.bake import bake
+    from pointsss.errors import InputError
+    from pointsss.evaluate import evaluate_tile
+    from pointsss.stats.report import read_exr_channels
+
+    max_solid_angle = bake_kw.pop("max_solid_angle", None)
+    t0 = time.perf_counter()
+    try:
+        res = bake(str(stage), 1, out, **bake_kw)
+    except InputError as e:
+        return {"refused": str(e)}
+    bake_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    evaluate_tile(str(stage), 1, out, 0, (1, 1), out.with_suffix(".exr"), max_solid_angle=max_solid_angle)
+    eval_s = time.perf_counter() - t0
+    rgba, _ = read_exr_channels(out.with_suffix(".exr"), ("R", "G", "B", "A"))
+    shutil.rmtree(out, ignore_errors=True)
+    froms = sorted({g["density"]["from"] for g in res.manifest["groups"]})
+    return {"rgba": rgba, "bake_s": bake_s, "eval_s": eval_s, "points": res.manifest["counts"]["points"],
+            "spacing": res.manifest["settings"]["spacing"], "mfp_min": res.manifest["settings"]["mfp_min"],
+            "from": "+".join(froms)}
+
+
+def error(args: argparse.Namespace) -> None:
+    from _machine import machine
+
+    from pointsss.bake import density
+    from pointsss.stats.study import error_summary, sss_mask
+
+    work = Path(tempfile.mkdtemp(prefix="bench_density_err_"))
+    print(f"# machine: {machine()}")
+    print("# command: python bench/bench_density.py error"
+          + (f" --shots {' '.join(args.shots)}" if args.shots else "")
+          + f" --cap-pixels {' '.join(f'{c:g}' for c in args.cap_pixels)}")
+    print("# reference: --spacing mfp_min/2 (4x today's samples), max_solid_angle 0.005; error over its SSS pixels")
+    print("| shot | bake | spacing (finest) | from | points | bake s | evaluate s | rel RMSE | p99 |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    try:
+        for name in args.shots or SHOTS:
+            stage = _shot(name, work)
+            rows = []
+            for cap in args.cap_pixels:
+                density.CAMERA_CAP_PIXELS = float(cap)
+                rows.append((f"default, cap {cap:g} px", _render(stage, work / f"{name}_cap{cap:g}")))
+            density.CAMERA_CAP_PIXELS = 0.5
+            mfp_min = rows[0][1]["mfp_min"]
+            today = _render(stage, work / f"{name}_today", spacing=mfp_min)
+            rows.insert(0, ("today: --spacing mfp_min", today))
+            ref = None if "refused" in today else _render(stage, work / f"{name}_ref", spacing=mfp_min / 2,
+                                                          max_solid_angle=0.005)
+            for label, r in rows:
+                if "refused" in r:
+                    print(f"| {name} | {label} | | | refused: {r['refused'][:60]}... | | | | |")
+                    continue
+                if ref is not None:
+                    e = error_summary(r["rgba"][..., :3], ref["rgba"][..., :3], sss_mask(ref["rgba"]))
+                    err = f"{100 * e['rel_rmse']:.2f} % | {100 * e['p99']:.2f} %"
+                else:
+                    err = "n/a (no reference fits) | "
+                print(f"| {name} | {label} | {r['spacing']:.3g} | {r['from']} | {r['points']:,} | {r['bake_s']:.1f} | "
+                      f"{r['eval_s']:.1f} | {err} |", flush=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":
