@@ -162,7 +162,6 @@ else:
     from pointsss.evaluate import evaluate_tile
     rec = evaluate_tile(job["stage"], 1, job["cloud"], 0, (4, 4), job["out"])
     extra = {"shading_points": rec["counts"].get("shading_points")}
-from pointsss.scene import load_scene, open_stage
 wall = time.perf_counter() - t0
 hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM"))
 print(json.dumps({"wall_s": wall, "peak_rss_kb": hwm, "pointsss": pointsss.__file__, **extra}))
@@ -176,26 +175,27 @@ def _child(src: str, job: dict) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def _triangles(stage_path: Path, src: str) -> dict:
-    code = (r"""
+_COUNT = r"""
 import json, sys
 src = sys.argv[1]
 if src:
     sys.meta_path[:] = [f for f in sys.meta_path if "ScikitBuild" not in type(f).__name__]
     sys.path.insert(0, src)
+from pointsss.cloud.store import open_cloud
 from pointsss.scene import load_scene, open_stage
-import pointsss.bake.bake as b
-cloud = sys.argv[3]
-kw = {}
-if cloud:
-    from pointsss.cloud.store import open_cloud
-    kw = dict(open_cloud(cloud).manifest["settings"].get("scene") or {})
-    kw.pop("purposes", None)
+kw = dict(open_cloud(sys.argv[3]).manifest["settings"].get("scene") or {})
+kw.pop("purposes", None)
 s = load_scene(open_stage(sys.argv[2]), 1, **kw)
 sss = sum(len(m.triangles) for m in s.meshes if m.material is not None)
 print(json.dumps({"triangles": sum(len(m.triangles) for m in s.meshes), "sss_triangles": sss}))
-""")
-    return code
+"""
+
+
+def _triangles(src: str, shot: Path, cloud: Path) -> dict:
+    """Triangles of the scene as the bake refined it (read again with the cloud's scene settings)."""
+    proc = subprocess.run([sys.executable, "-c", _COUNT, src, str(shot), str(cloud)], capture_output=True, text=True,
+                          check=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def memory(args: argparse.Namespace) -> None:
@@ -207,10 +207,7 @@ def memory(args: argparse.Namespace) -> None:
         bake = _child(args.pointsss_src, {"what": "bake", "stage": str(shot), "out": str(work / "cloud")})
         tile = _child(args.pointsss_src, {"what": "tile", "stage": str(shot), "cloud": str(work / "cloud"),
                                           "out": str(work / "tile.exr")})
-        code = _triangles(shot, args.pointsss_src)
-        proc = subprocess.run([sys.executable, "-c", code, args.pointsss_src, str(shot), str(work / "cloud")],
-                              capture_output=True, text=True, check=True)
-        tris = json.loads(proc.stdout.strip().splitlines()[-1])
+        tris = _triangles(args.pointsss_src, shot, work / "cloud")
         print(f"# machine: {machine()}")
         print(f"# command: python bench/bench_density.py memory --rings {args.rings} --segments {args.segments}"
               + (f" --pointsss-src {args.pointsss_src}" if args.pointsss_src else ""))
