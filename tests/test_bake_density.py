@@ -300,3 +300,17 @@ def test_bad_density_inputs_are_named(tmp_path):
         pointsss.bake(stage, 1, tmp_path / "c", samples_per_mfp=float("nan"))
     with pytest.raises(InputError, match="subdivision level"):
         load_scene(open_stage(stage), 1, subdiv_levels={"/World/Plane": 99})
+
+
+def test_the_cli_turns_the_camera_cap_off(tmp_path):
+    from pointsss.cli.main import main
+
+    stage = make_plane_stage(tmp_path / "plane.usda", size=2.0, material_kwargs={"scale": 0.02})
+    common = ["bake", stage, "--frame", "1", "--camera", "/World/Camera", "--resolution", "32x32", "--quiet"]
+    assert main(common + ["--out", str(tmp_path / "capped")]) == 0
+    assert main(common + ["--out", str(tmp_path / "full"), "--no-camera-cap"]) == 0
+    capped = open_cloud(tmp_path / "capped").manifest["groups"][0]["density"]
+    full = open_cloud(tmp_path / "full").manifest["groups"][0]["density"]
+    assert capped["from"] == "camera" and full["from"] == "material"
+    assert full["spacing"] == pytest.approx(SHORTEST * 0.02)
+    assert capped["spacing"] > full["spacing"]
