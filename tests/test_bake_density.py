@@ -314,3 +314,14 @@ def test_the_cli_turns_the_camera_cap_off(tmp_path):
     assert capped["from"] == "camera" and full["from"] == "material"
     assert full["spacing"] == pytest.approx(SHORTEST * 0.02)
     assert capped["spacing"] > full["spacing"]
+
+
+def test_without_culling_an_unreadable_camera_only_loses_the_cap(tmp_path):
+    stage = make_plane_stage(tmp_path / "plane.usda", size=2.0, material_kwargs={"scale": 0.02})
+    res = pointsss.bake(stage, 1, tmp_path / "cloud", cull=False, camera="/World/NoSuchCamera", resolution=(32, 32))
+    assert res.manifest["groups"][0]["density"]["from"] == "material"
+    assert any("not capped by the camera" in w and "/World/NoSuchCamera" in w for w in res.warnings)
+    from pointsss.errors import NotFoundError
+
+    with pytest.raises(NotFoundError, match="NoSuchCamera"):  # culling still needs it
+        pointsss.bake(stage, 1, tmp_path / "culled", camera="/World/NoSuchCamera", resolution=(32, 32))

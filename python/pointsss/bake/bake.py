@@ -113,6 +113,20 @@ def _camera(stage: Any, time_code: float, camera: str | None, resolution: Any) -
         raise
 
 
+def _cap_camera(stage: Any, time_code: float, camera: str | None, resolution: Any, camera_cap: bool,
+                warnings: list[str]) -> Any:
+    """Without culling the camera only caps the density: one that cannot be read means no cap, with a warning."""
+    from ..errors import PointsssError
+
+    if not camera_cap:
+        return None
+    try:
+        return _camera(stage, time_code, camera, resolution)
+    except PointsssError as e:
+        warnings.append(f"camera not usable ({e}): the density is not capped by the camera")
+        return None
+
+
 def _spacing(plan: DensityPlan, spacing: float | None, samples_per_mfp: float | None) -> dict[str, Any]:
     """The bake's density settings: the finest group spacing (the cloud's
     ``spacing`` for readers that know one), K, the shot's shortest mfp."""
@@ -223,7 +237,8 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
         warnings = _check_frame(stage, frame)
         time_code = frame
         # the camera caps the density and the refinement, so it is known before the scene is read
-        cam = _camera(stage, time_code, camera, resolution) if (cull or camera_cap) else None
+        cam = _camera(stage, time_code, camera, resolution) if cull else _cap_camera(stage, time_code, camera,
+                                                                                      resolution, camera_cap, warnings)
         scene, plan = _load_planned(stage, time_code, cam, purposes=purposes, subdiv_level=subdiv_level,
                                     spacing=spacing, samples_per_mfp=samples_per_mfp, camera_cap=camera_cap)
         # the evaluation re-reads the stage with exactly these, so both see the same refined surfaces
