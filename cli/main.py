@@ -4,17 +4,21 @@ A subcommand module defines ``register(subparsers) -> argparse.ArgumentParser``
 and sets ``func`` (taking the parsed args, returning an exit code) as the
 parser default. Errors raised on purpose (``PointsssError``) print one line and
 exit with their code; anything else prints one line too, with the traceback
-only under ``--debug``.
+only under ``--debug``. SIGINT (Ctrl-C) and SIGTERM stop a command the same
+way, with one line and exit 130 or 143 (``EXIT_CODES``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
+import signal
 import sys
+import threading
 import traceback
-from typing import Sequence
+from typing import Iterator, Sequence
 
 # subcommand name -> module under pointsss.cli
 COMMANDS = {
@@ -31,6 +35,54 @@ COMMANDS = {
 }
 
 EXIT_INTERNAL = 70
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
+EXIT_TERMINATED = 143  # 128 + SIGTERM
+
+#: Every exit code of the pointsss command, for `pointsss --help` and docs/farm.md.
+EXIT_CODES: tuple[tuple[int, str], ...] = (
+    (0, "done (a --resume run that had nothing left to do included)"),
+    (1, "a pointsss error of no other kind"),
+    (2, "bad input or usage: an argument, setting or file content is wrong"),
+    (3, "the stage cannot be used (cannot be opened, no SSS material)"),
+    (4, "not found: a stage, cloud, tile or prim that was asked for is missing"),
+    (5, "a cloud is damaged (checksum) or stale (baked from another stage or frame)"),
+    (6, "an output cannot be written (permissions, full disk, bad path)"),
+    (7, "permission denied or not authenticated: a path outside a service's roots, a wrong or missing token"),
+    (8, "a service is unavailable or failed (--bake-service, --workers)"),
+    (EXIT_INTERNAL, "internal error, a bug: re-run with --debug and report the traceback"),
+    (EXIT_INTERRUPTED, "interrupted by SIGINT (Ctrl-C)"),
+    (EXIT_TERMINATED, "terminated by SIGTERM"),
+)
+
+
+def exit_codes_text() -> str:
+    return "exit codes:\n" + "\n".join(f"  {code:>3}  {meaning}" for code, meaning in EXIT_CODES)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that a command stops as on Ctrl-C
+    (a render cancels its tasks and kills its workers) and exits 143."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
+@contextlib.contextmanager
+def _sigterm_raises() -> Iterator[None]:
+    """While a command runs, SIGTERM raises Terminated (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _stop_hint(command: str) -> str:
+    return "; what finished is kept: re-run with --resume to skip it" if command == "render" else ""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,6 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pointsss",
         description="Bake irradiance point clouds from USD shots and evaluate disk-corrected subsurface scattering per tile.",
+        epilog=exit_codes_text(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"pointsss {__version__}")
     parser.add_argument("--debug", action="store_true", help="print tracebacks of unexpected errors")
@@ -60,14 +114,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     try:
-        code = args.func(args)
+        with _sigterm_raises():
+            code = args.func(args)
         return int(code or 0)
     except PointsssError as err:
         print(f"pointsss {args.command}: error: {err}", file=sys.stderr)
         return err.exit_code
+    except Terminated:
+        print(f"pointsss {args.command}: terminated by SIGTERM{_stop_hint(args.command)}", file=sys.stderr)
+        return EXIT_TERMINATED
     except KeyboardInterrupt:
-        print(f"pointsss {args.command}: interrupted", file=sys.stderr)
-        return 130
+        print(f"pointsss {args.command}: interrupted by SIGINT{_stop_hint(args.command)}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except Exception as err:  # noqa: BLE001 - the last line of defence: one line, not a traceback
         if args.debug:
             traceback.print_exc()

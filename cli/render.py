@@ -16,13 +16,17 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         description="For each frame: bake the cloud, evaluate every tile in parallel worker processes and assemble "
                     "the frame as DIR/<stage name>.<frame:04d>.exr. Clouds go to DIR/clouds/, tiles to DIR/tiles/ "
                     "and Stats.1 records to DIR/stats/. Needs nothing running beforehand; with --bake-service and "
-                    "--workers the same work goes through running gRPC services instead.",
+                    "--workers the same work goes through running gRPC services instead. Ctrl-C or SIGTERM stops "
+                    "at once (exit 130 or 143); --resume then keeps what finished.",
     )
     p.add_argument("stage", metavar="SHOT.usd", help="the shot (a path or an asset path)")
     p.add_argument("--frames", required=True, metavar="A-B", help="frames: 1001-1010, 1, or 1,3,5-7 (A-BxN steps by N)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--tiles", default="2x2", metavar="CxR", help="columns x rows of tiles per frame (default 2x2)")
     p.add_argument("--jobs", type=int, default=None, metavar="N", help="worker processes (default: the CPU count)")
+    p.add_argument("--resume", action="store_true",
+                   help="skip the bakes, tiles and frames whose outputs are still there, unchanged, and made from "
+                        "the same stage and settings (DIR/tasks/ records them); redo the rest")
     b = p.add_argument_group("bake")
     b.add_argument("--spacing", type=float, default=None, metavar="S", help="sample spacing, scene units")
     b.add_argument("--samples-per-mfp", type=float, default=None, metavar="K",
@@ -45,6 +49,9 @@ def run(args: argparse.Namespace) -> int:
     if args.bake_service or args.workers:
         if not (args.bake_service and args.workers):
             raise InputError("--bake-service and --workers go together: give both, or neither to render locally")
+        if args.resume:
+            raise InputError("--resume works for renders on this machine: leave out --bake-service/--workers, "
+                             "or leave out --resume")
         try:
             from pointsss.services.client import render_via_services
         except ImportError as err:
@@ -62,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
 
         with progress_bar("render") as update:
             frames = render(args.stage, args.frames, args.out, tiles=args.tiles, jobs=args.jobs, progress=update,
-                            **bake_settings, **settings)
+                            resume=args.resume, **bake_settings, **settings)
     wall = time.perf_counter() - t0
     for f in frames:
         print(f)

@@ -2,7 +2,10 @@
 
 The embedded default: nothing needs to run beforehand. Bakes and tiles are
 separate worker processes (concurrent.futures), so a frame's tiles run in
-parallel over the cores while the next frame bakes.
+parallel over the cores while the next frame bakes. The workers die with the
+render, however it ends (``pointsss.evaluate.workers``); an error, Ctrl-C or
+SIGTERM cancels the queued tasks and kills the running ones at once, leaving
+no half-written file under a final name.
 
 Layout of ``out_dir``:
 
@@ -10,23 +13,36 @@ Layout of ``out_dir``:
     clouds/<frame>/                    the baked cloud of each frame
     tiles/<frame>/tile.<i>.exr         the tiles
     stats/<frame>/*.stats.json         bake, tile.<i>, assemble and frame Stats.1 records
+    tasks/<name>.json                  what each task was made from (``pointsss.resume``)
+
+With ``resume`` a bake, tile or assembly whose task record and outputs still
+verify is skipped, as farm tasks do. Before a frame's tiles run, the tiles
+and tile records an earlier render left there with another tiling are
+removed (``pointsss.evaluate.stale``), so that the report counts only the
+current tiling.
 """
 
 from __future__ import annotations
 
+import contextlib
 import inspect
-import multiprocessing
 import os
 import re
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+import shutil
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
+from ..atomic import TMP_PREFIX
 from ..errors import InputError, NotFoundError, PointsssError
-from ..stats.record import StatsRecorder, write_stats
+from ..resume import (Layout, bake_up_to_date, cloud_manifest_id, fingerprint, record_done, sha256_file,
+                      stage_fingerprint, up_to_date)
+from ..stats.record import StatsRecorder, load_stats, write_stats
 from .assemble import assemble
+from .stale import remove_other_tilings
 from .tile import evaluate_tile
+from .workers import WorkerPool
 
 __all__ = ["assemble", "evaluate_tile", "frame_path", "frame_record", "parse_frames", "render"]
 
@@ -126,7 +142,7 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
            resolution: str | tuple[int, int] | None = None, spacing: float | None = None,
            samples_per_mfp: float | None = None, seed: int | None = None, allow_stale_cloud: bool = False,
            time_metadata: bool = True, edge_samples: int | None = None, jobs: int | None = None, bake_options: dict[str, Any] | None = None,
-           progress: Callable[[str, int, int], None] | None = None) -> list[Path]:
+           progress: Callable[[str, int, int], None] | None = None, resume: bool = False) -> list[Path]:
     """Bake, evaluate every tile and assemble each frame; returns the frame paths.
 
     ``jobs`` worker processes (default: the CPU count) share the cores; each
@@ -160,59 +176,160 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
     settings = {"tiles": list(tiles), "jobs": jobs, **{k_: v for k_, v in tile_settings.items() if k_ != "threads"},
                 **{k_: v for k_, v in bake_settings.items() if v is not None}}
 
-    paths = {f: frame_path(out, stage_path, f) for f in frame_list}
-    records: dict[int, list[dict[str, Any]]] = {f: [] for f in frame_list}
-    tiles_left: dict[int, int] = {}
-    total_tasks = len(frame_list) * (n_tiles + 2)
-    done_tasks = 0
+    return _LocalRender(stage_path, frame_list, out, tiles, jobs=jobs, bake_settings=bake_settings,
+                        tile_settings=tile_settings, settings=settings, time_metadata=time_metadata,
+                        resume=resume, report=report).run()
 
-    def dirs(f: int) -> tuple[Path, Path, Path]:
-        return out / "clouds" / f"{f:04d}", out / "tiles" / f"{f:04d}", out / "stats" / f"{f:04d}"
 
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        pending: dict[Future, tuple[str, int, int]] = {}
-        for f in frame_list:
-            cloud, tdir, sdir = dirs(f)
-            sdir.mkdir(parents=True, exist_ok=True)
-            fut = pool.submit(_bake_job, stage_path, f, str(cloud), bake_settings, str(sdir / "bake.stats.json"))
-            pending[fut] = ("bake", f, -1)
+class _Task(NamedTuple):
+    kind: str  # bake, tile or assemble
+    frame: int
+    index: int  # the tile's, else -1
+    outputs: tuple[Path, ...]
+    fingerprint: str = ""
+
+
+def _remove_temporaries(final: Path) -> None:
+    """The temporary siblings (pointsss.atomic) a killed writer of ``final`` left."""
+    with contextlib.suppress(OSError):
+        for tmp in final.parent.glob(f"{TMP_PREFIX}{final.name}.*"):
+            shutil.rmtree(tmp, ignore_errors=True) if tmp.is_dir() else tmp.unlink(missing_ok=True)
+
+
+class _LocalRender:
+    """The loop of render(): each task goes to the worker pool once its inputs
+    are done (or is skipped, with ``resume``, when its outputs verify), and
+    writes its task record after its outputs. Any exception (an error, Ctrl-C,
+    the SIGTERM handler's) stops the pool at once: queued tasks are cancelled,
+    running ones killed, and their temporaries removed."""
+
+    def __init__(self, stage: str, frames: list[int], out: Path, tiles: tuple[int, int], *, jobs: int,
+                 bake_settings: dict[str, Any], tile_settings: dict[str, Any], settings: dict[str, Any],
+                 time_metadata: bool, resume: bool, report: Callable[[str, int, int], None]) -> None:
+        self.stage, self.frames, self.tiles, self.jobs = stage, frames, tiles, jobs
+        self.n_tiles = tiles[0] * tiles[1]
+        self.bake_settings, self.tile_settings, self.settings = bake_settings, tile_settings, settings
+        self.time_metadata, self.resume, self.report = time_metadata, resume, report
+        self.layouts = {f: Layout(out, stage, f) for f in frames}
+        self.bake_recs: dict[int, dict[str, Any]] = {}
+        self.tile_recs: dict[int, dict[int, dict[str, Any]]] = {f: {} for f in frames}
+        self.manifest_ids: dict[int, str] = {}
+        self.pending: dict[Future, _Task] = {}
+        self.total, self.done = len(frames) * (self.n_tiles + 2), 0
+        self.stage_fp = ""
+        # what the outputs depend on (threads do not change a pixel)
+        self.bake_fp_settings = {k: v for k, v in bake_settings.items() if v is not None}
+        self.tile_fp_settings = {k: v for k, v in tile_settings.items() if v is not None and k != "threads"}
+
+    def run(self) -> list[Path]:
+        self.pool = WorkerPool(self.jobs)
         try:
-            while pending:
-                finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+            if self.resume:
+                self.stage_fp = stage_fingerprint(self.stage)
+            for f in self.frames:
+                self._bake(f)
+            if not self.stage_fp:  # while the first bakes run
+                self.stage_fp = stage_fingerprint(self.stage)
+            while self.pending:
+                finished, _ = wait(list(self.pending), return_when=FIRST_COMPLETED)
                 for fut in finished:
-                    kind, f, index = pending.pop(fut)
-                    try:
-                        rec = fut.result()  # re-raises the worker's error, typed
-                    except BrokenProcessPool as err:
-                        raise PointsssError(
-                            f"a worker process died during the {kind} of frame {f} ({err}); if pointsss.render() "
-                            "is called from a script, call it under `if __name__ == \"__main__\":` (worker "
-                            "processes are spawned and import the main module); otherwise the machine may be out "
-                            "of memory: try fewer --jobs") from None
-                    records[f].append(rec)
-                    done_tasks += 1
-                    report(f"{kind} {f}", done_tasks, total_tasks)
-                    cloud, tdir, sdir = dirs(f)
-                    if kind == "bake":
-                        tdir.mkdir(parents=True, exist_ok=True)
-                        tiles_left[f] = n_tiles
-                        for i in range(n_tiles):
-                            t = pool.submit(_tile_job, stage_path, f, str(cloud), i, tiles, str(tdir / f"tile.{i}.exr"),
-                                            str(sdir / f"tile.{i}.stats.json"), tile_settings)
-                            pending[t] = ("tile", f, i)
-                    elif kind == "tile":
-                        tiles_left[f] -= 1
-                        if tiles_left[f] == 0:
-                            tile_paths = [str(tdir / f"tile.{i}.exr") for i in range(n_tiles)]
-                            a = pool.submit(_assemble_job, tile_paths, str(paths[f]), str(sdir / "assemble.stats.json"),
-                                            time_metadata)
-                            pending[a] = ("assemble", f, -1)
-                    else:
-                        write_stats(sdir / "frame.stats.json",
-                                    frame_record(stage_path, f, records[f], paths[f], settings))
+                    self._finished(fut, self.pending.pop(fut))
         except BaseException:
-            for fut in pending:
-                fut.cancel()
+            self.pool.stop()
+            for task in self.pending.values():
+                for final in task.outputs:
+                    _remove_temporaries(final)
             raise
-    return [paths[f] for f in frame_list]
+        self.pool.close()
+        return [self.layouts[f].frame_exr for f in self.frames]
+
+    # ------------------------------------------------------------------ bookkeeping
+
+    def _submit(self, task: _Task, fn: Callable[..., Any], *args: Any) -> None:
+        self.pending[self.pool.submit(fn, *args)] = task
+
+    def _step(self, what: str) -> None:
+        self.done += 1
+        self.report(what, self.done, self.total)
+
+    def _finished(self, fut: Future, task: _Task) -> None:
+        try:
+            rec = fut.result()  # re-raises the worker's error, typed
+        except BrokenProcessPool as err:
+            raise PointsssError(
+                f"a worker process died during the {task.kind} of frame {task.frame} ({err}); if pointsss.render() "
+                "is called from a script, call it under `if __name__ == \"__main__\":` (worker "
+                "processes are spawned and import the main module); otherwise the machine may be out "
+                "of memory: try fewer --jobs") from None
+        self._step(f"{task.kind} {task.frame}")
+        lay = self.layouts[task.frame]
+        if task.kind == "bake":
+            record_done(lay.bake_record(), self._bake_fingerprint(task.frame), task.outputs,
+                        {"manifest_id": cloud_manifest_id(lay.cloud)})
+            self._baked(task.frame, rec)
+        elif task.kind == "tile":
+            record_done(lay.tile_record(task.index), task.fingerprint, task.outputs)
+            self._tile_done(task.frame, task.index, rec)
+        else:
+            self._assembled(task, rec)
+
+    # ------------------------------------------------------------------ the tasks of a frame
+
+    def _bake_fingerprint(self, f: int) -> str:
+        return fingerprint(task="bake", stage=self.stage_fp, frame=f, settings=self.bake_fp_settings)
+
+    def _bake(self, f: int) -> None:
+        lay = self.layouts[f]
+        lay.stats.mkdir(parents=True, exist_ok=True)
+        stats = lay.stats / "bake.stats.json"
+        if self.resume and bake_up_to_date(lay.bake_record(), self._bake_fingerprint(f), lay.cloud, stats):
+            self._step(f"skip bake {f}")
+            self._baked(f, load_stats(stats))
+            return
+        self._submit(_Task("bake", f, -1, (lay.cloud, stats)),
+                     _bake_job, self.stage, f, str(lay.cloud), self.bake_settings, str(stats))
+
+    def _baked(self, f: int, rec: dict[str, Any]) -> None:
+        lay = self.layouts[f]
+        self.bake_recs[f] = rec
+        self.manifest_ids[f] = cloud_manifest_id(lay.cloud)
+        lay.tiles.mkdir(parents=True, exist_ok=True)
+        remove_other_tilings(lay, self.tiles)
+        for i in range(self.n_tiles):
+            self._tile(f, i)
+
+    def _tile(self, f: int, i: int) -> None:
+        lay = self.layouts[f]
+        fp = fingerprint(task="evaluate", stage=self.stage_fp, frame=f, cloud=self.manifest_ids[f], tile=i,
+                         tiles=list(self.tiles), settings=self.tile_fp_settings)
+        outputs = (lay.tile(i), lay.tile_stats(i))
+        if self.resume and up_to_date(lay.tile_record(i), fp, outputs):
+            self._step(f"skip tile {f}")
+            self._tile_done(f, i, load_stats(outputs[1]))
+            return
+        self._submit(_Task("tile", f, i, outputs, fp), _tile_job, self.stage, f, str(lay.cloud), i, self.tiles,
+                     str(outputs[0]), str(outputs[1]), self.tile_settings)
+
+    def _tile_done(self, f: int, i: int, rec: dict[str, Any]) -> None:
+        self.tile_recs[f][i] = rec
+        if len(self.tile_recs[f]) == self.n_tiles:
+            self._assemble(f)
+
+    def _assemble(self, f: int) -> None:
+        lay = self.layouts[f]
+        tile_paths = [lay.tile(i) for i in range(self.n_tiles)]
+        fp = fingerprint(task="assemble", tiles=[sha256_file(t) for t in tile_paths],
+                         time_metadata=self.time_metadata)
+        outputs = (lay.frame_exr, lay.stats / "assemble.stats.json")
+        if self.resume and up_to_date(lay.assemble_record(), fp, (*outputs, lay.stats / "frame.stats.json")):
+            self._step(f"skip assemble {f}")
+            return
+        self._submit(_Task("assemble", f, -1, outputs, fp), _assemble_job, [str(p) for p in tile_paths],
+                     str(lay.frame_exr), str(outputs[1]), self.time_metadata)
+
+    def _assembled(self, task: _Task, rec: dict[str, Any]) -> None:
+        f, lay = task.frame, self.layouts[task.frame]
+        records = [self.bake_recs[f], *(self.tile_recs[f][i] for i in range(self.n_tiles)), rec]
+        frame_stats = lay.stats / "frame.stats.json"
+        write_stats(frame_stats, frame_record(self.stage, f, records, lay.frame_exr, self.settings))
+        record_done(lay.assemble_record(), task.fingerprint, (*task.outputs, frame_stats))

@@ -19,7 +19,6 @@ stage, 4 missing input, 5 damaged cloud, 6 unwritable output, 70 internal.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import sys
@@ -27,87 +26,12 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from ..atomic import write_bytes_atomic
 from ..errors import InputError, PointsssError
+from ..resume import (Layout, bake_up_to_date, cloud_manifest_id, fingerprint, record_done, sha256_file,
+                      stage_fingerprint, up_to_date)
 from .job import BAKE_SETTINGS, TILE_SETTINGS
 
 EXIT_INTERNAL = 70
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _stage_fingerprint(stage: str) -> str:
-    """The content of every layer the stage composes (sublayers, references,
-    payloads), as the cloud manifest hashes it; the root file when the stage
-    cannot be opened (the task then fails with the reader's own message)."""
-    try:
-        from ..cloud.manifest import stage_hash
-        from ..scene import open_stage
-
-        return stage_hash(open_stage(stage))
-    except Exception:  # noqa: BLE001 - the bake itself reports a bad stage clearly
-        p = Path(stage)
-        return _sha256_file(p) if p.is_file() else stage
-
-
-def _fingerprint(**parts: Any) -> str:
-    from .. import __version__
-
-    blob = json.dumps({"pointsss": __version__, **parts}, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()
-
-
-class Layout:
-    def __init__(self, out_dir: str, stage: str, frame: int) -> None:
-        from ..evaluate.render import frame_path
-
-        self.out = Path(out_dir)
-        self.frame = frame
-        tag = f"{frame:04d}"
-        self.cloud = self.out / "clouds" / tag
-        self.tiles = self.out / "tiles" / tag
-        self.stats = self.out / "stats" / tag
-        self.frame_exr = frame_path(self.out, stage, frame)
-        self.tasks = self.out / "tasks"
-
-    def tile(self, i: int) -> Path:
-        return self.tiles / f"tile.{i}.exr"
-
-    def record(self, name: str) -> Path:
-        return self.tasks / f"{name}.json"
-
-
-def _skip(record: Path, fingerprint: str, outputs: Sequence[Path]) -> bool:
-    if not record.exists() or not all(p.exists() for p in outputs):
-        return False
-    try:
-        return json.loads(record.read_text()).get("fingerprint") == fingerprint
-    except (OSError, ValueError):
-        return False
-
-
-def _done(record: Path, fingerprint: str, outputs: Sequence[Path], extra: dict[str, Any] | None = None) -> None:
-    body = {"fingerprint": fingerprint, "outputs": [str(p) for p in outputs], **(extra or {})}
-    write_bytes_atomic(record, (json.dumps(body, indent=2, sort_keys=True) + "\n").encode())
-
-
-def _cloud_manifest_id(cloud: Path) -> str:
-    from ..cloud.store import open_cloud
-
-    return str(open_cloud(str(cloud)).manifest.get("id", ""))
-
-
-def _cloud_manifest_id_or_none(cloud: Path) -> str | None:
-    try:
-        return _cloud_manifest_id(cloud)
-    except (PointsssError, OSError, ValueError):
-        return None
 
 
 def run_bake(args: argparse.Namespace, settings: dict[str, Any]) -> str:
@@ -117,16 +41,15 @@ def run_bake(args: argparse.Namespace, settings: dict[str, Any]) -> str:
 
     lay = Layout(args.out_dir, args.stage, args.frame)
     kw = {k: v for k, v in settings.items() if k in BAKE_SETTINGS}
-    fp = _fingerprint(task="bake", stage=_stage_fingerprint(args.stage), frame=args.frame, settings=kw)
-    record = lay.record(f"bake.{args.frame:04d}")
+    fp = fingerprint(task="bake", stage=stage_fingerprint(args.stage), frame=args.frame, settings=kw)
+    record = lay.bake_record()
     stats_path = lay.stats / "bake.stats.json"
-    if args.resume and _skip(record, fp, [lay.cloud, stats_path]) and \
-            json.loads(record.read_text()).get("manifest_id") == _cloud_manifest_id_or_none(lay.cloud):
+    if args.resume and bake_up_to_date(record, fp, lay.cloud, stats_path):
         return f"skipped bake of frame {args.frame}: {lay.cloud} is up to date"
     lay.stats.mkdir(parents=True, exist_ok=True)
     result = bake(args.stage, args.frame, str(lay.cloud), **_bake_kwargs(bake, kw))
     write_stats(stats_path, dict(result.stats))
-    _done(record, fp, [lay.cloud, stats_path], {"manifest_id": str(result.manifest.get("id", ""))})
+    record_done(record, fp, [lay.cloud, stats_path], {"manifest_id": str(result.manifest.get("id", ""))})
     return f"baked frame {args.frame} into {lay.cloud}"
 
 
@@ -138,18 +61,18 @@ def run_evaluate(args: argparse.Namespace, settings: dict[str, Any]) -> str:
     lay = Layout(args.out_dir, args.stage, args.frame)
     kw = {k: v for k, v in settings.items() if k in TILE_SETTINGS}
     kw["time_metadata"] = False  # same bytes on every run
-    fp = _fingerprint(task="evaluate", stage=_stage_fingerprint(args.stage), frame=args.frame,
-                      cloud=_cloud_manifest_id(lay.cloud), tile=args.tile, tiles=args.tiles, settings=kw)
+    fp = fingerprint(task="evaluate", stage=stage_fingerprint(args.stage), frame=args.frame,
+                     cloud=cloud_manifest_id(lay.cloud), tile=args.tile, tiles=args.tiles, settings=kw)
     out = lay.tile(args.tile)
-    stats_path = lay.stats / f"tile.{args.tile}.stats.json"
-    record = lay.record(f"evaluate.{args.frame:04d}.{args.tile}")
-    if args.resume and _skip(record, fp, [out, stats_path]):
+    stats_path = lay.tile_stats(args.tile)
+    record = lay.tile_record(args.tile)
+    if args.resume and up_to_date(record, fp, [out, stats_path]):
         return f"skipped tile {args.tile} of frame {args.frame}: {out} is up to date"
     lay.tiles.mkdir(parents=True, exist_ok=True)
     lay.stats.mkdir(parents=True, exist_ok=True)
     evaluate_tile(args.stage, args.frame, str(lay.cloud), args.tile, args.tiles, str(out),
                   stats_out=str(stats_path), **kw)
-    _done(record, fp, [out, stats_path])
+    record_done(record, fp, [out, stats_path])
     return f"rendered tile {args.tile} of frame {args.frame} into {out}"
 
 
@@ -167,10 +90,10 @@ def run_assemble(args: argparse.Namespace, settings: dict[str, Any]) -> str:
 
         raise NotFoundError(f"frame {args.frame} is missing {len(missing)} tile(s), first {missing[0]}: "
                             "re-run its evaluate tasks")
-    fp = _fingerprint(task="assemble", tiles=[_sha256_file(t) for t in tiles])
-    record = lay.record(f"assemble.{args.frame:04d}")
+    fp = fingerprint(task="assemble", tiles=[sha256_file(t) for t in tiles])
+    record = lay.assemble_record()
     frame_stats = lay.stats / "frame.stats.json"
-    if args.resume and _skip(record, fp, [lay.frame_exr, frame_stats]):
+    if args.resume and up_to_date(record, fp, [lay.frame_exr, frame_stats]):
         message = f"skipped assembly of frame {args.frame}: {lay.frame_exr} is up to date"
     else:
         rec = assemble([str(t) for t in tiles], str(lay.frame_exr), time_metadata=False,
@@ -180,7 +103,7 @@ def run_assemble(args: argparse.Namespace, settings: dict[str, Any]) -> str:
         records.append(rec)
         job_settings = {"tiles": [columns, rows], **settings}
         write_stats(frame_stats, frame_record(args.stage, args.frame, records, lay.frame_exr, job_settings))
-        _done(record, fp, [lay.frame_exr, frame_stats])
+        record_done(record, fp, [lay.frame_exr, frame_stats])
         message = f"assembled frame {args.frame} into {lay.frame_exr}"
     if args.report:
         from ..stats.report import write_report
