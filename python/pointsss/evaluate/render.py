@@ -246,6 +246,8 @@ class _LocalRender:
     # ------------------------------------------------------------------ bookkeeping
 
     def _submit(self, task: _Task, fn: Callable[..., Any], *args: Any) -> None:
+        for final in task.outputs:  # what a render killed while writing them left
+            _remove_temporaries(final)
         self.pending[self.pool.submit(fn, *args)] = task
 
     def _step(self, what: str) -> None:

@@ -41,11 +41,12 @@ def exr_tile_grid(path: Path, index: int) -> tuple[int, int] | None:
     import OpenEXR
 
     try:
-        with OpenEXR.File(str(path), header_only=True) as f:
+        with OpenEXR.File(str(path), header_only=True) as f:  # the header is the file's only while open
             header = f.header()
-        if "pointsss:manifest_id" not in header or "pointsss:version" not in header:
-            return None
-        return _grid(json.loads(header.get("pointsss:tile", "")), index)
+            if "pointsss:manifest_id" not in header or "pointsss:version" not in header:
+                return None
+            tile = json.loads(str(header.get("pointsss:tile", "")))
+        return _grid(tile, index)
     except Exception:  # noqa: BLE001 - unreadable or foreign: not ours to delete
         return None
 
