@@ -337,3 +337,53 @@ def test_help_lists_every_exit_code():
     for words in ("bad input", "stage", "not found", "damaged", "stale", "cannot be written", "token",
                   "internal error", "SIGINT", "SIGTERM"):
         assert words in text, words
+
+
+def test_render_through_a_worker_that_refuses_the_token_exits_7(stage, tmp_path):
+    """The bake service takes any call, the worker wants a token: the tile's
+    UNAUTHENTICATED comes back as one line and exit 7, not as a retry."""
+    from pointsss.services.local import spawn
+
+    root = Path(stage).parent
+    out = root / "auth-out"
+    with spawn("bake", roots=[root]) as bake, spawn("evaluate", roots=[root], token="the-token") as worker:
+        env = {**os.environ, "POINTSSS_TOKEN": "not-the-token"}
+        r = subprocess.run([_pointsss(), "render", stage, "--out", str(out), "--frames", "1", "--tiles", "1x1",
+                            "--resolution", "16x12", "--spacing", "0.2", "--camera", CAMERA,
+                            "--bake-service", bake.address, "--workers", worker.address],
+                           capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 7, r.stderr
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith("pointsss render: error: ") and "wrong token" in line
+
+
+def test_parent_watch_thread_ends_a_worker_whose_parent_died(tmp_path):
+    """The fallback where PR_SET_PDEATHSIG does not exist: a thread that polls
+    the parent's pid ends the process when the parent is gone."""
+    ready = tmp_path / "ready"
+    grandchild = ("import sys, threading, time\n"
+                  "from pathlib import Path\n"
+                  "from pointsss.evaluate.workers import _watch_parent\n"
+                  "threading.Thread(target=_watch_parent, args=(int(sys.argv[1]),), daemon=True).start()\n"
+                  "Path(sys.argv[2]).write_text('ready')\n"
+                  "time.sleep(60)\n")
+    child = ("import os, subprocess, sys, time\n"
+             f"g = subprocess.Popen([sys.executable, '-c', {grandchild!r}, str(os.getpid()), {str(ready)!r}],\n"
+             "                     stdout=subprocess.DEVNULL)\n"
+             "print(g.pid, flush=True)\n"
+             "time.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
+    worker = psutil.Process(int(proc.stdout.readline()))
+    try:
+        deadline = time.monotonic() + 60
+        while not ready.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert ready.exists() and not _gone(worker)
+        proc.kill()
+        proc.wait(10)
+        assert not _survivors([worker], 3.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+        _kill_all([worker])
