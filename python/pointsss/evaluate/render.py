@@ -234,13 +234,13 @@ class _LocalRender:
                 finished, _ = wait(list(self.pending), return_when=FIRST_COMPLETED)
                 for fut in finished:
                     self._finished(fut, self.pending.pop(fut))
+            self.pool.close()
         except BaseException:
             self.pool.stop()
             for task in self.pending.values():
                 for final in task.outputs:
                     _remove_temporaries(final)
             raise
-        self.pool.close()
         return [self.layouts[f].frame_exr for f in self.frames]
 
     # ------------------------------------------------------------------ bookkeeping
