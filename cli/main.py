@@ -81,8 +81,10 @@ def _sigterm_raises() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _stop_hint(command: str) -> str:
-    return "; what finished is kept: re-run with --resume to skip it" if command == "render" else ""
+def _stop_hint(args: argparse.Namespace) -> str:
+    """What to do after a local render was stopped (renders through services cannot resume)."""
+    local_render = args.command == "render" and not (getattr(args, "bake_service", None) or getattr(args, "workers", None))
+    return "; what finished is kept: re-run with --resume to skip it" if local_render else ""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -121,10 +123,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"pointsss {args.command}: error: {err}", file=sys.stderr)
         return err.exit_code
     except Terminated:
-        print(f"pointsss {args.command}: terminated by SIGTERM{_stop_hint(args.command)}", file=sys.stderr)
+        print(f"pointsss {args.command}: terminated by SIGTERM{_stop_hint(args)}", file=sys.stderr)
         return EXIT_TERMINATED
     except KeyboardInterrupt:
-        print(f"pointsss {args.command}: interrupted by SIGINT{_stop_hint(args.command)}", file=sys.stderr)
+        print(f"pointsss {args.command}: interrupted by SIGINT{_stop_hint(args)}", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as err:  # noqa: BLE001 - the last line of defence: one line, not a traceback
         if args.debug:

@@ -16,8 +16,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         description="For each frame: bake the cloud, evaluate every tile in parallel worker processes and assemble "
                     "the frame as DIR/<stage name>.<frame:04d>.exr. Clouds go to DIR/clouds/, tiles to DIR/tiles/ "
                     "and Stats.1 records to DIR/stats/. Needs nothing running beforehand; with --bake-service and "
-                    "--workers the same work goes through running gRPC services instead. Ctrl-C or SIGTERM stops "
-                    "at once (exit 130 or 143); --resume then keeps what finished.",
+                    "--workers the same work goes through running gRPC services instead. Ctrl-C or SIGTERM stops a "
+                    "local render at once (exit 130 or 143); --resume then keeps what finished.",
     )
     p.add_argument("stage", metavar="SHOT.usd", help="the shot (a path or an asset path)")
     p.add_argument("--frames", required=True, metavar="A-B", help="frames: 1001-1010, 1, or 1,3,5-7 (A-BxN steps by N)")
