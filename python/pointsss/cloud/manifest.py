@@ -171,6 +171,16 @@ def load_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
     return rec
 
 
+def file_crc32c(path: str | os.PathLike[str]) -> str:
+    import crc32c
+
+    value = 0
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            value = crc32c.crc32c(block, value)
+    return f"{value:08x}"
+
+
 def store_file_problems(root: str | os.PathLike[str], files: dict[str, Any], only: Any = None) -> list[str]:
     """The files of a store (manifest ``store.files``: relative path -> {"bytes", ...}) that are
     missing or do not have their recorded size; ``only`` limits the check to those keys."""

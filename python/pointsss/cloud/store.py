@@ -42,7 +42,7 @@ import numpy as np
 from ..atomic import atomic_directory
 from ..errors import CloudError, InputError, NotFoundError
 from ..outputs import CLOUD
-from .manifest import MANIFEST_NAME, finish_manifest, load_manifest
+from .manifest import MANIFEST_NAME, file_crc32c as _crc32c_file, finish_manifest, load_manifest
 
 CODECS = ("quantized", "lossless")
 COMPRESSORS = ("zstd", "lz4", "none")
@@ -193,16 +193,6 @@ def _counting_store(path: Path, guard: Any = None):
             return bufs
 
     return CountingStore(LocalStore(str(path), read_only=True)), counter
-
-
-def _crc32c_file(path: Path) -> str:
-    import crc32c
-
-    value = 0
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            value = crc32c.crc32c(block, value)
-    return f"{value:08x}"
 
 
 def _frame_text(frame: Any) -> str:
