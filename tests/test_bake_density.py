@@ -316,12 +316,13 @@ def test_the_cli_turns_the_camera_cap_off(tmp_path):
     assert capped["spacing"] > full["spacing"]
 
 
-def test_without_culling_an_unreadable_camera_only_loses_the_cap(tmp_path):
-    stage = make_plane_stage(tmp_path / "plane.usda", size=2.0, material_kwargs={"scale": 0.02})
-    res = pointsss.bake(stage, 1, tmp_path / "cloud", cull=False, camera="/World/NoSuchCamera", resolution=(32, 32))
-    assert res.manifest["groups"][0]["density"]["from"] == "material"
-    assert any("not capped by the camera" in w and "/World/NoSuchCamera" in w for w in res.warnings)
+def test_a_named_camera_that_does_not_exist_is_refused_with_or_without_culling(tmp_path):
+    """A camera the user names is checked before any work (pointsss.validate), culling or
+    not: a typo is an error naming it, never a bake that silently lost its density cap."""
     from pointsss.errors import NotFoundError
 
-    with pytest.raises(NotFoundError, match="NoSuchCamera"):  # culling still needs it
-        pointsss.bake(stage, 1, tmp_path / "culled", camera="/World/NoSuchCamera", resolution=(32, 32))
+    stage = make_plane_stage(tmp_path / "plane.usda", size=2.0, material_kwargs={"scale": 0.02})
+    for cull, out in ((False, "uncapped"), (True, "culled")):
+        with pytest.raises(NotFoundError, match="NoSuchCamera"):
+            pointsss.bake(stage, 1, tmp_path / out, cull=cull, camera="/World/NoSuchCamera", resolution=(32, 32))
+        assert not (tmp_path / out).exists()
