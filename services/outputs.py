@@ -123,7 +123,7 @@ class ConfinedDir:
         tmp = f"{TMP_PREFIX}{name}.{secrets.token_hex(6)}"
         try:
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW | getattr(os, "O_CLOEXEC", 0),
-                         0o644, dir_fd=self.fd)
+                         0o666, dir_fd=self.fd)  # the umask applies, as for every writer
         except OSError as err:
             raise OutputError(f"cannot write {self.real / name}: {err.strerror}") from None
         try:

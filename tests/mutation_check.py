@@ -73,6 +73,12 @@ MUTATIONS: tuple[Mutation, ...] = (
         ("tests/test_assemble_boundaries.py", "tests/test_evaluate_exr_assemble.py"),
         "one-pixel overlaps accepted by the assembler"),
     Mutation(
+        "delete-old-store-first", "pointsss.atomic",
+        "    os.rename(final, old)\n",
+        "    shutil.rmtree(final)\n    os.makedirs(old)\n",
+        ("tests/test_outputs_rule.py", "tests/test_reliability_crash.py"),
+        "atomic_directory deletes the old store before the new one is renamed in"),
+    Mutation(
         "skip-inner-chunk-crc", "pointsss.cloud.store",
         "if crc32c.crc32c(buf[:-4]) != int.from_bytes(buf[-4:], \"little\"):",
         "if False:",

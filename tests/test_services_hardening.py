@@ -13,6 +13,7 @@ import os
 import re
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import threading
@@ -536,3 +537,24 @@ def test_serving_beyond_localhost_without_token_or_tls_warns(tmp_path):
     with spawn("evaluate", roots=[tmp_path]) as local:
         pass
     assert not [line for line in local.log if "WARNING" in line]
+
+
+def test_service_outputs_follow_the_servers_umask(world):
+    """Tiles, their stats and clouds written through a service get 0666/0777 less the server's
+    umask (002 here: group-writable), like every other writer: readable by the farm."""
+    before = os.umask(0o002)
+    try:
+        bake_server, eval_server = spawn("bake", roots=[world["root"]]), spawn("evaluate", roots=[world["root"]])
+    finally:
+        os.umask(before)
+    with bake_server, eval_server:
+        with EvaluateClient(eval_server.address, token="", retries=0) as client:
+            client.evaluate_tile("shot.usda", 1, "cloud", 0, (1, 1), "modes/tile.exr", camera=CAMERA,
+                                 resolution=[8, 8])
+        with BakeClient(bake_server.address, token="", retries=0) as client:
+            client.bake("shot.usda", 1, "modes/cloud", spacing=0.4, seed=1, camera=CAMERA)
+    root = world["root"]
+    for f in (root / "modes" / "tile.exr", root / "modes" / "tile.stats.json", root / "modes" / "cloud" / "manifest.json"):
+        assert stat.S_IMODE(f.stat().st_mode) == 0o664, f
+    for d in (root / "modes", root / "modes" / "cloud"):
+        assert stat.S_IMODE(d.stat().st_mode) == 0o775, d
