@@ -274,9 +274,9 @@ def _w_opencue(path: Path, ctx) -> None:
 
 
 def _w_task_record(path: Path, ctx) -> None:
-    from pointsss.farm.task import _done
+    from pointsss.resume import record_done
 
-    _done(path, "f" * 64, [path.parent / "x.exr"])
+    record_done(path, "f" * 64, [path.parent / "x.exr"])
 
 
 def _w_sidecar(path: Path, ctx) -> None:

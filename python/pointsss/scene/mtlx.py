@@ -49,14 +49,21 @@ def _mx():
     return mx
 
 
-@functools.lru_cache(maxsize=1)
+_LIBRARY: list[Any] = []  # the one standard library document, kept alive for the process
+_LIBRARY_LOCK = threading.RLock()  # MaterialX documents are not safe to read from several threads at once
+
+
 def standard_library():
-    """MaterialX's data libraries (stdlib, pbrlib, bxdf, ...) as shipped in the package."""
-    mx = _mx()
-    lib = mx.createDocument()
-    package = os.path.dirname(os.path.abspath(mx.__file__))
-    mx.loadLibraries(mx.getDefaultDataLibraryFolders(), mx.FileSearchPath(package), lib)
-    return lib
+    """MaterialX's data libraries (stdlib, pbrlib, bxdf, ...) as shipped in the package,
+    loaded once per process (under a lock: services read materials from several threads)."""
+    with _LIBRARY_LOCK:
+        if not _LIBRARY:
+            mx = _mx()
+            lib = mx.createDocument()
+            package = os.path.dirname(os.path.abspath(mx.__file__))
+            mx.loadLibraries(mx.getDefaultDataLibraryFolders(), mx.FileSearchPath(package), lib)
+            _LIBRARY.append(lib)
+        return _LIBRARY[0]
 
 
 @functools.lru_cache(maxsize=None)
@@ -64,14 +71,16 @@ def nodedef_defaults(nodedef: str) -> dict[str, Any]:
     """Input name -> default value (float, or a tuple for vectors and colours)
     of the MaterialX node definition ``nodedef`` (e.g.
     ``ND_standard_surface_surfaceshader``), inherited inputs included."""
-    nd = standard_library().getNodeDef(nodedef)
-    if nd is None:
-        raise KeyError(f"MaterialX's standard library has no node definition {nodedef!r}")
-    out: dict[str, Any] = {}
-    for inp in nd.getActiveInputs():
-        v = inp.getValue()
-        if v is not None:
-            out[inp.getName()] = _python_value(v)
+    lib = standard_library()  # held while its elements are read: an element does not keep its document
+    with _LIBRARY_LOCK:
+        nd = lib.getNodeDef(nodedef)
+        if nd is None:
+            raise KeyError(f"MaterialX's standard library has no node definition {nodedef!r}")
+        out: dict[str, Any] = {}
+        for inp in nd.getActiveInputs():
+            v = inp.getValue()
+            if v is not None:
+                out[inp.getName()] = _python_value(v)
     return out
 
 
