@@ -391,7 +391,8 @@ def add_camera(stage: Usd.Stage, path: str = "/World/Camera", *, position: Vec3 
 def make_plane_stage(path: str | os.PathLike, *, size: float = 10.0, resolution: int = 1,
                      meters_per_unit: float = 1.0, form: str = "standard_surface",
                      light_intensity: float | None = 1.0, light_direction: Vec3 = (0.0, 0.0, -1.0),
-                     camera: bool = True, material_kwargs: dict | None = None) -> str:
+                     camera: bool = True, material_kwargs: dict | None = None,
+                     light_color: Vec3 = (1.0, 1.0, 1.0)) -> str:
     """Save a stage with an SSS plane /World/Plane (z = 0, facing +Z), a
     distant light /World/Sun (None: no light) and a camera /World/Camera at
     z = 10 looking down. Returns the path as a string."""
@@ -399,7 +400,8 @@ def make_plane_stage(path: str | os.PathLike, *, size: float = 10.0, resolution:
     mat = add_sss_material(stage, "/World/Looks/SSS", form, **(material_kwargs or {}))
     add_plane(stage, "/World/Plane", size, resolution, material=mat)
     if light_intensity is not None:
-        add_distant_light(stage, "/World/Sun", direction=light_direction, intensity=light_intensity)
+        add_distant_light(stage, "/World/Sun", direction=light_direction, intensity=light_intensity,
+                          color=light_color)
     if camera:
         add_camera(stage, "/World/Camera")
     stage.GetRootLayer().Save()
@@ -410,14 +412,15 @@ def make_sphere_stage(path: str | os.PathLike, *, radius: float = 1.0, center: V
                       n_lat: int = 24, n_lon: int = 48, meters_per_unit: float = 1.0,
                       form: str = "standard_surface", light_intensity: float | None = 1.0,
                       light_direction: Vec3 = (-1.0, 0.0, 0.0), camera: bool = True,
-                      material_kwargs: dict | None = None) -> str:
+                      material_kwargs: dict | None = None, light_color: Vec3 = (1.0, 1.0, 1.0)) -> str:
     """Save a stage with an SSS UV sphere /World/Sphere lit from one side by
     /World/Sun (travelling along ``light_direction``) and a camera at z = 10."""
     stage = make_stage(path, meters_per_unit=meters_per_unit)
     mat = add_sss_material(stage, "/World/Looks/SSS", form, **(material_kwargs or {}))
     add_sphere(stage, "/World/Sphere", radius, center, n_lat=n_lat, n_lon=n_lon, material=mat)
     if light_intensity is not None:
-        add_distant_light(stage, "/World/Sun", direction=light_direction, intensity=light_intensity)
+        add_distant_light(stage, "/World/Sun", direction=light_direction, intensity=light_intensity,
+                          color=light_color)
     if camera:
         add_camera(stage, "/World/Camera", position=(center[0], center[1], center[2] + 10.0))
     stage.GetRootLayer().Save()

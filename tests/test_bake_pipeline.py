@@ -28,7 +28,7 @@ def mesh_area(stage_path: str, prim: str) -> float:
 
 def test_plane_bake_counts_areas_and_closed_form_irradiance(tmp_path):
     stage = make_plane_stage(tmp_path / "plane.usda", size=10.0, camera=False, light_intensity=2.0,
-                             material_kwargs={"ior": 1.33})
+                             material_kwargs={"ior": 1.33}, light_color=(1.0, 0.5, 0.25))
     res = pointsss.bake(stage, 1001, tmp_path / "cloud", spacing=0.2, codec="lossless")
     cloud = open_cloud(res.path).load()
     # 100 square units at spacing 0.2: 2500 samples, and the areas tile the plane
@@ -36,9 +36,9 @@ def test_plane_bake_counts_areas_and_closed_form_irradiance(tmp_path):
     assert abs(float(cloud.areas.astype(np.float64).sum()) - 100.0) < 1e-3
     assert np.all(np.abs(cloud.positions[:, 2]) < 1e-9)
     assert np.allclose(cloud.normals, [0, 0, 1], atol=1e-6)
-    # a distant light straight down: E = illuminance * cos(0) * F_t(eta, 1)
-    expect = 2.0 * float(fresnel_transmittance(1.33, 1.0))
-    np.testing.assert_allclose(cloud.irradiance, expect, rtol=1e-6)
+    # a distant light straight down: E = illuminance * colour * cos(0) * F_t(eta, 1), per channel
+    expect = 2.0 * np.array([1.0, 0.5, 0.25]) * float(fresnel_transmittance(1.33, 1.0))
+    np.testing.assert_allclose(cloud.irradiance, np.broadcast_to(expect, cloud.irradiance.shape), rtol=1e-6)
     m = res.manifest
     assert m["frame"] == 1001 and m["time_code"] == 1001
     assert m["groups"][0]["prims"] == ["/World/Plane"] and m["groups"][0]["count"] == cloud.n_points
@@ -59,7 +59,7 @@ def test_plane_bake_counts_areas_and_closed_form_irradiance(tmp_path):
 
 
 def test_sphere_bake_matches_the_lit_hemisphere(tmp_path):
-    stage = make_sphere_stage(tmp_path / "sphere.usda", radius=1.0, camera=False)
+    stage = make_sphere_stage(tmp_path / "sphere.usda", radius=1.0, camera=False, light_color=(1.0, 0.5, 0.25))
     res = pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.05)
     cloud = open_cloud(res.path).load()
     area = mesh_area(stage, "/World/Sphere")
@@ -70,7 +70,8 @@ def test_sphere_bake_matches_the_lit_hemisphere(tmp_path):
     cos = cloud.normals[:, 0].astype(np.float64)
     lit = cos > 0.2
     expect = cos[lit] * np.asarray(fresnel_transmittance(eta, cos[lit]))
-    np.testing.assert_allclose(cloud.irradiance[lit, 1], expect, rtol=1e-3)
+    for c, colour in enumerate((1.0, 0.5, 0.25)):
+        np.testing.assert_allclose(cloud.irradiance[lit, c], colour * expect, rtol=1e-3)
     assert np.all(cloud.irradiance[cos < -0.05] == 0)
 
 

@@ -15,6 +15,7 @@ from pointsss.evaluate.tile import evaluate_tile
 from scenes import add_camera, add_distant_light, add_plane, add_sss_material, make_stage
 
 ILLUMINANCE = 2.0
+LIGHT_COLOUR = (1.0, 0.5, 0.25)  # a channel swap anywhere shows
 RES = (24, 16)
 SHADING = dict(disk_scale=3.0, k=16, spp=4)
 
@@ -27,7 +28,7 @@ def uniform_plane_stage(path):
     mat = add_sss_material(stage, "/World/Looks/SSS", "standard_surface", color=(0.8, 0.5, 0.3),
                            radius=(1.0, 0.5, 0.25), scale=0.1)
     add_plane(stage, "/World/Plane", 16.0, 1, material=mat)
-    add_distant_light(stage, "/World/Sun", direction=(0.0, 0.0, -1.0), intensity=ILLUMINANCE)
+    add_distant_light(stage, "/World/Sun", direction=(0.0, 0.0, -1.0), intensity=ILLUMINANCE, color=LIGHT_COLOUR)
     add_camera(stage, "/World/Camera", position=(0.0, 0.0, 10.0))
     stage.GetRootLayer().Save()
     return str(path)
@@ -57,19 +58,20 @@ def test_uniform_plane_matches_the_closed_form_through_camera_rays_and_fresnel(r
     mat = load_scene(stage, 1.0).sss_meshes[0].material
     prof = mat.make_profile()
     eta = mat.eta
-    # E = illuminance · cos θi · F_t(η, cos θi); M = E · ∫Rd; L = F_t(η, ω_o)/π · M
-    e = ILLUMINANCE * fresnel_transmittance(eta, 1.0)
+    # E = illuminance · colour · cos θi · F_t(η, cos θi), per channel; M = E · ∫Rd; L = F_t(η, ω_o)/π · M
+    e = ILLUMINANCE * np.asarray(LIGHT_COLOUR) * fresnel_transmittance(eta, 1.0)
     cam = resolve_camera(stage, 1.0, "/World/Camera", RES)
     _, dirs, pixel, weights = cam.generate_rays(None, SHADING["spp"])
     # the box filter of F_t(η, ω_o) over each pixel's camera rays
     ft = np.bincount(pixel, weights=weights * fresnel_transmittance(eta, -dirs[:, 2]))
-    want = (ft / np.pi)[:, None] * e * prof.total_reflectance()[None, :]
+    want = (ft / np.pi)[:, None] * e[None, :] * prof.total_reflectance()[None, :]
     got = np.stack([img.channels[c] for c in "RGB"], -1).reshape(-1, 3)
     rel = got / want - 1.0
     # measured: every pixel within 0.25 / 0.2 / 0.72 % (R / G / B); mean -0.14 / -0.04 / 0.21 %
     assert np.abs(rel).max() < 0.01, np.abs(rel).max(axis=0)
     assert np.all(np.abs(rel.mean(axis=0)) < 0.005), rel.mean(axis=0)
-    np.testing.assert_allclose(img.channels["sss_irradiance.G"], e, rtol=1e-5)
+    for c, name in enumerate("RGB"):
+        np.testing.assert_allclose(img.channels[f"sss_irradiance.{name}"], e[c], rtol=1e-5)
     assert np.all(img.channels["A"] == 1.0)
 
 
