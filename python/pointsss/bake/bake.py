@@ -220,7 +220,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
          camera: str | None = None, resolution: Any = None, variants: dict[str, str] | None = None,
          subdiv_level: int | None = None, purposes: Any = None, codec: str = "quantized",
          light_samples: int = DEFAULT_LIGHT_SAMPLES, chunk_size: int = 4096, leaf_size: int = 16,
-         cull: bool = True, strict_geometry: bool = False, camera_cap: bool = True,
+         cull: bool = True, strict_geometry: bool = False, camera_cap: bool = True, keep_scene: bool = True,
          progress: Progress | None = None) -> BakeResult:
     """Bake frame ``frame`` of the stage ``stage_path`` into the cloud store ``out``.
 
@@ -233,12 +233,16 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     points, indices outside the points, bad vertex counts) are a warning naming the mesh,
     the count and the reason, or an error with ``strict_geometry``; when every SSS mesh
     was dropped whole the error lists them. ``camera_cap=False`` samples every group at its
-    material's density even where the camera cannot resolve it. Returns a BakeResult.
+    material's density even where the camera cannot resolve it. With ``keep_scene`` (the
+    default) the meshes read (SSS meshes and occluders, refined and triangulated) are written
+    into the store (pointsss.cloud.scene_cache), so that the frame's tiles need not read the
+    stage's geometry again. Returns a BakeResult.
     """
     from .. import __version__
     from ..atomic import check_output
     from ..cloud import PointCloud
     from ..cloud.manifest import new_manifest, stage_hash, stage_layers
+    from ..cloud.scene_cache import scene_key, write_scene
     from ..cloud.store import CODECS, write_cloud
     from ..lighting import LightRig, RayScene
     from ..outputs import CLOUD, check_cloud_path, stage_files
@@ -407,7 +411,8 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
         manifest_groups.append(entry)
 
     layers = stage_layers(stage)
-    man = new_manifest(stage_path=stage_text, stage_hash=stage_hash(stage),
+    digest = stage_hash(stage)
+    man = new_manifest(stage_path=stage_text, stage_hash=digest,
                        frame=frame, time_code=time_code, meters_per_unit=scene.meters_per_unit,
                        groups=manifest_groups, settings={**settings, "camera": settings.get("camera")},
                        timings={k: v["wall_s"] for k, v in rec.timer.phases.items()},
@@ -423,19 +428,31 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     rec.outputs = [str(out), str(out / "pointsss.usda")]
     written: dict[str, Any] = {}
     w0, c0 = time.perf_counter(), time.process_time()
+    key = scene_key(stage_hash=digest, frame=frame, time_code=time_code, settings=settings["scene"],
+                    variants=settings["variants"])
+
+    def keep(write_array: Any) -> dict[str, Any]:
+        # the meshes the frame's tiles shade and trace, so that they need not read the stage again
+        with rec.phase("scene_write"):
+            return {"scene": write_scene(write_array, scene.meshes, key)}
 
     def finalize(tmp: Path, manifest: dict[str, Any]) -> None:
         # the sidecar and the stats go in before the store is renamed into place, so that a
         # bake killed at any point leaves all of CLOUD or none of it
         write_sidecar(tmp, manifest)
-        rec.timer.add("store_write", time.perf_counter() - w0, time.process_time() - c0)
+        scene_write = rec.timer.phases.get("scene_write", {"wall_s": 0.0, "cpu_s": 0.0})
+        rec.timer.add("store_write", time.perf_counter() - w0 - scene_write["wall_s"],
+                      time.process_time() - c0 - scene_write["cpu_s"])
         rec.disk["bytes_on_disk"] = int(manifest["store"]["bytes_on_disk"])
         rec.disk["chunks_total"] = int(manifest["counts"]["chunks"])
+        if "scene" in manifest:
+            rec.disk["scene_bytes"] = sum(int(manifest["store"]["arrays"][a]["bytes"])
+                                          for a in manifest["scene"]["arrays"])
         rec.settings.update({"manifest_id": manifest["id"], "warnings": warnings,
                              "wall_s_total": time.perf_counter() - t0})
         written["stats"] = rec.write(tmp / STATS_NAME)
 
-    manifest = write_cloud(out, cloud, man, codec=codec, finalize=finalize)
+    manifest = write_cloud(out, cloud, man, codec=codec, extra=keep if keep_scene else None, finalize=finalize)
     report("store_write", 1.0, f"{manifest['store']['bytes_on_disk']} bytes")
     stats = written["stats"]
     return BakeResult(path=out, manifest=manifest, stats=stats, warnings=warnings)

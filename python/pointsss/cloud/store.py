@@ -7,6 +7,7 @@ Layout of ``CLOUD/`` (see docs/architecture.md, "Tree arrays" and "Cloud store")
     position normal area irradiance group                 one row per point
     node_lo node_hi node_centroid node_area node_irradiance node_group   one row per node
     top_*  origin  meta  chunk_box  chunk_bounds          small, one chunk each
+    scene/points scene/triangles scene/normals scene/records   the baked scene (pointsss.cloud.scene_cache)
 
 Per-point arrays use the cloud's chunks (``chunk_size`` points) as Zarr inner
 chunks and per-node arrays the chunks' node blocks (``nodes_per_chunk`` rows),
@@ -73,6 +74,8 @@ Q16 = 65535
 # largest step in ln for log_uint16: relative error ≤ LOG_STEP_MAX / 2
 LOG_STEP_MAX = 1e-3
 EMPTY_GROUP = -2
+# the small arrays of every store (one chunk each, read whole at open)
+SMALL_ARRAYS = ("origin", "meta", "chunk_box", "chunk_bounds")
 
 
 # --------------------------------------------------------------------------- encodings
@@ -317,12 +320,18 @@ def _write_shards(array_dir: Path, q: np.ndarray, rows_per_chunk: int, chunks_pe
 def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, Any], *,
                 codec: str = "quantized", compressor: str = "zstd",
                 chunks_per_shard: int = DEFAULT_CHUNKS_PER_SHARD,
-                finalize: Any = None) -> dict[str, Any]:
+                extra: Any = None, finalize: Any = None) -> dict[str, Any]:
     """Write ``cloud`` (a PointCloud, or its ``to_arrays()`` dict) to the store ``path``.
 
     ``finalize(tmp_dir, manifest)``, when given, runs after the manifest is written and
     before the store is moved into place, to add files (the bake's sidecar and stats) that
     must appear together with it.
+
+    ``extra(write_array)``, when given, runs after the tree arrays are written and before
+    the files are listed: ``write_array(name, array, rows_per_chunk)`` adds a raw array
+    (sharded, compressed and checksummed like the tree arrays, its files in
+    ``store.files``; read back with ``CloudStore.read_extra``), and the dict ``extra``
+    returns is merged into the manifest (the bake's ``scene`` section).
 
     ``manifest`` is a manifest without its store section (see
     ``pointsss.cloud.manifest.new_manifest``); counts, origin, store and id are
@@ -385,16 +394,22 @@ def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, An
                 _write_shards(tmp / name, q, rows_per_chunk, chunks_per_shard, compressor)
             store_info["arrays"][name] = {"encoding": enc, "dtype": str(q.dtype), "shape": list(q.shape),
                                           "bytes": 0, "params": params}
+        sections: dict[str, Any] = {}
+        if extra is not None:
+            def write_array(name: str, a: np.ndarray, rows_per_chunk: int) -> None:
+                _write_extra_array(root, tmp, store_info, name, a, rows_per_chunk, chunks_per_shard, compressor)
+
+            sections = dict(extra(write_array) or {})
         for f in sorted(p for p in tmp.rglob("*") if p.is_file()):
             rel = f.relative_to(tmp).as_posix()
             size = f.stat().st_size
             store_info["files"][rel] = {"bytes": size, "crc32c": _crc32c_file(f)}
-            top = rel.split("/", 1)[0]
-            if top in store_info["arrays"]:
-                store_info["arrays"][top]["bytes"] += size
+            owner = _array_of(rel, store_info["arrays"])
+            if owner is not None:
+                store_info["arrays"][owner]["bytes"] += size
         store_info["bytes_on_disk"] = sum(v["bytes"] for v in store_info["files"].values())
 
-        rec = dict(manifest)
+        rec = {**dict(manifest), **sections}
         rec["counts"] = {**dict(rec.get("counts") or {}), "points": n, "chunks": n_chunks, "chunk_size": s,
                          "leaf_size": leaf, "nodes_per_chunk": k}
         rec["origin"] = origin.tolist()
@@ -407,6 +422,34 @@ def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, An
         if finalize is not None:
             finalize(tmp, rec)
     return rec
+
+
+def _array_of(rel: str, arrays: dict[str, Any]) -> str | None:
+    """The array whose folder holds the store file ``rel`` (the longest name that is a prefix), or None."""
+    best = None
+    for name in arrays:
+        if rel.startswith(name + "/") and (best is None or len(name) > len(best)):
+            best = name
+    return best
+
+
+def _write_extra_array(root: Any, tmp: Path, store_info: dict[str, Any], name: str, a: np.ndarray,
+                       rows_per_chunk: int, chunks_per_shard: int, compressor: str) -> None:
+    """One raw array beside the tree arrays (``name`` may hold a group, e.g. ``scene/points``)."""
+    if name in store_info["arrays"] or name in LAYOUT:
+        raise InputError(f"cloud array {name} is written twice")
+    if rows_per_chunk < 1:
+        raise InputError(f"rows per chunk must be ≥ 1, got {rows_per_chunk}")
+    a = np.ascontiguousarray(a)
+    inner = (rows_per_chunk, *a.shape[1:])
+    shard = (rows_per_chunk * chunks_per_shard, *a.shape[1:])
+    root.create_array(name, shape=a.shape, dtype=a.dtype, chunks=inner, shards=shard,
+                      compressors=_compressors(compressor), config={"write_empty_chunks": True},
+                      attributes={"encoding": "raw", "params": {"rows_per_chunk": int(rows_per_chunk)}}, fill_value=0)
+    if a.shape[0]:
+        _write_shards(tmp / name, a, rows_per_chunk, chunks_per_shard, compressor)
+    store_info["arrays"][name] = {"encoding": "raw", "dtype": str(a.dtype), "shape": list(a.shape), "bytes": 0,
+                                  "params": {"rows_per_chunk": int(rows_per_chunk)}}
 
 
 # --------------------------------------------------------------------------- read
@@ -475,6 +518,13 @@ class CloudStore:
         if tuple(arr.shape) != expect_shape or str(arr.dtype) != spec["dtype"]:
             raise CloudError(f"cloud array {name} is {tuple(arr.shape)} {arr.dtype}, the manifest says "
                              f"{expect_shape} {spec['dtype']}: {self._rerun}")
+        if name in SMALL_ARRAYS:
+            pass
+        elif name not in LAYOUT:
+            rows_per_chunk = (spec.get("params") or {}).get("rows_per_chunk")
+            if spec["encoding"] != "raw" or not isinstance(rows_per_chunk, int) or rows_per_chunk < 1:
+                raise CloudError(f"cloud array {name} claims encoding {spec['encoding']} and params "
+                                 f"{spec.get('params')}, which pointsss never writes: {self._rerun}")
         if name in LAYOUT:
             dtype, tail = LAYOUT[name]
             enc = spec["encoding"]
@@ -685,6 +735,21 @@ class CloudStore:
 
     # -- public
     @property
+    def rerun(self) -> str:
+        """What to do about a damaged store, for messages: re-run the bake for its frame."""
+        return self._rerun
+
+    def read_extra(self, name: str) -> np.ndarray:
+        """The whole of an array written beside the tree (``write_cloud(extra=...)``), every inner chunk
+        checked against its CRC32C; CloudError naming the array and the chunk when one is damaged."""
+        spec = self._info["arrays"].get(name)
+        if spec is None or name in LAYOUT or name in SMALL_ARRAYS:
+            raise CloudError(f"cloud store {self.path} holds no array {name}: {self._rerun}")
+        rows = int(spec["params"]["rows_per_chunk"])
+        n_inner = -(-int(spec["shape"][0]) // rows) if spec["shape"] else 0
+        return self._read_rows(name, np.arange(n_inner, dtype=np.int64), rows)
+
+    @property
     def chunk_bounds(self) -> np.ndarray:
         """(n_chunks, 2, 3) float64 world bounds (lo, hi) of each chunk."""
         return self._small["chunk_bounds"]
@@ -749,6 +814,12 @@ class CloudStore:
                     self._read_rows(name, np.arange(self.n_chunks, dtype=np.int64), rows)
                 except CloudError as err:
                     problems.append(str(err))
+            for name in self._info["arrays"]:
+                if name not in LAYOUT and name not in SMALL_ARRAYS:
+                    try:
+                        self.read_extra(name)
+                    except CloudError as err:
+                        problems.append(str(err))
         finally:
             self._counter[0] = saved
         return problems

@@ -43,6 +43,8 @@ KNN_REACH_FACTOR = 2.0
 MAX_SPP = int(LIMITS["spp"].hi)
 
 Progress = Callable[[str, int, int], None]
+#: where a tile's meshes come from: the cloud's scene when it holds the one baked (else the stage), or the stage
+SCENE_FROM = ("auto", "stage")
 
 
 class SceneCache:
@@ -199,7 +201,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                   time_knn: bool = True, edge_samples: int = DEFAULT_EDGE_SAMPLES,
                   edge_threshold: float = DEFAULT_EDGE_THRESHOLD,
                   edge_light_samples: int = DEFAULT_EDGE_LIGHT_SAMPLES, edge_method: str = DEFAULT_EDGE_METHOD,
-                  stats_out: str | os.PathLike[str] | None = None,
+                  scene_from: str = "auto", stats_out: str | os.PathLike[str] | None = None,
                   progress: Progress | None = None) -> dict[str, Any]:
     """Render the SSS radiance of tile ``tile_index`` of ``tiles`` = (columns,
     rows) into the EXR ``out``, with its Stats.1 record beside it
@@ -213,6 +215,13 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     call's wall and CPU time are split between the ``knn`` and ``traversal``
     phases in that proportion; with ``time_knn=False`` ``traversal`` includes
     the k-NN search and there is no ``knn`` phase.
+
+    The meshes come from the cloud when it holds the scene the bake read for
+    this stage hash, frame and scene settings (pointsss.cloud.scene_cache),
+    else from reading the stage as the bake did; ``scene_from="stage"``
+    always reads the stage. The record's ``settings.scene_from`` says which
+    ("cloud" or "stage", with ``scene_from_reason`` for the stage); the
+    pixels are the same either way.
     """
     from .. import __version__
     from ..cloud.store import open_cloud
@@ -234,6 +243,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     ikw = _integrator_kwargs(disk, numbers["k"], numbers["disk_scale"], numbers["max_solid_angle"])
     if edge_method not in EDGE_METHODS:
         raise InputError(f"edge method {edge_method!r} is not one of {', '.join(EDGE_METHODS)}")
+    if scene_from not in SCENE_FROM:
+        raise InputError(f"scene_from {scene_from!r} is not one of {', '.join(SCENE_FROM)}")
     report = progress or (lambda phase, done, total: None)
 
     cloud_path = Path(cloud_path)
@@ -284,18 +295,33 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     from ..integrator import DEFAULT_DISK_SCALE
     from ..lighting import LightRig, RayScene
 
+    from ..cloud.scene_cache import read_scene, scene_key, scene_mismatch
+
+    key = scene_key(stage_hash=digest, frame=frame, time_code=time_code, settings=baked.get("scene") or {},
+                    variants=variants)
+    why_stage = "asked for (scene_from='stage')" if scene_from == "stage" else \
+        scene_mismatch(manifest.get("scene"), key)
+    source = "stage" if why_stage else "cloud"
+
     def build() -> tuple:
         with rec.phase("scene"):
-            scene = load_scene(stage, time_code, **scene_kw)
+            meshes = load_scene(stage, time_code, **scene_kw).meshes if why_stage else read_scene(store)
             rig = LightRig.from_stage(stage, time_code)
         # Embree's scene and its BVH (built now rather than by the first camera ray)
         with rec.phase("ray_scene"):
-            ray_scene = RayScene(scene.meshes)
+            ray_scene = RayScene(meshes)
             ray_scene.commit()
-        return scene, rig, ray_scene
+        return meshes, rig, ray_scene
 
-    scene, rig, ray_scene = SCENE_CACHE.get((digest, time_code, repr(sorted(scene_kw.items())), repr(variants)), build)
-    meshes = list(scene.meshes)
+    cache_key = (digest, time_code, repr(sorted(scene_kw.items())), repr(variants), source,
+                 manifest["id"] if source == "cloud" else None)
+    meshes, rig, ray_scene = SCENE_CACHE.get(cache_key, build)
+    meshes = list(meshes)
+    rec.settings["scene_from"] = source
+    if why_stage:
+        rec.settings["scene_from_reason"] = why_stage
+    rec.count("scene_meshes", len(meshes))
+    rec.count("scene_triangles", int(ray_scene.n_triangles))
     report("camera_rays", 0, 1)
     with rec.phase("camera_rays"):
         origins, dirs, pixel, weights = cam.generate_rays(window, spp)
@@ -548,7 +574,8 @@ def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarra
 
 
 def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in settings.items() if k != "tile"}
+    # where the meshes came from does not change a pixel: a tile's bytes do not depend on it either
+    return {k: v for k, v in settings.items() if k not in ("tile", "scene_from", "scene_from_reason")}
 
 
 def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray, nrm: np.ndarray,

@@ -1,0 +1,173 @@
+"""The scene a cloud was baked against, kept in its store for the tiles of the frame.
+
+The bake has already read the stage, refined its subdivision meshes and
+triangulated every mesh (SSS meshes and occluders) when it writes the cloud, so
+it writes those meshes into the store too; a tile then builds its meshes from
+the store instead of reading, refining and triangulating the stage again.
+
+Layout, inside ``CLOUD/`` (sharded, Blosc-compressed, CRC32C per inner chunk and
+per shard index, every file listed with its bytes and CRC32C in the manifest's
+``store.files``, like the tree arrays)::
+
+    scene/points      (V, 3) float64  every mesh's world points, mesh after mesh
+    scene/triangles   (T, 3) int32    every mesh's triangles, indices into its own points
+    scene/normals     (N, 3, 3) float32  per-corner world normals of the meshes that have them
+    scene/records     (B,) uint8      zlib-compressed JSON: per mesh its prim path, group,
+                                      purpose, material (an index into a table of material
+                                      records), vertex and triangle counts, dtypes and info
+
+The manifest's ``scene`` section says for which stage hash, frame, time code,
+scene settings (``settings.scene``) and variants the meshes were read, and how
+many there are. The arrays hold the meshes as the reader keeps them, so a tile
+built from them traces the same rays and shades the same pixels, bit for bit,
+as one that reads the stage.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import zlib
+from typing import Any, Callable
+
+import numpy as np
+
+from ..errors import CloudError
+
+SCENE_VERSION = 1
+#: rows per inner chunk of the scene arrays (64 Ki points or triangles, 1.5-2.3 MB raw)
+ROWS_PER_CHUNK = 1 << 16
+POINTS, TRIANGLES, NORMALS, RECORDS = "scene/points", "scene/triangles", "scene/normals", "scene/records"
+ARRAYS = (POINTS, TRIANGLES, NORMALS, RECORDS)
+# the dtypes the scene reader keeps (pointsss.scene.mesh.MeshInstance); a mesh given others is stored
+# in these and its own recorded, so that it comes back as it went in
+DTYPES = {POINTS: np.dtype("float64"), TRIANGLES: np.dtype("int32"), NORMALS: np.dtype("float32")}
+
+WriteArray = Callable[[str, np.ndarray, int], None]
+
+
+def scene_key(*, stage_hash: str | None, frame: float, time_code: float, settings: dict[str, Any],
+              variants: dict[str, str] | None) -> dict[str, Any]:
+    """What the meshes depend on: the stage's content, the time code read, the reader's settings, variants."""
+    return {"stage_hash": stage_hash, "frame": float(frame), "time_code": float(time_code),
+            "settings": json.loads(json.dumps(settings)), "variants": dict(variants or {})}
+
+
+def _jsonable(o: Any) -> Any:
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if isinstance(o, (set, frozenset, tuple)):
+        return list(o)
+    return str(o)
+
+
+def _records(meshes: list[Any]) -> bytes:
+    """The per-mesh records and the material table, as zlib-compressed canonical JSON."""
+    materials: list[dict[str, Any]] = []
+    index: dict[str, int] = {}
+    out = []
+    for m in meshes:
+        mat = None
+        if m.material is not None:
+            d = m.material.to_dict()
+            text = json.dumps(d, sort_keys=True, default=_jsonable)
+            if text not in index:
+                index[text] = len(materials)
+                materials.append(d)
+            mat = index[text]
+        normals = m.normals is not None
+        out.append({"prim": str(m.prim_path), "group": str(m.group), "purpose": str(m.purpose), "material": mat,
+                    "vertices": int(len(m.points)), "triangles": int(len(m.triangles)), "normals": normals,
+                    "dtypes": [str(np.asarray(m.points).dtype), str(np.asarray(m.triangles).dtype),
+                               str(np.asarray(m.normals).dtype) if normals else None],
+                    "info": m.info})
+    body = {"version": SCENE_VERSION, "materials": materials, "meshes": out}
+    return zlib.compress(json.dumps(body, sort_keys=True, separators=(",", ":"), default=_jsonable).encode(), 6)
+
+
+def _concat(parts: list[np.ndarray], dtype: np.dtype, tail: tuple[int, ...]) -> np.ndarray:
+    if not parts:
+        return np.zeros((0, *tail), dtype)
+    return np.concatenate([np.asarray(p).reshape(-1, *tail).astype(dtype, copy=False) for p in parts])
+
+
+def write_scene(write_array: WriteArray, meshes: list[Any], key: dict[str, Any]) -> dict[str, Any]:
+    """Write ``meshes`` (MeshInstance, in scene order) through ``write_array(name, array, rows_per_chunk)``;
+    returns the manifest's ``scene`` section (``key`` plus what was written)."""
+    meshes = list(meshes)
+    points = _concat([m.points for m in meshes], DTYPES[POINTS], (3,))
+    triangles = _concat([m.triangles for m in meshes], DTYPES[TRIANGLES], (3,))
+    normals = _concat([m.normals for m in meshes if m.normals is not None], DTYPES[NORMALS], (3, 3))
+    records = np.frombuffer(_records(meshes), np.uint8)
+    for name, a in ((POINTS, points), (TRIANGLES, triangles), (NORMALS, normals), (RECORDS, records)):
+        write_array(name, a, ROWS_PER_CHUNK)
+    return {**key, "version": SCENE_VERSION, "arrays": list(ARRAYS), "meshes": len(meshes),
+            "sss_meshes": sum(1 for m in meshes if m.material is not None),
+            "vertices": int(len(points)), "triangles": int(len(triangles))}
+
+
+def scene_mismatch(section: dict[str, Any] | None, key: dict[str, Any]) -> str | None:
+    """Why the cloud's scene cannot stand in for reading the stage with ``key`` (None: it can)."""
+    if not section:
+        return "the cloud holds no scene (baked before the scene was kept in the store)"
+    if int(section.get("version", 0)) != SCENE_VERSION:
+        return f"the cloud's scene is version {section.get('version')}, this pointsss reads {SCENE_VERSION}"
+    if section.get("stage_hash") != key["stage_hash"]:
+        return "the cloud's scene was read from another version of the stage"
+    for name in ("frame", "time_code"):
+        if not math.isclose(float(section.get(name, math.nan)), float(key[name]), rel_tol=0.0, abs_tol=1e-9):
+            return f"the cloud's scene was read at {name.replace('_', ' ')} {section.get(name)}, not {key[name]}"
+    if section.get("settings") != key["settings"]:
+        return "the cloud's scene was read with other scene settings"
+    if dict(section.get("variants") or {}) != key["variants"]:
+        return "the cloud's scene was read with other variant selections"
+    return None
+
+
+def read_scene(store: Any) -> list[Any]:
+    """The meshes of the store's scene (MeshInstance, in scene order), every chunk checked by its CRC32C."""
+    from ..scene.materials import SSSMaterial
+    from ..scene.mesh import MeshInstance
+
+    section = store.manifest.get("scene") or {}
+    where = f"cloud store {store.path}"
+    try:
+        body = json.loads(zlib.decompress(store.read_extra(RECORDS).tobytes()))
+        materials = [SSSMaterial.from_dict(d) for d in body["materials"]]
+        records = body["meshes"]
+    except CloudError:
+        raise
+    except Exception as err:  # noqa: BLE001 - checksummed but not what the bake writes
+        raise CloudError(f"cloud array {RECORDS} of {where} cannot be decoded ({type(err).__name__}): "
+                         f"{store.rerun}") from err
+    points, triangles, normals = (store.read_extra(name) for name in (POINTS, TRIANGLES, NORMALS))
+    want = {POINTS: sum(int(r["vertices"]) for r in records), TRIANGLES: sum(int(r["triangles"]) for r in records),
+            NORMALS: sum(int(r["triangles"]) for r in records if r["normals"])}
+    for name, a in ((POINTS, points), (TRIANGLES, triangles), (NORMALS, normals)):
+        if len(a) != want[name]:
+            raise CloudError(f"cloud array {name} of {where} holds {len(a)} rows, its mesh records "
+                             f"{want[name]}: {store.rerun}")
+    if len(records) != int(section.get("meshes", -1)):
+        raise CloudError(f"cloud array {RECORDS} of {where} holds {len(records)} meshes, its manifest "
+                         f"{section.get('meshes')}: {store.rerun}")
+    meshes = []
+    v = t = n = 0
+    for r in records:
+        nv, nt = int(r["vertices"]), int(r["triangles"])
+        p_dtype, t_dtype, n_dtype = r["dtypes"]
+        tris = triangles[t:t + nt]
+        if nt and (int(tris.min()) < 0 or int(tris.max()) >= nv):
+            raise CloudError(f"cloud array {TRIANGLES} of {where}: mesh {r['prim']} indexes outside its {nv} "
+                             f"points: {store.rerun}")
+        nrm = None
+        if r["normals"]:
+            nrm = normals[n:n + nt].astype(n_dtype, copy=False)
+            n += nt
+        mat = r["material"]
+        meshes.append(MeshInstance(prim_path=r["prim"], points=points[v:v + nv].astype(p_dtype, copy=False),
+                                   triangles=tris.astype(t_dtype, copy=False), normals=nrm,
+                                   material=None if mat is None else materials[int(mat)], group=r["group"],
+                                   purpose=r["purpose"], info=dict(r["info"] or {})))
+        v += nv
+        t += nt
+    return meshes
