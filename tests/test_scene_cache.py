@@ -69,8 +69,10 @@ def test_bake_keeps_every_mesh_it_read_in_the_store_as_the_reader_made_it(baked)
     assert section["stage_hash"] == man["stage"]["hash"] and section["settings"] == man["settings"]["scene"]
     assert section["triangles"] == sum(len(m.triangles) for m in want) > 12 * 4  # the cubes were refined
     for name in ARRAYS:  # listed with bytes and CRC32C like the tree's files
-        assert any(rel.startswith(name + "/c/") for rel in man["store"]["files"]), name
-        assert man["store"]["arrays"][name]["bytes"] > 0
+        spec = man["store"]["arrays"][name]
+        assert f"{name}/zarr.json" in man["store"]["files"] and spec["encoding"] == "raw"
+        assert any(rel.startswith(name + "/c/") for rel in man["store"]["files"]) == (spec["shape"][0] > 0), name
+    assert man["store"]["arrays"]["scene/normal_fixes"]["shape"] == [0]  # smooth normals: one per point
     got = read_scene(open_cloud(cached.path))
     assert [m.prim_path for m in got] == [m.prim_path for m in want]
     for a, b in zip(got, want, strict=True):
@@ -96,6 +98,28 @@ def test_instanced_meshes_come_back_the_same(tmp_path):
         assert a.points.tobytes() == b.points.tobytes() and a.normals.tobytes() == b.normals.tobytes()
         assert a.triangles.tobytes() == b.triangles.tobytes()
         assert a.info["source_prim"] == b.info["source_prim"]
+
+
+def test_corner_normals_that_differ_at_a_point_come_back_bit_for_bit(tmp_path):
+    """Authored per-face normals give each point of a box three corner normals (and a -0.0)."""
+    from scenes import box_arrays
+
+    stage = make_stage(tmp_path / "faceted.usda")
+    sss = add_sss_material(stage, "/World/Looks/SSS", "standard_surface", scale=0.1)
+    pts, counts, idx = box_arrays(1.0)
+    face_n = [(0.0, 0.0, -1.0), (0.0, 0.0, 1.0), (-0.0, -1.0, 0.0), (0.0, 1.0, -0.0), (-1.0, 0.0, 0.0),
+              (1.0, 0.0, 0.0)]  # -z +z -y +y -x +x
+    from scenes import add_mesh
+
+    add_mesh(stage, "/World/Faceted", pts, counts, idx, normals=face_n, normals_interpolation="uniform",
+             material=sss)
+    add_distant_light(stage, "/World/Sun")
+    stage.GetRootLayer().Save()
+    res = pointsss.bake(str(tmp_path / "faceted.usda"), 1, tmp_path / "cloud", spacing=0.1)
+    assert res.manifest["store"]["arrays"]["scene/normal_fixes"]["shape"][0] > 0
+    want = load_scene(open_stage(str(tmp_path / "faceted.usda")), 1.0).meshes
+    got = read_scene(open_cloud(res.path))
+    assert [m.normals.tobytes() for m in got] == [m.normals.tobytes() for m in want]
 
 
 def test_a_tile_from_the_cloud_scene_is_byte_identical_to_one_from_the_stage(baked, tmp_path):
@@ -144,10 +168,10 @@ def test_a_damaged_scene_array_is_a_cloud_error_naming_it(baked, tmp_path):
     data = bytearray(shard.read_bytes())
     data[len(data) // 3] ^= 0xFF  # same size: only the checksums can tell
     shard.write_bytes(bytes(data))
-    with pytest.raises(CloudError, match=r"scene/normals.*failed its checksum.*re-run the bake"):
+    with pytest.raises(CloudError, match=r"scene/vertex_normals.*failed its checksum.*re-run the bake"):
         _tile(stage, broken, tmp_path / "t.exr")
     problems = open_cloud(broken).check()
-    assert any("scene/normals" in p for p in problems)
+    assert any("scene/vertex_normals" in p for p in problems)
     assert not (tmp_path / "t.exr").exists()
 
 

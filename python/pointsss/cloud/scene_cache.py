@@ -9,12 +9,22 @@ Layout, inside ``CLOUD/`` (sharded, Blosc-compressed, CRC32C per inner chunk and
 per shard index, every file listed with its bytes and CRC32C in the manifest's
 ``store.files``, like the tree arrays)::
 
-    scene/points      (V, 3) float64  every mesh's world points, mesh after mesh
-    scene/triangles   (T, 3) int32    every mesh's triangles, indices into its own points
-    scene/normals     (N, 3, 3) float32  per-corner world normals of the meshes that have them
-    scene/records     (B,) uint8      zlib-compressed JSON: per mesh its prim path, group,
-                                      purpose, material (an index into a table of material
-                                      records), vertex and triangle counts, dtypes and info
+    scene/points          (V, 3) float64  every mesh's world points, mesh after mesh
+    scene/triangles       (T, 3) int32    every mesh's triangles, indices into its own points
+    scene/vertex_normals  (V, 3) float32  a world normal per point: the corner normal of the
+                                          corners at that point
+    scene/normal_fixes    (K,) int64      the corners (of the meshes with normals, in order)
+                                          whose normal is not their point's (a crease, an
+                                          authored faceVarying normal), and
+    scene/normal_fix_values (K, 3) float32  their normals
+    scene/records         (B,) uint8      zlib-compressed JSON: per mesh its prim path, group,
+                                          purpose, material (an index into a table of material
+                                          records), vertex and triangle counts, dtypes and info
+
+Smooth corner normals repeat their point's normal at every corner that meets
+there, so the per-corner normals (36 bytes a triangle) are kept as one normal
+a point (12 bytes, about half a triangle's worth) plus the corners that differ,
+compared bit for bit: the corners come back exactly as they were.
 
 The manifest's ``scene`` section says for which stage hash, frame, time code,
 scene settings (``settings.scene``) and variants the meshes were read, and how
@@ -37,11 +47,22 @@ from ..errors import CloudError
 SCENE_VERSION = 1
 #: rows per inner chunk of the scene arrays (64 Ki points or triangles, 1.5-2.3 MB raw)
 ROWS_PER_CHUNK = 1 << 16
-POINTS, TRIANGLES, NORMALS, RECORDS = "scene/points", "scene/triangles", "scene/normals", "scene/records"
-ARRAYS = (POINTS, TRIANGLES, NORMALS, RECORDS)
+POINTS, TRIANGLES, RECORDS = "scene/points", "scene/triangles", "scene/records"
+NORMALS, FIXES, FIX_VALUES = "scene/vertex_normals", "scene/normal_fixes", "scene/normal_fix_values"
+ARRAYS = (POINTS, TRIANGLES, NORMALS, FIXES, FIX_VALUES, RECORDS)
 # the dtypes the scene reader keeps (pointsss.scene.mesh.MeshInstance); a mesh given others is stored
 # in these and its own recorded, so that it comes back as it went in
 DTYPES = {POINTS: np.dtype("float64"), TRIANGLES: np.dtype("int32"), NORMALS: np.dtype("float32")}
+
+
+def _split_normals(triangles: np.ndarray, normals: np.ndarray, per_point: np.ndarray) -> np.ndarray:
+    """Fill ``per_point`` (the mesh's rows) from its corner normals (T,3,3); returns the corners
+    (into the mesh's T*3) whose normal differs from their point's, bit for bit."""
+    corner = triangles.reshape(-1)
+    values = normals.reshape(-1, 3)
+    per_point[corner] = values
+    return np.flatnonzero((per_point[corner].view(np.uint32) != values.view(np.uint32)).any(axis=1))
+
 
 WriteArray = Callable[[str, np.ndarray, int], None]
 
@@ -85,25 +106,37 @@ def _records(meshes: list[Any]) -> bytes:
     return zlib.compress(json.dumps(body, sort_keys=True, separators=(",", ":"), default=_jsonable).encode(), 6)
 
 
-def _concat(parts: list[np.ndarray], dtype: np.dtype, tail: tuple[int, ...]) -> np.ndarray:
-    if not parts:
-        return np.zeros((0, *tail), dtype)
-    return np.concatenate([np.asarray(p).reshape(-1, *tail).astype(dtype, copy=False) for p in parts])
-
-
 def write_scene(write_array: WriteArray, meshes: list[Any], key: dict[str, Any]) -> dict[str, Any]:
     """Write ``meshes`` (MeshInstance, in scene order) through ``write_array(name, array, rows_per_chunk)``;
     returns the manifest's ``scene`` section (``key`` plus what was written)."""
     meshes = list(meshes)
-    points = _concat([m.points for m in meshes], DTYPES[POINTS], (3,))
-    triangles = _concat([m.triangles for m in meshes], DTYPES[TRIANGLES], (3,))
-    normals = _concat([m.normals for m in meshes if m.normals is not None], DTYPES[NORMALS], (3, 3))
+    n_points = sum(len(m.points) for m in meshes)
+    n_tris = sum(len(m.triangles) for m in meshes)
+    points = np.empty((n_points, 3), DTYPES[POINTS])
+    triangles = np.empty((n_tris, 3), DTYPES[TRIANGLES])
+    per_point = np.zeros((n_points, 3), DTYPES[NORMALS])
+    fixes, values = [np.zeros(0, np.int64)], [np.zeros((0, 3), DTYPES[NORMALS])]
+    v = t = c = 0
+    for m in meshes:  # mesh by mesh: no shot-sized temporaries beyond the arrays written
+        nv, nt = len(m.points), len(m.triangles)
+        points[v:v + nv] = np.asarray(m.points).reshape(-1, 3)
+        tris = np.asarray(m.triangles).reshape(-1, 3).astype(DTYPES[TRIANGLES], copy=False)
+        triangles[t:t + nt] = tris
+        if m.normals is not None:
+            corner_n = np.asarray(m.normals).reshape(-1, 3, 3).astype(DTYPES[NORMALS], copy=False)
+            differ = _split_normals(tris, corner_n, per_point[v:v + nv])
+            fixes.append(differ + c)
+            values.append(corner_n.reshape(-1, 3)[differ])
+            c += 3 * nt
+        v += nv
+        t += nt
     records = np.frombuffer(_records(meshes), np.uint8)
-    for name, a in ((POINTS, points), (TRIANGLES, triangles), (NORMALS, normals), (RECORDS, records)):
+    for name, a in ((POINTS, points), (TRIANGLES, triangles), (NORMALS, per_point), (FIXES, np.concatenate(fixes)),
+                    (FIX_VALUES, np.concatenate(values)), (RECORDS, records)):
         write_array(name, a, ROWS_PER_CHUNK)
     return {**key, "version": SCENE_VERSION, "arrays": list(ARRAYS), "meshes": len(meshes),
             "sss_meshes": sum(1 for m in meshes if m.material is not None),
-            "vertices": int(len(points)), "triangles": int(len(triangles))}
+            "vertices": int(n_points), "triangles": int(n_tris)}
 
 
 def scene_mismatch(section: dict[str, Any] | None, key: dict[str, Any]) -> str | None:
@@ -140,18 +173,23 @@ def read_scene(store: Any) -> list[Any]:
     except Exception as err:  # noqa: BLE001 - checksummed but not what the bake writes
         raise CloudError(f"cloud array {RECORDS} of {where} cannot be decoded ({type(err).__name__}): "
                          f"{store.rerun}") from err
-    points, triangles, normals = (store.read_extra(name) for name in (POINTS, TRIANGLES, NORMALS))
-    want = {POINTS: sum(int(r["vertices"]) for r in records), TRIANGLES: sum(int(r["triangles"]) for r in records),
-            NORMALS: sum(int(r["triangles"]) for r in records if r["normals"])}
-    for name, a in ((POINTS, points), (TRIANGLES, triangles), (NORMALS, normals)):
-        if len(a) != want[name]:
-            raise CloudError(f"cloud array {name} of {where} holds {len(a)} rows, its mesh records "
-                             f"{want[name]}: {store.rerun}")
     if len(records) != int(section.get("meshes", -1)):
         raise CloudError(f"cloud array {RECORDS} of {where} holds {len(records)} meshes, its manifest "
                          f"{section.get('meshes')}: {store.rerun}")
+    points, triangles, per_point, fixes, values = (store.read_extra(name) for name in ARRAYS[:-1])
+    n_points = sum(int(r["vertices"]) for r in records)
+    want = {POINTS: n_points, TRIANGLES: sum(int(r["triangles"]) for r in records), NORMALS: n_points,
+            FIX_VALUES: len(fixes)}
+    for name, a in ((POINTS, points), (TRIANGLES, triangles), (NORMALS, per_point), (FIX_VALUES, values)):
+        if len(a) != want[name]:
+            raise CloudError(f"cloud array {name} of {where} holds {len(a)} rows, its mesh records "
+                             f"{want[name]}: {store.rerun}")
+    n_corners = 3 * sum(int(r["triangles"]) for r in records if r["normals"])
+    if len(fixes) and (int(fixes.min()) < 0 or int(fixes.max()) >= n_corners or np.any(np.diff(fixes) <= 0)):
+        raise CloudError(f"cloud array {FIXES} of {where} names corners out of order or outside the {n_corners} "
+                         f"there are: {store.rerun}")
     meshes = []
-    v = t = n = 0
+    v = t = c = 0
     for r in records:
         nv, nt = int(r["vertices"]), int(r["triangles"])
         p_dtype, t_dtype, n_dtype = r["dtypes"]
@@ -161,8 +199,11 @@ def read_scene(store: Any) -> list[Any]:
                              f"points: {store.rerun}")
         nrm = None
         if r["normals"]:
-            nrm = normals[n:n + nt].astype(n_dtype, copy=False)
-            n += nt
+            flat = per_point[v:v + nv][tris.reshape(-1)]
+            lo, hi = np.searchsorted(fixes, [c, c + 3 * nt])
+            flat[fixes[lo:hi] - c] = values[lo:hi]
+            nrm = flat.reshape(-1, 3, 3).astype(n_dtype, copy=False)
+            c += 3 * nt
         mat = r["material"]
         meshes.append(MeshInstance(prim_path=r["prim"], points=points[v:v + nv].astype(p_dtype, copy=False),
                                    triangles=tris.astype(t_dtype, copy=False), normals=nrm,
@@ -171,3 +212,4 @@ def read_scene(store: Any) -> list[Any]:
         v += nv
         t += nt
     return meshes
+
