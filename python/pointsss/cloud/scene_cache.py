@@ -43,6 +43,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import CloudError
+from ..scene.mesh import MeshInstance
 
 SCENE_VERSION = 1
 #: rows per inner chunk of the scene arrays (64 Ki points or triangles, 1.5-2.3 MB raw)
@@ -157,10 +158,40 @@ def scene_mismatch(section: dict[str, Any] | None, key: dict[str, Any]) -> str |
     return None
 
 
+class _CornerNormals:
+    """A mesh's corner normals (T,3,3) from its per-point normals and the corners that differ, made
+    when first asked for: a tile needs them only on the meshes its shading points lie on."""
+
+    __slots__ = ("per_point", "triangles", "fixes", "values", "dtype")
+
+    def __init__(self, per_point: np.ndarray, triangles: np.ndarray, fixes: np.ndarray, values: np.ndarray,
+                 dtype: str) -> None:
+        self.per_point, self.triangles, self.fixes, self.values, self.dtype = per_point, triangles, fixes, values, dtype
+
+    def __call__(self) -> np.ndarray:
+        flat = self.per_point[self.triangles.reshape(-1)]
+        flat[self.fixes] = self.values
+        return flat.reshape(-1, 3, 3).astype(self.dtype, copy=False)
+
+
+class StoredMesh(MeshInstance):
+    """A MeshInstance read from a cloud's scene: the same arrays, its corner normals made on first use."""
+
+    @property  # type: ignore[override]
+    def normals(self) -> np.ndarray | None:
+        value = self.__dict__.get("_normals")
+        if isinstance(value, _CornerNormals):
+            value = self.__dict__["_normals"] = value()
+        return value
+
+    @normals.setter
+    def normals(self, value: Any) -> None:
+        self.__dict__["_normals"] = value
+
+
 def read_scene(store: Any) -> list[Any]:
     """The meshes of the store's scene (MeshInstance, in scene order), every chunk checked by its CRC32C."""
     from ..scene.materials import SSSMaterial
-    from ..scene.mesh import MeshInstance
 
     section = store.manifest.get("scene") or {}
     where = f"cloud store {store.path}"
@@ -199,13 +230,11 @@ def read_scene(store: Any) -> list[Any]:
                              f"points: {store.rerun}")
         nrm = None
         if r["normals"]:
-            flat = per_point[v:v + nv][tris.reshape(-1)]
             lo, hi = np.searchsorted(fixes, [c, c + 3 * nt])
-            flat[fixes[lo:hi] - c] = values[lo:hi]
-            nrm = flat.reshape(-1, 3, 3).astype(n_dtype, copy=False)
+            nrm = _CornerNormals(per_point[v:v + nv], tris, fixes[lo:hi] - c, values[lo:hi], n_dtype)
             c += 3 * nt
         mat = r["material"]
-        meshes.append(MeshInstance(prim_path=r["prim"], points=points[v:v + nv].astype(p_dtype, copy=False),
+        meshes.append(StoredMesh(prim_path=r["prim"], points=points[v:v + nv].astype(p_dtype, copy=False),
                                    triangles=tris.astype(t_dtype, copy=False), normals=nrm,
                                    material=None if mat is None else materials[int(mat)], group=r["group"],
                                    purpose=r["purpose"], info=dict(r["info"] or {})))
