@@ -244,3 +244,26 @@ def test_points_outside_the_checks_of_the_reader_are_refused(baked, tmp_path):
     (broken / MANIFEST_NAME).write_text(json.dumps(rec))
     with pytest.raises(CloudError, match="scene/records .* holds 3 meshes, its manifest 4"):
         read_scene(open_cloud(broken))
+
+
+def test_a_scene_array_claiming_an_absurd_size_is_refused_before_anything_is_allocated(baked, tmp_path):
+    """Manifest (re-signed) and zarr.json agree on 2^40 rows: a CloudError, not an allocation."""
+    from pointsss.cloud.manifest import MANIFEST_NAME, manifest_id
+
+    d, stage, cached, _ = baked
+    broken = tmp_path / "cloud"
+    shutil.copytree(cached.path, broken)
+    rec = json.loads((broken / MANIFEST_NAME).read_text())
+    rec["store"]["arrays"]["scene/points"]["shape"][0] = 2**40
+    meta_path = broken / "scene" / "points" / "zarr.json"
+    meta = json.loads(meta_path.read_text())
+    meta["shape"][0] = 2**40
+    meta_path.write_text(json.dumps(meta))
+    rec["store"]["files"]["scene/points/zarr.json"]["bytes"] = meta_path.stat().st_size
+    from pointsss.cloud.manifest import file_crc32c
+
+    rec["store"]["files"]["scene/points/zarr.json"]["crc32c"] = file_crc32c(meta_path)
+    rec["id"] = manifest_id(rec)
+    (broken / MANIFEST_NAME).write_text(json.dumps(rec))
+    with pytest.raises(CloudError, match=r"scene/points .*claims the shape \[1099511627776, 3\]"):
+        _tile(stage, broken, tmp_path / "t.exr")

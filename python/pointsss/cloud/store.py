@@ -74,6 +74,9 @@ Q16 = 65535
 # largest step in ln for log_uint16: relative error ≤ LOG_STEP_MAX / 2
 LOG_STEP_MAX = 1e-3
 EMPTY_GROUP = -2
+# rows an array written beside the tree may claim (the scene's points and triangles: Embree indexes
+# at most 2^31 vertices of one scene)
+MAX_EXTRA_ROWS = 2**31
 # the small arrays of every store (one chunk each, read whole at open)
 SMALL_ARRAYS = ("origin", "meta", "chunk_box", "chunk_bounds")
 
@@ -746,8 +749,17 @@ class CloudStore:
         if spec is None or name in LAYOUT or name in SMALL_ARRAYS:
             raise CloudError(f"cloud store {self.path} holds no array {name}: {self._rerun}")
         rows = int(spec["params"]["rows_per_chunk"])
-        n_inner = -(-int(spec["shape"][0]) // rows) if spec["shape"] else 0
-        return self._read_rows(name, np.arange(n_inner, dtype=np.int64), rows)
+        shape = [int(v) for v in spec["shape"]]
+        if not shape or shape[0] > MAX_EXTRA_ROWS or rows > MAX_EXTRA_ROWS or math.prod(shape[1:]) > 64:
+            raise CloudError(f"cloud array {name} of {self.path} claims the shape {shape} in chunks of {rows} rows, "
+                             f"more than pointsss writes (at most {MAX_EXTRA_ROWS} rows): refusing to read it; "
+                             f"{self._rerun}")
+        n_inner = -(-shape[0] // rows)
+        try:
+            return self._read_rows(name, np.arange(n_inner, dtype=np.int64), rows)
+        except MemoryError:
+            raise CloudError(f"cloud array {name} of {self.path} ({shape} {spec['dtype']}) does not fit in memory: "
+                             f"{self._rerun}") from None
 
     @property
     def chunk_bounds(self) -> np.ndarray:

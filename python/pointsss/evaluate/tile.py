@@ -51,8 +51,9 @@ class SceneCache:
     """The last few (scene, light rig, ray scene) a process built, keyed by
     the stage's content hash and time code, so that a long-lived worker (a
     render() pool process, an evaluate service) shading several tiles of one
-    frame reads and triangulates the stage and builds its Embree scene once.
-    A stage edited on disk hashes differently and is read again."""
+    frame builds its meshes (from the cloud's scene, or by reading the stage)
+    and its Embree scene once. A stage edited on disk hashes differently and
+    is read again."""
 
     def __init__(self, capacity: int = 2) -> None:
         import collections
