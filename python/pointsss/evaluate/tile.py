@@ -293,11 +293,11 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     rec.settings["camera"] = cam.path
     rec.settings["resolution"] = list(cam.resolution)
 
+    from ..cloud.scene_cache import read_scene, scene_key, scene_mismatch
     from ..integrator import DEFAULT_DISK_SCALE
     from ..lighting import LightRig, RayScene
 
-    from ..cloud.scene_cache import read_scene, scene_key, scene_mismatch
-
+    # the meshes the bake read, from the cloud, when they were read for this stage, frame and settings
     key = scene_key(stage_hash=digest, frame=frame, time_code=time_code, settings=baked.get("scene") or {},
                     variants=variants)
     why_stage = "asked for (scene_from='stage')" if scene_from == "stage" else \
