@@ -33,6 +33,8 @@ CAMERA = "/World/Camera"
 # default); the plain method is held to the exact plain sum instead.
 MEAN_TOL = 1.01
 POINT_TOL = 1.05
+LOWER_MEAN_TOL = 1.03  # the plane's finite extent costs red up to 2 % (see the pipeline test)
+LOWER_POINT_TOL = 1.08
 
 
 def _plane_cloud(offset: float, rng: np.random.Generator):
@@ -157,6 +159,12 @@ def test_pipeline_far_from_the_origin_finite_bounded_and_unchanged(tmp_path, nea
     bound = fresnel_transmittance(prof.eta, 1.0) / np.pi * np.asarray(prof.total_reflectance()) * e
     assert np.all(rgb <= POINT_TOL * bound), (rgb / bound).max()
     assert np.all(rgb.reshape(-1, 3).mean(0) <= MEAN_TOL * bound.reshape(-1, 3).mean(0))
+    # and from below: the view (3.6 x 2.4 units) lies inside the 10-unit plane and F_t(eta, w_o) within
+    # 10 degrees of the normal is F_t(eta, 1) to 0.1 %, so L is the bound up to the cloud's sampling and
+    # what red's long profile (mfp 0.4) loses past the plane's edge 3.2 units away (measured: mean
+    # 0.980 / 0.999 / 0.999 of the bound, lowest pixel 0.942 / 0.997 / 0.996 in R / G / B)
+    assert np.all(rgb >= bound / LOWER_POINT_TOL), (rgb / bound).min()
+    assert np.all(rgb.reshape(-1, 3).mean(0) >= bound.reshape(-1, 3).mean(0) / LOWER_MEAN_TOL)
     # the same shot moved away from the origin renders the same image
     assert baked.manifest["counts"]["points"] == baked0.manifest["counts"]["points"]
     rel = np.abs(rgb / _rgb(img0) - 1)
