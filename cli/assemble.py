@@ -17,6 +17,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="FRAME.exr", help="the frame EXR to write")
     p.add_argument("--no-time-metadata", action="store_true",
                    help="leave the tile wall times out of the header (same inputs give the same bytes)")
+    from pointsss.cli.evaluate import add_exr_options
+
+    add_exr_options(p)
     p.set_defaults(func=run)
     return p
 
@@ -26,6 +29,7 @@ def run(args: argparse.Namespace) -> int:
     from pointsss.validate import check_output_file
 
     check_output_file(args.out, "--out")
-    rec = assemble(args.tiles, args.out, time_metadata=not args.no_time_metadata)
+    rec = assemble(args.tiles, args.out, time_metadata=not args.no_time_metadata, half=True if args.half else None,
+                   compression=args.compression)
     print(f"assembled {rec['counts']['tiles']} tiles, {rec['counts']['pixels']} pixels -> {args.out}")
     return 0

@@ -34,12 +34,27 @@ def add_shading_options(p: argparse.ArgumentParser) -> None:
                    help="use a cloud baked from another version of the stage or another frame")
     g.add_argument("--no-time-metadata", action="store_true",
                    help="leave wall times out of EXR headers, so that a re-run gives the same bytes")
+    add_exr_options(p)
+
+
+def add_exr_options(p: argparse.ArgumentParser) -> None:
+    """--half and --compression (evaluate, render, assemble, submit)."""
+    from pointsss.evaluate.exr import COMPRESSIONS, DEFAULT_COMPRESSION
+
+    g = p.add_argument_group("EXR")
+    g.add_argument("--half", action="store_true",
+                   help="write the beauty (R, G, B, A) as 16-bit half float (AOV layers stay 32-bit float; half "
+                        "float tops out at 65504)")
+    g.add_argument("--compression", choices=COMPRESSIONS, default=None,
+                   help=f"EXR compression (default {DEFAULT_COMPRESSION}; dwaa is lossy; assemble: the tiles')")
 
 
 def shading_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return {"spp": args.spp, "disk": args.disk, "disk_scale": args.disk_scale, "k": args.k,
             "max_solid_angle": args.max_solid_angle, "camera": args.camera, "resolution": args.resolution,
             "allow_stale_cloud": args.allow_stale_cloud, "time_metadata": not args.no_time_metadata,
+            **({"half": True} if args.half else {}),
+            **({"compression": args.compression} if args.compression else {}),
             **({"edge_samples": args.edge_samples} if args.edge_samples is not None else {})}
 
 

@@ -15,7 +15,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "render",
         help="render a shot's SSS on this machine: bake, every tile and assembly per frame",
         description="For each frame: bake the cloud, evaluate every tile in parallel worker processes and assemble "
-                    "the frame as DIR/<stage name>.<frame:04d>.exr. Clouds go to DIR/clouds/, tiles to DIR/tiles/ "
+                    "the frame as DIR/<shot>.<frame:04d>.exr (--frame-pattern, --shot). Clouds go to DIR/clouds/, tiles to DIR/tiles/ "
                     "and Stats.1 records to DIR/stats/. Needs nothing running beforehand; with --bake-service and "
                     "--workers the same work goes through running gRPC services instead. Ctrl-C or SIGTERM stops a "
                     "local render at once (exit 130 or 143); --resume then keeps what finished.",
@@ -34,6 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="samples per mean free path (instead of --spacing)")
     b.add_argument("--seed", type=limits.arg("seed"), default=None, help="sampling seed (default 0)")
     add_shading_options(p)
+    n = p.add_argument_group("naming")
+    n.add_argument("--frame-pattern", default=None, metavar="PATTERN",
+                   help="frame file name in DIR: $F4 or {frame:04d} for the padded frame (negative frames: "
+                        "-001), {shot} for the shot (default {shot}.$F4.exr)")
+    n.add_argument("--shot", default=None, help="the shot name frames are named after (default: the stage's file name)")
     s = p.add_argument_group("services")
     s.add_argument("--bake-service", default=None, metavar="HOST:PORT", help="a running pointsss bake service")
     s.add_argument("--workers", default=None, metavar="HOST:PORT,...", help="running pointsss evaluate services")
@@ -53,6 +58,11 @@ def run(args: argparse.Namespace) -> int:
         if args.resume:
             raise InputError("--resume works for renders on this machine: leave out --bake-service/--workers, "
                              "or leave out --resume")
+        local_only = [flag for flag, given in (("--half", args.half), ("--compression", args.compression),
+                                               ("--frame-pattern", args.frame_pattern), ("--shot", args.shot)) if given]
+        if local_only:
+            raise InputError(f"{', '.join(local_only)} work for renders on this machine and farm jobs: leave out "
+                             "--bake-service/--workers, or leave them out")
         try:
             from pointsss.services.client import render_via_services
         except ImportError as err:
@@ -76,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
 
         with progress_bar("render") as update:
             frames = render(args.stage, args.frames, args.out, tiles=args.tiles, jobs=args.jobs, progress=update,
-                            resume=args.resume, **bake_settings, **settings)
+                            resume=args.resume, frame_pattern=args.frame_pattern, shot=args.shot,
+                            **bake_settings, **settings)
     wall = time.perf_counter() - t0
     for f in frames:
         print(f)

@@ -80,7 +80,7 @@ def test_openjd_run_renders_the_job_as_submitted(submitted, tmp_path):
     proc = _openjd("run", str(job / "template.yaml"), "-p", f"file://{job / 'params.json'}", cwd=elsewhere)
     log = proc.stdout + proc.stderr
     assert proc.returncode == 0, log[-4000:]
-    out = job / "output"
+    out = job  # --out: the output folder; the job files go there too (no --job-dir)
     frames = sorted(p.name for p in out.glob("*.exr"))
     assert frames == ["sh010.0001.exr", "sh010.0002.exr"]
     # the same pixels and bytes as the in-process render of the same settings

@@ -196,6 +196,13 @@ LIMITS: dict[str, Limit] = _table(
     # local render and farm
     Limit("jobs", int, 1, 256, "worker processes", "each worker is a process with its own scene and cloud"),
     Limit("priority", int, 0, 10_000, "the OpenCue job priority"),
+    Limit("cpus", int, 1, 1024, "the CPU cores (vCPUs) a farm task asks for"),
+    Limit("memory_mib", int, 64, 16 << 20, "the memory a farm task asks for, in MiB"),
+    Limit("frames_per_task", int, 1, 10_000, "frames one Open Job Description task runs"),
+    Limit("timeout", int, 1, 7 * 86_400, "seconds a farm task may run before it is cancelled", option="--timeout"),
+    Limit("cancel_grace", int, 1, 600, "seconds a cancelled task gets between the notice and the kill",
+          "Open Job Description's notifyPeriodInSeconds is at most 600", option="--cancel-grace"),
+    Limit("retries", int, 0, 100, "times OpenCue retries a failed frame"),
     # services
     Limit("port", int, 0, 65_535, "the TCP port (0: any free port)"),
     Limit("server_threads", int, 1, 256, "concurrent calls served", option="--threads"),

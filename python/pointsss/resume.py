@@ -60,14 +60,16 @@ def fingerprint(**parts: Any) -> str:
 class Layout:
     """Where the tasks of one frame write, in the render layout:
 
-        DIR/<stage stem>.<frame:04d>.exr   DIR/clouds/<frame>/   DIR/tiles/<frame>/tile.<i>.exr
+        DIR/<pattern> (default <shot>.<frame:04d>.exr, pointsss.naming)   DIR/clouds/<frame>/   DIR/tiles/<frame>/tile.<i>.exr
         DIR/stats/<frame>/*.stats.json     DIR/tasks/<name>.json
     """
 
-    def __init__(self, out_dir: str | Path, stage: str, frame: int) -> None:
+    def __init__(self, out_dir: str | Path, stage: str, frame: int, pattern: str | None = None,
+                 shot: str | None = None) -> None:
         self.out = Path(out_dir)
         self.frame = frame
         self.stage = stage
+        self.pattern, self.shot = pattern, shot
         tag = f"{frame:04d}"
         self.cloud = self.out / "clouds" / tag
         self.tiles = self.out / "tiles" / tag
@@ -76,10 +78,9 @@ class Layout:
 
     @property
     def frame_exr(self) -> Path:
-        # only the assembly needs it: importing the render module costs a bake or tile task start-up time
-        from .evaluate.render import frame_path
+        from .naming import frame_path
 
-        return frame_path(self.out, self.stage, self.frame)
+        return frame_path(self.out, self.stage, self.frame, self.pattern, self.shot)
 
     def tile(self, i: int) -> Path:
         return self.tiles / f"tile.{i}.exr"

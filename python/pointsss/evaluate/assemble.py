@@ -3,7 +3,9 @@
 Tiles must agree on what they are (frame, cloud manifest, stage, display
 window, channels, settings) and must cover the frame exactly once; anything
 else fails naming the tiles at fault. Pixels are copied, never resampled, so
-an assembled frame equals one full-frame tile bit for bit.
+an assembled frame equals one full-frame tile bit for bit: half-float tiles
+make a half-float frame, and the frame keeps the tiles' compression and
+camera matrices (worldToCamera, worldToNDC) unless told otherwise.
 """
 
 from __future__ import annotations
@@ -42,10 +44,18 @@ def _overlap(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool
 
 
 def assemble(tile_paths: list[str | os.PathLike[str]], out: str | os.PathLike[str], *, time_metadata: bool = True,
-             stats_out: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+             stats_out: str | os.PathLike[str] | None = None, half: bool | None = None,
+             compression: str | None = None) -> dict[str, Any]:
     """Write the frame EXR ``out`` from ``tile_paths``; returns its Stats.1 record
-    (also written to ``FRAME.stats.json`` or ``stats_out``)."""
+    (also written to ``FRAME.stats.json`` or ``stats_out``).
+
+    ``half``: None keeps the tiles' pixel types; True writes the beauty as half
+    (rounding float tiles). ``compression``: None keeps the tiles'."""
+    from .exr import COMPRESSIONS
     from .tile import stats_path_for
+
+    if compression is not None and compression not in COMPRESSIONS:
+        raise AssembleError(f"compression {compression!r} is not one of {', '.join(COMPRESSIONS)}")
 
     paths = [Path(p) for p in tile_paths]
     if not paths:
@@ -70,6 +80,9 @@ def assemble(tile_paths: list[str | os.PathLike[str]], out: str | os.PathLike[st
             if img.channel_names != first.channel_names:
                 raise AssembleError(f"tile {img.path} has channels {', '.join(img.channel_names)}, tile {first.path} "
                                     f"has {', '.join(first.channel_names)}")
+            if img.pixel_types != first.pixel_types:
+                raise AssembleError(f"tile {img.path} stores {_types(img)}, tile {first.path} {_types(first)}: "
+                                    "tiles of one frame must all be half or all float (--half)")
             for key in MUST_MATCH:
                 if img.metadata.get(key) != first.metadata.get(key):
                     what = key.split(":", 1)[1]
@@ -117,13 +130,22 @@ def assemble(tile_paths: list[str | os.PathLike[str]], out: str | os.PathLike[st
         rec.frame = 0.0
     rec.settings = {"tiles": [str(p) for p in paths]}
     with rec.phase("exr_write"):
-        size = write_exr(out, planes, (0, 0, width, height), (width, height), meta)
+        size = write_exr(out, planes, (0, 0, width, height), (width, height), meta,
+                         half=first.half if half is None else bool(half),
+                         compression=(first.compression if first.compression in COMPRESSIONS else "zip")
+                         if compression is None else compression,
+                         matrices=first.matrices or None)
     rec.count("pixels", width * height)
     rec.count("tiles", len(images))
     rec.disk["bytes_written"] = size
     rec.disk["bytes_read"] = int(sum(p.stat().st_size for p in paths))
     rec.outputs.append(str(out))
     return rec.write(stats_out if stats_out is not None else stats_path_for(out))
+
+
+def _types(img: ExrImage) -> str:
+    kinds = sorted(set(img.pixel_types.values()))
+    return "half and float channels" if len(kinds) > 1 else f"{kinds[0] if kinds else 'no'} channels"
 
 
 def _missing_message(images: list[ExrImage], covered: np.ndarray) -> str:

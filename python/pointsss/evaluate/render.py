@@ -9,7 +9,8 @@ no half-written file under a final name.
 
 Layout of ``out_dir``:
 
-    <stage stem>.<frame:04d>.exr      the frames
+    <shot>.<frame:04d>.exr            the frames (``frame_pattern``, pointsss.naming; the shot is
+                                       ``shot`` or the stage's file name)
     clouds/<frame>/                    the baked cloud of each frame
     tiles/<frame>/tile.<i>.exr         the tiles
     stats/<frame>/*.stats.json         bake, tile.<i>, assemble and frame Stats.1 records
@@ -35,23 +36,19 @@ from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 from ..atomic import TMP_PREFIX
-from ..errors import NotFoundError, PointsssError
+from ..errors import InputError, NotFoundError, PointsssError
 from ..limits import MAX_FRAMES, check, parse_frames
+from ..naming import check_pattern, frame_path
 from ..resume import (Layout, bake_up_to_date, cloud_manifest_id, fingerprint, record_done, sha256_file,
                       stage_fingerprint, up_to_date)
 from ..stats.record import StatsRecorder, load_stats, write_stats
 from .assemble import assemble
+from .exr import COMPRESSIONS
 from .stale import remove_other_tilings
 from .tile import evaluate_tile
 from .workers import WorkerPool
 
 __all__ = ["MAX_FRAMES", "assemble", "evaluate_tile", "frame_path", "frame_record", "parse_frames", "render"]
-
-
-def frame_path(out_dir: str | os.PathLike[str], stage_path: str | os.PathLike[str], frame: int) -> Path:
-    """DIR/<stage stem>.<frame, 4 digits>.exr (VFX convention, e.g. shot.1001.exr)."""
-    stem = Path(str(stage_path)).name.split(".")[0] or "shot"
-    return Path(out_dir) / f"{stem}.{int(frame):04d}.exr"
 
 
 def _bake_kwargs(bake_fn: Callable[..., Any], settings: dict[str, Any]) -> dict[str, Any]:
@@ -110,8 +107,15 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
            resolution: str | tuple[int, int] | None = None, spacing: float | None = None,
            samples_per_mfp: float | None = None, seed: int | None = None, allow_stale_cloud: bool = False,
            time_metadata: bool = True, edge_samples: int | None = None, jobs: int | None = None, bake_options: dict[str, Any] | None = None,
-           progress: Callable[[str, int, int], None] | None = None, resume: bool = False) -> list[Path]:
+           progress: Callable[[str, int, int], None] | None = None, resume: bool = False, half: bool = False,
+           compression: str | None = None, frame_pattern: str | None = None,
+           shot: str | None = None) -> list[Path]:
     """Bake, evaluate every tile and assemble each frame; returns the frame paths.
+
+    ``half`` / ``compression``: the EXRs' beauty pixel type and compression
+    (pointsss.evaluate.exr). ``frame_pattern`` / ``shot``: the frame file names
+    (pointsss.naming; default ``<shot>.$F4.exr``, the shot defaulting to the
+    stage's file name).
 
     ``jobs`` worker processes (default: the CPU count) share the cores; each
     tile's integrator gets cpu_count // jobs threads. The workers are spawned
@@ -121,19 +125,22 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
     from ..validate import check_output_dir, check_shot
 
     stage_path = str(stage_path)
+    frame_pattern = check_pattern(frame_pattern)
+    if compression is not None and compression not in COMPRESSIONS:
+        raise InputError(f"compression {compression!r} is not one of {', '.join(COMPRESSIONS)}")
     if "://" not in stage_path and not Path(stage_path).exists():
         raise NotFoundError(f"stage {stage_path} does not exist")
     frame_list = parse_frames(frames)
     cpus = os.cpu_count() or 1
     jobs = check("jobs", jobs) if jobs is not None else cpus
     # everything a frame needs is checked before the first bake: numbers, stage, camera, tiling, output
-    shot = check_shot(stage_path, frame_list, camera=camera, resolution=resolution, tiles=tiles, need_sss=True,
+    checked = check_shot(stage_path, frame_list, camera=camera, resolution=resolution, tiles=tiles, need_sss=True,
                       variants=(bake_options or {}).get("variants"), purposes=(bake_options or {}).get("purposes"),
                       settings={"spp": spp, "k": k, "disk_scale": disk_scale, "max_solid_angle": max_solid_angle,
                                 "edge_samples": edge_samples, "spacing": spacing, "samples_per_mfp": samples_per_mfp,
                                 "seed": seed, **(bake_options or {})})
     check_output_dir(out_dir)
-    tiles = shot.tiles
+    tiles = checked.tiles
     threads = max(1, cpus // jobs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -144,13 +151,14 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
     tile_settings = {"spp": spp, "disk": disk, "k": k, "disk_scale": disk_scale, "max_solid_angle": max_solid_angle,
                      "camera": camera, "resolution": resolution, "allow_stale_cloud": allow_stale_cloud,
                      "threads": threads, "time_metadata": time_metadata,
-                     **({"edge_samples": int(edge_samples)} if edge_samples is not None else {})}
+                     **({"edge_samples": int(edge_samples)} if edge_samples is not None else {}),
+                     **({"half": True} if half else {}), **({"compression": compression} if compression else {})}
     settings = {"tiles": list(tiles), "jobs": jobs, **{k_: v for k_, v in tile_settings.items() if k_ != "threads"},
                 **{k_: v for k_, v in bake_settings.items() if v is not None}}
 
     return _LocalRender(stage_path, frame_list, out, tiles, jobs=jobs, bake_settings=bake_settings,
                         tile_settings=tile_settings, settings=settings, time_metadata=time_metadata,
-                        resume=resume, report=report).run()
+                        resume=resume, report=report, frame_pattern=frame_pattern, shot=shot).run()
 
 
 class _Task(NamedTuple):
@@ -177,12 +185,13 @@ class _LocalRender:
 
     def __init__(self, stage: str, frames: list[int], out: Path, tiles: tuple[int, int], *, jobs: int,
                  bake_settings: dict[str, Any], tile_settings: dict[str, Any], settings: dict[str, Any],
-                 time_metadata: bool, resume: bool, report: Callable[[str, int, int], None]) -> None:
+                 time_metadata: bool, resume: bool, report: Callable[[str, int, int], None],
+                 frame_pattern: str | None = None, shot: str | None = None) -> None:
         self.stage, self.frames, self.tiles, self.jobs = stage, frames, tiles, jobs
         self.n_tiles = tiles[0] * tiles[1]
         self.bake_settings, self.tile_settings, self.settings = bake_settings, tile_settings, settings
         self.time_metadata, self.resume, self.report = time_metadata, resume, report
-        self.layouts = {f: Layout(out, stage, f) for f in frames}
+        self.layouts = {f: Layout(out, stage, f, frame_pattern, shot) for f in frames}
         self.bake_recs: dict[int, dict[str, Any]] = {}
         self.tile_recs: dict[int, dict[int, dict[str, Any]]] = {f: {} for f in frames}
         self.manifest_ids: dict[int, str] = {}

@@ -24,7 +24,7 @@ from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_s
 from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
                    DEFAULT_LINE_REFINE, EDGE_METHODS, edge_flags, line_edge_correction, local_edge_correction)
-from .exr import CHANNELS, write_exr
+from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
 
@@ -200,13 +200,15 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                   edge_threshold: float = DEFAULT_EDGE_THRESHOLD,
                   edge_light_samples: int = DEFAULT_EDGE_LIGHT_SAMPLES, edge_method: str = DEFAULT_EDGE_METHOD,
                   stats_out: str | os.PathLike[str] | None = None,
-                  progress: Progress | None = None) -> dict[str, Any]:
+                  progress: Progress | None = None, half: bool = False,
+                  compression: str = DEFAULT_COMPRESSION) -> dict[str, Any]:
     """Render the SSS radiance of tile ``tile_index`` of ``tiles`` = (columns,
     rows) into the EXR ``out``, with its Stats.1 record beside it
     (``TILE.stats.json``, or ``stats_out``). Returns the record.
 
     ``time_metadata=False`` leaves the wall time out of the EXR header, so
-    that re-running the tile gives the same bytes.
+    that re-running the tile gives the same bytes. ``half`` writes the beauty
+    as half float, ``compression`` is an EXR compression (pointsss.evaluate.exr).
 
     The core runs the k-NN search and the traversal in one call and times
     each query's k-NN search inside it. With ``time_knn`` (the default) the
@@ -234,6 +236,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     ikw = _integrator_kwargs(disk, numbers["k"], numbers["disk_scale"], numbers["max_solid_angle"])
     if edge_method not in EDGE_METHODS:
         raise InputError(f"edge method {edge_method!r} is not one of {', '.join(EDGE_METHODS)}")
+    if compression not in COMPRESSIONS:
+        raise InputError(f"compression {compression!r} is not one of {', '.join(COMPRESSIONS)}")
     report = progress or (lambda phase, done, total: None)
 
     cloud_path = Path(cloud_path)
@@ -244,7 +248,9 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                 "resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
                 "allow_stale_cloud": bool(allow_stale_cloud), "light_samples": light_samples,
                 "edge_samples": edge_samples if disk else 0, "edge_threshold": float(edge_threshold),
-                "edge_light_samples": edge_light_samples, "edge_method": edge_method}
+                "edge_light_samples": edge_light_samples, "edge_method": edge_method,
+                **({"half": True} if half else {}),
+                **({"compression": compression} if compression != DEFAULT_COMPRESSION else {})}
     rec = StatsRecorder("tile", str(stage_path), float(frame), settings=settings)
     startup = process_startup()
     if startup:
@@ -451,7 +457,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     if time_metadata:
         meta["time_s"] = float(elapsed)
     with rec.phase("exr_write"):
-        size = write_exr(out, planes, window, cam.resolution, meta)
+        size = write_exr(out, planes, window, cam.resolution, meta, half=bool(half), compression=compression,
+                         camera=cam)
     rec.disk["bytes_written"] = size
     rec.outputs.append(str(out))
     rec.memory["peak_rss_bytes"] = peak_rss_bytes()

@@ -12,6 +12,13 @@ Steps: Bake (a task per frame), Evaluate (a task per frame and tile, after
 Bake) and AssembleReport (a task per frame, after Evaluate). Open Job
 Description dependencies are whole steps: every bake ends before the first
 tile starts.
+
+Every step carries hostRequirements (amount.worker.vcpu, amount.worker.memory
+in MiB: the memory estimate unless one was given, attr.worker.os.family and
+attr.worker.cpu.arch when asked for), a timeout per task and the cancelation
+mode NOTIFY_THEN_TERMINATE with its grace period. With more than one frame
+per task the Frame task parameter is a CHUNK[INT] (the TASK_CHUNKING
+extension) and each task runs a range of frames.
 """
 
 from __future__ import annotations
@@ -34,29 +41,66 @@ SPEC_VERSION = "jobtemplate-2023-09"
 TEMPLATE_NAME = "template.yaml"
 PARAMS_NAME = "params.json"
 BUNDLE_PARAMS_NAME = "parameter_values.yaml"
+CHUNKING = "TASK_CHUNKING"
 
 
 def _p(name: str) -> str:
     return "{{Param.%s}}" % name
 
 
-def _argv(kind: str, tile: bool = False) -> list[str]:
+def _argv(spec: JobSpec, kind: str, tile: bool = False) -> list[str]:
     return task_argv(kind, stage=_p("StagePath"), frame="{{Task.Param.Frame}}", tiles=_p("Tiles"),
                      out_dir=_p("OutputDir"), settings=_p("Settings"), resume=_p("Resume"),
-                     tile="{{Task.Param.Tile}}" if tile else None)
+                     tile="{{Task.Param.Tile}}" if tile else None, shot=_p("Shot"),
+                     frame_pattern=spec.frame_pattern)
 
 
-def _step(name: str, description: str, argv: list[str], task_params: list[dict[str, Any]],
+def host_requirements(spec: JobSpec) -> dict[str, Any]:
+    """The hostRequirements of every step: vCPUs and memory (MiB), OS family and CPU architecture."""
+    amounts = []
+    if spec.cpus is not None:
+        amounts.append({"name": "amount.worker.vcpu", "min": int(spec.cpus)})
+    if spec.memory_mib is not None:
+        amounts.append({"name": "amount.worker.memory", "min": int(spec.memory_mib)})
+    attributes = []
+    if spec.os_family is not None:
+        attributes.append({"name": "attr.worker.os.family", "anyOf": [spec.os_family]})
+    if spec.cpu_arch is not None:
+        attributes.append({"name": "attr.worker.cpu.arch", "anyOf": [spec.cpu_arch]})
+    out: dict[str, Any] = {}
+    if amounts:
+        out["amounts"] = amounts
+    if attributes:
+        out["attributes"] = attributes
+    return out
+
+
+def _on_run(spec: JobSpec, argv: list[str]) -> dict[str, Any]:
+    return {"command": _p("Python"), "args": argv, "timeout": int(spec.timeout_s),
+            "cancelation": {"mode": "NOTIFY_THEN_TERMINATE", "notifyPeriodInSeconds": int(spec.cancel_grace_s)}}
+
+
+def _step(spec: JobSpec, name: str, description: str, argv: list[str], task_params: list[dict[str, Any]],
           depends: str | None) -> dict[str, Any]:
     step: dict[str, Any] = {
         "name": name,
         "description": description,
         "parameterSpace": {"taskParameterDefinitions": task_params},
-        "script": {"actions": {"onRun": {"command": _p("Python"), "args": argv}}},
+        "script": {"actions": {"onRun": _on_run(spec, argv)}},
     }
+    requirements = host_requirements(spec)
+    if requirements:
+        step["hostRequirements"] = requirements
     if depends:
         step["dependencies"] = [{"dependsOn": depends}]
     return step
+
+
+def _frame_parameter(spec: JobSpec) -> dict[str, Any]:
+    if spec.frames_per_task <= 1:
+        return {"name": "Frame", "type": "INT", "range": _p("Frames")}
+    return {"name": "Frame", "type": "CHUNK[INT]", "range": _p("Frames"),
+            "chunks": {"defaultTaskCount": int(spec.frames_per_task), "rangeConstraint": "NONCONTIGUOUS"}}
 
 
 def _relative(path: Path, base: Path) -> str:
@@ -70,12 +114,15 @@ def template(spec: JobSpec, job_dir: str | os.PathLike[str]) -> dict[str, Any]:
     """The job template. Its PATH defaults are relative to ``job_dir`` (a job
     bundle moves as a whole); the submitted values are in params.json."""
     base = Path(os.path.abspath(os.fspath(job_dir)))
-    frame = {"name": "Frame", "type": "INT", "range": _p("Frames")}
+    frame = _frame_parameter(spec)
     tile = {"name": "Tile", "type": "INT", "range": _p("TileIndices")}
     stage_default = _relative(spec.stage, base) if "://" not in str(spec.stage) else spec.stage.name
+    extensions = {"extensions": [CHUNKING]} if spec.frames_per_task > 1 else {}
     return {
         "specificationVersion": SPEC_VERSION,
-        "name": "{{Param.Show}}_{{Param.Shot}}_{{Param.Frames}}_pointsss",
+        **extensions,
+        # no comma: Frames may hold one ("1001-1003,1007"), and job names are read in comma-separated lists
+        "name": "{{Param.Show}}_{{Param.Shot}}_%s_pointsss" % spec.span,
         "description": "pointsss: bake the SSS irradiance cloud of each frame, evaluate its tiles, assemble the "
                        "frame EXR and refresh the shot report.",
         "parameterDefinitions": [
@@ -102,11 +149,11 @@ def template(spec: JobSpec, job_dir: str | os.PathLike[str]) -> dict[str, Any]:
             {"name": "Shot", "type": "STRING", "default": spec.shot, "minLength": 1},
         ],
         "steps": [
-            _step("Bake", "bake the irradiance point cloud of one frame", _argv("bake"), [frame], None),
-            _step("Evaluate", "render one tile of one frame from its cloud", _argv("evaluate", tile=True),
+            _step(spec, "Bake", "bake the irradiance point cloud of each frame", _argv(spec, "bake"), [frame], None),
+            _step(spec, "Evaluate", "render one tile of each frame from its cloud", _argv(spec, "evaluate", tile=True),
                   [frame, tile], "Bake"),
-            _step("AssembleReport", "stitch a frame's tiles into its EXR and refresh the report",
-                  _argv("assemble"), [frame], "Evaluate"),
+            _step(spec, "AssembleReport", "stitch each frame's tiles into its EXR and refresh the report",
+                  _argv(spec, "assemble"), [frame], "Evaluate"),
         ],
     }
 
@@ -151,7 +198,8 @@ def check(template_path: str | os.PathLike[str]) -> None:
 
     text = Path(template_path).read_text()
     try:
-        decode_job_template(template=document_string_to_object(document=text, document_type=DocumentType.YAML))
+        decode_job_template(template=document_string_to_object(document=text, document_type=DocumentType.YAML),
+                            supported_extensions=[CHUNKING])
     except DecodeValidationError as err:
         raise InputError(f"job template {template_path} is not valid Open Job Description: {err}") from err
 

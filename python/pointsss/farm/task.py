@@ -2,7 +2,7 @@
 
 Each task writes into the render layout of ``pointsss render`` under
 ``--out-dir`` (clouds/<frame>/, tiles/<frame>/tile.<i>.exr,
-stats/<frame>/*.stats.json, <stage stem>.<frame>.exr), so that
+stats/<frame>/*.stats.json, <shot>.<frame:04d>.exr by --shot and --frame-pattern), so that
 ``pointsss report`` reads a farm job like a local render.
 
 Tasks are idempotent: every output is written atomically, and a re-run gives
@@ -11,6 +11,10 @@ whose output exists and whose inputs are unchanged is skipped: each task
 records the fingerprint of its inputs (stage content, upstream cloud
 manifest or tile bytes, settings, pointsss version) in
 ``tasks/<name>.json``, written after its output.
+
+``--frame`` takes one frame or a range (``1001-1005``, ``1001,1003``): a task
+of an Open Job Description step with frames per task (a CHUNK[INT] task
+parameter) runs each of its frames in turn, and stops at the first error.
 
 Exit codes are the pointsss CLI's: 0 done (or skipped), 2 bad input, 3 bad
 stage, 4 missing input, 5 damaged cloud, 6 unwritable output, 70 internal.
@@ -83,7 +87,7 @@ def run_assemble(args: argparse.Namespace, settings: dict[str, Any]) -> str:
     from ..evaluate.render import frame_record
     from ..stats.record import load_stats, write_stats
 
-    lay = Layout(args.out_dir, args.stage, args.frame)
+    lay = Layout(args.out_dir, args.stage, args.frame, args.frame_pattern, args.shot)
     columns, rows = args.tiles
     tiles = [lay.tile(i) for i in range(columns * rows)]
     missing = [str(t) for t in tiles if not t.exists()]
@@ -136,13 +140,17 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("kind", choices=sorted(RUNNERS))
     p.add_argument("--stage", required=True, help="USD stage (absolute path or asset path)")
-    p.add_argument("--frame", type=limits.whole_frame_arg(), required=True)
+    p.add_argument("--frame", type=limits.frames_arg(), required=True,
+                   help="the frame, or frames (1001-1005, 1001,1003: a chunk of frames per task)")
     p.add_argument("--tiles", type=limits.tiles_arg(), required=True, help="COLUMNSxROWS")
     p.add_argument("--tile", type=limits.arg("tile"), default=None, help="tile index (evaluate)")
     p.add_argument("--out-dir", required=True, help="the job's output folder (render layout)")
     p.add_argument("--settings", default="{}", help="JSON object of bake and tile settings")
     p.add_argument("--resume", type=_bool, nargs="?", const=True, default=False,
                    help="skip when the output exists and its inputs are unchanged")
+    p.add_argument("--shot", default=None, help="assemble: the shot the frame is named after (default: the stage's name)")
+    p.add_argument("--frame-pattern", default=None,
+                   help="assemble: the frame file name, e.g. {shot}.$F4.exr (the default; pointsss.naming)")
     p.add_argument("--report", type=_bool, nargs="?", const=True, default=True,
                    help="assemble: refresh report.md and report.html in --out-dir (default true)")
     return p
@@ -153,6 +161,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as exit_:
         return int(exit_.code or 0)
+    from ..limits import parse_frames
+
+    frames = parse_frames(args.frame)
+    for frame in frames:
+        args.frame = frame
+        code = _run_one(args)
+        if code != 0:
+            return code
+    return 0
+
+
+def _run_one(args: argparse.Namespace) -> int:
+    """One task of one frame: a first line, the work, a last line (or one error line) and the exit code."""
     t0 = time.perf_counter()
     label = f"pointsss task {args.kind} frame {args.frame}" + (f" tile {args.tile}" if args.tile is not None else "")
     print(f"{label}: starting on {os.uname().nodename}", flush=True)
@@ -164,6 +185,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not isinstance(settings, dict):
             raise InputError("--settings must be a JSON object")
         check_settings(settings, "--settings")
+        if args.frame_pattern is not None or args.shot is not None:
+            from ..naming import format_frame, shot_name
+
+            format_frame(args.frame_pattern, int(args.frame), shot_name(args.stage, args.shot))
 
         from ..stats.record import book_process_startup
 

@@ -265,6 +265,27 @@ class Camera:
             ok &= pc @ n <= m
         return ok
 
+    def ndc_projection(self) -> np.ndarray:
+        """Camera space -> OpenEXR NDC, row vectors (4x4 float64): x right, y down, (0, 0) and (1, 1) the
+        top-left and bottom-right image corners after the divide by the fourth coordinate (the depth, for a
+        perspective camera; 1 for an orthographic one). ``world_to_camera @ ndc_projection()`` is worldToNDC."""
+        left, right, bottom, top = self._window()
+        sx, sy = 1.0 / (right - left), 1.0 / (top - bottom)
+        m = np.zeros((4, 4))
+        if self.projection == "perspective":
+            f = float(self.focal_length)
+            # x' = f·x·sx + left·sx·z, y' = -f·y·sy - top·sy·z, z' = 1, w' = -z (the depth)
+            m[0, 0], m[2, 0] = f * sx, left * sx
+            m[1, 1], m[2, 1] = -f * sy, -top * sy
+            m[3, 2] = 1.0
+            m[2, 3] = -1.0
+        else:
+            m[0, 0], m[3, 0] = sx, -left * sx
+            m[1, 1], m[3, 1] = -sy, top * sy
+            m[2, 2] = -1.0
+            m[3, 3] = 1.0
+        return m
+
     def to_dict(self) -> dict[str, Any]:
         return {"path": self.path, "resolution": list(self.resolution), "projection": self.projection,
                 "focal_length": self.focal_length, "aperture": list(self.aperture),
@@ -328,13 +349,72 @@ def _render_settings(stage):
     return UsdRender.Settings(prim)
 
 
+#: The image width a lone camera gets when nothing gives a resolution (husk-like); the height follows the aperture.
+DEFAULT_WIDTH = 1920
+
+
+def stage_cameras(stage) -> list[str]:
+    """The paths of every UsdGeom.Camera on the stage, in traversal order."""
+    from pxr import Usd, UsdGeom
+
+    return [str(p.GetPath()) for p in Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate))
+            if p.IsA(UsdGeom.Camera)]
+
+
+def default_resolution(aperture: tuple[float, float]) -> tuple[int, int]:
+    """DEFAULT_WIDTH wide, as tall as the aperture's aspect makes it (36 x 24 mm: 1920x1280,
+    a 16:9 aperture: 1920x1080), at least one pixel."""
+    ha, va = float(aperture[0]), float(aperture[1])
+    return DEFAULT_WIDTH, max(1, int(round(DEFAULT_WIDTH * va / ha)))
+
+
+_NOTICES: set[str] = set()
+
+
+def _notice(message: str) -> None:
+    """A notice on stderr, once per process (a render's tasks resolve the camera many times)."""
+    import sys
+
+    if message not in _NOTICES:
+        _NOTICES.add(message)
+        print(f"pointsss: notice: {message}", file=sys.stderr)
+
+
+def _lone_camera(stage, time: float, res: tuple[int, int] | None) -> tuple[str, tuple[int, int]]:
+    """With no render settings and no camera named: the stage's only camera and, when no resolution
+    is given, DEFAULT_WIDTH scaled to its aperture, said in a notice on stderr. No camera, or two
+    cameras or more, stay an error (naming them)."""
+    from pxr import Sdf, Usd, UsdGeom
+
+    cameras = stage_cameras(stage)
+    if not cameras:
+        raise InputError("no camera: the stage has no UsdRender settings naming one and no UsdGeom.Camera; "
+                         "pass --camera /path/to/Camera")
+    if len(cameras) > 1:
+        shown = ", ".join(cameras[:8]) + (f" and {len(cameras) - 8} more" if len(cameras) > 8 else "")
+        raise InputError(f"no camera: the stage has no UsdRender settings naming one and {len(cameras)} "
+                         f"cameras ({shown}); pass --camera with one of them")
+    path = cameras[0]
+    if res is None:
+        gf = UsdGeom.Camera(stage.GetPrimAtPath(Sdf.Path(path))).GetCamera(Usd.TimeCode(time))
+        check_lens(path, time, "orthographic", gf)  # the apertures the default resolution follows
+        res = default_resolution((gf.horizontalAperture, gf.verticalAperture))
+        _notice(f"the stage has no render settings: rendering its only camera {path} at {res[0]}x{res[1]} "
+                f"({DEFAULT_WIDTH} wide, the aperture's aspect; pass --resolution to choose)")
+    else:
+        _notice(f"the stage has no render settings: rendering its only camera {path} (pass --camera to choose)")
+    return path, res
+
+
 def resolve_camera(stage, time: float, camera_path: str | None = None,
                    resolution: str | tuple[int, int] | None = None) -> Camera:
     """The render camera of ``stage`` at ``time``.
 
     ``camera_path`` / ``resolution`` override what the stage's UsdRender
     settings (stage metadata ``renderSettingsPrimPath``) say; one of the two
-    sources must give each.
+    sources must give each. A stage with no render settings and exactly one
+    camera renders that camera, at DEFAULT_WIDTH wide scaled to its aperture
+    when no resolution is given, with a notice on stderr.
     """
     from pxr import Gf, Sdf, Tf, Usd, UsdGeom
 
@@ -357,6 +437,8 @@ def resolve_camera(stage, time: float, camera_path: str | None = None,
         a = settings.GetAspectRatioConformPolicyAttr()
         if a.HasAuthoredValue():
             policy = str(a.Get())
+    if settings is None and cam_path is None:
+        cam_path, res = _lone_camera(stage, time, res)
     if cam_path is None:
         raise InputError("no camera: the stage has no UsdRender settings naming one; pass --camera /path/to/Camera")
     if res is None:

@@ -944,6 +944,21 @@ def render_html(report: dict[str, Any], root: str | os.PathLike[str], *, extra_s
 # --------------------------------------------------------------------------- entry point
 
 
+def report_dir(root: str | os.PathLike[str]) -> Path:
+    """``root``, or the output folder a job folder names (a submit's --job-dir apart from its --out)."""
+    from ..farm.job import recorded_output_dir
+
+    base = Path(root)
+    target = recorded_output_dir(base) if base.is_dir() else None
+    if target is not None and target.resolve() != base.resolve():
+        if not target.is_dir():
+            raise NotFoundError(f"job folder {base} writes to {target}, which does not exist (yet): run the job, or "
+                                "check that this machine sees the output folder at that path")
+        print(f"pointsss report: job folder {base} writes to {target}: reporting that", file=sys.stderr)
+        return target
+    return base
+
+
 def write_report(root: str | os.PathLike[str], fmt: str = "table", output: str | os.PathLike[str] | None = None, *,
                  save: bool = True, stdout: Any = None) -> dict[str, Any]:
     """Build the report of ``root`` and emit it in ``fmt`` (see the CLI). Returns the report dict.
@@ -954,7 +969,7 @@ def write_report(root: str | os.PathLike[str], fmt: str = "table", output: str |
     """
     if fmt not in FORMATS:
         raise InputError(f"unknown report format {fmt!r}: expected one of {', '.join(FORMATS)}")
-    base = Path(root)
+    base = report_dir(root)
     report = build_report(base)
     out = stdout if stdout is not None else sys.stdout
     if fmt == "html":
