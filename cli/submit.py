@@ -126,7 +126,9 @@ def run(args: argparse.Namespace) -> int:
                    service=args.service, facility=args.facility, **extra)
     # the stage, its SSS meshes, the camera, the image and the tiling: before any job file is written
     shot = spec.check_shot()
-    print(spec.estimate_memory(shot).line())
+    given = spec.memory_mib
+    estimate = spec.estimate_memory(shot)
+    print(estimate.line() if given is None else f"{estimate.line()}: asking for {given} MiB (--memory-mib)")
     if args.farm == "openjd":
         from pointsss.farm import openjd
 

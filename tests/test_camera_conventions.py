@@ -149,6 +149,7 @@ def test_pixel_samples_are_stratified_and_independent_of_the_tile():
 
 def test_camera_and_resolution_errors():
     stage = _stage_with_camera()
+    UsdGeom.Camera.Define(stage, "/World/Witness")  # one camera alone would be used (no render settings)
     with pytest.raises(InputError, match="--camera"):
         resolve_camera(stage, 0.0, None, "10x10")
     with pytest.raises(InputError, match="--resolution"):
