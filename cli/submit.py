@@ -101,6 +101,23 @@ def output_folder(args: argparse.Namespace) -> str:
     return args.out
 
 
+#: Options only one farm description has: (option, dest, default).
+OPENJD_ONLY = (("--os-family", "os_family", None), ("--cpu-arch", "cpu_arch", None),
+               ("--frames-per-task", "frames_per_task", 1), ("--cancel-grace", "cancel_grace", 120))
+OPENCUE_ONLY = (("--retries", "retries", 2), ("--tags", "tags", None), ("--service", "service", "shell"),
+                ("--facility", "facility", "local"), ("--user", "user", None), ("--priority", "priority", 50))
+
+
+def warn_unused(args: argparse.Namespace) -> None:
+    """One warning line naming the options given that the chosen farm description has no place for."""
+    other = OPENCUE_ONLY if args.farm == "openjd" else OPENJD_ONLY
+    unused = [flag for flag, dest, default in other if getattr(args, dest) != default]
+    if unused:
+        verb = "does" if len(unused) == 1 else "do"
+        print(f"pointsss submit: warning: {', '.join(unused)} {verb} not apply to --farm {args.farm}: ignored",
+              file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -110,6 +127,7 @@ def run(args: argparse.Namespace) -> int:
     from pointsss.validate import check_output_dir
 
     out = output_folder(args)
+    warn_unused(args)
     check_output_dir(out, "--out")
     job_dir = check_output_dir(args.job_dir or out, "--job-dir")
     settings = {"spacing": args.spacing, "samples_per_mfp": args.samples_per_mfp, "seed": args.seed,

@@ -437,3 +437,15 @@ def test_exr_options_on_the_commands(baked, tmp_path, capsys):
     assert cli_main(["evaluate", stage, "--frame", "1", "--cloud", "c", "--tile", "0", "--out", "x.exr",
                      "--compression", "lzw"]) == 2
     assert "invalid choice: 'lzw'" in capsys.readouterr().err
+
+
+def test_submit_warns_of_options_the_farm_has_no_place_for(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    stage = _shot(tmp_path / "sh010.usda")
+    assert cli_main(["submit", stage, "--frames", "1", "--farm", "opencue", "--tiles", "1x1", "--out",
+                     str(tmp_path / "o"), "--frames-per-task", "3", "--os-family", "linux", *SETTINGS]) == 0
+    err = capsys.readouterr().err
+    assert "warning: --os-family, --frames-per-task do not apply to --farm opencue: ignored" in err
+    assert cli_main(["submit", stage, "--frames", "1", "--farm", "openjd", "--tiles", "1x1", "--out",
+                     str(tmp_path / "p"), "--tags", "sss", *SETTINGS]) == 0
+    assert "warning: --tags does not apply to --farm openjd" in capsys.readouterr().err

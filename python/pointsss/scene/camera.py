@@ -395,14 +395,15 @@ def _lone_camera(stage, time: float, res: tuple[int, int] | None) -> tuple[str, 
         raise InputError(f"no camera: the stage has no UsdRender settings naming one and {len(cameras)} "
                          f"cameras ({shown}); pass --camera with one of them")
     path = cameras[0]
+    name = stage.GetRootLayer().identifier
     if res is None:
         gf = UsdGeom.Camera(stage.GetPrimAtPath(Sdf.Path(path))).GetCamera(Usd.TimeCode(time))
         check_lens(path, time, "orthographic", gf)  # the apertures the default resolution follows
         res = default_resolution((gf.horizontalAperture, gf.verticalAperture))
-        _notice(f"the stage has no render settings: rendering its only camera {path} at {res[0]}x{res[1]} "
+        _notice(f"stage {name} has no render settings: rendering its only camera {path} at {res[0]}x{res[1]} "
                 f"({DEFAULT_WIDTH} wide, the aperture's aspect; pass --resolution to choose)")
     else:
-        _notice(f"the stage has no render settings: rendering its only camera {path} (pass --camera to choose)")
+        _notice(f"stage {name} has no render settings: rendering its only camera {path} (pass --camera to choose)")
     return path, res
 
 
