@@ -449,3 +449,25 @@ def test_submit_warns_of_options_the_farm_has_no_place_for(tmp_path, monkeypatch
     assert cli_main(["submit", stage, "--frames", "1", "--farm", "openjd", "--tiles", "1x1", "--out",
                      str(tmp_path / "p"), "--tags", "sss", *SETTINGS]) == 0
     assert "warning: --tags does not apply to --farm openjd" in capsys.readouterr().err
+
+
+def test_a_cancelled_task_exits_143_and_leaves_nothing_half_written(tmp_path):
+    """OpenJD's NOTIFY_THEN_TERMINATE sends SIGTERM first: the task stops, removes what it was writing
+    and exits 143 with one line."""
+    import signal
+    import time
+
+    stage = make_plane_stage(tmp_path / "sh.usda", size=4.0, resolution=50)
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "pointsss.farm.task", "bake", "--stage", stage, "--frame", "1", "--tiles", "1x1",
+            "--out-dir", str(out), "--settings", json.dumps({"spacing": 0.002})]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert "starting on" in proc.stdout.readline()
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "terminated by SIGTERM (cancelled)" in err and "Traceback" not in err
+    clouds = out / "clouds"
+    assert not (clouds / "0001").exists()
+    assert not [p for p in clouds.rglob("*") if p.name.startswith(".pointsss-tmp")] if clouds.exists() else True

@@ -121,7 +121,7 @@ def _planned_points(cages: Any, camera: Any, settings: dict[str, Any]) -> tuple[
     levels = dict(plan.levels or {})
     triangles = 0
     for m in cages.meshes:
-        level = int(levels.get(getattr(m, "path", ""), levels.get(getattr(m, "prim", ""), 0)) or 0)
+        level = int(levels.get(str(m.info.get("source_prim", m.prim_path)), 0))
         triangles += len(m.triangles) * 4 ** level
     points = 0.0
     for m in cages.sss_meshes:

@@ -26,6 +26,7 @@ import argparse
 import json
 import os
 import sys
+import threading
 import time
 
 from typing import Any, Callable, Sequence
@@ -37,6 +38,16 @@ from ..resume import (Layout, bake_up_to_date, cloud_manifest_id, fingerprint, r
 from .job import BAKE_SETTINGS, TILE_SETTINGS
 
 EXIT_INTERNAL = 70
+EXIT_TERMINATED = 143  # 128 + SIGTERM
+
+
+class Terminated(BaseException):
+    """SIGTERM: the farm cancels the task (OpenJD NOTIFY_THEN_TERMINATE sends it first). Raised in the
+    main thread, so that the temporaries being written are removed before the task exits 143."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated()
 
 
 def run_bake(args: argparse.Namespace, settings: dict[str, Any]) -> str:
@@ -161,9 +172,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as exit_:
         return int(exit_.code or 0)
+    import signal
+
     from ..limits import parse_frames
 
     frames = parse_frames(args.frame)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_terminated)
     for frame in frames:
         args.frame = frame
         code = _run_one(args)
@@ -197,6 +212,10 @@ def _run_one(args: argparse.Namespace) -> int:
     except PointsssError as err:
         print(f"{label}: error: {err}", file=sys.stderr, flush=True)
         return err.exit_code
+    except Terminated:
+        print(f"{label}: terminated by SIGTERM (cancelled); nothing half-written is left, re-run to redo it",
+              file=sys.stderr, flush=True)
+        return EXIT_TERMINATED
     except Exception as err:  # noqa: BLE001 - one line for the wrangler, the traceback for the log
         import traceback
 
