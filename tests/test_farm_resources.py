@@ -6,7 +6,6 @@ the lone-camera default; EXR half float, compression and the standard camera mat
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -177,8 +176,6 @@ def _task(kind: str, common: list[str], *extra: str) -> None:
 def test_memory_estimate_against_the_measured_peak_rss(tmp_path):
     """The requirement is at least the measured peak RSS of the job's bake and tile tasks and at most
     3 times it; a resubmission reads the cloud's manifest (points, bytes per point)."""
-    from pointsss.validate import check_shot
-
     stage = make_plane_stage(tmp_path / "sh.usda", size=4.0, resolution=100)
     out = tmp_path / "out"
     settings = {"resolution": "96x72", "camera": "/World/Camera", "spacing": 0.02}
@@ -205,7 +202,6 @@ def test_memory_estimate_against_the_measured_peak_rss(tmp_path):
     assert again.memory_mib == requirement_mib(max(task_bytes(again.triangles, points, per_point,
                                                               again.shading_points, again.pixels).values()))
     assert "memory per task: " in again.line() and "\n" not in again.line()
-    check_shot  # noqa: B018 - the submit path's own check ran above through spec.check_shot
 
 
 # --------------------------------------------------------------------------- naming
