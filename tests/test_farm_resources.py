@@ -467,3 +467,17 @@ def test_a_cancelled_task_exits_143_and_leaves_nothing_half_written(tmp_path):
     clouds = out / "clouds"
     assert not (clouds / "0001").exists()
     assert not [p for p in clouds.rglob("*") if p.name.startswith(".pointsss-tmp")] if clouds.exists() else True
+
+
+def test_memory_mib_given_is_asked_for_and_local_only_options_are_refused_with_services(tmp_path, capsys):
+    stage = _shot(tmp_path / "sh010.usda")
+    assert cli_main(["submit", stage, "--frames", "1", "--farm", "openjd", "--tiles", "1x1", "--out",
+                     str(tmp_path / "o"), "--memory-mib", "2048", *SETTINGS]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("memory per task: ")]
+    assert len(lines) == 1 and lines[0].endswith("asking for 2048 MiB (--memory-mib)")
+    tpl = yaml.safe_load((tmp_path / "o" / "template.yaml").read_text())
+    assert tpl["steps"][0]["hostRequirements"]["amounts"] == [{"name": "amount.worker.memory", "min": 2048}]
+    code = cli_main(["render", stage, "--frames", "1", "--out", str(tmp_path / "r"), "--bake-service", "h:1",
+                     "--workers", "h:2", "--half", "--frame-pattern", "a.$F4.exr", *SETTINGS])
+    assert code == 2
+    assert "--half, --frame-pattern work for renders on this machine" in capsys.readouterr().err
