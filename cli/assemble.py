@@ -25,7 +25,13 @@ def run(args: argparse.Namespace) -> int:
     from pointsss.evaluate.assemble import assemble
     from pointsss.validate import check_output_file
 
+    from pointsss.log import ProgressLog, get
+
     check_output_file(args.out, "--out")
+    task = ProgressLog(get("assemble"))
+    task.info(f"assembling {len(args.tiles)} tiles into {args.out}", phase="start")
     rec = assemble(args.tiles, args.out, time_metadata=not args.no_time_metadata)
-    print(f"assembled {rec['counts']['tiles']} tiles, {rec['counts']['pixels']} pixels -> {args.out}")
+    done = f"assembled {rec['counts']['tiles']} tiles, {rec['counts']['pixels']} pixels -> {args.out}"
+    print(done)
+    task.finish(done)
     return 0

@@ -49,7 +49,11 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--strict-geometry", action="store_true",
                    help="fail on any degenerate triangle of an SSS mesh, and on any bad face (NaN point, index "
                         "out of range, bad vertex count) of any mesh (default: drop them with a warning)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar and no table")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no progress lines and no table")
+    from pointsss.cli.evaluate import add_threads_option
+
+    add_threads_option(p, "of the bake (sampling, lighting, tree build)",
+                       "the CPUs allotted to this process: its CPU affinity and cgroup quota")
     p.set_defaults(func=run)
     return p
 
@@ -78,18 +82,27 @@ def summary_rows(stats: dict) -> list[tuple[str, str]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pointsss.cli.evaluate import apply_threads
+
+    threads = apply_threads(args)  # before numpy loads
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
     from pointsss.bake import bake
+    from pointsss.log import BAKE_PHASES, ProgressLog, get, lines_wanted, plural
 
     err = Console(stderr=True)
+    task = ProgressLog(get("bake"), frame=args.frame, weights=BAKE_PHASES, enabled=not args.quiet and lines_wanted())
+    if not args.quiet:
+        task.info(f"baking {args.stage} frame {args.frame:g} into {args.out}: {plural(threads, 'thread')}", phase="start")
     kwargs = dict(spacing=args.spacing, samples_per_mfp=args.samples_per_mfp, seed=args.seed, camera=args.camera,
                   resolution=args.resolution, variants=dict(args.variant) or None, subdiv_level=args.subdiv_level,
                   purposes=args.purpose, codec=args.codec, light_samples=args.light_samples, cull=not args.no_cull,
                   strict_geometry=args.strict_geometry, camera_cap=not args.no_camera_cap)
-    if err.is_terminal and not args.quiet:
+    if task.enabled:
+        result = bake(args.stage, args.frame, args.out, progress=task.bake, **kwargs)
+    elif err.is_terminal and not args.quiet:
         with Progress(TextColumn("{task.description:<12}"), BarColumn(), TextColumn("{task.fields[msg]}"),
                       TimeElapsedColumn(), console=err, transient=False) as bar:
             tasks: dict[str, int] = {}
@@ -104,6 +117,8 @@ def run(args: argparse.Namespace) -> int:
         result = bake(args.stage, args.frame, args.out, **kwargs)
     for w in result.warnings:
         print(f"pointsss bake: warning: {w}", file=sys.stderr)
+    if not args.quiet:
+        task.finish(f"baked {result.stats['counts'].get('samples', 0)} samples into {args.out}")
     if not args.quiet:
         table = Table(title=f"bake {args.stage} frame {args.frame:g} -> {args.out}", show_header=False)
         table.add_column("")

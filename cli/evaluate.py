@@ -43,9 +43,32 @@ def shading_kwargs(args: argparse.Namespace) -> dict[str, Any]:
             **({"edge_samples": args.edge_samples} if args.edge_samples is not None else {})}
 
 
+def add_threads_option(p: argparse.ArgumentParser, what: str, default: str) -> None:
+    """--threads: the integrator's, the ray queries' and numpy's (BLAS) threads; 0 or none: the default."""
+    p.add_argument("--threads", type=limits.arg("threads"), default=None, metavar="N",
+                   help=f"threads {what}: the integrator's, the ray queries' and numpy's BLAS (default: {default})")
+
+
+def apply_threads(args: argparse.Namespace) -> int:
+    """Set this process's thread counts from --threads (else the CPUs the task was allotted), before numpy
+    loads; returns the count."""
+    from pointsss.resources import allotted_cpus, limit_threads
+
+    threads = int(args.threads or 0) or allotted_cpus()
+    limit_threads(threads, explicit=bool(args.threads))
+    return threads
+
+
 @contextlib.contextmanager
-def progress_bar(description: str) -> Iterator[Callable[[str, int, int], None]]:
-    """A rich progress bar on a terminal; nothing otherwise."""
+def progress_bar(description: str, lines: Callable[[str, int, int], None] | None = None
+                 ) -> Iterator[Callable[[str, int, int], None]]:
+    """Progress as log lines (``lines``) when the log is not a terminal or a log format or level was asked
+    for; else a rich progress bar on a terminal; else nothing."""
+    from pointsss.log import lines_wanted
+
+    if lines is not None and lines_wanted():
+        yield lines
+        return
     if not sys.stderr.isatty():
         yield lambda phase, done, total: None
         return
@@ -77,19 +100,24 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--tiles", type=limits.tiles_arg(), default="1x1", metavar="CxR", help="columns x rows of the tiling (default 1x1)")
     p.add_argument("--out", required=True, metavar="TILE.exr", help="the tile EXR to write")
     add_shading_options(p)
+    add_threads_option(p, "of this tile", "the CPUs allotted to this process: its CPU affinity and cgroup quota")
     p.set_defaults(func=run)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
+    threads = apply_threads(args)  # before numpy loads
     from pointsss.evaluate.tile import evaluate_tile
+    from pointsss.log import TILE_PHASES, ProgressLog, get, plural
     from pointsss.validate import check_output_file
 
     check_output_file(args.out, "--out")
     t0 = time.perf_counter()
-    with progress_bar(f"tile {args.tile}") as update:
+    task = ProgressLog(get("evaluate"), frame=args.frame, tile=args.tile, weights=TILE_PHASES)
+    task.info(f"tile {args.tile} of {args.tiles[0]}x{args.tiles[1]} frame {args.frame:g} from {args.cloud}: {plural(threads, 'thread')}", phase="start")
+    with progress_bar(f"tile {args.tile}", task.counted) as update:
         rec = evaluate_tile(args.stage, args.frame, args.cloud, args.tile, args.tiles, args.out,
-                            progress=update, **shading_kwargs(args))
+                            progress=update, threads=threads, **shading_kwargs(args))
     wall = time.perf_counter() - t0
     n = rec["counts"].get("shading_points", 0)
     nodes = rec["counts"].get("nodes_visited", 0)
@@ -97,4 +125,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"tile {args.tile} -> {args.out}: {wall:.2f} s, shading points {n}, "
           f"{(nodes / n) if n else 0.0:.1f} nodes/point, {mb:.2f} MB read "
           f"({rec['disk'].get('chunks_read', 0)} of {rec['disk'].get('chunks_total', 0)} chunks)")
+    task.finish(f"tile {args.tile} written to {args.out} in {wall:.2f} s")
     return 0

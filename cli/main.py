@@ -115,11 +115,22 @@ class _VersionAction(argparse.Action):
         parser.exit()
 
 
+#: the global options that take a value (``--log-level debug``): their value is not the subcommand
+_VALUE_OPTIONS = ("--log-level", "--log-format")
+
+
 def _named_command(argv: Sequence[str]) -> str | None:
-    """The subcommand of a command line: its first argument that is not an option."""
+    """The subcommand of a command line: its first argument that is neither an option nor an option's value."""
+    skip = False
     for arg in argv:
+        if skip:
+            skip = False
+            continue
         if arg == "--":
             return None
+        if arg in _VALUE_OPTIONS:
+            skip = True
+            continue
         if not arg.startswith("-"):
             return arg
     return None
@@ -136,6 +147,9 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action=_VersionAction)
     parser.add_argument("--debug", action="store_true", help="print tracebacks of unexpected errors")
+    from pointsss.log import add_options
+
+    add_options(parser)  # -v, -q, --log-level, --log-format: before the subcommand
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     wanted = None if argv is None else _named_command(argv)
     for name, (module, summary) in COMMANDS.items():
@@ -162,8 +176,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2
+    from pointsss.log import configure_from
     from pointsss.stats.record import book_process_startup
 
+    configure_from(args)  # timestamped (or JSON) lines on stderr; progress when it is not a terminal
     book_process_startup()  # the tile or bake record this command writes shows its start-up as a phase
     try:
         with _sigterm_raises():

@@ -7,7 +7,7 @@ import argparse
 import time
 
 from pointsss import limits
-from pointsss.cli.evaluate import add_shading_options, progress_bar, shading_kwargs
+from pointsss.cli.evaluate import add_shading_options, add_threads_option, progress_bar, shading_kwargs
 
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -24,7 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--frames", type=limits.frames_arg(), required=True, metavar="A-B", help="frames: 1001-1010, 1, or 1,3,5-7 (A-BxN steps by N)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--tiles", type=limits.tiles_arg(), default="2x2", metavar="CxR", help="columns x rows of tiles per frame (default 2x2)")
-    p.add_argument("--jobs", type=limits.arg("jobs"), default=None, metavar="N", help="worker processes (default: the CPU count)")
+    p.add_argument("--jobs", type=limits.arg("jobs"), default=None, metavar="N",
+                   help="worker processes (default: the CPUs allotted to this process: its CPU affinity and cgroup quota)")
     p.add_argument("--resume", action="store_true",
                    help="skip the bakes, tiles and frames whose outputs are still there, unchanged, and made from "
                         "the same stage and settings (DIR/tasks/ records them); redo the rest")
@@ -34,6 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="samples per mean free path (instead of --spacing)")
     b.add_argument("--seed", type=limits.arg("seed"), default=None, help="sampling seed (default 0)")
     add_shading_options(p)
+    add_threads_option(p, "per worker process", "the allotted CPUs / --jobs")
     s = p.add_argument_group("services")
     s.add_argument("--bake-service", default=None, metavar="HOST:PORT", help="a running pointsss bake service")
     s.add_argument("--workers", default=None, metavar="HOST:PORT,...", help="running pointsss evaluate services")
@@ -72,13 +74,21 @@ def run(args: argparse.Namespace) -> int:
                                      bake_options={k: v for k, v in bake_settings.items() if v is not None},
                                      **{k: v for k, v in settings.items() if v is not None})
     else:
-        from pointsss.evaluate.render import render
+        from pointsss.evaluate.render import render, render_resources
+        from pointsss.log import ProgressLog, get, plural
 
-        with progress_bar("render") as update:
-            frames = render(args.stage, args.frames, args.out, tiles=args.tiles, jobs=args.jobs, progress=update,
-                            resume=args.resume, **bake_settings, **settings)
+        task = ProgressLog(get("render"))
+        jobs, threads = render_resources(args.jobs, args.threads)
+        task.info(f"rendering {args.stage} frames {args.frames}, {args.tiles[0]}x{args.tiles[1]} tiles, into {args.out}: "
+                  f"{plural(jobs, 'worker process')} x {plural(threads, 'thread')}", phase="start")
+        with progress_bar("render", task.render) as update:
+            frames = render(args.stage, args.frames, args.out, tiles=args.tiles, jobs=jobs, threads=threads,
+                            progress=update, resume=args.resume, **bake_settings, **settings)
     wall = time.perf_counter() - t0
     for f in frames:
         print(f)
-    print(f"rendered {len(frames)} frame{'s' if len(frames) != 1 else ''} in {wall:.1f} s -> {args.out}")
+    done = f"rendered {len(frames)} frame{'s' if len(frames) != 1 else ''} in {wall:.1f} s -> {args.out}"
+    print(done)
+    if not (args.bake_service or args.workers):
+        task.finish(done)
     return 0

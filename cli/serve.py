@@ -26,8 +26,8 @@ def register(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") 
                    help="folder the service may read stages and clouds from and write into (repeatable; "
                         "default: the working directory); relative request paths are taken from the first")
     p.add_argument("--threads", type=limits.arg("server_threads"), default=8,
-                   help="calls served at once (default 8); one more gets RESOURCE_EXHAUSTED. Health checks "
-                        "have threads of their own")
+                   help="concurrent calls: how many calls are served at once (default 8), not the threads of one "
+                        "call; one more gets RESOURCE_EXHAUSTED. Health checks have threads of their own")
     p.add_argument("--grace", type=limits.arg("grace"), default=5.0, metavar="SECONDS",
                    help="on SIGTERM/SIGINT, how long running calls may go on before they are cancelled and "
                         "the server exits (default 5)")

@@ -40,31 +40,46 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     density.add_argument("--samples-per-mfp", type=limits.arg("samples_per_mfp"), help="base density in samples per mean free path")
     p.add_argument("--seed", type=limits.arg("seed"), default=0, help="seed of the reference cloud; the sweep's clouds use others")
     p.add_argument("--spp", type=limits.arg("spp"), default=1, help="camera samples per pixel (default 1)")
-    p.add_argument("--threads", type=limits.arg("threads"), default=0, help="integrator threads (default: all cores)")
+    from pointsss.cli.evaluate import add_threads_option
+
+    add_threads_option(p, "of each bake and evaluation", "the CPUs allotted to this process: its CPU affinity and "
+                                                         "cgroup quota")
     p.add_argument("--keep-clouds", action="store_true", help="keep the study's cloud stores under DIR/clouds/")
     p.set_defaults(func=run)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
+    from pointsss.cli.evaluate import apply_threads
+
+    threads = apply_threads(args)
     from pointsss.evaluate import parse_frames
+    from pointsss.log import ProgressLog, get, lines_wanted, plural
     from pointsss.validate import check_output_dir
 
     check_output_dir(args.out, "--out")
     frames = parse_frames(args.frames) if args.frames else None
     err = sys.stderr
-    on_tty = bool(getattr(err, "isatty", lambda: False)())
+    task = ProgressLog(get("study"), frame=args.frame)
+    task.info(f"study of {args.stage} frame {args.frame:g} into {args.out}: {plural(threads, 'thread')}", phase="start")
+    if lines_wanted():
+        say = task.message
+    elif bool(getattr(err, "isatty", lambda: False)()):
+        say = lambda msg: print(f"study: {msg}", file=err)  # noqa: E731
+    else:
+        say = None
     record = run_study(
         args.stage, args.frame, args.out, frames=frames, reference_density=args.reference_density,
         densities=parse_float_list(args.densities, "--densities"),
         disk_scales=parse_float_list(args.disk_scales, "--disk-scales"),
         max_solid_angles=parse_float_list(args.max_solid_angles, "--max-solid-angles"),
         reference_max_solid_angle=args.reference_max_solid_angle, spacing=args.spacing,
-        samples_per_mfp=args.samples_per_mfp, seed=args.seed, spp=args.spp, threads=args.threads,
-        keep_clouds=args.keep_clouds, progress=(lambda msg: print(f"study: {msg}", file=err)) if on_tty else None)
+        samples_per_mfp=args.samples_per_mfp, seed=args.seed, spp=args.spp, threads=threads,
+        keep_clouds=args.keep_clouds, progress=say)
     text = render_study_table(record)
     if not sys.stdout.isatty():
         sys.stdout.write(text)
     print(record["verdict"]["text"])
     print(f"wrote {args.out}/{STUDY_JSON} and {args.out}/{STUDY_HTML}")
+    task.finish(f"wrote {args.out}/{STUDY_JSON}: {record['verdict']['text']}")
     return 0

@@ -275,6 +275,9 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
                                 "purposes": list(purposes), "chunk_size": int(chunk_size),
                                 "leaf_size": int(leaf_size)}
     rec = StatsRecorder("bake", stage_text, frame, settings=settings)
+    from ..resources import thread_count
+
+    rec.settings["threads"] = thread_count()  # the samplers', the rays' and the tree build's (not in the manifest)
     startup = process_startup()
     if startup:
         rec.timer.add("startup", *startup)

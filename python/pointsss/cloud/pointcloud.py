@@ -79,10 +79,14 @@ def _groups(groups: Any, rows: int, name: str = "groups") -> np.ndarray | None:
 
 
 def _threads(threads: Any) -> int:
+    """The core's thread count: ``threads``, or for 0 the count --threads set or the CPUs the task was
+    allotted (pointsss.resources.thread_count(); the core's own 0 would be every core of the machine)."""
+    from ..resources import thread_count
+
     t = int(threads)
     if t < 0:
         raise InputError(f"threads must be >= 0 (0 = all cores), got {t}")
-    return t
+    return thread_count(t)
 
 
 #: largest (points x k) a knn query may return: 2^28 entries, 4 GiB of distances and indices

@@ -37,6 +37,7 @@ from typing import Any, Callable, NamedTuple
 from ..atomic import TMP_PREFIX
 from ..errors import NotFoundError, PointsssError
 from ..limits import MAX_FRAMES, check, parse_frames
+from ..resources import allotted_cpus, thread_environment
 from ..resume import (Layout, bake_up_to_date, cloud_manifest_id, fingerprint, record_done, sha256_file,
                       stage_fingerprint, up_to_date)
 from ..stats.record import StatsRecorder, load_stats, write_stats
@@ -104,17 +105,28 @@ def frame_record(stage_path: str, frame: int, records: list[dict[str, Any]], fra
     return out
 
 
+def render_resources(jobs: int | None = None, threads: int | None = None) -> tuple[int, int]:
+    """(worker processes, threads per worker) of a local render: ``jobs`` (default: the CPUs allotted to
+    this process, pointsss.resources.allotted_cpus()) and ``threads`` (default: those CPUs / jobs)."""
+    cpus = allotted_cpus()
+    jobs = check("jobs", jobs) if jobs is not None else cpus
+    threads = check("threads", threads) if threads else 0
+    return jobs, threads or max(1, cpus // jobs)
+
+
 def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], out_dir: str | os.PathLike[str], *,
            tiles: str | tuple[int, int] = (2, 2), spp: int = 1, disk: bool = True, k: int | None = None,
            disk_scale: float | None = None, max_solid_angle: float | None = None, camera: str | None = None,
            resolution: str | tuple[int, int] | None = None, spacing: float | None = None,
            samples_per_mfp: float | None = None, seed: int | None = None, allow_stale_cloud: bool = False,
-           time_metadata: bool = True, edge_samples: int | None = None, jobs: int | None = None, bake_options: dict[str, Any] | None = None,
-           progress: Callable[[str, int, int], None] | None = None, resume: bool = False) -> list[Path]:
+           time_metadata: bool = True, edge_samples: int | None = None, jobs: int | None = None,
+           threads: int | None = None, bake_options: dict[str, Any] | None = None, progress: Callable[[str, int, int], None] | None = None, resume: bool = False) -> list[Path]:
     """Bake, evaluate every tile and assemble each frame; returns the frame paths.
 
-    ``jobs`` worker processes (default: the CPU count) share the cores; each
-    tile's integrator gets cpu_count // jobs threads. The workers are spawned
+    ``jobs`` worker processes (default: the CPUs allotted to this process,
+    pointsss.resources.allotted_cpus()) share them; each worker's integrator,
+    ray queries and BLAS get ``threads`` threads (default: allotted CPUs //
+    jobs), set in the workers' environment. The workers are spawned
     processes, which import the caller's main module: a script calling
     render() must do so under ``if __name__ == "__main__":``.
     """
@@ -124,8 +136,7 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
     if "://" not in stage_path and not Path(stage_path).exists():
         raise NotFoundError(f"stage {stage_path} does not exist")
     frame_list = parse_frames(frames)
-    cpus = os.cpu_count() or 1
-    jobs = check("jobs", jobs) if jobs is not None else cpus
+    jobs, threads = render_resources(jobs, threads)
     # everything a frame needs is checked before the first bake: numbers, stage, camera, tiling, output
     shot = check_shot(stage_path, frame_list, camera=camera, resolution=resolution, tiles=tiles, need_sss=True,
                       variants=(bake_options or {}).get("variants"), purposes=(bake_options or {}).get("purposes"),
@@ -134,7 +145,6 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
                                 "seed": seed, **(bake_options or {})})
     check_output_dir(out_dir)
     tiles = shot.tiles
-    threads = max(1, cpus // jobs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     report = progress or (lambda what, done, total: None)
@@ -148,9 +158,11 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
     settings = {"tiles": list(tiles), "jobs": jobs, **{k_: v for k_, v in tile_settings.items() if k_ != "threads"},
                 **{k_: v for k_, v in bake_settings.items() if v is not None}}
 
-    return _LocalRender(stage_path, frame_list, out, tiles, jobs=jobs, bake_settings=bake_settings,
-                        tile_settings=tile_settings, settings=settings, time_metadata=time_metadata,
-                        resume=resume, report=report).run()
+    # the workers are spawned inside: each reads its thread counts before it loads numpy
+    with thread_environment(threads, explicit=True):
+        return _LocalRender(stage_path, frame_list, out, tiles, jobs=jobs, bake_settings=bake_settings,
+                            tile_settings=tile_settings, settings=settings, time_metadata=time_metadata,
+                            resume=resume, report=report).run()
 
 
 class _Task(NamedTuple):

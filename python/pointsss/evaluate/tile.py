@@ -246,6 +246,9 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                 "edge_samples": edge_samples if disk else 0, "edge_threshold": float(edge_threshold),
                 "edge_light_samples": edge_light_samples, "edge_method": edge_method}
     rec = StatsRecorder("tile", str(stage_path), float(frame), settings=settings)
+    from ..resources import thread_count
+
+    rec.settings["threads"] = thread_count(int(numbers["threads"] or 0))  # the integrator's and the rays' threads
     startup = process_startup()
     if startup:
         rec.timer.add("startup", *startup)
@@ -548,7 +551,7 @@ def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarra
 
 
 def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in settings.items() if k != "tile"}
+    return {k: v for k, v in settings.items() if k not in ("tile", "threads")}  # threads change no pixel
 
 
 def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray, nrm: np.ndarray,

@@ -14,6 +14,14 @@ manifest or tile bytes, settings, pointsss version) in
 
 Exit codes are the pointsss CLI's: 0 done (or skipped), 2 bad input, 3 bad
 stage, 4 missing input, 5 damaged cloud, 6 unwritable output, 70 internal.
+
+The task logs timestamped lines on stdout (``--log-format json``: JSON
+lines): its start, its progress at each phase and at most every 5 s, and
+its result; errors go to stderr as one line. Inside an Open Job Description
+session it also prints ``openjd_progress`` and ``openjd_status`` lines, so
+that the farm (Deadline Cloud) shows the task's progress. Its threads
+(``threads`` in --settings, else the CPUs the farm allotted the task) are
+set before numpy loads.
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ import time
 
 from typing import Any, Callable, Sequence
 
+from .. import log
 from ..errors import InputError, PointsssError
 from ..limits import check_settings
 from ..resume import (Layout, bake_up_to_date, cloud_manifest_id, fingerprint, record_done, sha256_file,
@@ -33,6 +42,10 @@ from ..resume import (Layout, bake_up_to_date, cloud_manifest_id, fingerprint, r
 from .job import BAKE_SETTINGS, TILE_SETTINGS
 
 EXIT_INTERNAL = 70
+
+
+def _progress(args: argparse.Namespace, weights: dict[str, float]) -> log.ProgressLog:
+    return log.ProgressLog(log.get(f"task.{args.kind}"), frame=args.frame, tile=args.tile, weights=weights)
 
 
 def run_bake(args: argparse.Namespace, settings: dict[str, Any]) -> str:
@@ -49,7 +62,8 @@ def run_bake(args: argparse.Namespace, settings: dict[str, Any]) -> str:
     from ..stats.record import write_stats
 
     lay.stats.mkdir(parents=True, exist_ok=True)
-    result = bake(args.stage, args.frame, str(lay.cloud), **_bake_kwargs(bake, kw))
+    result = bake(args.stage, args.frame, str(lay.cloud), progress=_progress(args, log.BAKE_PHASES).bake,
+                  **_bake_kwargs(bake, kw))
     write_stats(stats_path, dict(result.stats))
     record_done(record, fp, [lay.cloud, stats_path], {"manifest_id": str(result.manifest.get("id", ""))})
     return f"baked frame {args.frame} into {lay.cloud}"
@@ -73,7 +87,7 @@ def run_evaluate(args: argparse.Namespace, settings: dict[str, Any]) -> str:
     lay.tiles.mkdir(parents=True, exist_ok=True)
     lay.stats.mkdir(parents=True, exist_ok=True)
     evaluate_tile(args.stage, args.frame, str(lay.cloud), args.tile, args.tiles, str(out),
-                  stats_out=str(stats_path), **kw)
+                  stats_out=str(stats_path), progress=_progress(args, log.TILE_PHASES).counted, **kw)
     record_done(record, fp, [out, stats_path])
     return f"rendered tile {args.tile} of frame {args.frame} into {out}"
 
@@ -145,7 +159,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip when the output exists and its inputs are unchanged")
     p.add_argument("--report", type=_bool, nargs="?", const=True, default=True,
                    help="assemble: refresh report.md and report.html in --out-dir (default true)")
+    log.add_options(p)
     return p
+
+
+def _set_threads(settings: dict[str, Any]) -> int:
+    """The task's threads: ``threads`` of --settings, else the CPUs the farm allotted it (before numpy loads)."""
+    from ..resources import allotted_cpus, limit_threads
+
+    asked = int(settings.get("threads") or 0)
+    threads = asked or allotted_cpus()
+    limit_threads(threads, explicit=bool(asked))
+    return threads
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -153,9 +178,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as exit_:
         return int(exit_.code or 0)
+    logger = log.configure_from(args, stream="stdout").getChild(f"task.{args.kind}")
     t0 = time.perf_counter()
     label = f"pointsss task {args.kind} frame {args.frame}" + (f" tile {args.tile}" if args.tile is not None else "")
-    print(f"{label}: starting on {os.uname().nodename}", flush=True)
+    fields = {"phase": "start", "fraction": 0.0, "frame": args.frame, "tile": args.tile}
     try:
         try:
             settings = json.loads(args.settings)
@@ -164,6 +190,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not isinstance(settings, dict):
             raise InputError("--settings must be a JSON object")
         check_settings(settings, "--settings")
+        threads = _set_threads(settings)
+        logger.info(f"{label}: starting on {os.uname().nodename} with {log.plural(threads, 'thread')}",
+                    extra=fields)
+        log.openjd_line("status", f"{args.kind} starting")
 
         from ..stats.record import book_process_startup
 
@@ -171,14 +201,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         message = RUNNERS[args.kind](args, settings)
     except PointsssError as err:
         print(f"{label}: error: {err}", file=sys.stderr, flush=True)
+        log.openjd_line("fail", f"{label}: {err}")
         return err.exit_code
     except Exception as err:  # noqa: BLE001 - one line for the wrangler, the traceback for the log
         import traceback
 
         traceback.print_exc()
         print(f"{label}: internal error: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+        log.openjd_line("fail", f"{label}: internal error: {type(err).__name__}: {err}")
         return EXIT_INTERNAL
-    print(f"{label}: {message} ({time.perf_counter() - t0:.1f} s)", flush=True)
+    logger.info(f"{label}: {message} ({time.perf_counter() - t0:.1f} s)", extra={**fields, "phase": "done", "fraction": 1.0})
+    log.openjd_progress(1.0)
+    log.openjd_line("status", message)
     return 0
 
 

@@ -8,7 +8,6 @@ around the centre of its bounds in float64 before the cast, so a character
 
 from __future__ import annotations
 
-import os
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -34,11 +33,11 @@ _PARALLEL_MIN_RAYS = 1 << 15
 
 
 def available_threads() -> int:
-    """CPU cores this process may run on."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
+    """The threads of "0 threads": the count --threads set, else the CPUs this process was allotted
+    (its CPU affinity and cgroup quota; pointsss.resources)."""
+    from pointsss.resources import thread_count
+
+    return thread_count()
 
 
 def parallel_slices(m: int, threads: int, fn: Callable[[int, int], Any], min_size: int = _PARALLEL_MIN_RAYS,
