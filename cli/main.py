@@ -179,7 +179,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pointsss.log import configure_from
     from pointsss.stats.record import book_process_startup
 
-    configure_from(args)  # timestamped (or JSON) lines on stderr; progress when it is not a terminal
+    # timestamped (or JSON) lines on stdout, progress among them when it is not a terminal; errors stay one
+    # line on stderr
+    configure_from(args, stream="stdout")
     book_process_startup()  # the tile or bake record this command writes shows its start-up as a phase
     try:
         with _sigterm_raises():

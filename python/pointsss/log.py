@@ -220,6 +220,7 @@ class ProgressLog:
         self.phase: str | None = None
         self.last = -1e18
         self.fraction = 0.0
+        self.finished = False
 
     # ------------------------------------------------------------------ the callbacks' shapes
 
@@ -239,7 +240,9 @@ class ProgressLog:
         self.update(kind, (done / total) if total else 1.0, f"{done}/{total} tasks", frame=frame)
 
     def message(self, text: str) -> None:
-        """run_study(progress=...): a message per step; its first word is the phase."""
+        """run_study(progress=...): a message per step (each a line: steps take seconds); its first word is
+        the phase."""
+        self.phase = None
         self.update(text.split()[0] if text.split() else "step", None, text)
 
     # ------------------------------------------------------------------ lines
@@ -265,7 +268,9 @@ class ProgressLog:
             self.fraction = max(self.fraction, overall)  # never backwards
         now = self.clock()
         new_phase = phase != self.phase
-        due = new_phase or now - self.last >= self.interval
+        finished = self.fraction >= 1.0 and not self.finished  # the last step is always shown
+        self.finished = self.finished or finished
+        due = new_phase or finished or now - self.last >= self.interval
         level = logging.INFO if due else logging.DEBUG
         if self.enabled and self.logger.isEnabledFor(level):
             self._line(level, phase, message, frame if frame is not None else self.frame)
