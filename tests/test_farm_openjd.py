@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -80,6 +81,12 @@ def test_openjd_run_renders_the_job_as_submitted(submitted, tmp_path):
     proc = _openjd("run", str(job / "template.yaml"), "-p", f"file://{job / 'params.json'}", cwd=elsewhere)
     log = proc.stdout + proc.stderr
     assert proc.returncode == 0, log[-4000:]
+    # the tasks' own lines: timestamped progress, and the OpenJD progress and status lines the session reads
+    assert re.search(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z INFO +task\.bake: lighting frame 1", log), log[-4000:]
+    assert re.search(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z INFO +task\.evaluate: traversal frame 2 tile 1", log)
+    percents = [float(p) for p in re.findall(r"openjd_progress: ([0-9.]+)\s*$", log, re.MULTILINE)]
+    assert percents and all(0.0 <= p <= 100.0 for p in percents) and percents.count(100.0) >= 2 + 4 + 2
+    assert "openjd_status: assembled frame 2" in log
     out = job / "output"
     frames = sorted(p.name for p in out.glob("*.exr"))
     assert frames == ["sh010.0001.exr", "sh010.0002.exr"]
