@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import platform
 import shlex
 import subprocess
@@ -215,7 +214,7 @@ def main() -> None:
     ap.add_argument("--refine", type=int, default=4, help="reference spacing = bench spacing / REFINE")
     ap.add_argument("--render-spp", default="", help="also time pointsss.render of the whole frame at these spp, "
                                                      "e.g. 1 (bake + every tile in --jobs workers + assembly)")
-    ap.add_argument("--jobs", type=int, default=None, help="render workers (default: the CPU count)")
+    ap.add_argument("--jobs", type=int, default=None, help="render workers (default: the CPUs allotted to this process)")
     ap.add_argument("--skip-tiles", action="store_true", help="skip the per-tile runs, error and memory parts")
     ap.add_argument("--out", default=None, help="work directory (default: a temporary one)")
     args = ap.parse_args()
@@ -243,6 +242,7 @@ def main() -> None:
 
     if args.render_spp:
         from pointsss.evaluate.render import render
+        from pointsss.resources import allotted_cpus
 
         print("| spp | frame shading points | render wall s (bake + tiles + assembly) | points/s | tiles, jobs |")
         print("|---|---|---|---|---|")
@@ -254,7 +254,7 @@ def main() -> None:
             rec = json.loads((work / f"render{spp}" / "stats" / "0001" / "frame.stats.json").read_text())
             pts = rec["counts"]["shading_points"]
             print(f"| {spp} | {pts} | {secs:.0f} | {pts / secs / 1e3:.1f} k | {tiles[0]}x{tiles[1]}, "
-                  f"{args.jobs or os.cpu_count()} |")
+                  f"{args.jobs or allotted_cpus()} |")
         print()
     if args.skip_tiles:
         return

@@ -134,7 +134,7 @@ def configure(*, level: int = logging.INFO, fmt: str = "text", stream: str = "st
 def add_options(parser: Any) -> None:
     """-v/--verbose, -q/--quiet, --log-level and --log-format on ``parser``."""
     g = parser.add_argument_group("logging")
-    g.add_argument("-v", "--verbose", dest="log_verbose", action="count", default=0, help="debug lines too (every progress step, settings)")
+    g.add_argument("-v", "--verbose", dest="log_verbose", action="count", default=0, help="debug lines too: every progress step")
     g.add_argument("-q", "--quiet", dest="log_quiet", action="store_true", help="warnings and errors only: no progress lines")
     g.add_argument("--log-level", choices=LEVELS, default=None, type=str.lower,
                    help="the lowest level logged (default info; -v is debug, -q warning)")
