@@ -55,6 +55,9 @@ def run(args: argparse.Namespace) -> int:
         if args.resume:
             raise InputError("--resume works for renders on this machine: leave out --bake-service/--workers, "
                              "or leave out --resume")
+        if args.threads:
+            raise InputError("--threads sets the threads of a render on this machine: leave it out with "
+                             "--bake-service/--workers (each service uses the CPUs it was allotted)")
         try:
             from pointsss.services.client import render_via_services
         except ImportError as err:

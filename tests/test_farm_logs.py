@@ -281,6 +281,10 @@ def test_threads_options_and_help(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli_main(["evaluate", "s.usda", "--frame", "1", "--cloud", "c", "--tile", "0", "--out", "t.exr",
                      "--threads", "5000"]) == 2
     assert "--threads" in capsys.readouterr().err
+    assert cli_main(["render", "s.usda", "--frames", "1", "--out", "o", "--threads", "2", "--bake-service", "h:1",
+                     "--workers", "h:2"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--threads" in err and "--workers" in err
 
 
 def test_allotted_cpus_follows_the_affinity_of_a_child_process(tmp_path: Path) -> None:
@@ -331,3 +335,22 @@ def test_render_splits_the_allotted_cpus_between_jobs(monkeypatch: pytest.Monkey
     for _ in range(1000):
         allotted_cpus()
     assert time.perf_counter() - start < 1.0  # cheap enough for every "0 threads"
+
+
+def test_a_render_says_it_is_alive_while_no_task_finishes(shot, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    import importlib
+
+    render_module = importlib.import_module("pointsss.evaluate.render")  # the module, not the function
+
+    stage, _ = shot
+    monkeypatch.setattr(render_module, "HEARTBEAT_S", 0.05)  # the workers' start-up alone takes longer
+    heard: list[tuple[str, int, int]] = []
+    render_module.render(stage, "1", tmp_path / "r", tiles=(1, 1), jobs=1, threads=1, resolution=(32, 24),
+                         camera="/World/Camera", spacing=0.2, progress=lambda *a: heard.append(a))
+    assert heard[0] == ("running", 0, 3) and heard[-1] == ("assemble 1", 3, 3)
+    log.configure()
+    task = log.ProgressLog(log.get("render"), enabled=True)
+    task.render("running", 0, 3)
+    line = capsys.readouterr().out.strip()
+    assert LINE.match(line) and line.endswith("render: running: 0/3 tasks (0%)")

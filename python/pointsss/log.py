@@ -93,7 +93,7 @@ class _StreamHandler(logging.Handler):
 class _State:
     configured = False
     explicit = False  # a format or a level was asked for: log lines even on a terminal
-    stream = "stderr"
+    stream = "stdout"
     openjd = False
     percent = -1.0  # the last openjd_progress sent: never twice, never backwards
 
@@ -110,7 +110,7 @@ def level_of(level: str | None, verbose: int = 0, quiet: bool = False) -> int:
     return logging.DEBUG if verbose else logging.INFO
 
 
-def configure(*, level: int = logging.INFO, fmt: str = "text", stream: str = "stderr", explicit: bool = False,
+def configure(*, level: int = logging.INFO, fmt: str = "text", stream: str = "stdout", explicit: bool = False,
               openjd: bool | None = None) -> logging.Logger:
     """Send the ``pointsss`` loggers' lines to ``stream`` ("stderr" or "stdout") in ``fmt``; idempotent."""
     if fmt not in FORMATS:
@@ -143,7 +143,7 @@ def add_options(parser: Any) -> None:
                         "logger, phase, fraction, frame, tile, message)")
 
 
-def configure_from(args: Any, *, stream: str = "stderr") -> logging.Logger:
+def configure_from(args: Any, *, stream: str = "stdout") -> logging.Logger:
     """configure() from the options add_options() defined."""
     verbose, quiet = int(getattr(args, "log_verbose", 0) or 0), bool(getattr(args, "log_quiet", False))
     level = getattr(args, "log_level", None)
@@ -220,6 +220,7 @@ class ProgressLog:
         self.phase: str | None = None
         self.last = -1e18
         self.fraction = 0.0
+        self.known = False  # whether any step gave a fraction
         self.finished = False
 
     # ------------------------------------------------------------------ the callbacks' shapes
@@ -266,6 +267,7 @@ class ProgressLog:
         overall = self._overall(phase, fraction)
         if overall is not None:
             self.fraction = max(self.fraction, overall)  # never backwards
+            self.known = True
         now = self.clock()
         new_phase = phase != self.phase
         finished = self.fraction >= 1.0 and not self.finished  # the last step is always shown
@@ -281,7 +283,7 @@ class ProgressLog:
             openjd_progress(self.fraction)
 
     def _line(self, level: int, phase: str, message: str, frame: Any) -> None:
-        fraction = round(self.fraction, 4) if (self.fraction or self.weights) else None
+        fraction = round(self.fraction, 4) if self.known else None
         percent = f" ({100.0 * self.fraction:.0f}%)" if fraction is not None else ""
         where = "".join([f" frame {_frame_text(frame)}" if frame is not None else "", f" tile {self.tile}" if self.tile is not None else ""])
         text = f"{phase.replace('_', ' ')}{where}: {message}{percent}" if message else f"{phase}{where}{percent}"

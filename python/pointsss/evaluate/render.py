@@ -46,6 +46,9 @@ from .stale import remove_other_tilings
 from .tile import evaluate_tile
 from .workers import WorkerPool
 
+#: seconds without a finished task after which progress() hears ("running", done, total)
+HEARTBEAT_S = 5.0
+
 __all__ = ["MAX_FRAMES", "assemble", "evaluate_tile", "frame_path", "frame_record", "parse_frames", "render"]
 
 
@@ -122,6 +125,10 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
            time_metadata: bool = True, edge_samples: int | None = None, jobs: int | None = None,
            threads: int | None = None, bake_options: dict[str, Any] | None = None, progress: Callable[[str, int, int], None] | None = None, resume: bool = False) -> list[Path]:
     """Bake, evaluate every tile and assemble each frame; returns the frame paths.
+
+    ``progress(what, done, total)`` hears each finished task ("bake 1001",
+    "tile 1001", "assemble 1001", "skip tile 1001") and, every
+    ``HEARTBEAT_S`` seconds in which none finished, ("running", done, total).
 
     ``jobs`` worker processes (default: the CPUs allotted to this process,
     pointsss.resources.allotted_cpus()) share them; each worker's integrator,
@@ -215,7 +222,9 @@ class _LocalRender:
             if not self.stage_fp:  # while the first bakes run
                 self.stage_fp = stage_fingerprint(self.stage)
             while self.pending:
-                finished, _ = wait(list(self.pending), return_when=FIRST_COMPLETED)
+                finished, _ = wait(list(self.pending), timeout=HEARTBEAT_S, return_when=FIRST_COMPLETED)
+                if not finished:  # a long bake or tile: say that the render is alive
+                    self.report("running", self.done, self.total)
                 for fut in finished:
                     self._finished(fut, self.pending.pop(fut))
             self.pool.close()
