@@ -290,8 +290,10 @@ class ProgressLog:
         self.logger.log(level, text, extra={"phase": phase, "fraction": fraction, "frame": frame, "tile": self.tile})
 
     def info(self, message: str, *, phase: str | None = None, fraction: float | None = None) -> None:
-        """A line at INFO (a start, an end) with this task's fields."""
-        self.logger.info(message, extra={"phase": phase, "fraction": fraction, "frame": self.frame, "tile": self.tile})
+        """A line at INFO (a start, an end) with this task's fields, when progress goes to the log."""
+        if self.enabled:
+            self.logger.info(message, extra={"phase": phase, "fraction": fraction, "frame": self.frame,
+                                             "tile": self.tile})
 
     def finish(self, message: str) -> None:
         """The task is done: its last line at INFO, 100 % and the status for OpenJD."""
