@@ -183,7 +183,7 @@ LIMITS: dict[str, Limit] = _table(
     Limit("edge_threshold", float, 0.0, 1.0, "the shadow-edge threshold"),
     Limit("edge_light_samples", int, 1, 64, "light directions per shadow-edge point",
           "with edge_samples they set the shadow rays per corrected point"),
-    Limit("threads", int, 0, 1024, "integrator threads (0: every core)"),
+    Limit("threads", int, 0, 1024, "threads (0: the CPUs allotted to the task)"),
     # image and tiling
     Limit("width", int, 1, MAX_RESOLUTION_SIDE, "the image width, in pixels"),
     Limit("height", int, 1, MAX_RESOLUTION_SIDE, "the image height, in pixels"),

@@ -156,7 +156,7 @@ class RayScene:
         local = used - self.origin
         # Vertex magnitudes set Embree's error: offsets are never smaller than this.
         self.min_offset = RELATIVE_OFFSET * float(np.abs(local).max(initial=0.0))
-        self.threads = int(threads)  # 0: every core this process may use
+        self.threads = int(threads)  # 0: the count --threads set, else the CPUs this process was allotted
         self.rays_traced = 0  # rays handed to Embree so far (for stats)
         self._count_lock = threading.Lock()
         self._embree = None
