@@ -39,6 +39,7 @@ from ..atomic import TMP_PREFIX
 from ..errors import InputError, NotFoundError, PointsssError
 from ..limits import MAX_FRAMES, check, parse_frames
 from ..naming import check_pattern, frame_path
+from ..resources import allotted_cpus, thread_environment
 from ..resume import (Layout, bake_up_to_date, cloud_manifest_id, fingerprint, record_done, sha256_file,
                       stage_fingerprint, up_to_date)
 from ..stats.record import StatsRecorder, load_stats, write_stats
@@ -47,6 +48,9 @@ from .exr import COMPRESSIONS
 from .stale import remove_other_tilings
 from .tile import evaluate_tile
 from .workers import WorkerPool
+
+#: seconds without a finished task after which progress() hears ("running", done, total)
+HEARTBEAT_S = 5.0
 
 __all__ = ["MAX_FRAMES", "assemble", "evaluate_tile", "frame_path", "frame_record", "parse_frames", "render"]
 
@@ -101,12 +105,22 @@ def frame_record(stage_path: str, frame: int, records: list[dict[str, Any]], fra
     return out
 
 
+def render_resources(jobs: int | None = None, threads: int | None = None) -> tuple[int, int]:
+    """(worker processes, threads per worker) of a local render: ``jobs`` (default: the CPUs allotted to
+    this process, pointsss.resources.allotted_cpus()) and ``threads`` (default: those CPUs / jobs)."""
+    cpus = allotted_cpus()
+    jobs = check("jobs", jobs) if jobs is not None else cpus
+    threads = check("threads", threads) if threads else 0
+    return jobs, threads or max(1, cpus // jobs)
+
+
 def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], out_dir: str | os.PathLike[str], *,
            tiles: str | tuple[int, int] = (2, 2), spp: int = 1, disk: bool = True, k: int | None = None,
            disk_scale: float | None = None, max_solid_angle: float | None = None, camera: str | None = None,
            resolution: str | tuple[int, int] | None = None, spacing: float | None = None,
            samples_per_mfp: float | None = None, seed: int | None = None, allow_stale_cloud: bool = False,
-           time_metadata: bool = True, edge_samples: int | None = None, jobs: int | None = None, bake_options: dict[str, Any] | None = None,
+           time_metadata: bool = True, edge_samples: int | None = None, jobs: int | None = None,
+           threads: int | None = None, bake_options: dict[str, Any] | None = None,
            progress: Callable[[str, int, int], None] | None = None, resume: bool = False, half: bool = False,
            compression: str | None = None, frame_pattern: str | None = None,
            shot: str | None = None) -> list[Path]:
@@ -117,8 +131,14 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
     (pointsss.naming; default ``<shot>.$F4.exr``, the shot defaulting to the
     stage's file name).
 
-    ``jobs`` worker processes (default: the CPU count) share the cores; each
-    tile's integrator gets cpu_count // jobs threads. The workers are spawned
+    ``progress(what, done, total)`` hears each finished task ("bake 1001",
+    "tile 1001", "assemble 1001", "skip tile 1001") and, every
+    ``HEARTBEAT_S`` seconds in which none finished, ("running", done, total).
+
+    ``jobs`` worker processes (default: the CPUs allotted to this process,
+    pointsss.resources.allotted_cpus()) share them; each worker's integrator,
+    ray queries and BLAS get ``threads`` threads (default: allotted CPUs //
+    jobs), set in the workers' environment. The workers are spawned
     processes, which import the caller's main module: a script calling
     render() must do so under ``if __name__ == "__main__":``.
     """
@@ -131,8 +151,7 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
     if "://" not in stage_path and not Path(stage_path).exists():
         raise NotFoundError(f"stage {stage_path} does not exist")
     frame_list = parse_frames(frames)
-    cpus = os.cpu_count() or 1
-    jobs = check("jobs", jobs) if jobs is not None else cpus
+    jobs, threads = render_resources(jobs, threads)
     # everything a frame needs is checked before the first bake: numbers, stage, camera, tiling, output
     checked = check_shot(stage_path, frame_list, camera=camera, resolution=resolution, tiles=tiles, need_sss=True,
                       variants=(bake_options or {}).get("variants"), purposes=(bake_options or {}).get("purposes"),
@@ -141,7 +160,6 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
                                 "seed": seed, **(bake_options or {})})
     check_output_dir(out_dir)
     tiles = checked.tiles
-    threads = max(1, cpus // jobs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     report = progress or (lambda what, done, total: None)
@@ -156,9 +174,11 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
     settings = {"tiles": list(tiles), "jobs": jobs, **{k_: v for k_, v in tile_settings.items() if k_ != "threads"},
                 **{k_: v for k_, v in bake_settings.items() if v is not None}}
 
-    return _LocalRender(stage_path, frame_list, out, tiles, jobs=jobs, bake_settings=bake_settings,
-                        tile_settings=tile_settings, settings=settings, time_metadata=time_metadata,
-                        resume=resume, report=report, frame_pattern=frame_pattern, shot=shot).run()
+    # the workers are spawned inside: each reads its thread counts before it loads numpy
+    with thread_environment(threads, explicit=True):
+        return _LocalRender(stage_path, frame_list, out, tiles, jobs=jobs, bake_settings=bake_settings,
+                            tile_settings=tile_settings, settings=settings, time_metadata=time_metadata,
+                            resume=resume, report=report, frame_pattern=frame_pattern, shot=shot).run()
 
 
 class _Task(NamedTuple):
@@ -212,7 +232,9 @@ class _LocalRender:
             if not self.stage_fp:  # while the first bakes run
                 self.stage_fp = stage_fingerprint(self.stage)
             while self.pending:
-                finished, _ = wait(list(self.pending), return_when=FIRST_COMPLETED)
+                finished, _ = wait(list(self.pending), timeout=HEARTBEAT_S, return_when=FIRST_COMPLETED)
+                if not finished:  # a long bake or tile: say that the render is alive
+                    self.report("running", self.done, self.total)
                 for fut in finished:
                     self._finished(fut, self.pending.pop(fut))
             self.pool.close()

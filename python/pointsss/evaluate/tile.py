@@ -264,6 +264,9 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                 **({"half": True} if half else {}),
                 **({"compression": compression} if compression != DEFAULT_COMPRESSION else {})}
     rec = StatsRecorder("tile", str(stage_path), float(frame), settings=settings)
+    from ..resources import thread_count
+
+    rec.settings["threads"] = thread_count(int(numbers["threads"] or 0))  # the integrator's and the rays' threads
     startup = process_startup()
     if startup:
         rec.timer.add("startup", *startup)
@@ -582,8 +585,8 @@ def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarra
 
 
 def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:
-    # where the meshes came from does not change a pixel: a tile's bytes do not depend on it either
-    return {k: v for k, v in settings.items() if k not in ("tile", "scene_from", "scene_from_reason")}
+    # where the meshes came from and the thread count change no pixel: a tile's bytes depend on neither
+    return {k: v for k, v in settings.items() if k not in ("tile", "scene_from", "scene_from_reason", "threads")}
 
 
 def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray, nrm: np.ndarray,
