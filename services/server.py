@@ -170,7 +170,11 @@ def serve_forever(config: ServerConfig, *, ready: "Iterable[object] | None" = No
     log(f"stopping: {running.calls.running} call(s) running, {config.grace_s:g} s grace", kind=config.kind)
     if running.stop(grace=config.grace_s):
         log("stopped", kind=config.kind)
-        return 0
+        # every call has ended and every output was synced by its writer: exit now, without waiting on
+        # the interpreter's shutdown of gRPC's and the executors' threads (which can hang on a loaded machine)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     log(f"{running.calls.running} call(s) still running after the {config.grace_s:g} s grace: exiting without "
         "them", kind=config.kind)
     sys.stdout.flush()
