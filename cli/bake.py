@@ -6,13 +6,7 @@ import argparse
 import sys
 
 from pointsss import limits
-
-
-def _variant(text: str) -> tuple[str, str]:
-    key, sep, value = text.partition("=")
-    if not sep or not key or not value:
-        raise argparse.ArgumentTypeError(f"--variant takes SET=NAME (or /Prim{{set}}=NAME), got {text!r}")
-    return key, value
+from pointsss.cli import options
 
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -27,28 +21,10 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("stage", metavar="SHOT.usd", help="stage path (relative to the working directory) or asset path")
     p.add_argument("--frame", required=True, type=limits.arg("frame"), help="frame (USD time code)")
     p.add_argument("--out", required=True, metavar="CLOUD", help="the cloud store directory to write")
-    density = p.add_mutually_exclusive_group()
-    density.add_argument("--spacing", type=limits.arg("spacing"), help="target sample spacing, scene units")
-    density.add_argument("--samples-per-mfp", type=limits.arg("samples_per_mfp"), metavar="K",
-                         help="samples per mean free path: each group's spacing = its shortest mfp / K (default 1)")
-    p.add_argument("--seed", type=limits.arg("seed"), default=0, help="sampling seed (default 0)")
-    p.add_argument("--camera", metavar="PATH", help="culling camera prim (default: the render settings' camera)")
-    p.add_argument("--resolution", type=limits.resolution_arg(), metavar="WxH", help="resolution for the culling camera's aspect ratio")
-    p.add_argument("--no-cull", action="store_true", help="keep samples the camera cannot see")
-    p.add_argument("--no-camera-cap", action="store_true",
-                   help="sample every group at its material's density even where it is finer than half a pixel "
-                        "of the camera (default: capped; docs/defaults.md)")
-    p.add_argument("--variant", action="append", type=_variant, default=[], metavar="SET=NAME",
-                   help="override a variant selection for this bake (repeatable)")
-    p.add_argument("--subdiv-level", type=limits.arg("subdiv_level"), metavar="L", help="refinement level of subdivision meshes")
-    p.add_argument("--purpose", action="append", choices=("default", "render", "proxy", "guide"),
-                   help="purposes to bake (repeatable; default: default and render)")
+    options.add_scene_options(p)
+    options.add_bake_options(p)
     p.add_argument("--codec", choices=("quantized", "lossless"), default="quantized",
                    help="store codec (default quantized: irradiance within 0.05 %%)")
-    p.add_argument("--light-samples", type=limits.arg("light_samples"), default=16, help="samples per area/dome light (default 16)")
-    p.add_argument("--strict-geometry", action="store_true",
-                   help="fail on any degenerate triangle of an SSS mesh, and on any bad face (NaN point, index "
-                        "out of range, bad vertex count) of any mesh (default: drop them with a warning)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no progress lines and no table")
     from pointsss.cli.evaluate import add_threads_option
 
@@ -96,10 +72,8 @@ def run(args: argparse.Namespace) -> int:
     task = ProgressLog(get("bake"), frame=args.frame, weights=BAKE_PHASES, enabled=not args.quiet and lines_wanted())
     if not args.quiet:
         task.info(f"baking {args.stage} frame {args.frame:g} into {args.out}: {plural(threads, 'thread')}", phase="start")
-    kwargs = dict(spacing=args.spacing, samples_per_mfp=args.samples_per_mfp, seed=args.seed, camera=args.camera,
-                  resolution=args.resolution, variants=dict(args.variant) or None, subdiv_level=args.subdiv_level,
-                  purposes=args.purpose, codec=args.codec, light_samples=args.light_samples, cull=not args.no_cull,
-                  strict_geometry=args.strict_geometry, camera_cap=not args.no_camera_cap)
+    kwargs = options.given({**options.bake_values(args), **options.scene_values(args), **options.camera_values(args),
+                            "codec": args.codec})
     if task.enabled:
         result = bake(args.stage, args.frame, args.out, progress=task.bake, **kwargs)
     elif err.is_terminal and not args.quiet:

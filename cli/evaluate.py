@@ -9,32 +9,26 @@ import time
 from typing import Any, Callable, Iterator
 
 from pointsss import limits
+from pointsss.cli import options
 
 
-def add_shading_options(p: argparse.ArgumentParser) -> None:
-    """The options evaluate and render share."""
-    g = p.add_argument_group("shading")
-    g.add_argument("--spp", type=limits.arg("spp"), default=1, help="camera samples per pixel, stratified, box filter (default 1)")
-    g.add_argument("--disk", dest="disk", action="store_true", default=True,
-                   help="disk-corrected integrator (the default)")
-    g.add_argument("--no-disk", dest="disk", action="store_false", help="the plain hierarchical sum instead")
-    g.add_argument("--disk-scale", type=limits.arg("disk_scale"), default=None, metavar="S",
-                   help="disk radius = S x distance to the k-th neighbour (default: the core's)")
-    g.add_argument("--k", type=limits.arg("k"), default=None, help="neighbours that set the disk radius (default 10)")
-    g.add_argument("--max-solid-angle", type=limits.arg("max_solid_angle"), default=None, metavar="E",
-                   help="tree error criterion, steradians (default: the core's)")
-    g.add_argument("--edge-samples", type=limits.arg("edge_samples"), default=None, metavar="N",
-                   help="light-model points per disk that straddles a lighting edge, correcting the local term's "
-                        "constant-E assumption (default 14; 0 turns the correction off)")
-    g.add_argument("--camera", default=None, metavar="PATH",
-                   help="camera prim, when the stage's render settings name none (or to override them)")
-    g.add_argument("--resolution", type=limits.resolution_arg(), default=None, metavar="WxH",
-                   help="image size, when the stage's render settings give none (or to override them)")
+def add_shading_options(p: argparse.ArgumentParser, *, camera: bool = True) -> None:
+    """The options evaluate and render share: the camera (unless the scene options carry it), the integrator
+    (pointsss.cli.options), the cloud check, the EXR header's times and the EXR options."""
+    if camera:
+        options.add_camera_options(p.add_argument_group("camera"))
+    options.add_shading_options(p)
+    add_tile_options(p)
+    add_exr_options(p)
+
+
+def add_tile_options(p: argparse.ArgumentParser) -> None:
+    """--allow-stale-cloud and --no-time-metadata (evaluate, render; farm tasks always leave times out)."""
+    g = p.add_argument_group("tiles")
     g.add_argument("--allow-stale-cloud", action="store_true",
                    help="use a cloud baked from another version of the stage or another frame")
     g.add_argument("--no-time-metadata", action="store_true",
                    help="leave wall times out of EXR headers, so that a re-run gives the same bytes")
-    add_exr_options(p)
 
 
 def add_exr_options(p: argparse.ArgumentParser) -> None:
@@ -50,12 +44,11 @@ def add_exr_options(p: argparse.ArgumentParser) -> None:
 
 
 def shading_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    return {"spp": args.spp, "disk": args.disk, "disk_scale": args.disk_scale, "k": args.k,
-            "max_solid_angle": args.max_solid_angle, "camera": args.camera, "resolution": args.resolution,
+    """The tile's keywords (evaluate_tile, render): the options given, and the tile options."""
+    return {**options.given({**options.shading_values(args), **options.camera_values(args)}),
             "allow_stale_cloud": args.allow_stale_cloud, "time_metadata": not args.no_time_metadata,
             **({"half": True} if args.half else {}),
-            **({"compression": args.compression} if args.compression else {}),
-            **({"edge_samples": args.edge_samples} if args.edge_samples is not None else {})}
+            **({"compression": args.compression} if args.compression else {})}
 
 
 def add_threads_option(p: argparse.ArgumentParser, what: str, default: str) -> None:

@@ -7,6 +7,7 @@ import argparse
 import time
 
 from pointsss import limits
+from pointsss.cli import options
 from pointsss.cli.evaluate import add_shading_options, add_threads_option, progress_bar, shading_kwargs
 
 
@@ -29,21 +30,19 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true",
                    help="skip the bakes, tiles and frames whose outputs are still there, unchanged, and made from "
                         "the same stage and settings (DIR/tasks/ records them); redo the rest")
-    b = p.add_argument_group("bake")
-    b.add_argument("--spacing", type=limits.arg("spacing"), default=None, metavar="S", help="sample spacing, scene units")
-    b.add_argument("--samples-per-mfp", type=limits.arg("samples_per_mfp"), default=None, metavar="K",
-                   help="samples per mean free path (instead of --spacing)")
-    b.add_argument("--seed", type=limits.arg("seed"), default=None, help="sampling seed (default 0)")
-    add_shading_options(p)
+    options.add_scene_options(p)
+    options.add_bake_options(p)
+    add_shading_options(p, camera=False)
     n = p.add_argument_group("naming")
     n.add_argument("--frame-pattern", default=None, metavar="PATTERN",
                    help="frame file name in DIR: $F4 or {frame:04d} for the padded frame (negative frames: "
                         "-001), {shot} for the shot (default {shot}.$F4.exr)")
     n.add_argument("--shot", default=None, help="the shot name frames are named after (default: the stage's file name)")
     add_threads_option(p, "per worker process", "the allotted CPUs / --jobs")
-    s = p.add_argument_group("services")
+    s = p.add_argument_group("render through services")
     s.add_argument("--bake-service", default=None, metavar="HOST:PORT", help="a running pointsss bake service")
     s.add_argument("--workers", default=None, metavar="HOST:PORT,...", help="running pointsss evaluate services")
+    options.add_service_options(p)
     p.set_defaults(func=run)
     return p
 
@@ -52,7 +51,12 @@ def run(args: argparse.Namespace) -> int:
     from pointsss.errors import InputError, PointsssError
 
     settings = shading_kwargs(args)
-    bake_settings = {"spacing": args.spacing, "samples_per_mfp": args.samples_per_mfp, "seed": args.seed}
+    bake_settings = options.given({"spacing": args.spacing, "samples_per_mfp": args.samples_per_mfp,
+                                   "seed": args.seed})
+    # the rest of the bake and scene options reach the bake as render()'s and the services' bake_options
+    bake_options = options.given({**options.bake_values(args), **options.scene_values(args)})
+    for key in bake_settings:
+        bake_options.pop(key, None)
     t0 = time.perf_counter()
     if args.bake_service or args.workers:
         if not (args.bake_service and args.workers):
@@ -68,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
         if args.threads:
             raise InputError("--threads sets the threads of a render on this machine: leave it out with "
                              "--bake-service/--workers (each service uses the CPUs it was allotted)")
+        token = options.service_token(args)  # a missing or empty token file: one line, before any call
         try:
             from pointsss.services.client import render_via_services
         except ImportError as err:
@@ -79,14 +84,20 @@ def run(args: argparse.Namespace) -> int:
 
         # the same checks as a local render, before the first bake is sent
         check_shot(args.stage, parse_frames(args.frames), camera=args.camera, resolution=args.resolution,
-                   tiles=args.tiles, settings={**settings, **bake_settings}, need_sss=True)
+                   tiles=args.tiles, settings={**settings, **bake_settings, **bake_options}, need_sss=True,
+                   variants=bake_options.get("variants"), purposes=bake_options.get("purposes"))
         check_output_dir(args.out, "--out")
         workers = [w.strip() for w in args.workers.split(",") if w.strip()]
         frames = render_via_services(args.stage, args.frames, args.out, bake_service=args.bake_service,
-                                     workers=workers, tiles=parse_tiles(args.tiles),
-                                     bake_options={k: v for k, v in bake_settings.items() if v is not None},
-                                     **{k: v for k, v in settings.items() if v is not None})
+                                     workers=workers, tiles=parse_tiles(args.tiles), token=token,
+                                     tls_ca=args.tls_ca, bake_options={**bake_settings, **bake_options},
+                                     **settings)
     else:
+        remote_only = [flag for flag, given in (("--token-file", args.token_file), ("--tls-ca", args.tls_ca))
+                       if given is not None]
+        if remote_only:
+            raise InputError(f"{', '.join(remote_only)} go with --bake-service and --workers (a render through "
+                             "services): give those, or leave them out to render on this machine")
         from pointsss.evaluate.render import render, render_resources
         from pointsss.log import ProgressLog, get, plural
 
@@ -97,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
         with progress_bar("render", task.render) as update:
             frames = render(args.stage, args.frames, args.out, tiles=args.tiles, jobs=jobs, threads=threads,
                             progress=update, resume=args.resume, frame_pattern=args.frame_pattern, shot=args.shot,
-                            **bake_settings, **settings)
+                            bake_options=bake_options or None, **bake_settings, **settings)
     wall = time.perf_counter() - t0
     for f in frames:
         print(f)

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from pointsss import limits
+from pointsss.cli import options
 
 from pointsss.stats.study import (DEFAULT_REFERENCE_DENSITY, DEFAULT_REFERENCE_MAX_SOLID_ANGLE, STUDY_HTML, STUDY_JSON,
                                   parse_float_list, render_study_table, run_study)
@@ -39,7 +40,10 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     density.add_argument("--spacing", type=limits.arg("spacing"), help="base sample spacing, scene units (default: the bake's)")
     density.add_argument("--samples-per-mfp", type=limits.arg("samples_per_mfp"), help="base density in samples per mean free path")
     p.add_argument("--seed", type=limits.arg("seed"), default=0, help="seed of the reference cloud; the sweep's clouds use others")
-    p.add_argument("--spp", type=limits.arg("spp"), default=1, help="camera samples per pixel (default 1)")
+    options.add_spp_option(p)
+    options.add_scene_options(p)
+    b = p.add_argument_group("bake (every cloud of the study)")
+    options.add_bake_flags(b)
     from pointsss.cli.evaluate import add_threads_option
 
     add_threads_option(p, "of each bake and evaluation", "the CPUs allotted to this process: its CPU affinity and "
@@ -47,6 +51,13 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--keep-clouds", action="store_true", help="keep the study's cloud stores under DIR/clouds/")
     p.set_defaults(func=run)
     return p
+
+
+def study_options(args: argparse.Namespace) -> dict[str, dict]:
+    """bake_options and tile_options of run_study from the scene and bake options: the camera goes to both."""
+    camera = options.given(options.camera_values(args))
+    bake_options = options.given({**options.scene_values(args), **options.bake_flag_values(args), **camera})
+    return {"bake_options": bake_options, "tile_options": camera}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -74,8 +85,8 @@ def run(args: argparse.Namespace) -> int:
         disk_scales=parse_float_list(args.disk_scales, "--disk-scales"),
         max_solid_angles=parse_float_list(args.max_solid_angles, "--max-solid-angles"),
         reference_max_solid_angle=args.reference_max_solid_angle, spacing=args.spacing,
-        samples_per_mfp=args.samples_per_mfp, seed=args.seed, spp=args.spp, threads=threads,
-        keep_clouds=args.keep_clouds, progress=say)
+        samples_per_mfp=args.samples_per_mfp, seed=args.seed, spp=args.spp or 1, threads=threads,
+        keep_clouds=args.keep_clouds, progress=say, **study_options(args))
     text = render_study_table(record)
     if not sys.stdout.isatty():
         sys.stdout.write(text)

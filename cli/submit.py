@@ -7,6 +7,7 @@ import os
 import sys
 
 from pointsss import limits
+from pointsss.cli import options
 
 
 def register(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") -> argparse.ArgumentParser:
@@ -68,18 +69,10 @@ def register(subparsers: "argparse._SubParsersAction[argparse.ArgumentParser]") 
     r.add_argument("--service", default="shell", help="opencue: the service of every layer (default shell)")
     r.add_argument("--facility", default="local", help="opencue: the facility (default local)")
     r.add_argument("--user", default=None, help="opencue: the job's user (default $USER)")
-    g = p.add_argument_group("render settings (passed to the tasks)")
-    g.add_argument("--spacing", type=limits.arg("spacing"), default=None, help="bake: target sample spacing, scene units")
-    g.add_argument("--samples-per-mfp", type=limits.arg("samples_per_mfp"), default=None, help="bake: samples per mean free path")
-    g.add_argument("--seed", type=limits.arg("seed"), default=None, help="bake: sampling seed")
-    g.add_argument("--camera", default=None, help="camera prim path")
-    g.add_argument("--resolution", type=limits.resolution_arg(), default=None, help="image size WIDTHxHEIGHT")
-    g.add_argument("--spp", type=limits.arg("spp"), default=None, help="evaluate: samples per pixel")
-    g.add_argument("--disk", dest="disk", action="store_true", default=None, help="evaluate: disk correction on")
-    g.add_argument("--no-disk", dest="disk", action="store_false", help="evaluate: disk correction off")
-    g.add_argument("--disk-scale", type=limits.arg("disk_scale"), default=None)
-    g.add_argument("--k", type=limits.arg("k"), default=None)
-    g.add_argument("--max-solid-angle", type=limits.arg("max_solid_angle"), default=None)
+    # render settings, passed to the tasks: the same options as pointsss bake, evaluate and render
+    options.add_scene_options(p)
+    options.add_bake_options(p)
+    options.add_shading_options(p)
     add_exr_options(p)
     p.set_defaults(func=run)
     return p
@@ -130,10 +123,9 @@ def run(args: argparse.Namespace) -> int:
     warn_unused(args)
     check_output_dir(out, "--out")
     job_dir = check_output_dir(args.job_dir or out, "--job-dir")
-    settings = {"spacing": args.spacing, "samples_per_mfp": args.samples_per_mfp, "seed": args.seed,
-                "camera": args.camera, "resolution": args.resolution, "spp": args.spp, "disk": args.disk,
-                "disk_scale": args.disk_scale, "k": args.k, "max_solid_angle": args.max_solid_angle,
-                "half": True if args.half else None, "compression": args.compression}
+    settings = options.given({**options.scene_values(args), **options.camera_values(args),
+                              **options.bake_values(args), **options.shading_values(args),
+                              "half": True if args.half else None, "compression": args.compression})
     extra = {"user": args.user} if args.user else {}
     spec = JobSpec(stage=args.stage, frames=parse_frames(args.frames), tiles=parse_tiles(args.tiles),
                    output_dir=Path(out), show=args.show, shot=args.shot or "", python=args.python,

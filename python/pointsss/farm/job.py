@@ -15,8 +15,10 @@ from ..errors import InputError, NotFoundError
 from ..limits import check, check_optional, check_settings, parse_frames, parse_tiles
 from ..naming import check_pattern, shot_name
 
-# Settings a task passes on, by the task that takes them.
-BAKE_SETTINGS = ("spacing", "samples_per_mfp", "seed", "camera", "resolution")
+# Settings a task passes on, by the task that takes them (pointsss.bake.bake, pointsss.evaluate.evaluate_tile);
+# the evaluation reads the variants, purposes and subdivision of the bake from its cloud.
+BAKE_SETTINGS = ("spacing", "samples_per_mfp", "seed", "camera", "resolution", "variants", "purposes",
+                 "subdiv_level", "light_samples", "cull", "camera_cap", "strict_geometry")
 TILE_SETTINGS = ("spp", "disk", "k", "disk_scale", "max_solid_angle", "camera", "resolution", "allow_stale_cloud",
                  "light_samples", "threads", "edge_samples", "half", "compression")
 #: OpenJD's standard host attributes the job may ask for, and their values.
@@ -24,6 +26,30 @@ OS_FAMILIES = ("linux", "windows", "macos")
 CPU_ARCHS = ("x86_64", "arm64")
 _NAME_SAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 _NAME_SAFE_FULL = re.compile(r"^[A-Za-z0-9_.-]{1,128}$")
+
+
+PURPOSES = ("default", "render", "proxy", "guide")
+_FLAG_SETTINGS = ("cull", "camera_cap", "strict_geometry", "disk", "allow_stale_cloud", "half")
+
+
+def check_scene_settings(settings: dict[str, Any], where: str = "job setting") -> None:
+    """The settings the limits table has no row for: variants (SET -> NAME), purposes and the flags."""
+    variants = settings.get("variants")
+    if variants is not None:
+        if not isinstance(variants, dict) or not all(isinstance(k, str) and k and isinstance(v, str) and v
+                                                     for k, v in variants.items()):
+            raise InputError(f"{where} variants must map variant sets to names (SET=NAME), got {variants!r}")
+    purposes = settings.get("purposes")
+    if purposes is not None:
+        if isinstance(purposes, str) or not isinstance(purposes, (list, tuple)) or not purposes:
+            raise InputError(f"{where} purposes must be a list of {', '.join(PURPOSES)}, got {purposes!r}")
+        bad = [p for p in purposes if p not in PURPOSES]
+        if bad:
+            raise InputError(f"{where} purposes: {bad[0]!r} is not one of {', '.join(PURPOSES)}")
+    for name in _FLAG_SETTINGS:
+        value = settings.get(name)
+        if value is not None and not isinstance(value, bool):
+            raise InputError(f"{where} {name} must be true or false, got {value!r}")
 
 
 def compact_frames(frames: list[int]) -> str:
@@ -113,6 +139,7 @@ class JobSpec:
         unknown = sorted(set(self.settings) - set(BAKE_SETTINGS) - set(TILE_SETTINGS))
         if unknown:
             raise InputError(f"unknown job setting(s) {', '.join(unknown)}")
+        check_scene_settings(self.settings)
         # numbers by the limits table; resolution and tiles are checked but passed on as given
         checked = {**check_settings(self.settings), **{k: v for k, v in self.settings.items()
                                                        if k in ("resolution", "tiles")}}
@@ -125,6 +152,7 @@ class JobSpec:
 
         return check_shot(self.stage, [float(self.frames[0])], camera=self.settings.get("camera"),
                           resolution=self.settings.get("resolution"), tiles=self.tiles, settings=self.settings,
+                          variants=self.settings.get("variants"), purposes=self.settings.get("purposes"),
                           need_sss=True)
 
     def estimate_memory(self, shot: Any) -> Any:

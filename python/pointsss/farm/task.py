@@ -44,7 +44,7 @@ from ..errors import InputError, PointsssError
 from ..limits import check_settings
 from ..resume import (Layout, bake_up_to_date, cloud_manifest_id, fingerprint, record_done, sha256_file,
                       stage_fingerprint, up_to_date)
-from .job import BAKE_SETTINGS, TILE_SETTINGS
+from .job import BAKE_SETTINGS, TILE_SETTINGS, check_scene_settings
 
 EXIT_INTERNAL = 70
 EXIT_TERMINATED = 143  # 128 + SIGTERM
@@ -227,6 +227,7 @@ def _run_one(args: argparse.Namespace) -> int:
         if not isinstance(settings, dict):
             raise InputError("--settings must be a JSON object")
         check_settings(settings, "--settings")
+        check_scene_settings(settings, "--settings")
         if args.frame_pattern is not None or args.shot is not None:
             from ..naming import format_frame, shot_name
 
