@@ -318,7 +318,11 @@ def render_via_services(stage_path: str | os.PathLike[str], frames: Any, out_dir
     as the in-process ``pointsss.evaluate.render`` with the same settings
     (``spp``, ``disk``, ``k``, ``disk_scale``, ``max_solid_angle``, ``camera``,
     ``resolution``, ``spacing``, ``samples_per_mfp``, ``seed``,
-    ``allow_stale_cloud``, ``time_metadata``).
+    ``allow_stale_cloud``, ``time_metadata``, ``edge_samples``). ``bake_options``
+    go to the bake service with each bake, as keywords of ``pointsss.bake``
+    (``variants``, ``purposes``, ``subdiv_level``, ``light_samples``, ``cull``,
+    ``camera_cap``, ``strict_geometry``); the tiles read the variants, purposes
+    and subdivision the bake used from its cloud.
 
     Paths go to the services as absolute paths: they must see the stage and
     ``out_dir`` at the same paths (a shared volume) inside their roots.
