@@ -15,6 +15,7 @@ from pointsss.services.local import spawn
 from scenes import make_plane_stage
 
 RES = (32, 24)
+LIGHT_COLOUR = (1.0, 0.5, 0.25)  # a channel crossed anywhere on the way through the services shows
 CAMERA = "/World/Camera"
 SETTINGS = dict(resolution=RES, camera=CAMERA, spacing=0.1, time_metadata=False)
 MATERIAL = dict(color=(0.8, 0.5, 0.3), radius=(1.0, 0.5, 0.25), scale=0.2)
@@ -24,7 +25,7 @@ TOKEN = "render-test-token"
 @pytest.fixture(scope="module")
 def shot(tmp_path_factory):
     root = tmp_path_factory.mktemp("services-root")
-    stage = make_plane_stage(root / "shot.usda", size=4.0, material_kwargs=MATERIAL)
+    stage = make_plane_stage(root / "shot.usda", size=4.0, material_kwargs=MATERIAL, light_color=LIGHT_COLOUR)
     return root, stage
 
 
@@ -68,6 +69,13 @@ def test_frames_through_grpc_equal_the_in_process_render_bit_for_bit(shot, local
     for frame in ("0001", "0002"):
         for name in ("bake", "tile.0", "tile.3", "assemble", "frame"):
             assert (out / "stats" / frame / f"{name}.stats.json").is_file()
+    # the light's colour comes through per channel: E and the radiance keep its order
+    from pointsss.evaluate.exr import read_exr
+
+    img = read_exr(frames[0])
+    lit = img.channels["A"] > 0.999
+    e = np.stack([img.channels[f"sss_irradiance.{c}"][lit] for c in "RGB"], -1).astype(np.float64)
+    np.testing.assert_allclose(e / e[:, :1], np.broadcast_to(LIGHT_COLOUR, e.shape), rtol=1e-5)
     # the clouds hold the same points: same manifest id
     from pointsss.cloud.store import open_cloud
 
