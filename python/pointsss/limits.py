@@ -239,15 +239,20 @@ def _pair(text: Any, what: str, example: str, label: str) -> tuple[Any, Any]:
     return parts[0], parts[1]
 
 
-def parse_resolution(text: Any, label: str = "resolution") -> tuple[int, int]:
-    """``"1920x1080"`` (or a pair) -> (1920, 1080), within the width, height and pixels limits."""
-    a, b = _pair(text, "WIDTHxHEIGHT", "1920x1080", label)
+def _limited_pair(text: Any, label: str, form: str, example: str, limits: tuple[str, str],
+                  parts: tuple[str, str]) -> tuple[str, int, int]:
+    """(message prefix, first, second) of ``text`` parsed as ``form``, each by its entry of the table."""
+    a, b = _pair(text, form, example, label)
     prefix = f"{label} {text!r}: " if label else f"{text!r}: "
     try:
-        w = LIMITS["width"].check(a, "width")
-        h = LIMITS["height"].check(b, "height")
+        return prefix, LIMITS[limits[0]].check(a, parts[0]), LIMITS[limits[1]].check(b, parts[1])
     except InputError as err:
         raise InputError(prefix + str(err)) from None
+
+
+def parse_resolution(text: Any, label: str = "resolution") -> tuple[int, int]:
+    """``"1920x1080"`` (or a pair) -> (1920, 1080), within the width, height and pixels limits."""
+    prefix, w, h = _limited_pair(text, label, "WIDTHxHEIGHT", "1920x1080", ("width", "height"), ("width", "height"))
     if w * h > MAX_PIXELS:
         raise InputError(f"{prefix}{w}x{h} is {w * h:,} pixels, more than an image may have ({MAX_PIXELS:,})")
     return w, h
@@ -255,13 +260,8 @@ def parse_resolution(text: Any, label: str = "resolution") -> tuple[int, int]:
 
 def parse_tiles(text: Any, label: str = "tiles") -> tuple[int, int]:
     """``"4x2"`` (or a pair) -> (4 columns, 2 rows), within the tile limits."""
-    a, b = _pair(text, "COLUMNSxROWS", "4x2", label)
-    prefix = f"{label} {text!r}: " if label else f"{text!r}: "
-    try:
-        c = LIMITS["tile_columns"].check(a, "columns")
-        r = LIMITS["tile_rows"].check(b, "rows")
-    except InputError as err:
-        raise InputError(prefix + str(err)) from None
+    prefix, c, r = _limited_pair(text, label, "COLUMNSxROWS", "4x2", ("tile_columns", "tile_rows"),
+                                 ("columns", "rows"))
     if c * r > MAX_TILES:
         raise InputError(f"{prefix}{c}x{r} makes {c * r:,} tiles, more than a frame may have ({MAX_TILES:,})")
     return c, r

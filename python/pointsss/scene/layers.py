@@ -177,14 +177,18 @@ def _specs(layer: Any) -> list[Any]:
     return paths
 
 
+def _prim_specs(layer: Any, specs: list[Any]) -> Iterator[tuple[Any, Any]]:
+    """(path, prim spec) of the prim and variant specs among ``specs``."""
+    for path in specs:
+        if path.IsPrimPath() or path.IsPrimVariantSelectionPath():
+            spec = layer.GetPrimAtPath(path)
+            if spec is not None:
+                yield path, spec
+
+
 def _prim_arcs(layer: Any, specs: list[Any]) -> Iterator[tuple[str, str, str]]:
     """("reference" | "payload" | "clip" | "clip manifest", prim path, asset path) authored in ``layer``."""
-    for path in specs:
-        if not (path.IsPrimPath() or path.IsPrimVariantSelectionPath()):
-            continue
-        spec = layer.GetPrimAtPath(path)
-        if spec is None:
-            continue
+    for path, spec in _prim_specs(layer, specs):
         for kind, listop in (("reference", spec.referenceList), ("payload", spec.payloadList)):
             for item in _list_items(listop):
                 if item.assetPath:
@@ -227,12 +231,7 @@ def _clip_assets(spec: Any) -> Iterator[tuple[str, str]]:
 
 
 def _clip_templates(layer: Any, specs: list[Any]) -> Iterator[tuple[str, str]]:
-    for path in specs:
-        if not (path.IsPrimPath() or path.IsPrimVariantSelectionPath()):
-            continue
-        spec = layer.GetPrimAtPath(path)
-        if spec is None:
-            continue
+    for path, spec in _prim_specs(layer, specs):
         for clip_set in _clip_sets(spec):
             template = _asset_text(clip_set.get("templateAssetPath"))
             if template:

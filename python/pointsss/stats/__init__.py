@@ -6,8 +6,7 @@ load the report and study code (and their numpy and plotting imports).
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from .._lazy import lazy_names
 
 _LAZY = {
     "PhaseTimer": "record", "StatsRecorder": "record", "load_stats": "record", "write_stats": "record",
@@ -17,13 +16,4 @@ _LAZY = {
 __all__ = ["PhaseTimer", "StatsRecorder", "build_report", "load_stats", "run_study", "write_report", "write_stats"]
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _LAZY:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_names(__name__, _LAZY, __all__)
