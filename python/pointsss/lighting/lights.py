@@ -40,7 +40,9 @@ PortalLight. ShadowAPI ``inputs:shadow:enable = false`` is honoured.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -51,6 +53,10 @@ from pointsss.lighting.qmc import mix64, position_hash, rotated_points, string_h
 from pointsss.lighting.rays import parallel_slices
 
 KINDS = ("distant", "sphere", "rect", "disk", "dome")
+
+#: DomeLight inputs:texture:format values read ("automatic" only for a 2:1 image). mirroredBall, angular and
+#: cubeMapVerticalCross are refused with an error naming the light.
+SUPPORTED_DOME_FORMATS = ("latlong", "automatic")
 
 # Positions are hashed on a grid of this many metres to seed each point's
 # sample rotation: fine enough to decorrelate neighbours, coarse enough that a
@@ -99,6 +105,13 @@ class Light:
     height: float = 1.0
     treat_as_point: bool = False  # sphere
     shadows: bool = True
+    # dome: an envmap.LatLongMap; rect: an envmap.RectTexture. rgb multiplies the texels.
+    texture: Any = None
+    texture_file: str = ""
+    # UsdLux collection:lightLink / collection:shadowLink: a predicate on a mesh's prim path, or None
+    # (unauthored: every mesh receives light from it, every mesh casts shadows for it)
+    light_link: Callable[[str], bool] | None = None
+    shadow_link: Callable[[str], bool] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -130,6 +143,13 @@ class Light:
             d["treat_as_point"] = self.treat_as_point
         if self.kind == "rect":
             d["width"], d["height"] = self.width, self.height
+        if self.texture is not None:
+            d["texture"] = {"file": self.texture_file, "width": int(self.texture.width),
+                            "height": int(self.texture.height)}
+        if self.light_link is not None:
+            d["light_link"] = True
+        if self.shadow_link is not None:
+            d["shadow_link"] = True
         return d
 
 
@@ -240,6 +260,109 @@ def _check_irradiance(e: np.ndarray, points: np.ndarray, lights: list[Light]) ->
                      "intensity, exposure, size and normalize")
 
 
+def _orthonormal(m3: np.ndarray) -> np.ndarray:
+    """The rotation (or rotation-reflection) nearest to m3 (polar decomposition): a dome's map turns
+    with its light's transform; scale and shear do not stretch it."""
+    u, _, vt = np.linalg.svd(m3)
+    return u @ vt
+
+
+def _texture_input(prim: Any, kind: str, attr: Any, get: Callable[[Any, Any], Any], matrix: np.ndarray,
+                   format_attr: Any = None) -> dict[str, Any]:
+    """The Light keywords for an authored ``inputs:texture:file`` (none when it is not authored)."""
+    from pointsss.lighting.envmap import LatLongMap, RectTexture
+    from pointsss.lighting.textures import read_texture, resolve_texture
+
+    value = get(attr, None)
+    if value is None or not getattr(value, "path", ""):
+        return {}
+    path = str(prim.GetPath())
+    fmt = "latlong"
+    if format_attr is not None:
+        fmt = str(get(format_attr, "automatic"))
+        if fmt not in SUPPORTED_DOME_FORMATS:
+            raise StageError(f"light {path}: inputs:texture:format = {fmt!r} is not supported: pointsss reads "
+                             f"{' and '.join(SUPPORTED_DOME_FORMATS)} (2:1 lat-long) maps only; convert the map "
+                             "to lat-long")
+    file = resolve_texture(attr, value, path)
+    rgb = read_texture(file, path, attr.GetName())
+    h, w = rgb.shape[:2]
+    if kind == "dome" and w != 2 * h:
+        raise StageError(f"light {path}: inputs:texture:file {value.path!r} is {w}x{h}, not a 2:1 lat-long map "
+                         f"(inputs:texture:format = {fmt!r}): pointsss reads lat-long maps only")
+    texture = LatLongMap(rgb, _orthonormal(matrix[:3, :3])) if kind == "dome" else RectTexture(rgb)
+    return {"texture": texture, "texture_file": file}
+
+
+class _Membership:
+    """Usd.CollectionAPI membership of a mesh's prim path (a point-instancer instance counts as its
+    instancer, "<instancer>[i]/..." -> "<instancer>")."""
+
+    def __init__(self, query: Any, name: str):
+        self.query = query
+        self.name = name
+
+    def __call__(self, prim_path: str) -> bool:
+        from pxr import Sdf
+
+        path = prim_path.split("[", 1)[0]
+        return bool(self.query.IsPathIncluded(Sdf.Path(path)))
+
+
+def _collection_predicate(stage: Any, prim: Any, name: str) -> _Membership | None:
+    """Membership of a light's ``collection:<name>`` (lightLink or shadowLink), or None when nothing
+    of it is authored (UsdLux's fallback: every prim). A target that is not on the stage is a
+    StageError naming the light and the relationship."""
+    from pxr import Usd
+
+    api = Usd.CollectionAPI(prim, name)
+    rels = (api.GetIncludesRel(), api.GetExcludesRel())
+    attrs = (api.GetIncludeRootAttr(), api.GetExpansionRuleAttr(), prim.GetAttribute(f"collection:{name}:membershipExpression"))
+    if not (any(r and r.HasAuthoredTargets() for r in rels) or any(a and a.HasAuthoredValue() for a in attrs)):
+        return None
+    for rel in rels:
+        for target in (rel.GetTargets() if rel else []):
+            target_prim = stage.GetPrimAtPath(target.GetPrimPath())
+            if not (target_prim and target_prim.IsValid()):
+                raise StageError(f"light {prim.GetPath()}: {rel.GetName()} names {target}, which is not on the "
+                                 "stage: fix the path, or remove the target")
+            if target.IsPropertyPath() and not Usd.CollectionAPI.GetCollection(stage, target):
+                raise StageError(f"light {prim.GetPath()}: {rel.GetName()} names the collection {target}, which "
+                                 f"{target.GetPrimPath()} does not have: fix the path, or remove the target")
+    return _Membership(api.ComputeMembershipQuery(), f"collection:{name}")
+
+
+class _LinkedMeshes:
+    """Per light, which meshes receive its light and which cast its shadows (LightRig.link_meshes)."""
+
+    def __init__(self, lights: list[Light], meshes: list[Any]):
+        self.meshes = list(meshes)
+        paths = [m.prim_path for m in self.meshes]
+        self.receive = [None if lt.light_link is None else np.array([lt.light_link(p) for p in paths], bool)
+                        for lt in lights]
+        self.casters = [None if lt.shadow_link is None else tuple(i for i, p in enumerate(paths) if lt.shadow_link(p))
+                        for lt in lights]
+        self._scenes: dict[tuple[int, ...], Any] = {}
+        self._lock = threading.Lock()
+
+    def shadow_scene(self, li: int, ray_scene: Any) -> Any:
+        """The RayScene light li's shadow rays see: all geometry, or only its shadowLink's meshes
+        (one scene per distinct subset, built on first use)."""
+        subset = self.casters[li]
+        if ray_scene is None or subset is None:
+            return ray_scene
+        if len(subset) == len(self.meshes):
+            return ray_scene
+        with self._lock:
+            if subset not in self._scenes:
+                from pointsss.lighting.rays import RayScene
+
+                scene = RayScene([self.meshes[i] for i in subset], threads=getattr(ray_scene, "threads", 0))
+                scene.commit()
+                self._scenes[subset] = scene
+            return self._scenes[subset]
+
+
 class LightRig:
     """The lights of a shot at one time code, and the irradiance they give."""
 
@@ -251,6 +374,9 @@ class LightRig:
         self.warnings: list[dict[str, str]] = list(warnings or [])
         self.seed_quantum = SEED_QUANTUM_M / self.meters_per_unit  # scene units
         self.narrow_cone_deg = NARROW_CONE_DEG
+        # per light: what was read, defaulted and ignored (pointsss.lighting.understood); from_stage fills it
+        self.understood: list[dict[str, Any]] = []
+        self._linked: _LinkedMeshes | None = None
 
     def __len__(self) -> int:
         return len(self.lights)
@@ -258,12 +384,25 @@ class LightRig:
     def describe(self) -> list[dict[str, Any]]:
         return [light.describe() for light in self.lights]
 
+    @property
+    def linked(self) -> bool:
+        """Whether any light has an authored light or shadow link (irradiance then needs receivers)."""
+        return any(lt.light_link is not None or lt.shadow_link is not None for lt in self.lights)
+
+    def link_meshes(self, meshes: list[Any]) -> LightRig:
+        """Resolve every light's lightLink and shadowLink against `meshes` (the list that a
+        RayScene holds, whose indices irradiance's ``receivers`` name). Returns self."""
+        self._linked = _LinkedMeshes(self.lights, meshes)
+        return self
+
     # -- reading UsdLux ------------------------------------------------------------------------
 
     @classmethod
     def from_stage(cls, stage: Any, time: Any = None, meters_per_unit: float | None = None) -> LightRig:
         """Read every active, visible UsdLux light of `stage` at time code `time` (default: Default)."""
         from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux
+
+        from pointsss.lighting.understood import understood_light
 
         if stage is None:
             raise StageError("no stage given to LightRig.from_stage")
@@ -273,6 +412,7 @@ class LightRig:
         cache = UsdGeom.XformCache(tc)
         lights: list[Light] = []
         warnings: list[dict[str, str]] = []
+        understood: list[dict[str, Any]] = []
 
         def warn(prim: Any, msg: str) -> None:
             warnings.append({"prim": str(prim.GetPath()), "warning": msg})
@@ -284,6 +424,8 @@ class LightRig:
                     continue
                 if prim.IsA(UsdGeom.Imageable) and UsdGeom.Imageable(prim).ComputeVisibility(tc) == UsdGeom.Tokens.invisible:
                     warn(prim, "light is invisible: skipped")
+                    understood.append({"prim": str(prim.GetPath()), "kind": prim.GetTypeName(), "read": {},
+                                       "defaulted": {}, "ignored": [], "skipped": "invisible"})
                     continue
                 if prim.IsA(UsdLux.DistantLight):
                     kind = "distant"
@@ -298,6 +440,9 @@ class LightRig:
                 else:
                     what = prim.GetTypeName() or "an untyped prim with LightAPI"
                     warn(prim, f"light type {what} is not supported: skipped")
+                    understood.append({"prim": str(prim.GetPath()), "kind": prim.GetTypeName(), "read": {},
+                                       "defaulted": {}, "ignored": [],
+                                       "skipped": f"light type {what} is not supported"})
                     continue
                 api = UsdLux.LightAPI(prim)
 
@@ -328,9 +473,6 @@ class LightRig:
                     warn(prim, "ShapingAPI (cone, focus, IES) is ignored: the light emits unshaped")
                 if api.GetFiltersRel() and api.GetFiltersRel().GetTargets():
                     warn(prim, "light filters are ignored")
-                link = UsdLux.LightAPI(prim).GetLightLinkCollectionAPI()
-                if link and (link.GetIncludesRel().GetTargets() or link.GetExcludesRel().GetTargets()):
-                    warn(prim, "light linking is ignored: the light illuminates all geometry")
                 matrix = np.array(cache.GetLocalToWorldTransform(prim), dtype=np.float64)
                 kw: dict[str, Any] = {}
                 if kind == "distant":
@@ -343,15 +485,15 @@ class LightRig:
                     r = UsdLux.RectLight(prim)
                     kw["width"] = float(get(r.GetWidthAttr(), 1.0))
                     kw["height"] = float(get(r.GetHeightAttr(), 1.0))
-                    tex = get(r.GetTextureFileAttr(), None)
-                    if tex is not None and getattr(tex, "path", ""):
-                        warn(prim, f"RectLight texture {tex.path} is not supported: its uniform colour is used")
+                    kw.update(_texture_input(prim, kind, r.GetTextureFileAttr(), get, matrix))
                 elif kind == "disk":
                     kw["radius"] = float(get(UsdLux.DiskLight(prim).GetRadiusAttr(), 0.5))
                 elif kind == "dome":
-                    tex = get(UsdLux.DomeLight(prim).GetTextureFileAttr(), None)
-                    if tex is not None and getattr(tex, "path", ""):
-                        warn(prim, f"DomeLight texture {tex.path} is not supported: its uniform colour is used")
+                    kw.update(_texture_input(prim, kind, UsdLux.DomeLight(prim).GetTextureFileAttr(), get, matrix,
+                                             UsdLux.DomeLight(prim).GetTextureFormatAttr()))
+                kw["light_link"] = _collection_predicate(stage, prim, "lightLink")
+                kw["shadow_link"] = _collection_predicate(stage, prim, "shadowLink")
+                understood.append(understood_light(prim, kind, tc, temp is not None))
                 try:
                     lights.append(Light(kind, rgb, matrix, str(prim.GetPath()), normalize=normalize, shadows=shadows, **kw))
                 except InputError as err:
@@ -364,12 +506,14 @@ class LightRig:
             raise StageError(f"light {prim.GetPath() if prim else '?'} cannot be read from "
                              f"{stage.GetRootLayer().identifier}: {text[-300:]}: is the layer damaged? fix or "
                              "re-export it") from None
-        return cls(lights, mpu, warnings)
+        rig = cls(lights, mpu, warnings)
+        rig.understood = understood
+        return rig
 
     # -- irradiance ----------------------------------------------------------------------------
 
     def irradiance(self, points: Any, normals: Any, eta: Any = 1.0, ray_scene: Any = None, *,
-                   samples: int = 16, threads: int = 0) -> np.ndarray:
+                   samples: int = 16, threads: int = 0, receivers: Any = None) -> np.ndarray:
         """Fresnel-transmitted irradiance E at surface points. (M,3) float32.
 
         points (M,3) world, normals (M,3) front-facing (normalised here),
@@ -379,6 +523,9 @@ class LightRig:
         threads: 0 for every available core. The result does not depend on
         the thread count or on the other points of the batch. A point facing away from a light gets nothing from it; zero normals
         get 0. The result never holds NaN.
+        receivers: (M,) index of each point's mesh in the list given to link_meshes; needed when a
+        light has a light or shadow link (a point of a mesh outside a light's lightLink gets nothing
+        from it; only meshes in its shadowLink shadow it).
         """
         p = np.asarray(points, dtype=np.float64)
         if p.ndim != 2 or p.shape[1] != 3:
@@ -400,6 +547,7 @@ class LightRig:
         samples = int(samples)
         if samples < 1:
             raise InputError(f"samples must be >= 1, got {samples}")
+        recv, scenes = self._links(m, receivers, ray_scene)
         out = np.zeros((m, 3), dtype=np.float32)
 
         def run(lo: int, hi: int) -> None:
@@ -407,7 +555,15 @@ class LightRig:
             nn = _unit(n[lo:hi])
             with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
                 for li, light in enumerate(self.lights):
-                    part = self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], ray_scene, samples)
+                    mask = self._linked.receive[li] if self._linked is not None else None
+                    if mask is None:
+                        part = self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], scenes[li], samples)
+                    else:  # only the points of meshes in the light's lightLink
+                        sel = np.flatnonzero(mask[recv[lo:hi]])
+                        part = np.zeros((hi - lo, 3))
+                        if sel.size:
+                            part[sel] = self._light_irradiance(li, light, p[lo:hi][sel], nn[sel], e[lo:hi][sel],
+                                                               scenes[li], samples)
                     _check_irradiance(part, p[lo:hi], [light])
                     acc += part
             _check_irradiance(acc, p[lo:hi], self.lights)
@@ -417,8 +573,24 @@ class LightRig:
         parallel_slices(m, threads, run, min_size=max(1, min(per_chunk, 1 << 14)), max_size=per_chunk)
         return out
 
-    def _shifts(self, li: int, light: Light, p: np.ndarray) -> np.ndarray:
-        h = position_hash(p, self.seed_quantum, salt=string_hash(f"{li}:{light.prim_path}"))
+    def _links(self, m: int, receivers: Any, ray_scene: Any) -> tuple[np.ndarray | None, list[Any]]:
+        """Checked receivers, and the RayScene each light's shadow rays see."""
+        if not self.linked:
+            return None, [ray_scene] * len(self.lights)
+        first = next(lt.prim_path for lt in self.lights if lt.light_link is not None or lt.shadow_link is not None)
+        if self._linked is None or receivers is None:
+            raise InputError(f"light {first} has an authored light or shadow link: call link_meshes(meshes) on the "
+                             "rig and pass receivers= (each point's mesh index) to irradiance")
+        recv = np.asarray(receivers, dtype=np.int64).reshape(-1)
+        if recv.shape != (m,):
+            raise InputError(f"receivers must have shape ({m},), one mesh index per point, got {recv.shape}")
+        if m and (recv.min() < 0 or recv.max() >= len(self._linked.meshes)):
+            raise InputError(f"receivers hold a mesh index outside the {len(self._linked.meshes)} linked meshes")
+        return recv, [self._linked.shadow_scene(li, ray_scene) for li in range(len(self.lights))]
+
+    def _shifts(self, li: int, light: Light, p: np.ndarray, strategy: str = "") -> np.ndarray:
+        key = f"{li}:{light.prim_path}" + (f":{strategy}" if strategy else "")
+        h = position_hash(p, self.seed_quantum, salt=string_hash(key))
         return np.column_stack([unit_floats(h), unit_floats(mix64(h))])
 
     def _visible(self, ray_scene: Any, light: Light, origins: np.ndarray, dirs: np.ndarray,
@@ -478,6 +650,8 @@ class LightRig:
             weight_scale = solid / samples
             exact = None
         elif light.kind == "dome":
+            if light.texture is not None:
+                return self._dome_map_irradiance(li, light, p, n, eta, ray_scene, samples)
             idx = np.flatnonzero(facing)
             u = rotated_points(samples, self._shifts(li, light, p[idx]))
             t, s = _basis(n[idx])
@@ -533,6 +707,8 @@ class LightRig:
             # unshadowed, Fresnel-free E of a sphere wholly above the horizon: π sin²θs cos θ
             cos_axis = np.einsum("ij,ij->i", axis, n[idx])
             exact = np.where(~inside & (cos_axis >= sin_max), math.pi * sin_max**2 * cos_axis, np.nan)
+        elif light.kind == "rect" and light.texture is not None:
+            return self._rect_texture_irradiance(li, light, p, n, eta, ray_scene, samples)
         else:  # rect, disk: sample the emitter's area
             if light.kind == "rect":
                 ex = np.array([light.width / 2.0, 0.0, 0.0]) @ M3
@@ -586,6 +762,80 @@ class LightRig:
             use = np.isfinite(exact) & (wsum > 0)
             estimate[use] = exact[use] * estimate[use] / wsum[use]
         out[idx] = radiance * estimate[:, None]
+        return out
+
+    def _dome_map_irradiance(self, li: int, light: Light, p: np.ndarray, n: np.ndarray, eta: np.ndarray,
+                             ray_scene: Any, samples: int) -> np.ndarray:
+        """E from a lat-long dome: multiple importance sampling (balance heuristic, Veach 1997 ch. 9) of
+        ceil(samples/2) directions from the map's distribution and the rest cosine-weighted, each set
+        a Hammersley set under its own rotation of the point's seed."""
+        env = light.texture
+        out = np.zeros((p.shape[0], 3))
+        idx = np.flatnonzero((n != 0).any(axis=1))
+        if idx.size == 0 or env.dist is None:
+            return out
+        n_map = (samples + 1) // 2
+        n_cos = samples - n_map
+        shifts = self._shifts(li, light, p[idx])
+        nn = n[idx]
+        d_map, pdf_map, rad_map = env.sample(rotated_points(n_map, shifts))
+        sets = [(d_map, pdf_map, rad_map)]
+        if n_cos:
+            u = rotated_points(n_cos, self._shifts(li, light, p[idx], "cosine"))
+            t, s = _basis(nn)
+            r = np.sqrt(u[..., 0])
+            phi = 2.0 * np.pi * u[..., 1]
+            cz = np.sqrt(np.clip(1.0 - u[..., 0], 0.0, 1.0))
+            d_cos = (t[:, None] * (r * np.cos(phi))[..., None] + s[:, None] * (r * np.sin(phi))[..., None]
+                     + nn[:, None] * cz[..., None])
+            sets.append((d_cos, env.pdf(d_cos), env.radiance(d_cos)))
+        total = np.zeros((idx.size, 3))
+        for d, pdf_l, rad in sets:
+            cos_i = np.einsum("ijk,ik->ij", d, nn)
+            pos = np.clip(cos_i, 0.0, None)
+            # balance heuristic over both strategies: f / (n_map p_map + n_cos p_cos)
+            denom = n_map * pdf_l + n_cos * pos / math.pi
+            w = np.divide(pos * fresnel_transmittance(eta[idx][:, None], cos_i), denom,
+                          out=np.zeros_like(pos), where=denom > 0)
+            live = (w > 0) & (rad > 0).any(axis=-1)
+            vis = self._trace(ray_scene, light, p[idx], nn, d, np.inf, live)
+            total += np.einsum("ij,ijk->ik", w * vis, rad)
+        out[idx] = light.rgb * total
+        return out
+
+    def _rect_texture_irradiance(self, li: int, light: Light, p: np.ndarray, n: np.ndarray, eta: np.ndarray,
+                                 ray_scene: Any, samples: int) -> np.ndarray:
+        """E from a textured RectLight: points on the rectangle drawn by texel luminance (area
+        importance), radiance rgb · texel, the estimate Σ L G F_t V / (pdf · samples)."""
+        tex = light.texture
+        out = np.zeros((p.shape[0], 3))
+        M3, T = light.matrix[:3, :3], light.matrix[3, :3]
+        ex = np.array([light.width / 2.0, 0.0, 0.0]) @ M3
+        ey = np.array([0.0, light.height / 2.0, 0.0]) @ M3
+        area = 4.0 * np.linalg.norm(np.cross(ex, ey))
+        if area == 0.0 or tex.dist is None:
+            return out
+        n_l = _unit(np.cross(ex, ey))
+        if float(n_l @ (np.array([0.0, 0.0, 1.0]) @ M3)) < 0:
+            n_l = -n_l
+        radiance = light.rgb / (area * self.meters_per_unit**2) if light.normalize else light.rgb
+        idx = np.flatnonzero((n != 0).any(axis=1) & (((p - T) @ n_l) < 0))
+        if idx.size == 0:
+            return out
+        a, b, pdf_ab, texel = tex.sample(rotated_points(samples, self._shifts(li, light, p[idx])))
+        y = T + a[..., None] * ex + b[..., None] * ey
+        v = y - p[idx][:, None, :]
+        d2 = np.einsum("ijk,ijk->ij", v, v)
+        dist = np.sqrt(d2)
+        d = v / np.where(dist > 0, dist, 1.0)[..., None]
+        cos_l = np.clip(d @ n_l, 0.0, None)
+        cos_i = np.einsum("ijk,ik->ij", d, n[idx])
+        # [-1,1]² maps onto the rectangle with Jacobian area/4: pdf per world area is pdf_ab · 4/area
+        g = np.divide(cos_l * np.clip(cos_i, 0.0, None) * area, d2 * 4.0 * pdf_ab * samples,
+                      out=np.zeros_like(d2), where=(d2 > 0) & (pdf_ab > 0))
+        w = g * fresnel_transmittance(eta[idx][:, None], cos_i)
+        vis = self._trace(ray_scene, light, p[idx], n[idx], d, dist * (1.0 - _SHADOW_SHORTEN), w > 0)
+        out[idx] = radiance * np.einsum("ij,ijk->ik", w * vis, texel)
         return out
 
     def _trace(self, ray_scene: Any, light: Light, p: np.ndarray, n: np.ndarray, d: np.ndarray, tfar: Any,
