@@ -1,10 +1,19 @@
-"""``pointsss inspect CLOUD [--json]``: what a cloud store holds, and whether it is intact."""
+"""``pointsss inspect CLOUD [--json]``: what a cloud store holds, and whether it is intact.
+
+``pointsss inspect SHOT.usd [--frame F] [--json]``: what pointsss understands of a shot: every
+light and material with the inputs it reads, the ones it defaults and the ones it ignores (and why).
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 from typing import Any
+
+from pointsss import limits
+
+USD_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
 
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -13,10 +22,15 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="print a cloud store's manifest, groups, bounds, bytes per attribute and integrity",
         description="Print the manifest of the cloud store CLOUD, its points per scatter group, its bounds, the "
                     "bytes on disk of each attribute and the result of a full integrity check (every file's size "
-                    "and CRC32C, every chunk's checksum). Exits non-zero when the store is damaged.",
+                    "and CRC32C, every chunk's checksum). Exits non-zero when the store is damaged. Given a USD "
+                    "shot instead (.usd, .usda, .usdc, .usdz), list every light and material of the shot at "
+                    "--frame with the inputs pointsss reads, the ones it defaults and the ones it ignores (and why).",
     )
-    p.add_argument("cloud", metavar="CLOUD", help="cloud store directory")
+    p.add_argument("cloud", metavar="CLOUD", help="cloud store directory, or a USD shot")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+    p.add_argument("--frame", type=limits.arg("frame"), default=None,
+                   help="for a USD shot: the frame (USD time code) to read it at (default: the stage's start time "
+                        "code, else the default time)")
     p.set_defaults(func=run)
     return p
 
@@ -58,9 +72,50 @@ def describe(path: str) -> dict[str, Any]:
     }
 
 
+def describe_shot(path: str, frame: float | None = None) -> dict[str, Any]:
+    """What pointsss understands of the shot at ``path`` at ``frame``: its lights and materials."""
+    from pointsss.scene import open_stage
+    from pointsss.scene.understood import understood_shot
+
+    stage = open_stage(path)
+    if frame is None and stage.HasAuthoredTimeCodeRange():
+        frame = float(stage.GetStartTimeCode())
+    info = understood_shot(stage, frame)
+    return {"stage": str(path), "frame": frame, **info}
+
+
+def _print_understood(info: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    def values(d: dict[str, Any]) -> str:
+        return "\n".join(f"{k} = {json.dumps(v)[:80]}" for k, v in sorted(d.items()))
+
+    con = Console()
+    frame = "default time" if info["frame"] is None else f"frame {info['frame']:g}"
+    for what in ("lights", "materials"):
+        t = Table(title=f"{what} of {info['stage']} at {frame}", show_lines=True)
+        for col in ("prim", "kind" if what == "lights" else "form", "read", "defaulted", "ignored (why)"):
+            t.add_column(col)
+        for r in info[what]:
+            kind = r.get("kind") if what == "lights" else (r.get("form", "") + ("" if r["subsurface"] else
+                                                                                 " (no subsurface)"))
+            note = r.get("error") or r.get("skipped") or r.get("why_no_subsurface")
+            t.add_row(r["prim"] + (f"\n{note}" if note else ""), str(kind or ""), values(r["read"]),
+                      values(r["defaulted"]), "\n".join(f"{i['input']}: {i['why']}" for i in r["ignored"]))
+        con.print(t)
+
+
 def run(args: argparse.Namespace) -> int:
     from pointsss.errors import CloudError
 
+    if str(args.cloud).lower().endswith(USD_SUFFIXES) and not os.path.isdir(args.cloud):
+        shot = describe_shot(args.cloud, args.frame)
+        if args.json:
+            print(json.dumps(shot, indent=2, sort_keys=True))
+        else:
+            _print_understood(shot)
+        return 0
     info = describe(args.cloud)
     if args.json:
         print(json.dumps(info, indent=2, sort_keys=True))

@@ -380,6 +380,10 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     report("lighting", 0.0, f"{n} points")
     with rec.phase("lighting"):
         rig = LightRig.from_stage(stage, time_code, meters_per_unit=scene.meters_per_unit)
+        from ..scene.understood import understood_materials
+
+        rec.understood = {"lights": rig.understood,
+                          "materials": understood_materials(stage, time_code, scene.meters_per_unit)}
         for w in getattr(rig, "warnings", []):
             warnings.append(f"{w.get('prim', '')}: {w.get('warning', '')}")
         if len(rig) == 0:
@@ -388,11 +392,15 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
         irradiance = np.zeros((n, 3), np.float32)
         if n and len(rig):
             ray_scene = RayScene(scene.meshes)
+            # light and shadow links name meshes: each point's mesh, as an index into the ray scene's list
+            rig.link_meshes(scene.meshes)
+            scene_index = {id(m): i for i, m in enumerate(scene.meshes)}
+            receivers = np.array([scene_index[id(m)] for m in sss], np.int64)[mesh_index]
             batch = max(1, 262144 // light_samples)
             for lo in range(0, n, batch):
                 hi = min(n, lo + batch)
                 irradiance[lo:hi] = rig.irradiance(positions[lo:hi], normals[lo:hi], eta_of_group[sample_group[lo:hi]],
-                                                   ray_scene, samples=light_samples)
+                                                   ray_scene, samples=light_samples, receivers=receivers[lo:hi])
                 report("lighting", hi / n, f"{hi}/{n} points")
     report("lighting", 1.0, f"{n} points lit")
 

@@ -316,7 +316,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     def build() -> tuple:
         with rec.phase("scene"):
             meshes = load_scene(stage, time_code, **scene_kw).meshes if why_stage else read_scene(store)
-            rig = LightRig.from_stage(stage, time_code)
+            rig = LightRig.from_stage(stage, time_code).link_meshes(meshes)
         # Embree's scene and its BVH (built now rather than by the first camera ray)
         with rec.phase("ray_scene"):
             ray_scene = RayScene(meshes)
@@ -395,7 +395,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                 sel = np.flatnonzero(eta == e)
                 for b in range(0, len(sel), BATCH):
                     part = sel[b:b + BATCH]
-                    E[part] = rig.irradiance(pos[part], nrm[part].astype(np.float32), float(e), ray_scene, **irr_kw)
+                    E[part] = rig.irradiance(pos[part], nrm[part].astype(np.float32), float(e), ray_scene,
+                                             receivers=mi[part], **irr_kw)
                     report("irradiance", b + len(part), len(sel))
 
         # Chunks within reach of this tile's shading points, per group.
@@ -545,8 +546,12 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
             for b in range(0, len(sel), batch):
                 part = sel[b:b + batch]
 
-                def irradiance_at(p: np.ndarray, n: np.ndarray, _e: float = float(e)) -> np.ndarray:
-                    return rig.irradiance(p, n.astype(np.float32), _e, ray_scene, samples=light_samples)
+                # probes lie on the group's surface: they take the light links of the group's first mesh
+                receiver = int(np.argmax(mesh_group[:-1] == g))
+
+                def irradiance_at(p: np.ndarray, n: np.ndarray, _e: float = float(e), _r: int = receiver) -> np.ndarray:
+                    return rig.irradiance(p, n.astype(np.float32), _e, ray_scene, samples=light_samples,
+                                          receivers=np.full(len(p), _r))
 
                 def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, _g: int = int(g)):
                     return _surface_under(p, n, h, _g, meshes, mesh_group, ray_scene)

@@ -123,6 +123,8 @@ class StatsRecorder:
         self.counts: dict[str, int] = {}
         self.outputs: list[str] = []
         self.skipped: list[dict[str, str]] = []
+        # what the task understood of the shot: {"lights": [...], "materials": [...]} (pointsss.scene.understood)
+        self.understood: dict[str, Any] | None = None
 
     def phase(self, name: str):
         return self.timer.phase(name)
@@ -150,6 +152,8 @@ class StatsRecorder:
             "skipped": list(self.skipped),
             "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         }
+        if self.understood is not None:
+            rec["understood"] = _jsonable(self.understood)
         validate(rec, "Stats", what=f"{self.kind} stats")
         return rec
 
