@@ -85,25 +85,29 @@ def describe_shot(path: str, frame: float | None = None) -> dict[str, Any]:
 
 
 def _print_understood(info: dict[str, Any]) -> None:
+    """One small table per light and per material: each input, what was done with it, and its value or why."""
     from rich.console import Console
     from rich.table import Table
 
-    def values(d: dict[str, Any]) -> str:
-        return "\n".join(f"{k} = {json.dumps(v)[:80]}" for k, v in sorted(d.items()))
-
     con = Console()
     frame = "default time" if info["frame"] is None else f"frame {info['frame']:g}"
+    con.print(f"what pointsss understands of {info['stage']} at {frame}")
     for what in ("lights", "materials"):
-        t = Table(title=f"{what} of {info['stage']} at {frame}", show_lines=True)
-        for col in ("prim", "kind" if what == "lights" else "form", "read", "defaulted", "ignored (why)"):
-            t.add_column(col)
         for r in info[what]:
             kind = r.get("kind") if what == "lights" else (r.get("form", "") + ("" if r["subsurface"] else
-                                                                                 " (no subsurface)"))
+                                                                                 ", no subsurface"))
+            t = Table(title=f"{what[:-1]} {r['prim']} ({kind})", title_justify="left")
+            for col in ("input", "taken as", "value, or why"):
+                t.add_column(col, overflow="fold")
             note = r.get("error") or r.get("skipped") or r.get("why_no_subsurface")
-            t.add_row(r["prim"] + (f"\n{note}" if note else ""), str(kind or ""), values(r["read"]),
-                      values(r["defaulted"]), "\n".join(f"{i['input']}: {i['why']}" for i in r["ignored"]))
-        con.print(t)
+            if note:
+                t.add_row("", "error" if r.get("error") else "skipped" if r.get("skipped") else "occluder", note)
+            for status in ("read", "defaulted"):
+                for k, v in sorted(r[status].items()):
+                    t.add_row(k, status, json.dumps(v)[:120])
+            for i in r["ignored"]:
+                t.add_row(i["input"], "ignored", i["why"])
+            con.print(t)
 
 
 def run(args: argparse.Namespace) -> int:

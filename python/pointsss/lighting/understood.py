@@ -86,7 +86,10 @@ def understood_light(prim: Any, kind: str, tc: Any, temperature_on: bool) -> dic
             continue
         authored = attr.HasAuthoredValue() or bool(attr.GetConnections())
         if name in used:
-            (read if authored else defaulted)[name] = _plain(attr.Get(tc))
+            value = _plain(attr.Get(tc))
+            if name == "inputs:texture:file" and not value:
+                value, authored = "none: the light's colour alone", False
+            (read if authored else defaulted)[name] = value
         elif authored:
             ignored.append({"input": name, "why": _why(name)})
     for link in _LINKS:

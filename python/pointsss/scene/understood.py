@@ -142,12 +142,16 @@ def understood_materials(stage: Any, time: Any, meters_per_unit: float | None = 
 
 
 def understood_shot(stage: Any, time: Any, meters_per_unit: float | None = None) -> dict[str, Any]:
-    """{"lights": [...], "materials": [...]} for a stage at one time code."""
-    from pointsss.errors import StageError
+    """{"lights": [...], "materials": [...]} for a stage at one time code (None: the default time)."""
+    from pxr import Usd
+
     from pointsss.lighting import LightRig
+
+    if time is None:
+        time = Usd.TimeCode.Default()
 
     try:
         lights = LightRig.from_stage(stage, time, meters_per_unit=meters_per_unit).understood
-    except StageError as err:  # a light that cannot be read: the listing says so rather than failing
+    except PointsssError as err:  # a light that cannot be read: the listing says so rather than failing
         lights = [{"prim": "?", "kind": "?", "read": {}, "defaulted": {}, "ignored": [], "error": str(err)}]
     return {"lights": lights, "materials": understood_materials(stage, time, meters_per_unit)}
