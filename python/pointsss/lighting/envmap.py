@@ -58,9 +58,9 @@ class Distribution2D:
         cond = np.where(row[:, None] > 0, w / safe[:, None], 1.0 / width)
         cdf = np.concatenate([np.zeros((h, 1)), np.cumsum(cond, axis=1)], axis=1)
         cdf[:, -1] = 1.0
-        self._cond_cdf = cdf  # (H, W+1)
         # row r's CDF shifted to [r, r+1]: one increasing array, so one searchsorted finds every column
         self._flat_cdf = (cdf + np.arange(h)[:, None]).ravel()
+        del cdf
 
     def sample(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Cells for points u (...,2) in [0,1)²: (row, col, fraction within the cell in v, in u)."""
@@ -72,7 +72,8 @@ class Distribution2D:
         fv = np.clip(np.divide(u0 - lo, hi - lo, out=np.full(u0.shape, 0.5), where=hi > lo), 0.0, 1.0 - 1e-12)
         flat = np.searchsorted(self._flat_cdf, row + u1, side="right") - 1
         col = np.clip(flat - row * (w + 1), 0, w - 1)
-        lo_c, hi_c = self._cond_cdf[row, col], self._cond_cdf[row, col + 1]
+        at = row * (w + 1) + col
+        lo_c, hi_c = self._flat_cdf[at] - row, self._flat_cdf[at + 1] - row
         fu = np.clip(np.divide(u1 - lo_c, hi_c - lo_c, out=np.full(u1.shape, 0.5), where=hi_c > lo_c),
                      0.0, 1.0 - 1e-12)
         return row, col, fv, fu

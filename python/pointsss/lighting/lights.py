@@ -39,7 +39,9 @@ PortalLight. ShadowAPI ``inputs:shadow:enable = false`` is honoured.
 
 from __future__ import annotations
 
+import functools
 import math
+import os
 import threading
 from dataclasses import dataclass, field
 from collections.abc import Callable
@@ -270,8 +272,7 @@ def _orthonormal(m3: np.ndarray) -> np.ndarray:
 def _texture_input(prim: Any, kind: str, attr: Any, get: Callable[[Any, Any], Any], matrix: np.ndarray,
                    format_attr: Any = None) -> dict[str, Any]:
     """The Light keywords for an authored ``inputs:texture:file`` (none when it is not authored)."""
-    from pointsss.lighting.envmap import LatLongMap, RectTexture
-    from pointsss.lighting.textures import read_texture, resolve_texture
+    from pointsss.lighting.textures import resolve_texture
 
     value = get(attr, None)
     if value is None or not getattr(value, "path", ""):
@@ -285,13 +286,35 @@ def _texture_input(prim: Any, kind: str, attr: Any, get: Callable[[Any, Any], An
                              f"{' and '.join(SUPPORTED_DOME_FORMATS)} (2:1 lat-long) maps only; convert the map "
                              "to lat-long")
     file = resolve_texture(attr, value, path)
-    rgb = read_texture(file, path, attr.GetName())
+    rotation = tuple(_orthonormal(matrix[:3, :3]).ravel().tolist()) if kind == "dome" else None
+    texture = _texture(file, _file_stamp(file), kind, rotation, path, value.path, fmt)
+    return {"texture": texture, "texture_file": file}
+
+
+def _file_stamp(file: str) -> tuple[int, int]:
+    try:
+        st = os.stat(file)
+    except OSError:
+        return (-1, -1)  # read_texture says why
+    return (st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=8)
+def _texture(file: str, stamp: tuple[int, int], kind: str, rotation: tuple[float, ...] | None, light: str,
+             authored: str, fmt: str) -> Any:
+    """The texture of a light with its sampling tables, built once per file, version and orientation
+    (the frames of a shot and the tiles of an evaluation share it)."""
+    from pointsss.lighting.envmap import LatLongMap, RectTexture
+    from pointsss.lighting.textures import read_texture
+
+    rgb = read_texture(file, light, "inputs:texture:file")
     h, w = rgb.shape[:2]
     if kind == "dome" and w != 2 * h:
-        raise StageError(f"light {path}: inputs:texture:file {value.path!r} is {w}x{h}, not a 2:1 lat-long map "
+        raise StageError(f"light {light}: inputs:texture:file {authored!r} is {w}x{h}, not a 2:1 lat-long map "
                          f"(inputs:texture:format = {fmt!r}): pointsss reads lat-long maps only")
-    texture = LatLongMap(rgb, _orthonormal(matrix[:3, :3])) if kind == "dome" else RectTexture(rgb)
-    return {"texture": texture, "texture_file": file}
+    if kind == "dome":
+        return LatLongMap(rgb, np.array(rotation).reshape(3, 3))
+    return RectTexture(rgb)
 
 
 class _Membership:
