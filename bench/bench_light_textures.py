@@ -123,8 +123,8 @@ def main() -> int:
         rel_c = math.sqrt(float(np.mean(((e_cos - ref) / ref) ** 2)))
         print(f"{spp:>5} {rel:>23.4f} {rel_c:>20.4f}")
 
-    # shadow link: the sphere casts no shadow for this dome
-    linked = LightRig([Light("dome", 1.0, matrix=m4, texture=env, shadow_link=lambda p: p != "/sphere")])
+    # shadow link: the ground casts no shadow for this dome, so the subset scene holds the whole sphere
+    linked = LightRig([Light("dome", 1.0, matrix=m4, texture=env, shadow_link=lambda p: p != "/ground")])
     linked.link_meshes([sphere, floor])
     recv = np.zeros(len(pts), np.int64)
     t0 = time.perf_counter()
@@ -132,7 +132,7 @@ def main() -> int:
     t_build = time.perf_counter() - t0
     t_l, _ = timed(lambda: linked.irradiance(pts, nrm, 1.4, scene, samples=16, receivers=recv), args.repeats)
     t_u, _ = timed(lambda: textured.irradiance(pts, nrm, 1.4, scene, samples=16), args.repeats)
-    print(f"shadow link (ground only): subset ray scene built in {t_build * 1e3:.1f} ms (once per distinct subset); "
+    print(f"shadow link (sphere only, {sphere.triangles.shape[0]:,} triangles): subset ray scene built in {t_build * 1e3:.1f} ms (once per distinct subset); "
           f"16 spp {len(pts) / t_l:,.0f} pts/s against {len(pts) / t_u:,.0f} unlinked ({t_l / t_u:.2f}x)")
     return 0
 

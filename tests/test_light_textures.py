@@ -439,3 +439,55 @@ def test_bake_honours_light_links(tmp_path):
     x = np.asarray(cloud.positions)[:, 0]
     e = np.asarray(cloud.irradiance)[:, 0]
     assert (e[x < 0] > 0.5).all() and (e[x > 0] == 0).all()
+
+
+def test_render_honours_light_links_in_the_bake_and_at_shading_points(tmp_path):
+    import pointsss
+    from pointsss.evaluate import read_exr
+
+    from scenes import add_camera, add_distant_light, add_plane, add_sss_material
+
+    path = tmp_path / "linked_render.usda"
+    stage = make_stage(path, meters_per_unit=0.001)
+    mat = add_sss_material(stage, "/World/Looks/Skin", "physical", eta=1.4)
+    add_plane(stage, "/World/A", 40.0, 4, center=(-30.0, 0.0, 0.0), material=mat)
+    add_plane(stage, "/World/B", 40.0, 4, center=(30.0, 0.0, 0.0), material=mat)
+    sun = add_distant_light(stage, "/World/Sun", direction=(0.0, 0.0, -1.0), intensity=1.0)
+    link = UsdLux.LightAPI(sun).GetLightLinkCollectionAPI()
+    link.GetIncludeRootAttr().Set(False)
+    link.GetIncludesRel().AddTarget("/World/A")
+    add_camera(stage, "/World/Camera", position=(0.0, 0.0, 100.0), direction=(0.0, 0.0, -1.0), focal_length=30.0)
+    stage.GetRootLayer().Save()
+    (frame,) = pointsss.render(str(path), 1, tmp_path / "render", tiles=(2, 1), spacing=1.0, camera="/World/Camera",
+                               resolution=(64, 32), time_metadata=False, jobs=1)
+    img = read_exr(frame)
+    hit = img.channels["A"] > 0.999
+    left, right = hit.copy(), hit.copy()
+    left[:, 32:] = False
+    right[:, :32] = False
+    assert left.sum() > 100 and right.sum() > 100
+    red = img.channels["R"]
+    assert (red[left] > 0).all() and (red[right] == 0).all()
+
+
+def test_bake_with_a_textured_dome_matches_the_integral_of_the_map(tmp_path):
+    from scenes import add_plane, add_sss_material
+
+    from pointsss.bake.bake import bake
+    from pointsss.cloud.store import open_cloud
+
+    rgb = sky_map()
+    write_exr(tmp_path / "sky.exr", rgb)
+    stage = make_stage(tmp_path / "dome.usda")
+    mat = add_sss_material(stage, "/World/Looks/Skin", eta=1.3)
+    add_plane(stage, "/World/Plane", 20.0, 2, material=mat)
+    dome = add_dome_light(stage, intensity=0.5)
+    dome.CreateTextureFileAttr(Sdf.AssetPath("sky.exr"))
+    dome.AddRotateXOp().Set(90.0)  # the Z-up stage: the dome's +Y pole to +Z
+    stage.GetRootLayer().Save()
+    bake(str(tmp_path / "dome.usda"), 1.0, tmp_path / "cloud", spacing=0.4, light_samples=16)
+    e = np.asarray(open_cloud(tmp_path / "cloud").load().irradiance, np.float64)
+    mean, err = mean_and_error(e)
+    ref = 0.5 * brute_force_dome(rgb, rot_x(90), np.array([0.0, 0.0, 1.0]), 1.3)
+    assert len(e) > 1000
+    assert np.all(np.abs(mean - ref) <= Z_BOUND * err + 2e-3 * ref), (mean, ref, err)

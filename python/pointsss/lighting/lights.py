@@ -31,10 +31,27 @@ above the horizon, the uniform dome), the samples only
 estimate the ratio Σ w·F_t·V / Σ w that scales it, so unshadowed points are
 exact at η = 1 and nearly noise-free otherwise.
 
+Textures (``inputs:texture:file``, read by lighting/textures.py, sampled by
+lighting/envmap.py) multiply the light's emission texel by texel. A DomeLight's
+map is lat-long (``inputs:texture:format`` latlong, or automatic on a 2:1
+image; mirroredBall, angular and cubeMapVerticalCross are refused), its top
+pole along the light's +Y, turned by the rotation of the light's transform;
+it is integrated by multiple importance sampling (balance heuristic) of
+half the samples drawn from the map's luminance × solid angle and half
+cosine-weighted. A RectLight's texture spans the rectangle, pixel (0, 0) at
+local (+X, +Y), and its points are drawn by texel luminance.
+
+Light and shadow linking: UsdLux ``collection:lightLink`` and
+``collection:shadowLink``, resolved by Usd.CollectionAPI's membership query
+against each mesh's prim path (LightRig.link_meshes): a mesh outside a
+light's lightLink gets nothing from it, and only the meshes in its
+shadowLink shadow it (a RayScene over that subset, built once per distinct
+subset). UsdLux's fallback ``includeRoot = true`` links everything until
+``includeRoot`` is set false or meshes are excluded.
+
 Not modelled (recorded as warnings when authored): ShapingAPI (cone, focus,
-IES), light filters, light linking, textures on Dome and Rect lights (their
-uniform colour is used), CylinderLight, GeometryLight/MeshLightAPI and
-PortalLight. ShadowAPI ``inputs:shadow:enable = false`` is honoured.
+IES), light filters, CylinderLight, DomeLight_1, GeometryLight/MeshLightAPI
+and PortalLight. ShadowAPI ``inputs:shadow:enable = false`` is honoured.
 """
 
 from __future__ import annotations
