@@ -132,7 +132,8 @@ def main() -> int:
     t_build = time.perf_counter() - t0
     t_l, _ = timed(lambda: linked.irradiance(pts, nrm, 1.4, scene, samples=16, receivers=recv), args.repeats)
     t_u, _ = timed(lambda: textured.irradiance(pts, nrm, 1.4, scene, samples=16), args.repeats)
-    print(f"shadow link (sphere only, {sphere.triangles.shape[0]:,} triangles): subset ray scene built in {t_build * 1e3:.1f} ms (once per distinct subset); "
+    print(f"shadow link (sphere only, {sphere.triangles.shape[0]:,} triangles): subset ray scene built in "
+          f"{t_build * 1e3:.1f} ms (once per distinct subset); "
           f"16 spp {len(pts) / t_l:,.0f} pts/s against {len(pts) / t_u:,.0f} unlinked ({t_l / t_u:.2f}x)")
     return 0
 
@@ -147,7 +148,8 @@ def cosine_only(env: LatLongMap, p: np.ndarray, n: np.ndarray, eta: float, spp: 
     t, s = _basis(n)
     r, phi = np.sqrt(u[..., 0]), 2 * np.pi * u[..., 1]
     cz = np.sqrt(1 - u[..., 0])
-    d = t[:, None] * (r * np.cos(phi))[..., None] + s[:, None] * (r * np.sin(phi))[..., None] + n[:, None] * cz[..., None]
+    d = (t[:, None] * (r * np.cos(phi))[..., None] + s[:, None] * (r * np.sin(phi))[..., None]
+         + n[:, None] * cz[..., None])
     f = fresnel_transmittance(np.full(cz.shape, eta), cz)
     return math.pi * np.einsum("ij,ijk->ik", f, env.radiance(d)) / spp
 

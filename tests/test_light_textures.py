@@ -45,7 +45,7 @@ def sky_map(h: int = 16, w: int = 32, seed: int = 3) -> np.ndarray:
 
 
 def brute_force_dome(rgb: np.ndarray, rotation: np.ndarray, normal: np.ndarray, eta: float, sub: int = 16):
-    """∫ L(ω) F_t(η, cos) cos⁺ dω of a nearest-texel lat-long map by the midpoint rule, sub² points per texel."""
+    """∫ L(ω) F_t(η, cos) cos⁺ dω of a nearest-texel lat-long map: midpoint rule, sub² points per texel."""
     h, w = rgb.shape[:2]
     t = (np.arange(h * sub) + 0.5) / (h * sub)
     s = (np.arange(w * sub) + 0.5) / (w * sub)
@@ -125,7 +125,8 @@ def test_sample_histogram_matches_the_map_chi_square():
     expected = n * env.dist.prob.ravel()
     # texels weigh luminance times solid angle (the sin θ weight)
     lum = rgb.astype(np.float64) @ np.array([0.2126, 0.7152, 0.0722])
-    np.testing.assert_allclose(env.dist.prob, lum * env.row_solid_angle[:, None] / (lum * env.row_solid_angle[:, None]).sum())
+    weight = lum * env.row_solid_angle[:, None]
+    np.testing.assert_allclose(env.dist.prob, weight / weight.sum())
     keep = expected >= 5
     chi2 = float((((observed - expected) ** 2)[keep] / expected[keep]).sum())
     p = sps.chi2.sf(chi2, int(keep.sum()) - 1)

@@ -357,7 +357,8 @@ def _collection_predicate(stage: Any, prim: Any, name: str) -> _Membership | Non
 
     api = Usd.CollectionAPI(prim, name)
     rels = (api.GetIncludesRel(), api.GetExcludesRel())
-    attrs = (api.GetIncludeRootAttr(), api.GetExpansionRuleAttr(), prim.GetAttribute(f"collection:{name}:membershipExpression"))
+    attrs = (api.GetIncludeRootAttr(), api.GetExpansionRuleAttr(),
+             prim.GetAttribute(f"collection:{name}:membershipExpression"))
     if not (any(r and r.HasAuthoredTargets() for r in rels) or any(a and a.HasAuthoredValue() for a in attrs)):
         return None
     for rel in rels:
