@@ -492,3 +492,15 @@ def test_bake_with_a_textured_dome_matches_the_integral_of_the_map(tmp_path):
     ref = 0.5 * brute_force_dome(rgb, rot_x(90), np.array([0.0, 0.0, 1.0]), 1.3)
     assert len(e) > 1000
     assert np.all(np.abs(mean - ref) <= Z_BOUND * err + 2e-3 * ref), (mean, ref, err)
+
+
+def test_unreadable_texture_and_missing_rect_texture_name_the_light(tmp_path):
+    stage = dome_stage(tmp_path, None, name="broken.exr")
+    (tmp_path / "broken.exr").write_bytes(b"not an image at all")
+    with pytest.raises(StageError, match=r"light /World/Dome: inputs:texture:file .*broken\.exr.*: OpenImageIO cannot "
+                                         "read it"):
+        LightRig.from_stage(stage)
+    stage = make_stage()
+    add_rect_light(stage).CreateTextureFileAttr(Sdf.AssetPath("/nowhere/panel.exr"))
+    with pytest.raises(NotFoundError, match=r"light /World/RectLight: inputs:texture:file = @/nowhere/panel\.exr@"):
+        LightRig.from_stage(stage)
