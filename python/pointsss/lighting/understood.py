@@ -92,6 +92,8 @@ def understood_light(prim: Any, kind: str, tc: Any, temperature_on: bool) -> dic
             (read if authored else defaulted)[name] = value
         elif authored:
             ignored.append({"input": name, "why": _why(name)})
+    if "inputs:shadow:enable" not in read:  # ShadowAPI's fallback, also where the API is not applied
+        defaulted.setdefault("inputs:shadow:enable", True)
     for link in _LINKS:
         api = Usd.CollectionAPI(prim, link)
         parts = {"includeRoot": api.GetIncludeRootAttr(), "expansionRule": api.GetExpansionRuleAttr()}
