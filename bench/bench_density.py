@@ -15,7 +15,7 @@ scene and cloud points.
 shortest mean free path, ``--spacing mfp_min``) and at the camera-capped,
 per-group default, each rendered (one tile, spp 1) and compared with a
 reference baked at a quarter of the shot's mfp_min (16x the samples per
-area): relative RMSE over the SSS pixels (pointsss.stats.study.error_summary).
+area): relative RMSE over the SSS pixels (pointsss.shot.study.error_summary).
 Shots: the four examples/, a sphere seen from far away, and a shader ball
 (mfp 0.325 mm) that today's default refuses.
 
@@ -301,7 +301,7 @@ def _render(stage: Path, out: Path, **bake_kw) -> dict:
     from pointsss.bake import bake
     from pointsss.errors import InputError
     from pointsss.evaluate import evaluate_tile
-    from pointsss.stats.report import read_exr_channels
+    from pointsss.stats.images import read_exr_channels
 
     max_solid_angle = bake_kw.pop("max_solid_angle", None)
     t0 = time.perf_counter()
@@ -325,7 +325,7 @@ def error(args: argparse.Namespace) -> None:
     from _machine import machine
 
     from pointsss.bake import density
-    from pointsss.stats.study import error_summary, sss_mask
+    from pointsss.shot.study import error_summary, sss_mask
 
     work = Path(tempfile.mkdtemp(prefix="bench_density_err_"))
     print(f"# machine: {machine()}")

@@ -241,7 +241,7 @@ def main() -> None:
           f"{b.stats['disk']['bytes_on_disk'] / 1e6:.1f} MB on disk, bake {bake_s:.1f} s\n")
 
     if args.render_spp:
-        from pointsss.evaluate.render import render
+        from pointsss.shot.render import render
         from pointsss.resources import allotted_cpus
 
         print("| spp | frame shading points | render wall s (bake + tiles + assembly) | points/s | tiles, jobs |")

@@ -2,7 +2,7 @@
 
 Each ``add_*`` function adds one group of options to a parser; each ``*_values``
 function turns the parsed options into the keyword arguments of the library
-(``pointsss.bake.bake``, ``pointsss.evaluate.render.render``, the farm job's
+(``pointsss.bake.bake``, ``pointsss.shot.render.render``, the farm job's
 settings). An option a command does not take is absent from its namespace, so
 the ``*_values`` functions read what is there.
 

@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         except ImportError as err:
             raise PointsssError(f"rendering through services is not available in this installation ({err}): "
                                 "render locally without --bake-service/--workers") from None
-        from pointsss.evaluate.render import parse_frames
+        from pointsss.limits import parse_frames
         from pointsss.scene.camera import parse_tiles
         from pointsss.validate import check_output_dir, check_shot
 
@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         if remote_only:
             raise InputError(f"{', '.join(remote_only)} go with --bake-service and --workers (a render through "
                              "services): give those, or leave them out to render on this machine")
-        from pointsss.evaluate.render import render, render_resources
+        from pointsss.shot.render import render, render_resources
         from pointsss.log import ProgressLog, get, plural
 
         task = ProgressLog(get("render"))

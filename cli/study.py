@@ -8,7 +8,7 @@ import sys
 from pointsss import limits
 from pointsss.cli import options
 
-from pointsss.stats.study import (DEFAULT_REFERENCE_DENSITY, DEFAULT_REFERENCE_MAX_SOLID_ANGLE, STUDY_HTML, STUDY_JSON,
+from pointsss.shot.study import (DEFAULT_REFERENCE_DENSITY, DEFAULT_REFERENCE_MAX_SOLID_ANGLE, STUDY_HTML, STUDY_JSON,
                                   parse_float_list, render_study_table, run_study)
 
 
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     from pointsss.cli.evaluate import apply_threads
 
     threads = apply_threads(args)
-    from pointsss.evaluate import parse_frames
+    from pointsss.limits import parse_frames
     from pointsss.log import ProgressLog, get, lines_wanted, plural
     from pointsss.validate import check_output_dir
 

@@ -114,7 +114,7 @@ def warn_unused(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from pointsss.evaluate.render import parse_frames
+    from pointsss.limits import parse_frames
     from pointsss.farm import JobSpec
     from pointsss.scene.camera import parse_tiles
     from pointsss.validate import check_output_dir

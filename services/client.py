@@ -315,7 +315,7 @@ def render_via_services(stage_path: str | os.PathLike[str], frames: Any, out_dir
     Bakes each frame on ``bake_service``, spreads its tiles over ``workers``
     (a tile whose worker dies or cannot be reached is re-run on another),
     assembles here and writes the stats: the same files, in the same layout,
-    as the in-process ``pointsss.evaluate.render`` with the same settings
+    as the in-process ``pointsss.shot.render`` with the same settings
     (``spp``, ``disk``, ``k``, ``disk_scale``, ``max_solid_angle``, ``camera``,
     ``resolution``, ``spacing``, ``samples_per_mfp``, ``seed``,
     ``allow_stale_cloud``, ``time_metadata``, ``edge_samples``). ``bake_options``
@@ -328,7 +328,9 @@ def render_via_services(stage_path: str | os.PathLike[str], frames: Any, out_dir
     ``out_dir`` at the same paths (a shared volume) inside their roots.
     """
     from pointsss.evaluate import assemble
-    from pointsss.evaluate.render import frame_path, frame_record, parse_frames
+    from pointsss.limits import parse_frames
+    from pointsss.naming import frame_path
+    from pointsss.shot.render import frame_record
     from pointsss.scene.camera import parse_tiles
     from pointsss.stats.record import write_stats
 

@@ -64,7 +64,7 @@ def test_groups_of_different_densities_evaluate_each_against_its_own_cloud(tmp_p
     """Two groups meet along x = 0 at densities 4x apart: each renders as it does baked alone at its own spacing,
     because the k-NN disk and the sum of a shading point look at its own group only."""
     from pointsss.evaluate import evaluate_tile
-    from pointsss.stats.report import read_exr_channels
+    from pointsss.stats.images import read_exr_channels
 
     stage = make_stage(tmp_path / "seam.usda")
     a = add_sss_material(stage, "/World/Looks/A", scale=0.1)
@@ -131,7 +131,7 @@ def test_the_camera_caps_a_density_finer_than_half_a_pixel_and_says_so(tmp_path)
 def test_the_camera_cap_keeps_the_lit_planes_radiance(tmp_path):
     """A uniformly lit plane: radiance at the capped density equals the material density's (and the closed form)."""
     from pointsss.evaluate import evaluate_tile
-    from pointsss.stats.report import read_exr_channels
+    from pointsss.stats.images import read_exr_channels
 
     stage = make_plane_stage(tmp_path / "plane.usda", size=8.0, material_kwargs={"radius": (1, 1, 1), "scale": 0.02})
     out = {}

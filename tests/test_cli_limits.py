@@ -185,7 +185,7 @@ def test_render_with_a_bad_camera_or_tiling_fails_before_the_bake(shot, tmp_path
 
 
 def test_library_render_checks_before_the_pool(shot, tmp_path):
-    from pointsss.evaluate.render import render
+    from pointsss.shot.render import render
 
     with pytest.raises(InputError, match="do not fit the 160x120 image"):
         render(shot, "1", tmp_path / "o", tiles=(161, 1), camera="/World/Camera", resolution=(160, 120))

@@ -12,8 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pointsss.evaluate import render
-from pointsss.stats.report import build_report, read_exr_channels, render_table
+from pointsss.shot.render import render
+from pointsss.stats.images import read_exr_channels
+from pointsss.stats.report import build_report
+from pointsss.stats.report_format import render_table
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 NAMES = ("lit_plane", "shadow_edge", "sphere", "multi_group")
@@ -87,7 +89,7 @@ def test_plane_examples_match_their_closed_form(name: str, tmp_path: Path) -> No
     assert "closed form check" in text and "measured" in text
     if name == "lit_plane":
         # The HTML report of a real render: a thumbnail and the sss_nodes heat map from the frame EXR.
-        from pointsss.stats.report import frame_images
+        from pointsss.stats.report_format import frame_images
 
         (images,) = frame_images(report, tmp_path)
         assert images["thumbnail"] and images["heat_map"] and images["notes"] == []

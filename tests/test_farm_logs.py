@@ -290,7 +290,7 @@ def test_threads_options_and_help(capsys: pytest.CaptureFixture[str]) -> None:
 def test_allotted_cpus_follows_the_affinity_of_a_child_process(tmp_path: Path) -> None:
     code = ("import os; cpu = min(os.sched_getaffinity(0)); os.sched_setaffinity(0, {cpu});"
             "from pointsss.resources import allotted_cpus, thread_count;"
-            "from pointsss.evaluate.render import render_resources;"
+            "from pointsss.shot.render import render_resources;"
             "print(allotted_cpus(), thread_count(), *render_resources())")
     env = {k: v for k, v in os.environ.items() if k != THREADS_ENV}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
@@ -325,7 +325,7 @@ def test_cgroup_cpu_quota_v2_and_v1(tmp_path: Path) -> None:
 
 
 def test_render_splits_the_allotted_cpus_between_jobs(monkeypatch: pytest.MonkeyPatch) -> None:
-    from pointsss.evaluate.render import render_resources
+    from pointsss.shot.render import render_resources
 
     cpus = allotted_cpus()
     assert render_resources() == (cpus, 1)
@@ -341,7 +341,7 @@ def test_a_render_says_it_is_alive_while_no_task_finishes(shot, tmp_path: Path, 
                                                           capsys: pytest.CaptureFixture[str]) -> None:
     import importlib
 
-    render_module = importlib.import_module("pointsss.evaluate.render")  # the module, not the function
+    render_module = importlib.import_module("pointsss.shot.render")  # the module, not the function
 
     stage, _ = shot
     monkeypatch.setattr(render_module, "HEARTBEAT_S", 0.05)  # the workers' start-up alone takes longer

@@ -73,7 +73,7 @@ def test_template_structure_and_relative_defaults(submitted):
 
 @pytest.mark.slow
 def test_openjd_run_renders_the_job_as_submitted(submitted, tmp_path):
-    from pointsss.evaluate import render
+    from pointsss.shot.render import render
 
     base, stage, job = submitted
     elsewhere = tmp_path / "elsewhere"

@@ -412,7 +412,7 @@ def test_frames_up_to_2_53_and_subframes_are_exact():
 
 
 def test_huge_frames_through_the_cli_and_frame_ranges(tmp_path, capsys):
-    from pointsss.evaluate.render import parse_frames
+    from pointsss.limits import parse_frames
 
     shot = _lit_plane(tmp_path, {})
     # the CLI and frame ranges hold frames to the documented +-1e9 (pointsss.limits); the
@@ -428,7 +428,7 @@ def test_huge_frames_through_the_cli_and_frame_ranges(tmp_path, capsys):
 
 
 def test_frame_labels_never_merge_two_frames():
-    from pointsss.stats.study import _frame_name
+    from pointsss.shot.study import _frame_name
 
     assert frame_label(1001.0) == "1001" and frame_label(-3.0) == "-3"
     assert frame_label(1001.0625) == "1001.0625" and frame_label(123456.5) == "123456.5"
@@ -544,7 +544,7 @@ def test_degenerate_meshes(tmp_path):
 
 
 def test_render_prints_the_bakes_warnings(tmp_path, capfd):
-    from pointsss.evaluate.render import render
+    from pointsss.shot.render import render
 
     seed = REGRESSIONS / "geometry.nan-and-out-of-range-faces.usda"
     stage = Usd.Stage.Open(str(seed))

@@ -165,7 +165,7 @@ def test_only_worker_restarted_during_a_render_fails_retryably_then_the_rerun_ma
     the render ends with a clear, retryable UnavailableError; with the worker
     restarted on the same port, re-running the render completes and gives the
     same frame, byte for byte, as the in-process render."""
-    from pointsss.evaluate import render
+    from pointsss.shot.render import render
     from pointsss.services.client import render_via_services
 
     settings = {"camera": CAMERA, "resolution": (32, 32), "spacing": 0.1, "seed": 1, "time_metadata": False}

@@ -337,7 +337,8 @@ def test_stats_parser_on_arbitrary_bytes(tmp_path, raw):
 @FUZZ
 @given(data=st.data())
 def test_report_over_a_mutated_stats_record_is_a_report_or_a_clear_error(stats_record, tmp_path_factory, data):
-    from pointsss.stats.report import build_report, render_csv, render_md, render_table
+    from pointsss.stats.report import build_report
+    from pointsss.stats.report_format import render_csv, render_md, render_table
 
     root = tmp_path_factory.mktemp("report")
     sdir = root / "stats" / "1001"
@@ -357,7 +358,8 @@ def test_kept_regression_inputs_replay(tmp_path, stats_record):
     """Every input kept in tests/regressions/ (a crash once) is now a clear error or a report:
     manifests and stats records, and damaged stages (a bake of each is a StageError)."""
     from pointsss.stats.record import load_stats
-    from pointsss.stats.report import build_report, render_csv
+    from pointsss.stats.report import build_report
+    from pointsss.stats.report_format import render_csv
 
     cases = sorted(REGRESSIONS.glob("*.json"))
     assert cases, "tests/regressions/ holds the kept inputs"
@@ -399,7 +401,7 @@ def test_kept_regression_inputs_replay(tmp_path, stats_record):
 @example(text="1001-1010x-2")
 @example(text="١٢٣")  # non-ASCII digits
 def test_frame_ranges(text):
-    from pointsss.evaluate.render import MAX_FRAMES, parse_frames
+    from pointsss.limits import MAX_FRAMES, parse_frames
 
     try:
         frames = parse_frames(text)

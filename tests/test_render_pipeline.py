@@ -10,7 +10,9 @@ import pytest
 from pointsss.cli.main import main as cli_main
 from pointsss.errors import InputError
 from pointsss.evaluate.exr import CHANNELS, read_exr
-from pointsss.evaluate.render import frame_path, parse_frames, render
+from pointsss.limits import parse_frames
+from pointsss.naming import frame_path
+from pointsss.shot.render import render
 from pointsss.evaluate.tile import evaluate_tile
 from scenes import add_camera, add_distant_light, add_plane, add_sss_material, make_stage
 

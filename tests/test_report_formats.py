@@ -20,8 +20,9 @@ import pytest
 from pointsss.cli.main import main as cli_main
 from pointsss.errors import CloudError, NotFoundError
 from pointsss.stats import StatsRecorder
-from pointsss.stats.report import (COLUMNS, build_report, parse_number, render_csv, render_md, render_table,
-                                   table_cells, write_report)
+from pointsss.stats.formats import parse_number
+from pointsss.stats.report import build_report, write_report
+from pointsss.stats.report_format import COLUMNS, render_csv, render_md, render_table, table_cells
 
 SHOT = "shot"
 TILES = (2, 2)

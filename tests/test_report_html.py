@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from pointsss.cli.main import main as cli_main
-from pointsss.stats.report import build_report, frame_images
+from pointsss.stats.report import build_report
+from pointsss.stats.report_format import frame_images
 
 from test_report_formats import make_fake_render
 

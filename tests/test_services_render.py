@@ -31,7 +31,7 @@ def shot(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def local_render(shot):
-    from pointsss.evaluate import render
+    from pointsss.shot.render import render
 
     root, stage = shot
     frames = render(stage, "1-2", root / "local", tiles=(2, 2), jobs=1, **SETTINGS)

@@ -12,7 +12,7 @@ from pxr import Gf, Sdf, UsdGeom, UsdRender
 from pointsss.cli.main import main as cli_main
 from pointsss.errors import InputError
 from pointsss.schema import validate
-from pointsss.stats.study import (error_summary, flicker, pareto_front, parse_float_list, relative_errors,
+from pointsss.shot.study import (error_summary, flicker, pareto_front, parse_float_list, relative_errors,
                                   sweep_settings, verdict)
 from scenes import add_camera, add_distant_light, add_plane, add_sss_material, make_stage
 

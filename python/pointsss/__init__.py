@@ -20,9 +20,9 @@ _LAZY: dict[str, tuple[str, str | None]] = {
     "PointCloud": ("pointsss.cloud.pointcloud", "PointCloud"),
     # callable: pointsss.bake(...) runs pointsss.bake.bake(...)
     "bake": ("pointsss.bake", None),
-    "evaluate_tile": ("pointsss.evaluate.render", "evaluate_tile"),
-    "assemble": ("pointsss.evaluate.render", "assemble"),
-    "render": ("pointsss.evaluate.render", "render"),
+    "evaluate_tile": ("pointsss.evaluate.tile", "evaluate_tile"),
+    "assemble": ("pointsss.evaluate.assemble", "assemble"),
+    "render": ("pointsss.shot.render", "render"),
 }
 
 __all__ = [
@@ -44,9 +44,11 @@ __all__ = [
 if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
     import pointsss.bake as bake
     from pointsss.cloud.pointcloud import PointCloud
-    from pointsss.evaluate.render import assemble, evaluate_tile, render
+    from pointsss.evaluate.assemble import assemble
+    from pointsss.evaluate.tile import evaluate_tile
     from pointsss.integrator import Integrator, brute_force_exitance
     from pointsss.profiles import Burley, Dipole, profile_from_dict
+    from pointsss.shot.render import render
 
     __version__: str
 

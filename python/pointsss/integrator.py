@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from pointsss import _core
-from pointsss.cloud.pointcloud import PointCloud, _as_array, _groups, _threads
+from pointsss.cloud.pointcloud import PointCloud, checked_array, checked_groups, core_threads
 from pointsss.errors import InputError
 from pointsss.profiles import WEIGHTS, Profile
 
@@ -73,7 +73,7 @@ class Integrator:
         self.max_solid_angle = eps
         self.weight = weight
         self.alpha = alpha
-        self.threads = _threads(threads)
+        self.threads = core_threads(threads)
         s = _core.IntegratorSettings()
         s.disk = self.disk
         s.k = kk
@@ -113,11 +113,11 @@ class Integrator:
         spent in its k-NN search and in all (for stats; they vary run to run,
         unlike everything else here).
         """
-        pts = _as_array(points, "points", np.float64, 3)
+        pts = checked_array(points, "points", np.float64, 3)
         m = pts.shape[0]
-        _as_array(normals, "normals", np.float32, 3, rows=m)
-        irr = _as_array(irradiance, "irradiance", np.float32, 3, rows=m, nonnegative=True)
-        grp = _groups(groups, m)
+        checked_array(normals, "normals", np.float32, 3, rows=m)
+        irr = checked_array(irradiance, "irradiance", np.float32, 3, rows=m, nonnegative=True)
+        grp = checked_groups(groups, m)
         out = {
             "exitance": np.empty((m, 3), np.float64),
             "local": np.empty((m, 3), np.float64),
@@ -155,12 +155,12 @@ def brute_force_exitance(cloud: PointCloud, profile: Profile, points: Any, group
         raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
     if not isinstance(profile, Profile):
         raise InputError(f"profile must be a pointsss Dipole or Burley, got {type(profile).__name__}")
-    pts = _as_array(points, "points", np.float64, 3)
-    grp = _groups(groups, pts.shape[0])
-    irr = None if irradiance is None else _as_array(irradiance, "irradiance", np.float32, 3, rows=pts.shape[0],
+    pts = checked_array(points, "points", np.float64, 3)
+    grp = checked_groups(groups, pts.shape[0])
+    irr = None if irradiance is None else checked_array(irradiance, "irradiance", np.float32, 3, rows=pts.shape[0],
                                                    nonnegative=True)
     out = np.empty((pts.shape[0], 3), np.float64)
-    _core.brute_force(cloud._tree, profile._core_profile, pts, grp, out, _threads(threads), irr)
+    _core.brute_force(cloud._tree, profile._core_profile, pts, grp, out, core_threads(threads), irr)
     return out
 
 

@@ -27,7 +27,7 @@ ARRAY_NAMES = ("origin", "meta") + POINT_ARRAYS + NODE_ARRAYS + TOP_ARRAYS
 ORDERINGS = {"morton": 0, "kd": 1}
 
 
-def _as_array(value: Any, name: str, dtype: Any, columns: int | None, *, finite: bool = True,
+def checked_array(value: Any, name: str, dtype: Any, columns: int | None, *, finite: bool = True,
               nonnegative: bool = False, rows: int | None = None) -> np.ndarray:
     """Checks and converts an input array; raises InputError naming the array
     and its first bad index. Returns a C-contiguous array of `dtype` (no copy
@@ -65,20 +65,22 @@ def _as_array(value: Any, name: str, dtype: Any, columns: int | None, *, finite:
     return out
 
 
-def _groups(groups: Any, rows: int, name: str = "groups") -> np.ndarray | None:
+def checked_groups(groups: Any, rows: int, name: str = "groups") -> np.ndarray | None:
+    """Group ids as a C-contiguous int32 array of ``rows`` (one id for all rows when a scalar); None stays
+    None; raises InputError naming the first id outside [0, 2^31)."""
     if groups is None:
         return None
     arr = np.asarray(groups)
     if arr.ndim == 0:
         arr = np.full(rows, arr)
-    g = _as_array(arr, name, np.int64, None, rows=rows)
+    g = checked_array(arr, name, np.int64, None, rows=rows)
     bad = np.flatnonzero((g < 0) | (g > np.iinfo(np.int32).max))
     if bad.size:
         raise InputError(f"{name}[{bad[0]}] = {g[bad[0]]} is not a group id in [0, 2^31)")
     return np.ascontiguousarray(g, dtype=np.int32)
 
 
-def _threads(threads: Any) -> int:
+def core_threads(threads: Any) -> int:
     """The core's thread count: ``threads``, or for 0 the count --threads set or the CPUs the task was
     allotted (pointsss.resources.thread_count(); the core's own 0 would be every core of the machine)."""
     from ..resources import thread_count
@@ -107,12 +109,12 @@ class PointCloud:
 
     def __init__(self, positions: Any, normals: Any, areas: Any, irradiance: Any, groups: Any = None, *,
                  leaf_size: int = 16, chunk_size: int = 4096, threads: int = 0, ordering: str = "kd") -> None:
-        pos = _as_array(positions, "positions", np.float64, 3)
+        pos = checked_array(positions, "positions", np.float64, 3)
         n = pos.shape[0]
-        nrm = _as_array(normals, "normals", np.float32, 3, rows=n)
-        area = _as_array(areas, "areas", np.float32, None, rows=n, nonnegative=True)
-        irr = _as_array(irradiance, "irradiance", np.float32, 3, rows=n, nonnegative=True)
-        grp = _groups(groups, n)
+        nrm = checked_array(normals, "normals", np.float32, 3, rows=n)
+        area = checked_array(areas, "areas", np.float32, None, rows=n, nonnegative=True)
+        irr = checked_array(irradiance, "irradiance", np.float32, 3, rows=n, nonnegative=True)
+        grp = checked_groups(groups, n)
         leaf = int(leaf_size)
         if leaf < 1:
             raise InputError(f"leaf_size must be >= 1, got {leaf}")
@@ -121,7 +123,7 @@ class PointCloud:
             raise InputError(f"chunk_size ({chunk}) must be >= leaf_size ({leaf})")
         if ordering not in ORDERINGS:
             raise InputError(f"ordering must be one of {sorted(ORDERINGS)}, got {ordering!r}")
-        self._tree = _core.PointTree.build(pos, nrm, area, irr, grp, leaf, chunk, _threads(threads),
+        self._tree = _core.PointTree.build(pos, nrm, area, irr, grp, leaf, chunk, core_threads(threads),
                                            ORDERINGS[ordering])
         self._partial = False
 
@@ -222,7 +224,7 @@ class PointCloud:
         """The k nearest cloud points of each query point (of its group when
         groups is given): distances (M,k) float64 and indices (M,k) int64 into
         the cloud's (sorted) arrays, ascending; -1 / inf where there are fewer."""
-        pts = _as_array(points, "points", np.float64, 3)
+        pts = checked_array(points, "points", np.float64, 3)
         kk = int(k)
         if kk < 1:
             raise InputError(f"k must be >= 1, got {kk}")
@@ -230,10 +232,10 @@ class PointCloud:
         if pts.shape[0] * kk > MAX_KNN_ENTRIES:
             raise InputError(f"knn of {pts.shape[0]} points with k = {kk} would return {pts.shape[0] * kk} "
                              f"neighbours (limit {MAX_KNN_ENTRIES}): query in batches or with a smaller k")
-        grp = _groups(groups, pts.shape[0])
+        grp = checked_groups(groups, pts.shape[0])
         dist = np.empty((pts.shape[0], kk), dtype=np.float64)
         index = np.empty((pts.shape[0], kk), dtype=np.int64)
-        self._tree.knn_into(pts, kk, grp, dist, index, _threads(threads))
+        self._tree.knn_into(pts, kk, grp, dist, index, core_threads(threads))
         return dist, index
 
     # -- flat arrays -------------------------------------------------------
@@ -255,8 +257,8 @@ class PointCloud:
         missing = [k for k in ARRAY_NAMES if k not in arrays]
         if missing:
             raise InputError(f"tree arrays lack {', '.join(missing)}")
-        origin = _as_array(np.asarray(arrays["origin"]).reshape(-1), "origin", np.float64, None, rows=3)
-        meta = _as_array(np.asarray(arrays["meta"]).reshape(-1), "meta", np.int64, None, rows=4)
+        origin = checked_array(np.asarray(arrays["origin"]).reshape(-1), "origin", np.float64, None, rows=3)
+        meta = checked_array(np.asarray(arrays["meta"]).reshape(-1), "meta", np.int64, None, rows=4)
         n_total, chunk, leaf, n_chunks = (int(v) for v in meta)
         if n_total < 0 or leaf < 1 or chunk < leaf or chunk % leaf or (chunk // leaf) & (chunk // leaf - 1):
             raise InputError(f"meta {meta.tolist()} is not [n_points, chunk_size = leaf_size * 2^d, leaf_size, n_chunks]")

@@ -73,12 +73,12 @@ def run_bake(args: argparse.Namespace, settings: dict[str, Any]) -> str:
         return f"skipped bake of frame {args.frame}: {lay.cloud} is up to date"
     # imported past the resume check: a skipped task loads neither numpy nor the core
     from ..bake import bake
-    from ..evaluate.render import _bake_kwargs
+    from ..shot.render import bake_kwargs
     from ..stats.record import write_stats
 
     lay.stats.mkdir(parents=True, exist_ok=True)
     result = bake(args.stage, args.frame, str(lay.cloud), progress=_progress(args, log.BAKE_PHASES).bake,
-                  **_bake_kwargs(bake, kw))
+                  **bake_kwargs(bake, kw))
     write_stats(stats_path, dict(result.stats))
     record_done(record, fp, [lay.cloud, stats_path], {"manifest_id": str(result.manifest.get("id", ""))})
     return f"baked frame {args.frame} into {lay.cloud}"
@@ -109,7 +109,7 @@ def run_evaluate(args: argparse.Namespace, settings: dict[str, Any]) -> str:
 
 def run_assemble(args: argparse.Namespace, settings: dict[str, Any]) -> str:
     from ..evaluate import assemble
-    from ..evaluate.render import frame_record
+    from ..shot.render import frame_record
     from ..stats.record import load_stats, write_stats
 
     lay = Layout(args.out_dir, args.stage, args.frame, args.frame_pattern, args.shot)

@@ -1,7 +1,14 @@
 """Per-task statistics (Stats.1 records) and reports over them.
 
+The records (``record``) are data at the bottom of the package: the bake and
+the evaluation write them, and they import neither. ``formats`` and
+``images`` are the building blocks of every table and page; the report
+(``report``: Report.1 from the records; ``report_format``: how it is shown)
+sits at the top with the CLI and the services. The study that renders a shot
+at many settings is ``pointsss.shot.study``.
+
 The names are imported on first use: a task that writes one record does not
-load the report and study code (and their numpy and plotting imports).
+load numpy or the plotting code.
 """
 
 from __future__ import annotations
@@ -10,10 +17,9 @@ from .._lazy import lazy_names
 
 _LAZY = {
     "PhaseTimer": "record", "StatsRecorder": "record", "load_stats": "record", "write_stats": "record",
-    "build_report": "report", "write_report": "report", "run_study": "study",
 }
 
-__all__ = ["PhaseTimer", "StatsRecorder", "build_report", "load_stats", "run_study", "write_report", "write_stats"]
+__all__ = ["PhaseTimer", "StatsRecorder", "load_stats", "write_stats"]
 
 
 __getattr__, __dir__ = lazy_names(__name__, _LAZY, __all__)

@@ -21,66 +21,27 @@ changed per frame since then.
 
 from __future__ import annotations
 
-import base64
-import csv
 import datetime as _dt
 import hashlib
-import html
 import io
 import json
-import math
 import os
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 from ..atomic import TMP_PREFIX, write_bytes_atomic
 from ..errors import CloudError, InputError, NotFoundError
 from ..outputs import REPORT
+from .images import read_exr_channels
+from .report_format import (CHANGE_KEYS, COLUMNS, FORMATS, TOTAL_RULE, render_csv, render_html, render_json, render_md,
+                            render_table)
 from .record import load_stats
 
 REPORT_SCHEMA = "Report.1"
 REPORT_JSON = "report.json"
 REPORT_HTML = "report.html"
 STATS_SUFFIX = ".stats.json"
-FORMATS = ("table", "json", "csv", "html", "md")
-
-MEGA = 1e6  # M points and MB are decimal: 10^6 samples, 10^6 bytes
-
-
-@dataclass(frozen=True)
-class Column:
-    key: str  # field of a row in the report dict
-    header: str
-    unit: str  # the unit the number is shown in
-    scale: float  # shown value = raw value * scale
-
-    def value(self, row: dict[str, Any]) -> float | None:
-        raw = row.get(self.key)
-        return None if raw is None else float(raw) * self.scale
-
-    @property
-    def title(self) -> str:
-        return f"{self.header} ({self.unit})"
-
-
-# The published columns first, then what a supervisor also asks about.
-COLUMNS: tuple[Column, ...] = (
-    Column("samples", "Samples", "M points", 1 / MEGA),
-    Column("memory_bytes", "Memory", "MB", 1 / MEGA),
-    Column("disk_bytes", "Disk", "MB", 1 / MEGA),
-    Column("sampling_s", "Point sampling", "s", 1.0),
-    Column("rendering_s", "Rendering", "s", 1.0),
-    Column("total_s", "Total", "s", 1.0),
-    Column("peak_rss_bytes", "Peak RSS", "MB", 1 / MEGA),
-    Column("shading_points", "Shading points", "M points", 1 / MEGA),
-    Column("nodes_per_point", "Nodes/point", "nodes", 1.0),
-)
-COLUMN_BY_KEY = {c.key: c for c in COLUMNS}
-
-# How each column adds up in the totals row: memory figures are peaks, not sums.
-_TOTAL_RULE = {"memory_bytes": max, "peak_rss_bytes": max}
 
 BAKE_PHASES = ("sampling", "lighting", "store_write")
 
@@ -131,10 +92,6 @@ def _phase_wall(rec: dict[str, Any], names: Iterable[str] | None = None) -> floa
 
 def _latest(records: list[tuple[Path, dict[str, Any]]]) -> tuple[Path, dict[str, Any]]:
     return max(records, key=lambda pr: (pr[1].get("created", ""), str(pr[0])))
-
-
-def _frame_label(frame: float) -> str:
-    return str(int(frame)) if float(frame).is_integer() else f"{frame:g}"
 
 
 def _resolve_output(path: str, record_path: Path, root: Path) -> Path | None:
@@ -256,31 +213,6 @@ def _phase_sums(recs: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
     return out
 
 
-#: The order phases are shown in (DESIGN's phase names); others follow alphabetically.
-PHASE_ORDER = ("sampling", "lighting", "store_write", "store_read", "camera_rays", "irradiance", "knn", "traversal",
-               "exr_write", "assemble")
-
-
-def phase_cells(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    """Where the time went: wall and CPU seconds per phase over all frames (each frame's are in the JSON)."""
-    tot: dict[str, dict[str, float]] = {}
-    for r in report["rows"]:
-        for n, ph in r.get("phases", {}).items():
-            e = tot.setdefault(n, {"wall_s": 0.0, "cpu_s": 0.0})
-            e["wall_s"] += ph["wall_s"]
-            e["cpu_s"] += ph["cpu_s"]
-    order = [n for n in PHASE_ORDER if n in tot] + sorted(set(tot) - set(PHASE_ORDER))
-    all_wall = sum(e["wall_s"] for e in tot.values())
-    header = ["Phase", "Wall", "CPU", "Share of wall"]
-    body = [[n.replace("_", " "), f"{fmt_number(tot[n]['wall_s'])} s", f"{fmt_number(tot[n]['cpu_s'])} s",
-             f"{100 * tot[n]['wall_s'] / all_wall:.1f} %" if all_wall else "-"] for n in order]
-    read = sum(int(r.get("bytes_read", 0)) for r in report["rows"])
-    chunks = sum(int(r.get("chunks_read", 0)) for r in report["rows"])
-    if read or chunks:
-        body.append(["cloud read by tiles", f"{fmt_number(read / MEGA)} MB", f"{chunks} chunks", ""])
-    return header, body
-
-
 def _merged_settings(bake: dict[str, Any] | None, tiles: list[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if bake is not None:
@@ -295,7 +227,7 @@ def totals(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     for key in ("samples", "memory_bytes", "disk_bytes", "sampling_s", "rendering_s", "total_s",
                 "peak_rss_bytes", "shading_points", "nodes_visited", "tiles"):
         vals = [r[key] for r in rows]
-        tot[key] = _TOTAL_RULE.get(key, sum)(vals) if vals else 0
+        tot[key] = TOTAL_RULE.get(key, sum)(vals) if vals else 0
     tot["nodes_per_point"] = tot["nodes_visited"] / tot["shading_points"] if tot["shading_points"] else 0.0
     return tot
 
@@ -309,9 +241,6 @@ def _digest(records: list[tuple[Path, dict[str, Any]]], root: Path) -> str:
 
 
 # --------------------------------------------------------------------------- changes since the last run
-
-CHANGE_KEYS = ("samples", "memory_bytes", "disk_bytes", "sampling_s", "rendering_s", "total_s", "peak_rss_bytes")
-
 
 def load_previous(root: str | os.PathLike[str]) -> dict[str, Any] | None:
     """The report.json an earlier run left in ``root``, or None (a damaged one is ignored with a note)."""
@@ -496,451 +425,6 @@ def save_report_json(report: dict[str, Any], root: str | os.PathLike[str]) -> Pa
     return path
 
 
-# --------------------------------------------------------------------------- text formats
-
-
-def fmt_number(v: float | None) -> str:
-    """A number for people: 4 significant figures at most, never an exponent above 1e-4."""
-    if v is None:
-        return "-"
-    if not math.isfinite(v):
-        return str(v)
-    a = abs(v)
-    if a == 0:
-        return "0"
-    if a >= 1000:
-        return f"{v:.0f}"
-    if a >= 100:
-        return f"{v:.1f}"
-    if a >= 10:
-        return f"{v:.2f}"
-    if a >= 1:
-        return f"{v:.3f}"
-    return f"{v:#.3g}"
-
-
-def _cell(col: Column, row: dict[str, Any], *, total: bool = False) -> str:
-    text = f"{fmt_number(col.value(row))} {col.unit}"
-    if total and col.key in _TOTAL_RULE:
-        text += " (max)"
-    return text
-
-
-def table_cells(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    """Header and body cells of the per-shot table (units on every number), totals last."""
-    many_shots = len(report["shots"]) > 1
-    header = (["Shot"] if many_shots else []) + ["Frame"] + [c.header for c in COLUMNS]
-    body = []
-    for row in report["rows"]:
-        body.append(([row["shot"]] if many_shots else []) + [_frame_label(row["frame"])] + [_cell(c, row) for c in COLUMNS])
-    body.append(([""] if many_shots else []) + [f"Total ({report['totals']['frames']} frame{'' if report['totals']['frames'] == 1 else 's'})"]
-                + [_cell(c, report["totals"], total=True) for c in COLUMNS])
-    return header, body
-
-
-def _plain_table(header: list[str], body: list[list[str]]) -> str:
-    widths = [max(len(h), *(len(r[i]) for r in body)) for i, h in enumerate(header)]
-    def line(cells: list[str]) -> str:
-        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths))).rstrip()
-    rule = "  ".join("-" * w for w in widths)
-    out = [line(header), rule, *(line(r) for r in body[:-1]), rule, line(body[-1])]
-    return "\n".join(out)
-
-
-def _title(report: dict[str, Any]) -> str:
-    shots = ", ".join(report["shots"])
-    return f"pointsss report: {shots} — {len(report['rows'])} frame(s), {report['records']} stats record(s)"
-
-
-def _checks_lines(report: dict[str, Any]) -> list[str]:
-    lines = []
-    for c in report["checks"]:
-        label = f"{c['shot']} frame {_frame_label(c['frame'])}"
-        if "error" in c:
-            lines.append(f"closed form check, {label}: could not read the frame ({c['error']})")
-            continue
-        want = " ".join(f"{v:.5g}" for v in c["closed_form"])
-        got = " ".join(f"{v:.5g}" for v in c["measured"])
-        lines.append(f"closed form check, {label}: closed form RGB {want}, measured {got}, "
-                     f"max relative error {100 * c['max_relative_error']:.2f} %"
-                     + (f" ({c['description']})" if c.get("description") else ""))
-    return lines
-
-
-def _delta_text(key: str, m: dict[str, Any]) -> str:
-    col = COLUMN_BY_KEY[key]
-    d = m["delta"] * col.scale
-    sign = "+" if d > 0 else ""
-    rel = m.get("relative")
-    pct = f" ({sign}{100 * rel:.1f} %)" if rel is not None and m["delta"] != 0 else ""
-    return f"{sign}{fmt_number(d)} {col.unit}{pct}"
-
-
-def change_cells(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    header = ["Shot", "Frame", "Status", "Since"] + [COLUMN_BY_KEY[k].header + " Δ" for k in CHANGE_KEYS]
-    body = []
-    for ch in report["changes"]:
-        cells = [ch["shot"], _frame_label(ch["frame"]), ch["status"], str(ch.get("since") or "-")]
-        if "metrics" in ch:
-            cells += [_delta_text(k, ch["metrics"][k]) for k in CHANGE_KEYS]
-        else:
-            cells += ["-"] * len(CHANGE_KEYS)
-        body.append(cells)
-    return header, body
-
-
-def _changes_intro(report: dict[str, Any]) -> str:
-    return "What changed since the last run (each frame against the last report that showed it before it changed):"
-
-
-def render_table(report: dict[str, Any], *, rich_terminal: bool | None = None, file: Any = None) -> str:
-    """The per-shot table as text. On a terminal it is printed with rich and the plain text is returned."""
-    header, body = table_cells(report)
-    plain = [_title(report), "", _plain_table(header, body)]
-    ph_header, ph_body = phase_cells(report)
-    if ph_body:
-        plain += ["", "Where the time went (all frames, every task):",
-                  _plain_table(ph_header, ph_body + [[""] * len(ph_header)]).rstrip()]
-    if report["checks"]:
-        plain += ["", *_checks_lines(report)]
-    if report["changes"]:
-        ch_header, ch_body = change_cells(report)
-        plain += ["", _changes_intro(report), _plain_table(ch_header, ch_body + [[""] * len(ch_header)]).rstrip()]
-    text = "\n".join(plain) + "\n"
-    out = file if file is not None else sys.stdout
-    if rich_terminal is None:
-        rich_terminal = bool(getattr(out, "isatty", lambda: False)())
-    if rich_terminal:
-        from rich.console import Console
-        from rich.table import Table
-
-        console = Console(file=out)
-        needed = len(_plain_table(header, body).splitlines()[0]) + 3 * len(header) + 1
-        if console.width < needed:  # wrapped numbers lose their units; let a narrow terminal scroll instead
-            console = Console(file=out, width=needed)
-        table = Table(title=_title(report), show_footer=False)
-        for i, h in enumerate(header):
-            table.add_column(h, justify="left" if i == 0 else "right")
-        for r in body[:-1]:
-            table.add_row(*r)
-        table.add_row(*body[-1], style="bold", end_section=True)
-        console.print(table)
-        ph_header, ph_body = phase_cells(report)
-        if ph_body:
-            ph_table = Table(title="Where the time went (all frames, every task)")
-            for i, h in enumerate(ph_header):
-                ph_table.add_column(h, justify="left" if i == 0 else "right")
-            for r in ph_body:
-                ph_table.add_row(*r)
-            console.print(ph_table)
-        for line in _checks_lines(report):
-            console.print(line, markup=False, highlight=False)
-        if report["changes"]:
-            ch_header, ch_body = change_cells(report)
-            ch_table = Table(title=_changes_intro(report))
-            for h in ch_header:
-                ch_table.add_column(h, justify="right")
-            for r in ch_body:
-                ch_table.add_row(*r)
-            console.print(ch_table)
-    return text
-
-
-def render_csv(report: dict[str, Any]) -> str:
-    """One line per frame plus a totals line; the unit of each column is in its header."""
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["shot", "frame"] + [c.title for c in COLUMNS])
-    for row in report["rows"]:
-        writer.writerow([row["shot"], _frame_label(row["frame"])] + [f"{c.value(row):.6g}" for c in COLUMNS])
-    writer.writerow(["TOTAL", ""] + [f"{c.value(report['totals']):.6g}" for c in COLUMNS])
-    return buf.getvalue()
-
-
-def render_md(report: dict[str, Any]) -> str:
-    header, body = table_cells(report)
-    def line(cells: list[str]) -> str:
-        return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
-    body = body[:-1] + [[f"**{c}**" if c else c for c in body[-1]]]
-    out = [f"# {_title(report)}", "", line(header), "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|",
-           *(line(r) for r in body)]
-    ph_header, ph_body = phase_cells(report)
-    if ph_body:
-        out += ["", "Where the time went (all frames, every task):", "", line(ph_header),
-                "|" + "|".join(["---"] + ["---:"] * (len(ph_header) - 1)) + "|", *(line(r) for r in ph_body)]
-    if report["checks"]:
-        out += ["", *(f"- {s}" for s in _checks_lines(report))]
-    if report["changes"]:
-        ch_header, ch_body = change_cells(report)
-        out += ["", _changes_intro(report), "", line(ch_header), "|" + "|".join(["---"] * len(ch_header)) + "|",
-                *(line(r) for r in ch_body)]
-    return "\n".join(out) + "\n"
-
-
-def render_json(report: dict[str, Any]) -> str:
-    return json.dumps(report, indent=2, sort_keys=True) + "\n"
-
-
-def parse_number(cell: str) -> float | None:
-    """The number at the start of a table cell ("1.25 MB (max)" -> 1.25); None for "-"."""
-    token = cell.strip().split(" ", 1)[0].replace("*", "")
-    if token in ("", "-"):
-        return None
-    return float(token)
-
-
-# --------------------------------------------------------------------------- images
-
-
-def read_exr_channels(path: str | os.PathLike[str], names: Sequence[str]) -> tuple[Any, dict[str, int]]:
-    """Channels ``names`` of an EXR as a float32 (H, W, len(names)) array over its display window.
-
-    Raises CloudError naming the file when it cannot be read or lacks a channel.
-    """
-    import numpy as np
-    import OpenImageIO as oiio
-
-    p = str(path)
-    buf = oiio.ImageBuf(p)
-    if buf.has_error:
-        raise CloudError(f"cannot read image {p}: {buf.geterror()}")
-    spec = buf.spec()
-    index = {n: i for i, n in enumerate(spec.channelnames)}
-    missing = [n for n in names if n not in index]
-    if missing:
-        raise CloudError(f"image {p} has no channel {', '.join(missing)} (it has {', '.join(spec.channelnames)})")
-    roi = oiio.ROI(spec.full_x, spec.full_x + spec.full_width, spec.full_y, spec.full_y + spec.full_height, 0, 1,
-                   0, spec.nchannels)
-    pixels = buf.get_pixels(oiio.FLOAT, roi)
-    if pixels is None or buf.has_error:
-        raise CloudError(f"cannot read the pixels of {p}: {buf.geterror()}")
-    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.full_height, spec.full_width, spec.nchannels)
-    return pixels[:, :, [index[n] for n in names]], index
-
-
-def exr_channel_names(path: str | os.PathLike[str]) -> list[str]:
-    import OpenImageIO as oiio
-
-    buf = oiio.ImageBuf(str(path))
-    if buf.has_error:
-        raise CloudError(f"cannot read image {path}: {buf.geterror()}")
-    return list(buf.spec().channelnames)
-
-
-def _downsample(arr: Any, max_width: int) -> Any:
-    import numpy as np
-
-    h, w = arr.shape[:2]
-    f = max(1, math.ceil(w / max_width))
-    if f == 1:
-        return arr
-    h2, w2 = h // f, w // f
-    arr = arr[: h2 * f, : w2 * f]
-    return arr.reshape(h2, f, w2, f, *arr.shape[2:]).mean(axis=(1, 3)).astype(np.float32)
-
-
-def srgb_encode(linear: Any) -> Any:
-    """Linear [0, 1] -> sRGB-encoded [0, 1] (IEC 61966-2-1 transfer function)."""
-    import numpy as np
-
-    x = np.clip(linear, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
-def tone_map(rgb: Any, exposure_scale: float) -> Any:
-    """Scene-linear RGB -> 8-bit sRGB: scale, Reinhard on luminance-ish max, sRGB curve."""
-    import numpy as np
-
-    x = np.maximum(np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0), 0.0) * exposure_scale
-    x = x / (1.0 + x)  # keeps highlights from clipping hard
-    return (srgb_encode(x) * 255.0 + 0.5).astype(np.uint8)
-
-
-def exposure_for(images: Sequence[Any]) -> float:
-    """One scale for all frames of a shot (so flicker shows): the 99th percentile of the lit pixels maps to sRGB ~0.8."""
-    import numpy as np
-
-    vals = [img[img > 0] for img in images if img is not None and img.size]
-    vals = [v for v in vals if v.size]
-    if not vals:
-        return 1.0
-    p99 = float(np.percentile(np.concatenate(vals), 99))
-    return 1.5 / p99 if p99 > 0 else 1.0  # x/(1+x) = 0.6 at x = 1.5: sRGB 0.8, highlights kept
-
-
-def png_base64(rgb_or_gray: Any) -> str:
-    """An image array (uint8 RGB, or float gray already in [0, 1]) as a base64 PNG."""
-    from matplotlib.image import imsave
-
-    buf = io.BytesIO()
-    imsave(buf, rgb_or_gray, format="png")
-    return base64.b64encode(buf.getvalue()).decode("ascii")
-
-
-def _fig_base64(fig: Any) -> str:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-    FigureCanvasAgg(fig)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    return base64.b64encode(buf.getvalue()).decode("ascii")
-
-
-def heat_map_base64(nodes: Any, title: str, label: str = "nodes visited per pixel") -> str:
-    """Nodes visited per pixel (or any per-pixel figure) as a colour-mapped PNG with a colour bar."""
-    import numpy as np
-    from matplotlib.figure import Figure
-
-    h, w = nodes.shape
-    fig = Figure(figsize=(4.0, 4.0 * h / w + 0.6), layout="constrained")
-    ax = fig.add_subplot()
-    vmax = float(np.percentile(nodes, 99.5)) if nodes.size and np.any(nodes > 0) else 1.0
-    im = ax.imshow(nodes, cmap="inferno", vmin=0.0, vmax=max(vmax, 1e-9), interpolation="nearest")
-    ax.set_axis_off()
-    ax.set_title(title, fontsize=9)
-    fig.colorbar(im, ax=ax, shrink=0.8, label=label)
-    return _fig_base64(fig)
-
-
-def cost_plot_base64(report: dict[str, Any]) -> str:
-    """Per-frame cost: point sampling and rendering seconds, stacked; memory on a second axis."""
-    import numpy as np
-    from matplotlib.figure import Figure
-
-    rows = report["rows"]
-    labels = [(f"{r['shot']} " if len(report["shots"]) > 1 else "") + _frame_label(r["frame"]) for r in rows]
-    x = np.arange(len(rows))
-    sampling = np.array([r["sampling_s"] for r in rows])
-    rendering = np.array([r["rendering_s"] for r in rows])
-    fig = Figure(figsize=(max(5.0, 0.5 * len(rows) + 3), 3.2), layout="constrained")
-    ax = fig.add_subplot()
-    ax.bar(x, sampling, label="point sampling (s)", color="#4c78a8")
-    ax.bar(x, rendering, bottom=sampling, label="rendering (s)", color="#f58518")
-    ax.set_xticks(x, labels, rotation=45 if len(rows) > 12 else 0)
-    ax.set_xlabel("frame")
-    ax.set_ylabel("wall time (s)")
-    ax.set_title("Cost per frame")
-    ax2 = ax.twinx()
-    ax2.plot(x, [r["memory_bytes"] / MEGA for r in rows], "o-", color="#54a24b", label="cloud memory (MB)")
-    ax2.set_ylabel("cloud memory (MB)")
-    ax2.set_ylim(bottom=0)
-    h1, l1 = ax.get_legend_handles_labels()
-    h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, fontsize=8, frameon=False)
-    return _fig_base64(fig)
-
-
-def frame_images(report: dict[str, Any], root: Path, *, max_width: int = 320) -> list[dict[str, Any]]:
-    """Thumbnail and nodes heat map (base64 PNGs) per frame, or a note saying why there is none."""
-    import numpy as np
-
-    loaded = []
-    for row in report["rows"]:
-        entry: dict[str, Any] = {"shot": row["shot"], "frame": row["frame"], "thumbnail": None, "heat_map": None, "notes": []}
-        rgb = nodes = None
-        if not row.get("image"):
-            entry["notes"].append("no frame EXR found")
-        else:
-            path = Path(row["image"]) if Path(row["image"]).is_absolute() else root / row["image"]
-            try:
-                names = exr_channel_names(path)
-                rgb = _downsample(read_exr_channels(path, ("R", "G", "B"))[0], max_width)
-                node_channels = [n for n in names if n.startswith("sss_nodes.")]
-                if node_channels:
-                    nodes = _downsample(read_exr_channels(path, node_channels[:1])[0][:, :, 0], max_width)
-                else:
-                    entry["notes"].append("no sss_nodes layer in the EXR: no heat map")
-            except CloudError as err:
-                entry["notes"].append(str(err))
-        loaded.append((entry, rgb, nodes))
-    scale = exposure_for([rgb for _, rgb, _ in loaded])
-    for entry, rgb, nodes in loaded:
-        if rgb is not None:
-            entry["thumbnail"] = png_base64(tone_map(rgb, scale))
-        if nodes is not None:
-            entry["heat_map"] = heat_map_base64(np.asarray(nodes, dtype=np.float64),
-                                                f"frame {_frame_label(entry['frame'])}: nodes visited")
-    return [e for e, _, _ in loaded]
-
-
-# --------------------------------------------------------------------------- html
-
-_CSS = """
-body { font-family: system-ui, sans-serif; margin: 24px; color: #222; background: #fff; }
-h1 { font-size: 20px; } h2 { font-size: 16px; margin-top: 28px; }
-table { border-collapse: collapse; font-size: 13px; }
-th, td { border: 1px solid #bbb; padding: 4px 8px; text-align: right; white-space: nowrap; }
-th { background: #e8eef6; } td:first-child, th:first-child { text-align: left; }
-tr.total td { font-weight: bold; background: #f4f4f4; }
-.frames { display: flex; flex-wrap: wrap; gap: 16px; }
-.frame { border: 1px solid #ccc; padding: 8px; }
-.frame img { display: block; margin: 4px 0; image-rendering: pixelated; }
-.note { color: #a33; font-size: 12px; } .meta { color: #555; font-size: 12px; }
-.ok { color: #161; } .bad { color: #a11; }
-"""
-
-
-def _html_table(header: list[str], body: list[list[str]], *, total_last: bool = False, cls: str = "") -> str:
-    out = [f'<table class="{cls}">' if cls else "<table>", "<thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in header) + "</tr></thead><tbody>"]
-    for i, r in enumerate(body):
-        is_total = total_last and i == len(body) - 1
-        out.append(("<tr class=\"total\">" if is_total else "<tr>") + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>")
-    out.append("</tbody></table>")
-    return "\n".join(out)
-
-
-def render_html(report: dict[str, Any], root: str | os.PathLike[str], *, extra_sections: Sequence[str] = ()) -> str:
-    """One self-contained HTML page: table, thumbnails, heat maps, cost plot (images embedded as base64 PNG)."""
-    base = Path(root)
-    header, body = table_cells(report)
-    parts = [
-        "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-        f"<title>{html.escape(_title(report))}</title>", f"<style>{_CSS}</style></head><body>",
-        f"<h1>{html.escape(_title(report))}</h1>",
-        f'<p class="meta">Directory {html.escape(report["directory"])} · generated {html.escape(report["created"])} · '
-        + html.escape(", ".join(f"{k} {v}" for k, v in sorted(report["versions"].items()))) + "</p>",
-        "<h2>Per-shot table</h2>",
-        '<p class="meta">Samples in M points (10<sup>6</sup>), sizes in MB (10<sup>6</sup> bytes), times in wall seconds. '
-        "Memory: the cloud structures in memory. Rendering: all tiles and the assembly, summed. Totals: sums, except memory (max).</p>",
-        _html_table(header, body, total_last=True, cls="report"),
-    ]
-    if report["checks"]:
-        parts.append("<h2>Closed-form checks</h2><ul>")
-        for line, c in zip(_checks_lines(report), report["checks"]):
-            ok = "error" not in c and c["max_relative_error"] <= 0.02
-            parts.append(f'<li class="{"ok" if ok else "bad"}">{html.escape(line)}</li>')
-        parts.append("</ul>")
-    if report["changes"]:
-        ch_header, ch_body = change_cells(report)
-        parts += [f"<h2>{html.escape(_changes_intro(report))}</h2>", _html_table(ch_header, ch_body, cls="changes")]
-    ph_header, ph_body = phase_cells(report)
-    if ph_body:
-        parts += ["<h2>Where the time went</h2>",
-                  '<p class="meta">Wall and CPU seconds per phase, summed over every frame\'s bake, tiles and '
-                  "assembly (CPU above wall: the phase ran threads); and what the tiles read of the clouds.</p>",
-                  _html_table(ph_header, ph_body, cls="phases")]
-    parts.append("<h2>Frames</h2>")
-    parts.append('<p class="meta">Thumbnails: SSS radiance, one exposure for the whole shot, tone-mapped to sRGB. '
-                 "Heat maps: tree nodes visited per pixel (the cost of each pixel).</p>")
-    parts.append('<div class="frames">')
-    for entry in frame_images(report, base):
-        label = (f"{entry['shot']} " if len(report["shots"]) > 1 else "") + f"frame {_frame_label(entry['frame'])}"
-        parts.append(f'<div class="frame"><div><b>{html.escape(label)}</b></div>')
-        if entry["thumbnail"]:
-            parts.append(f'<img class="thumbnail" alt="{html.escape(label)} thumbnail" width="320" src="data:image/png;base64,{entry["thumbnail"]}">')
-        if entry["heat_map"]:
-            parts.append(f'<img class="heatmap" alt="{html.escape(label)} nodes visited" width="320" src="data:image/png;base64,{entry["heat_map"]}">')
-        for note in entry["notes"]:
-            parts.append(f'<div class="note">{html.escape(note)}</div>')
-        parts.append("</div>")
-    parts.append("</div>")
-    parts += ["<h2>Cost per frame</h2>",
-              f'<img class="plot" alt="cost per frame" src="data:image/png;base64,{cost_plot_base64(report)}">']
-    parts += list(extra_sections)
-    parts.append("</body></html>")
-    return "\n".join(parts) + "\n"
-
-
 # --------------------------------------------------------------------------- entry point
 
 
@@ -973,7 +457,7 @@ def write_report(root: str | os.PathLike[str], fmt: str = "table", output: str |
     report = build_report(base)
     out = stdout if stdout is not None else sys.stdout
     if fmt == "html":
-        from .study import find_study_records, study_html_section
+        from ..shot.study import find_study_records, study_html_section
 
         sections = [study_html_section(rec, path.parent) for path, rec in find_study_records(base)]
         text = render_html(report, base, extra_sections=sections)

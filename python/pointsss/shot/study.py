@@ -18,7 +18,10 @@ The sweep's clouds use other seeds than the reference's, so that even the
 plain method at the reference density shows its sampling error.
 
 Everything runs through the in-process pipeline: ``pointsss.bake.bake`` and
-``pointsss.evaluate.evaluate_tile`` (one tile covering the frame).
+``pointsss.evaluate.evaluate_tile`` (one tile covering the frame). The study sits
+with the render above the bake and the evaluation (``pointsss.shot``); its
+tables and pages use the report's building blocks (``pointsss.stats.formats``,
+``pointsss.stats.images``).
 
 Output in the study directory: ``study.json`` (a Study.1 record,
 schemas/study.schema.json), ``study.html`` (one self-contained page: verdict,
@@ -49,7 +52,8 @@ from ..errors import InputError, NotFoundError
 from ..limits import SEED_SPAN
 from ..outputs import STUDY
 from ..schema import validate
-from .report import exposure_for, fmt_number, png_base64, read_exr_channels, tone_map
+from ..stats.formats import fmt_number, html_page, html_table, is_terminal, plain_table, rich_table
+from ..stats.images import exposure_for, figure_base64, heat_map_base64, png_base64, read_exr_channels, tone_map
 
 STUDY_JSON = "study.json"
 STUDY_HTML = "study.html"
@@ -371,7 +375,7 @@ def run_study(stage_path: str | os.PathLike[str], frame: float, out_dir: str | o
     front = pareto_front([(r["total_s"], r["error"]["rel_rmse"]) for r in rows])
     for r, p in zip(rows, front):
         r["pareto"] = bool(p)
-    from .record import versions
+    from ..stats.record import versions
 
     record: dict[str, Any] = {
         "schema": "Study.1",
@@ -463,24 +467,15 @@ def table_rows(record: dict[str, Any]) -> list[list[str]]:
 
 def render_study_table(record: dict[str, Any], *, rich_terminal: bool | None = None, file: Any = None) -> str:
     """The study's table as plain text (returned); printed with rich on a terminal."""
-    from .report import _plain_table
-
     body = table_rows(record)
-    text = _plain_table(TABLE_HEADER, body + [[""] * len(TABLE_HEADER)]).rstrip() + "\n"
+    text = plain_table(TABLE_HEADER, body + [[""] * len(TABLE_HEADER)]).rstrip() + "\n"
     out = file if file is not None else sys.stdout
-    if rich_terminal is None:
-        rich_terminal = bool(getattr(out, "isatty", lambda: False)())
-    if rich_terminal:
+    if rich_terminal if rich_terminal is not None else is_terminal(out):
         from rich.console import Console
-        from rich.table import Table
 
         console = Console(file=out, width=max(Console(file=out).width, len(text.splitlines()[0]) + 40))
-        table = Table(title=f"pointsss study: {record['stage']} frame {record['frame']:g}")
-        for i, h in enumerate(TABLE_HEADER):
-            table.add_column(h, justify="left" if i == 0 else "right")
-        for r in body:
-            table.add_row(*r, style="bold" if r[-1] == "yes" else None)
-        console.print(table)
+        console.print(rich_table(f"pointsss study: {record['stage']} frame {record['frame']:g}", TABLE_HEADER, body,
+                                 styles=["bold" if r[-1] == "yes" else None for r in body]))
     return text
 
 
@@ -488,8 +483,6 @@ def speed_error_plot_base64(record: dict[str, Any]) -> str:
     """Error against time (log-log), plain and disk marked apart, the Pareto front drawn through its settings."""
     from matplotlib.figure import Figure
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
-
-    from .report import _fig_base64
 
     rows = record["settings"]
     fig = Figure(figsize=(8.0, 4.2), layout="constrained")
@@ -524,14 +517,12 @@ def speed_error_plot_base64(record: dict[str, Any]) -> str:
     ax_t.legend(handles=handles, fontsize=7, loc="best")
     ax_t.set_title("Speed against error")
     ax_n.set_title("Samples against error")
-    return _fig_base64(fig)
+    return figure_base64(fig)
 
 
 def _thumbs(record: dict[str, Any], base: Path) -> list[tuple[str, str, str | None]]:
     """(caption, thumbnail PNG, relative-error heat map PNG or None) of the reference and of the verdict's two
     settings, as base64, at one exposure."""
-    from .report import heat_map_base64
-
     main = record["frames"].index(record["frame"])
     picks: list[tuple[str, str]] = [("reference", record["reference"]["images"][main])]
     by_label = {r["label"]: r for r in record["settings"]}
@@ -567,13 +558,11 @@ def study_html_section(record: dict[str, Any], base: Path) -> str:
     """The study as an HTML fragment (verdict, table, plot, thumbnails) for study.html and report.html."""
     v = record["verdict"]
     cls = "ok" if v["answer"] else "bad"
+    rows = table_rows(record)
     parts = [f"<h2>Speed against error: {html.escape(Path(record['stage']).name)} frame {record['frame']:g}</h2>",
              f'<p class="verdict {cls}"><b>{html.escape(v["text"])}</b></p>',
              '<p class="meta">' + html.escape(record["error_definition"]) + "</p>",
-             "<table class=\"study\"><thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in TABLE_HEADER) + "</tr></thead><tbody>"]
-    for r in table_rows(record):
-        parts.append(("<tr class=\"pareto\">" if r[-1] == "yes" else "<tr>") + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>")
-    parts.append("</tbody></table>")
+             html_table(TABLE_HEADER, rows, cls="study", row_classes=["pareto" if r[-1] == "yes" else "" for r in rows])]
     parts.append(f'<img class="plot" alt="speed against error" src="data:image/png;base64,{speed_error_plot_base64(record)}">')
     thumbs = _thumbs(record, base)
     if thumbs:
@@ -590,17 +579,12 @@ def study_html_section(record: dict[str, Any], base: Path) -> str:
 
 
 def render_study_html(record: dict[str, Any], base: Path) -> str:
-    from .report import _CSS
-
     title = f"pointsss study: {Path(record['stage']).name} frame {record['frame']:g}"
-    return "\n".join([
-        "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">', f"<title>{html.escape(title)}</title>",
-        f"<style>{_CSS} tr.pareto td {{ background: #fff6e0; }} .verdict {{ font-size: 15px; }}</style></head><body>",
-        f"<h1>{html.escape(title)}</h1>",
+    return html_page(title, [
         f'<p class="meta">Generated {html.escape(record["created"])}; frames {", ".join(f"{f:g}" for f in record["frames"])}; '
         f'reference {record["reference"]["density_factor"]:g}x the base density (spacing {record["reference"]["spacing"]:.4g} '
         "scene units), plain method, tight tree. Highlighted rows lie on the Pareto front.</p>",
-        study_html_section(record, base), "</body></html>"]) + "\n"
+        study_html_section(record, base)], extra_css=" tr.pareto td { background: #fff6e0; } .verdict { font-size: 15px; }")
 
 
 def find_study_records(root: Path) -> list[tuple[Path, dict[str, Any]]]:

@@ -21,6 +21,9 @@ verify is skipped, as farm tasks do. Before a frame's tiles run, the tiles
 and tile records an earlier render left there with another tiling are
 removed (``pointsss.evaluate.stale``), so that the report counts only the
 current tiling.
+
+This module sits above the bake and the evaluation (``pointsss.shot``): it
+calls both, and neither imports it.
 """
 
 from __future__ import annotations
@@ -43,19 +46,20 @@ from ..resources import allotted_cpus, thread_environment
 from ..resume import (Layout, bake_up_to_date, cloud_manifest_id, fingerprint, record_done, sha256_file,
                       stage_fingerprint, up_to_date)
 from ..stats.record import StatsRecorder, load_stats, write_stats
-from .assemble import assemble
-from .exr import COMPRESSIONS
-from .stale import remove_other_tilings
-from .tile import evaluate_tile
-from .workers import WorkerPool
+from ..evaluate.assemble import assemble
+from ..evaluate.exr import COMPRESSIONS
+from ..evaluate.stale import remove_other_tilings
+from ..evaluate.tile import evaluate_tile
+from ..evaluate.workers import WorkerPool
 
 #: seconds without a finished task after which progress() hears ("running", done, total)
 HEARTBEAT_S = 5.0
 
-__all__ = ["MAX_FRAMES", "assemble", "evaluate_tile", "frame_path", "frame_record", "parse_frames", "render"]
+__all__ = ["MAX_FRAMES", "bake_kwargs", "frame_path", "frame_record", "parse_frames", "render", "render_resources"]
 
 
-def _bake_kwargs(bake_fn: Callable[..., Any], settings: dict[str, Any]) -> dict[str, Any]:
+def bake_kwargs(bake_fn: Callable[..., Any], settings: dict[str, Any]) -> dict[str, Any]:
+    """The ``settings`` that ``bake_fn`` takes (all of them when it takes ``**kwargs``), None values dropped."""
     params = inspect.signature(bake_fn).parameters
     accepts_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
     return {k: v for k, v in settings.items() if v is not None and (accepts_any or k in params)}
@@ -65,7 +69,7 @@ def _bake_job(stage_path: str, frame: int, cloud_dir: str, bake_settings: dict[s
               stats_path: str) -> dict[str, Any]:
     from ..bake.bake import bake
 
-    result = bake(stage_path, frame, cloud_dir, **_bake_kwargs(bake, bake_settings))
+    result = bake(stage_path, frame, cloud_dir, **bake_kwargs(bake, bake_settings))
     stats = dict(result.stats)
     write_stats(stats_path, stats)
     return stats
