@@ -1,6 +1,7 @@
-"""docker/: Docker cannot run here, so the files are parsed and checked: every
-COPY source exists, every CMD / ENTRYPOINT / HEALTHCHECK names an entry point
-that exists and parses its arguments, and the compose file wires them up."""
+"""docker/, read without an engine: every COPY source exists, every CMD /
+ENTRYPOINT / HEALTHCHECK names an entry point that exists and parses its
+arguments, and the compose file wires them up. (tests/test_container_images.py
+builds and runs the images where podman can.)"""
 
 from __future__ import annotations
 
