@@ -14,8 +14,8 @@ imported into a podman store of this test's own. Then:
 Cached between runs under POINTSSS_IMAGE_CACHE (default: a folder in the
 system's temporary directory): the base rootfs tarball and the podman store
 (images and build layers). A cold run (debootstrap, Debian packages, every
-Python wheel, the C++ core) took 11 minutes on a 2-core machine; a warm run
-75 s (docs/farm.md, "Container images, built and run for real"). The cases skip, saying why,
+Python wheel, the C++ core) took 11 minutes on a 2-core machine, one after a change to
+the sources 4 minutes, a warm run 75 s (docs/farm.md, "Container images, built and run for real"). The cases skip, saying why,
 where podman, runc or debootstrap is missing or cannot run a container.
 """
 
