@@ -47,7 +47,7 @@ _WHY_IGNORED = {
 _LINKS = ("lightLink", "shadowLink")
 
 
-def _plain(v: Any) -> Any:
+def plain_value(v: Any) -> Any:
     """A JSON-safe form of a USD value."""
     if v is None or isinstance(v, (bool, int, str)):
         return v
@@ -56,7 +56,7 @@ def _plain(v: Any) -> Any:
     if hasattr(v, "path") and hasattr(v, "resolvedPath"):  # Sdf.AssetPath
         return v.path
     try:
-        return [_plain(x) for x in v]
+        return [plain_value(x) for x in v]
     except TypeError:
         return str(v)
 
@@ -86,7 +86,7 @@ def understood_light(prim: Any, kind: str, tc: Any, temperature_on: bool) -> dic
             continue
         authored = attr.HasAuthoredValue() or bool(attr.GetConnections())
         if name in used:
-            value = _plain(attr.Get(tc))
+            value = plain_value(attr.Get(tc))
             if name == "inputs:texture:file" and not value:
                 value, authored = "none: the light's colour alone", False
             (read if authored else defaulted)[name] = value
@@ -98,7 +98,7 @@ def understood_light(prim: Any, kind: str, tc: Any, temperature_on: bool) -> dic
         api = Usd.CollectionAPI(prim, link)
         parts = {"includeRoot": api.GetIncludeRootAttr(), "expansionRule": api.GetExpansionRuleAttr()}
         rels = {"includes": api.GetIncludesRel(), "excludes": api.GetExcludesRel()}
-        entry: dict[str, Any] = {k: _plain(a.Get(tc)) for k, a in parts.items() if a and a.HasAuthoredValue()}
+        entry: dict[str, Any] = {k: plain_value(a.Get(tc)) for k, a in parts.items() if a and a.HasAuthoredValue()}
         entry.update({k: [str(t) for t in r.GetTargets()] for k, r in rels.items() if r and r.HasAuthoredTargets()})
         key = f"collection:{link}"
         if entry:

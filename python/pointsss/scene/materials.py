@@ -266,7 +266,7 @@ def _input_value(shader, name: str, time, textured: list[str] | None = None, rep
     return None
 
 
-def _nodedef_default(nodedef: str, name: str):
+def nodedef_default(nodedef: str, name: str):
     """The default of input ``name`` in MaterialX's node definition ``nodedef``
     (the unversioned definition when the library lacks that version)."""
     try:
@@ -304,7 +304,7 @@ def _surface_shaders(material):
     return out
 
 
-def _shader_id(shader) -> str:
+def shader_id(shader) -> str:
     sid = shader.GetShaderId()
     if sid:
         return str(sid)
@@ -350,7 +350,7 @@ def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | 
                            material_path=mpath)
 
     for shader in _surface_shaders(material):
-        sid = _shader_id(shader)
+        sid = shader_id(shader)
         spath = str(shader.GetPath())
         names = {i.GetBaseName() for i in shader.GetInputs()}
         tex: list[str] = []
@@ -359,7 +359,7 @@ def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | 
         def value(name, default_from=None):
             v = _input_value(shader, name, time, tex, report)
             if v is None and default_from is not None:
-                v = _nodedef_default(default_from, name)
+                v = nodedef_default(default_from, name)
             return v
 
         if sid.startswith(STANDARD_SURFACE_ID) or (not sid and "subsurface_scale" in names):

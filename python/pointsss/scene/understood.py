@@ -44,15 +44,15 @@ _WHY_SURFACE = "a surface-lobe input: pointsss bakes subsurface irradiance only;
 
 
 def _plain(v: Any) -> Any:
-    from pointsss.lighting.understood import _plain as plain
+    from pointsss.lighting.understood import plain_value
 
-    return plain(v)
+    return plain_value(v)
 
 
 def _form(sss: mt.SSSMaterial | None, shader: Any) -> str:
     if sss is not None:
         return sss.source
-    sid = mt._shader_id(shader) if shader is not None else ""
+    sid = mt.shader_id(shader) if shader is not None else ""
     if sid.startswith(mt.STANDARD_SURFACE_ID):
         return "standard_surface"
     if sid.startswith(mt.OPENPBR_ID):
@@ -65,9 +65,9 @@ def _form(sss: mt.SSSMaterial | None, shader: Any) -> str:
 def _default(form: str, shader: Any, name: str) -> Any:
     if form == "pxr_surface":
         return _PXR_DEFAULTS.get(name)
-    sid = mt._shader_id(shader) or (mt.STANDARD_SURFACE_ID if form == "standard_surface" else mt.OPENPBR_ID)
+    sid = mt.shader_id(shader) or (mt.STANDARD_SURFACE_ID if form == "standard_surface" else mt.OPENPBR_ID)
     try:
-        return _plain(mt._nodedef_default(sid, name))
+        return _plain(mt.nodedef_default(sid, name))
     except (KeyError, PointsssError):
         return None
 
