@@ -13,6 +13,8 @@ execute_process(
   OUTPUT_STRIP_TRAILING_WHITESPACE OUTPUT_VARIABLE nanobind_ROOT)
 find_package(nanobind CONFIG REQUIRED)
 find_package(Threads REQUIRED)
+# Embree 3 (Debian's libembree-dev): the ray scene (src/core/ray_scene.cpp)
+find_package(embree 3.13 REQUIRED)
 
 # --- numerical core: one private extension module, pointsss._core -------------
 file(GLOB POINTSSS_CORE_SOURCES CONFIGURE_DEPENDS src/core/*.cpp)
@@ -20,7 +22,7 @@ file(GLOB POINTSSS_BIND_SOURCES CONFIGURE_DEPENDS src/bindings/*.cpp)
 # NOSTRIP keeps symbols so that perf can say where the time goes (docs/performance.md)
 nanobind_add_module(_core NB_STATIC NOSTRIP ${POINTSSS_CORE_SOURCES} ${POINTSSS_BIND_SOURCES})
 target_include_directories(_core PRIVATE include)
-target_link_libraries(_core PRIVATE Threads::Threads)
+target_link_libraries(_core PRIVATE Threads::Threads embree)
 target_compile_options(_core PRIVATE -O3 -Wall -Wextra)
 install(TARGETS _core LIBRARY DESTINATION pointsss)
 

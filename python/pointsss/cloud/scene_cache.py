@@ -17,9 +17,14 @@ per shard index, every file listed with its bytes and CRC32C in the manifest's
                                           whose normal is not their point's (a crease, an
                                           authored faceVarying normal), and
     scene/normal_fix_values (K, 3) float32  their normals
+    scene/prototype_points (P, 3) float64 the local points of each prototype (a mesh placed by
+                                          several transforms: instances), prototype after prototype
     scene/records         (B,) uint8      zlib-compressed JSON: per mesh its prim path, group,
                                           purpose, material (an index into a table of material
-                                          records), vertex and triangle counts, dtypes and info
+                                          records), vertex and triangle counts, dtypes and info,
+                                          and for a placement of a prototype its index into the
+                                          table of prototypes (their vertex counts) and its 4x4
+                                          transform
 
 Smooth corner normals repeat their point's normal at every corner that meets
 there, so the per-corner normals (36 bytes a triangle) are kept as one normal
@@ -30,7 +35,8 @@ The manifest's ``scene`` section says for which stage hash, frame, time code,
 scene settings (``settings.scene``) and variants the meshes were read, and how
 many there are. The arrays hold the meshes as the reader keeps them, so a tile
 built from them traces the same rays and shades the same pixels, bit for bit,
-as one that reads the stage.
+as one that reads the stage; the placements of a prototype come back sharing
+its local points, so that the tile's ray scene builds each prototype once.
 """
 
 from __future__ import annotations
@@ -45,12 +51,13 @@ import numpy as np
 from ..errors import CloudError
 from ..scene.mesh import MeshInstance
 
-SCENE_VERSION = 1
+SCENE_VERSION = 2
 #: rows per inner chunk of the scene arrays (64 Ki points or triangles, 1.5-2.3 MB raw)
 ROWS_PER_CHUNK = 1 << 16
 POINTS, TRIANGLES, RECORDS = "scene/points", "scene/triangles", "scene/records"
 NORMALS, FIXES, FIX_VALUES = "scene/vertex_normals", "scene/normal_fixes", "scene/normal_fix_values"
-ARRAYS = (POINTS, TRIANGLES, NORMALS, FIXES, FIX_VALUES, RECORDS)
+PROTOTYPE_POINTS = "scene/prototype_points"
+ARRAYS = (POINTS, TRIANGLES, NORMALS, FIXES, FIX_VALUES, PROTOTYPE_POINTS, RECORDS)
 # the dtypes the scene reader keeps (pointsss.scene.mesh.MeshInstance); a mesh given others is stored
 # in these and its own recorded, so that it comes back as it went in
 DTYPES = {POINTS: np.dtype("float64"), TRIANGLES: np.dtype("int32"), NORMALS: np.dtype("float32")}
@@ -83,12 +90,34 @@ def _jsonable(o: Any) -> Any:
     return str(o)
 
 
-def _records(meshes: list[Any]) -> bytes:
-    """The per-mesh records and the material table, as zlib-compressed canonical JSON."""
+def _prototypes(meshes: list[Any]) -> tuple[list[int | None], list[np.ndarray]]:
+    """Each mesh's index into the table of prototypes placed more than once (None: a mesh of its own),
+    and the table's local points, in order of first placement."""
+    counts: dict[Any, int] = {}
+    for m in meshes:
+        if getattr(m, "prototype", None) is not None and m.local_points is not None and m.transform is not None:
+            counts[m.prototype] = counts.get(m.prototype, 0) + 1
+    table: dict[Any, int] = {}
+    points: list[np.ndarray] = []
+    index: list[int | None] = []
+    for m in meshes:
+        key = getattr(m, "prototype", None)
+        if counts.get(key, 0) < 2:
+            index.append(None)
+            continue
+        if key not in table:
+            table[key] = len(points)
+            points.append(np.asarray(m.local_points, dtype=DTYPES[POINTS]).reshape(-1, 3))
+        index.append(table[key])
+    return index, points
+
+
+def _records(meshes: list[Any], protos: list[int | None], proto_points: list[np.ndarray]) -> bytes:
+    """The per-mesh records, the material and prototype tables, as zlib-compressed canonical JSON."""
     materials: list[dict[str, Any]] = []
     index: dict[str, int] = {}
     out = []
-    for m in meshes:
+    for m, proto in zip(meshes, protos, strict=True):
         mat = None
         if m.material is not None:
             d = m.material.to_dict()
@@ -103,7 +132,11 @@ def _records(meshes: list[Any]) -> bytes:
                     "dtypes": [str(np.asarray(m.points).dtype), str(np.asarray(m.triangles).dtype),
                                str(np.asarray(m.normals).dtype) if normals else None],
                     "info": m.info})
-    body = {"version": SCENE_VERSION, "materials": materials, "meshes": out}
+        if proto is not None:
+            out[-1]["prototype"] = proto
+            out[-1]["transform"] = [float(x) for x in np.asarray(m.transform, dtype=np.float64).reshape(16)]
+    body = {"version": SCENE_VERSION, "materials": materials, "meshes": out,
+            "prototypes": [{"vertices": int(len(p))} for p in proto_points]}
     return zlib.compress(json.dumps(body, sort_keys=True, separators=(",", ":"), default=_jsonable).encode(), 6)
 
 
@@ -131,11 +164,14 @@ def write_scene(write_array: WriteArray, meshes: list[Any], key: dict[str, Any])
             c += 3 * nt
         v += nv
         t += nt
-    records = np.frombuffer(_records(meshes), np.uint8)
+    protos, proto_points = _prototypes(meshes)
+    records = np.frombuffer(_records(meshes, protos, proto_points), np.uint8)
+    local = np.concatenate(proto_points) if proto_points else np.zeros((0, 3), DTYPES[POINTS])
     for name, a in ((POINTS, points), (TRIANGLES, triangles), (NORMALS, per_point), (FIXES, np.concatenate(fixes)),
-                    (FIX_VALUES, np.concatenate(values)), (RECORDS, records)):
+                    (FIX_VALUES, np.concatenate(values)), (PROTOTYPE_POINTS, local), (RECORDS, records)):
         write_array(name, a, ROWS_PER_CHUNK)
     return {**key, "version": SCENE_VERSION, "arrays": list(ARRAYS), "meshes": len(meshes),
+            "prototypes": len(proto_points),
             "sss_meshes": sum(1 for m in meshes if m.material is not None),
             "vertices": int(n_points), "triangles": int(n_tris)}
 
@@ -189,6 +225,27 @@ class StoredMesh(MeshInstance):
         self.__dict__["_normals"] = value
 
 
+def _prototype_points(local: np.ndarray, counts: list[int], what: str, rerun: str) -> list[np.ndarray]:
+    """The table of prototypes' local points: views of the one array."""
+    if len(local) != sum(counts):
+        raise CloudError(f"{what} holds {len(local)} rows, its prototype records {sum(counts)}: {rerun}")
+    offsets = np.cumsum([0] + counts)
+    return [local[a:b] for a, b in zip(offsets[:-1], offsets[1:], strict=True)]
+
+
+def _placement(r: dict[str, Any], nv: int, prototypes: list[np.ndarray], where: str, rerun: str) -> dict[str, Any]:
+    """A record's prototype fields for MeshInstance (none for a mesh of its own)."""
+    if r.get("prototype") is None:
+        return {}
+    k = int(r["prototype"])
+    xf = np.asarray(r.get("transform") or [], dtype=np.float64)
+    if not 0 <= k < len(prototypes) or len(prototypes[k]) != nv or xf.shape != (16,):
+        raise CloudError(f"cloud array {RECORDS} of {where}: mesh {r['prim']} names prototype {k} of "
+                         f"{len(prototypes)}, with {nv} points and a {xf.size}-value transform, which do not "
+                         f"match: {rerun}")
+    return {"prototype": k, "local_points": prototypes[k], "transform": xf.reshape(4, 4)}
+
+
 def read_scene(store: Any) -> list[Any]:
     """The meshes of the store's scene (MeshInstance, in scene order), every chunk checked by its CRC32C."""
     from ..scene.materials import SSSMaterial
@@ -199,6 +256,7 @@ def read_scene(store: Any) -> list[Any]:
         body = json.loads(zlib.decompress(store.read_extra(RECORDS).tobytes()))
         materials = [SSSMaterial.from_dict(d) for d in body["materials"]]
         records = body["meshes"]
+        proto_counts = [int(p["vertices"]) for p in body["prototypes"]]
     except CloudError:
         raise
     except Exception as err:  # noqa: BLE001 - checksummed but not what the bake writes
@@ -207,7 +265,8 @@ def read_scene(store: Any) -> list[Any]:
     if len(records) != int(section.get("meshes", -1)):
         raise CloudError(f"cloud array {RECORDS} of {where} holds {len(records)} meshes, its manifest "
                          f"{section.get('meshes')}: {store.rerun}")
-    points, triangles, per_point, fixes, values = (store.read_extra(name) for name in ARRAYS[:-1])
+    points, triangles, per_point, fixes, values, local = (store.read_extra(name) for name in ARRAYS[:-1])
+    prototypes = _prototype_points(local, proto_counts, f"cloud array {PROTOTYPE_POINTS} of {where}", store.rerun)
     n_points = sum(int(r["vertices"]) for r in records)
     want = {POINTS: n_points, TRIANGLES: sum(int(r["triangles"]) for r in records), NORMALS: n_points,
             FIX_VALUES: len(fixes)}
@@ -237,7 +296,8 @@ def read_scene(store: Any) -> list[Any]:
         meshes.append(StoredMesh(prim_path=r["prim"], points=points[v:v + nv].astype(p_dtype, copy=False),
                                    triangles=tris.astype(t_dtype, copy=False), normals=nrm,
                                    material=None if mat is None else materials[int(mat)], group=r["group"],
-                                   purpose=r["purpose"], info=dict(r["info"] or {})))
+                                   purpose=r["purpose"], info=dict(r["info"] or {}),
+                                   **_placement(r, nv, prototypes, where, store.rerun)))
         v += nv
         t += nt
     return meshes

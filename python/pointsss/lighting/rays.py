@@ -1,4 +1,4 @@
-"""Ray queries against all geometry of a shot, through Embree (embreex).
+"""Ray queries against all geometry of a shot, through Embree 3 (pointsss._core.RayScene).
 
 One Embree scene holds every mesh handed in (SSS or not), so that shadow rays
 see every occluder of the stage. Embree works in float32; the scene is rebased
@@ -45,7 +45,7 @@ def parallel_slices(m: int, threads: int, fn: Callable[[int, int], Any], min_siz
     """Run fn(lo, hi) over contiguous slices of range(m) on `threads` threads; results in slice order.
 
     Each slice is independent, so results do not depend on the thread count.
-    embreex and numpy release the GIL in their loops, so threads run in parallel.
+    The ray queries and numpy release the GIL in their loops, so threads run in parallel.
     """
     threads = available_threads() if threads <= 0 else threads
     size = max(min_size, -(-m // max(1, threads)))
@@ -103,73 +103,168 @@ def offset_origins(points: Any, normals: Any, origin: Any = None, min_offset: fl
     return p + unit * eps[:, None]
 
 
+def _prototype_key(m: Any) -> Any:
+    """What places a mesh as an instance of a shared prototype (MeshInstance.prototype with its
+    local_points and transform), or None."""
+    proto = getattr(m, "prototype", None)
+    if proto is None or getattr(m, "local_points", None) is None or getattr(m, "transform", None) is None:
+        return None
+    local = np.asarray(m.local_points)
+    if local.ndim != 2 or local.shape != np.shape(m.points) or np.shape(m.transform) not in ((4, 4), (16,)):
+        return None
+    return proto
+
+
+def _as_uint32(t: np.ndarray) -> np.ndarray:
+    """Checked non-negative triangle indices as C-contiguous uint32 (T,3): a view of int32 or uint32 input."""
+    if t.dtype in (np.int32, np.uint32) and t.flags.c_contiguous:
+        return t.view(np.uint32)
+    return np.ascontiguousarray(t, dtype=np.uint32)
+
+
 class RayScene:
     """An Embree scene of all the meshes of a shot (pointsss.scene.mesh.MeshInstance).
 
     `occluded` answers shadow rays; `intersect` finds the first hit (camera
     rays). Ray directions need not be unit: distances t are in units of the
     direction's length, as in Embree.
+
+    Meshes that share a prototype (the same ``triangles`` over the same
+    ``local_points``, placed by their ``transform``; see MeshInstance) go in
+    as one Embree scene of the prototype's triangles, built once, and one
+    instance per mesh; every other mesh goes in as its own triangles in the
+    rebased world frame. Vertex and index buffers are shared with Embree, not
+    copied: this object keeps them alive.
     """
 
     def __init__(self, meshes: Sequence[Any], threads: int = 0):
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
+        from pointsss import _core
 
         self.meshes = list(meshes)
-        pts, tris, offs = [], [], [0]
-        vbase = 0
+        self.threads = int(threads)  # 0: the count --threads set, else the CPUs this process was allotted
+        self.rays_traced = 0  # rays handed to Embree so far (for stats)
+        self._count_lock = threading.Lock()
+        protos = self._check_meshes()
+        lo, hi = self._bounds(protos)
+        self.origin = 0.5 * (lo + hi)  # float64 rebase centre
+        self.extent = float((hi - lo).max())
+        # Vertex magnitudes set Embree's error: offsets are never smaller than this.
+        self.min_offset = RELATIVE_OFFSET * float(np.maximum(np.abs(lo - self.origin), np.abs(hi - self.origin)).max())
+        self.n_triangles = int(sum(len(m.triangles) for m in self.meshes))
+        self._embree = None
+        self._buffers: list[np.ndarray] = []  # the arrays Embree reads: alive as long as this scene
+        if self.n_triangles:
+            self._embree = _core.RayScene(self._query_threads())
+            self._add_instanced(protos)
+            self._add_flat([i for i, m in enumerate(self.meshes) if self._proto_of[i] is None and len(m.triangles)])
+
+    # -- building ------------------------------------------------------------------------------
+
+    def _check_meshes(self) -> dict[Any, list[int]]:
+        """Validate every mesh; returns prototype key -> the meshes (two or more) that place it."""
+        by_proto: dict[Any, list[int]] = {}
+        self._tris32: list[np.ndarray] = []
         for i, m in enumerate(self.meshes):
-            p = np.asarray(m.points, dtype=np.float64)
+            p = np.asarray(m.points)
             t = np.asarray(m.triangles)
             if p.ndim != 2 or p.shape[1] != 3:
                 raise InputError(f"mesh {i} ({m.prim_path}): points must have shape (V, 3), got {p.shape}")
             if t.size and (t.ndim != 2 or t.shape[1] != 3):
                 raise InputError(f"mesh {i} ({m.prim_path}): triangles must have shape (T, 3), got {t.shape}")
-            t = t.reshape(-1, 3).astype(np.int64)
-            if t.size and (t.min() < 0 or t.max() >= p.shape[0]):
-                raise InputError(f"mesh {i} ({m.prim_path}): a triangle index lies outside its {p.shape[0]} points")
+            t = t.reshape(-1, 3)
+            if p.shape[0] > _MAX_VERTICES:
+                raise InputError(f"mesh {i} ({m.prim_path}) has more than {_MAX_VERTICES} vertices, more than "
+                                 "one Embree geometry can index; lower the subdivision level")
+            key = _prototype_key(m)
+            first = by_proto.get(key, [None])[0] if key is not None else None
+            if first is not None and self._tris32[first].shape == t.shape:
+                tris = self._tris32[first]  # checked with the prototype's first placement
+            else:
+                if t.size and (int(t.min()) < 0 or int(t.max()) >= p.shape[0]):
+                    raise InputError(f"mesh {i} ({m.prim_path}): a triangle index lies outside its "
+                                     f"{p.shape[0]} points")
+                tris = _as_uint32(t)
+                if first is not None:
+                    key = None  # not the prototype's triangles: a mesh of its own
             if not np.isfinite(p).all():
                 bad = int(np.argmax(~np.isfinite(p).all(axis=1)))
                 raise InputError(f"mesh {i} ({m.prim_path}): points hold a non-finite value at index {bad}")
-            if vbase + p.shape[0] > _MAX_VERTICES:
-                raise InputError(f"the shot has more than {_MAX_VERTICES} vertices (at mesh {i}, {m.prim_path}): "
-                                 "more than one Embree scene can index; lower the subdivision level")
-            pts.append(p)
-            # int32, as Embree takes them: half the memory of int64 on a shot of tens of millions of triangles
-            tris.append((t + vbase).astype(np.int32))
-            vbase += p.shape[0]
-            offs.append(offs[-1] + t.shape[0])
-        self._tri_offsets = np.asarray(offs, dtype=np.int64)
-        self._points = np.concatenate(pts) if pts else np.zeros((0, 3))
-        self._tris = np.concatenate(tris) if tris else np.zeros((0, 3), np.int32)
-        self.n_triangles = int(self._tris.shape[0])
-        if self.n_triangles:
-            # a mask, not np.unique: the same vertices without sorting or hashing every corner of the shot
-            mask = np.zeros(len(self._points), bool)
-            mask[self._tris.ravel()] = True
-            used = self._points[mask]
-        else:
-            used = np.zeros((1, 3))
-        lo, hi = used.min(axis=0), used.max(axis=0)
-        self.origin = 0.5 * (lo + hi)  # float64 rebase centre
-        self.extent = float((hi - lo).max())
-        local = used - self.origin
-        # Vertex magnitudes set Embree's error: offsets are never smaller than this.
-        self.min_offset = RELATIVE_OFFSET * float(np.abs(local).max(initial=0.0))
-        self.threads = int(threads)  # 0: the count --threads set, else the CPUs this process was allotted
-        self.rays_traced = 0  # rays handed to Embree so far (for stats)
-        self._count_lock = threading.Lock()
-        self._embree = None
-        if self.n_triangles:
-            self._embree = rtcore_scene.EmbreeScene(robust=True)
-            verts = np.ascontiguousarray((self._points - self.origin).astype(np.float32))
-            TriangleMesh(self._embree, verts, np.ascontiguousarray(self._tris))
+            self._tris32.append(tris)
+            if key is not None and len(t):
+                by_proto.setdefault(key, []).append(i)
+        protos = {k: v for k, v in by_proto.items() if len(v) > 1}
+        self._proto_of: list[Any] = [None] * len(self.meshes)
+        for k, members in protos.items():
+            for i in members:
+                self._proto_of[i] = k
+        return protos
+
+    def _bounds(self, protos: dict[Any, list[int]]) -> tuple[np.ndarray, np.ndarray]:
+        """World bounds (lo, hi) of the vertices that triangles use, float64."""
+        los, his = [], []
+        masks: dict[Any, np.ndarray | None] = {}
+        for i, m in enumerate(self.meshes):
+            tris = self._tris32[i]
+            if not len(tris):
+                continue
+            key = self._proto_of[i]
+            if key is None or key not in masks:
+                mask = np.zeros(len(m.points), bool)
+                mask[tris.ravel()] = True
+                mask = None if mask.all() else mask  # a mask, not np.unique: no sorting of every corner
+                if key is not None:
+                    masks[key] = mask
+            else:
+                mask = masks[key]
+            p = np.asarray(m.points, dtype=np.float64)
+            used = p if mask is None else p[mask]
+            los.append(used.min(axis=0))
+            his.append(used.max(axis=0))
+        if not los:
+            return np.zeros(3), np.zeros(3)
+        return np.min(los, axis=0), np.max(his, axis=0)
+
+    def _add_flat(self, index: list[int]) -> None:
+        """Meshes of their own, in the rebased world frame, in one shared float32 vertex buffer."""
+        if not index:
+            return
+        counts = [len(self.meshes[i].points) for i in index]
+        verts = np.zeros((sum(counts) + 1, 3), np.float32)  # + one row Embree may read past the last
+        first = 0
+        for i, n in zip(index, counts, strict=True):
+            np.subtract(np.asarray(self.meshes[i].points, dtype=np.float64), self.origin, out=verts[first:first + n],
+                        casting="same_kind")
+            self._embree.add_mesh(i, verts, first, n, self._tris32[i])
+            first += n
+        self._buffers.append(verts)
+
+    def _add_instanced(self, protos: dict[Any, list[int]]) -> None:
+        """Each prototype once, centred on its local bounds; one instance per mesh that places it."""
+        for members in protos.values():
+            m0 = self.meshes[members[0]]
+            local = np.asarray(m0.local_points, dtype=np.float64)
+            tris = self._tris32[members[0]]
+            mask = np.zeros(len(local), bool)
+            mask[tris.ravel()] = True
+            used = local[mask]
+            centre = 0.5 * (used.min(axis=0) + used.max(axis=0))
+            verts = np.zeros((len(local) + 1, 3), np.float32)
+            np.subtract(local, centre, out=verts[:-1], casting="same_kind")
+            pid = self._embree.add_prototype(verts, 0, len(local), tris)
+            self._buffers.append(verts)
+            for i in members:
+                xf = np.asarray(self.meshes[i].transform, dtype=np.float64).reshape(4, 4)
+                a = xf[:3, :3]  # row vectors: world = local @ a + xf[3, :3]
+                shift = centre @ a + xf[3, :3] - self.origin
+                self._embree.add_instance(i, pid, np.ascontiguousarray(np.column_stack([a.T, shift])))
+
+    def _query_threads(self) -> int:
+        return available_threads() if self.threads <= 0 else self.threads
 
     def commit(self) -> None:
-        """Build Embree's BVH now; otherwise the first query builds it."""
+        """Build Embree's BVHs now; otherwise the first query builds them."""
         if self._embree is not None:
-            empty = np.zeros((0, 3), np.float32)
-            self._embree.run(empty, empty, query="OCCLUDED")
+            self._embree.commit()
 
     # -- helpers -------------------------------------------------------------------------------
 
@@ -207,7 +302,8 @@ class RayScene:
         return p + unit_n * eps[:, None]
 
     def _occluded_unchecked(self, origins: np.ndarray, dirs: np.ndarray, tfar: Any) -> np.ndarray:
-        """occluded() for validated float64 origins, non-zero dirs and tfar >= 0 (scalar or (M,))."""
+        """occluded() for validated float64 origins, non-zero dirs and tfar >= 0 (scalar or (M,)), on the
+        calling thread (its callers run it on their own threads)."""
         m = origins.shape[0]
         if self._embree is None or m == 0:
             return np.zeros(m, dtype=bool)
@@ -216,7 +312,7 @@ class RayScene:
         far = np.ascontiguousarray(np.minimum(np.broadcast_to(np.asarray(tfar, np.float64), (m,)),
                                               float(_EMBREE_FAR)).astype(np.float32))
         self._count(m)
-        return np.asarray(self._embree.run(o, d, dists=far, query="OCCLUDED")) != -1
+        return self._embree.occluded(o, d, far, 1)
 
     def _count(self, n: int) -> None:
         with self._count_lock:
@@ -234,13 +330,8 @@ class RayScene:
         idx = np.flatnonzero(live)
         self._count(idx.size)
         far = self._embree_far(span[idx])
-        o, d = o[idx], d[idx]
-
-        def run(lo: int, hi: int) -> np.ndarray:
-            return np.asarray(self._embree.run(o[lo:hi], d[lo:hi], dists=far[lo:hi].copy(), query="OCCLUDED"))
-
-        hit = np.concatenate(parallel_slices(idx.size, self.threads, run))
-        out[idx] = hit != -1
+        out[idx] = self._embree.occluded(np.ascontiguousarray(o[idx]), np.ascontiguousarray(d[idx]), far,
+                                         self._query_threads())
         return out
 
     def intersect(self, origins: Any, dirs: Any, tnear: Any = 0.0, tfar: Any = np.inf) -> dict[str, np.ndarray]:
@@ -268,27 +359,16 @@ class RayScene:
         idx = np.flatnonzero(live)
         self._count(idx.size)
         far = self._embree_far(span[idx])
-        o, d = o[idx], d[idx]
-
-        def run(lo: int, hi: int) -> dict[str, np.ndarray]:
-            return self._embree.run(o[lo:hi], d[lo:hi], dists=far[lo:hi].copy(), query="INTERSECT", output=1)
-
-        parts = parallel_slices(idx.size, self.threads, run)
-        r = {key: np.concatenate([np.asarray(part[key]) for part in parts]) for key in ("primID", "geomID", "tfar",
-                                                                                         "u", "v")}
-        gprim = np.asarray(r["primID"]).astype(np.int64)
-        hit = (np.asarray(r["geomID"]) != -1) & (gprim >= 0)
-        hidx, gp = idx[hit], gprim[hit]
-        res["t"][hidx] = tn[hidx] + np.asarray(r["tfar"], dtype=np.float64)[hit]
-        mesh = np.searchsorted(self._tri_offsets, gp, side="right") - 1
-        res["mesh"][hidx] = mesh
-        res["prim"][hidx] = gp - self._tri_offsets[mesh]
-        res["u"][hidx] = np.asarray(r["u"], dtype=np.float64)[hit]
-        res["v"][hidx] = np.asarray(r["v"], dtype=np.float64)[hit]
-        tri = self._points[self._tris[gp]]
-        ng = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        ln = np.linalg.norm(ng, axis=1, keepdims=True)
-        res["ng"][hidx] = np.divide(ng, ln, out=np.zeros_like(ng), where=ln > 0)
+        t, mesh, prim, u, v, ng = self._embree.intersect(np.ascontiguousarray(o[idx]), np.ascontiguousarray(d[idx]),
+                                                         far, self._query_threads())
+        hit = mesh >= 0
+        hidx = idx[hit]
+        res["t"][hidx] = tn[hidx] + t[hit].astype(np.float64)
+        res["mesh"][hidx] = mesh[hit]
+        res["prim"][hidx] = prim[hit]
+        res["u"][hidx] = u[hit]
+        res["v"][hidx] = v[hit]
+        res["ng"][hidx] = ng[hit]
         return res
 
 

@@ -21,6 +21,15 @@ class MeshInstance:
     material: an SSS material description (pointsss.scene.materials.SSSMaterial)
         or None for geometry that only occludes.
     group: scatter group; SSS meshes with the same group scatter into each other.
+    prototype: for a placement of a mesh shared by several (native instances of
+        one prototype, PointInstancer instances), an id (an int within the scene)
+        shared by every mesh with the same ``triangles`` over the same
+        ``local_points``; None for a mesh of its own.
+    local_points: (V,3) float64 the prototype's points in its own space (one
+        array shared by its placements), or None.
+    transform: (4,4) float64 local-to-world row-vector matrix (USD's
+        convention: ``points = local_points @ transform[:3, :3] +
+        transform[3, :3]``), or None.
     """
 
     prim_path: str
@@ -31,6 +40,9 @@ class MeshInstance:
     group: str = ""
     purpose: str = "default"
     info: dict[str, Any] = field(default_factory=dict)
+    prototype: int | None = None
+    local_points: np.ndarray | None = None
+    transform: np.ndarray | None = None
 
     @property
     def is_sss(self) -> bool:

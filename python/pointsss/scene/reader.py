@@ -41,6 +41,7 @@ Rules followed (USD's own where it has one):
 
 from __future__ import annotations
 
+import itertools
 import re
 from dataclasses import dataclass, field
 from typing import Any
@@ -114,6 +115,9 @@ class _LocalMesh:
     info: dict[str, Any]
     tri_face: np.ndarray | None = None  # (T,) authored (cage) face of each triangle, for GeomSubsets
     _similar: tuple | None = None  # (triangles, unit corner normals, dropped, kept) in local space, computed once
+    _mirrored: np.ndarray | None = None  # the similar triangles with the winding a mirror gives, made once
+    # (mirrored, GeomSubset part or None) -> (prototype id, local points, triangles) of its placements
+    placements: dict = field(default_factory=dict)
 
     def similar_parts(self):
         """What every similarity transform (rotation, uniform scale, mirror,
@@ -139,6 +143,12 @@ class _LocalMesh:
             corner = None if corner is None else corner.astype(np.float32)
             self._similar = (tris.astype(np.int32), corner, int(np.count_nonzero(bad)), kept)
         return self._similar
+
+    def mirrored_triangles(self) -> np.ndarray:
+        """similar_parts()'s triangles with front and back swapped (what a mirror does), made once."""
+        if self._mirrored is None:
+            self._mirrored = np.ascontiguousarray(self.similar_parts()[0][:, [0, 2, 1]])
+        return self._mirrored
 
 
 def _time_code(time):
@@ -355,22 +365,27 @@ def _is_similarity(a: np.ndarray) -> bool:
 
 
 def _finish(local: _LocalMesh, m: np.ndarray):
-    """World points, triangles, per-corner normals, the dropped count and the
-    kept triangles' indices into ``local.triangles``."""
+    """World points, triangles, per-corner normals, the dropped count, the
+    kept triangles' indices into ``local.triangles`` and, where the triangles
+    are the ones every similar placement of ``local`` shares, whether ``m``
+    mirrors (else None)."""
     points = geo.transform_points(local.points, m)
     a = m[:3, :3]
     if _is_similarity(a):
         # angles and area ratios are kept: reuse the local degenerate test and normals
         tris, corner, dropped, kept = local.similar_parts()
-        if corner is None:
-            return points, tris, None, dropped, kept
-        # a / scale is orthogonal, so it keeps the unit corner normals unit: no renormalisation
         det = float(np.linalg.det(a))
+        mirror = det < 0.0  # a mirror swaps front and back of the winding
+        if mirror:
+            tris = local.mirrored_triangles()
+        if corner is None:
+            return points, tris, None, dropped, kept, mirror
+        # a / scale is orthogonal, so it keeps the unit corner normals unit: no renormalisation
         rotation = (a / (abs(det) ** (1.0 / 3.0))).astype(np.float32)
         corner_n = (corner.reshape(-1, 3) @ rotation).reshape(corner.shape)
-        if det < 0.0:  # a mirror swaps front and back of the winding
-            tris, corner_n = tris[:, [0, 2, 1]], corner_n[:, [0, 2, 1]]
-        return points, tris, corner_n, dropped, kept
+        if mirror:
+            corner_n = corner_n[:, [0, 2, 1]]
+        return points, tris, corner_n, dropped, kept, mirror
     tris = local.triangles
     normals = local.normals
     if np.linalg.det(m[:3, :3]) < 0.0:  # a mirror swaps front and back of the winding
@@ -386,13 +401,13 @@ def _finish(local: _LocalMesh, m: np.ndarray):
         if normals is not None:
             normals = normals[~bad]
     if len(tris) == 0:
-        return points, tris, None, dropped, kept
+        return points, tris, None, dropped, kept, None
     if normals is None:
         corner_n = geo.smooth_corner_normals(points, tris, fn)
     else:
         corner_n = geo.transform_normals(normals, m)
         corner_n = geo.normalize(corner_n, np.repeat(geo.normalize(fn)[:, None, :], 3, axis=1))
-    return points, tris, corner_n.astype(np.float32), dropped, kept
+    return points, tris, corner_n.astype(np.float32), dropped, kept, None
 
 
 def _authored_group(prim) -> str | None:
@@ -412,6 +427,13 @@ def _authored_group(prim) -> str | None:
                 return str(v)
         p = p.GetParent()
     return None
+
+
+def _placed(proto: tuple | None, m: np.ndarray) -> dict[str, Any]:
+    """MeshInstance's prototype fields for a placement by ``m`` (none for a mesh of its own)."""
+    if proto is None:
+        return {}
+    return {"prototype": proto[0], "local_points": proto[1], "transform": m}
 
 
 def _m(gf_matrix) -> np.ndarray:
@@ -460,9 +482,10 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
         return None
 
     reported_bad: set[str] = set()
+    prototype_ids = itertools.count()  # one id for each (local mesh, mirroring, part) placed
 
     def add(path, prim, local, m, group, purpose, extra=None):
-        points, tris, normals, dropped, kept = _finish(local, m)
+        points, tris, normals, dropped, kept, mirror = _finish(local, m)
         parts = mats.face_parts(prim, int(local.info.get("cage_faces", 0)))
         material, mat_path = mats.for_prim(prim)
         if parts is not None and any(p.material is not None for p in parts):
@@ -504,16 +527,29 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
                                                     f"{cap['max_faces']} faces: refined to level {cap['used']}",
                             "subdiv_level_capped": cap})
         if parts is not None:
-            _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, info)
+            _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, info, m, mirror)
             return
         if material is None:
             why = "no material bound" if mat_path is None else f"material {mat_path} has no subsurface"
             skipped.append({"prim": path, "reason": f"{why}: occluder only", "occluder": True})
-        meshes.append(MeshInstance(prim_path=path, points=points, triangles=tris.astype(np.int32, copy=False),
-                                   normals=normals, material=material, group=group or path,
-                                   purpose=purpose, info=info))
+        proto = placement(local, mirror, None, tris)
+        meshes.append(MeshInstance(prim_path=path, points=points, triangles=proto[2] if proto else tris.astype(
+                                   np.int32, copy=False), normals=normals, material=material, group=group or path,
+                                   purpose=purpose, info=info, **_placed(proto, m)))
 
-    def _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, mesh_info):
+    def placement(local, mirror, part, tris, used=None, inverse=None):
+        """(prototype id, local points, triangles) shared by the similar placements of ``local`` with the same
+        mirroring and GeomSubset part (None where the triangles are this placement's own)."""
+        if mirror is None:
+            return None
+        key = (mirror, part)
+        if key not in local.placements:
+            pts = local.points if used is None else local.points[used]
+            t = tris if inverse is None else inverse
+            local.placements[key] = (next(prototype_ids), pts, np.ascontiguousarray(t, dtype=np.int32))
+        return local.placements[key]
+
+    def _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, mesh_info, m, mirror):
         """A mesh with GeomSubset material bindings: one MeshInstance per bound
         material, holding the triangles of the faces bound to it."""
         tri_face = local.tri_face[kept]
@@ -532,10 +568,11 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
                 why = ("no material bound" if part.material_path is None
                        else f"material {part.material_path} has no subsurface")
                 skipped.append({"prim": name, "reason": f"{why}: occluder only", "occluder": True})
+            proto = placement(local, mirror, (part.name, sel.tobytes()), tris, used, inverse.reshape(-1, 3))
             meshes.append(MeshInstance(prim_path=name, points=points[used],
-                                       triangles=inverse.reshape(-1, 3).astype(np.int32),
+                                       triangles=proto[2] if proto else inverse.reshape(-1, 3).astype(np.int32),
                                        normals=None if normals is None else normals[sel], material=part.material,
-                                       group=part_group, purpose=purpose, info=info))
+                                       group=part_group, purpose=purpose, info=info, **_placed(proto, m)))
 
     def scale_of(m) -> float:
         return float(abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)) or 1.0

@@ -72,9 +72,13 @@ def versions() -> dict[str, str]:
     from importlib.metadata import PackageNotFoundError, version
 
     out: dict[str, str] = {}
-    for dist in ("pointsss", "usd-core", "numpy", "zarr", "embreex", "OpenImageIO"):
+    for dist in ("pointsss", "usd-core", "numpy", "zarr", "OpenImageIO"):
         with contextlib.suppress(PackageNotFoundError):
             out[dist] = version(dist)
+    with contextlib.suppress(ImportError):  # the Embree library the core's ray scene was built with
+        from pointsss import _core
+
+        out["embree"] = _core.embree_version()
     out["python"] = sys.version.split()[0]
     return out
 
