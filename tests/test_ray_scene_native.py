@@ -208,13 +208,20 @@ def test_instanced_prototypes_answer_as_the_same_meshes_flattened():
     assert np.array_equal(inst.occluded(o, d, tfar)[keep & ~near_end], flat.occluded(o, d, tfar)[keep & ~near_end])
 
 
-def test_a_placement_whose_triangles_differ_from_its_prototypes_is_a_mesh_of_its_own():
+def test_a_placement_whose_triangles_or_local_points_differ_from_its_prototypes_is_a_mesh_of_its_own():
     rng = np.random.default_rng(4)
     meshes = _instanced_scene(rng, n_protos=1, per_proto=4, mirror_every=99)  # the second one mirrored
     odd = meshes[3]
     meshes[3] = dataclasses.replace(odd, triangles=odd.triangles[:-1])  # one triangle dropped
+    other = meshes[2]  # the same prototype id over other local points
+    local = other.local_points + 0.1
+    meshes[2] = dataclasses.replace(other, local_points=local,
+                                    points=local @ other.transform[:3, :3] + other.transform[3, :3])
     rs = RayScene(meshes)
-    assert rs._embree.n_prototypes == 1
+    assert rs._embree.n_prototypes == 0
+    meshes.append(dataclasses.replace(meshes[0], prim_path="/again", triangles=meshes[0].triangles.copy()))
+    rs = RayScene(meshes)
+    assert rs._embree.n_prototypes == 1  # equal (not the same) arrays place one prototype
     o, d = _rays_at(rng, meshes, 500, 6.0)
     ref = _reference(meshes, o, d)
     _assert_matches(rs.intersect(o, d), ref, _clear(ref))

@@ -115,6 +115,17 @@ def _prototype_key(m: Any) -> Any:
     return proto
 
 
+def _same(a: Any, b: Any) -> bool:
+    return a is b or (np.shape(a) == np.shape(b) and np.array_equal(a, b))
+
+
+def _same_placement(first: Any, m: Any) -> bool:
+    """Whether mesh ``m`` (triangles ``t``) places what its prototype's first placement ``first`` places:
+    the same triangles over the same local points (the same arrays, as the scene reader hands them, or
+    equal ones, as the cloud's scene cache does)."""
+    return _same(first.local_points, m.local_points) and _same(first.triangles, m.triangles)
+
+
 def _as_uint32(t: np.ndarray) -> np.ndarray:
     """Checked non-negative triangle indices as C-contiguous uint32 (T,3): a view of int32 or uint32 input."""
     if t.dtype in (np.int32, np.uint32) and t.flags.c_contiguous:
@@ -177,7 +188,7 @@ class RayScene:
                                  "one Embree geometry can index; lower the subdivision level")
             key = _prototype_key(m)
             first = by_proto.get(key, [None])[0] if key is not None else None
-            if first is not None and self._tris32[first].shape == t.shape:
+            if first is not None and _same_placement(self.meshes[first], m):
                 tris = self._tris32[first]  # checked with the prototype's first placement
             else:
                 if t.size and (int(t.min()) < 0 or int(t.max()) >= p.shape[0]):
