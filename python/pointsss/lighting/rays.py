@@ -338,11 +338,13 @@ class RayScene:
         live = span > 0
         if self._embree is None or not live.any():
             return out
+        if live.all():  # the common case: no gather, no scatter
+            self._count(live.size)
+            return self._embree.occluded(o, d, self._embree_far(span), self._query_threads())
         idx = np.flatnonzero(live)
         self._count(idx.size)
         far = self._embree_far(span[idx])
-        out[idx] = self._embree.occluded(np.ascontiguousarray(o[idx]), np.ascontiguousarray(d[idx]), far,
-                                         self._query_threads())
+        out[idx] = self._embree.occluded(o[idx], d[idx], far, self._query_threads())
         return out
 
     def intersect(self, origins: Any, dirs: Any, tnear: Any = 0.0, tfar: Any = np.inf) -> dict[str, np.ndarray]:
@@ -356,6 +358,14 @@ class RayScene:
         """
         o, d, tn, span = self._prepare(origins, dirs, tnear, tfar)
         m = o.shape[0]
+        live = span > 0
+        if self._embree is not None and m and live.all():  # the common case: no gather, no scatter
+            self._count(m)
+            t, mesh, prim, u, v, ng = self._embree.intersect(o, d, self._embree_far(span), self._query_threads())
+            hit = mesh >= 0
+            # misses come back with mesh and prim -1, u, v and ng zero
+            return {"t": np.where(hit, tn + t, np.inf), "mesh": mesh, "prim": prim, "u": u.astype(np.float64),
+                    "v": v.astype(np.float64), "ng": ng}
         res = {
             "t": np.full(m, np.inf),
             "mesh": np.full(m, -1, np.int32),
@@ -364,14 +374,12 @@ class RayScene:
             "v": np.zeros(m),
             "ng": np.zeros((m, 3)),
         }
-        live = span > 0
         if self._embree is None or not live.any():
             return res
         idx = np.flatnonzero(live)
         self._count(idx.size)
         far = self._embree_far(span[idx])
-        t, mesh, prim, u, v, ng = self._embree.intersect(np.ascontiguousarray(o[idx]), np.ascontiguousarray(d[idx]),
-                                                         far, self._query_threads())
+        t, mesh, prim, u, v, ng = self._embree.intersect(o[idx], d[idx], far, self._query_threads())
         hit = mesh >= 0
         hidx = idx[hit]
         res["t"][hidx] = tn[hidx] + t[hit].astype(np.float64)
