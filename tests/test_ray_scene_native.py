@@ -360,3 +360,13 @@ def test_the_reader_and_the_cloud_carry_instancing_to_the_ray_scene(tmp_path):
     x, y = rs.intersect(o, d), rb.intersect(o, d)
     for key in ("t", "mesh", "prim", "u", "v", "ng"):
         assert x[key].tobytes() == y[key].tobytes(), key
+
+
+def test_a_cloud_scene_of_the_version_before_instancing_sends_the_tile_to_the_stage():
+    from pointsss.cloud.scene_cache import SCENE_VERSION, scene_key, scene_mismatch
+
+    key = scene_key(stage_hash="a" * 64, frame=1.0, time_code=1.0, settings={}, variants=None)
+    section = {**key, "version": 1, "arrays": [], "meshes": 0, "sss_meshes": 0, "vertices": 0, "triangles": 0}
+    assert SCENE_VERSION == 2
+    assert scene_mismatch(section, key) == "the cloud's scene is version 1, this pointsss reads 2"
+    assert scene_mismatch({**section, "version": 2, "prototypes": 0}, key) is None
