@@ -45,13 +45,14 @@ class Layer:
 
 #: lowest first. A module belongs to the part with the longest matching name.
 LAYERS: tuple[Layer, ...] = (
-    Layer("foundation", ("pointsss._lazy", "pointsss.errors", "pointsss.atomic", "pointsss.outputs", "pointsss.limits",
+    # the compiled core (pointsss._core) imports nothing of the package: it is at the bottom
+    Layer("foundation", ("pointsss._core", "pointsss._lazy", "pointsss.errors", "pointsss.atomic", "pointsss.outputs", "pointsss.limits",
                          "pointsss.naming", "pointsss.schema", "pointsss.log", "pointsss.resources", "pointsss.rpc",
                          "pointsss.schemas")),
     # Stats.1 records are data: the bake and the evaluation write them, and they know neither;
     # formats and images are the building blocks of every table and page
     Layer("records", ("pointsss.stats", "pointsss.stats.record", "pointsss.stats.formats", "pointsss.stats.images")),
-    Layer("model", ("pointsss._core", "pointsss.profiles", "pointsss.integrator", "pointsss.cloud", "pointsss.scene",
+    Layer("model", ("pointsss.profiles", "pointsss.integrator", "pointsss.cloud", "pointsss.scene",
                     "pointsss.lighting", "pointsss.usd_out", "pointsss.validate", "pointsss.resume")),
     Layer("steps", ("pointsss.bake", "pointsss.evaluate"), independent=True),
     Layer("shot", ("pointsss.shot",)),
