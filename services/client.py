@@ -215,7 +215,7 @@ class EvaluateClient(_Client):
         return {"values": values,
                 "local": from_message(reply.local_term, "local", dtype="<f4", shape=(m, 3)),
                 "global": from_message(reply.global_term, "global", dtype="<f4", shape=(m, 3)),
-                "alpha": from_message(reply.alpha, "alpha", dtype="<f4", shape=(m,)),
+                "alpha": from_message(reply.alpha, "alpha", dtype="<f4", shape=(m, 3)),
                 "nodes": from_message(reply.nodes, "nodes", dtype="<i4", shape=(m,)),
                 "manifest_id": reply.manifest_id}
 

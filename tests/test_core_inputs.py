@@ -126,7 +126,7 @@ def test_coincident_and_zero_area_points() -> None:
     # all points at one spot: finite, and the disk has radius 0
     same = PointCloud(np.zeros((20, 3)), ups(20), np.full(20, 0.01), np.ones((20, 3)))
     t = Integrator(same, SKIN1).exitance_terms(np.zeros((1, 3)), ups(1), np.ones((1, 3)))
-    assert np.all(np.isfinite(t["exitance"])) and t["alpha"][0] == 0
+    assert np.all(np.isfinite(t["exitance"])) and np.all(t["alpha"][0] == 0)
     b = Integrator(same, Burley(0.5, 1.0)).exitance(np.zeros((1, 3)), ups(1), np.ones((1, 3)))
     assert np.all(np.isfinite(b)) and np.all(b > 0)
 
@@ -136,7 +136,9 @@ def test_k_above_n_empty_cloud_and_one_point() -> None:
     few = cloud_of(grid(1.0, 2, rng), 1.0)  # 4 points
     t = Integrator(few, SKIN1, k=10).exitance_terms([[0.3, 0.2, 0.0]], ups(1), np.ones((1, 3)))
     dist, _ = few.knn([[0.3, 0.2, 0.0]], 4)
-    assert t["alpha"][0] == pytest.approx(DEFAULT_DISK_SCALE * dist[0, -1])
+    assert t["scale"][0] == pytest.approx(dist[0, -1])
+    one = Integrator(few, SKIN1, k=10, alpha_rule="scale").exitance_terms([[0.3, 0.2, 0.0]], ups(1), np.ones((1, 3)))
+    assert np.all(one["alpha"][0] == pytest.approx(DEFAULT_DISK_SCALE * dist[0, -1]))
     assert np.all(np.isfinite(t["exitance"]))
     empty = PointCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
     assert empty.n_points == 0 and empty.n_chunks == 0

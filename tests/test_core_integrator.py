@@ -191,7 +191,9 @@ def test_terms_add_up_and_plain_has_no_local_term() -> None:
     assert np.array_equal(t["exitance"], t["local"] + t["global"])
     assert np.all(t["alpha"] > 0) and np.all(t["local"] > 0) and np.all(t["missing"] == 0)
     dist, _ = cloud.knn(q, 10)
-    assert np.allclose(t["alpha"], Integrator(cloud, SKIN1).disk_scale * dist[:, -1])
+    assert np.allclose(t["scale"], dist[:, -1])
+    one = Integrator(cloud, SKIN1, alpha_rule="scale").exitance_terms(q, ups(50), np.ones((50, 3)))
+    assert np.allclose(one["alpha"], Integrator(cloud, SKIN1).disk_scale * dist[:, -1:])
     plain = Integrator(cloud, SKIN1, disk=False).exitance_terms(q, ups(50), np.ones((50, 3)))
     assert np.all(plain["local"] == 0) and np.all(plain["alpha"] == 0)
 

@@ -11,8 +11,13 @@ import numpy as np
 import pytest
 
 from pointsss import Integrator, PointCloud
+from pointsss.integrator import DEFAULT_CANDIDATES
 from pointsss.evaluate.edge import DEFAULT_EDGE_THRESHOLD, edge_flags, line_edge_correction, local_edge_correction
 from test_core_integrator import BLUE, SKIN1, jittered_plane, shadow_edge_reference, ups
+
+# the evaluator corrects the local term at lighting edges, so it never lets a disk shrink below
+# disk_scale (pointsss.evaluate.tile): these cases do as it does
+EDGE_CANDIDATES = DEFAULT_CANDIDATES - 1
 
 
 def _step(p: np.ndarray, n: np.ndarray) -> np.ndarray:
@@ -35,7 +40,7 @@ def test_edge_correction_beats_plain_and_uncorrected_disk(spacing_mfp: float) ->
         q = np.column_stack([xs, rng.uniform(-half / 2, half / 2, xs.size), np.zeros(xs.size)])
         ex = _step(q, None)
         plain = Integrator(cloud, SKIN1, disk=False).exitance(q, ups(xs.size), ex)[:, BLUE]
-        terms = Integrator(cloud, SKIN1).exitance_terms(q, ups(xs.size), ex)
+        terms = Integrator(cloud, SKIN1, candidates=EDGE_CANDIDATES).exitance_terms(q, ups(xs.size), ex)
         flagged = edge_flags(SKIN1, terms["alpha"], terms["residual_mean"], terms["exitance"], DEFAULT_EDGE_THRESHOLD)
         assert flagged[np.abs(xs) < 0.5 * mfp].all()  # the points at the edge are flagged
         corr = np.zeros((xs.size, 3))
@@ -110,7 +115,7 @@ def _plane_terms(light, spacing_mfp: float = 1.0, n: int = 200, seed: int = 13):
     p = jittered_plane(h, half, rng)
     cloud = PointCloud(p, ups(len(p)), np.full(len(p), h * h), light(p, None))
     q = np.column_stack([rng.uniform(-half / 3, half / 3, (n, 2)), np.zeros(n)])
-    return q, Integrator(cloud, SKIN1).exitance_terms(q, ups(n), light(q, None))
+    return q, Integrator(cloud, SKIN1, candidates=EDGE_CANDIDATES).exitance_terms(q, ups(n), light(q, None))
 
 
 def test_a_gradient_of_the_light_flags_nothing() -> None:
@@ -128,8 +133,9 @@ def test_a_gradient_of_the_light_flags_nothing() -> None:
 def test_a_step_is_flagged_only_within_reach_of_its_disk() -> None:
     q, terms = _plane_terms(_step)
     flagged = edge_flags(SKIN1, terms["alpha"], terms["residual_mean"], terms["exitance"])
-    near = np.abs(q[:, 0]) < 0.5 * terms["alpha"]
-    far = np.abs(q[:, 0]) > terms["alpha"]
+    widest = terms["alpha"].max(axis=1)  # the flags look at the largest of the channels' disks
+    near = np.abs(q[:, 0]) < 0.5 * widest
+    far = np.abs(q[:, 0]) > widest
     assert flagged[near].all() and not flagged[far].any()
 
 
@@ -152,8 +158,9 @@ def test_a_smooth_sphere_costs_almost_no_correction(tmp_path) -> None:
     pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.02)
     counts = _tile_counts(stage, tmp_path / "cloud", tmp_path / "a.exr")
     assert 0 < counts["edge_corrected_points"] < 0.15 * counts["shading_points"], counts
-    # rays: per corrected point, each light-model point one ray onto the surface and one to the sun
-    assert counts["edge_rays"] <= counts["edge_corrected_points"] * 14 * 2, counts
+    # rays: per corrected point and distinct channel radius (at most 3), each light-model point one ray
+    # onto the surface and one to the sun
+    assert counts["edge_rays"] <= counts["edge_corrected_points"] * 3 * 14 * 2, counts
 
 
 def test_edge_rays_follow_the_light_samples_per_disk_point(tmp_path) -> None:
@@ -173,10 +180,11 @@ def test_edge_rays_follow_the_light_samples_per_disk_point(tmp_path) -> None:
                         edge_method="disk")
     n = one["edge_corrected_points"]
     assert n > 0 and four["edge_corrected_points"] == n
-    assert one["edge_rays"] <= n * 24 * (1 + 1 + 1)
-    assert four["edge_rays"] > one["edge_rays"] and four["edge_rays"] <= n * 24 * (1 + 1 + 4)
+    # per distinct channel radius of a point (at most 3)
+    assert one["edge_rays"] <= 3 * n * 24 * (1 + 1 + 1)
+    assert four["edge_rays"] > one["edge_rays"] and four["edge_rays"] <= 3 * n * 24 * (1 + 1 + 4)
     # the line model refines only where the light jumps; the disk estimate lights all 24 points
-    assert disk["edge_corrected_points"] == n and one["edge_rays"] < disk["edge_rays"] <= n * 24 * 3
+    assert disk["edge_corrected_points"] == n and one["edge_rays"] < disk["edge_rays"] <= 3 * n * 24 * 3
 
 
 @pytest.mark.parametrize("spacing_mfp", [0.5, 1.0, 3.5])
@@ -195,7 +203,7 @@ def test_the_line_model_beats_the_disk_estimate_at_a_straight_edge(spacing_mfp: 
         cloud = PointCloud(p, ups(len(p)), np.full(len(p), h * h), _step(p, None))
         q = np.column_stack([xs, rng.uniform(-half / 2, half / 2, xs.size), np.zeros(xs.size)])
         ex = _step(q, None)
-        terms = Integrator(cloud, SKIN1).exitance_terms(q, ups(xs.size), ex)
+        terms = Integrator(cloud, SKIN1, candidates=EDGE_CANDIDATES).exitance_terms(q, ups(xs.size), ex)
         f = edge_flags(SKIN1, terms["alpha"], terms["residual_mean"], terms["exitance"])
         k = int(f.sum())
         corr = {"off": np.zeros((k, 3)),

@@ -16,10 +16,32 @@ enum class AlphaMode : int {
     NeighbourArea = 1,   // disk_scale x radius of a disk whose area is the k neighbours' total area
 };
 
+// How the density's scale becomes each channel's disk radius (docs/defaults.md,
+// "Per-channel disk radius").
+enum class AlphaRule : int {
+    Scale = 0,    // one radius for every channel: disk_scale x the scale
+    // per channel: of the candidate radii disk_scale x candidate_top / candidate_step^j x the scale (each at most
+    // 3x the channel's profile radius), the one whose estimated error is least, the local term's
+    // (the cloud's irradiance inside the disk against E(x), its tangent gradient removed) against
+    // the point sum's (noise_constant x (disk_scale x scale / alpha)^2 of the exitance)
+    Channel = 1,
+};
+
+// AlphaRule::Channel tries at most this many radii per channel
+constexpr int kMaxCandidates = 8;
+
 struct IntegratorSettings {
     bool disk = true;
     int k = 10;                    // neighbours for alpha
     double disk_scale = 3.0;       // alpha = disk_scale * distance to k-th neighbour
+    AlphaRule alpha_rule = AlphaRule::Channel;
+    // AlphaRule::Channel: the point sum's relative error at alpha = disk_scale x the scale; the
+    // candidate radii, disk_scale x candidate_top / candidate_step^j x the scale for j < candidates, largest first
+    // (of two with the same estimated error the larger disk is taken)
+    double noise_constant = 0.004;
+    double candidate_top = 4.0;
+    double candidate_step = 2.0;
+    int candidates = 4;
     double max_solid_angle = 0.3;  // accept a node when area / d_box^2 < this (steradians)
     Weight weight = Weight::Smoothstep;
     AlphaMode alpha_mode = AlphaMode::KthDistance;
@@ -31,6 +53,7 @@ struct Queries {
     const float *irradiance = nullptr;   // (m,3) E(x), Fresnel-transmitted
     const int32_t *groups = nullptr;     // (m,) or null: every cloud point counts
     int64_t m = 0;
+    const float *normals = nullptr;      // (m,3) or null: the tangent plane of AlphaRule::Channel's fit
 };
 
 // Outputs, each (m,3) or (m,); any may be null except exitance.
@@ -38,7 +61,7 @@ struct Results {
     double *exitance = nullptr;
     double *local = nullptr;
     double *global = nullptr;
-    double *alpha = nullptr;
+    double *alpha = nullptr;  // (m,3): each channel's disk radius
     int64_t *nodes = nullptr;
     int64_t *missing = nullptr;
     // max over cloud points inside the disk of |sum E_i - sum E(x)| / max(sum E_i, sum E(x))
@@ -53,6 +76,8 @@ struct Results {
     double *gradient = nullptr;
     // the same weighted mean (not RMS) of the residual: the part that does not cancel over the disk
     double *residual_mean = nullptr;
+    // (m,) the density's scale that the radii follow: the k-th distance or the neighbours' area radius
+    double *scale = nullptr;
 };
 
 void integrate(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,

@@ -28,6 +28,18 @@ DEFAULT_K = 10
 #: or "area" (the radius of a disk holding the k neighbours' total area); docs/defaults.md
 ALPHA_MODES = {"distance": 0, "area": 1}
 DEFAULT_ALPHA = "distance"
+#: how each channel's disk radius follows that scale (docs/defaults.md, "Per-channel disk radius"):
+#: "channel" (each channel its own, from the scale and the channel's mean free path) or "scale"
+#: (one radius, disk_scale x the scale, for every channel)
+ALPHA_RULES = {"scale": 0, "channel": 1}
+DEFAULT_ALPHA_RULE = "channel"
+#: "channel": each channel's candidate radii are disk_scale x CANDIDATE_TOP / 2^j x the scale, j < candidates
+#: (4: 4, 2, 1 and 0.5 x disk_scale; 3 never goes below disk_scale, for a caller that corrects the local
+#: term at lighting edges itself, as the evaluator does)
+CANDIDATE_TOP = 4.0
+DEFAULT_CANDIDATES = 4
+#: "channel": the point sum's estimated relative error at alpha = disk_scale x the scale (docs/defaults.md)
+NOISE_CONSTANT = 0.004
 # neighbours per shading point: a larger k is refused before the core allocates k per point
 MAX_K = 1024
 
@@ -41,13 +53,18 @@ class Integrator:
     weight: "smoothstep" or "smootherstep". alpha: "distance" (the k-th
     neighbour's distance, as published) or "area" (sqrt(sum of the k
     neighbours' areas / pi), which does not pass through a sample and so does
-    not bias the global sum). threads: 0 = all cores. Results do not depend on
-    the thread count.
+    not bias the global sum). alpha_rule: "channel" (each channel takes, of
+    ``candidates`` radii around disk_scale x that scale, the one whose
+    estimated error is least: the local term's, from the cloud's irradiance
+    inside the disk, against the point sum's; docs/defaults.md) or "scale"
+    (one radius, disk_scale x the scale, for every channel). threads: 0 = all
+    cores. Results do not depend on the thread count.
     """
 
     def __init__(self, cloud: PointCloud, profile: Profile, disk: bool = True, k: int = DEFAULT_K,
                  disk_scale: float = DEFAULT_DISK_SCALE, max_solid_angle: float = DEFAULT_MAX_SOLID_ANGLE,
-                 weight: str = "smoothstep", threads: int = 0, alpha: str = DEFAULT_ALPHA) -> None:
+                 weight: str = "smoothstep", threads: int = 0, alpha: str = DEFAULT_ALPHA,
+                 alpha_rule: str = DEFAULT_ALPHA_RULE, candidates: int = DEFAULT_CANDIDATES) -> None:
         if not isinstance(cloud, PointCloud):
             raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
         if not isinstance(profile, Profile):
@@ -56,6 +73,11 @@ class Integrator:
             raise InputError(f"weight must be 'smoothstep' or 'smootherstep', got {weight!r}")
         if alpha not in ALPHA_MODES:
             raise InputError(f"alpha must be one of {sorted(ALPHA_MODES)}, got {alpha!r}")
+        if alpha_rule not in ALPHA_RULES:
+            raise InputError(f"alpha_rule must be one of {sorted(ALPHA_RULES)}, got {alpha_rule!r}")
+        if isinstance(candidates, bool) or not isinstance(candidates, (int, np.integer)) or \
+                not 1 <= int(candidates) <= _core.MAX_CANDIDATES:
+            raise InputError(f"candidates must be an integer from 1 to {_core.MAX_CANDIDATES}, got {candidates!r}")
         kk = int(k)
         if not 1 <= kk <= MAX_K:
             raise InputError(f"k must be between 1 and {MAX_K}, got {kk}")
@@ -73,6 +95,7 @@ class Integrator:
         self.max_solid_angle = eps
         self.weight = weight
         self.alpha = alpha
+        self.alpha_rule = alpha_rule
         self.threads = _threads(threads)
         s = _core.IntegratorSettings()
         s.disk = self.disk
@@ -81,22 +104,32 @@ class Integrator:
         s.max_solid_angle = eps
         s.weight = WEIGHTS[weight]
         s.alpha_mode = ALPHA_MODES[alpha]
+        s.alpha_rule = ALPHA_RULES[alpha_rule]
+        s.candidates = int(candidates)
+        s.candidate_top = CANDIDATE_TOP
+        s.noise_constant = NOISE_CONSTANT
+        self.candidates = int(candidates)
         s.threads = self.threads
         self._settings = s
 
     def settings(self) -> dict[str, Any]:
         """The settings, for stats records."""
         return {"disk": self.disk, "k": self.k, "disk_scale": self.disk_scale,
-                "max_solid_angle": self.max_solid_angle, "weight": self.weight, "alpha": self.alpha}
+                "max_solid_angle": self.max_solid_angle, "weight": self.weight, "alpha": self.alpha,
+                "alpha_rule": self.alpha_rule, "candidates": self.candidates}
 
     def exitance_terms(self, points: Any, normals: Any, irradiance: Any, groups: Any = None, *,
                        timing: bool = False) -> dict[str, np.ndarray]:
         """M(x) and its parts at shading points.
 
-        points (M,3) world; normals (M,3) (checked, not used by the sum);
+        points (M,3) world; normals (M,3), the tangent plane in which the
+        per-channel rule fits the irradiance's gradient (not used by the sum);
         irradiance (M,3) >= 0, E(x) at the shading points; groups (M,) or None.
-        Returns exitance, local, global (M,3) float64; alpha (M,) float64 in
-        scene units (0 for the plain method); nodes (M,) int64 visited;
+        Returns exitance, local, global (M,3) float64; alpha (M,3) float64,
+        each channel's disk radius in scene units (0 for the plain method);
+        scale (M,) float64, the density's scale those radii follow (the k-th
+        neighbour's distance, or the neighbours' area radius; 0 for the plain
+        method); nodes (M,) int64 visited;
         missing (M,) int64 absent chunks that the traversal needed; spread (M,)
         float64 in [0, 1], how far the cloud's irradiance inside the disk strays
         from E(x) (max of |sum E_i - sum E(x)| / max of the two; 0 for the plain
@@ -115,14 +148,15 @@ class Integrator:
         """
         pts = _as_array(points, "points", np.float64, 3)
         m = pts.shape[0]
-        _as_array(normals, "normals", np.float32, 3, rows=m)
+        nrm = _unit_normals(_as_array(normals, "normals", np.float32, 3, rows=m))
         irr = _as_array(irradiance, "irradiance", np.float32, 3, rows=m, nonnegative=True)
         grp = _groups(groups, m)
         out = {
             "exitance": np.empty((m, 3), np.float64),
             "local": np.empty((m, 3), np.float64),
             "global": np.empty((m, 3), np.float64),
-            "alpha": np.empty(m, np.float64),
+            "alpha": np.empty((m, 3), np.float64),
+            "scale": np.empty(m, np.float64),
             "nodes": np.empty(m, np.int64),
             "missing": np.empty(m, np.int64),
             "spread": np.empty(m, np.float64),
@@ -134,7 +168,7 @@ class Integrator:
         }
         _core.integrate(self.cloud._tree, self.profile._core_profile, self._settings, pts, irr, grp,
                         out["exitance"], out["local"], out["global"], out["alpha"], out["nodes"], out["missing"], out["spread"], out["knn_s"], out["query_s"],
-                        out["residual"], out["gradient"], out["residual_mean"])
+                        out["residual"], out["gradient"], out["residual_mean"], out["scale"], nrm)
         if not timing:
             del out["knn_s"], out["query_s"]
         return out
@@ -142,6 +176,13 @@ class Integrator:
     def exitance(self, points: Any, normals: Any, irradiance: Any, groups: Any = None) -> np.ndarray:
         """M(x) at shading points, (M,3) float64 (see exitance_terms)."""
         return self.exitance_terms(points, normals, irradiance, groups)["exitance"]
+
+
+def _unit_normals(normals: np.ndarray) -> np.ndarray:
+    """The normals at unit length, C-contiguous float32 (a zero normal stays zero)."""
+    n = np.asarray(normals, np.float64)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.ascontiguousarray(np.where(length > 0, n / np.where(length > 0, length, 1.0), 0.0), np.float32)
 
 
 def brute_force_exitance(cloud: PointCloud, profile: Profile, points: Any, groups: Any = None, *,
@@ -164,4 +205,4 @@ def brute_force_exitance(cloud: PointCloud, profile: Profile, points: Any, group
     return out
 
 
-__all__ = ["DEFAULT_DISK_SCALE", "DEFAULT_K", "DEFAULT_MAX_SOLID_ANGLE", "Integrator", "brute_force_exitance"]
+__all__ = ["ALPHA_RULES", "CANDIDATE_TOP", "DEFAULT_ALPHA_RULE", "DEFAULT_CANDIDATES", "NOISE_CONSTANT", "DEFAULT_DISK_SCALE", "DEFAULT_K", "DEFAULT_MAX_SOLID_ANGLE", "Integrator", "brute_force_exitance"]

@@ -167,7 +167,7 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
 
         values = np.zeros((m, 3), dtype=np.float64)
         terms = {"local": np.zeros((m, 3), np.float32), "global": np.zeros((m, 3), np.float32),
-                 "alpha": np.zeros(m, np.float32), "nodes": np.zeros(m, np.int32)} if request.terms else None
+                 "alpha": np.zeros((m, 3), np.float32), "nodes": np.zeros(m, np.int32)} if request.terms else None
         for group in np.unique(groups):
             integ = self._integrator(entry, int(group), settings)
             index = np.flatnonzero(groups == group)

@@ -52,7 +52,23 @@ void bind_integrator(nb::module_ &m) {
                 if (a < 0 || a > 1) throw std::invalid_argument("unknown alpha mode");
                 s.alpha_mode = static_cast<AlphaMode>(a);
             })
+        .def_prop_rw(
+            "alpha_rule", [](const IntegratorSettings &s) { return static_cast<int>(s.alpha_rule); },
+            [](IntegratorSettings &s, int a) {
+                if (a < 0 || a > 1) throw std::invalid_argument("unknown alpha rule");
+                s.alpha_rule = static_cast<AlphaRule>(a);
+            })
+        .def_rw("noise_constant", &IntegratorSettings::noise_constant)
+        .def_rw("candidate_top", &IntegratorSettings::candidate_top)
+        .def_rw("candidate_step", &IntegratorSettings::candidate_step)
+        .def_prop_rw(
+            "candidates", [](const IntegratorSettings &s) { return s.candidates; },
+            [](IntegratorSettings &s, int n) {
+                if (n < 1 || n > kMaxCandidates) throw std::invalid_argument("candidates out of range");
+                s.candidates = n;
+            })
         .def_rw("threads", &IntegratorSettings::threads);
+    m.attr("MAX_CANDIDATES") = kMaxCandidates;
 
     m.def(
         "integrate",
@@ -60,17 +76,22 @@ void bind_integrator(nb::module_ &m) {
            In<float> irradiance, std::optional<In<int32_t>> groups, Out<double> exitance, Out<double> local,
            Out<double> global, Out<double> alpha, Out<int64_t> nodes, Out<int64_t> missing, Out<double> spread,
            Out<double> knn_seconds, Out<double> query_seconds, Out<double> residual,
-           Out<double> gradient, Out<double> residual_mean) {
+           Out<double> gradient, Out<double> residual_mean, std::optional<Out<double>> scale,
+           std::optional<In<float>> normals) {
             Queries q = make_queries(points, &irradiance, groups);
+            if (normals) {
+                if (normals->size() != size_t(3 * q.m)) throw std::invalid_argument("normals length");
+                q.normals = normals->data();
+            }
             const size_t m3 = size_t(3 * q.m), m1 = size_t(q.m);
-            if (exitance.size() != m3 || local.size() != m3 || global.size() != m3 || alpha.size() != m1 ||
+            if (exitance.size() != m3 || local.size() != m3 || global.size() != m3 || alpha.size() != m3 ||
                 nodes.size() != m1 || missing.size() != m1 || spread.size() != m1 ||
                 knn_seconds.size() != m1 || query_seconds.size() != m1 || residual.size() != m1 ||
-                gradient.size() != m3 || residual_mean.size() != m1)
+                gradient.size() != m3 || residual_mean.size() != m1 || (scale && scale->size() != m1))
                 throw std::invalid_argument("integrate: output arrays have the wrong size");
             Results r{exitance.data(), local.data(), global.data(), alpha.data(), nodes.data(), missing.data(),
                       spread.data(), knn_seconds.data(), query_seconds.data(), residual.data(),
-                      gradient.data(), residual_mean.data()};
+                      gradient.data(), residual_mean.data(), scale ? scale->data() : nullptr};
             nb::gil_scoped_release release;
             integrate(tree, profile, settings, q, r);
         },
@@ -78,7 +99,7 @@ void bind_integrator(nb::module_ &m) {
         nb::arg("groups").none(), nb::arg("exitance"), nb::arg("local"), nb::arg("global_"), nb::arg("alpha"),
         nb::arg("nodes"), nb::arg("missing"), nb::arg("spread"),
         nb::arg("knn_seconds"), nb::arg("query_seconds"), nb::arg("residual"), nb::arg("gradient"),
-        nb::arg("residual_mean"));
+        nb::arg("residual_mean"), nb::arg("scale").none() = nb::none(), nb::arg("normals").none() = nb::none());
 
     m.def(
         "brute_force",

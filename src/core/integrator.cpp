@@ -96,6 +96,48 @@ struct DiskMoments {
     }
 };
 
+// Solve (a + ridge) x = b for the symmetric positive semi-definite 3x3 a (xx, xy, xz, yy, yz, zz);
+// the ridge keeps a flat (rank-2) a solvable, with x's component off its plane ~ 0.
+void solve_spd3(const double a[6], const double b[3], double x[3]) {
+    x[0] = x[1] = x[2] = 0.0;
+    const double ridge = 1e-9 * (a[0] + a[3] + a[5]) + 1e-300;
+    const double l00 = std::sqrt(a[0] + ridge);
+    const double l10 = a[1] / l00, l20 = a[2] / l00;
+    const double t11 = a[3] + ridge - l10 * l10;
+    if (!(t11 > 0.0)) return;
+    const double l11 = std::sqrt(t11);
+    const double l21 = (a[4] - l20 * l10) / l11;
+    const double t22 = a[5] + ridge - l20 * l20 - l21 * l21;
+    if (!(t22 > 0.0)) return;
+    const double l22 = std::sqrt(t22);
+    const double y0 = b[0] / l00, y1 = (b[1] - l10 * y0) / l11, y2 = (b[2] - l20 * y0 - l21 * y1) / l22;
+    x[2] = y2 / l22;
+    x[1] = (y1 - l21 * x[2]) / l11;
+    x[0] = (y0 - l10 * x[1] - l20 * x[2]) / l00;
+}
+
+// Per query, the candidate radii of each channel and what the traversal gathers inside the largest
+// disk to choose among them afterwards (AlphaRule::Channel; AlphaRule::Scale has one candidate).
+struct Candidates {
+    int n = 1;
+    double open = 0.0;                   // the largest radius: nodes reaching into it are opened
+    double alpha[kMaxCandidates][3] = {};
+    double inner[kMaxCandidates][3] = {};  // sum of w Rd E A over the points inside the largest disk
+    // the cloud's estimate of the local term's constant-E error: sum of (1 - w) Rd A (E - E(x)), and
+    // sum of (1 - w) Rd A d_t, to remove the tangent gradient's share once it is known
+    double s0[kMaxCandidates][3] = {};
+    double s1[kMaxCandidates][3][3] = {};
+    // sum of (1 - w) A: how much of the disk the cloud covers (less than all where it reaches off the surface)
+    double cover[kMaxCandidates][3] = {};
+    // per candidate, over its largest channel's disk: the spread and the moments of Results
+    double reach[kMaxCandidates] = {};
+    double spread[kMaxCandidates] = {};
+    DiskMoments moments[kMaxCandidates];
+    // the tangent gradient's least-squares fit, weights u = 1 - w(r / open): sum u d_t d_t^T, sum u d_t (E - E(x))
+    double fa[6] = {};
+    double fb[3][3] = {};
+};
+
 struct Traversal {
     const PointTree &tree;
     const Profile &profile;
@@ -127,9 +169,11 @@ struct Traversal {
         }
     }
 
-    // global term for query q (relative to origin) of group g with disk radius alpha
-    void run(const double q[3], int32_t g, double alpha, double sum[3], int64_t &visited, int64_t &missing,
-             double ex_sum, double &spread, DiskMoments &moments) {
+    // global term for query q (relative to origin) of group g: sum (points beyond the largest disk,
+    // and nodes) plus cd.inner (points inside it, per candidate). normal: the query's, or null; ex:
+    // E(x). The spread and the moments go to cd, per candidate.
+    void run(const double q[3], int32_t g, Candidates &cd, const float *normal, const float *ex, double sum[3],
+             int64_t &visited, int64_t &missing) {
         const int64_t top_count = 2 * tree.top_leaves - 1;
         const int64_t K = tree.nodes_per_chunk;
         const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
@@ -137,8 +181,10 @@ struct Traversal {
         const double radius = profile.max_radius();
         const double r2_cull = radius * radius;
         const double s_max = profile.rd_s_max();
-        const double a2 = alpha * alpha;
-        const bool disk = settings.disk && alpha > 0;
+        const double alpha_max = cd.open;
+        const double a2 = alpha_max * alpha_max;
+        const double ex_sum = double(ex[0]) + double(ex[1]) + double(ex[2]);
+        const bool disk = settings.disk && alpha_max > 0;
         const double eps = settings.max_solid_angle;
         auto admissible = [&](int32_t ng) {
             return ng != kGroupEmpty && (g < 0 || ng == kGroupMixed || ng == g);
@@ -196,32 +242,66 @@ struct Traversal {
                     if (!(a > 0.0)) continue;
                     const double d2 = dist2(q, &tree.position[3 * p]);
                     if (d2 >= s_max) continue;
-                    double w = 1.0;
-                    if (disk && d2 < a2) {
-                        // how far the irradiance inside the disk strays from E(x): where it
-                        // does, the local term's constant-E assumption does not hold
-                        const float *e_in = &tree.irradiance[3 * p];
-                        const double e_sum = double(e_in[0]) + double(e_in[1]) + double(e_in[2]);
-                        const double top = std::max(e_sum, ex_sum);
-                        if (top > 0.0) spread = std::max(spread, std::fabs(e_sum - ex_sum) / top);
-                        w = weight_value(settings.weight, std::sqrt(d2) / alpha);
-                        const double d[3] = {double(tree.position[3 * p]) - q[0],
-                                             double(tree.position[3 * p + 1]) - q[1],
-                                             double(tree.position[3 * p + 2]) - q[2]};
-                        moments.add(d, e_sum - ex_sum, 1.0 - w);
-                        if (w == 0.0) continue;
-                    }
                     double rd[3];
-                    if (d2 * kPi < a && w == 1.0) {
-                        // inside the sample's own disk: its mean Rd. Not inside the local
-                        // term's disk, where w already tames Rd at r -> 0 and the mean
-                        // (dominated by r ~ 0, where w ~ 0) would overcount w Rd.
-                        for (int c = 0; c < 3; ++c) rd[c] = profile.rd_point(std::sqrt(d2), a, c);
-                    } else {
-                        profile.rd_fast(d2, rd);
-                    }
+                    profile.rd_fast(d2, rd);
+                    // inside the sample's own disk: its mean Rd, where the weight is 1. Not inside the
+                    // local term's disk, where w already tames Rd at r -> 0 and the mean (dominated by
+                    // r ~ 0, where w ~ 0) would overcount w Rd.
+                    double rp[3] = {rd[0], rd[1], rd[2]};
+                    if (d2 * kPi < a)
+                        for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
                     const float *e_p = &tree.irradiance[3 * p];
-                    for (int c = 0; c < 3; ++c) sum[c] += w * rd[c] * double(e_p[c]) * a;
+                    // every point as if beyond the disks (w = 1); inside a candidate's disk, cd.inner
+                    // takes back what its weight removes
+                    for (int c = 0; c < 3; ++c) sum[c] += rp[c] * double(e_p[c]) * a;
+                    if (!(disk && d2 < a2)) continue;
+                    // how far the irradiance inside the disk strays from E(x): where it
+                    // does, the local term's constant-E assumption does not hold
+                    const double e_sum = double(e_p[0]) + double(e_p[1]) + double(e_p[2]);
+                    const double top = std::max(e_sum, ex_sum);
+                    const double strays = top > 0.0 ? std::fabs(e_sum - ex_sum) / top : 0.0;
+                    const double r = std::sqrt(d2);
+                    const double d[3] = {double(tree.position[3 * p]) - q[0], double(tree.position[3 * p + 1]) - q[1],
+                                         double(tree.position[3 * p + 2]) - q[2]};
+                    for (int j = 0; j < cd.n; ++j) {
+                        if (!(d2 < cd.reach[j] * cd.reach[j])) break;  // reaches shrink with j
+                        cd.spread[j] = std::max(cd.spread[j], strays);
+                        cd.moments[j].add(d, e_sum - ex_sum, 1.0 - weight_value(settings.weight, r / cd.reach[j]));
+                    }
+                    const double u = 1.0 - weight_value(settings.weight, r / alpha_max);
+                    // the offset in the query's tangent plane: on a curved surface the offset along the
+                    // normal grows as r^2 and would absorb the irradiance's curvature into the gradient
+                    double dt[3] = {d[0], d[1], d[2]};
+                    if (normal) {
+                        const double dn = d[0] * normal[0] + d[1] * normal[1] + d[2] * normal[2];
+                        for (int x = 0; x < 3; ++x) dt[x] -= dn * double(normal[x]);
+                    }
+                    if (cd.n > 1) {
+                        cd.fa[0] += u * dt[0] * dt[0];
+                        cd.fa[1] += u * dt[0] * dt[1];
+                        cd.fa[2] += u * dt[0] * dt[2];
+                        cd.fa[3] += u * dt[1] * dt[1];
+                        cd.fa[4] += u * dt[1] * dt[2];
+                        cd.fa[5] += u * dt[2] * dt[2];
+                        for (int c = 0; c < 3; ++c)
+                            for (int x = 0; x < 3; ++x) cd.fb[c][x] += u * dt[x] * (double(e_p[c]) - double(ex[c]));
+                    }
+                    for (int j = 0; j < cd.n; ++j) {
+                        double a_prev = -1.0, w = 1.0;
+                        for (int c = 0; c < 3; ++c) {
+                            const double ac = cd.alpha[j][c];
+                            if (!(d2 < ac * ac)) continue;  // w = 1: counted in sum
+                            if (ac != a_prev) w = weight_value(settings.weight, r / ac);
+                            a_prev = ac;
+                            cd.inner[j][c] += (w * rd[c] - rp[c]) * double(e_p[c]) * a;
+                            if (cd.n > 1) {
+                                const double v = (1.0 - w) * rd[c] * a;
+                                cd.s0[j][c] += v * (double(e_p[c]) - double(ex[c]));
+                                cd.cover[j][c] += (1.0 - w) * a;
+                                for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += v * dt[x];
+                            }
+                        }
+                    }
                 }
                 continue;
             }
@@ -232,6 +312,68 @@ struct Traversal {
 };
 
 }  // namespace
+
+// Each channel's candidate radii for the density scale (see AlphaRule): one, disk_scale x the
+// scale, for AlphaRule::Scale.
+void candidate_radii(const IntegratorSettings &settings, const Profile &profile, double scale, Candidates &cd) {
+    const double base = settings.disk_scale * scale;
+    cd.n = settings.alpha_rule == AlphaRule::Channel ? std::clamp(settings.candidates, 1, kMaxCandidates) : 1;
+    cd.open = 0.0;
+    for (int j = 0; j < cd.n; ++j)
+        for (int c = 0; c < 3; ++c) {
+            double a = cd.n > 1 ? base * settings.candidate_top * std::pow(settings.candidate_step, -j) : base;
+            // beyond 3x the profile's radius the local term holds all of Rd: a larger disk changes nothing
+            if (cd.n > 1 && !profile.is_local(c))
+                a = std::min(a, std::max(base * settings.candidate_top * std::pow(settings.candidate_step, 1 - cd.n),
+                                         3.0 * profile.radius(c)));
+            cd.alpha[j][c] = a;
+            cd.reach[j] = std::max(cd.reach[j], a);
+            cd.open = std::max(cd.open, a);
+        }
+}
+
+// Int_0^1 (1 - w(t)) 2 t dt: the share of pi alpha^2 that sum (1 - w) A reaches on a whole disk
+double weighted_disk_share(Weight w) {
+    switch (w) {
+        case Weight::Smoothstep: return 0.3;
+        case Weight::Smootherstep: return 2.0 / 7.0;
+        default: return 1.0;
+    }
+}
+
+// A disk the cloud covers to less than 1 - this reaches off the surface (its edge, a hole): the local
+// term counts surface that is not there. Below it, the cover's sampling noise.
+constexpr double kCoverTolerance = 0.05;
+
+// Channel c's candidate with the least estimated error (AlphaRule::Channel): the local term's, from
+// the cloud inside the disk (its tangent gradient removed: it integrates to zero over the disk; plus
+// E(x) T(alpha) times the share of the disk the cloud does not cover), and the point sum's,
+// noise_constant x (base / alpha)^2 of the exitance.
+int choose_candidate(const IntegratorSettings &settings, const Profile &profile, const Candidates &cd, int c,
+                     double base, double ex_c, const double outer) {
+    if (cd.n == 1 || profile.is_local(c)) return 0;
+    double grad[3];
+    solve_spd3(cd.fa, cd.fb[c], grad);
+    int best = 0;
+    double best_err = std::numeric_limits<double>::infinity();
+    for (int j = 0; j < cd.n; ++j) {
+        const double a = cd.alpha[j][c];
+        const double t = profile.local_term(a, c, settings.weight);
+        const double uncovered = 1.0 - cd.cover[j][c] / (weighted_disk_share(settings.weight) * kPi * a * a);
+        const double bias = cd.s0[j][c] -
+                            (grad[0] * cd.s1[j][c][0] + grad[1] * cd.s1[j][c][1] + grad[2] * cd.s1[j][c][2]) +
+                            ex_c * t * std::max(0.0, uncovered - kCoverTolerance);
+        const double m = ex_c * t + outer + cd.inner[j][c];
+        const double ratio = base / a;
+        const double noise = settings.noise_constant * std::fabs(m) * ratio * ratio;
+        const double err = bias * bias + noise * noise;
+        if (err < best_err) {
+            best_err = err;
+            best = j;
+        }
+    }
+    return best;
+}
 
 void integrate(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,
                const Queries &queries, const Results &out) {
@@ -245,7 +387,8 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
             const int32_t g = queries.groups ? queries.groups[i] : -1;
             using Clock = std::chrono::steady_clock;
             const auto t_query = Clock::now();
-            double alpha = 0.0;
+            double density = 0.0;
+            Candidates cd;
             if (settings.disk) {
                 const auto t_knn = Clock::now();
                 tree.knn(q, k, g, tr.knn_dist.data(), tr.knn_index.data());
@@ -260,32 +403,40 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
                     }
                 // The k-th distance passes through a sample, so the disk's edge is correlated with the
                 // points the global term sums; the neighbours' area gives the same scale without that.
-                const double scale = settings.alpha_mode == AlphaMode::NeighbourArea && area > 0.0
-                                         ? std::sqrt(area / kPi)
-                                         : kth;
-                alpha = settings.disk_scale * scale;
+                density = settings.alpha_mode == AlphaMode::NeighbourArea && area > 0.0 ? std::sqrt(area / kPi)
+                                                                                       : kth;
+                candidate_radii(settings, profile, density, cd);
             }
-            double local[3] = {0, 0, 0}, global[3] = {0, 0, 0};
-            if (settings.disk && alpha > 0)
-                for (int c = 0; c < 3; ++c)
-                    local[c] = double(queries.irradiance[3 * i + c]) * profile.local_term(alpha, c, settings.weight);
-            // a channel without transport is local diffuse, with or without the disk: M = total E(x)
-            for (int c = 0; c < 3; ++c)
-                if (profile.is_local(c)) local[c] = double(queries.irradiance[3 * i + c]) * profile.total(c);
             int64_t visited = 0, missing = 0;
-            double spread = 0.0;
-            DiskMoments moments;
+            double outer[3] = {0, 0, 0};
             const float *ex = &queries.irradiance[3 * i];
-            tr.run(q, g, alpha, global, visited, missing, double(ex[0]) + double(ex[1]) + double(ex[2]), spread,
-                   moments);
+            tr.run(q, g, cd, queries.normals ? &queries.normals[3 * i] : nullptr, ex, outer, visited, missing);
+            int widest = cd.n - 1;  // the candidate of the largest disk chosen: its spread and moments
+            double alpha[3] = {0, 0, 0}, local[3] = {0, 0, 0}, global[3] = {0, 0, 0};
+            for (int c = 0; c < 3; ++c) {
+                const int j = choose_candidate(settings, profile, cd, c, settings.disk_scale * density, double(ex[c]),
+                                               outer[c]);
+                alpha[c] = cd.alpha[j][c];
+                if (!profile.is_local(c)) widest = std::min(widest, j);
+                global[c] = outer[c] + cd.inner[j][c];
+                if (settings.disk && alpha[c] > 0)
+                    local[c] = double(ex[c]) * profile.local_term(alpha[c], c, settings.weight);
+                // a channel without transport is local diffuse, with or without the disk: M = total E(x)
+                if (profile.is_local(c)) local[c] = double(ex[c]) * profile.total(c);
+            }
             for (int c = 0; c < 3; ++c) {
                 out.exitance[3 * i + c] = local[c] + global[c];
                 if (out.local) out.local[3 * i + c] = local[c];
                 if (out.global) out.global[3 * i + c] = global[c];
             }
-            if (out.alpha) out.alpha[i] = alpha;
+            if (out.alpha)
+                for (int c = 0; c < 3; ++c) out.alpha[3 * i + c] = alpha[c];
+            if (out.scale) out.scale[i] = density;
             if (out.nodes) out.nodes[i] = visited;
             if (out.missing) out.missing[i] = missing;
+            if (!settings.disk) widest = 0;
+            const double spread = cd.spread[widest];
+            const DiskMoments &moments = cd.moments[widest];
             if (out.spread) out.spread[i] = spread;
             double gradient[3], residual_mean = 0.0;
             const double residual = moments.fit(gradient, residual_mean);

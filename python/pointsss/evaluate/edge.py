@@ -100,11 +100,40 @@ class _RadialTable:
         return np.interp(u, self.F[:, c], self.r)
 
 
+def _by_channel_radius(fn: Callable, profile, alpha: np.ndarray, arrays: tuple, irradiance_at: IrradianceFn,
+                       **kw) -> np.ndarray:
+    """``fn`` (a correction taking one radius per point) for radii per channel, alpha (M,3): channel
+    c's column of the call with its own radii; channels of a point that share a radius share its call."""
+    m = len(alpha)
+    out = np.zeros((m, 3))
+    done = np.zeros((m, 3), bool)
+    arrays = tuple(np.asarray(x) for x in arrays)
+    for c in range(3):
+        rows = np.flatnonzero(~done[:, c])
+        if rows.size == 0:
+            continue
+        a = alpha[rows, c]
+        sub = {k: (v[rows] if isinstance(v, np.ndarray) and v.shape[:1] == (m,) else v) for k, v in kw.items()}
+        got = fn(profile, a, *(x[rows] for x in arrays), irradiance_at, **sub)
+        same = (alpha[rows] == a[:, None]) & ~done[rows]
+        out[rows] = np.where(same, got, out[rows])
+        done[rows] |= same
+    return out
+
+
+def _local_share(profile, alpha: np.ndarray, weight: str) -> np.ndarray:
+    """Mean over channels of T_c(α_c), alpha (M,) or per channel (M,3)."""
+    if alpha.ndim == 1:
+        return np.mean(np.asarray(profile.local_term(alpha, weight=weight), np.float64), axis=1)
+    return np.mean([np.asarray(profile.local_term(alpha[:, c], weight=weight), np.float64)[:, c]
+                    for c in range(3)], axis=0)
+
+
 def edge_flags(profile, alpha: np.ndarray, residual: np.ndarray, exitance: np.ndarray,
                threshold: float = DEFAULT_EDGE_THRESHOLD, weight: str = "smoothstep") -> np.ndarray:
     """Which shading points need the correction: (M,) bool.
 
-    alpha (M,) disk radii, residual (M,) the core's ``residual_mean``: the
+    alpha (M,) disk radii or (M,3) per channel (the core's), residual (M,) the core's ``residual_mean``: the
     mean, weighted by the local term's share 1 − w(r/α), of the summed cloud
     irradiance inside the disk less the plane through E(x) that fits it best;
     exitance (M,3) the uncorrected M(x). A gradient cancels over the disk, and
@@ -116,10 +145,10 @@ def edge_flags(profile, alpha: np.ndarray, residual: np.ndarray, exitance: np.nd
     alpha = np.asarray(alpha, np.float64)
     residual = np.abs(np.asarray(residual, np.float64))
     out = np.zeros(len(alpha), bool)
-    live = np.flatnonzero((residual > 0) & (alpha > 0))
+    live = np.flatnonzero((residual > 0) & (alpha.reshape(len(alpha), -1).max(axis=1) > 0))
     if live.size == 0:
         return out
-    share = np.mean(np.asarray(profile.local_term(alpha[live], weight=weight), np.float64), axis=1)
+    share = _local_share(profile, alpha[live], weight)
     change = share * residual[live]
     total = np.sum(np.asarray(exitance, np.float64)[live], axis=1)
     out[live] = change > float(threshold) * total
@@ -130,7 +159,7 @@ def local_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normal
                           e_x: np.ndarray, irradiance_at: IrradianceFn, *, samples: int = DEFAULT_EDGE_SAMPLES,
                           weight: str = "smoothstep", surface_at: SurfaceFn | None = None,
                           seed_quantum: float = DEFAULT_SEED_QUANTUM) -> np.ndarray:
-    """ΔL (M,3) to add to the local term at shading points with disk radius alpha (M,).
+    """ΔL (M,3) to add to the local term at shading points with disk radius alpha (M,), or (M,3) per channel.
 
     irradiance_at(points (K,3), normals (K,3)) -> (K,3) must be the same light
     model that gave e_x (M,3) at ``points``. surface_at, when given, moves each
@@ -144,6 +173,10 @@ def local_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normal
     out = np.zeros((m, 3))
     if m == 0 or samples <= 0:
         return out
+    if np.ndim(alpha) == 2:
+        return _by_channel_radius(local_edge_correction, profile, np.asarray(alpha, np.float64),
+                                  (points, normals, e_x), irradiance_at, samples=samples, weight=weight,
+                                  surface_at=surface_at, seed_quantum=seed_quantum)
     n_s = max(3, int(samples) - int(samples) % 3)
     table = _RadialTable(profile)
     alpha = np.asarray(alpha, np.float64)
@@ -238,7 +271,8 @@ def line_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals
                          e_x: np.ndarray, irradiance_at: IrradianceFn, *, gradient: np.ndarray | None = None,
                          probes: int = DEFAULT_LINE_PROBES, refine: int = DEFAULT_LINE_REFINE,
                          weight: str = "smoothstep", surface_at: SurfaceFn | None = None) -> np.ndarray:
-    """ΔL (M,3) as local_edge_correction, with the light taken to vary only along one line.
+    """ΔL (M,3) as local_edge_correction (alpha (M,) or (M,3) per channel), with the light taken to vary
+    only along one line.
 
     The light inside the disk is modelled as a function of the coordinate s
     along the cloud's gradient (``gradient`` (M,3), the core's): a straight
@@ -255,6 +289,11 @@ def line_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals
     out = np.zeros((m, 3))
     if m == 0:
         return out
+    if np.ndim(alpha) == 2:
+        return _by_channel_radius(line_edge_correction, profile, np.asarray(alpha, np.float64),
+                                  (points, normals, e_x), irradiance_at,
+                                  gradient=None if gradient is None else np.asarray(gradient),
+                                  probes=probes, refine=refine, weight=weight, surface_at=surface_at)
     alpha = np.asarray(alpha, np.float64)
     table = _RadialTable(profile)
     ok = np.all(table.cdf(alpha) > 0, axis=1) & (alpha > 0)

@@ -303,7 +303,6 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     rec.settings["resolution"] = list(cam.resolution)
 
     from ..cloud.scene_cache import read_scene, scene_key, scene_mismatch
-    from ..integrator import DEFAULT_DISK_SCALE
     from ..lighting import LightRig, RayScene
 
     # the meshes the bake read, from the cloud, when they were read for this stage, frame and settings
@@ -425,11 +424,12 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                 cloud = store.load(ids)
             loaded_chunks = len(ids)
             cloud_nbytes = max(cloud_nbytes, int(getattr(cloud, "nbytes", 0)))
-            result = _integrate(cloud, profiles, ikw, pos, nrm, E, sgroup, threads, rec, report, time_knn)
+            result = _integrate(cloud, profiles, ikw, pos, nrm, E, sgroup, threads, rec, report, time_knn,
+                                edge_corrected=edge_samples > 0)
             # k-NN correctness: the k-th neighbour must lie inside the loaded reach.
             if not ikw["disk"] or loaded_chunks == store.n_chunks:
                 break
-            dk = result["alpha"] / ikw.get("disk_scale", DEFAULT_DISK_SCALE)
+            dk = result["scale"]
             need = max((float(dk[sgroup == g].max(initial=0.0)) - max(margins[g], reaches[g] + extra))
                        for g in profiles)
             if need <= 0:
@@ -454,7 +454,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         # per sample: RGB, E, alpha, local, global, nodes
         channels[sidx, 0:3] = L
         channels[sidx, 3:6] = E
-        channels[sidx, 6] = result["alpha"]
+        channels[sidx, 6] = result["alpha"].max(axis=1)  # the largest of the channels' disks
         channels[sidx, 7:10] = result["local"]
         channels[sidx, 10:13] = result["global"]
         channels[sidx, 13] = result["nodes"]
@@ -591,18 +591,21 @@ def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:
 
 def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray, nrm: np.ndarray,
                E: np.ndarray, sgroup: np.ndarray, threads: int, rec: StatsRecorder,
-               report: Progress, time_knn: bool = False) -> dict[str, np.ndarray]:
-    """exitance_terms per group with that group's profile; one dict for all points."""
-    from ..integrator import Integrator
+               report: Progress, time_knn: bool = False, edge_corrected: bool = False) -> dict[str, np.ndarray]:
+    """exitance_terms per group with that group's profile; one dict for all points. edge_corrected: the
+    local term will be corrected at lighting edges (_correct_edges), so no channel's disk need shrink
+    below disk_scale for them."""
+    from ..integrator import DEFAULT_CANDIDATES, Integrator
 
     n = len(pos)
     res = {"exitance": np.zeros((n, 3)), "local": np.zeros((n, 3)), "global": np.zeros((n, 3)),
-           "alpha": np.zeros(n), "nodes": np.zeros(n, np.int64), "spread": np.zeros(n), "residual_mean": np.zeros(n),
+           "alpha": np.zeros((n, 3)), "scale": np.zeros(n), "nodes": np.zeros(n, np.int64), "spread": np.zeros(n), "residual_mean": np.zeros(n),
            "gradient": np.zeros((n, 3)),
            "missing": 0}
     done = 0
     for g, prof in profiles.items():
-        integ = Integrator(cloud, prof, threads=threads, **ikw)
+        integ = Integrator(cloud, prof, threads=threads, candidates=DEFAULT_CANDIDATES - 1 if edge_corrected
+                           else DEFAULT_CANDIDATES, **ikw)
         sel = np.flatnonzero(sgroup == g)
         for b in range(0, len(sel), BATCH):
             part = sel[b:b + BATCH]
@@ -620,6 +623,7 @@ def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: n
             for key in ("exitance", "local", "global"):
                 res[key][part] = terms[key]
             res["alpha"][part] = terms["alpha"]
+            res["scale"][part] = terms["scale"]
             res["nodes"][part] = terms["nodes"]
             res["spread"][part] = terms["spread"]
             res["residual_mean"][part] = terms["residual_mean"]
