@@ -91,6 +91,8 @@ def run(args: argparse.Namespace) -> int:
     if not sys.stdout.isatty():
         sys.stdout.write(text)
     print(record["verdict"]["text"])
+    if record["verdict"].get("per_channel"):
+        print(record["verdict"]["per_channel"]["text"])
     print(f"wrote {args.out}/{STUDY_JSON} and {args.out}/{STUDY_HTML}")
     task.finish(f"wrote {args.out}/{STUDY_JSON}: {record['verdict']['text']}")
     return 0

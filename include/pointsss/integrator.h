@@ -28,7 +28,7 @@ enum class AlphaRule : int {
 };
 
 // AlphaRule::Channel tries at most this many radii per channel
-constexpr int kMaxCandidates = 8;
+constexpr int kMaxCandidates = 4;
 
 struct IntegratorSettings {
     bool disk = true;

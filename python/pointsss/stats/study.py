@@ -163,11 +163,13 @@ def relative_errors(image_rgb: np.ndarray, ref_rgb: np.ndarray, mask: np.ndarray
 
 
 def error_summary(image_rgb: np.ndarray, ref_rgb: np.ndarray, mask: np.ndarray) -> dict[str, Any]:
+    """rel_rmse, p99 and max over every channel, and ``channels``: the rel_rmse of R, G and B apart."""
     e = relative_errors(image_rgb, ref_rgb, mask)
     if e.size == 0:
-        return {"rel_rmse": 0.0, "p99": 0.0, "max": 0.0, "pixels": 0}
+        return {"rel_rmse": 0.0, "p99": 0.0, "max": 0.0, "pixels": 0, "channels": [0.0, 0.0, 0.0]}
+    per = e.reshape(-1, 3)
     return {"rel_rmse": float(np.sqrt(np.mean(e * e))), "p99": float(np.percentile(e, 99)), "max": float(e.max()),
-            "pixels": int(mask.sum())}
+            "pixels": int(mask.sum()), "channels": [float(v) for v in np.sqrt(np.mean(per * per, axis=0))]}
 
 
 def flicker(images: Sequence[np.ndarray], refs: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -> float | None:
@@ -435,14 +437,42 @@ def verdict(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         + (f"; flicker {100 * disk['flicker']:.3g} % against {100 * plain['flicker']:.3g} %"
            if disk.get("flicker") is not None and plain.get("flicker") is not None else "")
         + ".")
-    return {"answer": bool(within), "text": text, "disk_setting": disk["label"], "plain_setting": plain["label"],
-            "samples_ratio": ratio}
+    out = {"answer": bool(within), "text": text, "disk_setting": disk["label"], "plain_setting": plain["label"],
+           "samples_ratio": ratio}
+    per_channel = channel_verdict(disk, plain)
+    if per_channel is not None:
+        out["per_channel"] = per_channel
+    return out
+
+
+CHANNEL_NAMES = ("R", "G", "B")
+
+
+def channel_verdict(disk: dict[str, Any], plain: dict[str, Any]) -> dict[str, Any] | None:
+    """The verdict's two settings compared channel by channel: is each of R, G and B of the disk-corrected
+    image within that channel's error of the plain method at full density? None for records without
+    per-channel errors."""
+    dc, pc = disk["error"].get("channels"), plain["error"].get("channels")
+    if not dc or not pc:
+        return None
+    within = {name: bool(d <= p) for name, d, p in zip(CHANNEL_NAMES, dc, pc)}
+    answers = " ".join(f"{n} {'YES' if within[n] else 'NO'}" for n in CHANNEL_NAMES)
+    text = (f"VERDICT per channel: relative RMSE R / G / B {' / '.join(f'{100 * v:.2f}' for v in dc)} % "
+            f"({disk['label']}) against {' / '.join(f'{100 * v:.2f}' for v in pc)} % ({plain['label']}): {answers}"
+            + ("; every channel within its error." if all(within.values()) else
+               f"; not within in {', '.join(n for n in CHANNEL_NAMES if not within[n])}."))
+    return {"answer": all(within.values()), "channels": within, "text": text}
 
 
 # ------------------------------------------------------------------ output
 
-TABLE_HEADER = ["Setting", "Density", "Samples", "Bake", "Evaluate", "Total", "Disk", "Rel. RMSE", "P99", "Max",
-                "Flicker", "Pareto"]
+TABLE_HEADER = ["Setting", "Density", "Samples", "Bake", "Evaluate", "Total", "Disk", "Rel. RMSE", "R / G / B", "P99",
+                "Max", "Flicker", "Pareto"]
+
+
+def _channels_cell(error: dict[str, Any]) -> str:
+    ch = error.get("channels")
+    return " / ".join(f"{100 * v:.3g}" for v in ch) + " %" if ch else "-"
 
 
 def table_rows(record: dict[str, Any]) -> list[list[str]]:
@@ -450,12 +480,12 @@ def table_rows(record: dict[str, Any]) -> list[list[str]]:
     out = [[f"reference ({ref['density_factor']:g}x base, plain, eps={ref['max_solid_angle']:g})", "1 (ref)",
             f"{fmt_number(ref['samples'] / 1e6)} M points", f"{fmt_number(ref['bake_s'])} s",
             f"{fmt_number(ref['evaluate_s'])} s", f"{fmt_number(ref['bake_s'] + ref['evaluate_s'])} s",
-            f"{fmt_number(ref['bytes_on_disk'] / 1e6)} MB", "-", "-", "-", "-", ""]]
+            f"{fmt_number(ref['bytes_on_disk'] / 1e6)} MB", "-", "-", "-", "-", "-", ""]]
     for r in record["settings"]:
         e = r["error"]
         out.append([r["label"], _fraction(r["density"]), f"{fmt_number(r['samples'] / 1e6)} M points",
                     f"{fmt_number(r['bake_s'])} s", f"{fmt_number(r['evaluate_s'])} s", f"{fmt_number(r['total_s'])} s",
-                    f"{fmt_number(r['bytes_on_disk'] / 1e6)} MB", f"{100 * e['rel_rmse']:.3g} %",
+                    f"{fmt_number(r['bytes_on_disk'] / 1e6)} MB", f"{100 * e['rel_rmse']:.3g} %", _channels_cell(e),
                     f"{100 * e['p99']:.3g} %", f"{100 * e['max']:.3g} %",
                     "-" if r["flicker"] is None else f"{100 * r['flicker']:.3g} %", "yes" if r["pareto"] else ""])
     return out
@@ -568,7 +598,11 @@ def study_html_section(record: dict[str, Any], base: Path) -> str:
     v = record["verdict"]
     cls = "ok" if v["answer"] else "bad"
     parts = [f"<h2>Speed against error: {html.escape(Path(record['stage']).name)} frame {record['frame']:g}</h2>",
-             f'<p class="verdict {cls}"><b>{html.escape(v["text"])}</b></p>',
+             f'<p class="verdict {cls}"><b>{html.escape(v["text"])}</b></p>']
+    if v.get("per_channel"):
+        pc = v["per_channel"]
+        parts.append(f'<p class="verdict {"ok" if pc["answer"] else "bad"}">{html.escape(pc["text"])}</p>')
+    parts += [
              '<p class="meta">' + html.escape(record["error_definition"]) + "</p>",
              "<table class=\"study\"><thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in TABLE_HEADER) + "</tr></thead><tbody>"]
     for r in table_rows(record):
