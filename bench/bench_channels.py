@@ -16,9 +16,10 @@ Clouds are jittered lattices (Fibonacci on the sphere, a grid on the plane);
 the full density is 60 000 points on the sphere (spacing 0.29 mm) and on the
 plane a spacing of 0.42 x the medium's shortest mfp (the sphere's ratio for
 skin1 blue); 1/24 of it has sqrt(24) x the spacing. The error of a channel is
-sqrt(mean e^2) over shading points with e = |M - M_ref| / max(M_ref, 1 % of the
-mean M_ref) (the study's ERROR_DEFINITION), shading points at random on the
-sphere where n.x > -0.3, and within the middle of the plane.
+RMS(M - M_ref) / RMS(M_ref) over the shading points (``--metric pixel``: sqrt(mean
+e^2) with e = |M - M_ref| / max(M_ref, 1 % of the mean M_ref), the study's
+ERROR_DEFINITION), shading points at random on the sphere where n.x > -0.3, and
+in the middle of the plane.
 """
 
 from __future__ import annotations
@@ -142,12 +143,16 @@ def channel_errors(m: np.ndarray, ref: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean(e * e, axis=0))
 
 
-def run(case, **kw) -> tuple[np.ndarray, float]:
+def run(case, repeat: int = 1, **kw) -> tuple[np.ndarray, float]:
+    """Per-channel error and CPU microseconds per shading point (1 thread, best of ``repeat``)."""
     cloud, q, n, ex, ref = case
     it = Integrator(cloud, PROFILE[0], threads=1, **kw)
-    c0 = time.process_time()
-    m = it.exitance(q, n, ex)
-    return channel_errors(m, ref), time.process_time() - c0
+    best = math.inf
+    for _ in range(repeat):
+        c0 = time.process_time()
+        m = it.exitance(q, n, ex)
+        best = min(best, time.process_time() - c0)
+    return channel_errors(m, ref), 1e6 * best / len(q)
 
 
 PROFILE: list[Dipole] = []
@@ -171,16 +176,21 @@ def pct(v) -> str:
 def defaults(args) -> None:
     print(f"# machine: {machine()}")
     print(f"# command: python {' '.join(sys.argv)}")
-    print("# relative RMSE per channel R / G / B (%), CPU seconds (1 thread) for the shading points")
-    print("medium | case | plain full | disk 1/24, one radius | disk 1/24, per channel | per channel <= plain")
+    print("# relative RMS error per channel R / G / B (%) against the exact reference; in brackets CPU microseconds")
+    print("# per shading point (1 thread, best of 3). 'one radius': alpha_rule='scale' (the old default);")
+    print("# 'per channel': the default; 'evaluator': candidates=3, as pointsss.evaluate runs it (it corrects edges)")
+    print("medium | case | plain full | disk 1/24, one radius | disk 1/24, per channel | disk 1/24, evaluator | "
+          "per channel <= plain (R G B)")
     for name in args.media:
         prof, cs = cases(name, args.seed)
         for key, (full, sparse) in cs.items():
-            ep, tp = run(full, disk=False)
-            eo, to = run(sparse, alpha_rule="scale")
-            en, tn = run(sparse)
-            ok = "".join("Y" if a <= b else "N" for a, b in zip(en, ep))
-            print(f"{name} | {key} | {pct(ep)} ({tp:.2f} s) | {pct(eo)} ({to:.2f} s) | {pct(en)} ({tn:.2f} s) | {ok}")
+            ep, tp = run(full, 3, disk=False)
+            eo, to = run(sparse, 3, alpha_rule="scale")
+            en, tn = run(sparse, 3)
+            ee, te = run(sparse, 3, candidates=3)
+            ok = " ".join("Y" if a <= b else "N" for a, b in zip(en, ep))
+            print(f"{name} | {key} | {pct(ep)} ({tp:.1f}) | {pct(eo)} ({to:.1f}) | {pct(en)} ({tn:.1f}) | "
+                  f"{pct(ee)} ({te:.1f}) | {ok}")
 
 
 def scan(args) -> None:

@@ -322,7 +322,7 @@ void candidate_radii(const IntegratorSettings &settings, const Profile &profile,
     for (int j = 0; j < cd.n; ++j)
         for (int c = 0; c < 3; ++c) {
             double a = cd.n > 1 ? base * settings.candidate_top * std::pow(settings.candidate_step, -j) : base;
-            // beyond 3x the profile's radius the local term holds all of Rd: a larger disk changes nothing
+            // beyond 3x the channel's radius the local term holds all of its Rd: a larger disk changes nothing
             if (cd.n > 1 && !profile.is_local(c))
                 a = std::min(a, std::max(base * settings.candidate_top * std::pow(settings.candidate_step, 1 - cd.n),
                                          3.0 * profile.radius(c)));
@@ -332,12 +332,15 @@ void candidate_radii(const IntegratorSettings &settings, const Profile &profile,
         }
 }
 
-// Int_0^1 (1 - w(t)) 2 t dt: the share of pi alpha^2 that sum (1 - w) A reaches on a whole disk
-double weighted_disk_share(Weight w) {
+// Int_0^t (1 - w(u)) 2 u du, t <= 1: the share of pi alpha^2 that sum (1 - w) A reaches on a whole
+// surface out to t alpha (0.3 at t = 1 for smoothstep)
+double weighted_disk_share(Weight w, double t) {
+    t = std::min(t, 1.0);
+    const double t2 = t * t;
     switch (w) {
-        case Weight::Smoothstep: return 0.3;
-        case Weight::Smootherstep: return 2.0 / 7.0;
-        default: return 1.0;
+        case Weight::Smoothstep: return t2 * (1.0 - t2 * (1.5 - 0.8 * t));
+        case Weight::Smootherstep: return t2 * (1.0 - t2 * t * (4.0 - t * (5.0 - t * 12.0 / 7.0)));
+        default: return t2;
     }
 }
 
@@ -359,7 +362,9 @@ int choose_candidate(const IntegratorSettings &settings, const Profile &profile,
     for (int j = 0; j < cd.n; ++j) {
         const double a = cd.alpha[j][c];
         const double t = profile.local_term(a, c, settings.weight);
-        const double uncovered = 1.0 - cd.cover[j][c] / (weighted_disk_share(settings.weight) * kPi * a * a);
+        // the traversal sees no point beyond the profile's culling radius: the cover is counted out to there
+        const double share = weighted_disk_share(settings.weight, profile.max_radius() / a);
+        const double uncovered = 1.0 - cd.cover[j][c] / (share * kPi * a * a);
         const double bias = cd.s0[j][c] -
                             (grad[0] * cd.s1[j][c][0] + grad[1] * cd.s1[j][c][1] + grad[2] * cd.s1[j][c][2]) +
                             ex_c * t * std::max(0.0, uncovered - kCoverTolerance);
