@@ -288,3 +288,31 @@ def test_the_study_verdict_says_yes_or_no_per_channel() -> None:
     for r in rows:
         del r["error"]["channels"]
     assert "per_channel" not in verdict(rows)
+
+
+def test_pointsss_study_prints_and_records_the_per_channel_verdict(tmp_path) -> None:
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from test_study_sweep import _tiny_stage
+
+    from pointsss.schema import validate
+
+    stage = _tiny_stage(tmp_path / "edge.usda")
+    out = tmp_path / "study"
+    exe = Path(sys.executable).with_name("pointsss")
+    proc = subprocess.run([str(exe), "study", stage, "--frame", "1", "--out", str(out), "--spacing", "1.0",
+                           "--reference-density", "12", "--densities", "1,1/12", "--reference-max-solid-angle", "0.01"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    record = json.loads((out / "study.json").read_text())
+    validate(record, "Study", what="study record")
+    pc = record["verdict"]["per_channel"]
+    rows = {r["label"]: r for r in record["settings"]}
+    disk, plain = rows[record["verdict"]["disk_setting"]], rows[record["verdict"]["plain_setting"]]
+    assert pc["channels"] == {n: d <= p for n, d, p in zip("RGB", disk["error"]["channels"], plain["error"]["channels"])}
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("VERDICT per channel: ")]
+    assert lines == [pc["text"]]
+    assert "R / G / B" in proc.stdout and pc["text"].split(":")[0] in (out / "study.html").read_text()
