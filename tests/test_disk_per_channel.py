@@ -316,3 +316,17 @@ def test_pointsss_study_prints_and_records_the_per_channel_verdict(tmp_path) -> 
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("VERDICT per channel: ")]
     assert lines == [pc["text"]]
     assert "R / G / B" in proc.stdout and pc["text"].split(":")[0] in (out / "study.html").read_text()
+
+
+def test_a_channel_without_transport_keeps_e_times_its_albedo_and_widens_no_disk() -> None:
+    from pointsss import Burley
+
+    prof = Burley([0.4, 0.5, 0.6], [0.0, 1.0, 2.0])  # red leaves where it entered
+    rng = np.random.default_rng(4)
+    e = np.array([0.7, 1.0, 1.3])
+    cloud = plane_cloud(prof, 0.5, rng, e)
+    q = np.column_stack([rng.uniform(-1, 1, (40, 2)), np.zeros(40)])
+    t = Integrator(cloud, prof).exitance_terms(q, ups(40), np.tile(e, (40, 1)))
+    np.testing.assert_allclose(t["exitance"][:, 0], e[0] * 0.4, rtol=1e-6)
+    np.testing.assert_allclose(t["alpha"][:, 0], DEFAULT_DISK_SCALE * t["scale"])
+    assert np.all(t["alpha"][:, 1:] >= t["alpha"][:, :1])

@@ -326,6 +326,8 @@ void candidate_radii(const IntegratorSettings &settings, const Profile &profile,
             if (cd.n > 1 && !profile.is_local(c))
                 a = std::min(a, std::max(base * settings.candidate_top * std::pow(settings.candidate_step, 1 - cd.n),
                                          3.0 * profile.radius(c)));
+            // a channel without transport has no use for a disk: it must not widen the others' traversal
+            if (profile.is_local(c)) a = base;
             cd.alpha[j][c] = a;
             cd.reach[j] = std::max(cd.reach[j], a);
             cd.open = std::max(cd.open, a);
