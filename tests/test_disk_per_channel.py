@@ -261,7 +261,7 @@ def test_bad_rule_and_candidates_are_clear_errors() -> None:
 
 
 def test_the_study_verdict_says_yes_or_no_per_channel() -> None:
-    from pointsss.stats.study import error_summary, render_study_table, verdict
+    from pointsss.shot.study import error_summary, render_study_table, verdict
 
     ref = np.ones((4, 4, 3))
     img = ref * np.array([1.01, 1.0, 1.0])  # R 1 % off
