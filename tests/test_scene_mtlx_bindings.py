@@ -55,7 +55,18 @@ def write_skin_mtlx(path, *, radius=(1.0, 0.0, 0.068), color=(1.0, 0.6, 0.4), sc
     wax.setInputValue("subsurface_weight", 0.5)
     doc.addMaterialNode("M_wax", wax)
     mx.writeToXmlFile(doc, str(path))
+    write_udim_tile(os.path.join(os.path.dirname(str(path)), "textures", "skin_albedo.1001.exr"), color)
     return str(path)
+
+
+def write_udim_tile(path, color, size=8):
+    """A constant-colour UDIM tile, written with OpenImageIO."""
+    import OpenImageIO as oiio
+
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    buf = oiio.ImageBuf(oiio.ImageSpec(size, size, 3, oiio.FLOAT))
+    oiio.ImageBufAlgo.fill(buf, [float(c) for c in color])
+    assert buf.write(path), oiio.geterror()
 
 
 def write_plain_mtlx(path):
@@ -122,8 +133,9 @@ def test_mtlx_sublayer_reference_and_payload_compose_and_bake(tmp_path):
     np.testing.assert_allclose(skin["albedo"], [0.999, 0.6, 0.4], rtol=1e-6)  # red 1.0, clamped
     assert skin["eta"] == pytest.approx(1.5)  # specular_IOR unauthored: the nodedef's default
     report = skin["extra"]["read_report"]
-    assert len(report) == 1 and report[0].startswith("subsurface_color: ignored (textures not read yet)")
+    assert len(report) == 1 and report[0].startswith("subsurface_color: read from texture")
     assert "skin_albedo.<UDIM>.exr" in report[0]
+    assert skin["textures"]["subsurface_color"]["node_id"] == "ND_image_color3"
     wax = groups["/World/Wax"]["material"]
     assert wax["source"] == "openpbr" and wax["weight"] == pytest.approx(0.5)
     np.testing.assert_allclose(wax["albedo"], [0.8] * 3, rtol=1e-6)  # nodedef defaults

@@ -7,6 +7,7 @@
 
 #include "pointsss/point_tree.h"
 #include "pointsss/profile.h"
+#include "pointsss/profile_table.h"
 
 namespace pointsss {
 
@@ -57,6 +58,21 @@ struct Results {
 
 void integrate(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,
                const Queries &queries, const Results &out);
+
+// Per shading point, per channel: albedo and mean free path (scene units), each (m,3).
+struct PointParams {
+    const double *albedo = nullptr;
+    const double *mfp = nullptr;
+};
+
+// integrate() with each shading point's own profile, read from the table: Rd of the
+// global term and the local term both take the point's albedo and mean free path.
+void integrate_varying(const PointTree &tree, const ProfileTable &table, const IntegratorSettings &settings,
+                       const Queries &queries, const PointParams &params, const Results &out);
+
+// brute_force() with each query's own profile from the table.
+void brute_force_varying(const PointTree &tree, const ProfileTable &table, const Queries &queries,
+                         const PointParams &params, double *exitance, int threads);
 
 // Exact sum over every present point of the query's group: Rd(r) E A, with
 // rd_point's own-disk average for r inside a sample's disk.

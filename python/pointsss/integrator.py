@@ -90,7 +90,7 @@ class Integrator:
                 "max_solid_angle": self.max_solid_angle, "weight": self.weight, "alpha": self.alpha}
 
     def exitance_terms(self, points: Any, normals: Any, irradiance: Any, groups: Any = None, *,
-                       timing: bool = False) -> dict[str, np.ndarray]:
+                       timing: bool = False, albedo: Any = None, mfp: Any = None) -> dict[str, np.ndarray]:
         """M(x) and its parts at shading points.
 
         points (M,3) world; normals (M,3) (checked, not used by the sum);
@@ -112,6 +112,12 @@ class Integrator:
         ``timing``, also knn_s and query_s (M,) float64: seconds each query
         spent in its k-NN search and in all (for stats; they vary run to run,
         unlike everything else here).
+
+        albedo, mfp: (M,3) per shading point (textured materials), both or
+        neither: each point's Rd and local term then take its own albedo and
+        mean free path (scene units), read from the 2D table of the profile's
+        kind and eta (pointsss.profile_table); the profile's own values are
+        not used. Without them the result is the constant profile's, as before.
         """
         pts = _as_array(points, "points", np.float64, 3)
         m = pts.shape[0]
@@ -132,9 +138,19 @@ class Integrator:
             "knn_s": np.empty(m, np.float64),
             "query_s": np.empty(m, np.float64),
         }
-        _core.integrate(self.cloud._tree, self.profile._core_profile, self._settings, pts, irr, grp,
-                        out["exitance"], out["local"], out["global"], out["alpha"], out["nodes"], out["missing"], out["spread"], out["knn_s"], out["query_s"],
-                        out["residual"], out["gradient"], out["residual_mean"])
+        params = _point_params(albedo, mfp, m)
+        if params is None:
+            _core.integrate(self.cloud._tree, self.profile._core_profile, self._settings, pts, irr, grp,
+                            out["exitance"], out["local"], out["global"], out["alpha"], out["nodes"], out["missing"], out["spread"], out["knn_s"], out["query_s"],
+                            out["residual"], out["gradient"], out["residual_mean"])
+        else:
+            from pointsss.profile_table import table_of_profile
+
+            _core.integrate_varying(self.cloud._tree, table_of_profile(self.profile)._core_table, self._settings,
+                                    pts, irr, grp, params[0], params[1], out["exitance"], out["local"],
+                                    out["global"], out["alpha"], out["nodes"], out["missing"], out["spread"],
+                                    out["knn_s"], out["query_s"], out["residual"], out["gradient"],
+                                    out["residual_mean"])
         if not timing:
             del out["knn_s"], out["query_s"]
         return out
@@ -144,13 +160,26 @@ class Integrator:
         return self.exitance_terms(points, normals, irradiance, groups)["exitance"]
 
 
+def _point_params(albedo: Any, mfp: Any, m: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Checked (M,3) float64 albedo and mfp, or None for the constant profile."""
+    if albedo is None and mfp is None:
+        return None
+    if albedo is None or mfp is None:
+        raise InputError("per-point albedo and mfp go together: give both or neither")
+    from pointsss.profile_table import _params
+
+    return _params(albedo, "albedo", m, upper=1.0), _params(mfp, "mfp", m)
+
+
 def brute_force_exitance(cloud: PointCloud, profile: Profile, points: Any, groups: Any = None, *,
-                         threads: int = 0, irradiance: Any = None) -> np.ndarray:
+                         threads: int = 0, irradiance: Any = None, albedo: Any = None,
+                         mfp: Any = None) -> np.ndarray:
     """The exact sum of Rd(|x - p_i|) E_i A_i over every cloud point of the
     query's group, O(M N). Inside a sample's own disk (|x - p_i|^2 < A_i/pi)
     Rd is averaged over that disk, so coincident points stay finite. A channel
     without transport (``profile.local``) gives total x E(x) from
-    ``irradiance`` (M,3), or 0 when it is not given."""
+    ``irradiance`` (M,3), or 0 when it is not given. ``albedo`` and ``mfp``
+    (M,3): each query's own profile, as in Integrator.exitance_terms."""
     if not isinstance(cloud, PointCloud):
         raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
     if not isinstance(profile, Profile):
@@ -160,7 +189,14 @@ def brute_force_exitance(cloud: PointCloud, profile: Profile, points: Any, group
     irr = None if irradiance is None else _as_array(irradiance, "irradiance", np.float32, 3, rows=pts.shape[0],
                                                    nonnegative=True)
     out = np.empty((pts.shape[0], 3), np.float64)
-    _core.brute_force(cloud._tree, profile._core_profile, pts, grp, out, _threads(threads), irr)
+    params = _point_params(albedo, mfp, pts.shape[0])
+    if params is None:
+        _core.brute_force(cloud._tree, profile._core_profile, pts, grp, out, _threads(threads), irr)
+    else:
+        from pointsss.profile_table import table_of_profile
+
+        _core.brute_force_varying(cloud._tree, table_of_profile(profile)._core_table, pts, grp, params[0],
+                                  params[1], out, _threads(threads), irr)
     return out
 
 

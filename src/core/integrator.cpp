@@ -7,6 +7,7 @@
 #include <vector>
 
 #include "pointsss/parallel.h"
+#include "pointsss/profile_table.h"
 
 namespace pointsss {
 
@@ -96,9 +97,11 @@ struct DiskMoments {
     }
 };
 
+// ProfileT: a Profile, or a per-point profile with the same interface (integrate_varying)
+template <class ProfileT>
 struct Traversal {
     const PointTree &tree;
-    const Profile &profile;
+    const ProfileT &profile;
     const IntegratorSettings &settings;
     std::vector<int64_t> stack;
     std::vector<double> knn_dist;
@@ -237,7 +240,7 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
                const Queries &queries, const Results &out) {
     const int k = std::max(1, settings.k);
     parallel_for(queries.m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
-        Traversal tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k)};
+        Traversal<Profile> tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k)};
         tr.stack.reserve(256);
         for (int64_t i = b; i < e; ++i) {
             double q[3];
@@ -318,6 +321,121 @@ void brute_force(const PointTree &tree, const Profile &profile, const Queries &q
             }
             for (int c = 0; c < 3; ++c) {
                 // a channel without transport: exactly total E(x), when E(x) is given
+                if (profile.is_local(c))
+                    sum[c] = queries.irradiance ? profile.total(c) * double(queries.irradiance[3 * i + c]) : 0.0;
+                exitance[3 * i + c] = sum[c];
+            }
+        }
+    });
+}
+
+
+namespace {
+
+// The shading point's own profile, swapped per query under one Traversal.
+struct CurrentProfile {
+    const PointProfile *p = nullptr;
+    double max_radius() const { return p->max_radius(); }
+    double rd_s_max() const { return p->rd_s_max(); }
+    double rd_point(double r, double area, int c) const { return p->rd_point(r, area, c); }
+    void rd_fast(double s, double out[3]) const { p->rd_fast(s, out); }
+    void rd_fast_derivatives(double s, double f[3], double df[3], double ddf[3]) const {
+        p->rd_fast_derivatives(s, f, df, ddf);
+    }
+};
+
+}  // namespace
+
+void integrate_varying(const PointTree &tree, const ProfileTable &table, const IntegratorSettings &settings,
+                       const Queries &queries, const PointParams &params, const Results &out) {
+    const int k = std::max(1, settings.k);
+    parallel_for(queries.m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
+        CurrentProfile current;
+        Traversal<CurrentProfile> tr{tree, current, settings, {}, std::vector<double>(k), std::vector<int64_t>(k)};
+        tr.stack.reserve(256);
+        for (int64_t i = b; i < e; ++i) {
+            const PointProfile profile(table, &params.albedo[3 * i], &params.mfp[3 * i]);
+            current.p = &profile;
+            double q[3];
+            for (int a = 0; a < 3; ++a) q[a] = queries.points[3 * i + a] - tree.origin[a];
+            const int32_t g = queries.groups ? queries.groups[i] : -1;
+            using Clock = std::chrono::steady_clock;
+            const auto t_query = Clock::now();
+            double alpha = 0.0;
+            if (settings.disk) {
+                const auto t_knn = Clock::now();
+                tree.knn(q, k, g, tr.knn_dist.data(), tr.knn_index.data());
+                if (out.knn_seconds)
+                    out.knn_seconds[i] = std::chrono::duration<double>(Clock::now() - t_knn).count();
+                double kth = 0.0, area = 0.0;
+                for (int m = 0; m < k; ++m)
+                    if (tr.knn_index[m] >= 0) {
+                        kth = tr.knn_dist[m];
+                        area += double(tree.area[tr.knn_index[m]]);
+                    }
+                const double scale = settings.alpha_mode == AlphaMode::NeighbourArea && area > 0.0
+                                         ? std::sqrt(area / kPi)
+                                         : kth;
+                alpha = settings.disk_scale * scale;
+            }
+            // the local term with the shading point's own albedo and mean free path
+            double local[3] = {0, 0, 0}, global[3] = {0, 0, 0};
+            for (int c = 0; c < 3; ++c) {
+                const double ex = double(queries.irradiance[3 * i + c]);
+                if (profile.is_local(c)) local[c] = ex * profile.total(c);
+                else if (settings.disk && alpha > 0) local[c] = ex * profile.local_term(alpha, c, settings.weight);
+            }
+            int64_t visited = 0, missing = 0;
+            double spread = 0.0;
+            DiskMoments moments;
+            const float *ex = &queries.irradiance[3 * i];
+            tr.run(q, g, alpha, global, visited, missing, double(ex[0]) + double(ex[1]) + double(ex[2]), spread,
+                   moments);
+            for (int c = 0; c < 3; ++c) {
+                out.exitance[3 * i + c] = local[c] + global[c];
+                if (out.local) out.local[3 * i + c] = local[c];
+                if (out.global) out.global[3 * i + c] = global[c];
+            }
+            if (out.alpha) out.alpha[i] = alpha;
+            if (out.nodes) out.nodes[i] = visited;
+            if (out.missing) out.missing[i] = missing;
+            if (out.spread) out.spread[i] = spread;
+            double gradient[3], residual_mean = 0.0;
+            const double residual = moments.fit(gradient, residual_mean);
+            if (out.residual) out.residual[i] = residual;
+            if (out.residual_mean) out.residual_mean[i] = residual_mean;
+            if (out.gradient)
+                for (int a = 0; a < 3; ++a) out.gradient[3 * i + a] = gradient[a];
+            if (out.knn_seconds && !settings.disk) out.knn_seconds[i] = 0.0;
+            if (out.query_seconds)
+                out.query_seconds[i] = std::chrono::duration<double>(Clock::now() - t_query).count();
+        }
+    });
+}
+
+}  // namespace pointsss
+
+namespace pointsss {
+
+void brute_force_varying(const PointTree &tree, const ProfileTable &table, const Queries &queries,
+                         const PointParams &params, double *exitance, int threads) {
+    const int64_t n = tree.n_local();
+    parallel_for(queries.m, 16, threads, [&](int64_t b, int64_t e) {
+        for (int64_t i = b; i < e; ++i) {
+            const PointProfile profile(table, &params.albedo[3 * i], &params.mfp[3 * i]);
+            double q[3];
+            for (int a = 0; a < 3; ++a) q[a] = queries.points[3 * i + a] - tree.origin[a];
+            const int32_t g = queries.groups ? queries.groups[i] : -1;
+            double sum[3] = {0, 0, 0};
+            for (int64_t p = 0; p < n; ++p) {
+                if (g >= 0 && tree.group[p] != g) continue;
+                const double a = tree.area[p];
+                if (!(a > 0.0)) continue;
+                const double r = std::sqrt(dist2(q, &tree.position[3 * p]));
+                for (int c = 0; c < 3; ++c)
+                    sum[c] += profile.rd_point(r, a, c) * double(tree.irradiance[3 * p + c]) * a;
+            }
+            for (int c = 0; c < 3; ++c) {
                 if (profile.is_local(c))
                     sum[c] = queries.irradiance ? profile.total(c) * double(queries.irradiance[3 * i + c]) : 0.0;
                 exitance[3 * i + c] = sum[c];

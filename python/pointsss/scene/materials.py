@@ -46,6 +46,7 @@ import numpy as np
 from pointsss.errors import InputError
 from pointsss.profiles import MAX_ALBEDO
 from pointsss.scene.mtlx import nodedef_defaults
+from pointsss.scene.textures import TextureInput, check_file, texture_of
 
 #: η of the physical form and of PxrSurface (which has no IOR input for its subsurface lobe)
 DEFAULT_ETA = 1.4
@@ -89,6 +90,12 @@ class SSSMaterial:
     extra: dict[str, Any] = field(default_factory=dict)
     #: clamps applied to authored values: {"input", "original", "clamped"} each
     clamped: list[dict[str, Any]] = field(default_factory=list)
+    #: inputs read from textures (pointsss.scene.textures.TextureInput), by input name
+    textures: dict[str, Any] = field(default_factory=dict)
+    #: the constant value of every input the profile and weight come from (a texture's input: its
+    #: authored fallback), and "mfp_unit" (scene units per authored length unit), for point_values
+    inputs: dict[str, Any] = field(default_factory=dict)
+    _bounds: Any = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         where = f"material {self.material_path or '<unnamed>'}"
@@ -162,9 +169,65 @@ class SSSMaterial:
     @property
     def shortest_mfp(self) -> float:
         """The smallest non-zero mean free path, scene units: the one sample density follows
-        (a channel without transport is local diffuse and needs no samples)."""
+        (a channel without transport is local diffuse and needs no samples). With textured
+        radius or scale inputs, the smallest non-zero value the textures can give."""
         mfp = self.mean_free_path
+        if self.textures:
+            mfp = np.concatenate([mfp, self.mfp_bounds()[0]])
         return float(np.min(mfp[mfp > 0.0]))
+
+    @property
+    def longest_mfp(self) -> float:
+        """The largest mean free path any point can have, scene units (for culling margins)."""
+        mfp = self.mean_free_path
+        if self.textures:
+            mfp = np.concatenate([mfp, self.mfp_bounds()[1]])
+        return float(np.max(mfp))
+
+    def _form_inputs(self) -> tuple[str, str, str, str]:
+        return FORM_INPUTS[self.source]  # type: ignore[return-value]
+
+    def _range(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) per channel (3,) of an input over its texture, or its constant."""
+        from pointsss.scene.textures import value_range
+
+        if name in self.textures:
+            lo, hi = value_range(self.textures[name], self.material_path)
+            return _rgb3(lo), _rgb3(hi)
+        c = _rgb3(self.inputs[name])
+        return c, c
+
+    def mfp_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(3,) smallest and largest mean free path over the textures, scene units, per channel."""
+        if self._bounds is None:
+            _color, radius, scale, _weight = self._form_inputs()
+            r_lo, r_hi = self._range(radius)
+            s_lo, s_hi = self._range(scale)
+            unit = float(self.inputs.get("mfp_unit", 1.0))
+            self._bounds = (np.maximum(r_lo * s_lo * unit, 0.0), np.maximum(r_hi * s_hi * unit, 0.0))
+        return self._bounds
+
+    def point_values(self, st: np.ndarray, dst: np.ndarray) -> dict[str, np.ndarray]:
+        """Per point the material's albedo (N,3), mean free path (N,3, scene units) and
+        weight (N,), textures looked up at st (N,2) with footprint dst (N,2) in st units.
+        Albedos above MAX_ALBEDO are clamped to it (``clamped``: how many points), negative
+        values to 0."""
+        from pointsss.scene.textures import lookup
+
+        n = len(st)
+
+        def get(name: str) -> np.ndarray:
+            if name in self.textures:
+                return _rgb3_rows(lookup(self.textures[name], self.material_path, st, dst))
+            return np.broadcast_to(_rgb3(self.inputs[name]), (n, 3))
+
+        color, radius, scale, weight = self._form_inputs()
+        raw = get(color)
+        albedo = np.clip(raw, 0.0, MAX_ALBEDO)
+        mfp = np.maximum(get(radius) * get(scale) * float(self.inputs.get("mfp_unit", 1.0)), 0.0)
+        w = np.maximum(get(weight)[:, 0], 0.0)
+        return {"albedo": np.ascontiguousarray(albedo), "mfp": np.ascontiguousarray(mfp), "weight": w,
+                "clamped": np.array(int(np.count_nonzero(np.any(raw > MAX_ALBEDO, axis=1))))}
 
     # -- serialisation ---------------------------------------------------
 
@@ -179,6 +242,10 @@ class SSSMaterial:
             d["extra"] = {str(k): (list(v) if isinstance(v, (list, tuple)) else str(v)) for k, v in self.extra.items()}
         if self.clamped:
             d["clamped"] = [dict(c) for c in self.clamped]
+        if self.textures:  # constant materials keep the record they always had
+            d["textures"] = {k: t.to_dict() for k, t in sorted(self.textures.items())}
+            d["inputs"] = {k: (list(v) if isinstance(v, (list, tuple, np.ndarray)) else v)
+                           for k, v in sorted(self.inputs.items())}
         return d
 
     @classmethod
@@ -188,9 +255,22 @@ class SSSMaterial:
                        albedo=d.get("albedo"), mfp=d.get("mfp"), sigma_a=d.get("sigma_a"),
                        sigma_s_prime=d.get("sigma_s_prime"), weight=d.get("weight", 1.0),
                        material_path=str(d.get("material_path", "")), extra=dict(d.get("extra") or {}),
-                       clamped=[dict(c) for c in d.get("clamped") or []])
+                       clamped=[dict(c) for c in d.get("clamped") or []],
+                       textures={k: TextureInput.from_dict(t) for k, t in (d.get("textures") or {}).items()},
+                       inputs={k: (np.asarray(v, np.float64) if isinstance(v, list) else v)
+                               for k, v in (d.get("inputs") or {}).items()})
         except KeyError as e:
             raise InputError(f"SSS material record lacks {e.args[0]!r}") from None
+
+
+def _rgb3(v) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    return np.full(3, a[0]) if a.size == 1 else a[:3]
+
+
+def _rgb3_rows(a: np.ndarray) -> np.ndarray:
+    """(N,k) texture values as (N,3): one channel repeated, a fourth (alpha) dropped."""
+    return np.repeat(a[:, :1], 3, axis=1) if a.shape[1] < 3 else a[:, :3]
 
 
 def _check_scalar(v, where: str, name: str, lo: float) -> float:
@@ -240,11 +320,13 @@ def _attr_value(prim, name: str, time):
     return attr.Get(time)
 
 
-def _input_value(shader, name: str, time, textured: list[str] | None = None, report: list[str] | None = None):
+def _input_value(shader, name: str, time, textured: list[str] | None = None, report: list[str] | None = None,
+                 textures: dict[str, TextureInput] | None = None):
     """A shader input's value, following connections to interface inputs and
     other shaders' authored values; None when unauthored. An input driven by
-    another node's output (a texture) has no single value: its own authored
-    value is used as the fallback, and its name is added to ``textured``."""
+    another node's output has no single value: its own authored value is the
+    constant fallback, and its name is added to ``textured``; when that node is
+    a texture pointsss reads (pointsss.scene.textures), it goes to ``textures``."""
     from pxr import UsdShade
 
     inp = shader.GetInput(name)
@@ -254,10 +336,15 @@ def _input_value(shader, name: str, time, textured: list[str] | None = None, rep
     if attrs:
         src = attrs[0]
         if UsdShade.Utils.GetType(src.GetName()) == UsdShade.AttributeType.Output:
+            tex = texture_of(src, name, time) if textures is not None else None
+            if tex is not None:
+                textures[name] = tex
             if textured is not None:
                 textured.append(name)
                 if report is not None:
-                    report.append(f"{name}: ignored (textures not read yet): driven by {_describe_source(src)}")
+                    how = (f"read from texture {tex.file!r}" if tex is not None else
+                           "ignored (only image, tiledimage and UsdUVTexture nodes are read; the fallback is used)")
+                    report.append(f"{name}: {how}: driven by {_describe_source(src)}")
             attr = inp.GetAttr()
             return attr.Get(time) if attr.HasAuthoredValue() else None
         v = src.Get(time)
@@ -355,9 +442,10 @@ def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | 
         names = {i.GetBaseName() for i in shader.GetInputs()}
         tex: list[str] = []
         report: list[str] = []
+        maps: dict[str, TextureInput] = {}
 
         def value(name, default_from=None):
-            v = _input_value(shader, name, time, tex, report)
+            v = _input_value(shader, name, time, tex, report, maps)
             if v is None and default_from is not None:
                 v = _nodedef_default(default_from, name)
             return v
@@ -370,11 +458,13 @@ def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | 
             color = _vec(value("subsurface_color", nd))
             radius = _checked_input(_vec(value("subsurface_radius", nd)), spath, "subsurface_radius")
             scale = _checked_input(value("subsurface_scale", nd), spath, "subsurface_scale")
-            return SSSMaterial(source="standard_surface", profile_kind=profile_override or "burley",
-                               eta=_eta(eta_override, value("specular_IOR", nd)),
-                               albedo=_checked_input(color, spath, "subsurface_color"),
-                               mfp=radius * scale, weight=float(weight), material_path=mpath,
-                               extra=_extra(spath, tex, report))
+            return _textured(SSSMaterial(source="standard_surface", profile_kind=profile_override or "burley",
+                                         eta=_eta(eta_override, value("specular_IOR", nd)),
+                                         albedo=_checked_input(color, spath, "subsurface_color"),
+                                         mfp=radius * scale, weight=float(weight), material_path=mpath,
+                                         extra=_extra(spath, tex, report)),
+                             maps, {"subsurface": float(weight), "subsurface_color": color,
+                                    "subsurface_radius": radius, "subsurface_scale": scale, "mfp_unit": 1.0})
         if sid.startswith(OPENPBR_ID) or (not sid and "subsurface_radius_scale" in names):
             nd = sid or OPENPBR_ID
             weight = value("subsurface_weight", nd)
@@ -383,11 +473,14 @@ def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | 
             color = _vec(value("subsurface_color", nd))
             radius = _checked_input(value("subsurface_radius", nd), spath, "subsurface_radius")
             rscale = _checked_input(_vec(value("subsurface_radius_scale", nd)), spath, "subsurface_radius_scale")
-            return SSSMaterial(source="openpbr", profile_kind=profile_override or "burley",
-                               eta=_eta(eta_override, value("specular_ior", nd)),
-                               albedo=_checked_input(color, spath, "subsurface_color"),
-                               mfp=radius * rscale, weight=float(weight), material_path=mpath,
-                               extra=_extra(spath, tex, report))
+            return _textured(SSSMaterial(source="openpbr", profile_kind=profile_override or "burley",
+                                         eta=_eta(eta_override, value("specular_ior", nd)),
+                                         albedo=_checked_input(color, spath, "subsurface_color"),
+                                         mfp=radius * rscale, weight=float(weight), material_path=mpath,
+                                         extra=_extra(spath, tex, report)),
+                             maps, {"subsurface_weight": float(weight), "subsurface_color": color,
+                                    "subsurface_radius": radius, "subsurface_radius_scale": rscale,
+                                    "mfp_unit": 1.0})
         if sid == PXR_SURFACE_ID or (not sid and "subsurfaceDmfp" in names):
             gain = value("subsurfaceGain")
             if gain is None or float(gain) <= 0.0:
@@ -400,10 +493,14 @@ def _read_sss_material(material, time, meters_per_unit: float) -> SSSMaterial | 
             dcolor = np.array([0.851, 0.557, 0.395]) if dcolor is None else dcolor
             _checked_input(dmfp, spath, "subsurfaceDmfp")
             _checked_input(dcolor, spath, "subsurfaceDmfpColor")
-            return SSSMaterial(source="pxr_surface", profile_kind=profile_override or "burley",
-                               eta=_eta(eta_override, None), albedo=_checked_input(color, spath, "subsurfaceColor"),
-                               mfp=mm_to_scene_units(dmfp * dcolor, meters_per_unit), weight=float(gain),
-                               material_path=mpath, extra=_extra(spath, tex, report))
+            return _textured(SSSMaterial(source="pxr_surface", profile_kind=profile_override or "burley",
+                                         eta=_eta(eta_override, None),
+                                         albedo=_checked_input(color, spath, "subsurfaceColor"),
+                                         mfp=mm_to_scene_units(dmfp * dcolor, meters_per_unit), weight=float(gain),
+                                         material_path=mpath, extra=_extra(spath, tex, report)),
+                             maps, {"subsurfaceGain": float(gain), "subsurfaceColor": color,
+                                    "subsurfaceDmfp": dmfp, "subsurfaceDmfpColor": dcolor,
+                                    "mfp_unit": float(mm_to_scene_units(1.0, meters_per_unit))})
     return None
 
 
@@ -437,10 +534,28 @@ def check_profile(material: SSSMaterial):
                          f"profile: {err}") from None
 
 
+def _textured(material: SSSMaterial, maps: dict[str, TextureInput], inputs: dict[str, Any]) -> SSSMaterial:
+    """The material with the textures that drive its profile and weight inputs (each file checked)."""
+    used = {k: t for k, t in maps.items() if k in FORM_INPUTS[material.source]}
+    for tex in used.values():
+        check_file(tex, material.material_path)
+    if used:
+        material.textures = used
+        material.inputs = {k: v for k, v in inputs.items() if v is not None}
+    return material
+
+
+#: per form, the inputs behind (albedo, radius, radius scale, weight)
+FORM_INPUTS = {"standard_surface": ("subsurface_color", "subsurface_radius", "subsurface_scale", "subsurface"),
+               "openpbr": ("subsurface_color", "subsurface_radius", "subsurface_radius_scale", "subsurface_weight"),
+               "pxr_surface": ("subsurfaceColor", "subsurfaceDmfp", "subsurfaceDmfpColor", "subsurfaceGain"),
+               "physical": ()}
+
+
 def _extra(shader_path: str, textured: list[str], report: list[str] | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"shader": shader_path}
     if textured:
-        out["textured_inputs"] = sorted(set(textured))  # constant fallbacks used; textures are not read
+        out["textured_inputs"] = sorted(set(textured))
     if report:
         out["read_report"] = sorted(set(report))
     return out

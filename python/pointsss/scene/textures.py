@@ -1,0 +1,327 @@
+"""Material inputs read from textures, through OpenImageIO's TextureSystem.
+
+The texture networks pointsss evaluates, per shader input:
+
+- ``UsdUVTexture`` (UsdPreviewSurface) whose ``st`` comes from a
+  ``UsdPrimvarReader_float2`` (its ``varname``, default ``st``); outputs
+  ``rgb``, ``r``, ``g``, ``b``, ``a``; ``scale`` and ``bias`` (float4) applied
+  after the lookup; ``wrapS``/``wrapT``; ``sourceColorSpace`` ``sRGB``,
+  ``raw`` or ``auto`` (8-bit files sRGB, others raw); ``fallback`` for
+  lookups outside a clamp-to-black wrap is not used (OpenImageIO's fill is 0).
+- MaterialX ``ND_image_<type>`` and ``ND_tiledimage_<type>`` (float, color3,
+  color4, vector2/3/4) in the in-memory network of pointsss.scene.mtlx, with
+  ``texcoord`` from the primvar ``st`` (MaterialX's texcoord index 0),
+  ``uaddressmode``/``vaddressmode``, ``uvtiling``/``uvoffset`` of tiledimage,
+  and the file input's colour space (``colorSpace`` metadata, as usdMtlx
+  writes it: ``srgb_texture`` and the other sRGB-curve names decode, the
+  linear spaces pass through).
+
+Lookups are mip-mapped and filtered: the caller gives, per point, the
+footprint width in scene units (the pixel footprint at a shading point, the
+sample spacing at a bake point); it is turned into st derivatives with the
+triangle's own st-to-surface scale. OpenImageIO builds the MIP levels of an
+untiled or unmipped file on the fly (``automip``). sRGB texels are decoded
+to linear before filtering where the OpenImageIO build can (a colour
+transform in the texture system), else right after the lookup.
+
+File paths are those the stage's asset resolver gives (``Sdf.AssetPath``'s
+resolved path, as composed); a stage opened for a service has had every
+asset path checked against its roots already (pointsss.scene.layers). A file
+that does not exist is a NotFoundError naming the material, input and file;
+one that OpenImageIO cannot read, a StageError.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import re
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pointsss.errors import NotFoundError, StageError
+
+UV_TEXTURE_ID = "UsdUVTexture"
+PRIMVAR_READER_ID = "UsdPrimvarReader_float2"
+MX_IMAGE = re.compile(r"^ND_(tiled)?image_(float|color3|color4|vector2|vector3|vector4)$")
+DEFAULT_PRIMVAR = "st"
+# UsdUVTexture outputs -> (first channel, channel count)
+UV_OUTPUTS = {"rgb": (0, 3), "r": (0, 1), "g": (1, 1), "b": (2, 1), "a": (3, 1), "rgba": (0, 4)}
+MX_CHANNELS = {"float": 1, "color3": 3, "color4": 4, "vector2": 2, "vector3": 3, "vector4": 4}
+# colour-space names (MaterialX, OCIO, UsdUVTexture) with the sRGB transfer curve
+SRGB_NAMES = {"srgb", "srgb_texture", "srgb_tx", "srgb_rec709_scene", "g22_rec709", "utility - srgb - texture",
+              "srgb - texture", "srgb_displayp3"}
+WRAPS = {"periodic": "periodic", "repeat": "periodic", "clamp": "clamp", "mirror": "mirror", "black": "black",
+         "constant": "black", "useMetadata": "default", "": "default"}
+UDIM_TOKEN = "<UDIM>"
+
+
+@dataclass
+class TextureInput:
+    """One shader input driven by a texture.
+
+    input: the shader input (e.g. ``subsurface_color``); node: the texture
+    node prim; node_id: its shader id; file: the file as authored; path: the
+    file as resolved; srgb: decode the sRGB curve; first_channel, channels:
+    which channels of the file; scale, bias: per channel, after the lookup
+    (UsdUVTexture); wrap_s, wrap_t: OpenImageIO wrap names; primvar: the
+    texture coordinate primvar; tiling, offset: uv transform of tiledimage.
+    """
+
+    input: str
+    node: str
+    node_id: str
+    file: str
+    path: str
+    srgb: bool
+    first_channel: int = 0
+    channels: int = 3
+    scale: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0, 1.0])
+    bias: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
+    wrap_s: str = "periodic"
+    wrap_t: str = "periodic"
+    primvar: str = DEFAULT_PRIMVAR
+    tiling: list[float] = field(default_factory=lambda: [1.0, 1.0])
+    offset: list[float] = field(default_factory=lambda: [0.0, 0.0])
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TextureInput:
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
+
+
+# ---------------------------------------------------------------------------
+# reading the network
+
+
+def _token(shader, name: str, time, default: str = "") -> str:
+    inp = shader.GetInput(name)
+    if not inp:
+        return default
+    attrs = inp.GetValueProducingAttributes()
+    v = attrs[0].Get(time) if attrs else None
+    return str(v) if v is not None else default
+
+
+def _value(shader, name: str, time):
+    inp = shader.GetInput(name)
+    if not inp:
+        return None
+    attrs = inp.GetValueProducingAttributes()
+    return attrs[0].Get(time) if attrs else None
+
+
+def _asset(shader, time) -> tuple[str, str, Any]:
+    """(authored file, resolved path, the attribute) of a texture node's ``file`` input."""
+    inp = shader.GetInput("file")
+    if not inp:
+        return "", "", None
+    attrs = inp.GetValueProducingAttributes()
+    attr = attrs[0] if attrs else inp.GetAttr()
+    v = attr.Get(time)
+    if v is None:
+        return "", "", attr
+    authored = str(getattr(v, "path", v))
+    resolved = str(getattr(v, "resolvedPath", "") or "")
+    if not resolved and authored and os.path.isabs(authored):
+        resolved = authored
+    if not resolved and authored and UDIM_TOKEN in authored:
+        # Ar does not resolve a UDIM pattern: anchor it to the layer that authors it
+        layer = attr.GetPropertyStack(time)[0].layer if attr.GetPropertyStack(time) else None
+        resolved = layer.ComputeAbsolutePath(authored) if layer is not None else authored
+    return authored, resolved, attr
+
+
+def _colorspace_is_srgb(name: str, path: str) -> bool:
+    n = str(name).strip().lower()
+    if n in ("auto", ""):
+        # UsdPreviewSurface: 8-bit images are sRGB, others raw
+        return os.path.splitext(path)[1].lower() in (".png", ".jpg", ".jpeg", ".tga", ".bmp", ".gif")
+    return n in SRGB_NAMES
+
+
+def _primvar_of(shader, name: str, time) -> str:
+    """The primvar a texture's coordinate input reads (``st`` unless a reader says otherwise)."""
+    from pxr import UsdShade
+
+    inp = shader.GetInput(name)
+    if not inp:
+        return DEFAULT_PRIMVAR
+    for src in inp.GetValueProducingAttributes():
+        if UsdShade.Utils.GetType(src.GetName()) != UsdShade.AttributeType.Output:
+            continue
+        reader = UsdShade.Shader(src.GetPrim())
+        rid = str(reader.GetShaderId() or "")
+        if rid == PRIMVAR_READER_ID or rid.startswith("ND_geompropvalue"):
+            return _token(reader, "varname" if rid == PRIMVAR_READER_ID else "geomprop", time, DEFAULT_PRIMVAR)
+        if rid.startswith("ND_texcoord"):
+            index = _value(reader, "index", time)
+            return DEFAULT_PRIMVAR if not index else f"st{int(index)}"
+    return DEFAULT_PRIMVAR
+
+
+def texture_of(source_attr, input_name: str, time) -> TextureInput | None:
+    """The TextureInput behind a shader input driven by ``source_attr`` (a node's output),
+    or None when that node is not a texture pointsss reads (the fallback value is used)."""
+    from pxr import UsdShade
+
+    node = UsdShade.Shader(source_attr.GetPrim())
+    sid = str(node.GetShaderId() or "")
+    out_name = UsdShade.Utils.GetBaseNameAndType(source_attr.GetName())[0]
+    if sid == UV_TEXTURE_ID:
+        first, count = UV_OUTPUTS.get(str(out_name), (0, 3))
+        authored, resolved, _attr = _asset(node, time)
+        if not authored:
+            return None
+        scale = _value(node, "scale", time)
+        bias = _value(node, "bias", time)
+        return TextureInput(input=input_name, node=str(node.GetPath()), node_id=sid, file=authored, path=resolved,
+                            srgb=_colorspace_is_srgb(_token(node, "sourceColorSpace", time, "auto"), resolved),
+                            first_channel=first, channels=count,
+                            scale=[1.0] * 4 if scale is None else [float(x) for x in scale],
+                            bias=[0.0] * 4 if bias is None else [float(x) for x in bias],
+                            wrap_s=WRAPS.get(_token(node, "wrapS", time, "useMetadata"), "default"),
+                            wrap_t=WRAPS.get(_token(node, "wrapT", time, "useMetadata"), "default"),
+                            primvar=_primvar_of(node, "st", time))
+    m = MX_IMAGE.match(sid)
+    if m:
+        authored, resolved, attr = _asset(node, time)
+        if not authored:
+            return None
+        cs = attr.GetColorSpace() if attr is not None and attr.HasColorSpace() else ""
+        # MaterialX applies a colour space to colour images only
+        srgb = m.group(2).startswith("color") and _colorspace_is_srgb(cs or "lin_rec709", resolved)
+        tiling = _value(node, "uvtiling", time) if m.group(1) else None
+        offset = _value(node, "uvoffset", time) if m.group(1) else None
+        return TextureInput(input=input_name, node=str(node.GetPath()), node_id=sid, file=authored, path=resolved,
+                            srgb=srgb, first_channel=0, channels=MX_CHANNELS[m.group(2)],
+                            wrap_s=WRAPS.get(_token(node, "uaddressmode", time, "periodic"), "periodic"),
+                            wrap_t=WRAPS.get(_token(node, "vaddressmode", time, "periodic"), "periodic"),
+                            primvar=_primvar_of(node, "texcoord", time),
+                            tiling=[1.0, 1.0] if tiling is None else [float(x) for x in tiling],
+                            offset=[0.0, 0.0] if offset is None else [float(x) for x in offset])
+    return None
+
+
+def check_file(tex: TextureInput, material_path: str) -> None:
+    """NotFoundError naming the material, input and file when the texture's file is not there."""
+    where = f"material {material_path}: input {tex.input} reads texture {tex.file!r} ({tex.node})"
+    path = tex.path
+    if not path:
+        raise NotFoundError(f"{where}, which the stage's asset resolver cannot find: check the path")
+    if UDIM_TOKEN in path:
+        if not glob.glob(glob.escape(path).replace(glob.escape(UDIM_TOKEN), "1[0-9][0-9][0-9]")):
+            raise NotFoundError(f"{where}: no UDIM tile of {path!r} exists")
+        return
+    if not os.path.isfile(path):
+        raise NotFoundError(f"{where}: {path!r} does not exist")
+
+
+# ---------------------------------------------------------------------------
+# lookups
+
+_SYSTEM: list[Any] = []
+_LOCK = threading.Lock()
+
+
+def _oiio():
+    import OpenImageIO as oiio
+
+    return oiio
+
+
+def texture_system():
+    """One OpenImageIO TextureSystem per process (its tile cache shared by every lookup)."""
+    with _LOCK:
+        if not _SYSTEM:
+            oiio = _oiio()
+            ts = oiio.TextureSystem(False)
+            ts.attribute("automip", 1)  # an unmipped file gets its MIP levels on the fly
+            ts.attribute("accept_untiled", 1)
+            ts.attribute("accept_unmipped", 1)
+            _SYSTEM.append(ts)
+        return _SYSTEM[0]
+
+
+def srgb_to_linear(v: np.ndarray) -> np.ndarray:
+    """The sRGB decoding curve (IEC 61966-2-1)."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.where(v <= 0.04045, v / 12.92, ((np.maximum(v, 0.0) + 0.055) / 1.055) ** 2.4)
+
+
+def _wrap(oiio, name: str):
+    return {"periodic": oiio.Wrap.Periodic, "clamp": oiio.Wrap.Clamp, "mirror": oiio.Wrap.Mirror,
+            "black": oiio.Wrap.Black}.get(name, oiio.Wrap.Default)
+
+
+def lookup(tex: TextureInput, material_path: str, st: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Filtered texture values (N, tex.channels), linear, scale and bias applied.
+
+    st: (N,2) texture coordinates (USD convention: t = 0 at the image's
+    bottom); dst: (N,2) the footprint's extent in s and in t."""
+    oiio = _oiio()
+    ts = texture_system()
+    check_file(tex, material_path)
+    opt = oiio.TextureOpt()
+    opt.firstchannel = int(tex.first_channel)
+    opt.swrap = _wrap(oiio, tex.wrap_s)
+    opt.twrap = _wrap(oiio, tex.wrap_t)
+    s = st[:, 0] * tex.tiling[0] + tex.offset[0]
+    t = 1.0 - (st[:, 1] * tex.tiling[1] + tex.offset[1])  # OpenImageIO's t runs down the image
+    ds = np.abs(dst[:, 0]) * abs(tex.tiling[0])
+    dt = np.abs(dst[:, 1]) * abs(tex.tiling[1])
+    n = len(s)
+    k = int(tex.channels)
+    out = np.empty((n, k), np.float64)
+    name = tex.path
+    for i in range(n):
+        res = ts.texture(name, opt, float(s[i]), float(t[i]), float(ds[i]), 0.0, 0.0, float(dt[i]), k)
+        if res is None:
+            break
+        out[i] = res[:k]
+    err = ts.geterror()
+    if err:
+        raise StageError(f"material {material_path}: input {tex.input} reads texture {tex.file!r}, which "
+                         f"OpenImageIO cannot read: {' '.join(err.split())[:300]}")
+    if tex.srgb:
+        out[:, :min(k, 3)] = srgb_to_linear(out[:, :min(k, 3)])
+    sc = np.asarray(tex.scale[tex.first_channel:tex.first_channel + k] + [1.0] * 4, np.float64)[:k]
+    bi = np.asarray(tex.bias[tex.first_channel:tex.first_channel + k] + [0.0] * 4, np.float64)[:k]
+    return out * sc + bi
+
+
+def value_range(tex: TextureInput, material_path: str) -> tuple[np.ndarray, np.ndarray]:
+    """Per channel the smallest and largest value the texture can give (linear, scale and bias applied)."""
+    oiio = _oiio()
+    check_file(tex, material_path)
+    paths = [tex.path]
+    if UDIM_TOKEN in tex.path:
+        paths = sorted(glob.glob(glob.escape(tex.path).replace(glob.escape(UDIM_TOKEN), "1[0-9][0-9][0-9]")))
+    lo = np.full(tex.channels, np.inf)
+    hi = np.full(tex.channels, -np.inf)
+    for p in paths:
+        buf = oiio.ImageBuf(p)
+        if buf.has_error:
+            raise StageError(f"material {material_path}: input {tex.input} reads texture {tex.file!r}, which "
+                             f"OpenImageIO cannot read: {' '.join(buf.geterror().split())[:300]}")
+        stats = oiio.ImageBufAlgo.computePixelStats(buf)
+        mn = np.asarray(stats.min, np.float64)
+        mx = np.asarray(stats.max, np.float64)
+        sel = slice(tex.first_channel, tex.first_channel + tex.channels)
+        mn, mx = mn[sel], mx[sel]
+        if mn.size < tex.channels:  # a one-channel file read as colour repeats its channel
+            mn = np.resize(mn, tex.channels)
+            mx = np.resize(mx, tex.channels)
+        lo, hi = np.minimum(lo, mn), np.maximum(hi, mx)
+    if tex.srgb:
+        lo[:3], hi[:3] = srgb_to_linear(lo[:3]), srgb_to_linear(hi[:3])
+    k = tex.channels
+    sc = np.asarray(tex.scale[tex.first_channel:tex.first_channel + k] + [1.0] * 4, np.float64)[:k]
+    bi = np.asarray(tex.bias[tex.first_channel:tex.first_channel + k] + [0.0] * 4, np.float64)[:k]
+    a, b = lo * sc + bi, hi * sc + bi
+    return np.minimum(a, b), np.maximum(a, b)
