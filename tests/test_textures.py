@@ -197,3 +197,292 @@ def test_per_point_parameters_are_checked() -> None:
         integ.exitance_terms(q, nrm, e, albedo=np.full((4, 3), 0.5), mfp=[[1, 1, 1]] * 2 + [[1, -1, 1]] + [[1, 1, 1]])
     with pytest.raises(InputError, match=r"albedo\[0\]"):
         integ.exitance_terms(q, nrm, e, albedo=np.full((4, 3), np.nan), mfp=np.ones((4, 3)))
+
+
+# ---------------------------------------------------------------------------
+# textures on stages
+
+import OpenImageIO as oiio  # noqa: E402
+from pxr import Gf, Sdf, UsdGeom, UsdShade, Vt  # noqa: E402
+
+import pointsss  # noqa: E402
+import scenes  # noqa: E402
+from pointsss.errors import NotFoundError  # noqa: E402
+from pointsss.evaluate import read_exr  # noqa: E402
+from pointsss.scene import load_scene, open_stage  # noqa: E402
+from pointsss.scene.textures import material_values, srgb_to_linear  # noqa: E402
+
+COLOUR_A = (0.8, 0.5, 0.3)
+COLOUR_B = (0.3, 0.6, 0.2)
+PLANE = (10.0, 8.0)
+MFP = 0.1  # subsurface_radius 1 x subsurface_scale MFP
+RES = (36, 24)  # the camera at z = 10 sees 7.2 x 4.8 scene units: a pixel is 0.2 wide
+
+
+def write_image(path, pixels: np.ndarray, fmt=None) -> str:
+    """An image file from an (H, W, C) array (row 0 is the image's top), written by OpenImageIO."""
+    h, w, c = pixels.shape
+    fmt = fmt or oiio.FLOAT
+    spec = oiio.ImageSpec(w, h, c, fmt)
+    buf = oiio.ImageBuf(spec)
+    buf.set_pixels(oiio.ROI(0, w, 0, h), np.ascontiguousarray(pixels, np.float32))
+    assert buf.write(str(path)), oiio.geterror()
+    return str(path)
+
+
+def half_image(path, left=COLOUR_A, right=COLOUR_B, size=64) -> str:
+    """Left half (s < 0.5) ``left``, right half ``right``."""
+    px = np.empty((size, size, 3), np.float32)
+    px[:, : size // 2] = left
+    px[:, size // 2:] = right
+    return write_image(path, px)
+
+
+def add_st(mesh: UsdGeom.Mesh, size=PLANE) -> None:
+    """primvars:st (vertex): s = 0..1 along x, t = 0..1 along y over the plane."""
+    pts = np.asarray(mesh.GetPointsAttr().Get(), np.float64)
+    st = np.stack([pts[:, 0] / size[0] + 0.5, pts[:, 1] / size[1] + 0.5], axis=1)
+    pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex)
+    pv.Set(Vt.Vec2fArray([Gf.Vec2f(*map(float, p)) for p in st]))
+
+
+def uv_texture(stage, mat_path: str, name: str, file: str, *, colorspace="raw", output="rgb", out_type=None):
+    """A UsdUVTexture reading ``file`` at the st primvar (UsdPrimvarReader_float2), under the material."""
+    reader = UsdShade.Shader.Define(stage, f"{mat_path}/{name}_st")
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
+    st_out = reader.CreateOutput("result", Sdf.ValueTypeNames.Float2)
+    tex = UsdShade.Shader.Define(stage, f"{mat_path}/{name}")
+    tex.CreateIdAttr("UsdUVTexture")
+    tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(file))
+    tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(st_out)
+    tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set(colorspace)
+    return tex.CreateOutput(output, out_type or Sdf.ValueTypeNames.Float3)
+
+
+def textured_plane_stage(path, file: str | None, *, colour=COLOUR_A, colorspace="raw", light=True,
+                         input_name="subsurface_color", mfp=MFP) -> str:
+    """The plane (st over it) with a standard_surface whose ``input_name`` reads ``file``
+    through UsdUVTexture (None: the constant ``colour``), a sun straight down and the camera."""
+    stage = scenes.make_stage(path)
+    mat = scenes.add_sss_material(stage, "/World/Looks/SSS", color=colour, radius=(1.0, 1.0, 1.0), scale=mfp)
+    if file is not None:
+        out = uv_texture(stage, "/World/Looks/SSS", "Tex", file, colorspace=colorspace,
+                         output="r" if input_name == "subsurface_scale" else "rgb",
+                         out_type=Sdf.ValueTypeNames.Float if input_name == "subsurface_scale" else None)
+        surf = UsdShade.Shader(stage.GetPrimAtPath("/World/Looks/SSS/Surface"))
+        surf.GetInput(input_name).ConnectToSource(out)
+    mesh = scenes.add_plane(stage, "/World/Plane", PLANE, 4, material=mat)
+    add_st(mesh)
+    if light:
+        scenes.add_distant_light(stage, "/World/Sun", direction=(0.0, 0.0, -1.0), intensity=1.0)
+    scenes.add_camera(stage, "/World/Camera")
+    stage.GetRootLayer().Save()
+    return str(path)
+
+
+def render_beauty(stage_path, out) -> dict[str, np.ndarray]:
+    (frame,) = pointsss.render(stage_path, 1, out, tiles=(1, 1), spacing=0.05, resolution=RES,
+                               time_metadata=False, jobs=1, edge_samples=0)
+    return read_exr(frame).channels
+
+
+def rgb(img) -> np.ndarray:
+    return np.stack([img["R"], img["G"], img["B"]], axis=-1)
+
+
+def columns_far_from_seam(margin_px: int = 10) -> tuple[slice, slice]:
+    """Image columns more than ``margin_px`` pixels (x 0.2 scene units) left and right of x = 0."""
+    w = RES[0]
+    return slice(0, w // 2 - margin_px), slice(w // 2 + margin_px, w)
+
+
+@pytest.fixture(scope="module")
+def half_renders(tmp_path_factory):
+    base = tmp_path_factory.mktemp("half")
+    tex = half_image(base / "half.exr")
+    out = {}
+    for name, file, colour in (("textured", tex, COLOUR_A), ("a", None, COLOUR_A), ("b", None, COLOUR_B)):
+        stage = textured_plane_stage(base / f"{name}.usda", file, colour=colour)
+        out[name] = rgb(render_beauty(stage, base / f"render_{name}"))
+    return out
+
+
+def test_half_textured_plane_equals_the_constant_planes_far_from_the_seam(half_renders):
+    left, right = columns_far_from_seam()
+    tex, a, b = half_renders["textured"], half_renders["a"], half_renders["b"]
+    assert np.all(a[:, left] > 0.0)
+    err_left = np.max(np.abs(tex[:, left] / a[:, left] - 1.0))
+    err_right = np.max(np.abs(tex[:, right] / b[:, right] - 1.0))
+    assert err_left < 0.01 and err_right < 0.01, (err_left, err_right)
+
+
+def test_half_textured_plane_blends_across_the_seam(half_renders):
+    """At the seam the colour lies between the two halves' (per channel, within 1 %)."""
+    tex, a, b = half_renders["textured"], half_renders["a"], half_renders["b"]
+    w = RES[0] // 2
+    seam = tex[:, w - 1:w + 1]
+    lo = np.minimum(a[:, w - 1:w + 1], b[:, w - 1:w + 1])
+    hi = np.maximum(a[:, w - 1:w + 1], b[:, w - 1:w + 1])
+    assert np.all(seam >= 0.99 * lo) and np.all(seam <= 1.01 * hi)
+
+
+def test_energy_stays_bounded_on_random_textures(tmp_path):
+    """Noise in the albedo and in the radius: exitance finite, >= 0 and at most the largest
+    albedo times the irradiance (uniform light) everywhere, the seams of every texel included."""
+    rng = np.random.default_rng(7)
+    colour = rng.uniform(0.0, 1.0, (32, 32, 3)).astype(np.float32)
+    scale = rng.uniform(0.02, 0.3, (32, 32, 1)).astype(np.float32)
+    stage = scenes.make_stage(tmp_path / "noise.usda")
+    mat = scenes.add_sss_material(stage, "/World/Looks/SSS", radius=(1.0, 1.0, 1.0), scale=0.1)
+    surf = UsdShade.Shader(stage.GetPrimAtPath("/World/Looks/SSS/Surface"))
+    surf.GetInput("subsurface_color").ConnectToSource(
+        uv_texture(stage, "/World/Looks/SSS", "Colour", write_image(tmp_path / "colour.exr", colour)))
+    surf.GetInput("subsurface_scale").ConnectToSource(
+        uv_texture(stage, "/World/Looks/SSS", "Scale", write_image(tmp_path / "scale.exr", scale), output="r",
+                   out_type=Sdf.ValueTypeNames.Float))
+    mesh = scenes.add_plane(stage, "/World/Plane", PLANE, 4, material=mat)
+    add_st(mesh)
+    scenes.add_distant_light(stage, "/World/Sun", direction=(0.0, 0.0, -1.0), intensity=1.0)
+    scenes.add_camera(stage, "/World/Camera")
+    stage.GetRootLayer().Save()
+    img = render_beauty(str(tmp_path / "noise.usda"), tmp_path / "render")
+    m = np.stack([img[f"sss_local.{c}"] + img[f"sss_global.{c}"] for c in "RGB"], axis=-1)
+    e = np.stack([img[f"sss_irradiance.{c}"] for c in "RGB"], axis=-1)
+    assert np.all(np.isfinite(m)) and np.all(m >= 0.0)
+    assert np.all(m <= 1.02 * MAX_ALBEDO * e)
+    assert float(np.std(m[..., 0] / e[..., 0])) > 0.02  # the texture shows
+
+
+def _values_at_centre(stage_path) -> dict[str, np.ndarray]:
+    stage = open_stage(stage_path)
+    scene = load_scene(stage, 1)
+    mesh = scene.sss_meshes[0]
+    idx = [m.prim_path for m in scene.meshes].index(mesh.prim_path)
+    tri = np.arange(len(mesh.triangles))
+    third = np.full(len(tri), 1.0 / 3.0)
+    return material_values(scene.meshes, np.full(len(tri), idx), tri, third, third, np.full(len(tri), 0.01))
+
+
+def test_srgb_and_linear_colour_spaces(tmp_path):
+    """An 8-bit PNG of 128/255: sRGB decodes to srgb_to_linear(128/255), raw reads 128/255;
+    UsdUVTexture's ``auto`` takes an 8-bit file as sRGB."""
+    png = write_image(tmp_path / "grey.png", np.full((16, 16, 3), 128.0 / 255.0, np.float32), oiio.UINT8)
+    want = {"sRGB": float(srgb_to_linear(128.0 / 255.0)), "raw": 128.0 / 255.0,
+            "auto": float(srgb_to_linear(128.0 / 255.0))}
+    for cs, value in want.items():
+        vals = _values_at_centre(textured_plane_stage(tmp_path / f"{cs}.usda", png, colorspace=cs, light=False))
+        np.testing.assert_allclose(vals["albedo"], value, rtol=5e-3)  # 8-bit MIP levels round
+    assert want["sRGB"] == pytest.approx(0.2158605, rel=1e-5)
+
+
+def write_mtlx_textured(path, file: str, *, colorspace: str | None, tiled: bool = False) -> str:
+    """A standard_surface whose subsurface_color is an ND_image_color3 (or tiledimage) node in a node graph."""
+    import MaterialX as mx
+
+    doc = mx.createDocument()
+    graph = doc.addNodeGraph("NG_tex")
+    img = graph.addNode("tiledimage" if tiled else "image", "colour_map", "color3")
+    f = img.addInput("file", "filename")
+    f.setValueString(file)
+    if colorspace:
+        f.setColorSpace(colorspace)
+    if tiled:
+        img.setInputValue("uvtiling", mx.Vector2(2.0, 1.0))
+    graph.addOutput("out", "color3").setConnectedNode(img)
+    shader = doc.addNode("standard_surface", "SR_tex", "surfaceshader")
+    shader.setInputValue("subsurface", 1.0)
+    sc = shader.addInput("subsurface_color", "color3")
+    sc.setNodeGraphString("NG_tex")
+    sc.setOutputString("out")
+    shader.setInputValue("subsurface_radius", mx.Color3(1.0, 1.0, 1.0))
+    shader.setInputValue("subsurface_scale", MFP)
+    doc.addMaterialNode("M_tex", shader)
+    mx.writeToXmlFile(doc, str(path))
+    return str(path)
+
+
+def mtlx_plane_stage(tmp_path, file: str, **kw) -> str:
+    (tmp_path / "looks").mkdir(exist_ok=True)
+    mtlx = write_mtlx_textured(tmp_path / "looks" / "tex.mtlx", file, **kw)
+    stage = scenes.make_stage(tmp_path / "mtlx.usda")
+    looks = stage.DefinePrim("/World/Looks")
+    looks.GetReferences().AddReference(mtlx)
+    mesh = scenes.add_plane(stage, "/World/Plane", PLANE, 4)
+    add_st(mesh)
+    mat = UsdShade.Material(stage.GetPrimAtPath("/World/Looks/Materials/M_tex"))
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).GetDirectBindingRel().SetTargets([Sdf.Path("/World/Looks/Materials/M_tex")])
+    assert mat or True  # composed only when pointsss opens the stage (the .mtlx stand-in)
+    scenes.add_camera(stage, "/World/Camera")
+    stage.GetRootLayer().Save()
+    return str(tmp_path / "mtlx.usda")
+
+
+def test_materialx_image_node_path_reads_its_texture(tmp_path):
+    """ND_image_color3 in a node graph, file relative to the document, colour space per file input."""
+    (tmp_path / "looks" / "textures").mkdir(parents=True)
+    write_image(tmp_path / "looks" / "textures" / "grey.png", np.full((8, 8, 3), 128.0 / 255.0, np.float32),
+                oiio.UINT8)
+    lin = _values_at_centre(mtlx_plane_stage(tmp_path, "textures/grey.png", colorspace="lin_rec709"))
+    np.testing.assert_allclose(lin["albedo"], 128.0 / 255.0, rtol=2e-3)
+    srgb = _values_at_centre(mtlx_plane_stage(tmp_path, "textures/grey.png", colorspace="srgb_texture"))
+    np.testing.assert_allclose(srgb["albedo"], srgb_to_linear(128.0 / 255.0), rtol=2e-3)
+
+
+def test_materialx_tiledimage_repeats_over_uvtiling(tmp_path):
+    """uvtiling (2, 1) of a half image: the colour flips twice across s."""
+    (tmp_path / "looks" / "textures").mkdir(parents=True)
+    half_image(tmp_path / "looks" / "textures" / "half.exr")
+    stage = open_stage(mtlx_plane_stage(tmp_path, "textures/half.exr", colorspace=None, tiled=True))
+    scene = load_scene(stage, 1)
+    mesh = scene.sss_meshes[0]
+    idx = [m.prim_path for m in scene.meshes].index(mesh.prim_path)
+    # points at s = 0.1, 0.35, 0.6, 0.85 (x over the plane), t = 0.5
+    xs = (np.array([0.1, 0.35, 0.6, 0.85]) - 0.5) * PLANE[0]
+    pts = np.c_[xs, np.zeros(4), np.zeros(4)]
+    from pointsss.scene.textures import barycentrics
+
+    hit = _triangles_under(mesh, pts)
+    u, v = barycentrics(mesh, hit, pts)
+    vals = material_values(scene.meshes, np.full(4, idx), hit, u, v, np.full(4, 0.01))
+    np.testing.assert_allclose(vals["albedo"], [COLOUR_A, COLOUR_B, COLOUR_A, COLOUR_B], rtol=1e-3)
+
+
+def _triangles_under(mesh, pts: np.ndarray) -> np.ndarray:
+    """The triangle of a flat z = 0 mesh under each point (brute force)."""
+    p = np.asarray(mesh.points)[np.asarray(mesh.triangles)][..., :2]
+    out = np.full(len(pts), -1)
+    for i, q in enumerate(pts[:, :2]):
+        a, b, c = p[:, 0], p[:, 1], p[:, 2]
+
+        def side(x, y):
+            return (y[:, 0] - x[:, 0]) * (q[1] - x[:, 1]) - (y[:, 1] - x[:, 1]) * (q[0] - x[:, 0])
+
+        s1, s2, s3 = side(a, b), side(b, c), side(c, a)
+        inside = ((s1 >= 0) & (s2 >= 0) & (s3 >= 0)) | ((s1 <= 0) & (s2 <= 0) & (s3 <= 0))
+        out[i] = int(np.flatnonzero(inside)[0])
+    return out
+
+
+def test_missing_texture_names_material_input_and_file(tmp_path):
+    stage = textured_plane_stage(tmp_path / "missing.usda", str(tmp_path / "nowhere" / "albedo.exr"))
+    with pytest.raises(NotFoundError) as err:
+        pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.2)
+    text = str(err.value)
+    assert "/World/Looks/SSS" in text and "subsurface_color" in text and "albedo.exr" in text
+    from pointsss.cli.main import main
+
+    assert main(["bake", stage, "--frame", "1", "--out", str(tmp_path / "cloud2"), "--spacing", "0.2"]) == 4
+    assert not (tmp_path / "cloud2" / "manifest.json").exists()
+
+
+def test_textured_scale_sets_the_bake_density_from_its_minimum(tmp_path):
+    """A subsurface_scale texture from 0.05 to 0.4: the spacing follows the smallest mfp (0.05)."""
+    scale = np.full((8, 8, 1), 0.4, np.float32)
+    scale[:4, :4] = 0.05
+    stage = textured_plane_stage(tmp_path / "scale.usda", write_image(tmp_path / "scale.exr", scale),
+                                 input_name="subsurface_scale")
+    res = pointsss.bake(stage, 1, tmp_path / "cloud", samples_per_mfp=2.0)
+    (group,) = res.manifest["groups"]
+    assert group["density"]["mfp_min"] == pytest.approx(0.05, rel=1e-6)
+    assert group["material"]["textures"]["subsurface_scale"]["node_id"] == "UsdUVTexture"

@@ -105,6 +105,19 @@ def _bad_geometry(scene: Any, strict: bool) -> list[str]:
     return out
 
 
+def _cull_margin(profile: Any, materials: list[Any]) -> float:
+    """The profile's radius, or for textured materials the largest radius their textures can give."""
+    margin = float(profile.max_radius)
+    if any(getattr(m, "textures", None) for m in materials):
+        from ..profile_table import table_of_profile
+
+        table = table_of_profile(profile)
+        longest = max(m.longest_mfp for m in materials)
+        albedos = np.repeat(table.albedo_nodes[:, None], 3, axis=1)
+        margin = max(margin, float(table.max_radius(albedos, longest).max()))
+    return margin
+
+
 def _no_sss_left(scene: Any, stage_text: str, frame: float) -> None:
     """With no SSS mesh left, say so when meshes with a subsurface material were there but dropped whole."""
     lost = [s for s in scene.skipped if s.get("sss")]
@@ -358,7 +371,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
             for g in groups.values():
                 sel = sample_group == g["id"]
                 if sel.any():
-                    margin = float(g["profile_obj"].max_radius)
+                    margin = _cull_margin(g["profile_obj"], [m.material for m in sss if m.group == g["name"]])
                     keep[sel] = cam.in_frustum(positions[sel], margin=margin)
         settings["camera"] = cam.path
         culled = np.bincount(mesh_index[~keep], minlength=len(sss))
@@ -455,7 +468,10 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
                              "wall_s_total": time.perf_counter() - t0})
         written["stats"] = rec.write(tmp / STATS_NAME)
 
-    manifest = write_cloud(out, cloud, man, codec=codec, extra=keep if keep_scene else None, finalize=finalize)
+    # the store's scene keeps no texture coordinates: the tiles of a textured shot read the stage
+    textured = any(getattr(m.material, "textures", None) for m in sss)
+    manifest = write_cloud(out, cloud, man, codec=codec, extra=keep if keep_scene and not textured else None,
+                           finalize=finalize)
     report("store_write", 1.0, f"{manifest['store']['bytes_on_disk']} bytes")
     stats = written["stats"]
     return BakeResult(path=out, manifest=manifest, stats=stats, warnings=warnings)

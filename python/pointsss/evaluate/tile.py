@@ -411,6 +411,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             s_g = _group_spacing(groups_meta.get(int(g), {}), spacing)
             reaches[int(g)] = KNN_REACH_FACTOR * s_g * math.sqrt(max(knn_k, 1) / math.pi) if s_g > 0 else 0.0
         reach = max(reaches.values(), default=0.0)
+        # textured materials: each shading point's own albedo, mean free path and weight
+        params = _textured_params(meshes, profiles, sgroup, mi, pr, uu, vv, pos, cam, margins, rec)
 
         result = None
         extra = 0.0
@@ -425,7 +427,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                 cloud = store.load(ids)
             loaded_chunks = len(ids)
             cloud_nbytes = max(cloud_nbytes, int(getattr(cloud, "nbytes", 0)))
-            result = _integrate(cloud, profiles, ikw, pos, nrm, E, sgroup, threads, rec, report, time_knn)
+            result = _integrate(cloud, profiles, ikw, pos, nrm, E, sgroup, threads, rec, report, time_knn, params)
             # k-NN correctness: the k-th neighbour must lie inside the loaded reach.
             if not ikw["disk"] or loaded_chunks == store.n_chunks:
                 break
@@ -449,7 +451,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         # the material's subsurface weight (standard_surface subsurface, OpenPBR subsurface_weight,
         # PxrSurface subsurfaceGain) scales the lobe; the exitance AOVs stay unweighted
         weight_of_mesh = np.array([float(getattr(m.material, "weight", 1.0)) if m.is_sss else 0.0 for m in meshes])
-        L = L * weight_of_mesh[mi][:, None]
+        weight = weight_of_mesh[mi]
+        if params is not None:  # a textured weight, per point
+            weight[params["index"]] = params["weight"]
+        L = L * weight[:, None]
         _check_radiance(L, result, pos, rig)
         # per sample: RGB, E, alpha, local, global, nodes
         channels[sidx, 0:3] = L
@@ -589,10 +594,42 @@ def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in settings.items() if k not in ("tile", "scene_from", "scene_from_reason", "threads")}
 
 
+def _textured_params(meshes: list, profiles: dict[int, Any], sgroup: np.ndarray, mi: np.ndarray, pr: np.ndarray,
+                     uu: np.ndarray, vv: np.ndarray, pos: np.ndarray, cam: Any, margins: dict[int, float],
+                     rec: StatsRecorder) -> dict[str, np.ndarray] | None:
+    """Per shading point of the groups with a textured material: albedo, mfp (scene units) and
+    weight, textures filtered over each point's pixel footprint; None when no group is textured.
+    Widens those groups' chunk margins to the longest mean free path the textures can give."""
+    from ..bake.density import pixel_footprint
+    from ..profile_table import table_of_profile
+    from ..scene.textures import material_values, textured
+
+    groups = [g for g in profiles if any(textured(meshes[int(i)].material) for i in np.unique(mi[sgroup == g]))]
+    if not groups:
+        return None
+    with rec.phase("textures"):
+        index = np.flatnonzero(np.isin(sgroup, groups))
+        distance = np.linalg.norm(pos[index] - np.asarray(cam.position, np.float64), axis=1)
+        per_unit = pixel_footprint(cam, 1.0)  # perspective: linear in the distance
+        width = np.full(len(index), pixel_footprint(cam, 0.0)) if cam.projection == "orthographic" \
+            else distance * per_unit
+        vals = material_values(meshes, mi[index], pr[index], uu[index], vv[index], width)
+    rec.count("textured_shading_points", len(index))
+    if vals["clamped"]:
+        rec.count("textured_albedo_clamped", int(vals["clamped"]))
+    for g in groups:
+        sel = sgroup[index] == g
+        reach = table_of_profile(profiles[g]).max_radius(vals["albedo"][sel], vals["mfp"][sel])
+        margins[g] = max(margins[g], float(reach.max(initial=0.0)))
+    return {"index": index, "group": sgroup[index], **vals}
+
+
 def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray, nrm: np.ndarray,
                E: np.ndarray, sgroup: np.ndarray, threads: int, rec: StatsRecorder,
-               report: Progress, time_knn: bool = False) -> dict[str, np.ndarray]:
-    """exitance_terms per group with that group's profile; one dict for all points."""
+               report: Progress, time_knn: bool = False,
+               params: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """exitance_terms per group with that group's profile (per point, for textured groups, each
+    point's own albedo and mfp from ``params``); one dict for all points."""
     from ..integrator import Integrator
 
     n = len(pos)
@@ -601,15 +638,21 @@ def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: n
            "gradient": np.zeros((n, 3)),
            "missing": 0}
     done = 0
+    albedo = mfp = None
+    if params is not None:  # the textured groups' points, by shading point
+        albedo, mfp = np.zeros((n, 3)), np.zeros((n, 3))
+        albedo[params["index"]], mfp[params["index"]] = params["albedo"], params["mfp"]
     for g, prof in profiles.items():
         integ = Integrator(cloud, prof, threads=threads, **ikw)
         sel = np.flatnonzero(sgroup == g)
+        per_point = params is not None and bool(np.any(params["group"] == g))
         for b in range(0, len(sel), BATCH):
             part = sel[b:b + BATCH]
             gpart = np.full(len(part), g, np.int32)
             wall0, cpu0 = time.perf_counter(), time.process_time()
+            own = {"albedo": albedo[part], "mfp": mfp[part]} if per_point else {}
             terms = integ.exitance_terms(pos[part], nrm[part].astype(np.float32), E[part].astype(np.float32), gpart,
-                                         timing=True)
+                                         timing=True, **own)
             wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
             # the core's own per-query timing says what share of the call was the k-NN search
             query_s = float(np.sum(terms["query_s"]))

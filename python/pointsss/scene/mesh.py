@@ -21,6 +21,7 @@ class MeshInstance:
     material: an SSS material description (pointsss.scene.materials.SSSMaterial)
         or None for geometry that only occludes.
     group: scatter group; SSS meshes with the same group scatter into each other.
+    st: (T,3,2) float32 texture coordinates (primvars:st) per triangle corner, or None.
     """
 
     prim_path: str
@@ -31,6 +32,7 @@ class MeshInstance:
     group: str = ""
     purpose: str = "default"
     info: dict[str, Any] = field(default_factory=dict)
+    st: np.ndarray | None = None
 
     @property
     def is_sss(self) -> bool:

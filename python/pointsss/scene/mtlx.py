@@ -150,6 +150,16 @@ def _usd_value(inp, mx_type: str, folder: str):
     return v
 
 
+def _set_colorspace(inp, usd_input) -> None:
+    """A file input's colour space (its own or inherited from the document) as the attribute's
+    ``colorSpace`` metadata, as usdMtlx writes it."""
+    if inp.getType() != "filename":
+        return
+    cs = inp.getActiveColorSpace()
+    if cs:
+        usd_input.GetAttr().SetColorSpace(cs)
+
+
 def _name(text: str) -> str:
     from pxr import Tf
 
@@ -197,6 +207,7 @@ class _Builder:
             value = _usd_value(inp, mx_type, self.folder)
             if value is not None:
                 usd_in.Set(value)
+            _set_colorspace(inp, usd_in)
             connect(inp, usd_in)
         if node.getType() == "multioutput":
             nd = node.getNodeDef()
@@ -217,6 +228,7 @@ class _Builder:
             value = _usd_value(inp, inp.getType(), self.folder)
             if value is not None:
                 gi.Set(value)
+            _set_colorspace(inp, gi)
 
         def connect(inp, usd_in):
             if inp.hasInterfaceName():

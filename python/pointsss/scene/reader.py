@@ -113,6 +113,7 @@ class _LocalMesh:
     normals: np.ndarray | None  # (T,3,3) authored per-corner normals (local) or None: compute smooth
     info: dict[str, Any]
     tri_face: np.ndarray | None = None  # (T,) authored (cage) face of each triangle, for GeomSubsets
+    st: np.ndarray | None = None  # (T,3,2) float32 texture coordinates per corner (primvars:st), or None
     _similar: tuple | None = None  # (triangles, unit corner normals, dropped, kept) in local space, computed once
 
     def similar_parts(self):
@@ -190,6 +191,41 @@ def _corner_normals(vals, interp, corners, face, tris, n_faces, n_corners):
             return None, f"faceVarying normals: {len(vals)} values for {n_corners} face-vertices"
         return vals[corners], None
     return None, f"normals interpolation {interp!r} not understood"
+
+
+#: the primvar texture lookups read (UsdPrimvarReader_float2's and MaterialX's texcoord default)
+ST_PRIMVAR = "st"
+
+
+def _corner_st(mesh, tc, corners, face, tris, n_faces, n_corners):
+    """primvars:st per triangle corner (T,3,2) float32, or (None, why) when absent or unusable."""
+    from pxr import UsdGeom
+
+    pv = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar(ST_PRIMVAR)
+    if not pv or not pv.HasAuthoredValue():
+        return None, "none authored"
+    vals = pv.ComputeFlattened(tc)
+    if vals is None or len(vals) == 0:
+        return None, "empty"
+    arr = np.asarray(vals, dtype=np.float64).reshape(len(vals), -1)
+    if arr.shape[1] != 2:
+        return None, f"{arr.shape[1]} components, not 2"
+    interp = str(pv.GetInterpolation())
+    if interp == "constant":
+        return np.broadcast_to(arr[0], corners.shape + (2,)).astype(np.float32), None
+    if interp == "uniform":
+        if len(arr) != n_faces:
+            return None, f"uniform: {len(arr)} values for {n_faces} faces"
+        return np.repeat(arr[face][:, None, :], 3, axis=1).astype(np.float32), None
+    if interp in ("vertex", "varying"):
+        if len(arr) <= int(tris.max(initial=-1)):
+            return None, f"{interp}: {len(arr)} values for {int(tris.max(initial=-1)) + 1} points"
+        return arr[tris].astype(np.float32), None
+    if interp == "faceVarying":
+        if len(arr) != n_corners:
+            return None, f"faceVarying: {len(arr)} values for {n_corners} face-vertices"
+        return arr[corners].astype(np.float32), None
+    return None, f"interpolation {interp!r} not understood"
 
 
 def _layer_name(layer) -> str:
@@ -285,6 +321,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False
     if check.unused_indices:
         info["unused_face_vertex_indices"] = int(check.unused_indices)
     authored = None
+    st = None
     if len(counts) == 0:
         tris = np.zeros((0, 3), np.int64)
         tri_face = np.zeros(0, np.int64)
@@ -321,6 +358,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False
         tris = refined.indices[corners]
         tri_face = face_ids[refined.face_parent[_face]]
         info["subdiv_level"] = level
+        info["st"] = "not read on a subdivision surface"
         if _authored_normals(mesh, tc)[0] is not None:
             info["normals"] = "authored normals ignored on a subdivision surface; computed from the refined surface"
         else:
@@ -329,6 +367,8 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False
         corners, face = geo.triangulate(counts, indices, holes, points)
         tris = indices[corners]
         tri_face = face_ids[face]
+        st, why_st = _corner_st(mesh, tc, corner_ids[corners], face_ids[face], tris, n_faces, n_corners)
+        info["st"] = "authored" if st is not None else why_st
         vals, interp = _authored_normals(mesh, tc)
         if vals is not None:
             authored, why = _corner_normals(vals, interp, corner_ids[corners], face_ids[face], tris,
@@ -340,8 +380,18 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False
         tris = tris[:, [0, 2, 1]]
         if authored is not None:
             authored = authored[:, [0, 2, 1]]
+        if st is not None:
+            st = st[:, [0, 2, 1]]
     info["small_faces"] = small
-    return _LocalMesh(points, tris, authored, info, tri_face=tri_face)
+    return _LocalMesh(points, tris, authored, info, tri_face=tri_face, st=st)
+
+
+def _final_st(local: _LocalMesh, m: np.ndarray, kept: np.ndarray) -> np.ndarray | None:
+    """The corner st of the triangles _finish kept, wound as it winds them."""
+    if local.st is None:
+        return None
+    st = local.st[:, [0, 2, 1]] if np.linalg.det(m[:3, :3]) < 0.0 else local.st
+    return np.ascontiguousarray(st[kept])
 
 
 def _is_similarity(a: np.ndarray) -> bool:
@@ -463,6 +513,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
 
     def add(path, prim, local, m, group, purpose, extra=None):
         points, tris, normals, dropped, kept = _finish(local, m)
+        st = _final_st(local, m, kept) if len(tris) else None
         parts = mats.face_parts(prim, int(local.info.get("cage_faces", 0)))
         material, mat_path = mats.for_prim(prim)
         if parts is not None and any(p.material is not None for p in parts):
@@ -504,16 +555,16 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
                                                     f"{cap['max_faces']} faces: refined to level {cap['used']}",
                             "subdiv_level_capped": cap})
         if parts is not None:
-            _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, info)
+            _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, info, st)
             return
         if material is None:
             why = "no material bound" if mat_path is None else f"material {mat_path} has no subsurface"
             skipped.append({"prim": path, "reason": f"{why}: occluder only", "occluder": True})
         meshes.append(MeshInstance(prim_path=path, points=points, triangles=tris.astype(np.int32, copy=False),
                                    normals=normals, material=material, group=group or path,
-                                   purpose=purpose, info=info))
+                                   purpose=purpose, info=info, st=st))
 
-    def _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, mesh_info):
+    def _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, mesh_info, st=None):
         """A mesh with GeomSubset material bindings: one MeshInstance per bound
         material, holding the triangles of the faces bound to it."""
         tri_face = local.tri_face[kept]
@@ -535,7 +586,8 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             meshes.append(MeshInstance(prim_path=name, points=points[used],
                                        triangles=inverse.reshape(-1, 3).astype(np.int32),
                                        normals=None if normals is None else normals[sel], material=part.material,
-                                       group=part_group, purpose=purpose, info=info))
+                                       group=part_group, purpose=purpose, info=info,
+                                       st=None if st is None else st[sel]))
 
     def scale_of(m) -> float:
         return float(abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)) or 1.0

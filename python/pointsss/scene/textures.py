@@ -325,3 +325,72 @@ def value_range(tex: TextureInput, material_path: str) -> tuple[np.ndarray, np.n
     bi = np.asarray(tex.bias[tex.first_channel:tex.first_channel + k] + [0.0] * 4, np.float64)[:k]
     a, b = lo * sc + bi, hi * sc + bi
     return np.minimum(a, b), np.maximum(a, b)
+
+
+# ---------------------------------------------------------------------------
+# points on meshes
+
+
+def barycentrics(mesh: Any, tri: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v) of points on their triangles, p = (1 - u - v) p0 + u p1 + v p2 (Embree's convention)."""
+    t = np.asarray(mesh.triangles)[tri]
+    p = np.asarray(mesh.points, np.float64)
+    p0 = p[t[:, 0]]
+    e1, e2, d = p[t[:, 1]] - p0, p[t[:, 2]] - p0, np.asarray(points, np.float64) - p0
+    a11, a12, a22 = (np.einsum("ij,ij->i", e1, e1), np.einsum("ij,ij->i", e1, e2), np.einsum("ij,ij->i", e2, e2))
+    b1, b2 = np.einsum("ij,ij->i", d, e1), np.einsum("ij,ij->i", d, e2)
+    det = a11 * a22 - a12 * a12
+    det = np.where(det > 0.0, det, 1.0)
+    return (a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det
+
+
+def st_and_scale(mesh: Any, tri: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """st (N,2) at barycentrics (u, v) of triangles ``tri``, and per point the st length per scene
+    unit of the triangle's mapping (N,): sqrt(st area / surface area), for the lookup footprint."""
+    c = np.asarray(mesh.st, np.float64)[tri]
+    w0 = (1.0 - u - v)[:, None]
+    st = w0 * c[:, 0] + u[:, None] * c[:, 1] + v[:, None] * c[:, 2]
+    t = np.asarray(mesh.triangles)[tri]
+    p = np.asarray(mesh.points, np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]]), axis=1)
+    d1, d2 = c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]
+    st_area = 0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+    return st, np.sqrt(st_area / np.maximum(area, np.finfo(np.float64).tiny))
+
+
+def material_values(meshes: Any, mesh_index: np.ndarray, tri: np.ndarray, u: np.ndarray, v: np.ndarray,
+                    width: np.ndarray) -> dict[str, np.ndarray]:
+    """Per point (on SSS meshes) the material's albedo (N,3), mean free path (N,3), scene units,
+    and weight (N,): textures looked up with a footprint ``width`` (N,) scene units wide, constant
+    materials their own values. ``clamped``: points whose textured albedo was clamped."""
+    n = len(mesh_index)
+    out = {"albedo": np.zeros((n, 3)), "mfp": np.zeros((n, 3)), "weight": np.zeros(n), "clamped": 0}
+    for mi in np.unique(mesh_index):
+        sel = np.flatnonzero(mesh_index == mi)
+        mesh = meshes[int(mi)]
+        mat = mesh.material
+        if not mat.textures:
+            out["albedo"][sel] = mat.albedo if mat.albedo is not None else mat.make_profile().total_reflectance()
+            out["mfp"][sel] = mat.mean_free_path
+            out["weight"][sel] = mat.weight
+            continue
+        if mesh.st is None:
+            why = mesh.info.get("st", "none authored")
+            raise StageError(f"mesh {mesh.prim_path}: material {mat.material_path} reads "
+                             f"{', '.join(sorted(mat.textures))} from textures, but the mesh has no usable "
+                             f"primvars:{DEFAULT_PRIMVAR} ({why}): author st, or bind a constant material")
+        for name, tex in mat.textures.items():
+            if tex.primvar != DEFAULT_PRIMVAR:
+                raise StageError(f"material {mat.material_path}: input {name} reads texture coordinates from "
+                                 f"primvar {tex.primvar!r}; pointsss reads {DEFAULT_PRIMVAR!r} only")
+        st, scale = st_and_scale(mesh, tri[sel], u[sel], v[sel])
+        dst = np.repeat((np.asarray(width, np.float64)[sel] * scale)[:, None], 2, axis=1)
+        vals = mat.point_values(st, dst)
+        out["albedo"][sel], out["mfp"][sel], out["weight"][sel] = vals["albedo"], vals["mfp"], vals["weight"]
+        out["clamped"] += int(vals["clamped"])
+    return out
+
+
+def textured(material: Any) -> bool:
+    """Whether a material (or None) reads any input from a texture."""
+    return bool(material is not None and getattr(material, "textures", None))
