@@ -203,7 +203,7 @@ def test_per_point_parameters_are_checked() -> None:
 # textures on stages
 
 import OpenImageIO as oiio  # noqa: E402
-from pxr import Gf, Sdf, UsdGeom, UsdShade, Vt  # noqa: E402
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt  # noqa: E402
 
 import pointsss  # noqa: E402
 import scenes  # noqa: E402
@@ -486,3 +486,26 @@ def test_textured_scale_sets_the_bake_density_from_its_minimum(tmp_path):
     (group,) = res.manifest["groups"]
     assert group["density"]["mfp_min"] == pytest.approx(0.05, rel=1e-6)
     assert group["material"]["textures"]["subsurface_scale"]["node_id"] == "UsdUVTexture"
+
+
+def test_uniform_texture_renders_as_the_constant_material_across_a_shadow_edge(tmp_path):
+    """A texture holding the constant colour everywhere: the per-point path (table, lookups, edge
+    correction scaled by the point's own local term) gives the constant material's picture within
+    0.5 % at every pixel, across the shadow of a box."""
+    uniform = write_image(tmp_path / "uniform.exr", np.broadcast_to(np.float32(COLOUR_A), (16, 16, 3)).copy())
+    frames = {}
+    for name, file in (("textured", uniform), ("constant", None)):
+        path = tmp_path / f"{name}.usda"
+        textured_plane_stage(path, file, light=False)
+        stage = Usd.Stage.Open(str(path))
+        scenes.add_box(stage, "/World/Box", size=(2.0, 8.0, 0.5), center=(0.0, 0.0, 1.0))
+        scenes.add_distant_light(stage, "/World/Sun", direction=(0.3, 0.0, -1.0), intensity=1.0)
+        stage.GetRootLayer().Save()
+        (frame,) = pointsss.render(str(path), 1, tmp_path / f"render_{name}", tiles=(1, 1), spacing=0.05,
+                                   resolution=RES, time_metadata=False, jobs=1)
+        frames[name] = rgb(read_exr(frame).channels)
+    tex, const = frames["textured"], frames["constant"]
+    lit = const > 1e-3 * const.max()
+    assert lit.mean() > 0.5 and (~lit).any()  # a shadow in the frame
+    np.testing.assert_allclose(tex[lit], const[lit], rtol=5e-3)
+    assert np.max(np.abs(tex - const)) <= 5e-3 * const.max()

@@ -105,6 +105,22 @@ public:
             ddf[c] = t[6 + c] + w * (t[15 + c] - t[6 + c]);
         }
     }
+    // rd_fast and rd_fast_derivatives of channel c alone (pointsss/profile_table.h reads one
+    // channel of each node profile)
+    double rd_fast_channel(double s, int c) const {
+        if (!(s < rd_s_max_)) return 0.0;
+        const float *t;
+        const double f = rd_locate(s, t, 3);
+        return t[c] + f * (t[3 + c] - t[c]);
+    }
+    void rd_fast_derivatives_channel(double s, int c, double &f, double &df, double &ddf) const {
+        if (!(s < rd_s_max_)) { f = df = ddf = 0.0; return; }
+        const float *t;
+        const double w = rd_locate(s, t, 9);
+        f = t[c] + w * (t[9 + c] - t[c]);
+        df = t[3 + c] + w * (t[12 + c] - t[3 + c]);
+        ddf = t[6 + c] + w * (t[15 + c] - t[6 + c]);
+    }
     double rd_s_max() const { return rd_s_max_; }
     static constexpr int kRdMantissaBits = 6;  // 64 nodes per octave of s
     static constexpr double kRdTableLo = 1e-4;

@@ -120,11 +120,9 @@ void PointProfile::rd_fast(double s, double out[3]) const {
         if (local_[c] || !(s < s_max_[c])) continue;
         const double su = s * inv_l2_[c];
         const int j0 = j_[c], j1 = j0 + 1;
-        double a[3], b[3] = {0, 0, 0};
-        table_.node_profile(j0).rd_fast(su, a);
-        if (k1_[c] > 0.0) table_.node_profile(j1).rd_fast(su, b);
-        out[c] = (k0_[c] * a[ProfileTable::node_channel(j0)] + k1_[c] * b[ProfileTable::node_channel(j1)]) *
-                 inv_l2_[c];
+        double v = k0_[c] * table_.node_profile(j0).rd_fast_channel(su, ProfileTable::node_channel(j0));
+        if (k1_[c] > 0.0) v += k1_[c] * table_.node_profile(j1).rd_fast_channel(su, ProfileTable::node_channel(j1));
+        out[c] = v * inv_l2_[c];
     }
 }
 
@@ -135,14 +133,14 @@ void PointProfile::rd_fast_derivatives(double s, double f[3], double df[3], doub
         // F_l(s) = F_1(s / l^2) / l^2: each derivative brings another 1 / l^2
         const double k = inv_l2_[c], su = s * k;
         const int j0 = j_[c], j1 = j0 + 1;
-        const int c0 = ProfileTable::node_channel(j0), c1 = ProfileTable::node_channel(j1);
-        double fa[3], da[3], dda[3], fb[3] = {0, 0, 0}, db[3] = {0, 0, 0}, ddb[3] = {0, 0, 0};
-        table_.node_profile(j0).rd_fast_derivatives(su, fa, da, dda);
-        if (k1_[c] > 0.0) table_.node_profile(j1).rd_fast_derivatives(su, fb, db, ddb);
+        double fa, da, dda, fb = 0.0, db = 0.0, ddb = 0.0;
+        table_.node_profile(j0).rd_fast_derivatives_channel(su, ProfileTable::node_channel(j0), fa, da, dda);
+        if (k1_[c] > 0.0)
+            table_.node_profile(j1).rd_fast_derivatives_channel(su, ProfileTable::node_channel(j1), fb, db, ddb);
         const double w0 = k0_[c], w1 = k1_[c];
-        f[c] = (w0 * fa[c0] + w1 * fb[c1]) * k;
-        df[c] = (w0 * da[c0] + w1 * db[c1]) * k * k;
-        ddf[c] = (w0 * dda[c0] + w1 * ddb[c1]) * k * k * k;
+        f[c] = (w0 * fa + w1 * fb) * k;
+        df[c] = (w0 * da + w1 * db) * k * k;
+        ddf[c] = (w0 * dda + w1 * ddb) * k * k * k;
     }
 }
 

@@ -443,7 +443,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             with rec.phase("edge_correction"):
                 corrected = _correct_edges(result, profiles, ikw, pos, nrm, E, eta, sgroup, edge_threshold,
                                            edge_samples, edge_light_samples, rig, ray_scene, meshes, mesh_group,
-                                           edge_method)
+                                           edge_method, params)
             rec.count("edge_corrected_points", corrected)
             rec.count("edge_rays", ray_scene.rays_traced - rays0)
         total_missing = int(result["missing"])
@@ -522,7 +522,7 @@ def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int, mesh
 def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray,
                    nrm: np.ndarray, E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, threshold: float, samples: int,
                    light_samples: int, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
-                   method: str = DEFAULT_EDGE_METHOD) -> int:
+                   method: str = DEFAULT_EDGE_METHOD, params: dict[str, np.ndarray] | None = None) -> int:
     """Add the shadow-edge correction of the local term (evaluate/edge.py) in place; returns points corrected.
 
     ``method`` "line" (edge.line_edge_correction: ``samples`` light-model
@@ -532,8 +532,11 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
     is lit with ``light_samples`` directions per light; E(x) on the other
     side of E(y) − E(x) is the shading point's own (the local term's).
     Everything a point gets depends on that point alone, so any tiling gives
-    the same pixels.
+    the same pixels. A textured point's correction (computed with its group's
+    constant profile) is scaled per channel by its own local term over the
+    constant profile's, T_point(alpha) / T(alpha).
     """
+    own = _own_local_terms(profiles, params, result["alpha"], len(pos), ikw.get("weight", "smoothstep"))
     count = 0
     weight = ikw.get("weight", "smoothstep")
     flagged = np.zeros(len(pos), bool)
@@ -566,12 +569,36 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
                     corr = local_edge_correction(prof, result["alpha"][part], pos[part], nrm[part], E[part],
                                                  irradiance_at, samples=samples, weight=weight,
                                                  surface_at=surface_at, seed_quantum=rig.seed_quantum)
+                if own is not None:
+                    corr = corr * own[part]
                 # the corrected local term is an energy: never below zero
                 local = np.maximum(result["local"][part] + corr, 0.0)
                 result["exitance"][part] += local - result["local"][part]
                 result["local"][part] = local
                 count += len(part)
     return count
+
+
+def _own_local_terms(profiles: dict[int, Any], params: dict[str, np.ndarray] | None, alpha: np.ndarray, n: int,
+                     weight: str) -> np.ndarray | None:
+    """(n,3) per shading point T_point(alpha) / T(alpha) of its group's profile (1 where the point
+    is not textured or T is 0), or None without textured points."""
+    if params is None:
+        return None
+    from ..profile_table import table_of_profile
+
+    out = np.ones((n, 3))
+    idx = params["index"]
+    for g, prof in profiles.items():
+        sel = params["group"] == g
+        if not sel.any():
+            continue
+        pts = idx[sel]
+        own = table_of_profile(prof).local_term(alpha[pts], params["albedo"][sel], params["mfp"][sel], weight)
+        base = prof.local_term(alpha[pts], weight=weight)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out[pts] = np.where(base > 0.0, own / base, 1.0)
+    return out
 
 
 def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarray, rig: Any) -> None:
