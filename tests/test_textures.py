@@ -509,3 +509,46 @@ def test_uniform_texture_renders_as_the_constant_material_across_a_shadow_edge(t
     assert lit.mean() > 0.5 and (~lit).any()  # a shadow in the frame
     np.testing.assert_allclose(tex[lit], const[lit], rtol=5e-3)
     assert np.max(np.abs(tex - const)) <= 5e-3 * const.max()
+
+
+def test_unreadable_texture_and_folder_are_stage_errors(tmp_path):
+    from pointsss.cli.main import main
+
+    bad = tmp_path / "broken.exr"
+    bad.write_bytes(b"\x76\x2f\x31\x01 not an exr at all" * 8)
+    stage = textured_plane_stage(tmp_path / "broken.usda", str(bad))
+    assert main(["bake", stage, "--frame", "1", "--out", str(tmp_path / "c1"), "--spacing", "0.2"]) == 3
+    folder = tmp_path / "folder.exr"
+    folder.mkdir()
+    stage = textured_plane_stage(tmp_path / "folder.usda", str(folder))
+    with pytest.raises(pointsss.errors.StageError, match="is not a file"):
+        pointsss.bake(stage, 1, tmp_path / "c2", spacing=0.2)
+
+
+def test_non_finite_and_huge_textured_values_are_refused(tmp_path):
+    from pointsss.errors import InputError, StageError
+
+    nan = np.full((8, 8, 3), 0.5, np.float32)
+    nan[2, 3] = np.nan
+    stage = textured_plane_stage(tmp_path / "nan.usda", write_image(tmp_path / "nan.exr", nan))
+    with pytest.raises(StageError, match="non-finite texels"):
+        _values_at_centre(stage)
+    huge = np.full((8, 8, 1), 1e30, np.float32)
+    stage = textured_plane_stage(tmp_path / "huge.usda", write_image(tmp_path / "huge.exr", huge),
+                                 input_name="subsurface_scale")
+    with pytest.raises(InputError, match="subsurface_scale from .*huge.exr.*outside the range"):
+        pointsss.bake(stage, 1, tmp_path / "c", spacing=0.2)
+
+
+def test_textured_material_on_a_mesh_without_st_names_mesh_and_material(tmp_path):
+    from pointsss.errors import StageError
+
+    stage = scenes.make_stage(tmp_path / "nost.usda")
+    mat = scenes.add_sss_material(stage, "/World/Looks/SSS", radius=(1.0, 1.0, 1.0), scale=MFP)
+    surf = UsdShade.Shader(stage.GetPrimAtPath("/World/Looks/SSS/Surface"))
+    surf.GetInput("subsurface_color").ConnectToSource(
+        uv_texture(stage, "/World/Looks/SSS", "Tex", half_image(tmp_path / "half.exr")))
+    scenes.add_plane(stage, "/World/Plane", PLANE, 4, material=mat)
+    stage.GetRootLayer().Save()
+    with pytest.raises(StageError, match=r"mesh /World/Plane: material /World/Looks/SSS .*primvars:st \(none authored\)"):
+        _values_at_centre(str(tmp_path / "nost.usda"))

@@ -542,7 +542,24 @@ def _textured(material: SSSMaterial, maps: dict[str, TextureInput], inputs: dict
     if used:
         material.textures = used
         material.inputs = {k: v for k, v in inputs.items() if v is not None}
+        _, radius, scale, _ = FORM_INPUTS[material.source]
+        if radius in used or scale in used:
+            _check_textured_lengths(material, [n for n in (radius, scale) if n in used])
     return material
+
+
+def _check_textured_lengths(material: SSSMaterial, names: list[str]) -> None:
+    """The mean free paths textured radius and scale inputs can give must lie in the range the
+    profiles take (profiles.MIN_LENGTH..MAX_LENGTH), as a constant one must."""
+    from pointsss.profiles import MAX_LENGTH, MIN_LENGTH
+
+    lo, hi = material.mfp_bounds()
+    positive = lo[lo > 0.0]
+    if hi.max() > MAX_LENGTH or (positive.size and positive.min() < MIN_LENGTH):
+        files = ", ".join(f"{n} from {material.textures[n].file!r}" for n in names)
+        raise InputError(f"material {material.material_path}: textured inputs ({files}) give mean free paths "
+                         f"{float(lo.min()):.4g} to {float(hi.max()):.4g} scene units, outside the range pointsss "
+                         f"evaluates ({MIN_LENGTH:g} to {MAX_LENGTH:g}): check the texture's values and the scale")
 
 
 #: per form, the inputs behind (albedo, radius, radius scale, weight)

@@ -218,8 +218,31 @@ def check_file(tex: TextureInput, material_path: str) -> None:
         if not glob.glob(glob.escape(path).replace(glob.escape(UDIM_TOKEN), "1[0-9][0-9][0-9]")):
             raise NotFoundError(f"{where}: no UDIM tile of {path!r} exists")
         return
-    if not os.path.isfile(path):
+    if not os.path.exists(path):
         raise NotFoundError(f"{where}: {path!r} does not exist")
+    if not os.path.isfile(path):
+        raise StageError(f"{where}: {path!r} is not a file (a folder, FIFO or device)")
+    _check_readable(tex, material_path, path)
+
+
+_READABLE: set[tuple[str, int, float]] = set()
+
+
+def _check_readable(tex: TextureInput, material_path: str, path: str) -> None:
+    """StageError with OpenImageIO's message when the file is not an image it reads (checked once
+    per file version)."""
+    st = os.stat(path)
+    key = (path, st.st_size, st.st_mtime)
+    if key in _READABLE:
+        return
+    oiio = _oiio()
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        msg = " ".join(oiio.geterror().split())[:300] or "not an image OpenImageIO reads"
+        raise StageError(f"material {material_path}: input {tex.input} reads texture {tex.file!r}, which "
+                         f"OpenImageIO cannot read: {msg}")
+    inp.close()
+    _READABLE.add(key)
 
 
 # ---------------------------------------------------------------------------
@@ -288,6 +311,9 @@ def lookup(tex: TextureInput, material_path: str, st: np.ndarray, dst: np.ndarra
     if err:
         raise StageError(f"material {material_path}: input {tex.input} reads texture {tex.file!r}, which "
                          f"OpenImageIO cannot read: {' '.join(err.split())[:300]}")
+    if not np.all(np.isfinite(out)):
+        raise StageError(f"material {material_path}: input {tex.input} reads texture {tex.file!r}, which holds "
+                         "non-finite texels (NaN or infinity): fix the image")
     if tex.srgb:
         out[:, :min(k, 3)] = srgb_to_linear(out[:, :min(k, 3)])
     sc = np.asarray(tex.scale[tex.first_channel:tex.first_channel + k] + [1.0] * 4, np.float64)[:k]
@@ -318,6 +344,9 @@ def value_range(tex: TextureInput, material_path: str) -> tuple[np.ndarray, np.n
             mn = np.resize(mn, tex.channels)
             mx = np.resize(mx, tex.channels)
         lo, hi = np.minimum(lo, mn), np.maximum(hi, mx)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise StageError(f"material {material_path}: input {tex.input} reads texture {tex.file!r}, which holds "
+                         "non-finite texels (NaN or infinity): fix the image")
     if tex.srgb:
         lo[:3], hi[:3] = srgb_to_linear(lo[:3]), srgb_to_linear(hi[:3])
     k = tex.channels
