@@ -552,3 +552,19 @@ def test_textured_material_on_a_mesh_without_st_names_mesh_and_material(tmp_path
     stage.GetRootLayer().Save()
     with pytest.raises(StageError, match=r"mesh /World/Plane: material /World/Looks/SSS .*primvars:st \(none authored\)"):
         _values_at_centre(str(tmp_path / "nost.usda"))
+
+
+def test_texture_outside_the_roots_is_refused_for_a_service(tmp_path):
+    from pointsss.errors import PermissionDeniedError
+    from pointsss.scene.layers import open_confined_stage
+
+    inside, outside = tmp_path / "shot", tmp_path / "elsewhere"
+    inside.mkdir()
+    outside.mkdir()
+    tex = write_image(outside / "grey.exr", np.full((4, 4, 3), 0.5, np.float32))
+    stage = textured_plane_stage(inside / "uv.usda", tex)
+    with pytest.raises(PermissionDeniedError, match=r"Tex\.inputs:file .*grey\.exr.*outside the roots"):
+        open_confined_stage(stage, [str(inside)])
+    inside_tex = write_image(inside / "grey.exr", np.full((4, 4, 3), 0.5, np.float32))
+    checked = open_confined_stage(textured_plane_stage(inside / "ok.usda", inside_tex), [str(inside)])
+    assert any(a.endswith("grey.exr") for a in checked.assets)
