@@ -246,8 +246,10 @@ def add_st(mesh: UsdGeom.Mesh, size=PLANE) -> None:
     pv.Set(Vt.Vec2fArray([Gf.Vec2f(*map(float, p)) for p in st]))
 
 
-def uv_texture(stage, mat_path: str, name: str, file: str, *, colorspace="raw", output="rgb", out_type=None):
-    """A UsdUVTexture reading ``file`` at the st primvar (UsdPrimvarReader_float2), under the material."""
+def uv_texture(stage, mat_path: str, name: str, file: str, *, colorspace="raw", output="rgb", out_type=None,
+               wrap: str | None = None):
+    """A UsdUVTexture reading ``file`` at the st primvar (UsdPrimvarReader_float2), under the material;
+    ``wrap``: wrapS and wrapT (unauthored: useMetadata, black outside a file without wrap metadata)."""
     reader = UsdShade.Shader.Define(stage, f"{mat_path}/{name}_st")
     reader.CreateIdAttr("UsdPrimvarReader_float2")
     reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
@@ -257,6 +259,9 @@ def uv_texture(stage, mat_path: str, name: str, file: str, *, colorspace="raw", 
     tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(file))
     tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(st_out)
     tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set(colorspace)
+    if wrap is not None:
+        tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set(wrap)
+        tex.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set(wrap)
     return tex.CreateOutput(output, out_type or Sdf.ValueTypeNames.Float3)
 
 
@@ -568,3 +573,52 @@ def test_texture_outside_the_roots_is_refused_for_a_service(tmp_path):
     inside_tex = write_image(inside / "grey.exr", np.full((4, 4, 3), 0.5, np.float32))
     checked = open_confined_stage(textured_plane_stage(inside / "ok.usda", inside_tex), [str(inside)])
     assert any(a.endswith("grey.exr") for a in checked.assets)
+
+
+def test_udim_tiles_are_read_by_their_st(tmp_path):
+    """<UDIM> files: s in [0, 1) reads tile 1001, s in [1, 2) tile 1002 (faceVarying st here)."""
+    (tmp_path / "tex").mkdir()
+    write_image(tmp_path / "tex" / "col.1001.exr", np.broadcast_to(np.float32(COLOUR_A), (8, 8, 3)).copy())
+    write_image(tmp_path / "tex" / "col.1002.exr", np.broadcast_to(np.float32(COLOUR_B), (8, 8, 3)).copy())
+    path = textured_plane_stage(tmp_path / "udim.usda", str(tmp_path / "tex" / "col.<UDIM>.exr"), light=False)
+    stage = Usd.Stage.Open(path)
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Plane"))
+    pts = np.asarray(mesh.GetPointsAttr().Get(), np.float64)
+    corners = np.asarray(mesh.GetFaceVertexIndicesAttr().Get())
+    st = np.stack([2.0 * (pts[corners, 0] / PLANE[0] + 0.5), pts[corners, 1] / PLANE[1] + 0.5], axis=1)
+    pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                  UsdGeom.Tokens.faceVarying)
+    pv.Set(Vt.Vec2fArray([Gf.Vec2f(*map(float, p)) for p in st]))
+    stage.GetRootLayer().Save()
+    scene = load_scene(open_stage(path), 1)
+    m = scene.sss_meshes[0]
+    idx = [x.prim_path for x in scene.meshes].index(m.prim_path)
+    xs = np.array([-3.0, -1.0, 1.0, 3.0])  # s = 0.2, 0.8, 1.2, 1.8
+    p = np.c_[xs, np.zeros(4), np.zeros(4)]
+    from pointsss.scene.textures import barycentrics
+
+    tri = _triangles_under(m, p)
+    u, v = barycentrics(m, tri, p)
+    vals = material_values(scene.meshes, np.full(4, idx), tri, u, v, np.full(4, 0.01))
+    np.testing.assert_allclose(vals["albedo"], [COLOUR_A, COLOUR_A, COLOUR_B, COLOUR_B], rtol=1e-3)
+
+
+def test_textured_weight_and_radius_per_point(tmp_path):
+    """subsurface (the weight) and subsurface_radius read from textures: per point their values,
+    the mean free path radius x scale (clamp and repeat wraps: no black border on a 4 x 4 image)."""
+    weight = write_image(tmp_path / "w.exr", np.full((4, 4, 1), 0.25, np.float32))
+    radius = write_image(tmp_path / "r.exr", np.broadcast_to(np.float32([2.0, 1.0, 0.5]), (4, 4, 3)).copy())
+    path = textured_plane_stage(tmp_path / "wr.usda", None, light=False)
+    stage = Usd.Stage.Open(path)
+    surf = UsdShade.Shader(stage.GetPrimAtPath("/World/Looks/SSS/Surface"))
+    surf.GetInput("subsurface").ConnectToSource(
+        uv_texture(stage, "/World/Looks/SSS", "W", weight, output="r", out_type=Sdf.ValueTypeNames.Float,
+                   wrap="clamp"))
+    surf.GetInput("subsurface_radius").ConnectToSource(uv_texture(stage, "/World/Looks/SSS", "R", radius,
+                                                                  wrap="repeat"))
+    stage.GetRootLayer().Save()
+    vals = _values_at_centre(path)
+    np.testing.assert_allclose(vals["weight"], 0.25, rtol=1e-6)
+    np.testing.assert_allclose(vals["mfp"], np.broadcast_to(np.array([2.0, 1.0, 0.5]) * MFP, vals["mfp"].shape),
+                               rtol=1e-6)
+    np.testing.assert_allclose(vals["albedo"], np.broadcast_to(COLOUR_A, vals["albedo"].shape), rtol=1e-6)

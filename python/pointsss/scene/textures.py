@@ -140,9 +140,22 @@ def _asset(shader, time) -> tuple[str, str, Any]:
 def _colorspace_is_srgb(name: str, path: str) -> bool:
     n = str(name).strip().lower()
     if n in ("auto", ""):
-        # UsdPreviewSurface: 8-bit images are sRGB, others raw
-        return os.path.splitext(path)[1].lower() in (".png", ".jpg", ".jpeg", ".tga", ".bmp", ".gif")
+        return _auto_is_srgb(path)
     return n in SRGB_NAMES
+
+
+def _auto_is_srgb(path: str) -> bool:
+    """UsdUVTexture's ``auto``: an 8-bit colour image (3 or 4 channels) is sRGB, anything else raw
+    (by the file's header; by its extension when it cannot be opened yet)."""
+    try:
+        inp = _oiio().ImageInput.open(path) if path and UDIM_TOKEN not in path else None
+    except Exception:  # noqa: BLE001 - only a hint; check_file reports an unreadable file
+        inp = None
+    if inp is None:
+        return os.path.splitext(path)[1].lower() in (".png", ".jpg", ".jpeg", ".tga", ".bmp", ".gif")
+    spec = inp.spec()
+    inp.close()
+    return spec.format.basetype == _oiio().UINT8 and spec.nchannels >= 3
 
 
 def _primvar_of(shader, name: str, time) -> str:
