@@ -622,3 +622,28 @@ def test_textured_weight_and_radius_per_point(tmp_path):
     np.testing.assert_allclose(vals["mfp"], np.broadcast_to(np.array([2.0, 1.0, 0.5]) * MFP, vals["mfp"].shape),
                                rtol=1e-6)
     np.testing.assert_allclose(vals["albedo"], np.broadcast_to(COLOUR_A, vals["albedo"].shape), rtol=1e-6)
+
+
+@pytest.mark.parametrize("form", ["openpbr", "pxr"])
+def test_openpbr_and_pxr_surface_textured_inputs(tmp_path, form):
+    """OpenPBR: subsurface_color and the float subsurface_radius from textures (x the colour
+    radius scale); PxrSurface: subsurfaceColor and subsurfaceDmfp (mm) from textures."""
+    colour = write_image(tmp_path / "c.exr", np.broadcast_to(np.float32(COLOUR_B), (4, 4, 3)).copy())
+    length = write_image(tmp_path / "l.exr", np.full((4, 4, 1), 0.5, np.float32))
+    stage = scenes.make_stage(tmp_path / f"{form}.usda", meters_per_unit=0.01)
+    mat = scenes.add_sss_material(stage, "/World/Looks/SSS", form, color=(0.1, 0.1, 0.1), radius=(1.0, 0.5, 0.25),
+                                  scale=2.0)
+    surf = UsdShade.Shader(stage.GetPrimAtPath("/World/Looks/SSS/Surface"))
+    names = ("subsurface_color", "subsurface_radius") if form == "openpbr" else ("subsurfaceColor", "subsurfaceDmfp")
+    surf.GetInput(names[0]).ConnectToSource(uv_texture(stage, "/World/Looks/SSS", "C", colour, wrap="clamp"))
+    surf.GetInput(names[1]).ConnectToSource(uv_texture(stage, "/World/Looks/SSS", "L", length, output="r",
+                                                       out_type=Sdf.ValueTypeNames.Float, wrap="clamp"))
+    mesh = scenes.add_plane(stage, "/World/Plane", PLANE, 4, material=mat)
+    add_st(mesh)
+    stage.GetRootLayer().Save()
+    vals = _values_at_centre(str(tmp_path / f"{form}.usda"))
+    np.testing.assert_allclose(vals["albedo"], np.broadcast_to(COLOUR_B, vals["albedo"].shape), rtol=1e-6)
+    # OpenPBR: scene units; PxrSurface: mm, 10 mm per scene unit at metersPerUnit 0.01
+    unit = 1.0 if form == "openpbr" else 0.1
+    want = 0.5 * np.array([1.0, 0.5, 0.25]) * unit
+    np.testing.assert_allclose(vals["mfp"], np.broadcast_to(want, vals["mfp"].shape), rtol=1e-6)
