@@ -79,19 +79,27 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolution", default="480x320")
     ap.add_argument("--spacing", type=float, default=0.02)
+    ap.add_argument("--repeats", type=int, default=3, help="runs of each material, interleaved; the fastest counts")
     args = ap.parse_args()
     res = tuple(int(v) for v in args.resolution.lower().split("x"))
     import test_textures as tt
 
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp)
-        runs = {name: render(noise_stage(base, name), base / name.replace("+", "_"), res, args.spacing)
-                for name in ("constant", "colour", "colour+scale")}
+        names = ("constant", "colour", "colour+scale")
+        stages = {name: noise_stage(base, name) for name in names}
+        runs: dict[str, dict] = {}
+        for rep in range(max(1, args.repeats)):  # interleaved, so that a busy spell hits every material
+            for name in names:
+                r = render(stages[name], base / f"{name.replace('+', '_')}_{rep}", res, args.spacing)
+                r["tile_s"] = sum(v["wall_s"] for v in r["tile"]["phases"].values())
+                if name not in runs or r["tile_s"] < runs[name]["tile_s"]:
+                    runs[name] = r
         print("# constant inputs; subsurface_color textured; subsurface_color and subsurface_scale textured "
-              "(scale 0.05-0.15 around the constant 0.1) (1 tile, 1 job)")
+              f"(scale 0.05-0.15 around the constant 0.1) (1 tile, 1 job, fastest of {max(1, args.repeats)})")
         for name, r in runs.items():
             sp = r["tile"]["counts"].get("shading_points", 0)
-            ev = sum(v["wall_s"] for v in r["tile"]["phases"].values())
+            ev = r["tile_s"]
             print(f"{name:12s} render {r['wall_s']:.2f} s, bake {sum(v['wall_s'] for v in r['bake']['phases'].values()):.2f} s "
                   f"({r['bake']['counts'].get('samples', 0)} points), tile {ev:.3f} s for {sp} shading points "
                   f"({1e6 * ev / max(sp, 1):.1f} us each); tile phases {phases(r['tile'])}")
