@@ -238,10 +238,11 @@ def half_image(path, left=COLOUR_A, right=COLOUR_B, size=64) -> str:
     return write_image(path, px)
 
 
-def add_st(mesh: UsdGeom.Mesh, size=PLANE) -> None:
-    """primvars:st (vertex): s = 0..1 along x, t = 0..1 along y over the plane."""
+def add_st(mesh: UsdGeom.Mesh, size=PLANE, s_range=(0.0, 1.0)) -> None:
+    """primvars:st (vertex): s = s_range along x, t = 0..1 along y over the plane."""
     pts = np.asarray(mesh.GetPointsAttr().Get(), np.float64)
-    st = np.stack([pts[:, 0] / size[0] + 0.5, pts[:, 1] / size[1] + 0.5], axis=1)
+    s = s_range[0] + (s_range[1] - s_range[0]) * (pts[:, 0] / size[0] + 0.5)
+    st = np.stack([s, pts[:, 1] / size[1] + 0.5], axis=1)
     pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex)
     pv.Set(Vt.Vec2fArray([Gf.Vec2f(*map(float, p)) for p in st]))
 
@@ -647,3 +648,19 @@ def test_openpbr_and_pxr_surface_textured_inputs(tmp_path, form):
     unit = 1.0 if form == "openpbr" else 0.1
     want = 0.5 * np.array([1.0, 0.5, 0.25]) * unit
     np.testing.assert_allclose(vals["mfp"], np.broadcast_to(want, vals["mfp"].shape), rtol=1e-6)
+
+
+def test_bake_density_follows_the_part_of_the_texture_the_mesh_reads(tmp_path):
+    """A scale texture of 0.05 on its left half and 0.4 on its right, on a plane whose st covers
+    only s in [0.6, 1] (more than the filter's texel from the half): the spacing follows 0.4, not
+    the image's 0.05."""
+    scale = np.full((16, 16, 1), 0.4, np.float32)
+    scale[:, :8] = 0.05
+    path = textured_plane_stage(tmp_path / "part.usda", write_image(tmp_path / "scale.exr", scale),
+                                input_name="subsurface_scale")
+    stage = Usd.Stage.Open(path)
+    add_st(UsdGeom.Mesh(stage.GetPrimAtPath("/World/Plane")), s_range=(0.6, 1.0))
+    stage.GetRootLayer().Save()
+    res = pointsss.bake(path, 1, tmp_path / "cloud", samples_per_mfp=1.0)
+    (group,) = res.manifest["groups"]
+    assert group["density"]["mfp_min"] == pytest.approx(0.4, rel=1e-6)

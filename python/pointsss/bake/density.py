@@ -101,6 +101,16 @@ class DensityPlan:
         return min(self.spacing(g) for g in self.groups)
 
 
+def _shortest_mfp(mesh: Any) -> float:
+    """The mesh's smallest non-zero mean free path; a textured one's over the part of its
+    textures the mesh's st bounds read."""
+    from ..scene.textures import st_box, textured
+
+    if textured(mesh.material) and hasattr(mesh.material, "shortest_mfp_over"):
+        return float(mesh.material.shortest_mfp_over(st_box(mesh)))
+    return float(mesh.material.shortest_mfp)
+
+
 def group_densities(sss_meshes: list[Any], camera: Any, *, spacing: float | None,
                     samples_per_mfp: float | None, camera_cap: bool = True) -> dict[str, dict[str, Any]]:
     """Group name -> {"spacing", "from" ("user", "material" or "camera"),
@@ -117,7 +127,7 @@ def group_densities(sss_meshes: list[Any], camera: Any, *, spacing: float | None
     out: dict[str, dict[str, Any]] = {}
     for name in sorted(by_group):
         meshes = by_group[name]
-        mfp = min(float(m.material.shortest_mfp) for m in meshes)  # a channel without transport needs no samples
+        mfp = min(_shortest_mfp(m) for m in meshes)  # a channel without transport needs no samples
         if not (math.isfinite(mfp) and mfp > 0):
             raise InputError(f"group {name}: mean free path must be positive and finite, got {mfp}")
         entry: dict[str, Any] = {"mfp_min": mfp, "camera": None}

@@ -170,11 +170,9 @@ class SSSMaterial:
     def shortest_mfp(self) -> float:
         """The smallest non-zero mean free path, scene units: the one sample density follows
         (a channel without transport is local diffuse and needs no samples). With textured
-        radius or scale inputs, the smallest non-zero value the textures can give."""
-        mfp = self.mean_free_path
-        if self.textures:
-            mfp = np.concatenate([mfp, self.mfp_bounds()[0]])
-        return float(np.min(mfp[mfp > 0.0]))
+        radius or scale inputs, the smallest non-zero value the textures can give (their
+        constant fallbacks do not count)."""
+        return self.shortest_mfp_over(None)
 
     @property
     def longest_mfp(self) -> float:
@@ -187,25 +185,41 @@ class SSSMaterial:
     def _form_inputs(self) -> tuple[str, str, str, str]:
         return FORM_INPUTS[self.source]  # type: ignore[return-value]
 
-    def _range(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """(lo, hi) per channel (3,) of an input over its texture, or its constant."""
+    def _range(self, name: str, st_box=None) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) per channel (3,) of an input over its texture (the part st_box reads), or its constant."""
         from pointsss.scene.textures import value_range
 
         if name in self.textures:
-            lo, hi = value_range(self.textures[name], self.material_path)
+            lo, hi = value_range(self.textures[name], self.material_path, st_box)
             return _rgb3(lo), _rgb3(hi)
         c = _rgb3(self.inputs[name])
         return c, c
 
-    def mfp_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """(3,) smallest and largest mean free path over the textures, scene units, per channel."""
+    def mfp_bounds(self, st_box: tuple[float, float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(3,) smallest and largest mean free path over the textures, scene units, per channel;
+        with ``st_box`` (s0, t0, s1, t1), over the part of the textures those st read."""
         if self._bounds is None:
+            self._bounds = {}
+        if st_box not in self._bounds:
             _color, radius, scale, _weight = self._form_inputs()
-            r_lo, r_hi = self._range(radius)
-            s_lo, s_hi = self._range(scale)
+            r_lo, r_hi = self._range(radius, st_box)
+            s_lo, s_hi = self._range(scale, st_box)
             unit = float(self.inputs.get("mfp_unit", 1.0))
-            self._bounds = (np.maximum(r_lo * s_lo * unit, 0.0), np.maximum(r_hi * s_hi * unit, 0.0))
-        return self._bounds
+            self._bounds[st_box] = (np.maximum(r_lo * s_lo * unit, 0.0), np.maximum(r_hi * s_hi * unit, 0.0))
+        return self._bounds[st_box]
+
+    def shortest_mfp_over(self, st_box: tuple[float, float, float, float] | None) -> float:
+        """shortest_mfp over the part of the textures st in ``st_box`` read (a mesh's st bounds):
+        the bake's density follows the values a mesh can show, not the whole image's."""
+        mfp = self.mean_free_path
+        if self.textures:
+            lo, hi = self.mfp_bounds(st_box)
+            # a channel whose texture reaches 0 is local diffuse there; its smallest non-zero value is
+            # unknown (pixel statistics give the minimum only): the constant fallback's, or the largest
+            mfp = np.where(lo > 0.0, lo, np.where(mfp > 0.0, np.minimum(mfp, hi), hi))
+            if not np.any(mfp > 0.0):
+                mfp = self.mean_free_path
+        return float(np.min(mfp[mfp > 0.0]))
 
     def point_values(self, st: np.ndarray, dst: np.ndarray) -> dict[str, np.ndarray]:
         """Per point the material's albedo (N,3), mean free path (N,3, scene units) and

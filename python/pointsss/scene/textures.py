@@ -334,8 +334,29 @@ def lookup(tex: TextureInput, material_path: str, st: np.ndarray, dst: np.ndarra
     return out * sc + bi
 
 
-def value_range(tex: TextureInput, material_path: str) -> tuple[np.ndarray, np.ndarray]:
-    """Per channel the smallest and largest value the texture can give (linear, scale and bias applied)."""
+def _roi(tex: TextureInput, buf: Any, st_box: tuple[float, float, float, float] | None):
+    """The pixels (with a texel of margin for the filter) that st in ``st_box`` (s0, t0, s1, t1)
+    reads, or every pixel when the box (after tiling and offset) leaves [0, 1]."""
+    oiio = _oiio()
+    if st_box is None:
+        return oiio.ROI.All
+    s0, t0, s1, t1 = st_box
+    s0, s1 = s0 * tex.tiling[0] + tex.offset[0], s1 * tex.tiling[0] + tex.offset[0]
+    t0, t1 = t0 * tex.tiling[1] + tex.offset[1], t1 * tex.tiling[1] + tex.offset[1]
+    s0, s1, t0, t1 = min(s0, s1), max(s0, s1), min(t0, t1), max(t0, t1)
+    if s0 < 0.0 or t0 < 0.0 or s1 > 1.0 or t1 > 1.0:
+        return oiio.ROI.All
+    spec = buf.spec()
+    w, h = spec.width, spec.height
+    x0, x1 = max(0, int(np.floor(s0 * w)) - 1), min(w, int(np.ceil(s1 * w)) + 1)
+    y0, y1 = max(0, int(np.floor((1.0 - t1) * h)) - 1), min(h, int(np.ceil((1.0 - t0) * h)) + 1)
+    return oiio.ROI(spec.x + x0, spec.x + x1, spec.y + y0, spec.y + y1)
+
+
+def value_range(tex: TextureInput, material_path: str,
+                st_box: tuple[float, float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per channel the smallest and largest value the texture can give (linear, scale and bias
+    applied); with ``st_box`` (s0, t0, s1, t1), over the part of the image those st read."""
     oiio = _oiio()
     check_file(tex, material_path)
     paths = [tex.path]
@@ -348,7 +369,7 @@ def value_range(tex: TextureInput, material_path: str) -> tuple[np.ndarray, np.n
         if buf.has_error:
             raise StageError(f"material {material_path}: input {tex.input} reads texture {tex.file!r}, which "
                              f"OpenImageIO cannot read: {' '.join(buf.geterror().split())[:300]}")
-        stats = oiio.ImageBufAlgo.computePixelStats(buf)
+        stats = oiio.ImageBufAlgo.computePixelStats(buf, roi=_roi(tex, buf, st_box if len(paths) == 1 else None))
         mn = np.asarray(stats.min, np.float64)
         mx = np.asarray(stats.max, np.float64)
         sel = slice(tex.first_channel, tex.first_channel + tex.channels)
@@ -431,6 +452,15 @@ def material_values(meshes: Any, mesh_index: np.ndarray, tri: np.ndarray, u: np.
         out["albedo"][sel], out["mfp"][sel], out["weight"][sel] = vals["albedo"], vals["mfp"], vals["weight"]
         out["clamped"] += int(vals["clamped"])
     return out
+
+
+def st_box(mesh: Any) -> tuple[float, float, float, float] | None:
+    """(s0, t0, s1, t1): the bounds of a mesh's texture coordinates, or None without them."""
+    if getattr(mesh, "st", None) is None or not len(mesh.st):
+        return None
+    st = np.asarray(mesh.st, np.float64).reshape(-1, 2)
+    lo, hi = st.min(axis=0), st.max(axis=0)
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
 
 def textured(material: Any) -> bool:
