@@ -664,3 +664,16 @@ def test_bake_density_follows_the_part_of_the_texture_the_mesh_reads(tmp_path):
     res = pointsss.bake(path, 1, tmp_path / "cloud", samples_per_mfp=1.0)
     (group,) = res.manifest["groups"]
     assert group["density"]["mfp_min"] == pytest.approx(0.4, rel=1e-6)
+
+
+def test_a_texture_rewritten_on_disk_is_read_again(tmp_path):
+    """A long-lived process (a service) sees a texture's new pixels once the file changed."""
+    import os
+
+    tex = tmp_path / "grey.exr"
+    write_image(tex, np.full((64, 64, 3), 0.25, np.float32))  # wide enough for the black border
+    path = textured_plane_stage(tmp_path / "s.usda", str(tex), light=False)
+    np.testing.assert_allclose(_values_at_centre(path)["albedo"], 0.25, rtol=1e-6)
+    write_image(tex, np.full((64, 64, 3), 0.5, np.float32))
+    os.utime(tex, ns=(os.stat(tex).st_atime_ns, os.stat(tex).st_mtime_ns + 10**9))
+    np.testing.assert_allclose(_values_at_centre(path)["albedo"], 0.5, rtol=1e-6)

@@ -238,16 +238,20 @@ def check_file(tex: TextureInput, material_path: str) -> None:
     _check_readable(tex, material_path, path)
 
 
-_READABLE: set[tuple[str, int, float]] = set()
+_READABLE: dict[str, tuple[int, int]] = {}  # path -> (size, mtime) of the version checked
 
 
 def _check_readable(tex: TextureInput, material_path: str, path: str) -> None:
     """StageError with OpenImageIO's message when the file is not an image it reads (checked once
-    per file version)."""
+    per file version). A file changed since it was read is dropped from the texture cache, so a
+    long-lived service reads what is on disk now."""
     st = os.stat(path)
-    key = (path, st.st_size, st.st_mtime)
-    if key in _READABLE:
+    key = (st.st_size, st.st_mtime_ns)
+    seen = _READABLE.get(path)
+    if seen == key:
         return
+    if seen is not None:
+        texture_system().invalidate(path)
     oiio = _oiio()
     inp = oiio.ImageInput.open(path)
     if inp is None:
@@ -255,7 +259,7 @@ def _check_readable(tex: TextureInput, material_path: str, path: str) -> None:
         raise StageError(f"material {material_path}: input {tex.input} reads texture {tex.file!r}, which "
                          f"OpenImageIO cannot read: {msg}")
     inp.close()
-    _READABLE.add(key)
+    _READABLE[path] = key
 
 
 # ---------------------------------------------------------------------------
@@ -313,15 +317,18 @@ def lookup(tex: TextureInput, material_path: str, st: np.ndarray, dst: np.ndarra
     dt = np.abs(dst[:, 1]) * abs(tex.tiling[1])
     n = len(s)
     k = int(tex.channels)
-    out = np.empty((n, k), np.float64)
+    out = np.zeros((n, k), np.float64)
     name = tex.path
+    failed = False
     for i in range(n):
         res = ts.texture(name, opt, float(s[i]), float(t[i]), float(ds[i]), 0.0, 0.0, float(dt[i]), k)
-        if res is None:
+        if res is None or len(res) < k:
+            failed = True
             break
         out[i] = res[:k]
     err = ts.geterror()
-    if err:
+    if err or failed:
+        err = err or "the lookup returned no value"
         raise StageError(f"material {material_path}: input {tex.input} reads texture {tex.file!r}, which "
                          f"OpenImageIO cannot read: {' '.join(err.split())[:300]}")
     if not np.all(np.isfinite(out)):
