@@ -6,12 +6,20 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import OpenImageIO as oiio
 import pytest
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 from scipy import integrate
 
+import pointsss
+import scenes
 from pointsss import Burley, Dipole, Integrator, PointCloud, brute_force_exitance
+from pointsss.errors import NotFoundError
+from pointsss.evaluate import read_exr
 from pointsss.profile_table import table_for
 from pointsss.profiles import MAX_ALBEDO
+from pointsss.scene import load_scene, open_stage
+from pointsss.scene.textures import barycentrics, material_values, srgb_to_linear
 
 UP = (0.0, 0.0, 1.0)
 KINDS = {"burley": lambda a, l: Burley(a, l, eta=1.3), "dipole": lambda a, l: Dipole.from_albedo_mfp(a, l, 1.3)}
@@ -202,15 +210,6 @@ def test_per_point_parameters_are_checked() -> None:
 # ---------------------------------------------------------------------------
 # textures on stages
 
-import OpenImageIO as oiio  # noqa: E402
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt  # noqa: E402
-
-import pointsss  # noqa: E402
-import scenes  # noqa: E402
-from pointsss.errors import NotFoundError  # noqa: E402
-from pointsss.evaluate import read_exr  # noqa: E402
-from pointsss.scene import load_scene, open_stage  # noqa: E402
-from pointsss.scene.textures import material_values, srgb_to_linear  # noqa: E402
 
 COLOUR_A = (0.8, 0.5, 0.3)
 COLOUR_B = (0.3, 0.6, 0.2)
@@ -416,9 +415,9 @@ def mtlx_plane_stage(tmp_path, file: str, **kw) -> str:
     looks.GetReferences().AddReference(mtlx)
     mesh = scenes.add_plane(stage, "/World/Plane", PLANE, 4)
     add_st(mesh)
-    mat = UsdShade.Material(stage.GetPrimAtPath("/World/Looks/Materials/M_tex"))
-    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).GetDirectBindingRel().SetTargets([Sdf.Path("/World/Looks/Materials/M_tex")])
-    assert mat or True  # composed only when pointsss opens the stage (the .mtlx stand-in)
+    # the material composes only when pointsss opens the stage (the .mtlx stand-in): bind by path
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).GetDirectBindingRel().SetTargets(
+        [Sdf.Path("/World/Looks/Materials/M_tex")])
     scenes.add_camera(stage, "/World/Camera")
     stage.GetRootLayer().Save()
     return str(tmp_path / "mtlx.usda")
@@ -446,8 +445,6 @@ def test_materialx_tiledimage_repeats_over_uvtiling(tmp_path):
     # points at s = 0.1, 0.35, 0.6, 0.85 (x over the plane), t = 0.5
     xs = (np.array([0.1, 0.35, 0.6, 0.85]) - 0.5) * PLANE[0]
     pts = np.c_[xs, np.zeros(4), np.zeros(4)]
-    from pointsss.scene.textures import barycentrics
-
     hit = _triangles_under(mesh, pts)
     u, v = barycentrics(mesh, hit, pts)
     vals = material_values(scene.meshes, np.full(4, idx), hit, u, v, np.full(4, 0.01))
@@ -596,8 +593,6 @@ def test_udim_tiles_are_read_by_their_st(tmp_path):
     idx = [x.prim_path for x in scene.meshes].index(m.prim_path)
     xs = np.array([-3.0, -1.0, 1.0, 3.0])  # s = 0.2, 0.8, 1.2, 1.8
     p = np.c_[xs, np.zeros(4), np.zeros(4)]
-    from pointsss.scene.textures import barycentrics
-
     tri = _triangles_under(m, p)
     u, v = barycentrics(m, tri, p)
     vals = material_values(scene.meshes, np.full(4, idx), tri, u, v, np.full(4, 0.01))
