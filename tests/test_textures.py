@@ -672,3 +672,38 @@ def test_a_texture_rewritten_on_disk_is_read_again(tmp_path):
     write_image(tex, np.full((64, 64, 3), 0.5, np.float32))
     os.utime(tex, ns=(os.stat(tex).st_atime_ns, os.stat(tex).st_mtime_ns + 10**9))
     np.testing.assert_allclose(_values_at_centre(path)["albedo"], 0.5, rtol=1e-6)
+
+
+@pytest.mark.parametrize("interpolation", ["vertex", "faceVarying"])
+def test_subdivision_surface_st_is_refined_with_the_surface(tmp_path, interpolation):
+    """A Catmull-Clark plane with st (linear over it): the refined surface's st is linear per face,
+    so the half texture gives each half's colour at points on the limit surface."""
+    tex = half_image(tmp_path / "half.exr")
+    path = textured_plane_stage(tmp_path / "cc.usda", tex, light=False)
+    stage = Usd.Stage.Open(path)
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Plane"))
+    mesh.GetSubdivisionSchemeAttr().Set("catmullClark")
+    if interpolation == "faceVarying":
+        pts = np.asarray(mesh.GetPointsAttr().Get(), np.float64)
+        corners = np.asarray(mesh.GetFaceVertexIndicesAttr().Get())
+        st = np.stack([pts[corners, 0] / PLANE[0] + 0.5, pts[corners, 1] / PLANE[1] + 0.5], axis=1)
+        pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                      UsdGeom.Tokens.faceVarying)
+        pv.Set(Vt.Vec2fArray([Gf.Vec2f(*map(float, p)) for p in st]))
+    stage.GetRootLayer().Save()
+    scene = load_scene(open_stage(path), 1, subdiv_level=2)
+    m = scene.sss_meshes[0]
+    assert m.st is not None and m.info["st"].startswith("authored")
+    assert len(m.triangles) == 32 * 16  # 16 quads, 2 levels, 2 triangles a quad
+    idx = [x.prim_path for x in scene.meshes].index(m.prim_path)
+    xs = np.array([-3.0, -1.5, 1.5, 3.0])
+    p = np.c_[xs, np.zeros(4), np.zeros(4)]
+    tri = _triangles_under(m, p)
+    u, v = barycentrics(m, tri, p)
+    vals = material_values(scene.meshes, np.full(4, idx), tri, u, v, np.full(4, 0.01))
+    np.testing.assert_allclose(vals["albedo"], [COLOUR_A, COLOUR_A, COLOUR_B, COLOUR_B], rtol=1e-3)
+    # on the flat grid the limit surface keeps the linear parametrisation: st is x / W + 1/2 there
+    from pointsss.scene.textures import st_and_scale
+
+    st, _scale = st_and_scale(m, tri, u, v)
+    np.testing.assert_allclose(st[:, 0], xs / PLANE[0] + 0.5, atol=2e-3)

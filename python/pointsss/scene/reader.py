@@ -197,8 +197,9 @@ def _corner_normals(vals, interp, corners, face, tris, n_faces, n_corners):
 ST_PRIMVAR = "st"
 
 
-def _corner_st(mesh, tc, corners, face, tris, n_faces, n_corners):
-    """primvars:st per triangle corner (T,3,2) float32, or (None, why) when absent or unusable."""
+def _face_vertex_st(mesh, tc, corner_ids, face_ids, counts, indices, n_faces, n_corners):
+    """primvars:st per kept face-vertex corner (C,2) float64, or (None, why) when absent or unusable.
+    ``corner_ids`` and ``face_ids`` map the kept corners and faces to the authored ones."""
     from pxr import UsdGeom
 
     pv = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar(ST_PRIMVAR)
@@ -212,19 +213,19 @@ def _corner_st(mesh, tc, corners, face, tris, n_faces, n_corners):
         return None, f"{arr.shape[1]} components, not 2"
     interp = str(pv.GetInterpolation())
     if interp == "constant":
-        return np.broadcast_to(arr[0], corners.shape + (2,)).astype(np.float32), None
+        return np.broadcast_to(arr[0], (len(indices), 2)).copy(), None
     if interp == "uniform":
         if len(arr) != n_faces:
             return None, f"uniform: {len(arr)} values for {n_faces} faces"
-        return np.repeat(arr[face][:, None, :], 3, axis=1).astype(np.float32), None
+        return arr[np.repeat(face_ids, counts)], None
     if interp in ("vertex", "varying"):
-        if len(arr) <= int(tris.max(initial=-1)):
-            return None, f"{interp}: {len(arr)} values for {int(tris.max(initial=-1)) + 1} points"
-        return arr[tris].astype(np.float32), None
+        if len(arr) <= int(indices.max(initial=-1)):
+            return None, f"{interp}: {len(arr)} values for {int(indices.max(initial=-1)) + 1} points"
+        return arr[indices], None
     if interp == "faceVarying":
         if len(arr) != n_corners:
             return None, f"faceVarying: {len(arr)} values for {n_corners} face-vertices"
-        return arr[corners].astype(np.float32), None
+        return arr[corner_ids], None
     return None, f"interpolation {interp!r} not understood"
 
 
@@ -358,7 +359,13 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False
         tris = refined.indices[corners]
         tri_face = face_ids[refined.face_parent[_face]]
         info["subdiv_level"] = level
-        info["st"] = "not read on a subdivision surface"
+        fv, why_st = _face_vertex_st(mesh, tc, corner_ids, face_ids, counts, indices, n_faces, n_corners)
+        if fv is not None and scheme == sd.CATMULL_CLARK:
+            # st refined linearly per face, positions to the limit surface
+            st = sd.refine_face_varying(fv, counts, hole, level)[corners].astype(np.float32)
+            info["st"] = "authored (refined linearly per face)"
+        else:
+            info["st"] = why_st if fv is None else "not read on a Loop subdivision surface"
         if _authored_normals(mesh, tc)[0] is not None:
             info["normals"] = "authored normals ignored on a subdivision surface; computed from the refined surface"
         else:
@@ -367,7 +374,8 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False
         corners, face = geo.triangulate(counts, indices, holes, points)
         tris = indices[corners]
         tri_face = face_ids[face]
-        st, why_st = _corner_st(mesh, tc, corner_ids[corners], face_ids[face], tris, n_faces, n_corners)
+        fv, why_st = _face_vertex_st(mesh, tc, corner_ids, face_ids, counts, indices, n_faces, n_corners)
+        st = None if fv is None else fv[corners].astype(np.float32)
         info["st"] = "authored" if st is not None else why_st
         vals, interp = _authored_normals(mesh, tc)
         if vals is not None:

@@ -459,6 +459,28 @@ def refine(mesh: Polygons, scheme: str, level: int, *, boundary: str = "edgeAndC
     return mesh
 
 
+def refine_face_varying(values: np.ndarray, counts: np.ndarray, hole: np.ndarray, level: int) -> np.ndarray:
+    """Face-varying data (one row per face-vertex corner of the cage) through ``level``
+    Catmull-Clark steps with linear interpolation (OpenSubdiv's "all linear" face-varying
+    rule): a child corner takes its corner's value, the mean of its edge's two corners or the
+    mean of its face, in the corner order of catmull_clark_step, holes dropped as refine()
+    drops them. Returns one row per corner of the refined faces."""
+    values = np.asarray(values, dtype=np.float64)
+    counts = np.asarray(counts, dtype=np.int64)
+    hole = np.asarray(hole, dtype=bool)
+    for _ in range(int(level)):
+        face, nxt, prv = _corner_topology(counts)
+        centre = _scatter_add(face, values, len(counts)) / counts[:, None]
+        # the quad of old corner c is (v_c, e_c, f, e_prev), as in catmull_clark_step
+        quads = np.stack([values, 0.5 * (values + values[nxt]), centre[face], 0.5 * (values[prv] + values)], axis=1)
+        values = quads.reshape(-1, values.shape[1])
+        hole = hole[face]
+        counts = np.full(len(face), 4, dtype=np.int64)
+    if hole.any():
+        values = values[np.repeat(~hole, counts)]
+    return values
+
+
 def _loop_ready(mesh: Polygons, scheme: str) -> tuple[Polygons, np.ndarray]:
     """Loop refines triangles: other polygons are fan-triangulated first. Returns the
     mesh and, per face of it, the face of ``mesh`` it came from."""
