@@ -707,3 +707,17 @@ def test_subdivision_surface_st_is_refined_with_the_surface(tmp_path, interpolat
 
     st, _scale = st_and_scale(m, tri, u, v)
     np.testing.assert_allclose(st[:, 0], xs / PLANE[0] + 0.5, atol=2e-3)
+
+
+def test_materialx_textured_shot_renders_as_its_constant_colour(tmp_path):
+    """End to end through the .mtlx stand-in (the tiles read the stage again): an ND_image of one
+    colour renders as the constant material of that colour, within 0.5 %."""
+    (tmp_path / "looks" / "textures").mkdir(parents=True)
+    write_image(tmp_path / "looks" / "textures" / "a.exr", np.broadcast_to(np.float32(COLOUR_A), (64, 64, 3)).copy())
+    path = mtlx_plane_stage(tmp_path, "textures/a.exr", colorspace="lin_rec709")
+    stage = Usd.Stage.Open(path)
+    scenes.add_distant_light(stage, "/World/Sun", direction=(0.0, 0.0, -1.0), intensity=1.0)
+    stage.GetRootLayer().Save()
+    tex = rgb(render_beauty(path, tmp_path / "render"))
+    const = rgb(render_beauty(textured_plane_stage(tmp_path / "const.usda", None), tmp_path / "render_c"))
+    np.testing.assert_allclose(tex, const, rtol=5e-3)
