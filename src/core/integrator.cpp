@@ -329,7 +329,6 @@ void brute_force(const PointTree &tree, const Profile &profile, const Queries &q
     });
 }
 
-
 namespace {
 
 // The shading point's own profile, swapped per query under one Traversal.
