@@ -53,7 +53,7 @@ def _rgb(value: float | Sequence[float], name: str) -> tuple[float, float, float
     return out[0], out[1], out[2]
 
 
-def _eta(eta: float) -> float:
+def checked_eta(eta: float) -> float:
     try:
         e = float(eta)
     except (TypeError, ValueError):
@@ -82,14 +82,14 @@ def _local_albedo(local_albedo: Any) -> tuple[float, float, float]:
     return out[0], out[1], out[2]
 
 
-def _weight_code(weight: str) -> int:
+def weight_code(weight: str) -> int:
     try:
         return WEIGHTS[weight]
     except KeyError:
         raise InputError(f"unknown weight {weight!r}: use one of {sorted(WEIGHTS)}") from None
 
 
-def _radii(r: Any, name: str) -> np.ndarray:
+def checked_radii(r: Any, name: str) -> np.ndarray:
     arr = np.ascontiguousarray(np.asarray(r, dtype=np.float64).reshape(-1))
     bad = np.flatnonzero(~(np.isfinite(arr) | (arr == np.inf)) | (arr < 0))
     if bad.size:
@@ -121,7 +121,7 @@ class Profile:
 
     def rd(self, r: Any) -> np.ndarray:
         """Rd at radii r (scene units), per scene unit squared: (len(r), 3)."""
-        arr = _radii(r, "r")
+        arr = checked_radii(r, "r")
         out = np.empty((arr.size, 3), dtype=np.float64)
         self._core_profile.rd_into(arr, out)
         return out
@@ -139,9 +139,9 @@ class Profile:
 
         ``weight="none"`` gives the plain cumulative integral 2 pi Int_0^alpha Rd r dr.
         """
-        arr = _radii(alpha, "alpha")
+        arr = checked_radii(alpha, "alpha")
         out = np.empty((arr.size, 3), dtype=np.float64)
-        self._core_profile.local_term_into(arr, _weight_code(weight), out)
+        self._core_profile.local_term_into(arr, weight_code(weight), out)
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -201,7 +201,7 @@ class Dipole(Profile):
         self.sigma_a = np.where(np.asarray(loc) >= 0, 0.0, sa)
         self.sigma_s_prime = np.where(np.asarray(loc) >= 0, 0.0, ss)
         self.local_albedo = loc
-        self._core_profile = _core.Profile.dipole(tuple(self.sigma_a), tuple(self.sigma_s_prime), _eta(eta), loc)
+        self._core_profile = _core.Profile.dipole(tuple(self.sigma_a), tuple(self.sigma_s_prime), checked_eta(eta), loc)
         with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
             self._check_range(1.0 / np.asarray(self._core_profile.sigma_tr(), dtype=np.float64))
 
@@ -215,7 +215,7 @@ class Dipole(Profile):
         albedo 0 reflects nothing."""
         alb = _rgb(albedo, "albedo")
         ell = _rgb(mfp, "mfp")
-        e = _eta(eta)
+        e = checked_eta(eta)
         sa, ss = [], []
         loc: list[float | None] = [None, None, None]
         for i in range(3):
@@ -281,7 +281,7 @@ class Burley(Profile):
                 raise InputError(f"mfp[{i}] must be >= 0 (scene units), got {ell[i]}")
         self.albedo = np.asarray(alb)
         self.mfp = np.asarray(ell)
-        self._core_profile = _core.Profile.burley(alb, ell, _eta(eta))
+        self._core_profile = _core.Profile.burley(alb, ell, checked_eta(eta))
         self._check_range(self.mfp)
 
     def to_dict(self) -> dict[str, Any]:

@@ -7,6 +7,7 @@
 #include <vector>
 
 #include "pointsss/parallel.h"
+#include "pointsss/profile_table.h"
 
 namespace pointsss {
 
@@ -138,9 +139,11 @@ struct Candidates {
     double fb[3][3] = {};
 };
 
+// ProfileT: a Profile, or a per-point profile with the same interface (integrate_varying)
+template <class ProfileT>
 struct Traversal {
     const PointTree &tree;
-    const Profile &profile;
+    const ProfileT &profile;
     const IntegratorSettings &settings;
     std::vector<int64_t> stack;
     std::vector<double> knn_dist;
@@ -315,7 +318,8 @@ struct Traversal {
 
 // Each channel's candidate radii for the density scale (see AlphaRule): one, disk_scale x the
 // scale, for AlphaRule::Scale.
-void candidate_radii(const IntegratorSettings &settings, const Profile &profile, double scale, Candidates &cd) {
+template <class ProfileT>
+void candidate_radii(const IntegratorSettings &settings, const ProfileT &profile, double scale, Candidates &cd) {
     const double base = settings.disk_scale * scale;
     cd.n = settings.alpha_rule == AlphaRule::Channel ? std::clamp(settings.candidates, 1, kMaxCandidates) : 1;
     cd.open = 0.0;
@@ -354,7 +358,8 @@ constexpr double kCoverTolerance = 0.05;
 // the cloud inside the disk (its tangent gradient removed: it integrates to zero over the disk; plus
 // E(x) T(alpha) times the share of the disk the cloud does not cover), and the point sum's,
 // noise_constant x (base / alpha)^2 of the exitance.
-int choose_candidate(const IntegratorSettings &settings, const Profile &profile, const Candidates &cd, int c,
+template <class ProfileT>
+int choose_candidate(const IntegratorSettings &settings, const ProfileT &profile, const Candidates &cd, int c,
                      double base, double ex_c, const double outer) {
     if (cd.n == 1 || profile.is_local(c)) return 0;
     double grad[3];
@@ -382,79 +387,87 @@ int choose_candidate(const IntegratorSettings &settings, const Profile &profile,
     return best;
 }
 
+// One query of the disk-corrected sum: the k-NN scale, each channel's candidate radii, the
+// traversal, the choice per channel and the outputs of row i. ProfileT: a Profile, or the shading
+// point's own (integrate_varying).
+template <class ProfileT>
+void integrate_query(Traversal<ProfileT> &tr, const ProfileT &profile, const PointTree &tree,
+                     const IntegratorSettings &settings, const Queries &queries, const Results &out, int k,
+                     int64_t i) {
+    double q[3];
+    for (int a = 0; a < 3; ++a) q[a] = queries.points[3 * i + a] - tree.origin[a];
+    const int32_t g = queries.groups ? queries.groups[i] : -1;
+    using Clock = std::chrono::steady_clock;
+    const auto t_query = Clock::now();
+    double density = 0.0;
+    Candidates cd;
+    if (settings.disk) {
+        const auto t_knn = Clock::now();
+        tree.knn(q, k, g, tr.knn_dist.data(), tr.knn_index.data());
+        if (out.knn_seconds)
+            out.knn_seconds[i] = std::chrono::duration<double>(Clock::now() - t_knn).count();
+        // fewer than k neighbours: the farthest one there is
+        double kth = 0.0, area = 0.0;
+        for (int m = 0; m < k; ++m)
+            if (tr.knn_index[m] >= 0) {
+                kth = tr.knn_dist[m];
+                area += double(tree.area[tr.knn_index[m]]);
+            }
+        // The k-th distance passes through a sample, so the disk's edge is correlated with the
+        // points the global term sums; the neighbours' area gives the same scale without that.
+        density = settings.alpha_mode == AlphaMode::NeighbourArea && area > 0.0 ? std::sqrt(area / kPi)
+                                                                               : kth;
+        candidate_radii(settings, profile, density, cd);
+    }
+    int64_t visited = 0, missing = 0;
+    double outer[3] = {0, 0, 0};
+    const float *ex = &queries.irradiance[3 * i];
+    tr.run(q, g, cd, queries.normals ? &queries.normals[3 * i] : nullptr, ex, outer, visited, missing);
+    int widest = cd.n - 1;  // the candidate of the largest disk chosen: its spread and moments
+    double alpha[3] = {0, 0, 0}, local[3] = {0, 0, 0}, global[3] = {0, 0, 0};
+    for (int c = 0; c < 3; ++c) {
+        const int j = choose_candidate(settings, profile, cd, c, settings.disk_scale * density, double(ex[c]),
+                                       outer[c]);
+        alpha[c] = cd.alpha[j][c];
+        if (!profile.is_local(c)) widest = std::min(widest, j);
+        global[c] = outer[c] + cd.inner[j][c];
+        if (settings.disk && alpha[c] > 0)
+            local[c] = double(ex[c]) * profile.local_term(alpha[c], c, settings.weight);
+        // a channel without transport is local diffuse, with or without the disk: M = total E(x)
+        if (profile.is_local(c)) local[c] = double(ex[c]) * profile.total(c);
+    }
+    for (int c = 0; c < 3; ++c) {
+        out.exitance[3 * i + c] = local[c] + global[c];
+        if (out.local) out.local[3 * i + c] = local[c];
+        if (out.global) out.global[3 * i + c] = global[c];
+    }
+    if (out.alpha)
+        for (int c = 0; c < 3; ++c) out.alpha[3 * i + c] = alpha[c];
+    if (out.scale) out.scale[i] = density;
+    if (out.nodes) out.nodes[i] = visited;
+    if (out.missing) out.missing[i] = missing;
+    if (!settings.disk) widest = 0;
+    const double spread = cd.spread[widest];
+    const DiskMoments &moments = cd.moments[widest];
+    if (out.spread) out.spread[i] = spread;
+    double gradient[3], residual_mean = 0.0;
+    const double residual = moments.fit(gradient, residual_mean);
+    if (out.residual) out.residual[i] = residual;
+    if (out.residual_mean) out.residual_mean[i] = residual_mean;
+    if (out.gradient)
+        for (int a = 0; a < 3; ++a) out.gradient[3 * i + a] = gradient[a];
+    if (out.knn_seconds && !settings.disk) out.knn_seconds[i] = 0.0;
+    if (out.query_seconds)
+        out.query_seconds[i] = std::chrono::duration<double>(Clock::now() - t_query).count();
+}
+
 void integrate(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,
                const Queries &queries, const Results &out) {
     const int k = std::max(1, settings.k);
     parallel_for(queries.m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
-        Traversal tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k)};
+        Traversal<Profile> tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k)};
         tr.stack.reserve(256);
-        for (int64_t i = b; i < e; ++i) {
-            double q[3];
-            for (int a = 0; a < 3; ++a) q[a] = queries.points[3 * i + a] - tree.origin[a];
-            const int32_t g = queries.groups ? queries.groups[i] : -1;
-            using Clock = std::chrono::steady_clock;
-            const auto t_query = Clock::now();
-            double density = 0.0;
-            Candidates cd;
-            if (settings.disk) {
-                const auto t_knn = Clock::now();
-                tree.knn(q, k, g, tr.knn_dist.data(), tr.knn_index.data());
-                if (out.knn_seconds)
-                    out.knn_seconds[i] = std::chrono::duration<double>(Clock::now() - t_knn).count();
-                // fewer than k neighbours: the farthest one there is
-                double kth = 0.0, area = 0.0;
-                for (int m = 0; m < k; ++m)
-                    if (tr.knn_index[m] >= 0) {
-                        kth = tr.knn_dist[m];
-                        area += double(tree.area[tr.knn_index[m]]);
-                    }
-                // The k-th distance passes through a sample, so the disk's edge is correlated with the
-                // points the global term sums; the neighbours' area gives the same scale without that.
-                density = settings.alpha_mode == AlphaMode::NeighbourArea && area > 0.0 ? std::sqrt(area / kPi)
-                                                                                       : kth;
-                candidate_radii(settings, profile, density, cd);
-            }
-            int64_t visited = 0, missing = 0;
-            double outer[3] = {0, 0, 0};
-            const float *ex = &queries.irradiance[3 * i];
-            tr.run(q, g, cd, queries.normals ? &queries.normals[3 * i] : nullptr, ex, outer, visited, missing);
-            int widest = cd.n - 1;  // the candidate of the largest disk chosen: its spread and moments
-            double alpha[3] = {0, 0, 0}, local[3] = {0, 0, 0}, global[3] = {0, 0, 0};
-            for (int c = 0; c < 3; ++c) {
-                const int j = choose_candidate(settings, profile, cd, c, settings.disk_scale * density, double(ex[c]),
-                                               outer[c]);
-                alpha[c] = cd.alpha[j][c];
-                if (!profile.is_local(c)) widest = std::min(widest, j);
-                global[c] = outer[c] + cd.inner[j][c];
-                if (settings.disk && alpha[c] > 0)
-                    local[c] = double(ex[c]) * profile.local_term(alpha[c], c, settings.weight);
-                // a channel without transport is local diffuse, with or without the disk: M = total E(x)
-                if (profile.is_local(c)) local[c] = double(ex[c]) * profile.total(c);
-            }
-            for (int c = 0; c < 3; ++c) {
-                out.exitance[3 * i + c] = local[c] + global[c];
-                if (out.local) out.local[3 * i + c] = local[c];
-                if (out.global) out.global[3 * i + c] = global[c];
-            }
-            if (out.alpha)
-                for (int c = 0; c < 3; ++c) out.alpha[3 * i + c] = alpha[c];
-            if (out.scale) out.scale[i] = density;
-            if (out.nodes) out.nodes[i] = visited;
-            if (out.missing) out.missing[i] = missing;
-            if (!settings.disk) widest = 0;
-            const double spread = cd.spread[widest];
-            const DiskMoments &moments = cd.moments[widest];
-            if (out.spread) out.spread[i] = spread;
-            double gradient[3], residual_mean = 0.0;
-            const double residual = moments.fit(gradient, residual_mean);
-            if (out.residual) out.residual[i] = residual;
-            if (out.residual_mean) out.residual_mean[i] = residual_mean;
-            if (out.gradient)
-                for (int a = 0; a < 3; ++a) out.gradient[3 * i + a] = gradient[a];
-            if (out.knn_seconds && !settings.disk) out.knn_seconds[i] = 0.0;
-            if (out.query_seconds)
-                out.query_seconds[i] = std::chrono::duration<double>(Clock::now() - t_query).count();
-        }
+        for (int64_t i = b; i < e; ++i) integrate_query(tr, profile, tree, settings, queries, out, k, i);
     });
 }
 
@@ -476,6 +489,72 @@ void brute_force(const PointTree &tree, const Profile &profile, const Queries &q
             }
             for (int c = 0; c < 3; ++c) {
                 // a channel without transport: exactly total E(x), when E(x) is given
+                if (profile.is_local(c))
+                    sum[c] = queries.irradiance ? profile.total(c) * double(queries.irradiance[3 * i + c]) : 0.0;
+                exitance[3 * i + c] = sum[c];
+            }
+        }
+    });
+}
+
+namespace {
+
+// The shading point's own profile, swapped per query under one Traversal.
+struct CurrentProfile {
+    const PointProfile *p = nullptr;
+    double max_radius() const { return p->max_radius(); }
+    double rd_s_max() const { return p->rd_s_max(); }
+    double rd_point(double r, double area, int c) const { return p->rd_point(r, area, c); }
+    bool is_local(int c) const { return p->is_local(c); }
+    double total(int c) const { return p->total(c); }
+    double radius(int c) const { return p->radius(c); }
+    double local_term(double alpha, int c, Weight w) const { return p->local_term(alpha, c, w); }
+    void rd_fast(double s, double out[3]) const { p->rd_fast(s, out); }
+    void rd_fast_derivatives(double s, double f[3], double df[3], double ddf[3]) const {
+        p->rd_fast_derivatives(s, f, df, ddf);
+    }
+};
+
+}  // namespace
+
+void integrate_varying(const PointTree &tree, const ProfileTable &table, const IntegratorSettings &settings,
+                       const Queries &queries, const PointParams &params, const Results &out) {
+    const int k = std::max(1, settings.k);
+    parallel_for(queries.m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
+        CurrentProfile current;
+        Traversal<CurrentProfile> tr{tree, current, settings, {}, std::vector<double>(k), std::vector<int64_t>(k)};
+        tr.stack.reserve(256);
+        for (int64_t i = b; i < e; ++i) {
+            const PointProfile profile(table, &params.albedo[3 * i], &params.mfp[3 * i]);
+            current.p = &profile;
+            integrate_query(tr, current, tree, settings, queries, out, k, i);
+        }
+    });
+}
+
+}  // namespace pointsss
+
+namespace pointsss {
+
+void brute_force_varying(const PointTree &tree, const ProfileTable &table, const Queries &queries,
+                         const PointParams &params, double *exitance, int threads) {
+    const int64_t n = tree.n_local();
+    parallel_for(queries.m, 16, threads, [&](int64_t b, int64_t e) {
+        for (int64_t i = b; i < e; ++i) {
+            const PointProfile profile(table, &params.albedo[3 * i], &params.mfp[3 * i]);
+            double q[3];
+            for (int a = 0; a < 3; ++a) q[a] = queries.points[3 * i + a] - tree.origin[a];
+            const int32_t g = queries.groups ? queries.groups[i] : -1;
+            double sum[3] = {0, 0, 0};
+            for (int64_t p = 0; p < n; ++p) {
+                if (g >= 0 && tree.group[p] != g) continue;
+                const double a = tree.area[p];
+                if (!(a > 0.0)) continue;
+                const double r = std::sqrt(dist2(q, &tree.position[3 * p]));
+                for (int c = 0; c < 3; ++c)
+                    sum[c] += profile.rd_point(r, a, c) * double(tree.irradiance[3 * p + c]) * a;
+            }
+            for (int c = 0; c < 3; ++c) {
                 if (profile.is_local(c))
                     sum[c] = queries.irradiance ? profile.total(c) * double(queries.irradiance[3 * i + c]) : 0.0;
                 exitance[3 * i + c] = sum[c];

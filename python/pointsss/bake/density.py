@@ -35,6 +35,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..scene import subdiv as sd
+from ..scene.camera import pixel_footprint  # noqa: F401 - also offered here, where the rule is
 
 DEFAULT_SAMPLES_PER_MFP = 1.0
 #: the cloud is never finer than this fraction of a pixel's footprint at the group's nearest distance
@@ -47,20 +48,6 @@ OCCLUDER_MAX_LEVEL = 3
 EDGES_PER_SPACING = 2.0
 SSS_MIN_LEVEL = 1
 SSS_MAX_LEVEL = 4
-
-
-def pixel_footprint(camera: Any, distance: float) -> float:
-    """Width (scene units) one pixel covers at ``distance`` from a camera,
-    perpendicular to the view: the smaller of a pixel's two sides (the image
-    centre's; off-axis pixels cover a little less, which CAMERA_CAP_PIXELS
-    leaves room for). Orthographic cameras: the same at every distance."""
-    from ..scene.camera import APERTURE_UNIT
-
-    w, h = camera.resolution
-    per_pixel = min(float(camera.aperture[0]) / w, float(camera.aperture[1]) / h)
-    if camera.projection == "orthographic":
-        return per_pixel * APERTURE_UNIT
-    return max(float(distance), 0.0) * per_pixel / float(camera.focal_length)
 
 
 def nearest_distance(point: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
@@ -101,6 +88,16 @@ class DensityPlan:
         return min(self.spacing(g) for g in self.groups)
 
 
+def _shortest_mfp(mesh: Any) -> float:
+    """The mesh's smallest non-zero mean free path; a textured one's over the part of its
+    textures the mesh's st bounds read."""
+    from ..scene.textures import st_box, textured
+
+    if textured(mesh.material) and hasattr(mesh.material, "shortest_mfp_over"):
+        return float(mesh.material.shortest_mfp_over(st_box(mesh)))
+    return float(mesh.material.shortest_mfp)
+
+
 def group_densities(sss_meshes: list[Any], camera: Any, *, spacing: float | None,
                     samples_per_mfp: float | None, camera_cap: bool = True) -> dict[str, dict[str, Any]]:
     """Group name -> {"spacing", "from" ("user", "material" or "camera"),
@@ -117,7 +114,7 @@ def group_densities(sss_meshes: list[Any], camera: Any, *, spacing: float | None
     out: dict[str, dict[str, Any]] = {}
     for name in sorted(by_group):
         meshes = by_group[name]
-        mfp = min(float(m.material.shortest_mfp) for m in meshes)  # a channel without transport needs no samples
+        mfp = min(_shortest_mfp(m) for m in meshes)  # a channel without transport needs no samples
         if not (math.isfinite(mfp) and mfp > 0):
             raise InputError(f"group {name}: mean free path must be positive and finite, got {mfp}")
         entry: dict[str, Any] = {"mfp_min": mfp, "camera": None}

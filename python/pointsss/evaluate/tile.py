@@ -411,6 +411,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             s_g = _group_spacing(groups_meta.get(int(g), {}), spacing)
             reaches[int(g)] = KNN_REACH_FACTOR * s_g * math.sqrt(max(knn_k, 1) / math.pi) if s_g > 0 else 0.0
         reach = max(reaches.values(), default=0.0)
+        # textured materials: each shading point's own albedo, mean free path and weight
+        params = _textured_params(meshes, profiles, sgroup, mi, pr, uu, vv, pos, cam, margins, rec)
 
         result = None
         extra = 0.0
@@ -426,7 +428,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             loaded_chunks = len(ids)
             cloud_nbytes = max(cloud_nbytes, int(getattr(cloud, "nbytes", 0)))
             result = _integrate(cloud, profiles, ikw, pos, nrm, E, sgroup, threads, rec, report, time_knn,
-                                edge_corrected=edge_samples > 0)
+                                edge_corrected=edge_samples > 0, params=params)
             # k-NN correctness: the k-th neighbour must lie inside the loaded reach.
             if not ikw["disk"] or loaded_chunks == store.n_chunks:
                 break
@@ -442,7 +444,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             with rec.phase("edge_correction"):
                 corrected = _correct_edges(result, profiles, ikw, pos, nrm, E, eta, sgroup, edge_threshold,
                                            edge_samples, edge_light_samples, rig, ray_scene, meshes, mesh_group,
-                                           edge_method)
+                                           edge_method, params)
             rec.count("edge_corrected_points", corrected)
             rec.count("edge_rays", ray_scene.rays_traced - rays0)
         total_missing = int(result["missing"])
@@ -450,7 +452,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         # the material's subsurface weight (standard_surface subsurface, OpenPBR subsurface_weight,
         # PxrSurface subsurfaceGain) scales the lobe; the exitance AOVs stay unweighted
         weight_of_mesh = np.array([float(getattr(m.material, "weight", 1.0)) if m.is_sss else 0.0 for m in meshes])
-        L = L * weight_of_mesh[mi][:, None]
+        weight = weight_of_mesh[mi]
+        if params is not None:  # a textured weight, per point
+            weight[params["index"]] = params["weight"]
+        L = L * weight[:, None]
         _check_radiance(L, result, pos, rig)
         # per sample: RGB, E, alpha, local, global, nodes
         channels[sidx, 0:3] = L
@@ -518,7 +523,7 @@ def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int, mesh
 def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray,
                    nrm: np.ndarray, E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, threshold: float, samples: int,
                    light_samples: int, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
-                   method: str = DEFAULT_EDGE_METHOD) -> int:
+                   method: str = DEFAULT_EDGE_METHOD, params: dict[str, np.ndarray] | None = None) -> int:
     """Add the shadow-edge correction of the local term (evaluate/edge.py) in place; returns points corrected.
 
     ``method`` "line" (edge.line_edge_correction: ``samples`` light-model
@@ -528,8 +533,11 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
     is lit with ``light_samples`` directions per light; E(x) on the other
     side of E(y) − E(x) is the shading point's own (the local term's).
     Everything a point gets depends on that point alone, so any tiling gives
-    the same pixels.
+    the same pixels. A textured point's correction (computed with its group's
+    constant profile) is scaled per channel by its own local term over the
+    constant profile's, T_point(alpha) / T(alpha).
     """
+    own = _own_local_terms(profiles, params, result["alpha"], len(pos), ikw.get("weight", "smoothstep"))
     count = 0
     weight = ikw.get("weight", "smoothstep")
     flagged = np.zeros(len(pos), bool)
@@ -566,12 +574,41 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
                     corr = local_edge_correction(prof, result["alpha"][part], pos[part], nrm[part], E[part],
                                                  irradiance_at, samples=samples, weight=weight,
                                                  surface_at=surface_at, seed_quantum=rig.seed_quantum)
+                if own is not None:
+                    corr = corr * own[part]
                 # the corrected local term is an energy: never below zero
                 local = np.maximum(result["local"][part] + corr, 0.0)
                 result["exitance"][part] += local - result["local"][part]
                 result["local"][part] = local
                 count += len(part)
     return count
+
+
+def _own_local_terms(profiles: dict[int, Any], params: dict[str, np.ndarray] | None, alpha: np.ndarray, n: int,
+                     weight: str) -> np.ndarray | None:
+    """(n,3) per shading point and channel T_point(alpha_c) / T(alpha_c) of its group's profile, alpha_c
+    that channel's disk radius (1 where the point is not textured or T is 0), or None without textured
+    points."""
+    if params is None:
+        return None
+    from ..profile_table import table_of_profile
+
+    out = np.ones((n, 3))
+    idx = params["index"]
+    for g, prof in profiles.items():
+        sel = params["group"] == g
+        if not sel.any():
+            continue
+        pts = idx[sel]
+        a = alpha[pts].reshape(len(pts), -1)  # each channel's own disk radius (one column: one for all)
+        own, base = np.empty((len(pts), 3)), np.empty((len(pts), 3))
+        for c in range(3):
+            ac = a[:, c if a.shape[1] == 3 else 0]
+            own[:, c] = table_of_profile(prof).local_term(ac, params["albedo"][sel], params["mfp"][sel], weight)[:, c]
+            base[:, c] = prof.local_term(ac, weight=weight)[:, c]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out[pts] = np.where(base > 0.0, own / base, 1.0)
+    return out
 
 
 def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarray, rig: Any) -> None:
@@ -594,12 +631,44 @@ def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in settings.items() if k not in ("tile", "scene_from", "scene_from_reason", "threads")}
 
 
+def _textured_params(meshes: list, profiles: dict[int, Any], sgroup: np.ndarray, mi: np.ndarray, pr: np.ndarray,
+                     uu: np.ndarray, vv: np.ndarray, pos: np.ndarray, cam: Any, margins: dict[int, float],
+                     rec: StatsRecorder) -> dict[str, np.ndarray] | None:
+    """Per shading point of the groups with a textured material: albedo, mfp (scene units) and
+    weight, textures filtered over each point's pixel footprint; None when no group is textured.
+    Widens those groups' chunk margins to the longest mean free path the textures can give."""
+    from ..scene.camera import pixel_footprint
+    from ..profile_table import table_of_profile
+    from ..scene.textures import material_values, textured
+
+    groups = [g for g in profiles if any(textured(meshes[int(i)].material) for i in np.unique(mi[sgroup == g]))]
+    if not groups:
+        return None
+    with rec.phase("textures"):
+        index = np.flatnonzero(np.isin(sgroup, groups))
+        distance = np.linalg.norm(pos[index] - np.asarray(cam.position, np.float64), axis=1)
+        per_unit = pixel_footprint(cam, 1.0)  # perspective: linear in the distance
+        width = np.full(len(index), pixel_footprint(cam, 0.0)) if cam.projection == "orthographic" \
+            else distance * per_unit
+        vals = material_values(meshes, mi[index], pr[index], uu[index], vv[index], width)
+    rec.count("textured_shading_points", len(index))
+    if vals["clamped"]:
+        rec.count("textured_albedo_clamped", int(vals["clamped"]))
+    for g in groups:
+        sel = sgroup[index] == g
+        reach = table_of_profile(profiles[g]).max_radius(vals["albedo"][sel], vals["mfp"][sel])
+        margins[g] = max(margins[g], float(reach.max(initial=0.0)))
+    return {"index": index, "group": sgroup[index], **vals}
+
+
 def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray, nrm: np.ndarray,
                E: np.ndarray, sgroup: np.ndarray, threads: int, rec: StatsRecorder,
-               report: Progress, time_knn: bool = False, edge_corrected: bool = False) -> dict[str, np.ndarray]:
-    """exitance_terms per group with that group's profile; one dict for all points. edge_corrected: the
-    local term will be corrected at lighting edges (_correct_edges), so no channel's disk need shrink
-    below disk_scale for them."""
+               report: Progress, time_knn: bool = False, edge_corrected: bool = False,
+               params: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """exitance_terms per group with that group's profile (per point, for textured groups, each
+    point's own albedo and mfp from ``params``); one dict for all points. edge_corrected: the local
+    term will be corrected at lighting edges (_correct_edges), so no channel's disk need shrink below
+    disk_scale for them."""
     from ..integrator import DEFAULT_CANDIDATES, Integrator
 
     n = len(pos)
@@ -608,16 +677,22 @@ def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: n
            "gradient": np.zeros((n, 3)),
            "missing": 0}
     done = 0
+    albedo = mfp = None
+    if params is not None:  # the textured groups' points, by shading point
+        albedo, mfp = np.zeros((n, 3)), np.zeros((n, 3))
+        albedo[params["index"]], mfp[params["index"]] = params["albedo"], params["mfp"]
     for g, prof in profiles.items():
         integ = Integrator(cloud, prof, threads=threads, candidates=DEFAULT_CANDIDATES - 1 if edge_corrected
                            else DEFAULT_CANDIDATES, **ikw)
         sel = np.flatnonzero(sgroup == g)
+        per_point = params is not None and bool(np.any(params["group"] == g))
         for b in range(0, len(sel), BATCH):
             part = sel[b:b + BATCH]
             gpart = np.full(len(part), g, np.int32)
             wall0, cpu0 = time.perf_counter(), time.process_time()
+            own = {"albedo": albedo[part], "mfp": mfp[part]} if per_point else {}
             terms = integ.exitance_terms(pos[part], nrm[part].astype(np.float32), E[part].astype(np.float32), gpart,
-                                         timing=True)
+                                         timing=True, **own)
             wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
             # the core's own per-query timing says what share of the call was the k-NN search
             query_s = float(np.sum(terms["query_s"]))

@@ -468,3 +468,15 @@ def resolve_camera(stage, time: float, camera_path: str | None = None,
                   clipping=(float(clip.min), float(clip.max)), projection=projection,
                   pixel_aspect=pixel_aspect, path=str(prim.GetPath()),
                   info={"conform_policy": policy})
+
+
+def pixel_footprint(camera: Any, distance: float) -> float:
+    """Width (scene units) one pixel covers at ``distance`` from a camera,
+    perpendicular to the view: the smaller of a pixel's two sides (the image
+    centre's; off-axis pixels cover a little less, which CAMERA_CAP_PIXELS
+    leaves room for). Orthographic cameras: the same at every distance."""
+    w, h = camera.resolution
+    per_pixel = min(float(camera.aperture[0]) / w, float(camera.aperture[1]) / h)
+    if camera.projection == "orthographic":
+        return per_pixel * APERTURE_UNIT
+    return max(float(distance), 0.0) * per_pixel / float(camera.focal_length)

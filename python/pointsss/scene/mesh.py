@@ -30,6 +30,7 @@ class MeshInstance:
     transform: (4,4) float64 local-to-world row-vector matrix (USD's
         convention: ``points = local_points @ transform[:3, :3] +
         transform[3, :3]``), or None.
+    st: (T,3,2) float32 texture coordinates (primvars:st) per triangle corner, or None.
     """
 
     prim_path: str
@@ -43,6 +44,7 @@ class MeshInstance:
     prototype: int | None = None
     local_points: np.ndarray | None = None
     transform: np.ndarray | None = None
+    st: np.ndarray | None = None
 
     @property
     def is_sss(self) -> bool:

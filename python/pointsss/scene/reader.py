@@ -114,6 +114,7 @@ class _LocalMesh:
     normals: np.ndarray | None  # (T,3,3) authored per-corner normals (local) or None: compute smooth
     info: dict[str, Any]
     tri_face: np.ndarray | None = None  # (T,) authored (cage) face of each triangle, for GeomSubsets
+    st: np.ndarray | None = None  # (T,3,2) float32 texture coordinates per corner (primvars:st), or None
     _similar: tuple | None = None  # (triangles, unit corner normals, dropped, kept) in local space, computed once
     _mirrored: np.ndarray | None = None  # the similar triangles with the winding a mirror gives, made once
     # (mirrored, GeomSubset part or None) -> (prototype id, local points, triangles) of its placements
@@ -200,6 +201,42 @@ def _corner_normals(vals, interp, corners, face, tris, n_faces, n_corners):
             return None, f"faceVarying normals: {len(vals)} values for {n_corners} face-vertices"
         return vals[corners], None
     return None, f"normals interpolation {interp!r} not understood"
+
+
+#: the primvar texture lookups read (UsdPrimvarReader_float2's and MaterialX's texcoord default)
+ST_PRIMVAR = "st"
+
+
+def _face_vertex_st(mesh, tc, corner_ids, face_ids, counts, indices, n_faces, n_corners):
+    """primvars:st per kept face-vertex corner (C,2) float64, or (None, why) when absent or unusable.
+    ``corner_ids`` and ``face_ids`` map the kept corners and faces to the authored ones."""
+    from pxr import UsdGeom
+
+    pv = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar(ST_PRIMVAR)
+    if not pv or not pv.HasAuthoredValue():
+        return None, "none authored"
+    vals = pv.ComputeFlattened(tc)
+    if vals is None or len(vals) == 0:
+        return None, "empty"
+    arr = np.asarray(vals, dtype=np.float64).reshape(len(vals), -1)
+    if arr.shape[1] != 2:
+        return None, f"{arr.shape[1]} components, not 2"
+    interp = str(pv.GetInterpolation())
+    if interp == "constant":
+        return np.broadcast_to(arr[0], (len(indices), 2)).copy(), None
+    if interp == "uniform":
+        if len(arr) != n_faces:
+            return None, f"uniform: {len(arr)} values for {n_faces} faces"
+        return arr[np.repeat(face_ids, counts)], None
+    if interp in ("vertex", "varying"):
+        if len(arr) <= int(indices.max(initial=-1)):
+            return None, f"{interp}: {len(arr)} values for {int(indices.max(initial=-1)) + 1} points"
+        return arr[indices], None
+    if interp == "faceVarying":
+        if len(arr) != n_corners:
+            return None, f"faceVarying: {len(arr)} values for {n_corners} face-vertices"
+        return arr[corner_ids], None
+    return None, f"interpolation {interp!r} not understood"
 
 
 def _layer_name(layer) -> str:
@@ -295,6 +332,7 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False
     if check.unused_indices:
         info["unused_face_vertex_indices"] = int(check.unused_indices)
     authored = None
+    st = None
     if len(counts) == 0:
         tris = np.zeros((0, 3), np.int64)
         tri_face = np.zeros(0, np.int64)
@@ -331,6 +369,13 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False
         tris = refined.indices[corners]
         tri_face = face_ids[refined.face_parent[_face]]
         info["subdiv_level"] = level
+        fv, why_st = _face_vertex_st(mesh, tc, corner_ids, face_ids, counts, indices, n_faces, n_corners)
+        if fv is not None and scheme == sd.CATMULL_CLARK:
+            # st refined linearly per face, positions to the limit surface
+            st = sd.refine_face_varying(fv, counts, hole, level)[corners].astype(np.float32)
+            info["st"] = "authored (refined linearly per face)"
+        else:
+            info["st"] = why_st if fv is None else "not read on a Loop subdivision surface"
         if _authored_normals(mesh, tc)[0] is not None:
             info["normals"] = "authored normals ignored on a subdivision surface; computed from the refined surface"
         else:
@@ -339,6 +384,9 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False
         corners, face = geo.triangulate(counts, indices, holes, points)
         tris = indices[corners]
         tri_face = face_ids[face]
+        fv, why_st = _face_vertex_st(mesh, tc, corner_ids, face_ids, counts, indices, n_faces, n_corners)
+        st = None if fv is None else fv[corners].astype(np.float32)
+        info["st"] = "authored" if st is not None else why_st
         vals, interp = _authored_normals(mesh, tc)
         if vals is not None:
             authored, why = _corner_normals(vals, interp, corner_ids[corners], face_ids[face], tris,
@@ -350,8 +398,18 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False
         tris = tris[:, [0, 2, 1]]
         if authored is not None:
             authored = authored[:, [0, 2, 1]]
+        if st is not None:
+            st = st[:, [0, 2, 1]]
     info["small_faces"] = small
-    return _LocalMesh(points, tris, authored, info, tri_face=tri_face)
+    return _LocalMesh(points, tris, authored, info, tri_face=tri_face, st=st)
+
+
+def _final_st(local: _LocalMesh, m: np.ndarray, kept: np.ndarray) -> np.ndarray | None:
+    """The corner st of the triangles _finish kept, wound as it winds them."""
+    if local.st is None:
+        return None
+    st = local.st[:, [0, 2, 1]] if np.linalg.det(m[:3, :3]) < 0.0 else local.st
+    return np.ascontiguousarray(st[kept])
 
 
 def _is_similarity(a: np.ndarray) -> bool:
@@ -486,6 +544,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
 
     def add(path, prim, local, m, group, purpose, extra=None):
         points, tris, normals, dropped, kept, mirror = _finish(local, m)
+        st = _final_st(local, m, kept) if len(tris) else None
         parts = mats.face_parts(prim, int(local.info.get("cage_faces", 0)))
         material, mat_path = mats.for_prim(prim)
         if parts is not None and any(p.material is not None for p in parts):
@@ -527,7 +586,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
                                                     f"{cap['max_faces']} faces: refined to level {cap['used']}",
                             "subdiv_level_capped": cap})
         if parts is not None:
-            _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, info, m, mirror)
+            _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, info, m, mirror, st)
             return
         if material is None:
             why = "no material bound" if mat_path is None else f"material {mat_path} has no subsurface"
@@ -535,7 +594,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
         proto = placement(local, mirror, None, tris)
         meshes.append(MeshInstance(prim_path=path, points=points, triangles=proto[2] if proto else tris.astype(
                                    np.int32, copy=False), normals=normals, material=material, group=group or path,
-                                   purpose=purpose, info=info, **_placed(proto, m)))
+                                   purpose=purpose, info=info, st=st, **_placed(proto, m)))
 
     def placement(local, mirror, part, tris, used=None, inverse=None):
         """(prototype id, local points, triangles) shared by the similar placements of ``local`` with the same
@@ -549,7 +608,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             local.placements[key] = (next(prototype_ids), pts, np.ascontiguousarray(t, dtype=np.int32))
         return local.placements[key]
 
-    def _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, mesh_info, m, mirror):
+    def _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, mesh_info, m, mirror, st=None):
         """A mesh with GeomSubset material bindings: one MeshInstance per bound
         material, holding the triangles of the faces bound to it."""
         tri_face = local.tri_face[kept]
@@ -572,7 +631,8 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             meshes.append(MeshInstance(prim_path=name, points=points[used],
                                        triangles=proto[2] if proto else inverse.reshape(-1, 3).astype(np.int32),
                                        normals=None if normals is None else normals[sel], material=part.material,
-                                       group=part_group, purpose=purpose, info=info, **_placed(proto, m)))
+                                       group=part_group, purpose=purpose, info=info,
+                                       st=None if st is None else st[sel], **_placed(proto, m)))
 
     def scale_of(m) -> float:
         return float(abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)) or 1.0
