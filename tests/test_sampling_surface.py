@@ -84,7 +84,7 @@ def test_density_follows_area_not_triangle_size():
     ang = ang / ang[-1] * (np.pi / 2)
     p = np.vstack([[0, 0, 0], np.column_stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)])])
     t = np.array([[0, i + 1, i + 2] for i in range(len(ang) - 1)], np.int32)
-    s = sample_surface((p, t), 0.01, seed=1)
+    s = sample_surface((p, t), 0.01, seed=1, method="stratified")  # elimination: tests/test_blue_noise.py
     r = np.linalg.norm(s.positions[:, :2], axis=1)
     phi = np.arctan2(s.positions[:, 1], s.positions[:, 0])
     # counts in equal-area sectors of the (polygonal) quarter disc

@@ -6,6 +6,7 @@ namespace nb = nanobind;
 void bind_profile(nb::module_ &m);
 void bind_point_tree(nb::module_ &m);
 void bind_integrator(nb::module_ &m);
+void bind_sample_elimination(nb::module_ &m);
 
 NB_MODULE(_core, m) {
     m.doc() = "pointsss numerical core (private: use the names exported by pointsss)";
@@ -15,4 +16,5 @@ NB_MODULE(_core, m) {
     bind_profile(m);
     bind_point_tree(m);
     bind_integrator(m);
+    bind_sample_elimination(m);
 }

@@ -221,7 +221,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
          subdiv_level: int | None = None, purposes: Any = None, codec: str = "quantized",
          light_samples: int = DEFAULT_LIGHT_SAMPLES, chunk_size: int = 4096, leaf_size: int = 16,
          cull: bool = True, strict_geometry: bool = False, camera_cap: bool = True, keep_scene: bool = True,
-         progress: Progress | None = None) -> BakeResult:
+         sampling_method: str | None = None, progress: Progress | None = None) -> BakeResult:
     """Bake frame ``frame`` of the stage ``stage_path`` into the cloud store ``out``.
 
     ``camera`` (a prim path) and ``resolution`` pick the culling camera; by
@@ -236,7 +236,8 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     material's density even where the camera cannot resolve it. With ``keep_scene`` (the
     default) the meshes read (SSS meshes and occluders, refined and triangulated) are written
     into the store (pointsss.cloud.scene_cache), so that the frame's tiles need not read the
-    stage's geometry again. Returns a BakeResult.
+    stage's geometry again. ``sampling_method``: the surface sampler (pointsss.bake.sampling.METHODS;
+    default weighted sample elimination over each scatter group). Returns a BakeResult.
     """
     from .. import __version__
     from ..atomic import check_output
@@ -251,7 +252,8 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     from ..stats.record import process_startup
     from ..usd_out.sidecar import write_sidecar
     from ..validate import check_output_dir, check_shot
-    from .sampling import sample_surface
+    from ..lighting.terminator import mesh_shadow_origins
+    from .sampling import DEFAULT_METHOD, sample_surface
 
     report: Progress = progress or (lambda phase, fraction, message: None)
     t0 = time.perf_counter()
@@ -340,15 +342,18 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     # sampling: deterministic for the seed; each group at its own spacing
     report("sampling", 0.0, f"{len(sss)} meshes, spacing {plan.finest:.4g} and up")
     with rec.phase("sampling"):
-        smp = sample_surface(sss, [plan.spacing(m.group) for m in sss], seed)
+        smp = sample_surface(sss, [plan.spacing(m.group) for m in sss], seed, groups=[m.group for m in sss],
+                             method=sampling_method or DEFAULT_METHOD)
     positions = np.asarray(smp.positions, np.float64)
     normals = np.asarray(smp.normals, np.float32)
     areas = np.asarray(smp.areas, np.float32)
     mesh_index = np.asarray(smp.mesh_index, np.int64)
+    triangle, barycentric = np.asarray(smp.triangle, np.int64), np.asarray(smp.barycentric, np.float32)
     sampled = int(len(areas))
     mesh_group = np.array([group_id[m.group] for m in sss], np.int32)
     sample_group = mesh_group[mesh_index] if sampled else np.zeros(0, np.int32)
     rec.count("samples_drawn", sampled)
+    settings["sampling"] = sampling_method or DEFAULT_METHOD
     report("sampling", 1.0, f"{sampled} samples")
 
     # camera culling, with each group's profile radius as the margin
@@ -372,6 +377,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
         settings["camera"] = None
     positions, normals, areas = positions[keep], normals[keep], areas[keep]
     sample_group, mesh_index = sample_group[keep], mesh_index[keep]
+    triangle, barycentric = triangle[keep], barycentric[keep]
     n = int(len(areas))
     for s in scene.skipped:
         rec.skipped.append({"prim": str(s["prim"]), "reason": str(s["reason"])})
@@ -391,8 +397,11 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
             batch = max(1, 262144 // light_samples)
             for lo in range(0, n, batch):
                 hi = min(n, lo + batch)
+                # shadow rays from the smooth surface the normals describe, not the facet (no terminator band)
+                origins = mesh_shadow_origins(sss, mesh_index[lo:hi], triangle[lo:hi], positions[lo:hi],
+                                              barycentric[lo:hi])
                 irradiance[lo:hi] = rig.irradiance(positions[lo:hi], normals[lo:hi], eta_of_group[sample_group[lo:hi]],
-                                                   ray_scene, samples=light_samples)
+                                                   ray_scene, samples=light_samples, shadow_origins=origins)
                 report("lighting", hi / n, f"{hi}/{n} points")
     report("lighting", 1.0, f"{n} points lit")
 

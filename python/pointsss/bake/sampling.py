@@ -1,19 +1,30 @@
-"""Area-uniform, stratified surface samples for the bake.
+"""Area-uniform, blue-noise surface samples for the bake.
 
-Each mesh's triangles are laid end to end on a line of cumulative area, and N
-samples sit at (k + φ)·h on it, with h = A/N ≈ spacing² and φ a random offset
-hashed from (seed, prim path): systematic sampling, so every triangle gets
-its expected share of samples to within one and every sample carries the
-same area h, which makes the areas sum to the mesh's area exactly. Within a
-triangle the samples' positions along that line give one coordinate,
-equally spaced; a golden-ratio Kronecker sequence with an offset hashed from
-(seed, prim path, triangle index) gives the other; Heitz's low-distortion
-area-preserving map (2019) takes the pair onto the triangle. The result is a
-lattice-like, blue-noise-like set in each triangle.
+Default method, ``"elimination"``: weighted sample elimination (Yuksel 2015)
+over every mesh of a region (a scatter group at one spacing) at once. Each
+mesh gets OVERSAMPLE times its share of candidates, placed by systematic
+sampling along the line of its cumulative triangle area (every triangle gets
+its expected share to within one) at a uniformly random point of the
+triangle, hashed from (seed, prim path, candidate index). The core
+(pointsss._core.eliminate_samples) then removes candidates, the most crowded
+first, until the region keeps round(area / spacing²) of them: a Poisson-disk
+set across triangle and mesh boundaries alike, without the per-triangle
+patterns a lattice leaves. A mesh that would keep none keeps its last
+eliminated candidate, so every mesh with area gets at least one sample. The
+samples of a mesh share its area equally.
 
-Nothing depends on the camera or on other meshes: a static mesh gets the
-same samples in every frame for a given seed. A deforming mesh's samples
-move with its surface and slide a little as its triangle areas change.
+``"stratified"`` (the former default) keeps each mesh to itself: its N
+samples sit at (k + φ)·h on its line of cumulative area, with h = A/N ≈
+spacing² and φ hashed from (seed, prim path); within a triangle the line
+gives one coordinate and a golden-ratio Kronecker sequence hashed from
+(seed, prim path, triangle) the other. The result is a lattice per
+triangle, whose direction changes at triangle boundaries.
+
+Either way Heitz's low-distortion area-preserving map (2019) takes the unit
+square onto each triangle, every sample records its triangle and its
+barycentric coordinates (for the shadow terminator offset,
+pointsss.lighting.terminator), and nothing depends on the camera: a static
+mesh gets the same samples in every frame for a given seed.
 """
 
 from __future__ import annotations
@@ -29,11 +40,20 @@ from pointsss.errors import InputError
 from pointsss.lighting.qmc import hash_combine, mix64, string_hash, unit_floats
 from pointsss.lighting.rays import parallel_slices
 
-# Golden-ratio conjugate: the Kronecker step of the second coordinate.
+METHODS = ("elimination", "stratified")
+DEFAULT_METHOD = "elimination"
+#: candidates per kept sample (Yuksel 2015 uses 5; 4 keeps the spectrum's low band as flat for less work)
+OVERSAMPLE = 4.0
+#: the oversampling shrinks (to no less than MIN_OVERSAMPLE) so that a bake holds at most this many candidates
+MAX_CANDIDATES = 1 << 26
+MIN_OVERSAMPLE = 2.0
+# Golden-ratio conjugate: the Kronecker step of the stratified method's second coordinate.
 _GOLDEN_STEP = (math.sqrt(5.0) - 1.0) / 2.0
 _BELOW_ONE = float(np.nextafter(1.0, 0.0))
 # Samples per pass: keeps the temporaries in cache and memory bounded.
 _CHUNK = 1 << 17
+# Salt of the candidates' in-triangle coordinates (apart from the stratified method's hashes).
+_CANDIDATE_SALT = 0x5E1EC7
 
 
 def _first_sample(start: float, phi: float, h: float) -> int:
@@ -50,13 +70,19 @@ def _first_sample(start: float, phi: float, h: float) -> int:
 @dataclass
 class Samples:
     """Surface samples: positions (N,3) f64 world, normals (N,3) f32 unit, areas (N,) f32 scene units²,
-    mesh_index (N,) i32 into the meshes sampled, triangle (N,) i32 in that mesh."""
+    mesh_index (N,) i32 into the meshes sampled, triangle (N,) i32 in that mesh, barycentric (N,3) f32
+    weights of the triangle's corners 0, 1, 2 (position = Σ b_k · corner k)."""
 
     positions: np.ndarray
     normals: np.ndarray
     areas: np.ndarray
     mesh_index: np.ndarray
     triangle: np.ndarray
+    barycentric: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.barycentric is None:
+            self.barycentric = np.zeros((len(self.areas), 3), np.float32)
 
     def __len__(self) -> int:
         return int(self.positions.shape[0])
@@ -67,7 +93,7 @@ class Samples:
 
     def select(self, index: Any) -> Samples:
         return Samples(self.positions[index], self.normals[index], self.areas[index], self.mesh_index[index],
-                       self.triangle[index])
+                       self.triangle[index], self.barycentric[index])
 
 
 def spacing_from_mfp(mfp_min: Any, samples_per_mfp: float) -> float:
@@ -142,86 +168,207 @@ def _spacings(spacing: Any, n: int) -> list[float]:
     return [float(v) for v in values]
 
 
-def sample_surface(meshes: Any, spacing: Any, seed: int = 0, *, threads: int = 0) -> Samples:
-    """Area-uniform stratified samples about `spacing` scene units apart (one per spacing² of area).
+class _Prepared:
+    """One mesh's triangles, ready to place samples: p = v2 + b0 (v0 − v2) + b1 (v1 − v2)."""
+
+    def __init__(self, index: int, mesh: _Mesh, seed_hash: np.ndarray):
+        self.index = index
+        self.prim_path = mesh.prim_path
+        p, t, n = _check(index, mesh)
+        self.t = t
+        self.total = 0.0
+        if t.shape[0] == 0:
+            return
+        v0, v1, v2 = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
+        cross = np.cross(v1 - v0, v2 - v0)
+        self.area = 0.5 * np.linalg.norm(cross, axis=1)
+        self.cum = np.cumsum(self.area)
+        self.total = float(self.cum[-1])
+        self.cum_prev = np.concatenate([[0.0], self.cum[:-1]])
+        self.v2, self.e0, self.e1 = v2, v0 - v2, v1 - v2
+        self.geo = (cross / np.maximum(2.0 * self.area, np.finfo(np.float64).tiny)[:, None]).astype(np.float32)
+        self.n = n
+        if n is not None:
+            self.n2 = n[:, 2].astype(np.float32)
+            self.n0, self.n1 = n[:, 0].astype(np.float32) - self.n2, n[:, 1].astype(np.float32) - self.n2
+        self.hash = hash_combine(seed_hash, np.uint64(string_hash(mesh.prim_path)))
+        self.phi = float(unit_floats(self.hash)[0])
+        lo, hi = p[np.unique(t)].min(axis=0), p[np.unique(t)].max(axis=0)
+        self.centre = 0.5 * (lo + hi)
+
+    def line_triangles(self, k: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """Positions s = (k + φ)h on the line of cumulative area, and their triangles."""
+        s = (k + self.phi) * h
+        return s, np.minimum(np.searchsorted(self.cum, s, side="right"), self.t.shape[0] - 1)
+
+    def place(self, tri: np.ndarray, b0: np.ndarray, b1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World positions (f64) and unit normals (f32, interpolated from the corners when the mesh has them)."""
+        pos = np.take(self.v2, tri, axis=0)
+        pos += b0[:, None] * np.take(self.e0, tri, axis=0)
+        pos += b1[:, None] * np.take(self.e1, tri, axis=0)
+        if self.n is None:
+            return pos, np.take(self.geo, tri, axis=0)
+        f0, f1 = b0.astype(np.float32)[:, None], b1.astype(np.float32)[:, None]
+        nrm = np.take(self.n2, tri, axis=0)
+        nrm += f0 * np.take(self.n0, tri, axis=0)
+        nrm += f1 * np.take(self.n1, tri, axis=0)
+        ln = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))
+        bad = ~(np.isfinite(ln) & (ln > 1e-6))
+        nrm /= np.where(bad, 1.0, ln)[:, None]
+        if bad.any():
+            nrm[bad] = self.geo[tri[bad]]
+        return pos, nrm
+
+
+def _square_to_triangle(u1: np.ndarray, u2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Heitz 2019 low-distortion square-to-triangle map (area preserving): barycentrics of corners 0 and 1."""
+    d = u2 - u1
+    return 0.5 * (u1 - np.minimum(d, 0.0)), 0.5 * (u2 + np.maximum(d, 0.0))
+
+
+def _barycentric(b0: np.ndarray, b1: np.ndarray) -> np.ndarray:
+    return np.column_stack([b0, b1, np.clip(1.0 - b0 - b1, 0.0, 1.0)]).astype(np.float32)
+
+
+def _stratified_mesh(m: _Prepared, spacing: float, threads: int) -> list[tuple[np.ndarray, ...]]:
+    """The stratified method's samples of one mesh (see the module's text)."""
+    count = max(1, int(round(m.total / (spacing * spacing))))
+    if count > 2**31 - 1:
+        raise InputError(f"mesh {m.index} ({m.prim_path}): {count} samples at spacing {spacing} is too many")
+    h = m.total / count
+
+    # one pass per slice of samples; the closure runs to completion inside this call
+    def run(lo: int, hi: int) -> tuple[np.ndarray, ...]:
+        k = np.arange(lo, hi, dtype=np.int64)
+        s, tri = m.line_triangles(k, h)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u1 = np.clip((s - m.cum_prev[tri]) / m.area[tri], 0.0, _BELOW_ONE)
+        # rank of each sample within its triangle (tri is sorted); a triangle cut by the chunk
+        # boundary keeps counting from its first sample in the mesh
+        first = np.searchsorted(tri, tri, side="left") + lo
+        cut = tri == tri[0]
+        if lo and cut.any():
+            first[cut] = _first_sample(float(m.cum_prev[tri[0]]), m.phi, h)
+        psi = unit_floats(hash_combine(np.broadcast_to(m.hash, tri.shape), tri))
+        u2 = np.mod((k - first) * _GOLDEN_STEP + psi, 1.0)
+        b0, b1 = _square_to_triangle(u1, u2)
+        pos, nrm = m.place(tri, b0, b1)
+        return (pos, nrm, np.full(k.size, h, np.float32), np.full(k.size, m.index, np.int32),
+                tri.astype(np.int32), _barycentric(b0, b1))
+
+    return parallel_slices(count, threads, run, min_size=_CHUNK, max_size=_CHUNK)
+
+
+def _candidates(m: _Prepared, count: int, origin: np.ndarray, threads: int) -> tuple[np.ndarray, ...]:
+    """`count` candidates on one mesh: triangles by systematic sampling of its area, uniformly random points in
+    them. Returns tri (c,) i32, b0, b1 (c,) f64, positions relative to `origin` (c,3) f32, facet normals (c,3) f32."""
+    h = m.total / count
+    salt = hash_combine(m.hash, np.uint64(_CANDIDATE_SALT))
+
+    def run(lo: int, hi: int) -> tuple[np.ndarray, ...]:
+        k = np.arange(lo, hi, dtype=np.int64)
+        _, tri = m.line_triangles(k, h)
+        hk = hash_combine(np.broadcast_to(salt, k.shape), k)
+        b0, b1 = _square_to_triangle(unit_floats(hk), unit_floats(mix64(hk)))
+        pos = np.take(m.v2, tri, axis=0) - origin
+        pos += b0[:, None] * np.take(m.e0, tri, axis=0)
+        pos += b1[:, None] * np.take(m.e1, tri, axis=0)
+        return tri.astype(np.int32), b0, b1, pos.astype(np.float32), np.take(m.geo, tri, axis=0)
+
+    parts = parallel_slices(count, threads, run, min_size=_CHUNK, max_size=_CHUNK)
+    return tuple(np.concatenate([part[j] for part in parts]) for j in range(5))
+
+
+def _oversample(prepared: list[_Prepared], spacings: list[float]) -> float:
+    """Candidates per kept sample: OVERSAMPLE, lowered for a bake so large that the candidates would not fit."""
+    planned = sum(m.total / (s * s) for m, s in zip(prepared, spacings))
+    if planned <= 0:
+        return OVERSAMPLE
+    return float(min(OVERSAMPLE, max(MIN_OVERSAMPLE, MAX_CANDIDATES / planned)))
+
+
+def _eliminate_region(members: list[_Prepared], spacing: float, factor: float, threads: int,
+                      ) -> list[tuple[np.ndarray, ...]]:
+    """Blue-noise samples over the meshes of one region (one scatter group at one spacing), mesh by mesh."""
+    from pointsss import _core
+
+    cell = spacing * spacing
+    area = sum(m.total for m in members)
+    target = max(1, int(round(area / cell)))
+    counts = [max(1, int(round(factor * m.total / cell))) for m in members]
+    if sum(counts) > 2**31 - 1:
+        raise InputError(f"{members[0].prim_path or 'mesh'} and its group: {target} samples at spacing {spacing} "
+                         "are too many")
+    origin = np.mean([m.centre for m in members], axis=0)
+    cand = [_candidates(m, c, origin, threads) for m, c in zip(members, counts)]
+    positions = np.concatenate([c[3] for c in cand])
+    facets = np.concatenate([c[4] for c in cand])
+    r_max = math.sqrt(area / (2.0 * math.sqrt(3.0) * target))
+    removed = np.asarray(_core.eliminate_samples(positions, facets, target, r_max, threads=threads))
+    parts, start = [], 0
+    for m, c, count in zip(members, cand, counts):
+        mine = removed[start:start + count]
+        start += count
+        keep = mine < 0
+        if not keep.any():  # a mesh too small to hold its own against its neighbours keeps one sample
+            keep[int(np.argmax(mine))] = True
+        tri, b0, b1 = c[0][keep], c[1][keep], c[2][keep]
+        pos, nrm = m.place(tri.astype(np.int64), b0, b1)
+        parts.append((pos, nrm, np.full(tri.size, m.total / tri.size, np.float32),
+                      np.full(tri.size, m.index, np.int32), tri, _barycentric(b0, b1)))
+    return parts
+
+
+def _regions(prepared: list[_Prepared], spacings: list[float], groups: Any) -> list[list[int]]:
+    """Mesh indices per region: meshes of one group at one spacing, in mesh order; each mesh alone without groups."""
+    if groups is None:
+        return [[m.index] for m in prepared if m.total > 0]
+    keys = list(groups)
+    if len(keys) != len(prepared):
+        raise InputError(f"groups: {len(keys)} values for {len(prepared)} meshes")
+    regions: dict[tuple[Any, float], list[int]] = {}
+    for m in prepared:
+        if m.total > 0:
+            regions.setdefault((keys[m.index], spacings[m.index]), []).append(m.index)
+    return list(regions.values())
+
+
+def sample_surface(meshes: Any, spacing: Any, seed: int = 0, *, groups: Any = None, method: str = DEFAULT_METHOD,
+                   threads: int = 0) -> Samples:
+    """Area-uniform samples about `spacing` scene units apart (one per spacing² of area).
 
     meshes: a MeshInstance, a list of them, or (points, triangles[, normals]).
     spacing: one number for every mesh, or one per mesh (groups of different
-    densities). Every mesh with area gets at least one sample; the areas of a
-    mesh's samples sum to its area. Deterministic for a seed, whatever the
-    thread count (threads: 0 for every available core).
+    densities). groups: one key per mesh (the scatter group's name); with the
+    elimination method the meshes of one group at one spacing are sampled as
+    one surface, round(its area / spacing²) samples in all, so the pattern
+    runs on across their boundaries. Without groups every mesh is sampled on
+    its own. method: "elimination" (default) or "stratified" (see the
+    module's text). Every mesh with area gets at least one sample; the areas
+    of a mesh's samples sum to its area. Deterministic for a seed, whatever
+    the thread count (threads: 0 for every available core).
     """
+    if method not in METHODS:
+        raise InputError(f"unknown sampling method {method!r}: expected one of {', '.join(METHODS)}")
     mesh_list = _as_meshes(meshes)
     spacings = _spacings(spacing, len(mesh_list))
-    parts: list[tuple[np.ndarray, ...]] = []
     seed_hash = mix64(np.array([np.uint64(int(seed) & 0xFFFFFFFFFFFFFFFF)]))
-    for i, mesh in enumerate(mesh_list):
-        cell = spacings[i] * spacings[i]
-        p, t, n = _check(i, mesh)
-        if t.shape[0] == 0:
-            continue
-        v0, v1, v2 = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
-        cross = np.cross(v1 - v0, v2 - v0)
-        area = 0.5 * np.linalg.norm(cross, axis=1)
-        cum = np.cumsum(area)
-        total = float(cum[-1])
-        if not total > 0:
-            continue
-        count = max(1, int(round(total / cell)))
-        h = total / count
-        if count > 2**31 - 1:
-            raise InputError(f"mesh {i} ({mesh.prim_path}): {count} samples at spacing {spacings[i]} is too many")
-        cum_prev = np.concatenate([[0.0], cum[:-1]])
-        mesh_hash = hash_combine(seed_hash, np.uint64(string_hash(mesh.prim_path)))
-        phi = float(unit_floats(mesh_hash)[0])
-        # per-triangle data for p = v2 + b0 (v0 − v2) + b1 (v1 − v2)
-        e0, e1 = v0 - v2, v1 - v2
-        geo = (cross / np.maximum(2.0 * area, np.finfo(np.float64).tiny)[:, None]).astype(np.float32)
-        n0 = n1 = n2 = None
-        n0 = n1 = n2 = None
-        if n is not None:
-            n2 = n[:, 2].astype(np.float32)
-            n0, n1 = n[:, 0].astype(np.float32) - n2, n[:, 1].astype(np.float32) - n2
-
-        # one pass per slice of samples; the closure runs to completion inside this iteration
-        def run(lo: int, hi: int) -> tuple[np.ndarray, ...]:
-            k = np.arange(lo, hi, dtype=np.int64)
-            s = (k + phi) * h
-            tri = np.minimum(np.searchsorted(cum, s, side="right"), t.shape[0] - 1)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                u1 = np.clip((s - cum_prev[tri]) / area[tri], 0.0, _BELOW_ONE)
-            # rank of each sample within its triangle (tri is sorted); a triangle cut by the chunk
-            # boundary keeps counting from its first sample in the mesh
-            first = np.searchsorted(tri, tri, side="left") + lo
-            cut = tri == tri[0]
-            if lo and cut.any():
-                first[cut] = _first_sample(float(cum_prev[tri[0]]), phi, h)
-            psi = unit_floats(hash_combine(np.broadcast_to(mesh_hash, tri.shape), tri))
-            u2 = np.mod((k - first) * _GOLDEN_STEP + psi, 1.0)
-            # Heitz 2019 low-distortion square-to-triangle map (area preserving)
-            d = u2 - u1
-            b0 = 0.5 * (u1 - np.minimum(d, 0.0))
-            b1 = 0.5 * (u2 + np.maximum(d, 0.0))
-            pos = np.take(v2, tri, axis=0)
-            pos += b0[:, None] * np.take(e0, tri, axis=0)
-            pos += b1[:, None] * np.take(e1, tri, axis=0)
-            if n is None:
-                nrm = np.take(geo, tri, axis=0)
-            else:
-                f0, f1 = b0.astype(np.float32)[:, None], b1.astype(np.float32)[:, None]
-                nrm = np.take(n2, tri, axis=0)
-                nrm += f0 * np.take(n0, tri, axis=0)
-                nrm += f1 * np.take(n1, tri, axis=0)
-                ln = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))
-                bad = ~(np.isfinite(ln) & (ln > 1e-6))
-                nrm /= np.where(bad, 1.0, ln)[:, None]
-                if bad.any():
-                    nrm[bad] = geo[tri[bad]]
-            return (pos, nrm, np.full(k.size, h, np.float32), np.full(k.size, i, np.int32),
-                    tri.astype(np.int32))
-
-        parts.extend(parallel_slices(count, threads, run, min_size=_CHUNK, max_size=_CHUNK))
-    if not parts:
+    prepared = [_Prepared(i, mesh, seed_hash) for i, mesh in enumerate(mesh_list)]
+    regions = _regions(prepared, spacings, groups)
+    by_mesh: dict[int, tuple[np.ndarray, ...]] = {}
+    if method == "stratified":
+        for region in regions:
+            for i in region:
+                parts = _stratified_mesh(prepared[i], spacings[i], threads)
+                by_mesh[i] = tuple(np.concatenate([part[j] for part in parts]) for j in range(6))
+    else:
+        factor = _oversample([prepared[i] for r in regions for i in r], [spacings[i] for r in regions for i in r])
+        for region in regions:
+            members = [prepared[i] for i in region]
+            for m, part in zip(members, _eliminate_region(members, spacings[region[0]], factor, threads)):
+                by_mesh[m.index] = part
+    if not by_mesh:
         return Samples(np.zeros((0, 3)), np.zeros((0, 3), np.float32), np.zeros(0, np.float32),
-                       np.zeros(0, np.int32), np.zeros(0, np.int32))
-    return Samples(*(np.concatenate([part[j] for part in parts]) for j in range(5)))
+                       np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 3), np.float32))
+    ordered = [by_mesh[i] for i in sorted(by_mesh)]
+    return Samples(*(np.concatenate([part[j] for part in ordered]) for j in range(6)))

@@ -369,7 +369,7 @@ class LightRig:
     # -- irradiance ----------------------------------------------------------------------------
 
     def irradiance(self, points: Any, normals: Any, eta: Any = 1.0, ray_scene: Any = None, *,
-                   samples: int = 16, threads: int = 0) -> np.ndarray:
+                   samples: int = 16, threads: int = 0, shadow_origins: Any = None) -> np.ndarray:
         """Fresnel-transmitted irradiance E at surface points. (M,3) float32.
 
         points (M,3) world, normals (M,3) front-facing (normalised here),
@@ -378,7 +378,9 @@ class LightRig:
         directions per point for each area, dome or finite-angle distant light,
         threads: 0 for every available core. The result does not depend on
         the thread count or on the other points of the batch. A point facing away from a light gets nothing from it; zero normals
-        get 0. The result never holds NaN.
+        get 0. The result never holds NaN. shadow_origins (M,3): where each point's shadow rays start
+        instead of the point itself (pointsss.lighting.terminator: the smooth surface over a coarse,
+        smooth-shaded triangle); the shading stays at the points.
         """
         p = np.asarray(points, dtype=np.float64)
         if p.ndim != 2 or p.shape[1] != 3:
@@ -397,6 +399,14 @@ class LightRig:
                 raise InputError(f"{name} holds a non-finite value at index {int(np.argmax(bad))}")
         if (e <= 0).any():
             raise InputError(f"eta must be positive; index {int(np.argmax(e <= 0))} is {e[np.argmax(e <= 0)]}")
+        o = p
+        if shadow_origins is not None:
+            o = np.asarray(shadow_origins, dtype=np.float64)
+            if o.shape != (m, 3):
+                raise InputError(f"shadow_origins must have shape ({m}, 3) like points, got {o.shape}")
+            bad = ~np.isfinite(o).all(axis=1)
+            if bad.any():
+                raise InputError(f"shadow_origins holds a non-finite value at index {int(np.argmax(bad))}")
         samples = int(samples)
         if samples < 1:
             raise InputError(f"samples must be >= 1, got {samples}")
@@ -407,7 +417,7 @@ class LightRig:
             nn = _unit(n[lo:hi])
             with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
                 for li, light in enumerate(self.lights):
-                    part = self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], ray_scene, samples)
+                    part = self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], ray_scene, samples, o[lo:hi])
                     _check_irradiance(part, p[lo:hi], [light])
                     acc += part
             _check_irradiance(acc, p[lo:hi], self.lights)
@@ -437,7 +447,9 @@ class LightRig:
         return ray_scene.offset_origins(p, n)
 
     def _light_irradiance(self, li: int, light: Light, p: np.ndarray, n: np.ndarray, eta: np.ndarray,
-                          ray_scene: Any, samples: int) -> np.ndarray:
+                          ray_scene: Any, samples: int, o: np.ndarray | None = None) -> np.ndarray:
+        """E from one light at points p with unit normals n; shadow rays start at o (default p)."""
+        o = p if o is None else o
         m = p.shape[0]
         out = np.zeros((m, 3))
         if m == 0 or not light.rgb.any():
@@ -463,7 +475,7 @@ class LightRig:
                     dirs = dirs[:, 0]
                 else:
                     dirs = np.broadcast_to(w, (idx.size, 3))
-                vis = self._visible(ray_scene, light, self._origins(ray_scene, p[idx], n[idx]), dirs, np.inf)
+                vis = self._visible(ray_scene, light, self._origins(ray_scene, o[idx], n[idx]), dirs, np.inf)
                 out[idx] = light.rgb * (c[idx] * fresnel_transmittance(eta[idx], c[idx]) * vis)[:, None]
                 return out
             cos_max = math.cos(half)
@@ -487,7 +499,7 @@ class LightRig:
             d = (t[:, None] * (r * np.cos(phi))[..., None] + s[:, None] * (r * np.sin(phi))[..., None]
                  + n[idx][:, None] * cz[..., None])
             ft = fresnel_transmittance(eta[idx][:, None], cz)
-            vis = self._trace(ray_scene, light, p[idx], n[idx], d, np.inf, ft > 0)
+            vis = self._trace(ray_scene, light, o[idx], n[idx], d, np.inf, ft > 0)
             # ratio estimator: exact Fresnel-weighted average when nothing occludes
             num = (ft * vis).sum(axis=1)
             den = ft.sum(axis=1)
@@ -511,8 +523,10 @@ class LightRig:
                 idx = np.flatnonzero(facing & (c > 0) & (dist > 0))
                 if idx.size == 0:
                     return out
-                vis = self._visible(ray_scene, light, self._origins(ray_scene, p[idx], n[idx]), w[idx],
-                                    dist[idx] * (1.0 - _SHADOW_SHORTEN))
+                far = dist[idx] * (1.0 - _SHADOW_SHORTEN)
+                if o is not p:
+                    far = np.maximum(far - np.einsum("ij,ij->i", w[idx], o[idx] - p[idx]), 0.0)
+                vis = self._visible(ray_scene, light, self._origins(ray_scene, o[idx], n[idx]), w[idx], far)
                 out[idx] = intensity * (c[idx] * fresnel_transmittance(eta[idx], c[idx]) * vis
                                         / dist[idx] ** 2)[:, None]
                 return out
@@ -576,7 +590,10 @@ class LightRig:
         weight = np.broadcast_to(weight_scale, cos_i.shape) * np.clip(cos_i, 0.0, None)
         ft = fresnel_transmittance(eta[idx][:, None], cos_i)
         contrib = weight * ft
-        vis = self._trace(ray_scene, light, p[idx], n[idx], d, tfar, contrib > 0)
+        if o is not p and not np.isscalar(tfar):
+            # rays from the moved origin stop where they pass the light sample: shorter by the move along d
+            tfar = np.maximum(tfar - np.einsum("ijk,ik->ij", d, o[idx] - p[idx]), 0.0)
+        vis = self._trace(ray_scene, light, o[idx], n[idx], d, tfar, contrib > 0)
         estimate = (contrib * vis).sum(axis=1)
         if exact is not None:
             # ratio estimator: where the unshadowed Fresnel-free integral is known in closed form, scale it
