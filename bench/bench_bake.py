@@ -5,9 +5,12 @@ A UV sphere (radius 1, 192×96 quads) lit from one side by one distant light
 spacings that give about --points samples. Reports per phase (sampling,
 lighting, tree build, store write) and end to end, points per second as the
 median of --repeat bakes with the min-max spread, plus bytes on disk per
-point. Camera culling is off (no camera), so every sample is lit.
+point, and the sampling and end-to-end rates per CPU-second (all threads; on a
+shared machine these move less with the load than wall rates). Camera culling
+is off (no camera), so every sample is lit. --method picks the surface sampler
+(pointsss.bake.sampling.METHODS; default the bake's).
 
-    .venv/bin/python bench/bench_bake.py [--points 250000 1000000] [--repeat 3]
+    .venv/bin/python bench/bench_bake.py [--points 250000 1000000] [--repeat 3] [--method stratified]
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", type=int, nargs="+", default=[250_000, 1_000_000])
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--method", default=None, help="surface sampler (default: the bake's)")
     args = ap.parse_args()
 
     from pxr import Usd
@@ -49,23 +53,25 @@ def main() -> None:
         stage.GetRootLayer().Save()
         print(f"# bench_bake: sphere r=1 (36,864 quads) + box occluder, one distant light, no camera culling")
         print(f"# machine: {machine()}")
+        print(f"# sampler: {args.method or 'default'}")
         print(f"# command: {' '.join([Path(sys.executable).name] + sys.argv)}")
         print("| points | sampling Mpt/s | lighting Mpt/s | sampled+lit Mpt/s | tree build Mpt/s | store write Mpt/s "
-              "| end to end Mpt/s | B/point disk | B/point memory |")
-        print("|---|---|---|---|---|---|---|---|---|")
+              "| end to end Mpt/s | sampling Mpt/CPU-s | end to end Mpt/CPU-s | B/point disk | B/point memory |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for target in args.points:
             spacing = math.sqrt(4 * math.pi / target)
             runs = []
             for r in range(args.repeat):
                 out = tmp / f"cloud-{target}-{r}"
-                t0 = time.perf_counter()
-                res = bake(str(path), 1, out, spacing=spacing)
-                wall = time.perf_counter() - t0
+                t0, c0 = time.perf_counter(), time.process_time()
+                res = bake(str(path), 1, out, spacing=spacing, sampling_method=args.method)
+                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
                 ph = {k: v["wall_s"] for k, v in res.stats["phases"].items()}
                 n = res.stats["counts"]["samples"]
                 runs.append({"n": n, "sampling": n / ph["sampling"], "lighting": n / ph["lighting"],
                              "both": n / (ph["sampling"] + ph["lighting"]), "tree": n / ph["tree_build"],
                              "store": n / ph["store_write"], "e2e": n / wall,
+                             "sampling_cpu": n / res.stats["phases"]["sampling"]["cpu_s"], "e2e_cpu": n / cpu,
                              "disk": res.stats["disk"]["bytes_on_disk"] / n,
                              "mem": res.stats["memory"]["cloud_bytes"] / n})
                 shutil.rmtree(out, ignore_errors=True)
@@ -75,7 +81,8 @@ def main() -> None:
                 return f"{np.median(v):.2f} ({v.min():.2f}-{v.max():.2f})"
 
             print(f"| {runs[0]['n']:,} | {fmt('sampling')} | {fmt('lighting')} | {fmt('both')} | {fmt('tree')} | "
-                  f"{fmt('store')} | {fmt('e2e')} | {runs[0]['disk']:.2f} | {runs[0]['mem']:.1f} |")
+                  f"{fmt('store')} | {fmt('e2e')} | {fmt('sampling_cpu')} | {fmt('e2e_cpu')} | {runs[0]['disk']:.2f} | "
+                  f"{runs[0]['mem']:.1f} |")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

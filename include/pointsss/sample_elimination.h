@@ -9,9 +9,12 @@
 // sheet thinner than 2 r_max do not thin each other out.
 //
 // The neighbour search is a hash grid of cell 2 r_max (a fixed-radius
-// query, which is all the method needs). Deterministic: the initial weights
-// are computed by one thread each, and the elimination is serial with ties
-// broken by index.
+// query, which is all the method needs), its cells numbered in Morton order.
+// The largest weight is found through a small heap of per-block upper
+// bounds (blocks of consecutive candidates, rescanned when they reach the
+// top), which touches far less memory than a heap of every candidate.
+// Deterministic: the initial weights are computed by one thread each, and
+// the elimination is serial with ties broken by index.
 #pragma once
 
 #include <cstdint>

@@ -5,6 +5,7 @@
 #include <cmath>
 #include <limits>
 #include <stdexcept>
+#include <utility>
 
 #include "pointsss/parallel.h"
 
@@ -69,6 +70,20 @@ private:
     std::vector<int32_t> ids_;
 };
 
+// Interleaves the low 21 bits of x, y, z (a Morton code): cells close in space get close codes.
+inline uint64_t morton(uint64_t x, uint64_t y, uint64_t z) {
+    auto spread = [](uint64_t v) {
+        v &= 0x1fffff;
+        v = (v | v << 32) & 0x1f00000000ffffULL;
+        v = (v | v << 16) & 0x1f0000ff0000ffULL;
+        v = (v | v << 8) & 0x100f00f00f00f00fULL;
+        v = (v | v << 4) & 0x10c30c30c30c30c3ULL;
+        v = (v | v << 2) & 0x1249249249249249ULL;
+        return v;
+    };
+    return spread(x) | spread(y) << 1 | spread(z) << 2;
+}
+
 CellGrid build_grid(const float *p, int64_t m, double cell) {
     double lo[3] = {std::numeric_limits<double>::infinity(), std::numeric_limits<double>::infinity(),
                     std::numeric_limits<double>::infinity()};
@@ -82,6 +97,15 @@ CellGrid build_grid(const float *p, int64_t m, double cell) {
         cell_of_input[i] = table.insert(c[0], c[1], c[2]);
     }
     const int64_t n_cells = static_cast<int64_t>(table.cells.size() / 3);
+    // number the cells in Morton order, so that a query's neighbouring cells lie close in memory
+    std::vector<std::pair<uint64_t, int32_t>> keyed(n_cells);
+    for (int64_t c = 0; c < n_cells; ++c)
+        keyed[c] = {morton(uint64_t(table.cells[3 * c]), uint64_t(table.cells[3 * c + 1]),
+                           uint64_t(table.cells[3 * c + 2])), static_cast<int32_t>(c)};
+    std::sort(keyed.begin(), keyed.end());
+    std::vector<int32_t> rank(n_cells);
+    for (int64_t r = 0; r < n_cells; ++r) rank[keyed[r].second] = static_cast<int32_t>(r);
+    for (int64_t i = 0; i < m; ++i) cell_of_input[i] = rank[cell_of_input[i]];
     CellGrid g;
     g.cell_start.assign(n_cells + 1, 0);
     for (int64_t i = 0; i < m; ++i) ++g.cell_start[cell_of_input[i] + 1];
@@ -97,12 +121,12 @@ CellGrid build_grid(const float *p, int64_t m, double cell) {
     g.nbr_start.assign(n_cells + 1, 0);
     g.nbr_cells.reserve(size_t(n_cells) * 12);
     for (int64_t c = 0; c < n_cells; ++c) {
-        const int64_t *xyz = &table.cells[3 * c];
+        const int64_t *xyz = &table.cells[3 * int64_t(keyed[c].second)];
         for (int dx = -1; dx <= 1; ++dx)
             for (int dy = -1; dy <= 1; ++dy)
                 for (int dz = -1; dz <= 1; ++dz) {
                     const int32_t id = table.find(xyz[0] + dx, xyz[1] + dy, xyz[2] + dz);
-                    if (id >= 0) g.nbr_cells.push_back(id);
+                    if (id >= 0) g.nbr_cells.push_back(rank[id]);
                 }
         g.nbr_start[c + 1] = static_cast<int64_t>(g.nbr_cells.size());
     }
@@ -116,16 +140,15 @@ public:
         const double ratio = double(prm.target) / double(m);
         r_min_ = prm.r_max * (1.0 - std::pow(ratio, prm.gamma)) * prm.beta;
         grid_ = build_grid(positions, m, reach_);
-        p_.resize(size_t(3 * m));
-        for (int64_t s = 0; s < m; ++s)
-            for (int k = 0; k < 3; ++k) p_[3 * s + k] = positions[3 * int64_t(grid_.order[s]) + k];
-        if (normals) {
-            n_.resize(size_t(3 * m));
-            for (int64_t s = 0; s < m; ++s)
-                for (int k = 0; k < 3; ++k) n_[3 * s + k] = normals[3 * int64_t(grid_.order[s]) + k];
+        facing_ = normals != nullptr;
+        slot_.resize(size_t(m));
+        for (int64_t s = 0; s < m; ++s) {
+            const int64_t i = grid_.order[s];
+            for (int k = 0; k < 3; ++k) {
+                slot_[s].p[k] = positions[3 * i + k];
+                slot_[s].n[k] = facing_ ? normals[3 * i + k] : 0.0f;
+            }
         }
-        alive_.assign(m, 1);
-        weight_.assign(m, 0.0);
     }
 
     std::vector<int32_t> run() {
@@ -133,29 +156,30 @@ public:
             for (int64_t s = lo; s < hi; ++s) {
                 double w = 0.0;
                 for_neighbours(s, [&](int64_t, double ws) { w += ws; });
-                weight_[s] = w;
+                slot_[s].w = w;
             }
         });
-        // A lazy max-heap: a neighbour's weight only drops, so its key stays an upper bound and is
-        // brought up to date when it reaches the top; the top whose key is current is the true maximum.
-        heap_.resize(m_);
-        for (int64_t s = 0; s < m_; ++s) heap_[s] = Entry{weight_[s], static_cast<int32_t>(s)};
-        size_ = m_;
-        for (int64_t h = size_ / 2 - 1; h >= 0; --h) sift_down(h);
+        // The candidates' slots are cut into blocks of kBlock; a max-heap holds one key per block, an upper
+        // bound of its live weights (weights only drop). The top block is scanned: when its largest weight
+        // is still its key, that candidate is the most crowded of all; else its key is lowered and it sinks.
+        const int64_t n_blocks = (m_ + kBlock - 1) / kBlock;
+        heap_.resize(n_blocks);
+        for (int64_t b = 0; b < n_blocks; ++b) heap_[b] = Entry{scan(b).second, static_cast<int32_t>(b)};
+        size_ = n_blocks;
+        for (int64_t h = (size_ - 2) / kArity; h >= 0; --h) sift_down(h);
         std::vector<int32_t> removed(m_, -1);
         int32_t step = 0;
-        while (size_ > prm_.target) {
-            const int32_t s = heap_[0].slot;
-            if (heap_[0].weight != weight_[s]) {
-                heap_[0].weight = weight_[s];
+        for (int64_t alive = m_; alive > prm_.target;) {
+            const auto [s, w] = scan(heap_[0].block);
+            if (w != heap_[0].weight) {
+                heap_[0].weight = w;
                 sift_down(0);
                 continue;
             }
-            heap_[0] = heap_[--size_];
-            sift_down(0);
-            alive_[s] = 0;
+            slot_[s].w = kDead;
+            --alive;
             removed[grid_.order[s]] = step++;
-            for_neighbours(s, [&](int64_t t, double ws) { weight_[t] -= ws; });
+            for_neighbours(s, [&](int64_t t, double ws) { slot_[t].w -= ws; });
         }
         return removed;
     }
@@ -164,22 +188,24 @@ private:
     // body(t, w_st) for every live neighbour t != s within reach that faces s
     template <class Body>
     void for_neighbours(int64_t s, Body &&body) const {
-        const float *ps = &p_[3 * s];
-        const float *ns = n_.empty() ? nullptr : &n_[3 * s];
+        const Slot &a = slot_[s];
         const double reach2 = reach_ * reach_;
         const int32_t c = grid_.cell_of[s];
+        // the cells lie apart in memory: ask for all of them before reading any (the misses overlap)
+        for (int64_t e = grid_.nbr_start[c]; e < grid_.nbr_start[c + 1]; ++e)
+            __builtin_prefetch(&grid_.cell_start[grid_.nbr_cells[e]]);
+        for (int64_t e = grid_.nbr_start[c]; e < grid_.nbr_start[c + 1]; ++e)
+            __builtin_prefetch(&slot_[grid_.cell_start[grid_.nbr_cells[e]]]);
         for (int64_t e = grid_.nbr_start[c]; e < grid_.nbr_start[c + 1]; ++e) {
             const int32_t cc = grid_.nbr_cells[e];
             for (int64_t t = grid_.cell_start[cc]; t < grid_.cell_start[cc + 1]; ++t) {
-                if (t == s || !alive_[t]) continue;
-                const float *pt = &p_[3 * t];
-                const double dx = double(ps[0]) - pt[0], dy = double(ps[1]) - pt[1], dz = double(ps[2]) - pt[2];
+                const Slot &b = slot_[t];
+                if (t == s || b.w == kDead) continue;
+                const double dx = double(a.p[0]) - b.p[0], dy = double(a.p[1]) - b.p[1], dz = double(a.p[2]) - b.p[2];
                 const double d2 = dx * dx + dy * dy + dz * dz;
                 if (d2 >= reach2) continue;
-                if (ns) {
-                    const float *nt = &n_[3 * t];
-                    if (double(ns[0]) * nt[0] + double(ns[1]) * nt[1] + double(ns[2]) * nt[2] <= prm_.min_cos) continue;
-                }
+                if (facing_ && double(a.n[0]) * b.n[0] + double(a.n[1]) * b.n[1] + double(a.n[2]) * b.n[2] <= prm_.min_cos)
+                    continue;
                 body(t, weight_of(std::sqrt(d2)));
             }
         }
@@ -194,21 +220,33 @@ private:
         return std::pow(x, prm_.alpha);
     }
 
+    static constexpr int64_t kBlock = 128;
+    static constexpr int64_t kArity = 4;
     struct Entry {
-        double weight;  // the slot's weight when it was last placed in the heap
-        int32_t slot;
+        double weight;  // at least the largest live weight of the block
+        int32_t block;
     };
-    // max-heap on weight; equal weights: the lower slot first
+    // max-heap on weight; equal weights: the lower block first
     static bool above(const Entry &a, const Entry &b) {
-        return a.weight > b.weight || (a.weight == b.weight && a.slot < b.slot);
+        return a.weight > b.weight || (a.weight == b.weight && a.block < b.block);
+    }
+    // the block's most crowded live slot (the first of equals) and its weight; -inf when none is left
+    std::pair<int64_t, double> scan(int64_t b) const {
+        const int64_t lo = b * kBlock, hi = std::min(m_, lo + kBlock);
+        int64_t best = lo;
+        for (int64_t s = lo + 1; s < hi; ++s)
+            if (slot_[s].w > slot_[best].w) best = s;
+        return {best, slot_[best].w};
     }
     void sift_down(int64_t h) {
         const Entry e = heap_[h];
         for (;;) {
-            const int64_t l = 2 * h + 1;
-            if (l >= size_) break;
-            int64_t best = l;
-            if (l + 1 < size_ && above(heap_[l + 1], heap_[l])) best = l + 1;
+            const int64_t first = kArity * h + 1;
+            if (first >= size_) break;
+            const int64_t last = std::min(first + kArity, size_);
+            int64_t best = first;
+            for (int64_t c = first + 1; c < last; ++c)
+                if (above(heap_[c], heap_[best])) best = c;
             if (!above(heap_[best], e)) break;
             heap_[h] = heap_[best];
             h = best;
@@ -220,9 +258,15 @@ private:
     EliminationParams prm_;
     double reach_, r_min_ = 0.0;
     CellGrid grid_;
-    std::vector<float> p_, n_;
-    std::vector<uint8_t> alive_;
-    std::vector<double> weight_;
+    // a candidate's position, facet normal and weight together: a query touches one cache line per pair
+    struct Slot {
+        float p[3];
+        float n[3];
+        double w;  // kDead once eliminated
+    };
+    static constexpr double kDead = -std::numeric_limits<double>::infinity();
+    bool facing_ = false;
+    std::vector<Slot> slot_;
     std::vector<Entry> heap_;
     int64_t size_ = 0;
 };

@@ -42,8 +42,10 @@ from pointsss.lighting.rays import parallel_slices
 
 METHODS = ("elimination", "stratified")
 DEFAULT_METHOD = "elimination"
-#: candidates per kept sample (Yuksel 2015 uses 5; 4 keeps the spectrum's low band as flat for less work)
-OVERSAMPLE = 4.0
+#: candidates per kept sample (Yuksel 2015 uses 5): on the unit square at 4096 samples, 3, 4 and 5 gave a
+#: low band (below half the sampling frequency) of 0.157, 0.140, 0.132 of white noise's power and minimum
+#: neighbour distances of 0.61, 0.63, 0.63 d_max; 3 takes about 0.6 of 4's time
+OVERSAMPLE = 3.0
 #: the oversampling shrinks (to no less than MIN_OVERSAMPLE) so that a bake holds at most this many candidates
 MAX_CANDIDATES = 1 << 26
 MIN_OVERSAMPLE = 2.0
