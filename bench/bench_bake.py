@@ -8,9 +8,11 @@ median of --repeat bakes with the min-max spread, plus bytes on disk per
 point, and the sampling and end-to-end rates per CPU-second (all threads; on a
 shared machine these move less with the load than wall rates). Camera culling
 is off (no camera), so every sample is lit. --method picks the surface sampler
-(pointsss.bake.sampling.METHODS; default the bake's).
+(pointsss.bake.sampling.METHODS; default the bake's); --baseline times the
+path before blue-noise sampling and the terminator offset: the stratified
+sampler, with shadow rays from the facets.
 
-    .venv/bin/python bench/bench_bake.py [--points 250000 1000000] [--repeat 3] [--method stratified]
+    .venv/bin/python bench/bench_bake.py [--points 250000 1000000] [--repeat 3] [--method stratified] [--baseline]
 """
 
 from __future__ import annotations
@@ -34,7 +36,14 @@ def main() -> None:
     ap.add_argument("--points", type=int, nargs="+", default=[250_000, 1_000_000])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--method", default=None, help="surface sampler (default: the bake's)")
+    ap.add_argument("--baseline", action="store_true",
+                    help="the stratified sampler and shadow rays from the facets (the path before either change)")
     args = ap.parse_args()
+    if args.baseline:
+        import pointsss.lighting.terminator as terminator
+
+        args.method = "stratified"
+        terminator.mesh_shadow_origins = lambda meshes, mesh_index, triangle, points, barycentric: points
 
     from pxr import Usd
 
@@ -53,7 +62,7 @@ def main() -> None:
         stage.GetRootLayer().Save()
         print(f"# bench_bake: sphere r=1 (36,864 quads) + box occluder, one distant light, no camera culling")
         print(f"# machine: {machine()}")
-        print(f"# sampler: {args.method or 'default'}")
+        print(f"# sampler: {args.method or 'default'}{' (baseline: rays from the facets)' if args.baseline else ''}")
         print(f"# command: {' '.join([Path(sys.executable).name] + sys.argv)}")
         print("| points | sampling Mpt/s | lighting Mpt/s | sampled+lit Mpt/s | tree build Mpt/s | store write Mpt/s "
               "| end to end Mpt/s | sampling Mpt/CPU-s | end to end Mpt/CPU-s | B/point disk | B/point memory |")

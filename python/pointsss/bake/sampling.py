@@ -38,7 +38,7 @@ import numpy as np
 
 from pointsss.errors import InputError
 from pointsss.lighting.qmc import hash_combine, mix64, string_hash, unit_floats
-from pointsss.lighting.rays import parallel_slices
+from pointsss.lighting.rays import available_threads, parallel_slices
 
 METHODS = ("elimination", "stratified")
 DEFAULT_METHOD = "elimination"
@@ -306,6 +306,7 @@ def _eliminate_region(members: list[_Prepared], spacing: float, factor: float, t
     positions = np.concatenate([c[3] for c in cand])
     facets = np.concatenate([c[4] for c in cand])
     r_max = math.sqrt(area / (2.0 * math.sqrt(3.0) * target))
+    threads = available_threads() if threads <= 0 else threads
     removed = np.asarray(_core.eliminate_samples(positions, facets, target, r_max, threads=threads))
     parts, start = [], 0
     for m, c, count in zip(members, cand, counts):

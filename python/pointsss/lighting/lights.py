@@ -417,7 +417,8 @@ class LightRig:
             nn = _unit(n[lo:hi])
             with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
                 for li, light in enumerate(self.lights):
-                    part = self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], ray_scene, samples, o[lo:hi])
+                    part = self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], ray_scene, samples,
+                                                  None if shadow_origins is None else o[lo:hi])
                     _check_irradiance(part, p[lo:hi], [light])
                     acc += part
             _check_irradiance(acc, p[lo:hi], self.lights)
