@@ -11,7 +11,12 @@ first, until the region keeps round(area / spacing²) of them: a Poisson-disk
 set across triangle and mesh boundaries alike, without the per-triangle
 patterns a lattice leaves. A mesh that would keep none keeps its last
 eliminated candidate, so every mesh with area gets at least one sample. The
-samples of a mesh share its area equally.
+samples of a mesh share its area equally. Candidates interact by 3D distance
+when their facets are less than 120° apart, so the two sides of a sheet
+thinner than the spacing keep their own samples. Along an open border (a
+mesh edge no other triangle of the region shares) candidates lack neighbours
+on one side and survive more often: on a flat square the half spacing next
+to the border holds 1.35 times the mean density and the next half 0.93.
 
 ``"stratified"`` (the former default) keeps each mesh to itself: its N
 samples sit at (k + φ)·h on its line of cumulative area, with h = A/N ≈

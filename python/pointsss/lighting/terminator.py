@@ -27,9 +27,24 @@ import numpy as np
 from pointsss.errors import InputError
 
 
+def _lift(p: np.ndarray, corners: list[np.ndarray], normals: list[np.ndarray], b: np.ndarray) -> np.ndarray:
+    """p − Σ_k b_k · min(0, (p − v_k)·n_k) · n_k for corners v_k (M,3) and unit normals n_k (M,3)."""
+    out = p.copy()
+    for k in range(3):
+        n = normals[k]
+        height = np.einsum("ij,ij->i", p - corners[k], n)
+        np.minimum(height, 0.0, out=height)
+        height *= b[:, k]
+        out -= height[:, None] * n
+    bad = ~np.isfinite(out).all(axis=1)
+    if bad.any():
+        out[bad] = p[bad]
+    return out
+
+
 def tangent_plane_origins(points: Any, corners: Any, corner_normals: Any, barycentric: Any) -> np.ndarray:
-    """p' of Hanika 2021 for points (M,3) on triangles with corners (M,3,3), unit corner normals (M,3,3)
-    and barycentric weights (M,3) of those corners. Returns float64 (M,3)."""
+    """p' of Hanika 2021 for points (M,3) on triangles with corners (M,3,3), corner normals (M,3,3)
+    (normalised here) and barycentric weights (M,3) of those corners. Returns float64 (M,3)."""
     p = np.asarray(points, dtype=np.float64)
     v = np.asarray(corners, dtype=np.float64)
     n = np.asarray(corner_normals, dtype=np.float64)
@@ -40,19 +55,14 @@ def tangent_plane_origins(points: Any, corners: Any, corner_normals: Any, baryce
                          f"barycentrics (M,3) expected, got {p.shape}, {v.shape}, {n.shape}, {b.shape}")
     ln = np.linalg.norm(n, axis=2, keepdims=True)
     n = np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
-    height = np.minimum(np.einsum("mkj,mkj->mk", p[:, None, :] - v, n), 0.0)  # (M,3): below each corner's plane
-    lift = np.einsum("mk,mk,mkj->mj", b, height, n)
-    out = p - lift
-    bad = ~np.isfinite(out).all(axis=1)
-    if bad.any():
-        out[bad] = p[bad]
-    return out
+    return _lift(p, [v[:, k] for k in range(3)], [n[:, k] for k in range(3)], b)
 
 
 def mesh_shadow_origins(meshes: Any, mesh_index: Any, triangle: Any, points: Any, barycentric: Any) -> np.ndarray:
     """tangent_plane_origins() for samples on MeshInstances: sample i lies on triangle triangle[i] of
-    meshes[mesh_index[i]] at `points[i]` with weights barycentric[i] of its corners. Meshes without corner
-    normals leave their points where they are. Returns float64 (M,3)."""
+    meshes[mesh_index[i]] at `points[i]` with weights barycentric[i] of its corners. The meshes' corner
+    normals are taken as unit (MeshInstance's); meshes without them leave their points where they are.
+    Returns float64 (M,3)."""
     p = np.asarray(points, dtype=np.float64)
     mi = np.asarray(mesh_index, dtype=np.int64)
     tri = np.asarray(triangle, dtype=np.int64)
@@ -63,10 +73,13 @@ def mesh_shadow_origins(meshes: Any, mesh_index: Any, triangle: Any, points: Any
         normals = getattr(mesh, "normals", None)
         if normals is None:
             continue
-        sel = np.flatnonzero(mi == k)
+        sel = np.flatnonzero(mi == k) if len(meshes) > 1 else slice(None)
         t = np.asarray(mesh.triangles)[tri[sel]]
-        corners = np.asarray(mesh.points, dtype=np.float64)[t]
-        normals = np.asarray(normals)
-        corner_n = normals[tri[sel]] if normals.ndim == 3 else normals[t]
-        out[sel] = tangent_plane_origins(p[sel], corners, corner_n, b[sel])
+        pts, normals = np.asarray(mesh.points, dtype=np.float64), np.asarray(normals)
+        corners = [pts[t[:, c]] for c in range(3)]
+        if normals.ndim == 3:
+            corner_n = [normals[tri[sel], c].astype(np.float64) for c in range(3)]
+        else:
+            corner_n = [normals[t[:, c]].astype(np.float64) for c in range(3)]
+        out[sel] = _lift(p[sel], corners, corner_n, b[sel])
     return out
