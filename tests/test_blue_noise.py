@@ -284,3 +284,29 @@ def test_bad_method_and_groups_are_input_errors():
         sample_surface(two_triangle_square(), 0.1, method="lattice")
     with pytest.raises(InputError, match="groups"):
         sample_surface([two_triangle_square()], 0.1, groups=["a", "b"])
+
+
+def test_samples_carry_their_voronoi_areas():
+    """Each sample's area is its cell's: an integral over the surface is far closer than with equal shares."""
+    from test_sampling_surface import uv_sphere
+
+    sphere = uv_sphere(1.0, 48, 96)
+    s = sample_surface(sphere, 0.05, seed=3)
+    area = sphere.triangle_areas().sum()
+    assert s.total_area == pytest.approx(area, rel=1e-6)
+    spread = s.areas.std() / s.areas.mean()
+    assert 0.02 < spread < 0.25  # a Poisson-disk set's cells differ by about 10 %
+    # ∫ f dA for a smooth f with several lobes, against the same rule with equal shares
+    f = np.cos(3.0 * s.positions[:, 0]) * np.cos(2.0 * s.positions[:, 1]) + s.positions[:, 2] ** 2
+    fine = sample_surface(sphere, 0.01, seed=1, method="stratified")
+    exact = float(np.sum(fine.areas * (np.cos(3.0 * fine.positions[:, 0]) * np.cos(2.0 * fine.positions[:, 1])
+                                         + fine.positions[:, 2] ** 2)))
+    with_cells = float(np.sum(s.areas * f))
+    equal = float(np.sum(f) * area / len(s))
+    assert abs(with_cells - exact) < 0.5 * abs(equal - exact), (with_cells, equal, exact)
+    # an open border leaves its cells open: they take the mean share, the rest their own
+    sq = sample_surface(two_triangle_square(), 0.02, seed=1)
+    x = sq.positions[:, :2]
+    border = np.minimum(np.minimum(x[:, 0], 1 - x[:, 0]), np.minimum(x[:, 1], 1 - x[:, 1])) < 0.02
+    inner = sq.areas[~border]
+    assert inner.std() / inner.mean() > 0.02 and sq.total_area == pytest.approx(1.0, rel=1e-6)

@@ -38,4 +38,12 @@ struct EliminationParams {
 std::vector<int32_t> eliminate_samples(const float *positions, const float *normals, int64_t m,
                                        const EliminationParams &params);
 
+// Voronoi cell areas of n samples on a surface: each sample's cell in its
+// tangent plane (normal: its facet normal), cut by the bisectors of the
+// neighbours within `reach` that face it (normals' dot above min_cos),
+// inside a square of half-side `reach`. A cell that still touches the
+// square (no neighbours on some side: an open border) is -1.
+std::vector<double> voronoi_areas(const float *positions, const float *normals, int64_t n, double reach,
+                                  double min_cos, int threads);
+
 }  // namespace pointsss

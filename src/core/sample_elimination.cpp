@@ -291,4 +291,81 @@ std::vector<int32_t> eliminate_samples(const float *positions, const float *norm
     return e.run();
 }
 
+namespace {
+
+// Area of the convex polygon (x, y pairs) clipped to the half-plane {p : p.d <= c}.
+void clip(std::vector<double> &poly, std::vector<double> &scratch, double dx, double dy, double c) {
+    scratch.clear();
+    const size_t n = poly.size() / 2;
+    for (size_t i = 0; i < n; ++i) {
+        const double ax = poly[2 * i], ay = poly[2 * i + 1];
+        const double bx = poly[2 * ((i + 1) % n)], by = poly[2 * ((i + 1) % n) + 1];
+        const double fa = ax * dx + ay * dy - c, fb = bx * dx + by * dy - c;
+        if (fa <= 0) scratch.insert(scratch.end(), {ax, ay});
+        if ((fa < 0) != (fb < 0) && fa != fb) {
+            const double t = fa / (fa - fb);
+            scratch.insert(scratch.end(), {ax + t * (bx - ax), ay + t * (by - ay)});
+        }
+    }
+    poly.swap(scratch);
+}
+
+double polygon_area(const std::vector<double> &poly) {
+    double a = 0.0;
+    const size_t n = poly.size() / 2;
+    for (size_t i = 0; i < n; ++i)
+        a += poly[2 * i] * poly[2 * ((i + 1) % n) + 1] - poly[2 * ((i + 1) % n)] * poly[2 * i + 1];
+    return 0.5 * std::abs(a);
+}
+
+}  // namespace
+
+std::vector<double> voronoi_areas(const float *positions, const float *normals, int64_t n, double reach,
+                                  double min_cos, int threads) {
+    if (n < 0 || n > std::numeric_limits<int32_t>::max())
+        throw std::invalid_argument("voronoi areas take at most 2^31 - 1 samples");
+    if (!(std::isfinite(reach) && reach > 0))
+        throw std::invalid_argument("voronoi areas: reach must be positive and finite");
+    std::vector<double> area(n, -1.0);
+    if (n == 0) return area;
+    const CellGrid g = build_grid(positions, n, reach);
+    parallel_for(n, 1024, threads, [&](int64_t lo, int64_t hi) {
+        std::vector<double> poly, scratch;
+        for (int64_t s = lo; s < hi; ++s) {
+            const int64_t i = g.order[s];
+            const float *p = &positions[3 * i];
+            const float *nn = &normals[3 * i];
+            // a tangent frame (Duff et al. 2017)
+            const double nz = nn[2], sign = nz >= 0 ? 1.0 : -1.0, a = -1.0 / (sign + nz), b = nn[0] * nn[1] * a;
+            const double t0[3] = {1.0 + sign * nn[0] * nn[0] * a, sign * b, -sign * nn[0]};
+            const double t1[3] = {b, sign + nn[1] * nn[1] * a, -double(nn[1])};
+            const double h = reach;
+            poly.assign({-h, -h, h, -h, h, h, -h, h});
+            const int32_t c = g.cell_of[s];
+            for (int64_t e = g.nbr_start[c]; e < g.nbr_start[c + 1]; ++e) {
+                const int32_t cc = g.nbr_cells[e];
+                for (int64_t u = g.cell_start[cc]; u < g.cell_start[cc + 1]; ++u) {
+                    const int64_t j = g.order[u];
+                    if (j == i) continue;
+                    const float *q = &positions[3 * j];
+                    const float *m = &normals[3 * j];
+                    if (double(nn[0]) * m[0] + double(nn[1]) * m[1] + double(nn[2]) * m[2] <= min_cos) continue;
+                    const double d[3] = {double(q[0]) - p[0], double(q[1]) - p[1], double(q[2]) - p[2]};
+                    const double dx = d[0] * t0[0] + d[1] * t0[1] + d[2] * t0[2];
+                    const double dy = d[0] * t1[0] + d[1] * t1[1] + d[2] * t1[2];
+                    const double d2 = dx * dx + dy * dy;
+                    if (d2 <= 0 || d2 >= 4.0 * reach * reach) continue;
+                    clip(poly, scratch, dx, dy, 0.5 * d2);
+                }
+            }
+            // a cell still reaching the square's edge is not closed by neighbours (an open border): unknown
+            bool closed = !poly.empty();
+            for (size_t k = 0; closed && k < poly.size(); ++k)
+                if (std::abs(poly[k]) >= h * (1.0 - 1e-9)) closed = false;
+            area[i] = closed ? polygon_area(poly) : -1.0;
+        }
+    });
+    return area;
+}
+
 }  // namespace pointsss

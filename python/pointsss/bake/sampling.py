@@ -11,7 +11,11 @@ first, until the region keeps round(area / spacing²) of them: a Poisson-disk
 set across triangle and mesh boundaries alike, without the per-triangle
 patterns a lattice leaves. A mesh that would keep none keeps its last
 eliminated candidate, so every mesh with area gets at least one sample. The
-samples of a mesh share its area equally. Candidates interact by 3D distance
+samples carry the areas of their Voronoi cells (in each sample's tangent
+plane, pointsss._core.voronoi_areas), scaled to add up to their mesh's
+area; a cell left open by an open border takes the mesh's mean share.
+Equal shares would let the cells' spread (about 10 % for a Poisson-disk set)
+into every integral, where a lattice's cells are all alike. Candidates interact by 3D distance
 when their facets are less than 120° apart, so the two sides of a sheet
 thinner than the spacing keep their own samples. Along an open border (a
 mesh edge no other triangle of the region shares) candidates lack neighbours
@@ -54,6 +58,9 @@ OVERSAMPLE = 3.0
 #: the oversampling shrinks (to no less than MIN_OVERSAMPLE) so that a bake holds at most this many candidates
 MAX_CANDIDATES = 1 << 26
 MIN_OVERSAMPLE = 2.0
+#: Voronoi cells are cut by the neighbours within this many spacings (a cell of a Poisson-disk set reaches
+#: about 0.7 spacing); one still open at this reach lies on an open border
+VORONOI_REACH = 2.0
 # Golden-ratio conjugate: the Kronecker step of the stratified method's second coordinate.
 _GOLDEN_STEP = (math.sqrt(5.0) - 1.0) / 2.0
 _BELOW_ONE = float(np.nextafter(1.0, 0.0))
@@ -313,18 +320,32 @@ def _eliminate_region(members: list[_Prepared], spacing: float, factor: float, t
     r_max = math.sqrt(area / (2.0 * math.sqrt(3.0) * target))
     threads = available_threads() if threads <= 0 else threads
     removed = np.asarray(_core.eliminate_samples(positions, facets, target, r_max, threads=threads))
-    parts, start = [], 0
-    for m, c, count in zip(members, cand, counts):
-        mine = removed[start:start + count]
-        start += count
-        keep = mine < 0
+    keeps, start = [], 0
+    for count in counts:
+        keep = removed[start:start + count] < 0
         if not keep.any():  # a mesh too small to hold its own against its neighbours keeps one sample
-            keep[int(np.argmax(mine))] = True
+            keep[int(np.argmax(removed[start:start + count]))] = True
+        keeps.append(keep)
+        start += count
+    kept = np.concatenate(keeps)
+    cells = np.asarray(_core.voronoi_areas(positions[kept], facets[kept], VORONOI_REACH * spacing,
+                                           threads=threads))
+    parts, start = [], 0
+    for m, c, keep in zip(members, cand, keeps):
         tri, b0, b1 = c[0][keep], c[1][keep], c[2][keep]
         pos, nrm = m.place(tri.astype(np.int64), b0, b1)
-        parts.append((pos, nrm, np.full(tri.size, m.total / tri.size, np.float32),
+        parts.append((pos, nrm, _mesh_areas(cells[start:start + tri.size], m.total),
                       np.full(tri.size, m.index, np.int32), tri, _barycentric(b0, b1)))
+        start += tri.size
     return parts
+
+
+def _mesh_areas(cells: np.ndarray, total: float) -> np.ndarray:
+    """Per-sample areas of one mesh from its samples' Voronoi cells (-1: not closed, at an open border,
+    which takes the mesh's mean share), scaled to add up to the mesh's area."""
+    share = total / cells.size
+    areas = np.where(cells > 0, cells, share)
+    return (areas * (total / areas.sum())).astype(np.float32)
 
 
 def _regions(prepared: list[_Prepared], spacings: list[float], groups: Any) -> list[list[int]]:
