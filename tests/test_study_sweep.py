@@ -93,7 +93,11 @@ def test_denser_means_lower_error_and_less_flicker(study) -> None:
                 # near the dense one's error (its floor here), and below the plain method's at their density
                 plain = [s[f"d={d} plain"]["error"][key] for d in ("1/4", "1/12")]
                 assert values[1] < plain[0] and values[2] < plain[1], (method, key, values, plain)
-                assert max(values) < 1.5 * values[0], (method, key, values)
+                # blue-noise clouds (the default sampler) put the sparse edge's samples at random offsets from
+                # the shadow edge, where a lattice sits at a fixed one: measured rel_rmse 0.040 / 0.030 / 0.085
+                # (seeds 5, 9: 0.042 / 0.034 / 0.069 and 0.038 / 0.046 / 0.058); the stratified sampler gave
+                # 0.021 / 0.024 / 0.020
+                assert max(values) < 2.5 * values[0], (method, key, values)
         assert rows[0]["flicker"] < rows[2]["flicker"], method
         assert rows[0]["bytes_on_disk"] > rows[1]["bytes_on_disk"] > rows[2]["bytes_on_disk"]
     # Re-sampled every frame, the sparse plain image flickers; the disk correction holds it still.

@@ -13,7 +13,8 @@ patterns a lattice leaves. A mesh that would keep none keeps its last
 eliminated candidate, so every mesh with area gets at least one sample. The
 samples carry the areas of their Voronoi cells (in each sample's tangent
 plane, pointsss._core.voronoi_areas), scaled to add up to their mesh's
-area; a cell left open by an open border takes the mesh's mean share.
+area; the cells left open at an open border share the area the closed ones
+leave.
 Equal shares would let the cells' spread (about 10 % for a Poisson-disk set)
 into every integral, where a lattice's cells are all alike. Candidates interact by 3D distance
 when their facets are less than 120° apart, so the two sides of a sheet
@@ -341,10 +342,16 @@ def _eliminate_region(members: list[_Prepared], spacing: float, factor: float, t
 
 
 def _mesh_areas(cells: np.ndarray, total: float) -> np.ndarray:
-    """Per-sample areas of one mesh from its samples' Voronoi cells (-1: not closed, at an open border,
-    which takes the mesh's mean share), scaled to add up to the mesh's area."""
-    share = total / cells.size
-    areas = np.where(cells > 0, cells, share)
+    """Per-sample areas of one mesh from its samples' Voronoi cells, adding up to the mesh's area: closed
+    cells keep their own; the cells left open at an open border share what remains (the mesh's mean share
+    when the closed cells leave less than half of it to them, and then all are scaled to the total)."""
+    closed = cells > 0
+    open_count = int((~closed).sum())
+    areas = np.where(closed, cells, 0.0)
+    if open_count:
+        share = total / cells.size
+        rest = total - float(areas.sum())
+        areas[~closed] = rest / open_count if rest >= 0.5 * share * open_count else share
     return (areas * (total / areas.sum())).astype(np.float32)
 
 
