@@ -341,6 +341,7 @@ std::vector<double> voronoi_areas(const float *positions, const float *normals, 
             const double t1[3] = {b, sign + nn[1] * nn[1] * a, -double(nn[1])};
             const double h = reach;
             poly.assign({-h, -h, h, -h, h, h, -h, h});
+            double far2 = 2.0 * h * h;  // the polygon's farthest vertex, squared: a neighbour beyond twice it cuts nothing
             const int32_t c = g.cell_of[s];
             for (int64_t e = g.nbr_start[c]; e < g.nbr_start[c + 1]; ++e) {
                 const int32_t cc = g.nbr_cells[e];
@@ -354,8 +355,11 @@ std::vector<double> voronoi_areas(const float *positions, const float *normals, 
                     const double dx = d[0] * t0[0] + d[1] * t0[1] + d[2] * t0[2];
                     const double dy = d[0] * t1[0] + d[1] * t1[1] + d[2] * t1[2];
                     const double d2 = dx * dx + dy * dy;
-                    if (d2 <= 0 || d2 >= 4.0 * reach * reach) continue;
+                    if (d2 <= 0 || 0.25 * d2 >= far2) continue;
                     clip(poly, scratch, dx, dy, 0.5 * d2);
+                    far2 = 0.0;
+                    for (size_t k = 0; k + 1 < poly.size(); k += 2)
+                        far2 = std::max(far2, poly[k] * poly[k] + poly[k + 1] * poly[k + 1]);
                 }
             }
             // a cell still reaching the square's edge is not closed by neighbours (an open border): unknown
