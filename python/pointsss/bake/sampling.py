@@ -10,18 +10,19 @@ triangle, hashed from (seed, prim path, candidate index). The core
 first, until the region keeps round(area / spacing²) of them: a Poisson-disk
 set across triangle and mesh boundaries alike, without the per-triangle
 patterns a lattice leaves. A mesh that would keep none keeps its last
-eliminated candidate, so every mesh with area gets at least one sample. The
-samples carry the areas of their Voronoi cells (in each sample's tangent
-plane, pointsss._core.voronoi_areas), scaled to add up to their mesh's
+eliminated candidate, so every mesh with area gets at least one sample.
+
+The samples carry the areas of their Voronoi cells (in each sample's
+tangent plane, pointsss._core.voronoi_areas), which add up to their mesh's
 area; the cells left open at an open border share the area the closed ones
-leave.
-Equal shares would let the cells' spread (about 10 % for a Poisson-disk set)
-into every integral, where a lattice's cells are all alike. Candidates interact by 3D distance
-when their facets are less than 120° apart, so the two sides of a sheet
-thinner than the spacing keep their own samples. Along an open border (a
-mesh edge no other triangle of the region shares) candidates lack neighbours
-on one side and survive more often: on a flat square the half spacing next
-to the border holds 1.35 times the mean density and the next half 0.93.
+leave. Equal shares would let the cells' spread (about 10 % for a
+Poisson-disk set) into every integral, where a lattice's cells are all
+alike. Candidates interact by 3D distance when their facets are less than
+120° apart, so the two sides of a sheet thinner than the spacing keep their
+own samples. Along an open border (a mesh edge no other triangle of the
+region shares) candidates lack neighbours on one side and survive more
+often: on a flat square the half spacing next to the border holds 1.35
+times the mean density and the next half 0.93.
 
 ``"stratified"`` (the former default) keeps each mesh to itself: its N
 samples sit at (k + φ)·h on its line of cumulative area, with h = A/N ≈
