@@ -67,7 +67,7 @@ def add_density_options(g: argparse.ArgumentParser | argparse._ArgumentGroup) ->
 
 
 def add_bake_flags(g: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
-    """--light-samples, --no-cull, --no-camera-cap and --strict-geometry."""
+    """--light-samples, --no-cull, --no-camera-cap, --strict-geometry and --sampling."""
     g.add_argument("--light-samples", type=limits.arg("light_samples"), default=None,
                    help="samples per area/dome light (default 16)")
     g.add_argument("--no-cull", action="store_true", default=False, help="keep samples the camera cannot see")
@@ -77,6 +77,10 @@ def add_bake_flags(g: argparse.ArgumentParser | argparse._ArgumentGroup) -> None
     g.add_argument("--strict-geometry", action="store_true", default=False,
                    help="fail on any degenerate triangle of an SSS mesh, and on any bad face (NaN point, index "
                         "out of range, bad vertex count) of any mesh (default: drop them with a warning)")
+    g.add_argument("--sampling", choices=("stratified", "elimination"), default=None,
+                   help="surface sampler: 'stratified' (per-triangle lattices, the default) or 'elimination' "
+                        "(blue noise over the whole group by weighted sample elimination; lower error on smooth "
+                        "light, a slower bake; docs/defaults.md)")
 
 
 def add_shading_options(p: argparse.ArgumentParser) -> None:
@@ -133,7 +137,8 @@ def bake_flag_values(args: argparse.Namespace) -> dict[str, Any]:
     return {"light_samples": args.light_samples,
             "cull": False if args.no_cull else None,
             "camera_cap": False if args.no_camera_cap else None,
-            "strict_geometry": True if args.strict_geometry else None}
+            "strict_geometry": True if args.strict_geometry else None,
+            "sampling_method": args.sampling}
 
 
 def shading_values(args: argparse.Namespace) -> dict[str, Any]:

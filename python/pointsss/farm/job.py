@@ -18,7 +18,7 @@ from ..naming import check_pattern, shot_name
 # Settings a task passes on, by the task that takes them (pointsss.bake.bake, pointsss.evaluate.evaluate_tile);
 # the evaluation reads the variants, purposes and subdivision of the bake from its cloud.
 BAKE_SETTINGS = ("spacing", "samples_per_mfp", "seed", "camera", "resolution", "variants", "purposes",
-                 "subdiv_level", "light_samples", "cull", "camera_cap", "strict_geometry")
+                 "subdiv_level", "light_samples", "cull", "camera_cap", "strict_geometry", "sampling_method")
 TILE_SETTINGS = ("spp", "disk", "k", "disk_scale", "max_solid_angle", "camera", "resolution", "allow_stale_cloud",
                  "light_samples", "threads", "edge_samples", "half", "compression")
 #: OpenJD's standard host attributes the job may ask for, and their values.
@@ -29,6 +29,8 @@ _NAME_SAFE_FULL = re.compile(r"^[A-Za-z0-9_.-]{1,128}$")
 
 
 PURPOSES = ("default", "render", "proxy", "guide")
+#: the bake's surface samplers (pointsss.bake.sampling.METHODS)
+SAMPLING_METHODS = ("stratified", "elimination")
 _FLAG_SETTINGS = ("cull", "camera_cap", "strict_geometry", "disk", "allow_stale_cloud", "half")
 
 
@@ -46,6 +48,9 @@ def check_scene_settings(settings: dict[str, Any], where: str = "job setting") -
         bad = [p for p in purposes if p not in PURPOSES]
         if bad:
             raise InputError(f"{where} purposes: {bad[0]!r} is not one of {', '.join(PURPOSES)}")
+    sampling = settings.get("sampling_method")
+    if sampling is not None and sampling not in SAMPLING_METHODS:
+        raise InputError(f"{where} sampling_method must be one of {', '.join(SAMPLING_METHODS)}, got {sampling!r}")
     for name in _FLAG_SETTINGS:
         value = settings.get(name)
         if value is not None and not isinstance(value, bool):

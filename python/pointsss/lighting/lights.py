@@ -554,7 +554,8 @@ class LightRig:
     # -- irradiance ----------------------------------------------------------------------------
 
     def irradiance(self, points: Any, normals: Any, eta: Any = 1.0, ray_scene: Any = None, *,
-                   samples: int = 16, threads: int = 0, receivers: Any = None) -> np.ndarray:
+                   samples: int = 16, threads: int = 0, receivers: Any = None,
+                   shadow_origins: Any = None) -> np.ndarray:
         """Fresnel-transmitted irradiance E at surface points. (M,3) float32.
 
         points (M,3) world, normals (M,3) front-facing (normalised here),
@@ -567,6 +568,9 @@ class LightRig:
         receivers: (M,) index of each point's mesh in the list given to link_meshes; needed when a
         light has a light or shadow link (a point of a mesh outside a light's lightLink gets nothing
         from it; only meshes in its shadowLink shadow it).
+        shadow_origins (M,3): where each point's shadow rays start instead of the point itself
+        (pointsss.lighting.terminator: the smooth surface over a coarse, smooth-shaded triangle); the
+        shading stays at the points.
         """
         p = np.asarray(points, dtype=np.float64)
         if p.ndim != 2 or p.shape[1] != 3:
@@ -585,6 +589,14 @@ class LightRig:
                 raise InputError(f"{name} holds a non-finite value at index {int(np.argmax(bad))}")
         if (e <= 0).any():
             raise InputError(f"eta must be positive; index {int(np.argmax(e <= 0))} is {e[np.argmax(e <= 0)]}")
+        o = p
+        if shadow_origins is not None:
+            o = np.asarray(shadow_origins, dtype=np.float64)
+            if o.shape != (m, 3):
+                raise InputError(f"shadow_origins must have shape ({m}, 3) like points, got {o.shape}")
+            bad = ~np.isfinite(o).all(axis=1)
+            if bad.any():
+                raise InputError(f"shadow_origins holds a non-finite value at index {int(np.argmax(bad))}")
         samples = int(samples)
         if samples < 1:
             raise InputError(f"samples must be >= 1, got {samples}")
@@ -596,15 +608,16 @@ class LightRig:
             nn = _unit(n[lo:hi])
             with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
                 for li, light in enumerate(self.lights):
+                    oo = None if shadow_origins is None else o[lo:hi]
                     mask = self._linked.receive[li] if self._linked is not None else None
                     if mask is None:
-                        part = self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], scenes[li], samples)
+                        part = self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], scenes[li], samples, oo)
                     else:  # only the points of meshes in the light's lightLink
                         sel = np.flatnonzero(mask[recv[lo:hi]])
                         part = np.zeros((hi - lo, 3))
                         if sel.size:
                             part[sel] = self._light_irradiance(li, light, p[lo:hi][sel], nn[sel], e[lo:hi][sel],
-                                                               scenes[li], samples)
+                                                               scenes[li], samples, None if oo is None else oo[sel])
                     _check_irradiance(part, p[lo:hi], [light])
                     acc += part
             _check_irradiance(acc, p[lo:hi], self.lights)
@@ -650,7 +663,9 @@ class LightRig:
         return ray_scene.offset_origins(p, n)
 
     def _light_irradiance(self, li: int, light: Light, p: np.ndarray, n: np.ndarray, eta: np.ndarray,
-                          ray_scene: Any, samples: int) -> np.ndarray:
+                          ray_scene: Any, samples: int, o: np.ndarray | None = None) -> np.ndarray:
+        """E from one light at points p with unit normals n; shadow rays start at o (default p)."""
+        o = p if o is None else o
         m = p.shape[0]
         out = np.zeros((m, 3))
         if m == 0 or not light.rgb.any():
@@ -676,7 +691,7 @@ class LightRig:
                     dirs = dirs[:, 0]
                 else:
                     dirs = np.broadcast_to(w, (idx.size, 3))
-                vis = self._visible(ray_scene, light, self._origins(ray_scene, p[idx], n[idx]), dirs, np.inf)
+                vis = self._visible(ray_scene, light, self._origins(ray_scene, o[idx], n[idx]), dirs, np.inf)
                 out[idx] = light.rgb * (c[idx] * fresnel_transmittance(eta[idx], c[idx]) * vis)[:, None]
                 return out
             cos_max = math.cos(half)
@@ -692,7 +707,7 @@ class LightRig:
             exact = None
         elif light.kind == "dome":
             if light.texture is not None:
-                return self._dome_map_irradiance(li, light, p, n, eta, ray_scene, samples)
+                return self._dome_map_irradiance(li, light, p, n, eta, ray_scene, samples, o)
             idx = np.flatnonzero(facing)
             u = rotated_points(samples, self._shifts(li, light, p[idx]))
             t, s = _basis(n[idx])
@@ -702,7 +717,7 @@ class LightRig:
             d = (t[:, None] * (r * np.cos(phi))[..., None] + s[:, None] * (r * np.sin(phi))[..., None]
                  + n[idx][:, None] * cz[..., None])
             ft = fresnel_transmittance(eta[idx][:, None], cz)
-            vis = self._trace(ray_scene, light, p[idx], n[idx], d, np.inf, ft > 0)
+            vis = self._trace(ray_scene, light, o[idx], n[idx], d, np.inf, ft > 0)
             # ratio estimator: exact Fresnel-weighted average when nothing occludes
             num = (ft * vis).sum(axis=1)
             den = ft.sum(axis=1)
@@ -726,8 +741,10 @@ class LightRig:
                 idx = np.flatnonzero(facing & (c > 0) & (dist > 0))
                 if idx.size == 0:
                     return out
-                vis = self._visible(ray_scene, light, self._origins(ray_scene, p[idx], n[idx]), w[idx],
-                                    dist[idx] * (1.0 - _SHADOW_SHORTEN))
+                far = dist[idx] * (1.0 - _SHADOW_SHORTEN)
+                if o is not p:
+                    far = np.maximum(far - np.einsum("ij,ij->i", w[idx], o[idx] - p[idx]), 0.0)
+                vis = self._visible(ray_scene, light, self._origins(ray_scene, o[idx], n[idx]), w[idx], far)
                 out[idx] = intensity * (c[idx] * fresnel_transmittance(eta[idx], c[idx]) * vis
                                         / dist[idx] ** 2)[:, None]
                 return out
@@ -749,7 +766,7 @@ class LightRig:
             cos_axis = np.einsum("ij,ij->i", axis, n[idx])
             exact = np.where(~inside & (cos_axis >= sin_max), math.pi * sin_max**2 * cos_axis, np.nan)
         elif light.kind == "rect" and light.texture is not None:
-            return self._rect_texture_irradiance(li, light, p, n, eta, ray_scene, samples)
+            return self._rect_texture_irradiance(li, light, p, n, eta, ray_scene, samples, o)
         else:  # rect, disk: sample the emitter's area
             if light.kind == "rect":
                 ex = np.array([light.width / 2.0, 0.0, 0.0]) @ M3
@@ -793,7 +810,10 @@ class LightRig:
         weight = np.broadcast_to(weight_scale, cos_i.shape) * np.clip(cos_i, 0.0, None)
         ft = fresnel_transmittance(eta[idx][:, None], cos_i)
         contrib = weight * ft
-        vis = self._trace(ray_scene, light, p[idx], n[idx], d, tfar, contrib > 0)
+        if o is not p and not np.isscalar(tfar):
+            # rays from the moved origin stop where they pass the light sample: shorter by the move along d
+            tfar = np.maximum(tfar - np.einsum("ijk,ik->ij", d, o[idx] - p[idx]), 0.0)
+        vis = self._trace(ray_scene, light, o[idx], n[idx], d, tfar, contrib > 0)
         estimate = (contrib * vis).sum(axis=1)
         if exact is not None:
             # ratio estimator: where the unshadowed Fresnel-free integral is known in closed form, scale it
@@ -806,7 +826,7 @@ class LightRig:
         return out
 
     def _dome_map_irradiance(self, li: int, light: Light, p: np.ndarray, n: np.ndarray, eta: np.ndarray,
-                             ray_scene: Any, samples: int) -> np.ndarray:
+                             ray_scene: Any, samples: int, o: np.ndarray | None = None) -> np.ndarray:
         """E from a lat-long dome: multiple importance sampling (balance heuristic, Veach 1997 ch. 9) of
         ceil(samples/2) directions from the map's distribution and the rest cosine-weighted, each set
         a Hammersley set under its own rotation of the point's seed."""
@@ -839,13 +859,13 @@ class LightRig:
             w = np.divide(pos * fresnel_transmittance(eta[idx][:, None], cos_i), denom,
                           out=np.zeros_like(pos), where=denom > 0)
             live = (w > 0) & (rad > 0).any(axis=-1)
-            vis = self._trace(ray_scene, light, p[idx], nn, d, np.inf, live)
+            vis = self._trace(ray_scene, light, (p if o is None else o)[idx], nn, d, np.inf, live)
             total += np.einsum("ij,ijk->ik", w * vis, rad)
         out[idx] = light.rgb * total
         return out
 
     def _rect_texture_irradiance(self, li: int, light: Light, p: np.ndarray, n: np.ndarray, eta: np.ndarray,
-                                 ray_scene: Any, samples: int) -> np.ndarray:
+                                 ray_scene: Any, samples: int, o: np.ndarray | None = None) -> np.ndarray:
         """E from a textured RectLight: points on the rectangle drawn by texel luminance (area
         importance), radiance rgb · texel, the estimate Σ L G F_t V / (pdf · samples)."""
         tex = light.texture
@@ -875,7 +895,8 @@ class LightRig:
         g = np.divide(cos_l * np.clip(cos_i, 0.0, None) * area, d2 * 4.0 * pdf_ab * samples,
                       out=np.zeros_like(d2), where=(d2 > 0) & (pdf_ab > 0))
         w = g * fresnel_transmittance(eta[idx][:, None], cos_i)
-        vis = self._trace(ray_scene, light, p[idx], n[idx], d, dist * (1.0 - _SHADOW_SHORTEN), w > 0)
+        vis = self._trace(ray_scene, light, (p if o is None else o)[idx], n[idx], d, dist * (1.0 - _SHADOW_SHORTEN),
+                          w > 0)
         out[idx] = radiance * np.einsum("ij,ijk->ik", w * vis, texel)
         return out
 
