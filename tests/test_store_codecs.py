@@ -20,7 +20,8 @@ from pointsss.errors import CloudError, InputError, NotFoundError, OutputError
 
 def synthetic_arrays(n: int, *, chunk_size: int = 64, leaf_size: int = 8, seed: int = 0,
                      offset: float = 0.0) -> dict[str, np.ndarray]:
-    """Points on a sphere, sorted by a Morton code, with heap-ordered node aggregates per chunk."""
+    """Points on a sphere, sorted by a Morton code, with the top tree's chunk leaves (the store keeps no
+    chunk trees: a load rebuilds them from the points)."""
     rng = np.random.default_rng(seed)
     v = rng.normal(size=(n, 3))
     v /= np.linalg.norm(v, axis=1, keepdims=True)
@@ -36,46 +37,30 @@ def synthetic_arrays(n: int, *, chunk_size: int = 64, leaf_size: int = 8, seed: 
     order = np.lexsort((code, groups))
     pos, v, groups = pos[order], v[order], groups[order]
     rel = (pos - origin).astype(np.float32)
-    normal = v.astype(np.float32)
+    normal = st.encode_octahedral(v.astype(np.float32))
     area = rng.uniform(0.01, 0.02, n).astype(np.float32)
     irr = (np.abs(rng.normal(size=(n, 3))) * 50 + np.where(rng.random((n, 1)) < 0.1, 0, 1)).astype(np.float32)
     irr[rng.random(n) < 0.05] = 0.0  # some points in full shadow
-    depth = int(round(math.log2(chunk_size // leaf_size)))
-    k = 2 ** (depth + 1) - 1
     n_chunks = math.ceil(n / chunk_size) if n else 0
 
     def aggregate(lo_i: int, hi_i: int):
-        if hi_i <= lo_i:
-            return (np.full(3, np.inf, np.float32), np.full(3, -np.inf, np.float32), np.zeros(3, np.float32),
-                    np.float32(0), np.zeros(3, np.float32), -2)
         p, a, e, gg = rel[lo_i:hi_i], area[lo_i:hi_i], irr[lo_i:hi_i], groups[lo_i:hi_i]
         w = a * e.sum(1) + 1e-30
         return (p.min(0), p.max(0), (p * w[:, None]).sum(0) / w.sum(), a.sum(), (e * a[:, None]).sum(0) / a.sum(),
                 int(gg[0]) if (gg == gg[0]).all() else -1)
 
-    nodes = {name: [] for name in st.NODE_ARRAYS}
-    for c in range(n_chunks):
-        base, end = c * chunk_size, min((c + 1) * chunk_size, n)
-        for j in range(k):
-            level = int(math.floor(math.log2(j + 1)))
-            width = chunk_size >> level
-            a0 = base + (j - (2**level - 1)) * width
-            agg = aggregate(a0, min(a0 + width, end))
-            for name, val in zip(st.NODE_ARRAYS, agg):
-                nodes[name].append(val)
+    roots = [aggregate(c * chunk_size, min((c + 1) * chunk_size, n)) for c in range(n_chunks)]
     out = {
         "origin": np.asarray(origin, np.float64), "meta": np.array([n, chunk_size, leaf_size, n_chunks], np.int64),
         "position": rel, "normal": normal, "area": area, "irradiance": irr, "group": groups,
     }
-    for name, (dtype, tail) in st.LAYOUT.items():
-        if name.startswith("node_"):
-            out[name] = np.asarray(nodes[name], dtype).reshape(-1, *tail)
     # top tree: one node per chunk root, then parents (enough for the store, which does not interpret it)
     leaves = 1 << max(0, math.ceil(math.log2(max(n_chunks, 1))))
-    for name in st.TOP_ARRAYS:
+    for f, name in enumerate(st.TOP_ARRAYS):
         dtype, tail = st.LAYOUT[name]
         out[name] = np.zeros((2 * leaves - 1, *tail), dtype)
-        out[name][leaves - 1:leaves - 1 + n_chunks] = out["node_" + name[4:]][::k][:n_chunks]
+        if n_chunks:
+            out[name][leaves - 1:leaves - 1 + n_chunks] = np.asarray([r[f] for r in roots], dtype).reshape(-1, *tail)
     return out
 
 
@@ -101,33 +86,23 @@ def test_quantized_round_trip_within_tolerance(tmp_path, arrays):
     rec = st.write_cloud(tmp_path / "c", arrays, manifest(), codec="quantized")
     back = st.open_cloud(tmp_path / "c").read_arrays()
     # irradiance and areas: relative error under 0.1 % (we promise 0.05 %); zeros stay exactly zero
-    for name in ("irradiance", "area", "node_irradiance", "node_area"):
+    for name in ("irradiance", "area"):
         a, b = arrays[name], back[name]
         assert np.array_equal(a == 0, b == 0), name
         nz = a > 0
         assert np.max(np.abs(b[nz] / a[nz] - 1)) < 5e-4, name
     # positions: within half a step of the chunk's box
-    box = np.stack([arrays["node_lo"][::15], arrays["node_hi"][::15]], 1)
+    box = st.chunk_boxes(arrays["position"], 64)
     step = (box[:, 1] - box[:, 0]) / 65535
     chunk = np.arange(1000) // 64
     err = np.abs(back["position"] - arrays["position"])
     assert np.all(err <= step[chunk] * 0.5 + 1e-6)
-    # normals: octahedral, under 0.05 degree
-    cosang = np.sum(back["normal"].astype(np.float64) * arrays["normal"], axis=1)
-    assert np.degrees(np.arccos(np.clip(cosang, -1, 1))).max() < 0.05
-    # decoded node boxes still hold their decoded points (leaves of chunk 0)
-    for j in range(7, 15):
-        lo_i = (j - 7) * 8
-        p = back["position"][lo_i:lo_i + 8]
-        assert np.all(p >= back["node_lo"][j]) and np.all(p <= back["node_hi"][j])
-    # empty nodes of the short last chunk keep their fill; groups and top tree are exact
-    empty = arrays["node_group"] == -2
-    assert empty.any() and np.all(np.isinf(back["node_lo"][empty]))
-    for name in ("group", "node_group", *st.TOP_ARRAYS, "origin", "meta"):
+    # normals (octahedral codes already), groups and top tree are exact
+    for name in ("normal", "group", *st.TOP_ARRAYS, "origin", "meta"):
         assert back[name].tobytes() == arrays[name].tobytes(), name
     lossless = st.write_cloud(tmp_path / "l", arrays, manifest(), codec="lossless")
     def data_bytes(r):
-        return sum(r["store"]["arrays"][n]["bytes"] for n in (*st.POINT_ARRAYS, *st.NODE_ARRAYS))
+        return sum(r["store"]["arrays"][n]["bytes"] for n in st.POINT_ARRAYS)
 
     assert data_bytes(rec) < 0.75 * data_bytes(lossless)
 
@@ -139,8 +114,6 @@ def test_partial_read_gives_the_selected_chunks_in_order(tmp_path, arrays):
     part = cs.read_arrays([9, 2, 3])
     rows = np.r_[9 * 64:10 * 64, 2 * 64:4 * 64]
     assert np.array_equal(part["position"], arrays["position"][rows])
-    nrows = np.r_[9 * 15:10 * 15, 2 * 15:4 * 15]
-    assert np.array_equal(part["node_area"], arrays["node_area"][nrows])
     assert np.array_equal(part["top_area"], arrays["top_area"])
     assert cs.chunks_read == 3
     partial_bytes = cs.bytes_read - before
@@ -320,8 +293,7 @@ def test_the_store_is_plain_zarr_v3(tmp_path, arrays, codec):
     st.write_cloud(tmp_path / "c", arrays, manifest(), codec=codec, chunks_per_shard=3, compressor="lz4")
     ours = st.open_cloud(tmp_path / "c")
     group = zarr.open_group(str(tmp_path / "c"), mode="r")
-    for name in (*st.POINT_ARRAYS, *st.NODE_ARRAYS):
-        rows = 64 if name in st.POINT_ARRAYS else 15
-        raw = ours._read_rows(name, np.arange(16), rows)
+    for name in st.POINT_ARRAYS:
+        raw = ours._read_rows(name, np.arange(16), 64)
         assert np.array_equal(np.asarray(group[name][...]), raw), name
         assert group[name].attrs["encoding"] == ours.manifest["store"]["arrays"][name]["encoding"]

@@ -36,10 +36,17 @@ struct BuildInput {
     int64_t n = 0;
 };
 
+// Unit direction <-> 2 x uint16 on the octahedral map (Cigolle et al. 2014, "A survey of
+// efficient representations for independent unit vectors"): at most ~0.003 degrees off.
+// Non-unit input is normalised; a zero vector decodes to +z.
+void encode_octahedral(const float n[3], uint16_t out[2]);
+
 class PointTree {
 public:
     // Sorts, chunks and aggregates. chunk_size is rounded up to leaf_size * 2^d.
-    static PointTree build(const BuildInput &in, int64_t leaf_size, int64_t chunk_size, int threads, int ordering = 1);
+    // keep_order: keep `order` (4 bytes per point) for callers that map back to the input.
+    static PointTree build(const BuildInput &in, int64_t leaf_size, int64_t chunk_size, int threads, int ordering = 1,
+                           bool keep_order = true);
 
     // geometry of the layout
     int64_t n_total = 0;        // points of the whole cloud (meta[0])
@@ -57,9 +64,10 @@ public:
     std::vector<int64_t> chunk_slot;    // chunk id -> slot or -1 when absent
 
     // per point, present points only, local index
-    std::vector<float> position, normal, area, irradiance;
+    std::vector<float> position, area, irradiance;
+    std::vector<uint16_t> normal;       // 2 per point: octahedral unit direction (encode_octahedral)
     std::vector<int32_t> group;
-    std::vector<uint32_t> order;        // sorted -> input index (full builds only)
+    std::vector<uint32_t> order;        // sorted -> input index (builds that keep it only)
     bool has_order = false;
 
     NodeArrays nodes;   // slot * nodes_per_chunk + j
@@ -72,6 +80,9 @@ public:
     // Layout from meta alone (used by from_arrays).
     void set_layout(int64_t n_points, int64_t chunk_size, int64_t leaf_size, int64_t n_chunks);
     void set_slots(const std::vector<int64_t> &chunk_ids);
+    // The chunk trees of the present chunks from their points, in one pass per chunk: the
+    // same arithmetic as build, so a tree rebuilt from the same points is bit-identical.
+    void build_nodes(int threads);
 
     // k nearest present points of group g (g < 0: any group); query relative to origin.
     // Writes k (dist, index) pairs sorted ascending; missing ones are (inf, -1).

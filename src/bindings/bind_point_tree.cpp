@@ -44,7 +44,8 @@ void bind_point_tree(nb::module_ &m) {
         .def_static(
             "build",
             [](In<double> positions, In<float> normals, In<float> areas, In<float> irradiance,
-               std::optional<In<int32_t>> groups, int64_t leaf_size, int64_t chunk_size, int threads, int ordering) {
+               std::optional<In<int32_t>> groups, int64_t leaf_size, int64_t chunk_size, int threads, int ordering,
+               bool keep_order) {
                 BuildInput in;
                 in.n = static_cast<int64_t>(areas.shape(0));
                 if (positions.size() != size_t(3 * in.n) || normals.size() != size_t(3 * in.n) ||
@@ -59,42 +60,41 @@ void bind_point_tree(nb::module_ &m) {
                     in.groups = groups->data();
                 }
                 nb::gil_scoped_release release;
-                return PointTree::build(in, leaf_size, chunk_size, threads, ordering);
+                return PointTree::build(in, leaf_size, chunk_size, threads, ordering, keep_order);
             },
             nb::arg("positions"), nb::arg("normals"), nb::arg("areas"), nb::arg("irradiance"),
-            nb::arg("groups").none(), nb::arg("leaf_size"), nb::arg("chunk_size"), nb::arg("threads"), nb::arg("ordering") = 1)
+            nb::arg("groups").none(), nb::arg("leaf_size"), nb::arg("chunk_size"), nb::arg("threads"), nb::arg("ordering") = 1,
+            nb::arg("keep_order") = true)
         .def_static(
-            "from_arrays",
+            "from_points",
+            // the chunk trees are rebuilt from the points (one pass per chunk, the GIL released);
+            // the top tree spans chunks that may not be present, so it comes as stored
             [](std::array<double, 3> origin, std::array<int64_t, 4> meta, std::vector<int64_t> chunk_ids,
-               In<float> position, In<float> normal, In<float> area, In<float> irradiance, In<int32_t> group,
-               In<float> node_lo, In<float> node_hi, In<float> node_centroid, In<float> node_area,
-               In<float> node_irradiance, In<int32_t> node_group, In<float> top_lo, In<float> top_hi,
-               In<float> top_centroid, In<float> top_area, In<float> top_irradiance, In<int32_t> top_group) {
+               In<float> position, In<uint16_t> normal, In<float> area, In<float> irradiance, In<int32_t> group,
+               In<float> top_lo, In<float> top_hi, In<float> top_centroid, In<float> top_area,
+               In<float> top_irradiance, In<int32_t> top_group, int threads) {
                 PointTree t;
                 t.set_layout(meta[0], meta[1], meta[2], meta[3]);
                 t.origin = origin;
                 t.set_slots(chunk_ids);
                 size_t n = 0;
                 for (int64_t c : chunk_ids) n += size_t(t.chunk_count(c));
-                const size_t nn = chunk_ids.size() * size_t(t.nodes_per_chunk);
                 const size_t nt = size_t(2 * t.top_leaves - 1);
                 copy_into(t.position, position, 3 * n, "position");
-                copy_into(t.normal, normal, 3 * n, "normal");
+                copy_into(t.normal, normal, 2 * n, "normal");
                 copy_into(t.area, area, n, "area");
                 copy_into(t.irradiance, irradiance, 3 * n, "irradiance");
                 copy_into(t.group, group, n, "group");
-                copy_into(t.nodes.lo, node_lo, 3 * nn, "node_lo");
-                copy_into(t.nodes.hi, node_hi, 3 * nn, "node_hi");
-                copy_into(t.nodes.centroid, node_centroid, 3 * nn, "node_centroid");
-                copy_into(t.nodes.area, node_area, nn, "node_area");
-                copy_into(t.nodes.irradiance, node_irradiance, 3 * nn, "node_irradiance");
-                copy_into(t.nodes.group, node_group, nn, "node_group");
                 copy_into(t.top.lo, top_lo, 3 * nt, "top_lo");
                 copy_into(t.top.hi, top_hi, 3 * nt, "top_hi");
                 copy_into(t.top.centroid, top_centroid, 3 * nt, "top_centroid");
                 copy_into(t.top.area, top_area, nt, "top_area");
                 copy_into(t.top.irradiance, top_irradiance, 3 * nt, "top_irradiance");
                 copy_into(t.top.group, top_group, nt, "top_group");
+                {
+                    nb::gil_scoped_release release;
+                    t.build_nodes(threads);
+                }
                 return t;
             })
         .def_prop_ro("n_total", [](const PointTree &t) { return t.n_total; })
@@ -113,7 +113,7 @@ void bind_point_tree(nb::module_ &m) {
             const size_t n = size_t(t.n_local());
             const size_t nn = size_t(t.nodes.size()), nt = size_t(t.top.size());
             if (name == "position") return view(self, t.position, {n, 3});
-            if (name == "normal") return view(self, t.normal, {n, 3});
+            if (name == "normal") return view(self, t.normal, {n, 2});
             if (name == "area") return view(self, t.area, {n});
             if (name == "irradiance") return view(self, t.irradiance, {n, 3});
             if (name == "group") return view(self, t.group, {n});

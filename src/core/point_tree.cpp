@@ -197,7 +197,62 @@ inline double box_dist2(const double q[3], const float *lo, const float *hi) {
     return d2;
 }
 
+// The aggregates of one chunk's nodes from its points (slot s): acc[j] for node j, bottom up.
+void chunk_nodes(const PointTree &t, int64_t s, std::vector<Acc> &acc) {
+    const int64_t K = t.nodes_per_chunk;
+    const int64_t first_leaf = (int64_t(1) << t.depth) - 1;
+    const int64_t base = t.slot_offset[s], count = t.chunk_count(t.slot_chunk[s]);
+    acc.assign(K, Acc());
+    for (int64_t j = first_leaf; j < K; ++j) {
+        Acc a;
+        const int64_t l = j - first_leaf;
+        for (int64_t i = l * t.leaf_size; i < std::min((l + 1) * t.leaf_size, count); ++i) {
+            const int64_t p = base + i;
+            a.add_point(&t.position[3 * p], t.area[p], &t.irradiance[3 * p], t.group[p]);
+        }
+        acc[j] = a;
+    }
+    for (int64_t j = first_leaf - 1; j >= 0; --j) {
+        Acc a = acc[2 * j + 1];
+        a.add(acc[2 * j + 2]);
+        acc[j] = a;
+    }
+}
+
+// Every present chunk's nodes into t.nodes; roots (when given) gets each slot's root aggregate.
+void build_chunk_nodes(PointTree &t, int threads, std::vector<Acc> *roots) {
+    const int64_t K = t.nodes_per_chunk;
+    const int64_t slots = static_cast<int64_t>(t.slot_chunk.size());
+    t.nodes.resize(slots * K);
+    if (roots) roots->assign(slots, Acc());
+    parallel_for(slots, 1, threads, [&](int64_t b, int64_t e) {
+        std::vector<Acc> acc;
+        for (int64_t s = b; s < e; ++s) {
+            chunk_nodes(t, s, acc);
+            for (int64_t j = 0; j < K; ++j) acc[j].store(t.nodes, s * K + j);
+            if (roots) (*roots)[s] = acc[0];
+        }
+    });
+}
+
 }  // namespace
+
+void encode_octahedral(const float n[3], uint16_t out[2]) {
+    double x = n[0], y = n[1], z = n[2];
+    const double l1 = std::abs(x) + std::abs(y) + std::abs(z);
+    if (l1 > 0) { x /= l1; y /= l1; z /= l1; }
+    double u = x, v = y;
+    if (z < 0) {  // fold the lower hemisphere over the diagonals
+        u = (1 - std::abs(y)) * (x >= 0 ? 1.0 : -1.0);
+        v = (1 - std::abs(x)) * (y >= 0 ? 1.0 : -1.0);
+    }
+    constexpr double kQ16 = 65535.0;
+    // nearbyint rounds half to even, as numpy's rint in the store's encoder
+    out[0] = static_cast<uint16_t>(std::min(std::max(std::nearbyint((u * 0.5 + 0.5) * kQ16), 0.0), kQ16));
+    out[1] = static_cast<uint16_t>(std::min(std::max(std::nearbyint((v * 0.5 + 0.5) * kQ16), 0.0), kQ16));
+}
+
+void PointTree::build_nodes(int threads) { build_chunk_nodes(*this, threads, nullptr); }
 
 void NodeArrays::resize(int64_t n) {
     lo.assign(3 * n, 0.0f);
@@ -219,8 +274,8 @@ int64_t PointTree::chunk_count(int64_t chunk) const {
 }
 
 int64_t PointTree::nbytes() const {
-    return static_cast<int64_t>((position.size() + normal.size() + area.size() + irradiance.size()) * sizeof(float) +
-                                group.size() * sizeof(int32_t) + order.size() * sizeof(uint32_t) +
+    return static_cast<int64_t>((position.size() + area.size() + irradiance.size()) * sizeof(float) +
+                                normal.size() * sizeof(uint16_t) + group.size() * sizeof(int32_t) + order.size() * sizeof(uint32_t) +
                                 (slot_chunk.size() + slot_offset.size() + chunk_slot.size()) * sizeof(int64_t)) +
            nodes.nbytes() + top.nbytes();
 }
@@ -256,7 +311,8 @@ void PointTree::set_slots(const std::vector<int64_t> &chunk_ids) {
     }
 }
 
-PointTree PointTree::build(const BuildInput &in, int64_t leaf_size, int64_t chunk_size, int threads, int ordering) {
+PointTree PointTree::build(const BuildInput &in, int64_t leaf_size, int64_t chunk_size, int threads, int ordering,
+                           bool keep_order) {
     if (leaf_size < 1) throw std::invalid_argument("leaf_size must be >= 1");
     if (in.n >= (int64_t(1) << 32)) throw std::invalid_argument("at most 2^32 - 1 points per cloud");
     int64_t chunk = leaf_size;
@@ -329,21 +385,21 @@ PointTree PointTree::build(const BuildInput &in, int64_t leaf_size, int64_t chun
     }
 
     t.position.resize(3 * n);
-    t.normal.resize(3 * n);
+    t.normal.resize(2 * n);
     t.area.resize(n);
     t.irradiance.resize(3 * n);
     t.group.resize(n);
-    t.order.resize(n);
-    t.has_order = true;
+    t.has_order = keep_order;
+    if (keep_order) t.order.resize(n);
     parallel_for(n, 1 << 14, threads, [&](int64_t b, int64_t e) {
         for (int64_t i = b; i < e; ++i) {
             const int64_t s = keys[i].index;
-            t.order[i] = keys[i].index;
+            if (keep_order) t.order[i] = keys[i].index;
             for (int a = 0; a < 3; ++a) {
                 t.position[3 * i + a] = static_cast<float>(in.positions[3 * s + a] - t.origin[a]);
-                t.normal[3 * i + a] = in.normals[3 * s + a];
                 t.irradiance[3 * i + a] = in.irradiance[3 * s + a];
             }
+            encode_octahedral(&in.normals[3 * s], &t.normal[2 * i]);
             t.area[i] = in.areas[s];
             t.group[i] = static_cast<int32_t>(keys[i].group);
         }
@@ -353,34 +409,8 @@ PointTree PointTree::build(const BuildInput &in, int64_t leaf_size, int64_t chun
     std::vector<int64_t> all(t.n_chunks);
     for (int64_t c = 0; c < t.n_chunks; ++c) all[c] = c;
     t.set_slots(all);
-
-    // per-chunk trees, bottom up
-    const int64_t K = t.nodes_per_chunk;
-    const int64_t first_leaf = (int64_t(1) << t.depth) - 1;
-    t.nodes.resize(t.n_chunks * K);
-    std::vector<Acc> roots(t.n_chunks);
-    parallel_for(t.n_chunks, 1, threads, [&](int64_t b, int64_t e) {
-        std::vector<Acc> acc(K);
-        for (int64_t c = b; c < e; ++c) {
-            const int64_t base = c * chunk, count = t.chunk_count(c);
-            for (int64_t j = first_leaf; j < K; ++j) {
-                Acc a;
-                const int64_t l = j - first_leaf;
-                for (int64_t i = l * leaf_size; i < std::min((l + 1) * leaf_size, count); ++i) {
-                    const int64_t p = base + i;
-                    a.add_point(&t.position[3 * p], t.area[p], &t.irradiance[3 * p], t.group[p]);
-                }
-                acc[j] = a;
-            }
-            for (int64_t j = first_leaf - 1; j >= 0; --j) {
-                Acc a = acc[2 * j + 1];
-                a.add(acc[2 * j + 2]);
-                acc[j] = a;
-            }
-            for (int64_t j = 0; j < K; ++j) acc[j].store(t.nodes, c * K + j);
-            roots[c] = acc[0];
-        }
-    });
+    std::vector<Acc> roots;
+    build_chunk_nodes(t, threads, &roots);
 
     // top tree over the chunks
     const int64_t L = t.top_leaves;

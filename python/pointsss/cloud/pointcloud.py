@@ -1,8 +1,9 @@
 """PointCloud: irradiance samples in Morton order with their chunked tree.
 
 Positions are float64 in world (scene) units at the API and float32 relative
-to ``origin`` inside the tree. The flat tree arrays are described in
-docs/architecture.md ("Tree arrays").
+to ``origin`` inside the tree; normals are held as octahedral 2 x uint16 codes
+(pointsss.cloud.octahedral, ~0.003 degrees) and decoded on access. The flat
+tree arrays are described in docs/architecture.md ("Tree arrays").
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import numpy as np
 from pointsss import _core
 from pointsss.errors import InputError
 
+from .octahedral import decode_octahedral, encode_octahedral
+
 #: the per-point arrays of to_arrays(), in storage order
 POINT_ARRAYS = ("position", "normal", "area", "irradiance", "group")
 #: the per-node arrays (chunk trees and top tree)
@@ -21,6 +24,8 @@ NODE_FIELDS = ("lo", "hi", "centroid", "area", "irradiance", "group")
 NODE_ARRAYS = tuple(f"node_{f}" for f in NODE_FIELDS)
 TOP_ARRAYS = tuple(f"top_{f}" for f in NODE_FIELDS)
 ARRAY_NAMES = ("origin", "meta") + POINT_ARRAYS + NODE_ARRAYS + TOP_ARRAYS
+#: what from_arrays needs: the chunk trees are rebuilt from the points
+SOURCE_ARRAYS = ("origin", "meta") + POINT_ARRAYS + TOP_ARRAYS
 #: point orders: "kd" (group, then a spatial median split at every index
 #: midpoint of the tree layout: compact nodes, the default) or "morton"
 #: (group, then Morton code of the position)
@@ -78,6 +83,32 @@ def _groups(groups: Any, rows: int, name: str = "groups") -> np.ndarray | None:
     return np.ascontiguousarray(g, dtype=np.int32)
 
 
+def _tree_array(arrays: Mapping[str, Any], name: str, dtype: Any) -> np.ndarray:
+    """A stored tree array as the core takes it: the exact dtype, C order, finite."""
+    a = np.asarray(arrays[name])
+    if a.dtype != np.dtype(dtype):
+        raise InputError(f"tree array {name} must be {np.dtype(dtype).name}, got {a.dtype}")
+    a = np.ascontiguousarray(a)
+    if a.dtype == np.float32 and not np.isfinite(a).all():
+        idx = int(np.flatnonzero(~np.isfinite(a).reshape(a.shape[0] if a.ndim else 1, -1).all(axis=1))[0])
+        raise InputError(f"tree array {name}[{idx}] is not finite")
+    return a
+
+
+def _normal_codes(value: Any) -> np.ndarray:
+    """The normal array as (N,2) uint16 octahedral codes (float32 (N,3) directions are encoded)."""
+    a = np.asarray(value)
+    if a.dtype == np.uint16 and a.ndim == 2 and a.shape[1] == 2:
+        return np.ascontiguousarray(a)
+    if a.dtype == np.float32 and a.ndim == 2 and a.shape[1] == 3:
+        if not np.isfinite(a).all():
+            idx = int(np.flatnonzero(~np.isfinite(a).all(axis=1))[0])
+            raise InputError(f"tree array normal[{idx}] is not finite")
+        return encode_octahedral(a)
+    raise InputError(f"tree array normal must be (N,2) uint16 octahedral codes or (N,3) float32, "
+                     f"got {a.shape} {a.dtype}")
+
+
 def _threads(threads: Any) -> int:
     """The core's thread count: ``threads``, or for 0 the count --threads set or the CPUs the task was
     allotted (pointsss.resources.thread_count(); the core's own 0 would be every core of the machine)."""
@@ -100,13 +131,16 @@ class PointCloud:
     units squared; irradiance (N,3) >= 0 (Fresnel-transmitted); groups (N,)
     int >= 0 or None (all in group 0). The cloud keeps the points sorted by
     group, then spatially (``ordering``, see ORDERINGS); ``order`` maps them
-    back: sorted[i] = input[order[i]]. leaf_size: points per tree leaf;
-    chunk_size: points per chunk, rounded up to leaf_size * 2^d; threads: 0 =
-    all cores (the result does not depend on it).
+    back: sorted[i] = input[order[i]] (kept only with keep_order, 4 bytes per
+    point). leaf_size: points per tree leaf; chunk_size: points per chunk,
+    rounded up to leaf_size * 2^d; threads: 0 = all cores (the result does not
+    depend on it). Normals are kept as unit directions on the octahedral map
+    (2 x uint16, at most ~0.003 degrees off); the integrator does not use them.
     """
 
     def __init__(self, positions: Any, normals: Any, areas: Any, irradiance: Any, groups: Any = None, *,
-                 leaf_size: int = 16, chunk_size: int = 4096, threads: int = 0, ordering: str = "kd") -> None:
+                 leaf_size: int = 16, chunk_size: int = 4096, threads: int = 0, ordering: str = "kd",
+                 keep_order: bool = True) -> None:
         pos = _as_array(positions, "positions", np.float64, 3)
         n = pos.shape[0]
         nrm = _as_array(normals, "normals", np.float32, 3, rows=n)
@@ -122,7 +156,7 @@ class PointCloud:
         if ordering not in ORDERINGS:
             raise InputError(f"ordering must be one of {sorted(ORDERINGS)}, got {ordering!r}")
         self._tree = _core.PointTree.build(pos, nrm, area, irr, grp, leaf, chunk, _threads(threads),
-                                           ORDERINGS[ordering])
+                                           ORDERINGS[ordering], bool(keep_order))
         self._partial = False
 
     @classmethod
@@ -162,7 +196,8 @@ class PointCloud:
 
     @property
     def normals(self) -> np.ndarray:
-        return self._tree.view("normal")
+        """(N,3) float32 unit normals, decoded from the octahedral codes (a new array)."""
+        return decode_octahedral(self._tree.view("normal"))
 
     @property
     def areas(self) -> np.ndarray:
@@ -180,7 +215,8 @@ class PointCloud:
     def order(self) -> np.ndarray:
         """(N,) int64: sorted[i] = input[order[i]]; only for clouds built here."""
         if not self._tree.has_order:
-            raise InputError("this cloud was loaded from arrays: its input order is not known")
+            raise InputError("this cloud's input order is not known: it was loaded from arrays or built "
+                             "with keep_order=False")
         return self._tree.view("order").astype(np.int64)
 
     @property
@@ -248,11 +284,16 @@ class PointCloud:
         return out
 
     @classmethod
-    def from_arrays(cls, arrays: Mapping[str, Any], chunk_ids: Iterable[int] | None = None) -> "PointCloud":
-        """A cloud from to_arrays() output, without a rebuild. With chunk_ids,
-        the per-point and per-node arrays hold only those chunks, concatenated
-        in that order (the top arrays are always whole)."""
-        missing = [k for k in ARRAY_NAMES if k not in arrays]
+    def from_arrays(cls, arrays: Mapping[str, Any], chunk_ids: Iterable[int] | None = None, *,
+                    threads: int = 0) -> "PointCloud":
+        """A cloud from to_arrays() output, without a re-sort. The chunk trees
+        are rebuilt from the points (one pass per chunk; the same arithmetic as
+        the build, so the same points give the same tree bit for bit): node
+        arrays in ``arrays`` are not needed and not read. With chunk_ids, the
+        per-point arrays hold only those chunks, concatenated in that order (the
+        top arrays are always whole). ``normal`` is (N,2) uint16 octahedral
+        codes, or (N,3) float32 directions (encoded here)."""
+        missing = [k for k in SOURCE_ARRAYS if k not in arrays]
         if missing:
             raise InputError(f"tree arrays lack {', '.join(missing)}")
         origin = _as_array(np.asarray(arrays["origin"]).reshape(-1), "origin", np.float64, None, rows=3)
@@ -271,21 +312,11 @@ class PointCloud:
             raise InputError("chunk_ids lists a chunk twice")
         if partial and len(ids) == n_chunks and ids == list(range(n_chunks)):
             partial = False
-
-        def arr(name: str, dtype: Any) -> np.ndarray:
-            a = np.asarray(arrays[name])
-            if a.dtype != np.dtype(dtype):
-                raise InputError(f"tree array {name} must be {np.dtype(dtype).name}, got {a.dtype}")
-            return np.ascontiguousarray(a)
-
-        f32, i32 = np.float32, np.int32
-        args = [arr(n, i32 if n.endswith("group") else f32) for n in POINT_ARRAYS + NODE_ARRAYS + TOP_ARRAYS]
-        for name, a in zip(POINT_ARRAYS + NODE_ARRAYS + TOP_ARRAYS, args):
-            if a.dtype == f32 and not np.isfinite(a).all():
-                idx = int(np.flatnonzero(~np.isfinite(a).reshape(a.shape[0] if a.ndim else 1, -1).all(axis=1))[0])
-                raise InputError(f"tree array {name}[{idx}] is not finite")
+        names = POINT_ARRAYS + TOP_ARRAYS
+        args = [_normal_codes(arrays["normal"]) if n == "normal" else
+                _tree_array(arrays, n, np.int32 if n.endswith("group") else np.float32) for n in names]
         try:
-            tree = _core.PointTree.from_arrays(origin, meta, ids, *args)
+            tree = _core.PointTree.from_points(origin, meta, ids, *args, _threads(threads))
         except ValueError as err:
             raise InputError(str(err)) from None
         return cls._wrap(tree, partial)
@@ -295,4 +326,4 @@ class PointCloud:
         return f"PointCloud({self.n_points} points, {self.n_chunks} chunks{part})"
 
 
-__all__ = ["PointCloud", "ARRAY_NAMES"]
+__all__ = ["PointCloud", "ARRAY_NAMES", "SOURCE_ARRAYS"]

@@ -2,29 +2,32 @@
 
 Layout of ``CLOUD/`` (see docs/architecture.md, "Tree arrays" and "Cloud store")::
 
-    manifest.json              PointCloud.1, written last
+    manifest.json              PointCloud.1, store format STORE_VERSION, written last
     zarr.json                  the group
     position normal area irradiance group                 one row per point
-    node_lo node_hi node_centroid node_area node_irradiance node_group   one row per node
     top_*  origin  meta  chunk_box  chunk_bounds          small, one chunk each
     scene/points scene/triangles scene/normals scene/records   the baked scene (pointsss.cloud.scene_cache)
 
 Per-point arrays use the cloud's chunks (``chunk_size`` points) as Zarr inner
-chunks and per-node arrays the chunks' node blocks (``nodes_per_chunk`` rows),
-so cloud chunk c is inner chunk c of every per-point and per-node array. Inner
+chunks, so cloud chunk c is inner chunk c of every per-point array. Inner
 chunks are packed ``chunks_per_shard`` to a shard file (the sharding codec),
 each compressed and followed by its CRC32C; the shard index carries its own
 CRC32C. A partial load reads only the inner chunks it needs.
 
+The chunk trees (node boxes, centroids, area and irradiance sums) are not
+stored: a load rebuilds them from the chunk's points in one pass (the build's
+arithmetic, so a lossless store gives back the same tree bit for bit, and a
+quantized one a tree that holds its decoded points exactly). The top tree
+spans every chunk, loaded or not, so it is stored.
+
 Codecs (``codec=``):
 
 - ``"lossless"``: every array as it is in memory; a round trip is bit-exact.
-- ``"quantized"``: positions and node boxes/centroids as uint16 relative to
-  their chunk's box (node lows rounded down and highs up, so a decoded box
-  still holds its decoded points); normals octahedral, 2 × uint16; areas and
-  irradiance log-quantised to uint16 (relative error ≤ half a step, the step
-  being at most 1e-3 in ln, so < 0.05 %; exact zeros stay zero). Group ids,
-  top tree, origin and the chunk index are stored exactly.
+- ``"quantized"``: positions as uint16 relative to their chunk's box; areas
+  and irradiance log-quantised to uint16 (relative error ≤ half a step, the
+  step being at most 1e-3 in ln, so < 0.05 %; exact zeros stay zero).
+  Normals (octahedral 2 × uint16 in memory already), group ids, top tree,
+  origin and the chunk index are stored exactly.
 
 Both then use Blosc (zstd, bit-shuffle) per inner chunk; docs/performance.md
 ("Cloud store") has the bytes per point each option measured.
@@ -44,8 +47,12 @@ from ..atomic import atomic_directory
 from ..errors import CloudError, InputError, NotFoundError
 from ..outputs import CLOUD
 from .manifest import MANIFEST_NAME, file_crc32c as _crc32c_file, finish_manifest, load_manifest
+from .octahedral import decode_octahedral, encode_octahedral  # noqa: F401 - part of the store's codec API
 
 CODECS = ("quantized", "lossless")
+#: the layout write_cloud makes (manifest store.version; absent in the first format). 2: no chunk
+#: trees on disk (rebuilt at load), normals as octahedral codes in every codec
+STORE_VERSION = 2
 COMPRESSORS = ("zstd", "lz4", "none")
 DEFAULT_CHUNKS_PER_SHARD = 32
 # Blosc levels: blosc's zstd level 2 is zstd level 3, half the time of level 5 for +1.7 % bytes
@@ -53,27 +60,19 @@ DEFAULT_CHUNKS_PER_SHARD = 32
 CLEVEL = {"zstd": 2, "lz4": 5}
 
 POINT_ARRAYS = ("position", "normal", "area", "irradiance", "group")
-NODE_ARRAYS = ("node_lo", "node_hi", "node_centroid", "node_area", "node_irradiance", "node_group")
 TOP_ARRAYS = ("top_lo", "top_hi", "top_centroid", "top_area", "top_irradiance", "top_group")
-# dtype and trailing shape of each tree array in memory
+# dtype and trailing shape of each stored tree array in memory
 LAYOUT: dict[str, tuple[str, tuple[int, ...]]] = {
-    "position": ("float32", (3,)), "normal": ("float32", (3,)), "area": ("float32", ()),
+    "position": ("float32", (3,)), "normal": ("uint16", (2,)), "area": ("float32", ()),
     "irradiance": ("float32", (3,)), "group": ("int32", ()),
-    "node_lo": ("float32", (3,)), "node_hi": ("float32", (3,)), "node_centroid": ("float32", (3,)),
-    "node_area": ("float32", ()), "node_irradiance": ("float32", (3,)), "node_group": ("int32", ()),
     "top_lo": ("float32", (3,)), "top_hi": ("float32", (3,)), "top_centroid": ("float32", (3,)),
     "top_area": ("float32", ()), "top_irradiance": ("float32", (3,)), "top_group": ("int32", ()),
 }
 # quantized encoding of each array ("raw" otherwise)
-QUANTIZED = {
-    "position": "chunk_uint16", "node_lo": "chunk_uint16", "node_hi": "chunk_uint16",
-    "node_centroid": "chunk_uint16", "normal": "octahedral_uint16", "area": "log_uint16",
-    "irradiance": "log_uint16", "node_area": "log_uint16", "node_irradiance": "log_uint16",
-}
+QUANTIZED = {"position": "chunk_uint16", "area": "log_uint16", "irradiance": "log_uint16"}
 Q16 = 65535
 # largest step in ln for log_uint16: relative error ≤ LOG_STEP_MAX / 2
 LOG_STEP_MAX = 1e-3
-EMPTY_GROUP = -2
 # rows an array written beside the tree may claim (the scene's points and triangles: Embree indexes
 # at most 2^31 vertices of one scene)
 MAX_EXTRA_ROWS = 2**31
@@ -113,33 +112,9 @@ def decode_chunk_uint16(q: np.ndarray, box: np.ndarray, chunk_of_row: np.ndarray
     return out
 
 
-def encode_octahedral(n: np.ndarray) -> np.ndarray:
-    """Unit normals (R,3) -> (R,2) uint16 on the octahedral map."""
-    n = n.astype(np.float64)
-    l1 = np.abs(n).sum(axis=1, keepdims=True)
-    n = n / np.where(l1 > 0, l1, 1.0)
-    x, y, z = n[:, 0], n[:, 1], n[:, 2]
-    sx = np.where(x >= 0, 1.0, -1.0)
-    sy = np.where(y >= 0, 1.0, -1.0)
-    fx = np.where(z < 0, (1 - np.abs(y)) * sx, x)
-    fy = np.where(z < 0, (1 - np.abs(x)) * sy, y)
-    uv = np.stack([fx, fy], axis=1)
-    return np.clip(np.rint((uv * 0.5 + 0.5) * Q16), 0, Q16).astype(np.uint16)
-
-
-def decode_octahedral(q: np.ndarray) -> np.ndarray:
-    uv = q.astype(np.float32) * np.float32(2.0 / Q16) - np.float32(1.0)
-    x, y = uv[:, 0], uv[:, 1]
-    z = 1.0 - np.abs(x) - np.abs(y)
-    t = np.clip(-z, 0.0, None)
-    x = x - np.where(x >= 0, t, -t)
-    y = y - np.where(y >= 0, t, -t)
-    n = np.stack([x, y, z], axis=1)
-    n /= np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
-    return n
-
-
 def log_params(x: np.ndarray) -> dict[str, float]:
+    """The log grid of a non-negative array: codes 1..65535 span [log_min, log_min + 65534 log_step] in ln,
+    log_step ≤ LOG_STEP_MAX (a range wider than that clamps its smallest values up to the grid's low end)."""
     pos = x[x > 0]
     if pos.size == 0:
         return {"log_min": 0.0, "log_step": LOG_STEP_MAX}
@@ -208,71 +183,51 @@ def _frame_text(frame: Any) -> str:
 
 # --------------------------------------------------------------------------- write
 
-def _check_arrays(arrays: dict[str, np.ndarray]) -> tuple[int, int, int, int, int]:
+def _check_arrays(arrays: dict[str, np.ndarray]) -> tuple[int, int, int, int]:
     for key in ("origin", "meta", *LAYOUT):
         if key not in arrays:
             raise InputError(f"tree arrays lack {key!r}: pass cloud.to_arrays()")
     n, s, leaf, n_chunks = (int(v) for v in np.asarray(arrays["meta"]).reshape(-1)[:4])
-    k = int(arrays["node_area"].shape[0]) // max(n_chunks, 1) if n_chunks else 2 * (s // max(leaf, 1)) - 1
     for name, (dtype, tail) in LAYOUT.items():
         a = np.asarray(arrays[name])
-        rows = n if name in POINT_ARRAYS else n_chunks * k if name in NODE_ARRAYS else None
+        rows = n if name in POINT_ARRAYS else None
         if a.dtype != np.dtype(dtype) or a.shape[1:] != tail or (rows is not None and a.shape[0] != rows):
             raise InputError(f"tree array {name!r} has shape {a.shape} {a.dtype}, expected ({rows}, {tail}) {dtype}")
     if n_chunks != (math.ceil(n / s) if n else 0):
         raise InputError(f"tree meta {list(arrays['meta'])} is inconsistent: {n} points in chunks of {s}")
-    return n, s, leaf, n_chunks, k
+    return n, s, leaf, n_chunks
 
 
-def _encode(name: str, a: np.ndarray, codec: str, box: np.ndarray, rows_per_chunk: int,
-            node_group: np.ndarray | None) -> tuple[np.ndarray, str, dict[str, Any]]:
+def chunk_boxes(position: np.ndarray, chunk_size: int) -> np.ndarray:
+    """(n_chunks, 2, 3) float32 (lo, hi) of each chunk's points: its root node's box, the frame the
+    quantised positions are relative to."""
+    if position.shape[0] == 0:
+        return np.zeros((0, 2, 3), np.float32)
+    starts = np.arange(0, position.shape[0], chunk_size)
+    return np.stack([np.minimum.reduceat(position, starts, axis=0),
+                     np.maximum.reduceat(position, starts, axis=0)], axis=1).astype(np.float32)
+
+
+def _encode(name: str, a: np.ndarray, codec: str, box: np.ndarray,
+            rows_per_chunk: int) -> tuple[np.ndarray, str, dict[str, Any]]:
     enc = QUANTIZED.get(name, "raw") if codec == "quantized" else "raw"
-    if enc == "raw" or a.shape[0] == 0:
+    if enc == "raw" or a.shape[0] == 0 or not np.isfinite(a).all():
         return a, "raw", {}
     if enc == "chunk_uint16":
-        rows = _chunk_rows(a.shape[0], rows_per_chunk)
-        params: dict[str, Any] = {}
-        valid = np.ones(a.shape[0], bool)
-        if node_group is not None:
-            empty = node_group == EMPTY_GROUP
-            if empty.any():
-                fill = a[empty]
-                same = (fill == fill[0]) | (np.isnan(fill) & np.isnan(fill[0]))
-                if not same.all():
-                    return a, "raw", {}
-                # as text: empty nodes may hold ±inf or NaN, which JSON cannot
-                params["empty"] = [repr(float(v)) for v in fill[0]]
-                valid = ~empty
-        sub = a[valid]
-        if not np.isfinite(sub).all():
-            return a, "raw", {}
-        rounding = {"node_lo": "floor", "node_hi": "ceil"}.get(name, "round")
-        q = np.zeros(a.shape, np.uint16)
-        q[valid] = encode_chunk_uint16(sub, box, rows[valid], rounding)
-        return q, enc, params
-    if enc == "octahedral_uint16":
-        if not np.isfinite(a).all():
-            return a, "raw", {}
-        return encode_octahedral(a), enc, {}
+        return encode_chunk_uint16(a, box, _chunk_rows(a.shape[0], rows_per_chunk)), enc, {}
     # log_uint16
-    if not np.isfinite(a).all() or (a < 0).any():
+    if (a < 0).any():
         return a, "raw", {}
     params = log_params(a)
     return encode_log_uint16(a, params), enc, params
 
 
 def _decode(name: str, q: np.ndarray, enc: str, params: dict[str, Any], box: np.ndarray,
-            chunk_of_row: np.ndarray, node_group: np.ndarray | None) -> np.ndarray:
+            chunk_of_row: np.ndarray) -> np.ndarray:
     if enc == "raw":
         return q
     if enc == "chunk_uint16":
-        out = decode_chunk_uint16(q, box, chunk_of_row)
-        if "empty" in params and node_group is not None:
-            fill = np.array([float(v) for v in params["empty"]], np.float32)
-            out[node_group == EMPTY_GROUP] = fill
-        return out
-    if enc == "octahedral_uint16":
-        return decode_octahedral(q)
+        return decode_chunk_uint16(q, box, chunk_of_row)
     return decode_log_uint16(q, params)
 
 
@@ -351,27 +306,22 @@ def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, An
         raise InputError(f"chunks_per_shard must be ≥ 1, got {chunks_per_shard}")
     arrays = cloud if isinstance(cloud, dict) else cloud.to_arrays()
     arrays = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
-    n, s, leaf, n_chunks, k = _check_arrays(arrays)
+    n, s, leaf, n_chunks = _check_arrays(arrays)
     origin = np.asarray(arrays["origin"], np.float64).reshape(3)
-
-    # each chunk's box (origin-relative f32), from its root node; this is the
-    # frame the quantised positions are relative to
-    if n_chunks:
-        box = np.stack([arrays["node_lo"][::k], arrays["node_hi"][::k]], axis=1).astype(np.float32)
-    else:
-        box = np.zeros((0, 2, 3), np.float32)
+    box = chunk_boxes(arrays["position"], s)
     bounds = getattr(cloud, "chunk_bounds", None) if not isinstance(cloud, dict) else arrays.get("chunk_bounds")
     if bounds is None:
         bounds = origin + box.astype(np.float64)
     bounds = np.asarray(bounds, np.float64).reshape(n_chunks, 2, 3)
 
     out = Path(path)
-    store_info: dict[str, Any] = {"format": "zarr3", "codec": codec, "compressor": compressor,
+    store_info: dict[str, Any] = {"format": "zarr3", "version": STORE_VERSION, "codec": codec, "compressor": compressor,
                                   "chunks_per_shard": int(chunks_per_shard), "arrays": {}, "files": {},
                                   "bytes_on_disk": 0}
     with atomic_directory(out, ours=CLOUD) as tmp:
         root = zarr.open_group(str(tmp), mode="w", zarr_format=3,
-                               attributes={"pointsss": {"schema": "PointCloud.1", "codec": codec}})
+                               attributes={"pointsss": {"schema": "PointCloud.1", "store_version": STORE_VERSION,
+                                                        "codec": codec}})
         small = {"origin": origin, "meta": np.asarray(arrays["meta"], np.int64).reshape(-1)[:4],
                  "chunk_box": box, "chunk_bounds": bounds}
         small.update({name: arrays[name] for name in TOP_ARRAYS})
@@ -381,12 +331,9 @@ def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, An
             if a.size:
                 arr[...] = a
             store_info["arrays"][name] = {"encoding": "raw", "dtype": str(a.dtype), "shape": list(a.shape), "bytes": 0}
-        node_group = arrays["node_group"]
-        for name in (*POINT_ARRAYS, *NODE_ARRAYS):
-            a = arrays[name]
-            rows_per_chunk = s if name in POINT_ARRAYS else k
-            q, enc, params = _encode(name, a, codec, box, rows_per_chunk,
-                                     node_group if name in NODE_ARRAYS else None)
+        for name in POINT_ARRAYS:
+            rows_per_chunk = s
+            q, enc, params = _encode(name, arrays[name], codec, box, rows_per_chunk)
             inner = (rows_per_chunk, *q.shape[1:])
             shard = (rows_per_chunk * chunks_per_shard, *q.shape[1:])
             # zarr writes the array's metadata; the shards are written here, to the same spec
@@ -413,6 +360,7 @@ def write_cloud(path: str | os.PathLike[str], cloud: Any, manifest: dict[str, An
         store_info["bytes_on_disk"] = sum(v["bytes"] for v in store_info["files"].values())
 
         rec = {**dict(manifest), **sections}
+        k = 2 * (s // leaf) - 1
         rec["counts"] = {**dict(rec.get("counts") or {}), "points": n, "chunks": n_chunks, "chunk_size": s,
                          "leaf_size": leaf, "nodes_per_chunk": k}
         rec["origin"] = origin.tolist()
@@ -482,6 +430,10 @@ class CloudStore:
         self.leaf_size = int(c["leaf_size"])
         self._info = self.manifest["store"]
         self._frame = _frame_text(self.manifest["frame"])
+        version = self._info.get("version", 1)
+        if version != STORE_VERSION:
+            raise CloudError(f"cloud store {self.path} is in store format {version}; this pointsss "
+                             f"({_software()}) reads format {STORE_VERSION} only: {self._rerun}")
         self._store, self._counter = _counting_store(self.path, self._confined)
         self.chunks_read = 0
         if strict:
@@ -515,7 +467,7 @@ class CloudStore:
         except Exception as err:  # noqa: BLE001
             raise CloudError(f"cloud array {name} is missing or unreadable in {self.path}: {self._rerun}") from err
         expect_shape = tuple(spec["shape"])
-        rows = {**{n: self.n_points for n in POINT_ARRAYS}, **{n: self.n_chunks * self.nodes_per_chunk for n in NODE_ARRAYS}}
+        rows = {n: self.n_points for n in POINT_ARRAYS}
         if name in rows and (not expect_shape or expect_shape[0] != rows[name]):
             raise CloudError(f"cloud array {name} has {expect_shape} rows, the manifest implies {rows[name]}: {self._rerun}")
         if tuple(arr.shape) != expect_shape or str(arr.dtype) != spec["dtype"]:
@@ -535,8 +487,7 @@ class CloudStore:
                 raise CloudError(f"cloud array {name} claims encoding {enc}, which pointsss never uses for it: "
                                  f"{self._rerun}")
             want_dtype = dtype if enc == "raw" else "uint16"
-            want_tail = (2,) if enc == "octahedral_uint16" else tail
-            if spec["dtype"] != want_dtype or expect_shape[1:] != want_tail:
+            if spec["dtype"] != want_dtype or expect_shape[1:] != tail:
                 raise CloudError(f"cloud array {name} is {expect_shape} {spec['dtype']}, which encoding {enc} "
                                  f"cannot hold: {self._rerun}")
         return arr
@@ -779,7 +730,8 @@ class CloudStore:
         return np.nonzero(hit)[0].astype(np.int64)
 
     def read_arrays(self, chunk_ids: Iterable[int] | None = None) -> dict[str, np.ndarray]:
-        """The tree arrays (decoded), for all chunks or only ``chunk_ids`` (in that order)."""
+        """The stored tree arrays (decoded): origin, meta, the top tree and the per-point arrays of all
+        chunks or only ``chunk_ids`` (in that order). The chunk trees are built by ``load``."""
         full = chunk_ids is None
         ids = np.arange(self.n_chunks, dtype=np.int64) if full else np.asarray(list(chunk_ids), np.int64).reshape(-1)
         if ids.size and (ids.min() < 0 or ids.max() >= self.n_chunks):
@@ -787,18 +739,14 @@ class CloudStore:
         if not full and len(np.unique(ids)) != len(ids):
             raise InputError("chunk ids must not repeat")
         box = self._small["chunk_box"]
-        k, s = self.nodes_per_chunk, self.chunk_size
+        s = self.chunk_size
         out: dict[str, np.ndarray] = {"origin": self._small["origin"], "meta": self._small["meta"]}
         out.update({name: self._small[name] for name in TOP_ARRAYS})
         point_chunk = np.concatenate([np.full(min(s, self.n_points - c * s), c, np.int64) for c in ids]) if ids.size else np.zeros(0, np.int64)
-        node_chunk = np.repeat(ids, k)
-        node_group = self._read_rows("node_group", ids, k)
-        for name, rows_per_chunk, chunk_of_row in (
-                [(n, s, point_chunk) for n in POINT_ARRAYS] + [(n, k, node_chunk) for n in NODE_ARRAYS]):
+        for name in POINT_ARRAYS:
             spec = self._info["arrays"][name]
-            q = node_group if name == "node_group" else self._read_rows(name, ids, rows_per_chunk)
-            out[name] = _decode(name, q, spec["encoding"], spec.get("params", {}), box, chunk_of_row,
-                                node_group if name in NODE_ARRAYS else None)
+            q = self._read_rows(name, ids, s)
+            out[name] = _decode(name, q, spec["encoding"], spec.get("params", {}), box, point_chunk)
         self.chunks_read += int(ids.size)
         return out
 
@@ -820,10 +768,9 @@ class CloudStore:
             return problems
         saved = self._counter[0]
         try:
-            for name in (*POINT_ARRAYS, *NODE_ARRAYS):
-                rows = self.chunk_size if name in POINT_ARRAYS else self.nodes_per_chunk
+            for name in POINT_ARRAYS:
                 try:
-                    self._read_rows(name, np.arange(self.n_chunks, dtype=np.int64), rows)
+                    self._read_rows(name, np.arange(self.n_chunks, dtype=np.int64), self.chunk_size)
                 except CloudError as err:
                     problems.append(str(err))
             for name in self._info["arrays"]:
@@ -842,6 +789,12 @@ class CloudStore:
         if problems:
             msg = problems[0]
             raise CloudError(msg if "re-run" in msg else f"{msg}: {self._rerun}")
+
+
+def _software() -> str:
+    from .. import __version__
+
+    return f"pointsss {__version__}"
 
 
 def open_cloud(path: str | os.PathLike[str], *, strict: bool = True) -> CloudStore:

@@ -1,0 +1,44 @@
+"""Unit normals as two 16-bit codes on the octahedral map.
+
+Cigolle et al. 2014, "A survey of efficient representations for independent
+unit vectors": project onto the octahedron |x| + |y| + |z| = 1, fold the lower
+half over the diagonals, and quantise the square to 2 x uint16. The largest
+angle between a unit normal and its decoded code is about 0.003 degrees.
+The cloud holds its normals this way in memory and on disk (the core's
+``encode_octahedral`` gives the same codes, bit for bit).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: largest code of one axis
+Q16 = 65535
+
+
+def encode_octahedral(n: np.ndarray) -> np.ndarray:
+    """Directions (R,3) -> (R,2) uint16 codes; non-unit input is normalised, a zero vector gives +z."""
+    n = np.asarray(n).astype(np.float64)
+    l1 = np.abs(n).sum(axis=1, keepdims=True)
+    n = n / np.where(l1 > 0, l1, 1.0)
+    x, y, z = n[:, 0], n[:, 1], n[:, 2]
+    sx = np.where(x >= 0, 1.0, -1.0)
+    sy = np.where(y >= 0, 1.0, -1.0)
+    fx = np.where(z < 0, (1 - np.abs(y)) * sx, x)
+    fy = np.where(z < 0, (1 - np.abs(x)) * sy, y)
+    uv = np.stack([fx, fy], axis=1)
+    return np.clip(np.rint((uv * 0.5 + 0.5) * Q16), 0, Q16).astype(np.uint16)
+
+
+def decode_octahedral(q: np.ndarray) -> np.ndarray:
+    """(R,2) uint16 codes -> (R,3) float32 unit directions."""
+    q = np.asarray(q)
+    uv = q.astype(np.float32) * np.float32(2.0 / Q16) - np.float32(1.0)
+    x, y = uv[:, 0], uv[:, 1]
+    z = 1.0 - np.abs(x) - np.abs(y)
+    t = np.clip(-z, 0.0, None)
+    x = x - np.where(x >= 0, t, -t)
+    y = y - np.where(y >= 0, t, -t)
+    n = np.stack([x, y, z], axis=1)
+    n /= np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
+    return n
