@@ -3,11 +3,15 @@
 A sphere of radius 1 lit from one side by a distant light (shadowed half,
 smooth cosine falloff) is baked at the requested point count; its cloud is
 then written with every codec/compressor option. For each: bytes per point
-on disk (all, tree share), write and full-read throughput in MB/s of the
-in-memory arrays (median of --repeat runs, with min-max spread), and the
+on disk (all, tree share), write and full-load throughput in million points
+per second (a load includes rebuilding the chunk trees; median of --repeat
+runs, with min-max spread), and the
 error the codec introduces: irradiance max relative error, position max
 error against the sample spacing, normal max angle, and the exitance of a
-disk-corrected evaluation at 2000 cloud points against the lossless cloud.
+disk-corrected evaluation at 2000 cloud points against the lossless cloud
+(max and median relative), and the bytes per point of the loaded cloud in
+memory (tree included: PointCloud.nbytes). Normals are octahedral codes in
+memory, so every codec stores the same ones.
 
     .venv/bin/python bench/bench_store.py [--points 1000000] [--repeat 3]
 """
@@ -53,19 +57,22 @@ def main() -> None:
         ref = open_cloud(tmp / "ref").load()
         arrays = ref.to_arrays()
         n = ref.n_points
-        mem = sum(np.asarray(v).nbytes for v in arrays.values())
+        from pointsss.cloud.pointcloud import SOURCE_ARRAYS
+
+        mem = sum(np.asarray(arrays[k]).nbytes for k in SOURCE_ARRAYS)
         profile = profile_from_dict(res.manifest["groups"][0]["profile"])
         idx = np.linspace(0, n - 1, 2000).astype(np.int64)
         q, nq, eq = ref.positions[idx], ref.normals[idx], ref.irradiance[idx]
         m_ref = Integrator(ref, profile).exitance(q, nq, eq)
 
         print(f"# bench_store: {n:,} points (sphere, one distant light), spacing {spacing:.4g}, "
-              f"{mem / n:.1f} B/point in memory (arrays)")
+              f"{mem / n:.1f} B/point of stored arrays in memory, {ref.nbytes / n:.1f} B/point loaded "
+              f"(PointCloud.nbytes, tree included)")
         print(f"# machine: {machine()}")
         print(f"# command: {' '.join([Path(sys.executable).name] + sys.argv)}")
-        print("| codec | compressor | B/point | tree B/point | write MB/s | read MB/s | E max rel err | "
-              "pos max err / spacing | normal max err (deg) | M max rel err |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
+        print("| codec | compressor | B/point | tree B/point | write M pts/s | load M pts/s | E max rel err | "
+              "pos max err / spacing | normal max err (deg) | M max rel err | M median rel err |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for codec in ("lossless", "quantized"):
             for comp in ("none", "lz4", "zstd"):
                 wt, rt = [], []
@@ -87,12 +94,13 @@ def main() -> None:
                 n_err = float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a64, b64), axis=1),
                                                     np.sum(a64 * b64, axis=1))).max())
                 m = Integrator(back, profile).exitance(q, nq, back.irradiance[idx])
-                m_err = float(np.max(np.abs(m - m_ref) / np.maximum(np.abs(m_ref), 1e-12 * np.abs(m_ref).max())))
-                w_mbs = [mem / t / 1e6 for t in wt]
-                r_mbs = [mem / t / 1e6 for t in rt]
-                print(f"| {codec} | {comp} | {disk / n:.2f} | {tree / n:.2f} | {np.median(w_mbs):.0f} "
-                      f"({min(w_mbs):.0f}-{max(w_mbs):.0f}) | {np.median(r_mbs):.0f} ({min(r_mbs):.0f}-{max(r_mbs):.0f}) | "
-                      f"{e_err:.2e} | {p_err:.2e} | {n_err:.3f} | {m_err:.2e} |")
+                m_rel = np.abs(m - m_ref) / np.maximum(np.abs(m_ref), 1e-12 * np.abs(m_ref).max())
+                m_err, m_med = float(np.max(m_rel)), float(np.median(m_rel))
+                w_mps = [n / t / 1e6 for t in wt]
+                r_mps = [n / t / 1e6 for t in rt]
+                print(f"| {codec} | {comp} | {disk / n:.2f} | {tree / n:.2f} | {np.median(w_mps):.2f} "
+                      f"({min(w_mps):.2f}-{max(w_mps):.2f}) | {np.median(r_mps):.2f} ({min(r_mps):.2f}-{max(r_mps):.2f}) | "
+                      f"{e_err:.2e} | {p_err:.2e} | {n_err:.3f} | {m_err:.2e} | {m_med:.2e} |")
                 for r in range(args.repeat):
                     shutil.rmtree(tmp / f"{codec}-{comp}-{r}", ignore_errors=True)
     finally:

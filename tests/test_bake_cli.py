@@ -56,7 +56,7 @@ def test_inspect_json_and_table(shot, tmp_path, capsys):
     assert 0 <= info["bytes_on_disk"] - sum(a["bytes"] for a in info["arrays"].values()) < 1000  # + group zarr.json
     lo, hi = info["bounds"]
     assert lo[0] == pytest.approx(-2, abs=0.1) and hi[1] == pytest.approx(2, abs=0.1)
-    assert set(info["arrays"]) >= {"position", "normal", "area", "irradiance", "group", "node_lo"}
+    assert set(info["arrays"]) >= {"position", "normal", "area", "irradiance", "group", "top_lo"}
     assert info["manifest"]["id"] == info["id"] and info["manifest"]["schema"] == "PointCloud.1"
     assert info["manifest"]["groups"][0]["profile"]["kind"] == info["groups"][0]["profile"]
     code, out, _ = run_cli(capsys, "inspect", tmp_path / "cloud")

@@ -246,10 +246,11 @@ void encode_octahedral(const float n[3], uint16_t out[2]) {
         u = (1 - std::abs(y)) * (x >= 0 ? 1.0 : -1.0);
         v = (1 - std::abs(x)) * (y >= 0 ? 1.0 : -1.0);
     }
-    constexpr double kQ16 = 65535.0;
-    // nearbyint rounds half to even, as numpy's rint in the store's encoder
-    out[0] = static_cast<uint16_t>(std::min(std::max(std::nearbyint((u * 0.5 + 0.5) * kQ16), 0.0), kQ16));
-    out[1] = static_cast<uint16_t>(std::min(std::max(std::nearbyint((v * 0.5 + 0.5) * kQ16), 0.0), kQ16));
+    // an even number of steps, so that -1, 0 and 1 are codes (axis normals decode exactly);
+    // nearbyint rounds half to even, as numpy's rint in pointsss.cloud.octahedral
+    constexpr double kOctSteps = 65534.0;
+    out[0] = static_cast<uint16_t>(std::min(std::max(std::nearbyint((u * 0.5 + 0.5) * kOctSteps), 0.0), kOctSteps));
+    out[1] = static_cast<uint16_t>(std::min(std::max(std::nearbyint((v * 0.5 + 0.5) * kOctSteps), 0.0), kOctSteps));
 }
 
 void PointTree::build_nodes(int threads) { build_chunk_nodes(*this, threads, nullptr); }

@@ -397,8 +397,9 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     report("lighting", 1.0, f"{n} points lit")
 
     with rec.phase("tree_build"):
+        # nothing downstream maps points back to the samples: no input order (4 bytes per point)
         cloud = PointCloud(positions, normals, areas, irradiance, sample_group, leaf_size=leaf_size,
-                           chunk_size=chunk_size)
+                           chunk_size=chunk_size, keep_order=False)
     counts = np.bincount(cloud.groups, minlength=len(names)) if n else np.zeros(len(names), np.int64)
     group_area = np.bincount(cloud.groups, cloud.areas.astype(np.float64), minlength=len(names)) if n else counts * 0.0
     manifest_groups = []

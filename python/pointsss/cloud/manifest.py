@@ -35,6 +35,10 @@ MAX_GROUPS = 2**20
 # manifest.json itself is small; a huge one is hostile or broken
 MAX_MANIFEST_BYTES = 64 * 2**20
 
+#: the store layout this pointsss writes and reads (manifest ``store.version``; stores of the first
+#: layout have none). 2: no chunk trees on disk (a load rebuilds them), normals as octahedral codes
+STORE_VERSION = 2
+
 # keys that do not take part in the content hash
 _UNHASHED = ("id", "created", "timings")
 
@@ -199,9 +203,22 @@ def store_file_problems(root: str | os.PathLike[str], files: dict[str, Any], onl
     return problems
 
 
+def store_version_problem(path: str | os.PathLike[str], manifest: dict[str, Any]) -> str | None:
+    """Why this pointsss cannot read the store at ``path`` (its layout version), or None."""
+    from .. import __version__
+
+    version = manifest["store"].get("version", 1)
+    if version == STORE_VERSION:
+        return None
+    return (f"cloud store {path} is in store format {version}; pointsss {__version__} reads format "
+            f"{STORE_VERSION} only")
+
+
 def check_store_files(root: str | os.PathLike[str], manifest: dict[str, Any]) -> None:
-    """Raise CloudError naming the first missing or resized file of the store at ``root``."""
-    problems = store_file_problems(root, manifest["store"]["files"])
+    """Raise CloudError naming the first missing or resized file of the store at ``root``, or a store
+    layout this pointsss does not read."""
+    problem = store_version_problem(root, manifest)
+    problems = [problem] if problem else store_file_problems(root, manifest["store"]["files"])
     if problems:
         f = float(manifest["frame"])
         raise CloudError(f"{problems[0]}: re-run the bake for frame {int(f) if f.is_integer() else f'{f:g}'}")

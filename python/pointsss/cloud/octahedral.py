@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-#: largest code of one axis
-Q16 = 65535
+#: steps of one axis: even, so that -1, 0 and 1 are codes and axis-aligned normals decode exactly
+#: (the code 65535 is never used)
+OCT_STEPS = 65534
 
 
 def encode_octahedral(n: np.ndarray) -> np.ndarray:
@@ -27,13 +28,13 @@ def encode_octahedral(n: np.ndarray) -> np.ndarray:
     fx = np.where(z < 0, (1 - np.abs(y)) * sx, x)
     fy = np.where(z < 0, (1 - np.abs(x)) * sy, y)
     uv = np.stack([fx, fy], axis=1)
-    return np.clip(np.rint((uv * 0.5 + 0.5) * Q16), 0, Q16).astype(np.uint16)
+    return np.clip(np.rint((uv * 0.5 + 0.5) * OCT_STEPS), 0, OCT_STEPS).astype(np.uint16)
 
 
 def decode_octahedral(q: np.ndarray) -> np.ndarray:
     """(R,2) uint16 codes -> (R,3) float32 unit directions."""
     q = np.asarray(q)
-    uv = q.astype(np.float32) * np.float32(2.0 / Q16) - np.float32(1.0)
+    uv = np.minimum(q, OCT_STEPS).astype(np.float32) * np.float32(2.0 / OCT_STEPS) - np.float32(1.0)
     x, y = uv[:, 0], uv[:, 1]
     z = 1.0 - np.abs(x) - np.abs(y)
     t = np.clip(-z, 0.0, None)

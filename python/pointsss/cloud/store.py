@@ -46,13 +46,11 @@ import numpy as np
 from ..atomic import atomic_directory
 from ..errors import CloudError, InputError, NotFoundError
 from ..outputs import CLOUD
-from .manifest import MANIFEST_NAME, file_crc32c as _crc32c_file, finish_manifest, load_manifest
+from .manifest import (MANIFEST_NAME, STORE_VERSION, file_crc32c as _crc32c_file, finish_manifest, load_manifest,
+                       store_version_problem)
 from .octahedral import decode_octahedral, encode_octahedral  # noqa: F401 - part of the store's codec API
 
 CODECS = ("quantized", "lossless")
-#: the layout write_cloud makes (manifest store.version; absent in the first format). 2: no chunk
-#: trees on disk (rebuilt at load), normals as octahedral codes in every codec
-STORE_VERSION = 2
 COMPRESSORS = ("zstd", "lz4", "none")
 DEFAULT_CHUNKS_PER_SHARD = 32
 # Blosc levels: blosc's zstd level 2 is zstd level 3, half the time of level 5 for +1.7 % bytes
@@ -430,10 +428,9 @@ class CloudStore:
         self.leaf_size = int(c["leaf_size"])
         self._info = self.manifest["store"]
         self._frame = _frame_text(self.manifest["frame"])
-        version = self._info.get("version", 1)
-        if version != STORE_VERSION:
-            raise CloudError(f"cloud store {self.path} is in store format {version}; this pointsss "
-                             f"({_software()}) reads format {STORE_VERSION} only: {self._rerun}")
+        problem = store_version_problem(self.path, self.manifest)
+        if problem:
+            raise CloudError(f"{problem}: {self._rerun}")
         self._store, self._counter = _counting_store(self.path, self._confined)
         self.chunks_read = 0
         if strict:
@@ -789,12 +786,6 @@ class CloudStore:
         if problems:
             msg = problems[0]
             raise CloudError(msg if "re-run" in msg else f"{msg}: {self._rerun}")
-
-
-def _software() -> str:
-    from .. import __version__
-
-    return f"pointsss {__version__}"
 
 
 def open_cloud(path: str | os.PathLike[str], *, strict: bool = True) -> CloudStore:

@@ -10,7 +10,8 @@ frame of the job:
        over its spacing squared (the bake's density plan)
     B  bytes per point of a cloud as read into memory: the existing cloud's (its
        manifest's arrays, decoded: 4 bytes per component of an encoded array, the
-       dtype's size for a raw one, over N), else DEFAULT_BYTES_PER_POINT (48, what
+       dtype's size for a raw one, plus NODE_BYTES per chunk-tree node a load
+       rebuilds, over N), else DEFAULT_BYTES_PER_POINT (48, what
        the default encodings give)
     P  shading points of the largest tile: its pixels x spp
     W x H  the image
@@ -46,6 +47,8 @@ TILE_CLOUD_FACTOR = 2.5
 BYTES_PER_SHADING_POINT = 512
 ASSEMBLE_BYTES_PER_PIXEL = 180
 DEFAULT_BYTES_PER_POINT = 48.0
+# one chunk-tree node in memory: box, centroid and irradiance (3 float32 each), area, group
+NODE_BYTES = 56
 HEADROOM = 1.5
 ROUND_MIB = 64
 
@@ -105,6 +108,8 @@ def existing_cloud(cloud: Path) -> tuple[int, float] | None:
         size = sum(math.prod(int(n) for n in a["shape"]) *
                    (4 if a.get("encoding", "raw") != "raw" else np.dtype(a["dtype"]).itemsize)
                    for a in arrays.values())
+        if "node_area" not in arrays:  # stores that rebuild the chunk trees at load
+            size += int(manifest["counts"]["chunks"]) * int(manifest["counts"]["nodes_per_chunk"]) * NODE_BYTES
     except (PointsssError, OSError, ValueError, KeyError, TypeError):
         return None
     if points <= 0 or size <= 0:

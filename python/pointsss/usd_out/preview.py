@@ -98,6 +98,7 @@ def export_points(cloud_path: str | os.PathLike[str], out: str | os.PathLike[str
     """Write a UsdGeomPoints preview of the cloud store ``cloud_path`` to ``out`` (.usd/.usda/.usdc)."""
     from pxr import Sdf, Usd, UsdGeom, Vt
 
+    from ..cloud.octahedral import decode_octahedral
     from ..cloud.store import open_cloud
 
     out = Path(out)
@@ -108,7 +109,7 @@ def export_points(cloud_path: str | os.PathLike[str], out: str | os.PathLike[str
     store = open_cloud(cloud_path)
     arrays = store.read_arrays()
     positions = store.origin + arrays["position"].astype(np.float64)
-    d = decimate(positions, arrays["normal"], arrays["area"], arrays["irradiance"], arrays["group"],
+    d = decimate(positions, decode_octahedral(arrays["normal"]), arrays["area"], arrays["irradiance"], arrays["group"],
                  max_points or max(1, len(arrays["area"])))
     n = len(d["areas"])
     mpu = float(store.manifest["units"]["meters_per_unit"])
