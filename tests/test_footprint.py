@@ -17,6 +17,7 @@ from pointsss import Integrator, PointCloud, profile_from_dict
 from pointsss.bake import bake
 from pointsss.cloud import store as st
 from pointsss.cloud.manifest import manifest_id, new_manifest
+from pointsss.cli.main import main as cli_main
 from pointsss.cloud.octahedral import decode_octahedral, encode_octahedral
 from pointsss.errors import CloudError, InputError
 from pointsss.resume import cloud_verifies
@@ -206,6 +207,19 @@ def test_store_of_another_format_is_refused_naming_it(tmp_path, version, label):
     # a resumed bake does not take it for a finished one
     new_id = json.loads((tmp_path / "c" / "manifest.json").read_text())["id"]
     assert not cloud_verifies(tmp_path / "c", new_id)
+
+
+def test_cli_names_the_format_of_an_old_store(tmp_path, capsys):
+    rng = np.random.default_rng(4)
+    n = 500
+    cloud = PointCloud(rng.uniform(-1, 1, (n, 3)), np.tile([0, 0, 1.0], (n, 1)), np.full(n, 0.01), np.ones((n, 3)))
+    st.write_cloud(tmp_path / "c", cloud, new_manifest(frame=7), codec="lossless")
+    _rewrite_manifest(tmp_path / "c", lambda r: r["store"].pop("version"))
+    code = cli_main(["inspect", str(tmp_path / "c")])
+    err = capsys.readouterr().err
+    assert code == 5
+    assert "store format 1" in err and "re-run the bake for frame 7" in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_integrator_results_match_the_lossless_cloud(baked):
