@@ -37,7 +37,7 @@ struct BuildInput {
 };
 
 // Unit direction <-> 2 x uint16 on the octahedral map (Cigolle et al. 2014, "A survey of
-// efficient representations for independent unit vectors"): at most ~0.003 degrees off.
+// efficient representations for independent unit vectors"): under 0.004 degrees off.
 // Non-unit input is normalised; a zero vector decodes to +z.
 void encode_octahedral(const float n[3], uint16_t out[2]);
 

@@ -3,7 +3,8 @@
 Cigolle et al. 2014, "A survey of efficient representations for independent
 unit vectors": project onto the octahedron |x| + |y| + |z| = 1, fold the lower
 half over the diagonals, and quantise the square to 2 x uint16. The largest
-angle between a unit normal and its decoded code is about 0.003 degrees.
+angle between a unit normal and its decoded code is under 0.004 degrees
+(0.0037 over 2 million random directions; median 0.0013).
 The cloud holds its normals this way in memory and on disk (the core's
 ``encode_octahedral`` gives the same codes, bit for bit).
 """

@@ -2,7 +2,7 @@
 
 Positions are float64 in world (scene) units at the API and float32 relative
 to ``origin`` inside the tree; normals are held as octahedral 2 x uint16 codes
-(pointsss.cloud.octahedral, ~0.003 degrees) and decoded on access. The flat
+(pointsss.cloud.octahedral, under 0.004 degrees) and decoded on access. The flat
 tree arrays are described in docs/architecture.md ("Tree arrays").
 """
 
@@ -135,7 +135,7 @@ class PointCloud:
     point). leaf_size: points per tree leaf; chunk_size: points per chunk,
     rounded up to leaf_size * 2^d; threads: 0 = all cores (the result does not
     depend on it). Normals are kept as unit directions on the octahedral map
-    (2 x uint16, at most ~0.003 degrees off); the integrator does not use them.
+    (2 x uint16, under 0.004 degrees off); the integrator does not use them.
     """
 
     def __init__(self, positions: Any, normals: Any, areas: Any, irradiance: Any, groups: Any = None, *,
