@@ -165,6 +165,19 @@ def test_every_array_round_trips(tmp_path, codec):
                     assert np.all(pts >= back["node_lo"][j]) and np.all(pts <= back["node_hi"][j])
 
 
+def test_from_arrays_takes_float_normals_and_refuses_other_shapes():
+    rng = np.random.default_rng(8)
+    n = 3000
+    nrm = rng.normal(size=(n, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    cloud = PointCloud(rng.uniform(-1, 1, (n, 3)), nrm, np.full(n, 0.01), np.ones((n, 3)))
+    arrays = dict(cloud.to_arrays())
+    as_float = PointCloud.from_arrays(dict(arrays, normal=cloud.normals))
+    assert np.array_equal(as_float.to_arrays()["normal"], arrays["normal"])
+    with pytest.raises(InputError, match=r"tree array normal must be \(N,2\) uint16 .* got \(3000, 3\) float64"):
+        PointCloud.from_arrays(dict(arrays, normal=cloud.normals.astype(np.float64)))
+
+
 def test_partial_load_rebuilds_the_same_chunk_trees(tmp_path):
     rng = np.random.default_rng(5)
     n = 20_000
