@@ -238,19 +238,21 @@ void build_chunk_nodes(PointTree &t, int threads, std::vector<Acc> *roots) {
 }  // namespace
 
 void encode_octahedral(const float n[3], uint16_t out[2]) {
-    double x = n[0], y = n[1], z = n[2];
-    const double l1 = std::abs(x) + std::abs(y) + std::abs(z);
-    if (l1 > 0) { x /= l1; y /= l1; z /= l1; }
+    const double l1 = std::abs(double(n[0])) + std::abs(double(n[1])) + std::abs(double(n[2]));
+    const double inv = 1.0 / (l1 > 0 ? l1 : 1.0);
+    const double x = n[0] * inv, y = n[1] * inv, z = n[2] * inv;
     double u = x, v = y;
     if (z < 0) {  // fold the lower hemisphere over the diagonals
         u = (1 - std::abs(y)) * (x >= 0 ? 1.0 : -1.0);
         v = (1 - std::abs(x)) * (y >= 0 ? 1.0 : -1.0);
     }
     // an even number of steps, so that -1, 0 and 1 are codes (axis normals decode exactly);
-    // nearbyint rounds half to even, as numpy's rint in pointsss.cloud.octahedral
+    // clamped, then rounded half up by truncation: the same steps as pointsss.cloud.octahedral
     constexpr double kOctSteps = 65534.0;
-    out[0] = static_cast<uint16_t>(std::min(std::max(std::nearbyint((u * 0.5 + 0.5) * kOctSteps), 0.0), kOctSteps));
-    out[1] = static_cast<uint16_t>(std::min(std::max(std::nearbyint((v * 0.5 + 0.5) * kOctSteps), 0.0), kOctSteps));
+    const double tu = std::min(std::max((u * 0.5 + 0.5) * kOctSteps, 0.0), kOctSteps);
+    const double tv = std::min(std::max((v * 0.5 + 0.5) * kOctSteps, 0.0), kOctSteps);
+    out[0] = static_cast<uint16_t>(tu + 0.5);
+    out[1] = static_cast<uint16_t>(tv + 0.5);
 }
 
 void PointTree::build_nodes(int threads) { build_chunk_nodes(*this, threads, nullptr); }

@@ -21,15 +21,17 @@ OCT_STEPS = 65534
 def encode_octahedral(n: np.ndarray) -> np.ndarray:
     """Directions (R,3) -> (R,2) uint16 codes; non-unit input is normalised, a zero vector gives +z."""
     n = np.asarray(n).astype(np.float64)
-    l1 = np.abs(n).sum(axis=1, keepdims=True)
-    n = n / np.where(l1 > 0, l1, 1.0)
+    l1 = (np.abs(n[:, 0]) + np.abs(n[:, 1])) + np.abs(n[:, 2])
+    n = n * (1.0 / np.where(l1 > 0, l1, 1.0))[:, None]
     x, y, z = n[:, 0], n[:, 1], n[:, 2]
     sx = np.where(x >= 0, 1.0, -1.0)
     sy = np.where(y >= 0, 1.0, -1.0)
     fx = np.where(z < 0, (1 - np.abs(y)) * sx, x)
     fy = np.where(z < 0, (1 - np.abs(x)) * sy, y)
     uv = np.stack([fx, fy], axis=1)
-    return np.clip(np.rint((uv * 0.5 + 0.5) * OCT_STEPS), 0, OCT_STEPS).astype(np.uint16)
+    # clamped, then rounded half up (the core's steps exactly)
+    t = np.clip((uv * 0.5 + 0.5) * OCT_STEPS, 0, OCT_STEPS)
+    return np.floor(t + 0.5).astype(np.uint16)
 
 
 def decode_octahedral(q: np.ndarray) -> np.ndarray:
