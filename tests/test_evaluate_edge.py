@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from pointsss import Integrator, PointCloud
-from pointsss.evaluate.edge import DEFAULT_EDGE_THRESHOLD, edge_flags, line_edge_correction, local_edge_correction
+from pointsss.evaluate.edge import (DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD, edge_flags,
+                                     line_edge_correction, local_edge_correction)
 from test_core_integrator import BLUE, SKIN1, jittered_plane, shadow_edge_reference, ups
 
 
@@ -152,8 +153,10 @@ def test_a_smooth_sphere_costs_almost_no_correction(tmp_path) -> None:
     pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.02)
     counts = _tile_counts(stage, tmp_path / "cloud", tmp_path / "a.exr")
     assert 0 < counts["edge_corrected_points"] < 0.15 * counts["shading_points"], counts
-    # rays: per corrected point, each light-model point one ray onto the surface and one to the sun
-    assert counts["edge_rays"] <= counts["edge_corrected_points"] * 14 * 2, counts
+    # rays: per corrected point, each light-model point one ray onto the surface and one to the sun; the
+    # step model lights x, the chord's two ends and at most DEFAULT_EDGE_SAMPLES - 1 bisections per end
+    points = 14 if DEFAULT_EDGE_METHOD == "line" else 3 + 2 * (DEFAULT_EDGE_SAMPLES - 1)
+    assert counts["edge_rays"] <= counts["edge_corrected_points"] * points * 2, counts
 
 
 def test_edge_rays_follow_the_light_samples_per_disk_point(tmp_path) -> None:
@@ -167,8 +170,10 @@ def test_edge_rays_follow_the_light_samples_per_disk_point(tmp_path) -> None:
     add_dome_light(s, intensity=0.2)
     s.GetRootLayer().Save()
     pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.05)
-    one = _tile_counts(stage, tmp_path / "cloud", tmp_path / "a.exr", edge_samples=24, edge_light_samples=1)
-    four = _tile_counts(stage, tmp_path / "cloud", tmp_path / "b.exr", edge_samples=24, edge_light_samples=4)
+    one = _tile_counts(stage, tmp_path / "cloud", tmp_path / "a.exr", edge_samples=24, edge_light_samples=1,
+                       edge_method="line")
+    four = _tile_counts(stage, tmp_path / "cloud", tmp_path / "b.exr", edge_samples=24, edge_light_samples=4,
+                        edge_method="line")
     disk = _tile_counts(stage, tmp_path / "cloud", tmp_path / "c.exr", edge_samples=24, edge_light_samples=1,
                         edge_method="disk")
     n = one["edge_corrected_points"]

@@ -49,11 +49,12 @@ from ..lighting.qmc import position_hash, rotated_points, unit_floats
 DEFAULT_EDGE_THRESHOLD = 0.02
 #: light-model points per corrected shading point: on the line (method "line", of which
 #: DEFAULT_LINE_REFINE placed where the light jumps) or on the disk (method "disk", a multiple of 3)
-DEFAULT_EDGE_SAMPLES = 14
+DEFAULT_EDGE_SAMPLES = 10
 #: "line": the light as a function of one coordinate, along the cloud's gradient (line_edge_correction);
-#: "disk": a Monte Carlo estimate over the whole disk (local_edge_correction)
-EDGE_METHODS = ("line", "disk")
-DEFAULT_EDGE_METHOD = "line"
+#: "disk": a Monte Carlo estimate over the whole disk (local_edge_correction);
+#: "step": a straight step of the hard lights, placed by bisection, in closed form (step_edge_correction)
+EDGE_METHODS = ("line", "disk", "step")
+DEFAULT_EDGE_METHOD = "step"
 #: light-model directions per area light, dome or wide distant light at each tangent-disk point
 DEFAULT_EDGE_LIGHT_SAMPLES = 4
 # points of the inverse-CDF table, log-spaced in radius
@@ -313,3 +314,186 @@ def line_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals
     strip = np.diff(_strip_below(c_table, bounds), axis=1)  # (k, P, 3)
     out[idx] = np.sum((e_sorted - ex[:, None, :]) * strip, axis=1)
     return np.where(np.isfinite(out), out, 0.0)
+
+
+# -- the step model ------------------------------------------------------------------------------
+
+#: bisections of the chord x ± α·u that place each side's step (to α / 2^(n+1))
+DEFAULT_STEP_BISECTIONS = 9
+# radial cells of the half-plane weight: geometric in r/α, as the weight 2π r Rd peaks near x
+_STEP_CELLS = np.concatenate([[0.0], np.geomspace(1e-5, 1.0, 160)])
+_STEP_NODES = np.concatenate([[0.5e-5], np.sqrt(_STEP_CELLS[2:] * _STEP_CELLS[1:-1])])
+# each cell's share beyond the line is averaged over these points of it (even in log r)
+_STEP_SUB = np.concatenate([[[0.5e-5] * 8], np.exp(np.log(_STEP_CELLS[1:-1])[:, None] + np.log(
+    _STEP_CELLS[2:] / _STEP_CELLS[1:-1])[:, None] * (np.arange(8) + 0.5)[None, :] / 8)])
+
+
+#: the points t = |d| / α of the weight table (step_tables) that the step model's bisection inverts
+STEP_T = np.linspace(0.0, 1.0, 129) ** 2
+
+
+def _ring_mass(profile, alpha: np.ndarray, weight: str, table: _RadialTable) -> np.ndarray:
+    """(M, cells, 3): the local term's weight in each ring of _STEP_CELLS, summing to T(α)."""
+    m = len(alpha)
+    cum = table.cdf((alpha[:, None] * _STEP_CELLS[None, :]).ravel()).reshape(m, len(_STEP_CELLS), 3)
+    mass = np.diff(cum, axis=1) * _wbar(_STEP_NODES, weight)[None, :, None]
+    total = np.asarray(profile.local_term(alpha, weight=weight), np.float64)
+    have = mass.sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return mass * np.where(have > 0, total / have, 0.0)[:, None, :]
+
+
+def _share_beyond(t: np.ndarray) -> np.ndarray:
+    """(..., cells): the share of each ring of _STEP_CELLS beyond a line at t = d/α ≥ 0."""
+    return np.arccos(np.clip(np.asarray(t)[..., None, None] / _STEP_SUB, -1.0, 1.0)).mean(axis=-1) / np.pi
+
+
+_STEP_SHARE = _share_beyond(STEP_T)  # (grid, cells)
+
+
+def _beyond_table(profile, alpha: np.ndarray, weight: str, table: _RadialTable) -> np.ndarray:
+    """(M, grid, 3): half_plane_weight at d = STEP_T · α."""
+    return np.matmul(_STEP_SHARE, _ring_mass(profile, alpha, weight, table))  # (grid, cells) @ (M, cells, 3)
+
+
+def _t_of_weight(wsum: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """t (M,) where the decreasing table wsum (M, grid) at STEP_T falls to w (M,), linearly between points."""
+    i = np.clip((wsum > w[:, None]).sum(axis=1), 1, wsum.shape[1] - 1)
+    rows = np.arange(len(w))
+    w0, w1 = wsum[rows, i - 1], wsum[rows, i]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.clip(np.where(w0 > w1, (w0 - w) / (w0 - w1), 0.0), 0.0, 1.0)
+    return STEP_T[i - 1] + f * (STEP_T[i] - STEP_T[i - 1])
+
+
+def _table_at(tw: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(M, 3): the table tw (M, grid, 3) at t (M,), linearly between its points."""
+    i = np.clip(np.searchsorted(STEP_T, t, side="right"), 1, len(STEP_T) - 1)
+    rows = np.arange(len(t))
+    f = ((t - STEP_T[i - 1]) / (STEP_T[i] - STEP_T[i - 1]))[:, None]
+    return tw[rows, i - 1] * (1.0 - f) + tw[rows, i] * f
+
+
+def half_plane_weight(profile, alpha: np.ndarray, d: np.ndarray, weight: str = "smoothstep",
+                      table: _RadialTable | None = None) -> np.ndarray:
+    """W_c(d) (M,3): the local term's weight ∫ w̄(r/α) Rd_c(r) dA over the part of the disk of
+    radius alpha (M,) beyond a straight line at signed distance d (M,) from its centre.
+
+    d ≥ 0: the half-plane that does not hold x (a segment of the disk, 0 at d ≥ α);
+    d < 0: the part beyond a line on the other side of x, T(α) − W(|d|). A ring of radius
+    r lies beyond the line over the share arccos(d/r)/π of its circumference, so
+    W(d) = ∫_d^α w̄(r/α) Rd(r) 2 arccos(d/r) r dr, summed here over rings whose energy
+    comes from the profile's exact cumulative table, each at its geometric mid-radius.
+    """
+    alpha = np.asarray(alpha, np.float64)
+    d = np.asarray(d, np.float64)
+    mass = _ring_mass(profile, alpha, weight, table or _RadialTable(profile))
+    total = mass.sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.abs(d) / np.where(alpha > 0, alpha, 1.0)
+    beyond = np.einsum("mnc,mn->mc", mass, _share_beyond(t))
+    return np.where((d < 0)[:, None], total - beyond, beyond)
+
+
+def step_tables(profile, alpha: np.ndarray, weight: str = "smoothstep") -> np.ndarray:
+    """(M, grid, 3): half_plane_weight of each disk at d = STEP_T · α, the table that
+    step_edge_correction bisects (0 for a disk without weight)."""
+    alpha = np.asarray(alpha, np.float64)
+    table = _RadialTable(profile)
+    out = _beyond_table(profile, np.where(alpha > 0, alpha, 1.0), weight, table)
+    return np.where(((alpha > 0) & np.all(table.cdf(alpha) > 0, axis=1))[:, None, None], out, 0.0)
+
+
+#: light_at(points (K,3), normals (K,3), rows (K,)) -> (K,3): the stepping light at points under the
+#: shading points ``rows`` (their eta, their scatter group)
+RowLightFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+#: surface_at(points, normals, heights, rows) -> (points, normals, valid): as SurfaceFn, for the shading points rows
+RowSurfaceFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+                        tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                         light_at: RowLightFn, *, gradient: np.ndarray | None = None,
+                         bisections: int = DEFAULT_STEP_BISECTIONS,
+                         surface_at: RowSurfaceFn | None = None) -> np.ndarray:
+    """ΔL (M,3) of a straight step of the light inside the disk, in closed form.
+
+    tables (M, grid, 3) from ``step_tables`` (one call per profile; the
+    points of several profiles go through one call here). light_at is the
+    part of the light that can step (the rig's hard lights: one shadow ray,
+    no sampling noise). It is read at x and at the two ends of the chord
+    x ± α·u, u along the cloud's gradient (``gradient`` (M,3), the core's).
+    Where an end differs from x, ``bisections`` rounds place the step
+    between x and that end, each round lighting one point where it halves
+    the weight of the disk still in doubt (so the error of ΔL halves each
+    round). The disk beyond the step has that end's light, x's side keeps
+    x's, and the difference is weighted by the closed form of
+    ``half_plane_weight``:
+
+        ΔL = Σ_ends (E_end − E(x)) · W(d_end)
+
+    No random numbers: the result depends on the shading point alone.
+    """
+    m = len(alpha)
+    out = np.zeros((m, 3))
+    idx = np.flatnonzero((np.asarray(alpha, np.float64) > 0) & (np.asarray(tables)[:, 0].sum(axis=1) > 0))
+    if idx.size == 0:
+        return out
+    a = np.asarray(alpha, np.float64)[idx]
+    p = np.asarray(points, np.float64)[idx]
+    nrm = np.asarray(normals, np.float64)[idx]
+    u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
+    e0 = np.asarray(light_at(p, nrm, idx), np.float64)
+
+    def light(t: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """The stepping light at the surface points under x + t·α·u (rows (K,), t (K,))."""
+        if rows.size == 0:
+            return np.zeros((0, 3))
+        s = t * a[rows]
+        xs = p[rows] + s[:, None] * u[rows]
+        ns = nrm[rows]
+        valid = np.ones(len(rows), bool)
+        if surface_at is not None:
+            xs, ns, valid = surface_at(xs, ns, np.maximum(np.abs(s), 1e-12), idx[rows])
+        e = np.asarray(light_at(xs, ns, idx[rows]), np.float64)
+        return np.where(valid[:, None], e, e0[rows])  # a point off the surface is lit like x
+
+    k = len(idx)
+    rows = np.concatenate([np.arange(k), np.arange(k)])
+    sign = np.concatenate([np.full(k, -1.0), np.full(k, 1.0)])
+    e_end = light(sign, rows)
+    jump = np.abs(e_end - e0[rows]).sum(axis=1)
+    scale = np.abs(e_end).sum(axis=1) + np.abs(e0[rows]).sum(axis=1)
+    live = np.flatnonzero(jump > 1e-6 * scale)
+    rows, sign, e_end = rows[live], sign[live], e_end[live]
+    tw = np.asarray(tables, np.float64)[idx[rows]]  # (L, grid, 3): W at t = STEP_T
+    wsum = tw.sum(axis=2)
+    lo, hi = wsum[:, 0].copy(), np.zeros(len(live))  # summed W beyond the step: x's light at lo, the end's at hi
+    for _ in range(max(0, int(bisections))):
+        mid = 0.5 * (lo + hi)
+        e_mid = light(sign * _t_of_weight(wsum, mid), rows)
+        near_x = np.abs(e_mid - e0[rows]).sum(axis=1) <= np.abs(e_mid - e_end).sum(axis=1)
+        lo = np.where(near_x, mid, lo)
+        hi = np.where(near_x, hi, mid)
+    w = _table_at(tw, _t_of_weight(wsum, 0.5 * (lo + hi)))
+    corr = np.zeros((k, 3))
+    np.add.at(corr, rows, (e_end - e0[rows]) * w)
+    out[idx] = corr
+    return np.where(np.isfinite(out), out, 0.0)
+
+
+def step_lights(rig):
+    """The rig's lights whose shadow is a step (a LightRig, possibly empty): distant lights
+    narrower than its narrow cone and point lights, each lit with one shadow ray and no
+    sampling noise. Area lights, domes and wide distant lights cast penumbrae wider than a
+    ray's jitter; the step model takes their light inside the disk as the plane through E(x)."""
+    from ..lighting.lights import LightRig
+
+    def hard(light) -> bool:
+        if light.kind == "distant":
+            return light.angle_deg <= 0.0 or light.angle_deg < rig.narrow_cone_deg
+        return light.kind == "sphere" and (light.treat_as_point or light.radius == 0.0)
+
+    out = LightRig([light for light in rig.lights if hard(light)], rig.meters_per_unit)
+    out.seed_quantum, out.narrow_cone_deg = rig.seed_quantum, rig.narrow_cone_deg
+    return out

@@ -28,9 +28,10 @@ def hit_positions_on_triangles(meshes: Sequence[Any], mesh: np.ndarray, prim: np
         sel = np.flatnonzero(mesh == mi)
         m = meshes[int(mi)]
         tri = np.asarray(m.triangles)[prim[sel]]
-        p = np.asarray(m.points, np.float64)
+        p = np.asarray(m.points)  # only the corners hit are widened to float64, not the whole mesh
         w0 = (1.0 - u[sel] - v[sel])[:, None]
-        out[sel] = w0 * p[tri[:, 0]] + u[sel, None] * p[tri[:, 1]] + v[sel, None] * p[tri[:, 2]]
+        out[sel] = (w0 * p[tri[:, 0]].astype(np.float64) + u[sel, None] * p[tri[:, 1]].astype(np.float64)
+                    + v[sel, None] * p[tri[:, 2]].astype(np.float64))
     return out
 
 
@@ -42,7 +43,7 @@ def shading_normals(meshes: Sequence[Any], mesh: np.ndarray, prim: np.ndarray, u
     out = np.zeros((len(mesh), 3))
     for mi in np.unique(mesh):
         sel = np.flatnonzero(mesh == mi)
-        corner = np.asarray(meshes[int(mi)].normals, np.float64)[prim[sel]]  # (S,3,3)
+        corner = np.asarray(meshes[int(mi)].normals)[prim[sel]].astype(np.float64)  # (S,3,3)
         w0 = (1.0 - u[sel] - v[sel])[:, None]
         out[sel] = w0 * corner[:, 0] + u[sel, None] * corner[:, 1] + v[sel, None] * corner[:, 2]
     length = np.linalg.norm(out, axis=1, keepdims=True)

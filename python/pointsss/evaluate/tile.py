@@ -23,7 +23,8 @@ from ..scene.timecode import exact_frame, frame_label
 from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_settings
 from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
-                   DEFAULT_LINE_REFINE, EDGE_METHODS, edge_flags, line_edge_correction, local_edge_correction)
+                   DEFAULT_LINE_REFINE, EDGE_METHODS, edge_flags, line_edge_correction, local_edge_correction,
+                   STEP_T, step_edge_correction, step_lights, step_tables)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
@@ -495,9 +496,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     return rec.write(stats_out if stats_out is not None else stats_path_for(out))
 
 
-def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int, meshes: list, mesh_group: np.ndarray,
+def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int | np.ndarray, meshes: list, mesh_group: np.ndarray,
                    ray_scene: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The point of the shading point's own scatter group under each tangent-disk point.
+    """The point of the shading point's own scatter group (``group``, one or one per point) under each
+    tangent-disk point.
 
     A ray from h above the point, down the normal, over 2h; a hit on any
     other surface (or none) leaves the sample invalid.
@@ -539,6 +541,9 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
     # points per batch: a fixed number of light samples (points x samples x light samples), so memory does
     # not grow with the sample counts
     batch = max(1, min(BATCH, EDGE_SAMPLE_BATCH // max(1, samples * light_samples)))
+    if method == "step":
+        return _correct_steps(result, profiles, pos, nrm, eta, sgroup, flagged, samples, weight, rig, ray_scene,
+                              meshes, mesh_group)
     for g, prof in profiles.items():
         for e in np.unique(eta[flagged & (sgroup == g)]):
             sel = np.flatnonzero(flagged & (sgroup == g) & (eta == e))
@@ -566,6 +571,46 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
                 result["exitance"][part] += local - result["local"][part]
                 result["local"][part] = local
                 count += len(part)
+    return count
+
+
+def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
+                   eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int, weight: str, rig: Any,
+                   ray_scene: Any, meshes: list, mesh_group: np.ndarray) -> int:
+    """The step model (edge.step_edge_correction) at the flagged points, in place; returns points corrected.
+
+    Only the rig's hard lights can step (edge.step_lights); each bisection
+    round lights the batch's points of every group and eta in one call, so
+    the cost is that of its rays. ``samples`` light-model points per side of
+    the chord with a step: its end and samples − 1 bisections.
+    """
+    hard = step_lights(rig)
+    sel_all = np.flatnonzero(flagged)
+    if not len(hard) or sel_all.size == 0:
+        return 0  # no light casts a step: the plane through E(x) is all the step model has
+    count = 0
+    for b in range(0, sel_all.size, BATCH):
+        part = sel_all[b:b + BATCH]
+        tables = np.zeros((len(part), len(STEP_T), 3))
+        for g, prof in profiles.items():
+            in_g = np.flatnonzero(sgroup[part] == g)
+            if in_g.size:
+                tables[in_g] = step_tables(prof, result["alpha"][part[in_g]], weight)
+
+        def light_at(p: np.ndarray, n: np.ndarray, rows: np.ndarray, _part: np.ndarray = part) -> np.ndarray:
+            return hard.irradiance(p, n.astype(np.float32), eta[_part[rows]], ray_scene, samples=1)
+
+        def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
+            return _surface_under(p, n, h, sgroup[_part[rows]], meshes, mesh_group, ray_scene)
+
+        corr = step_edge_correction(tables, result["alpha"][part], pos[part], nrm[part], light_at,
+                                    gradient=result["gradient"][part], bisections=max(1, samples - 1),
+                                    surface_at=surface_at)
+        # the corrected local term is an energy: never below zero
+        local = np.maximum(result["local"][part] + corr, 0.0)
+        result["exitance"][part] += local - result["local"][part]
+        result["local"][part] = local
+        count += len(part)
     return count
 
 
