@@ -318,6 +318,8 @@ def line_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals
 
 # -- the step model ------------------------------------------------------------------------------
 
+#: the step model's disk: flagged points are integrated again with disk_scale times this (3 -> 5 by default)
+EDGE_DISK_FACTOR = 2.0
 #: bisections of the chord x ± α·u that place each side's step (to α / 2^(n+1))
 DEFAULT_STEP_BISECTIONS = 9
 # radial cells of the half-plane weight: geometric in r/α, as the weight 2π r Rd peaks near x

@@ -24,7 +24,7 @@ from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_s
 from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
                    DEFAULT_LINE_REFINE, EDGE_METHODS, edge_flags, line_edge_correction, local_edge_correction,
-                   STEP_T, step_edge_correction, step_lights, step_tables)
+                   EDGE_DISK_FACTOR, STEP_T, step_edge_correction, step_lights, step_tables)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
@@ -440,9 +440,12 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         if ikw["disk"] and edge_samples > 0:
             rays0 = ray_scene.rays_traced
             with rec.phase("edge_correction"):
+                def widen(sel: np.ndarray) -> None:
+                    _widen_disks(result, cloud, profiles, ikw, pos, nrm, E, sgroup, sel, threads)
+
                 corrected = _correct_edges(result, profiles, ikw, pos, nrm, E, eta, sgroup, edge_threshold,
                                            edge_samples, edge_light_samples, rig, ray_scene, meshes, mesh_group,
-                                           edge_method)
+                                           edge_method, widen)
             rec.count("edge_corrected_points", corrected)
             rec.count("edge_rays", ray_scene.rays_traced - rays0)
         total_missing = int(result["missing"])
@@ -519,7 +522,7 @@ def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int | np.
 def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray,
                    nrm: np.ndarray, E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, threshold: float, samples: int,
                    light_samples: int, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
-                   method: str = DEFAULT_EDGE_METHOD) -> int:
+                   method: str = DEFAULT_EDGE_METHOD, widen: Callable[[np.ndarray], None] | None = None) -> int:
     """Add the shadow-edge correction of the local term (evaluate/edge.py) in place; returns points corrected.
 
     ``method`` "line" (edge.line_edge_correction: ``samples`` light-model
@@ -543,7 +546,7 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
     batch = max(1, min(BATCH, EDGE_SAMPLE_BATCH // max(1, samples * light_samples)))
     if method == "step":
         return _correct_steps(result, profiles, pos, nrm, eta, sgroup, flagged, samples, weight, rig, ray_scene,
-                              meshes, mesh_group)
+                              meshes, mesh_group, widen)
     for g, prof in profiles.items():
         for e in np.unique(eta[flagged & (sgroup == g)]):
             sel = np.flatnonzero(flagged & (sgroup == g) & (eta == e))
@@ -576,8 +579,14 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
 
 def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
                    eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int, weight: str, rig: Any,
-                   ray_scene: Any, meshes: list, mesh_group: np.ndarray) -> int:
+                   ray_scene: Any, meshes: list, mesh_group: np.ndarray,
+                   widen: Callable[[np.ndarray], None] | None = None) -> int:
     """The step model (edge.step_edge_correction) at the flagged points, in place; returns points corrected.
+
+    ``widen(points)``, when given, first integrates the flagged points again
+    with the wider edge disk (_widen_disks): the more of the disk the step
+    model takes exactly, the less the cloud's coarse sampling of the step in
+    the global term matters.
 
     Only the rig's hard lights can step (edge.step_lights); each bisection
     round lights the batch's points of every group and eta in one call, so
@@ -588,6 +597,8 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     sel_all = np.flatnonzero(flagged)
     if not len(hard) or sel_all.size == 0:
         return 0  # no light casts a step: the plane through E(x) is all the step model has
+    if widen is not None:
+        widen(sel_all)
     count = 0
     for b in range(0, sel_all.size, BATCH):
         part = sel_all[b:b + BATCH]
@@ -612,6 +623,27 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
         result["local"][part] = local
         count += len(part)
     return count
+
+
+def _widen_disks(result: dict[str, np.ndarray], cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any],
+                 pos: np.ndarray, nrm: np.ndarray, E: np.ndarray, sgroup: np.ndarray, sel: np.ndarray,
+                 threads: int) -> None:
+    """The integrator's terms at the points ``sel`` again, in place, with the edge disk: disk_scale times
+    edge.EDGE_DISK_FACTOR. A point's terms depend on that point alone, as before."""
+    from ..integrator import DEFAULT_DISK_SCALE, Integrator
+
+    wide = {**ikw, "disk_scale": float(ikw.get("disk_scale", DEFAULT_DISK_SCALE)) * EDGE_DISK_FACTOR}
+    for g, prof in profiles.items():
+        part_g = sel[sgroup[sel] == g]
+        if not part_g.size:
+            continue
+        integ = Integrator(cloud, prof, threads=threads, **wide)
+        for b in range(0, len(part_g), BATCH):
+            part = part_g[b:b + BATCH]
+            terms = integ.exitance_terms(pos[part], nrm[part].astype(np.float32), E[part].astype(np.float32),
+                                         np.full(len(part), g, np.int32))
+            for key in ("exitance", "local", "global", "alpha", "residual_mean", "gradient"):
+                result[key][part] = terms[key]
 
 
 def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarray, rig: Any) -> None:
