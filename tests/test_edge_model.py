@@ -15,7 +15,7 @@ from scipy import integrate
 
 import pointsss
 from pointsss import Integrator, PointCloud
-from pointsss.evaluate.edge import (DEFAULT_EDGE_METHOD, _wbar, edge_flags, half_plane_weight, step_edge_correction,
+from pointsss.evaluate.edge import (DEFAULT_EDGE_METHOD, _wbar, cloud_offset_correction, edge_flags, half_plane_weight, step_edge_correction,
                                     step_lights, step_tables)
 from pointsss.lighting.lights import Light, LightRig
 from scenes import make_sphere_stage
@@ -169,3 +169,31 @@ def test_a_shadow_across_a_plane_flags_the_edge_band_only() -> None:
     near = np.abs(xs) < 0.5 * terms["alpha"]
     far = np.abs(xs) > 1.5 * terms["alpha"]
     assert f[near].all() and not f[far].any()
+
+
+def test_the_cloud_offset_moves_the_local_term_by_the_disks_mean_residual_in_the_colour_of_e() -> None:
+    alpha = np.array([0.5, 0.8, 0.8, 0.3])
+    residual = np.array([0.0, 0.3, -0.3, 0.1])
+    e_x = np.array([[1.0, 1.0, 1.0], [1.0, 2.0, 3.0], [1.0, 2.0, 3.0], [0.0, 0.0, 0.0]])
+    got = cloud_offset_correction(SKIN1, alpha, residual, e_x)
+    t = SKIN1.local_term(alpha)
+    np.testing.assert_array_equal(got[0], 0.0)  # no residual: nothing to move
+    np.testing.assert_allclose(got[1], t[1] * 0.3 * np.array([1.0, 2.0, 3.0]) / 6.0, rtol=1e-12)
+    np.testing.assert_allclose(got[2], -got[1], rtol=1e-12)
+    np.testing.assert_array_equal(got[3], 0.0)  # an unlit point has no colour to move
+
+
+def test_the_cloud_offset_is_left_out_where_every_light_is_hard(shadow_edge, tmp_path) -> None:
+    # a sun alone gives E(x) without sampling noise: the residual at an unflagged point is a step's, and the
+    # pixels far from the edge are those of no correction at all, bit for bit
+    from pointsss.evaluate.exr import read_exr
+    from pointsss.evaluate.tile import evaluate_tile
+
+    stage, cloud = shadow_edge
+    kw = dict(camera="/World/Camera", resolution=(48, 36), time_metadata=False)
+    a = evaluate_tile(stage, 1, cloud, 0, (1, 1), tmp_path / "a.exr", **kw)
+    evaluate_tile(stage, 1, cloud, 0, (1, 1), tmp_path / "b.exr", edge_samples=0, **kw)
+    assert a["counts"]["edge_corrected_points"] > 0
+    ra, rb = read_exr(tmp_path / "a.exr").channels["R"], read_exr(tmp_path / "b.exr").channels["R"]
+    changed = np.flatnonzero((ra != rb).any(axis=0))  # columns: the edge runs down the middle of the view
+    assert changed.size and changed.min() > 6 and changed.max() < 41, changed

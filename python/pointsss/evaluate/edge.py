@@ -484,6 +484,28 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
     return np.where(np.isfinite(out), out, 0.0)
 
 
+def cloud_offset_correction(profile, alpha: np.ndarray, residual: np.ndarray, e_x: np.ndarray,
+                            weight: str = "smoothstep") -> np.ndarray:
+    """ΔL (M,3) of the light inside the disk as the cloud sees it, at points the flags pass over.
+
+    The core's ``residual_mean`` (M,) is the weighted mean of the cloud's
+    summed irradiance inside the disk less the plane through E(x): where no
+    step is in reach, what the light samples of E(x) missed, which the
+    disk's many cloud points average out. The step model takes it as a
+    constant offset of E over the disk, in E(x)'s colour, so
+    ΔL_c = T_c(α) · mean · E_c(x) / Σ E(x): no rays. Meant for the points
+    that edge_flags passes over (at a flagged point the residual is a
+    step's), and only where some light is sampled (without one, E(x) is
+    exact and the residual is a step's below the flags' threshold).
+    """
+    e_x = np.asarray(e_x, np.float64)
+    total = e_x.sum(axis=1)
+    share = np.asarray(profile.local_term(np.asarray(alpha, np.float64), weight=weight), np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = share * (np.asarray(residual, np.float64) / np.where(total > 0, total, 1.0))[:, None] * e_x
+    return np.where(np.isfinite(out) & (total > 0)[:, None], out, 0.0)
+
+
 def step_lights(rig):
     """The rig's lights whose shadow is a step (a LightRig, possibly empty): distant lights
     narrower than its narrow cone and point lights, each lit with one shadow ray and no

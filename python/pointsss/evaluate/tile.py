@@ -24,7 +24,7 @@ from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_s
 from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
                    DEFAULT_LINE_REFINE, EDGE_METHODS, edge_flags, line_edge_correction, local_edge_correction,
-                   EDGE_DISK_FACTOR, STEP_T, step_edge_correction, step_lights, step_tables)
+                   EDGE_DISK_FACTOR, STEP_T, cloud_offset_correction, step_edge_correction, step_lights, step_tables)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
@@ -545,8 +545,8 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
     # not grow with the sample counts
     batch = max(1, min(BATCH, EDGE_SAMPLE_BATCH // max(1, samples * light_samples)))
     if method == "step":
-        return _correct_steps(result, profiles, pos, nrm, eta, sgroup, flagged, samples, weight, rig, ray_scene,
-                              meshes, mesh_group, widen)
+        return _correct_steps(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, weight, rig,
+                              ray_scene, meshes, mesh_group, widen)
     for g, prof in profiles.items():
         for e in np.unique(eta[flagged & (sgroup == g)]):
             sel = np.flatnonzero(flagged & (sgroup == g) & (eta == e))
@@ -578,7 +578,7 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
 
 
 def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
-                   eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int, weight: str, rig: Any,
+                   E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int, weight: str, rig: Any,
                    ray_scene: Any, meshes: list, mesh_group: np.ndarray,
                    widen: Callable[[np.ndarray], None] | None = None) -> int:
     """The step model (edge.step_edge_correction) at the flagged points, in place; returns points corrected.
@@ -594,6 +594,12 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     the chord with a step: its end and samples − 1 bisections.
     """
     hard = step_lights(rig)
+    if len(hard) < len(rig.lights):  # sampled lights: E(x) has their noise, which the cloud's disk averages out
+        for g, prof in profiles.items():
+            sel = np.flatnonzero((sgroup == g) & ~flagged)
+            if sel.size:
+                _add_local(result, sel, cloud_offset_correction(prof, result["alpha"][sel], result["residual_mean"][sel],
+                                                                E[sel], weight))
     sel_all = np.flatnonzero(flagged)
     if not len(hard) or sel_all.size == 0:
         return 0  # no light casts a step: the plane through E(x) is all the step model has
@@ -617,12 +623,17 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
         corr = step_edge_correction(tables, result["alpha"][part], pos[part], nrm[part], light_at,
                                     gradient=result["gradient"][part], bisections=max(1, samples - 1),
                                     surface_at=surface_at)
-        # the corrected local term is an energy: never below zero
-        local = np.maximum(result["local"][part] + corr, 0.0)
-        result["exitance"][part] += local - result["local"][part]
-        result["local"][part] = local
+        _add_local(result, part, corr)
         count += len(part)
     return count
+
+
+def _add_local(result: dict[str, np.ndarray], part: np.ndarray, corr: np.ndarray) -> None:
+    """Add corr (len(part), 3) to the local term of the points part and to their exitance, in place;
+    the corrected local term is an energy: never below zero."""
+    local = np.maximum(result["local"][part] + corr, 0.0)
+    result["exitance"][part] += local - result["local"][part]
+    result["local"][part] = local
 
 
 def _widen_disks(result: dict[str, np.ndarray], cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any],
