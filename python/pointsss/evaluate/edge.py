@@ -323,11 +323,11 @@ EDGE_DISK_FACTOR = 2.0
 #: bisections of the chord x ± α·u that place each side's step (to α / 2^(n+1))
 DEFAULT_STEP_BISECTIONS = 9
 # radial cells of the half-plane weight: geometric in r/α, as the weight 2π r Rd peaks near x
-_STEP_CELLS = np.concatenate([[0.0], np.geomspace(1e-5, 1.0, 160)])
+_STEP_CELLS = np.concatenate([[0.0], np.geomspace(1e-5, 1.0, 96)])
 _STEP_NODES = np.concatenate([[0.5e-5], np.sqrt(_STEP_CELLS[2:] * _STEP_CELLS[1:-1])])
 # each cell's share beyond the line is averaged over these points of it (even in log r)
-_STEP_SUB = np.concatenate([[[0.5e-5] * 8], np.exp(np.log(_STEP_CELLS[1:-1])[:, None] + np.log(
-    _STEP_CELLS[2:] / _STEP_CELLS[1:-1])[:, None] * (np.arange(8) + 0.5)[None, :] / 8)])
+_STEP_SUB = np.concatenate([[[0.5e-5] * 4], np.exp(np.log(_STEP_CELLS[1:-1])[:, None] + np.log(
+    _STEP_CELLS[2:] / _STEP_CELLS[1:-1])[:, None] * (np.arange(4) + 0.5)[None, :] / 4)])
 
 
 #: the points t = |d| / α of the weight table (step_tables) that the step model's bisection inverts
