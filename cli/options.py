@@ -92,8 +92,8 @@ def add_shading_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-solid-angle", type=limits.arg("max_solid_angle"), default=None, metavar="E",
                    help="tree error criterion, steradians (default: the core's)")
     g.add_argument("--edge-samples", type=limits.arg("edge_samples"), default=None, metavar="N",
-                   help="light-model points per disk that straddles a lighting edge, correcting the local term's "
-                        "constant-E assumption (default 14; 0 turns the correction off)")
+                   help="light-model points per side of a disk's chord that places a hard shadow's edge, correcting "
+                        "the local term's constant-E assumption (default 10; 0 turns the correction off)")
 
 
 def add_spp_option(g: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:

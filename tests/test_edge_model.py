@@ -197,3 +197,26 @@ def test_the_cloud_offset_is_left_out_where_every_light_is_hard(shadow_edge, tmp
     ra, rb = read_exr(tmp_path / "a.exr").channels["R"], read_exr(tmp_path / "b.exr").channels["R"]
     changed = np.flatnonzero((ra != rb).any(axis=0))  # columns: the edge runs down the middle of the view
     assert changed.size and changed.min() > 6 and changed.max() < 41, changed
+
+
+def test_a_rig_without_a_hard_light_falls_back_to_the_line_model(tmp_path) -> None:
+    # a 2-degree sun and a dome are sampled (penumbrae, not steps): the line model reads their edges instead
+    from pxr import Usd, UsdLux
+    from scenes import add_dome_light, make_occluded_plane_stage
+
+    from pointsss.evaluate.exr import read_exr
+    from pointsss.evaluate.tile import evaluate_tile
+
+    stage = make_occluded_plane_stage(tmp_path / "plane.usda", size=10.0, material_kwargs={"scale": 0.05})
+    s = Usd.Stage.Open(stage)
+    UsdLux.DistantLight(s.GetPrimAtPath("/World/Sun")).CreateAngleAttr(2.0)
+    add_dome_light(s, intensity=0.2)
+    s.GetRootLayer().Save()
+    pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.05)
+    kw = dict(camera="/World/Camera", resolution=(64, 64), time_metadata=False, edge_samples=10)
+    a = evaluate_tile(stage, 1, tmp_path / "cloud", 0, (1, 1), tmp_path / "a.exr", **kw)
+    b = evaluate_tile(stage, 1, tmp_path / "cloud", 0, (1, 1), tmp_path / "b.exr", edge_method="line", **kw)
+    assert a["counts"]["edge_corrected_points"] == b["counts"]["edge_corrected_points"] > 0
+    assert a["counts"]["edge_rays"] == b["counts"]["edge_rays"]
+    _assert_same_pixels(tmp_path / "a.exr", tmp_path / "b.exr")
+    assert read_exr(tmp_path / "a.exr").channels["A"].any()

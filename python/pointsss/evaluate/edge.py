@@ -18,9 +18,20 @@ point is corrected where that residual, times the local term, could move
 its exitance by more than ``threshold`` of itself: a shadow's edge, a
 terminator, not the cosine falloff of a lit sphere nor a noisy penumbra.
 
-Two estimates of ΔL:
+Three estimates of ΔL:
 
-- ``line_edge_correction`` (the default): the light taken to vary along one
+- ``step_edge_correction`` (the default): a straight step of the hard
+  lights (``step_lights``: a sun, a point light; one shadow ray each, no
+  sampling noise) along the cloud's gradient. x and the two ends of the
+  chord x ± α·u are lit; where an end differs from x, bisection places the
+  step, each round halving the weight of the disk still in doubt, and the
+  disk beyond it is weighted in closed form (``half_plane_weight``). Its
+  points are integrated again with a disk EDGE_DISK_FACTOR times wider
+  first (tile.py), so that less of the step is left to the cloud's coarse
+  sampling in the global term. Points the flags pass over get the cloud's
+  own offset of E over the disk (``cloud_offset_correction``, no rays)
+  where the rig has sampled lights, whose noise in E(x) the disk averages.
+- ``line_edge_correction``: the light taken to vary along one
   direction inside the disk, the cloud's gradient (the core's ``gradient``).
   It is read from the light model at points of that line, more of them where
   it jumps, and each point's strip of the disk is weighted exactly. There are

@@ -544,6 +544,8 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
     # points per batch: a fixed number of light samples (points x samples x light samples), so memory does
     # not grow with the sample counts
     batch = max(1, min(BATCH, EDGE_SAMPLE_BATCH // max(1, samples * light_samples)))
+    if method == "step" and not len(step_lights(rig)):
+        method = "line"  # no light casts a hard step: the line model reads the soft lights' edges instead
     if method == "step":
         return _correct_steps(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, weight, rig,
                               ray_scene, meshes, mesh_group, widen)
@@ -593,7 +595,7 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     the cost is that of its rays. ``samples`` light-model points per side of
     the chord with a step: its end and samples − 1 bisections.
     """
-    hard = step_lights(rig)
+    hard = step_lights(rig)  # at least one (_correct_edges)
     if len(hard) < len(rig.lights):  # sampled lights: E(x) has their noise, which the cloud's disk averages out
         for g, prof in profiles.items():
             sel = np.flatnonzero((sgroup == g) & ~flagged)
@@ -601,8 +603,8 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
                 _add_local(result, sel, cloud_offset_correction(prof, result["alpha"][sel], result["residual_mean"][sel],
                                                                 E[sel], weight))
     sel_all = np.flatnonzero(flagged)
-    if not len(hard) or sel_all.size == 0:
-        return 0  # no light casts a step: the plane through E(x) is all the step model has
+    if sel_all.size == 0:
+        return 0
     if widen is not None:
         widen(sel_all)
     count = 0
