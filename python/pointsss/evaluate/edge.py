@@ -425,10 +425,15 @@ RowSurfaceFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
                         tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
+#: probe_at(points, normals, heights, rows) -> (E (K,3), valid (K,) bool): the stepping light at the surface
+#: within heights of each tangent-disk point (along its normal), for the shading points rows
+RowProbeFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
 def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
                          light_at: RowLightFn, *, gradient: np.ndarray | None = None,
                          bisections: int = DEFAULT_STEP_BISECTIONS,
-                         surface_at: RowSurfaceFn | None = None) -> np.ndarray:
+                         surface_at: RowSurfaceFn | None = None, probe_at: RowProbeFn | None = None) -> np.ndarray:
     """ΔL (M,3) of a straight step of the light inside the disk, in closed form.
 
     tables (M, grid, 3) from ``step_tables`` (one call per profile; the
@@ -444,6 +449,10 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
     ``half_plane_weight``:
 
         ΔL = Σ_ends (E_end − E(x)) · W(d_end)
+
+    probe_at, when given, lights the chord's points instead of surface_at
+    and light_at: E at the surface near each point and whether it found one
+    (one ray per hard light from the light's side, tile.py).
 
     No random numbers: the result depends on the shading point alone.
     """
@@ -465,6 +474,9 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
         s = t * a[rows]
         xs = p[rows] + s[:, None] * u[rows]
         ns = nrm[rows]
+        if probe_at is not None:
+            e, valid = probe_at(xs, ns, np.maximum(np.abs(s), 1e-12), idx[rows])
+            return np.where(valid[:, None], np.asarray(e, np.float64), e0[rows])
         valid = np.ones(len(rows), bool)
         if surface_at is not None:
             xs, ns, valid = surface_at(xs, ns, np.maximum(np.abs(s), 1e-12), idx[rows])

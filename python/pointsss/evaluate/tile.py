@@ -605,6 +605,7 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     sel_all = np.flatnonzero(flagged)
     if sel_all.size == 0:
         return 0
+    far = _scene_reach(meshes, ray_scene) if all(light.shadows for light in hard.lights) else None
     if widen is not None:
         widen(sel_all)
     count = 0
@@ -622,12 +623,69 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
         def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
             return _surface_under(p, n, h, sgroup[_part[rows]], meshes, mesh_group, ray_scene)
 
+        def probe_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
+            return _lit_from_the_lights(p, n, h, sgroup[_part[rows]], eta[_part[rows]], hard, far, meshes,
+                                        mesh_group, ray_scene)
+
         corr = step_edge_correction(tables, result["alpha"][part], pos[part], nrm[part], light_at,
                                     gradient=result["gradient"][part], bisections=max(1, samples - 1),
-                                    surface_at=surface_at)
+                                    surface_at=surface_at, probe_at=probe_at if far is not None else None)
         _add_local(result, part, corr)
         count += len(part)
     return count
+
+
+def _scene_reach(meshes: list, ray_scene: Any) -> float:
+    """A distance from the scene's centre beyond all of its geometry (scene units)."""
+    extent, origin = getattr(ray_scene, "extent", None), getattr(ray_scene, "origin", None)
+    if extent is None or origin is None:
+        lo = np.min([np.asarray(m.points).min(axis=0) for m in meshes], axis=0)
+        hi = np.max([np.asarray(m.points).max(axis=0) for m in meshes], axis=0)
+        extent, origin = float((hi - lo).max()), 0.5 * (lo + hi)
+    return 2.0 * float(extent) + float(np.abs(np.asarray(origin, np.float64)).max())
+
+
+def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.ndarray, eta: np.ndarray,
+                         hard: Any, far: float, meshes: list, mesh_group: np.ndarray,
+                         ray_scene: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The hard lights' E at the surface under each tangent-disk point p, one ray per light.
+
+    The ray comes from the light's side (beyond the scene for a sun, from a
+    point light) through p: its first hit is what the light reaches there.
+    A hit on the point's own scatter group within h of p along its normal
+    is the surface under p, lit (its E from the light's unshadowed closed
+    form at the hit's shading normal); any other hit shadows it. A ray that
+    meets nothing found no surface (valid False: lit like x).
+    """
+    from ..lighting.lights import LightRig
+
+    e = np.zeros((len(p), 3))
+    valid = np.zeros(len(p), bool)
+    for light in hard.lights:
+        if light.kind == "distant":
+            w = np.array([0.0, 0.0, 1.0]) @ light.matrix[:3, :3]
+            w = w / np.linalg.norm(w)
+            reach = far + np.linalg.norm(p, axis=1)
+            origins = p + reach[:, None] * w
+            dirs = np.broadcast_to(-w, p.shape)
+        else:  # a point light
+            v = p - light.matrix[3, :3]
+            reach = np.linalg.norm(v, axis=1)
+            dirs = v / np.maximum(reach, 1e-300)[:, None]
+            origins = np.broadcast_to(light.matrix[3, :3], p.shape)
+        hit = ray_scene.intersect(origins, dirs, tnear=0.0, tfar=reach + 2.0 * h)
+        mi = hit["mesh"]
+        got = mi >= 0
+        own = got & (mesh_group[np.where(got, mi, len(meshes))] == group)
+        z = origins + dirs * np.where(got, hit["t"], 0.0)[:, None]
+        lit = np.flatnonzero(own & (np.abs(np.einsum("ij,ij->i", z - p, n)) <= h))
+        valid |= got
+        if lit.size:
+            zp = hit_positions_on_triangles(meshes, mi[lit], hit["prim"][lit], hit["u"][lit], hit["v"][lit])
+            zn = shading_normals(meshes, mi[lit], hit["prim"][lit], hit["u"][lit], hit["v"][lit], hit["ng"][lit])
+            one = LightRig([light], hard.meters_per_unit)
+            e[lit] += one.irradiance(zp, zn.astype(np.float32), eta[lit], None, samples=1)
+    return e, valid
 
 
 def _add_local(result: dict[str, np.ndarray], part: np.ndarray, corr: np.ndarray) -> None:
