@@ -220,3 +220,31 @@ def test_a_rig_without_a_hard_light_falls_back_to_the_line_model(tmp_path) -> No
     assert a["counts"]["edge_rays"] == b["counts"]["edge_rays"]
     _assert_same_pixels(tmp_path / "a.exr", tmp_path / "b.exr")
     assert read_exr(tmp_path / "a.exr").channels["A"].any()
+
+
+def test_the_step_model_far_from_the_origin_corrects_as_at_it(tmp_path) -> None:
+    # the light-side rays are long (beyond the scene): the same shot moved 10^4 units away corrects the same
+    # points to the same pixels, within the float32 rounding of the rays
+    from pxr import Gf, Usd, UsdGeom
+
+    from pointsss.evaluate.exr import read_exr
+    from pointsss.evaluate.tile import evaluate_tile
+    from test_edge_tiling import _occluded_sphere
+
+    out = {}
+    for name, offset in (("near", 0.0), ("far", 1e4)):
+        stage = _occluded_sphere(tmp_path / f"{name}.usda")
+        s = Usd.Stage.Open(stage)
+        UsdGeom.Xformable(s.GetPrimAtPath("/World")).AddTranslateOp().Set(Gf.Vec3d(offset, -offset, 0.5 * offset))
+        s.GetRootLayer().Save()
+        pointsss.bake(stage, 1, tmp_path / f"{name}_cloud", spacing=0.02)
+        rec = evaluate_tile(stage, 1, tmp_path / f"{name}_cloud", 0, (1, 1), tmp_path / f"{name}.exr",
+                            camera="/World/Camera", resolution=(48, 36), time_metadata=False)
+        out[name] = (rec["counts"], read_exr(tmp_path / f"{name}.exr").channels)
+    (cn, near), (cf, far) = out["near"], out["far"]
+    assert cn["edge_corrected_points"] > 0
+    assert abs(cf["edge_corrected_points"] - cn["edge_corrected_points"]) <= 0.05 * cn["edge_corrected_points"]
+    lit = near["A"] > 0
+    for c in "RGB":
+        a, b = near[c][lit].astype(np.float64), far[c][lit].astype(np.float64)
+        assert np.mean(np.abs(a - b)) <= 0.01 * np.mean(a), c

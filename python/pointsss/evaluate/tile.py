@@ -635,18 +635,18 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     return count
 
 
-def _scene_reach(meshes: list, ray_scene: Any) -> float:
-    """A distance from the scene's centre beyond all of its geometry (scene units)."""
+def _scene_reach(meshes: list, ray_scene: Any) -> tuple[np.ndarray, float]:
+    """The scene's centre and a distance from it beyond all of its geometry (scene units)."""
     extent, origin = getattr(ray_scene, "extent", None), getattr(ray_scene, "origin", None)
     if extent is None or origin is None:
         lo = np.min([np.asarray(m.points).min(axis=0) for m in meshes], axis=0)
         hi = np.max([np.asarray(m.points).max(axis=0) for m in meshes], axis=0)
         extent, origin = float((hi - lo).max()), 0.5 * (lo + hi)
-    return 2.0 * float(extent) + float(np.abs(np.asarray(origin, np.float64)).max())
+    return np.asarray(origin, np.float64), 2.0 * float(extent)
 
 
 def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.ndarray, eta: np.ndarray,
-                         hard: Any, far: float, meshes: list, mesh_group: np.ndarray,
+                         hard: Any, far: tuple[np.ndarray, float], meshes: list, mesh_group: np.ndarray,
                          ray_scene: Any) -> tuple[np.ndarray, np.ndarray]:
     """The hard lights' E at the surface under each tangent-disk point p, one ray per light.
 
@@ -659,13 +659,14 @@ def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.
     """
     from ..lighting.lights import LightRig
 
+    centre, beyond = far
     e = np.zeros((len(p), 3))
     valid = np.zeros(len(p), bool)
     for light in hard.lights:
         if light.kind == "distant":
             w = np.array([0.0, 0.0, 1.0]) @ light.matrix[:3, :3]
             w = w / np.linalg.norm(w)
-            reach = far + np.linalg.norm(p, axis=1)
+            reach = beyond + np.linalg.norm(p - centre, axis=1)
             origins = p + reach[:, None] * w
             dirs = np.broadcast_to(-w, p.shape)
         else:  # a point light
@@ -673,15 +674,17 @@ def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.
             reach = np.linalg.norm(v, axis=1)
             dirs = v / np.maximum(reach, 1e-300)[:, None]
             origins = np.broadcast_to(light.matrix[3, :3], p.shape)
-        hit = ray_scene.intersect(origins, dirs, tnear=0.0, tfar=reach + 2.0 * h)
+        # past p by 2h, and by the float32 rounding of so long a ray
+        hit = ray_scene.intersect(origins, dirs, tnear=0.0, tfar=reach * (1.0 + 1e-6) + 2.0 * h)
         mi = hit["mesh"]
         got = mi >= 0
-        own = got & (mesh_group[np.where(got, mi, len(meshes))] == group)
-        z = origins + dirs * np.where(got, hit["t"], 0.0)[:, None]
-        lit = np.flatnonzero(own & (np.abs(np.einsum("ij,ij->i", z - p, n)) <= h))
+        own = np.flatnonzero(got & (mesh_group[np.where(got, mi, len(meshes))] == group))
         valid |= got
+        # where the ray met the surface, from the float64 triangle: within h of p along its normal, it is p's
+        zp = hit_positions_on_triangles(meshes, mi[own], hit["prim"][own], hit["u"][own], hit["v"][own])
+        near = np.abs(np.einsum("ij,ij->i", zp - p[own], n[own])) <= h[own]
+        lit, zp = own[near], zp[near]
         if lit.size:
-            zp = hit_positions_on_triangles(meshes, mi[lit], hit["prim"][lit], hit["u"][lit], hit["v"][lit])
             zn = shading_normals(meshes, mi[lit], hit["prim"][lit], hit["u"][lit], hit["v"][lit], hit["ng"][lit])
             one = LightRig([light], hard.meters_per_unit)
             e[lit] += one.irradiance(zp, zn.astype(np.float32), eta[lit], None, samples=1)
