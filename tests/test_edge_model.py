@@ -15,12 +15,13 @@ from scipy import integrate
 
 import pointsss
 from pointsss import Integrator, PointCloud
-from pointsss.evaluate.edge import (DEFAULT_EDGE_METHOD, _wbar, cloud_offset_correction, edge_flags, half_plane_weight, step_edge_correction,
-                                    step_lights, step_tables)
+from pointsss.evaluate.edge import (DEFAULT_EDGE_METHOD, _wbar, cloud_offset_correction, edge_flags, half_plane_weight,
+                                    step_edge_correction, step_lights, step_tables)
 from pointsss.lighting.lights import Light, LightRig
 from scenes import make_sphere_stage
 from test_core_integrator import BLUE, SKIN1, jittered_plane, shadow_edge_reference, ups
-from test_edge_tiling import _assert_same_pixels, _frame, occluded_sphere, shadow_edge  # noqa: F401 - fixtures
+from test_edge_tiling import occluded_sphere, shadow_edge  # noqa: F401 - the fixtures
+from test_edge_tiling import _assert_same_pixels, _frame
 
 
 def _lit_left(p: np.ndarray, n: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:

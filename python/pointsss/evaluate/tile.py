@@ -499,8 +499,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     return rec.write(stats_out if stats_out is not None else stats_path_for(out))
 
 
-def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int | np.ndarray, meshes: list, mesh_group: np.ndarray,
-                   ray_scene: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int | np.ndarray, meshes: list,
+                   mesh_group: np.ndarray, ray_scene: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The point of the shading point's own scatter group (``group``, one or one per point) under each
     tangent-disk point.
 
@@ -580,8 +580,8 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
 
 
 def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
-                   E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int, weight: str, rig: Any,
-                   ray_scene: Any, meshes: list, mesh_group: np.ndarray,
+                   E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int,
+                   weight: str, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
                    widen: Callable[[np.ndarray], None] | None = None) -> int:
     """The step model (edge.step_edge_correction) at the flagged points, in place; returns points corrected.
 
@@ -600,8 +600,9 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
         for g, prof in profiles.items():
             sel = np.flatnonzero((sgroup == g) & ~flagged)
             if sel.size:
-                _add_local(result, sel, cloud_offset_correction(prof, result["alpha"][sel], result["residual_mean"][sel],
-                                                                E[sel], weight))
+                offset = cloud_offset_correction(prof, result["alpha"][sel], result["residual_mean"][sel], E[sel],
+                                                 weight)
+                _add_local(result, sel, offset)
     sel_all = np.flatnonzero(flagged)
     if sel_all.size == 0:
         return 0
