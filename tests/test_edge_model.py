@@ -249,3 +249,22 @@ def test_the_step_model_far_from_the_origin_corrects_as_at_it(tmp_path) -> None:
     for c in "RGB":
         a, b = near[c][lit].astype(np.float64), far[c][lit].astype(np.float64)
         assert np.mean(np.abs(a - b)) <= 0.01 * np.mean(a), c
+
+
+def test_a_terminator_is_a_ramp_and_gets_the_line_model_of_the_hard_lights(tmp_path) -> None:
+    # a lit sphere under one sun and no occluder: the flagged points straddle the terminator, whose cosine
+    # falloff is no step; there the step model hands over to the line model, as if that were asked for
+    from pointsss.evaluate.exr import read_exr
+    from pointsss.evaluate.tile import evaluate_tile
+
+    stage = make_sphere_stage(tmp_path / "sphere.usda", radius=1.0, n_lat=48, n_lon=96,
+                              light_direction=(-1.0, 0.0, -1.0), material_kwargs={"scale": 0.05})
+    pointsss.bake(stage, 1, tmp_path / "cloud", spacing=0.02)
+    kw = dict(camera="/World/Camera", resolution=(64, 64), time_metadata=False)
+    a = evaluate_tile(stage, 1, tmp_path / "cloud", 0, (1, 1), tmp_path / "a.exr", **kw)
+    b = evaluate_tile(stage, 1, tmp_path / "cloud", 0, (1, 1), tmp_path / "b.exr", edge_method="line",
+                      edge_samples=14, **kw)
+    assert a["counts"]["edge_corrected_points"] == b["counts"]["edge_corrected_points"] > 0
+    for c in "RGB":
+        np.testing.assert_allclose(read_exr(tmp_path / "a.exr").channels[c], read_exr(tmp_path / "b.exr").channels[c],
+                                   rtol=1e-5, atol=0)

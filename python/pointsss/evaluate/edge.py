@@ -331,6 +331,11 @@ def line_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals
 
 #: the step model's disk: flagged points are integrated again with disk_scale times this (3 -> 5 by default)
 EDGE_DISK_FACTOR = 2.0
+#: a chord point whose light lies between x's and the end's by more than this share of the jump shows a
+#: ramp, not a step (step_edge_correction's ramps)
+RAMP_TOLERANCE = 0.25
+#: light-model points of the line model where the step model meets a ramp
+LINE_EDGE_SAMPLES = 14
 #: bisections of the chord x ± α·u that place each side's step (to α / 2^(n+1))
 DEFAULT_STEP_BISECTIONS = 9
 # radial cells of the half-plane weight: geometric in r/α, as the weight 2π r Rd peaks near x
@@ -433,7 +438,8 @@ RowProbeFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np
 def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
                          light_at: RowLightFn, *, gradient: np.ndarray | None = None,
                          bisections: int = DEFAULT_STEP_BISECTIONS,
-                         surface_at: RowSurfaceFn | None = None, probe_at: RowProbeFn | None = None) -> np.ndarray:
+                         surface_at: RowSurfaceFn | None = None, probe_at: RowProbeFn | None = None,
+                         ramps: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """ΔL (M,3) of a straight step of the light inside the disk, in closed form.
 
     tables (M, grid, 3) from ``step_tables`` (one call per profile; the
@@ -450,6 +456,11 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
 
         ΔL = Σ_ends (E_end − E(x)) · W(d_end)
 
+    ramps=True also returns which points (M,) bool saw a ramp rather than a
+    step: a bisection point whose light lies between x's and the end's by
+    more than RAMP_TOLERANCE of the jump (a terminator's cosine falloff);
+    the step model does not hold there.
+
     probe_at, when given, lights the chord's points instead of surface_at
     and light_at: E at the surface near each point and whether it found one
     (one ray per hard light from the light's side, tile.py).
@@ -458,9 +469,10 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
     """
     m = len(alpha)
     out = np.zeros((m, 3))
+    ramp = np.zeros(m, bool)
     idx = np.flatnonzero((np.asarray(alpha, np.float64) > 0) & (np.asarray(tables)[:, 0].sum(axis=1) > 0))
     if idx.size == 0:
-        return out
+        return (out, ramp) if ramps else out
     a = np.asarray(alpha, np.float64)[idx]
     p = np.asarray(points, np.float64)[idx]
     nrm = np.asarray(normals, np.float64)[idx]
@@ -494,17 +506,25 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
     tw = np.asarray(tables, np.float64)[idx[rows]]  # (L, grid, 3): W at t = STEP_T
     wsum = tw.sum(axis=2)
     lo, hi = wsum[:, 0].copy(), np.zeros(len(live))  # summed W beyond the step: x's light at lo, the end's at hi
+    jump = np.abs(e_end - e0[rows]).sum(axis=1)
+    between = np.zeros(len(live))  # the most any point's light lay between x's and the end's, per jump
     for _ in range(max(0, int(bisections))):
         mid = 0.5 * (lo + hi)
         e_mid = light(sign * _t_of_weight(wsum, mid), rows)
-        near_x = np.abs(e_mid - e0[rows]).sum(axis=1) <= np.abs(e_mid - e_end).sum(axis=1)
+        to_x, to_end = np.abs(e_mid - e0[rows]).sum(axis=1), np.abs(e_mid - e_end).sum(axis=1)
+        between = np.maximum(between, np.minimum(to_x, to_end) / jump)
+        near_x = to_x <= to_end
         lo = np.where(near_x, mid, lo)
         hi = np.where(near_x, hi, mid)
     w = _table_at(tw, _t_of_weight(wsum, 0.5 * (lo + hi)))
     corr = np.zeros((k, 3))
     np.add.at(corr, rows, (e_end - e0[rows]) * w)
     out[idx] = corr
-    return np.where(np.isfinite(out), out, 0.0)
+    out = np.where(np.isfinite(out), out, 0.0)
+    if not ramps:
+        return out
+    ramp[idx[rows[between > RAMP_TOLERANCE]]] = True
+    return out, ramp
 
 
 def cloud_offset_correction(profile, alpha: np.ndarray, residual: np.ndarray, e_x: np.ndarray,

@@ -24,7 +24,7 @@ from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_s
 from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
                    DEFAULT_LINE_REFINE, EDGE_METHODS, edge_flags, line_edge_correction, local_edge_correction,
-                   EDGE_DISK_FACTOR, STEP_T, cloud_offset_correction, step_edge_correction, step_lights, step_tables)
+                   EDGE_DISK_FACTOR, LINE_EDGE_SAMPLES, STEP_T, cloud_offset_correction, step_edge_correction, step_lights, step_tables)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
@@ -541,14 +541,24 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
         sel = np.flatnonzero(sgroup == g)
         flagged[sel] = edge_flags(prof, result["alpha"][sel], result["residual_mean"][sel],
                                   result["exitance"][sel], threshold, weight)
-    # points per batch: a fixed number of light samples (points x samples x light samples), so memory does
-    # not grow with the sample counts
-    batch = max(1, min(BATCH, EDGE_SAMPLE_BATCH // max(1, samples * light_samples)))
     if method == "step" and not len(step_lights(rig)):
         method = "line"  # no light casts a hard step: the line model reads the soft lights' edges instead
     if method == "step":
-        return _correct_steps(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, weight, rig,
-                              ray_scene, meshes, mesh_group, widen)
+        return _correct_steps(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, light_samples, weight,
+                              rig, ray_scene, meshes, mesh_group, widen)
+    return _correct_along(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, light_samples, weight, rig,
+                          ray_scene, meshes, mesh_group, method)
+
+
+def _correct_along(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
+                   E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int,
+                   light_samples: int, weight: str, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
+                   method: str) -> int:
+    """The line model or the disk estimate at the flagged points, in place; returns points corrected."""
+    count = 0
+    # points per batch: a fixed number of light samples (points x samples x light samples), so memory does
+    # not grow with the sample counts
+    batch = max(1, min(BATCH, EDGE_SAMPLE_BATCH // max(1, samples * light_samples)))
     for g, prof in profiles.items():
         for e in np.unique(eta[flagged & (sgroup == g)]):
             sel = np.flatnonzero(flagged & (sgroup == g) & (eta == e))
@@ -571,17 +581,14 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
                     corr = local_edge_correction(prof, result["alpha"][part], pos[part], nrm[part], E[part],
                                                  irradiance_at, samples=samples, weight=weight,
                                                  surface_at=surface_at, seed_quantum=rig.seed_quantum)
-                # the corrected local term is an energy: never below zero
-                local = np.maximum(result["local"][part] + corr, 0.0)
-                result["exitance"][part] += local - result["local"][part]
-                result["local"][part] = local
+                _add_local(result, part, corr)
                 count += len(part)
     return count
 
 
 def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
                    E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int,
-                   weight: str, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
+                   light_samples: int, weight: str, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
                    widen: Callable[[np.ndarray], None] | None = None) -> int:
     """The step model (edge.step_edge_correction) at the flagged points, in place; returns points corrected.
 
@@ -593,7 +600,10 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     Only the rig's hard lights can step (edge.step_lights); each bisection
     round lights the batch's points of every group and eta in one call, so
     the cost is that of its rays. ``samples`` light-model points per side of
-    the chord with a step: its end and samples − 1 bisections.
+    the chord with a step: its end and samples − 1 bisections. A point whose
+    chord shows a ramp, not a step (a terminator's cosine falloff), keeps
+    its own disk and gets the line model of the hard lights instead
+    (_correct_ramps).
     """
     hard = step_lights(rig)  # at least one (_correct_edges)
     if len(hard) < len(rig.lights):  # sampled lights: E(x) has their noise, which the cloud's disk averages out
@@ -607,8 +617,11 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     if sel_all.size == 0:
         return 0
     far = _scene_reach(meshes, ray_scene) if all(light.shadows for light in hard.lights) else None
+    keys = ("exitance", "local", "global", "alpha", "residual_mean", "gradient")
+    own_disk = {key: result[key][sel_all].copy() for key in keys}
     if widen is not None:
         widen(sel_all)
+    ramps = np.zeros(len(pos), bool)
     count = 0
     for b in range(0, sel_all.size, BATCH):
         part = sel_all[b:b + BATCH]
@@ -628,11 +641,48 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
             return _lit_from_the_lights(p, n, h, sgroup[_part[rows]], eta[_part[rows]], hard, far, meshes,
                                         mesh_group, ray_scene)
 
-        corr = step_edge_correction(tables, result["alpha"][part], pos[part], nrm[part], light_at,
-                                    gradient=result["gradient"][part], bisections=max(1, samples - 1),
-                                    surface_at=surface_at, probe_at=probe_at if far is not None else None)
-        _add_local(result, part, corr)
-        count += len(part)
+        corr, ramp = step_edge_correction(tables, result["alpha"][part], pos[part], nrm[part], light_at,
+                                          gradient=result["gradient"][part], bisections=max(1, samples - 1),
+                                          surface_at=surface_at, probe_at=probe_at if far is not None else None,
+                                          ramps=True)
+        steps = part[~ramp]
+        _add_local(result, steps, corr[~ramp])
+        ramps[part[ramp]] = True
+        count += len(steps)
+    if ramps.any():
+        back = np.flatnonzero(ramps[sel_all])
+        for key in keys:
+            result[key][sel_all[back]] = own_disk[key][back]
+        count += _correct_ramps(result, profiles, pos, nrm, eta, sgroup, np.flatnonzero(ramps), weight, hard,
+                                ray_scene, meshes, mesh_group)
+    return count
+
+
+def _correct_ramps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
+                   eta: np.ndarray, sgroup: np.ndarray, sel: np.ndarray, weight: str, hard: Any, ray_scene: Any,
+                   meshes: list, mesh_group: np.ndarray) -> int:
+    """The line model (LINE_EDGE_SAMPLES points) of the hard lights' light at the points sel, in place, where
+    the step model met a ramp; the other lights are taken as the plane through E(x), as the step model does."""
+    refine = min(DEFAULT_LINE_REFINE, LINE_EDGE_SAMPLES // 2)
+    count = 0
+    for g, prof in profiles.items():
+        for e in np.unique(eta[sel][sgroup[sel] == g]):
+            mine = sel[(sgroup[sel] == g) & (eta[sel] == e)]
+            for b in range(0, len(mine), BATCH):
+                part = mine[b:b + BATCH]
+
+                def hard_at(p: np.ndarray, n: np.ndarray, _e: float = float(e)) -> np.ndarray:
+                    return hard.irradiance(p, n.astype(np.float32), _e, ray_scene, samples=1)
+
+                def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, _g: int = int(g)):
+                    return _surface_under(p, n, h, _g, meshes, mesh_group, ray_scene)
+
+                corr = line_edge_correction(prof, result["alpha"][part], pos[part], nrm[part],
+                                            hard_at(pos[part], nrm[part]), hard_at, gradient=result["gradient"][part],
+                                            probes=LINE_EDGE_SAMPLES - refine, refine=refine, weight=weight,
+                                            surface_at=surface_at)
+                _add_local(result, part, corr)
+                count += len(part)
     return count
 
 
