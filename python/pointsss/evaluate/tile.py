@@ -24,8 +24,8 @@ from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_s
 from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
                    DEFAULT_LINE_REFINE, EDGE_DISK_FACTOR, EDGE_METHODS, LINE_EDGE_SAMPLES, STEP_T,
-                   cloud_offset_correction, edge_flags, line_edge_correction, local_edge_correction, step_edge_correction, step_lights,
-                   step_tables)
+                   cloud_offset_correction, edge_flags, line_edge_correction, local_edge_correction,
+                   step_edge_correction, step_lights, step_tables)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
