@@ -23,7 +23,9 @@ from ..scene.timecode import exact_frame, frame_label
 from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_settings
 from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
-                   DEFAULT_LINE_REFINE, EDGE_METHODS, edge_flags, line_edge_correction, local_edge_correction)
+                   DEFAULT_LINE_REFINE, EDGE_DISK_FACTOR, EDGE_METHODS, LINE_EDGE_SAMPLES, STEP_T,
+                   cloud_offset_correction, edge_flags, line_edge_correction, local_edge_correction,
+                   step_edge_correction, step_lights, step_tables)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
@@ -442,9 +444,12 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         if ikw["disk"] and edge_samples > 0:
             rays0 = ray_scene.rays_traced
             with rec.phase("edge_correction"):
+                def widen(sel: np.ndarray) -> None:
+                    _widen_disks(result, cloud, profiles, ikw, pos, nrm, E, sgroup, sel, threads, params)
+
                 corrected = _correct_edges(result, profiles, ikw, pos, nrm, E, eta, sgroup, edge_threshold,
                                            edge_samples, edge_light_samples, rig, ray_scene, meshes, mesh_group,
-                                           edge_method, params)
+                                           edge_method, widen, params)
             rec.count("edge_corrected_points", corrected)
             rec.count("edge_rays", ray_scene.rays_traced - rays0)
         total_missing = int(result["missing"])
@@ -501,9 +506,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     return rec.write(stats_out if stats_out is not None else stats_path_for(out))
 
 
-def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int, meshes: list, mesh_group: np.ndarray,
-                   ray_scene: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The point of the shading point's own scatter group under each tangent-disk point.
+def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int | np.ndarray, meshes: list,
+                   mesh_group: np.ndarray, ray_scene: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The point of the shading point's own scatter group (``group``, one or one per point) under each
+    tangent-disk point.
 
     A ray from h above the point, down the normal, over 2h; a hit on any
     other surface (or none) leaves the sample invalid.
@@ -523,7 +529,8 @@ def _surface_under(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: int, mesh
 def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw: dict[str, Any], pos: np.ndarray,
                    nrm: np.ndarray, E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, threshold: float, samples: int,
                    light_samples: int, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
-                   method: str = DEFAULT_EDGE_METHOD, params: dict[str, np.ndarray] | None = None) -> int:
+                   method: str = DEFAULT_EDGE_METHOD, widen: Callable[[np.ndarray], None] | None = None,
+                   params: dict[str, np.ndarray] | None = None) -> int:
     """Add the shadow-edge correction of the local term (evaluate/edge.py) in place; returns points corrected.
 
     ``method`` "line" (edge.line_edge_correction: ``samples`` light-model
@@ -537,7 +544,6 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
     constant profile) is scaled per channel by its own local term over the
     constant profile's, T_point(alpha) / T(alpha).
     """
-    own = _own_local_terms(profiles, params, result["alpha"], len(pos), ikw.get("weight", "smoothstep"))
     count = 0
     weight = ikw.get("weight", "smoothstep")
     flagged = np.zeros(len(pos), bool)
@@ -545,6 +551,22 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
         sel = np.flatnonzero(sgroup == g)
         flagged[sel] = edge_flags(prof, result["alpha"][sel], result["residual_mean"][sel],
                                   result["exitance"][sel], threshold, weight)
+    if method == "step" and not len(step_lights(rig)):
+        method = "line"  # no light casts a hard step: the line model reads the soft lights' edges instead
+    if method == "step":
+        return _correct_steps(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, light_samples, weight,
+                              rig, ray_scene, meshes, mesh_group, widen, params)
+    return _correct_along(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, light_samples, weight, rig,
+                          ray_scene, meshes, mesh_group, method, params)
+
+
+def _correct_along(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
+                   E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int,
+                   light_samples: int, weight: str, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
+                   method: str, params: dict[str, np.ndarray] | None = None) -> int:
+    """The line model or the disk estimate at the flagged points, in place; returns points corrected."""
+    own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
+    count = 0
     # points per batch: a fixed number of light samples (points x samples x light samples), so memory does
     # not grow with the sample counts
     batch = max(1, min(BATCH, EDGE_SAMPLE_BATCH // max(1, samples * light_samples)))
@@ -574,12 +596,7 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
                     corr = local_edge_correction(prof, result["alpha"][part], pos[part], nrm[part], E[part],
                                                  irradiance_at, samples=samples, weight=weight,
                                                  surface_at=surface_at, seed_quantum=rig.seed_quantum)
-                if own is not None:
-                    corr = corr * own[part]
-                # the corrected local term is an energy: never below zero
-                local = np.maximum(result["local"][part] + corr, 0.0)
-                result["exitance"][part] += local - result["local"][part]
-                result["local"][part] = local
+                _add_local(result, part, corr, own)
                 count += len(part)
     return count
 
@@ -609,6 +626,209 @@ def _own_local_terms(profiles: dict[int, Any], params: dict[str, np.ndarray] | N
         with np.errstate(divide="ignore", invalid="ignore"):
             out[pts] = np.where(base > 0.0, own / base, 1.0)
     return out
+
+
+def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
+                   E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int,
+                   light_samples: int, weight: str, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
+                   widen: Callable[[np.ndarray], None] | None = None,
+                   params: dict[str, np.ndarray] | None = None) -> int:
+    """The step model (edge.step_edge_correction) at the flagged points, in place; returns points corrected.
+
+    ``widen(points)``, when given, first integrates the flagged points again
+    with the wider edge disk (_widen_disks): the more of the disk the step
+    model takes exactly, the less the cloud's coarse sampling of the step in
+    the global term matters.
+
+    Only the rig's hard lights can step (edge.step_lights); each bisection
+    round lights the batch's points of every group and eta in one call, so
+    the cost is that of its rays. ``samples`` light-model points per side of
+    the chord with a step: its end and samples − 1 bisections. A point whose
+    chord shows a ramp, not a step (a terminator's cosine falloff), keeps
+    its own disk and gets the line model of the hard lights instead
+    (_correct_ramps).
+    """
+    hard = step_lights(rig)  # at least one (_correct_edges)
+    own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
+    if len(hard) < len(rig.lights):  # sampled lights: E(x) has their noise, which the cloud's disk averages out
+        for g, prof in profiles.items():
+            sel = np.flatnonzero((sgroup == g) & ~flagged)
+            if sel.size:
+                offset = cloud_offset_correction(prof, result["alpha"][sel], result["residual_mean"][sel], E[sel],
+                                                 weight)
+                _add_local(result, sel, offset, own)
+    sel_all = np.flatnonzero(flagged)
+    if sel_all.size == 0:
+        return 0
+    far = _scene_reach(meshes, ray_scene) if all(light.shadows for light in hard.lights) else None
+    keys = ("exitance", "local", "global", "alpha", "scale", "residual_mean", "gradient")
+    own_disk = {key: result[key][sel_all].copy() for key in keys}
+    if widen is not None:
+        widen(sel_all)
+        own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
+    ramps = np.zeros(len(pos), bool)
+    count = 0
+    for b in range(0, sel_all.size, BATCH):
+        part = sel_all[b:b + BATCH]
+        tables = np.zeros((len(part), len(STEP_T), 3))
+        for g, prof in profiles.items():
+            in_g = np.flatnonzero(sgroup[part] == g)
+            if in_g.size:
+                tables[in_g] = step_tables(prof, result["alpha"][part[in_g]], weight)
+
+        def light_at(p: np.ndarray, n: np.ndarray, rows: np.ndarray, _part: np.ndarray = part) -> np.ndarray:
+            return hard.irradiance(p, n.astype(np.float32), eta[_part[rows]], ray_scene, samples=1)
+
+        def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
+            return _surface_under(p, n, h, sgroup[_part[rows]], meshes, mesh_group, ray_scene)
+
+        def probe_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
+            return _lit_from_the_lights(p, n, h, sgroup[_part[rows]], eta[_part[rows]], hard, far, meshes,
+                                        mesh_group, ray_scene)
+
+        corr, ramp = step_edge_correction(tables, result["alpha"][part], pos[part], nrm[part], light_at,
+                                          gradient=result["gradient"][part], bisections=max(1, samples - 1),
+                                          surface_at=surface_at, probe_at=probe_at if far is not None else None,
+                                          ramps=True)
+        steps = part[~ramp]
+        _add_local(result, steps, corr[~ramp], own)
+        ramps[part[ramp]] = True
+        count += len(steps)
+    if ramps.any():
+        back = np.flatnonzero(ramps[sel_all])
+        for key in keys:
+            result[key][sel_all[back]] = own_disk[key][back]
+        own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
+        count += _correct_ramps(result, profiles, pos, nrm, eta, sgroup, np.flatnonzero(ramps), weight, hard,
+                                ray_scene, meshes, mesh_group, own)
+    return count
+
+
+def _correct_ramps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
+                   eta: np.ndarray, sgroup: np.ndarray, sel: np.ndarray, weight: str, hard: Any, ray_scene: Any,
+                   meshes: list, mesh_group: np.ndarray, own: np.ndarray | None = None) -> int:
+    """The line model (LINE_EDGE_SAMPLES points) of the hard lights' light at the points sel, in place, where
+    the step model met a ramp; the other lights are taken as the plane through E(x), as the step model does."""
+    refine = min(DEFAULT_LINE_REFINE, LINE_EDGE_SAMPLES // 2)
+    count = 0
+    for g, prof in profiles.items():
+        for e in np.unique(eta[sel][sgroup[sel] == g]):
+            mine = sel[(sgroup[sel] == g) & (eta[sel] == e)]
+            for b in range(0, len(mine), BATCH):
+                part = mine[b:b + BATCH]
+
+                def hard_at(p: np.ndarray, n: np.ndarray, _e: float = float(e)) -> np.ndarray:
+                    return hard.irradiance(p, n.astype(np.float32), _e, ray_scene, samples=1)
+
+                def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, _g: int = int(g)):
+                    return _surface_under(p, n, h, _g, meshes, mesh_group, ray_scene)
+
+                corr = line_edge_correction(prof, result["alpha"][part], pos[part], nrm[part],
+                                            hard_at(pos[part], nrm[part]), hard_at, gradient=result["gradient"][part],
+                                            probes=LINE_EDGE_SAMPLES - refine, refine=refine, weight=weight,
+                                            surface_at=surface_at)
+                _add_local(result, part, corr, own)
+                count += len(part)
+    return count
+
+
+def _scene_reach(meshes: list, ray_scene: Any) -> tuple[np.ndarray, float]:
+    """The scene's centre and a distance from it beyond all of its geometry (scene units)."""
+    extent, origin = getattr(ray_scene, "extent", None), getattr(ray_scene, "origin", None)
+    if extent is None or origin is None:
+        lo = np.min([np.asarray(m.points).min(axis=0) for m in meshes], axis=0)
+        hi = np.max([np.asarray(m.points).max(axis=0) for m in meshes], axis=0)
+        extent, origin = float((hi - lo).max()), 0.5 * (lo + hi)
+    return np.asarray(origin, np.float64), 2.0 * float(extent)
+
+
+def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.ndarray, eta: np.ndarray,
+                         hard: Any, far: tuple[np.ndarray, float], meshes: list, mesh_group: np.ndarray,
+                         ray_scene: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The hard lights' E at the surface under each tangent-disk point p, one ray per light.
+
+    The ray comes from the light's side (beyond the scene for a sun, from a
+    point light) through p: its first hit is what the light reaches there.
+    A hit on the point's own scatter group within h of p along its normal
+    is the surface under p, lit (its E from the light's unshadowed closed
+    form at the hit's shading normal); any other hit shadows it. A ray that
+    meets nothing found no surface (valid False: lit like x).
+    """
+    from ..lighting.lights import LightRig
+
+    centre, beyond = far
+    e = np.zeros((len(p), 3))
+    valid = np.zeros(len(p), bool)
+    for light in hard.lights:
+        if light.kind == "distant":
+            w = np.array([0.0, 0.0, 1.0]) @ light.matrix[:3, :3]
+            w = w / np.linalg.norm(w)
+            reach = beyond + np.linalg.norm(p - centre, axis=1)
+            origins = p + reach[:, None] * w
+            dirs = np.broadcast_to(-w, p.shape)
+        else:  # a point light
+            v = p - light.matrix[3, :3]
+            reach = np.linalg.norm(v, axis=1)
+            dirs = v / np.maximum(reach, 1e-300)[:, None]
+            origins = np.broadcast_to(light.matrix[3, :3], p.shape)
+        # past p by 2h, and by the float32 rounding of so long a ray
+        hit = ray_scene.intersect(origins, dirs, tnear=0.0, tfar=reach * (1.0 + 1e-6) + 2.0 * h)
+        mi = hit["mesh"]
+        got = mi >= 0
+        own = np.flatnonzero(got & (mesh_group[np.where(got, mi, len(meshes))] == group))
+        valid |= got
+        # where the ray met the surface, from the float64 triangle: within h of p along its normal, it is p's
+        zp = hit_positions_on_triangles(meshes, mi[own], hit["prim"][own], hit["u"][own], hit["v"][own])
+        near = np.abs(np.einsum("ij,ij->i", zp - p[own], n[own])) <= h[own]
+        lit, zp = own[near], zp[near]
+        if lit.size:
+            zn = shading_normals(meshes, mi[lit], hit["prim"][lit], hit["u"][lit], hit["v"][lit], hit["ng"][lit])
+            one = LightRig([light], hard.meters_per_unit)
+            e[lit] += one.irradiance(zp, zn.astype(np.float32), eta[lit], None, samples=1)
+    return e, valid
+
+
+def _add_local(result: dict[str, np.ndarray], part: np.ndarray, corr: np.ndarray,
+               own: np.ndarray | None = None) -> None:
+    """Add corr (len(part), 3) to the local term of the points part and to their exitance, in place;
+    the corrected local term is an energy: never below zero. ``own`` (_own_local_terms), when given,
+    scales a textured point's correction (made with its group's constant profile) to its own profile."""
+    if own is not None:
+        corr = corr * own[part]
+    local = np.maximum(result["local"][part] + corr, 0.0)
+    result["exitance"][part] += local - result["local"][part]
+    result["local"][part] = local
+
+
+def _widen_disks(result: dict[str, np.ndarray], cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any],
+                 pos: np.ndarray, nrm: np.ndarray, E: np.ndarray, sgroup: np.ndarray, sel: np.ndarray,
+                 threads: int, params: dict[str, np.ndarray] | None = None) -> None:
+    """The integrator's terms at the points ``sel`` again, in place, with the edge disk: disk_scale times
+    edge.EDGE_DISK_FACTOR, one radius for every channel (alpha_rule "scale": at a step the local term is
+    the step model's, which the per-channel rule's error estimate does not know; with a radius per channel
+    the study's shadow-edge plane at 1/12 read 11.2 % against 10.2 % for the plain method, with one 2.0-2.7 %);
+    textured points with their own albedo and mfp, as _integrate. A point's terms depend on that point
+    alone, as before."""
+    from ..integrator import DEFAULT_DISK_SCALE, Integrator
+
+    wide = {**ikw, "disk_scale": float(ikw.get("disk_scale", DEFAULT_DISK_SCALE)) * EDGE_DISK_FACTOR}
+    albedo = mfp = None
+    if params is not None:
+        albedo, mfp = np.zeros((len(pos), 3)), np.zeros((len(pos), 3))
+        albedo[params["index"]], mfp[params["index"]] = params["albedo"], params["mfp"]
+    for g, prof in profiles.items():
+        part_g = sel[sgroup[sel] == g]
+        if not part_g.size:
+            continue
+        integ = Integrator(cloud, prof, threads=threads, **{**wide, "alpha_rule": "scale"})
+        per_point = params is not None and bool(np.any(params["group"] == g))
+        for b in range(0, len(part_g), BATCH):
+            part = part_g[b:b + BATCH]
+            own = {"albedo": albedo[part], "mfp": mfp[part]} if per_point else {}
+            terms = integ.exitance_terms(pos[part], nrm[part].astype(np.float32), E[part].astype(np.float32),
+                                         np.full(len(part), g, np.int32), **own)
+            for key in ("exitance", "local", "global", "alpha", "scale", "residual_mean", "gradient"):
+                result[key][part] = terms[key]
 
 
 def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarray, rig: Any) -> None:
