@@ -667,6 +667,7 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
         widen(sel_all)
         own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
     ramps = np.zeros(len(pos), bool)
+    keep = np.zeros(len(pos), bool)
     count = 0
     for b in range(0, sel_all.size, BATCH):
         part = sel_all[b:b + BATCH]
@@ -690,14 +691,19 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
                                           gradient=result["gradient"][part], bisections=max(1, samples - 1),
                                           surface_at=surface_at, probe_at=probe_at if far is not None else None,
                                           ramps=True)
-        steps = part[~ramp]
-        _add_local(result, steps, corr[~ramp], own)
+        # a chord whose ends are lit like x found no step in reach: the wider disk bought nothing there,
+        # and the point keeps its own disk like its unflagged neighbours (no seam along the band's edge)
+        found = ramp | (corr != 0.0).any(axis=1)
+        keep[part[~found]] = True
+        steps = part[found & ~ramp]
+        _add_local(result, steps, corr[found & ~ramp], own)
         ramps[part[ramp]] = True
         count += len(steps)
-    if ramps.any():
-        back = np.flatnonzero(ramps[sel_all])
+    back = np.flatnonzero((ramps | keep)[sel_all])
+    if back.size:
         for key in keys:
             result[key][sel_all[back]] = own_disk[key][back]
+    if ramps.any():
         own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
         count += _correct_ramps(result, profiles, pos, nrm, eta, sgroup, np.flatnonzero(ramps), weight, hard,
                                 ray_scene, meshes, mesh_group, own)
