@@ -108,13 +108,20 @@ class _Walk:
     def run(self) -> None:
         from pxr import Sdf, Tf
 
+        from .mtlx import is_mtlx
+
         while self.queue:
             identifier, what, authored = self.queue.pop(0)
             resolved = self.check(identifier, what, authored, layer=True)
             if resolved is None:
                 continue
             key = os.path.realpath(resolved)
-            if key in self.layers:
+            if key in self.layers or key in self.assets:
+                continue
+            if is_mtlx(identifier):
+                # a MaterialX document: pointsss reads it itself (pointsss.scene.mtlx), USD has no file
+                # format for it; checked against the roots like any file the stage reads
+                self.assets.add(resolved)
                 continue
             try:
                 layer = Sdf.Layer.Find(identifier)
@@ -269,6 +276,8 @@ def open_confined_stage(path: str | os.PathLike[str], roots: Iterable[str | os.P
     """
     from pxr import Ar, Usd
 
+    from .mtlx import is_mtlx, redirected_root
+
     real_roots = [Path(os.path.realpath(r)) for r in roots]
     text = os.fspath(path)
     walk = _Walk(real_roots)
@@ -284,7 +293,10 @@ def open_confined_stage(path: str | os.PathLike[str], roots: Iterable[str | os.P
         root = next(iter(walk.layers.values()), None)
         if root is None:
             raise NotFoundError(f"stage {_show(text)} does not exist")
-        stage = Usd.Stage.Open(root, Usd.Stage.LoadAll)
+        # .mtlx sublayers, references and payloads (checked above as files): their MaterialX-built
+        # stand-ins, as pointsss.scene.stage opens them
+        stand_in = redirected_root(identifier) if walk.assets and any(is_mtlx(a) for a in walk.assets) else None
+        stage = Usd.Stage.Open(root if stand_in is None else stand_in, context, Usd.Stage.LoadAll)
     for used in stage.GetUsedLayers():
         if used.anonymous:
             continue
