@@ -124,3 +124,16 @@ def test_inspect_of_a_shot_with_a_broken_light_says_which(tmp_path):
     stage.GetRootLayer().Save()
     info = understood_shot(stage, 1.0)
     assert "inputs:texture:file = @gone.exr@ does not resolve" in info["lights"][0]["error"]
+
+
+def test_a_textured_input_is_listed_as_read_from_its_texture(tmp_path):
+    from pxr import Usd
+
+    from test_textures import half_image, textured_plane_stage
+
+    path = textured_plane_stage(tmp_path / "tex.usda", half_image(tmp_path / "half.exr"))
+    mats = by_prim(understood_materials(Usd.Stage.Open(path), 1.0))
+    sss = mats["/World/Looks/SSS"]
+    got = sss["read"]["subsurface_color"]
+    assert got["texture"].endswith("half.exr") and got["node"].endswith("/Tex") and got["colorspace"] == "linear"
+    assert "subsurface_color" not in ignored(sss)

@@ -94,6 +94,7 @@ def understood_material(material: Any, time: Any, meters_per_unit: float) -> dic
         rec["profile"] = sss.profile_kind
         rec["eta"] = float(sss.eta)
     textured = set((sss.extra.get("textured_inputs") if sss is not None else None) or [])
+    textures = dict(getattr(sss, "textures", None) or {}) if sss is not None else {}
     used = FORM_INPUTS.get(form, ())
     for name in MATERIAL_INPUTS["physical" if form == "physical" else ""]:
         attr = prim.GetAttribute(name)
@@ -107,9 +108,15 @@ def understood_material(material: Any, time: Any, meters_per_unit: float) -> dic
     for inp in shader.GetInputs():
         name = inp.GetBaseName()
         if name in used:
+            tex = textures.get(name)
+            if tex is not None:  # read per point through OpenImageIO (pointsss.scene.textures)
+                rec["read"][name] = {"texture": tex.file, "node": tex.node, "node_id": tex.node_id,
+                                     "colorspace": "sRGB" if tex.srgb else "linear"}
+                continue
             if name in textured:
-                rec["ignored"].append({"input": name, "why": "driven by a texture, which is not read: its authored "
-                                       "constant (or the default) is used"})
+                rec["ignored"].append({"input": name, "why": "driven by a node pointsss does not evaluate (only "
+                                       "image, tiledimage and UsdUVTexture are read): its authored constant (or "
+                                       "the default) is used"})
             if _authored(inp):
                 attr = inp.GetValueProducingAttributes()
                 rec["read"][name] = _plain(attr[0].Get(time) if attr else inp.Get(time))
