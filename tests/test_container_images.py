@@ -110,7 +110,7 @@ def _base_image(podman: Podman) -> None:
             if proc.returncode != 0:
                 pytest.skip(f"debootstrap {SUITE} failed (exit {proc.returncode}): "
                             f"{proc.stderr.decode(errors='replace').strip().splitlines()[-1:]}")
-            partial = tarball.with_name(f"{tarball.name}.{os.getpid()}.partial")  # two sessions may race here
+            partial = tarball.with_name(f"{tarball.name}.{os.getpid()}.partial")  # two test runs may race here
             subprocess.run(["tar", "-C", str(rootfs), "-cf", str(partial), "."], check=True, timeout=RUN_TIMEOUT_S)
             partial.rename(tarball)
         finally:
