@@ -7,31 +7,14 @@
 #include <stdexcept>
 
 #include "pointsss/integrator.h"
+#include "queries.h"
 
 namespace nb = nanobind;
 using namespace pointsss;
 
-namespace {
-template <class T>
-using In = nb::ndarray<const T, nb::c_contig, nb::device::cpu>;
-template <class T>
-using Out = nb::ndarray<T, nb::c_contig, nb::device::cpu>;
-
-Queries make_queries(const In<double> &points, const In<float> *irradiance, const std::optional<In<int32_t>> &groups) {
-    Queries q;
-    q.m = int64_t(points.size() / 3);
-    q.points = points.data();
-    if (irradiance) {
-        if (irradiance->size() != size_t(3 * q.m)) throw std::invalid_argument("irradiance length");
-        q.irradiance = irradiance->data();
-    }
-    if (groups) {
-        if (groups->size() != size_t(q.m)) throw std::invalid_argument("groups length");
-        q.groups = groups->data();
-    }
-    return q;
-}
-}  // namespace
+using bindings::In;
+using bindings::make_queries;
+using bindings::Out;
 
 void bind_integrator(nb::module_ &m) {
     nb::class_<IntegratorSettings>(m, "IntegratorSettings")

@@ -8,15 +8,16 @@
 
 #include "pointsss/integrator.h"
 #include "pointsss/profile_table.h"
+#include "queries.h"
 
 namespace nb = nanobind;
 using namespace pointsss;
 
+using bindings::In;
+using bindings::make_queries;
+using bindings::Out;
+
 namespace {
-template <class T>
-using In = nb::ndarray<const T, nb::c_contig, nb::device::cpu>;
-template <class T>
-using Out = nb::ndarray<T, nb::c_contig, nb::device::cpu>;
 
 // per-point (m,3) albedo and mean free path
 PointParams point_params(const In<double> &albedo, const In<double> &mfp, int64_t m) {
@@ -25,17 +26,6 @@ PointParams point_params(const In<double> &albedo, const In<double> &mfp, int64_
     return PointParams{albedo.data(), mfp.data()};
 }
 
-Queries queries_of(const In<double> &points, const float *irradiance, const std::optional<In<int32_t>> &groups) {
-    Queries q;
-    q.m = int64_t(points.size() / 3);
-    q.points = points.data();
-    q.irradiance = irradiance;
-    if (groups) {
-        if (groups->size() != size_t(q.m)) throw std::invalid_argument("groups length");
-        q.groups = groups->data();
-    }
-    return q;
-}
 }  // namespace
 
 void bind_profile_table(nb::module_ &m) {
@@ -80,8 +70,7 @@ void bind_profile_table(nb::module_ &m) {
            Out<int64_t> missing, Out<double> spread, Out<double> knn_seconds, Out<double> query_seconds,
            Out<double> residual, Out<double> gradient, Out<double> residual_mean, std::optional<Out<double>> scale,
            std::optional<In<float>> normals) {
-            Queries q = queries_of(points, irradiance.data(), groups);
-            if (irradiance.size() != size_t(3 * q.m)) throw std::invalid_argument("irradiance length");
+            Queries q = make_queries(points, &irradiance, groups);
             if (normals) {
                 if (normals->size() != size_t(3 * q.m)) throw std::invalid_argument("normals length");
                 q.normals = normals->data();
@@ -110,8 +99,7 @@ void bind_profile_table(nb::module_ &m) {
         [](const PointTree &tree, const ProfileTable &table, In<double> points, std::optional<In<int32_t>> groups,
            In<double> albedo, In<double> mfp, Out<double> exitance, int threads,
            std::optional<In<float>> irradiance) {
-            Queries q = queries_of(points, irradiance ? irradiance->data() : nullptr, groups);
-            if (irradiance && irradiance->size() != size_t(3 * q.m)) throw std::invalid_argument("irradiance length");
+            Queries q = make_queries(points, irradiance ? &*irradiance : nullptr, groups);
             const PointParams p = point_params(albedo, mfp, q.m);
             if (exitance.size() != size_t(3 * q.m)) throw std::invalid_argument("brute_force_varying: output size");
             double *o = exitance.data();

@@ -7,24 +7,12 @@
 #include <stdexcept>
 #include <thread>
 
+#include "pointsss/morton.h"
 #include "pointsss/parallel.h"
 
 namespace pointsss {
 
 namespace {
-
-constexpr int kMortonBits = 21;  // per axis: 63-bit codes
-
-uint64_t spread_bits(uint64_t v) {
-    // insert two zeros between each of the 21 low bits
-    v &= 0x1fffff;
-    v = (v | v << 32) & 0x1f00000000ffffULL;
-    v = (v | v << 16) & 0x1f0000ff0000ffULL;
-    v = (v | v << 8) & 0x100f00f00f00f00fULL;
-    v = (v | v << 4) & 0x10c30c30c30c30c3ULL;
-    v = (v | v << 2) & 0x1249249249249249ULL;
-    return v;
-}
 
 struct SortKey {
     uint64_t code;

@@ -7,6 +7,7 @@
 #include <stdexcept>
 #include <utility>
 
+#include "pointsss/morton.h"
 #include "pointsss/parallel.h"
 
 namespace pointsss {
@@ -70,20 +71,6 @@ private:
     std::vector<int32_t> ids_;
 };
 
-// Interleaves the low 21 bits of x, y, z (a Morton code): cells close in space get close codes.
-inline uint64_t morton(uint64_t x, uint64_t y, uint64_t z) {
-    auto spread = [](uint64_t v) {
-        v &= 0x1fffff;
-        v = (v | v << 32) & 0x1f00000000ffffULL;
-        v = (v | v << 16) & 0x1f0000ff0000ffULL;
-        v = (v | v << 8) & 0x100f00f00f00f00fULL;
-        v = (v | v << 4) & 0x10c30c30c30c30c3ULL;
-        v = (v | v << 2) & 0x1249249249249249ULL;
-        return v;
-    };
-    return spread(x) | spread(y) << 1 | spread(z) << 2;
-}
-
 CellGrid build_grid(const float *p, int64_t m, double cell) {
     double lo[3] = {std::numeric_limits<double>::infinity(), std::numeric_limits<double>::infinity(),
                     std::numeric_limits<double>::infinity()};
@@ -100,7 +87,7 @@ CellGrid build_grid(const float *p, int64_t m, double cell) {
     // number the cells in Morton order, so that a query's neighbouring cells lie close in memory
     std::vector<std::pair<uint64_t, int32_t>> keyed(n_cells);
     for (int64_t c = 0; c < n_cells; ++c)
-        keyed[c] = {morton(uint64_t(table.cells[3 * c]), uint64_t(table.cells[3 * c + 1]),
+        keyed[c] = {morton_code(uint64_t(table.cells[3 * c]), uint64_t(table.cells[3 * c + 1]),
                            uint64_t(table.cells[3 * c + 2])), static_cast<int32_t>(c)};
     std::sort(keyed.begin(), keyed.end());
     std::vector<int32_t> rank(n_cells);
