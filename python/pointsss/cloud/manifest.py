@@ -191,16 +191,23 @@ def store_file_problems(root: str | os.PathLike[str], files: dict[str, Any], onl
     problems = []
     keys = files if only is None else [k for k in only if k in files]
     for rel in keys:
-        want = files[rel]
-        p = Path(root) / rel
-        try:
-            size = p.stat().st_size
-        except FileNotFoundError:
-            problems.append(f"cloud chunk {rel} is missing")
-            continue
-        if size != want["bytes"]:
-            problems.append(f"cloud chunk {rel} is truncated or overwritten ({size} bytes, expected {want['bytes']})")
+        problem = file_size_problem(rel, Path(root) / rel, files[rel]["bytes"])
+        if problem:
+            problems.append(problem)
     return problems
+
+
+def file_size_problem(rel: str, path: Path | None, want: int) -> str | None:
+    """Why the store file ``rel`` at ``path`` (None: not there) fails its recorded size ``want``, or None."""
+    try:
+        if path is None:
+            raise FileNotFoundError(rel)
+        size = path.stat().st_size
+    except FileNotFoundError:
+        return f"cloud chunk {rel} is missing"
+    if size != want:
+        return f"cloud chunk {rel} is truncated or overwritten ({size} bytes, expected {want})"
+    return None
 
 
 def store_version_problem(path: str | os.PathLike[str], manifest: dict[str, Any]) -> str | None:

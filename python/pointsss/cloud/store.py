@@ -46,8 +46,8 @@ import numpy as np
 from ..atomic import atomic_directory
 from ..errors import CloudError, InputError, NotFoundError
 from ..outputs import CLOUD
-from .manifest import (MANIFEST_NAME, STORE_VERSION, file_crc32c as _crc32c_file, finish_manifest, load_manifest,
-                       store_version_problem)
+from .manifest import (MANIFEST_NAME, STORE_VERSION, file_crc32c as _crc32c_file, file_size_problem, finish_manifest,
+                       load_manifest, store_version_problem)
 from .octahedral import decode_octahedral, encode_octahedral  # noqa: F401 - part of the store's codec API
 
 CODECS = ("quantized", "lossless")
@@ -522,15 +522,9 @@ class CloudStore:
                     raise
                 problems.append(str(err))
                 continue
-            try:
-                if p is None:
-                    raise FileNotFoundError(rel)
-                size = p.stat().st_size
-            except FileNotFoundError:
-                problems.append(f"cloud chunk {rel} is missing")
-                continue
-            if size != want["bytes"]:
-                problems.append(f"cloud chunk {rel} is truncated or overwritten ({size} bytes, expected {want['bytes']})")
+            problem = file_size_problem(rel, p, want["bytes"])
+            if problem:
+                problems.append(problem)
                 continue
             if not quick and _crc32c_file(p) != want["crc32c"]:
                 problems.append(f"cloud chunk {rel} failed its checksum")
