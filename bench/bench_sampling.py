@@ -22,30 +22,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # scenes.py, the stage helpers
 
 RADIUS = 10.0
 BLUE = 2
-
-
-def uv_sphere(n_lat: int, radius: float):
-    from pointsss.scene.mesh import MeshInstance
-
-    n_lon = 2 * n_lat
-    th = np.linspace(0, np.pi, n_lat + 1)[1:-1]
-    ph = np.linspace(0, 2 * np.pi, n_lon, endpoint=False)
-    t, p = np.meshgrid(th, ph, indexing="ij")
-    ring = np.column_stack([np.sin(t).ravel() * np.cos(p).ravel(), np.sin(t).ravel() * np.sin(p).ravel(),
-                            np.cos(t).ravel()])
-    pts = np.vstack([[0, 0, 1.0], ring, [0, 0, -1.0]])
-    south = len(pts) - 1
-    r = lambda i, j: 1 + i * n_lon + (j % n_lon)  # noqa: E731
-    tris = [[0, r(0, j), r(0, j + 1)] for j in range(n_lon)]
-    for i in range(n_lat - 2):
-        for j in range(n_lon):
-            tris += [[r(i, j), r(i + 1, j), r(i + 1, j + 1)], [r(i, j), r(i + 1, j + 1), r(i, j + 1)]]
-    tris += [[south, r(n_lat - 2, j + 1), r(n_lat - 2, j)] for j in range(n_lon)]
-    tris = np.array(tris, np.int32)
-    return MeshInstance("/sphere", pts * radius, tris, pts[tris].astype(np.float32))
 
 
 def exact_uniform(profile, radius: float, channel: int) -> float:
@@ -71,6 +51,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from _machine import machine
+    from scenes import sphere_mesh
 
     from pointsss import Dipole, Integrator, PointCloud
     from pointsss.bake.sampling import sample_surface
@@ -78,7 +59,7 @@ def main() -> None:
     skin1 = Dipole((0.032, 0.17, 0.48), (0.74, 0.88, 1.01), 1.3)
     mfp = 1.0 / float(skin1.sigma_tr[BLUE])
     exact = exact_uniform(skin1, RADIUS, BLUE)
-    mesh = uv_sphere(args.lat, RADIUS)
+    mesh = sphere_mesh(args.lat, 2 * args.lat, RADIUS)
     rng = np.random.default_rng(12)
     q = rng.normal(size=(args.queries, 3))
     q /= np.linalg.norm(q, axis=1, keepdims=True)

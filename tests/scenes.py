@@ -167,6 +167,21 @@ def sphere_arrays(radius: float = 1.0, center: Vec3 = (0.0, 0.0, 0.0), n_lat: in
     return pts, counts, idx
 
 
+def sphere_mesh(n_lat: int, n_lon: int, radius: float = 1.0, path: str = "/sphere"):
+    """sphere_arrays() as a pointsss MeshInstance at the origin: each quad split into (a, b, c) and
+    (a, c, d), corner normals the exact sphere's."""
+    from pointsss.scene.mesh import MeshInstance
+
+    pts, counts, idx = sphere_arrays(radius, n_lat=n_lat, n_lon=n_lon)
+    tris, at = [], 0
+    for n in counts:
+        face = idx[at:at + n]
+        tris += [[face[0], face[k], face[k + 1]] for k in range(1, n - 1)]
+        at += n
+    tris = np.asarray(tris, np.int32)
+    return MeshInstance(path, pts, tris, (pts / radius)[tris].astype(np.float32))
+
+
 def add_sphere(stage: Usd.Stage, path: str = "/World/Sphere", radius: float = 1.0,
                center: Vec3 = (0.0, 0.0, 0.0), *, n_lat: int = 24, n_lon: int = 48,
                **mesh_kwargs) -> UsdGeom.Mesh:

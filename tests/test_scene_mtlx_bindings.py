@@ -4,7 +4,6 @@ them (strength, collections, purposes, GeomSubsets)."""
 
 from __future__ import annotations
 
-import math
 import os
 
 import MaterialX as mx
@@ -14,6 +13,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
 import pointsss
 import scenes
+from test_core_integrator import jittered_plane
 from pointsss import Burley, Dipole, Integrator, PointCloud, brute_force_exitance
 from pointsss.cloud.manifest import stage_hash
 from pointsss.cloud.store import open_cloud
@@ -271,13 +271,10 @@ def test_unauthored_inputs_take_the_node_definition_defaults():
 
 
 def plane_cloud(spacing: float, half: float, seed: int = 3, irradiance=(1.0, 1.0, 1.0)) -> PointCloud:
-    rng = np.random.default_rng(seed)
-    n = int(math.ceil(half / spacing))
-    g = np.arange(-n, n + 1) * spacing
-    x, y = np.meshgrid(g, g)
-    p = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
-    p[:, :2] += rng.uniform(-0.5, 0.5, (len(p), 2)) * spacing
-    e = np.tile(np.asarray(irradiance, np.float64), (len(p), 1))
+    """A jittered plane of points facing +Z, each of area spacing², under constant irradiance (a scalar
+    or per channel)."""
+    p = jittered_plane(spacing, half, np.random.default_rng(seed))
+    e = np.broadcast_to(np.asarray(irradiance, np.float64), (len(p), 3))
     return PointCloud(p, np.tile(UP, (len(p), 1)), np.full(len(p), spacing * spacing), e)
 
 

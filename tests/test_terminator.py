@@ -14,7 +14,7 @@ from pointsss.bake.sampling import sample_surface
 from pointsss.errors import InputError
 from pointsss.lighting import Light, LightRig, RayScene
 from pointsss.lighting.terminator import mesh_shadow_origins, tangent_plane_origins
-from pointsss.scene.mesh import MeshInstance
+from scenes import sphere_mesh
 
 ETA = 1.4
 SUN = np.array([1.0, 0.3, 0.2]) / np.linalg.norm([1.0, 0.3, 0.2])  # towards the light, off the mesh's axes
@@ -22,27 +22,6 @@ SUN = np.array([1.0, 0.3, 0.2]) / np.linalg.norm([1.0, 0.3, 0.2])  # towards the
 #: under 2 % of its peak towards 0, so that a relative error of any size there is a few thousandths of the
 #: lit level. The unlit side (n·L ≤ 0) is checked apart: both give exactly 0 there.
 BAND = 0.02
-
-
-def uv_sphere(n_lat: int, n_lon: int, path: str) -> MeshInstance:
-    th = np.linspace(0, np.pi, n_lat + 1)[1:-1]
-    ph = np.linspace(0, 2 * np.pi, n_lon, endpoint=False)
-    t, p = np.meshgrid(th, ph, indexing="ij")
-    ring = np.column_stack([np.sin(t).ravel() * np.cos(p).ravel(), np.sin(t).ravel() * np.sin(p).ravel(),
-                            np.cos(t).ravel()])
-    pts = np.vstack([[0, 0, 1.0], ring, [0, 0, -1.0]])
-    south = len(pts) - 1
-
-    def r(i, j):
-        return 1 + i * n_lon + (j % n_lon)
-
-    tris = [[0, r(0, j), r(0, j + 1)] for j in range(n_lon)]
-    for i in range(n_lat - 2):
-        for j in range(n_lon):
-            tris += [[r(i, j), r(i + 1, j), r(i + 1, j + 1)], [r(i, j), r(i + 1, j + 1), r(i, j + 1)]]
-    tris += [[south, r(n_lat - 2, j + 1), r(n_lat - 2, j)] for j in range(n_lon)]
-    tris = np.array(tris, np.int32)
-    return MeshInstance(path, pts, tris, pts[tris].astype(np.float32))
 
 
 def light_towards(kind: str, direction: np.ndarray) -> Light:
@@ -57,7 +36,7 @@ def light_towards(kind: str, direction: np.ndarray) -> Light:
 
 @pytest.fixture(scope="module")
 def spheres():
-    coarse, fine = uv_sphere(8, 16, "/coarse"), uv_sphere(96, 192, "/fine")
+    coarse, fine = sphere_mesh(8, 16, path="/coarse"), sphere_mesh(96, 192, path="/fine")
     s = sample_surface(coarse, 0.02, seed=1)
     n = s.normals.astype(np.float64)
     n /= np.linalg.norm(n, axis=1, keepdims=True)

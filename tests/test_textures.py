@@ -13,7 +13,8 @@ from scipy import integrate
 
 import pointsss
 import scenes
-from pointsss import Burley, Dipole, Integrator, PointCloud, brute_force_exitance
+from test_scene_mtlx_bindings import plane_cloud
+from pointsss import Burley, Dipole, Integrator, brute_force_exitance
 from pointsss.errors import NotFoundError
 from pointsss.evaluate import read_exr
 from pointsss.profile_table import table_for
@@ -121,17 +122,6 @@ def test_table_scales_with_the_mean_free_path() -> None:
 
 # ---------------------------------------------------------------------------
 # the integrator with per-point parameters
-
-
-def plane_cloud(spacing: float, half: float, seed: int = 3, irradiance=1.0) -> PointCloud:
-    rng = np.random.default_rng(seed)
-    n = int(math.ceil(half / spacing))
-    g = np.arange(-n, n + 1) * spacing
-    x, y = np.meshgrid(g, g)
-    p = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
-    p[:, :2] += rng.uniform(-0.5, 0.5, (len(p), 2)) * spacing
-    e = np.broadcast_to(np.asarray(irradiance, np.float64), (len(p), 3))
-    return PointCloud(p, np.tile(UP, (len(p), 1)), np.full(len(p), spacing * spacing), e)
 
 
 def queries(m: int, half: float, seed: int = 5) -> np.ndarray:

@@ -295,7 +295,7 @@ def open_confined_stage(path: str | os.PathLike[str], roots: Iterable[str | os.P
             raise NotFoundError(f"stage {_show(text)} does not exist")
         # .mtlx sublayers, references and payloads (checked above as files): their MaterialX-built
         # stand-ins, as pointsss.scene.stage opens them
-        stand_in = redirected_root(identifier) if walk.assets and any(is_mtlx(a) for a in walk.assets) else None
+        stand_in = redirected_root(identifier) if any(is_mtlx(a) for a in walk.assets) else None
         stage = Usd.Stage.Open(root if stand_in is None else stand_in, context, Usd.Stage.LoadAll)
     for used in stage.GetUsedLayers():
         if used.anonymous:
