@@ -542,9 +542,9 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
     Everything a point gets depends on that point alone, so any tiling gives
     the same pixels. A textured point's correction (computed with its group's
     constant profile) is scaled per channel by its own local term over the
-    constant profile's, T_point(alpha) / T(alpha).
+    constant profile's, T_point(alpha) / T(alpha). ``method`` "step" (the default) is _correct_steps;
+    without a hard light in the rig it falls back to "line".
     """
-    count = 0
     weight = ikw.get("weight", "smoothstep")
     flagged = np.zeros(len(pos), bool)
     for g, prof in profiles.items():
@@ -818,10 +818,7 @@ def _widen_disks(result: dict[str, np.ndarray], cloud: Any, profiles: dict[int, 
     from ..integrator import DEFAULT_DISK_SCALE, Integrator
 
     wide = {**ikw, "disk_scale": float(ikw.get("disk_scale", DEFAULT_DISK_SCALE)) * EDGE_DISK_FACTOR}
-    albedo = mfp = None
-    if params is not None:
-        albedo, mfp = np.zeros((len(pos), 3)), np.zeros((len(pos), 3))
-        albedo[params["index"]], mfp[params["index"]] = params["albedo"], params["mfp"]
+    albedo, mfp = _point_values(params, len(pos))
     for g, prof in profiles.items():
         part_g = sel[sgroup[sel] == g]
         if not part_g.size:
@@ -855,6 +852,16 @@ def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarra
 def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:
     # where the meshes came from and the thread count change no pixel: a tile's bytes depend on neither
     return {k: v for k, v in settings.items() if k not in ("tile", "scene_from", "scene_from_reason", "threads")}
+
+
+def _point_values(params: dict[str, np.ndarray] | None, n: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The textured groups' (albedo, mfp) by shading point, (n,3) each (zeros elsewhere); (None, None)
+    without textured points."""
+    if params is None:
+        return None, None
+    albedo, mfp = np.zeros((n, 3)), np.zeros((n, 3))
+    albedo[params["index"]], mfp[params["index"]] = params["albedo"], params["mfp"]
+    return albedo, mfp
 
 
 def _textured_params(meshes: list, profiles: dict[int, Any], sgroup: np.ndarray, mi: np.ndarray, pr: np.ndarray,
@@ -903,10 +910,7 @@ def _integrate(cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any], pos: n
            "gradient": np.zeros((n, 3)),
            "missing": 0}
     done = 0
-    albedo = mfp = None
-    if params is not None:  # the textured groups' points, by shading point
-        albedo, mfp = np.zeros((n, 3)), np.zeros((n, 3))
-        albedo[params["index"]], mfp[params["index"]] = params["albedo"], params["mfp"]
+    albedo, mfp = _point_values(params, n)
     for g, prof in profiles.items():
         integ = Integrator(cloud, prof, threads=threads, candidates=DEFAULT_CANDIDATES - 1 if edge_corrected
                            else DEFAULT_CANDIDATES, **ikw)

@@ -337,8 +337,6 @@ class _Redirector:
 
     def layer(self, layer):
         """The stand-in of ``layer`` (an anonymous copy) when anything below it names a .mtlx, else None."""
-        from pxr import Sdf
-
         key = layer.identifier
         if key in self.done:
             return self.done[key]

@@ -57,8 +57,6 @@ def open_stage(path: str | os.PathLike, variants: dict[str, str] | None = None, 
     if not path:
         raise NotFoundError("no stage path given")
     target = _resolve(path)
-    from pxr import Sdf
-
     already = _loaded_layer_identifiers()
     try:
         # .mtlx sublayers, references and payloads: MaterialX-built stand-ins (pointsss.scene.mtlx)
