@@ -255,7 +255,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
     from .. import __version__
     from ..atomic import check_output
     from ..cloud import PointCloud
-    from ..cloud.manifest import new_manifest, stage_hash, stage_layers
+    from ..cloud.manifest import new_manifest, stage_identity
     from ..cloud.scene_cache import scene_key, write_scene
     from ..cloud.store import CODECS, write_cloud
     from ..lighting import LightRig, RayScene
@@ -307,6 +307,7 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
         # a culling camera or resolution that is wrong fails here, before the scene is read
         check_shot(stage, [frame], camera=camera, resolution=resolution, need_camera=False)
         check_cloud_path(out, stage_text, layers=stage_files(stage))
+        identity = stage_identity(stage)  # before the scene is read: a map repainted during the bake makes it stale
         warnings = _check_frame(stage, frame)
         time_code = frame
         # the camera caps the density and the refinement, so it is known before the scene is read
@@ -445,14 +446,14 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
             entry["clamped"] = [dict(c) for c in g["material"].clamped]
         manifest_groups.append(entry)
 
-    layers = stage_layers(stage)
-    digest = stage_hash(stage)
+    digest = identity["hash"]
     man = new_manifest(stage_path=stage_text, stage_hash=digest,
                        frame=frame, time_code=time_code, meters_per_unit=scene.meters_per_unit,
                        groups=manifest_groups, settings={**settings, "camera": settings.get("camera")},
                        timings={k: v["wall_s"] for k, v in rec.timer.phases.items()},
                        skipped=[{"prim": s["prim"], "reason": s["reason"]} for s in rec.skipped])
-    man["stage"]["layers"] = layers
+    man["stage"]["layers"] = identity["layers"]
+    man["stage"]["inputs"] = identity["inputs"]
     man["units"]["up_axis"] = scene.up_axis if scene.up_axis in ("Y", "Z") else "Y"
     man["counts"] = {"samples_drawn": sampled, "samples_culled": sampled - n}
     man["software"] = {"pointsss": __version__, **{k: v for k, v in rec.record()["versions"].items()}}

@@ -8,7 +8,11 @@ the same id, and an evaluation can tell a stale cloud from a current one.
 
 The stage is identified by its path as given and by ``stage.hash``, a hash of
 every layer the stage composed (root layer, sublayers, references and
-payloads, as the resolver found them), so editing any of them is detected.
+payloads, as the resolver found them) and of every file its images depend on
+besides (texture maps with each UDIM tile, light maps, MaterialX includes:
+pointsss.scene.inputs), so editing or repainting any of them is detected.
+``stage.layers`` and ``stage.inputs`` list each with its own hash, so that a
+stale cloud's message names the file that changed.
 """
 
 from __future__ import annotations
@@ -18,6 +22,9 @@ import hashlib
 import json
 import math
 import os
+import stat
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -84,12 +91,119 @@ def stage_layers(stage: Any) -> list[dict[str, str]]:
     return out
 
 
-def stage_hash(stage: Any) -> str:
-    """One SHA-256 over the content of every layer of the stage, as resolved."""
+#: a file's digest is reused while its (device, inode, size, mtime, ctime) stay the same, but only
+#: when its ctime was this much older than the moment it was hashed: a write within the file
+#: system's timestamp granularity of the hash could leave every stamp as it was ("racy" stamps)
+RACY_MARGIN_NS = 2_000_000_000
+_DIGESTS: dict[str, tuple[tuple[int, ...], str]] = {}
+_DIGESTS_LOCK = threading.Lock()
+_DIGEST_ENTRIES = 65536
+
+
+def _stamp(st: os.stat_result) -> tuple[int, ...]:
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+
+
+def file_digest(path: str) -> str | None:
+    """BLAKE2b (hex) of the file at ``path``, streamed, or None when it is not a regular file
+    that can be read (missing, a folder, a FIFO: the reader that uses it says why)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    if not stat.S_ISREG(st.st_mode):
+        return None
+    stamp = _stamp(st)
+    with _DIGESTS_LOCK:
+        known = _DIGESTS.get(path)
+    if known is not None and known[0] == stamp:
+        return known[1]
+    began = time.time_ns()
+    try:
+        with open(path, "rb") as fh:
+            digest = hashlib.file_digest(fh, "blake2b").hexdigest()
+        after = _stamp(os.stat(path))  # a file written while it was read is hashed again next time
+    except OSError:
+        return None
+    if after == stamp and stamp[4] < began - RACY_MARGIN_NS:
+        with _DIGESTS_LOCK:
+            if len(_DIGESTS) >= _DIGEST_ENTRIES:
+                _DIGESTS.clear()
+            _DIGESTS[path] = (stamp, digest)
+    return digest
+
+
+def stage_inputs(stage: Any) -> list[dict[str, Any]]:
+    """Every texture, light texture and MaterialX include of the stage (pointsss.scene.inputs) with
+    a BLAKE2b of its content (``hash`` None: no readable file there)."""
+    from pointsss.scene.inputs import stage_input_files
+
+    return [{"kind": f.kind, "prim": f.prim, "file": f.file, "path": f.path,
+             "hash": file_digest(f.path) if f.path else None} for f in stage_input_files(stage)]
+
+
+def combined_hash(layers: list[dict[str, Any]], inputs: list[dict[str, Any]]) -> str:
+    """One SHA-256 over the layers' content hashes and, when there are any, the input files' (by
+    kind, file name and content, so that moving the shot to another folder keeps it)."""
     h = hashlib.sha256()
-    for entry in stage_layers(stage):
+    for entry in layers:
         h.update(entry["hash"].encode())
+    for entry in sorted(inputs, key=lambda e: (e["kind"], os.path.basename(e["file"]), str(e["hash"]))):
+        h.update(f"\0{entry['kind']}\0{os.path.basename(entry['file'])}\0{entry['hash']}".encode())
     return h.hexdigest()
+
+
+def stage_identity(stage: Any) -> dict[str, Any]:
+    """``{"hash", "layers", "inputs"}``: the manifest's record of the stage's content."""
+    layers, inputs = stage_layers(stage), stage_inputs(stage)
+    return {"hash": combined_hash(layers, inputs), "layers": layers, "inputs": inputs}
+
+
+def stage_hash(stage: Any) -> str:
+    """The stage's content hash: every layer, as resolved, and every file of stage_inputs."""
+    return stage_identity(stage)["hash"]
+
+
+def _by_file(entries: Any) -> dict[tuple[str, str], dict[str, Any]]:
+    return {(str(e.get("kind")), str(e.get("file"))): e for e in entries or []}
+
+
+def vanished_inputs(recorded: dict[str, Any], now: dict[str, Any]) -> list[dict[str, Any]]:
+    """The input files of a manifest's ``stage`` record that were read at the bake and have no
+    readable file now (a UDIM tile deleted since included)."""
+    has = _by_file(now.get("inputs"))
+    out = []
+    for key, old in _by_file(recorded.get("inputs")).items():
+        new = has.get(key)
+        if old.get("hash") is not None and (new.get("hash") is None if new else file_digest(old["path"]) is None):
+            out.append(old)
+    return out
+
+
+def identity_changes(recorded: dict[str, Any], now: dict[str, Any], limit: int = 3) -> list[str]:
+    """What differs between a manifest's ``stage`` record and the stage's identity now, as phrases
+    naming each file (the first ``limit``, then a count)."""
+    out: list[str] = []
+    if "inputs" not in recorded and now.get("inputs"):
+        out.append("it was baked by a pointsss that did not record the stage's texture files")
+    was = {("layer", str(e["identifier"])): e for e in recorded.get("layers") or []}
+    has = {("layer", str(e["identifier"])): e for e in now.get("layers") or []}
+    if "inputs" in recorded:
+        was.update(_by_file(recorded["inputs"]))
+        has.update(_by_file(now.get("inputs")))
+    for key in sorted(set(was) | set(has)):
+        old, new = was.get(key), has.get(key)
+        entry = new or old
+        name = f"{key[0]} {entry.get('path') or key[1]}" + (f" (of {entry['prim']})" if "prim" in entry else "")
+        if old is None:
+            out.append(f"{name} is new since the bake")
+        elif new is None:
+            out.append(f"{name} is no longer used")
+        elif old.get("hash") != new.get("hash"):
+            out.append(f"{name} " + ("is missing now" if new.get("hash") is None else "changed since the bake"))
+    if len(out) > limit:
+        out = out[:limit] + [f"{len(out) - limit} more files"]
+    return out
 
 
 def new_manifest(*, stage_path: str = "", stage_hash: str | None = None, frame: float = 0.0,

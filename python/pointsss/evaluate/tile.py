@@ -98,20 +98,34 @@ def stats_path_for(out: str | os.PathLike[str]) -> Path:
 
 
 def check_cloud_matches(manifest: dict[str, Any], stage: Any, frame: float, *, allow_stale: bool = False,
-                        cloud_path: str = "", digest: str | None = None) -> list[str]:
+                        cloud_path: str = "", digest: str | None = None,
+                        identity: dict[str, Any] | None = None) -> list[str]:
     """Compare a cloud's manifest with the stage and frame being evaluated.
 
-    Returns the mismatches (empty when current); raises StaleCloudError on
-    any unless ``allow_stale``.
+    ``identity``: the stage's pointsss.cloud.manifest.stage_identity, when the caller has it
+    (``digest`` alone: its hash). Returns the mismatches (empty when current), naming the layers
+    and texture files that changed; raises StaleCloudError on any unless ``allow_stale``.
     """
-    from ..cloud.manifest import stage_hash
+    from ..cloud.manifest import identity_changes, stage_identity, vanished_inputs
 
     problems = []
-    want = manifest.get("stage", {}).get("hash")
-    have = digest if digest is not None else stage_hash(stage)
+    recorded = manifest.get("stage", {})
+    want = recorded.get("hash")
+    if identity is None and digest is None:
+        identity = stage_identity(stage)
+    have = identity["hash"] if identity is not None else digest
+    gone = vanished_inputs(recorded, identity) if identity is not None and want != have else []
+    if gone and not allow_stale:
+        first = gone[0]
+        raise NotFoundError(f"{first['kind']} {first['path'] or first['file']} (of {first['prim']}), which cloud "
+                            f"{cloud_path} was baked with, is missing now"
+                            + (f" (and {len(gone) - 1} more)" if len(gone) > 1 else "")
+                            + ": restore it, or fix the path and re-run the bake")
     if want != have:
+        changed = identity_changes(recorded, identity) if identity is not None else []
         problems.append(f"it was baked from another version of the stage (stage hash {str(want)[:12]}…, "
-                        f"the stage now hashes to {have[:12]}…)")
+                        f"the stage now hashes to {str(have)[:12]}…)"
+                        + (": " + ", ".join(changed) if changed else ""))
     if not math.isclose(float(manifest.get("frame", math.nan)), float(frame), rel_tol=0.0, abs_tol=1e-9):
         problems.append(f"it was baked for frame {manifest.get('frame')}, not frame {frame}")
     if problems and not allow_stale:
@@ -276,7 +290,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     with rec.phase("store_read"):
         store = open_cloud(cloud_path)
     manifest = store.manifest
-    from ..cloud.manifest import stage_hash
+    from ..cloud.manifest import stage_identity
 
     with rec.phase("scene"):
         # read the stage as the bake did: its variant overrides and scene settings (subdivision, purposes)
@@ -284,9 +298,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         variants = baked.get("variants") or None
         scene_kw = {k: (tuple(v) if k == "purposes" else v) for k, v in (baked.get("scene") or {}).items()}
         stage = open_stage(str(stage_path), variants=variants)
-        digest = stage_hash(stage)
+        identity = stage_identity(stage)
+        digest = identity["hash"]
         stale = check_cloud_matches(manifest, stage, frame, allow_stale=allow_stale_cloud,
-                                    cloud_path=str(cloud_path), digest=digest)
+                                    cloud_path=str(cloud_path), identity=identity)
     time_code = float(manifest.get("time_code", frame)) if not stale else float(frame)
 
     # the camera, the image and the tiling, before the scene is read

@@ -148,15 +148,51 @@ class _Walk:
             self._template(layer, spec_path, template, name)
         for asset in layer.GetCompositionAssetDependencies():  # anything the lists above missed
             self.add_layer(layer.ComputeAbsolutePath(asset), f"composition arc in {name}", asset)
-        for spec_path, asset in _asset_values(layer, specs):
-            resolved = self.check(layer.ComputeAbsolutePath(asset), f"asset on {spec_path} in {name}", asset,
-                                  layer=False)
-            if resolved:
-                self.assets.add(resolved)
+        self.check_asset_values(layer, specs, name)
         for asset in layer.GetExternalAssetDependencies():
             resolved = self.check(layer.ComputeAbsolutePath(asset), f"external file of {name}", asset, layer=False)
             if resolved:
                 self.assets.add(resolved)
+
+    def check_asset_values(self, layer: Any, specs: list[Any], name: str) -> None:
+        """Every asset-valued attribute of ``layer``; a ``<UDIM>`` pattern, each tile on disk."""
+        from .inputs import udim_tiles
+        from .textures import UDIM_TOKEN
+
+        for spec_path, asset in _asset_values(layer, specs):
+            anchored = layer.ComputeAbsolutePath(asset)
+            what = f"asset on {spec_path} in {name}"
+            resolved = self.check(anchored, what, asset, layer=False)
+            if resolved:
+                self.assets.add(resolved)
+            for number, tile in udim_tiles(anchored) if UDIM_TOKEN in anchored else ():
+                # a tile may be a link of its own: each is checked as the file it is
+                resolved = self.check(tile, what, asset.replace(UDIM_TOKEN, number), layer=False)
+                if resolved:
+                    self.assets.add(resolved)
+
+    def check_stand_ins(self, stage: Any) -> None:
+        """The texture files of the layers built from .mtlx documents, and the documents those read
+        through xi:include: the walk saw the documents only as files."""
+        from .mtlx import included_documents, is_mtlx, stand_in_origin
+
+        for used in stage.GetUsedLayers():
+            origin = stand_in_origin(used)
+            if not (used.anonymous and origin and is_mtlx(origin)):
+                continue
+            name = self._name_of_file(origin)
+            self.check_asset_values(used, _specs(used), name)
+            for doc in included_documents(origin):
+                resolved = self.check(doc, f"xi:include of {name}", doc, layer=False)
+                if resolved:
+                    self.assets.add(resolved)
+
+    def _name_of_file(self, path: str) -> str:
+        real = Path(os.path.realpath(path))
+        for root in self.roots:
+            if real == root or real.is_relative_to(root):
+                return str(real.relative_to(root)) or real.name
+        return os.path.basename(path)
 
     def _template(self, layer: Any, spec_path: str, template: str, name: str) -> None:
         """Template clips: the folder of the template must be inside, and each file it matches is walked."""
@@ -297,6 +333,7 @@ def open_confined_stage(path: str | os.PathLike[str], roots: Iterable[str | os.P
         # stand-ins, as pointsss.scene.stage opens them
         stand_in = redirected_root(identifier) if any(is_mtlx(a) for a in walk.assets) else None
         stage = Usd.Stage.Open(root if stand_in is None else stand_in, context, Usd.Stage.LoadAll)
+        walk.check_stand_ins(stage)
     for used in stage.GetUsedLayers():
         if used.anonymous:
             continue

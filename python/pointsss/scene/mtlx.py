@@ -37,6 +37,8 @@ MATERIAL_OUTPUTS = {"surfaceshader": "mtlx:surface", "displacementshader": "mtlx
 
 # anonymous layer identifier -> the file it stands in for
 _ORIGINS: dict[str, str] = {}
+# .mtlx document -> the other documents it read through xi:include, when it was last read
+_INCLUDES: dict[str, list[str]] = {}
 # root stand-in identifier -> the other stand-ins its stage may compose. A stage holds its root
 # layer but only the layers it has composed so far: a variant switched later may need another.
 _HELD: dict[str, list[Any]] = {}
@@ -97,6 +99,20 @@ def is_mtlx(asset_path: str) -> bool:
 def stand_in_origin(layer) -> str | None:
     """The file an anonymous layer made here stands in for, or None."""
     return _ORIGINS.get(layer.identifier)
+
+
+def included_documents(path: str) -> list[str]:
+    """The documents the .mtlx at ``path`` read through ``xi:include`` when its stand-in was built
+    (absolute paths, sorted); [] for a file that is not such a document."""
+    return list(_INCLUDES.get(path, ()))
+
+
+def _includes_of(doc, path: str) -> list[str]:
+    """The files other than ``path`` whose elements ``doc`` holds (MaterialX records each element's
+    source file; the standard library is a separate document, so it is not among them)."""
+    folder = os.path.dirname(path)
+    uris = {os.path.normpath(os.path.join(folder, u)) for u in doc.getReferencedSourceUris() if u}
+    return sorted(u for u in uris if u != os.path.normpath(path))
 
 
 # ---------------------------------------------------------------------------
@@ -294,6 +310,7 @@ def document_layer(path: str):
     layer = Sdf.Layer.CreateAnonymous(os.path.basename(path) + ".usda")
     _Builder(doc, graphs, path, layer).build()
     _ORIGINS[layer.identifier] = path
+    _INCLUDES[path] = _includes_of(doc, path)
     return layer
 
 
