@@ -58,6 +58,7 @@ def describe(path: str) -> dict[str, Any]:
     return {
         "path": str(path), "id": m["id"], "schema": m["schema"], "created": m["created"],
         "stage": m["stage"]["path"], "stage_hash": m["stage"]["hash"], "frame": m["frame"],
+        "stage_inputs": [{k: e[k] for k in ("kind", "path", "file", "prim", "hash")} for e in m["stage"].get("inputs", [])],
         "time_code": m["time_code"], "meters_per_unit": m["units"]["meters_per_unit"],
         "codec": m["store"]["codec"], "software": m["software"], "settings": m["settings"],
         "counts": m["counts"], "groups": groups, "bounds": bounds,
@@ -133,6 +134,9 @@ def run(args: argparse.Namespace) -> int:
         t.add_column("")
         for k in ("id", "stage", "stage_hash", "frame", "time_code", "meters_per_unit", "codec", "created"):
             t.add_row(k, str(info[k]))
+        if info["stage_inputs"]:  # the maps the stage hash covers besides its layers
+            t.add_row("stage files", "\n".join(f"{e['kind']}: {e['path'] or e['file'] + ' (missing)'}"
+                                                for e in info["stage_inputs"]))
         c = info["counts"]
         t.add_row("points", f"{c['points']:,} in {c['chunks']:,} chunks of {c['chunk_size']} (leaf {c['leaf_size']})")
         if info["bounds"]:

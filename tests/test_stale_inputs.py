@@ -237,3 +237,17 @@ def test_a_confined_stage_checks_each_udim_tile_and_each_mtlx_texture(tmp_path):
     os.symlink(outside / "skin_albedo.1002.exr", inside / "looks" / "textures" / "skin_albedo.1002.exr")
     with pytest.raises(PermissionDeniedError, match=r"skin_albedo\.1002\.exr.*outside the roots"):
         open_confined_stage(shot, [str(inside)])
+
+
+def test_inspect_lists_the_files_the_stage_hash_covers(tmp_path, capsys):
+    from pointsss.cli.main import main
+
+    tex = half_image(tmp_path / "albedo.exr")
+    bake(textured_plane_stage(tmp_path / "shot.usda", tex), tmp_path / "cloud")
+    assert main(["inspect", str(tmp_path / "cloud"), "--json"]) == 0
+    import json
+
+    info = json.loads(capsys.readouterr().out)
+    assert [(e["kind"], e["path"], e["prim"]) for e in info["stage_inputs"]] == [("texture", tex, "/World/Looks/SSS/Tex")]
+    assert main(["inspect", str(tmp_path / "cloud")]) == 0
+    assert "texture: " in capsys.readouterr().out
