@@ -36,6 +36,5 @@ def run(args: argparse.Namespace) -> int:
     rec = assemble(args.tiles, args.out, time_metadata=not args.no_time_metadata, half=True if args.half else None,
                    compression=args.compression)
     done = f"assembled {rec['counts']['tiles']} tiles, {rec['counts']['pixels']} pixels -> {args.out}"
-    print(done)
-    task.finish(done)
+    task.finish(done, result=True)
     return 0

@@ -130,8 +130,7 @@ def run(args: argparse.Namespace) -> int:
     n = rec["counts"].get("shading_points", 0)
     nodes = rec["counts"].get("nodes_visited", 0)
     mb = rec["disk"].get("bytes_read", 0) / 1e6
-    print(f"tile {args.tile} -> {args.out}: {wall:.2f} s, shading points {n}, "
-          f"{(nodes / n) if n else 0.0:.1f} nodes/point, {mb:.2f} MB read "
-          f"({rec['disk'].get('chunks_read', 0)} of {rec['disk'].get('chunks_total', 0)} chunks)")
-    task.finish(f"tile {args.tile} written to {args.out} in {wall:.2f} s")
+    task.finish(f"tile {args.tile} -> {args.out}: {wall:.2f} s, shading points {n}, "
+                f"{(nodes / n) if n else 0.0:.1f} nodes/point, {mb:.2f} MB read "
+                f"({rec['disk'].get('chunks_read', 0)} of {rec['disk'].get('chunks_total', 0)} chunks)", result=True)
     return 0

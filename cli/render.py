@@ -113,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
     for f in frames:
         print(f)
     done = f"rendered {len(frames)} frame{'s' if len(frames) != 1 else ''} in {wall:.1f} s -> {args.out}"
-    print(done)
-    if not (args.bake_service or args.workers):
-        task.finish(done)
+    if args.bake_service or args.workers:
+        print(done)
+    else:
+        task.finish(done, result=True)
     return 0

@@ -85,8 +85,8 @@ def test_redirected_render_logs_timestamped_progress_during_the_run(shot, tmp_pa
     assert baked and baked[0], logged
     assert "1 worker process x 1 thread" in logged[0][0]
     assert any("8/8 tasks (100%)" in text for text, _ in logged)  # the last step, whatever came just before
-    assert any(text.startswith("rendered 2 frames") for text, _ in lines)  # the result line, as before
-    assert "rendered 2 frames" in logged[-1][0]
+    # the result line once: the log's last line carries it (a terminal gets it plain, under the bar)
+    assert [text for text, _ in lines if "rendered 2 frames" in text] == [logged[-1][0]]
     # --threads 1 reached the workers' integrators and ray queries
     for f in ("0001", "0002"):
         for name in ("bake", "tile.0", "tile.1"):

@@ -295,9 +295,17 @@ class ProgressLog:
             self.logger.info(message, extra={"phase": phase, "fraction": fraction, "frame": self.frame,
                                              "tile": self.tile})
 
-    def finish(self, message: str) -> None:
-        """The task is done: its last line at INFO, 100 % and the status for OpenJD."""
+    def finish(self, message: str, *, result: bool = False) -> None:
+        """The task is done: its last line at INFO, 100 % and the status for OpenJD. ``result``: the
+        message is also the command's result line, printed on stdout once: as that log line when the
+        log goes to stdout, else as itself (on a terminal, under the progress bar)."""
         self.fraction = 1.0
+        if result and not self._logs_to_stdout():
+            print(message, flush=True)
         self.info(message, phase="done", fraction=1.0)
         openjd_progress(1.0)
         openjd_line("status", message)
+
+    def _logs_to_stdout(self) -> bool:
+        """Whether an INFO line of this task goes to stdout."""
+        return self.enabled and _state.stream == "stdout" and self.logger.isEnabledFor(logging.INFO)

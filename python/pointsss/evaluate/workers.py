@@ -74,10 +74,20 @@ def _unnamed_locks() -> None:
         multiprocessing.set_start_method("fork", force=True)
 
 
-def _init_worker(parent_pid: int) -> None:
+def _init_worker(parent_pid: int, notices: tuple[str, ...] = ()) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     die_with_parent(parent_pid)
     _unnamed_locks()
+    if notices:  # the render printed them once already; each worker would print them again
+        from ..scene.camera import notices_already_said
+
+        notices_already_said(notices)
+
+
+def _notices_said() -> tuple[str, ...]:
+    from ..scene.camera import notices_said
+
+    return notices_said()
 
 
 class WorkerPool:
@@ -86,7 +96,7 @@ class WorkerPool:
 
     def __init__(self, jobs: int) -> None:
         self._pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_init_worker, initargs=(os.getpid(),))
+                                         initializer=_init_worker, initargs=(os.getpid(), _notices_said()))
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> Future:
         return self._pool.submit(fn, *args)

@@ -380,6 +380,16 @@ def _notice(message: str) -> None:
         print(f"pointsss: notice: {message}", file=sys.stderr)
 
 
+def notices_said() -> tuple[str, ...]:
+    """The notices this process has printed (a render hands them to its workers)."""
+    return tuple(sorted(_NOTICES))
+
+
+def notices_already_said(messages: Any) -> None:
+    """Notices another process of the same command printed: not printed again here."""
+    _NOTICES.update(str(m) for m in messages)
+
+
 def _lone_camera(stage, time: float, res: tuple[int, int] | None) -> tuple[str, tuple[int, int]]:
     """With no render settings and no camera named: the stage's only camera and, when no resolution
     is given, DEFAULT_WIDTH scaled to its aperture, said in a notice on stderr. No camera, or two
