@@ -54,6 +54,7 @@ EXIT_CODES: tuple[tuple[int, str], ...] = (
     (6, "an output cannot be written (permissions, full disk, bad path)"),
     (7, "permission denied or not authenticated: a path outside a service's roots, a wrong or missing token"),
     (8, "a service is unavailable or failed (--bake-service, --workers)"),
+    (9, "out of memory: the shot's ray scene does not fit this machine (run it on a node with more)"),
     (EXIT_INTERNAL, "internal error, a bug: re-run with --debug and report the traceback"),
     (EXIT_INTERRUPTED, "interrupted by SIGINT (Ctrl-C)"),
     (EXIT_TERMINATED, "terminated by SIGTERM"),

@@ -12,13 +12,29 @@
 // one thread from that ray alone, so results do not depend on the thread count.
 #pragma once
 
+#include <atomic>
 #include <cstdint>
 #include <memory>
 #include <mutex>
+#include <stdexcept>
 #include <string>
 #include <vector>
 
 namespace pointsss {
+
+// An error Embree reported while the scene was built (raised in Python as pointsss._core.EmbreeError).
+// what(): "Embree (<step>): <kind>: <Embree's message>", kind one of Embree's error names ("out of
+// memory", "invalid argument", ...); kind() gives it alone.
+class EmbreeError : public std::runtime_error {
+public:
+    EmbreeError(const std::string &step, const std::string &kind, const std::string &message)
+        : std::runtime_error("Embree (" + step + "): " + kind + (message.empty() ? "" : ": " + message)),
+          kind_(kind) {}
+    const std::string &kind() const { return kind_; }
+
+private:
+    std::string kind_;
+};
 
 struct FirstHits {
     float *t;        // (M,) distance along the ray (in units of the direction's length); unchanged on a miss
@@ -30,8 +46,9 @@ struct FirstHits {
 
 class RayScene {
 public:
-    // threads: Embree's build threads (<= 0: all hardware threads)
-    explicit RayScene(int threads);
+    // threads: Embree's build threads (<= 0: all hardware threads); memory_limit: the bytes Embree may
+    // allocate for the scene (0: no limit), past which a build fails as out of memory
+    explicit RayScene(int threads, int64_t memory_limit = 0);
     ~RayScene();
     RayScene(const RayScene &) = delete;
     RayScene &operator=(const RayScene &) = delete;
@@ -79,12 +96,15 @@ private:
     std::vector<Proto> protos_;
     bool committed_ = false;
     std::mutex commit_mutex_;
-    std::string error_;
+    std::string error_, error_kind_;
+    int64_t memory_limit_ = 0;
+    std::atomic<int64_t> memory_used_{0};
 
     void check(const char *what);
     void *new_triangles(const float *vertices, int64_t nv, const uint32_t *triangles, int64_t nt);
     void geometric_normal(const Geom &g, uint32_t prim, double *ng) const;
     friend struct ErrorSink;
+    friend struct MemorySink;
 };
 
 }  // namespace pointsss

@@ -61,3 +61,11 @@ class PermissionDeniedError(PointsssError, PermissionError):
 
     exit_code = 7
     grpc_code = "PERMISSION_DENIED"
+
+
+class ResourceError(PointsssError, MemoryError):
+    """This machine has too little memory for the work (the ray scene of a shot, an array): run it on
+    a node with more, or make the work smaller."""
+
+    exit_code = 9
+    grpc_code = "RESOURCE_EXHAUSTED"

@@ -66,8 +66,9 @@ int64_t ray_count(const In<float> &org, const In<float> &dir, const In<float> &t
 
 void bind_ray_scene(nb::module_ &m) {
     m.def("embree_version", [] { return std::string(RTC_VERSION_STRING); }, "The Embree version the core was built with.");
+    nb::exception<EmbreeError>(m, "EmbreeError", PyExc_RuntimeError);
     nb::class_<RayScene>(m, "RayScene", "Embree 3 scene of triangle meshes and instances of prototypes")
-        .def(nb::init<int>(), nb::arg("threads") = 0)
+        .def(nb::init<int, int64_t>(), nb::arg("threads") = 0, nb::arg("memory_limit") = 0)
         .def(
             "add_prototype",
             [](RayScene &s, In<float> vertices, int64_t first, int64_t nv, In<uint32_t> triangles) {

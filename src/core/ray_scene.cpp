@@ -53,16 +53,33 @@ RTCRay make_ray(const float *org, const float *dir, const float *tfar, int64_t i
 struct ErrorSink {
     static void on_error(void *self, RTCError code, const char *message) {
         auto *scene = static_cast<RayScene *>(self);
-        if (scene->error_.empty())
-            scene->error_ = std::string(error_name(code)) + (message ? std::string(": ") + message : std::string());
+        if (scene->error_kind_.empty()) {
+            scene->error_kind_ = error_name(code);
+            scene->error_ = message ? message : "";
+        }
     }
 };
 
-RayScene::RayScene(int threads) {
+struct MemorySink {
+    // Embree asks before each allocation (bytes > 0, post false: false refuses it, and the build fails
+    // as out of memory), tells of allocations it cannot refuse (post true) and of releases (bytes < 0)
+    static bool on_memory(void *self, ssize_t bytes, bool post) {
+        auto *scene = static_cast<RayScene *>(self);
+        const int64_t used = scene->memory_used_.fetch_add(bytes) + bytes;
+        if (bytes > 0 && !post && used > scene->memory_limit_) {
+            scene->memory_used_.fetch_sub(bytes);  // refused: never allocated
+            return false;
+        }
+        return true;
+    }
+};
+
+RayScene::RayScene(int threads, int64_t memory_limit) : memory_limit_(memory_limit) {
     const std::string config = "threads=" + std::to_string(resolve_threads(threads));
     device_ = rtcNewDevice(config.c_str());
-    if (!device_) throw std::runtime_error(std::string("Embree device: ") + error_name(rtcGetDeviceError(nullptr)));
+    if (!device_) throw EmbreeError("device", error_name(rtcGetDeviceError(nullptr)), "");
     rtcSetDeviceErrorFunction(dev(device_), &ErrorSink::on_error, this);
+    if (memory_limit_ > 0) rtcSetDeviceMemoryMonitorFunction(dev(device_), &MemorySink::on_memory, this);
     scene_ = rtcNewScene(dev(device_));
     rtcSetSceneFlags(scn(scene_), RTC_SCENE_FLAG_ROBUST);
     rtcSetSceneBuildQuality(scn(scene_), RTC_BUILD_QUALITY_MEDIUM);
@@ -76,10 +93,11 @@ RayScene::~RayScene() {
 }
 
 void RayScene::check(const char *what) {
-    if (!error_.empty()) {
-        std::string msg = std::string("Embree (") + what + "): " + error_;
+    if (!error_kind_.empty()) {
+        EmbreeError err(what, error_kind_, error_);
         error_.clear();
-        throw std::runtime_error(msg);
+        error_kind_.clear();
+        throw err;
     }
 }
 

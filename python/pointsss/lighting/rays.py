@@ -8,14 +8,16 @@ around the centre of its bounds in float64 before the cast, so a character
 
 from __future__ import annotations
 
+import contextlib
+import re
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
 
-from pointsss.errors import InputError
+from pointsss.errors import InputError, PointsssError, ResourceError, StageError
 
 # Relative self-intersection offset: 2^-16 of the coordinate magnitude, about
 # 500 float32 ulps, well above Embree's intersection error and well below any
@@ -112,7 +114,26 @@ def _prototype_key(m: Any) -> Any:
     local = np.asarray(m.local_points)
     if local.ndim != 2 or local.shape != np.shape(m.points) or np.shape(m.transform) not in ((4, 4), (16,)):
         return None
+    if not _invertible(np.asarray(m.transform, np.float64).reshape(4, 4)[:3, :3]):
+        return None  # placed by a collapsing transform: its own triangles, never an Embree instance
     return proto
+
+
+#: an instance transform whose smallest singular value is below this share of its largest, or below
+#: MIN_INSTANCE_SCALE, goes to Embree as world-space triangles: Embree takes rays into an instance by
+#: the inverse transform, and a scale of 0 on an axis or near it (a flattened card, an instance scaled
+#: to nothing to hide it) gives rays Embree cannot take (the core aborted the process on Embree's ray
+#: check with a scale of 1e-20; 1e-10 was fine)
+MIN_INSTANCE_CONDITION = 1e-6
+MIN_INSTANCE_SCALE = 1e-9
+
+
+def _invertible(linear: np.ndarray) -> bool:
+    """Whether a 3x3 placement is far enough from collapsing an axis for Embree to invert in float32."""
+    if not np.isfinite(linear).all():
+        return False
+    sv = np.linalg.svd(linear, compute_uv=False)
+    return bool(sv[-1] > max(MIN_INSTANCE_CONDITION * sv[0], MIN_INSTANCE_SCALE))
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -133,6 +154,31 @@ def _as_uint32(t: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(t, dtype=np.uint32)
 
 
+_EMBREE_TEXT = re.compile(r"^Embree \((?P<step>[^)]*)\): (?P<kind>[^:]+)(?:: (?P<message>.*))?$", re.S)
+#: Embree's error kinds that say the geometry handed to it is wrong (pointsss checks it first, so these
+#: are rare: a mesh Embree refuses for a reason of its own)
+_GEOMETRY_KINDS = ("invalid argument", "invalid operation")
+
+
+def embree_error(err: BaseException, *, scene: str, prim: str | None = None) -> PointsssError | None:
+    """The pointsss error for ``err``, raised while Embree built the ray scene ``scene`` (a description
+    of its meshes) or added the mesh ``prim``: out of memory (Embree's own, or a MemoryError) is a
+    ResourceError naming the scene, geometry Embree refuses a StageError naming the prim. None for
+    anything else (a bug: it stays an internal error)."""
+    text = " ".join(str(err).split())
+    match = _EMBREE_TEXT.match(text)
+    kind = match["kind"] if match else ""
+    detail = f" ({match['message']})" if match and match["message"] else ""
+    if isinstance(err, MemoryError) or kind == "out of memory":
+        return ResourceError(f"out of memory building the ray scene of {scene}{detail}: run the task on a node "
+                             "with more memory, or lower the subdivision level (--subdiv-level)")
+    if kind in _GEOMETRY_KINDS:
+        what = f"mesh {prim}" if prim else f"the ray scene of {scene}"
+        return StageError(f"{what}: Embree refuses its geometry ({kind}{detail}, while adding "
+                          f"{match['step']}): fix the mesh, or hide it from the render")
+    return None
+
+
 class RayScene:
     """An Embree scene of all the meshes of a shot (pointsss.scene.mesh.MeshInstance).
 
@@ -148,7 +194,9 @@ class RayScene:
     copied: this object keeps them alive.
     """
 
-    def __init__(self, meshes: Sequence[Any], threads: int = 0):
+    def __init__(self, meshes: Sequence[Any], threads: int = 0, *, memory_limit_bytes: int = 0):
+        """``memory_limit_bytes``: what Embree may allocate for the scene (0: no limit); past it the
+        build fails with a ResourceError, as when the machine runs out."""
         from pointsss import _core
 
         self.meshes = list(meshes)
@@ -163,9 +211,11 @@ class RayScene:
         self.min_offset = RELATIVE_OFFSET * float(np.maximum(np.abs(lo - self.origin), np.abs(hi - self.origin)).max())
         self.n_triangles = int(sum(len(m.triangles) for m in self.meshes))
         self._embree = None
+        self._built = False
         self._buffers: list[np.ndarray] = []  # the arrays Embree reads: alive as long as this scene
         if self.n_triangles:
-            self._embree = _core.RayScene(self._query_threads())
+            with self._embree_errors():
+                self._embree = _core.RayScene(self._query_threads(), int(memory_limit_bytes))
             self._add_instanced(protos)
             self._add_flat([i for i, m in enumerate(self.meshes) if self._proto_of[i] is None and len(m.triangles)])
 
@@ -245,7 +295,8 @@ class RayScene:
         for i, n in zip(index, counts, strict=True):
             np.subtract(np.asarray(self.meshes[i].points, dtype=np.float64), self.origin, out=verts[first:first + n],
                         casting="same_kind")
-            self._embree.add_mesh(i, verts, first, n, self._tris32[i])
+            with self._embree_errors(i):
+                self._embree.add_mesh(i, verts, first, n, self._tris32[i])
             first += n
         self._buffers.append(verts)
 
@@ -261,21 +312,47 @@ class RayScene:
             centre = 0.5 * (used.min(axis=0) + used.max(axis=0))
             verts = np.zeros((len(local) + 1, 3), np.float32)
             np.subtract(local, centre, out=verts[:-1], casting="same_kind")
-            pid = self._embree.add_prototype(verts, 0, len(local), tris)
+            with self._embree_errors(members[0]):
+                pid = self._embree.add_prototype(verts, 0, len(local), tris)
             self._buffers.append(verts)
             for i in members:
                 xf = np.asarray(self.meshes[i].transform, dtype=np.float64).reshape(4, 4)
                 a = xf[:3, :3]  # row vectors: world = local @ a + xf[3, :3]
                 shift = centre @ a + xf[3, :3] - self.origin
-                self._embree.add_instance(i, pid, np.ascontiguousarray(np.column_stack([a.T, shift])))
+                with self._embree_errors(i):
+                    self._embree.add_instance(i, pid, np.ascontiguousarray(np.column_stack([a.T, shift])))
 
     def _query_threads(self) -> int:
         return available_threads() if self.threads <= 0 else self.threads
 
     def commit(self) -> None:
         """Build Embree's BVHs now; otherwise the first query builds them."""
-        if self._embree is not None:
-            self._embree.commit()
+        if self._embree is not None and not self._built:
+            with self._embree_errors():
+                self._embree.commit()
+            self._built = True
+
+    def describe(self) -> str:
+        """The scene in a few words, for messages: its meshes, triangles and largest mesh."""
+        if not self.meshes:
+            return "no meshes"
+        n, i = max((len(m.triangles), i) for i, m in enumerate(self.meshes))
+        return (f"{len(self.meshes)} meshes, {self.n_triangles:,} triangles (the largest {self._prim(i)}, "
+                f"{n:,} triangles)")
+
+    def _prim(self, i: int) -> str:
+        return str(getattr(self.meshes[i], "prim_path", "") or f"mesh {i}")
+
+    @contextlib.contextmanager
+    def _embree_errors(self, mesh: int | None = None) -> Iterator[None]:
+        """Embree's out of memory and refused geometry as pointsss errors (embree_error)."""
+        try:
+            yield
+        except (RuntimeError, MemoryError) as err:  # pointsss._core.EmbreeError is a RuntimeError
+            mapped = embree_error(err, scene=self.describe(), prim=None if mesh is None else self._prim(mesh))
+            if mapped is None:
+                raise
+            raise mapped from err
 
     # -- helpers -------------------------------------------------------------------------------
 
@@ -323,6 +400,8 @@ class RayScene:
         far = np.ascontiguousarray(np.minimum(np.broadcast_to(np.asarray(tfar, np.float64), (m,)),
                                               float(_EMBREE_FAR)).astype(np.float32))
         self._count(m)
+        if not self._built:
+            self.commit()
         return self._embree.occluded(o, d, far, 1)
 
     def _count(self, n: int) -> None:
@@ -338,6 +417,8 @@ class RayScene:
         live = span > 0
         if self._embree is None or not live.any():
             return out
+        if not self._built:
+            self.commit()
         if live.all():  # the common case: no gather, no scatter
             self._count(live.size)
             return self._embree.occluded(o, d, self._embree_far(span), self._query_threads())
@@ -359,6 +440,8 @@ class RayScene:
         o, d, tn, span = self._prepare(origins, dirs, tnear, tfar)
         m = o.shape[0]
         live = span > 0
+        if self._embree is not None and not self._built and live.any():
+            self.commit()
         if self._embree is not None and m and live.all():  # the common case: no gather, no scatter
             self._count(m)
             t, mesh, prim, u, v, ng = self._embree.intersect(o, d, self._embree_far(span), self._query_threads())
