@@ -464,7 +464,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
 
                 corrected = _correct_edges(result, profiles, ikw, pos, nrm, E, eta, sgroup, edge_threshold,
                                            edge_samples, edge_light_samples, rig, ray_scene, meshes, mesh_group,
-                                           edge_method, widen, params)
+                                           edge_method, widen, params, point_mesh=mi)
             rec.count("edge_corrected_points", corrected)
             rec.count("edge_rays", ray_scene.rays_traced - rays0)
         total_missing = int(result["missing"])
@@ -545,8 +545,12 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
                    nrm: np.ndarray, E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, threshold: float, samples: int,
                    light_samples: int, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
                    method: str = DEFAULT_EDGE_METHOD, widen: Callable[[np.ndarray], None] | None = None,
-                   params: dict[str, np.ndarray] | None = None) -> int:
+                   params: dict[str, np.ndarray] | None = None, point_mesh: np.ndarray | None = None) -> int:
     """Add the shadow-edge correction of the local term (evaluate/edge.py) in place; returns points corrected.
+
+    ``point_mesh`` (M,): each shading point's mesh index. A point's probes stand for the light at its
+    own surface, so they take its mesh's light links (pointsss.lighting light linking); without it,
+    each point is taken to lie on its group's first mesh.
 
     ``method`` "line" (edge.line_edge_correction: ``samples`` light-model
     points on the line along the cloud's gradient, the last
@@ -566,20 +570,38 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
         sel = np.flatnonzero(sgroup == g)
         flagged[sel] = edge_flags(prof, result["alpha"][sel], result["residual_mean"][sel],
                                   result["exitance"][sel], threshold, weight)
+    point_mesh = _point_meshes(point_mesh, sgroup, mesh_group)
     if method == "step" and not len(step_lights(rig)):
         method = "line"  # no light casts a hard step: the line model reads the soft lights' edges instead
     if method == "step":
         return _correct_steps(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, light_samples, weight,
-                              rig, ray_scene, meshes, mesh_group, widen, params)
+                              rig, ray_scene, meshes, mesh_group, widen, params, point_mesh)
     return _correct_along(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, light_samples, weight, rig,
-                          ray_scene, meshes, mesh_group, method, params)
+                          ray_scene, meshes, mesh_group, method, params, point_mesh)
+
+
+def _point_meshes(point_mesh: np.ndarray | None, sgroup: np.ndarray, mesh_group: np.ndarray) -> np.ndarray:
+    """Each shading point's mesh: ``point_mesh`` as given, else its group's first mesh."""
+    if point_mesh is not None:
+        return np.asarray(point_mesh, np.int64)
+    return np.array([int(np.argmax(mesh_group[:-1] == g)) for g in sgroup], np.int64)
+
+
+def _batches(sel: np.ndarray, batch: int, point_mesh: np.ndarray, linked: bool) -> list[tuple[np.ndarray, int]]:
+    """(points, receiver mesh) batches of at most ``batch`` of ``sel``: with light links each batch holds
+    the points of one mesh, whose links its probes take; without, any mesh stands for all."""
+    groups = [sel[point_mesh[sel] == m] for m in np.unique(point_mesh[sel])] if linked else [sel]
+    return [(part[b:b + batch], int(point_mesh[part[0]])) for part in groups if len(part)
+            for b in range(0, len(part), batch)]
 
 
 def _correct_along(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
                    E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int,
                    light_samples: int, weight: str, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
-                   method: str, params: dict[str, np.ndarray] | None = None) -> int:
+                   method: str, params: dict[str, np.ndarray] | None = None,
+                   point_mesh: np.ndarray | None = None) -> int:
     """The line model or the disk estimate at the flagged points, in place; returns points corrected."""
+    point_mesh = _point_meshes(point_mesh, sgroup, mesh_group)
     own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
     count = 0
     # points per batch: a fixed number of light samples (points x samples x light samples), so memory does
@@ -588,11 +610,7 @@ def _correct_along(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     for g, prof in profiles.items():
         for e in np.unique(eta[flagged & (sgroup == g)]):
             sel = np.flatnonzero(flagged & (sgroup == g) & (eta == e))
-            for b in range(0, len(sel), batch):
-                part = sel[b:b + batch]
-
-                # probes lie on the group's surface: they take the light links of the group's first mesh
-                receiver = int(np.argmax(mesh_group[:-1] == g))
+            for part, receiver in _batches(sel, batch, point_mesh, rig.linked):
 
                 def irradiance_at(p: np.ndarray, n: np.ndarray, _e: float = float(e), _r: int = receiver) -> np.ndarray:
                     return rig.irradiance(p, n.astype(np.float32), _e, ray_scene, samples=light_samples,
@@ -647,7 +665,7 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
                    E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int,
                    light_samples: int, weight: str, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
                    widen: Callable[[np.ndarray], None] | None = None,
-                   params: dict[str, np.ndarray] | None = None) -> int:
+                   params: dict[str, np.ndarray] | None = None, point_mesh: np.ndarray | None = None) -> int:
     """The step model (edge.step_edge_correction) at the flagged points, in place; returns points corrected.
 
     ``widen(points)``, when given, first integrates the flagged points again
@@ -664,6 +682,9 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     (_correct_ramps).
     """
     hard = step_lights(rig)  # at least one (_correct_edges)
+    point_mesh = _point_meshes(point_mesh, sgroup, mesh_group)
+    if hard.linked:  # each probe takes its shading point's mesh's light links
+        hard.link_meshes(meshes)
     own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
     if len(hard) < len(rig.lights):  # sampled lights: E(x) has their noise, which the cloud's disk averages out
         for g, prof in profiles.items():
@@ -675,7 +696,9 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     sel_all = np.flatnonzero(flagged)
     if sel_all.size == 0:
         return 0
-    far = _scene_reach(meshes, ray_scene) if all(light.shadows for light in hard.lights) else None
+    # the probes' own rays see every mesh: with a shadow link, the linked rig's shadow rays decide instead
+    far = _scene_reach(meshes, ray_scene) if all(light.shadows and light.shadow_link is None
+                                                 for light in hard.lights) else None
     keys = ("exitance", "local", "global", "alpha", "scale", "residual_mean", "gradient")
     own_disk = {key: result[key][sel_all].copy() for key in keys}
     if widen is not None:
@@ -693,14 +716,15 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
                 tables[in_g] = step_tables(prof, result["alpha"][part[in_g]], weight)
 
         def light_at(p: np.ndarray, n: np.ndarray, rows: np.ndarray, _part: np.ndarray = part) -> np.ndarray:
-            return hard.irradiance(p, n.astype(np.float32), eta[_part[rows]], ray_scene, samples=1)
+            return hard.irradiance(p, n.astype(np.float32), eta[_part[rows]], ray_scene, samples=1,
+                                   receivers=point_mesh[_part[rows]])
 
         def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
             return _surface_under(p, n, h, sgroup[_part[rows]], meshes, mesh_group, ray_scene)
 
         def probe_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
             return _lit_from_the_lights(p, n, h, sgroup[_part[rows]], eta[_part[rows]], hard, far, meshes,
-                                        mesh_group, ray_scene)
+                                        mesh_group, ray_scene, point_mesh[_part[rows]])
 
         corr, ramp = step_edge_correction(tables, result["alpha"][part], pos[part], nrm[part], light_at,
                                           gradient=result["gradient"][part], bisections=max(1, samples - 1),
@@ -721,25 +745,27 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     if ramps.any():
         own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
         count += _correct_ramps(result, profiles, pos, nrm, eta, sgroup, np.flatnonzero(ramps), weight, hard,
-                                ray_scene, meshes, mesh_group, own)
+                                ray_scene, meshes, mesh_group, own, point_mesh)
     return count
 
 
 def _correct_ramps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
                    eta: np.ndarray, sgroup: np.ndarray, sel: np.ndarray, weight: str, hard: Any, ray_scene: Any,
-                   meshes: list, mesh_group: np.ndarray, own: np.ndarray | None = None) -> int:
+                   meshes: list, mesh_group: np.ndarray, own: np.ndarray | None = None,
+                   point_mesh: np.ndarray | None = None) -> int:
     """The line model (LINE_EDGE_SAMPLES points) of the hard lights' light at the points sel, in place, where
     the step model met a ramp; the other lights are taken as the plane through E(x), as the step model does."""
     refine = min(DEFAULT_LINE_REFINE, LINE_EDGE_SAMPLES // 2)
+    point_mesh = _point_meshes(point_mesh, sgroup, mesh_group)
     count = 0
     for g, prof in profiles.items():
         for e in np.unique(eta[sel][sgroup[sel] == g]):
             mine = sel[(sgroup[sel] == g) & (eta[sel] == e)]
-            for b in range(0, len(mine), BATCH):
-                part = mine[b:b + BATCH]
+            for part, receiver in _batches(mine, BATCH, point_mesh, hard.linked):
 
-                def hard_at(p: np.ndarray, n: np.ndarray, _e: float = float(e)) -> np.ndarray:
-                    return hard.irradiance(p, n.astype(np.float32), _e, ray_scene, samples=1)
+                def hard_at(p: np.ndarray, n: np.ndarray, _e: float = float(e), _r: int = receiver) -> np.ndarray:
+                    return hard.irradiance(p, n.astype(np.float32), _e, ray_scene, samples=1,
+                                           receivers=np.full(len(p), _r))
 
                 def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, _g: int = int(g)):
                     return _surface_under(p, n, h, _g, meshes, mesh_group, ray_scene)
@@ -765,7 +791,7 @@ def _scene_reach(meshes: list, ray_scene: Any) -> tuple[np.ndarray, float]:
 
 def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.ndarray, eta: np.ndarray,
                          hard: Any, far: tuple[np.ndarray, float], meshes: list, mesh_group: np.ndarray,
-                         ray_scene: Any) -> tuple[np.ndarray, np.ndarray]:
+                         ray_scene: Any, receivers: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The hard lights' E at the surface under each tangent-disk point p, one ray per light.
 
     The ray comes from the light's side (beyond the scene for a sun, from a
@@ -773,14 +799,18 @@ def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.
     A hit on the point's own scatter group within h of p along its normal
     is the surface under p, lit (its E from the light's unshadowed closed
     form at the hit's shading normal); any other hit shadows it. A ray that
-    meets nothing found no surface (valid False: lit like x).
+    meets nothing found no surface (valid False: lit like x). ``receivers`` (each p's shading point's
+    mesh): a light links only the points of the meshes it lights.
     """
+    import dataclasses
+
     from ..lighting.lights import LightRig
 
     centre, beyond = far
     e = np.zeros((len(p), 3))
     valid = np.zeros(len(p), bool)
-    for light in hard.lights:
+    for li, light in enumerate(hard.lights):
+        receives = hard.receives(li)
         if light.kind == "distant":
             w = np.array([0.0, 0.0, 1.0]) @ light.matrix[:3, :3]
             w = w / np.linalg.norm(w)
@@ -802,9 +832,14 @@ def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.
         zp = hit_positions_on_triangles(meshes, mi[own], hit["prim"][own], hit["u"][own], hit["v"][own])
         near = np.abs(np.einsum("ij,ij->i", zp - p[own], n[own])) <= h[own]
         lit, zp = own[near], zp[near]
+        if receives is not None and receivers is not None:
+            mine = receives[receivers[lit]]
+            lit, zp = lit[mine], zp[mine]
         if lit.size:
             zn = shading_normals(meshes, mi[lit], hit["prim"][lit], hit["u"][lit], hit["v"][lit], hit["ng"][lit])
-            one = LightRig([light], hard.meters_per_unit)
+            plain = light if receives is None and light.shadow_link is None else \
+                dataclasses.replace(light, light_link=None, shadow_link=None)
+            one = LightRig([plain], hard.meters_per_unit)
             e[lit] += one.irradiance(zp, zn.astype(np.float32), eta[lit], None, samples=1)
     return e, valid
 

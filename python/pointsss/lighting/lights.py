@@ -430,6 +430,10 @@ class LightRig:
         """Whether any light has an authored light or shadow link (irradiance then needs receivers)."""
         return any(lt.light_link is not None or lt.shadow_link is not None for lt in self.lights)
 
+    def receives(self, index: int) -> np.ndarray | None:
+        """Per mesh given to link_meshes, whether light ``index`` lights it; None when it lights every mesh."""
+        return None if self._linked is None else self._linked.receive[index]
+
     def link_meshes(self, meshes: list[Any]) -> LightRig:
         """Resolve every light's lightLink and shadowLink against `meshes` (the list that a
         RayScene holds, whose indices irradiance's ``receivers`` name). Returns self."""
