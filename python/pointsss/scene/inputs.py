@@ -74,7 +74,7 @@ def _texture_files(prim: Any) -> Iterator[tuple[str, str]]:
     """(authored, resolved) of a texture node's ``file`` input, at every time it has a value."""
     from pxr import UsdShade
 
-    from .textures import MX_IMAGE, UV_TEXTURE_ID, _asset
+    from .textures import MX_IMAGE, UV_TEXTURE_ID, texture_file_input
 
     sid = str(UsdShade.Shader(prim).GetShaderId() or "")
     if sid != UV_TEXTURE_ID and not MX_IMAGE.match(sid):
@@ -84,7 +84,7 @@ def _texture_files(prim: Any) -> Iterator[tuple[str, str]]:
         return
     attrs = inp.GetValueProducingAttributes()
     for time in _times(attrs[0] if attrs else inp.GetAttr()):
-        authored, resolved, _attr = _asset(UsdShade.Shader(prim), time)
+        authored, resolved, _attr = texture_file_input(UsdShade.Shader(prim), time)
         if authored:
             yield authored, resolved
 

@@ -116,7 +116,7 @@ def _value(shader, name: str, time):
     return attrs[0].Get(time) if attrs else None
 
 
-def _asset(shader, time) -> tuple[str, str, Any]:
+def texture_file_input(shader, time) -> tuple[str, str, Any]:
     """(authored file, resolved path, the attribute) of a texture node's ``file`` input."""
     inp = shader.GetInput("file")
     if not inp:
@@ -188,7 +188,7 @@ def texture_of(source_attr, input_name: str, time) -> TextureInput | None:
     out_name = UsdShade.Utils.GetBaseNameAndType(source_attr.GetName())[0]
     if sid == UV_TEXTURE_ID:
         first, count = UV_OUTPUTS.get(str(out_name), (0, 3))
-        authored, resolved, _attr = _asset(node, time)
+        authored, resolved, _attr = texture_file_input(node, time)
         if not authored:
             return None
         scale = _value(node, "scale", time)
@@ -203,7 +203,7 @@ def texture_of(source_attr, input_name: str, time) -> TextureInput | None:
                             primvar=_primvar_of(node, "st", time))
     m = MX_IMAGE.match(sid)
     if m:
-        authored, resolved, attr = _asset(node, time)
+        authored, resolved, attr = texture_file_input(node, time)
         if not authored:
             return None
         cs = attr.GetColorSpace() if attr is not None and attr.HasColorSpace() else ""
