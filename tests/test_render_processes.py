@@ -333,7 +333,7 @@ def test_help_lists_every_exit_code():
     assert r.returncode == 0
     text = r.stdout[r.stdout.index("exit codes:"):]
     codes = [int(line.split()[0]) for line in text.splitlines()[1:] if line.strip()]
-    assert codes == [0, 1, 2, 3, 4, 5, 6, 7, 8, 70, 130, 143]
+    assert codes == [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 70, 130, 143]
     for words in ("bad input", "stage", "not found", "damaged", "stale", "cannot be written", "token",
                   "internal error", "SIGINT", "SIGTERM"):
         assert words in text, words
