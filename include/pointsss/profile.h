@@ -8,11 +8,14 @@
 #include <array>
 #include <cstdint>
 #include <cstring>
+#include <memory>
 #include <vector>
+
+#include "pointsss/tabulated_profile.h"
 
 namespace pointsss {
 
-enum class ProfileKind : int { Dipole = 0, Burley = 1 };
+enum class ProfileKind : int { Dipole = 0, Burley = 1, Tabulated = 2 };
 
 // The blending weight w(t), t = r / alpha: 0 at 0, 1 for t >= 1.
 // None is the unweighted cumulative integral (w == 0 inside the disk).
@@ -37,6 +40,9 @@ struct Channel {
     double alpha_prime = 0, sigma_tr = 0, zr = 0, zv = 0;
     // burley derived: shape factor s and prefactor A s / (8 pi l)
     double s = 0, burley_scale = 0;
+    // tabulated: Rd = (tab_k0 g_j(r/l) + tab_k1 g_{j+1}(r/l)) / l^2 of the shapes' nodes j = tab_node, j + 1
+    int tab_node = 0;
+    double tab_k0 = 0, tab_k1 = 0;
     double total = 0;         // Int Rd 2 pi r dr
     double length = 1;        // table length scale: 1/sigma_tr (dipole) or mfp (burley)
     double radius = 0;        // all but kEnergyTail of `total` lies within
@@ -62,6 +68,11 @@ public:
     // mfp[c] == 0 makes channel c local (see Channel::local).
     static Profile burley(const std::array<double, 3> &albedo, const std::array<double, 3> &mfp,
                           double eta);
+    // Total reflectance albedo[c] with the shape tabulated for it (the blend, linear in the albedo, of the
+    // two nearest nodes' shapes each scaled to a total of 1), at mean free path mfp[c] (scene units);
+    // mfp[c] == 0 makes channel c local. eta: the boundary the shapes were made for (recorded only).
+    static Profile tabulated(std::shared_ptr<const TabulatedShapes> shapes, const std::array<double, 3> &albedo,
+                             const std::array<double, 3> &mfp, double eta);
 
     ProfileKind kind() const { return kind_; }
     double eta() const { return eta_; }
@@ -129,6 +140,7 @@ private:
     void build_tables();
     ProfileKind kind_ = ProfileKind::Dipole;
     double eta_ = 1.3;
+    std::shared_ptr<const TabulatedShapes> shapes_;  // the tabulated kind's data
     std::array<Channel, 3> ch_{};
     int n_table_ = 0;
     double du_ = 0;  // natural-log step of the table

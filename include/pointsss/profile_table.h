@@ -11,6 +11,7 @@
 
 #include <array>
 #include <cmath>
+#include <memory>
 #include <vector>
 
 #include "pointsss/profile.h"
@@ -29,7 +30,8 @@ public:
     // tend to a limit as A -> 0; the point's albedo scales it)
     static constexpr double kTinyAlbedo = 1e-6;
 
-    static ProfileTable build(ProfileKind kind, double eta);
+    // shapes: the tabulated kind's data (and only that kind's)
+    static ProfileTable build(ProfileKind kind, double eta, std::shared_ptr<const TabulatedShapes> shapes = nullptr);
 
     ProfileKind kind() const { return kind_; }
     double eta() const { return eta_; }

@@ -2,6 +2,7 @@
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
 #include <nanobind/stl/array.h>
+#include <nanobind/stl/shared_ptr.h>
 
 #include "pointsss/profile.h"
 
@@ -16,6 +17,8 @@ void bind_profile(nb::module_ &m) {
         .def_static("dipole", &Profile::dipole, nb::arg("sigma_a"), nb::arg("sigma_s_prime"), nb::arg("eta"),
                     nb::arg("local_albedo") = std::array<double, 3>{-1.0, -1.0, -1.0})
         .def_static("burley", &Profile::burley, nb::arg("albedo"), nb::arg("mfp"), nb::arg("eta"))
+        .def_static("tabulated", &Profile::tabulated, nb::arg("shapes"), nb::arg("albedo"), nb::arg("mfp"),
+                    nb::arg("eta"))
         .def_prop_ro("kind", [](const Profile &p) { return static_cast<int>(p.kind()); })
         .def_prop_ro("eta", &Profile::eta)
         .def_prop_ro("max_radius", &Profile::max_radius)

@@ -2,6 +2,7 @@
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
 #include <nanobind/stl/optional.h>
+#include <nanobind/stl/shared_ptr.h>
 
 #include <optional>
 #include <stdexcept>
@@ -30,11 +31,11 @@ PointParams point_params(const In<double> &albedo, const In<double> &mfp, int64_
 
 void bind_profile_table(nb::module_ &m) {
     nb::class_<ProfileTable>(m, "ProfileTable", "Profiles over albedo x r/mfp, for per-point parameters")
-        .def_static("build", [](int kind, double eta) {
-            if (kind < 0 || kind > 1) throw std::invalid_argument("unknown profile kind");
+        .def_static("build", [](int kind, double eta, std::shared_ptr<const TabulatedShapes> shapes) {
+            if (kind < 0 || kind > 2) throw std::invalid_argument("unknown profile kind");
             nb::gil_scoped_release release;
-            return ProfileTable::build(static_cast<ProfileKind>(kind), eta);
-        }, nb::arg("kind"), nb::arg("eta"))
+            return ProfileTable::build(static_cast<ProfileKind>(kind), eta, std::move(shapes));
+        }, nb::arg("kind"), nb::arg("eta"), nb::arg("shapes").none() = nb::none())
         .def_prop_ro("kind", [](const ProfileTable &t) { return static_cast<int>(t.kind()); })
         .def_prop_ro("eta", &ProfileTable::eta)
         .def_prop_ro("nodes", &ProfileTable::nodes)

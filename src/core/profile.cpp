@@ -109,9 +109,47 @@ Profile Profile::burley(const std::array<double, 3> &albedo, const std::array<do
     return p;
 }
 
+Profile Profile::tabulated(std::shared_ptr<const TabulatedShapes> shapes, const std::array<double, 3> &albedo,
+                           const std::array<double, 3> &mfp, double eta) {
+    if (!shapes) throw std::invalid_argument("tabulated profile needs its shapes");
+    Profile p;
+    p.kind_ = ProfileKind::Tabulated;
+    p.eta_ = eta;
+    p.small_power_ = 1.0;  // Rd ~ 1/r near 0: T ~ alpha
+    p.shapes_ = std::move(shapes);
+    for (int c = 0; c < 3; ++c) {
+        Channel &ch = p.ch_[c];
+        ch.albedo = albedo[c];
+        ch.mfp = mfp[c];
+        if (!(ch.albedo >= 0.0 && ch.albedo < 1.0) || !(ch.mfp >= 0.0))
+            throw std::invalid_argument("tabulated profile needs 0 <= albedo < 1 and mfp >= 0");
+        ch.total = ch.albedo;
+        ch.null = !(ch.albedo > 0.0);
+        if (ch.mfp == 0.0) {
+            ch.local = true;
+            ch.length = 0.0;
+            continue;
+        }
+        double t = 0.0;
+        p.shapes_->locate(ch.albedo, ch.tab_node, t);
+        const int j = ch.tab_node;
+        ch.tab_k0 = (1.0 - t) * ch.albedo / p.shapes_->integral(j);
+        ch.tab_k1 = t * ch.albedo / p.shapes_->integral(j + 1);
+        ch.length = ch.mfp;
+    }
+    p.build_tables();
+    return p;
+}
+
 double Profile::rd(double r, int c) const {
     const Channel &ch = ch_[c];
     if (ch.null || ch.local) return 0.0;
+    if (kind_ == ProfileKind::Tabulated) {
+        const double u = std::fabs(r) / ch.length;
+        const double v0 = ch.tab_k0 > 0.0 ? ch.tab_k0 * shapes_->rd(ch.tab_node, u) : 0.0;
+        const double v1 = ch.tab_k1 > 0.0 ? ch.tab_k1 * shapes_->rd(ch.tab_node + 1, u) : 0.0;
+        return (v0 + v1) / (ch.length * ch.length);
+    }
     if (kind_ == ProfileKind::Dipole) {
         const double r2 = r * r;
         const double dr = std::sqrt(r2 + ch.zr * ch.zr);

@@ -9,7 +9,9 @@ namespace pointsss {
 namespace {
 
 // Three albedos at mean free path 1, one a channel.
-Profile unit_profile(ProfileKind kind, const std::array<double, 3> &albedo, double eta) {
+Profile unit_profile(ProfileKind kind, const std::array<double, 3> &albedo, double eta,
+                     const std::shared_ptr<const TabulatedShapes> &shapes) {
+    if (kind == ProfileKind::Tabulated) return Profile::tabulated(shapes, albedo, {1.0, 1.0, 1.0}, eta);
     if (kind == ProfileKind::Burley) return Profile::burley(albedo, {1.0, 1.0, 1.0}, eta);
     // Jensen & Buehler 2002: invert the total for alpha', then sigma_tr = 1 / mfp = 1
     std::array<double, 3> sigma_a{}, sigma_s_prime{};
@@ -33,21 +35,33 @@ std::vector<double> albedo_nodes() {
     return a;
 }
 
+// The tabulated kind's nodes are its shapes' own (and 0, which stands for their first shape): between them
+// the table's blend is the constant profile's.
+std::vector<double> tabulated_nodes(const TabulatedShapes &shapes) {
+    std::vector<double> a{0.0};
+    for (int j = 0; j < shapes.nodes() && shapes.node_albedo(j) < ProfileTable::kMaxAlbedo; ++j)
+        a.push_back(shapes.node_albedo(j));
+    a.push_back(ProfileTable::kMaxAlbedo);
+    return a;
+}
+
 }  // namespace
 
-ProfileTable ProfileTable::build(ProfileKind kind, double eta) {
+ProfileTable ProfileTable::build(ProfileKind kind, double eta, std::shared_ptr<const TabulatedShapes> shapes) {
     if (!(eta >= 1.0 && eta <= 3.0)) throw std::invalid_argument("profile table: eta must lie in [1, 3]");
+    if ((kind == ProfileKind::Tabulated) != bool(shapes))
+        throw std::invalid_argument("profile table: the tabulated kind, and it alone, takes shapes");
     ProfileTable t;
     t.kind_ = kind;
     t.eta_ = eta;
-    t.albedo_ = albedo_nodes();
+    t.albedo_ = shapes ? tabulated_nodes(*shapes) : albedo_nodes();
     const int n = t.nodes();
     for (int j = 0; j < n; j += 3) {
         // the last Profile's spare channels repeat the last node
         std::array<double, 3> a{t.albedo_[j], t.albedo_[std::min(j + 1, n - 1)],
                                 t.albedo_[std::min(j + 2, n - 1)]};
         if (j == 0) a[0] = kTinyAlbedo;  // the shape albedo 0 tends to (its total is scaled away)
-        t.packed_.push_back(unit_profile(kind, a, eta));
+        t.packed_.push_back(unit_profile(kind, a, eta, shapes));
     }
     return t;
 }
