@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 _LAZY: dict[str, tuple[str, str | None]] = {
     "Burley": ("pointsss.profiles", "Burley"),
     "Dipole": ("pointsss.profiles", "Dipole"),
+    "MonteCarlo": ("pointsss.profiles", "MonteCarlo"),
     "profile_from_dict": ("pointsss.profiles", "profile_from_dict"),
     "Integrator": ("pointsss.integrator", "Integrator"),
     "brute_force_exitance": ("pointsss.integrator", "brute_force_exitance"),
@@ -31,6 +32,7 @@ __all__ = [
     "Burley",
     "Dipole",
     "Integrator",
+    "MonteCarlo",
     "PointCloud",
     "brute_force_exitance",
     "profile_from_dict",
@@ -47,7 +49,7 @@ if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
     from pointsss.evaluate.assemble import assemble
     from pointsss.evaluate.tile import evaluate_tile
     from pointsss.integrator import Integrator, brute_force_exitance
-    from pointsss.profiles import Burley, Dipole, profile_from_dict
+    from pointsss.profiles import Burley, Dipole, MonteCarlo, profile_from_dict
     from pointsss.shot.render import render
 
     __version__: str

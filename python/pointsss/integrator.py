@@ -68,7 +68,7 @@ class Integrator:
         if not isinstance(cloud, PointCloud):
             raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
         if not isinstance(profile, Profile):
-            raise InputError(f"profile must be a pointsss Dipole or Burley, got {type(profile).__name__}")
+            raise InputError(f"profile must be a pointsss Dipole, Burley or MonteCarlo, got {type(profile).__name__}")
         if weight not in ("smoothstep", "smootherstep"):
             raise InputError(f"weight must be 'smoothstep' or 'smootherstep', got {weight!r}")
         if alpha not in ALPHA_MODES:
@@ -225,7 +225,7 @@ def brute_force_exitance(cloud: PointCloud, profile: Profile, points: Any, group
     if not isinstance(cloud, PointCloud):
         raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
     if not isinstance(profile, Profile):
-        raise InputError(f"profile must be a pointsss Dipole or Burley, got {type(profile).__name__}")
+        raise InputError(f"profile must be a pointsss Dipole, Burley or MonteCarlo, got {type(profile).__name__}")
     pts = checked_array(points, "points", np.float64, 3)
     grp = checked_groups(groups, pts.shape[0])
     irr = None if irradiance is None else checked_array(irradiance, "irradiance", np.float32, 3, rows=pts.shape[0],

@@ -3,7 +3,7 @@
 Both profiles scale with the mean free path l: Rd(r; A, l) = g_A(r / l) / l^2
 and the local term T(alpha; A, l) = T_A(alpha / l). A ``ProfileTable`` holds
 one profile per albedo node (129 nodes over [0, MAX_ALBEDO], closer together
-towards 1), each at l = 1 with its own r/mfp tables, and blends the two nodes
+towards 1; the "mc" kind: its table's own nodes), each at l = 1 with its own r/mfp tables, and blends the two nodes
 about a point's albedo linearly. The blend integrates to exactly the blend of
 the node albedos, so normalisation is kept at every albedo; at a node the
 table is the 1D profile itself. Built once per (kind, eta) and cached.
@@ -20,7 +20,7 @@ from pointsss import _core
 from pointsss.errors import InputError
 from pointsss.profiles import MAX_ALBEDO, WEIGHTS, Profile, checked_eta, checked_radii, weight_code
 
-KINDS = {"dipole": 0, "burley": 1}
+KINDS = {"dipole": 0, "burley": 1, "mc": 2}
 
 
 def checked_params(value: Any, name: str, n: int, *, upper: float | None = None) -> np.ndarray:
@@ -36,14 +36,19 @@ def checked_params(value: Any, name: str, n: int, *, upper: float | None = None)
 
 
 class ProfileTable:
-    """The 2D (albedo x r/mfp) table of one profile kind ("burley" or "dipole") and eta."""
+    """The 2D (albedo x r/mfp) table of one profile kind ("burley", "dipole" or "mc") and eta."""
 
     def __init__(self, kind: str, eta: float) -> None:
         if kind not in KINDS:
             raise InputError(f"profile kind must be one of {sorted(KINDS)}, not {kind!r}")
         self.kind = kind
         self.eta = checked_eta(eta)
-        self._core_table = _core.ProfileTable.build(KINDS[kind], self.eta)
+        shapes = None
+        if kind == "mc":
+            from pointsss.mc_table import shapes_for
+
+            shapes = shapes_for(self.eta)
+        self._core_table = _core.ProfileTable.build(KINDS[kind], self.eta, shapes)
 
     @property
     def albedo_nodes(self) -> np.ndarray:

@@ -1,5 +1,6 @@
-"""Diffusion profiles: the dipole (Jensen et al. 2001) and normalized diffusion
-(Christensen & Burley 2015).
+"""Diffusion profiles: the dipole (Jensen et al. 2001), normalized diffusion
+(Christensen & Burley 2015) and the profile tabulated from our own Monte Carlo
+transport (pointsss.mc_table).
 
 Units: coefficients per scene unit, radii and mean free paths in scene units.
 Every quantity is per RGB channel. ``rd`` and ``local_term`` return float64
@@ -289,10 +290,68 @@ class Burley(Profile):
                 "mfp": [float(v) for v in self.mfp], "eta": self.eta}
 
 
+class MonteCarlo(Profile):
+    """Rd(r) of the random walk itself (pointsss.random_walk): a semi-infinite medium of isotropic
+    scattering lit by a pencil beam at normal incidence, tabulated over albedo x r/mfp once
+    (pointsss.mc_table, the vendored table) and interpolated, monotone, in ln Rd against ln r.
+
+    albedo: the total diffuse reflectance A per channel, in [0, 1) (the table gives the shape of the medium
+    whose walk reflects A). mfp: the mean free path 1/sigma_t, scene units (as Burley's); a channel with
+    mfp 0 has no transport and is local diffuse. eta: the boundary the table was made for (1, a matched
+    boundary, is the one vendored).
+    """
+
+    kind = "mc"
+
+    def __init__(self, albedo: float | Sequence[float], mfp: float | Sequence[float], *, eta: float = 1.0) -> None:
+        from pointsss import mc_table
+
+        alb = _rgb(albedo, "albedo")
+        ell = _rgb(mfp, "mfp")
+        for i in range(3):
+            if not 0.0 <= alb[i] < 1.0:
+                raise InputError(f"albedo[{i}] must lie in [0, 1), got {alb[i]}")
+            if not ell[i] >= 0:
+                raise InputError(f"mfp[{i}] must be >= 0 (scene units), got {ell[i]}")
+        e = checked_eta(eta)
+        self.albedo = np.asarray(alb)
+        self.mfp = np.asarray(ell)
+        self._core_profile = _core.Profile.tabulated(mc_table.shapes_for(e), alb, ell, e)
+        self._check_range(self.mfp)
+
+    @classmethod
+    def from_coefficients(cls, sigma_a: float | Sequence[float], sigma_s: float | Sequence[float],
+                          eta: float = 1.0) -> "MonteCarlo":
+        """The profile of the medium itself: absorption and (isotropic, or reduced) scattering coefficients
+        per scene unit, sigma_a > 0. Its albedo is the table's total reflectance at sigma_s / sigma_t (at most
+        MAX_ALBEDO), its mfp 1/sigma_t."""
+        from pointsss import mc_table
+
+        sa = np.asarray(_rgb(sigma_a, "sigma_a"))
+        ss = np.asarray(_rgb(sigma_s, "sigma_s"))
+        for i in range(3):
+            if not sa[i] > 0:
+                raise InputError(f"sigma_a[{i}] must be > 0 (per scene unit), got {sa[i]}")
+            if not ss[i] >= 0:
+                raise InputError(f"sigma_s[{i}] must be >= 0 (per scene unit), got {ss[i]}")
+        e = checked_eta(eta)
+        sigma_t = sa + ss
+        albedo = np.minimum(mc_table.total_from_alpha(ss / sigma_t, e), MAX_ALBEDO)
+        return cls(tuple(albedo), tuple(1.0 / sigma_t), eta=e)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": "mc", "albedo": [float(v) for v in self.albedo],
+                "mfp": [float(v) for v in self.mfp], "eta": self.eta}
+
+
+#: the profile kinds by name, as records, materials and options spell them
+KINDS = ("dipole", "burley", "mc")
+
+
 def profile_from_dict(d: dict[str, Any]) -> Profile:
     """The inverse of Profile.to_dict()."""
     if not isinstance(d, dict) or "kind" not in d:
-        raise InputError("a profile record must be a dict with a 'kind' of 'dipole' or 'burley'")
+        raise InputError(f"a profile record must be a dict with a 'kind' of {' or '.join(map(repr, KINDS))}")
     kind = d["kind"]
     try:
         if kind == "dipole":
@@ -300,9 +359,11 @@ def profile_from_dict(d: dict[str, Any]) -> Profile:
                           local_albedo=d.get("local_albedo"))
         if kind == "burley":
             return Burley(d["albedo"], d["mfp"], eta=d.get("eta", DEFAULT_ETA))
+        if kind == "mc":
+            return MonteCarlo(d["albedo"], d["mfp"], eta=d.get("eta", 1.0))
     except KeyError as err:
         raise InputError(f"profile record of kind {kind!r} lacks {err.args[0]!r}") from None
-    raise InputError(f"unknown profile kind {kind!r}: use 'dipole' or 'burley'")
+    raise InputError(f"unknown profile kind {kind!r}: use {', '.join(map(repr, KINDS))}")
 
 
-__all__ = ["Burley", "Dipole", "MAX_ALBEDO", "Profile", "profile_from_dict", "WEIGHTS"]
+__all__ = ["Burley", "Dipole", "KINDS", "MAX_ALBEDO", "MonteCarlo", "Profile", "profile_from_dict", "WEIGHTS"]

@@ -6,8 +6,8 @@ forms recognised (first match wins):
 
 1. Explicit physical coefficients on the Material prim:
    ``pointsss:sigma_a`` and ``pointsss:sigma_s_prime`` (color3, per mm),
-   ``pointsss:eta`` (default 1.4), ``pointsss:profile`` = dipole|burley
-   (default dipole).
+   ``pointsss:eta`` (default 1.4), ``pointsss:profile`` = dipole|burley|mc
+   (default dipole; mc is tabulated for eta 1 only, so it needs ``pointsss:eta`` = 1).
 2. MaterialX standard_surface (``ND_standard_surface_surfaceshader``):
    ``subsurface`` > 0, ``subsurface_color`` (color3, the albedo),
    ``subsurface_radius`` (color3) × ``subsurface_scale`` (float) = the mean
@@ -50,7 +50,7 @@ from pointsss.scene.textures import TextureInput, check_file, texture_of
 
 #: η of the physical form and of PxrSurface (which has no IOR input for its subsurface lobe)
 DEFAULT_ETA = 1.4
-PROFILE_KINDS = ("dipole", "burley")
+PROFILE_KINDS = ("dipole", "burley", "mc")
 
 STANDARD_SURFACE_ID = "ND_standard_surface_surfaceshader"
 OPENPBR_ID = "ND_open_pbr_surface_surfaceshader"
@@ -70,7 +70,7 @@ class SSSMaterial:
 
     source: the form it came from: "physical", "standard_surface", "openpbr", "pxr_surface".
     material_path: the USD Material prim.
-    profile_kind: "dipole" or "burley".
+    profile_kind: "dipole", "burley" or "mc".
     albedo, mfp: (3,) diffuse albedo in [0, 1] and mean free path (scene units),
         for the artist forms; None for the physical form.
     sigma_a, sigma_s_prime: (3,) per scene unit, for the physical form; None otherwise.
@@ -103,6 +103,13 @@ class SSSMaterial:
             raise InputError(f"{where}: pointsss:profile must be one of {PROFILE_KINDS}, "
                              f"not {self.profile_kind!r}")
         self.eta = _check_scalar(self.eta, where, "eta", lo=1e-3)
+        if self.profile_kind == "mc":
+            from pointsss.mc_table import VENDORED
+
+            if self.eta not in VENDORED:
+                raise InputError(f"{where}: the mc profile is tabulated for eta {sorted(VENDORED)} only, got eta "
+                                 f"{self.eta}: author pointsss:eta = 1 on the Material, or choose pointsss:profile "
+                                 "dipole or burley")
         self.weight = _check_scalar(self.weight, where, "weight", lo=0.0)
         for name in ("albedo", "mfp", "sigma_a", "sigma_s_prime"):
             v = getattr(self, name)
@@ -145,9 +152,13 @@ class SSSMaterial:
     # -- profile ---------------------------------------------------------
 
     def make_profile(self):
-        """The pointsss profile (Dipole or Burley) in scene units."""
+        """The pointsss profile (Dipole, Burley or MonteCarlo) in scene units."""
         from pointsss import profiles
 
+        if self.profile_kind == "mc":
+            if self.sigma_a is not None:
+                return profiles.MonteCarlo.from_coefficients(tuple(self.sigma_a), tuple(self.sigma_s_prime), self.eta)
+            return profiles.MonteCarlo(tuple(self.albedo), tuple(self.mfp), eta=self.eta)
         if self.profile_kind == "dipole":
             if self.sigma_a is not None:
                 return profiles.Dipole(tuple(self.sigma_a), tuple(self.sigma_s_prime), self.eta)
