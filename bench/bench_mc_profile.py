@@ -14,7 +14,7 @@ sigma_s' = sigma_s, Burley the dipole's total reflectance and 1/sigma_tr, the mc
 
 And, from Chandrasekhar's H-function (exact at eta 1), what no radial profile can hold: the total
 reflectance's dependence on the incidence angle, A(mu0) / A(1), and the walk's exit-cosine density against
-Lambert's 2 mu.
+Lambert's 2 mu. (The first is the walk's too, with an oblique beam.)
 """
 
 from __future__ import annotations
@@ -37,8 +37,11 @@ ALPHAS = (0.3, 0.6, 0.8, 0.9, 0.95, 0.99, 0.999)
 def profiles_for(alpha: float) -> dict[str, object]:
     sa, ss = 1.0 - alpha, alpha  # sigma_t = 1
     dip = Dipole(sa, ss, 1.0)
-    return {"dipole": dip, "burley": Burley(float(dip.total_reflectance()[0]), float(dip.mfp[0]), eta=1.0),
-            "mc": MonteCarlo.from_coefficients(sa, ss, 1.0)}
+    # "burley" as the physical form maps it (materials._dipole_albedo_mfp: its mfp is the dipole's 1/sigma_tr);
+    # "burley_l" with Burley's own length, the mean free path 1/sigma_t (the artist forms' mapping)
+    total = float(dip.total_reflectance()[0])
+    return {"dipole": dip, "burley": Burley(total, float(dip.mfp[0]), eta=1.0),
+            "burley_l": Burley(total, 1.0, eta=1.0), "mc": MonteCarlo.from_coefficients(sa, ss, 1.0)}
 
 
 def shape_errors(prof, w) -> tuple[float, float]:
@@ -68,8 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     print("# command: python bench/bench_mc_profile.py " + " ".join(sys.argv[1:] if argv is None else argv))
     print(f"# machine: {machine()}")
-    print("alpha  walk_total  | total: dipole  burley  mc (relative error) | energy-weighted shape error: "
-          "dipole burley mc | RMS Rd error: dipole burley mc")
+    print("alpha  walk_total  | total: dipole  burley  burley_l  mc (relative error) | energy-weighted shape "
+          "error: dipole burley burley_l mc | RMS Rd error: dipole burley burley_l mc")
     t0 = time.perf_counter()
     for alpha in ALPHAS:
         w = random_walk.simulate(alpha, args.photons, args.seed, angle_bins=10)
@@ -84,8 +87,13 @@ def main(argv: list[str] | None = None) -> int:
     print("# incidence: A(mu0) / A(1) = (1 - H(mu0) sqrt(1 - alpha)) / (1 - H(1) sqrt(1 - alpha)), exact at eta 1")
     for alpha in (0.8, 0.99):
         a1 = 1 - h_function(1.0, alpha) * math.sqrt(1 - alpha)
-        row = [f"{deg} deg {(1 - h_function(math.cos(math.radians(deg)), alpha) * math.sqrt(1 - alpha)) / a1:.3f}"
-               for deg in (30, 60, 75)]
+        w1 = random_walk.simulate(alpha, args.photons, args.seed)
+        row = []
+        for deg in (30, 60, 75):
+            mu0 = math.cos(math.radians(deg))
+            wo = random_walk.simulate(alpha, args.photons, args.seed, incidence_cosine=mu0)
+            exact = (1 - h_function(mu0, alpha) * math.sqrt(1 - alpha)) / a1
+            row.append(f"{deg} deg {exact:.3f} (walk {wo.total / w1.total:.3f})")
         print(f"alpha {alpha}: " + ", ".join(row))
     print("# exit cosine density (walk, normal incidence) over Lambert's 2 mu, bins of mu over [0, 1]")
     for alpha in (0.8, 0.99):

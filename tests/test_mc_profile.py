@@ -56,6 +56,15 @@ def test_total_reflectance_is_chandrasekhars(albedo):
     assert abs(w.total - exact_total(albedo)) < SIGMAS * w.total_stderr, (w.total, exact_total(albedo))
 
 
+@pytest.mark.parametrize("mu0", [0.5, 0.26])
+def test_oblique_total_reflectance_is_chandrasekhars(mu0):
+    # A(mu0) = 1 - H(mu0) sqrt(1 - albedo): more light comes back from a grazing beam
+    albedo = 0.8
+    w = random_walk.simulate(albedo, 200_000, seed=9, incidence_cosine=mu0)
+    exact = 1.0 - chandrasekhar_h(mu0, albedo) * math.sqrt(1.0 - albedo)
+    assert abs(w.total - exact) < SIGMAS * w.total_stderr, (w.total, exact)
+
+
 @pytest.mark.parametrize("albedo", [0.05, 0.5, 0.9])
 def test_single_scattering_total_is_closed_form(albedo):
     # once scattered at depth z, out along mu: Int_0^1 (albedo / 2) mu / (1 + mu) dmu = (albedo / 2)(1 - ln 2)
@@ -291,7 +300,8 @@ def test_bad_profile_mfp_and_eta():
                                       ({"albedo": -0.2}, "albedo .*-0.2"), ({"photons": 0}, "photons"),
                                       ({"photons": 2.5}, "photons must be an integer"), ({"g": 1.0}, "g .*1.0"),
                                       ({"eta": 0.5}, "eta .*0.5"), ({"seed": -1}, "seed"),
-                                      ({"edges": [0.1, 1.0]}, "edges must start at 0")])
+                                      ({"edges": [0.1, 1.0]}, "edges must start at 0"),
+                                      ({"incidence_cosine": 0.0}, "incidence_cosine .*0.0")])
 def test_bad_walk_inputs(kw, match):
     args = {"albedo": 0.5, "photons": 10, **kw}
     with pytest.raises(InputError, match=match):

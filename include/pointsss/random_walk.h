@@ -1,5 +1,5 @@
 // Analog Monte Carlo transport in a semi-infinite, homogeneous medium: a pencil
-// beam at normal incidence enters at the origin, photons walk with free paths
+// beam (at normal incidence unless told) enters at the origin, photons walk with free paths
 // exp(-s) (lengths in mean free paths 1/sigma_t), scatter with probability
 // `albedo` (sigma_s / sigma_t) at each collision, isotropically or by
 // Henyey-Greenstein g, and leave through the surface z = 0. A matched boundary
@@ -41,6 +41,8 @@ struct WalkSettings {
     uint64_t seed = 1;
     double g = 0.0;    // Henyey-Greenstein asymmetry (0: isotropic)
     double eta = 1.0;  // relative index of the medium (1: matched boundary)
+    // cosine of the beam's incidence angle outside (1: normal); for eta > 1 it refracts by Snell's law
+    double incidence_cosine = 1.0;
     // radial bin edges in mean free paths, increasing, from 0; exits beyond the last edge count as "beyond"
     std::vector<double> edges;
     int angle_bins = 0;               // bins of the exit cosine (outside the surface) over [0, 1]

@@ -1,7 +1,7 @@
 """Monte Carlo transport of our own, the reference the "mc" profile is tabulated from.
 
-``simulate(albedo, photons, seed)`` walks photons of a pencil beam at normal
-incidence through a semi-infinite, homogeneous medium (the numerical core,
+``simulate(albedo, photons, seed)`` walks photons of a pencil beam (normal incidence unless told)
+through a semi-infinite, homogeneous medium (the numerical core,
 pointsss/random_walk.h): free paths exp(-s) in mean free paths 1/sigma_t,
 scattering with probability ``albedo`` = sigma_s / sigma_t at each collision,
 isotropic or Henyey-Greenstein ``g``, leaving through the surface; ``eta`` > 1
@@ -124,8 +124,11 @@ def checked_edges(edges: Any) -> np.ndarray:
 
 
 def simulate(albedo: float, photons: int, seed: int = 1, *, edges: Any = None, g: float = 0.0, eta: float = 1.0,
-             angle_bins: int = 0, max_collisions: int = DEFAULT_MAX_COLLISIONS, threads: int = 0) -> WalkResult:
-    """Walk ``photons`` photons through the medium of single-scattering ``albedo`` (see the module)."""
+             angle_bins: int = 0, max_collisions: int = DEFAULT_MAX_COLLISIONS, threads: int = 0,
+             incidence_cosine: float = 1.0) -> WalkResult:
+    """Walk ``photons`` photons through the medium of single-scattering ``albedo`` (see the module).
+    ``incidence_cosine``: the beam's cosine to the normal outside (1, normal incidence, is what the profile
+    table holds; an oblique beam's radial tallies average over the azimuth)."""
     a = _number(albedo, "albedo")
     if not 0.0 <= a <= 1.0:
         raise InputError(f"albedo (single-scattering, sigma_s / sigma_t) must lie in [0, 1], got {a}")
@@ -141,7 +144,10 @@ def simulate(albedo: float, photons: int, seed: int = 1, *, edges: Any = None, g
     nb = _integer(angle_bins, "angle_bins", 0, 100_000)
     mc = _integer(max_collisions, "max_collisions", 1, 2**62)
     th = _integer(threads, "threads", 0, 4096)
-    d = _core.simulate_walk(a, n, s, ed, gg, e_, nb, mc, th)
+    mu0 = _number(incidence_cosine, "incidence_cosine")
+    if not 0.0 < mu0 <= 1.0:
+        raise InputError(f"incidence_cosine must lie in (0, 1], got {mu0}")
+    d = _core.simulate_walk(a, n, s, ed, gg, e_, nb, mc, th, mu0)
     return WalkResult(albedo=a, photons=n, seed=s, g=gg, eta=e_, edges=ed,
                       single=np.asarray(d["single"], np.int64), multiple=np.asarray(d["multiple"], np.int64),
                       beyond_single=int(d["beyond_single"]), beyond_multiple=int(d["beyond_multiple"]),

@@ -19,7 +19,7 @@ void bind_random_walk(nb::module_ &m) {
     m.def(
         "simulate_walk",
         [](double albedo, int64_t photons, uint64_t seed, Edges edges, double g, double eta, int angle_bins,
-           int64_t max_collisions, int threads) {
+           int64_t max_collisions, int threads, double incidence_cosine) {
             WalkSettings s;
             s.photons = photons;
             s.seed = seed;
@@ -29,6 +29,7 @@ void bind_random_walk(nb::module_ &m) {
             s.angle_bins = angle_bins;
             s.max_collisions = max_collisions;
             s.threads = threads;
+            s.incidence_cosine = incidence_cosine;
             WalkTally t;
             {
                 nb::gil_scoped_release release;
@@ -46,7 +47,7 @@ void bind_random_walk(nb::module_ &m) {
             return d;
         },
         nb::arg("albedo"), nb::arg("photons"), nb::arg("seed"), nb::arg("edges"), nb::arg("g"), nb::arg("eta"),
-        nb::arg("angle_bins"), nb::arg("max_collisions"), nb::arg("threads"),
+        nb::arg("angle_bins"), nb::arg("max_collisions"), nb::arg("threads"), nb::arg("incidence_cosine") = 1.0,
         "Photon counts of the random walk (pointsss/random_walk.h) per radial bin and exit cosine");
     m.def(
         "sample_free_paths_into",

@@ -44,6 +44,8 @@ void check(double albedo, const WalkSettings &s) {
     for (size_t i = 1; i < s.edges.size(); ++i)
         if (!(s.edges[i] > s.edges[i - 1]) || !std::isfinite(s.edges[i]))
             throw std::invalid_argument("random walk: edges must increase and be finite");
+    if (!(s.incidence_cosine > 0.0 && s.incidence_cosine <= 1.0))
+        throw std::invalid_argument("random walk: incidence_cosine must lie in (0, 1]");
     if (s.angle_bins < 0) throw std::invalid_argument("random walk: angle_bins must be >= 0");
     if (s.max_collisions < 1) throw std::invalid_argument("random walk: max_collisions must be >= 1");
 }
@@ -51,7 +53,9 @@ void check(double albedo, const WalkSettings &s) {
 // One photon's walk, added to tally t.
 void walk_photon(Pcg32 &rng, double albedo, const WalkSettings &s, WalkTally &t) {
     double p[3] = {0.0, 0.0, 0.0};
-    double d[3] = {0.0, 0.0, 1.0};  // into the medium (z > 0); normal incidence refracts straight on
+    // into the medium (z > 0), refracted: sin theta inside = sin theta outside / eta
+    const double sin_in = std::sqrt(std::max(0.0, 1.0 - s.incidence_cosine * s.incidence_cosine)) / s.eta;
+    double d[3] = {sin_in, 0.0, std::sqrt(std::max(0.0, 1.0 - sin_in * sin_in))};
     int64_t n = 0;                  // collisions so far
     for (;;) {
         const double step = sample_free_path(rng);
