@@ -350,3 +350,33 @@ def test_dipole_and_burley_unchanged_by_the_new_kind():
     after = (Dipole.from_albedo_mfp(0.6, 1.0).rd([0.5]), Burley(0.6, 1.0).rd([0.5]))
     np.testing.assert_array_equal(before[0], after[0])
     np.testing.assert_array_equal(before[1], after[1])
+
+
+def test_render_of_a_uniform_plane_with_the_mc_profile(tmp_path):
+    """A MaterialX material that names the mc profile, through bake, manifest, tile and frame: an
+    infinite, uniformly lit plane shows E x A / pi (eta 1: no Fresnel at either side)."""
+    from pointsss.cloud.store import open_cloud
+    from pointsss.evaluate.exr import read_exr
+    from pointsss.scene import load_scene, open_stage
+    from pointsss.shot.render import render
+    from scenes import add_camera, add_distant_light, add_plane, add_sss_material, make_stage
+
+    stage = make_stage(tmp_path / "shot.usda")
+    mat = add_sss_material(stage, "/World/Looks/SSS", "standard_surface", color=(0.8, 0.5, 0.3),
+                           radius=(1.0, 0.5, 0.25), scale=0.04, eta=1.0, profile="mc")
+    add_plane(stage, "/World/Plane", 12.0, 1, material=mat)
+    add_distant_light(stage, "/World/Sun", direction=(0.0, 0.0, -1.0), intensity=2.0)
+    add_camera(stage, "/World/Camera", position=(0.0, 0.0, 10.0))
+    stage.GetRootLayer().Save()
+    path = str(tmp_path / "shot.usda")
+    prof = load_scene(open_stage(path), 1.0).sss_meshes[0].material.make_profile()
+    assert isinstance(prof, MonteCarlo) and prof.max_radius < 2.1  # the view's 3.6 plus this stays on the plane
+    frames = render(path, "1", tmp_path / "out", tiles=(1, 1), spacing=0.04, camera="/World/Camera",
+                    resolution=(12, 8), jobs=1, disk_scale=3.0, k=16, spp=2)
+    img = read_exr(frames[0])
+    got = np.stack([img.channels[c] for c in "RGB"], -1).reshape(-1, 3)
+    want = 2.0 * prof.total_reflectance() / np.pi
+    assert np.abs(got / want - 1.0).max() < 0.01
+    cloud_dir = next((tmp_path / "out").rglob("manifest.json")).parent
+    manifest = open_cloud(cloud_dir).manifest
+    assert manifest["groups"][0]["profile"]["kind"] == "mc"
