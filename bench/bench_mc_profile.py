@@ -10,7 +10,8 @@ sigma_s' = sigma_s, Burley the dipole's total reflectance and 1/sigma_tr, the mc
 - total: each profile's total diffuse reflectance, which is the exitance of a large plane under uniform
   irradiance E over E, and its error against the walk's;
 - shape: the energy-weighted error of Rd, Int |Rd - Rd_walk| 2 pi r dr / A_walk, and the RMS relative error
-  of Rd over the bins holding 99 % of the walk's energy.
+  of Rd over the bins holding 99 % of the walk's energy; and the first again with each profile scaled to
+  the walk's total (its shape alone).
 
 And, from Chandrasekhar's H-function (exact at eta 1), what no radial profile can hold: the total
 reflectance's dependence on the incidence angle, A(mu0) / A(1), and the walk's exit-cosine density against
@@ -44,12 +45,14 @@ def profiles_for(alpha: float) -> dict[str, object]:
             "burley_l": Burley(total, 1.0, eta=1.0), "mc": MonteCarlo.from_coefficients(sa, ss, 1.0)}
 
 
-def shape_errors(prof, w) -> tuple[float, float]:
+def shape_errors(prof, w, normalised: bool = False) -> tuple[float, float]:
     r_mid = np.sqrt(w.edges[:-1] * np.maximum(w.edges[1:], 1e-12))
     r_mid[0] = 0.5 * w.edges[1]
     # the profile's mean Rd over each annulus: its local term's difference over the area
     t = prof.local_term(w.edges, weight="none")[:, 0]
     mean = np.diff(t) / w.area
+    if normalised:  # the shape alone: the profile scaled to the walk's total
+        mean = mean * w.total / float(prof.total_reflectance()[0])
     energy = float(np.sum(np.abs(mean - w.rd) * w.area)) / w.total
     cum = np.cumsum(w.rd * w.area) / w.total
     keep = (cum <= 0.995) & (cum >= 0.005) & (w.single + w.multiple >= 1000)
@@ -72,17 +75,20 @@ def main(argv: list[str] | None = None) -> int:
     print("# command: python bench/bench_mc_profile.py " + " ".join(sys.argv[1:] if argv is None else argv))
     print(f"# machine: {machine()}")
     print("alpha  walk_total  | total: dipole  burley  burley_l  mc (relative error) | energy-weighted shape "
-          "error: dipole burley burley_l mc | RMS Rd error: dipole burley burley_l mc")
+          "error: dipole burley burley_l mc | RMS Rd error: dipole burley burley_l mc | energy-weighted error "
+          "of the shape alone (scaled to the walk's total): dipole burley burley_l mc")
     t0 = time.perf_counter()
     for alpha in ALPHAS:
         w = random_walk.simulate(alpha, args.photons, args.seed, angle_bins=10)
         profs = profiles_for(alpha)
         tot = {k: float(p.total_reflectance()[0]) for k, p in profs.items()}
         shp = {k: shape_errors(p, w) for k, p in profs.items()}
+        alone = {k: shape_errors(p, w, normalised=True)[0] for k, p in profs.items()}
         print(f"{alpha:<6} {w.total:.4f}+-{w.total_stderr:.4f} | "
               + "  ".join(f"{tot[k]:.4f} ({tot[k] / w.total - 1:+.1%})" for k in profs) + " | "
               + "  ".join(f"{shp[k][0]:.1%}" for k in profs) + " | "
-              + "  ".join(f"{shp[k][1]:.1%}" for k in profs))
+              + "  ".join(f"{shp[k][1]:.1%}" for k in profs) + " | "
+              + "  ".join(f"{alone[k]:.1%}" for k in profs))
     print(f"# walks {time.perf_counter() - t0:.1f} s")
     print("# incidence: A(mu0) / A(1) = (1 - H(mu0) sqrt(1 - alpha)) / (1 - H(1) sqrt(1 - alpha)), exact at eta 1")
     for alpha in (0.8, 0.99):
