@@ -95,9 +95,17 @@ def add_shading_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--k", type=limits.arg("k"), default=None, help="neighbours that set the disk radius (default 10)")
     g.add_argument("--max-solid-angle", type=limits.arg("max_solid_angle"), default=None, metavar="E",
                    help="tree error criterion, steradians (default: the core's)")
+    add_disk_rule_option(g)
     g.add_argument("--edge-samples", type=limits.arg("edge_samples"), default=None, metavar="N",
                    help="light-model points per side of a disk's chord that places a hard shadow's edge, correcting "
                         "the local term's constant-E assumption (default 10; 0 turns the correction off)")
+
+
+def add_disk_rule_option(g: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    g.add_argument("--disk-rule", choices=limits.DISK_RULES, default=None,
+                   help="disk radius per channel: 'channel' (each channel its own, from its mean free path; the "
+                        "default) or 'scale' (one radius, disk scale x the density's scale, for every channel: "
+                        "a cheaper integrator; docs/defaults.md)")
 
 
 def add_spp_option(g: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
@@ -143,7 +151,8 @@ def bake_flag_values(args: argparse.Namespace) -> dict[str, Any]:
 
 def shading_values(args: argparse.Namespace) -> dict[str, Any]:
     return {"spp": args.spp, "disk": args.disk, "disk_scale": args.disk_scale, "k": args.k,
-            "max_solid_angle": args.max_solid_angle, "edge_samples": args.edge_samples}
+            "max_solid_angle": args.max_solid_angle, "edge_samples": args.edge_samples,
+            "disk_rule": args.disk_rule}
 
 
 def given(values: dict[str, Any]) -> dict[str, Any]:

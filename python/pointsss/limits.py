@@ -368,9 +368,21 @@ SETTING_LIMITS = ("frame", "spacing", "samples_per_mfp", "seed", "light_samples"
                   "threads", "jobs", "priority", "max_points", "tile")
 
 
+#: the disk radius rules a tile's integrator takes (``disk_rule``, pointsss.integrator.ALPHA_RULES):
+#: "channel", each channel's own radius from its mean free path; "scale", one radius for every channel
+DISK_RULES = ("channel", "scale")
+
+
+def check_disk_rule(value: Any, label: str = "disk_rule") -> str:
+    """``value`` if it names a disk radius rule, else an InputError naming the choices."""
+    if not isinstance(value, str) or value not in DISK_RULES:
+        raise InputError(f"{label} {value!r} is not one of {', '.join(DISK_RULES)}")
+    return value
+
+
 def check_settings(settings: Mapping[str, Any], where: str = "") -> dict[str, Any]:
     """A copy of ``settings`` with every number checked (and converted) by the table;
-    ``resolution`` and ``tiles`` parsed. None values are left as they are (defaults)."""
+    ``resolution`` and ``tiles`` parsed, ``disk_rule`` checked. None values are left as they are (defaults)."""
     out = dict(settings)
     prefix = f"{where} " if where else ""
     for key, value in settings.items():
@@ -382,6 +394,8 @@ def check_settings(settings: Mapping[str, Any], where: str = "") -> dict[str, An
             out[key] = parse_resolution(value, f"{prefix}resolution")
         elif key == "tiles":
             out[key] = parse_tiles(value, f"{prefix}tiles")
+        elif key == "disk_rule":
+            out[key] = check_disk_rule(value, f"{prefix}disk_rule")
     return out
 
 

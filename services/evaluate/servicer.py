@@ -11,7 +11,7 @@ import numpy as np
 
 from pointsss.errors import InputError
 from pointsss.evaluate.shading import radiance_from_exitance
-from pointsss.limits import check, check_settings, parse_tiles
+from pointsss.limits import check, check_disk_rule, check_settings, parse_tiles
 
 from .._rpc import evaluate_pb2, evaluate_pb2_grpc
 from .._work import Cancelled, Job, accepts, filter_kwargs
@@ -27,8 +27,20 @@ POINTS_CHUNK = 16384
 
 
 def integrator_settings(msg: "evaluate_pb2.IntegratorSettings") -> dict[str, Any]:
-    return {name: getattr(msg, name) for name in ("disk", "k", "disk_scale", "max_solid_angle", "weight")
-            if msg.HasField(name)}
+    """The request's integrator settings that are set, by evaluate_tile's names (``disk_rule`` checked)."""
+    out = {name: getattr(msg, name) for name in ("disk", "k", "disk_scale", "max_solid_angle", "weight", "disk_rule")
+           if msg.HasField(name)}
+    if "disk_rule" in out:
+        check_disk_rule(out["disk_rule"], "integrator disk_rule")
+    return out
+
+
+def integrator_keywords(settings: dict[str, Any]) -> dict[str, Any]:
+    """integrator_settings' dict as pointsss.Integrator's keywords (disk_rule is its alpha_rule)."""
+    out = dict(settings)
+    if "disk_rule" in out:
+        out["alpha_rule"] = out.pop("disk_rule")
+    return out
 
 
 def _json_object(text: str, what: str) -> dict[str, Any]:
@@ -136,7 +148,7 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
                 if group not in profiles:
                     raise InputError(f"group {group} is not in cloud {entry['manifest'].get('id', '')[:12]}: "
                                      f"it holds groups {sorted(profiles)}")
-                integ = Integrator(entry["cloud"], profiles[group], **settings)
+                integ = Integrator(entry["cloud"], profiles[group], **integrator_keywords(settings))
                 entry["integrators"][key] = integ
             return integ
 

@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, NotFoundError, OutputError, StageError, StaleCloudError
-from ..integrator import MAX_K
+from ..integrator import DEFAULT_ALPHA_RULE, MAX_K
 from ..scene.timecode import exact_frame, frame_label
-from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_settings
+from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_disk_rule, check_settings
 from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
                    DEFAULT_LINE_REFINE, EDGE_DISK_FACTOR, EDGE_METHODS, LINE_EDGE_SAMPLES, STEP_T,
@@ -163,8 +163,12 @@ def _group_spacing(group: dict[str, Any], fallback: float) -> float:
     return float(v) if isinstance(v, (int, float)) and v > 0 else fallback
 
 
-def _integrator_kwargs(disk: bool, k: int | None, disk_scale: float | None, max_solid_angle: float | None) -> dict:
+def _integrator_kwargs(disk: bool, k: int | None, disk_scale: float | None, max_solid_angle: float | None,
+                       disk_rule: str | None = None) -> dict:
+    """The Integrator's keywords; ``disk_rule`` becomes its ``alpha_rule`` (the integrator's default when None)."""
     kw: dict[str, Any] = {"disk": bool(disk)}
+    if disk_rule is not None:
+        kw["alpha_rule"] = check_disk_rule(disk_rule, "disk rule")
     if k is not None:
         if not 1 <= int(k) <= MAX_K:
             raise InputError(f"k {k} must be between 1 and {MAX_K}")
@@ -206,7 +210,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                   edge_light_samples: int = DEFAULT_EDGE_LIGHT_SAMPLES, edge_method: str = DEFAULT_EDGE_METHOD,
                   scene_from: str = "auto", stats_out: str | os.PathLike[str] | None = None,
                   progress: Progress | None = None, half: bool = False,
-                  compression: str = DEFAULT_COMPRESSION) -> dict[str, Any]:
+                  compression: str = DEFAULT_COMPRESSION, disk_rule: str | None = None) -> dict[str, Any]:
     """Render the SSS radiance of tile ``tile_index`` of ``tiles`` = (columns,
     rows) into the EXR ``out``, with its Stats.1 record beside it
     (``TILE.stats.json``, or ``stats_out``). Returns the record.
@@ -214,6 +218,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     ``time_metadata=False`` leaves the wall time out of the EXR header, so
     that re-running the tile gives the same bytes. ``half`` writes the beauty
     as half float, ``compression`` is an EXR compression (pointsss.evaluate.exr).
+    ``disk_rule`` is the integrator's disk radius rule (its ``alpha_rule``:
+    "channel", a radius per channel, or "scale", one for every channel; None,
+    the integrator's default); the record's ``settings.disk_rule`` names the
+    rule used.
 
     The core runs the k-NN search and the traversal in one call and times
     each query's k-NN search inside it. With ``time_knn`` (the default) the
@@ -245,7 +253,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                               "edge_light_samples": edge_light_samples})
     spp, edge_samples, light_samples = numbers["spp"], numbers["edge_samples"], numbers["light_samples"]
     edge_light_samples = numbers["edge_light_samples"]
-    ikw = _integrator_kwargs(disk, numbers["k"], numbers["disk_scale"], numbers["max_solid_angle"])
+    ikw = _integrator_kwargs(disk, numbers["k"], numbers["disk_scale"], numbers["max_solid_angle"], disk_rule)
     if edge_method not in EDGE_METHODS:
         raise InputError(f"edge method {edge_method!r} is not one of {', '.join(EDGE_METHODS)}")
     if scene_from not in SCENE_FROM:
@@ -257,7 +265,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     cloud_path = Path(cloud_path)
     if not cloud_path.exists():
         raise NotFoundError(f"cloud {cloud_path} does not exist: bake frame {frame} first (pointsss bake)")
-    settings = {"spp": spp, **ikw, "tiles": list(tiles), "tile": int(tile_index), "camera": camera,
+    settings = {"spp": spp, **{k_: v for k_, v in ikw.items() if k_ != "alpha_rule"},
+                "disk_rule": ikw.get("alpha_rule", DEFAULT_ALPHA_RULE), "tiles": list(tiles), "tile": int(tile_index), "camera": camera,
                 "knn_timed_apart": bool(time_knn),
                 "resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
                 "allow_stale_cloud": bool(allow_stale_cloud), "light_samples": light_samples,

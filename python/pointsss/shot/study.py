@@ -301,9 +301,17 @@ def run_study(stage_path: str | os.PathLike[str], frame: float, out_dir: str | o
               reference_max_solid_angle: float = DEFAULT_REFERENCE_MAX_SOLID_ANGLE,
               spacing: float | None = None, samples_per_mfp: float | None = None, seed: int = 0, spp: int = 1,
               threads: int = 0, keep_clouds: bool = False, bake_options: dict[str, Any] | None = None,
-              tile_options: dict[str, Any] | None = None, progress: Progress | None = None) -> dict[str, Any]:
-    """Run the study and write study.json and study.html into ``out_dir``; returns the Study.1 record."""
+              tile_options: dict[str, Any] | None = None, progress: Progress | None = None,
+              disk_rule: str | None = None) -> dict[str, Any]:
+    """Run the study and write study.json and study.html into ``out_dir``; returns the Study.1 record.
+
+    ``disk_rule`` ("channel" or "scale", pointsss.evaluate.evaluate_tile): the disk radius rule of every
+    disk-corrected evaluation (None: the integrator's default); the record's options name the rule used."""
+    from ..integrator import DEFAULT_ALPHA_RULE
+    from ..limits import check_disk_rule
+
     stage = str(stage_path)
+    rule = check_disk_rule(disk_rule, "--disk-rule") if disk_rule is not None else DEFAULT_ALPHA_RULE
     if "://" not in stage and not Path(stage).exists():
         raise NotFoundError(f"stage {stage} does not exist")
     if not reference_density >= 1:
@@ -316,7 +324,8 @@ def run_study(stage_path: str | os.PathLike[str], frame: float, out_dir: str | o
     all_frames = sorted({float(f) for f in (frames or [])} | {float(frame)})
     settings = sweep_settings(densities, disk_scales, max_solid_angles)
     runner = _Runner(stage, out, spp=spp, threads=threads, bake_options=dict(bake_options or {}),
-                     tile_options=dict(tile_options or {}), keep_clouds=keep_clouds, progress=say)
+                     tile_options={**(tile_options or {}), "disk_rule": rule}, keep_clouds=keep_clouds,
+                     progress=say)
     main_index = all_frames.index(float(frame))
 
     # The base density: the bake's own (or what was asked), measured from a bake of the first frame.
@@ -398,7 +407,7 @@ def run_study(stage_path: str | os.PathLike[str], frame: float, out_dir: str | o
         "options": {"spp": int(spp), "seed": int(seed), "threads": int(threads), "densities": [float(d) for d in densities],
                     "disk_scales": list(disk_scales) if disk_scales else None,
                     "max_solid_angles": list(max_solid_angles) if max_solid_angles else None,
-                    "spacing": spacing, "samples_per_mfp": samples_per_mfp},
+                    "spacing": spacing, "samples_per_mfp": samples_per_mfp, "disk_rule": rule},
         "verdict": verdict(rows),
         "versions": versions(),
     }
