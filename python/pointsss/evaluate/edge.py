@@ -242,6 +242,8 @@ _LINE_V = np.linspace(-1.0, 1.0, _LINE_GRID)
 # share of the circle of radius node·α whose coordinate along the line is below t·α: (grid, nodes)
 _LINE_BELOW = 1.0 - np.arccos(np.clip((_LINE_V * np.abs(_LINE_V))[:, None] / _LINE_NODES[None, :],
                                        -1.0, 1.0)) / np.pi
+#: the points t = s / α of line_tables' grid (dense near x)
+LINE_GRID_T = _LINE_V * np.abs(_LINE_V)
 
 
 def _strip_table(table: _RadialTable, profile, alpha: np.ndarray, weight: str) -> np.ndarray:
@@ -330,7 +332,16 @@ def line_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals
         e = np.asarray(irradiance_at(xs, ns), np.float64)
         return np.where(valid[:, None], e, ex[rows])
 
-    k = len(idx)
+    out[idx] = _line_sum(c_table, ex, light, probes, refine)
+    return np.where(np.isfinite(out), out, 0.0)
+
+
+def _line_sum(c_table: np.ndarray, ex: np.ndarray, light: Callable[[np.ndarray, np.ndarray], np.ndarray],
+              probes: int, refine: int) -> np.ndarray:
+    """ΔL (K,3) of the line model: E(x) ex (K,3), light(t (J,), rows (J,)) -> E (J,3) at x + t·α·u, the strip
+    table c_table (K, _LINE_GRID, 3) on the grid of t; ``probes`` points at the midpoints of equal steps over
+    [-1, 1] and ``refine`` more, one per round, where the jump of E times the strip weight is largest."""
+    k = len(ex)
     n_p = max(2, int(probes))
     t0 = -1.0 + (2.0 * np.arange(n_p) + 1.0) / n_p
     ts = np.concatenate([t0, [0.0]])
@@ -362,7 +373,74 @@ def line_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals
     bounds = np.concatenate([np.full((k, 1), -1.0), 0.5 * (t_sorted[:, 1:] + t_sorted[:, :-1]),
                              np.full((k, 1), 1.0)], axis=1)
     strip = np.diff(_strip_below(c_table, bounds), axis=1)  # (k, P, 3)
-    out[idx] = np.sum((e_sorted - ex[:, None, :]) * strip, axis=1)
+    return np.sum((e_sorted - ex[:, None, :]) * strip, axis=1)
+
+
+def line_tables(profile, alpha: np.ndarray, weight: str = "smoothstep") -> np.ndarray:
+    """(M, _LINE_GRID, 3): each channel's strip weight C_c(s) of its own disk α_c (alpha (M,), or (M,3) a radius
+    per channel) on the grid of s / max_c α_c, the table that line_rows_correction reads: one line model over
+    the widest disk serves every channel. A channel whose disk is narrower reads its own table at
+    s / α_c (constant beyond its disk); a disk without weight gives 0."""
+    alpha = np.asarray(alpha, np.float64)
+    table = _RadialTable(profile)
+    per = alpha.reshape(len(alpha), -1)
+    widest = per.max(axis=1)
+
+    def own(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ok = (a > 0) & np.all(table.cdf(a) > 0, axis=1)
+        return _strip_table(table, profile, np.where(ok, a, 1.0), weight), ok
+
+    shared = np.all(per == widest[:, None], axis=1)
+    out = np.zeros((len(alpha), _LINE_GRID, 3))
+    if shared.any():  # one radius for every channel: the table itself
+        got, ok = own(widest[shared])
+        out[shared] = np.where(ok[:, None, None], got, 0.0)
+    rest = np.flatnonzero(~shared)
+    if rest.size:
+        t = LINE_GRID_T[None, :]
+        for c in range(3):
+            ac = per[rest, c]
+            got, ok = own(ac)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.where(ok, widest[rest] / np.where(ok, ac, 1.0), 0.0)
+            vals = _strip_below(got[:, :, c:c + 1], t * ratio[:, None])[..., 0]
+            out[rest, :, c] = np.where(ok[:, None], vals, 0.0)
+    return out
+
+
+def line_rows_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                         e_x: np.ndarray, light_at: "RowLightFn", *, gradient: np.ndarray | None = None,
+                         probes: int = DEFAULT_LINE_PROBES, refine: int = DEFAULT_LINE_REFINE,
+                         surface_at: "RowSurfaceFn | None" = None) -> np.ndarray:
+    """ΔL (M,3) of line_edge_correction's model with the strip tables of ``line_tables`` (one call per
+    profile; the points of several profiles and etas go through one call here, so that each round of
+    probes is one batch of rays), one line over the widest disk (alpha (M,) or (M,3)) for every channel.
+    light_at(points, normals, rows) and surface_at(points, normals, heights, rows) as step_edge_correction's
+    (rows: the shading points the probes stand for). No random numbers: the result depends on the shading
+    point alone."""
+    alpha = np.asarray(alpha, np.float64)
+    widest = alpha.reshape(len(alpha), -1).max(axis=1)
+    out = np.zeros((len(widest), 3))
+    idx = np.flatnonzero((widest > 0) & (np.asarray(tables)[:, -1].sum(axis=1) > 0))
+    if idx.size == 0:
+        return out
+    a = widest[idx]
+    p = np.asarray(points, np.float64)[idx]
+    nrm = np.asarray(normals, np.float64)[idx]
+    ex = np.asarray(e_x, np.float64)[idx]
+    u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
+
+    def light(t: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        s = t * a[rows]
+        xs = p[rows] + s[:, None] * u[rows]
+        ns = nrm[rows]
+        valid = np.ones(len(rows), bool)
+        if surface_at is not None:
+            xs, ns, valid = surface_at(xs, ns, np.maximum(np.abs(s), 1e-12), idx[rows])
+        e = np.asarray(light_at(xs, ns, idx[rows]), np.float64)
+        return np.where(valid[:, None], e, ex[rows])
+
+    out[idx] = _line_sum(np.asarray(tables, np.float64)[idx], ex, light, probes, refine)
     return np.where(np.isfinite(out), out, 0.0)
 
 
@@ -468,7 +546,15 @@ def step_tables(profile, alpha: np.ndarray, weight: str = "smoothstep") -> np.nd
 
 def _step_tables_per_channel(profile, alpha: np.ndarray, weight: str) -> np.ndarray:
     widest = alpha.max(axis=1)
+    shared = np.all(alpha == widest[:, None], axis=1)
     out = np.zeros((len(alpha), len(STEP_T), 3))
+    if shared.any():  # one radius for every channel (alpha_rule "scale", the wider edge disk): one table
+        out[shared] = step_tables(profile, widest[shared], weight)
+    rest = np.flatnonzero(~shared)
+    if rest.size == 0:
+        return out
+    alpha, widest = alpha[rest], widest[rest]
+    part = np.zeros((len(rest), len(STEP_T), 3))
     for c in range(3):
         own = step_tables(profile, alpha[:, c], weight)[:, :, c]  # at d = STEP_T · α_c
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -478,7 +564,8 @@ def _step_tables_per_channel(profile, alpha: np.ndarray, weight: str) -> np.ndar
         rows = np.arange(len(alpha))[:, None]
         f = np.clip((t - STEP_T[i - 1]) / (STEP_T[i] - STEP_T[i - 1]), 0.0, 1.0)
         val = own[rows, i - 1] * (1.0 - f) + own[rows, i] * f
-        out[:, :, c] = np.where(t <= 1.0, val, 0.0)
+        part[:, :, c] = np.where(t <= 1.0, val, 0.0)
+    out[rest] = part
     return out
 
 

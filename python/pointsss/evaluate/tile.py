@@ -23,8 +23,9 @@ from ..scene.timecode import exact_frame, frame_label
 from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_disk_rule, check_settings
 from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
-                   DEFAULT_LINE_REFINE, EDGE_DISK_FACTOR, EDGE_METHODS, LINE_EDGE_SAMPLES, STEP_T,
-                   cloud_offset_correction, edge_flags, line_edge_correction, local_edge_correction,
+                   DEFAULT_LINE_REFINE, EDGE_DISK_FACTOR, EDGE_METHODS, LINE_EDGE_SAMPLES, LINE_GRID_T, STEP_T,
+                   cloud_offset_correction, edge_flags, line_edge_correction, line_rows_correction, line_tables,
+                   local_edge_correction,
                    step_edge_correction, step_lights, step_tables)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
@@ -723,27 +724,31 @@ def _correct_ramps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
                    eta: np.ndarray, sgroup: np.ndarray, sel: np.ndarray, weight: str, hard: Any, ray_scene: Any,
                    meshes: list, mesh_group: np.ndarray, own: np.ndarray | None = None) -> int:
     """The line model (LINE_EDGE_SAMPLES points) of the hard lights' light at the points sel, in place, where
-    the step model met a ramp; the other lights are taken as the plane through E(x), as the step model does."""
+    the step model met a ramp; the other lights are taken as the plane through E(x), as the step model does.
+    One line over each point's widest disk serves all of its channels (edge.line_tables), and the points of
+    every group and eta go through one call, so that each round of probes is one batch of rays."""
     refine = min(DEFAULT_LINE_REFINE, LINE_EDGE_SAMPLES // 2)
     count = 0
-    for g, prof in profiles.items():
-        for e in np.unique(eta[sel][sgroup[sel] == g]):
-            mine = sel[(sgroup[sel] == g) & (eta[sel] == e)]
-            for b in range(0, len(mine), BATCH):
-                part = mine[b:b + BATCH]
+    for b in range(0, len(sel), BATCH):
+        part = sel[b:b + BATCH]
+        tables = np.zeros((len(part), len(LINE_GRID_T), 3))
+        for g, prof in profiles.items():
+            in_g = np.flatnonzero(sgroup[part] == g)
+            if in_g.size:
+                tables[in_g] = line_tables(prof, result["alpha"][part[in_g]], weight)
 
-                def hard_at(p: np.ndarray, n: np.ndarray, _e: float = float(e)) -> np.ndarray:
-                    return hard.irradiance(p, n.astype(np.float32), _e, ray_scene, samples=1)
+        def light_at(p: np.ndarray, n: np.ndarray, rows: np.ndarray, _part: np.ndarray = part) -> np.ndarray:
+            return hard.irradiance(p, n.astype(np.float32), eta[_part[rows]], ray_scene, samples=1)
 
-                def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, _g: int = int(g)):
-                    return _surface_under(p, n, h, _g, meshes, mesh_group, ray_scene)
+        def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
+            return _surface_under(p, n, h, sgroup[_part[rows]], meshes, mesh_group, ray_scene)
 
-                corr = line_edge_correction(prof, result["alpha"][part], pos[part], nrm[part],
-                                            hard_at(pos[part], nrm[part]), hard_at, gradient=result["gradient"][part],
-                                            probes=LINE_EDGE_SAMPLES - refine, refine=refine, weight=weight,
-                                            surface_at=surface_at)
-                _add_local(result, part, corr, own)
-                count += len(part)
+        corr = line_rows_correction(tables, result["alpha"][part], pos[part], nrm[part],
+                                    light_at(pos[part], nrm[part], np.arange(len(part))), light_at,
+                                    gradient=result["gradient"][part], probes=LINE_EDGE_SAMPLES - refine,
+                                    refine=refine, surface_at=surface_at)
+        _add_local(result, part, corr, own)
+        count += len(part)
     return count
 
 
