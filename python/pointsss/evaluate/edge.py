@@ -246,17 +246,25 @@ _LINE_BELOW = 1.0 - np.arccos(np.clip((_LINE_V * np.abs(_LINE_V))[:, None] / _LI
 LINE_GRID_T = _LINE_V * np.abs(_LINE_V)
 
 
-def _strip_table(table: _RadialTable, profile, alpha: np.ndarray, weight: str) -> np.ndarray:
+def _strip_table(table: _RadialTable, profile, alpha: np.ndarray, weight: str,
+                 channel: int | None = None) -> np.ndarray:
     """C_c(s) (M, _LINE_GRID, 3): the local term's weight 2π w̄ Rd r over the part of the disk
-    whose coordinate along a line through x is below s, on the grid of s/α over [-1, 1]."""
+    whose coordinate along a line through x is below s, on the grid of s/α over [-1, 1]; with
+    ``channel``, that channel's alone, (M, _LINE_GRID, 1)."""
     m = len(alpha)
-    cum = table.cdf((alpha[:, None] * _LINE_CELLS[None, :]).ravel()).reshape(m, len(_LINE_CELLS), 3)
-    mass = np.diff(cum, axis=1) * _wbar(_LINE_NODES, weight)[None, :, None]  # (M, cells, 3)
+    r = (alpha[:, None] * _LINE_CELLS[None, :]).ravel()
+    if channel is None:
+        cum = table.cdf(r).reshape(m, len(_LINE_CELLS), 3)
+    else:
+        cum = np.interp(r, table.r, table.F[:, channel]).reshape(m, len(_LINE_CELLS), 1)
+    mass = np.diff(cum, axis=1) * _wbar(_LINE_NODES, weight)[None, :, None]  # (M, cells, C)
     total = np.asarray(profile.local_term(alpha, weight=weight), np.float64)
+    if channel is not None:
+        total = total[:, channel:channel + 1]
     have = mass.sum(axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         mass *= np.where(have > 0, total / have, 0.0)[:, None, :]
-    return np.einsum("mnc,gn->mgc", mass, _LINE_BELOW)
+    return np.matmul(_LINE_BELOW, mass)  # (grid, cells) @ (M, cells, C)
 
 
 def _strip_below(c_table: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -386,9 +394,9 @@ def line_tables(profile, alpha: np.ndarray, weight: str = "smoothstep") -> np.nd
     per = alpha.reshape(len(alpha), -1)
     widest = per.max(axis=1)
 
-    def own(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def own(a: np.ndarray, channel: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         ok = (a > 0) & np.all(table.cdf(a) > 0, axis=1)
-        return _strip_table(table, profile, np.where(ok, a, 1.0), weight), ok
+        return _strip_table(table, profile, np.where(ok, a, 1.0), weight, channel), ok
 
     shared = np.all(per == widest[:, None], axis=1)
     out = np.zeros((len(alpha), _LINE_GRID, 3))
@@ -400,10 +408,10 @@ def line_tables(profile, alpha: np.ndarray, weight: str = "smoothstep") -> np.nd
         t = LINE_GRID_T[None, :]
         for c in range(3):
             ac = per[rest, c]
-            got, ok = own(ac)
+            got, ok = own(ac, c)
             with np.errstate(divide="ignore", invalid="ignore"):
                 ratio = np.where(ok, widest[rest] / np.where(ok, ac, 1.0), 0.0)
-            vals = _strip_below(got[:, :, c:c + 1], t * ratio[:, None])[..., 0]
+            vals = _strip_below(got, t * ratio[:, None])[..., 0]
             out[rest, :, c] = np.where(ok[:, None], vals, 0.0)
     return out
 
@@ -661,14 +669,22 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
     lo, hi = wsum[:, 0].copy(), np.zeros(len(live))  # summed W beyond the step: x's light at lo, the end's at hi
     jump = np.abs(e_end - e0[rows]).sum(axis=1)
     between = np.zeros(len(live))  # the most any point's light lay between x's and the end's, per jump
+    going = np.arange(len(live))  # the chord sides still bisected
     for _ in range(max(0, int(bisections))):
-        mid = 0.5 * (lo + hi)
-        e_mid = light(sign * _t_of_weight(wsum, mid), rows)
-        to_x, to_end = np.abs(e_mid - e0[rows]).sum(axis=1), np.abs(e_mid - e_end).sum(axis=1)
-        between = np.maximum(between, np.minimum(to_x, to_end) / jump)
+        if going.size == 0:
+            break
+        r = rows[going]
+        mid = 0.5 * (lo[going] + hi[going])
+        e_mid = light(sign[going] * _t_of_weight(wsum[going], mid), r)
+        to_x, to_end = np.abs(e_mid - e0[r]).sum(axis=1), np.abs(e_mid - e_end[going]).sum(axis=1)
+        between[going] = np.maximum(between[going], np.minimum(to_x, to_end) / jump[going])
         near_x = to_x <= to_end
-        lo = np.where(near_x, mid, lo)
-        hi = np.where(near_x, hi, mid)
+        lo[going] = np.where(near_x, mid, lo[going])
+        hi[going] = np.where(near_x, hi[going], mid)
+        if ramps:  # a point that showed a ramp takes the line model, not this step: no more rays for it
+            ramp_point = np.zeros(k, bool)
+            ramp_point[rows[between > RAMP_TOLERANCE]] = True
+            going = going[~ramp_point[rows[going]]]
     w = _table_at(tw, _t_of_weight(wsum, 0.5 * (lo + hi)))
     corr = np.zeros((k, 3))
     np.add.at(corr, rows, (e_end - e0[rows]) * w)
