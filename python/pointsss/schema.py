@@ -27,9 +27,15 @@ def load_schema(name: str) -> dict[str, Any]:
     if name not in SCHEMA_FILES:
         raise InputError(f"unknown record schema {name!r}: expected one of {sorted(SCHEMA_FILES)}")
     text = resources.files("pointsss.schemas").joinpath(SCHEMA_FILES[name]).read_text()
-    schema = json.loads(text)
-    _validator_class().check_schema(schema)
-    return schema
+    # the schemas themselves are checked against the metaschema by the tests (check_schemas), not by every
+    # process that reads a record: that check costs each evaluate process about 0.1 CPU-s
+    return json.loads(text)
+
+
+def check_schemas() -> None:
+    """Every schema in SCHEMA_FILES against the JSON Schema metaschema (jsonschema's SchemaError if not)."""
+    for name in SCHEMA_FILES:
+        _validator_class().check_schema(load_schema(name))
 
 
 @functools.cache
