@@ -356,8 +356,9 @@ def bake_and_tile(shot: Path, work: Path, tag: str, args: argparse.Namespace, *,
     if not cull:
         bake_args.append("--no-cull")
     b = run_command(bake_args, work)
+    rule = ["--disk-rule", args.disk_rule] if args.disk_rule else []
     t = run_command(["evaluate", str(shot), "--frame", "1", "--cloud", str(cloud), "--tile", "0", "--tiles", "1x1",
-                     "--out", str(tile), "--spp", str(args.spp)], work)
+                     "--out", str(tile), "--spp", str(args.spp), *rule], work)
     return {"bake": b, "tile": t, "bake_rec": json.loads((cloud / "bake.stats.json").read_text()),
             "tile_rec": json.loads(tile.with_name(tile.name[:-4] + ".stats.json").read_text())}
 
@@ -401,6 +402,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--captured", type=int, default=4, help="chess pieces beside the board (point instanced)")
     ap.add_argument("--resolution", default="480x270")
     ap.add_argument("--spp", type=int, default=1)
+    ap.add_argument("--disk-rule", choices=("channel", "scale"), default=None,
+                    help="the evaluate's disk radius rule (default: pointsss's, 'channel')")
     density = ap.add_mutually_exclusive_group()
     density.add_argument("--samples-per-mfp", type=float, default=0.5, help="bake density (pointsss default 1)")
     density.add_argument("--spacing", type=float, default=None, help="bake spacing, cm")
