@@ -459,8 +459,11 @@ EDGE_DISK_FACTOR = 2.0
 #: a chord point whose light lies between x's and the end's by more than this share of the jump shows a
 #: ramp, not a step (step_edge_correction's ramps)
 RAMP_TOLERANCE = 0.25
-#: light-model points of the line model where the step model meets a ramp
-LINE_EDGE_SAMPLES = 14
+#: light-model points of the line model where the step model meets a ramp, LINE_EDGE_REFINE of them placed
+#: where the light jumps most: a terminator's smooth cosine needs fewer than a step (bench_edge 1.050 % with
+#: 12 / 4 as with 14 / 6, 1.055 % with 10 / 2; the sphere study at 1/12 3.92 % with each)
+LINE_EDGE_SAMPLES = 12
+LINE_EDGE_REFINE = 4
 #: bisections of the chord x ± α·u that place each side's step (to α / 2^(n+1))
 DEFAULT_STEP_BISECTIONS = 9
 # radial cells of the half-plane weight: geometric in r/α, as the weight 2π r Rd peaks near x

@@ -23,10 +23,10 @@ from ..scene.timecode import exact_frame, frame_label
 from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_disk_rule, check_settings
 from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
-                   DEFAULT_LINE_REFINE, EDGE_DISK_FACTOR, EDGE_METHODS, LINE_EDGE_SAMPLES, LINE_GRID_T, STEP_T,
-                   cloud_offset_correction, edge_flags, line_edge_correction, line_rows_correction, line_tables,
-                   local_edge_correction,
-                   step_edge_correction, step_lights, step_tables)
+                   DEFAULT_LINE_REFINE, EDGE_DISK_FACTOR, EDGE_METHODS, LINE_EDGE_REFINE, LINE_EDGE_SAMPLES,
+                   LINE_GRID_T, STEP_T, cloud_offset_correction, edge_flags, line_edge_correction,
+                   line_rows_correction, line_tables, local_edge_correction, step_edge_correction, step_lights,
+                   step_tables)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
@@ -727,7 +727,7 @@ def _correct_ramps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     the step model met a ramp; the other lights are taken as the plane through E(x), as the step model does.
     One line over each point's widest disk serves all of its channels (edge.line_tables), and the points of
     every group and eta go through one call, so that each round of probes is one batch of rays."""
-    refine = min(DEFAULT_LINE_REFINE, LINE_EDGE_SAMPLES // 2)
+    refine = LINE_EDGE_REFINE
     count = 0
     for b in range(0, len(sel), BATCH):
         part = sel[b:b + BATCH]
