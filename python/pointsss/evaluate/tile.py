@@ -18,14 +18,15 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, NotFoundError, OutputError, StageError, StaleCloudError
-from ..integrator import MAX_K
+from ..integrator import DEFAULT_ALPHA_RULE, MAX_K
 from ..scene.timecode import exact_frame, frame_label
-from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_settings
+from ..limits import EDGE_SAMPLE_BATCH, LIMITS, MAX_TILE_SHADING_POINTS, check_disk_rule, check_settings
 from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
-                   DEFAULT_LINE_REFINE, EDGE_DISK_FACTOR, EDGE_METHODS, LINE_EDGE_SAMPLES, STEP_T,
-                   cloud_offset_correction, edge_flags, line_edge_correction, local_edge_correction,
-                   step_edge_correction, step_lights, step_tables)
+                   DEFAULT_LINE_REFINE, EDGE_DISK_FACTOR, EDGE_METHODS, LINE_EDGE_REFINE, LINE_EDGE_SAMPLES,
+                   LINE_GRID_T, STEP_T, cloud_offset_correction, edge_flags, line_edge_correction,
+                   line_rows_correction, line_tables, local_edge_correction, step_edge_correction, step_lights,
+                   step_tables)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
 from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
@@ -177,8 +178,12 @@ def _group_spacing(group: dict[str, Any], fallback: float) -> float:
     return float(v) if isinstance(v, (int, float)) and v > 0 else fallback
 
 
-def _integrator_kwargs(disk: bool, k: int | None, disk_scale: float | None, max_solid_angle: float | None) -> dict:
+def _integrator_kwargs(disk: bool, k: int | None, disk_scale: float | None, max_solid_angle: float | None,
+                       disk_rule: str | None = None) -> dict:
+    """The Integrator's keywords; ``disk_rule`` becomes its ``alpha_rule`` (the integrator's default when None)."""
     kw: dict[str, Any] = {"disk": bool(disk)}
+    if disk_rule is not None:
+        kw["alpha_rule"] = check_disk_rule(disk_rule, "disk rule")
     if k is not None:
         if not 1 <= int(k) <= MAX_K:
             raise InputError(f"k {k} must be between 1 and {MAX_K}")
@@ -220,7 +225,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                   edge_light_samples: int = DEFAULT_EDGE_LIGHT_SAMPLES, edge_method: str = DEFAULT_EDGE_METHOD,
                   scene_from: str = "auto", stats_out: str | os.PathLike[str] | None = None,
                   progress: Progress | None = None, half: bool = False,
-                  compression: str = DEFAULT_COMPRESSION) -> dict[str, Any]:
+                  compression: str = DEFAULT_COMPRESSION, disk_rule: str | None = None) -> dict[str, Any]:
     """Render the SSS radiance of tile ``tile_index`` of ``tiles`` = (columns,
     rows) into the EXR ``out``, with its Stats.1 record beside it
     (``TILE.stats.json``, or ``stats_out``). Returns the record.
@@ -228,6 +233,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     ``time_metadata=False`` leaves the wall time out of the EXR header, so
     that re-running the tile gives the same bytes. ``half`` writes the beauty
     as half float, ``compression`` is an EXR compression (pointsss.evaluate.exr).
+    ``disk_rule`` is the integrator's disk radius rule (its ``alpha_rule``:
+    "channel", a radius per channel, or "scale", one for every channel; None,
+    the integrator's default); the record's ``settings.disk_rule`` names the
+    rule used.
 
     The core runs the k-NN search and the traversal in one call and times
     each query's k-NN search inside it. With ``time_knn`` (the default) the
@@ -259,7 +268,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                               "edge_light_samples": edge_light_samples})
     spp, edge_samples, light_samples = numbers["spp"], numbers["edge_samples"], numbers["light_samples"]
     edge_light_samples = numbers["edge_light_samples"]
-    ikw = _integrator_kwargs(disk, numbers["k"], numbers["disk_scale"], numbers["max_solid_angle"])
+    ikw = _integrator_kwargs(disk, numbers["k"], numbers["disk_scale"], numbers["max_solid_angle"], disk_rule)
     if edge_method not in EDGE_METHODS:
         raise InputError(f"edge method {edge_method!r} is not one of {', '.join(EDGE_METHODS)}")
     if scene_from not in SCENE_FROM:
@@ -271,7 +280,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     cloud_path = Path(cloud_path)
     if not cloud_path.exists():
         raise NotFoundError(f"cloud {cloud_path} does not exist: bake frame {frame} first (pointsss bake)")
-    settings = {"spp": spp, **ikw, "tiles": list(tiles), "tile": int(tile_index), "camera": camera,
+    settings = {"spp": spp, **{k_: v for k_, v in ikw.items() if k_ != "alpha_rule"},
+                "disk_rule": ikw.get("alpha_rule", DEFAULT_ALPHA_RULE), "tiles": list(tiles), "tile": int(tile_index), "camera": camera,
                 "knn_timed_apart": bool(time_knn),
                 "resolution": list(resolution) if isinstance(resolution, (tuple, list)) else resolution,
                 "allow_stale_cloud": bool(allow_stale_cloud), "light_samples": light_samples,
@@ -754,28 +764,33 @@ def _correct_ramps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
                    meshes: list, mesh_group: np.ndarray, own: np.ndarray | None = None,
                    point_mesh: np.ndarray | None = None) -> int:
     """The line model (LINE_EDGE_SAMPLES points) of the hard lights' light at the points sel, in place, where
-    the step model met a ramp; the other lights are taken as the plane through E(x), as the step model does."""
-    refine = min(DEFAULT_LINE_REFINE, LINE_EDGE_SAMPLES // 2)
+    the step model met a ramp; the other lights are taken as the plane through E(x), as the step model does.
+    One line over each point's widest disk serves all of its channels (edge.line_tables), and the points of
+    every group and eta go through one call, so that each round of probes is one batch of rays."""
+    refine = LINE_EDGE_REFINE
     point_mesh = _point_meshes(point_mesh, sgroup, mesh_group)
     count = 0
-    for g, prof in profiles.items():
-        for e in np.unique(eta[sel][sgroup[sel] == g]):
-            mine = sel[(sgroup[sel] == g) & (eta[sel] == e)]
-            for part, receiver in _batches(mine, BATCH, point_mesh, hard.linked):
+    for b in range(0, len(sel), BATCH):
+        part = sel[b:b + BATCH]
+        tables = np.zeros((len(part), len(LINE_GRID_T), 3))
+        for g, prof in profiles.items():
+            in_g = np.flatnonzero(sgroup[part] == g)
+            if in_g.size:
+                tables[in_g] = line_tables(prof, result["alpha"][part[in_g]], weight)
 
-                def hard_at(p: np.ndarray, n: np.ndarray, _e: float = float(e), _r: int = receiver) -> np.ndarray:
-                    return hard.irradiance(p, n.astype(np.float32), _e, ray_scene, samples=1,
-                                           receivers=np.full(len(p), _r))
+        def light_at(p: np.ndarray, n: np.ndarray, rows: np.ndarray, _part: np.ndarray = part) -> np.ndarray:
+            return hard.irradiance(p, n.astype(np.float32), eta[_part[rows]], ray_scene, samples=1,
+                                   receivers=point_mesh[_part[rows]])
 
-                def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, _g: int = int(g)):
-                    return _surface_under(p, n, h, _g, meshes, mesh_group, ray_scene)
+        def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
+            return _surface_under(p, n, h, sgroup[_part[rows]], meshes, mesh_group, ray_scene)
 
-                corr = line_edge_correction(prof, result["alpha"][part], pos[part], nrm[part],
-                                            hard_at(pos[part], nrm[part]), hard_at, gradient=result["gradient"][part],
-                                            probes=LINE_EDGE_SAMPLES - refine, refine=refine, weight=weight,
-                                            surface_at=surface_at)
-                _add_local(result, part, corr, own)
-                count += len(part)
+        corr = line_rows_correction(tables, result["alpha"][part], pos[part], nrm[part],
+                                    light_at(pos[part], nrm[part], np.arange(len(part))), light_at,
+                                    gradient=result["gradient"][part], probes=LINE_EDGE_SAMPLES - refine,
+                                    refine=refine, surface_at=surface_at)
+        _add_local(result, part, corr, own)
+        count += len(part)
     return count
 
 
