@@ -28,6 +28,15 @@ enum class AlphaRule : int {
     Channel = 1,
 };
 
+// When a tree node may stand for its points (docs/defaults.md, "Tree error criterion").
+enum class TreeCriterion : int {
+    SolidAngle = 0,  // area / d_box^2 < max_solid_angle
+    // the bound on the node's error, (Rd(d_near) - Rd(d_far)) x area x E_node per channel, Rd monotone
+    // over the node's distance range, is at most max_error x the channel's reference: the larger of
+    // E(x) x total (the exitance of a uniformly lit surface: known before the traversal) and the sum so far
+    Error = 1,
+};
+
 // AlphaRule::Channel tries at most this many radii per channel
 constexpr int kMaxCandidates = 4;
 
@@ -43,7 +52,9 @@ struct IntegratorSettings {
     double candidate_top = 4.0;
     double candidate_step = 2.0;
     int candidates = 4;
-    double max_solid_angle = 0.3;  // accept a node when area / d_box^2 < this (steradians)
+    TreeCriterion criterion = TreeCriterion::Error;
+    double max_solid_angle = 0.3;  // TreeCriterion::SolidAngle: accept a node when area / d_box^2 < this (steradians)
+    double max_error = 0.01;       // TreeCriterion::Error: each accepted node's error bound, relative
     Weight weight = Weight::Smoothstep;
     AlphaMode alpha_mode = AlphaMode::KthDistance;
     int threads = 0;

@@ -20,8 +20,15 @@ from pointsss.profiles import WEIGHTS, Profile
 
 #: alpha = DEFAULT_DISK_SCALE x the distance to the k-th neighbour (docs/defaults.md)
 DEFAULT_DISK_SCALE = 3.0
-#: a node stands for its points when area / (distance to its box)^2 is below this, sr (docs/defaults.md)
+#: the tree's error criterion (docs/defaults.md, "Tree error criterion"): "error" (a node stands for its points
+#: when the bound on its error, from Rd over its distance range, is at most max_error x the exitance's estimate)
+#: or "solid_angle" (when area / (distance to its box)^2 is below max_solid_angle)
+CRITERIA = {"solid_angle": 0, "error": 1}
+DEFAULT_CRITERION = "error"
+#: "solid_angle": a node stands for its points when area / (distance to its box)^2 is below this, sr
 DEFAULT_MAX_SOLID_ANGLE = 0.3
+#: "error": each accepted node's error bound relative to the larger of E(x) x total reflectance and the sum so far
+DEFAULT_MAX_ERROR = 0.01
 #: neighbours that set alpha
 DEFAULT_K = 10
 #: how alpha follows the local density: "distance" (the k-th neighbour's, as Langlands & Mertens)
@@ -49,7 +56,13 @@ class Integrator:
 
     disk: disk-corrected (eq. 2) or plain (eq. 1). k, disk_scale: the disk
     radius alpha = disk_scale x distance to the k-th nearest cloud point of the
-    shading point's group. max_solid_angle (steradians): the error criterion.
+    shading point's group. criterion: the tree's error criterion, "error"
+    (a node stands for its points when (Rd(nearest) - Rd(farthest) over its
+    box) x its power is at most max_error x the larger of E(x) x the total
+    reflectance and the sum so far, per channel) or "solid_angle" (when
+    area / distance to its box^2 < max_solid_angle, steradians). Left as
+    None, it is "solid_angle" where max_solid_angle is given, else "error".
+    max_error / max_solid_angle of 0 open every node.
     weight: "smoothstep" or "smootherstep". alpha: "distance" (the k-th
     neighbour's distance, as published) or "area" (sqrt(sum of the k
     neighbours' areas / pi), which does not pass through a sample and so does
@@ -62,9 +75,10 @@ class Integrator:
     """
 
     def __init__(self, cloud: PointCloud, profile: Profile, disk: bool = True, k: int = DEFAULT_K,
-                 disk_scale: float = DEFAULT_DISK_SCALE, max_solid_angle: float = DEFAULT_MAX_SOLID_ANGLE,
+                 disk_scale: float = DEFAULT_DISK_SCALE, max_solid_angle: float | None = None,
                  weight: str = "smoothstep", threads: int = 0, alpha: str = DEFAULT_ALPHA,
-                 alpha_rule: str = DEFAULT_ALPHA_RULE, candidates: int = DEFAULT_CANDIDATES) -> None:
+                 alpha_rule: str = DEFAULT_ALPHA_RULE, candidates: int = DEFAULT_CANDIDATES,
+                 criterion: str | None = None, max_error: float | None = None) -> None:
         if not isinstance(cloud, PointCloud):
             raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
         if not isinstance(profile, Profile):
@@ -84,15 +98,18 @@ class Integrator:
         ds = float(disk_scale)
         if not (np.isfinite(ds) and ds > 0):
             raise InputError(f"disk_scale must be > 0, got {disk_scale}")
-        eps = float(max_solid_angle)
-        if not (np.isfinite(eps) and eps >= 0):
-            raise InputError(f"max_solid_angle must be >= 0 steradians, got {max_solid_angle}")
+        crit = tree_criterion(criterion, max_solid_angle, max_error)
+        eps = _nonnegative("max_solid_angle", DEFAULT_MAX_SOLID_ANGLE if max_solid_angle is None else max_solid_angle,
+                           " steradians")
+        tol = _nonnegative("max_error", DEFAULT_MAX_ERROR if max_error is None else max_error, "")
         self.cloud = cloud
         self.profile = profile
         self.disk = bool(disk)
         self.k = kk
         self.disk_scale = ds
+        self.criterion = crit
         self.max_solid_angle = eps
+        self.max_error = tol
         self.weight = weight
         self.alpha = alpha
         self.alpha_rule = alpha_rule
@@ -101,7 +118,9 @@ class Integrator:
         s.disk = self.disk
         s.k = kk
         s.disk_scale = ds
+        s.criterion = CRITERIA[crit]
         s.max_solid_angle = eps
+        s.max_error = tol
         s.weight = WEIGHTS[weight]
         s.alpha_mode = ALPHA_MODES[alpha]
         s.alpha_rule = ALPHA_RULES[alpha_rule]
@@ -115,7 +134,8 @@ class Integrator:
     def settings(self) -> dict[str, Any]:
         """The settings, for stats records."""
         return {"disk": self.disk, "k": self.k, "disk_scale": self.disk_scale,
-                "max_solid_angle": self.max_solid_angle, "weight": self.weight, "alpha": self.alpha,
+                "criterion": self.criterion, "max_solid_angle": self.max_solid_angle,
+                "max_error": self.max_error, "weight": self.weight, "alpha": self.alpha,
                 "alpha_rule": self.alpha_rule, "candidates": self.candidates}
 
     def exitance_terms(self, points: Any, normals: Any, irradiance: Any, groups: Any = None, *,
@@ -195,6 +215,33 @@ class Integrator:
         return self.exitance_terms(points, normals, irradiance, groups)["exitance"]
 
 
+def tree_criterion(criterion: str | None, max_solid_angle: Any, max_error: Any) -> str:
+    """The tree criterion's name: the one given, else "solid_angle" where only max_solid_angle is
+    given, else DEFAULT_CRITERION. A value given for the other criterion is refused."""
+    if criterion is None:
+        criterion = "solid_angle" if max_solid_angle is not None and max_error is None else DEFAULT_CRITERION
+    if criterion not in CRITERIA:
+        raise InputError(f"criterion must be one of {sorted(CRITERIA)}, got {criterion!r}")
+    if criterion == "solid_angle" and max_error is not None:
+        raise InputError("max_error is the 'error' criterion's target: it has no use with criterion='solid_angle'")
+    if criterion == "error" and max_solid_angle is not None:
+        raise InputError("max_solid_angle is the 'solid_angle' criterion's bound: it has no use with criterion='error'")
+    return criterion
+
+
+def _nonnegative(name: str, value: Any, unit: str) -> float:
+    """value as a finite float >= 0, or an InputError naming it."""
+    if isinstance(value, bool):
+        raise InputError(f"{name} must be a number >= 0{unit}, got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number >= 0{unit}, got {value!r}") from None
+    if not (np.isfinite(v) and v >= 0):
+        raise InputError(f"{name} must be >= 0{unit}, got {value}")
+    return v
+
+
 def _unit_normals(normals: np.ndarray) -> np.ndarray:
     """The normals at unit length, C-contiguous float32 (a zero normal stays zero)."""
     n = np.asarray(normals, np.float64)
@@ -242,4 +289,4 @@ def brute_force_exitance(cloud: PointCloud, profile: Profile, points: Any, group
     return out
 
 
-__all__ = ["ALPHA_RULES", "CANDIDATE_TOP", "DEFAULT_ALPHA_RULE", "DEFAULT_CANDIDATES", "NOISE_CONSTANT", "DEFAULT_DISK_SCALE", "DEFAULT_K", "DEFAULT_MAX_SOLID_ANGLE", "Integrator", "brute_force_exitance"]
+__all__ = ["ALPHA_RULES", "CANDIDATE_TOP", "CRITERIA", "DEFAULT_CRITERION", "DEFAULT_MAX_ERROR", "DEFAULT_ALPHA_RULE", "DEFAULT_CANDIDATES", "NOISE_CONSTANT", "DEFAULT_DISK_SCALE", "DEFAULT_K", "DEFAULT_MAX_SOLID_ANGLE", "Integrator", "brute_force_exitance"]

@@ -23,6 +23,13 @@ void bind_integrator(nb::module_ &m) {
         .def_rw("k", &IntegratorSettings::k)
         .def_rw("disk_scale", &IntegratorSettings::disk_scale)
         .def_rw("max_solid_angle", &IntegratorSettings::max_solid_angle)
+        .def_rw("max_error", &IntegratorSettings::max_error)
+        .def_prop_rw(
+            "criterion", [](const IntegratorSettings &s) { return static_cast<int>(s.criterion); },
+            [](IntegratorSettings &s, int c) {
+                if (c < 0 || c > 1) throw std::invalid_argument("unknown tree criterion");
+                s.criterion = static_cast<TreeCriterion>(c);
+            })
         .def_prop_rw(
             "weight", [](const IntegratorSettings &s) { return static_cast<int>(s.weight); },
             [](IntegratorSettings &s, int w) {

@@ -172,6 +172,29 @@ struct Traversal {
         }
     }
 
+    // The tree's error criterion (TreeCriterion): may node j, bd2 from q to its box, stand for its
+    // points? reference: per channel, E(x) x total; sum: the global sum so far.
+    bool accepts(const double q[3], const NodeArrays &na, int64_t j, double bd2, const double reference[3],
+                 const double sum[3]) const {
+        const double area = na.area[j];
+        if (settings.criterion == TreeCriterion::SolidAngle) return area < settings.max_solid_angle * bd2;
+        // the box's farthest corner: every point of the node lies between bd2 and far2
+        double far2 = 0.0;
+        for (int a = 0; a < 3; ++a) {
+            const double lo = double(na.lo[3 * j + a]) - q[a], hi = double(na.hi[3 * j + a]) - q[a];
+            far2 += std::max(lo * lo, hi * hi);
+        }
+        double near_rd[3], far_rd[3];
+        profile.rd_fast(bd2, near_rd);
+        profile.rd_fast(far2, far_rd);
+        for (int c = 0; c < 3; ++c) {
+            if (profile.is_local(c)) continue;  // its exitance is E(x) x total, whatever the sum
+            const double bound = std::fabs(near_rd[c] - far_rd[c]) * area * double(na.irradiance[3 * j + c]);
+            if (!(bound <= settings.max_error * std::max(reference[c], sum[c]))) return false;
+        }
+        return true;
+    }
+
     // global term for query q (relative to origin) of group g: sum (points beyond the largest disk,
     // and nodes) plus cd.inner (points inside it, per candidate). normal: the query's, or null; ex:
     // E(x). The spread and the moments go to cd, per candidate.
@@ -188,7 +211,8 @@ struct Traversal {
         const double a2 = alpha_max * alpha_max;
         const double ex_sum = double(ex[0]) + double(ex[1]) + double(ex[2]);
         const bool disk = settings.disk && alpha_max > 0;
-        const double eps = settings.max_solid_angle;
+        double reference[3];
+        for (int c = 0; c < 3; ++c) reference[c] = double(ex[c]) * profile.total(c);
         auto admissible = [&](int32_t ng) {
             return ng != kGroupEmpty && (g < 0 || ng == kGroupMixed || ng == g);
         };
@@ -213,13 +237,9 @@ struct Traversal {
             // angle. The solid angle takes the distance to the box, not to the
             // centroid: an index-midpoint node of a Morton order can be a long
             // sliver whose near end is much closer than its centroid.
-            if (pure && bd2 > a2 && bd2 > 0.0) {
-                const double d2 = dist2(q, &na.centroid[3 * j]);
-                const double node_area = na.area[j];
-                if (node_area < eps * bd2) {
-                    add_node(q, na, j, d2, sum);
-                    continue;
-                }
+            if (pure && bd2 > a2 && bd2 > 0.0 && accepts(q, na, j, bd2, reference, sum)) {
+                add_node(q, na, j, dist2(q, &na.centroid[3 * j]), sum);
+                continue;
             }
             if (is_top) {
                 if (id >= tree.top_leaves - 1) {
