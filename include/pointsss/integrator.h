@@ -32,8 +32,9 @@ enum class AlphaRule : int {
 enum class TreeCriterion : int {
     SolidAngle = 0,  // area / d_box^2 < max_solid_angle
     // the bound on the node's error, (Rd(d_near) - Rd(d_far)) x area x E_node per channel, Rd monotone
-    // over the node's distance range, is at most max_error x the channel's reference: the larger of
-    // E(x) x total (the exitance of a uniformly lit surface: known before the traversal) and the sum so far
+    // over the node's distance range, is at most max_error x min(1, scale / the channel's radius) x the
+    // channel's reference: the larger of E(x) x total (the exitance of a uniformly lit surface, known
+    // before the traversal) and the sum so far. scale: the density's (k-th distance or area radius)
     Error = 1,
 };
 
@@ -54,7 +55,7 @@ struct IntegratorSettings {
     int candidates = 4;
     TreeCriterion criterion = TreeCriterion::Error;
     double max_solid_angle = 0.3;  // TreeCriterion::SolidAngle: accept a node when area / d_box^2 < this (steradians)
-    double max_error = 0.01;       // TreeCriterion::Error: each accepted node's error bound, relative
+    double max_error = 0.25;       // TreeCriterion::Error: the target (see TreeCriterion::Error)
     Weight weight = Weight::Smoothstep;
     AlphaMode alpha_mode = AlphaMode::KthDistance;
     int threads = 0;

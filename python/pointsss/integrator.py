@@ -27,8 +27,9 @@ CRITERIA = {"solid_angle": 0, "error": 1}
 DEFAULT_CRITERION = "error"
 #: "solid_angle": a node stands for its points when area / (distance to its box)^2 is below this, sr
 DEFAULT_MAX_SOLID_ANGLE = 0.3
-#: "error": each accepted node's error bound relative to the larger of E(x) x total reflectance and the sum so far
-DEFAULT_MAX_ERROR = 0.01
+#: "error": the target: each accepted node's error bound is at most DEFAULT_MAX_ERROR x min(1, density scale / the
+#: channel's profile radius) x the larger of E(x) x total reflectance and the sum so far (docs/defaults.md)
+DEFAULT_MAX_ERROR = 0.25
 #: neighbours that set alpha
 DEFAULT_K = 10
 #: how alpha follows the local density: "distance" (the k-th neighbour's, as Langlands & Mertens)
@@ -59,7 +60,8 @@ class Integrator:
     shading point's group. criterion: the tree's error criterion, "error"
     (a node stands for its points when (Rd(nearest) - Rd(farthest) over its
     box) x its power is at most max_error x the larger of E(x) x the total
-    reflectance and the sum so far, per channel) or "solid_angle" (when
+    reflectance and the sum so far, per channel, tightened by min(1, the
+    density scale / the channel's profile radius)) or "solid_angle" (when
     area / distance to its box^2 < max_solid_angle, steradians). Left as
     None, it is "solid_angle" where max_solid_angle is given, else "error".
     max_error / max_solid_angle of 0 open every node.

@@ -173,9 +173,9 @@ struct Traversal {
     }
 
     // The tree's error criterion (TreeCriterion): may node j, bd2 from q to its box, stand for its
-    // points? reference: per channel, E(x) x total; sum: the global sum so far.
-    bool accepts(const double q[3], const NodeArrays &na, int64_t j, double bd2, const double reference[3],
-                 const double sum[3]) const {
+    // points? tolerance: per channel, the relative bound; reference: E(x) x total; sum: the global sum so far.
+    bool accepts(const double q[3], const NodeArrays &na, int64_t j, double bd2, const double tolerance[3],
+                 const double reference[3], const double sum[3]) const {
         const double area = na.area[j];
         if (settings.criterion == TreeCriterion::SolidAngle) return area < settings.max_solid_angle * bd2;
         // the box's farthest corner: every point of the node lies between bd2 and far2
@@ -190,16 +190,16 @@ struct Traversal {
         for (int c = 0; c < 3; ++c) {
             if (profile.is_local(c)) continue;  // its exitance is E(x) x total, whatever the sum
             const double bound = std::fabs(near_rd[c] - far_rd[c]) * area * double(na.irradiance[3 * j + c]);
-            if (!(bound <= settings.max_error * std::max(reference[c], sum[c]))) return false;
+            if (!(bound <= tolerance[c] * std::max(reference[c], sum[c]))) return false;
         }
         return true;
     }
 
     // global term for query q (relative to origin) of group g: sum (points beyond the largest disk,
     // and nodes) plus cd.inner (points inside it, per candidate). normal: the query's, or null; ex:
-    // E(x). The spread and the moments go to cd, per candidate.
-    void run(const double q[3], int32_t g, Candidates &cd, const float *normal, const float *ex, double sum[3],
-             int64_t &visited, int64_t &missing) {
+    // E(x); scale: the density's scale (0: none). The spread and the moments go to cd, per candidate.
+    void run(const double q[3], int32_t g, Candidates &cd, const float *normal, const float *ex, double scale,
+             double sum[3], int64_t &visited, int64_t &missing) {
         const int64_t top_count = 2 * tree.top_leaves - 1;
         const int64_t K = tree.nodes_per_chunk;
         const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
@@ -211,8 +211,13 @@ struct Traversal {
         const double a2 = alpha_max * alpha_max;
         const double ex_sum = double(ex[0]) + double(ex[1]) + double(ex[2]);
         const bool disk = settings.disk && alpha_max > 0;
-        double reference[3];
-        for (int c = 0; c < 3; ++c) reference[c] = double(ex[c]) * profile.total(c);
+        double reference[3], tolerance[3];
+        for (int c = 0; c < 3; ++c) {
+            reference[c] = double(ex[c]) * profile.total(c);
+            // the sampling's own error falls with the spacing against the profile's reach: so does the
+            // tree's budget (the whole target where no density scale is known: the plain method)
+            tolerance[c] = settings.max_error * (scale > 0.0 ? std::min(1.0, scale / profile.radius(c)) : 1.0);
+        }
         auto admissible = [&](int32_t ng) {
             return ng != kGroupEmpty && (g < 0 || ng == kGroupMixed || ng == g);
         };
@@ -237,7 +242,7 @@ struct Traversal {
             // angle. The solid angle takes the distance to the box, not to the
             // centroid: an index-midpoint node of a Morton order can be a long
             // sliver whose near end is much closer than its centroid.
-            if (pure && bd2 > a2 && bd2 > 0.0 && accepts(q, na, j, bd2, reference, sum)) {
+            if (pure && bd2 > a2 && bd2 > 0.0 && accepts(q, na, j, bd2, tolerance, reference, sum)) {
                 add_node(q, na, j, dist2(q, &na.centroid[3 * j]), sum);
                 continue;
             }
@@ -442,7 +447,7 @@ void integrate_query(Traversal<ProfileT> &tr, const ProfileT &profile, const Poi
     int64_t visited = 0, missing = 0;
     double outer[3] = {0, 0, 0};
     const float *ex = &queries.irradiance[3 * i];
-    tr.run(q, g, cd, queries.normals ? &queries.normals[3 * i] : nullptr, ex, outer, visited, missing);
+    tr.run(q, g, cd, queries.normals ? &queries.normals[3 * i] : nullptr, ex, density, outer, visited, missing);
     int widest = cd.n - 1;  // the candidate of the largest disk chosen: its spread and moments
     double alpha[3] = {0, 0, 0}, local[3] = {0, 0, 0}, global[3] = {0, 0, 0};
     for (int c = 0; c < 3; ++c) {
