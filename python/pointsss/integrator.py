@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from pointsss import _core
+from pointsss import _core, limits
 from pointsss.cloud.pointcloud import PointCloud, checked_array, checked_groups, core_threads
 from pointsss.errors import InputError
 from pointsss.profiles import WEIGHTS, Profile
@@ -63,7 +63,8 @@ class Integrator:
     reflectance and the sum so far, per channel, tightened by min(1, the
     density scale / the channel's profile radius)) or "solid_angle" (when
     area / distance to its box^2 < max_solid_angle, steradians). Left as
-    None, it is "solid_angle" where max_solid_angle is given, else "error".
+    None, it is "solid_angle" where max_solid_angle is given and for the
+    plain method (disk=False: no density scale for the target), else "error".
     max_error / max_solid_angle of 0 open every node.
     weight: "smoothstep" or "smootherstep". alpha: "distance" (the k-th
     neighbour's distance, as published) or "area" (sqrt(sum of the k
@@ -100,10 +101,10 @@ class Integrator:
         ds = float(disk_scale)
         if not (np.isfinite(ds) and ds > 0):
             raise InputError(f"disk_scale must be > 0, got {disk_scale}")
-        crit = tree_criterion(criterion, max_solid_angle, max_error)
+        crit = tree_criterion(criterion, max_solid_angle, max_error, bool(disk))
         eps = _nonnegative("max_solid_angle", DEFAULT_MAX_SOLID_ANGLE if max_solid_angle is None else max_solid_angle,
                            " steradians")
-        tol = _nonnegative("max_error", DEFAULT_MAX_ERROR if max_error is None else max_error, "")
+        tol = float(limits.check("max_error", DEFAULT_MAX_ERROR if max_error is None else max_error))
         self.cloud = cloud
         self.profile = profile
         self.disk = bool(disk)
@@ -217,11 +218,14 @@ class Integrator:
         return self.exitance_terms(points, normals, irradiance, groups)["exitance"]
 
 
-def tree_criterion(criterion: str | None, max_solid_angle: Any, max_error: Any) -> str:
+def tree_criterion(criterion: str | None, max_solid_angle: Any, max_error: Any, disk: bool = True) -> str:
     """The tree criterion's name: the one given, else "solid_angle" where only max_solid_angle is
-    given, else DEFAULT_CRITERION. A value given for the other criterion is refused."""
+    given or for the plain method (it finds no density scale for the error target to follow), else
+    DEFAULT_CRITERION. A value given for the other criterion is refused."""
     if criterion is None:
-        criterion = "solid_angle" if max_solid_angle is not None and max_error is None else DEFAULT_CRITERION
+        plain_default = not disk and max_error is None
+        criterion = "solid_angle" if (max_solid_angle is not None and max_error is None) or plain_default \
+            else DEFAULT_CRITERION
     if criterion not in CRITERIA:
         raise InputError(f"criterion must be one of {sorted(CRITERIA)}, got {criterion!r}")
     if criterion == "solid_angle" and max_error is not None:

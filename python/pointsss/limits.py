@@ -178,6 +178,7 @@ LIMITS: dict[str, Limit] = _table(
     Limit("k", int, 1, 1024, "the neighbours that set the disk radius", "the core keeps k neighbours per query"),
     Limit("disk_scale", float, 1e-3, 1e3, "the disk scale (radius / distance to the k-th neighbour)"),
     Limit("max_solid_angle", float, 0.0, FOUR_PI, "the tree error criterion, in steradians", lo_open=True),
+    Limit("max_error", float, 0.0, 1.0, "the tree error criterion's target, relative to the exitance"),
     Limit("edge_samples", int, 0, 1024, "light-model samples per shadow-edge disk (0: off)",
           "the correction works on batches of 2^22 samples"),
     Limit("edge_threshold", float, 0.0, 1.0, "the shadow-edge threshold"),
