@@ -94,7 +94,9 @@ def add_shading_options(p: argparse.ArgumentParser) -> None:
                    help="disk radius = S x distance to the k-th neighbour (default: the core's)")
     g.add_argument("--k", type=limits.arg("k"), default=None, help="neighbours that set the disk radius (default 10)")
     g.add_argument("--max-solid-angle", type=limits.arg("max_solid_angle"), default=None, metavar="E",
-                   help="tree error criterion, steradians (default: the core's)")
+                   help="use the solid-angle tree criterion, a node standing for its points when area / "
+                        "distance^2 < E steradians (default: the error criterion, max_error 0.25, which follows "
+                        "the cloud's density; the plain method keeps 0.3 sr; docs/defaults.md)")
     g.add_argument("--edge-samples", type=limits.arg("edge_samples"), default=None, metavar="N",
                    help="light-model points per side of a disk's chord that places a hard shadow's edge, correcting "
                         "the local term's constant-E assumption (default 10; 0 turns the correction off)")

@@ -35,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--densities", type=limits.list_arg("density"), default="1,0.5,0.25,0.125,0.0833",
                    help="densities to sweep, as fractions of the reference's (default 1,0.5,0.25,0.125,0.0833; 1/12 works too)")
     p.add_argument("--disk-scales", type=limits.list_arg("disk_scale"), help="disk_scale values for the disk method (default: the integrator's)")
-    p.add_argument("--max-solid-angles", type=limits.list_arg("max_solid_angle"), help="max_solid_angle values, steradians (default: the integrator's)")
+    p.add_argument("--max-solid-angles", type=limits.list_arg("max_solid_angle"), help="max_solid_angle values, steradians: the solid-angle tree criterion (default: the integrator's error criterion)")
     density = p.add_mutually_exclusive_group()
     density.add_argument("--spacing", type=limits.arg("spacing"), help="base sample spacing, scene units (default: the bake's)")
     density.add_argument("--samples-per-mfp", type=limits.arg("samples_per_mfp"), help="base density in samples per mean free path")

@@ -69,8 +69,9 @@ def bias(m: np.ndarray, exact: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("kind", sorted(CASES))
 @pytest.mark.parametrize("density", [4, 8])
 def test_default_criterion_bias_below_0_2_percent(kind: str, density: int) -> None:
-    # measured (this file's cases): sphere 4 / 8 samples/mfp -0.08 / -0.12 % red, plane -0.04 / -0.03 %;
-    # the old default (0.3 sr) gave -0.35 / -0.64 % red on bench_tree_criterion.py's 20 mm sphere
+    # measured on these cases, worst channel: sphere 4 / 8 samples/mfp -0.02 / -0.09 %, plane -0.02 / -0.03 %;
+    # the old default (0.3 sr) gives -0.09 / -0.34 % and -0.05 / -0.08 % here, and -0.35 / -0.64 % (red) on
+    # bench/bench_tree_criterion.py's 20 mm sphere
     case = CASES[kind](density)
     exact = exhaustive(case)
     out = Integrator(case[0], SKIN1).exitance_terms(*case[1:])
@@ -92,8 +93,9 @@ def test_error_falls_as_the_target_tightens() -> None:
 
 @pytest.mark.parametrize("kind", sorted(CASES))
 def test_sparse_clouds_visit_no_more_nodes_than_the_solid_angle(kind: str) -> None:
-    # at 1 sample/mfp the default target opens fewer nodes than 0.3 sr (measured: sphere 340 / 351,
-    # plane 280 / 327 nodes per point on bench_tree_criterion.py's cases) at the same error
+    # at 1 sample/mfp the default target opens no more nodes than 0.3 sr (measured: the same 216 / 158
+    # per point on these small cases; 340 / 351 on the sphere and 280 / 327 on the plane of
+    # bench/bench_tree_criterion.py)
     case = CASES[kind](1)
     new = Integrator(case[0], SKIN1).exitance_terms(*case[1:])
     old = Integrator(case[0], SKIN1, criterion="solid_angle", max_solid_angle=0.3).exitance_terms(*case[1:])

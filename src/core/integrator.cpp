@@ -178,14 +178,21 @@ struct Traversal {
                  const double reference[3], const double sum[3]) const {
         const double area = na.area[j];
         if (settings.criterion == TreeCriterion::SolidAngle) return area < settings.max_solid_angle * bd2;
+        double near_rd[3], far_rd[3] = {0.0, 0.0, 0.0};
+        profile.rd_fast(bd2, near_rd);
+        // Rd >= 0 falls with r: Rd(d_near) alone bounds the variation, and where that passes (far
+        // nodes) the farthest corner's Rd is not looked up
+        bool loose = true;
+        for (int c = 0; c < 3 && loose; ++c)
+            loose = profile.is_local(c) ||
+                    near_rd[c] * area * double(na.irradiance[3 * j + c]) <= tolerance[c] * std::max(reference[c], sum[c]);
+        if (loose) return true;
         // the box's farthest corner: every point of the node lies between bd2 and far2
         double far2 = 0.0;
         for (int a = 0; a < 3; ++a) {
             const double lo = double(na.lo[3 * j + a]) - q[a], hi = double(na.hi[3 * j + a]) - q[a];
             far2 += std::max(lo * lo, hi * hi);
         }
-        double near_rd[3], far_rd[3];
-        profile.rd_fast(bd2, near_rd);
         profile.rd_fast(far2, far_rd);
         for (int c = 0; c < 3; ++c) {
             if (profile.is_local(c)) continue;  // its exitance is E(x) x total, whatever the sum
