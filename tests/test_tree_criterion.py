@@ -69,7 +69,7 @@ def bias(m: np.ndarray, exact: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("kind", sorted(CASES))
 @pytest.mark.parametrize("density", [4, 8])
 def test_default_criterion_bias_below_0_2_percent(kind: str, density: int) -> None:
-    # measured on these cases, worst channel: sphere 4 / 8 samples/mfp -0.02 / -0.09 %, plane -0.02 / -0.03 %;
+    # measured on these cases, worst channel: sphere 4 / 8 samples/mfp -0.04 / -0.09 %, plane -0.02 / -0.03 %;
     # the old default (0.3 sr) gives -0.09 / -0.34 % and -0.05 / -0.08 % here, and -0.35 / -0.64 % (red) on
     # bench/bench_tree_criterion.py's 20 mm sphere
     case = CASES[kind](density)
@@ -93,15 +93,24 @@ def test_error_falls_as_the_target_tightens() -> None:
 
 @pytest.mark.parametrize("kind", sorted(CASES))
 def test_sparse_clouds_visit_no_more_nodes_than_the_solid_angle(kind: str) -> None:
-    # at 1 sample/mfp the default target opens no more nodes than 0.3 sr (measured: the same 216 / 158
-    # per point on these small cases; 340 / 351 on the sphere and 280 / 327 on the plane of
-    # bench/bench_tree_criterion.py)
+    # the error criterion is 0.3 sr and the error bound: it opens every node 0.3 sr opens, and on these
+    # sparse cases no other (measured: 216 / 158 nodes per point, as 0.3 sr). On the larger cases of
+    # bench/bench_tree_criterion.py it opens a few more: 384 against 350 (sphere), 327 against 326 (plane)
     case = CASES[kind](1)
     new = Integrator(case[0], SKIN1).exitance_terms(*case[1:])
     old = Integrator(case[0], SKIN1, criterion="solid_angle", max_solid_angle=0.3).exitance_terms(*case[1:])
     assert new["nodes"].sum() <= old["nodes"].sum()
     exact = exhaustive(case)
     assert np.all(np.abs(bias(new["exitance"], exact)) < 0.002)
+
+
+def test_error_criterion_opens_what_the_solid_angle_opens() -> None:
+    # the solid angle guards the geometry in both criteria: the error criterion's nodes are a superset
+    case = sphere(4, radius=5.0, queries=30)
+    for eps in (0.1, 0.3, 1.0):
+        new = Integrator(case[0], SKIN1, criterion="error", max_solid_angle=eps).exitance_terms(*case[1:])
+        old = Integrator(case[0], SKIN1, criterion="solid_angle", max_solid_angle=eps).exitance_terms(*case[1:])
+        assert np.all(new["nodes"] >= old["nodes"])
 
 
 def test_criterion_follows_the_settings_given() -> None:
@@ -126,7 +135,6 @@ def test_criterion_follows_the_settings_given() -> None:
     ({"max_error": "tight"}, "max_error 'tight'"),
     ({"max_error": True}, "max_error True"),
     ({"criterion": "distance"}, "criterion must be one of"),
-    ({"criterion": "error", "max_solid_angle": 0.3}, "max_solid_angle"),
     ({"criterion": "solid_angle", "max_error": 0.1}, "max_error"),
     ({"max_solid_angle": -1.0}, "max_solid_angle"),
 ])

@@ -31,7 +31,7 @@ enum class AlphaRule : int {
 // When a tree node may stand for its points (docs/defaults.md, "Tree error criterion").
 enum class TreeCriterion : int {
     SolidAngle = 0,  // area / d_box^2 < max_solid_angle
-    // the bound on the node's error, (Rd(d_near) - Rd(d_far)) x area x E_node per channel, Rd monotone
+    // that, and the bound on the node's error, (Rd(d_near) - Rd(d_far)) x area x E_node per channel, Rd monotone
     // over the node's distance range, is at most max_error x min(1, scale / the channel's radius) x the
     // channel's reference: the larger of E(x) x total (the exitance of a uniformly lit surface, known
     // before the traversal) and the sum so far. scale: the density's (k-th distance or area radius)
@@ -54,7 +54,7 @@ struct IntegratorSettings {
     double candidate_step = 2.0;
     int candidates = 4;
     TreeCriterion criterion = TreeCriterion::Error;
-    double max_solid_angle = 0.3;  // TreeCriterion::SolidAngle: accept a node when area / d_box^2 < this (steradians)
+    double max_solid_angle = 0.3;  // accept a node only when area / d_box^2 < this (steradians), either criterion
     double max_error = 0.25;       // TreeCriterion::Error: the target (see TreeCriterion::Error)
     Weight weight = Weight::Smoothstep;
     AlphaMode alpha_mode = AlphaMode::KthDistance;

@@ -20,12 +20,13 @@ from pointsss.profiles import WEIGHTS, Profile
 
 #: alpha = DEFAULT_DISK_SCALE x the distance to the k-th neighbour (docs/defaults.md)
 DEFAULT_DISK_SCALE = 3.0
-#: the tree's error criterion (docs/defaults.md, "Tree error criterion"): "error" (a node stands for its points
-#: when the bound on its error, from Rd over its distance range, is at most max_error x the exitance's estimate)
-#: or "solid_angle" (when area / (distance to its box)^2 is below max_solid_angle)
+#: the tree's error criterion (docs/defaults.md, "Tree error criterion"): "solid_angle" (a node stands for its
+#: points when area / (distance to its box)^2 is below max_solid_angle) or "error" (when that holds and the bound
+#: on its error, from Rd over its distance range, is at most a share of the exitance's estimate that follows
+#: the density)
 CRITERIA = {"solid_angle": 0, "error": 1}
 DEFAULT_CRITERION = "error"
-#: "solid_angle": a node stands for its points when area / (distance to its box)^2 is below this, sr
+#: both criteria: a node stands for its points only when area / (distance to its box)^2 is below this, sr
 DEFAULT_MAX_SOLID_ANGLE = 0.3
 #: "error": the target: each accepted node's error bound is at most DEFAULT_MAX_ERROR x min(1, density scale / the
 #: channel's profile radius) x the larger of E(x) x total reflectance and the sum so far (docs/defaults.md)
@@ -57,12 +58,12 @@ class Integrator:
 
     disk: disk-corrected (eq. 2) or plain (eq. 1). k, disk_scale: the disk
     radius alpha = disk_scale x distance to the k-th nearest cloud point of the
-    shading point's group. criterion: the tree's error criterion, "error"
-    (a node stands for its points when (Rd(nearest) - Rd(farthest) over its
-    box) x its power is at most max_error x the larger of E(x) x the total
-    reflectance and the sum so far, per channel, tightened by min(1, the
-    density scale / the channel's profile radius)) or "solid_angle" (when
-    area / distance to its box^2 < max_solid_angle, steradians). Left as
+    shading point's group. criterion: the tree's error criterion, "solid_angle"
+    (a node stands for its points when area / distance to its box^2 <
+    max_solid_angle, steradians) or "error" (when that holds and, per
+    channel, (Rd(nearest) - Rd(farthest) over its box) x its power is at most
+    max_error x min(1, the density scale / the channel's profile radius) x
+    the larger of E(x) x the total reflectance and the sum so far). Left as
     None, it is "solid_angle" where max_solid_angle is given and for the
     plain method (disk=False: no density scale for the target), else "error".
     max_error / max_solid_angle of 0 open every node.
@@ -221,7 +222,8 @@ class Integrator:
 def tree_criterion(criterion: str | None, max_solid_angle: Any, max_error: Any, disk: bool = True) -> str:
     """The tree criterion's name: the one given, else "solid_angle" where only max_solid_angle is
     given or for the plain method (it finds no density scale for the error target to follow), else
-    DEFAULT_CRITERION. A value given for the other criterion is refused."""
+    DEFAULT_CRITERION. max_error with criterion="solid_angle" is refused (the solid angle also guards
+    the "error" criterion, so max_solid_angle goes with both)."""
     if criterion is None:
         plain_default = not disk and max_error is None
         criterion = "solid_angle" if (max_solid_angle is not None and max_error is None) or plain_default \
@@ -230,8 +232,6 @@ def tree_criterion(criterion: str | None, max_solid_angle: Any, max_error: Any, 
         raise InputError(f"criterion must be one of {sorted(CRITERIA)}, got {criterion!r}")
     if criterion == "solid_angle" and max_error is not None:
         raise InputError("max_error is the 'error' criterion's target: it has no use with criterion='solid_angle'")
-    if criterion == "error" and max_solid_angle is not None:
-        raise InputError("max_solid_angle is the 'solid_angle' criterion's bound: it has no use with criterion='error'")
     return criterion
 
 

@@ -177,7 +177,10 @@ struct Traversal {
     bool accepts(const double q[3], const NodeArrays &na, int64_t j, double bd2, const double tolerance[3],
                  const double reference[3], const double sum[3]) const {
         const double area = na.area[j];
-        if (settings.criterion == TreeCriterion::SolidAngle) return area < settings.max_solid_angle * bd2;
+        // the solid angle guards the geometry in both: alone, the error bound lets many far nodes each
+        // take a share of the target, and their errors add up (ketchup's red on a sparse plane)
+        if (!(area < settings.max_solid_angle * bd2)) return false;
+        if (settings.criterion == TreeCriterion::SolidAngle) return true;
         double near_rd[3], far_rd[3] = {0.0, 0.0, 0.0};
         profile.rd_fast(bd2, near_rd);
         // Rd >= 0 falls with r: Rd(d_near) alone bounds the variation, and where that passes (far
