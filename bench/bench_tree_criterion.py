@@ -3,7 +3,7 @@ samples per mean free path, for the solid-angle criterion and the error-bound on
 
     python bench/bench_tree_criterion.py                          # skin1, the defaults against the old one
     python bench/bench_tree_criterion.py --media skin1 skin2 marble ketchup
-    python bench/bench_tree_criterion.py scan --errors 0.003 0.01 0.03 0.1   # the target's sweep
+    python bench/bench_tree_criterion.py scan --errors 0.12 0.25 0.5   # the target's sweep
 
 Cases are bench_channels.py's: a sphere of radius 20 mm under a distant light (exact reference by
 quadrature) and a uniformly lit plane (reference E x total reflectance), with the spacing
@@ -101,7 +101,7 @@ def main() -> None:
     ap.add_argument("what", nargs="?", default="compare", choices=["compare", "scan"])
     ap.add_argument("--media", nargs="+", default=["skin1"], choices=list(MEDIA))
     ap.add_argument("--samples", nargs="+", type=float, default=[1, 4, 8], help="samples per mfp")
-    ap.add_argument("--errors", nargs="+", type=float, default=[0.001, 0.003, 0.01, 0.03, 0.1])
+    ap.add_argument("--errors", nargs="+", type=float, default=[0.06, 0.12, 0.25, 0.5, 1.0])
     ap.add_argument("--queries", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
