@@ -172,11 +172,44 @@ struct Traversal {
         }
     }
 
+    // The tree's error criterion (TreeCriterion): may node j, bd2 from q to its box, stand for its
+    // points? tolerance: per channel, the relative bound; reference: E(x) x total; sum: the global sum so far.
+    bool accepts(const double q[3], const NodeArrays &na, int64_t j, double bd2, const double tolerance[3],
+                 const double reference[3], const double sum[3]) const {
+        const double area = na.area[j];
+        // the solid angle guards the geometry in both: alone, the error bound lets many far nodes each
+        // take a share of the target, and their errors add up (ketchup's red on a sparse plane)
+        if (!(area < settings.max_solid_angle * bd2)) return false;
+        if (settings.criterion == TreeCriterion::SolidAngle) return true;
+        double near_rd[3], far_rd[3] = {0.0, 0.0, 0.0};
+        profile.rd_fast(bd2, near_rd);
+        // Rd >= 0 falls with r: Rd(d_near) alone bounds the variation, and where that passes (far
+        // nodes) the farthest corner's Rd is not looked up
+        bool loose = true;
+        for (int c = 0; c < 3 && loose; ++c)
+            loose = profile.is_local(c) ||
+                    near_rd[c] * area * double(na.irradiance[3 * j + c]) <= tolerance[c] * std::max(reference[c], sum[c]);
+        if (loose) return true;
+        // the box's farthest corner: every point of the node lies between bd2 and far2
+        double far2 = 0.0;
+        for (int a = 0; a < 3; ++a) {
+            const double lo = double(na.lo[3 * j + a]) - q[a], hi = double(na.hi[3 * j + a]) - q[a];
+            far2 += std::max(lo * lo, hi * hi);
+        }
+        profile.rd_fast(far2, far_rd);
+        for (int c = 0; c < 3; ++c) {
+            if (profile.is_local(c)) continue;  // its exitance is E(x) x total, whatever the sum
+            const double bound = std::fabs(near_rd[c] - far_rd[c]) * area * double(na.irradiance[3 * j + c]);
+            if (!(bound <= tolerance[c] * std::max(reference[c], sum[c]))) return false;
+        }
+        return true;
+    }
+
     // global term for query q (relative to origin) of group g: sum (points beyond the largest disk,
     // and nodes) plus cd.inner (points inside it, per candidate). normal: the query's, or null; ex:
-    // E(x). The spread and the moments go to cd, per candidate.
-    void run(const double q[3], int32_t g, Candidates &cd, const float *normal, const float *ex, double sum[3],
-             int64_t &visited, int64_t &missing) {
+    // E(x); scale: the density's scale (0: none). The spread and the moments go to cd, per candidate.
+    void run(const double q[3], int32_t g, Candidates &cd, const float *normal, const float *ex, double scale,
+             double sum[3], int64_t &visited, int64_t &missing) {
         const int64_t top_count = 2 * tree.top_leaves - 1;
         const int64_t K = tree.nodes_per_chunk;
         const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
@@ -188,7 +221,13 @@ struct Traversal {
         const double a2 = alpha_max * alpha_max;
         const double ex_sum = double(ex[0]) + double(ex[1]) + double(ex[2]);
         const bool disk = settings.disk && alpha_max > 0;
-        const double eps = settings.max_solid_angle;
+        double reference[3], tolerance[3];
+        for (int c = 0; c < 3; ++c) {
+            reference[c] = double(ex[c]) * profile.total(c);
+            // the sampling's own error falls with the spacing against the profile's reach: so does the
+            // tree's budget (the whole target where no density scale is known: the plain method)
+            tolerance[c] = settings.max_error * (scale > 0.0 ? std::min(1.0, scale / profile.radius(c)) : 1.0);
+        }
         auto admissible = [&](int32_t ng) {
             return ng != kGroupEmpty && (g < 0 || ng == kGroupMixed || ng == g);
         };
@@ -213,13 +252,9 @@ struct Traversal {
             // angle. The solid angle takes the distance to the box, not to the
             // centroid: an index-midpoint node of a Morton order can be a long
             // sliver whose near end is much closer than its centroid.
-            if (pure && bd2 > a2 && bd2 > 0.0) {
-                const double d2 = dist2(q, &na.centroid[3 * j]);
-                const double node_area = na.area[j];
-                if (node_area < eps * bd2) {
-                    add_node(q, na, j, d2, sum);
-                    continue;
-                }
+            if (pure && bd2 > a2 && bd2 > 0.0 && accepts(q, na, j, bd2, tolerance, reference, sum)) {
+                add_node(q, na, j, dist2(q, &na.centroid[3 * j]), sum);
+                continue;
             }
             if (is_top) {
                 if (id >= tree.top_leaves - 1) {
@@ -422,7 +457,7 @@ void integrate_query(Traversal<ProfileT> &tr, const ProfileT &profile, const Poi
     int64_t visited = 0, missing = 0;
     double outer[3] = {0, 0, 0};
     const float *ex = &queries.irradiance[3 * i];
-    tr.run(q, g, cd, queries.normals ? &queries.normals[3 * i] : nullptr, ex, outer, visited, missing);
+    tr.run(q, g, cd, queries.normals ? &queries.normals[3 * i] : nullptr, ex, density, outer, visited, missing);
     int widest = cd.n - 1;  // the candidate of the largest disk chosen: its spread and moments
     double alpha[3] = {0, 0, 0}, local[3] = {0, 0, 0}, global[3] = {0, 0, 0};
     for (int c = 0; c < 3; ++c) {
