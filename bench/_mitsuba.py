@@ -162,16 +162,37 @@ class Render:
         return 0.5 * np.abs(self.half_a - self.half_b)
 
 
+def quadrant(scene: SphereScene) -> tuple[int, int, int, int]:
+    """The top-left quarter of the film as a crop (x, y, width, height). The image is symmetric about the
+    view axis and the pixel grid about the centre (an even resolution), so a quarter costs a quarter of
+    the frame and its pixels' errors are distributed as the whole frame's."""
+    if scene.resolution % 2:
+        raise ValueError(f"a quadrant needs an even resolution, not {scene.resolution}")
+    half = scene.resolution // 2
+    return (0, 0, half, half)
+
+
+def _embed(img: np.ndarray, scene: SphereScene, crop: tuple[int, int, int, int] | None) -> np.ndarray:
+    """A crop's pixels placed in a full-frame image (zeros elsewhere)."""
+    if crop is None:
+        return img
+    full = np.zeros((scene.resolution, scene.resolution, 3))
+    x, y, w, h = crop
+    full[y:y + h, x:x + w] = img
+    return full
+
+
 def render(mi, scene: SphereScene, spp: int, *, seed: int = 0, pass_spp: int = PASS_SPP,
-           progress=None) -> Render:
-    """Render ``spp`` samples per pixel in passes of ``pass_spp``, each with its own seed, timed by CPU."""
+           crop: tuple[int, int, int, int] | None = None, progress=None) -> Render:
+    """Render ``spp`` samples per pixel in passes of ``pass_spp``, each with its own seed, timed by CPU.
+    With ``crop`` only that window renders; the images returned are full-frame, zero outside it."""
     spp = int(spp)
     per = max(1, min(int(pass_spp), spp))
     passes = max(1, math.ceil(spp / per))
     if passes > 1 and passes % 2:
         passes += 1  # halves of equal size
     per = max(1, math.ceil(spp / passes))
-    mscene = load(mi, scene_dict(scene, spp=per))
+    mscene = load(mi, scene_dict(scene, spp=per, crop=crop))
     sums = [None, None]
     cpu0, wall0 = time.process_time(), time.perf_counter()
     for k in range(passes):
@@ -187,7 +208,8 @@ def render(mi, scene: SphereScene, spp: int, *, seed: int = 0, pass_spp: int = P
         a, b = sums
         na = nb = passes // 2
     image = (a + b) / (na + nb) if passes > 1 else a
-    return Render(image, a / na, b / nb, per * passes, cpu, wall, mi.variant(), mi.__version__)
+    return Render(_embed(image, scene, crop), _embed(a / na, scene, crop), _embed(b / nb, scene, crop), per * passes,
+                  cpu, wall, mi.variant(), mi.__version__)
 
 
 def warm_up(mi, scene: SphereScene) -> float:
@@ -198,23 +220,24 @@ def warm_up(mi, scene: SphereScene) -> float:
     return time.process_time() - cpu0
 
 
-def cache_key(scene: SphereScene, spp: int, variant: str, version: str, seed: int) -> str:
-    blob = json.dumps({"scene": scene_dict(scene, spp=1), "spp": int(spp), "variant": variant,
+def cache_key(scene: SphereScene, spp: int, variant: str, version: str, seed: int,
+              crop: tuple[int, int, int, int] | None = None) -> str:
+    blob = json.dumps({"scene": scene_dict(scene, spp=1, crop=crop), "spp": int(spp), "variant": variant,
                        "version": version, "seed": int(seed)}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def reference(mi, scene: SphereScene, spp: int, folder: str | os.PathLike[str], *, seed: int = 7,
-              progress=None) -> tuple[Render, bool]:
+              crop: tuple[int, int, int, int] | None = None, progress=None) -> tuple[Render, bool]:
     """The converged image of ``spp`` samples per pixel, from ``folder`` when it was rendered before
     (returns (render, True)), else rendered now and saved there ((render, False))."""
     folder = Path(folder)
-    path = folder / f"mitsuba_reference_{cache_key(scene, spp, mi.variant(), mi.__version__, seed)}.npz"
+    path = folder / f"mitsuba_reference_{cache_key(scene, spp, mi.variant(), mi.__version__, seed, crop)}.npz"
     if path.exists():
         z = np.load(path)
         return Render(z["image"], z["half_a"], z["half_b"], int(z["spp"]), float(z["cpu_s"]), float(z["wall_s"]),
                       str(z["variant"]), str(z["version"])), True
-    r = render(mi, scene, spp, seed=seed, progress=progress)
+    r = render(mi, scene, spp, seed=seed, crop=crop, progress=progress)
     folder.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, image=r.image, half_a=r.half_a, half_b=r.half_b, spp=r.spp, cpu_s=r.cpu_s,

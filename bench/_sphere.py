@@ -368,28 +368,45 @@ def run_process(args: list[str], cwd: Path) -> dict[str, float]:
 CORE_PHASES = ("knn", "traversal")
 
 
-def bake_and_evaluate(stage: Path, work: Path, tag: str, scene: SphereScene, *, bake_args: Sequence[str] = (),
-                      evaluate_args: Sequence[str] = ()) -> dict[str, Any]:
-    """``pointsss bake`` then ``pointsss evaluate`` (one frame-sized tile) as fresh processes; the image
-    (H, W, 3) and alpha, each process's CPU and wall seconds, the cloud's point count and the core's CPU
-    (k-NN + traversal, from the tile's Stats.1 record)."""
+def bake_cloud(stage: Path, work: Path, tag: str, scene: SphereScene, bake_args: Sequence[str] = ()) -> dict[str, Any]:
+    """``pointsss bake`` as a fresh process: the cloud's path and point count, the process's CPU and wall seconds."""
+    import json
+
+    cloud = work / f"cloud_{tag}"
+    res = f"{scene.resolution}x{scene.resolution}"
+    proc = run_process(["bake", str(stage), "--frame", "1", "--out", str(cloud), "--quiet", "--resolution", res,
+                        *bake_args], work)
+    rec = json.loads((cloud / "bake.stats.json").read_text())
+    return {"cloud": cloud, "points": int(rec["counts"]["samples"]), **proc, "rec": rec}
+
+
+def evaluate_cloud(stage: Path, cloud: Path, work: Path, tag: str, scene: SphereScene,
+                   evaluate_args: Sequence[str] = ()) -> dict[str, Any]:
+    """``pointsss evaluate`` (one frame-sized tile) as a fresh process: the image (H, W, 3) and alpha, the
+    process's CPU and wall seconds and the core's CPU (k-NN + traversal, from the tile's Stats.1 record)."""
     import json
 
     from pointsss.stats.images import read_exr_channels
 
-    cloud, tile = work / f"cloud_{tag}", work / f"tile_{tag}.exr"
+    tile = work / f"tile_{tag}.exr"
     res = f"{scene.resolution}x{scene.resolution}"
-    b = run_process(["bake", str(stage), "--frame", "1", "--out", str(cloud), "--quiet", "--resolution", res,
-                     *bake_args], work)
-    t = run_process(["evaluate", str(stage), "--frame", "1", "--cloud", str(cloud), "--tile", "0", "--tiles", "1x1",
-                     "--out", str(tile), "--resolution", res, *evaluate_args], work)
-    bake_rec = json.loads((cloud / "bake.stats.json").read_text())
-    tile_rec = json.loads(tile.with_name(tile.name[:-4] + ".stats.json").read_text())
+    proc = run_process(["evaluate", str(stage), "--frame", "1", "--cloud", str(cloud), "--tile", "0", "--tiles", "1x1",
+                        "--out", str(tile), "--resolution", res, *evaluate_args], work)
+    rec = json.loads(tile.with_name(tile.name[:-4] + ".stats.json").read_text())
     rgba, _ = read_exr_channels(tile, ("R", "G", "B", "A"))
-    core = sum(float(tile_rec["phases"].get(p, {}).get("cpu_s", 0.0)) for p in CORE_PHASES)
+    core = sum(float(rec["phases"].get(p, {}).get("cpu_s", 0.0)) for p in CORE_PHASES)
     return {"image": np.asarray(rgba[..., :3], np.float64), "alpha": np.asarray(rgba[..., 3], np.float64),
-            "bake": b, "evaluate": t, "cpu_s": b["cpu_s"] + t["cpu_s"], "core_cpu_s": core,
-            "points": int(bake_rec["counts"]["samples"]), "bake_rec": bake_rec, "tile_rec": tile_rec}
+            **proc, "core_cpu_s": core, "rec": rec}
+
+
+def bake_and_evaluate(stage: Path, work: Path, tag: str, scene: SphereScene, *, bake_args: Sequence[str] = (),
+                      evaluate_args: Sequence[str] = ()) -> dict[str, Any]:
+    """bake_cloud then evaluate_cloud: the image, both processes' CPU together (``cpu_s``), the core's CPU
+    and the cloud's point count."""
+    b = bake_cloud(stage, work, tag, scene, bake_args)
+    t = evaluate_cloud(stage, b["cloud"], work, tag, scene, evaluate_args)
+    return {"image": t["image"], "alpha": t["alpha"], "bake": b, "evaluate": t, "cpu_s": b["cpu_s"] + t["cpu_s"],
+            "core_cpu_s": t["core_cpu_s"], "points": b["points"]}
 
 
 def stage_profile(stage: Path) -> Any:
