@@ -5,7 +5,7 @@ the tests needs it. ``scene_dict`` is plain Python (a dict for ``mitsuba.load_di
 4x4 row lists), so it can be checked without Mitsuba; ``load`` turns it into a Mitsuba scene.
 
 The medium is the diffusion's: sigma_s = sigma_s' with an isotropic phase function (g = 0), so that the
-volumetric path tracer (``volpath``, unbounded depth) solves the transport the dipole approximates. The
+volumetric path tracer (``volpathmis`` by default, ``volpath`` on request; unbounded depth) solves the transport the dipole approximates. The
 boundary is ``null`` at eta = 1 (index-matched: light sampling reaches the light through it) and a smooth
 ``dielectric`` otherwise. Pixels use a box filter, as pointsss's do.
 
@@ -32,6 +32,11 @@ import numpy as np
 
 from _sphere import SphereScene
 
+#: Mitsuba's volumetric path tracer with spectral MIS (Miller et al. 2019): the same transport as
+#: ``volpath``, but a chromatic medium's free paths are weighted over all three channels instead of the one
+#: that sampled them. skin1's red travels much further than its blue, and ``volpath``'s red then carries
+#: fireflies: on this sphere ``volpathmis`` reaches the same red noise for about a third of the CPU.
+INTEGRATORS = ("volpathmis", "volpath")
 #: the variants tried in order when none is asked for
 VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
 #: samples per pixel of one render call (bounds the LLVM variant's wavefront memory)
@@ -63,9 +68,11 @@ def _rgb(v) -> dict[str, Any]:
 
 
 def scene_dict(scene: SphereScene, *, spp: int = PASS_SPP, max_depth: int = -1,
-               crop: tuple[int, int, int, int] | None = None) -> dict[str, Any]:
+               crop: tuple[int, int, int, int] | None = None, integrator: str = INTEGRATORS[0]) -> dict[str, Any]:
     """The scene as a ``mitsuba.load_dict`` dictionary, transforms as 4x4 row lists (see ``load``).
     ``crop`` = (x, y, width, height) renders only that window of the film."""
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator {integrator!r} is not one of {', '.join(INTEGRATORS)}")
     h = float(scene.half_width_mm)
     to_world = (np.asarray(look_at((0.0, 0.0, scene.camera_distance_mm), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0)))
                 @ _scale(h, h, 1.0)).tolist()
@@ -85,7 +92,7 @@ def scene_dict(scene: SphereScene, *, spp: int = PASS_SPP, max_depth: int = -1,
         light = {"type": "constant", "radiance": _rgb([scene.intensity] * 3)}
     return {
         "type": "scene",
-        "integrator": {"type": "volpath", "max_depth": int(max_depth)},
+        "integrator": {"type": integrator, "max_depth": int(max_depth)},
         "sensor": {"type": "orthographic", "near_clip": 1.0, "far_clip": 10.0 * scene.camera_distance_mm,
                    "to_world": to_world, "film": film,
                    "sampler": {"type": "independent", "sample_count": int(spp)}},
@@ -155,6 +162,7 @@ class Render:
     wall_s: float
     variant: str
     version: str
+    integrator: str = INTEGRATORS[0]
 
     @property
     def own_noise(self) -> np.ndarray:
@@ -183,7 +191,8 @@ def _embed(img: np.ndarray, scene: SphereScene, crop: tuple[int, int, int, int] 
 
 
 def render(mi, scene: SphereScene, spp: int, *, seed: int = 0, pass_spp: int = PASS_SPP,
-           crop: tuple[int, int, int, int] | None = None, progress=None) -> Render:
+           crop: tuple[int, int, int, int] | None = None, integrator: str = INTEGRATORS[0],
+           progress=None) -> Render:
     """Render ``spp`` samples per pixel in passes of ``pass_spp``, each with its own seed, timed by CPU.
     With ``crop`` only that window renders; the images returned are full-frame, zero outside it."""
     spp = int(spp)
@@ -192,7 +201,7 @@ def render(mi, scene: SphereScene, spp: int, *, seed: int = 0, pass_spp: int = P
     if passes > 1 and passes % 2:
         passes += 1  # halves of equal size
     per = max(1, math.ceil(spp / passes))
-    mscene = load(mi, scene_dict(scene, spp=per, crop=crop))
+    mscene = load(mi, scene_dict(scene, spp=per, crop=crop, integrator=integrator))
     sums = [None, None]
     cpu0, wall0 = time.process_time(), time.perf_counter()
     for k in range(passes):
@@ -209,39 +218,42 @@ def render(mi, scene: SphereScene, spp: int, *, seed: int = 0, pass_spp: int = P
         na = nb = passes // 2
     image = (a + b) / (na + nb) if passes > 1 else a
     return Render(_embed(image, scene, crop), _embed(a / na, scene, crop), _embed(b / nb, scene, crop), per * passes,
-                  cpu, wall, mi.variant(), mi.__version__)
+                  cpu, wall, mi.variant(), mi.__version__, integrator)
 
 
-def warm_up(mi, scene: SphereScene) -> float:
+def warm_up(mi, scene: SphereScene, integrator: str = INTEGRATORS[0]) -> float:
     """One tiny render (kernel compilation of the LLVM variant, thread pool start): its CPU seconds."""
     small = SphereScene(**{**scene.__dict__, "resolution": 16})
     cpu0 = time.process_time()
-    render(mi, small, 1)
+    render(mi, small, 1, integrator=integrator)
     return time.process_time() - cpu0
 
 
 def cache_key(scene: SphereScene, spp: int, variant: str, version: str, seed: int,
-              crop: tuple[int, int, int, int] | None = None) -> str:
-    blob = json.dumps({"scene": scene_dict(scene, spp=1, crop=crop), "spp": int(spp), "variant": variant,
+              crop: tuple[int, int, int, int] | None = None, integrator: str = INTEGRATORS[0]) -> str:
+    blob = json.dumps({"scene": scene_dict(scene, spp=1, crop=crop, integrator=integrator), "spp": int(spp),
+                       "variant": variant,
                        "version": version, "seed": int(seed)}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def reference(mi, scene: SphereScene, spp: int, folder: str | os.PathLike[str], *, seed: int = 7,
-              crop: tuple[int, int, int, int] | None = None, progress=None) -> tuple[Render, bool]:
+              crop: tuple[int, int, int, int] | None = None, integrator: str = INTEGRATORS[0],
+              progress=None) -> tuple[Render, bool]:
     """The converged image of ``spp`` samples per pixel, from ``folder`` when it was rendered before
     (returns (render, True)), else rendered now and saved there ((render, False))."""
     folder = Path(folder)
-    path = folder / f"mitsuba_reference_{cache_key(scene, spp, mi.variant(), mi.__version__, seed, crop)}.npz"
+    key = cache_key(scene, spp, mi.variant(), mi.__version__, seed, crop, integrator)
+    path = folder / f"mitsuba_reference_{key}.npz"
     if path.exists():
         z = np.load(path)
         return Render(z["image"], z["half_a"], z["half_b"], int(z["spp"]), float(z["cpu_s"]), float(z["wall_s"]),
-                      str(z["variant"]), str(z["version"])), True
-    r = render(mi, scene, spp, seed=seed, crop=crop, progress=progress)
+                      str(z["variant"]), str(z["version"]), str(z["integrator"])), True
+    r = render(mi, scene, spp, seed=seed, crop=crop, integrator=integrator, progress=progress)
     folder.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, image=r.image, half_a=r.half_a, half_b=r.half_b, spp=r.spp, cpu_s=r.cpu_s,
-                        wall_s=r.wall_s, variant=r.variant, version=r.version)
+                        wall_s=r.wall_s, variant=r.variant, version=r.version, integrator=r.integrator)
     os.replace(tmp, path)
     return r, False
 

@@ -16,7 +16,7 @@ figure is the cost of converging, not the model's error (bench/bench_profile_tru
   free path) at the evaluation's defaults, and at a tuned setting (``--tuned``, default disk_scale 4 and
   no edge correction). Its CPU is the whole ``pointsss bake`` and ``pointsss evaluate`` processes (start-up,
   USD, store, rays, integrator, EXR), with the integrator call alone (k-NN + traversal) printed beside.
-- Mitsuba (volpath, unbounded depth, box filter) against its own high-sample image, made converged by
+- Mitsuba (``volpathmis``: volpath with spectral MIS, see bench/_mitsuba.py; unbounded depth, box filter) against its own high-sample image, made converged by
   the scene's symmetry: the ring means (1 pixel wide) of ``--reference-spp`` samples per pixel, whose own
   noise (from two independent halves) is taken out of the measured errors. Its sweep: samples per pixel.
   Mitsuba renders the top-left quarter of the frame and its CPU is multiplied by 4: by the symmetry the
@@ -82,14 +82,15 @@ def mitsuba_sweep(mi, scene: SphereScene, args, cache: Path) -> list[dict]:
     quarter = np.zeros((scene.resolution, scene.resolution), bool)
     quarter[crop[1]:crop[1] + crop[3], crop[0]:crop[0] + crop[2]] = True
     mask = inside_mask(scene) & quarter
-    warm = _mitsuba.warm_up(mi, scene)
-    ref, cached = _mitsuba.reference(mi, scene, args.reference_spp, cache, crop=crop, seed=7)
+    warm = _mitsuba.warm_up(mi, scene, args.integrator)
+    ref, cached = _mitsuba.reference(mi, scene, args.reference_spp, cache, crop=crop, seed=7,
+                                     integrator=args.integrator)
     radii, means = radial_profile(ref.image, scene, mask)
     ref_img = radial_image(radii, means, scene)
     half_a = radial_image(*radial_profile(ref.half_a, scene, mask), scene)
     half_b = radial_image(*radial_profile(ref.half_b, scene, mask), scene)
     own = noise_corrected_rmse(ref_img, ref_img, half_a, half_b, mask)[1]
-    print(f"\n## Mitsuba {ref.version} {ref.variant} volpath: error against its own converged image")
+    print(f"\n## Mitsuba {ref.version} {ref.variant} {ref.integrator}: error against its own converged image")
     print(f"reference: {ref.spp} spp over the top-left quarter, {ref.cpu_s:.1f} CPU-s ({4 * ref.cpu_s:.0f} for the "
           f"frame){' (cached)' if cached else ''}; ring means' own noise per pixel {fmt3(own)} % (R / G / B, "
           f"two independent halves; taken out below); warm-up render {warm:.2f} CPU-s, not counted")
@@ -98,14 +99,15 @@ def mitsuba_sweep(mi, scene: SphereScene, args, cache: Path) -> list[dict]:
     print("|---|---|---|---|---|")
     rows = []
     for k, spp in enumerate(args.spp):
-        r = _mitsuba.render(mi, scene, spp, seed=1000 + k, crop=crop, pass_spp=args.pass_spp)
+        r = _mitsuba.render(mi, scene, spp, seed=1000 + k, crop=crop, pass_spp=args.pass_spp,
+                            integrator=args.integrator)
         err, _ = noise_corrected_rmse(r.image, ref_img, half_a, half_b, mask)
         raw = relative_rmse(r.image, ref_img, mask)
         rows.append({"spp": r.spp, "cpu_s": 4 * r.cpu_s, "error": err})
         print(f"| {r.spp} | {r.cpu_s:.2f} | {4 * r.cpu_s:.2f} | {fmt3(err)} | {fmt3(raw)} |")
     if args.check_full:
         spp = args.spp[0]
-        full = _mitsuba.render(mi, scene, spp, seed=999, pass_spp=args.pass_spp)
+        full = _mitsuba.render(mi, scene, spp, seed=999, pass_spp=args.pass_spp, integrator=args.integrator)
         fmask = inside_mask(scene)
         full_ref = radial_image(radii, means, scene)
         err = relative_rmse(full.image, full_ref, fmask)
@@ -140,6 +142,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--check-full", action="store_true", help="also render one full frame (the first --spp)")
     ap.add_argument("--cache", default=None, help="folder for Mitsuba's reference (default: the temp folder)")
     ap.add_argument("--variant", default=None, help="Mitsuba variant (default: llvm_ad_rgb, else scalar_rgb)")
+    ap.add_argument("--integrator", choices=_mitsuba.INTEGRATORS, default=_mitsuba.INTEGRATORS[0],
+                    help="Mitsuba integrator (default %(default)s: volpath with spectral MIS)")
     ap.add_argument("--out", default=None, help="work folder (default: a temporary one, removed at the end)")
     args = ap.parse_args(argv)
     header("bench_peer.py")
@@ -158,7 +162,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"\n## CPU-s to {100 * TARGET_ERROR:g} % relative RMSE (worst channel)")
     print("| tool, setting | CPU-s | how |")
     print("|---|---|---|")
-    peer = cost_line("Mitsuba volpath (spp sweep)", theirs)
+    peer = cost_line(f"Mitsuba {args.integrator} (spp sweep)", theirs)
     figures = {}
     for name, rows in ours.items():
         figures[name] = cost_line(f"pointsss {name}, bake + evaluate processes", rows)

@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """How far is a pointsss profile from the transport it models? Each profile against Mitsuba 3's
-converged volumetric path tracing of the same skin1 sphere (bench/_sphere.py, bench/_mitsuba.py).
+converged volumetric path tracing (``volpathmis``, volpath with spectral MIS; see bench/_mitsuba.py) of the
+same skin1 sphere (bench/_sphere.py, bench/_mitsuba.py).
 
     .venv/bin/python bench/bench_profile_truth.py [--profiles dipole burley [KIND ...]] [--eta 1 1.3]
         [--resolution 256] [--mitsuba-spp 1024] [--samples-per-mfp 3] [--cache DIR] [--variant llvm_ad_rgb]
@@ -53,8 +54,8 @@ def scene_for(eta: float, resolution: int) -> SphereScene:
     return SphereScene(eta=eta, light="distant" if eta == 1.0 else "dome", resolution=resolution)
 
 
-def mitsuba_reference(mi, scene: SphereScene, spp: int, cache: Path) -> dict:
-    ref, cached = _mitsuba.reference(mi, scene, spp, cache)
+def mitsuba_reference(mi, scene: SphereScene, spp: int, cache: Path, integrator: str) -> dict:
+    ref, cached = _mitsuba.reference(mi, scene, spp, cache, integrator=integrator)
     img = _mitsuba.subsurface_part(scene, ref.image)
     halves = [_mitsuba.subsurface_part(scene, h) for h in (ref.half_a, ref.half_b)]
     radii, means = radial_profile(img, scene)
@@ -65,7 +66,7 @@ def mitsuba_reference(mi, scene: SphereScene, spp: int, cache: Path) -> dict:
     noise = np.sqrt(np.sum(w[:, None] * ((0.5 * (ma - mb)) / means) ** 2, axis=0))
     pixel_noise = np.sqrt(np.mean(((0.5 * (ref.half_a - ref.half_b))[inside_mask(scene)]
                                    / ref.image[inside_mask(scene)]) ** 2, axis=0))
-    print(f"\nMitsuba {ref.version} {ref.variant} volpath reference, {scene.label()}: {ref.spp} spp, "
+    print(f"\nMitsuba {ref.version} {ref.variant} {ref.integrator} reference, {scene.label()}: {ref.spp} spp, "
           f"{ref.cpu_s:.1f} CPU-s ({ref.wall_s:.1f} s wall){' (cached)' if cached else ''}; own noise per pixel "
           f"{' / '.join(f'{100 * v:.2f}' for v in pixel_noise)} %, of its ring means "
           f"{' / '.join(f'{100 * v:.3f}' for v in noise)} % (R / G / B, two independent halves)")
@@ -105,6 +106,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--samples-per-mfp", type=float, default=3.0, help="pointsss bake density (its default is 1)")
     ap.add_argument("--cache", default=None, help="folder for Mitsuba's references (default: the temp folder)")
     ap.add_argument("--variant", default=None, help="Mitsuba variant (default: llvm_ad_rgb, else scalar_rgb)")
+    ap.add_argument("--integrator", choices=_mitsuba.INTEGRATORS, default=_mitsuba.INTEGRATORS[0],
+                    help="Mitsuba integrator (default %(default)s: volpath with spectral MIS)")
     ap.add_argument("--out", default=None, help="work folder (default: a temporary one, removed at the end)")
     args = ap.parse_args(argv)
     from pointsss.scene.materials import PROFILE_KINDS
@@ -123,8 +126,8 @@ def main(argv: list[str] | None = None) -> None:
     try:
         for eta in args.eta:
             scene = scene_for(eta, args.resolution)
-            _mitsuba.warm_up(mi, scene)
-            truth = mitsuba_reference(mi, scene, args.mitsuba_spp, cache)["image"]
+            _mitsuba.warm_up(mi, scene, args.integrator)
+            truth = mitsuba_reference(mi, scene, args.mitsuba_spp, cache, args.integrator)["image"]
             for kind in args.profiles:
                 table += measure(kind, scene, truth, work, args)
     finally:
