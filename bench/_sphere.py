@@ -170,16 +170,20 @@ class CostAtError:
         return f"{self.cpu_s:.4g} CPU-s ({self.how}; fit error ~ CPU^{self.exponent:.2f})"
 
 
-def cost_at_error(cpu_s: Sequence[float], error: Sequence[float], target: float = TARGET_ERROR) -> CostAtError:
+def cost_at_error(cpu_s: Sequence[float], error: Sequence[float], target: float = TARGET_ERROR,
+                  sweep: Sequence[float] | None = None) -> CostAtError:
     """The CPU seconds where the error reaches ``target``, from measured (CPU, error) points.
 
-    Where two measured points bracket the target (in error), the curve between them is a straight line
+    The points are taken in the order of ``sweep`` (the swept setting: a density, a sample count; default
+    the CPU itself): a fixed start-up cost can make CPU a poor order where the setting's work is small.
+    Where two neighbouring points bracket the target (in error), the curve between them is a straight line
     in log-log and the figure is ``interpolated``. Otherwise a power law error = c * CPU^b is fitted to
     every point (least squares in log-log) and solved for the target: ``extrapolated``, and
     ``extrapolated beyond 4x the measured range`` when the answer lies more than 4x outside the measured
     CPU range.
     """
-    pts = sorted((float(c), float(e)) for c, e in zip(cpu_s, error))
+    order = list(cpu_s) if sweep is None else list(sweep)
+    pts = [(float(c), float(e)) for _, c, e in sorted(zip(order, cpu_s, error))]
     if len(pts) < 2:
         raise ValueError("need at least two (CPU, error) points")
     if any(not (c > 0 and e > 0 and math.isfinite(c) and math.isfinite(e)) for c, e in pts):
@@ -196,7 +200,7 @@ def cost_at_error(cpu_s: Sequence[float], error: Sequence[float], target: float 
     if not slope < 0:
         raise ValueError(f"the error does not fall with CPU (fitted exponent {slope:.3g}): no cost at {target:g}")
     cpu = math.exp((lt - intercept) / slope)
-    lo, hi = pts[0][0], pts[-1][0]
+    lo, hi = min(c for c, _ in pts), max(c for c, _ in pts)
     far = cpu > EXTRAPOLATION_LIMIT * hi or cpu < lo / EXTRAPOLATION_LIMIT
     how = f"extrapolated beyond {EXTRAPOLATION_LIMIT:g}x the measured range" if far else "extrapolated"
     return CostAtError(cpu, target, how, float(slope), pts)

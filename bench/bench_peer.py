@@ -26,7 +26,8 @@ figure is the cost of converging, not the model's error (bench/bench_profile_tru
 
 Error: the relative RMSE per channel, sqrt(mean(((L - L_ref) / L_ref)^2)), over the pixels wholly on the
 sphere; a setting's error is its worst channel's. The CPU at 1 % comes from the error-against-CPU curve in
-log-log (bench/_sphere.cost_at_error): interpolated between bracketing points, else from a power-law fit
+log-log (bench/_sphere.cost_at_error), its points in the order of the swept setting (a fixed start-up
+makes CPU a poor order at pointsss's lowest densities): interpolated between bracketing points, else from a power-law fit
 over every point, printed as ``extrapolated`` (and ``beyond 4x the measured range`` when it is).
 """
 
@@ -117,11 +118,11 @@ def mitsuba_sweep(mi, scene: SphereScene, args, cache: Path) -> list[dict]:
     return rows
 
 
-def cost_line(name: str, rows: list[dict], key: str = "cpu_s") -> float | None:
+def cost_line(name: str, rows: list[dict], sweep: str, key: str = "cpu_s") -> float | None:
     cpu = [r[key] for r in rows]
     err = [float(np.max(r["error"])) for r in rows]
     try:
-        c = cost_at_error(cpu, err, TARGET_ERROR)
+        c = cost_at_error(cpu, err, TARGET_ERROR, sweep=[r[sweep] for r in rows])
     except ValueError as e:
         print(f"| {name} | - | {e} |")
         return None
@@ -162,11 +163,11 @@ def main(argv: list[str] | None = None) -> None:
     print(f"\n## CPU-s to {100 * TARGET_ERROR:g} % relative RMSE (worst channel)")
     print("| tool, setting | CPU-s | how |")
     print("|---|---|---|")
-    peer = cost_line(f"Mitsuba {args.integrator} (spp sweep)", theirs)
+    peer = cost_line(f"Mitsuba {args.integrator} (spp sweep)", theirs, "spp")
     figures = {}
     for name, rows in ours.items():
-        figures[name] = cost_line(f"pointsss {name}, bake + evaluate processes", rows)
-        cost_line(f"pointsss {name}, integrator call alone", rows, "core_cpu_s")
+        figures[name] = cost_line(f"pointsss {name}, bake + evaluate processes", rows, "density")
+        cost_line(f"pointsss {name}, integrator call alone", rows, "density", "core_cpu_s")
     if peer:
         for name, cpu in figures.items():
             if cpu:
