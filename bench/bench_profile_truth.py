@@ -92,6 +92,7 @@ def measure(kind: str, scene: SphereScene, truth: np.ndarray, work: Path, args) 
     print(f"\n{kind}, eta {scene.eta:g}: pointsss cloud {run['points']} points ({args.samples_per_mfp:g} samples "
           f"per mfp), bake + evaluate {run['cpu_s']:.1f} CPU-s; its integration error against the exact quadrature "
           f"of its model: {' / '.join(f'{100 * v:.2f}' for v in integ)} % (R / G / B relative RMSE)")
+    print("\n".join(rows))  # as it goes, so that a run cut short keeps its figures
     return rows
 
 
