@@ -24,7 +24,8 @@ rendered once and cached (``--cache``); the image is symmetric about the view ax
 
 Printed, per setting and profile: the radiance ratio pointsss / Mitsuba at 0, 30, 60 and 75 degrees
 between the normal and the light (ring means), and the RMS relative difference per channel over the
-pixels wholly on the sphere. Every figure compares radiance with radiance: pointsss's includes its
+pixels wholly on the sphere (which reach nearer the limb, where the models fall furthest short, as the
+resolution grows) and over those within 75 degrees. Every figure compares radiance with radiance: pointsss's includes its
 Fresnel transmittance factors, which are 1 at eta = 1.
 """
 
@@ -43,8 +44,10 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _mitsuba  # noqa: E402
 from _sphere import (CHANNELS, QUOTED_ANGLES_DEG, SphereScene, angle_band, band_ratio, bake_and_evaluate,  # noqa: E402
                      exact_image, header, inside_mask, radial_profile, radial_image, relative_rmse, stage_profile,
-                     write_stage)
+                     view_cosine, write_stage)
 
+#: the second RMS column: pixels whose normal is within this of the light (degrees)
+RMS_ANGLE_DEG = 75.0
 #: ring half-width (pixels) of each quoted angle; at 0 degrees a disk, wider so that it holds enough pixels
 BAND_PX = {0.0: 4.0}
 DEFAULT_BAND_PX = 1.5
@@ -79,6 +82,8 @@ def measure(kind: str, scene: SphereScene, truth: np.ndarray, work: Path, args) 
                             bake_args=["--samples-per-mfp", str(args.samples_per_mfp)])
     img = run["image"]
     mask = inside_mask(scene)
+    # the limb's pixels weigh more as the resolution grows: the RMS also up to a stated angle
+    within = mask & (view_cosine(scene) >= math.cos(math.radians(RMS_ANGLE_DEG)))
     exact = exact_image(stage_profile(stage), scene)
     integ = relative_rmse(img, exact, mask)
     rows = []
@@ -86,9 +91,11 @@ def measure(kind: str, scene: SphereScene, truth: np.ndarray, work: Path, args) 
         ratios = [band_ratio(image, truth, angle_band(scene, a, BAND_PX.get(a, DEFAULT_BAND_PX)))
                   for a in QUOTED_ANGLES_DEG]
         rms = relative_rmse(image, truth, mask)
+        rms_75 = relative_rmse(image, truth, within)
         cells = [" / ".join(f"{100 * (r[c] - 1):+.1f}" for c in range(3)) for r in ratios]
         rows.append(f"| {kind} | eta {scene.eta:g}, {scene.light} | {source} | " + " | ".join(cells)
-                    + " | " + " / ".join(f"{100 * v:.1f}" for v in rms) + " |")
+                    + " | " + " / ".join(f"{100 * v:.1f}" for v in rms)
+                    + " | " + " / ".join(f"{100 * v:.1f}" for v in rms_75) + " |")
     print(f"\n{kind}, eta {scene.eta:g}: pointsss cloud {run['points']} points ({args.samples_per_mfp:g} samples "
           f"per mfp), bake + evaluate {run['cpu_s']:.1f} CPU-s; its integration error against the exact quadrature "
           f"of its model: {' / '.join(f'{100 * v:.2f}' for v in integ)} % (R / G / B relative RMSE)")
@@ -122,8 +129,8 @@ def main(argv: list[str] | None = None) -> None:
     work = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_truth_"))
     work.mkdir(parents=True, exist_ok=True)
     angles = " | ".join(f"{a:g} deg" for a in QUOTED_ANGLES_DEG)
-    table = [f"| profile | setting | image | {angles} | RMS over the sphere |",
-             "|" + "---|" * (4 + len(QUOTED_ANGLES_DEG))]
+    table = [f"| profile | setting | image | {angles} | RMS over the sphere | RMS to {RMS_ANGLE_DEG:g} deg |",
+             "|" + "---|" * (5 + len(QUOTED_ANGLES_DEG))]
     try:
         for eta in args.eta:
             scene = scene_for(eta, args.resolution)
@@ -137,7 +144,8 @@ def main(argv: list[str] | None = None) -> None:
 
             shutil.rmtree(work, ignore_errors=True)
     print("\nradiance ratio - 1 against Mitsuba (R / G / B, %), ring means at each angle between normal and light "
-          "(= the view angle); RMS relative difference per pixel wholly on the sphere (R / G / B, %)")
+          "(= the view angle); RMS relative difference per pixel wholly on the sphere, and over those of them within "
+          f"{RMS_ANGLE_DEG:g} degrees (R / G / B, %)")
     print("\n".join(table))
     print(f"\nload average at end {os.getloadavg()[0]:.1f}")
 
