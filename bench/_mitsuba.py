@@ -9,6 +9,10 @@ volumetric path tracer (``volpathmis`` by default, ``volpath`` on request; unbou
 boundary is ``null`` at eta = 1 (index-matched: light sampling reaches the light through it) and a smooth
 ``dielectric`` otherwise. Pixels use a box filter, as pointsss's do.
 
+Variants: ``llvm_ad_rgb`` (vectorised over the CPU's SIMD lanes and threads) where Dr.Jit finds a
+libLLVM it can use (``DRJIT_LIBLLVM_PATH``, else the newest one under the system's library folders; Mitsuba
+3.9's kernels need LLVM 16 or later, LLVM 15 aborts on them), else ``scalar_rgb``.
+
 ``render`` runs passes of a few samples per pixel with their own seeds and times them by this process's
 CPU time (every Mitsuba thread, user and system), not wall time. ``reference`` renders a converged image
 once and caches it (with its two independent halves, whose difference gives its own noise) under a
