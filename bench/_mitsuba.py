@@ -11,7 +11,7 @@ boundary is ``null`` at eta = 1 (index-matched: light sampling reaches the light
 
 Variants: ``llvm_ad_rgb`` (vectorised over the CPU's SIMD lanes and threads) where Dr.Jit finds a
 libLLVM it can use (``DRJIT_LIBLLVM_PATH``, else the newest one under the system's library folders; Mitsuba
-3.9's kernels need LLVM 16 or later, LLVM 15 aborts on them), else ``scalar_rgb``.
+3.9.1's kernels abort under LLVM 15 (no fminimum) and run under LLVM 19), else ``scalar_rgb``.
 
 ``render`` runs passes of a few samples per pixel with their own seeds and times them by this process's
 CPU time (every Mitsuba thread, user and system), not wall time. ``reference`` renders a converged image
