@@ -283,8 +283,8 @@ def write_stage(scene: SphereScene, path: str | os.PathLike[str], profile_kind: 
                 n_lon: int = 192) -> Path:
     """A USD stage of the scene for pointsss (millimetres, metersPerUnit 0.001): a polygonal UV sphere of
     ``n_lat`` x ``n_lon`` faces with a physical-form material of the scene's coefficients, its eta and
-    ``pointsss:profile`` = ``profile_kind``, the light, and an orthographic camera with UsdRender-free
-    apertures (the resolution is given to the evaluation)."""
+    ``pointsss:profile`` = ``profile_kind``, the light, and an orthographic camera whose square aperture
+    spans the frame (no UsdRender settings: the resolution is given to the bake and the evaluation)."""
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # scenes.py, the stage helpers
