@@ -39,7 +39,7 @@ from _sphere import SphereScene
 #: Mitsuba's volumetric path tracer with spectral MIS (Miller et al. 2019): the same transport as
 #: ``volpath``, but a chromatic medium's free paths are weighted over all three channels instead of the one
 #: that sampled them. skin1's red travels much further than its blue, and ``volpath``'s red then carries
-#: fireflies: on this sphere ``volpathmis`` reaches the same red noise for about a third of the CPU.
+#: fireflies: on this sphere ``volpathmis`` reaches the same red noise for 1/2.3 to 1/3.6 of the CPU.
 INTEGRATORS = ("volpathmis", "volpath")
 #: the variants tried in order when none is asked for
 VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
