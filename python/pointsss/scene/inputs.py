@@ -24,8 +24,37 @@ from __future__ import annotations
 
 import glob
 import os
+import re
 from dataclasses import dataclass
 from typing import Any, Iterator
+
+
+# the texture nodes whose ``file`` input a stage's identity covers (pointsss.scene.textures reads them)
+UV_TEXTURE_ID = "UsdUVTexture"
+MX_IMAGE = re.compile(r"^ND_(tiled)?image_(float|color3|color4|vector2|vector3|vector4)$")
+UDIM_TOKEN = "<UDIM>"
+
+
+def texture_file_input(shader, time) -> tuple[str, str, Any]:
+    """(authored file, resolved path, the attribute) of a texture node's ``file`` input."""
+    inp = shader.GetInput("file")
+    if not inp:
+        return "", "", None
+    attrs = inp.GetValueProducingAttributes()
+    attr = attrs[0] if attrs else inp.GetAttr()
+    v = attr.Get(time)
+    if v is None:
+        return "", "", attr
+    authored = str(getattr(v, "path", v))
+    resolved = str(getattr(v, "resolvedPath", "") or "")
+    if not resolved and authored and os.path.isabs(authored):
+        resolved = authored
+    if not resolved and authored and UDIM_TOKEN in authored:
+        # Ar does not resolve a UDIM pattern: anchor it to the layer that authors it
+        layer = attr.GetPropertyStack(time)[0].layer if attr.GetPropertyStack(time) else None
+        resolved = layer.ComputeAbsolutePath(authored) if layer is not None else authored
+    return authored, resolved, attr
+
 
 TEXTURE = "texture"
 LIGHT_TEXTURE = "light texture"
@@ -48,7 +77,6 @@ class InputFile:
 
 def udim_tiles(pattern: str) -> list[tuple[str, str]]:
     """(tile number, file) of each file on disk that a ``<UDIM>`` pattern names, sorted."""
-    from .textures import UDIM_TOKEN
 
     head, tail = pattern.split(UDIM_TOKEN, 1)
     files = sorted(glob.glob(glob.escape(pattern).replace(glob.escape(UDIM_TOKEN), UDIM_TILES)))
@@ -74,7 +102,6 @@ def _texture_files(prim: Any) -> Iterator[tuple[str, str]]:
     """(authored, resolved) of a texture node's ``file`` input, at every time it has a value."""
     from pxr import UsdShade
 
-    from .textures import MX_IMAGE, UV_TEXTURE_ID, texture_file_input
 
     sid = str(UsdShade.Shader(prim).GetShaderId() or "")
     if sid != UV_TEXTURE_ID and not MX_IMAGE.match(sid):
@@ -102,7 +129,6 @@ def _light_files(prim: Any) -> Iterator[tuple[str, str]]:
 
 
 def _expanded(kind: str, prim: str, authored: str, resolved: str) -> Iterator[InputFile]:
-    from .textures import UDIM_TOKEN
 
     if UDIM_TOKEN not in resolved:
         yield InputFile(kind, prim, authored, resolved)

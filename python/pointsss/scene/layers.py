@@ -157,7 +157,7 @@ class _Walk:
     def check_asset_values(self, layer: Any, specs: list[Any], name: str) -> None:
         """Every asset-valued attribute of ``layer``; a ``<UDIM>`` pattern, each tile on disk."""
         from .inputs import udim_tiles
-        from .textures import UDIM_TOKEN
+        from .inputs import UDIM_TOKEN
 
         for spec_path, asset in _asset_values(layer, specs):
             anchored = layer.ComputeAbsolutePath(asset)

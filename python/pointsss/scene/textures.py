@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import glob
 import os
-import re
 import threading
 from dataclasses import dataclass, field
 from typing import Any
@@ -43,10 +42,9 @@ from typing import Any
 import numpy as np
 
 from pointsss.errors import NotFoundError, StageError
+from pointsss.scene.inputs import MX_IMAGE, UDIM_TOKEN, UV_TEXTURE_ID, texture_file_input
 
-UV_TEXTURE_ID = "UsdUVTexture"
 PRIMVAR_READER_ID = "UsdPrimvarReader_float2"
-MX_IMAGE = re.compile(r"^ND_(tiled)?image_(float|color3|color4|vector2|vector3|vector4)$")
 DEFAULT_PRIMVAR = "st"
 # UsdUVTexture outputs -> (first channel, channel count)
 UV_OUTPUTS = {"rgb": (0, 3), "r": (0, 1), "g": (1, 1), "b": (2, 1), "a": (3, 1), "rgba": (0, 4)}
@@ -56,7 +54,6 @@ SRGB_NAMES = {"srgb", "srgb_texture", "srgb_tx", "srgb_rec709_scene", "g22_rec70
               "srgb - texture", "srgb_displayp3"}
 WRAPS = {"periodic": "periodic", "repeat": "periodic", "clamp": "clamp", "mirror": "mirror", "black": "black",
          "constant": "black", "useMetadata": "default", "": "default"}
-UDIM_TOKEN = "<UDIM>"
 
 
 @dataclass
@@ -114,27 +111,6 @@ def _value(shader, name: str, time):
         return None
     attrs = inp.GetValueProducingAttributes()
     return attrs[0].Get(time) if attrs else None
-
-
-def texture_file_input(shader, time) -> tuple[str, str, Any]:
-    """(authored file, resolved path, the attribute) of a texture node's ``file`` input."""
-    inp = shader.GetInput("file")
-    if not inp:
-        return "", "", None
-    attrs = inp.GetValueProducingAttributes()
-    attr = attrs[0] if attrs else inp.GetAttr()
-    v = attr.Get(time)
-    if v is None:
-        return "", "", attr
-    authored = str(getattr(v, "path", v))
-    resolved = str(getattr(v, "resolvedPath", "") or "")
-    if not resolved and authored and os.path.isabs(authored):
-        resolved = authored
-    if not resolved and authored and UDIM_TOKEN in authored:
-        # Ar does not resolve a UDIM pattern: anchor it to the layer that authors it
-        layer = attr.GetPropertyStack(time)[0].layer if attr.GetPropertyStack(time) else None
-        resolved = layer.ComputeAbsolutePath(authored) if layer is not None else authored
-    return authored, resolved, attr
 
 
 def _colorspace_is_srgb(name: str, path: str) -> bool:
