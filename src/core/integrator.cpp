@@ -130,14 +130,73 @@ struct Candidates {
     double s1[kMaxCandidates][3][3] = {};
     // sum of (1 - w) A: how much of the disk the cloud covers (less than all where it reaches off the surface)
     double cover[kMaxCandidates][3] = {};
-    // per candidate, over its largest channel's disk: the spread and the moments of Results
+    // per candidate, the radius of its largest channel's disk
     double reach[kMaxCandidates] = {};
-    double spread[kMaxCandidates] = {};
-    DiskMoments moments[kMaxCandidates];
+    // over the chosen candidate's largest channel's disk (DiskPoints::moments): the spread and the
+    // moments of Results
+    double spread = 0.0;
+    DiskMoments moments;
     // the tangent gradient's least-squares fit, weights u = 1 - w(r / open): sum u d_t d_t^T, sum u d_t (E - E(x))
     double fa[6] = {};
     double fb[3][3] = {};
 };
+
+// The cloud points inside the largest disk, in traversal order (structure of arrays): the
+// traversal only gathers them, and the candidates' sums run over them afterwards, one tight loop
+// per sum, each adding in the traversal's order (so the sums are those of a single pass).
+struct DiskPoints {
+    std::vector<int64_t> index;   // point in the tree
+    std::vector<double> d2, r;    // squared distance and distance to the query
+    std::vector<double> rd, rp;   // 3 per point: Rd, and the point's Rd (its own-disk mean inside it)
+    std::vector<double> dt;       // 3 per point: the offset in the query's tangent plane
+    // one radius's points (select): their positions in the arrays above, in order, and weights
+    std::vector<size_t> inside;
+    std::vector<double> w;
+    size_t n = 0, n_inside = 0;
+
+    // The points inside radius ac (without a branch per point) and their weights w(r / ac).
+    void select(double ac, Weight weight) {
+        const double ac2 = ac * ac;
+        size_t m = 0;
+        for (size_t i = 0; i < n; ++i) {
+            inside[m] = i;
+            m += d2[i] < ac2 ? 1 : 0;
+        }
+        n_inside = m;
+        for (size_t k = 0; k < m; ++k) w[k] = weight_value(weight, r[inside[k]] / ac);
+    }
+
+    void clear() { n = 0; }
+    void push(int64_t p, double dist2, const double rd_p[3], const double rp_p[3]) {
+        if (n == index.size()) grow();
+        index[n] = p;
+        d2[n] = dist2;
+        for (int c = 0; c < 3; ++c) {
+            rd[3 * n + c] = rd_p[c];
+            rp[3 * n + c] = rp_p[c];
+        }
+        ++n;
+    }
+    void grow() {
+        const size_t m = std::max<size_t>(256, 2 * index.size());
+        index.resize(m);
+        d2.resize(m);
+        r.resize(m);
+        w.resize(m);
+        inside.resize(m);
+        rd.resize(3 * m);
+        rp.resize(3 * m);
+        dt.resize(3 * m);
+    }
+};
+
+// Whether a node (pure: all its points count for the query) may stand for its points: the query
+// lies outside its box, the box does not reach into the disk, and it subtends a small solid
+// angle. The solid angle takes the distance to the box, not to the centroid: an index-midpoint
+// node of a Morton order can be a long sliver whose near end is much closer than its centroid.
+inline bool node_stands_for_points(bool pure, double bd2, double a2, double node_area, double eps) {
+    return pure && bd2 > a2 && bd2 > 0.0 && node_area < eps * bd2;
+}
 
 // ProfileT: a Profile, or a per-point profile with the same interface (integrate_varying)
 template <class ProfileT>
@@ -148,6 +207,7 @@ struct Traversal {
     std::vector<int64_t> stack;
     std::vector<double> knn_dist;
     std::vector<int64_t> knn_index;
+    DiskPoints disk_points;
 
     // A node's contribution: its area times its irradiance times the mean of
     // Rd over its points, to second order about the centroid with the points
@@ -172,9 +232,35 @@ struct Traversal {
         }
     }
 
+    // A leaf's points [b, e): each as if beyond the disks (w = 1) into sum; those inside the
+    // largest disk (a2 = its radius squared) also into disk_points, for the candidates' sums.
+    void add_leaf(const double q[3], int32_t g, int64_t b, int64_t e, double s_max, double a2, bool disk,
+                  double sum[3]) {
+        const float *position = tree.position.data(), *area = tree.area.data(), *irradiance = tree.irradiance.data();
+        const int32_t *group = tree.group.data();
+        for (int64_t p = b; p < e; ++p) {
+            if (g >= 0 && group[p] != g) continue;
+            const double a = area[p];
+            if (!(a > 0.0)) continue;
+            const double d2 = dist2(q, &position[3 * p]);
+            if (d2 >= s_max) continue;
+            double rd[3];
+            profile.rd_fast(d2, rd);
+            // inside the sample's own disk: its mean Rd, where the weight is 1. Not inside the
+            // local term's disk, where w already tames Rd at r -> 0 and the mean (dominated by
+            // r ~ 0, where w ~ 0) would overcount w Rd.
+            double rp[3] = {rd[0], rd[1], rd[2]};
+            if (d2 * kPi < a)
+                for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
+            const float *e_p = &irradiance[3 * p];
+            for (int c = 0; c < 3; ++c) sum[c] += rp[c] * double(e_p[c]) * a;
+            if (disk && d2 < a2) disk_points.push(p, d2, rd, rp);
+        }
+    }
+
     // global term for query q (relative to origin) of group g: sum (points beyond the largest disk,
     // and nodes) plus cd.inner (points inside it, per candidate). normal: the query's, or null; ex:
-    // E(x). The spread and the moments go to cd, per candidate.
+    // E(x). The points inside the largest disk stay in disk_points for moments().
     void run(const double q[3], int32_t g, Candidates &cd, const float *normal, const float *ex, double sum[3],
              int64_t &visited, int64_t &missing) {
         const int64_t top_count = 2 * tree.top_leaves - 1;
@@ -186,12 +272,13 @@ struct Traversal {
         const double s_max = profile.rd_s_max();
         const double alpha_max = cd.open;
         const double a2 = alpha_max * alpha_max;
-        const double ex_sum = double(ex[0]) + double(ex[1]) + double(ex[2]);
         const bool disk = settings.disk && alpha_max > 0;
         const double eps = settings.max_solid_angle;
         auto admissible = [&](int32_t ng) {
             return ng != kGroupEmpty && (g < 0 || ng == kGroupMixed || ng == g);
         };
+        double acc[3] = {sum[0], sum[1], sum[2]};
+        disk_points.clear();
         stack.clear();
         if (admissible(tree.top.group[0])) stack.push_back(0);
         while (!stack.empty()) {
@@ -207,19 +294,9 @@ struct Traversal {
             const double bd2 = box_dist2(q, &na.lo[3 * j], &na.hi[3 * j]);
             if (bd2 > r2_cull) continue;  // all of it beyond the profile's radius
             const int32_t ng = na.group[j];
-            const bool pure = g < 0 || ng == g;
-            // A node may stand for its points when x lies outside its box, the
-            // box does not reach into the disk, and it subtends a small solid
-            // angle. The solid angle takes the distance to the box, not to the
-            // centroid: an index-midpoint node of a Morton order can be a long
-            // sliver whose near end is much closer than its centroid.
-            if (pure && bd2 > a2 && bd2 > 0.0) {
-                const double d2 = dist2(q, &na.centroid[3 * j]);
-                const double node_area = na.area[j];
-                if (node_area < eps * bd2) {
-                    add_node(q, na, j, d2, sum);
-                    continue;
-                }
+            if (node_stands_for_points(g < 0 || ng == g, bd2, a2, na.area[j], eps)) {
+                add_node(q, na, j, dist2(q, &na.centroid[3 * j]), acc);
+                continue;
             }
             if (is_top) {
                 if (id >= tree.top_leaves - 1) {
@@ -239,77 +316,110 @@ struct Traversal {
                 const int64_t count = tree.chunk_count(tree.slot_chunk[s]);
                 const int64_t b = tree.slot_offset[s] + l * tree.leaf_size;
                 const int64_t e = tree.slot_offset[s] + std::min((l + 1) * tree.leaf_size, count);
-                for (int64_t p = b; p < e; ++p) {
-                    if (g >= 0 && tree.group[p] != g) continue;
-                    const double a = tree.area[p];
-                    if (!(a > 0.0)) continue;
-                    const double d2 = dist2(q, &tree.position[3 * p]);
-                    if (d2 >= s_max) continue;
-                    double rd[3];
-                    profile.rd_fast(d2, rd);
-                    // inside the sample's own disk: its mean Rd, where the weight is 1. Not inside the
-                    // local term's disk, where w already tames Rd at r -> 0 and the mean (dominated by
-                    // r ~ 0, where w ~ 0) would overcount w Rd.
-                    double rp[3] = {rd[0], rd[1], rd[2]};
-                    if (d2 * kPi < a)
-                        for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
-                    const float *e_p = &tree.irradiance[3 * p];
-                    // every point as if beyond the disks (w = 1); inside a candidate's disk, cd.inner
-                    // takes back what its weight removes
-                    for (int c = 0; c < 3; ++c) sum[c] += rp[c] * double(e_p[c]) * a;
-                    if (!(disk && d2 < a2)) continue;
-                    // how far the irradiance inside the disk strays from E(x): where it
-                    // does, the local term's constant-E assumption does not hold
-                    const double e_sum = double(e_p[0]) + double(e_p[1]) + double(e_p[2]);
-                    const double top = std::max(e_sum, ex_sum);
-                    const double strays = top > 0.0 ? std::fabs(e_sum - ex_sum) / top : 0.0;
-                    const double r = std::sqrt(d2);
-                    const double d[3] = {double(tree.position[3 * p]) - q[0], double(tree.position[3 * p + 1]) - q[1],
-                                         double(tree.position[3 * p + 2]) - q[2]};
-                    for (int j = 0; j < cd.n; ++j) {
-                        if (!(d2 < cd.reach[j] * cd.reach[j])) break;  // reaches shrink with j
-                        cd.spread[j] = std::max(cd.spread[j], strays);
-                        cd.moments[j].add(d, e_sum - ex_sum, 1.0 - weight_value(settings.weight, r / cd.reach[j]));
-                    }
-                    const double u = 1.0 - weight_value(settings.weight, r / alpha_max);
-                    // the offset in the query's tangent plane: on a curved surface the offset along the
-                    // normal grows as r^2 and would absorb the irradiance's curvature into the gradient
-                    double dt[3] = {d[0], d[1], d[2]};
-                    if (normal) {
-                        const double dn = d[0] * normal[0] + d[1] * normal[1] + d[2] * normal[2];
-                        for (int x = 0; x < 3; ++x) dt[x] -= dn * double(normal[x]);
-                    }
-                    if (cd.n > 1) {
-                        cd.fa[0] += u * dt[0] * dt[0];
-                        cd.fa[1] += u * dt[0] * dt[1];
-                        cd.fa[2] += u * dt[0] * dt[2];
-                        cd.fa[3] += u * dt[1] * dt[1];
-                        cd.fa[4] += u * dt[1] * dt[2];
-                        cd.fa[5] += u * dt[2] * dt[2];
-                        for (int c = 0; c < 3; ++c)
-                            for (int x = 0; x < 3; ++x) cd.fb[c][x] += u * dt[x] * (double(e_p[c]) - double(ex[c]));
-                    }
-                    for (int j = 0; j < cd.n; ++j) {
-                        double a_prev = -1.0, w = 1.0;
-                        for (int c = 0; c < 3; ++c) {
-                            const double ac = cd.alpha[j][c];
-                            if (!(d2 < ac * ac)) continue;  // w = 1: counted in sum
-                            if (ac != a_prev) w = weight_value(settings.weight, r / ac);
-                            a_prev = ac;
-                            cd.inner[j][c] += (w * rd[c] - rp[c]) * double(e_p[c]) * a;
-                            if (cd.n > 1) {
-                                const double v = (1.0 - w) * rd[c] * a;
-                                cd.s0[j][c] += v * (double(e_p[c]) - double(ex[c]));
-                                cd.cover[j][c] += (1.0 - w) * a;
-                                for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += v * dt[x];
-                            }
-                        }
-                    }
-                }
+                add_leaf(q, g, b, e, s_max, a2, disk, acc);
                 continue;
             }
             for (int64_t child = 2 * local + 1; child <= 2 * local + 2; ++child)
                 if (admissible(tree.nodes.group[s * K + child])) stack.push_back(top_count + (s << level_bits) + child);
+        }
+        for (int c = 0; c < 3; ++c) sum[c] = acc[c];
+        if (disk) candidate_sums(q, cd, normal, ex);
+    }
+
+    // The candidates' sums over disk_points: for AlphaRule::Channel the tangent gradient's fit (weights
+    // u = 1 - w(r / open)) and the offsets in the tangent plane; per candidate and channel, what its
+    // weight takes back from the point sum (inner) and the local term's error estimate.
+    void candidate_sums(const double q[3], Candidates &cd, const float *normal, const float *ex) {
+        DiskPoints &dp = disk_points;
+        const size_t n = dp.n;
+        for (size_t i = 0; i < n; ++i) dp.r[i] = std::sqrt(dp.d2[i]);
+        if (cd.n > 1) {
+            const double alpha_max = cd.open;
+            double fa[6] = {}, fb[3][3] = {};
+            for (size_t i = 0; i < n; ++i) {
+                const float *pos = &position[3 * dp.index[i]];
+                const float *e_p = &irradiance[3 * dp.index[i]];
+                const double d[3] = {double(pos[0]) - q[0], double(pos[1]) - q[1], double(pos[2]) - q[2]};
+                const double u = 1.0 - weight_value(settings.weight, dp.r[i] / alpha_max);
+                // the offset in the query's tangent plane: on a curved surface the offset along the
+                // normal grows as r^2 and would absorb the irradiance's curvature into the gradient
+                double *dt = &dp.dt[3 * i];
+                for (int x = 0; x < 3; ++x) dt[x] = d[x];
+                if (normal) {
+                    const double dn = d[0] * normal[0] + d[1] * normal[1] + d[2] * normal[2];
+                    for (int x = 0; x < 3; ++x) dt[x] -= dn * double(normal[x]);
+                }
+                fa[0] += u * dt[0] * dt[0];
+                fa[1] += u * dt[0] * dt[1];
+                fa[2] += u * dt[0] * dt[2];
+                fa[3] += u * dt[1] * dt[1];
+                fa[4] += u * dt[1] * dt[2];
+                fa[5] += u * dt[2] * dt[2];
+                for (int c = 0; c < 3; ++c)
+                    for (int x = 0; x < 3; ++x) fb[c][x] += u * dt[x] * (double(e_p[c]) - double(ex[c]));
+            }
+            for (int x = 0; x < 6; ++x) cd.fa[x] += fa[x];
+            for (int c = 0; c < 3; ++c)
+                for (int x = 0; x < 3; ++x) cd.fb[c][x] += fb[c][x];
+        }
+        for (int j = 0; j < cd.n; ++j)
+            for (int c = 0; c < 3; ++c) {
+                const double ac = cd.alpha[j][c];
+                // channels of the same radius share its points and weights
+                if (c == 0 || ac != cd.alpha[j][c - 1]) dp.select(ac, settings.weight);
+                if (cd.n > 1) add_candidate<true>(cd, j, c, ex);
+                else add_candidate<false>(cd, j, c, ex);
+            }
+    }
+
+    // Candidate j's sums of channel c over the points that dp.select chose (inside its disk; outside,
+    // w = 1: counted in sum). errors: also the local term's error estimate (AlphaRule::Channel).
+    template <bool errors>
+    void add_candidate(Candidates &cd, int j, int c, const float *ex) const {
+        const DiskPoints &dp = disk_points;
+        const float *area = tree.area.data(), *irradiance = tree.irradiance.data();
+        double inner = 0.0, s0 = 0.0, cover = 0.0, s1[3] = {0.0, 0.0, 0.0};
+        const double ex_c = double(ex[c]);
+        for (size_t m = 0; m < dp.n_inside; ++m) {
+            const size_t i = dp.inside[m];
+            const int64_t p = dp.index[i];
+            const double a = area[p], e_pc = double(irradiance[3 * p + c]), w = dp.w[m];
+            const double rd = dp.rd[3 * i + c];
+            inner += (w * rd - dp.rp[3 * i + c]) * e_pc * a;
+            if (errors) {
+                const double v = (1.0 - w) * rd * a;
+                s0 += v * (e_pc - ex_c);
+                cover += (1.0 - w) * a;
+                for (int x = 0; x < 3; ++x) s1[x] += v * dp.dt[3 * i + x];
+            }
+        }
+        cd.inner[j][c] += inner;
+        cd.s0[j][c] += s0;
+        cd.cover[j][c] += cover;
+        for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += s1[x];
+    }
+
+    // The spread and the moments of candidate j (its largest channel's disk, cd.reach[j]) over the
+    // points of disk_points, into cd: how far the irradiance inside the disk strays from E(x) (where
+    // it does, the local term's constant-E assumption does not hold), and the moments of Results.
+    void moments(const double q[3], int j, Candidates &cd, const float *ex) const {
+        const DiskPoints &dp = disk_points;
+        const double ex_sum = double(ex[0]) + double(ex[1]) + double(ex[2]);
+        // a point counts for candidate j when it lies inside every reach up to j's
+        double reach2 = std::numeric_limits<double>::infinity();
+        for (int m = 0; m <= j; ++m) reach2 = std::min(reach2, cd.reach[m] * cd.reach[m]);
+        const double reach = cd.reach[j];
+        for (size_t i = 0; i < dp.n; ++i) {
+            if (!(dp.d2[i] < reach2)) continue;
+            const int64_t p = dp.index[i];
+            const float *pos = &tree.position[3 * p];
+            const float *e_p = &tree.irradiance[3 * p];
+            const double e_sum = double(e_p[0]) + double(e_p[1]) + double(e_p[2]);
+            const double top = std::max(e_sum, ex_sum);
+            const double strays = top > 0.0 ? std::fabs(e_sum - ex_sum) / top : 0.0;
+            const double d[3] = {double(pos[0]) - q[0], double(pos[1]) - q[1], double(pos[2]) - q[2]};
+            cd.spread = std::max(cd.spread, strays);
+            cd.moments.add(d, e_sum - ex_sum, 1.0 - weight_value(settings.weight, dp.r[i] / reach));
         }
     }
 };
@@ -387,38 +497,42 @@ int choose_candidate(const IntegratorSettings &settings, const ProfileT &profile
     return best;
 }
 
-// One query of the disk-corrected sum: the k-NN scale, each channel's candidate radii, the
-// traversal, the choice per channel and the outputs of row i. ProfileT: a Profile, or the shading
-// point's own (integrate_varying).
+// The density's scale of row i (relative position q, group g) that the disk radii follow: the
+// k-th neighbour's distance, or the radius of the k neighbours' area (fewer than k neighbours:
+// the farthest one there is). 0 without the disk.
+template <class ProfileT>
+double density_scale(Traversal<ProfileT> &tr, const PointTree &tree, const IntegratorSettings &settings,
+                     const double q[3], int32_t g, int k) {
+    if (!settings.disk) return 0.0;
+    tree.knn(q, k, g, tr.knn_dist.data(), tr.knn_index.data());
+    double kth = 0.0, area = 0.0;
+    for (int m = 0; m < k; ++m)
+        if (tr.knn_index[m] >= 0) {
+            kth = tr.knn_dist[m];
+            area += double(tree.area[tr.knn_index[m]]);
+        }
+    // The k-th distance passes through a sample, so the disk's edge is correlated with the
+    // points the global term sums; the neighbours' area gives the same scale without that.
+    return settings.alpha_mode == AlphaMode::NeighbourArea && area > 0.0 ? std::sqrt(area / kPi) : kth;
+}
+
+inline void query_point(const PointTree &tree, const Queries &queries, int64_t i, double q[3], int32_t &g) {
+    for (int a = 0; a < 3; ++a) q[a] = queries.points[3 * i + a] - tree.origin[a];
+    g = queries.groups ? queries.groups[i] : -1;
+}
+
+// One query of the disk-corrected sum, its density's scale known: each channel's candidate radii,
+// the traversal, the choice per channel and the outputs of row i. ProfileT: a Profile, or the
+// shading point's own (integrate_varying).
 template <class ProfileT>
 void integrate_query(Traversal<ProfileT> &tr, const ProfileT &profile, const PointTree &tree,
-                     const IntegratorSettings &settings, const Queries &queries, const Results &out, int k,
-                     int64_t i) {
+                     const IntegratorSettings &settings, const Queries &queries, const Results &out,
+                     double density, int64_t i) {
     double q[3];
-    for (int a = 0; a < 3; ++a) q[a] = queries.points[3 * i + a] - tree.origin[a];
-    const int32_t g = queries.groups ? queries.groups[i] : -1;
-    using Clock = std::chrono::steady_clock;
-    const auto t_query = Clock::now();
-    double density = 0.0;
+    int32_t g;
+    query_point(tree, queries, i, q, g);
     Candidates cd;
-    if (settings.disk) {
-        const auto t_knn = Clock::now();
-        tree.knn(q, k, g, tr.knn_dist.data(), tr.knn_index.data());
-        if (out.knn_seconds)
-            out.knn_seconds[i] = std::chrono::duration<double>(Clock::now() - t_knn).count();
-        // fewer than k neighbours: the farthest one there is
-        double kth = 0.0, area = 0.0;
-        for (int m = 0; m < k; ++m)
-            if (tr.knn_index[m] >= 0) {
-                kth = tr.knn_dist[m];
-                area += double(tree.area[tr.knn_index[m]]);
-            }
-        // The k-th distance passes through a sample, so the disk's edge is correlated with the
-        // points the global term sums; the neighbours' area gives the same scale without that.
-        density = settings.alpha_mode == AlphaMode::NeighbourArea && area > 0.0 ? std::sqrt(area / kPi)
-                                                                               : kth;
-        candidate_radii(settings, profile, density, cd);
-    }
+    if (settings.disk) candidate_radii(settings, profile, density, cd);
     int64_t visited = 0, missing = 0;
     double outer[3] = {0, 0, 0};
     const float *ex = &queries.irradiance[3 * i];
@@ -447,27 +561,56 @@ void integrate_query(Traversal<ProfileT> &tr, const ProfileT &profile, const Poi
     if (out.nodes) out.nodes[i] = visited;
     if (out.missing) out.missing[i] = missing;
     if (!settings.disk) widest = 0;
-    const double spread = cd.spread[widest];
-    const DiskMoments &moments = cd.moments[widest];
-    if (out.spread) out.spread[i] = spread;
+    tr.moments(q, widest, cd, ex);
+    if (out.spread) out.spread[i] = cd.spread;
     double gradient[3], residual_mean = 0.0;
-    const double residual = moments.fit(gradient, residual_mean);
+    const double residual = cd.moments.fit(gradient, residual_mean);
     if (out.residual) out.residual[i] = residual;
     if (out.residual_mean) out.residual_mean[i] = residual_mean;
     if (out.gradient)
         for (int a = 0; a < 3; ++a) out.gradient[3 * i + a] = gradient[a];
-    if (out.knn_seconds && !settings.disk) out.knn_seconds[i] = 0.0;
-    if (out.query_seconds)
-        out.query_seconds[i] = std::chrono::duration<double>(Clock::now() - t_query).count();
+}
+
+// Rows [b, e) in two passes, the k-NN searches first, then the traversals: one clock reading per
+// pass, not per query. Each row's knn_seconds and query_seconds are its even share of the block's
+// (their sums over rows stay the time spent). set_profile(i) makes row i's profile current.
+template <class ProfileT, class SetProfile>
+void integrate_block(Traversal<ProfileT> &tr, const ProfileT &profile, const PointTree &tree,
+                     const IntegratorSettings &settings, const Queries &queries, const Results &out, int k,
+                     int64_t b, int64_t e, std::vector<double> &density, SetProfile &&set_profile) {
+    using Clock = std::chrono::steady_clock;
+    const auto t0 = Clock::now();
+    density.assign(size_t(e - b), 0.0);
+    if (settings.disk)
+        for (int64_t i = b; i < e; ++i) {
+            double q[3];
+            int32_t g;
+            query_point(tree, queries, i, q, g);
+            density[size_t(i - b)] = density_scale(tr, tree, settings, q, g, k);
+        }
+    const auto t1 = Clock::now();
+    for (int64_t i = b; i < e; ++i) {
+        set_profile(i);
+        integrate_query(tr, profile, tree, settings, queries, out, density[size_t(i - b)], i);
+    }
+    const auto t2 = Clock::now();
+    const double rows = double(e - b);
+    const double knn_share = settings.disk ? std::chrono::duration<double>(t1 - t0).count() / rows : 0.0;
+    const double query_share = std::chrono::duration<double>(t2 - t0).count() / rows;
+    for (int64_t i = b; i < e; ++i) {
+        if (out.knn_seconds) out.knn_seconds[i] = knn_share;
+        if (out.query_seconds) out.query_seconds[i] = query_share;
+    }
 }
 
 void integrate(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,
                const Queries &queries, const Results &out) {
     const int k = std::max(1, settings.k);
     parallel_for(queries.m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
-        Traversal<Profile> tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k)};
+        Traversal<Profile> tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}};
         tr.stack.reserve(256);
-        for (int64_t i = b; i < e; ++i) integrate_query(tr, profile, tree, settings, queries, out, k, i);
+        std::vector<double> density;
+        integrate_block(tr, profile, tree, settings, queries, out, k, b, e, density, [](int64_t) {});
     });
 }
 
@@ -522,13 +665,14 @@ void integrate_varying(const PointTree &tree, const ProfileTable &table, const I
     const int k = std::max(1, settings.k);
     parallel_for(queries.m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
         CurrentProfile current;
-        Traversal<CurrentProfile> tr{tree, current, settings, {}, std::vector<double>(k), std::vector<int64_t>(k)};
+        Traversal<CurrentProfile> tr{tree, current, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}};
         tr.stack.reserve(256);
-        for (int64_t i = b; i < e; ++i) {
-            const PointProfile profile(table, &params.albedo[3 * i], &params.mfp[3 * i]);
-            current.p = &profile;
-            integrate_query(tr, current, tree, settings, queries, out, k, i);
-        }
+        std::vector<PointProfile> profiles;
+        profiles.reserve(size_t(e - b));
+        for (int64_t i = b; i < e; ++i) profiles.emplace_back(table, &params.albedo[3 * i], &params.mfp[3 * i]);
+        std::vector<double> density;
+        integrate_block(tr, current, tree, settings, queries, out, k, b, e, density,
+                        [&](int64_t i) { current.p = &profiles[size_t(i - b)]; });
     });
 }
 
