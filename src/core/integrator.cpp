@@ -145,17 +145,44 @@ struct Candidates {
 // traversal only gathers them, and the candidates' sums run over them afterwards, one tight loop
 // per sum, each adding in the traversal's order (so the sums are those of a single pass).
 struct DiskPoints {
-    std::vector<int64_t> index;   // point in the tree
     std::vector<double> d2, r;    // squared distance and distance to the query
+    std::vector<double> a;        // area
+    std::vector<double> e, d;     // 3 per point: irradiance, and the offset p - x
     std::vector<double> rd, rp;   // 3 per point: Rd, and the point's Rd (its own-disk mean inside it)
     std::vector<double> dt;       // 3 per point: the offset in the query's tangent plane
     // one radius's points (select): their positions in the arrays above, in order, and weights
     std::vector<size_t> inside;
     std::vector<double> w;
     size_t n = 0, n_inside = 0;
+    double selected = -1.0;  // the radius of inside and w
 
+    void clear() {
+        n = n_inside = 0;
+        selected = -1.0;
+    }
+    void push(const double q[3], const float *position, double area, const float *irradiance, double dist2,
+              const double rd_p[3], const double rp_p[3]) {
+        if (n == d2.size()) grow();
+        d2[n] = dist2;
+        a[n] = area;
+        for (int c = 0; c < 3; ++c) {
+            e[3 * n + c] = double(irradiance[c]);
+            d[3 * n + c] = double(position[c]) - q[c];
+            rd[3 * n + c] = rd_p[c];
+            rp[3 * n + c] = rp_p[c];
+        }
+        ++n;
+    }
+    void grow() {
+        const size_t m = std::max<size_t>(256, 2 * d2.size());
+        for (auto *v : {&d2, &r, &a, &w}) v->resize(m);
+        for (auto *v : {&e, &d, &rd, &rp, &dt}) v->resize(3 * m);
+        inside.resize(m);
+    }
     // The points inside radius ac (without a branch per point) and their weights w(r / ac).
     void select(double ac, Weight weight) {
+        if (ac == selected) return;
+        selected = ac;
         const double ac2 = ac * ac;
         size_t m = 0;
         for (size_t i = 0; i < n; ++i) {
@@ -164,29 +191,6 @@ struct DiskPoints {
         }
         n_inside = m;
         for (size_t k = 0; k < m; ++k) w[k] = weight_value(weight, r[inside[k]] / ac);
-    }
-
-    void clear() { n = 0; }
-    void push(int64_t p, double dist2, const double rd_p[3], const double rp_p[3]) {
-        if (n == index.size()) grow();
-        index[n] = p;
-        d2[n] = dist2;
-        for (int c = 0; c < 3; ++c) {
-            rd[3 * n + c] = rd_p[c];
-            rp[3 * n + c] = rp_p[c];
-        }
-        ++n;
-    }
-    void grow() {
-        const size_t m = std::max<size_t>(256, 2 * index.size());
-        index.resize(m);
-        d2.resize(m);
-        r.resize(m);
-        w.resize(m);
-        inside.resize(m);
-        rd.resize(3 * m);
-        rp.resize(3 * m);
-        dt.resize(3 * m);
     }
 };
 
@@ -254,7 +258,7 @@ struct Traversal {
                 for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
             const float *e_p = &irradiance[3 * p];
             for (int c = 0; c < 3; ++c) sum[c] += rp[c] * double(e_p[c]) * a;
-            if (disk && d2 < a2) disk_points.push(p, d2, rd, rp);
+            if (disk && d2 < a2) disk_points.push(q, &position[3 * p], a, e_p, d2, rd, rp);
         }
     }
 
@@ -323,24 +327,23 @@ struct Traversal {
                 if (admissible(tree.nodes.group[s * K + child])) stack.push_back(top_count + (s << level_bits) + child);
         }
         for (int c = 0; c < 3; ++c) sum[c] = acc[c];
-        if (disk) candidate_sums(q, cd, normal, ex);
+        if (disk) candidate_sums(cd, normal, ex);
     }
 
     // The candidates' sums over disk_points: for AlphaRule::Channel the tangent gradient's fit (weights
     // u = 1 - w(r / open)) and the offsets in the tangent plane; per candidate and channel, what its
     // weight takes back from the point sum (inner) and the local term's error estimate.
-    void candidate_sums(const double q[3], Candidates &cd, const float *normal, const float *ex) {
+    void candidate_sums(Candidates &cd, const float *normal, const float *ex) {
         DiskPoints &dp = disk_points;
         const size_t n = dp.n;
         for (size_t i = 0; i < n; ++i) dp.r[i] = std::sqrt(dp.d2[i]);
+        // every point lies inside the largest disk: the weights of its radius, u = 1 - w(r / open)
+        dp.select(cd.open, settings.weight);
         if (cd.n > 1) {
-            const double alpha_max = cd.open;
             double fa[6] = {}, fb[3][3] = {};
             for (size_t i = 0; i < n; ++i) {
-                const float *pos = &position[3 * dp.index[i]];
-                const float *e_p = &irradiance[3 * dp.index[i]];
-                const double d[3] = {double(pos[0]) - q[0], double(pos[1]) - q[1], double(pos[2]) - q[2]};
-                const double u = 1.0 - weight_value(settings.weight, dp.r[i] / alpha_max);
+                const double *d = &dp.d[3 * i], *e_p = &dp.e[3 * i];
+                const double u = 1.0 - dp.w[i];
                 // the offset in the query's tangent plane: on a curved surface the offset along the
                 // normal grows as r^2 and would absorb the irradiance's curvature into the gradient
                 double *dt = &dp.dt[3 * i];
@@ -356,7 +359,7 @@ struct Traversal {
                 fa[4] += u * dt[1] * dt[2];
                 fa[5] += u * dt[2] * dt[2];
                 for (int c = 0; c < 3; ++c)
-                    for (int x = 0; x < 3; ++x) fb[c][x] += u * dt[x] * (double(e_p[c]) - double(ex[c]));
+                    for (int x = 0; x < 3; ++x) fb[c][x] += u * dt[x] * (e_p[c] - double(ex[c]));
             }
             for (int x = 0; x < 6; ++x) cd.fa[x] += fa[x];
             for (int c = 0; c < 3; ++c)
@@ -364,9 +367,8 @@ struct Traversal {
         }
         for (int j = 0; j < cd.n; ++j)
             for (int c = 0; c < 3; ++c) {
-                const double ac = cd.alpha[j][c];
                 // channels of the same radius share its points and weights
-                if (c == 0 || ac != cd.alpha[j][c - 1]) dp.select(ac, settings.weight);
+                dp.select(cd.alpha[j][c], settings.weight);
                 if (cd.n > 1) add_candidate<true>(cd, j, c, ex);
                 else add_candidate<false>(cd, j, c, ex);
             }
@@ -377,13 +379,11 @@ struct Traversal {
     template <bool errors>
     void add_candidate(Candidates &cd, int j, int c, const float *ex) const {
         const DiskPoints &dp = disk_points;
-        const float *area = tree.area.data(), *irradiance = tree.irradiance.data();
         double inner = 0.0, s0 = 0.0, cover = 0.0, s1[3] = {0.0, 0.0, 0.0};
         const double ex_c = double(ex[c]);
         for (size_t m = 0; m < dp.n_inside; ++m) {
             const size_t i = dp.inside[m];
-            const int64_t p = dp.index[i];
-            const double a = area[p], e_pc = double(irradiance[3 * p + c]), w = dp.w[m];
+            const double a = dp.a[i], e_pc = dp.e[3 * i + c], w = dp.w[m];
             const double rd = dp.rd[3 * i + c];
             inner += (w * rd - dp.rp[3 * i + c]) * e_pc * a;
             if (errors) {
@@ -402,7 +402,7 @@ struct Traversal {
     // The spread and the moments of candidate j (its largest channel's disk, cd.reach[j]) over the
     // points of disk_points, into cd: how far the irradiance inside the disk strays from E(x) (where
     // it does, the local term's constant-E assumption does not hold), and the moments of Results.
-    void moments(const double q[3], int j, Candidates &cd, const float *ex) const {
+    void moments(int j, Candidates &cd, const float *ex) const {
         const DiskPoints &dp = disk_points;
         const double ex_sum = double(ex[0]) + double(ex[1]) + double(ex[2]);
         // a point counts for candidate j when it lies inside every reach up to j's
@@ -411,15 +411,12 @@ struct Traversal {
         const double reach = cd.reach[j];
         for (size_t i = 0; i < dp.n; ++i) {
             if (!(dp.d2[i] < reach2)) continue;
-            const int64_t p = dp.index[i];
-            const float *pos = &tree.position[3 * p];
-            const float *e_p = &tree.irradiance[3 * p];
-            const double e_sum = double(e_p[0]) + double(e_p[1]) + double(e_p[2]);
+            const double *e_p = &dp.e[3 * i];
+            const double e_sum = e_p[0] + e_p[1] + e_p[2];
             const double top = std::max(e_sum, ex_sum);
             const double strays = top > 0.0 ? std::fabs(e_sum - ex_sum) / top : 0.0;
-            const double d[3] = {double(pos[0]) - q[0], double(pos[1]) - q[1], double(pos[2]) - q[2]};
             cd.spread = std::max(cd.spread, strays);
-            cd.moments.add(d, e_sum - ex_sum, 1.0 - weight_value(settings.weight, dp.r[i] / reach));
+            cd.moments.add(&dp.d[3 * i], e_sum - ex_sum, 1.0 - weight_value(settings.weight, dp.r[i] / reach));
         }
     }
 };
@@ -561,7 +558,7 @@ void integrate_query(Traversal<ProfileT> &tr, const ProfileT &profile, const Poi
     if (out.nodes) out.nodes[i] = visited;
     if (out.missing) out.missing[i] = missing;
     if (!settings.disk) widest = 0;
-    tr.moments(q, widest, cd, ex);
+    tr.moments(widest, cd, ex);
     if (out.spread) out.spread[i] = cd.spread;
     double gradient[3], residual_mean = 0.0;
     const double residual = cd.moments.fit(gradient, residual_mean);
