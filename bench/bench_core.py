@@ -204,26 +204,32 @@ def perf(args) -> None:
         # tree error over the whole sphere (a random subsample; brute force is O(N) per point)
         check = rng.choice(n, min(args.check, n, max(50, int(4e8 // n))), replace=False)
         cq = p[check] + rng.normal(scale=1e-3, size=(check.size, 3))
-        ref_plain = brute_force_exitance(cloud, SKIN1, cq)
-        ref_disk = Integrator(cloud, SKIN1, max_solid_angle=0.0).exitance(cq, nrm[check], e[check])
+        refs = {"plain": brute_force_exitance(cloud, SKIN1, cq)}
+        for rule in args.alpha_rules:
+            refs[rule] = Integrator(cloud, SKIN1, max_solid_angle=0.0, alpha_rule=rule).exitance(
+                cq, nrm[check], e[check])
         for t in args.threads:
-            for disk in (False, True):
-                it = Integrator(cloud, SKIN1, disk=disk, threads=t)
+            for method in ["plain", *args.alpha_rules]:
+                disk = method != "plain"
+                it = Integrator(cloud, SKIN1, disk=disk, threads=t, **({"alpha_rule": method} if disk else {}))
                 it.exitance(q[:1000], qn[:1000], qe[:1000])  # warm
                 cpu0, t0 = time.process_time(), time.perf_counter()
                 out = it.exitance_terms(q, qn, qe)
                 wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
-                err = rel_rms(it.exitance(cq, nrm[check], e[check]), ref_disk if disk else ref_plain)
-                rows.append(f"{n:.0e} | {t} | {'disk' if disk else 'plain'} | {m / wall:,.0f} | {m / cpu * t:,.0f} | "
+                err = rel_rms(it.exitance(cq, nrm[check], e[check]), refs[method])
+                label = f"disk, alpha_rule {method}" if disk else "plain"
+                rows.append(f"{n:.0e} | {t} | {label} | {m:,} | {cpu:.2f} | {m / wall:,.0f} | {m / cpu * t:,.0f} | "
                             f"{err:.4f} | {out['nodes'].mean():.0f}")
         if args.random_order:
             sel = rng.choice(n, m, replace=False)
             it = Integrator(cloud, SKIN1, threads=1)
             cpu0 = time.process_time()
             it.exitance(p[sel], nrm[sel], e[sel])
-            rows.append(f"{n:.0e} | 1 | disk, random order | - | {m / (time.process_time() - cpu0):,.0f} | - | -")
+            cpu = time.process_time() - cpu0
+            rows.append(f"{n:.0e} | 1 | disk, random order | {m:,} | {cpu:.2f} | - | {m / cpu:,.0f} | - | -")
         del cloud, p, nrm, area, e
-    print("\nN | threads | method | shading pts/s (wall) | shading pts/s per core x threads (CPU) | tree error | nodes/query")
+    print("\nN | threads | method | shading pts | CPU s | shading pts/s (wall) | shading pts/s per core x threads (CPU) | tree error"
+          " | nodes/query")
     for r in rows:
         print(r)
 
@@ -238,6 +244,8 @@ def main() -> None:
     pp.add_argument("--queries", type=int, default=200000)
     pp.add_argument("--check", type=int, default=200, help="queries checked against brute force")
     pp.add_argument("--random-order", action="store_true", help="also time shading points in random order")
+    pp.add_argument("--alpha-rules", nargs="+", default=["scale", "channel"], choices=["scale", "channel"],
+                    help="the disk methods timed, by alpha_rule (each against its own every-node-opened sum)")
     args = ap.parse_args()
     {"defaults": study_defaults, "perf": perf}[args.what](args)
 

@@ -67,7 +67,9 @@ struct Results {
     int64_t *missing = nullptr;
     // max over cloud points inside the disk of |sum E_i - sum E(x)| / max(sum E_i, sum E(x))
     double *spread = nullptr;
-    // seconds spent per query in the k-NN search and in all (timing only: never part of a result)
+    // seconds spent per query in the k-NN search and in all (timing only: never part of a result):
+    // each query's even share of its block's time (queries go in blocks of 64, their k-NN searches
+    // first), so that sums over queries are the time spent
     double *knn_seconds = nullptr;
     double *query_seconds = nullptr;
     // RMS, weighted by the local term's share 1 - w(r / alpha), of the cloud's summed irradiance

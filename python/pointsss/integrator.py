@@ -142,9 +142,11 @@ class Integrator:
         (M,3) float64, that plane's gradient (world axes, per scene unit);
         residual_mean (M,) float64, the same weighted mean (not RMS) of the
         residual, the part of it that does not cancel over the disk. With
-        ``timing``, also knn_s and query_s (M,) float64: seconds each query
-        spent in its k-NN search and in all (for stats; they vary run to run,
-        unlike everything else here).
+        ``timing``, also knn_s and query_s (M,) float64: seconds spent in the
+        k-NN search and in all, each shading point's even share of its block's
+        (the core times blocks of 64 points, not each point: sums over points
+        are the time spent; for stats, they vary run to run, unlike everything
+        else here).
 
         albedo, mfp: (M,3) per shading point (textured materials), both or
         neither: each point's Rd and local term then take its own albedo and
