@@ -237,40 +237,28 @@ struct Traversal {
     }
 
     // A leaf's points [b, e): each as if beyond the disks (w = 1) into sum; those inside the
-    // largest disk (a2 = its radius squared) also into disk_points, for the candidates' sums. In
-    // runs of kLeafRun points: first the distances and which points count (no branch per point),
-    // then Rd of those that do.
+    // largest disk (a2 = its radius squared) also into disk_points, for the candidates' sums.
     void add_leaf(const double q[3], int32_t g, int64_t b, int64_t e, double s_max, double a2, bool disk,
                   double sum[3]) {
         const float *position = tree.position.data(), *area = tree.area.data(), *irradiance = tree.irradiance.data();
         const int32_t *group = tree.group.data();
-        constexpr int kLeafRun = 16;
-        int64_t index[kLeafRun];
-        double dist[kLeafRun];
-        for (int64_t run_b = b; run_b < e; run_b += kLeafRun) {
-            const int64_t run_e = std::min(e, run_b + kLeafRun);
-            int n = 0;
-            for (int64_t p = run_b; p < run_e; ++p) {
-                const double d2 = dist2(q, &position[3 * p]);
-                index[n] = p;
-                dist[n] = d2;
-                n += ((g < 0) | (group[p] == g)) & (area[p] > 0.0f) & (d2 < s_max) ? 1 : 0;
-            }
-            for (int k = 0; k < n; ++k) {
-                const int64_t p = index[k];
-                const double a = area[p], d2 = dist[k];
-                double rd[3];
-                profile.rd_fast(d2, rd);
-                // inside the sample's own disk: its mean Rd, where the weight is 1. Not inside the
-                // local term's disk, where w already tames Rd at r -> 0 and the mean (dominated by
-                // r ~ 0, where w ~ 0) would overcount w Rd.
-                double rp[3] = {rd[0], rd[1], rd[2]};
-                if (d2 * kPi < a)
-                    for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
-                const float *e_p = &irradiance[3 * p];
-                for (int c = 0; c < 3; ++c) sum[c] += rp[c] * double(e_p[c]) * a;
-                if (disk && d2 < a2) disk_points.push(q, &position[3 * p], a, e_p, d2, rd, rp);
-            }
+        for (int64_t p = b; p < e; ++p) {
+            if (g >= 0 && group[p] != g) continue;
+            const double a = area[p];
+            if (!(a > 0.0)) continue;
+            const double d2 = dist2(q, &position[3 * p]);
+            if (d2 >= s_max) continue;
+            double rd[3];
+            profile.rd_fast(d2, rd);
+            // inside the sample's own disk: its mean Rd, where the weight is 1. Not inside the
+            // local term's disk, where w already tames Rd at r -> 0 and the mean (dominated by
+            // r ~ 0, where w ~ 0) would overcount w Rd.
+            double rp[3] = {rd[0], rd[1], rd[2]};
+            if (d2 * kPi < a)
+                for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
+            const float *e_p = &irradiance[3 * p];
+            for (int c = 0; c < 3; ++c) sum[c] += rp[c] * double(e_p[c]) * a;
+            if (disk && d2 < a2) disk_points.push(q, &position[3 * p], a, e_p, d2, rd, rp);
         }
     }
 
