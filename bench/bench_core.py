@@ -21,6 +21,7 @@ import numpy as np
 from scipy import integrate
 
 from pointsss import Dipole, Integrator, PointCloud, brute_force_exitance
+from pointsss.integrator import DEFAULT_DISK_SCALE, DEFAULT_K, DEFAULT_MAX_SOLID_ANGLE
 from _machine import machine  # noqa: E402 - bench/ is the script's own folder
 
 SKIN1 = Dipole((0.032, 0.17, 0.48), (0.74, 0.88, 1.01), 1.3)  # JMLH 2001, per mm
@@ -182,7 +183,8 @@ def perf(args) -> None:
     print(f"# sphere r = {radius:g} mm of skin1 (JMLH 2001, per mm), lit from one side (E = max(0, n.x));")
     print("# shading points: cloud points in tree order, jittered by 1 um (coherent, as a tile's pixels are);")
     print("# error: relative RMS over random points of the whole sphere against brute_force_exitance (plain)"
-          " or the same method with every node opened (disk); defaults k = 10, disk_scale = 2, max_solid_angle = 0.3, leaf_size = 16")
+          f" or the same method with every node opened (disk); defaults k = {DEFAULT_K}, disk_scale = {DEFAULT_DISK_SCALE:g},"
+          f" max_solid_angle = {DEFAULT_MAX_SOLID_ANGLE:g}, leaf_size = 16")
     print("\nN | threads | build wall s | build M pts/s (wall) | build M pts/s (CPU-time rate x threads) | bytes/pt")
     rows = []
     for size in args.sizes:
