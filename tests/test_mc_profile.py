@@ -354,7 +354,7 @@ def test_dipole_and_burley_unchanged_by_the_new_kind():
 
 def test_render_of_a_uniform_plane_with_the_mc_profile(tmp_path):
     """A MaterialX material that names the mc profile, through bake, manifest, tile and frame: an
-    infinite, uniformly lit plane shows E x A / pi (eta 1: no Fresnel at either side)."""
+    infinite, uniformly lit plane shows E x A / pi (eta 1: no Fresnel at either side) x the exit factor."""
     from pointsss.cloud.store import open_cloud
     from pointsss.evaluate.exr import read_exr
     from pointsss.scene import load_scene, open_stage
@@ -375,8 +375,13 @@ def test_render_of_a_uniform_plane_with_the_mc_profile(tmp_path):
                     resolution=(12, 8), jobs=1, disk_scale=3.0, k=16, spp=2)
     img = read_exr(frames[0])
     got = np.stack([img.channels[c] for c in "RGB"], -1).reshape(-1, 3)
-    want = 2.0 * prof.total_reflectance() / np.pi
-    assert np.abs(got / want - 1.0).max() < 0.01
+    # the mc profile's radiance leaves by the half-space's exit distribution (pointsss.hfunction): between
+    # its values at the view's widest cosine (corner pixels, about 0.9) and at normal exit
+    from pointsss.hfunction import exit_factor
+
+    ends = exit_factor(prof.total_reflectance()[None, :], np.array([[0.9], [1.0]]))
+    lambert = 2.0 * prof.total_reflectance() / np.pi
+    assert (got >= 0.99 * lambert * ends.min(axis=0)).all() and (got <= 1.01 * lambert * ends.max(axis=0)).all()
     cloud_dir = next((tmp_path / "out").rglob("manifest.json")).parent
     manifest = open_cloud(cloud_dir).manifest
     assert manifest["groups"][0]["profile"]["kind"] == "mc"

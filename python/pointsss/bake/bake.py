@@ -105,6 +105,33 @@ def _bad_geometry(scene: Any, strict: bool) -> list[str]:
     return out
 
 
+def _incidence_albedo(groups: dict[str, dict[str, Any]], sss: list[Any], sample_group: np.ndarray,
+                      mesh_index: np.ndarray, triangle: np.ndarray, barycentric: np.ndarray,
+                      plan: Any) -> np.ndarray | None:
+    """(n,3) per point of an mc group its albedo (a textured material's looked up at the point, over the
+    group's spacing), NaN elsewhere and for local channels: LightRig.irradiance's incidence_albedo.
+    None without an mc group."""
+    from ..profiles import MAX_ALBEDO
+    from ..scene.textures import material_values
+
+    mc = {g["id"]: g["profile_obj"] for g in groups.values() if g["profile_obj"].kind == "mc"}
+    if not mc:
+        return None
+    out = np.full((len(sample_group), 3), np.nan)
+    sel = np.flatnonzero(np.isin(sample_group, list(mc)))
+    if sel.size == 0:
+        return out
+    width = np.array([plan.spacing(m.group) for m in sss], np.float64)[mesh_index[sel]]
+    b = np.asarray(barycentric[sel], np.float64)
+    vals = material_values(sss, mesh_index[sel], triangle[sel], b[:, 1], b[:, 2], width)
+    albedo = np.minimum(vals["albedo"], MAX_ALBEDO)
+    for gid, prof in mc.items():
+        in_g = sample_group[sel] == gid
+        albedo[np.ix_(in_g, prof.local)] = np.nan
+    out[sel] = albedo
+    return out
+
+
 def _cull_margin(profile: Any, materials: list[Any]) -> float:
     """The profile's radius, or for textured materials the largest radius their textures can give."""
     margin = float(profile.max_radius)
@@ -417,6 +444,8 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
             scene_index = {id(m): i for i, m in enumerate(scene.meshes)}
             receivers = np.array([scene_index[id(m)] for m in sss], np.int64)[mesh_index]
             batch = max(1, 262144 // light_samples)
+            # the mc groups' points: each light weighted by its incidence (pointsss.hfunction)
+            response = _incidence_albedo(groups, sss, sample_group, mesh_index, triangle, barycentric, plan)
             for lo in range(0, n, batch):
                 hi = min(n, lo + batch)
                 # shadow rays from the smooth surface the normals describe, not the facet (no terminator band)
@@ -424,7 +453,9 @@ def bake(stage_path: str | os.PathLike[str], frame: float, out: str | os.PathLik
                                               barycentric[lo:hi])
                 irradiance[lo:hi] = rig.irradiance(positions[lo:hi], normals[lo:hi], eta_of_group[sample_group[lo:hi]],
                                                    ray_scene, samples=light_samples, receivers=receivers[lo:hi],
-                                                   shadow_origins=origins)
+                                                   shadow_origins=origins,
+                                                   **({} if response is None else
+                                                      {"incidence_albedo": response[lo:hi]}))
                 report("lighting", hi / n, f"{hi}/{n} points")
     report("lighting", 1.0, f"{n} points lit")
 

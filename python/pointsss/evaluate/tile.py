@@ -413,17 +413,6 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             nrm = shading_normals(meshes, mi, pr, uu, vv, hit["ng"][sidx])
         eta_of_mesh = np.array([float(m.material.eta) if m.is_sss else 1.0 for m in meshes])
         eta = eta_of_mesh[mi]
-        ls = light_samples if light_samples is not None else manifest.get("settings", {}).get("light_samples")
-        irr_kw = {"samples": int(ls)} if ls else {}
-        E = np.zeros((n_sp, 3))
-        with rec.phase("irradiance"):
-            for e in np.unique(eta):
-                sel = np.flatnonzero(eta == e)
-                for b in range(0, len(sel), BATCH):
-                    part = sel[b:b + BATCH]
-                    E[part] = rig.irradiance(pos[part], nrm[part].astype(np.float32), float(e), ray_scene,
-                                             receivers=mi[part], **irr_kw)
-                    report("irradiance", b + len(part), len(sel))
 
         # Chunks within reach of this tile's shading points, per group.
         spacing = _spacing_hint(manifest)
@@ -440,6 +429,21 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         reach = max(reaches.values(), default=0.0)
         # textured materials: each shading point's own albedo, mean free path and weight
         params = _textured_params(meshes, profiles, sgroup, mi, pr, uu, vv, pos, cam, margins, rec)
+        # the mc groups' points: light weighted by its incidence, radiance by its exit (pointsss.hfunction)
+        response = _incidence_albedo(profiles, sgroup, params)
+        ls = light_samples if light_samples is not None else manifest.get("settings", {}).get("light_samples")
+        irr_kw = {"samples": int(ls)} if ls else {}
+        E = np.zeros((n_sp, 3))
+        with rec.phase("irradiance"):
+            for e in np.unique(eta):
+                sel = np.flatnonzero(eta == e)
+                for b in range(0, len(sel), BATCH):
+                    part = sel[b:b + BATCH]
+                    if response is not None:
+                        irr_kw["incidence_albedo"] = response[part]
+                    E[part] = rig.irradiance(pos[part], nrm[part].astype(np.float32), float(e), ray_scene,
+                                             receivers=mi[part], **irr_kw)
+                    report("irradiance", b + len(part), len(sel))
 
         result = None
         extra = 0.0
@@ -474,11 +478,14 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
 
                 corrected = _correct_edges(result, profiles, ikw, pos, nrm, E, eta, sgroup, edge_threshold,
                                            edge_samples, edge_light_samples, rig, ray_scene, meshes, mesh_group,
-                                           edge_method, widen, params, point_mesh=mi)
+                                           edge_method, widen, params, point_mesh=mi, response=response)
             rec.count("edge_corrected_points", corrected)
             rec.count("edge_rays", ray_scene.rays_traced - rays0)
         total_missing = int(result["missing"])
-        L = radiance_from_exitance(result["exitance"], eta, np.abs(np.einsum("ij,ij->i", nrm, -dirs[sidx])))
+        cos_out = np.abs(np.einsum("ij,ij->i", nrm, -dirs[sidx]))
+        L = radiance_from_exitance(result["exitance"], eta, cos_out)
+        if response is not None:
+            L = L * exit_factor(response, cos_out)
         # the material's subsurface weight (standard_surface subsurface, OpenPBR subsurface_weight,
         # PxrSurface subsurfaceGain) scales the lobe; the exitance AOVs stay unweighted
         weight_of_mesh = np.array([float(getattr(m.material, "weight", 1.0)) if m.is_sss else 0.0 for m in meshes])
@@ -555,7 +562,8 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
                    nrm: np.ndarray, E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, threshold: float, samples: int,
                    light_samples: int, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
                    method: str = DEFAULT_EDGE_METHOD, widen: Callable[[np.ndarray], None] | None = None,
-                   params: dict[str, np.ndarray] | None = None, point_mesh: np.ndarray | None = None) -> int:
+                   params: dict[str, np.ndarray] | None = None, point_mesh: np.ndarray | None = None,
+                   response: np.ndarray | None = None) -> int:
     """Add the shadow-edge correction of the local term (evaluate/edge.py) in place; returns points corrected.
 
     ``point_mesh`` (M,): each shading point's mesh index. A point's probes stand for the light at its
@@ -572,7 +580,8 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
     the same pixels. A textured point's correction (computed with its group's
     constant profile) is scaled per channel by its own local term over the
     constant profile's, T_point(alpha) / T(alpha). ``method`` "step" (the default) is _correct_steps;
-    without a hard light in the rig it falls back to "line".
+    without a hard light in the rig it falls back to "line". ``response`` (M,3): the incidence albedo
+    of each shading point (_incidence_albedo), which its probes' light takes (NaN: none).
     """
     weight = ikw.get("weight", "smoothstep")
     flagged = np.zeros(len(pos), bool)
@@ -585,7 +594,7 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
         method = "line"  # no light casts a hard step: the line model reads the soft lights' edges instead
     if method == "step":
         return _correct_steps(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, light_samples, weight,
-                              rig, ray_scene, meshes, mesh_group, widen, params, point_mesh)
+                              rig, ray_scene, meshes, mesh_group, widen, params, point_mesh, response)
     return _correct_along(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, light_samples, weight, rig,
                           ray_scene, meshes, mesh_group, method, params, point_mesh)
 
@@ -622,9 +631,13 @@ def _correct_along(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
             sel = np.flatnonzero(flagged & (sgroup == g) & (eta == e))
             for part, receiver in _batches(sel, batch, point_mesh, rig.linked):
 
-                def irradiance_at(p: np.ndarray, n: np.ndarray, _e: float = float(e), _r: int = receiver) -> np.ndarray:
+                resp_g = _profile_incidence(prof)
+
+                def irradiance_at(p: np.ndarray, n: np.ndarray, _e: float = float(e), _r: int = receiver,
+                                  _a: np.ndarray | None = resp_g) -> np.ndarray:
                     return rig.irradiance(p, n.astype(np.float32), _e, ray_scene, samples=light_samples,
-                                          receivers=np.full(len(p), _r))
+                                          receivers=np.full(len(p), _r),
+                                          incidence_albedo=None if _a is None else np.tile(_a, (len(p), 1)))
 
                 def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, _g: int = int(g)):
                     return _surface_under(p, n, h, _g, meshes, mesh_group, ray_scene)
@@ -675,7 +688,8 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
                    E: np.ndarray, eta: np.ndarray, sgroup: np.ndarray, flagged: np.ndarray, samples: int,
                    light_samples: int, weight: str, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
                    widen: Callable[[np.ndarray], None] | None = None,
-                   params: dict[str, np.ndarray] | None = None, point_mesh: np.ndarray | None = None) -> int:
+                   params: dict[str, np.ndarray] | None = None, point_mesh: np.ndarray | None = None,
+                   response: np.ndarray | None = None) -> int:
     """The step model (edge.step_edge_correction) at the flagged points, in place; returns points corrected.
 
     ``widen(points)``, when given, first integrates the flagged points again
@@ -727,14 +741,16 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
 
         def light_at(p: np.ndarray, n: np.ndarray, rows: np.ndarray, _part: np.ndarray = part) -> np.ndarray:
             return hard.irradiance(p, n.astype(np.float32), eta[_part[rows]], ray_scene, samples=1,
-                                   receivers=point_mesh[_part[rows]])
+                                   receivers=point_mesh[_part[rows]],
+                                   incidence_albedo=None if response is None else response[_part[rows]])
 
         def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
             return _surface_under(p, n, h, sgroup[_part[rows]], meshes, mesh_group, ray_scene)
 
         def probe_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
             return _lit_from_the_lights(p, n, h, sgroup[_part[rows]], eta[_part[rows]], hard, far, meshes,
-                                        mesh_group, ray_scene, point_mesh[_part[rows]])
+                                        mesh_group, ray_scene, point_mesh[_part[rows]],
+                                        None if response is None else response[_part[rows]])
 
         corr, ramp = step_edge_correction(tables, result["alpha"][part], pos[part], nrm[part], light_at,
                                           gradient=result["gradient"][part], bisections=max(1, samples - 1),
@@ -755,14 +771,14 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     if ramps.any():
         own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
         count += _correct_ramps(result, profiles, pos, nrm, eta, sgroup, np.flatnonzero(ramps), weight, hard,
-                                ray_scene, meshes, mesh_group, own, point_mesh)
+                                ray_scene, meshes, mesh_group, own, point_mesh, response)
     return count
 
 
 def _correct_ramps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
                    eta: np.ndarray, sgroup: np.ndarray, sel: np.ndarray, weight: str, hard: Any, ray_scene: Any,
                    meshes: list, mesh_group: np.ndarray, own: np.ndarray | None = None,
-                   point_mesh: np.ndarray | None = None) -> int:
+                   point_mesh: np.ndarray | None = None, response: np.ndarray | None = None) -> int:
     """The line model (LINE_EDGE_SAMPLES points) of the hard lights' light at the points sel, in place, where
     the step model met a ramp; the other lights are taken as the plane through E(x), as the step model does.
     One line over each point's widest disk serves all of its channels (edge.line_tables), and the points of
@@ -780,7 +796,8 @@ def _correct_ramps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
 
         def light_at(p: np.ndarray, n: np.ndarray, rows: np.ndarray, _part: np.ndarray = part) -> np.ndarray:
             return hard.irradiance(p, n.astype(np.float32), eta[_part[rows]], ray_scene, samples=1,
-                                   receivers=point_mesh[_part[rows]])
+                                   receivers=point_mesh[_part[rows]],
+                                   incidence_albedo=None if response is None else response[_part[rows]])
 
         def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
             return _surface_under(p, n, h, sgroup[_part[rows]], meshes, mesh_group, ray_scene)
@@ -806,7 +823,8 @@ def _scene_reach(meshes: list, ray_scene: Any) -> tuple[np.ndarray, float]:
 
 def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.ndarray, eta: np.ndarray,
                          hard: Any, far: tuple[np.ndarray, float], meshes: list, mesh_group: np.ndarray,
-                         ray_scene: Any, receivers: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                         ray_scene: Any, receivers: np.ndarray | None = None,
+                         response: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The hard lights' E at the surface under each tangent-disk point p, one ray per light.
 
     The ray comes from the light's side (beyond the scene for a sun, from a
@@ -815,7 +833,8 @@ def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.
     is the surface under p, lit (its E from the light's unshadowed closed
     form at the hit's shading normal); any other hit shadows it. A ray that
     meets nothing found no surface (valid False: lit like x). ``receivers`` (each p's shading point's
-    mesh): a light links only the points of the meshes it lights.
+    mesh): a light links only the points of the meshes it lights. ``response`` (each p's shading
+    point's incidence albedo, LightRig.irradiance's incidence_albedo).
     """
     import dataclasses
 
@@ -855,7 +874,8 @@ def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.
             plain = light if receives is None and light.shadow_link is None else \
                 dataclasses.replace(light, light_link=None, shadow_link=None)
             one = LightRig([plain], hard.meters_per_unit)
-            e[lit] += one.irradiance(zp, zn.astype(np.float32), eta[lit], None, samples=1)
+            e[lit] += one.irradiance(zp, zn.astype(np.float32), eta[lit], None, samples=1,
+                                     incidence_albedo=None if response is None else response[lit])
     return e, valid
 
 
@@ -912,6 +932,43 @@ def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarra
             raise StageError(f"the SSS {name} {what} at {int(bad.any(axis=1).sum())} shading points (e.g. at "
                              f"{pos[row].tolist()}) under light(s) {lights}: check their intensity and exposure, and "
                              "the subsurface radius of the material there")
+
+
+def _profile_incidence(profile: Any) -> np.ndarray | None:
+    """(3,) the incidence albedo of an mc profile (its albedo; NaN for a local channel), None for the others."""
+    if getattr(profile, "kind", "") != "mc":
+        return None
+    return np.where(profile.local, np.nan, np.asarray(profile.albedo, np.float64))
+
+
+def _incidence_albedo(profiles: dict[int, Any], sgroup: np.ndarray,
+                      params: dict[str, np.ndarray] | None) -> np.ndarray | None:
+    """(n,3) per shading point the albedo that weights its light by incidence and its radiance by exit
+    (LightRig.irradiance's incidence_albedo): the mc groups' own (a textured point's from its texture),
+    NaN for the other groups' points and for local channels; None without an mc group."""
+    from ..profiles import MAX_ALBEDO
+
+    mc = {g: a for g, prof in profiles.items() if (a := _profile_incidence(prof)) is not None}
+    if not mc:
+        return None
+    out = np.full((len(sgroup), 3), np.nan)
+    for g, a in mc.items():
+        out[sgroup == g] = a
+    if params is not None:
+        tex = np.isin(params["group"], list(mc))
+        rows = params["index"][tex]
+        out[rows] = np.where(np.isnan(out[rows]), np.nan, np.minimum(params["albedo"][tex], MAX_ALBEDO))
+    return out
+
+
+def exit_factor(response: np.ndarray, cos_out: np.ndarray) -> np.ndarray:
+    """(n,3) the exit factor (pointsss.hfunction.exit_factor) of each point's incidence albedo at its
+    cosine to the eye; 1 where the albedo is NaN (not an mc point, or a local channel)."""
+    from ..hfunction import exit_factor as factor
+
+    nan = np.isnan(response)
+    f = factor(np.where(nan, 0.0, response), np.broadcast_to(np.asarray(cos_out, np.float64)[:, None], response.shape))
+    return np.where(nan, 1.0, f)
 
 
 def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:

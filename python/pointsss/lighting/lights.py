@@ -279,6 +279,34 @@ def _check_irradiance(e: np.ndarray, points: np.ndarray, lights: list[Light]) ->
                      "intensity, exposure, size and normalize")
 
 
+def _incidence(albedo: np.ndarray, cos_i: np.ndarray) -> np.ndarray:
+    """The incidence factor A(mu0) / A(1) (pointsss.hfunction) of normal-incidence albedos
+    (..., 3) at cosines cos_i (...): (..., 3); 1 for a NaN channel (not weighted)."""
+    from pointsss.hfunction import incidence_factor
+
+    nan = np.isnan(albedo)
+    f = incidence_factor(np.where(nan, 0.0, albedo), np.clip(cos_i, 0.0, 1.0)[..., None])
+    return np.where(nan, 1.0, f) if nan.any() else f
+
+
+def _checked_response(incidence_albedo: Any, m: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(rows weighted (M,) bool, albedos (M,3)) of irradiance's incidence_albedo, or (None, None)."""
+    if incidence_albedo is None:
+        return None, None
+    a = np.asarray(incidence_albedo, dtype=np.float64)
+    if a.shape != (m, 3):
+        raise InputError(f"incidence_albedo must have shape ({m}, 3) like points, got {a.shape}")
+    rows = ~np.isnan(a).all(axis=1)
+    bad = (~(np.isnan(a) | (np.isfinite(a) & (a >= 0) & (a < 1)))).any(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError(f"incidence_albedo[{i}] = {a[i].tolist()} is not an albedo in [0, 1) per channel (NaN: "
+                         "that channel is not weighted)")
+    if not rows.any():
+        return None, None
+    return rows, a
+
+
 def _orthonormal(m3: np.ndarray) -> np.ndarray:
     """The rotation (or rotation-reflection) nearest to m3 (polar decomposition): a dome's map turns
     with its light's transform; scale and shear do not stretch it."""
@@ -559,7 +587,7 @@ class LightRig:
 
     def irradiance(self, points: Any, normals: Any, eta: Any = 1.0, ray_scene: Any = None, *,
                    samples: int = 16, threads: int = 0, receivers: Any = None,
-                   shadow_origins: Any = None) -> np.ndarray:
+                   shadow_origins: Any = None, incidence_albedo: Any = None) -> np.ndarray:
         """Fresnel-transmitted irradiance E at surface points. (M,3) float32.
 
         points (M,3) world, normals (M,3) front-facing (normalised here),
@@ -575,6 +603,11 @@ class LightRig:
         shadow_origins (M,3): where each point's shadow rays start instead of the point itself
         (pointsss.lighting.terminator: the smooth surface over a coarse, smooth-shaded triangle); the
         shading stays at the points.
+        incidence_albedo (M,3): the response of an "mc" material, each point's albedo (total reflectance
+        at normal incidence): every direction sample of a light is weighted, per channel, by the
+        incidence factor A(mu0) / A(1) at its cosine mu0 to the normal (pointsss.hfunction), so that E
+        is the normal-incidence light that reflects what the oblique light does. Rows of NaN (and the
+        default None) are not weighted.
         """
         p = np.asarray(points, dtype=np.float64)
         if p.ndim != 2 or p.shape[1] != 3:
@@ -604,6 +637,7 @@ class LightRig:
         samples = int(samples)
         if samples < 1:
             raise InputError(f"samples must be >= 1, got {samples}")
+        resp, albedo = _checked_response(incidence_albedo, m)
         recv, scenes = self._links(m, receivers, ray_scene)
         out = np.zeros((m, 3), dtype=np.float32)
 
@@ -614,14 +648,24 @@ class LightRig:
                 for li, light in enumerate(self.lights):
                     oo = None if shadow_origins is None else o[lo:hi]
                     mask = self._linked.receive[li] if self._linked is not None else None
-                    if mask is None:
-                        part = self._light_irradiance(li, light, p[lo:hi], nn, e[lo:hi], scenes[li], samples, oo)
-                    else:  # only the points of meshes in the light's lightLink
-                        sel = np.flatnonzero(mask[recv[lo:hi]])
-                        part = np.zeros((hi - lo, 3))
-                        if sel.size:
-                            part[sel] = self._light_irradiance(li, light, p[lo:hi][sel], nn[sel], e[lo:hi][sel],
-                                                               scenes[li], samples, None if oo is None else oo[sel])
+                    rows = np.ones(hi - lo, bool) if mask is None else mask[recv[lo:hi]]
+                    part = np.zeros((hi - lo, 3))
+                    # the weighted points apart from the others: those stay as without a response
+                    weighted = np.zeros(hi - lo, bool) if resp is None else resp[lo:hi]
+                    for sel, rr in ((np.flatnonzero(rows & ~weighted), None),
+                                    (np.flatnonzero(rows & weighted), None if resp is None else albedo[lo:hi])):
+                        if sel.size == 0:
+                            continue
+                        whole = sel.size == hi - lo
+                        part_sel = self._light_irradiance(
+                            li, light, p[lo:hi] if whole else p[lo:hi][sel], nn if whole else nn[sel],
+                            e[lo:hi] if whole else e[lo:hi][sel], scenes[li], samples,
+                            None if oo is None else (oo if whole else oo[sel]),
+                            None if rr is None else rr[sel])
+                        if whole:
+                            part = part_sel
+                        else:
+                            part[sel] = part_sel
                     _check_irradiance(part, p[lo:hi], [light])
                     acc += part
             _check_irradiance(acc, p[lo:hi], self.lights)
@@ -667,8 +711,11 @@ class LightRig:
         return ray_scene.offset_origins(p, n)
 
     def _light_irradiance(self, li: int, light: Light, p: np.ndarray, n: np.ndarray, eta: np.ndarray,
-                          ray_scene: Any, samples: int, o: np.ndarray | None = None) -> np.ndarray:
-        """E from one light at points p with unit normals n; shadow rays start at o (default p)."""
+                          ray_scene: Any, samples: int, o: np.ndarray | None = None,
+                          resp: np.ndarray | None = None) -> np.ndarray:
+        """E from one light at points p with unit normals n; shadow rays start at o (default p).
+        resp (m,3): each point's normal-incidence albedo, weighting each direction by the incidence
+        factor (pointsss.hfunction; None: unweighted)."""
         o = p if o is None else o
         m = p.shape[0]
         out = np.zeros((m, 3))
@@ -697,6 +744,8 @@ class LightRig:
                     dirs = np.broadcast_to(w, (idx.size, 3))
                 vis = self._visible(ray_scene, light, self._origins(ray_scene, o[idx], n[idx]), dirs, np.inf)
                 out[idx] = light.rgb * (c[idx] * fresnel_transmittance(eta[idx], c[idx]) * vis)[:, None]
+                if resp is not None:
+                    out[idx] *= _incidence(resp[idx], c[idx])
                 return out
             cos_max = math.cos(half)
             # uniform radiance whose illuminance at normal incidence is rgb
@@ -711,7 +760,7 @@ class LightRig:
             exact = None
         elif light.kind == "dome":
             if light.texture is not None:
-                return self._dome_map_irradiance(li, light, p, n, eta, ray_scene, samples, o)
+                return self._dome_map_irradiance(li, light, p, n, eta, ray_scene, samples, o, resp)
             idx = np.flatnonzero(facing)
             u = rotated_points(samples, self._shifts(li, light, p[idx]))
             t, s = _basis(n[idx])
@@ -723,11 +772,16 @@ class LightRig:
             ft = fresnel_transmittance(eta[idx][:, None], cz)
             vis = self._trace(ray_scene, light, o[idx], n[idx], d, np.inf, ft > 0)
             # ratio estimator: exact Fresnel-weighted average when nothing occludes
-            num = (ft * vis).sum(axis=1)
             den = ft.sum(axis=1)
-            frac = np.divide(num, den, out=np.zeros_like(num), where=den > 0)
             hemi = fresnel_transmittance_hemispherical(np.unique(eta[idx]))
             avg = hemi[np.searchsorted(np.unique(eta[idx]), eta[idx])]
+            if resp is not None:  # each direction weighted by its incidence factor
+                num3 = np.einsum("ij,ijk->ik", ft * vis, _incidence(resp[idx][:, None, :], cz))
+                frac3 = np.divide(num3, den[:, None], out=np.zeros_like(num3), where=den[:, None] > 0)
+                out[idx] = light.rgb * (math.pi * avg)[:, None] * frac3
+                return out
+            num = (ft * vis).sum(axis=1)
+            frac = np.divide(num, den, out=np.zeros_like(num), where=den > 0)
             out[idx] = light.rgb * (math.pi * avg * frac)[:, None]
             return out
         elif light.kind == "sphere":
@@ -751,6 +805,8 @@ class LightRig:
                 vis = self._visible(ray_scene, light, self._origins(ray_scene, o[idx], n[idx]), w[idx], far)
                 out[idx] = intensity * (c[idx] * fresnel_transmittance(eta[idx], c[idx]) * vis
                                         / dist[idx] ** 2)[:, None]
+                if resp is not None:
+                    out[idx] *= _incidence(resp[idx], c[idx])
                 return out
             radiance = light.rgb / area_m2 if light.normalize else light.rgb
             idx = np.flatnonzero(facing & (dist > 0))
@@ -770,7 +826,7 @@ class LightRig:
             cos_axis = np.einsum("ij,ij->i", axis, n[idx])
             exact = np.where(~inside & (cos_axis >= sin_max), math.pi * sin_max**2 * cos_axis, np.nan)
         elif light.kind == "rect" and light.texture is not None:
-            return self._rect_texture_irradiance(li, light, p, n, eta, ray_scene, samples, o)
+            return self._rect_texture_irradiance(li, light, p, n, eta, ray_scene, samples, o, resp)
         else:  # rect, disk: sample the emitter's area
             if light.kind == "rect":
                 ex = np.array([light.width / 2.0, 0.0, 0.0]) @ M3
@@ -818,6 +874,14 @@ class LightRig:
             # rays from the moved origin stop where they pass the light sample: shorter by the move along d
             tfar = np.maximum(tfar - np.einsum("ijk,ik->ij", d, o[idx] - p[idx]), 0.0)
         vis = self._trace(ray_scene, light, o[idx], n[idx], d, tfar, contrib > 0)
+        if resp is not None:  # each sample weighted by its own incidence factor, per channel
+            est3 = np.einsum("ij,ijk->ik", contrib * vis, _incidence(resp[idx][:, None, :], cos_i))
+            if exact is not None:
+                wsum = weight.sum(axis=1)
+                use = np.isfinite(exact) & (wsum > 0)
+                est3[use] = (exact[use] / wsum[use])[:, None] * est3[use]
+            out[idx] = radiance * est3
+            return out
         estimate = (contrib * vis).sum(axis=1)
         if exact is not None:
             # ratio estimator: where the unshadowed Fresnel-free integral is known in closed form, scale it
@@ -830,7 +894,8 @@ class LightRig:
         return out
 
     def _dome_map_irradiance(self, li: int, light: Light, p: np.ndarray, n: np.ndarray, eta: np.ndarray,
-                             ray_scene: Any, samples: int, o: np.ndarray | None = None) -> np.ndarray:
+                             ray_scene: Any, samples: int, o: np.ndarray | None = None,
+                             resp: np.ndarray | None = None) -> np.ndarray:
         """E from a lat-long dome: multiple importance sampling (balance heuristic, Veach 1997 ch. 9) of
         ceil(samples/2) directions from the map's distribution and the rest cosine-weighted, each set
         a Hammersley set under its own rotation of the point's seed."""
@@ -864,12 +929,15 @@ class LightRig:
                           out=np.zeros_like(pos), where=denom > 0)
             live = (w > 0) & (rad > 0).any(axis=-1)
             vis = self._trace(ray_scene, light, (p if o is None else o)[idx], nn, d, np.inf, live)
+            if resp is not None:
+                rad = rad * _incidence(resp[idx][:, None, :], cos_i)
             total += np.einsum("ij,ijk->ik", w * vis, rad)
         out[idx] = light.rgb * total
         return out
 
     def _rect_texture_irradiance(self, li: int, light: Light, p: np.ndarray, n: np.ndarray, eta: np.ndarray,
-                                 ray_scene: Any, samples: int, o: np.ndarray | None = None) -> np.ndarray:
+                                 ray_scene: Any, samples: int, o: np.ndarray | None = None,
+                                 resp: np.ndarray | None = None) -> np.ndarray:
         """E from a textured RectLight: points on the rectangle drawn by texel luminance (area
         importance), radiance rgb · texel, the estimate Σ L G F_t V / (pdf · samples)."""
         tex = light.texture
@@ -901,6 +969,8 @@ class LightRig:
         w = g * fresnel_transmittance(eta[idx][:, None], cos_i)
         vis = self._trace(ray_scene, light, (p if o is None else o)[idx], n[idx], d, dist * (1.0 - _SHADOW_SHORTEN),
                           w > 0)
+        if resp is not None:
+            texel = texel * _incidence(resp[idx][:, None, :], cos_i)
         out[idx] = radiance * np.einsum("ij,ijk->ik", w * vis, texel)
         return out
 
