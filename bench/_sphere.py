@@ -256,14 +256,22 @@ def exact_exitance(profile: Any, scene: SphereScene, thetas: np.ndarray, *, psi_
     th = np.asarray(thetas, np.float64)[:, None, None]
     cos_src = (np.cos(th) * np.cos(gamma)[None, :, None]
                + np.sin(th) * np.sin(gamma)[None, :, None] * np.cos(psi)[None, None, :])
-    ring = irradiance_of_cosine(scene, cos_src).mean(axis=2) * (2.0 * math.pi)  # (T, G)
     weight = radius * radius * np.sin(gamma) * wg  # (G,)
+    if getattr(profile, "kind", "") == "mc":  # each x' lit by its own incidence factor (pointsss.hfunction)
+        from pointsss.hfunction import incidence_factor
+
+        e = irradiance_of_cosine(scene, cos_src)
+        ring3 = np.stack([(e * incidence_factor(float(a), np.clip(cos_src, 0.0, 1.0))).mean(axis=2)
+                          for a in profile.albedo], axis=-1) * (2.0 * math.pi)  # (T, G, 3)
+        return np.einsum("tgc,g,gc->tc", ring3, weight, rd)
+    ring = irradiance_of_cosine(scene, cos_src).mean(axis=2) * (2.0 * math.pi)  # (T, G)
     return np.einsum("tg,g,gc->tc", ring, weight, rd)
 
 
 def exact_image(profile: Any, scene: SphereScene, *, table: int = 181) -> np.ndarray:
     """(H, W, 3) radiance L = F_t(eta, cos_o) / pi * M of pointsss's model at every pixel centre on the disk
-    (0 elsewhere); the camera looks along the light, so the view angle is the light angle."""
+    (0 elsewhere); the camera looks along the light, so the view angle is the light angle. The mc profile's
+    model has its angular factors: E weighted by incidence, L by exit (pointsss.hfunction)."""
     thetas = np.linspace(0.0, 0.5 * math.pi, table)
     m = exact_exitance(profile, scene, thetas)
     cos = view_cosine(scene)
@@ -272,6 +280,10 @@ def exact_image(profile: Any, scene: SphereScene, *, table: int = 181) -> np.nda
     x, y = pixel_centres(scene)
     on = np.hypot(x, y) < scene.radius_mm
     radiance = img * (fresnel_t(scene.eta, cos) / math.pi)[..., None]
+    if getattr(profile, "kind", "") == "mc":  # the half-space's exit distribution (pointsss.hfunction)
+        from pointsss.hfunction import exit_factor
+
+        radiance *= np.stack([exit_factor(float(a), np.clip(cos, 0.0, 1.0)) for a in profile.albedo], axis=-1)
     radiance[~on] = 0.0
     return radiance
 

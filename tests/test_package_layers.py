@@ -52,7 +52,7 @@ LAYERS: tuple[Layer, ...] = (
     # Stats.1 records are data: the bake and the evaluation write them, and they know neither;
     # formats and images are the building blocks of every table and page
     Layer("records", ("pointsss.stats", "pointsss.stats.record", "pointsss.stats.formats", "pointsss.stats.images")),
-    Layer("model", ("pointsss.profiles", "pointsss.profile_table", "pointsss.random_walk", "pointsss.mc_table", "pointsss.integrator", "pointsss.cloud", "pointsss.scene",
+    Layer("model", ("pointsss.profiles", "pointsss.profile_table", "pointsss.random_walk", "pointsss.mc_table", "pointsss.hfunction", "pointsss.integrator", "pointsss.cloud", "pointsss.scene",
                     "pointsss.lighting", "pointsss.usd_out", "pointsss.validate", "pointsss.resume")),
     Layer("steps", ("pointsss.bake", "pointsss.evaluate"), independent=True),
     Layer("shot", ("pointsss.shot",)),
