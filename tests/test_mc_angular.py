@@ -267,3 +267,43 @@ def test_dipole_and_burley_take_no_angular_factor(tmp_path, kind):
     m = (np.stack([img[c] for c in ("sss_local.R", "sss_local.G", "sss_local.B")], -1)
          + np.stack([img[c] for c in ("sss_global.R", "sss_global.G", "sss_global.B")], -1)).reshape(-1, 3)
     np.testing.assert_allclose(rgb, m / math.pi, rtol=1e-5)
+
+
+def test_textured_albedo_takes_each_points_own_factor(tmp_path):
+    """A plane whose albedo texture is two colours, lit at 60 degrees: far from the seam each half's E is
+    weighted by its own albedo's incidence factor (evaluation), and its exitance is its own A(mu0) x E_normal
+    (the bake's points weighted by their own texels too)."""
+    import pointsss
+    import scenes
+    from pointsss.evaluate import read_exr
+    from pointsss.profiles import MonteCarlo
+    from pointsss.scene.materials import SSSMaterial
+    from pxr import UsdShade
+    from test_textures import COLOUR_A, COLOUR_B, PLANE, add_st, columns_far_from_seam, half_image, uv_texture
+
+    stage = scenes.make_stage(tmp_path / "tex.usda")
+    mat = scenes.add_sss_material(stage, "/World/Looks/SSS", color=COLOUR_A, radius=(1.0, 1.0, 1.0), scale=0.1,
+                                  eta=1.0, profile="mc")
+    out = uv_texture(stage, "/World/Looks/SSS", "Tex", half_image(tmp_path / "half.exr"))
+    UsdShade.Shader(stage.GetPrimAtPath("/World/Looks/SSS/Surface")).GetInput("subsurface_color").ConnectToSource(out)
+    add_st(scenes.add_plane(stage, "/World/Plane", PLANE, 4, material=mat))
+    t = math.radians(60.0)
+    scenes.add_distant_light(stage, "/World/Sun", direction=(math.sin(t), 0.0, -math.cos(t)), intensity=2.0)
+    scenes.add_camera(stage, "/World/Camera")
+    stage.GetRootLayer().Save()
+    (frame,) = pointsss.render(str(tmp_path / "tex.usda"), 1, tmp_path / "out", tiles=(1, 1), spacing=0.05,
+                               resolution=(36, 24), time_metadata=False, jobs=1, edge_samples=0)
+    img = read_exr(frame).channels
+    e = np.stack([img[f"sss_irradiance.{c}"] for c in "RGB"], -1)
+    m = np.stack([img[f"sss_local.{c}"] + img[f"sss_global.{c}"] for c in "RGB"], -1)
+    for cols, colour in zip(columns_far_from_seam(), (COLOUR_A, COLOUR_B)):
+        # the albedo the material gives this colour (its mc profile's total at normal incidence)
+        prof = SSSMaterial(source="standard_surface", profile_kind="mc", eta=1.0, albedo=colour, mfp=(0.1,) * 3,
+                           material_path="/m").make_profile()
+        assert isinstance(prof, MonteCarlo)
+        a1 = prof.total_reflectance()
+        f_in = incidence_factor(a1, 0.5)
+        np.testing.assert_allclose(e[:, cols].reshape(-1, 3), np.broadcast_to(f_in, (e[:, cols].size // 3, 3)),
+                                   rtol=1e-4)
+        got = m[:, cols].reshape(-1, 3) / (a1 * f_in)
+        assert np.abs(got - 1.0).max() < 0.02, got
