@@ -39,7 +39,7 @@ from pointsss.errors import InputError
 #: Gauss-Legendre nodes on [0, 1] of the Nystroem solution
 QUADRATURE_NODES = 64
 #: the table's grids: s = sqrt(1 - alpha) and mu, uniform on [0, 1]
-S_NODES = 513
+S_NODES = 129
 MU_NODES = 257
 _TOLERANCE = 1e-14
 
@@ -117,18 +117,21 @@ def _checked_albedo(albedo: Any) -> np.ndarray:
 
 
 def _lookup(table: np.ndarray, albedo: Any, mu: Any) -> np.ndarray:
+    """Bilinear in (s, mu); the albedo's position along s is found once per albedo, not per cosine."""
     s, a1, mus, _, _ = _tables()
     a = _checked_albedo(albedo)
     m = np.clip(np.nan_to_num(np.asarray(mu, np.float64), nan=0.0), 0.0, 1.0)
-    a, m = np.broadcast_arrays(a, m)
     # fractional index along s (A(1) falls as s rises) and along mu
     fs = np.interp(a, a1[::-1], np.arange(s.size)[::-1].astype(np.float64))
     fm = m * (mus.size - 1)
     i = np.minimum(fs.astype(np.int64), s.size - 2)
     j = np.minimum(fm.astype(np.int64), mus.size - 2)
     ts, tm = fs - i, fm - j
-    return ((1 - ts) * ((1 - tm) * table[i, j] + tm * table[i, j + 1])
-            + ts * ((1 - tm) * table[i + 1, j] + tm * table[i + 1, j + 1]))
+    flat = table.ravel()
+    row = i * mus.size  # broadcasts against j below
+    lo = (1 - tm) * flat[row + j] + tm * flat[row + j + 1]
+    hi = (1 - tm) * flat[row + mus.size + j] + tm * flat[row + mus.size + j + 1]
+    return (1 - ts) * lo + ts * hi
 
 
 def incidence_factor(albedo: Any, mu0: Any) -> np.ndarray:
