@@ -307,3 +307,40 @@ def test_textured_albedo_takes_each_points_own_factor(tmp_path):
                                    rtol=1e-4)
         got = m[:, cols].reshape(-1, 3) / (a1 * f_in)
         assert np.abs(got - 1.0).max() < 0.02, got
+
+
+def test_evaluate_points_radiance_takes_the_exit_factor(tmp_path):
+    """EvaluatePoints' radiance of an mc group is M / pi times the exit factor of the group's albedo."""
+    from pointsss.cloud.store import open_cloud
+    from pointsss.services.client import EvaluateClient
+    from pointsss.services.local import spawn
+    from pointsss.shot.render import render
+    from scenes import make_plane_stage
+
+    stage = make_plane_stage(tmp_path / "shot.usda", size=4.0,
+                             material_kwargs=dict(color=(0.8, 0.5, 0.3), radius=(1.0, 0.5, 0.25), scale=0.2,
+                                                  eta=1.0, profile="mc"))
+    render(stage, "1", tmp_path / "local", tiles=(1, 1), jobs=1, resolution=(8, 8), spacing=0.1,
+           time_metadata=False)
+    cloud_path = tmp_path / "local" / "clouds" / "0001"
+    group = open_cloud(str(cloud_path)).manifest["groups"][0]
+    assert group["profile"]["kind"] == "mc"
+    m = 50
+    rng = np.random.default_rng(2)
+    pos = np.column_stack([rng.uniform(-1.0, 1.0, (m, 2)), np.zeros(m)])
+    nrm = np.tile(np.float32([0, 0, 1]), (m, 1))
+    irr = np.ones((m, 3), np.float32)
+    grp = np.full(m, group["id"], np.int32)
+    theta = np.linspace(0.0, np.radians(85.0), m)
+    dirs = np.column_stack([np.sin(theta), np.zeros(m), np.cos(theta)]).astype(np.float32)
+    server = spawn("evaluate", roots=[tmp_path], token="mc-angular")
+    try:
+        with EvaluateClient(server.address, token="mc-angular") as client:
+            got = client.evaluate_points(cloud_path, pos, nrm, irr, grp, disk=False)
+            rad = client.evaluate_points(cloud_path, pos, nrm, irr, grp, disk=False, quantity="radiance",
+                                         directions=dirs)
+    finally:
+        server.stop()
+    cos = np.einsum("ij,ij->i", nrm.astype(np.float64), dirs.astype(np.float64))
+    want = exit_factor(np.asarray(group["profile"]["albedo"])[None, :], np.clip(cos, 0, 1)[:, None]) / np.pi
+    np.testing.assert_allclose(rad / got, want, rtol=1e-6)

@@ -10,7 +10,7 @@ import grpc
 import numpy as np
 
 from pointsss.errors import InputError
-from pointsss.evaluate.shading import radiance_from_exitance
+from pointsss.evaluate.shading import exit_weights, radiance_from_exitance
 from pointsss.limits import check, check_disk_rule, check_settings, parse_tiles
 
 from .._rpc import evaluate_pb2, evaluate_pb2_grpc
@@ -203,6 +203,10 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
                     eta = float(getattr(entry["profiles"][int(group)], "eta", 1.3))
                     cos = np.einsum("ij,ij->i", normals[sel].astype(np.float64), directions[sel].astype(np.float64))
                     exitance = radiance_from_exitance(exitance, np.full(sel.size, eta), cos)
+                    prof = entry["profiles"][int(group)]
+                    if getattr(prof, "kind", "") == "mc":  # the half-space's exit distribution
+                        albedo = np.where(prof.local, np.nan, np.asarray(prof.albedo, np.float64))
+                        exitance = exitance * exit_weights(np.tile(albedo, (sel.size, 1)), cos)
                 values[sel] = exitance
         response = evaluate_pb2.EvaluatePointsResponse(values=to_message(values),
                                                        manifest_id=str(entry["manifest"].get("id", "")))

@@ -63,6 +63,17 @@ def radiance_from_exitance(exitance: np.ndarray, eta: np.ndarray, cos_out: np.nd
     return np.asarray(exitance, np.float64) * (ft * INV_PI)[:, None]
 
 
+def exit_weights(albedo: np.ndarray, cos_out: np.ndarray) -> np.ndarray:
+    """(n,3) the mc profile's exit factor (pointsss.hfunction.exit_factor) of each point's albedo (n,3) at
+    its cosine to the eye (n,); 1 where the albedo is NaN (a point of another kind, or a local channel)."""
+    from ..hfunction import exit_factor
+
+    a = np.asarray(albedo, np.float64)
+    nan = np.isnan(a)
+    cos = np.broadcast_to(np.clip(np.abs(np.asarray(cos_out, np.float64)), 0.0, 1.0)[:, None], a.shape)
+    return np.where(nan, 1.0, exit_factor(np.where(nan, 0.0, a), cos))
+
+
 def filter_to_pixels(pixel: np.ndarray, weights: np.ndarray, values: np.ndarray, n_pixels: int) -> np.ndarray:
     """Box-filter sample values into pixels: Σ w·value per pixel, float64.
 

@@ -28,7 +28,7 @@ from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE
                    line_rows_correction, line_tables, local_edge_correction, step_edge_correction, step_lights,
                    step_tables)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
-from .shading import (filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
+from .shading import (exit_weights, filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
 
 #: Shading points handed to the integrator at once: bounds the per-batch
@@ -485,7 +485,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         cos_out = np.abs(np.einsum("ij,ij->i", nrm, -dirs[sidx]))
         L = radiance_from_exitance(result["exitance"], eta, cos_out)
         if response is not None:
-            L = L * exit_factor(response, cos_out)
+            L = L * exit_weights(response, cos_out)
         # the material's subsurface weight (standard_surface subsurface, OpenPBR subsurface_weight,
         # PxrSurface subsurfaceGain) scales the lobe; the exitance AOVs stay unweighted
         weight_of_mesh = np.array([float(getattr(m.material, "weight", 1.0)) if m.is_sss else 0.0 for m in meshes])
@@ -959,16 +959,6 @@ def _incidence_albedo(profiles: dict[int, Any], sgroup: np.ndarray,
         rows = params["index"][tex]
         out[rows] = np.where(np.isnan(out[rows]), np.nan, np.minimum(params["albedo"][tex], MAX_ALBEDO))
     return out
-
-
-def exit_factor(response: np.ndarray, cos_out: np.ndarray) -> np.ndarray:
-    """(n,3) the exit factor (pointsss.hfunction.exit_factor) of each point's incidence albedo at its
-    cosine to the eye; 1 where the albedo is NaN (not an mc point, or a local channel)."""
-    from ..hfunction import exit_factor as factor
-
-    nan = np.isnan(response)
-    f = factor(np.where(nan, 0.0, response), np.broadcast_to(np.asarray(cos_out, np.float64)[:, None], response.shape))
-    return np.where(nan, 1.0, f)
 
 
 def _settings_for_meta(settings: dict[str, Any]) -> dict[str, Any]:
