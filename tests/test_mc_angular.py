@@ -344,3 +344,41 @@ def test_evaluate_points_radiance_takes_the_exit_factor(tmp_path):
     cos = np.einsum("ij,ij->i", nrm.astype(np.float64), dirs.astype(np.float64))
     want = exit_factor(np.asarray(group["profile"]["albedo"])[None, :], np.clip(cos, 0, 1)[:, None]) / np.pi
     np.testing.assert_allclose(rad / got, want, rtol=1e-6)
+
+
+@pytest.mark.parametrize("angle", (0.0, 8.0))
+def test_shadow_edge_of_an_oblique_light_keeps_the_weighted_level(tmp_path, angle):
+    """An occluded mc plane under a sun at 60 degrees, through the edge correction (a hard sun: the step
+    model; an 8 degree one: the line model): its probes take the same incidence weighting as the cloud and
+    E(x), so the lit side shows A(mu0) x E_normal, the correction stays unbiased against the cloud's own
+    edge (unweighted probes would pull the band down by 5 to 8 % of the lit level) and the shadow is dark."""
+    import pointsss
+    import scenes
+    from pointsss.evaluate import read_exr
+    from pointsss.profiles import MonteCarlo
+    from pxr import Usd, UsdLux
+
+    t = math.radians(60.0)
+    path = scenes.make_occluded_plane_stage(
+        tmp_path / "shadow.usda", size=12.0, box_size=2.0, box_height=1.0,
+        light_direction=(math.sin(t), 0.0, -math.cos(t)), light_intensity=2.0,
+        material_kwargs=dict(color=(0.8, 0.5, 0.3), radius=(1.0, 0.5, 0.25), scale=0.04, eta=1.0, profile="mc"))
+    stage = Usd.Stage.Open(path)
+    UsdLux.DistantLight(stage.GetPrimAtPath("/World/Sun")).CreateAngleAttr(angle)
+    stage.GetRootLayer().Save()
+    images = []
+    for edge_samples in (None, 0):  # the default edge correction, and none
+        (frame,) = pointsss.render(path, 1, tmp_path / f"out{edge_samples}", tiles=(1, 1), spacing=0.04,
+                                   resolution=(48, 32), time_metadata=False, jobs=1, camera="/World/Camera",
+                                   edge_samples=edge_samples)
+        img = read_exr(frame).channels
+        images.append(np.stack([img[f"sss_local.{c}"] + img[f"sss_global.{c}"] for c in "RGB"], -1).reshape(-1, 3))
+    m, plain = images
+    a1 = MonteCarlo((0.8, 0.5, 0.3), (0.04, 0.02, 0.01), eta=1.0).total_reflectance()
+    lit = a1 * incidence_factor(a1, 0.5)  # A(mu0) x 2 cos 60
+    assert np.abs(np.median(m, axis=0) / lit - 1.0).max() < 0.01
+    assert (m <= 1.03 * lit).all()  # no overshoot where the correction meets the cloud
+    assert (m.min(axis=0) < 0.05 * lit).all()  # the shadow is there
+    band = np.abs(m - plain).max(axis=1) > 1e-4
+    assert band.sum() > 50  # the correction ran along the shadow's edges
+    assert (np.abs((m - plain)[band].mean(axis=0)) < 0.02 * lit).all()
