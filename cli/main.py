@@ -38,6 +38,9 @@ COMMANDS = {
     "export-points": ("export_points", "write a UsdGeomPoints preview of a cloud (for usdview)"),
 }
 
+#: The commands that run once and exit (pointsss.process_memory: they keep freed memory for reuse).
+ONE_SHOT_COMMANDS = frozenset({"render", "bake", "evaluate", "assemble", "study", "export-points"})
+
 EXIT_INTERNAL = 70
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT
@@ -184,6 +187,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     # line on stderr
     configure_from(args, stream="stdout")
     book_process_startup()  # the tile or bake record this command writes shows its start-up as a phase
+    if args.command in ONE_SHOT_COMMANDS:
+        from pointsss.process_memory import keep_freed_memory
+
+        keep_freed_memory()  # big arrays reuse freed heap instead of faulting in fresh pages
     try:
         with _sigterm_raises():
             code = args.func(args)

@@ -47,7 +47,7 @@ class Layer:
 LAYERS: tuple[Layer, ...] = (
     # the compiled core (pointsss._core) imports nothing of the package: it is at the bottom
     Layer("foundation", ("pointsss._core", "pointsss._lazy", "pointsss.errors", "pointsss.atomic", "pointsss.outputs", "pointsss.limits",
-                         "pointsss.naming", "pointsss.schema", "pointsss.log", "pointsss.resources", "pointsss.rpc",
+                         "pointsss.naming", "pointsss.schema", "pointsss.log", "pointsss.resources", "pointsss.rpc", "pointsss.process_memory",
                          "pointsss.schemas")),
     # Stats.1 records are data: the bake and the evaluation write them, and they know neither;
     # formats and images are the building blocks of every table and page

@@ -237,9 +237,11 @@ def _run_one(args: argparse.Namespace) -> int:
                     extra=fields)
         log.openjd_line("status", f"{args.kind} starting")
 
+        from ..process_memory import keep_freed_memory
         from ..stats.record import book_process_startup
 
         book_process_startup()
+        keep_freed_memory()  # a task runs once: big arrays reuse freed heap instead of faulting in fresh pages
         message = RUNNERS[args.kind](args, settings)
     except PointsssError as err:
         print(f"{label}: error: {err}", file=sys.stderr, flush=True)
