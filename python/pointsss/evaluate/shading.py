@@ -78,13 +78,31 @@ def filter_to_pixels(pixel: np.ndarray, weights: np.ndarray, values: np.ndarray,
     """Box-filter sample values into pixels: Σ w·value per pixel, float64.
 
     Sums run in sample order within each pixel, so a pixel gets the same
-    bits whatever tile (batch) it was shaded in.
+    bits whatever tile (batch) it was shaded in. Where the samples come as
+    the camera makes them (each pixel's spp samples together, pixels in
+    order) the sums run as columns; otherwise by np.bincount. Both add
+    0.0 + w₀v₀ + w₁v₁ + … in that order, so they give the same bits.
     """
     vals = np.asarray(values, np.float64)
     if vals.ndim == 1:
         vals = vals[:, None]
-    out = np.zeros((n_pixels, vals.shape[1]))
     w = np.asarray(weights, np.float64)
+    pixel = np.asarray(pixel)
+    spp = len(pixel) // n_pixels if n_pixels > 0 else 0
+    if spp > 0 and len(pixel) == spp * n_pixels and _pixels_in_order(pixel, n_pixels, spp):
+        v3, w2 = vals.reshape(n_pixels, spp, vals.shape[1]), w.reshape(n_pixels, spp)
+        out = v3[:, 0] * w2[:, 0, None]
+        out += 0.0  # 0.0 + x, as bincount starts: -0.0 becomes 0.0
+        for s in range(1, spp):
+            out += v3[:, s] * w2[:, s, None]
+        return out
+    out = np.zeros((n_pixels, vals.shape[1]))
     for c in range(vals.shape[1]):
         out[:, c] = np.bincount(pixel, weights=w * vals[:, c], minlength=n_pixels)
     return out
+
+
+def _pixels_in_order(pixel: np.ndarray, n_pixels: int, spp: int) -> bool:
+    """Whether ``pixel`` is 0 (spp times), 1 (spp times), …, n_pixels - 1: the camera's own order."""
+    return bool(np.array_equal(pixel.reshape(n_pixels, spp), np.broadcast_to(
+        np.arange(n_pixels, dtype=pixel.dtype)[:, None], (n_pixels, spp))))
