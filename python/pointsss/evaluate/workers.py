@@ -123,3 +123,50 @@ class WorkerPool:
                     p.kill()
                 p.join(1.0)
         self._pool.shutdown(wait=True)
+
+
+class DeferredSignals:
+    """While a pool's owner waits on its futures, SIGINT and SIGTERM only note that they came; ``check()``
+    then raises them, at a point where no lock of concurrent.futures is held.
+
+    A KeyboardInterrupt raised by the default handler can land inside concurrent.futures' own code (in
+    wait(), between taking the futures' locks one by one and releasing them), leaving a future's lock
+    held: the pool's manager thread then blocks on it for good, and so does the shutdown that joins it.
+    Each signal's previous handler is what ``check()`` calls (Python's default_int_handler raises
+    KeyboardInterrupt; the command's SIGTERM handler raises Terminated). A signal whose handler is not a
+    Python function (SIG_DFL, SIG_IGN), and any use off the main thread, is left as it is.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.previous: dict[int, Any] = {}
+        self.pending: list[tuple[int, Any]] = []
+
+    def __enter__(self) -> "DeferredSignals":
+        if threading.current_thread() is threading.main_thread():
+            for signum in self.SIGNALS:
+                handler = signal.getsignal(signum)
+                if callable(handler):
+                    self.previous[signum] = handler
+                    signal.signal(signum, self._note)
+        return self
+
+    def _note(self, signum: int, frame: Any) -> None:
+        self.pending.append((signum, frame))
+
+    def check(self) -> None:
+        """Raise the first signal that came, through its previous handler (the handlers are restored first)."""
+        if self.pending:
+            signum, frame = self.pending[0]
+            handler = self.previous[signum]
+            self._restore()
+            handler(signum, frame)
+
+    def _restore(self) -> None:
+        for signum, handler in self.previous.items():
+            signal.signal(signum, handler)
+        self.previous = {}
+
+    def __exit__(self, *exc: Any) -> None:
+        self._restore()

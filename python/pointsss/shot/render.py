@@ -33,6 +33,7 @@ import inspect
 import os
 import shutil
 import sys
+import time
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -50,10 +51,11 @@ from ..evaluate.assemble import assemble
 from ..evaluate.exr import COMPRESSIONS
 from ..evaluate.stale import remove_other_tilings
 from ..evaluate.tile import evaluate_tile
-from ..evaluate.workers import WorkerPool
+from ..evaluate.workers import DeferredSignals, WorkerPool
 
 #: seconds without a finished task after which progress() hears ("running", done, total)
 HEARTBEAT_S = 5.0
+SIGNAL_POLL_S = 0.1  # how soon a deferred Ctrl-C or SIGTERM is raised while the workers run
 
 __all__ = ["MAX_FRAMES", "bake_kwargs", "frame_path", "frame_record", "parse_frames", "render", "render_resources"]
 
@@ -230,19 +232,29 @@ class _LocalRender:
 
     def run(self) -> list[Path]:
         self.pool = WorkerPool(self.jobs)
+        # Ctrl-C and SIGTERM are raised between waits, never inside concurrent.futures (DeferredSignals)
+        signals = DeferredSignals()
         try:
-            if self.resume:
-                self.stage_fp = stage_fingerprint(self.stage)
-            for f in self.frames:
-                self._bake(f)
-            if not self.stage_fp:  # while the first bakes run
-                self.stage_fp = stage_fingerprint(self.stage)
-            while self.pending:
-                finished, _ = wait(list(self.pending), timeout=HEARTBEAT_S, return_when=FIRST_COMPLETED)
-                if not finished:  # a long bake or tile: say that the render is alive
-                    self.report("running", self.done, self.total)
-                for fut in finished:
-                    self._finished(fut, self.pending.pop(fut))
+            with signals:
+                if self.resume:
+                    self.stage_fp = stage_fingerprint(self.stage)
+                for f in self.frames:
+                    self._bake(f)
+                    signals.check()
+                if not self.stage_fp:  # while the first bakes run
+                    self.stage_fp = stage_fingerprint(self.stage)
+                quiet_since = time.monotonic()
+                while self.pending:
+                    signals.check()
+                    finished, _ = wait(list(self.pending), timeout=SIGNAL_POLL_S, return_when=FIRST_COMPLETED)
+                    if finished:
+                        quiet_since = time.monotonic()
+                    elif time.monotonic() - quiet_since >= HEARTBEAT_S:  # a long bake or tile: say that the render is alive
+                        self.report("running", self.done, self.total)
+                        quiet_since = time.monotonic()
+                    for fut in finished:
+                        self._finished(fut, self.pending.pop(fut))
+                signals.check()
             self.pool.close()
         except BaseException:
             self.pool.stop()
