@@ -26,6 +26,7 @@ import signal
 import sys
 import threading
 import time
+import concurrent.futures.process
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any, Callable
 
@@ -111,6 +112,7 @@ class WorkerPool:
     def stop(self) -> None:
         """Cancel the queued work, terminate the workers and wait until they are gone."""
         procs = self.processes()
+        manager = getattr(self._pool, "_executor_manager_thread", None)
         self._pool.shutdown(wait=False, cancel_futures=True)
         for p in procs:
             with contextlib.suppress(OSError, ValueError):
@@ -123,6 +125,11 @@ class WorkerPool:
                     p.kill()
                 p.join(1.0)
         self._pool.shutdown(wait=True)
+        # the manager thread is joined: concurrent.futures' exit hook must not wake it through its pipe, which
+        # the thread closed on the way out (an "Exception ignored … Bad file descriptor" at the interpreter's exit)
+        wakeups = getattr(concurrent.futures.process, "_threads_wakeups", None)
+        if manager is not None and wakeups is not None and not manager.is_alive():
+            wakeups.pop(manager, None)
 
 
 class DeferredSignals:
