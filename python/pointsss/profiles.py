@@ -54,6 +54,18 @@ def _rgb(value: float | Sequence[float], name: str) -> tuple[float, float, float
     return out[0], out[1], out[2]
 
 
+def _albedo_and_mfp(albedo: Any, mfp: Any) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """RGB albedo (each in [0, 1)) and mean free path (each >= 0, scene units), checked."""
+    alb = _rgb(albedo, "albedo")
+    ell = _rgb(mfp, "mfp")
+    for i in range(3):
+        if not 0.0 <= alb[i] < 1.0:
+            raise InputError(f"albedo[{i}] must lie in [0, 1), got {alb[i]}")
+        if not ell[i] >= 0:
+            raise InputError(f"mfp[{i}] must be >= 0 (scene units), got {ell[i]}")
+    return alb, ell
+
+
 def checked_eta(eta: float) -> float:
     try:
         e = float(eta)
@@ -273,13 +285,7 @@ class Burley(Profile):
 
     def __init__(self, albedo: float | Sequence[float], mfp: float | Sequence[float], *,
                  eta: float = DEFAULT_ETA) -> None:
-        alb = _rgb(albedo, "albedo")
-        ell = _rgb(mfp, "mfp")
-        for i in range(3):
-            if not 0.0 <= alb[i] < 1.0:
-                raise InputError(f"albedo[{i}] must lie in [0, 1), got {alb[i]}")
-            if not ell[i] >= 0:
-                raise InputError(f"mfp[{i}] must be >= 0 (scene units), got {ell[i]}")
+        alb, ell = _albedo_and_mfp(albedo, mfp)
         self.albedo = np.asarray(alb)
         self.mfp = np.asarray(ell)
         self._core_profile = _core.Profile.burley(alb, ell, checked_eta(eta))
@@ -306,13 +312,7 @@ class MonteCarlo(Profile):
     def __init__(self, albedo: float | Sequence[float], mfp: float | Sequence[float], *, eta: float = 1.0) -> None:
         from pointsss import mc_table
 
-        alb = _rgb(albedo, "albedo")
-        ell = _rgb(mfp, "mfp")
-        for i in range(3):
-            if not 0.0 <= alb[i] < 1.0:
-                raise InputError(f"albedo[{i}] must lie in [0, 1), got {alb[i]}")
-            if not ell[i] >= 0:
-                raise InputError(f"mfp[{i}] must be >= 0 (scene units), got {ell[i]}")
+        alb, ell = _albedo_and_mfp(albedo, mfp)
         e = checked_eta(eta)
         self.albedo = np.asarray(alb)
         self.mfp = np.asarray(ell)
