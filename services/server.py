@@ -97,6 +97,9 @@ def start_server(config: ServerConfig) -> RunningServer:
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=config.threads + HEALTH_THREADS,
                                                     thread_name_prefix=f"pointsss-{config.kind}"),
                          interceptors=interceptors, options=options)
+    from pointsss.scene.layers import prepare_usd
+
+    prepare_usd()  # before the first call: calls never initialise USD at once from several threads
     servicer: object
     if config.kind == "bake":
         from .bake.servicer import BakeServicer

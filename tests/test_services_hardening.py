@@ -408,22 +408,26 @@ def _stalling_env(tmp_path: Path) -> dict[str, str]:
     return env
 
 
-def _start_stuck_bake(server, stage: str) -> threading.Thread:
+def _start_stuck_bake(server, stage: str, errors: list[str]) -> threading.Thread:
+    """A bake call that the stalled servicer never answers; what it raises, if it raises, goes to ``errors``."""
     def call():
-        with BakeClient(server.address, token="", retries=0, timeout_s=60) as client:
+        with BakeClient(server.address, token="", retries=0, timeout_s=180) as client:
             try:
                 client.bake(stage, 1, "cloud", spacing=0.2)
-            except Exception:  # noqa: BLE001 - the server goes away under it
-                pass
+            except Exception as err:  # noqa: BLE001 - the server goes away under it at the end
+                errors.append(f"{type(err).__name__}: {err}")
 
     thread = threading.Thread(target=call, daemon=True)
     thread.start()
     return thread
 
 
-def _wait_for(server, text: str, count: int = 1, timeout: float = 30) -> None:
+def _wait_for(server, text: str, count: int = 1, timeout: float = 120, errors: list[str] | None = None) -> None:
+    """Until the server's log holds ``text`` ``count`` times. The deadline is generous: on a loaded machine a
+    fresh server's first bake call imports USD and opens the stage before it reaches the stall."""
     deadline = time.monotonic() + timeout
     while sum(line.count(text) for line in server.log) < count:
+        assert not errors, f"a stuck call failed before it stalled: {errors}; log: {server.log[-10:]}"
         assert time.monotonic() < deadline, server.log[-10:]
         time.sleep(0.05)
 
@@ -432,9 +436,10 @@ def test_health_answers_and_extra_calls_are_refused_while_handlers_are_stuck(tmp
     stage = make_plane_stage(tmp_path / "shot.usda", size=2.0)
     server = spawn("bake", roots=[tmp_path], args=["--threads", "2", "--grace", "0"], env=_stalling_env(tmp_path))
     try:
+        errors: list[str] = []
         for _ in range(2):
-            _start_stuck_bake(server, stage)
-        _wait_for(server, "stalled bake: stuck", 2)
+            _start_stuck_bake(server, stage, errors)
+        _wait_for(server, "stalled bake: stuck", 2, errors=errors)
         t0 = time.monotonic()
         for _ in range(5):
             assert check(server.address, timeout_s=2)
@@ -454,13 +459,37 @@ def test_health_answers_and_extra_calls_are_refused_while_handlers_are_stuck(tmp
         server.kill()
 
 
+def test_first_calls_at_once_all_reach_their_work(tmp_path):
+    """A fresh server's first calls arriving together each get to the bake (USD is ready before they come)."""
+    stage = make_plane_stage(tmp_path / "shot.usda", size=2.0)
+    server = spawn("bake", roots=[tmp_path], args=["--threads", "4", "--grace", "0"], env=_stalling_env(tmp_path))
+    try:
+        errors: list[str] = []
+        for _ in range(4):
+            _start_stuck_bake(server, stage, errors)
+        _wait_for(server, "stalled bake: stuck", 4, errors=errors)
+    finally:
+        server.kill()
+
+
+def test_prepare_usd_readies_usd_and_can_be_called_again():
+    from pxr import Usd
+
+    from pointsss.scene.layers import prepare_usd
+
+    prepare_usd()
+    prepare_usd()
+    assert Usd.Stage.CreateInMemory().GetRootLayer().anonymous
+
+
 def test_sigterm_with_a_stuck_handler_exits_within_the_grace(tmp_path):
     stage = make_plane_stage(tmp_path / "shot.usda", size=2.0)
     grace = 1.0
     server = spawn("bake", roots=[tmp_path], args=["--grace", str(grace)], env=_stalling_env(tmp_path))
     try:
-        _start_stuck_bake(server, stage)
-        _wait_for(server, "stalled bake: stuck")
+        errors: list[str] = []
+        _start_stuck_bake(server, stage, errors)
+        _wait_for(server, "stalled bake: stuck", errors=errors)
         t0 = time.monotonic()
         server.process.send_signal(signal.SIGTERM)
         code = server.process.wait(timeout=grace + 10)

@@ -302,6 +302,23 @@ def _asset_values(layer: Any, specs: list[Any]) -> Iterator[tuple[str, str]]:
                     yield str(path), text
 
 
+def prepare_usd() -> None:
+    """Load USD, its plug-in registry, its asset resolver and the usda format once, in this thread.
+
+    A server calls it before it takes calls: its first calls then find USD
+    ready instead of initialising it at once from several threads (USD's
+    plug-in loading and resolver set-up take their own locks while Python
+    threads hold or wait for the GIL), and the first call does not pay the
+    import. Calling it again costs nothing."""
+    from pxr import Ar, Plug, Sdf, Usd
+
+    Plug.Registry().GetAllPlugins()
+    Ar.GetResolver()
+    layer = Sdf.Layer.CreateAnonymous(".usda")
+    layer.ImportFromString("#usda 1.0\ndef Xform \"warm\" {}\n")
+    Usd.Stage.Open(layer).GetPrimAtPath("/warm")
+
+
 def open_confined_stage(path: str | os.PathLike[str], roots: Iterable[str | os.PathLike[str]]) -> ConfinedStage:
     """Check every layer and asset of the stage ``path`` against ``roots``, then compose it.
 
