@@ -63,37 +63,38 @@ def header() -> None:
     print(f"# command: python {' '.join(sys.argv)}")
 
 
-def compare(args) -> None:
-    header()
-    print("medium | case | samples/mfp | criterion | error vs exact % | tree error % | CPU s | nodes")
+def cases(args):
+    """Each (medium, case kind, samples per mfp, case, profile, exact M) of args' media and samples: the
+    exact M is the same method with every node opened."""
     for name in args.media:
         prof = medium(name)
         for kind in ("sphere", "plane"):
             for s in args.samples:
                 c = case(kind, prof, s, np.random.default_rng(args.seed), args.queries)
                 exact = Integrator(c[0], prof, threads=1, max_error=0.0).exitance(c[1], c[2], c[3])
-                for label, kw in SETTINGS.items():
-                    e, cpu, nodes, m = measure(c, prof, **kw)
-                    tree = channel_errors(m, exact)
-                    print(f"{name} | {kind} | {s:g} | {label} | {pct(e)} | {pct(tree)} | {cpu:.2f} | {nodes:.0f}")
+                yield name, kind, s, c, prof, exact
                 sys.stdout.flush()
+
+
+def compare(args) -> None:
+    header()
+    print("medium | case | samples/mfp | criterion | error vs exact % | tree error % | CPU s | nodes")
+    for name, kind, s, c, prof, exact in cases(args):
+        for label, kw in SETTINGS.items():
+            e, cpu, nodes, m = measure(c, prof, **kw)
+            tree = channel_errors(m, exact)
+            print(f"{name} | {kind} | {s:g} | {label} | {pct(e)} | {pct(tree)} | {cpu:.2f} | {nodes:.0f}")
 
 
 def scan(args) -> None:
     header()
     print("medium | case | samples/mfp | max_error | error vs exact % | tree error % | tree bias % | CPU s | nodes")
-    for name in args.media:
-        prof = medium(name)
-        for kind in ("sphere", "plane"):
-            for s in args.samples:
-                c = case(kind, prof, s, np.random.default_rng(args.seed), args.queries)
-                exact = Integrator(c[0], prof, threads=1, max_error=0.0).exitance(c[1], c[2], c[3])
-                for tol in args.errors:
-                    e, cpu, nodes, m = measure(c, prof, max_error=tol)
-                    bias = np.mean(m - exact, axis=0) / np.mean(exact, axis=0)
-                    print(f"{name} | {kind} | {s:g} | {tol:g} | {pct(e)} | {pct(channel_errors(m, exact))} | "
-                          f"{pct(bias)} | {cpu:.2f} | {nodes:.0f}")
-                sys.stdout.flush()
+    for name, kind, s, c, prof, exact in cases(args):
+        for tol in args.errors:
+            e, cpu, nodes, m = measure(c, prof, max_error=tol)
+            bias = np.mean(m - exact, axis=0) / np.mean(exact, axis=0)
+            print(f"{name} | {kind} | {s:g} | {tol:g} | {pct(e)} | {pct(channel_errors(m, exact))} | "
+                  f"{pct(bias)} | {cpu:.2f} | {nodes:.0f}")
 
 
 def main() -> None:

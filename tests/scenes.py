@@ -204,6 +204,10 @@ def set_group(prim: Usd.Prim, group: str) -> None:
 SKIN1_SIGMA_S_PRIME_MM = (0.74, 0.88, 1.01)
 SKIN1_SIGMA_A_MM = (0.032, 0.17, 0.48)
 
+#: an artist-form (standard_surface) material whose channels differ in radius, so that each channel's
+#: disk and local term are its own: add_sss_material's / make_plane_stage's material_kwargs
+CHANNEL_RADII_MATERIAL = dict(color=(0.8, 0.5, 0.3), radius=(1.0, 0.5, 0.25), scale=0.2)
+
 
 def add_sss_material(stage: Usd.Stage, path: str = "/World/Looks/SSS", form: str = "standard_surface", *,
                      color: Vec3 = (0.8, 0.5, 0.3), radius: Vec3 | float = (1.0, 0.5, 0.25),
@@ -571,3 +575,18 @@ def catmull_clark_limit_area(size: float = 2.0, level: int = 6) -> float:
     t = m.indices[corners]
     q = m.points
     return float(0.5 * np.linalg.norm(np.cross(q[t[:, 1]] - q[t[:, 0]], q[t[:, 2]] - q[t[:, 0]]), axis=1).sum())
+
+
+# ---------------------------------------------------------------------------
+# shading points
+
+
+def plane_points(m: int, group_id: int, *, seed: int, half_width: float = 1.0):
+    """``m`` shading points on the plane z = 0 within ``half_width`` of its centre, facing +Z, with
+    irradiance in [0.5, 2) per channel, for ``group_id``: (positions (m,3) float64, normals (m,3)
+    float32, irradiance (m,3) float32, group ids (m,) int32), the same for the same seed."""
+    rng = np.random.default_rng(seed)
+    pos = np.column_stack([rng.uniform(-half_width, half_width, (m, 2)), np.zeros(m)])
+    nrm = np.tile(np.float32([0, 0, 1]), (m, 1))
+    irr = rng.uniform(0.5, 2.0, (m, 3)).astype(np.float32)
+    return pos, nrm, irr, np.full(m, group_id, np.int32)

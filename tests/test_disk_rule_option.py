@@ -17,12 +17,10 @@ from pointsss.evaluate import evaluate_tile
 from pointsss.evaluate.exr import read_exr
 from pointsss.integrator import ALPHA_RULES, DEFAULT_ALPHA_RULE
 from pointsss.limits import DISK_RULES, check_settings
-from scenes import make_plane_stage
+from scenes import CHANNEL_RADII_MATERIAL, make_plane_stage, plane_points
 
 RES = (24, 16)
 CAM = "/World/Camera"
-# a radius per channel: the "channel" rule gives each channel a disk of its own
-MATERIAL = dict(color=(0.8, 0.5, 0.3), radius=(1.0, 0.5, 0.25), scale=0.2)
 TOKEN = "disk-rule-token"
 
 
@@ -31,7 +29,8 @@ def baked(tmp_path_factory):
     from pointsss.bake import bake
 
     root = tmp_path_factory.mktemp("disk-rule")
-    stage = make_plane_stage(root / "shot.usda", size=4.0, material_kwargs=MATERIAL, light_direction=(0.3, 0.0, -1.0))
+    stage = make_plane_stage(root / "shot.usda", size=4.0, material_kwargs=CHANNEL_RADII_MATERIAL,
+                             light_direction=(0.3, 0.0, -1.0))
     bake(stage, 1, str(root / "cloud"), spacing=0.1, camera=CAM, resolution=RES)
     tiles = {}
     for rule in DISK_RULES:
@@ -206,12 +205,7 @@ def test_evaluate_service_points_take_the_rule(baked, worker):
     store = open_cloud(str(root / "cloud"))
     cloud = store.load()
     group = store.manifest["groups"][0]
-    rng = np.random.default_rng(3)
-    m = 200
-    pos = np.column_stack([rng.uniform(-1.0, 1.0, (m, 2)), np.zeros(m)])
-    nrm = np.tile(np.float32([0, 0, 1]), (m, 1))
-    irr = rng.uniform(0.5, 2.0, (m, 3)).astype(np.float32)
-    grp = np.full(m, group["id"], np.int32)
+    pos, nrm, irr, grp = plane_points(200, group["id"], seed=3)
     got = {}
     with EvaluateClient(worker.address, token=TOKEN) as client:
         for rule in DISK_RULES:

@@ -12,20 +12,20 @@ import pytest
 from pointsss.errors import InputError, NotFoundError, StaleCloudError
 from pointsss.services.client import BakeClient, EvaluateClient, render_via_services
 from pointsss.services.local import spawn
-from scenes import make_plane_stage
+from scenes import CHANNEL_RADII_MATERIAL, make_plane_stage, plane_points
 
 RES = (32, 24)
 LIGHT_COLOUR = (1.0, 0.5, 0.25)  # a channel crossed anywhere on the way through the services shows
 CAMERA = "/World/Camera"
 SETTINGS = dict(resolution=RES, camera=CAMERA, spacing=0.1, time_metadata=False)
-MATERIAL = dict(color=(0.8, 0.5, 0.3), radius=(1.0, 0.5, 0.25), scale=0.2)
 TOKEN = "render-test-token"
 
 
 @pytest.fixture(scope="module")
 def shot(tmp_path_factory):
     root = tmp_path_factory.mktemp("services-root")
-    stage = make_plane_stage(root / "shot.usda", size=4.0, material_kwargs=MATERIAL, light_color=LIGHT_COLOUR)
+    stage = make_plane_stage(root / "shot.usda", size=4.0, material_kwargs=CHANNEL_RADII_MATERIAL,
+                             light_color=LIGHT_COLOUR)
     return root, stage
 
 
@@ -137,12 +137,8 @@ def test_evaluate_points_matches_the_in_process_integrator(shot, local_render, s
     store = open_cloud(str(cloud_path))
     cloud = store.load()
     group = store.manifest["groups"][0]
-    rng = np.random.default_rng(7)
     m = 500
-    pos = np.column_stack([rng.uniform(-1.5, 1.5, (m, 2)), np.zeros(m)])
-    nrm = np.tile(np.float32([0, 0, 1]), (m, 1))
-    irr = rng.uniform(0.5, 2.0, (m, 3)).astype(np.float32)
-    grp = np.full(m, group["id"], np.int32)
+    pos, nrm, irr, grp = plane_points(m, group["id"], seed=7, half_width=1.5)
     for disk in (True, False):
         want = Integrator(cloud, profile_from_dict(group["profile"]), disk=disk).exitance(pos, nrm, irr, grp)
         with EvaluateClient(worker.address, token=TOKEN) as client:
