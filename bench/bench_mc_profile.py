@@ -4,8 +4,9 @@
 
 A medium of single-scattering albedo alpha and mean free path 1 (isotropic, eta 1) is handed to each
 profile the way a physical material hands it (pointsss.scene.materials): the dipole takes sigma_a and
-sigma_s' = sigma_s, Burley the dipole's total reflectance and 1/sigma_tr, the mc profile the medium itself
-(MonteCarlo.from_coefficients). Against a fresh walk (a seed the table was not made with) it prints:
+sigma_s' = sigma_s, Burley the dipole's total reflectance and the mean free path 1/sigma_t, the mc profile
+the medium itself (MonteCarlo.from_coefficients); "burley_tr" is Burley with the dipole's 1/sigma_tr
+instead, the length the physical form handed it before. Against a fresh walk (a seed the table was not made with) it prints:
 
 - total: each profile's total diffuse reflectance, which is the exitance of a large plane under uniform
   irradiance E over E, and its error against the walk's;
@@ -30,6 +31,7 @@ from scipy import integrate
 
 from pointsss import Burley, Dipole, MonteCarlo
 from pointsss import random_walk
+from pointsss.scene import SSSMaterial
 from _machine import machine  # noqa: E402 - bench/ is the script's own folder
 
 ALPHAS = (0.3, 0.6, 0.8, 0.9, 0.95, 0.99, 0.999)
@@ -38,11 +40,10 @@ ALPHAS = (0.3, 0.6, 0.8, 0.9, 0.95, 0.99, 0.999)
 def profiles_for(alpha: float) -> dict[str, object]:
     sa, ss = 1.0 - alpha, alpha  # sigma_t = 1
     dip = Dipole(sa, ss, 1.0)
-    # "burley" as the physical form maps it (materials._dipole_albedo_mfp: its mfp is the dipole's 1/sigma_tr);
-    # "burley_l" with Burley's own length, the mean free path 1/sigma_t (the artist forms' mapping)
+    physical = SSSMaterial(source="physical", profile_kind="burley", eta=1.0, sigma_a=sa, sigma_s_prime=ss)
     total = float(dip.total_reflectance()[0])
-    return {"dipole": dip, "burley": Burley(total, float(dip.mfp[0]), eta=1.0),
-            "burley_l": Burley(total, 1.0, eta=1.0), "mc": MonteCarlo.from_coefficients(sa, ss, 1.0)}
+    return {"dipole": dip, "burley": physical.make_profile(), "burley_tr": Burley(total, float(dip.mfp[0]), eta=1.0),
+            "mc": MonteCarlo.from_coefficients(sa, ss, 1.0)}
 
 
 def shape_errors(prof, w, normalised: bool = False) -> tuple[float, float]:
@@ -74,9 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     print("# command: python bench/bench_mc_profile.py " + " ".join(sys.argv[1:] if argv is None else argv))
     print(f"# machine: {machine()}")
-    print("alpha  walk_total  | total: dipole  burley  burley_l  mc (relative error) | energy-weighted shape "
-          "error: dipole burley burley_l mc | RMS Rd error: dipole burley burley_l mc | energy-weighted error "
-          "of the shape alone (scaled to the walk's total): dipole burley burley_l mc")
+    print("alpha  walk_total  | total: dipole  burley  burley_tr  mc (relative error) | energy-weighted shape "
+          "error: dipole burley burley_tr mc | RMS Rd error: dipole burley burley_tr mc | energy-weighted error "
+          "of the shape alone (scaled to the walk's total): dipole burley burley_tr mc")
     t0 = time.perf_counter()
     for alpha in ALPHAS:
         w = random_walk.simulate(alpha, args.photons, args.seed, angle_bins=10)

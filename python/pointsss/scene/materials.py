@@ -164,7 +164,7 @@ class SSSMaterial:
                 return profiles.Dipole(tuple(self.sigma_a), tuple(self.sigma_s_prime), self.eta)
             return profiles.Dipole.from_albedo_mfp(tuple(self.albedo), tuple(self.mfp), self.eta)
         if self.albedo is None:
-            albedo, mfp = _dipole_albedo_mfp(self.sigma_a, self.sigma_s_prime, self.eta)
+            albedo, mfp = _burley_albedo_mfp(self.sigma_a, self.sigma_s_prime, self.eta)
         else:
             albedo, mfp = self.albedo, self.mfp
         return profiles.Burley(tuple(albedo), tuple(mfp), eta=self.eta)
@@ -321,17 +321,17 @@ def _check_color(v, where: str, name: str) -> np.ndarray:
     return a
 
 
-def _dipole_albedo_mfp(sigma_a: np.ndarray, sigma_s_prime: np.ndarray, eta: float):
-    """Total diffuse reflectance and 1/σtr of a dipole (JMLH 2001), for handing
-    physical coefficients to the Burley profile."""
+def _burley_albedo_mfp(sigma_a: np.ndarray, sigma_s_prime: np.ndarray, eta: float):
+    """Physical coefficients as Burley's parameters: the total diffuse reflectance of a
+    dipole (JMLH 2001) and the mean free path 1/σt' = 1/(σa + σs'), the length ℓ of
+    Christensen & Burley's fit (not the dipole's diffusion length 1/σtr)."""
     sigma_t = sigma_a + sigma_s_prime
     alpha_p = sigma_s_prime / sigma_t
     fdr = -1.440 / eta**2 + 0.710 / eta + 0.668 + 0.0636 * eta
     a = (1.0 + fdr) / (1.0 - fdr)
     root = np.sqrt(3.0 * (1.0 - alpha_p))
     albedo = 0.5 * alpha_p * (1.0 + np.exp(-4.0 / 3.0 * a * root)) * np.exp(-root)
-    mfp = 1.0 / np.sqrt(3.0 * sigma_a * sigma_t)
-    return albedo, mfp
+    return albedo, 1.0 / sigma_t
 
 
 # ---------------------------------------------------------------------------
