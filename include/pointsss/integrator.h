@@ -53,6 +53,11 @@ struct IntegratorSettings {
     double candidate_top = 4.0;
     double candidate_step = 2.0;
     int candidates = 4;
+    // AlphaRule::Channel: the local term's curvature correction (docs/defaults.md, "Per-channel disk radius"):
+    // 0 none; 1 each channel's local term gets c x sum (1 - w) Rd A r^2 over the cloud inside its chosen disk, c
+    // the r^2 coefficient of the least-squares fit E - E(x) ~ g.t + c r^2 there (t: the tangent offset);
+    // 2 that, and each candidate's estimated local-term error in the choice is what the correction leaves
+    int curvature = 0;
     TreeCriterion criterion = TreeCriterion::Error;
     double max_solid_angle = 0.3;  // accept a node only when area / d_box^2 < this (steradians), either criterion
     double max_error = 0.25;       // TreeCriterion::Error: the target (see TreeCriterion::Error)

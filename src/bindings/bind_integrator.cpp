@@ -52,6 +52,12 @@ void bind_integrator(nb::module_ &m) {
         .def_rw("candidate_top", &IntegratorSettings::candidate_top)
         .def_rw("candidate_step", &IntegratorSettings::candidate_step)
         .def_prop_rw(
+            "curvature", [](const IntegratorSettings &s) { return s.curvature; },
+            [](IntegratorSettings &s, int n) {
+                if (n < 0 || n > 2) throw std::invalid_argument("unknown curvature mode");
+                s.curvature = n;
+            })
+        .def_prop_rw(
             "candidates", [](const IntegratorSettings &s) { return s.candidates; },
             [](IntegratorSettings &s, int n) {
                 if (n < 1 || n > kMaxCandidates) throw std::invalid_argument("candidates out of range");

@@ -117,6 +117,32 @@ void solve_spd3(const double a[6], const double b[3], double x[3]) {
     x[0] = (y0 - l10 * x[1] - l20 * x[2]) / l00;
 }
 
+// The local term's curvature (IntegratorSettings::curvature), per candidate and channel: the sums, over the
+// cloud inside the disk, weights u = (1 - w) A, of the least-squares fit E - E(x) ~ g.t + c r^2 (t: the offset
+// in the tangent plane, r the distance: on a sphere under a distant light the fit is exact, c = -E(x) / 2R^2),
+// and q, the cloud's sum of (1 - w) Rd A r^2: the local term is then off by about c q.
+struct CurvatureSums {
+    double tt[6] = {};  // sum u t t^T (xx, xy, xz, yy, yz, zz)
+    double tr[3] = {};  // sum u t r^2
+    double rr = 0.0;    // sum u r^4
+    double te[3] = {};  // sum u t (E - E(x))
+    double re = 0.0;    // sum u r^2 (E - E(x))
+    double q = 0.0;     // sum (1 - w) Rd A r^2
+
+    // c of the fit (its gradient eliminated by the Schur complement); 0 where r^2 is not told apart from
+    // the plane (too few points)
+    double coefficient() const {
+        double xe[3], xr[3];
+        solve_spd3(tt, te, xe);
+        solve_spd3(tt, tr, xr);
+        const double den = rr - (tr[0] * xr[0] + tr[1] * xr[1] + tr[2] * xr[2]);
+        if (!(rr > 0.0) || !(den > 1e-6 * rr)) return 0.0;
+        return (re - (tr[0] * xe[0] + tr[1] * xe[1] + tr[2] * xe[2])) / den;
+    }
+    // the local term's error that the fit predicts: c q
+    double correction() const { return q > 0.0 ? coefficient() * q : 0.0; }
+};
+
 // Per query, the candidate radii of each channel and what the traversal gathers inside the largest
 // disk to choose among them afterwards (AlphaRule::Channel; AlphaRule::Scale has one candidate).
 struct Candidates {
@@ -132,6 +158,8 @@ struct Candidates {
     double cover[kMaxCandidates][3] = {};
     // per candidate, the radius of its largest channel's disk
     double reach[kMaxCandidates] = {};
+    // per candidate and channel, the local term's curvature (IntegratorSettings::curvature > 0)
+    CurvatureSums curvature[kMaxCandidates][3];
     // over the chosen candidate's largest channel's disk (DiskPoints::moments): the spread and the
     // moments of Results
     double spread = 0.0;
@@ -405,6 +433,7 @@ struct Traversal {
                 dp.select(cd.alpha[j][c], settings.weight);
                 if (cd.n > 1) add_candidate<true>(cd, j, c, ex);
                 else add_candidate<false>(cd, j, c, ex);
+                if (cd.n > 1 && settings.curvature > 0) add_curvature(cd.curvature[j][c], c, ex);
             }
     }
 
@@ -431,6 +460,39 @@ struct Traversal {
         cd.s0[j][c] += s0;
         cd.cover[j][c] += cover;
         for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += s1[x];
+    }
+
+    // The curvature sums of channel c over the points that dp.select chose (IntegratorSettings::curvature).
+    void add_curvature(CurvatureSums &cs, int c, const float *ex) const {
+        const DiskPoints &dp = disk_points;
+        const double ex_c = double(ex[c]);
+        CurvatureSums s;
+        for (size_t m = 0; m < dp.n_inside; ++m) {
+            const size_t i = dp.inside[m];
+            const double *t = &dp.dt[3 * i];
+            const double u = (1.0 - dp.w[m]) * dp.a[i], r2 = dp.d2[i], de = dp.e[3 * i + c] - ex_c;
+            s.tt[0] += u * t[0] * t[0];
+            s.tt[1] += u * t[0] * t[1];
+            s.tt[2] += u * t[0] * t[2];
+            s.tt[3] += u * t[1] * t[1];
+            s.tt[4] += u * t[1] * t[2];
+            s.tt[5] += u * t[2] * t[2];
+            for (int x = 0; x < 3; ++x) {
+                s.tr[x] += u * t[x] * r2;
+                s.te[x] += u * t[x] * de;
+            }
+            s.rr += u * r2 * r2;
+            s.re += u * r2 * de;
+            s.q += u * dp.rd[3 * i + c] * r2;
+        }
+        for (int x = 0; x < 6; ++x) cs.tt[x] += s.tt[x];
+        for (int x = 0; x < 3; ++x) {
+            cs.tr[x] += s.tr[x];
+            cs.te[x] += s.te[x];
+        }
+        cs.rr += s.rr;
+        cs.re += s.re;
+        cs.q += s.q;
     }
 
     // The spread and the moments of candidate j (its largest channel's disk, cd.reach[j]) over the
@@ -515,7 +577,8 @@ int choose_candidate(const IntegratorSettings &settings, const ProfileT &profile
         const double uncovered = 1.0 - cd.cover[j][c] / (share * kPi * a * a);
         const double bias = cd.s0[j][c] -
                             (grad[0] * cd.s1[j][c][0] + grad[1] * cd.s1[j][c][1] + grad[2] * cd.s1[j][c][2]) +
-                            ex_c * t * std::max(0.0, uncovered - kCoverTolerance);
+                            ex_c * t * std::max(0.0, uncovered - kCoverTolerance) -
+                            (settings.curvature > 1 ? cd.curvature[j][c].correction() : 0.0);
         const double m = ex_c * t + outer + cd.inner[j][c];
         const double ratio = base / a;
         const double noise = settings.noise_constant * std::fabs(m) * ratio * ratio;
@@ -580,6 +643,9 @@ void integrate_query(Traversal<ProfileT> &tr, const ProfileT &profile, const Poi
             local[c] = double(ex[c]) * profile.local_term(alpha[c], c, settings.weight);
         // a channel without transport is local diffuse, with or without the disk: M = total E(x)
         if (profile.is_local(c)) local[c] = double(ex[c]) * profile.total(c);
+        // the curvature of E inside the disk, which the constant-E local term leaves out (an energy: never below 0)
+        else if (settings.disk && cd.n > 1 && settings.curvature > 0)
+            local[c] = std::max(0.0, local[c] + cd.curvature[j][c].correction());
     }
     for (int c = 0; c < 3; ++c) {
         out.exitance[3 * i + c] = local[c] + global[c];
