@@ -55,7 +55,8 @@ struct IntegratorSettings {
     int candidates = 4;
     // AlphaRule::Channel: the local term's curvature correction (docs/defaults.md, "Per-channel disk radius"):
     // 0 none; 1 each channel's local term gets c x sum (1 - w) Rd A r^2 over the cloud inside its chosen disk, c
-    // the r^2 coefficient of the least-squares fit E - E(x) ~ g.t + c r^2 there (t: the tangent offset);
+    // the r^2 coefficient of the least-squares fit E - E(x) ~ b + g.t + c r^2 there, weights (1 - w) Rd A
+    // (t: the tangent offset);
     // 2 that, and each candidate's estimated local-term error in the choice is what the correction leaves
     int curvature = 0;
     TreeCriterion criterion = TreeCriterion::Error;

@@ -47,6 +47,10 @@ DEFAULT_ALPHA_RULE = "channel"
 #: term at lighting edges itself, as the evaluator does)
 CANDIDATE_TOP = 4.0
 DEFAULT_CANDIDATES = 4
+#: "channel": the local term's curvature correction (docs/defaults.md, "Per-channel disk radius"): each channel's
+#: constant-E local term gets the error that a fit E - E(x) ~ g.t + c r^2 of the cloud inside its disk predicts,
+#: and each candidate radius is judged by the error that correction leaves
+DEFAULT_CURVATURE = True
 #: "channel": the point sum's estimated relative error at alpha = disk_scale x the scale (docs/defaults.md)
 NOISE_CONSTANT = 0.004
 # neighbours per shading point: a larger k is refused before the core allocates k per point
@@ -74,7 +78,12 @@ class Integrator:
     ``candidates`` radii around disk_scale x that scale, the one whose
     estimated error is least: the local term's, from the cloud's irradiance
     inside the disk, against the point sum's; docs/defaults.md) or "scale"
-    (one radius, disk_scale x the scale, for every channel). threads: 0 = all
+    (one radius, disk_scale x the scale, for every channel). curvature
+    ("channel" only): the local term takes the irradiance's curvature inside
+    the disk into account, c x the disk's second moment of (1 - w) Rd, c from
+    the least-squares fit E - E(x) ~ g.t + c r^2 of the cloud inside it (on a
+    sphere under a distant light, exact); the choice of radius then weighs
+    the error that is left. False: the constant-E local term of eq. (2). threads: 0 = all
     cores. Results do not depend on the thread count.
     """
 
@@ -82,7 +91,8 @@ class Integrator:
                  disk_scale: float = DEFAULT_DISK_SCALE, max_solid_angle: float | None = None,
                  weight: str = "smoothstep", threads: int = 0, alpha: str = DEFAULT_ALPHA,
                  alpha_rule: str = DEFAULT_ALPHA_RULE, candidates: int = DEFAULT_CANDIDATES,
-                 criterion: str | None = None, max_error: float | None = None) -> None:
+                 criterion: str | None = None, max_error: float | None = None,
+                 curvature: bool = DEFAULT_CURVATURE) -> None:
         if not isinstance(cloud, PointCloud):
             raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
         if not isinstance(profile, Profile):
@@ -96,6 +106,8 @@ class Integrator:
         if isinstance(candidates, bool) or not isinstance(candidates, (int, np.integer)) or \
                 not 1 <= int(candidates) <= _core.MAX_CANDIDATES:
             raise InputError(f"candidates must be an integer from 1 to {_core.MAX_CANDIDATES}, got {candidates!r}")
+        if not isinstance(curvature, (bool, np.bool_)):
+            raise InputError(f"curvature must be True or False, got {curvature!r}")
         kk = int(k)
         if not 1 <= kk <= MAX_K:
             raise InputError(f"k must be between 1 and {MAX_K}, got {kk}")
@@ -132,6 +144,9 @@ class Integrator:
         s.candidate_top = CANDIDATE_TOP
         s.noise_constant = NOISE_CONSTANT
         self.candidates = int(candidates)
+        # the correction needs the candidates' sums, which the channel rule gathers
+        self.curvature = bool(curvature) and alpha_rule == "channel" and self.disk
+        s.curvature = 2 if self.curvature else 0
         s.threads = self.threads
         self._settings = s
 
@@ -140,7 +155,8 @@ class Integrator:
         return {"disk": self.disk, "k": self.k, "disk_scale": self.disk_scale,
                 "criterion": self.criterion, "max_solid_angle": self.max_solid_angle,
                 "max_error": self.max_error, "weight": self.weight, "alpha": self.alpha,
-                "alpha_rule": self.alpha_rule, "candidates": self.candidates}
+                "alpha_rule": self.alpha_rule, "candidates": self.candidates,
+                "curvature": self.curvature}
 
     def exitance_terms(self, points: Any, normals: Any, irradiance: Any, groups: Any = None, *,
                        timing: bool = False, albedo: Any = None, mfp: Any = None) -> dict[str, np.ndarray]:
@@ -297,4 +313,4 @@ def brute_force_exitance(cloud: PointCloud, profile: Profile, points: Any, group
     return out
 
 
-__all__ = ["ALPHA_RULES", "CANDIDATE_TOP", "CRITERIA", "DEFAULT_CRITERION", "DEFAULT_MAX_ERROR", "DEFAULT_ALPHA_RULE", "DEFAULT_CANDIDATES", "NOISE_CONSTANT", "DEFAULT_DISK_SCALE", "DEFAULT_K", "DEFAULT_MAX_SOLID_ANGLE", "Integrator", "brute_force_exitance"]
+__all__ = ["ALPHA_RULES", "CANDIDATE_TOP", "CRITERIA", "DEFAULT_CRITERION", "DEFAULT_MAX_ERROR", "DEFAULT_ALPHA_RULE", "DEFAULT_CANDIDATES", "DEFAULT_CURVATURE", "NOISE_CONSTANT", "DEFAULT_DISK_SCALE", "DEFAULT_K", "DEFAULT_MAX_SOLID_ANGLE", "Integrator", "brute_force_exitance"]

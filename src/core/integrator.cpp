@@ -118,29 +118,52 @@ void solve_spd3(const double a[6], const double b[3], double x[3]) {
 }
 
 // The local term's curvature (IntegratorSettings::curvature), per candidate and channel: the sums, over the
-// cloud inside the disk, weights u = (1 - w) A, of the least-squares fit E - E(x) ~ g.t + c r^2 (t: the offset
-// in the tangent plane, r the distance: on a sphere under a distant light the fit is exact, c = -E(x) / 2R^2),
-// and q, the cloud's sum of (1 - w) Rd A r^2: the local term is then off by about c q.
+// cloud inside the disk, weights u = (1 - w) Rd A (the local term's own: light where Rd is negligible does
+// not steer the fit), of the least-squares fit E - E(x) ~ b + g.t + c r^2 (t: the
+// offset in the tangent plane, r the distance: on a sphere under a distant light the fit is exact, b = 0 and
+// c = -E(x) / 2R^2), and q, the cloud's sum of (1 - w) Rd A r^2: the local term is then off by about c q. The
+// offset b keeps c clear of a difference between the cloud's light and E(x) (sampled lights' noise in E(x)).
 struct CurvatureSums {
+    double u = 0.0;     // sum u
+    double t1[3] = {};  // sum u t
+    double r1 = 0.0;    // sum u r^2
+    double e1 = 0.0;    // sum u (E - E(x))
     double tt[6] = {};  // sum u t t^T (xx, xy, xz, yy, yz, zz)
     double tr[3] = {};  // sum u t r^2
     double rr = 0.0;    // sum u r^4
     double te[3] = {};  // sum u t (E - E(x))
     double re = 0.0;    // sum u r^2 (E - E(x))
     double q = 0.0;     // sum (1 - w) Rd A r^2
+    // the least and the largest E - E(x) of the points inside the disk
+    double lo = std::numeric_limits<double>::infinity(), hi = -std::numeric_limits<double>::infinity();
 
-    // c of the fit (its gradient eliminated by the Schur complement); 0 where r^2 is not told apart from
-    // the plane (too few points)
+    // c of the fit (the offset eliminated by centring the sums, the gradient by the Schur complement); 0
+    // where r^2 is not told apart from the plane (too few points)
     double coefficient() const {
+        if (!(u > 0.0)) return 0.0;
+        // the sums about their weighted means
+        const double k = 1.0 / u;
+        const double a[6] = {tt[0] - k * t1[0] * t1[0], tt[1] - k * t1[0] * t1[1], tt[2] - k * t1[0] * t1[2],
+                             tt[3] - k * t1[1] * t1[1], tt[4] - k * t1[1] * t1[2], tt[5] - k * t1[2] * t1[2]};
+        double br[3], be[3];
+        for (int x = 0; x < 3; ++x) {
+            br[x] = tr[x] - k * t1[x] * r1;
+            be[x] = te[x] - k * t1[x] * e1;
+        }
+        const double rr_c = rr - k * r1 * r1, re_c = re - k * r1 * e1;
         double xe[3], xr[3];
-        solve_spd3(tt, te, xe);
-        solve_spd3(tt, tr, xr);
-        const double den = rr - (tr[0] * xr[0] + tr[1] * xr[1] + tr[2] * xr[2]);
-        if (!(rr > 0.0) || !(den > 1e-6 * rr)) return 0.0;
-        return (re - (tr[0] * xe[0] + tr[1] * xe[1] + tr[2] * xe[2])) / den;
+        solve_spd3(a, be, xe);
+        solve_spd3(a, br, xr);
+        const double den = rr_c - (br[0] * xr[0] + br[1] * xr[1] + br[2] * xr[2]);
+        if (!(rr_c > 0.0) || !(den > 1e-6 * rr)) return 0.0;
+        return (re_c - (br[0] * xe[0] + br[1] * xe[1] + br[2] * xe[2])) / den;
     }
-    // the local term's error that the fit predicts: c q
-    double correction() const { return q > 0.0 ? coefficient() * q : 0.0; }
+    // the local term's error that the fit predicts, c q, within what the light inside the disk allows:
+    // Int wbar Rd (E - E(x)) dA lies between the least and the largest E - E(x) times T(alpha), t_alpha
+    double correction(double t_alpha) const {
+        if (!(q > 0.0) || !(hi >= lo)) return 0.0;
+        return std::clamp(coefficient() * q, lo * t_alpha, hi * t_alpha);
+    }
 };
 
 // Per query, the candidate radii of each channel and what the traversal gathers inside the largest
@@ -470,7 +493,12 @@ struct Traversal {
         for (size_t m = 0; m < dp.n_inside; ++m) {
             const size_t i = dp.inside[m];
             const double *t = &dp.dt[3 * i];
-            const double u = (1.0 - dp.w[m]) * dp.a[i], r2 = dp.d2[i], de = dp.e[3 * i + c] - ex_c;
+            const double u = (1.0 - dp.w[m]) * dp.rd[3 * i + c] * dp.a[i], r2 = dp.d2[i], de = dp.e[3 * i + c] - ex_c;
+            s.lo = std::min(s.lo, de);
+            s.hi = std::max(s.hi, de);
+            s.u += u;
+            s.r1 += u * r2;
+            s.e1 += u * de;
             s.tt[0] += u * t[0] * t[0];
             s.tt[1] += u * t[0] * t[1];
             s.tt[2] += u * t[0] * t[2];
@@ -478,21 +506,28 @@ struct Traversal {
             s.tt[4] += u * t[1] * t[2];
             s.tt[5] += u * t[2] * t[2];
             for (int x = 0; x < 3; ++x) {
+                s.t1[x] += u * t[x];
                 s.tr[x] += u * t[x] * r2;
                 s.te[x] += u * t[x] * de;
             }
             s.rr += u * r2 * r2;
             s.re += u * r2 * de;
-            s.q += u * dp.rd[3 * i + c] * r2;
+            s.q += u * r2;
         }
         for (int x = 0; x < 6; ++x) cs.tt[x] += s.tt[x];
+        cs.u += s.u;
+        cs.r1 += s.r1;
+        cs.e1 += s.e1;
         for (int x = 0; x < 3; ++x) {
+            cs.t1[x] += s.t1[x];
             cs.tr[x] += s.tr[x];
             cs.te[x] += s.te[x];
         }
         cs.rr += s.rr;
         cs.re += s.re;
         cs.q += s.q;
+        cs.lo = std::min(cs.lo, s.lo);
+        cs.hi = std::max(cs.hi, s.hi);
     }
 
     // The spread and the moments of candidate j (its largest channel's disk, cd.reach[j]) over the
@@ -578,7 +613,7 @@ int choose_candidate(const IntegratorSettings &settings, const ProfileT &profile
         const double bias = cd.s0[j][c] -
                             (grad[0] * cd.s1[j][c][0] + grad[1] * cd.s1[j][c][1] + grad[2] * cd.s1[j][c][2]) +
                             ex_c * t * std::max(0.0, uncovered - kCoverTolerance) -
-                            (settings.curvature > 1 ? cd.curvature[j][c].correction() : 0.0);
+                            (settings.curvature > 1 ? cd.curvature[j][c].correction(t) : 0.0);
         const double m = ex_c * t + outer + cd.inner[j][c];
         const double ratio = base / a;
         const double noise = settings.noise_constant * std::fabs(m) * ratio * ratio;
@@ -645,7 +680,8 @@ void integrate_query(Traversal<ProfileT> &tr, const ProfileT &profile, const Poi
         if (profile.is_local(c)) local[c] = double(ex[c]) * profile.total(c);
         // the curvature of E inside the disk, which the constant-E local term leaves out (an energy: never below 0)
         else if (settings.disk && cd.n > 1 && settings.curvature > 0)
-            local[c] = std::max(0.0, local[c] + cd.curvature[j][c].correction());
+            local[c] = std::max(0.0, local[c] + cd.curvature[j][c].correction(
+                                              profile.local_term(alpha[c], c, settings.weight)));
     }
     for (int c = 0; c < 3; ++c) {
         out.exitance[3 * i + c] = local[c] + global[c];

@@ -622,6 +622,7 @@ def _correct_along(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     """The line model or the disk estimate at the flagged points, in place; returns points corrected."""
     point_mesh = _point_meshes(point_mesh, sgroup, mesh_group)
     own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
+    _without_curvature(result, profiles, E, sgroup, np.flatnonzero(flagged), weight, own)
     count = 0
     # points per batch: a fixed number of light samples (points x samples x light samples), so memory does
     # not grow with the sample counts
@@ -714,6 +715,7 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
         for g, prof in profiles.items():
             sel = np.flatnonzero((sgroup == g) & ~flagged)
             if sel.size:
+                _without_curvature(result, profiles, E, sgroup, sel, weight, own)
                 offset = cloud_offset_correction(prof, result["alpha"][sel], result["residual_mean"][sel], E[sel],
                                                  weight)
                 _add_local(result, sel, offset, own)
@@ -770,6 +772,7 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
             result[key][sel_all[back]] = own_disk[key][back]
     if ramps.any():
         own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
+        _without_curvature(result, profiles, E, sgroup, np.flatnonzero(ramps), weight, own)
         count += _correct_ramps(result, profiles, pos, nrm, eta, sgroup, np.flatnonzero(ramps), weight, hard,
                                 ray_scene, meshes, mesh_group, own, point_mesh, response)
     return count
@@ -889,6 +892,28 @@ def _add_local(result: dict[str, np.ndarray], part: np.ndarray, corr: np.ndarray
     local = np.maximum(result["local"][part] + corr, 0.0)
     result["exitance"][part] += local - result["local"][part]
     result["local"][part] = local
+
+
+def _without_curvature(result: dict[str, np.ndarray], profiles: dict[int, Any], E: np.ndarray, sgroup: np.ndarray,
+                       sel: np.ndarray, weight: str, own: np.ndarray | None = None) -> None:
+    """The local term of the points sel back to eq. (2)'s constant-E term E(x) T(alpha_c), in place (and their
+    exitance with it): the integrator's curvature correction (Integrator ``curvature``) is a cloud estimate of
+    the same ΔL that an edge correction takes from the light, so a point corrected here must not have both.
+    ``own`` (_own_local_terms): a textured point's T_point / T."""
+    if not len(sel):
+        return
+    for g, prof in profiles.items():
+        part = sel[sgroup[sel] == g]
+        if not part.size:
+            continue
+        alpha = result["alpha"][part].reshape(len(part), -1)
+        t = np.stack([np.asarray(prof.local_term(alpha[:, c if alpha.shape[1] == 3 else 0], weight=weight),
+                                 np.float64)[:, c] for c in range(3)], axis=1)
+        if own is not None:
+            t = t * own[part]
+        local = np.asarray(E[part], np.float64) * t
+        result["exitance"][part] += local - result["local"][part]
+        result["local"][part] = local
 
 
 def _widen_disks(result: dict[str, np.ndarray], cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any],
