@@ -112,7 +112,8 @@ def test_each_channels_local_term_is_its_own_radius_closed_form_and_matches_quad
     rng = np.random.default_rng(3)
     cloud = lit_sphere(FULL // FRACTION, rng)
     q, n, ex = sphere_queries(40, rng)
-    t = Integrator(cloud, prof).exitance_terms(q, n, ex)
+    # eq. (2)'s constant-E local term (the curvature correction: tests/test_channel_choice.py)
+    t = Integrator(cloud, prof, curvature=False).exitance_terms(q, n, ex)
     assert np.all(t["alpha"] > 0)
     # the channels do not all share one radius: red's mean free path is 5x blue's
     assert np.any(t["alpha"][:, 0] != t["alpha"][:, 2])

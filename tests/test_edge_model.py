@@ -16,6 +16,7 @@ from scipy import integrate
 import pointsss
 from pointsss import Integrator, PointCloud
 from pointsss.integrator import DEFAULT_CANDIDATES
+from pointsss.evaluate.tile import _without_curvature
 from pointsss.evaluate.edge import (DEFAULT_EDGE_METHOD, _wbar, cloud_offset_correction, edge_flags, half_plane_weight,
                                     step_edge_correction, step_lights, step_tables)
 from pointsss.lighting.lights import Light, LightRig
@@ -83,6 +84,9 @@ def test_the_step_model_corrects_the_disk_method_across_a_straight_edge(spacing_
         terms = Integrator(cloud, SKIN1, candidates=DEFAULT_CANDIDATES - 1).exitance_terms(q, ups(xs.size),
                                                                                        _lit_left(q, None))
         f = edge_flags(SKIN1, terms["alpha"], terms["residual_mean"], terms["exitance"])
+        # as the evaluator does: where it corrects from the light, the local term is eq. (2)'s constant-E one
+        _without_curvature(terms, {0: SKIN1}, _lit_left(q, None), np.zeros(xs.size, np.int32), np.flatnonzero(f),
+                           "smoothstep")
         corr = step_edge_correction(step_tables(SKIN1, terms["alpha"][f]), terms["alpha"][f], q[f], ups(int(f.sum())),
                                     _lit_left, gradient=terms["gradient"][f])
         local = terms["local"][:, BLUE].copy()
@@ -152,7 +156,9 @@ def test_a_smooth_lit_sphere_flags_only_its_terminator_band(tmp_path) -> None:
     rec = evaluate_tile(stage, 1, tmp_path / "cloud", 0, (1, 1), tmp_path / "a.exr", camera="/World/Camera",
                         resolution=(64, 64), time_metadata=False)
     c = rec["counts"]
-    assert 0 < c["edge_corrected_points"] < 0.1 * c["shading_points"], c
+    # (measured: 27 of 256 points; 12 before the local term's curvature correction let the lit side near the
+    # terminator take larger disks)
+    assert 0 < c["edge_corrected_points"] < 0.15 * c["shading_points"], c
     # each corrected point: a ray to the sun from x, and from each end of its chord and each bisection
     # point (at most 9 per end) one ray onto the surface and one to the sun; a terminator's ramp then takes
     # the line model (LINE_EDGE_SAMPLES points, two rays each) once per distinct channel radius (at most 3)
@@ -274,7 +280,9 @@ def test_a_terminator_is_a_ramp_and_gets_the_line_model_of_the_hard_lights(tmp_p
     for c in "RGB":
         got, want = read_exr(tmp_path / "a.exr").channels[c], read_exr(tmp_path / "b.exr").channels[c]
         # a point at the edge of the terminator band may see a step in its (per-channel) disk where the line
-        # model of the same point sees a ramp (measured: 1 pixel of 4096, on the dark side, 2.3e-3 of the peak)
+        # model of the same point sees a ramp (measured: 1 pixel of 4096, on the dark side, 2.3e-3 of the peak);
+        # a flagged point whose chord finds no step keeps its disk and the core's curvature correction, which
+        # the line model replaces with the light's own (measured: 25 pixels of 4096, at most 8.3e-4 of the peak)
         same = np.isclose(got, want, rtol=1e-5, atol=0)
-        assert same.mean() > 0.995, (c, int((~same).sum()))
+        assert same.mean() > 0.99, (c, int((~same).sum()))
         np.testing.assert_allclose(got, want, rtol=0, atol=5e-3 * float(want.max()))

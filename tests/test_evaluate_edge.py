@@ -12,6 +12,7 @@ import pytest
 
 from pointsss import Integrator, PointCloud
 from pointsss.integrator import DEFAULT_CANDIDATES
+from pointsss.evaluate.tile import _without_curvature
 from pointsss.evaluate.edge import (DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD, edge_flags,
                                      line_edge_correction, local_edge_correction)
 from test_core_integrator import BLUE, SKIN1, jittered_plane, shadow_edge_reference, ups
@@ -43,6 +44,8 @@ def test_edge_correction_beats_plain_and_uncorrected_disk(spacing_mfp: float) ->
         plain = Integrator(cloud, SKIN1, disk=False).exitance(q, ups(xs.size), ex)[:, BLUE]
         terms = Integrator(cloud, SKIN1, candidates=EDGE_CANDIDATES).exitance_terms(q, ups(xs.size), ex)
         flagged = edge_flags(SKIN1, terms["alpha"], terms["residual_mean"], terms["exitance"], DEFAULT_EDGE_THRESHOLD)
+        # as the evaluator does: where it corrects from the light, the local term is eq. (2)'s constant-E one
+        _without_curvature(terms, {0: SKIN1}, ex, np.zeros(xs.size, np.int32), np.flatnonzero(flagged), "smoothstep")
         assert flagged[np.abs(xs) < 0.5 * mfp].all()  # the points at the edge are flagged
         corr = np.zeros((xs.size, 3))
         corr[flagged] = local_edge_correction(SKIN1, terms["alpha"][flagged], q[flagged], ups(int(flagged.sum())),
@@ -211,6 +214,8 @@ def test_the_line_model_beats_the_disk_estimate_at_a_straight_edge(spacing_mfp: 
         ex = _step(q, None)
         terms = Integrator(cloud, SKIN1, candidates=EDGE_CANDIDATES).exitance_terms(q, ups(xs.size), ex)
         f = edge_flags(SKIN1, terms["alpha"], terms["residual_mean"], terms["exitance"])
+        # as the evaluator does: where it corrects from the light, the local term is eq. (2)'s constant-E one
+        _without_curvature(terms, {0: SKIN1}, ex, np.zeros(xs.size, np.int32), np.flatnonzero(f), "smoothstep")
         k = int(f.sum())
         corr = {"off": np.zeros((k, 3)),
                 "disk": local_edge_correction(SKIN1, terms["alpha"][f], q[f], ups(k), ex[f], _step, samples=64),
