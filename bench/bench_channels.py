@@ -3,6 +3,7 @@ at full density against the disk-corrected method at 1/24 of it.
 
     python bench/bench_channels.py                      # the defaults, old (one radius) and new (per channel)
     python bench/bench_channels.py scan --scales 1 2 3 4 6 8   # error per channel against alpha / mfp
+    python bench/bench_channels.py --no-curvature       # the per-channel rule without the local term's curvature correction
 
 Cases (per medium of Jensen et al. 2001: skin1, skin2, marble, ketchup):
 
@@ -178,7 +179,9 @@ def defaults(args) -> None:
     print(f"# command: python {' '.join(sys.argv)}")
     print("# relative RMS error per channel R / G / B (%) against the exact reference; in brackets CPU microseconds")
     print("# per shading point (1 thread, best of 3). 'one radius': alpha_rule='scale' (the old default);")
-    print("# 'per channel': the default; 'evaluator': candidates=3, as pointsss.evaluate runs it (it corrects edges)")
+    print("# 'per channel': the default; 'evaluator': candidates=3, as pointsss.evaluate runs it with its edge")
+    print("# correction on (the default; the correction itself is not run here)"
+          + ("; both without the curvature correction (curvature=False)" if not args.curvature else ""))
     print("medium | case | plain full | disk 1/24, one radius | disk 1/24, per channel | disk 1/24, evaluator | "
           "per channel <= plain (R G B)")
     for name in args.media:
@@ -186,8 +189,8 @@ def defaults(args) -> None:
         for key, (full, sparse) in cs.items():
             ep, tp = run(full, 3, disk=False)
             eo, to = run(sparse, 3, alpha_rule="scale")
-            en, tn = run(sparse, 3)
-            ee, te = run(sparse, 3, candidates=3)
+            en, tn = run(sparse, 3, curvature=args.curvature)
+            ee, te = run(sparse, 3, candidates=3, curvature=args.curvature)
             ok = " ".join("Y" if a <= b else "N" for a, b in zip(en, ep))
             print(f"{name} | {key} | {pct(ep)} ({tp:.1f}) | {pct(eo)} ({to:.1f}) | {pct(en)} ({tn:.1f}) | "
                   f"{pct(ee)} ({te:.1f}) | {ok}")
@@ -215,6 +218,8 @@ def main() -> None:
     ap.add_argument("--scales", nargs="+", type=float, default=[1, 2, 3, 4, 6, 8])
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--metric", choices=["rms", "pixel"], default="rms")
+    ap.add_argument("--no-curvature", dest="curvature", action="store_false",
+                    help="the per-channel columns without the local term's curvature correction")
     args = ap.parse_args()
     METRIC[0] = args.metric
     {"defaults": defaults, "scan": scan}[args.what](args)
