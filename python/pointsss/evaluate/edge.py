@@ -512,10 +512,11 @@ def _t_of_weight(wsum: np.ndarray, w: np.ndarray) -> np.ndarray:
     return STEP_T[i - 1] + f * (STEP_T[i] - STEP_T[i - 1])
 
 
-def _table_at(tw: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(M, 3): the table tw (M, grid, 3) at t (M,), linearly between its points."""
+def _table_at(tw: np.ndarray, t: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """(M, 3): the table tw (M, grid, 3) at t (M,), linearly between its points; with ``rows`` (M,),
+    the tables tw[rows] (tw then holds any number of tables)."""
     i = np.clip(np.searchsorted(STEP_T, t, side="right"), 1, len(STEP_T) - 1)
-    rows = np.arange(len(t))
+    rows = np.arange(len(t)) if rows is None else rows
     f = ((t - STEP_T[i - 1]) / (STEP_T[i] - STEP_T[i - 1]))[:, None]
     return tw[rows, i - 1] * (1.0 - f) + tw[rows, i] * f
 
@@ -634,10 +635,79 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
     m = len(alpha)
     out = np.zeros((m, 3))
     ramp = np.zeros(m, bool)
-    idx = np.flatnonzero((np.asarray(alpha, np.float64) > 0) & (np.asarray(tables)[:, 0].sum(axis=1) > 0))
-    if idx.size == 0:
+    tables = np.asarray(tables, np.float64)
+    sides = _bisect_sides(tables.sum(axis=2), alpha, points, normals, light_at, gradient, bisections, surface_at,
+                          probe_at, ramps)
+    if sides is None:
         return (out, ramp) if ramps else out
-    a = np.asarray(alpha, np.float64)[idx]
+    idx, rows, sign, e0, e_end, wsum, lo, hi, between = sides
+    w = _table_at(tables, _t_of_weight(wsum, 0.5 * (lo + hi)), idx[rows])
+    corr = np.zeros((len(idx), 3))
+    np.add.at(corr, rows, (e_end - e0[rows]) * w)
+    out[idx] = corr
+    out = np.where(np.isfinite(out), out, 0.0)
+    if not ramps:
+        return out
+    ramp[idx[rows[between > RAMP_TOLERANCE]]] = True
+    return out, ramp
+
+
+#: step_kinds: no step in reach of the chord (both ends lit like x), a step, a ramp
+STEP_NONE, STEP_STEP, STEP_RAMP = 0, 1, 2
+
+
+def step_kinds(sums: np.ndarray, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray, light_at: RowLightFn,
+               *, gradient: np.ndarray | None = None, bisections: int = DEFAULT_STEP_BISECTIONS,
+               surface_at: RowSurfaceFn | None = None, probe_at: RowProbeFn | None = None) -> np.ndarray:
+    """What step_edge_correction(ramps=True) would find at each point (M,) int8, without its weights:
+    STEP_NONE (both ends of the chord lit like x: no correction), STEP_RAMP (a bisection point's light
+    lay between x's and an end's: a terminator's falloff, not a step) or STEP_STEP.
+
+    sums (M, grid): step_weight_sums of each disk (the channels' half-plane weights summed, all the
+    bisection needs); alpha (M,) or (M,3) (the chord spans the widest disk); the other arguments as
+    step_edge_correction's, and the same rays for the same inputs. A ramp ends a point's bisection, so
+    a terminator costs its two ends and the rounds until its ramp shows. No random numbers: the kind
+    depends on the shading point alone.
+    """
+    alpha = np.asarray(alpha, np.float64)
+    if alpha.ndim == 2:
+        alpha = alpha.max(axis=1)
+    kind = np.zeros(len(alpha), np.int8)
+    sides = _bisect_sides(np.asarray(sums, np.float64), alpha, points, normals, light_at, gradient, bisections,
+                          surface_at, probe_at, True)
+    if sides is None:
+        return kind
+    idx, rows, between = sides[0], sides[1], sides[-1]
+    kind[idx[rows]] = STEP_STEP
+    kind[idx[rows[between > RAMP_TOLERANCE]]] = STEP_RAMP
+    return kind
+
+
+def step_weight_sums(profile, alpha: np.ndarray, weight: str = "smoothstep") -> np.ndarray:
+    """(M, grid): the sum over channels of step_tables' half-plane weights of disks with one radius
+    alpha (M,) for every channel, the table that step_kinds bisects (0 for a disk without weight):
+    a third of step_tables' work, as it sums each ring's channels before the rings' shares."""
+    alpha = np.asarray(alpha, np.float64)
+    table = _RadialTable(profile)
+    ok = (alpha > 0) & np.all(table.cdf(alpha) > 0, axis=1)
+    mass = _ring_mass(profile, np.where(alpha > 0, alpha, 1.0), weight, table).sum(axis=2)  # (M, cells)
+    out = np.matmul(_STEP_SHARE, mass[:, :, None])[:, :, 0]  # one (grid, cells) @ (cells, 1) per point
+    return np.where(ok[:, None], out, 0.0)
+
+
+def _bisect_sides(wsum_all: np.ndarray, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                  light_at: RowLightFn, gradient: np.ndarray | None, bisections: int,
+                  surface_at: RowSurfaceFn | None, probe_at: RowProbeFn | None, ramps: bool):
+    """The chord's ends and bisections of step_edge_correction: wsum_all (M, grid) the summed weight
+    table of each point, alpha (M,). None where no point has a disk with weight, else (idx (K,) the
+    points with one, rows (L,) and sign (L,) the chord sides whose end differs from x (rows into idx),
+    e0 (K,3), e_end (L,3), wsum (L, grid), lo, hi (L,) the summed weight beyond the step either side
+    of it, between (L,) the most a bisection point's light lay between x's and the end's, per jump)."""
+    m = len(alpha)
+    idx = np.flatnonzero((alpha > 0) & (wsum_all[:, 0] > 0))
+    if idx.size == 0:
+        return None
+    a = alpha[idx]
     p = np.asarray(points, np.float64)[idx]
     nrm = np.asarray(normals, np.float64)[idx]
     u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
@@ -667,8 +737,7 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
     scale = np.abs(e_end).sum(axis=1) + np.abs(e0[rows]).sum(axis=1)
     live = np.flatnonzero(jump > 1e-6 * scale)
     rows, sign, e_end = rows[live], sign[live], e_end[live]
-    tw = np.asarray(tables, np.float64)[idx[rows]]  # (L, grid, 3): W at t = STEP_T
-    wsum = tw.sum(axis=2)
+    wsum = wsum_all[idx[rows]]  # (L, grid): the summed W at t = STEP_T
     lo, hi = wsum[:, 0].copy(), np.zeros(len(live))  # summed W beyond the step: x's light at lo, the end's at hi
     jump = np.abs(e_end - e0[rows]).sum(axis=1)
     between = np.zeros(len(live))  # the most any point's light lay between x's and the end's, per jump
@@ -688,15 +757,7 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
             ramp_point = np.zeros(k, bool)
             ramp_point[rows[between > RAMP_TOLERANCE]] = True
             going = going[~ramp_point[rows[going]]]
-    w = _table_at(tw, _t_of_weight(wsum, 0.5 * (lo + hi)))
-    corr = np.zeros((k, 3))
-    np.add.at(corr, rows, (e_end - e0[rows]) * w)
-    out[idx] = corr
-    out = np.where(np.isfinite(out), out, 0.0)
-    if not ramps:
-        return out
-    ramp[idx[rows[between > RAMP_TOLERANCE]]] = True
-    return out, ramp
+    return idx, rows, sign, e0, e_end, wsum, lo, hi, between
 
 
 def cloud_offset_correction(profile, alpha: np.ndarray, residual: np.ndarray, e_x: np.ndarray,

@@ -25,8 +25,8 @@ from ..stats.record import StatsRecorder, peak_rss_bytes, process_startup
 from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE_SAMPLES, DEFAULT_EDGE_THRESHOLD,
                    DEFAULT_LINE_REFINE, EDGE_DISK_FACTOR, EDGE_METHODS, LINE_EDGE_REFINE, LINE_EDGE_SAMPLES,
                    LINE_GRID_T, STEP_T, cloud_offset_correction, edge_flags, line_edge_correction,
-                   line_rows_correction, line_tables, local_edge_correction, step_edge_correction, step_lights,
-                   step_tables)
+                   line_rows_correction, line_tables, local_edge_correction, step_edge_correction, step_kinds,
+                   step_lights, step_tables, step_weight_sums, STEP_RAMP)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
 from .shading import (exit_weights, filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
@@ -594,7 +594,8 @@ def _correct_edges(result: dict[str, np.ndarray], profiles: dict[int, Any], ikw:
         method = "line"  # no light casts a hard step: the line model reads the soft lights' edges instead
     if method == "step":
         return _correct_steps(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, light_samples, weight,
-                              rig, ray_scene, meshes, mesh_group, widen, params, point_mesh, response)
+                              rig, ray_scene, meshes, mesh_group, widen, params, point_mesh, response,
+                              wide_scale=_edge_disk_scale(ikw) if widen is not None else None)
     return _correct_along(result, profiles, pos, nrm, E, eta, sgroup, flagged, samples, light_samples, weight, rig,
                           ray_scene, meshes, mesh_group, method, params, point_mesh)
 
@@ -689,13 +690,16 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
                    light_samples: int, weight: str, rig: Any, ray_scene: Any, meshes: list, mesh_group: np.ndarray,
                    widen: Callable[[np.ndarray], None] | None = None,
                    params: dict[str, np.ndarray] | None = None, point_mesh: np.ndarray | None = None,
-                   response: np.ndarray | None = None) -> int:
+                   response: np.ndarray | None = None, wide_scale: float | None = None) -> int:
     """The step model (edge.step_edge_correction) at the flagged points, in place; returns points corrected.
 
-    ``widen(points)``, when given, first integrates the flagged points again
-    with the wider edge disk (_widen_disks): the more of the disk the step
-    model takes exactly, the less the cloud's coarse sampling of the step in
-    the global term matters.
+    ``widen(points)``, when given, first integrates the points with a step
+    again with the wider edge disk (_widen_disks): the more of the disk the
+    step model takes exactly, the less the cloud's coarse sampling of the
+    step in the global term matters. With ``wide_scale`` (the edge disk's
+    radius over a point's scale) the chord over that disk, along the own
+    disk's gradient, first says which flagged points show a ramp
+    (_step_kinds_before_widening): those are not integrated again.
 
     Only the rig's hard lights can step (edge.step_lights); each bisection
     round lights the batch's points of every group and eta in one call, so
@@ -723,39 +727,86 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     # the probes' own rays see every mesh: with a shadow link, the linked rig's shadow rays decide instead
     far = _scene_reach(meshes, ray_scene) if all(light.shadows and light.shadow_link is None
                                                  for light in hard.lights) else None
-    keys = ("exitance", "local", "global", "alpha", "scale", "residual_mean", "gradient")
-    own_disk = {key: result[key][sel_all].copy() for key in keys}
-    if widen is not None:
-        widen(sel_all)
-        own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
+
+    def probes(part: np.ndarray) -> _HardProbes:
+        return _HardProbes(part, hard, far, eta, sgroup, point_mesh, response, meshes, mesh_group, ray_scene)
+
+    bisections = max(1, samples - 1)
     ramps = np.zeros(len(pos), bool)
-    keep = np.zeros(len(pos), bool)
+    if widen is not None and wide_scale is not None:
+        kinds = _step_kinds_before_widening(result, profiles, pos, nrm, sgroup, sel_all, weight, wide_scale,
+                                            bisections, probes)
+        ramps[sel_all[kinds == STEP_RAMP]] = True
+        # a ramp keeps its own disk and takes the line model; the rest take the edge disk's own chord (its
+        # gradient, which can cross a step that the own disk's chord missed)
+        sel_all = sel_all[kinds != STEP_RAMP]
     count = 0
-    for b in range(0, sel_all.size, BATCH):
-        part = sel_all[b:b + BATCH]
+    if sel_all.size:
+        count, more_ramps = _steps_on_edge_disks(result, profiles, pos, nrm, sgroup, sel_all, weight, bisections,
+                                                 probes, widen, params)
+        ramps |= more_ramps
+    if ramps.any():
+        own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
+        count += _correct_ramps(result, profiles, pos, nrm, eta, sgroup, np.flatnonzero(ramps), weight, hard,
+                                ray_scene, meshes, mesh_group, own, point_mesh, response)
+    return count
+
+
+#: the integrator's terms that the edge disk (_widen_disks) replaces at a step
+_EDGE_DISK_KEYS = ("exitance", "local", "global", "alpha", "scale", "residual_mean", "gradient")
+
+
+def _step_kinds_before_widening(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray,
+                                nrm: np.ndarray, sgroup: np.ndarray, sel: np.ndarray, weight: str,
+                                wide_scale: float, bisections: int,
+                                probes: Callable[[np.ndarray], "_HardProbes"]) -> np.ndarray:
+    """edge.step_kinds (sel (K,) -> (K,) int8) of the chord over each point's edge disk, wide_scale
+    times its scale (the radius _widen_disks will give it), along its own disk's gradient, before
+    integrating any point again. At a terminator (most of the flagged points on a lit shot) the
+    chord shows a ramp, where the step model does not hold: the point keeps its own disk and takes
+    the line model, so it pays neither for the wider disk nor for the step model's weights."""
+    kinds = np.zeros(len(sel), np.int8)
+    for b in range(0, len(sel), BATCH):
+        part = sel[b:b + BATCH]
+        alpha = wide_scale * np.asarray(result["scale"][part], np.float64)
+        sums = np.zeros((len(part), len(STEP_T)))
+        for g, prof in profiles.items():
+            in_g = np.flatnonzero(sgroup[part] == g)
+            if in_g.size:
+                sums[in_g] = step_weight_sums(prof, alpha[in_g], weight)
+        pr = probes(part)
+        kinds[b:b + len(part)] = step_kinds(sums, alpha, pos[part], nrm[part], pr.light_at,
+                                            gradient=result["gradient"][part], bisections=bisections,
+                                            surface_at=pr.surface_at, probe_at=pr.probe_at)
+    return kinds
+
+
+def _steps_on_edge_disks(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
+                         sgroup: np.ndarray, sel: np.ndarray, weight: str, bisections: int,
+                         probes: Callable[[np.ndarray], "_HardProbes"], widen: Callable[[np.ndarray], None] | None,
+                         params: dict[str, np.ndarray] | None) -> tuple[int, np.ndarray]:
+    """The step model at the points sel, with the edge disk where ``widen`` gives one, in place; returns
+    the points corrected and where (len(result's points),) bool the model met a ramp. A point with a
+    ramp or no step in reach keeps its own disk."""
+    n = len(result["alpha"])
+    own_disk = {key: result[key][sel].copy() for key in _EDGE_DISK_KEYS}
+    if widen is not None:
+        widen(sel)
+    own = _own_local_terms(profiles, params, result["alpha"], n, weight)
+    ramps = np.zeros(n, bool)
+    keep = np.zeros(n, bool)
+    count = 0
+    for b in range(0, sel.size, BATCH):
+        part = sel[b:b + BATCH]
         tables = np.zeros((len(part), len(STEP_T), 3))
         for g, prof in profiles.items():
             in_g = np.flatnonzero(sgroup[part] == g)
             if in_g.size:
                 tables[in_g] = step_tables(prof, result["alpha"][part[in_g]], weight)
-
-        def light_at(p: np.ndarray, n: np.ndarray, rows: np.ndarray, _part: np.ndarray = part) -> np.ndarray:
-            return hard.irradiance(p, n.astype(np.float32), eta[_part[rows]], ray_scene, samples=1,
-                                   receivers=point_mesh[_part[rows]],
-                                   incidence_albedo=None if response is None else response[_part[rows]])
-
-        def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
-            return _surface_under(p, n, h, sgroup[_part[rows]], meshes, mesh_group, ray_scene)
-
-        def probe_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
-            return _lit_from_the_lights(p, n, h, sgroup[_part[rows]], eta[_part[rows]], hard, far, meshes,
-                                        mesh_group, ray_scene, point_mesh[_part[rows]],
-                                        None if response is None else response[_part[rows]])
-
-        corr, ramp = step_edge_correction(tables, result["alpha"][part], pos[part], nrm[part], light_at,
-                                          gradient=result["gradient"][part], bisections=max(1, samples - 1),
-                                          surface_at=surface_at, probe_at=probe_at if far is not None else None,
-                                          ramps=True)
+        pr = probes(part)
+        corr, ramp = step_edge_correction(tables, result["alpha"][part], pos[part], nrm[part], pr.light_at,
+                                          gradient=result["gradient"][part], bisections=bisections,
+                                          surface_at=pr.surface_at, probe_at=pr.probe_at, ramps=True)
         # a chord whose ends are lit like x found no step in reach: the wider disk bought nothing there,
         # and the point keeps its own disk like its unflagged neighbours (no seam along the band's edge)
         found = ramp | (corr != 0.0).any(axis=1)
@@ -764,15 +815,42 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
         _add_local(result, steps, corr[found & ~ramp], own)
         ramps[part[ramp]] = True
         count += len(steps)
-    back = np.flatnonzero((ramps | keep)[sel_all])
+    back = np.flatnonzero((ramps | keep)[sel])
     if back.size:
-        for key in keys:
-            result[key][sel_all[back]] = own_disk[key][back]
-    if ramps.any():
-        own = _own_local_terms(profiles, params, result["alpha"], len(pos), weight)
-        count += _correct_ramps(result, profiles, pos, nrm, eta, sgroup, np.flatnonzero(ramps), weight, hard,
-                                ray_scene, meshes, mesh_group, own, point_mesh, response)
-    return count
+        for key in _EDGE_DISK_KEYS:
+            result[key][sel[back]] = own_disk[key][back]
+    return count, ramps
+
+
+class _HardProbes:
+    """The hard lights' probes for a batch of shading points ``part``: each probe's ``rows`` index
+    into it, and a probe takes its shading point's eta, scatter group, mesh (light links) and
+    incidence albedo. ``probe_at`` is None where a shadow link makes the light's own shadow rays
+    decide (``far`` None)."""
+
+    def __init__(self, part: np.ndarray, hard: Any, far: tuple[np.ndarray, float] | None, eta: np.ndarray,
+                 sgroup: np.ndarray, point_mesh: np.ndarray, response: np.ndarray | None, meshes: list,
+                 mesh_group: np.ndarray, ray_scene: Any) -> None:
+        self.part, self.hard, self.far, self.eta, self.sgroup = part, hard, far, eta, sgroup
+        self.point_mesh, self.response, self.meshes, self.mesh_group = point_mesh, response, meshes, mesh_group
+        self.ray_scene = ray_scene
+        self.probe_at = self._probe_at if far is not None else None
+
+    def _response(self, of: np.ndarray) -> np.ndarray | None:
+        return None if self.response is None else self.response[of]
+
+    def light_at(self, p: np.ndarray, n: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        of = self.part[rows]
+        return self.hard.irradiance(p, n.astype(np.float32), self.eta[of], self.ray_scene, samples=1,
+                                    receivers=self.point_mesh[of], incidence_albedo=self._response(of))
+
+    def surface_at(self, p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray):
+        return _surface_under(p, n, h, self.sgroup[self.part[rows]], self.meshes, self.mesh_group, self.ray_scene)
+
+    def _probe_at(self, p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray):
+        of = self.part[rows]
+        return _lit_from_the_lights(p, n, h, self.sgroup[of], self.eta[of], self.hard, self.far, self.meshes,
+                                    self.mesh_group, self.ray_scene, self.point_mesh[of], self._response(of))
 
 
 def _correct_ramps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray, nrm: np.ndarray,
@@ -793,19 +871,11 @@ def _correct_ramps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
             in_g = np.flatnonzero(sgroup[part] == g)
             if in_g.size:
                 tables[in_g] = line_tables(prof, result["alpha"][part[in_g]], weight)
-
-        def light_at(p: np.ndarray, n: np.ndarray, rows: np.ndarray, _part: np.ndarray = part) -> np.ndarray:
-            return hard.irradiance(p, n.astype(np.float32), eta[_part[rows]], ray_scene, samples=1,
-                                   receivers=point_mesh[_part[rows]],
-                                   incidence_albedo=None if response is None else response[_part[rows]])
-
-        def surface_at(p: np.ndarray, n: np.ndarray, h: np.ndarray, rows: np.ndarray, _part: np.ndarray = part):
-            return _surface_under(p, n, h, sgroup[_part[rows]], meshes, mesh_group, ray_scene)
-
+        pr = _HardProbes(part, hard, None, eta, sgroup, point_mesh, response, meshes, mesh_group, ray_scene)
         corr = line_rows_correction(tables, result["alpha"][part], pos[part], nrm[part],
-                                    light_at(pos[part], nrm[part], np.arange(len(part))), light_at,
+                                    pr.light_at(pos[part], nrm[part], np.arange(len(part))), pr.light_at,
                                     gradient=result["gradient"][part], probes=LINE_EDGE_SAMPLES - refine,
-                                    refine=refine, surface_at=surface_at)
+                                    refine=refine, surface_at=pr.surface_at)
         _add_local(result, part, corr, own)
         count += len(part)
     return count
@@ -891,6 +961,14 @@ def _add_local(result: dict[str, np.ndarray], part: np.ndarray, corr: np.ndarray
     result["local"][part] = local
 
 
+def _edge_disk_scale(ikw: dict[str, Any]) -> float:
+    """The edge disk's radius over a point's scale (the distance to its k-th cloud point): disk_scale times
+    edge.EDGE_DISK_FACTOR, the radius _widen_disks integrates with for every channel."""
+    from ..integrator import DEFAULT_DISK_SCALE
+
+    return float(ikw.get("disk_scale", DEFAULT_DISK_SCALE)) * EDGE_DISK_FACTOR
+
+
 def _widen_disks(result: dict[str, np.ndarray], cloud: Any, profiles: dict[int, Any], ikw: dict[str, Any],
                  pos: np.ndarray, nrm: np.ndarray, E: np.ndarray, sgroup: np.ndarray, sel: np.ndarray,
                  threads: int, params: dict[str, np.ndarray] | None = None) -> None:
@@ -900,9 +978,9 @@ def _widen_disks(result: dict[str, np.ndarray], cloud: Any, profiles: dict[int, 
     the study's shadow-edge plane at 1/12 read 11.2 % against 10.2 % for the plain method, with one 2.0-2.7 %);
     textured points with their own albedo and mfp, as _integrate. A point's terms depend on that point
     alone, as before."""
-    from ..integrator import DEFAULT_DISK_SCALE, Integrator
+    from ..integrator import Integrator
 
-    wide = {**ikw, "disk_scale": float(ikw.get("disk_scale", DEFAULT_DISK_SCALE)) * EDGE_DISK_FACTOR}
+    wide = {**ikw, "disk_scale": _edge_disk_scale(ikw)}
     albedo, mfp = _point_values(params, len(pos))
     for g, prof in profiles.items():
         part_g = sel[sgroup[sel] == g]
