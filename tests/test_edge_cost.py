@@ -1,8 +1,7 @@
-"""What the step model's correction costs on a lit shot: which flagged points show a step is found along
-the chord over the edge disk before any point is integrated again (edge.step_kinds, on the channels'
-summed half-plane weights, edge.step_weight_sums), so that the terminators, most of a lit shot's flagged
-points, pay neither for the wider disk nor for the step model's weights. Everything stays a function of
-the shading point alone."""
+"""What the step model's correction costs on a lit shot: which flagged points show a ramp is found along
+the chord over the edge disk before any point is integrated again (edge.step_kinds, bisections in t, no
+weight tables), so that the terminators, most of a lit shot's flagged points, pay neither for the wider
+disk nor for the step model's weights. Everything stays a function of the shading point alone."""
 
 from __future__ import annotations
 
@@ -11,8 +10,7 @@ import pytest
 
 import pointsss
 from pointsss.evaluate import tile as tile_module
-from pointsss.evaluate.edge import (STEP_NONE, STEP_RAMP, STEP_STEP, step_edge_correction, step_kinds, step_tables,
-                                    step_weight_sums)
+from pointsss.evaluate.edge import STEP_NONE, STEP_RAMP, STEP_STEP, step_edge_correction, step_kinds, step_tables
 from pointsss.evaluate.tile import evaluate_tile
 
 SKIN1 = pointsss.Dipole((0.032, 0.17, 0.48), (0.74, 0.88, 1.01), 1.3)  # JMLH 2001, per mm
@@ -45,47 +43,35 @@ def _line(m: int, y: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return p, np.tile(UP, (m, 1)), np.tile([1.0, 0.0, 0.0], (m, 1))
 
 
-@pytest.mark.parametrize("alpha", [[0.05, 0.3, 1.0, 4.0], [0.0, 0.5, 2.0, 0.0]])
-def test_the_summed_weights_are_the_step_tables_summed_over_channels(alpha):
-    alpha = np.asarray(alpha, np.float64)
-    sums = step_weight_sums(SKIN1, alpha)
-    want = step_tables(SKIN1, alpha).sum(axis=2)
-    assert sums.shape == want.shape
-    np.testing.assert_allclose(sums, want, rtol=1e-12, atol=1e-15 * float(want.max()))
-    assert np.all(sums[alpha == 0] == 0.0)
-    # the whole disk's weight at the centre line's near side falls to nothing at the rim
-    live = alpha > 0
-    np.testing.assert_allclose(sums[live, 0], 0.5 * SKIN1.local_term(alpha[live]).sum(axis=1), rtol=2e-3)
-    assert np.all(np.diff(sums, axis=1) <= 1e-15)
-
-
 def test_a_step_a_ramp_and_no_edge_are_told_apart():
     m = 41
     p, n, g = _line(m)
     alpha = np.full(m, 0.5)
-    sums = step_weight_sums(SKIN1, alpha)
-    kinds = step_kinds(sums, alpha, p, n, _step, gradient=g)
+    kinds = step_kinds(alpha, p, n, _step, gradient=g)
     near = np.abs(p[:, 0] - 0.2) < 0.5 - 1e-9
     assert np.all(kinds[near] == STEP_STEP)  # the edge is in reach of the chord: a step
     assert np.all(kinds[np.abs(p[:, 0] - 0.2) > 0.5 + 1e-9] == STEP_NONE)  # out of reach: nothing to correct
-    ramp = step_kinds(sums, alpha, p, n, _ramp, gradient=g)
+    ramp = step_kinds(alpha, p, n, _ramp, gradient=g)
     # a lit point's chord lies on the falloff: a ramp; a chord dark from end to end has nothing to correct
     assert np.all(ramp[0.3 + 0.8 * p[:, 0] > 0] == STEP_RAMP)
     assert np.all(ramp[0.3 + 0.8 * (p[:, 0] + 0.5) <= 0] == STEP_NONE)
-    assert np.all(step_kinds(sums, alpha, p, n, _uniform, gradient=g) == STEP_NONE)  # smooth light: no correction
+    assert np.all(step_kinds(alpha, p, n, _uniform, gradient=g) == STEP_NONE)  # smooth light: no correction
 
 
-def test_the_kinds_are_what_the_step_model_finds():
+def test_a_ramp_or_no_step_is_what_the_step_model_finds():
     m = 30
     p = np.vstack([_line(m, -1e-3)[0], _line(m, 1e-3)[0]])
     n = np.tile(UP, (2 * m, 1))
     g = np.random.default_rng(3).normal(size=(2 * m, 3)) * [1.0, 0.0, 0.0]  # along x, either way
     alpha = np.tile([0.6, 0.3, 0.15], (2 * m, 1))  # a radius per channel: the chord spans the widest
-    tables = step_tables(SKIN1, alpha.max(axis=1))
-    kinds = step_kinds(tables.sum(axis=2), alpha, p, n, _mixed, gradient=g)
-    corr, ramp = step_edge_correction(tables, alpha.max(axis=1), p, n, _mixed, gradient=g, ramps=True)
+    kinds = step_kinds(alpha, p, n, _mixed, gradient=g)
+    corr, ramp = step_edge_correction(step_tables(SKIN1, alpha[:, 0]), alpha[:, 0], p, n, _mixed, gradient=g,
+                                      ramps=True)
+    # the same chord: no step in reach where the step model's ends find none, the same ramps and steps (its
+    # bisection in weight and this one in t light other points, which a straight step and this clamped
+    # falloff tell apart alike)
+    assert np.array_equal(kinds == STEP_NONE, ~ramp & ~(corr != 0).any(axis=1))
     assert np.array_equal(kinds == STEP_RAMP, ramp)
-    assert np.array_equal(kinds == STEP_STEP, (corr != 0).any(axis=1) & ~ramp)
     assert (kinds == STEP_STEP).any() and (kinds == STEP_RAMP).any() and (kinds == STEP_NONE).any()
 
 
@@ -100,11 +86,10 @@ def test_a_ramp_costs_its_ends_and_the_round_that_shows_it():
         lit.append(len(x))
         return _ramp(x)
 
-    kinds = step_kinds(step_weight_sums(SKIN1, alpha), alpha, p, n, light, gradient=g, bisections=9)
+    kinds = step_kinds(alpha, p, n, light, gradient=g, rounds=3)
     assert np.all(kinds == STEP_RAMP)
-    # x, both ends, a bisection round per side, and a second one only for the sides whose first point fell
-    # where the falloff is clamped: far from the 2 ends and 9 rounds of a step
-    assert lit[:3] == [m, 2 * m, 2 * m] and len(lit) <= 4 and sum(lit[3:]) < 2 * m
+    # x, both ends, one round per side: the middle of each side lies on the falloff (a step would take 3)
+    assert lit == [m, 2 * m, 2 * m]
 
 
 def test_a_points_kind_depends_on_that_point_alone():
@@ -114,18 +99,17 @@ def test_a_points_kind_depends_on_that_point_alone():
     n = np.tile(UP, (m, 1))
     g = rng.normal(size=(m, 3))
     alpha = rng.uniform(0.1, 0.8, m)
-    whole = step_kinds(step_weight_sums(SKIN1, alpha), alpha, p, n, _mixed, gradient=g)
+    whole = step_kinds(alpha, p, n, _mixed, gradient=g)
     for part in np.array_split(rng.permutation(m), 5):
-        got = step_kinds(step_weight_sums(SKIN1, alpha[part]), alpha[part], p[part], n[part], _mixed,
-                         gradient=g[part])
+        got = step_kinds(alpha[part], p[part], n[part], _mixed, gradient=g[part])
         assert np.array_equal(got, whole[part])
 
 
 def test_no_kind_without_a_disk():
     p, n, g = _line(4)
     alpha = np.zeros(4)
-    assert np.all(step_kinds(step_weight_sums(SKIN1, alpha), alpha, p, n, _step, gradient=g) == STEP_NONE)
-    assert step_kinds(np.zeros((0, 129)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), _step).shape == (0,)
+    assert np.all(step_kinds(alpha, p, n, _step, gradient=g) == STEP_NONE)
+    assert step_kinds(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), _step).shape == (0,)
 
 
 @pytest.fixture(scope="module")

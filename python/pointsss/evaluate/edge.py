@@ -654,67 +654,65 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
 
 #: step_kinds: no step in reach of the chord (both ends lit like x), a step, a ramp
 STEP_NONE, STEP_STEP, STEP_RAMP = 0, 1, 2
+#: step_kinds' bisections in t of each chord side (a terminator's ramp shows in the first)
+DEFAULT_KIND_ROUNDS = 3
 
 
-def step_kinds(sums: np.ndarray, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray, light_at: RowLightFn,
-               *, gradient: np.ndarray | None = None, bisections: int = DEFAULT_STEP_BISECTIONS,
+def step_kinds(alpha: np.ndarray, points: np.ndarray, normals: np.ndarray, light_at: RowLightFn, *,
+               gradient: np.ndarray | None = None, rounds: int = DEFAULT_KIND_ROUNDS,
                surface_at: RowSurfaceFn | None = None, probe_at: RowProbeFn | None = None) -> np.ndarray:
-    """What step_edge_correction(ramps=True) would find at each point (M,) int8, without its weights:
-    STEP_NONE (both ends of the chord lit like x: no correction), STEP_RAMP (a bisection point's light
-    lay between x's and an end's: a terminator's falloff, not a step) or STEP_STEP.
+    """Whether the hard lights step or ramp along the chord x ± α·u of each point (M,) int8, before any
+    weight is computed: STEP_NONE (both ends lit like x), STEP_RAMP (a point of the chord lit between
+    x's and an end's light by more than RAMP_TOLERANCE of the jump: a terminator's falloff, where the
+    step model does not hold) or STEP_STEP (no ramp seen in ``rounds`` bisections in t of each side
+    whose end differs from x).
 
-    sums (M, grid): step_weight_sums of each disk (the channels' half-plane weights summed, all the
-    bisection needs); alpha (M,) or (M,3) (the chord spans the widest disk); the other arguments as
-    step_edge_correction's, and the same rays for the same inputs. A ramp ends a point's bisection, so
-    a terminator costs its two ends and the rounds until its ramp shows. No random numbers: the kind
-    depends on the shading point alone.
+    alpha (M,) or (M,3) (the chord spans the widest disk); the light and surface functions and
+    ``gradient`` as step_edge_correction's. No tables: each round lights the middle of the part of the
+    side still in doubt, and a ramp ends its point's rounds, so a terminator costs x, its two ends and
+    about one round. No random numbers: the kind depends on the shading point alone.
     """
     alpha = np.asarray(alpha, np.float64)
     if alpha.ndim == 2:
         alpha = alpha.max(axis=1)
     kind = np.zeros(len(alpha), np.int8)
-    sides = _bisect_sides(np.asarray(sums, np.float64), alpha, points, normals, light_at, gradient, bisections,
-                          surface_at, probe_at, True)
-    if sides is None:
+    idx = np.flatnonzero(alpha > 0)
+    if idx.size == 0:
         return kind
-    idx, rows, between = sides[0], sides[1], sides[-1]
+    p = np.asarray(points, np.float64)[idx]
+    nrm = np.asarray(normals, np.float64)[idx]
+    u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
+    e0 = np.asarray(light_at(p, nrm, idx), np.float64)
+    light = _chord_light(alpha[idx], p, nrm, u, idx, e0, light_at, surface_at, probe_at)
+    rows, sign, e_end, jump = _chord_ends(len(idx), e0, light)
+    between = np.zeros(len(rows))
+    lo, hi = np.zeros(len(rows)), np.ones(len(rows))  # t of x's light and of the end's, either side of the step
+    going = np.arange(len(rows))
+    for _ in range(max(0, int(rounds))):
+        if going.size == 0:
+            break
+        r, mid = rows[going], 0.5 * (lo[going] + hi[going])
+        e_mid = light(sign[going] * mid, r)
+        to_x, to_end = np.abs(e_mid - e0[r]).sum(axis=1), np.abs(e_mid - e_end[going]).sum(axis=1)
+        between[going] = np.maximum(between[going], np.minimum(to_x, to_end) / jump[going])
+        near_x = to_x <= to_end
+        lo[going] = np.where(near_x, mid, lo[going])
+        hi[going] = np.where(near_x, hi[going], mid)
+        ramp_point = np.zeros(len(idx), bool)
+        ramp_point[rows[between > RAMP_TOLERANCE]] = True
+        going = going[~ramp_point[rows[going]]]
     kind[idx[rows]] = STEP_STEP
     kind[idx[rows[between > RAMP_TOLERANCE]]] = STEP_RAMP
     return kind
 
 
-def step_weight_sums(profile, alpha: np.ndarray, weight: str = "smoothstep") -> np.ndarray:
-    """(M, grid): the sum over channels of step_tables' half-plane weights of disks with one radius
-    alpha (M,) for every channel, the table that step_kinds bisects (0 for a disk without weight):
-    a third of step_tables' work, as it sums each ring's channels before the rings' shares."""
-    alpha = np.asarray(alpha, np.float64)
-    table = _RadialTable(profile)
-    ok = (alpha > 0) & np.all(table.cdf(alpha) > 0, axis=1)
-    mass = _ring_mass(profile, np.where(alpha > 0, alpha, 1.0), weight, table).sum(axis=2)  # (M, cells)
-    out = np.matmul(_STEP_SHARE, mass[:, :, None])[:, :, 0]  # one (grid, cells) @ (cells, 1) per point
-    return np.where(ok[:, None], out, 0.0)
-
-
-def _bisect_sides(wsum_all: np.ndarray, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
-                  light_at: RowLightFn, gradient: np.ndarray | None, bisections: int,
-                  surface_at: RowSurfaceFn | None, probe_at: RowProbeFn | None, ramps: bool):
-    """The chord's ends and bisections of step_edge_correction: wsum_all (M, grid) the summed weight
-    table of each point, alpha (M,). None where no point has a disk with weight, else (idx (K,) the
-    points with one, rows (L,) and sign (L,) the chord sides whose end differs from x (rows into idx),
-    e0 (K,3), e_end (L,3), wsum (L, grid), lo, hi (L,) the summed weight beyond the step either side
-    of it, between (L,) the most a bisection point's light lay between x's and the end's, per jump)."""
-    m = len(alpha)
-    idx = np.flatnonzero((alpha > 0) & (wsum_all[:, 0] > 0))
-    if idx.size == 0:
-        return None
-    a = alpha[idx]
-    p = np.asarray(points, np.float64)[idx]
-    nrm = np.asarray(normals, np.float64)[idx]
-    u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
-    e0 = np.asarray(light_at(p, nrm, idx), np.float64)
+def _chord_light(a: np.ndarray, p: np.ndarray, nrm: np.ndarray, u: np.ndarray, idx: np.ndarray, e0: np.ndarray,
+                 light_at: RowLightFn, surface_at: RowSurfaceFn | None,
+                 probe_at: RowProbeFn | None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """light(t (K,), rows (K,)) -> (K,3): the stepping light at the surface points under x + t·α·u of the
+    chords of the points idx (rows index into them; a point off the surface is lit like x, e0)."""
 
     def light(t: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """The stepping light at the surface points under x + t·α·u (rows (K,), t (K,))."""
         if rows.size == 0:
             return np.zeros((0, 3))
         s = t * a[rows]
@@ -727,21 +725,46 @@ def _bisect_sides(wsum_all: np.ndarray, alpha: np.ndarray, points: np.ndarray, n
         if surface_at is not None:
             xs, ns, valid = surface_at(xs, ns, np.maximum(np.abs(s), 1e-12), idx[rows])
         e = np.asarray(light_at(xs, ns, idx[rows]), np.float64)
-        return np.where(valid[:, None], e, e0[rows])  # a point off the surface is lit like x
+        return np.where(valid[:, None], e, e0[rows])
 
-    k = len(idx)
+    return light
+
+
+def _chord_ends(k: int, e0: np.ndarray, light: Callable[[np.ndarray, np.ndarray], np.ndarray]):
+    """The chord sides (rows (L,) into the k points, sign (L,) ∓1) whose end's light (e_end (L,3)) differs
+    from x's (e0 (k,3)), and that difference summed over channels (jump (L,))."""
     rows = np.concatenate([np.arange(k), np.arange(k)])
     sign = np.concatenate([np.full(k, -1.0), np.full(k, 1.0)])
     e_end = light(sign, rows)
     jump = np.abs(e_end - e0[rows]).sum(axis=1)
     scale = np.abs(e_end).sum(axis=1) + np.abs(e0[rows]).sum(axis=1)
     live = np.flatnonzero(jump > 1e-6 * scale)
-    rows, sign, e_end = rows[live], sign[live], e_end[live]
+    return rows[live], sign[live], e_end[live], jump[live]
+
+
+def _bisect_sides(wsum_all: np.ndarray, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                  light_at: RowLightFn, gradient: np.ndarray | None, bisections: int,
+                  surface_at: RowSurfaceFn | None, probe_at: RowProbeFn | None, ramps: bool):
+    """The chord's ends and bisections of step_edge_correction: wsum_all (M, grid) the summed weight
+    table of each point, alpha (M,). None where no point has a disk with weight, else (idx (K,) the
+    points with one, rows (L,) and sign (L,) the chord sides whose end differs from x (rows into idx),
+    e0 (K,3), e_end (L,3), wsum (L, grid), lo, hi (L,) the summed weight beyond the step either side
+    of it, between (L,) the most a bisection point's light lay between x's and the end's, per jump)."""
+    idx = np.flatnonzero((alpha > 0) & (wsum_all[:, 0] > 0))
+    if idx.size == 0:
+        return None
+    a = alpha[idx]
+    p = np.asarray(points, np.float64)[idx]
+    nrm = np.asarray(normals, np.float64)[idx]
+    u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
+    e0 = np.asarray(light_at(p, nrm, idx), np.float64)
+    light = _chord_light(a, p, nrm, u, idx, e0, light_at, surface_at, probe_at)
+    k = len(idx)
+    rows, sign, e_end, jump = _chord_ends(k, e0, light)
     wsum = wsum_all[idx[rows]]  # (L, grid): the summed W at t = STEP_T
-    lo, hi = wsum[:, 0].copy(), np.zeros(len(live))  # summed W beyond the step: x's light at lo, the end's at hi
-    jump = np.abs(e_end - e0[rows]).sum(axis=1)
-    between = np.zeros(len(live))  # the most any point's light lay between x's and the end's, per jump
-    going = np.arange(len(live))  # the chord sides still bisected
+    lo, hi = wsum[:, 0].copy(), np.zeros(len(rows))  # summed W beyond the step: x's light at lo, the end's at hi
+    between = np.zeros(len(rows))  # the most any point's light lay between x's and the end's, per jump
+    going = np.arange(len(rows))  # the chord sides still bisected
     for _ in range(max(0, int(bisections))):
         if going.size == 0:
             break

@@ -26,7 +26,7 @@ from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE
                    DEFAULT_LINE_REFINE, EDGE_DISK_FACTOR, EDGE_METHODS, LINE_EDGE_REFINE, LINE_EDGE_SAMPLES,
                    LINE_GRID_T, STEP_T, cloud_offset_correction, edge_flags, line_edge_correction,
                    line_rows_correction, line_tables, local_edge_correction, step_edge_correction, step_kinds,
-                   step_lights, step_tables, step_weight_sums, STEP_RAMP)
+                   step_lights, step_tables, STEP_RAMP)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
 from .shading import (exit_weights, filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
                       shading_normals)
@@ -734,8 +734,7 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
     bisections = max(1, samples - 1)
     ramps = np.zeros(len(pos), bool)
     if widen is not None and wide_scale is not None:
-        kinds = _step_kinds_before_widening(result, profiles, pos, nrm, sgroup, sel_all, weight, wide_scale,
-                                            bisections, probes)
+        kinds = _step_kinds_before_widening(result, pos, nrm, sel_all, wide_scale, probes)
         ramps[sel_all[kinds == STEP_RAMP]] = True
         # a ramp keeps its own disk and takes the line model; the rest take the edge disk's own chord (its
         # gradient, which can cross a step that the own disk's chord missed)
@@ -756,10 +755,8 @@ def _correct_steps(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
 _EDGE_DISK_KEYS = ("exitance", "local", "global", "alpha", "scale", "residual_mean", "gradient")
 
 
-def _step_kinds_before_widening(result: dict[str, np.ndarray], profiles: dict[int, Any], pos: np.ndarray,
-                                nrm: np.ndarray, sgroup: np.ndarray, sel: np.ndarray, weight: str,
-                                wide_scale: float, bisections: int,
-                                probes: Callable[[np.ndarray], "_HardProbes"]) -> np.ndarray:
+def _step_kinds_before_widening(result: dict[str, np.ndarray], pos: np.ndarray, nrm: np.ndarray, sel: np.ndarray,
+                                wide_scale: float, probes: Callable[[np.ndarray], "_HardProbes"]) -> np.ndarray:
     """edge.step_kinds (sel (K,) -> (K,) int8) of the chord over each point's edge disk, wide_scale
     times its scale (the radius _widen_disks will give it), along its own disk's gradient, before
     integrating any point again. At a terminator (most of the flagged points on a lit shot) the
@@ -768,15 +765,9 @@ def _step_kinds_before_widening(result: dict[str, np.ndarray], profiles: dict[in
     kinds = np.zeros(len(sel), np.int8)
     for b in range(0, len(sel), BATCH):
         part = sel[b:b + BATCH]
-        alpha = wide_scale * np.asarray(result["scale"][part], np.float64)
-        sums = np.zeros((len(part), len(STEP_T)))
-        for g, prof in profiles.items():
-            in_g = np.flatnonzero(sgroup[part] == g)
-            if in_g.size:
-                sums[in_g] = step_weight_sums(prof, alpha[in_g], weight)
         pr = probes(part)
-        kinds[b:b + len(part)] = step_kinds(sums, alpha, pos[part], nrm[part], pr.light_at,
-                                            gradient=result["gradient"][part], bisections=bisections,
+        kinds[b:b + len(part)] = step_kinds(wide_scale * np.asarray(result["scale"][part], np.float64), pos[part],
+                                            nrm[part], pr.light_at, gradient=result["gradient"][part],
                                             surface_at=pr.surface_at, probe_at=pr.probe_at)
     return kinds
 
