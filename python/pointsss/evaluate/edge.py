@@ -358,12 +358,13 @@ def _line_sum(c_table: np.ndarray, ex: np.ndarray, light: Callable[[np.ndarray, 
     e_all = np.empty((k, n_p + 1, 3))
     e_all[:, :n_p] = light(np.tile(t0, k), rows).reshape(k, n_p, 3)
     e_all[:, n_p] = ex
+    c_sum = c_table.sum(axis=2, keepdims=True) if refine > 0 else None  # the channels' weights together
     for _ in range(max(0, int(refine))):
         order = np.argsort(t_all, axis=1, kind="stable")
         t_sorted = np.take_along_axis(t_all, order, axis=1)
         e_sum = np.take_along_axis(e_all.sum(axis=2), order, axis=1)
         jump = np.abs(np.diff(e_sum, axis=1))
-        weight_between = np.diff(_strip_below(c_table, t_sorted).sum(axis=2), axis=1)
+        weight_between = np.diff(_strip_below(c_sum, t_sorted)[..., 0], axis=1)
         score = jump * weight_between
         j = np.argmax(score, axis=1)
         live = np.flatnonzero(score[np.arange(k), j] > 0)
