@@ -142,3 +142,49 @@ def test_a_terminators_points_are_not_integrated_again(lit_sphere, tmp_path, mon
     # the terminator's ramps take the line model on their own disk, not integrated again (before, every
     # flagged point was, so at least every corrected one); the others are those whose chord shows no ramp
     assert sum(widened) < corrected
+
+
+@pytest.fixture(scope="module")
+def shadowed_terminator(tmp_path_factory):
+    """A sphere under a slanting sun with a bar over it: a terminator and a hard shadow in one view."""
+    from pxr import Usd
+    from scenes import add_box, add_sss_material, make_sphere_stage
+
+    d = tmp_path_factory.mktemp("shadowed_terminator")
+    path = d / "sphere.usda"
+    make_sphere_stage(path, radius=1.0, n_lat=32, n_lon=64, light_direction=(-1.0, 0.0, -1.0),
+                      material_kwargs={"scale": 0.05})
+    stage = Usd.Stage.Open(str(path))
+    plain = add_sss_material(stage, "/World/Looks/Plain", "plain")
+    add_box(stage, "/World/Bar", (0.3, 4.0, 0.3), (0.4, 0.0, 2.0), material=plain)
+    stage.GetRootLayer().Save()
+    pointsss.bake(str(path), 1, d / "cloud", spacing=0.03)
+    return str(path), d / "cloud"
+
+
+@pytest.mark.parametrize("rule", ["channel", "scale"])
+def test_ramps_and_steps_together_tile_bit_for_bit(shadowed_terminator, tmp_path, monkeypatch, rule):
+    from pointsss.evaluate.assemble import assemble
+    from pointsss.evaluate.exr import CHANNELS, read_exr
+
+    stage, cloud = shadowed_terminator
+    widened = []
+    real = tile_module._widen_disks
+
+    def counting(result, cloud, profiles, ikw, pos, nrm, E, sgroup, sel, *args):
+        widened.append(len(sel))
+        return real(result, cloud, profiles, ikw, pos, nrm, E, sgroup, sel, *args)
+
+    monkeypatch.setattr(tile_module, "_widen_disks", counting)
+    kw = dict(camera="/World/Camera", resolution=(48, 48), time_metadata=False, disk_rule=rule)
+    one = evaluate_tile(stage, 1, cloud, 0, (1, 1), tmp_path / "one.exr", **kw)
+    # both kinds are in view: some points take the edge disk (steps), more keep their own (the terminator)
+    assert 0 < widened[0] < one["counts"]["edge_corrected_points"]
+    paths = []
+    for i in range(6):
+        paths.append(tmp_path / f"t{i}.exr")
+        evaluate_tile(stage, 1, cloud, i, (3, 2), paths[-1], **kw)
+    assemble(paths, tmp_path / "frame.exr", time_metadata=False)
+    a, b = read_exr(tmp_path / "one.exr"), read_exr(tmp_path / "frame.exr")
+    for name in CHANNELS:
+        assert a.channels[name].tobytes() == b.channels[name].tobytes(), name
