@@ -28,7 +28,9 @@ Three estimates of ΔL:
   disk beyond it is weighted in closed form (``half_plane_weight``). Its
   points are integrated again with a disk EDGE_DISK_FACTOR times wider
   first (tile.py), so that less of the step is left to the cloud's coarse
-  sampling in the global term. Points the flags pass over get the cloud's
+  sampling in the global term; ``step_kinds`` first finds, with no weight
+  tables, the points whose chord over that disk shows a ramp (a
+  terminator), which keep their own disk and take the line model. Points the flags pass over get the cloud's
   own offset of E over the disk (``cloud_offset_correction``, no rays)
   where the rig has sampled lights, whose noise in E(x) the disk averages.
 - ``line_edge_correction``: the light taken to vary along one
