@@ -28,7 +28,9 @@ Three estimates of ΔL:
   disk beyond it is weighted in closed form (``half_plane_weight``). Its
   points are integrated again with a disk EDGE_DISK_FACTOR times wider
   first (tile.py), so that less of the step is left to the cloud's coarse
-  sampling in the global term. Points the flags pass over get the cloud's
+  sampling in the global term; ``step_kinds`` first finds, with no weight
+  tables, the points whose chord over that disk shows a ramp (a
+  terminator), which keep their own disk and take the line model. Points the flags pass over get the cloud's
   own offset of E over the disk (``cloud_offset_correction``, no rays)
   where the rig has sampled lights, whose noise in E(x) the disk averages.
 - ``line_edge_correction``: the light taken to vary along one
@@ -358,12 +360,13 @@ def _line_sum(c_table: np.ndarray, ex: np.ndarray, light: Callable[[np.ndarray, 
     e_all = np.empty((k, n_p + 1, 3))
     e_all[:, :n_p] = light(np.tile(t0, k), rows).reshape(k, n_p, 3)
     e_all[:, n_p] = ex
+    c_sum = c_table.sum(axis=2, keepdims=True) if refine > 0 else None  # the channels' weights together
     for _ in range(max(0, int(refine))):
         order = np.argsort(t_all, axis=1, kind="stable")
         t_sorted = np.take_along_axis(t_all, order, axis=1)
         e_sum = np.take_along_axis(e_all.sum(axis=2), order, axis=1)
         jump = np.abs(np.diff(e_sum, axis=1))
-        weight_between = np.diff(_strip_below(c_table, t_sorted).sum(axis=2), axis=1)
+        weight_between = np.diff(_strip_below(c_sum, t_sorted)[..., 0], axis=1)
         score = jump * weight_between
         j = np.argmax(score, axis=1)
         live = np.flatnonzero(score[np.arange(k), j] > 0)
@@ -512,10 +515,11 @@ def _t_of_weight(wsum: np.ndarray, w: np.ndarray) -> np.ndarray:
     return STEP_T[i - 1] + f * (STEP_T[i] - STEP_T[i - 1])
 
 
-def _table_at(tw: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(M, 3): the table tw (M, grid, 3) at t (M,), linearly between its points."""
+def _table_at(tw: np.ndarray, t: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """(M, 3): the table tw (M, grid, 3) at t (M,), linearly between its points; with ``rows`` (M,),
+    the tables tw[rows] (tw then holds any number of tables)."""
     i = np.clip(np.searchsorted(STEP_T, t, side="right"), 1, len(STEP_T) - 1)
-    rows = np.arange(len(t))
+    rows = np.arange(len(t)) if rows is None else rows
     f = ((t - STEP_T[i - 1]) / (STEP_T[i] - STEP_T[i - 1]))[:, None]
     return tw[rows, i - 1] * (1.0 - f) + tw[rows, i] * f
 
@@ -634,17 +638,84 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
     m = len(alpha)
     out = np.zeros((m, 3))
     ramp = np.zeros(m, bool)
-    idx = np.flatnonzero((np.asarray(alpha, np.float64) > 0) & (np.asarray(tables)[:, 0].sum(axis=1) > 0))
-    if idx.size == 0:
+    tables = np.asarray(tables, np.float64)
+    sides = _bisect_sides(tables.sum(axis=2), alpha, points, normals, light_at, gradient, bisections, surface_at,
+                          probe_at, ramps)
+    if sides is None:
         return (out, ramp) if ramps else out
-    a = np.asarray(alpha, np.float64)[idx]
+    idx, rows, sign, e0, e_end, wsum, lo, hi, between = sides
+    w = _table_at(tables, _t_of_weight(wsum, 0.5 * (lo + hi)), idx[rows])
+    corr = np.zeros((len(idx), 3))
+    np.add.at(corr, rows, (e_end - e0[rows]) * w)
+    out[idx] = corr
+    out = np.where(np.isfinite(out), out, 0.0)
+    if not ramps:
+        return out
+    ramp[idx[rows[between > RAMP_TOLERANCE]]] = True
+    return out, ramp
+
+
+#: step_kinds: no step in reach of the chord (both ends lit like x), a step, a ramp
+STEP_NONE, STEP_STEP, STEP_RAMP = 0, 1, 2
+#: step_kinds' bisections in t of each chord side (a terminator's ramp shows in the first)
+DEFAULT_KIND_ROUNDS = 3
+
+
+def step_kinds(alpha: np.ndarray, points: np.ndarray, normals: np.ndarray, light_at: RowLightFn, *,
+               gradient: np.ndarray | None = None, rounds: int = DEFAULT_KIND_ROUNDS,
+               surface_at: RowSurfaceFn | None = None, probe_at: RowProbeFn | None = None) -> np.ndarray:
+    """Whether the hard lights step or ramp along the chord x ± α·u of each point (M,) int8, before any
+    weight is computed: STEP_NONE (both ends lit like x), STEP_RAMP (a point of the chord lit between
+    x's and an end's light by more than RAMP_TOLERANCE of the jump: a terminator's falloff, where the
+    step model does not hold) or STEP_STEP (no ramp seen in ``rounds`` bisections in t of each side
+    whose end differs from x).
+
+    alpha (M,) or (M,3) (the chord spans the widest disk); the light and surface functions and
+    ``gradient`` as step_edge_correction's. No tables: each round lights the middle of the part of the
+    side still in doubt, and a ramp ends its point's rounds, so a terminator costs x, its two ends and
+    about one round. No random numbers: the kind depends on the shading point alone.
+    """
+    alpha = np.asarray(alpha, np.float64)
+    if alpha.ndim == 2:
+        alpha = alpha.max(axis=1)
+    kind = np.zeros(len(alpha), np.int8)
+    idx = np.flatnonzero(alpha > 0)
+    if idx.size == 0:
+        return kind
     p = np.asarray(points, np.float64)[idx]
     nrm = np.asarray(normals, np.float64)[idx]
     u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
     e0 = np.asarray(light_at(p, nrm, idx), np.float64)
+    light = _chord_light(alpha[idx], p, nrm, u, idx, e0, light_at, surface_at, probe_at)
+    rows, sign, e_end, jump = _chord_ends(len(idx), e0, light)
+    between = np.zeros(len(rows))
+    lo, hi = np.zeros(len(rows)), np.ones(len(rows))  # t of x's light and of the end's, either side of the step
+    going = np.arange(len(rows))
+    for _ in range(max(0, int(rounds))):
+        if going.size == 0:
+            break
+        r, mid = rows[going], 0.5 * (lo[going] + hi[going])
+        e_mid = light(sign[going] * mid, r)
+        to_x, to_end = np.abs(e_mid - e0[r]).sum(axis=1), np.abs(e_mid - e_end[going]).sum(axis=1)
+        between[going] = np.maximum(between[going], np.minimum(to_x, to_end) / jump[going])
+        near_x = to_x <= to_end
+        lo[going] = np.where(near_x, mid, lo[going])
+        hi[going] = np.where(near_x, hi[going], mid)
+        ramp_point = np.zeros(len(idx), bool)
+        ramp_point[rows[between > RAMP_TOLERANCE]] = True
+        going = going[~ramp_point[rows[going]]]
+    kind[idx[rows]] = STEP_STEP
+    kind[idx[rows[between > RAMP_TOLERANCE]]] = STEP_RAMP
+    return kind
+
+
+def _chord_light(a: np.ndarray, p: np.ndarray, nrm: np.ndarray, u: np.ndarray, idx: np.ndarray, e0: np.ndarray,
+                 light_at: RowLightFn, surface_at: RowSurfaceFn | None,
+                 probe_at: RowProbeFn | None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """light(t (K,), rows (K,)) -> (K,3): the stepping light at the surface points under x + t·α·u of the
+    chords of the points idx (rows index into them; a point off the surface is lit like x, e0)."""
 
     def light(t: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """The stepping light at the surface points under x + t·α·u (rows (K,), t (K,))."""
         if rows.size == 0:
             return np.zeros((0, 3))
         s = t * a[rows]
@@ -657,22 +728,46 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
         if surface_at is not None:
             xs, ns, valid = surface_at(xs, ns, np.maximum(np.abs(s), 1e-12), idx[rows])
         e = np.asarray(light_at(xs, ns, idx[rows]), np.float64)
-        return np.where(valid[:, None], e, e0[rows])  # a point off the surface is lit like x
+        return np.where(valid[:, None], e, e0[rows])
 
-    k = len(idx)
+    return light
+
+
+def _chord_ends(k: int, e0: np.ndarray, light: Callable[[np.ndarray, np.ndarray], np.ndarray]):
+    """The chord sides (rows (L,) into the k points, sign (L,) ∓1) whose end's light (e_end (L,3)) differs
+    from x's (e0 (k,3)), and that difference summed over channels (jump (L,))."""
     rows = np.concatenate([np.arange(k), np.arange(k)])
     sign = np.concatenate([np.full(k, -1.0), np.full(k, 1.0)])
     e_end = light(sign, rows)
     jump = np.abs(e_end - e0[rows]).sum(axis=1)
     scale = np.abs(e_end).sum(axis=1) + np.abs(e0[rows]).sum(axis=1)
     live = np.flatnonzero(jump > 1e-6 * scale)
-    rows, sign, e_end = rows[live], sign[live], e_end[live]
-    tw = np.asarray(tables, np.float64)[idx[rows]]  # (L, grid, 3): W at t = STEP_T
-    wsum = tw.sum(axis=2)
-    lo, hi = wsum[:, 0].copy(), np.zeros(len(live))  # summed W beyond the step: x's light at lo, the end's at hi
-    jump = np.abs(e_end - e0[rows]).sum(axis=1)
-    between = np.zeros(len(live))  # the most any point's light lay between x's and the end's, per jump
-    going = np.arange(len(live))  # the chord sides still bisected
+    return rows[live], sign[live], e_end[live], jump[live]
+
+
+def _bisect_sides(wsum_all: np.ndarray, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                  light_at: RowLightFn, gradient: np.ndarray | None, bisections: int,
+                  surface_at: RowSurfaceFn | None, probe_at: RowProbeFn | None, ramps: bool):
+    """The chord's ends and bisections of step_edge_correction: wsum_all (M, grid) the summed weight
+    table of each point, alpha (M,). None where no point has a disk with weight, else (idx (K,) the
+    points with one, rows (L,) and sign (L,) the chord sides whose end differs from x (rows into idx),
+    e0 (K,3), e_end (L,3), wsum (L, grid), lo, hi (L,) the summed weight beyond the step either side
+    of it, between (L,) the most a bisection point's light lay between x's and the end's, per jump)."""
+    idx = np.flatnonzero((alpha > 0) & (wsum_all[:, 0] > 0))
+    if idx.size == 0:
+        return None
+    a = alpha[idx]
+    p = np.asarray(points, np.float64)[idx]
+    nrm = np.asarray(normals, np.float64)[idx]
+    u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
+    e0 = np.asarray(light_at(p, nrm, idx), np.float64)
+    light = _chord_light(a, p, nrm, u, idx, e0, light_at, surface_at, probe_at)
+    k = len(idx)
+    rows, sign, e_end, jump = _chord_ends(k, e0, light)
+    wsum = wsum_all[idx[rows]]  # (L, grid): the summed W at t = STEP_T
+    lo, hi = wsum[:, 0].copy(), np.zeros(len(rows))  # summed W beyond the step: x's light at lo, the end's at hi
+    between = np.zeros(len(rows))  # the most any point's light lay between x's and the end's, per jump
+    going = np.arange(len(rows))  # the chord sides still bisected
     for _ in range(max(0, int(bisections))):
         if going.size == 0:
             break
@@ -688,15 +783,7 @@ def step_edge_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
             ramp_point = np.zeros(k, bool)
             ramp_point[rows[between > RAMP_TOLERANCE]] = True
             going = going[~ramp_point[rows[going]]]
-    w = _table_at(tw, _t_of_weight(wsum, 0.5 * (lo + hi)))
-    corr = np.zeros((k, 3))
-    np.add.at(corr, rows, (e_end - e0[rows]) * w)
-    out[idx] = corr
-    out = np.where(np.isfinite(out), out, 0.0)
-    if not ramps:
-        return out
-    ramp[idx[rows[between > RAMP_TOLERANCE]]] = True
-    return out, ramp
+    return idx, rows, sign, e0, e_end, wsum, lo, hi, between
 
 
 def cloud_offset_correction(profile, alpha: np.ndarray, residual: np.ndarray, e_x: np.ndarray,
