@@ -367,6 +367,6 @@ def test_a_cloud_scene_of_the_version_before_instancing_sends_the_tile_to_the_st
 
     key = scene_key(stage_hash="a" * 64, frame=1.0, time_code=1.0, settings={}, variants=None)
     section = {**key, "version": 1, "arrays": [], "meshes": 0, "sss_meshes": 0, "vertices": 0, "triangles": 0}
-    assert SCENE_VERSION == 2
-    assert scene_mismatch(section, key) == "the cloud's scene is version 1, this pointsss reads 2"
-    assert scene_mismatch({**section, "version": 2, "prototypes": 0}, key) is None
+    assert SCENE_VERSION == 3
+    assert scene_mismatch(section, key) == "the cloud's scene is version 1, this pointsss reads 3"
+    assert scene_mismatch({**section, "version": 3, "prototypes": 0}, key) is None

@@ -157,13 +157,16 @@ def _check(i: int, m: _Mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]
         return p, np.zeros((0, 3), np.int64), None
     if t.ndim != 2 or t.shape[1] != 3 or not np.issubdtype(t.dtype, np.integer):
         raise InputError(f"{name}: triangles must be integer (T, 3), got {t.dtype} {t.shape}")
-    t = t.astype(np.int64)
-    out = (t < 0) | (t >= p.shape[0])
+    if t.dtype not in (np.int32, np.int64):
+        t = t.astype(np.int64)
+    out = (t.min(axis=1) < 0) | (t.max(axis=1) >= p.shape[0])
     if out.any():
-        raise InputError(f"{name}: triangle {int(np.argmax(out.any(axis=1)))} indexes outside its {p.shape[0]} points")
+        raise InputError(f"{name}: triangle {int(np.argmax(out))} indexes outside its {p.shape[0]} points")
     n = m.normals
     if n is not None:
-        n = np.asarray(n, dtype=np.float64)
+        n = np.asarray(n)  # float32 corner normals stay float32: they are cast to float32 where used
+        if n.dtype not in (np.float32, np.float64):
+            n = n.astype(np.float64)
         if n.shape == (t.shape[0], 3, 3):
             pass
         elif n.shape == p.shape:
@@ -195,22 +198,37 @@ class _Prepared:
         self.total = 0.0
         if t.shape[0] == 0:
             return
+        # the mesh's own points and triangles, not per-triangle float64 copies of its corners and edges
+        # (72 bytes a triangle): corners and edges are gathered for the triangles a pass samples
+        self.p = p
         v0, v1, v2 = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
         cross = np.cross(v1 - v0, v2 - v0)
+        del v0, v1, v2
         self.area = 0.5 * np.linalg.norm(cross, axis=1)
         self.cum = np.cumsum(self.area)
         self.total = float(self.cum[-1])
-        self.cum_prev = np.concatenate([[0.0], self.cum[:-1]])
-        self.v2, self.e0, self.e1 = v2, v0 - v2, v1 - v2
         self.geo = (cross / np.maximum(2.0 * self.area, np.finfo(np.float64).tiny)[:, None]).astype(np.float32)
-        self.n = n
+        del cross
+        self.has_normals = n is not None
         if n is not None:
             self.n2 = n[:, 2].astype(np.float32)
             self.n0, self.n1 = n[:, 0].astype(np.float32) - self.n2, n[:, 1].astype(np.float32) - self.n2
         self.hash = hash_combine(seed_hash, np.uint64(string_hash(mesh.prim_path)))
         self.phi = float(unit_floats(self.hash)[0])
-        lo, hi = p[np.unique(t)].min(axis=0), p[np.unique(t)].max(axis=0)
+        used = np.zeros(len(p), bool)
+        used[t.ravel()] = True
+        lo, hi = p[used].min(axis=0), p[used].max(axis=0)
         self.centre = 0.5 * (lo + hi)
+
+    def cum_prev(self, tri: np.ndarray) -> np.ndarray:
+        """The cumulative area before each of the triangles ``tri``."""
+        return np.where(tri > 0, self.cum[np.maximum(tri - 1, 0)], 0.0)
+
+    def corners(self, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(v2, v0 − v2, v1 − v2) of the triangles ``tri``, float64."""
+        t = np.take(self.t, tri, axis=0)
+        v2 = np.take(self.p, t[:, 2], axis=0)
+        return v2, np.take(self.p, t[:, 0], axis=0) - v2, np.take(self.p, t[:, 1], axis=0) - v2
 
     def line_triangles(self, k: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
         """Positions s = (k + φ)h on the line of cumulative area, and their triangles."""
@@ -219,10 +237,11 @@ class _Prepared:
 
     def place(self, tri: np.ndarray, b0: np.ndarray, b1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World positions (f64) and unit normals (f32, interpolated from the corners when the mesh has them)."""
-        pos = np.take(self.v2, tri, axis=0)
-        pos += b0[:, None] * np.take(self.e0, tri, axis=0)
-        pos += b1[:, None] * np.take(self.e1, tri, axis=0)
-        if self.n is None:
+        pos, e0, e1 = self.corners(tri)
+        pos += b0[:, None] * e0
+        pos += b1[:, None] * e1
+        del e0, e1
+        if not self.has_normals:
             return pos, np.take(self.geo, tri, axis=0)
         f0, f1 = b0.astype(np.float32)[:, None], b1.astype(np.float32)[:, None]
         nrm = np.take(self.n2, tri, axis=0)
@@ -258,13 +277,13 @@ def _stratified_mesh(m: _Prepared, spacing: float, threads: int) -> list[tuple[n
         k = np.arange(lo, hi, dtype=np.int64)
         s, tri = m.line_triangles(k, h)
         with np.errstate(divide="ignore", invalid="ignore"):
-            u1 = np.clip((s - m.cum_prev[tri]) / m.area[tri], 0.0, _BELOW_ONE)
+            u1 = np.clip((s - m.cum_prev(tri)) / m.area[tri], 0.0, _BELOW_ONE)
         # rank of each sample within its triangle (tri is sorted); a triangle cut by the chunk
         # boundary keeps counting from its first sample in the mesh
         first = np.searchsorted(tri, tri, side="left") + lo
         cut = tri == tri[0]
         if lo and cut.any():
-            first[cut] = _first_sample(float(m.cum_prev[tri[0]]), m.phi, h)
+            first[cut] = _first_sample(float(m.cum_prev(tri[:1])[0]), m.phi, h)
         psi = unit_floats(hash_combine(np.broadcast_to(m.hash, tri.shape), tri))
         u2 = np.mod((k - first) * _GOLDEN_STEP + psi, 1.0)
         b0, b1 = _square_to_triangle(u1, u2)
@@ -286,9 +305,10 @@ def _candidates(m: _Prepared, count: int, origin: np.ndarray, threads: int) -> t
         _, tri = m.line_triangles(k, h)
         hk = hash_combine(np.broadcast_to(salt, k.shape), k)
         b0, b1 = _square_to_triangle(unit_floats(hk), unit_floats(mix64(hk)))
-        pos = np.take(m.v2, tri, axis=0) - origin
-        pos += b0[:, None] * np.take(m.e0, tri, axis=0)
-        pos += b1[:, None] * np.take(m.e1, tri, axis=0)
+        v2, e0, e1 = m.corners(tri)
+        pos = v2 - origin
+        pos += b0[:, None] * e0
+        pos += b1[:, None] * e1
         return tri.astype(np.int32), b0, b1, pos.astype(np.float32), np.take(m.geo, tri, axis=0)
 
     parts = parallel_slices(count, threads, run, min_size=_CHUNK, max_size=_CHUNK)

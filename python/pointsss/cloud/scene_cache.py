@@ -7,24 +7,26 @@ the store instead of reading, refining and triangulating the stage again.
 
 Layout, inside ``CLOUD/`` (sharded, Blosc-compressed, CRC32C per inner chunk and
 per shard index, every file listed with its bytes and CRC32C in the manifest's
-``store.files``, like the tree arrays)::
+``store.files``, like the tree arrays). The arrays hold blocks: first every mesh
+of its own (its world arrays), mesh after mesh, then every prototype (a mesh
+placed by two or more similarity transforms: native instances, PointInstancer
+instances) once, in its own space, whatever the number of its placements::
 
-    scene/points          (V, 3) float64  every mesh's world points, mesh after mesh
-    scene/triangles       (T, 3) int32    every mesh's triangles, indices into its own points
-    scene/vertex_normals  (V, 3) float32  a world normal per point: the corner normal of the
-                                          corners at that point
-    scene/normal_fixes    (K,) int64      the corners (of the meshes with normals, in order)
+    scene/points          (V, 3) float64  each block's points (world, or the prototype's local ones)
+    scene/triangles       (T, 3) int32    each block's triangles, indices into its own points
+    scene/vertex_normals  (V, 3) float32  a normal per point: the corner normal of the corners
+                                          at that point (a prototype's before its placements'
+                                          rotations)
+    scene/normal_fixes    (K,) int64      the corners (of the blocks with normals, in order)
                                           whose normal is not their point's (a crease, an
                                           authored faceVarying normal), and
     scene/normal_fix_values (K, 3) float32  their normals
-    scene/prototype_points (P, 3) float64 the local points of each prototype (a mesh placed by
-                                          several transforms: instances), prototype after prototype
     scene/records         (B,) uint8      zlib-compressed JSON: per mesh its prim path, group,
                                           purpose, material (an index into a table of material
-                                          records), vertex and triangle counts, dtypes and info,
-                                          and for a placement of a prototype its index into the
-                                          table of prototypes (their vertex counts) and its 4x4
-                                          transform
+                                          records), info and either its block's vertex and
+                                          triangle counts and dtypes or, for a placement, its
+                                          index into the table of prototypes (their blocks'
+                                          counts and dtypes) and its 4x4 transform
 
 Smooth corner normals repeat their point's normal at every corner that meets
 there, so the per-corner normals (36 bytes a triangle) are kept as one normal
@@ -33,10 +35,14 @@ compared bit for bit: the corners come back exactly as they were.
 
 The manifest's ``scene`` section says for which stage hash, frame, time code,
 scene settings (``settings.scene``) and variants the meshes were read, and how
-many there are. The arrays hold the meshes as the reader keeps them, so a tile
-built from them traces the same rays and shades the same pixels, bit for bit,
-as one that reads the stage; the placements of a prototype come back sharing
-its local points, so that the tile's ray scene builds each prototype once.
+many there are (``vertices`` and ``triangles`` across every mesh, as the ray scene
+sees them; ``stored_vertices`` and ``stored_triangles``, what the arrays hold). The
+arrays hold the meshes as the reader keeps them, so a tile built from them traces
+the same rays and shades the same pixels, bit for bit, as one that reads the
+stage; the placements of a prototype come back as PlacedMesh sharing its arrays
+(pointsss.scene.mesh), so that the tile's ray scene builds each prototype once and
+only the placements a tile looks at closely (the SSS meshes its camera rays hit)
+make world copies.
 """
 
 from __future__ import annotations
@@ -51,13 +57,12 @@ import numpy as np
 from ..errors import CloudError
 from ..scene.mesh import MeshInstance
 
-SCENE_VERSION = 2
+SCENE_VERSION = 3
 #: rows per inner chunk of the scene arrays (64 Ki points or triangles, 1.5-2.3 MB raw)
 ROWS_PER_CHUNK = 1 << 16
 POINTS, TRIANGLES, RECORDS = "scene/points", "scene/triangles", "scene/records"
 NORMALS, FIXES, FIX_VALUES = "scene/vertex_normals", "scene/normal_fixes", "scene/normal_fix_values"
-PROTOTYPE_POINTS = "scene/prototype_points"
-ARRAYS = (POINTS, TRIANGLES, NORMALS, FIXES, FIX_VALUES, PROTOTYPE_POINTS, RECORDS)
+ARRAYS = (POINTS, TRIANGLES, NORMALS, FIXES, FIX_VALUES, RECORDS)
 # the dtypes the scene reader keeps (pointsss.scene.mesh.MeshInstance); a mesh given others is stored
 # in these and its own recorded, so that it comes back as it went in
 DTYPES = {POINTS: np.dtype("float64"), TRIANGLES: np.dtype("int32"), NORMALS: np.dtype("float32")}
@@ -90,33 +95,66 @@ def _jsonable(o: Any) -> Any:
     return str(o)
 
 
-def _prototypes(meshes: list[Any]) -> tuple[list[int | None], list[np.ndarray]]:
+def _prototypes(meshes: list[Any]) -> tuple[list[int | None], list[Any]]:
     """Each mesh's index into the table of prototypes placed more than once (None: a mesh of its own),
-    and the table's local points, in order of first placement."""
+    and the table: the first placement of each, in order of first placement."""
     counts: dict[Any, int] = {}
     for m in meshes:
-        if getattr(m, "prototype", None) is not None and m.local_points is not None and m.transform is not None:
+        if _is_placement(m):
             counts[m.prototype] = counts.get(m.prototype, 0) + 1
     table: dict[Any, int] = {}
-    points: list[np.ndarray] = []
+    first: list[Any] = []
     index: list[int | None] = []
     for m in meshes:
-        key = getattr(m, "prototype", None)
+        key = m.prototype if _is_placement(m) else None
         if counts.get(key, 0) < 2:
             index.append(None)
             continue
         if key not in table:
-            table[key] = len(points)
-            points.append(np.asarray(m.local_points, dtype=DTYPES[POINTS]).reshape(-1, 3))
+            table[key] = len(first)
+            first.append(m)
         index.append(table[key])
-    return index, points
+    return index, first
 
 
-def _records(meshes: list[Any], protos: list[int | None], proto_points: list[np.ndarray]) -> bytes:
+def _is_placement(m: Any) -> bool:
+    return (getattr(m, "prototype", None) is not None and getattr(m, "local_points", None) is not None
+            and getattr(m, "transform", None) is not None)
+
+
+def _local_normals(m: Any) -> np.ndarray | None:
+    """A placement's corner normals before its rotation (pointsss.scene.mesh.PlacedMesh), or None."""
+    return getattr(m, "local_normals", None)
+
+
+def _block(m: Any, prototype: bool) -> dict[str, Any]:
+    """One stored block (a mesh of its own, or a prototype): its counts, and how to get its arrays, made
+    when written, one block at a time (a lone placement's world arrays are made for the write and let go)."""
+    if prototype:
+        get = (lambda: (m.local_points, m.triangles, _local_normals(m)))  # noqa: E731
+        nv = len(m.local_points)
+    elif hasattr(m, "world_points"):
+        get = (lambda: (m.world_points(), m.triangles, m.world_normals()))  # noqa: E731
+        nv = m.n_points
+    else:
+        get = (lambda: (m.points, m.triangles, m.normals))  # noqa: E731
+        nv = len(m.points)
+    return {"get": get, "vertices": int(nv), "triangles": int(len(m.triangles))}
+
+
+def _blocks(meshes: list[Any], protos: list[int | None], first: list[Any]) -> list[dict[str, Any]]:
+    """The stored blocks, in order: every mesh of its own (its world arrays), then every prototype
+    (its local points, triangles and unrotated corner normals, once for all its placements)."""
+    own = [_block(m, False) for m, k in zip(meshes, protos, strict=True) if k is None]
+    return own + [_block(m, True) for m in first]
+
+
+def _records(meshes: list[Any], protos: list[int | None], blocks: list[dict[str, Any]], n_own: int) -> bytes:
     """The per-mesh records, the material and prototype tables, as zlib-compressed canonical JSON."""
     materials: list[dict[str, Any]] = []
     index: dict[str, int] = {}
     out = []
+    own = iter(blocks[:n_own])
     for m, proto in zip(meshes, protos, strict=True):
         mat = None
         if m.material is not None:
@@ -126,54 +164,65 @@ def _records(meshes: list[Any], protos: list[int | None], proto_points: list[np.
                 index[text] = len(materials)
                 materials.append(d)
             mat = index[text]
-        normals = m.normals is not None
-        out.append({"prim": str(m.prim_path), "group": str(m.group), "purpose": str(m.purpose), "material": mat,
-                    "vertices": int(len(m.points)), "triangles": int(len(m.triangles)), "normals": normals,
-                    "dtypes": [str(np.asarray(m.points).dtype), str(np.asarray(m.triangles).dtype),
-                               str(np.asarray(m.normals).dtype) if normals else None],
-                    "info": m.info})
-        if proto is not None:
-            out[-1]["prototype"] = proto
-            out[-1]["transform"] = [float(x) for x in np.asarray(m.transform, dtype=np.float64).reshape(16)]
-    body = {"version": SCENE_VERSION, "materials": materials, "meshes": out,
-            "prototypes": [{"vertices": int(len(p))} for p in proto_points]}
+        rec = {"prim": str(m.prim_path), "group": str(m.group), "purpose": str(m.purpose), "material": mat,
+               "info": m.info}
+        if proto is None:
+            b = next(own)
+            rec.update(vertices=b["vertices"], triangles=b["triangles"], normals=b["normals"], dtypes=b["dtypes"])
+        else:
+            rec["prototype"] = proto
+            rec["transform"] = [float(x) for x in np.asarray(m.transform, dtype=np.float64).reshape(16)]
+        out.append(rec)
+    table = [{k: b[k] for k in ("vertices", "triangles", "normals", "dtypes")} for b in blocks[n_own:]]
+    body = {"version": SCENE_VERSION, "materials": materials, "meshes": out, "prototypes": table}
     return zlib.compress(json.dumps(body, sort_keys=True, separators=(",", ":"), default=_jsonable).encode(), 6)
 
 
 def write_scene(write_array: WriteArray, meshes: list[Any], key: dict[str, Any]) -> dict[str, Any]:
     """Write ``meshes`` (MeshInstance, in scene order) through ``write_array(name, array, rows_per_chunk)``;
-    returns the manifest's ``scene`` section (``key`` plus what was written)."""
+    returns the manifest's ``scene`` section (``key`` plus what was written). A prototype placed more
+    than once is written once, its placements as transforms: the store grows with the prototypes'
+    triangles, not the instances'."""
     meshes = list(meshes)
-    n_points = sum(len(m.points) for m in meshes)
-    n_tris = sum(len(m.triangles) for m in meshes)
+    protos, first = _prototypes(meshes)
+    blocks = _blocks(meshes, protos, first)
+    n_own = sum(1 for k in protos if k is None)
+    n_points = sum(b["vertices"] for b in blocks)
+    n_tris = sum(b["triangles"] for b in blocks)
     points = np.empty((n_points, 3), DTYPES[POINTS])
     triangles = np.empty((n_tris, 3), DTYPES[TRIANGLES])
     per_point = np.zeros((n_points, 3), DTYPES[NORMALS])
     fixes, values = [np.zeros(0, np.int64)], [np.zeros((0, 3), DTYPES[NORMALS])]
     v = t = c = 0
-    for m in meshes:  # mesh by mesh: no shot-sized temporaries beyond the arrays written
-        nv, nt = len(m.points), len(m.triangles)
-        points[v:v + nv] = np.asarray(m.points).reshape(-1, 3)
-        tris = np.asarray(m.triangles).reshape(-1, 3).astype(DTYPES[TRIANGLES], copy=False)
+    for b in blocks:  # block by block: no shot-sized temporaries beyond the arrays written
+        p, tr, nrm = b["get"]()
+        p, tr, nrm = np.asarray(p), np.asarray(tr), None if nrm is None else np.asarray(nrm)
+        b["normals"] = nrm is not None
+        b["dtypes"] = [str(p.dtype), str(tr.dtype), str(nrm.dtype) if nrm is not None else None]
+        nv, nt = b["vertices"], b["triangles"]
+        points[v:v + nv] = p.reshape(-1, 3)
+        tris = tr.reshape(-1, 3).astype(DTYPES[TRIANGLES], copy=False)
         triangles[t:t + nt] = tris
-        if m.normals is not None:
-            corner_n = np.asarray(m.normals).reshape(-1, 3, 3).astype(DTYPES[NORMALS], copy=False)
+        if nrm is not None:
+            corner_n = nrm.reshape(-1, 3, 3).astype(DTYPES[NORMALS], copy=False)
             differ = _split_normals(tris, corner_n, per_point[v:v + nv])
             fixes.append(differ + c)
             values.append(corner_n.reshape(-1, 3)[differ])
             c += 3 * nt
         v += nv
         t += nt
-    protos, proto_points = _prototypes(meshes)
-    records = np.frombuffer(_records(meshes, protos, proto_points), np.uint8)
-    local = np.concatenate(proto_points) if proto_points else np.zeros((0, 3), DTYPES[POINTS])
+        del p, tr, nrm
+    records = np.frombuffer(_records(meshes, protos, blocks, n_own), np.uint8)
+    del blocks
     for name, a in ((POINTS, points), (TRIANGLES, triangles), (NORMALS, per_point), (FIXES, np.concatenate(fixes)),
-                    (FIX_VALUES, np.concatenate(values)), (PROTOTYPE_POINTS, local), (RECORDS, records)):
+                    (FIX_VALUES, np.concatenate(values)), (RECORDS, records)):
         write_array(name, a, ROWS_PER_CHUNK)
     return {**key, "version": SCENE_VERSION, "arrays": list(ARRAYS), "meshes": len(meshes),
-            "prototypes": len(proto_points),
+            "prototypes": len(first),
             "sss_meshes": sum(1 for m in meshes if m.material is not None),
-            "vertices": int(n_points), "triangles": int(n_tris)}
+            "vertices": int(sum(m.n_points if hasattr(m, "n_points") else len(m.points) for m in meshes)),
+            "triangles": int(sum(len(m.triangles) for m in meshes)),
+            "stored_vertices": int(n_points), "stored_triangles": int(n_tris)}
 
 
 def scene_mismatch(section: dict[str, Any] | None, key: dict[str, Any]) -> str | None:
@@ -225,30 +274,69 @@ class StoredMesh(MeshInstance):
         self.__dict__["_normals"] = value
 
 
-def _prototype_points(local: np.ndarray, counts: list[int], what: str, rerun: str) -> list[np.ndarray]:
-    """The table of prototypes' local points: views of the one array."""
-    if len(local) != sum(counts):
-        raise CloudError(f"{what} holds {len(local)} rows, its prototype records {sum(counts)}: {rerun}")
-    offsets = np.cumsum([0] + counts)
-    return [local[a:b] for a, b in zip(offsets[:-1], offsets[1:], strict=True)]
+def _check_block(r: dict[str, Any], what: str, where: str, rerun: str) -> tuple[int, int]:
+    """A block record's vertex and triangle counts, checked to be what the bake writes."""
+    try:
+        nv, nt = int(r["vertices"]), int(r["triangles"])
+        ok = nv >= 0 and nt >= 0 and isinstance(r["normals"], bool) and len(r["dtypes"]) == 3
+    except (KeyError, TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise CloudError(f"cloud array {RECORDS} of {where}: {r.get('prim', what) if isinstance(r, dict) else what} "
+                         f"has a record the bake does not write: {rerun}")
+    return nv, nt
 
 
-def _placement(r: dict[str, Any], nv: int, prototypes: list[np.ndarray], where: str, rerun: str) -> dict[str, Any]:
-    """A record's prototype fields for MeshInstance (none for a mesh of its own)."""
-    if r.get("prototype") is None:
-        return {}
-    k = int(r["prototype"])
+def _transform(r: dict[str, Any], n_protos: int, where: str, rerun: str) -> np.ndarray:
+    k = r.get("prototype")
     xf = np.asarray(r.get("transform") or [], dtype=np.float64)
-    if not 0 <= k < len(prototypes) or len(prototypes[k]) != nv or xf.shape != (16,):
-        raise CloudError(f"cloud array {RECORDS} of {where}: mesh {r['prim']} names prototype {k} of "
-                         f"{len(prototypes)}, with {nv} points and a {xf.size}-value transform, which do not "
-                         f"match: {rerun}")
-    return {"prototype": k, "local_points": prototypes[k], "transform": xf.reshape(4, 4)}
+    if not isinstance(k, int) or not 0 <= k < n_protos or xf.shape != (16,) or not np.isfinite(xf).all():
+        raise CloudError(f"cloud array {RECORDS} of {where}: mesh {r['prim']} names prototype {k} of {n_protos} "
+                         f"with a {xf.size}-value transform, which do not match: {rerun}")
+    return xf.reshape(4, 4)
+
+
+class _Blocks:
+    """The stored blocks (meshes of their own, then prototypes) as views of the scene arrays, each
+    block's corner normals made when first asked for."""
+
+    def __init__(self, store: Any, records: list[dict[str, Any]], where: str) -> None:
+        self.where, self.rerun = where, store.rerun
+        points, triangles, per_point, fixes, values = (store.read_extra(name) for name in ARRAYS[:-1])
+        counts = [_check_block(r, f"block {i}", where, store.rerun) for i, r in enumerate(records)]
+        want = {POINTS: sum(nv for nv, _ in counts), TRIANGLES: sum(nt for _, nt in counts)}
+        want[NORMALS], want[FIX_VALUES] = want[POINTS], len(fixes)
+        for name, a in ((POINTS, points), (TRIANGLES, triangles), (NORMALS, per_point), (FIX_VALUES, values)):
+            if len(a) != want[name]:
+                raise CloudError(f"cloud array {name} of {where} holds {len(a)} rows, its mesh records "
+                                 f"{want[name]}: {store.rerun}")
+        n_corners = 3 * sum(nt for (_, nt), r in zip(counts, records, strict=True) if r["normals"])
+        if len(fixes) and (int(fixes.min()) < 0 or int(fixes.max()) >= n_corners or np.any(np.diff(fixes) <= 0)):
+            raise CloudError(f"cloud array {FIXES} of {where} names corners out of order or outside the {n_corners} "
+                             f"there are: {store.rerun}")
+        self.blocks = []
+        v = t = c = 0
+        for (nv, nt), r in zip(counts, records, strict=True):
+            p_dtype, t_dtype, n_dtype = r["dtypes"]
+            tris = triangles[t:t + nt]
+            if nt and (int(tris.min()) < 0 or int(tris.max()) >= nv):
+                raise CloudError(f"cloud array {TRIANGLES} of {where}: {r.get('prim', 'a prototype')} indexes "
+                                 f"outside its {nv} points: {store.rerun}")
+            nrm = None
+            if r["normals"]:
+                lo, hi = np.searchsorted(fixes, [c, c + 3 * nt])
+                nrm = _CornerNormals(per_point[v:v + nv], tris, fixes[lo:hi] - c, values[lo:hi], n_dtype)
+                c += 3 * nt
+            self.blocks.append((points[v:v + nv].astype(p_dtype, copy=False), tris.astype(t_dtype, copy=False), nrm))
+            v += nv
+            t += nt
 
 
 def read_scene(store: Any) -> list[Any]:
-    """The meshes of the store's scene (MeshInstance, in scene order), every chunk checked by its CRC32C."""
+    """The meshes of the store's scene (MeshInstance, in scene order), every chunk checked by its CRC32C;
+    the placements of a prototype come back as PlacedMesh sharing its arrays."""
     from ..scene.materials import SSSMaterial
+    from ..scene.mesh import PlacedMesh, SharedArray
 
     section = store.manifest.get("scene") or {}
     where = f"cloud store {store.path}"
@@ -256,7 +344,7 @@ def read_scene(store: Any) -> list[Any]:
         body = json.loads(zlib.decompress(store.read_extra(RECORDS).tobytes()))
         materials = [SSSMaterial.from_dict(d) for d in body["materials"]]
         records = body["meshes"]
-        proto_counts = [int(p["vertices"]) for p in body["prototypes"]]
+        proto_records = list(body["prototypes"])
     except CloudError:
         raise
     except Exception as err:  # noqa: BLE001 - checksummed but not what the bake writes
@@ -265,40 +353,23 @@ def read_scene(store: Any) -> list[Any]:
     if len(records) != int(section.get("meshes", -1)):
         raise CloudError(f"cloud array {RECORDS} of {where} holds {len(records)} meshes, its manifest "
                          f"{section.get('meshes')}: {store.rerun}")
-    points, triangles, per_point, fixes, values, local = (store.read_extra(name) for name in ARRAYS[:-1])
-    prototypes = _prototype_points(local, proto_counts, f"cloud array {PROTOTYPE_POINTS} of {where}", store.rerun)
-    n_points = sum(int(r["vertices"]) for r in records)
-    want = {POINTS: n_points, TRIANGLES: sum(int(r["triangles"]) for r in records), NORMALS: n_points,
-            FIX_VALUES: len(fixes)}
-    for name, a in ((POINTS, points), (TRIANGLES, triangles), (NORMALS, per_point), (FIX_VALUES, values)):
-        if len(a) != want[name]:
-            raise CloudError(f"cloud array {name} of {where} holds {len(a)} rows, its mesh records "
-                             f"{want[name]}: {store.rerun}")
-    n_corners = 3 * sum(int(r["triangles"]) for r in records if r["normals"])
-    if len(fixes) and (int(fixes.min()) < 0 or int(fixes.max()) >= n_corners or np.any(np.diff(fixes) <= 0)):
-        raise CloudError(f"cloud array {FIXES} of {where} names corners out of order or outside the {n_corners} "
-                         f"there are: {store.rerun}")
+    own = [r for r in records if r.get("prototype") is None]
+    blocks = _Blocks(store, own + proto_records, where).blocks
+    # each prototype's local corner normals made once, for all its placements, when one is first asked for
+    shared = [(p, t, None if n is None else SharedArray(n)) for p, t, n in blocks[len(own):]]
     meshes = []
-    v = t = c = 0
+    own_blocks = iter(blocks[:len(own)])
     for r in records:
-        nv, nt = int(r["vertices"]), int(r["triangles"])
-        p_dtype, t_dtype, n_dtype = r["dtypes"]
-        tris = triangles[t:t + nt]
-        if nt and (int(tris.min()) < 0 or int(tris.max()) >= nv):
-            raise CloudError(f"cloud array {TRIANGLES} of {where}: mesh {r['prim']} indexes outside its {nv} "
-                             f"points: {store.rerun}")
-        nrm = None
-        if r["normals"]:
-            lo, hi = np.searchsorted(fixes, [c, c + 3 * nt])
-            nrm = _CornerNormals(per_point[v:v + nv], tris, fixes[lo:hi] - c, values[lo:hi], n_dtype)
-            c += 3 * nt
         mat = r["material"]
-        meshes.append(StoredMesh(prim_path=r["prim"], points=points[v:v + nv].astype(p_dtype, copy=False),
-                                   triangles=tris.astype(t_dtype, copy=False), normals=nrm,
-                                   material=None if mat is None else materials[int(mat)], group=r["group"],
-                                   purpose=r["purpose"], info=dict(r["info"] or {}),
-                                   **_placement(r, nv, prototypes, where, store.rerun)))
-        v += nv
-        t += nt
+        fields = {"prim_path": r["prim"], "material": None if mat is None else materials[int(mat)],
+                  "group": r["group"], "purpose": r["purpose"], "info": dict(r["info"] or {})}
+        if r.get("prototype") is None:
+            pts, tris, nrm = next(own_blocks)
+            meshes.append(StoredMesh(points=pts, triangles=tris, normals=nrm, **fields))
+            continue
+        xf = _transform(r, len(shared), where, store.rerun)
+        k = int(r["prototype"])
+        local, tris, nrm = shared[k]
+        meshes.append(PlacedMesh(prototype=k, local_points=local, triangles=tris, local_normals=nrm, transform=xf,
+                                 **fields))
     return meshes
-

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from pointsss.errors import InputError, PointsssError, ResourceError, StageError
+from pointsss.scene.mesh import place_points
 
 # Relative self-intersection offset: 2^-16 of the coordinate magnitude, about
 # 500 float32 ulps, well above Embree's intersection error and well below any
@@ -112,7 +113,7 @@ def _prototype_key(m: Any) -> Any:
     if proto is None or getattr(m, "local_points", None) is None or getattr(m, "transform", None) is None:
         return None
     local = np.asarray(m.local_points)
-    if local.ndim != 2 or local.shape != np.shape(m.points) or np.shape(m.transform) not in ((4, 4), (16,)):
+    if local.ndim != 2 or local.shape != (_vertex_count(m), 3) or np.shape(m.transform) not in ((4, 4), (16,)):
         return None
     if not _invertible(np.asarray(m.transform, np.float64).reshape(4, 4)[:3, :3]):
         return None  # placed by a collapsing transform: its own triangles, never an Embree instance
@@ -134,6 +135,25 @@ def _invertible(linear: np.ndarray) -> bool:
         return False
     sv = np.linalg.svd(linear, compute_uv=False)
     return bool(sv[-1] > max(MIN_INSTANCE_CONDITION * sv[0], MIN_INSTANCE_SCALE))
+
+
+def _vertex_count(m: Any) -> int:
+    """A mesh's vertex count, without making the world points of a placement that makes them on demand."""
+    n = getattr(m, "n_points", None)
+    return int(n) if n is not None else int(len(m.points))
+
+
+def _vertices(m: Any) -> np.ndarray:
+    """The points to check of a mesh: a placement's local points (its world points follow from them by
+    a finite transform), else its points."""
+    if _prototype_key(m) is not None:
+        return np.asarray(m.local_points)
+    return np.asarray(m.points)
+
+
+def _world_points(m: Any) -> np.ndarray:
+    """A mesh's world points, made and let go for a placement that makes them on demand."""
+    return m.world_points() if hasattr(m, "world_points") else np.asarray(m.points)
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -226,7 +246,7 @@ class RayScene:
         by_proto: dict[Any, list[int]] = {}
         self._tris32: list[np.ndarray] = []
         for i, m in enumerate(self.meshes):
-            p = np.asarray(m.points)
+            p = _vertices(m)
             t = np.asarray(m.triangles)
             if p.ndim != 2 or p.shape[1] != 3:
                 raise InputError(f"mesh {i} ({m.prim_path}): points must have shape (V, 3), got {p.shape}")
@@ -247,7 +267,8 @@ class RayScene:
                 tris = _as_uint32(t)
                 if first is not None:
                     key = None  # not the prototype's triangles: a mesh of its own
-            if not np.isfinite(p).all():
+            if (first is None or not _same(self.meshes[first].local_points, m.local_points)) and \
+                    not np.isfinite(p).all():
                 bad = int(np.argmax(~np.isfinite(p).all(axis=1)))
                 raise InputError(f"mesh {i} ({m.prim_path}): points hold a non-finite value at index {bad}")
             self._tris32.append(tris)
@@ -270,17 +291,22 @@ class RayScene:
                 continue
             key = self._proto_of[i]
             if key is None or key not in masks:
-                mask = np.zeros(len(m.points), bool)
+                mask = np.zeros(_vertex_count(m), bool)
                 mask[tris.ravel()] = True
                 mask = None if mask.all() else mask  # a mask, not np.unique: no sorting of every corner
                 if key is not None:
                     masks[key] = mask
             else:
                 mask = masks[key]
-            p = np.asarray(m.points, dtype=np.float64)
-            used = p if mask is None else p[mask]
+            if key is None:
+                p = np.asarray(_world_points(m), dtype=np.float64)
+                used = p if mask is None else p[mask]
+            else:  # a placement's world points, made for its bounds and let go (the same as its .points)
+                local = np.asarray(m.local_points)
+                used = place_points(local if mask is None else local[mask], m.transform)
             los.append(used.min(axis=0))
             his.append(used.max(axis=0))
+            del used
         if not los:
             return np.zeros(3), np.zeros(3)
         return np.min(los, axis=0), np.max(his, axis=0)
@@ -289,11 +315,11 @@ class RayScene:
         """Meshes of their own, in the rebased world frame, in one shared float32 vertex buffer."""
         if not index:
             return
-        counts = [len(self.meshes[i].points) for i in index]
+        counts = [_vertex_count(self.meshes[i]) for i in index]
         verts = np.zeros((sum(counts) + 1, 3), np.float32)  # + one row Embree may read past the last
         first = 0
         for i, n in zip(index, counts, strict=True):
-            np.subtract(np.asarray(self.meshes[i].points, dtype=np.float64), self.origin, out=verts[first:first + n],
+            np.subtract(np.asarray(_world_points(self.meshes[i]), dtype=np.float64), self.origin, out=verts[first:first + n],
                         casting="same_kind")
             with self._embree_errors(i):
                 self._embree.add_mesh(i, verts, first, n, self._tris32[i])

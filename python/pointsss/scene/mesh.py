@@ -53,3 +53,130 @@ class MeshInstance:
     def triangle_areas(self) -> np.ndarray:
         p = self.points[self.triangles]
         return 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+
+    @property
+    def n_points(self) -> int:
+        """The mesh's vertex count (without making world points where they are made on demand)."""
+        return int(len(self.points))
+
+    @property
+    def has_normals(self) -> bool:
+        return self.normals is not None
+
+    def world_points(self) -> np.ndarray:
+        """The world points (PlacedMesh makes them for the caller without keeping them)."""
+        return self.points
+
+    def world_normals(self) -> np.ndarray | None:
+        """The world corner normals (PlacedMesh makes them for the caller without keeping them)."""
+        return self.normals
+
+    @property
+    def is_placement(self) -> bool:
+        """Whether this mesh places a shared prototype (its world arrays follow from the prototype's)."""
+        return self.prototype is not None and self.local_points is not None and self.transform is not None
+
+
+def place_points(local_points: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """A prototype's local points (V,3) placed by a USD (row-vector) 4×4 matrix, float64."""
+    m = np.asarray(transform, dtype=np.float64).reshape(4, 4)
+    return np.asarray(local_points, dtype=np.float64) @ m[:3, :3] + m[3, :3]
+
+
+def placement_rotation(transform: np.ndarray) -> np.ndarray:
+    """The orthogonal part of a similarity placement (its 3×3 over its scale, float32): what turns a
+    prototype's unit normals into the placement's, keeping them unit."""
+    a = np.asarray(transform, dtype=np.float64).reshape(4, 4)[:3, :3]
+    det = float(np.linalg.det(a))
+    return (a / (abs(det) ** (1.0 / 3.0))).astype(np.float32)
+
+
+def place_normals(local_normals: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """A prototype's unit corner normals (T,3,3) float32, in the corner order of the placement's
+    triangles, turned by a similarity placement: the placement's corner normals, float32."""
+    n = np.asarray(local_normals)
+    return (n.reshape(-1, 3) @ placement_rotation(transform)).reshape(n.shape)
+
+
+class SharedArray:
+    """One array shared by every placement of a prototype, made on first use by ``make()`` and kept."""
+
+    __slots__ = ("_make", "_value")
+
+    def __init__(self, make: Any) -> None:
+        self._make, self._value = make, None
+
+    def get(self) -> np.ndarray:
+        if self._value is None:
+            self._value = self._make()
+            self._make = None
+        return self._value
+
+
+class PlacedMesh(MeshInstance):
+    """A placement of a shared prototype by a similarity transform (rotation, uniform scale, mirror,
+    translation): it holds the prototype's arrays (``local_points``, ``triangles`` and
+    ``local_normals``, the unit corner normals in the placement's corner order, or None) and its
+    ``transform``; its world ``points`` and ``normals`` are made from them when first asked for,
+    and kept. A shot's placements nobody looks at closely (the occluders, which only rays see, and
+    the ray scene takes as instances) never hold world copies: memory goes with the prototypes,
+    not with the instances. The world arrays are the ones the scene reader made before (the same
+    expressions), so that frames do not change."""
+
+    def __init__(self, *, local_normals: np.ndarray | SharedArray | None, **kwargs: Any) -> None:
+        kwargs.setdefault("points", None)
+        kwargs.setdefault("normals", None)
+        super().__init__(**kwargs)
+        self.__dict__["_local_normals"] = local_normals
+
+    @property  # type: ignore[override]
+    def points(self) -> np.ndarray:
+        p = self.__dict__.get("_points")
+        if p is None:
+            p = self.__dict__["_points"] = place_points(self.local_points, self.transform)
+        return p
+
+    @points.setter
+    def points(self, value: Any) -> None:
+        self.__dict__["_points"] = value
+
+    @property
+    def local_normals(self) -> np.ndarray | None:
+        n = self.__dict__.get("_local_normals")
+        return n.get() if isinstance(n, SharedArray) else n
+
+    @property  # type: ignore[override]
+    def normals(self) -> np.ndarray | None:
+        n = self.__dict__.get("_normals")
+        if n is None and self.__dict__.get("_local_normals") is not None:
+            n = self.__dict__["_normals"] = place_normals(self.local_normals, self.transform)
+        return n
+
+    @normals.setter
+    def normals(self, value: Any) -> None:
+        self.__dict__["_normals"] = value
+
+    @property
+    def has_normals(self) -> bool:
+        return self.__dict__.get("_normals") is not None or self.__dict__.get("_local_normals") is not None
+
+    @property
+    def n_points(self) -> int:
+        return int(len(self.local_points))
+
+    def world_points(self) -> np.ndarray:
+        """The world points, made for the caller without keeping them (when they are not kept already)."""
+        p = self.__dict__.get("_points")
+        return place_points(self.local_points, self.transform) if p is None else p
+
+    def world_normals(self) -> np.ndarray | None:
+        """The world corner normals, made for the caller without keeping them (when not kept already)."""
+        n = self.__dict__.get("_normals")
+        if n is None and self.__dict__.get("_local_normals") is not None:
+            return place_normals(self.local_normals, self.transform)
+        return n
+
+    @property
+    def world_arrays_made(self) -> bool:
+        """Whether this placement holds world copies of its points (for tests and memory records)."""
+        return self.__dict__.get("_points") is not None

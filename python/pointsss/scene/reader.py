@@ -53,7 +53,7 @@ from pointsss.scene import geometry as geo
 from pointsss.scene import subdiv as sd
 from pointsss.scene import topology as topo
 from pointsss.scene.materials import MaterialCache
-from pointsss.scene.mesh import MeshInstance
+from pointsss.scene.mesh import MeshInstance, PlacedMesh
 
 DEFAULT_PURPOSES = ("default", "render")
 
@@ -117,6 +117,7 @@ class _LocalMesh:
     st: np.ndarray | None = None  # (T,3,2) float32 texture coordinates per corner (primvars:st), or None
     _similar: tuple | None = None  # (triangles, unit corner normals, dropped, kept) in local space, computed once
     _mirrored: np.ndarray | None = None  # the similar triangles with the winding a mirror gives, made once
+    _mirrored_normals: np.ndarray | None = None  # their corner normals in that corner order, made once
     # (mirrored, GeomSubset part or None) -> (prototype id, local points, triangles) of its placements
     placements: dict = field(default_factory=dict)
 
@@ -150,6 +151,16 @@ class _LocalMesh:
         if self._mirrored is None:
             self._mirrored = np.ascontiguousarray(self.similar_parts()[0][:, [0, 2, 1]])
         return self._mirrored
+
+    def placement_normals(self, mirror: bool) -> np.ndarray | None:
+        """similar_parts()'s unit corner normals in the corner order of the (mirrored or not) triangles:
+        what every similar placement turns by its rotation (pointsss.scene.mesh.place_normals)."""
+        corner = self.similar_parts()[1]
+        if corner is None or not mirror:
+            return corner
+        if self._mirrored_normals is None:
+            self._mirrored_normals = np.ascontiguousarray(corner[:, [0, 2, 1]])
+        return self._mirrored_normals
 
 
 def _time_code(time):
@@ -426,24 +437,18 @@ def _finish(local: _LocalMesh, m: np.ndarray):
     """World points, triangles, per-corner normals, the dropped count, the
     kept triangles' indices into ``local.triangles`` and, where the triangles
     are the ones every similar placement of ``local`` shares, whether ``m``
-    mirrors (else None)."""
-    points = geo.transform_points(local.points, m)
+    mirrors (else None). For such a placement the points and normals are None:
+    the placement makes them from the prototype's (``placement``)."""
     a = m[:3, :3]
     if _is_similarity(a):
-        # angles and area ratios are kept: reuse the local degenerate test and normals
-        tris, corner, dropped, kept = local.similar_parts()
-        det = float(np.linalg.det(a))
-        mirror = det < 0.0  # a mirror swaps front and back of the winding
+        # angles and area ratios are kept: reuse the local degenerate test and normals; the world
+        # points and normals are the placement's to make when asked for (pointsss.scene.mesh.PlacedMesh)
+        tris, _corner, dropped, kept = local.similar_parts()
+        mirror = float(np.linalg.det(a)) < 0.0  # a mirror swaps front and back of the winding
         if mirror:
             tris = local.mirrored_triangles()
-        if corner is None:
-            return points, tris, None, dropped, kept, mirror
-        # a / scale is orthogonal, so it keeps the unit corner normals unit: no renormalisation
-        rotation = (a / (abs(det) ** (1.0 / 3.0))).astype(np.float32)
-        corner_n = (corner.reshape(-1, 3) @ rotation).reshape(corner.shape)
-        if mirror:
-            corner_n = corner_n[:, [0, 2, 1]]
-        return points, tris, corner_n, dropped, kept, mirror
+        return None, tris, None, dropped, kept, mirror
+    points = geo.transform_points(local.points, m)
     tris = local.triangles
     normals = local.normals
     if np.linalg.det(m[:3, :3]) < 0.0:  # a mirror swaps front and back of the winding
@@ -487,11 +492,15 @@ def _authored_group(prim) -> str | None:
     return None
 
 
-def _placed(proto: tuple | None, m: np.ndarray) -> dict[str, Any]:
-    """MeshInstance's prototype fields for a placement by ``m`` (none for a mesh of its own)."""
+def _mesh(proto: tuple | None, m: np.ndarray, **fields: Any) -> MeshInstance:
+    """A mesh of its own (``proto`` None), or the placement by ``m`` of the prototype ``proto``
+    (id, local points, triangles, local corner normals): a PlacedMesh that holds no world arrays."""
     if proto is None:
-        return {}
-    return {"prototype": proto[0], "local_points": proto[1], "transform": m}
+        return MeshInstance(**fields)
+    for name in ("points", "normals", "triangles"):
+        fields.pop(name, None)
+    return PlacedMesh(prototype=proto[0], local_points=proto[1], triangles=proto[2], local_normals=proto[3],
+                      transform=m, **fields)
 
 
 def _m(gf_matrix) -> np.ndarray:
@@ -592,20 +601,24 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             why = "no material bound" if mat_path is None else f"material {mat_path} has no subsurface"
             skipped.append({"prim": path, "reason": f"{why}: occluder only", "occluder": True})
         proto = placement(local, mirror, None, tris)
-        meshes.append(MeshInstance(prim_path=path, points=points, triangles=proto[2] if proto else tris.astype(
-                                   np.int32, copy=False), normals=normals, material=material, group=group or path,
-                                   purpose=purpose, info=info, st=st, **_placed(proto, m)))
+        meshes.append(_mesh(proto, m, prim_path=path, points=points, triangles=tris.astype(np.int32, copy=False),
+                            normals=normals, material=material, group=group or path, purpose=purpose, info=info,
+                            st=st))
 
-    def placement(local, mirror, part, tris, used=None, inverse=None):
-        """(prototype id, local points, triangles) shared by the similar placements of ``local`` with the same
-        mirroring and GeomSubset part (None where the triangles are this placement's own)."""
+    def placement(local, mirror, part, tris, used=None, inverse=None, sel=None):
+        """(prototype id, local points, triangles, local corner normals) shared by the similar placements of
+        ``local`` with the same mirroring and GeomSubset part (None where the triangles are this placement's
+        own)."""
         if mirror is None:
             return None
         key = (mirror, part)
         if key not in local.placements:
             pts = local.points if used is None else local.points[used]
             t = tris if inverse is None else inverse
-            local.placements[key] = (next(prototype_ids), pts, np.ascontiguousarray(t, dtype=np.int32))
+            nrm = local.placement_normals(mirror)
+            if nrm is not None and sel is not None:
+                nrm = np.ascontiguousarray(nrm[sel])
+            local.placements[key] = (next(prototype_ids), pts, np.ascontiguousarray(t, dtype=np.int32), nrm)
         return local.placements[key]
 
     def _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, mesh_info, m, mirror, st=None):
@@ -617,6 +630,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             if not sel.any():
                 continue
             used, inverse = np.unique(tris[sel], return_inverse=True)
+            inverse = inverse.reshape(-1, 3)
             name = path if part.main else f"{path}/{part.name}"
             info = dict(mesh_info, material_binding=part.material_path, geom_subsets=list(part.subsets))
             if part.main:
@@ -627,12 +641,11 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
                 why = ("no material bound" if part.material_path is None
                        else f"material {part.material_path} has no subsurface")
                 skipped.append({"prim": name, "reason": f"{why}: occluder only", "occluder": True})
-            proto = placement(local, mirror, (part.name, sel.tobytes()), tris, used, inverse.reshape(-1, 3))
-            meshes.append(MeshInstance(prim_path=name, points=points[used],
-                                       triangles=proto[2] if proto else inverse.reshape(-1, 3).astype(np.int32),
-                                       normals=None if normals is None else normals[sel], material=part.material,
-                                       group=part_group, purpose=purpose, info=info,
-                                       st=None if st is None else st[sel], **_placed(proto, m)))
+            proto = placement(local, mirror, (part.name, sel.tobytes()), tris, used, inverse, sel)
+            meshes.append(_mesh(proto, m, prim_path=name, points=None if proto else points[used],
+                                triangles=inverse.astype(np.int32), normals=None if normals is None else normals[sel],
+                                material=part.material, group=part_group, purpose=purpose, info=info,
+                                st=None if st is None else st[sel]))
 
     def scale_of(m) -> float:
         return float(abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)) or 1.0
