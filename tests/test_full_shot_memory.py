@@ -174,3 +174,29 @@ def test_the_refinement_follows_the_sample_spacing_and_occluders_follow_their_sh
     assert top(fine["sss"]) > top(coarse["sss"])  # finer samples, finer SSS surfaces
     assert top(fine["occluders"]) <= OCCLUDER_MAX_LEVEL
     assert top(coarse["occluders"]) <= top(fine["occluders"])
+
+
+def test_placed_bounds_and_partial_placements_are_the_bits_of_the_whole_placement():
+    from pointsss.scene.mesh import place_normals, place_points, placed_bounds
+
+    rng = np.random.default_rng(5)
+    local = rng.normal(size=(20000, 3)) * [3.0, 1.0, 0.2]
+    local[:500, 2] = 0.0  # a flat bottom: many points tie for the lowest
+    normals = rng.normal(size=(3000, 3, 3)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+    for k in range(6):
+        a = np.linalg.qr(rng.normal(size=(3, 3)))[0] * (0.5 + k)  # rotation (or mirror) times a scale
+        m = np.eye(4)
+        m[:3, :3] = a
+        m[3, :3] = rng.normal(size=3) * 10.0 ** k  # up to 1e5 from the origin
+        world = place_points(local, m)
+        lo, hi = placed_bounds(local, m)
+        assert lo.tobytes() == world.min(axis=0).tobytes() and hi.tobytes() == world.max(axis=0).tobytes()
+        mesh = PlacedMesh(prim_path="/P", prototype=0, local_points=local, triangles=np.zeros((3000, 3), np.int32),
+                          local_normals=normals, transform=m)
+        ids = rng.integers(0, len(local), (257, 3))
+        tri = rng.integers(0, len(normals), 311)
+        got_p, got_n = mesh.points_at(ids), mesh.normals_at(tri)
+        assert not mesh.world_arrays_made  # only the rows asked for were placed
+        assert got_p.tobytes() == world[ids].tobytes()
+        assert got_n.tobytes() == place_normals(normals, m)[tri].tobytes() == mesh.normals[tri].tobytes()

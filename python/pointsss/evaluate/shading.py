@@ -28,10 +28,11 @@ def hit_positions_on_triangles(meshes: Sequence[Any], mesh: np.ndarray, prim: np
         sel = np.flatnonzero(mesh == mi)
         m = meshes[int(mi)]
         tri = np.asarray(m.triangles)[prim[sel]]
-        p = np.asarray(m.points)  # only the corners hit are widened to float64, not the whole mesh
+        # only the corners hit are placed (an instance) and widened to float64, not the whole mesh
+        c = m.points_at(tri) if hasattr(m, "points_at") else np.asarray(m.points)[tri]
         w0 = (1.0 - u[sel] - v[sel])[:, None]
-        out[sel] = (w0 * p[tri[:, 0]].astype(np.float64) + u[sel, None] * p[tri[:, 1]].astype(np.float64)
-                    + v[sel, None] * p[tri[:, 2]].astype(np.float64))
+        out[sel] = (w0 * c[:, 0].astype(np.float64) + u[sel, None] * c[:, 1].astype(np.float64)
+                    + v[sel, None] * c[:, 2].astype(np.float64))
     return out
 
 
@@ -43,7 +44,9 @@ def shading_normals(meshes: Sequence[Any], mesh: np.ndarray, prim: np.ndarray, u
     out = np.zeros((len(mesh), 3))
     for mi in np.unique(mesh):
         sel = np.flatnonzero(mesh == mi)
-        corner = np.asarray(meshes[int(mi)].normals)[prim[sel]].astype(np.float64)  # (S,3,3)
+        m = meshes[int(mi)]
+        corner = (m.normals_at(prim[sel]) if hasattr(m, "normals_at") else np.asarray(m.normals)[prim[sel]]
+                  ).astype(np.float64)  # (S,3,3): only the triangles hit
         w0 = (1.0 - u[sel] - v[sel])[:, None]
         out[sel] = w0 * corner[:, 0] + u[sel, None] * corner[:, 1] + v[sel, None] * corner[:, 2]
     length = np.linalg.norm(out, axis=1, keepdims=True)

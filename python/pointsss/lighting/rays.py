@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from pointsss.errors import InputError, PointsssError, ResourceError, StageError
-from pointsss.scene.mesh import place_points
+from pointsss.scene.mesh import placed_bounds
 
 # Relative self-intersection offset: 2^-16 of the coordinate magnitude, about
 # 500 float32 ulps, well above Embree's intersection error and well below any
@@ -301,12 +301,13 @@ class RayScene:
             if key is None:
                 p = np.asarray(_world_points(m), dtype=np.float64)
                 used = p if mask is None else p[mask]
-            else:  # a placement's world points, made for its bounds and let go (the same as its .points)
+                los.append(used.min(axis=0))
+                his.append(used.max(axis=0))
+            else:  # a placement's bounds, the same bits as its world points' without making them all
                 local = np.asarray(m.local_points)
-                used = place_points(local if mask is None else local[mask], m.transform)
-            los.append(used.min(axis=0))
-            his.append(used.max(axis=0))
-            del used
+                lo, hi = placed_bounds(local if mask is None else local[mask], m.transform)
+                los.append(lo)
+                his.append(hi)
         if not los:
             return np.zeros(3), np.zeros(3)
         return np.min(los, axis=0), np.max(his, axis=0)

@@ -67,6 +67,14 @@ class MeshInstance:
         """The world points (PlacedMesh makes them for the caller without keeping them)."""
         return self.points
 
+    def points_at(self, vertices: np.ndarray) -> np.ndarray:
+        """The world points of the vertices ``vertices`` (any shape of indices; PlacedMesh places only those)."""
+        return np.asarray(self.points)[vertices]
+
+    def normals_at(self, triangles: np.ndarray) -> np.ndarray:
+        """The world corner normals (…,3,3) of the triangles ``triangles`` (PlacedMesh turns only those)."""
+        return np.asarray(self.normals)[triangles]
+
     def world_normals(self) -> np.ndarray | None:
         """The world corner normals (PlacedMesh makes them for the caller without keeping them)."""
         return self.normals
@@ -81,6 +89,22 @@ def place_points(local_points: np.ndarray, transform: np.ndarray) -> np.ndarray:
     """A prototype's local points (V,3) placed by a USD (row-vector) 4×4 matrix, float64."""
     m = np.asarray(transform, dtype=np.float64).reshape(4, 4)
     return np.asarray(local_points, dtype=np.float64) @ m[:3, :3] + m[3, :3]
+
+
+def placed_bounds(local_points: np.ndarray, transform: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World bounds (lo, hi) of place_points(local_points, transform), the same bits, without placing
+    every point through BLAS: a cheap product (einsum, within a few ulps of BLAS's) finds the points
+    that can be extreme, and only those are placed exactly."""
+    local = np.asarray(local_points, dtype=np.float64)
+    m = np.asarray(transform, dtype=np.float64).reshape(4, 4)
+    approx = np.einsum("ij,jk->ik", local, m[:3, :3]) + m[3, :3]
+    # both products are within 3 roundings of the exact sum: 16 ulps of its largest possible term
+    scale = np.abs(local).max(axis=0, initial=0.0) @ np.abs(m[:3, :3]) + np.abs(m[3, :3])
+    tol = 16.0 * np.finfo(np.float64).eps * scale
+    lo_a, hi_a = approx.min(axis=0), approx.max(axis=0)
+    near = ((approx <= lo_a + 2.0 * tol) | (approx >= hi_a - 2.0 * tol)).any(axis=1)
+    exact = place_points(local[near], m)
+    return exact.min(axis=0), exact.max(axis=0)
 
 
 def placement_rotation(transform: np.ndarray) -> np.ndarray:
@@ -175,6 +199,17 @@ class PlacedMesh(MeshInstance):
         if n is None and self.__dict__.get("_local_normals") is not None:
             return place_normals(self.local_normals, self.transform)
         return n
+
+    def points_at(self, vertices: np.ndarray) -> np.ndarray:
+        if self.__dict__.get("_points") is not None:
+            return self.__dict__["_points"][vertices]
+        v = np.asarray(vertices)
+        return place_points(np.asarray(self.local_points)[v.reshape(-1)], self.transform).reshape(v.shape + (3,))
+
+    def normals_at(self, triangles: np.ndarray) -> np.ndarray:
+        if self.__dict__.get("_normals") is not None or self.local_normals is None:
+            return np.asarray(self.normals)[triangles]
+        return place_normals(np.asarray(self.local_normals)[triangles], self.transform)
 
     @property
     def world_arrays_made(self) -> bool:

@@ -143,7 +143,7 @@ class _LocalMesh:
             # float32 and int32 as MeshInstance keeps them: every instance shares these arrays or
             # transforms them without a conversion
             corner = None if corner is None else corner.astype(np.float32)
-            self._similar = (tris.astype(np.int32), corner, int(np.count_nonzero(bad)), kept)
+            self._similar = (tris.astype(np.int32, copy=False), corner, int(np.count_nonzero(bad)), kept)
         return self._similar
 
     def mirrored_triangles(self) -> np.ndarray:
@@ -377,8 +377,11 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False
         refined = sd.refine(cage, scheme, level, boundary=boundary)
         corners, _face = geo.triangulate(refined.counts, refined.indices)
         points = refined.points
-        tris = refined.indices[corners]
-        tri_face = face_ids[refined.face_parent[_face]]
+        # int32 as MeshInstance keeps them (refinement never makes more than MAX_REFINED_FACES faces):
+        # the triangles every similar placement shares are this array, not a copy
+        tris = refined.indices[corners].astype(np.int32)
+        tri_face = face_ids[refined.face_parent[_face]].astype(np.int32)
+        del refined
         info["subdiv_level"] = level
         fv, why_st = _face_vertex_st(mesh, tc, corner_ids, face_ids, counts, indices, n_faces, n_corners)
         if fv is not None and scheme == sd.CATMULL_CLARK:
