@@ -116,6 +116,7 @@ class _LocalMesh:
     tri_face: np.ndarray | None = None  # (T,) authored (cage) face of each triangle, for GeomSubsets
     st: np.ndarray | None = None  # (T,3,2) float32 texture coordinates per corner (primvars:st), or None
     _similar: tuple | None = None  # (triangles, unit corner normals, dropped, kept) in local space, computed once
+    # (kept: the indices of the triangles kept, or slice(None) when all are)
     _mirrored: np.ndarray | None = None  # the similar triangles with the winding a mirror gives, made once
     _mirrored_normals: np.ndarray | None = None  # their corner normals in that corner order, made once
     # (mirrored, GeomSubset part or None) -> (prototype id, local points, triangles) of its placements
@@ -129,7 +130,8 @@ class _LocalMesh:
             tris = self.triangles
             fn = geo.face_normals(self.points, tris)
             bad = geo.degenerate_mask(self.points, tris, fn)
-            kept = np.flatnonzero(~bad)
+            # which triangles are kept: every one (a slice, not T int64 indices) unless some are degenerate
+            kept = np.flatnonzero(~bad) if bad.any() else slice(None)
             normals = self.normals
             if bad.any():
                 tris, fn = tris[~bad], fn[~bad]
