@@ -200,3 +200,29 @@ def test_placed_bounds_and_partial_placements_are_the_bits_of_the_whole_placemen
         assert not mesh.world_arrays_made  # only the rows asked for were placed
         assert got_p.tobytes() == world[ids].tobytes()
         assert got_n.tobytes() == place_normals(normals, m)[tri].tobytes() == mesh.normals[tri].tobytes()
+
+
+def test_the_bake_reads_what_it_needs_of_an_sss_placement_without_keeping_world_copies(shot):
+    from pointsss.bake.density import mesh_bounds
+    from pointsss.bake.sampling import sample_surface
+    from pointsss.lighting.terminator import mesh_shadow_origins
+    from pointsss.scene.mesh import MeshInstance
+
+    d, info, res = shot
+    settings = res.manifest["settings"]["scene"]
+    meshes = load_scene(open_stage(info["path"]), 1.0, purposes=tuple(settings["purposes"]),
+                        spacing=settings["spacing"], subdiv_levels=settings.get("subdiv_levels")).meshes
+    sss = [m for m in meshes if isinstance(m, PlacedMesh) and m.is_sss]
+    assert len(sss) >= 4
+    # the same meshes with their world arrays made up front, as the reader made every mesh before
+    flat = [MeshInstance(prim_path=m.prim_path, points=m.world_points(), triangles=m.triangles,
+                         normals=m.world_normals(), material=m.material, group=m.group) for m in sss]
+    for a, b in zip(sss, flat, strict=True):
+        assert [x.tobytes() for x in mesh_bounds(a)] == [x.tobytes() for x in mesh_bounds(b)]
+        assert a.triangle_areas().tobytes() == b.triangle_areas().tobytes()
+    got = sample_surface(sss, 0.3, 7)
+    want = sample_surface(flat, 0.3, 7)
+    assert got.positions.tobytes() == want.positions.tobytes() and got.normals.tobytes() == want.normals.tobytes()
+    args = (got.mesh_index, got.triangle, got.positions, got.barycentric)
+    assert mesh_shadow_origins(sss, *args).tobytes() == mesh_shadow_origins(flat, *args).tobytes()
+    assert not any(m.world_arrays_made for m in sss)

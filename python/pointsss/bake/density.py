@@ -57,9 +57,17 @@ def nearest_distance(point: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float
 
 
 def mesh_bounds(mesh: Any) -> tuple[np.ndarray, np.ndarray]:
-    """World bounds (lo, hi) of the points a mesh's triangles use."""
-    used = mesh.points[np.unique(mesh.triangles)]
-    return used.min(axis=0), used.max(axis=0)
+    """World bounds (lo, hi) of the points a mesh's triangles use (a placement's without making its
+    world points)."""
+    from ..scene.mesh import placed_bounds
+
+    n = mesh.n_points if hasattr(mesh, "n_points") else len(mesh.points)
+    used = np.zeros(n, bool)
+    used[np.asarray(mesh.triangles).ravel()] = True  # a mask, not np.unique: no sort of every corner
+    if hasattr(mesh, "world_arrays_made") and not mesh.world_arrays_made:
+        return placed_bounds(np.asarray(mesh.local_points)[used], mesh.transform)
+    p = np.asarray(mesh.points)[used]
+    return p.min(axis=0), p.max(axis=0)
 
 
 def _positive(value: float | None, what: str) -> float | None:

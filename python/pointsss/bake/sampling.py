@@ -140,8 +140,18 @@ def _as_meshes(meshes: Any) -> list[_Mesh]:
         meshes = [meshes]
     if not isinstance(meshes, Sequence):
         raise InputError("sample_surface takes a MeshInstance, a list of them, or (points, triangles, normals)")
-    return [_Mesh(getattr(m, "prim_path", ""), np.asarray(m.points), np.asarray(m.triangles),
-                  None if getattr(m, "normals", None) is None else np.asarray(m.normals)) for m in meshes]
+    return [_as_mesh(m) for m in meshes]
+
+
+def _as_mesh(m: Any) -> _Mesh:
+    """A mesh's arrays for sampling; a placement's world arrays made for it, not kept on the placement
+    (the lighting reads the corners it needs from the placement again: pointsss.scene.mesh.PlacedMesh)."""
+    if hasattr(m, "world_points"):
+        nrm = m.world_normals()
+        return _Mesh(getattr(m, "prim_path", ""), np.asarray(m.world_points()), np.asarray(m.triangles),
+                     None if nrm is None else np.asarray(nrm))
+    return _Mesh(getattr(m, "prim_path", ""), np.asarray(m.points), np.asarray(m.triangles),
+                 None if getattr(m, "normals", None) is None else np.asarray(m.normals))
 
 
 def _check(i: int, m: _Mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:

@@ -70,11 +70,19 @@ def mesh_shadow_origins(meshes: Any, mesh_index: Any, triangle: Any, points: Any
     out = p.copy()
     for k in np.unique(mi):
         mesh = meshes[int(k)]
-        normals = getattr(mesh, "normals", None)
-        if normals is None:
+        placed = hasattr(mesh, "world_arrays_made")  # a PlacedMesh: its corner normals (T,3,3) made on demand
+        normals = None if placed else getattr(mesh, "normals", None)
+        if (not mesh.has_normals) if placed else normals is None:
             continue
         sel = np.flatnonzero(mi == k) if len(meshes) > 1 else slice(None)
         t = np.asarray(mesh.triangles)[tri[sel]]
+        if placed:
+            # only the corners of the sampled triangles are placed, not the whole instance
+            at, nat = mesh.points_at(t).astype(np.float64), mesh.normals_at(tri[sel])
+            corners = [at[:, c] for c in range(3)]
+            corner_n = [nat[:, c].astype(np.float64) for c in range(3)]
+            out[sel] = _lift(p[sel], corners, corner_n, b[sel])
+            continue
         pts, normals = np.asarray(mesh.points, dtype=np.float64), np.asarray(normals)
         corners = [pts[t[:, c]] for c in range(3)]
         if normals.ndim == 3:

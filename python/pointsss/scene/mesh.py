@@ -51,7 +51,7 @@ class MeshInstance:
         return self.material is not None
 
     def triangle_areas(self) -> np.ndarray:
-        p = self.points[self.triangles]
+        p = np.asarray(self.world_points())[self.triangles]
         return 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
 
     @property
