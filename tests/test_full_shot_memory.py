@@ -226,3 +226,25 @@ def test_the_bake_reads_what_it_needs_of_an_sss_placement_without_keeping_world_
     args = (got.mesh_index, got.triangle, got.positions, got.barycentric)
     assert mesh_shadow_origins(sss, *args).tobytes() == mesh_shadow_origins(flat, *args).tobytes()
     assert not any(m.world_arrays_made for m in sss)
+
+
+def test_a_mesh_that_only_names_a_prototype_is_stored_with_its_own_normals(tmp_path):
+    """A MeshInstance (not a PlacedMesh) with prototype, local points and transform keeps the world
+    normals it was given: the store writes it as a mesh of its own."""
+    from pointsss.cloud.scene_cache import write_scene
+    from pointsss.scene.mesh import MeshInstance
+
+    local = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    tris = np.array([[0, 1, 2]], np.int32)
+    meshes = []
+    for k in range(2):
+        xf = np.eye(4)
+        xf[3, 0] = 3.0 * k
+        meshes.append(MeshInstance(prim_path=f"/M{k}", points=local + xf[3, :3], triangles=tris,
+                                   normals=np.full((1, 3, 3), [0, 0, 1], np.float32), prototype=0,
+                                   local_points=local, transform=xf))
+    written = {}
+    section = write_scene(lambda name, a, rows: written.__setitem__(name, a), meshes,
+                          {"stage_hash": None, "frame": 1.0, "time_code": 1.0, "settings": {}, "variants": {}})
+    assert section["prototypes"] == 0 and section["stored_triangles"] == 2
+    assert written["scene/vertex_normals"].tolist() == [[0.0, 0.0, 1.0]] * 6

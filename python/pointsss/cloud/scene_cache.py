@@ -118,8 +118,10 @@ def _prototypes(meshes: list[Any]) -> tuple[list[int | None], list[Any]]:
 
 
 def _is_placement(m: Any) -> bool:
+    """A PlacedMesh (its corner normals follow from the prototype's): a MeshInstance that only names a
+    prototype keeps world normals of its own, so it is stored as a mesh of its own."""
     return (getattr(m, "prototype", None) is not None and getattr(m, "local_points", None) is not None
-            and getattr(m, "transform", None) is not None)
+            and getattr(m, "transform", None) is not None and hasattr(m, "local_normals"))
 
 
 def _local_normals(m: Any) -> np.ndarray | None:

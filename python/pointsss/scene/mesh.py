@@ -31,6 +31,11 @@ class MeshInstance:
         convention: ``points = local_points @ transform[:3, :3] +
         transform[3, :3]``), or None.
     st: (T,3,2) float32 texture coordinates (primvars:st) per triangle corner, or None.
+
+    The scene reader hands out a similarity placement of a prototype as a PlacedMesh (below), whose
+    ``points`` and ``normals`` are made from the prototype's when first asked for; code that reads
+    every mesh (bounds, vertex counts, the ray scene) uses ``n_points``, ``world_points()``,
+    ``points_at`` and ``normals_at`` so as not to make and keep them.
     """
 
     prim_path: str

@@ -4,7 +4,10 @@
 native instance is its own mesh with its own transform), expands
 UsdGeomPointInstancers, and returns every renderable mesh in world space,
 triangulated, with per-corner normals and its subsurface material (None for
-geometry that only occludes). What is not returned, or returned only as an
+geometry that only occludes). A mesh placed by a similarity transform (native
+instances, PointInstancer instances, most plain meshes) is a PlacedMesh: it shares
+its refined prototype's arrays with the other placements and makes its world
+points and normals only when asked for. What is not returned, or returned only as an
 occluder, is listed in ``Scene.skipped`` with the reason.
 
 Rules followed (USD's own where it has one):
