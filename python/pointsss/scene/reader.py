@@ -4,7 +4,10 @@
 native instance is its own mesh with its own transform), expands
 UsdGeomPointInstancers, and returns every renderable mesh in world space,
 triangulated, with per-corner normals and its subsurface material (None for
-geometry that only occludes). What is not returned, or returned only as an
+geometry that only occludes). A mesh placed by a similarity transform (native
+instances, PointInstancer instances, most plain meshes) is a PlacedMesh: it shares
+its refined prototype's arrays with the other placements and makes its world
+points and normals only when asked for. What is not returned, or returned only as an
 occluder, is listed in ``Scene.skipped`` with the reason.
 
 Rules followed (USD's own where it has one):
@@ -53,7 +56,7 @@ from pointsss.scene import geometry as geo
 from pointsss.scene import subdiv as sd
 from pointsss.scene import topology as topo
 from pointsss.scene.materials import MaterialCache
-from pointsss.scene.mesh import MeshInstance
+from pointsss.scene.mesh import MeshInstance, PlacedMesh
 
 DEFAULT_PURPOSES = ("default", "render")
 
@@ -116,7 +119,9 @@ class _LocalMesh:
     tri_face: np.ndarray | None = None  # (T,) authored (cage) face of each triangle, for GeomSubsets
     st: np.ndarray | None = None  # (T,3,2) float32 texture coordinates per corner (primvars:st), or None
     _similar: tuple | None = None  # (triangles, unit corner normals, dropped, kept) in local space, computed once
+    # (kept: the indices of the triangles kept, or slice(None) when all are)
     _mirrored: np.ndarray | None = None  # the similar triangles with the winding a mirror gives, made once
+    _mirrored_normals: np.ndarray | None = None  # their corner normals in that corner order, made once
     # (mirrored, GeomSubset part or None) -> (prototype id, local points, triangles) of its placements
     placements: dict = field(default_factory=dict)
 
@@ -128,7 +133,8 @@ class _LocalMesh:
             tris = self.triangles
             fn = geo.face_normals(self.points, tris)
             bad = geo.degenerate_mask(self.points, tris, fn)
-            kept = np.flatnonzero(~bad)
+            # which triangles are kept: every one (a slice, not T int64 indices) unless some are degenerate
+            kept = np.flatnonzero(~bad) if bad.any() else slice(None)
             normals = self.normals
             if bad.any():
                 tris, fn = tris[~bad], fn[~bad]
@@ -142,7 +148,7 @@ class _LocalMesh:
             # float32 and int32 as MeshInstance keeps them: every instance shares these arrays or
             # transforms them without a conversion
             corner = None if corner is None else corner.astype(np.float32)
-            self._similar = (tris.astype(np.int32), corner, int(np.count_nonzero(bad)), kept)
+            self._similar = (tris.astype(np.int32, copy=False), corner, int(np.count_nonzero(bad)), kept)
         return self._similar
 
     def mirrored_triangles(self) -> np.ndarray:
@@ -150,6 +156,16 @@ class _LocalMesh:
         if self._mirrored is None:
             self._mirrored = np.ascontiguousarray(self.similar_parts()[0][:, [0, 2, 1]])
         return self._mirrored
+
+    def placement_normals(self, mirror: bool) -> np.ndarray | None:
+        """similar_parts()'s unit corner normals in the corner order of the (mirrored or not) triangles:
+        what every similar placement turns by its rotation (pointsss.scene.mesh.place_normals)."""
+        corner = self.similar_parts()[1]
+        if corner is None or not mirror:
+            return corner
+        if self._mirrored_normals is None:
+            self._mirrored_normals = np.ascontiguousarray(corner[:, [0, 2, 1]])
+        return self._mirrored_normals
 
 
 def _time_code(time):
@@ -366,8 +382,11 @@ def _read_local_mesh(mesh, tc, *, subdiv_level, spacing, scale, cage_stats=False
         refined = sd.refine(cage, scheme, level, boundary=boundary)
         corners, _face = geo.triangulate(refined.counts, refined.indices)
         points = refined.points
-        tris = refined.indices[corners]
-        tri_face = face_ids[refined.face_parent[_face]]
+        # int32 as MeshInstance keeps them (refinement never makes more than MAX_REFINED_FACES faces):
+        # the triangles every similar placement shares are this array, not a copy
+        tris = refined.indices[corners].astype(np.int32)
+        tri_face = face_ids[refined.face_parent[_face]].astype(np.int32)
+        del refined
         info["subdiv_level"] = level
         fv, why_st = _face_vertex_st(mesh, tc, corner_ids, face_ids, counts, indices, n_faces, n_corners)
         if fv is not None and scheme == sd.CATMULL_CLARK:
@@ -426,24 +445,18 @@ def _finish(local: _LocalMesh, m: np.ndarray):
     """World points, triangles, per-corner normals, the dropped count, the
     kept triangles' indices into ``local.triangles`` and, where the triangles
     are the ones every similar placement of ``local`` shares, whether ``m``
-    mirrors (else None)."""
-    points = geo.transform_points(local.points, m)
+    mirrors (else None). For such a placement the points and normals are None:
+    the placement makes them from the prototype's (``placement``)."""
     a = m[:3, :3]
     if _is_similarity(a):
-        # angles and area ratios are kept: reuse the local degenerate test and normals
-        tris, corner, dropped, kept = local.similar_parts()
-        det = float(np.linalg.det(a))
-        mirror = det < 0.0  # a mirror swaps front and back of the winding
+        # angles and area ratios are kept: reuse the local degenerate test and normals; the world
+        # points and normals are the placement's to make when asked for (pointsss.scene.mesh.PlacedMesh)
+        tris, _corner, dropped, kept = local.similar_parts()
+        mirror = float(np.linalg.det(a)) < 0.0  # a mirror swaps front and back of the winding
         if mirror:
             tris = local.mirrored_triangles()
-        if corner is None:
-            return points, tris, None, dropped, kept, mirror
-        # a / scale is orthogonal, so it keeps the unit corner normals unit: no renormalisation
-        rotation = (a / (abs(det) ** (1.0 / 3.0))).astype(np.float32)
-        corner_n = (corner.reshape(-1, 3) @ rotation).reshape(corner.shape)
-        if mirror:
-            corner_n = corner_n[:, [0, 2, 1]]
-        return points, tris, corner_n, dropped, kept, mirror
+        return None, tris, None, dropped, kept, mirror
+    points = geo.transform_points(local.points, m)
     tris = local.triangles
     normals = local.normals
     if np.linalg.det(m[:3, :3]) < 0.0:  # a mirror swaps front and back of the winding
@@ -487,11 +500,15 @@ def _authored_group(prim) -> str | None:
     return None
 
 
-def _placed(proto: tuple | None, m: np.ndarray) -> dict[str, Any]:
-    """MeshInstance's prototype fields for a placement by ``m`` (none for a mesh of its own)."""
+def _mesh(proto: tuple | None, m: np.ndarray, **fields: Any) -> MeshInstance:
+    """A mesh of its own (``proto`` None), or the placement by ``m`` of the prototype ``proto``
+    (id, local points, triangles, local corner normals): a PlacedMesh that holds no world arrays."""
     if proto is None:
-        return {}
-    return {"prototype": proto[0], "local_points": proto[1], "transform": m}
+        return MeshInstance(**fields)
+    for name in ("points", "normals", "triangles"):
+        fields.pop(name, None)
+    return PlacedMesh(prototype=proto[0], local_points=proto[1], triangles=proto[2], local_normals=proto[3],
+                      transform=m, **fields)
 
 
 def _m(gf_matrix) -> np.ndarray:
@@ -592,20 +609,24 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             why = "no material bound" if mat_path is None else f"material {mat_path} has no subsurface"
             skipped.append({"prim": path, "reason": f"{why}: occluder only", "occluder": True})
         proto = placement(local, mirror, None, tris)
-        meshes.append(MeshInstance(prim_path=path, points=points, triangles=proto[2] if proto else tris.astype(
-                                   np.int32, copy=False), normals=normals, material=material, group=group or path,
-                                   purpose=purpose, info=info, st=st, **_placed(proto, m)))
+        meshes.append(_mesh(proto, m, prim_path=path, points=points, triangles=tris.astype(np.int32, copy=False),
+                            normals=normals, material=material, group=group or path, purpose=purpose, info=info,
+                            st=st))
 
-    def placement(local, mirror, part, tris, used=None, inverse=None):
-        """(prototype id, local points, triangles) shared by the similar placements of ``local`` with the same
-        mirroring and GeomSubset part (None where the triangles are this placement's own)."""
+    def placement(local, mirror, part, tris, used=None, inverse=None, sel=None):
+        """(prototype id, local points, triangles, local corner normals) shared by the similar placements of
+        ``local`` with the same mirroring and GeomSubset part (None where the triangles are this placement's
+        own)."""
         if mirror is None:
             return None
         key = (mirror, part)
         if key not in local.placements:
             pts = local.points if used is None else local.points[used]
             t = tris if inverse is None else inverse
-            local.placements[key] = (next(prototype_ids), pts, np.ascontiguousarray(t, dtype=np.int32))
+            nrm = local.placement_normals(mirror)
+            if nrm is not None and sel is not None:
+                nrm = np.ascontiguousarray(nrm[sel])
+            local.placements[key] = (next(prototype_ids), pts, np.ascontiguousarray(t, dtype=np.int32), nrm)
         return local.placements[key]
 
     def _add_parts(path, local, points, tris, normals, kept, parts, group, purpose, mesh_info, m, mirror, st=None):
@@ -617,6 +638,7 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
             if not sel.any():
                 continue
             used, inverse = np.unique(tris[sel], return_inverse=True)
+            inverse = inverse.reshape(-1, 3)
             name = path if part.main else f"{path}/{part.name}"
             info = dict(mesh_info, material_binding=part.material_path, geom_subsets=list(part.subsets))
             if part.main:
@@ -627,12 +649,11 @@ def load_scene(stage, time, *, purposes=DEFAULT_PURPOSES, subdiv_level: int | No
                 why = ("no material bound" if part.material_path is None
                        else f"material {part.material_path} has no subsurface")
                 skipped.append({"prim": name, "reason": f"{why}: occluder only", "occluder": True})
-            proto = placement(local, mirror, (part.name, sel.tobytes()), tris, used, inverse.reshape(-1, 3))
-            meshes.append(MeshInstance(prim_path=name, points=points[used],
-                                       triangles=proto[2] if proto else inverse.reshape(-1, 3).astype(np.int32),
-                                       normals=None if normals is None else normals[sel], material=part.material,
-                                       group=part_group, purpose=purpose, info=info,
-                                       st=None if st is None else st[sel], **_placed(proto, m)))
+            proto = placement(local, mirror, (part.name, sel.tobytes()), tris, used, inverse, sel)
+            meshes.append(_mesh(proto, m, prim_path=name, points=None if proto else points[used],
+                                triangles=inverse.astype(np.int32), normals=None if normals is None else normals[sel],
+                                material=part.material, group=part_group, purpose=purpose, info=info,
+                                st=None if st is None else st[sel]))
 
     def scale_of(m) -> float:
         return float(abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0)) or 1.0
