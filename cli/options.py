@@ -98,6 +98,7 @@ def add_shading_options(p: argparse.ArgumentParser) -> None:
                         "distance^2 < E steradians (default: the error criterion, max_error 0.25, which follows "
                         "the cloud's density; the plain method keeps 0.3 sr; docs/defaults.md)")
     add_disk_rule_option(g)
+    add_max_error_option(g)
     g.add_argument("--edge-samples", type=limits.arg("edge_samples"), default=None, metavar="N",
                    help="light-model points per side of a disk's chord that places a hard shadow's edge, correcting "
                         "the local term's constant-E assumption (default 10; 0 turns the correction off)")
@@ -108,6 +109,13 @@ def add_disk_rule_option(g: argparse.ArgumentParser | argparse._ArgumentGroup) -
                    help="disk radius per channel: 'channel' (each channel its own, from its mean free path; the "
                         "default) or 'scale' (one radius, disk scale x the density's scale, for every channel: "
                         "a cheaper integrator; docs/defaults.md)")
+
+
+def add_max_error_option(g: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    g.add_argument("--max-error", type=limits.arg("max_error"), default=None, metavar="X",
+                   help="the tree's error criterion: a node stands for its points when its bound on the error is "
+                        "within X of the exitance, scaled by the density (0..1, default 0.25; smaller is more exact "
+                        "and dearer; docs/defaults.md)")
 
 
 def add_spp_option(g: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
@@ -154,7 +162,7 @@ def bake_flag_values(args: argparse.Namespace) -> dict[str, Any]:
 def shading_values(args: argparse.Namespace) -> dict[str, Any]:
     return {"spp": args.spp, "disk": args.disk, "disk_scale": args.disk_scale, "k": args.k,
             "max_solid_angle": args.max_solid_angle, "edge_samples": args.edge_samples,
-            "disk_rule": args.disk_rule}
+            "disk_rule": args.disk_rule, "max_error": args.max_error}
 
 
 def given(values: dict[str, Any]) -> dict[str, Any]:

@@ -42,6 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=limits.arg("seed"), default=0, help="seed of the reference cloud; the sweep's clouds use others")
     options.add_spp_option(p)
     options.add_disk_rule_option(p)
+    options.add_max_error_option(p)
     options.add_scene_options(p)
     b = p.add_argument_group("bake (every cloud of the study)")
     options.add_bake_flags(b)
@@ -87,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
         max_solid_angles=parse_float_list(args.max_solid_angles, "--max-solid-angles"),
         reference_max_solid_angle=args.reference_max_solid_angle, spacing=args.spacing,
         samples_per_mfp=args.samples_per_mfp, seed=args.seed, spp=args.spp or 1, threads=threads,
-        keep_clouds=args.keep_clouds, progress=say, disk_rule=args.disk_rule, **study_options(args))
+        keep_clouds=args.keep_clouds, progress=say, disk_rule=args.disk_rule, max_error=args.max_error,
+        **study_options(args))
     text = render_study_table(record)
     if not sys.stdout.isatty():
         sys.stdout.write(text)

@@ -149,16 +149,17 @@ class BakeClient(_Client):
 
 def _integrator_message(disk: bool | None = None, k: int | None = None, disk_scale: float | None = None,
                         max_solid_angle: float | None = None, weight: str | None = None,
-                        disk_rule: str | None = None) -> "evaluate_pb2.IntegratorSettings":
+                        disk_rule: str | None = None, max_error: float | None = None) -> "evaluate_pb2.IntegratorSettings":
     msg = evaluate_pb2.IntegratorSettings()
     for name, value in (("disk", disk), ("k", k), ("disk_scale", disk_scale),
-                        ("max_solid_angle", max_solid_angle), ("weight", weight), ("disk_rule", disk_rule)):
+                        ("max_solid_angle", max_solid_angle), ("weight", weight), ("disk_rule", disk_rule),
+                        ("max_error", max_error)):
         if value is not None:
             setattr(msg, name, value)
     return msg
 
 
-_INTEGRATOR_KEYS = ("disk", "k", "disk_scale", "max_solid_angle", "weight", "disk_rule")
+_INTEGRATOR_KEYS = ("disk", "k", "disk_scale", "max_solid_angle", "weight", "disk_rule", "max_error")
 
 
 class EvaluateClient(_Client):
@@ -297,7 +298,7 @@ def _distribute_tiles(workers: list[_Worker], tile_ids: Iterable[int],
 
 _BAKE_KEYS = ("spacing", "samples_per_mfp", "seed", "camera", "resolution")
 _TILE_KEYS = ("spp", "disk", "k", "disk_scale", "max_solid_angle", "camera", "resolution", "allow_stale_cloud",
-              "time_metadata", "threads", "light_samples", "edge_samples", "disk_rule")
+              "time_metadata", "threads", "light_samples", "edge_samples", "disk_rule", "max_error")
 
 
 def _jsonable_setting(value: Any) -> Any:
@@ -318,7 +319,7 @@ def render_via_services(stage_path: str | os.PathLike[str], frames: Any, out_dir
     as the in-process ``pointsss.shot.render`` with the same settings
     (``spp``, ``disk``, ``k``, ``disk_scale``, ``max_solid_angle``, ``camera``,
     ``resolution``, ``spacing``, ``samples_per_mfp``, ``seed``,
-    ``allow_stale_cloud``, ``time_metadata``, ``edge_samples``, ``disk_rule``). ``bake_options``
+    ``allow_stale_cloud``, ``time_metadata``, ``edge_samples``, ``disk_rule``, ``max_error``). ``bake_options``
     go to the bake service with each bake, as keywords of ``pointsss.bake``
     (``variants``, ``purposes``, ``subdiv_level``, ``light_samples``, ``cull``,
     ``camera_cap``, ``strict_geometry``); the tiles read the variants, purposes

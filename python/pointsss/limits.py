@@ -365,7 +365,7 @@ def parse_number_list(text: str | Sequence[float] | None, name: str, label: str 
 
 #: Settings (library keyword arguments, service settings_json keys) checked by check_settings.
 SETTING_LIMITS = ("frame", "spacing", "samples_per_mfp", "seed", "light_samples", "subdiv_level", "chunk_size",
-                  "leaf_size", "spp", "k", "disk_scale", "max_solid_angle", "edge_samples", "edge_threshold", "edge_light_samples",
+                  "leaf_size", "spp", "k", "disk_scale", "max_solid_angle", "max_error", "edge_samples", "edge_threshold", "edge_light_samples",
                   "threads", "jobs", "priority", "max_points", "tile")
 
 

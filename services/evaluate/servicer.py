@@ -28,10 +28,13 @@ POINTS_CHUNK = 16384
 
 def integrator_settings(msg: "evaluate_pb2.IntegratorSettings") -> dict[str, Any]:
     """The request's integrator settings that are set, by evaluate_tile's names (``disk_rule`` checked)."""
-    out = {name: getattr(msg, name) for name in ("disk", "k", "disk_scale", "max_solid_angle", "weight", "disk_rule")
+    out = {name: getattr(msg, name) for name in ("disk", "k", "disk_scale", "max_solid_angle", "weight", "disk_rule",
+                                                     "max_error")
            if msg.HasField(name)}
     if "disk_rule" in out:
         check_disk_rule(out["disk_rule"], "integrator disk_rule")
+    if "max_error" in out:
+        out["max_error"] = check("max_error", out["max_error"], "integrator max_error")
     return out
 
 

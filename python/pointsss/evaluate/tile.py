@@ -179,7 +179,7 @@ def _group_spacing(group: dict[str, Any], fallback: float) -> float:
 
 
 def _integrator_kwargs(disk: bool, k: int | None, disk_scale: float | None, max_solid_angle: float | None,
-                       disk_rule: str | None = None) -> dict:
+                       disk_rule: str | None = None, max_error: float | None = None) -> dict:
     """The Integrator's keywords; ``disk_rule`` becomes its ``alpha_rule`` (the integrator's default when None)."""
     kw: dict[str, Any] = {"disk": bool(disk)}
     if disk_rule is not None:
@@ -196,6 +196,8 @@ def _integrator_kwargs(disk: bool, k: int | None, disk_scale: float | None, max_
         if not float(max_solid_angle) > 0:
             raise InputError(f"max solid angle {max_solid_angle} must be positive")
         kw["max_solid_angle"] = float(max_solid_angle)
+    if max_error is not None:  # the "error" tree criterion's target (checked by the limits table)
+        kw["max_error"] = float(max_error)
     return kw
 
 
@@ -225,7 +227,8 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                   edge_light_samples: int = DEFAULT_EDGE_LIGHT_SAMPLES, edge_method: str = DEFAULT_EDGE_METHOD,
                   scene_from: str = "auto", stats_out: str | os.PathLike[str] | None = None,
                   progress: Progress | None = None, half: bool = False,
-                  compression: str = DEFAULT_COMPRESSION, disk_rule: str | None = None) -> dict[str, Any]:
+                  compression: str = DEFAULT_COMPRESSION, disk_rule: str | None = None,
+                  max_error: float | None = None) -> dict[str, Any]:
     """Render the SSS radiance of tile ``tile_index`` of ``tiles`` = (columns,
     rows) into the EXR ``out``, with its Stats.1 record beside it
     (``TILE.stats.json``, or ``stats_out``). Returns the record.
@@ -236,7 +239,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     ``disk_rule`` is the integrator's disk radius rule (its ``alpha_rule``:
     "channel", a radius per channel, or "scale", one for every channel; None,
     the integrator's default); the record's ``settings.disk_rule`` names the
-    rule used.
+    rule used. ``max_error`` is the target of the tree's error criterion
+    (Integrator ``max_error``, relative to the exitance; None, its 0.25).
+    Given alone, ``max_solid_angle`` selects the solid-angle criterion; given
+    with ``max_error``, it is the error criterion's solid-angle guard.
 
     The core runs the k-NN search and the traversal in one call and times
     each query's k-NN search inside it. With ``time_knn`` (the default) the
@@ -263,12 +269,13 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
     tiles = parse_tiles(tiles)
     # every number by the limits table, before the cloud or the stage is read
     numbers = check_settings({"frame": frame, "tile": tile_index, "spp": spp, "k": k, "disk_scale": disk_scale,
-                              "max_solid_angle": max_solid_angle, "light_samples": light_samples,
+                              "max_solid_angle": max_solid_angle, "max_error": max_error, "light_samples": light_samples,
                               "threads": threads, "edge_samples": edge_samples, "edge_threshold": edge_threshold,
                               "edge_light_samples": edge_light_samples})
     spp, edge_samples, light_samples = numbers["spp"], numbers["edge_samples"], numbers["light_samples"]
     edge_light_samples = numbers["edge_light_samples"]
-    ikw = _integrator_kwargs(disk, numbers["k"], numbers["disk_scale"], numbers["max_solid_angle"], disk_rule)
+    ikw = _integrator_kwargs(disk, numbers["k"], numbers["disk_scale"], numbers["max_solid_angle"], disk_rule,
+                             numbers["max_error"])
     if edge_method not in EDGE_METHODS:
         raise InputError(f"edge method {edge_method!r} is not one of {', '.join(EDGE_METHODS)}")
     if scene_from not in SCENE_FROM:

@@ -19,7 +19,7 @@ from ..naming import check_pattern, shot_name
 # the evaluation reads the variants, purposes and subdivision of the bake from its cloud.
 BAKE_SETTINGS = ("spacing", "samples_per_mfp", "seed", "camera", "resolution", "variants", "purposes",
                  "subdiv_level", "light_samples", "cull", "camera_cap", "strict_geometry", "sampling_method")
-TILE_SETTINGS = ("spp", "disk", "k", "disk_scale", "max_solid_angle", "camera", "resolution", "allow_stale_cloud",
+TILE_SETTINGS = ("spp", "disk", "k", "disk_scale", "max_solid_angle", "max_error", "camera", "resolution", "allow_stale_cloud",
                  "light_samples", "threads", "edge_samples", "half", "compression", "disk_rule")
 #: OpenJD's standard host attributes the job may ask for, and their values.
 OS_FAMILIES = ("linux", "windows", "macos")

@@ -129,12 +129,14 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
            threads: int | None = None, bake_options: dict[str, Any] | None = None,
            progress: Callable[[str, int, int], None] | None = None, resume: bool = False, half: bool = False,
            compression: str | None = None, frame_pattern: str | None = None,
-           shot: str | None = None, disk_rule: str | None = None) -> list[Path]:
+           shot: str | None = None, disk_rule: str | None = None,
+           max_error: float | None = None) -> list[Path]:
     """Bake, evaluate every tile and assemble each frame; returns the frame paths.
 
     ``half`` / ``compression``: the EXRs' beauty pixel type and compression
     (pointsss.evaluate.exr). ``disk_rule``: the integrator's disk radius rule
-    ("channel" or "scale", pointsss.evaluate.evaluate_tile). ``frame_pattern`` / ``shot``: the frame file names
+    ("channel" or "scale", pointsss.evaluate.evaluate_tile); ``max_error``: the target of the tree's error
+    criterion (evaluate_tile). ``frame_pattern`` / ``shot``: the frame file names
     (pointsss.naming; default ``<shot>.$F4.exr``, the shot defaulting to the
     stage's file name).
 
@@ -164,7 +166,8 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
                       variants=(bake_options or {}).get("variants"), purposes=(bake_options or {}).get("purposes"),
                       settings={"spp": spp, "k": k, "disk_scale": disk_scale, "max_solid_angle": max_solid_angle,
                                 "edge_samples": edge_samples, "spacing": spacing, "samples_per_mfp": samples_per_mfp,
-                                "seed": seed, "disk_rule": disk_rule, **(bake_options or {})})
+                                "seed": seed, "disk_rule": disk_rule, "max_error": max_error,
+                                **(bake_options or {})})
     check_output_dir(out_dir)
     tiles = checked.tiles
     out = Path(out_dir)
@@ -178,6 +181,7 @@ def render(stage_path: str | os.PathLike[str], frames: str | int | list[int], ou
                      "threads": threads, "time_metadata": time_metadata,
                      **({"edge_samples": int(edge_samples)} if edge_samples is not None else {}),
                      **({"disk_rule": disk_rule} if disk_rule is not None else {}),
+                     **({"max_error": float(max_error)} if max_error is not None else {}),
                      **({"half": True} if half else {}), **({"compression": compression} if compression else {})}
     settings = {"tiles": list(tiles), "jobs": jobs, **{k_: v for k_, v in tile_settings.items() if k_ != "threads"},
                 **{k_: v for k_, v in bake_settings.items() if v is not None}}

@@ -269,10 +269,12 @@ class _Runner:
         frame_dir = self.out / "frames" / name
         exr = frame_dir / f"{Path(self.stage).name.split('.')[0] or 'shot'}.{_frame_name(frame)}.exr"
         self.say(f"evaluate {name} frame {frame:g}")
+        # max_error is the disk method's target: the plain evaluations keep their solid-angle criterion
+        options = self.tile_options if disk else {k: v for k, v in self.tile_options.items() if k != "max_error"}
         t0 = time.perf_counter()
         evaluate_tile(self.stage, frame, cloud, 0, (1, 1), exr, spp=self.spp, disk=disk, disk_scale=disk_scale,
                       max_solid_angle=max_solid_angle, threads=self.threads,
-                      stats_out=frame_dir / f"{exr.stem}.tile.json", **self.tile_options)
+                      stats_out=frame_dir / f"{exr.stem}.tile.json", **options)
         evaluate_s = time.perf_counter() - t0
         rgba, _ = read_exr_channels(exr, ("R", "G", "B", "A"))
         return {"exr": exr, "evaluate_s": evaluate_s, "rgba": rgba}
@@ -302,16 +304,19 @@ def run_study(stage_path: str | os.PathLike[str], frame: float, out_dir: str | o
               spacing: float | None = None, samples_per_mfp: float | None = None, seed: int = 0, spp: int = 1,
               threads: int = 0, keep_clouds: bool = False, bake_options: dict[str, Any] | None = None,
               tile_options: dict[str, Any] | None = None, progress: Progress | None = None,
-              disk_rule: str | None = None) -> dict[str, Any]:
+              disk_rule: str | None = None, max_error: float | None = None) -> dict[str, Any]:
     """Run the study and write study.json and study.html into ``out_dir``; returns the Study.1 record.
 
     ``disk_rule`` ("channel" or "scale", pointsss.evaluate.evaluate_tile): the disk radius rule of every
-    disk-corrected evaluation (None: the integrator's default); the record's options name the rule used."""
+    disk-corrected evaluation (None: the integrator's default); the record's options name the rule used.
+    ``max_error``: the tree error criterion's target of every disk-corrected evaluation (None: the
+    integrator's 0.25); the reference keeps its own solid-angle criterion."""
     from ..integrator import DEFAULT_ALPHA_RULE
-    from ..limits import check_disk_rule
+    from ..limits import check, check_disk_rule
 
     stage = str(stage_path)
     rule = check_disk_rule(disk_rule, "--disk-rule") if disk_rule is not None else DEFAULT_ALPHA_RULE
+    tol = None if max_error is None else float(check("max_error", max_error, "--max-error"))
     if "://" not in stage and not Path(stage).exists():
         raise NotFoundError(f"stage {stage} does not exist")
     if not reference_density >= 1:
@@ -324,7 +329,8 @@ def run_study(stage_path: str | os.PathLike[str], frame: float, out_dir: str | o
     all_frames = sorted({float(f) for f in (frames or [])} | {float(frame)})
     settings = sweep_settings(densities, disk_scales, max_solid_angles)
     runner = _Runner(stage, out, spp=spp, threads=threads, bake_options=dict(bake_options or {}),
-                     tile_options={**(tile_options or {}), "disk_rule": rule}, keep_clouds=keep_clouds,
+                     tile_options={**(tile_options or {}), "disk_rule": rule,
+                                   **({"max_error": tol} if tol is not None else {})}, keep_clouds=keep_clouds,
                      progress=say)
     main_index = all_frames.index(float(frame))
 
@@ -407,7 +413,8 @@ def run_study(stage_path: str | os.PathLike[str], frame: float, out_dir: str | o
         "options": {"spp": int(spp), "seed": int(seed), "threads": int(threads), "densities": [float(d) for d in densities],
                     "disk_scales": list(disk_scales) if disk_scales else None,
                     "max_solid_angles": list(max_solid_angles) if max_solid_angles else None,
-                    "spacing": spacing, "samples_per_mfp": samples_per_mfp, "disk_rule": rule},
+                    "spacing": spacing, "samples_per_mfp": samples_per_mfp, "disk_rule": rule,
+                    "max_error": tol},
         "verdict": verdict(rows),
         "versions": versions(),
     }
