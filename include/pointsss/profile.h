@@ -52,6 +52,31 @@ struct Channel {
     bool local = false;
 };
 
+// A view of a Profile's Rd table (Profile::rd_table) for loops over many points: the same lookup
+// and arithmetic as Profile::rd_fast, with the table's fields held by value so that a loop keeps
+// them in registers (no reload through the profile on every point).
+struct RdTable {
+    const float *f = nullptr;  // 3 per node: F
+    uint32_t bits0 = 0;
+    int64_t n = 0;
+    double s_max = 0.0;
+    static constexpr int kShift = 23 - 6;  // Profile::kRdShift
+
+    // Rd of all three channels at squared distance s (s < s_max): Profile::rd_fast's value
+    void lookup(double s, double out[3]) const {
+        const float sf = static_cast<float>(s);
+        uint32_t bits;
+        std::memcpy(&bits, &sf, sizeof bits);
+        const int64_t u = std::max<int64_t>(0, int64_t(bits) - int64_t(bits0));
+        const int64_t i = std::min<int64_t>(u >> kShift, n - 2);
+        const float *t = f + 3 * i;
+        const double w = u >> kShift > n - 2 ? 1.0
+                                             : double(u & ((int64_t(1) << kShift) - 1)) *
+                                                   (1.0 / double(int64_t(1) << kShift));
+        for (int c = 0; c < 3; ++c) out[c] = t[c] + w * (t[3 + c] - t[c]);
+    }
+};
+
 class Profile {
 public:
     static constexpr double kEnergyTail = 1e-4;
@@ -133,6 +158,7 @@ public:
         ddf = t[6 + c] + w * (t[15 + c] - t[6 + c]);
     }
     double rd_s_max() const { return rd_s_max_; }
+    RdTable rd_table() const { return RdTable{rd_f_.data(), rd_bits0_, rd_n_, rd_s_max_}; }
     static constexpr int kRdMantissaBits = 6;  // 64 nodes per octave of s
     static constexpr double kRdTableLo = 1e-4;
 
@@ -161,6 +187,7 @@ private:
         return double(u & ((int64_t(1) << kRdShift) - 1)) * (1.0 / double(int64_t(1) << kRdShift));
     }
     static constexpr int kRdShift = 23 - kRdMantissaBits;
+    static_assert(kRdShift == RdTable::kShift, "RdTable reads the same table");
     uint32_t rd_bits0_ = 0;
     int64_t rd_n_ = 0;
     double rd_s_max_ = 0.0;

@@ -4,6 +4,7 @@
 #include <chrono>
 #include <cmath>
 #include <limits>
+#include <type_traits>
 #include <vector>
 
 #include "pointsss/parallel.h"
@@ -35,6 +36,17 @@ inline double dist2(const double q[3], const float *p) {
 }
 
 constexpr double kPi = 3.14159265358979323846;
+
+// weight_value(W, t) with the weight known at compile time (the same arithmetic), for loops over
+// many points
+template <Weight W>
+inline double weight_at(double t) {
+    if (t >= 1.0) return 1.0;
+    if (t <= 0.0) return 0.0;
+    if constexpr (W == Weight::Smoothstep) return t * t * (3.0 - 2.0 * t);
+    else if constexpr (W == Weight::Smootherstep) return t * t * t * (t * (6.0 * t - 15.0) + 10.0);
+    else return 0.0;
+}
 
 // Moments of the cloud's summed irradiance inside the disk about E(x), each point
 // weighted by v = 1 - w (the local term's share): enough for the weighted
@@ -190,7 +202,15 @@ struct DiskPoints {
             m += d2[i] < ac2 ? 1 : 0;
         }
         n_inside = m;
-        for (size_t k = 0; k < m; ++k) w[k] = weight_value(weight, r[inside[k]] / ac);
+        switch (weight) {
+            case Weight::Smoothstep: fill_weights<Weight::Smoothstep>(ac); break;
+            case Weight::Smootherstep: fill_weights<Weight::Smootherstep>(ac); break;
+            default: fill_weights<Weight::None>(ac); break;
+        }
+    }
+    template <Weight W>
+    void fill_weights(double ac) {
+        for (size_t k = 0; k < n_inside; ++k) w[k] = weight_at<W>(r[inside[k]] / ac);
     }
 };
 
@@ -265,6 +285,19 @@ struct Traversal {
     // largest disk (a2 = its radius squared) also into disk_points, for the candidates' sums.
     void add_leaf(const double q[3], int32_t g, int64_t b, int64_t e, double s_max, double a2, bool disk,
                   double sum[3]) {
+        // a Profile's table by value (RdTable: the same lookup), so that the loop holds it in registers
+        if constexpr (std::is_same_v<ProfileT, Profile>) add_leaf_points(q, g, b, e, s_max, a2, disk, sum, profile.rd_table());
+        else add_leaf_points(q, g, b, e, s_max, a2, disk, sum, profile);
+    }
+    static void rd_of(const RdTable &table, double d2, double rd[3]) { table.lookup(d2, rd); }
+    static void rd_of(const ProfileT &p, double d2, double rd[3]) { p.rd_fast(d2, rd); }
+
+    // add_leaf with Rd from lookup (an RdTable or the profile), d2 < s_max; the sums in locals (a
+    // sum through the pointer would go through memory on every point: disk_points' stores may alias it)
+    template <class Lookup>
+    void add_leaf_points(const double q[3], int32_t g, int64_t b, int64_t e, double s_max, double a2, bool disk,
+                         double sum[3], const Lookup &lookup) {
+        double sum0 = sum[0], sum1 = sum[1], sum2 = sum[2];
         const float *position = tree.position.data(), *area = tree.area.data(), *irradiance = tree.irradiance.data();
         const int32_t *group = tree.group.data();
         for (int64_t p = b; p < e; ++p) {
@@ -274,7 +307,7 @@ struct Traversal {
             const double d2 = dist2(q, &position[3 * p]);
             if (d2 >= s_max) continue;
             double rd[3];
-            profile.rd_fast(d2, rd);
+            rd_of(lookup, d2, rd);
             // inside the sample's own disk: its mean Rd, where the weight is 1. Not inside the
             // local term's disk, where w already tames Rd at r -> 0 and the mean (dominated by
             // r ~ 0, where w ~ 0) would overcount w Rd.
@@ -282,9 +315,14 @@ struct Traversal {
             if (d2 * kPi < a)
                 for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
             const float *e_p = &irradiance[3 * p];
-            for (int c = 0; c < 3; ++c) sum[c] += rp[c] * double(e_p[c]) * a;
+            sum0 += rp[0] * double(e_p[0]) * a;
+            sum1 += rp[1] * double(e_p[1]) * a;
+            sum2 += rp[2] * double(e_p[2]) * a;
             if (disk && d2 < a2) disk_points.push(q, &position[3 * p], a, e_p, d2, rd, rp);
         }
+        sum[0] = sum0;
+        sum[1] = sum1;
+        sum[2] = sum2;
     }
 
     // global term for query q (relative to origin) of group g: sum (points beyond the largest disk,
@@ -399,13 +437,52 @@ struct Traversal {
             for (int c = 0; c < 3; ++c)
                 for (int x = 0; x < 3; ++x) cd.fb[c][x] += fb[c][x];
         }
-        for (int j = 0; j < cd.n; ++j)
+        for (int j = 0; j < cd.n; ++j) {
+            // channels of the same radius share its points and weights: one pass for all three where
+            // they all share it (each channel's sums in the same order as alone)
+            const double *alpha = cd.alpha[j];
+            if (alpha[0] == alpha[1] && alpha[1] == alpha[2]) {
+                dp.select(alpha[0], settings.weight);
+                if (cd.n > 1) add_candidate3<true>(cd, j, ex);
+                else add_candidate3<false>(cd, j, ex);
+                continue;
+            }
             for (int c = 0; c < 3; ++c) {
-                // channels of the same radius share its points and weights
-                dp.select(cd.alpha[j][c], settings.weight);
+                dp.select(alpha[c], settings.weight);
                 if (cd.n > 1) add_candidate<true>(cd, j, c, ex);
                 else add_candidate<false>(cd, j, c, ex);
             }
+        }
+    }
+
+    // add_candidate of all three channels at once, where they share candidate j's radius
+    template <bool errors>
+    void add_candidate3(Candidates &cd, int j, const float *ex) const {
+        const DiskPoints &dp = disk_points;
+        double inner[3] = {0.0, 0.0, 0.0}, s0[3] = {0.0, 0.0, 0.0}, cover = 0.0;
+        double s1[3][3] = {{0.0, 0.0, 0.0}, {0.0, 0.0, 0.0}, {0.0, 0.0, 0.0}};
+        const double ex_c[3] = {double(ex[0]), double(ex[1]), double(ex[2])};
+        for (size_t m = 0; m < dp.n_inside; ++m) {
+            const size_t i = dp.inside[m];
+            const double a = dp.a[i], w = dp.w[m];
+            const double *e_p = &dp.e[3 * i], *rd_p = &dp.rd[3 * i], *rp_p = &dp.rp[3 * i];
+            for (int c = 0; c < 3; ++c) inner[c] += (w * rd_p[c] - rp_p[c]) * e_p[c] * a;
+            if (errors) {
+                cover += (1.0 - w) * a;
+                const double *dt = &dp.dt[3 * i];
+                for (int c = 0; c < 3; ++c) {
+                    const double v = (1.0 - w) * rd_p[c] * a;
+                    s0[c] += v * (e_p[c] - ex_c[c]);
+                    for (int x = 0; x < 3; ++x) s1[c][x] += v * dt[x];
+                }
+            }
+        }
+        for (int c = 0; c < 3; ++c) {
+            cd.inner[j][c] += inner[c];
+            cd.s0[j][c] += s0[c];
+            cd.cover[j][c] += cover;
+            for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += s1[c][x];
+        }
     }
 
     // Candidate j's sums of channel c over the points that dp.select chose (inside its disk; outside,
