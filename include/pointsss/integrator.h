@@ -113,6 +113,12 @@ void integrate_varying(const PointTree &tree, const ProfileTable &table, const I
 void brute_force_varying(const PointTree &tree, const ProfileTable &table, const Queries &queries,
                          const PointParams &params, double *exitance, int threads);
 
+// The leaf loop's vector path (AVX2: four points' distances and Rd at a time) where the processor
+// has it: on by default; off, the scalar path, which gives the same bits (for tests). leaf_simd: whether
+// it runs, i.e. enabled and supported.
+void set_leaf_simd(bool enabled);
+bool leaf_simd();
+
 // Exact sum over every present point of the query's group: Rd(r) E A, with
 // rd_point's own-disk average for r inside a sample's disk.
 void brute_force(const PointTree &tree, const Profile &profile, const Queries &queries, double *exitance,

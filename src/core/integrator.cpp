@@ -1,11 +1,17 @@
 #include "pointsss/integrator.h"
 
 #include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <type_traits>
 #include <vector>
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#include <immintrin.h>
+#endif
 
 #include "pointsss/parallel.h"
 #include "pointsss/profile_table.h"
@@ -36,6 +42,82 @@ inline double dist2(const double q[3], const float *p) {
 }
 
 constexpr double kPi = 3.14159265358979323846;
+
+std::atomic<bool> leaf_simd_enabled_{true};
+inline bool leaf_simd_enabled() { return leaf_simd_enabled_.load(std::memory_order_relaxed); }
+
+// A leaf's points' squared distances to q (dist2's arithmetic) and Rd of their three channels
+// (RdTable::lookup's), per point, into d2 and rd0..rd2: four points at a time with AVX2 where the
+// processor has it (chosen at run time; the module itself is built for any x86-64), else one by
+// one. Both give the same bits: the same IEEE operations in the same order, no fused multiply-add.
+// rd of a point at d2 >= t.s_max, or NaN, is not Rd (the caller skips it, or takes 0); the table is
+// read inside its bounds whatever the distance.
+void leaf_rd_scalar(const RdTable &t, const double q[3], const float *position, int64_t k, int64_t n, double *d2,
+                    double *rd0, double *rd1, double *rd2) {
+    for (; k < n; ++k) {
+        const double s = dist2(q, &position[3 * k]);
+        double rd[3];
+        t.lookup(s, rd);
+        d2[k] = s;
+        rd0[k] = rd[0];
+        rd1[k] = rd[1];
+        rd2[k] = rd[2];
+    }
+}
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define POINTSSS_LEAF_AVX2 1
+__attribute__((target("avx2"))) void leaf_rd_avx2(const RdTable &t, const double q[3], const float *position,
+                                                  int64_t n, double *d2, double *rd0, double *rd1, double *rd2) {
+    const __m256d q0 = _mm256_set1_pd(q[0]), q1 = _mm256_set1_pd(q[1]), q2 = _mm256_set1_pd(q[2]);
+    // s >= 0: its float bits are below 2^31, so bits - bits0 in int32 is RdTable::lookup's int64 difference
+    const __m128i bits0 = _mm_set1_epi32(int32_t(t.bits0)), last = _mm_set1_epi32(int32_t(t.n - 2));
+    const __m128i zero = _mm_setzero_si128(), one = _mm_set1_epi32(int32_t(1) << RdTable::kShift);
+    const __m256d step = _mm256_set1_pd(1.0 / double(int64_t(1) << RdTable::kShift));
+    int64_t k = 0;
+    for (; k + 4 <= n; k += 4) {
+        const float *p = &position[3 * k];
+        const __m256d dx = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[0], p[3], p[6], p[9])), q0);
+        const __m256d dy = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[1], p[4], p[7], p[10])), q1);
+        const __m256d dz = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[2], p[5], p[8], p[11])), q2);
+        // dist2: ((0 + dx^2) + dy^2) + dz^2, and 0 + dx^2 is dx^2
+        const __m256d s = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)),
+                                        _mm256_mul_pd(dz, dz));
+        _mm256_storeu_pd(&d2[k], s);
+        const __m128i u = _mm_max_epi32(_mm_sub_epi32(_mm_castps_si128(_mm256_cvtpd_ps(s)), bits0), zero);
+        const __m128i node = _mm_min_epi32(_mm_srli_epi32(u, RdTable::kShift), last);
+        // past the last node the weight is 1 (2^kShift x step)
+        const __m128i rem = _mm_min_epi32(_mm_sub_epi32(u, _mm_slli_epi32(node, RdTable::kShift)), one);
+        const __m256d w = _mm256_mul_pd(_mm256_cvtepi32_pd(rem), step);
+        alignas(16) int32_t row[4];
+        _mm_store_si128(reinterpret_cast<__m128i *>(row), node);
+        const float *r0 = t.f + 3 * int64_t(row[0]), *r1 = t.f + 3 * int64_t(row[1]), *r2 = t.f + 3 * int64_t(row[2]),
+                    *r3 = t.f + 3 * int64_t(row[3]);
+        // each row's F0..F2 of its node and of the next: [0, 4) and [2, 6), transposed to columns
+        __m128 a0 = _mm_loadu_ps(r0), a1 = _mm_loadu_ps(r1), a2 = _mm_loadu_ps(r2), a3 = _mm_loadu_ps(r3);
+        __m128 b0 = _mm_loadu_ps(r0 + 2), b1 = _mm_loadu_ps(r1 + 2), b2 = _mm_loadu_ps(r2 + 2), b3 = _mm_loadu_ps(r3 + 2);
+        _MM_TRANSPOSE4_PS(a0, a1, a2, a3);  // a0..a2: F0..F2 of the node
+        _MM_TRANSPOSE4_PS(b0, b1, b2, b3);  // b1..b3: F0..F2 of the next node
+        // lookup: t[c] + w * (t[3 + c] - t[c]), the difference in float
+        _mm256_storeu_pd(&rd0[k], _mm256_add_pd(_mm256_cvtps_pd(a0), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b1, a0)))));
+        _mm256_storeu_pd(&rd1[k], _mm256_add_pd(_mm256_cvtps_pd(a1), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b2, a1)))));
+        _mm256_storeu_pd(&rd2[k], _mm256_add_pd(_mm256_cvtps_pd(a2), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b3, a2)))));
+    }
+    // the callers are SSE code: with the upper halves of the ymm registers left dirty each of their
+    // instructions would pay for the transition (the compiler does not insert this here)
+    _mm256_zeroupper();
+    leaf_rd_scalar(t, q, position, k, n, d2, rd0, rd1, rd2);
+}
+#endif
+
+void leaf_rd(const RdTable &t, const double q[3], const float *position, int64_t n, double *d2, double *rd0,
+             double *rd1, double *rd2) {
+#ifdef POINTSSS_LEAF_AVX2
+    static const bool avx2 = __builtin_cpu_supports("avx2");
+    if (avx2 && leaf_simd_enabled()) return leaf_rd_avx2(t, q, position, n, d2, rd0, rd1, rd2);
+#endif
+    leaf_rd_scalar(t, q, position, 0, n, d2, rd0, rd1, rd2);
+}
 
 // weight_value(W, t) with the weight known at compile time (the same arithmetic), for loops over
 // many points
@@ -224,6 +306,9 @@ struct Traversal {
     std::vector<double> knn_dist;
     std::vector<int64_t> knn_index;
     DiskPoints disk_points;
+    // a leaf's distances and Rd per channel (add_leaf_table)
+    std::vector<double> leaf_d2;
+    std::vector<double> leaf_rd_c[3];
 
     // A node's contribution: its area times its irradiance times the mean of
     // Rd over its points, to second order about the centroid with the points
@@ -286,17 +371,51 @@ struct Traversal {
     void add_leaf(const double q[3], int32_t g, int64_t b, int64_t e, double s_max, double a2, bool disk,
                   double sum[3]) {
         // a Profile's table by value (RdTable: the same lookup), so that the loop holds it in registers
-        if constexpr (std::is_same_v<ProfileT, Profile>) add_leaf_points(q, g, b, e, s_max, a2, disk, sum, profile.rd_table());
+        if constexpr (std::is_same_v<ProfileT, Profile>) add_leaf_table(q, g, b, e, s_max, a2, disk, sum);
         else add_leaf_points(q, g, b, e, s_max, a2, disk, sum, profile);
     }
-    static void rd_of(const RdTable &table, double d2, double rd[3]) { table.lookup(d2, rd); }
-    static void rd_of(const ProfileT &p, double d2, double rd[3]) { p.rd_fast(d2, rd); }
 
-    // add_leaf with Rd from lookup (an RdTable or the profile), d2 < s_max; the sums in locals (a
-    // sum through the pointer would go through memory on every point: disk_points' stores may alias it)
-    template <class Lookup>
+    // add_leaf for a Profile: every point's distance and Rd first (leaf_rd, vectorised), then the
+    // points' sums in order, as add_leaf_points (the same values: outputs bit-identical)
+    __attribute__((noinline)) void add_leaf_table(const double q[3], int32_t g, int64_t b, int64_t e, double s_max,
+                                                  double a2, bool disk, double sum[3]) {
+        const int64_t n = e - b;
+        if (int64_t(leaf_d2.size()) < n) {
+            leaf_d2.resize(size_t(n));
+            for (auto &v : leaf_rd_c) v.resize(size_t(n));
+        }
+        double *d2s = leaf_d2.data(), *rd0 = leaf_rd_c[0].data(), *rd1 = leaf_rd_c[1].data(), *rd2 = leaf_rd_c[2].data();
+        leaf_rd(profile.rd_table(), q, &tree.position[3 * b], n, d2s, rd0, rd1, rd2);
+        double sum0 = sum[0], sum1 = sum[1], sum2 = sum[2];
+        const float *position = tree.position.data(), *area = tree.area.data(), *irradiance = tree.irradiance.data();
+        const int32_t *group = tree.group.data();
+        for (int64_t k = 0; k < n; ++k) {
+            const int64_t p = b + k;
+            if (g >= 0 && group[p] != g) continue;
+            const double a = area[p];
+            if (!(a > 0.0)) continue;
+            const double d2 = d2s[k];
+            if (d2 >= s_max) continue;
+            double rd[3] = {rd0[k], rd1[k], rd2[k]};
+            if (!(d2 < s_max)) rd[0] = rd[1] = rd[2] = 0.0;  // NaN: Profile::rd_fast's 0
+            double rp[3] = {rd[0], rd[1], rd[2]};
+            if (d2 * kPi < a)
+                for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
+            const float *e_p = &irradiance[3 * p];
+            sum0 += rp[0] * double(e_p[0]) * a;
+            sum1 += rp[1] * double(e_p[1]) * a;
+            sum2 += rp[2] * double(e_p[2]) * a;
+            if (disk && d2 < a2) disk_points.push(q, &position[3 * p], a, e_p, d2, rd, rp);
+        }
+        sum[0] = sum0;
+        sum[1] = sum1;
+        sum[2] = sum2;
+    }
+
+    // add_leaf with the profile's own rd_fast (a per-point profile); the sums in locals (through the
+    // pointer they would go through memory on every point: disk_points' stores may alias them)
     void add_leaf_points(const double q[3], int32_t g, int64_t b, int64_t e, double s_max, double a2, bool disk,
-                         double sum[3], const Lookup &lookup) {
+                         double sum[3], const ProfileT &lookup) {
         double sum0 = sum[0], sum1 = sum[1], sum2 = sum[2];
         const float *position = tree.position.data(), *area = tree.area.data(), *irradiance = tree.irradiance.data();
         const int32_t *group = tree.group.data();
@@ -307,7 +426,7 @@ struct Traversal {
             const double d2 = dist2(q, &position[3 * p]);
             if (d2 >= s_max) continue;
             double rd[3];
-            rd_of(lookup, d2, rd);
+            lookup.rd_fast(d2, rd);
             // inside the sample's own disk: its mean Rd, where the weight is 1. Not inside the
             // local term's disk, where w already tames Rd at r -> 0 and the mean (dominated by
             // r ~ 0, where w ~ 0) would overcount w Rd.
@@ -715,11 +834,21 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
                const Queries &queries, const Results &out) {
     const int k = std::max(1, settings.k);
     parallel_for(queries.m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
-        Traversal<Profile> tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}};
+        Traversal<Profile> tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}, {}, {}};
         tr.stack.reserve(256);
         std::vector<double> density;
         integrate_block(tr, profile, tree, settings, queries, out, k, b, e, density, [](int64_t) {});
     });
+}
+
+void set_leaf_simd(bool enabled) { leaf_simd_enabled_.store(enabled); }
+
+bool leaf_simd() {
+#ifdef POINTSSS_LEAF_AVX2
+    return leaf_simd_enabled() && __builtin_cpu_supports("avx2");
+#else
+    return false;
+#endif
 }
 
 void brute_force(const PointTree &tree, const Profile &profile, const Queries &queries, double *exitance,
@@ -773,7 +902,7 @@ void integrate_varying(const PointTree &tree, const ProfileTable &table, const I
     const int k = std::max(1, settings.k);
     parallel_for(queries.m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
         CurrentProfile current;
-        Traversal<CurrentProfile> tr{tree, current, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}};
+        Traversal<CurrentProfile> tr{tree, current, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}, {}, {}};
         tr.stack.reserve(256);
         std::vector<PointProfile> profiles;
         profiles.reserve(size_t(e - b));
