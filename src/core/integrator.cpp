@@ -557,76 +557,67 @@ struct Traversal {
                 for (int x = 0; x < 3; ++x) cd.fb[c][x] += fb[c][x];
         }
         for (int j = 0; j < cd.n; ++j) {
-            // channels of the same radius share its points and weights: one pass for all three where
-            // they all share it (each channel's sums in the same order as alone)
+            // channels of the same radius share its points and weights: one pass for each radius over
+            // its channels (each channel's sums in the same order as alone)
             const double *alpha = cd.alpha[j];
-            if (alpha[0] == alpha[1] && alpha[1] == alpha[2]) {
-                dp.select(alpha[0], settings.weight);
-                if (cd.n > 1) add_candidate3<true>(cd, j, ex);
-                else add_candidate3<false>(cd, j, ex);
-                continue;
-            }
+            bool done[3] = {false, false, false};
             for (int c = 0; c < 3; ++c) {
+                if (done[c]) continue;
+                int ch[3], m = 0;
+                for (int c2 = c; c2 < 3; ++c2)
+                    if (!done[c2] && alpha[c2] == alpha[c]) {
+                        ch[m++] = c2;
+                        done[c2] = true;
+                    }
                 dp.select(alpha[c], settings.weight);
-                if (cd.n > 1) add_candidate<true>(cd, j, c, ex);
-                else add_candidate<false>(cd, j, c, ex);
+                if (cd.n > 1) add_candidate_channels<true>(cd, j, ch, m, ex);
+                else add_candidate_channels<false>(cd, j, ch, m, ex);
             }
         }
     }
 
-    // add_candidate of all three channels at once, where they share candidate j's radius
     template <bool errors>
-    void add_candidate3(Candidates &cd, int j, const float *ex) const {
+    void add_candidate_channels(Candidates &cd, int j, const int *ch, int m, const float *ex) const {
+        if (m == 3) add_candidates<errors, 3>(cd, j, ch, ex);
+        else if (m == 2) add_candidates<errors, 2>(cd, j, ch, ex);
+        else add_candidates<errors, 1>(cd, j, ch, ex);
+    }
+
+    // Candidate j's sums of the N channels ch, which share its radius, over the points that dp.select
+    // chose (inside its disk; outside, w = 1: counted in sum), in one pass. errors: also the local term's
+    // error estimate (AlphaRule::Channel).
+    template <bool errors, int N>
+    void add_candidates(Candidates &cd, int j, const int *ch, const float *ex) const {
         const DiskPoints &dp = disk_points;
-        double inner[3] = {0.0, 0.0, 0.0}, s0[3] = {0.0, 0.0, 0.0}, cover = 0.0;
-        double s1[3][3] = {{0.0, 0.0, 0.0}, {0.0, 0.0, 0.0}, {0.0, 0.0, 0.0}};
-        const double ex_c[3] = {double(ex[0]), double(ex[1]), double(ex[2])};
+        double inner[N], s0[N], s1[N][3], ex_c[N], cover = 0.0;
+        int cc[N];
+        for (int k = 0; k < N; ++k) {
+            cc[k] = ch[k];
+            inner[k] = s0[k] = s1[k][0] = s1[k][1] = s1[k][2] = 0.0;
+            ex_c[k] = double(ex[cc[k]]);
+        }
         for (size_t m = 0; m < dp.n_inside; ++m) {
             const size_t i = dp.inside[m];
             const double a = dp.a[i], w = dp.w[m];
             const double *e_p = &dp.e[3 * i], *rd_p = &dp.rd[3 * i], *rp_p = &dp.rp[3 * i];
-            for (int c = 0; c < 3; ++c) inner[c] += (w * rd_p[c] - rp_p[c]) * e_p[c] * a;
+            for (int k = 0; k < N; ++k) inner[k] += (w * rd_p[cc[k]] - rp_p[cc[k]]) * e_p[cc[k]] * a;
             if (errors) {
                 cover += (1.0 - w) * a;
                 const double *dt = &dp.dt[3 * i];
-                for (int c = 0; c < 3; ++c) {
-                    const double v = (1.0 - w) * rd_p[c] * a;
-                    s0[c] += v * (e_p[c] - ex_c[c]);
-                    for (int x = 0; x < 3; ++x) s1[c][x] += v * dt[x];
+                for (int k = 0; k < N; ++k) {
+                    const double v = (1.0 - w) * rd_p[cc[k]] * a;
+                    s0[k] += v * (e_p[cc[k]] - ex_c[k]);
+                    for (int x = 0; x < 3; ++x) s1[k][x] += v * dt[x];
                 }
             }
         }
-        for (int c = 0; c < 3; ++c) {
-            cd.inner[j][c] += inner[c];
-            cd.s0[j][c] += s0[c];
+        for (int k = 0; k < N; ++k) {
+            const int c = cc[k];
+            cd.inner[j][c] += inner[k];
+            cd.s0[j][c] += s0[k];
             cd.cover[j][c] += cover;
-            for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += s1[c][x];
+            for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += s1[k][x];
         }
-    }
-
-    // Candidate j's sums of channel c over the points that dp.select chose (inside its disk; outside,
-    // w = 1: counted in sum). errors: also the local term's error estimate (AlphaRule::Channel).
-    template <bool errors>
-    void add_candidate(Candidates &cd, int j, int c, const float *ex) const {
-        const DiskPoints &dp = disk_points;
-        double inner = 0.0, s0 = 0.0, cover = 0.0, s1[3] = {0.0, 0.0, 0.0};
-        const double ex_c = double(ex[c]);
-        for (size_t m = 0; m < dp.n_inside; ++m) {
-            const size_t i = dp.inside[m];
-            const double a = dp.a[i], e_pc = dp.e[3 * i + c], w = dp.w[m];
-            const double rd = dp.rd[3 * i + c];
-            inner += (w * rd - dp.rp[3 * i + c]) * e_pc * a;
-            if (errors) {
-                const double v = (1.0 - w) * rd * a;
-                s0 += v * (e_pc - ex_c);
-                cover += (1.0 - w) * a;
-                for (int x = 0; x < 3; ++x) s1[x] += v * dp.dt[3 * i + x];
-            }
-        }
-        cd.inner[j][c] += inner;
-        cd.s0[j][c] += s0;
-        cd.cover[j][c] += cover;
-        for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += s1[x];
     }
 
     // The spread and the moments of candidate j (its largest channel's disk, cd.reach[j]) over the
