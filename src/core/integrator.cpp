@@ -43,6 +43,14 @@ inline double dist2(const double q[3], const float *p) {
 
 constexpr double kPi = 3.14159265358979323846;
 
+#if defined(__GNUC__) || defined(__clang__)
+#define POINTSSS_NOINLINE __attribute__((noinline))
+#elif defined(_MSC_VER)
+#define POINTSSS_NOINLINE __declspec(noinline)
+#else
+#define POINTSSS_NOINLINE
+#endif
+
 std::atomic<bool> leaf_simd_enabled_{true};
 inline bool leaf_simd_enabled() { return leaf_simd_enabled_.load(std::memory_order_relaxed); }
 
@@ -377,7 +385,7 @@ struct Traversal {
 
     // add_leaf for a Profile: every point's distance and Rd first (leaf_rd, vectorised), then the
     // points' sums in order, as add_leaf_points (the same values: outputs bit-identical)
-    __attribute__((noinline)) void add_leaf_table(const double q[3], int32_t g, int64_t b, int64_t e, double s_max,
+    POINTSSS_NOINLINE void add_leaf_table(const double q[3], int32_t g, int64_t b, int64_t e, double s_max,
                                                   double a2, bool disk, double sum[3]) {
         const int64_t n = e - b;
         if (int64_t(leaf_d2.size()) < n) {
