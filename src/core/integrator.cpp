@@ -257,10 +257,26 @@ struct DiskPoints {
     std::vector<double> w;
     size_t n = 0, n_inside = 0;
     double selected = -1.0;  // the radius of inside and w
+    // per candidate, the selection of its reach (keep), for its moments
+    std::vector<size_t> kept_inside[kMaxCandidates];
+    std::vector<double> kept_w[kMaxCandidates];
+    size_t kept_n[kMaxCandidates] = {};
+    double kept_radius[kMaxCandidates] = {};
 
     void clear() {
         n = n_inside = 0;
         selected = -1.0;
+        for (double &k : kept_radius) k = -1.0;
+    }
+    // Keep the current selection as candidate j's (by swapping buffers: the next select recomputes)
+    void keep(int j) {
+        std::swap(inside, kept_inside[j]);
+        std::swap(w, kept_w[j]);
+        kept_n[j] = n_inside;
+        kept_radius[j] = selected;
+        selected = -1.0;
+        if (inside.size() < d2.size()) inside.resize(d2.size());
+        if (w.size() < d2.size()) w.resize(d2.size());
     }
     void push(const double q[3], const float *position, double area, const float *irradiance, double dist2,
               const double rd_p[3], const double rp_p[3]) {
@@ -580,6 +596,7 @@ struct Traversal {
                 dp.select(alpha[c], settings.weight);
                 if (cd.n > 1) add_candidate_channels<true>(cd, j, ch, m, ex);
                 else add_candidate_channels<false>(cd, j, ch, m, ex);
+                if (alpha[c] == cd.reach[j]) dp.keep(j);  // for moments, should j be chosen
             }
         }
     }
@@ -638,15 +655,28 @@ struct Traversal {
         double reach2 = std::numeric_limits<double>::infinity();
         for (int m = 0; m <= j; ++m) reach2 = std::min(reach2, cd.reach[m] * cd.reach[m]);
         const double reach = cd.reach[j];
-        for (size_t i = 0; i < dp.n; ++i) {
-            if (!(dp.d2[i] < reach2)) continue;
+        // in locals: through cd they would go through memory on every point
+        double spread = cd.spread;
+        DiskMoments moments = cd.moments;
+        auto add = [&](size_t i, double weight) {
             const double *e_p = &dp.e[3 * i];
             const double e_sum = e_p[0] + e_p[1] + e_p[2];
             const double top = std::max(e_sum, ex_sum);
             const double strays = top > 0.0 ? std::fabs(e_sum - ex_sum) / top : 0.0;
-            cd.spread = std::max(cd.spread, strays);
-            cd.moments.add(&dp.d[3 * i], e_sum - ex_sum, 1.0 - weight_value(settings.weight, dp.r[i] / reach));
+            spread = std::max(spread, strays);
+            moments.add(&dp.d[3 * i], e_sum - ex_sum, weight);
+        };
+        if (j < kMaxCandidates && dp.kept_radius[j] == reach && reach2 == reach * reach) {
+            // the points and weights that candidate_sums selected for this radius: the same ones
+            const size_t *inside = dp.kept_inside[j].data();
+            const double *w = dp.kept_w[j].data();
+            for (size_t k = 0; k < dp.kept_n[j]; ++k) add(inside[k], 1.0 - w[k]);
+        } else {
+            for (size_t i = 0; i < dp.n; ++i)
+                if (dp.d2[i] < reach2) add(i, 1.0 - weight_value(settings.weight, dp.r[i] / reach));
         }
+        cd.spread = spread;
+        cd.moments = moments;
     }
 };
 
