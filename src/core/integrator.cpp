@@ -409,7 +409,7 @@ struct Traversal {
             for (auto &v : leaf_rd_c) v.resize(size_t(n));
         }
         double *d2s = leaf_d2.data(), *rd0 = leaf_rd_c[0].data(), *rd1 = leaf_rd_c[1].data(), *rd2 = leaf_rd_c[2].data();
-        leaf_rd(profile.rd_table(), q, &tree.position[3 * b], n, d2s, rd0, rd1, rd2);
+        leaf_rd(profile.rd_table(), q, tree.position.data() + 3 * b, n, d2s, rd0, rd1, rd2);
         double sum0 = sum[0], sum1 = sum[1], sum2 = sum[2];
         const float *position = tree.position.data(), *area = tree.area.data(), *irradiance = tree.irradiance.data();
         const int32_t *group = tree.group.data();
