@@ -1,10 +1,17 @@
 #include "pointsss/integrator.h"
 
 #include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <cmath>
+#include <cstring>
 #include <limits>
+#include <type_traits>
 #include <vector>
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#include <immintrin.h>
+#endif
 
 #include "pointsss/parallel.h"
 #include "pointsss/profile_table.h"
@@ -35,6 +42,101 @@ inline double dist2(const double q[3], const float *p) {
 }
 
 constexpr double kPi = 3.14159265358979323846;
+
+#if defined(__GNUC__) || defined(__clang__)
+#define POINTSSS_NOINLINE __attribute__((noinline))
+#elif defined(_MSC_VER)
+#define POINTSSS_NOINLINE __declspec(noinline)
+#else
+#define POINTSSS_NOINLINE
+#endif
+
+std::atomic<bool> leaf_simd_enabled_{true};
+inline bool leaf_simd_enabled() { return leaf_simd_enabled_.load(std::memory_order_relaxed); }
+
+// A leaf's points' squared distances to q (dist2's arithmetic) and Rd of their three channels
+// (RdTable::lookup's), per point, into d2 and rd0..rd2: four points at a time with AVX2 where the
+// processor has it (chosen at run time; the module itself is built for any x86-64), else one by
+// one. Both give the same bits: the same IEEE operations in the same order, no fused multiply-add.
+// rd of a point at d2 >= t.s_max, or NaN, is not Rd (the caller skips it, or takes 0); the table is
+// read inside its bounds whatever the distance.
+void leaf_rd_scalar(const RdTable &t, const double q[3], const float *position, int64_t k, int64_t n, double *d2,
+                    double *rd0, double *rd1, double *rd2) {
+    for (; k < n; ++k) {
+        const double s = dist2(q, &position[3 * k]);
+        double rd[3];
+        t.lookup(s, rd);
+        d2[k] = s;
+        rd0[k] = rd[0];
+        rd1[k] = rd[1];
+        rd2[k] = rd[2];
+    }
+}
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define POINTSSS_LEAF_AVX2 1
+__attribute__((target("avx2"))) void leaf_rd_avx2(const RdTable &t, const double q[3], const float *position,
+                                                  int64_t n, double *d2, double *rd0, double *rd1, double *rd2) {
+    const __m256d q0 = _mm256_set1_pd(q[0]), q1 = _mm256_set1_pd(q[1]), q2 = _mm256_set1_pd(q[2]);
+    // s >= 0: its float bits are below 2^31, so bits - bits0 in int32 is RdTable::lookup's int64 difference
+    const __m128i bits0 = _mm_set1_epi32(int32_t(t.bits0)), last = _mm_set1_epi32(int32_t(t.n - 2));
+    const __m128i zero = _mm_setzero_si128(), one = _mm_set1_epi32(int32_t(1) << RdTable::kShift);
+    const __m256d step = _mm256_set1_pd(1.0 / double(int64_t(1) << RdTable::kShift));
+    int64_t k = 0;
+    for (; k + 4 <= n; k += 4) {
+        const float *p = &position[3 * k];
+        const __m256d dx = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[0], p[3], p[6], p[9])), q0);
+        const __m256d dy = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[1], p[4], p[7], p[10])), q1);
+        const __m256d dz = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[2], p[5], p[8], p[11])), q2);
+        // dist2: ((0 + dx^2) + dy^2) + dz^2, and 0 + dx^2 is dx^2
+        const __m256d s = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)),
+                                        _mm256_mul_pd(dz, dz));
+        _mm256_storeu_pd(&d2[k], s);
+        const __m128i u = _mm_max_epi32(_mm_sub_epi32(_mm_castps_si128(_mm256_cvtpd_ps(s)), bits0), zero);
+        const __m128i node = _mm_min_epi32(_mm_srli_epi32(u, RdTable::kShift), last);
+        // past the last node the weight is 1 (2^kShift x step)
+        const __m128i rem = _mm_min_epi32(_mm_sub_epi32(u, _mm_slli_epi32(node, RdTable::kShift)), one);
+        const __m256d w = _mm256_mul_pd(_mm256_cvtepi32_pd(rem), step);
+        alignas(16) int32_t row[4];
+        _mm_store_si128(reinterpret_cast<__m128i *>(row), node);
+        const float *r0 = t.f + 3 * int64_t(row[0]), *r1 = t.f + 3 * int64_t(row[1]), *r2 = t.f + 3 * int64_t(row[2]),
+                    *r3 = t.f + 3 * int64_t(row[3]);
+        // each row's F0..F2 of its node and of the next: [0, 4) and [2, 6), transposed to columns
+        __m128 a0 = _mm_loadu_ps(r0), a1 = _mm_loadu_ps(r1), a2 = _mm_loadu_ps(r2), a3 = _mm_loadu_ps(r3);
+        __m128 b0 = _mm_loadu_ps(r0 + 2), b1 = _mm_loadu_ps(r1 + 2), b2 = _mm_loadu_ps(r2 + 2), b3 = _mm_loadu_ps(r3 + 2);
+        _MM_TRANSPOSE4_PS(a0, a1, a2, a3);  // a0..a2: F0..F2 of the node
+        _MM_TRANSPOSE4_PS(b0, b1, b2, b3);  // b1..b3: F0..F2 of the next node
+        // lookup: t[c] + w * (t[3 + c] - t[c]), the difference in float
+        _mm256_storeu_pd(&rd0[k], _mm256_add_pd(_mm256_cvtps_pd(a0), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b1, a0)))));
+        _mm256_storeu_pd(&rd1[k], _mm256_add_pd(_mm256_cvtps_pd(a1), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b2, a1)))));
+        _mm256_storeu_pd(&rd2[k], _mm256_add_pd(_mm256_cvtps_pd(a2), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b3, a2)))));
+    }
+    // the callers are SSE code: with the upper halves of the ymm registers left dirty each of their
+    // instructions would pay for the transition (the compiler does not insert this here)
+    _mm256_zeroupper();
+    leaf_rd_scalar(t, q, position, k, n, d2, rd0, rd1, rd2);
+}
+#endif
+
+void leaf_rd(const RdTable &t, const double q[3], const float *position, int64_t n, double *d2, double *rd0,
+             double *rd1, double *rd2) {
+#ifdef POINTSSS_LEAF_AVX2
+    static const bool avx2 = __builtin_cpu_supports("avx2");
+    if (avx2 && leaf_simd_enabled()) return leaf_rd_avx2(t, q, position, n, d2, rd0, rd1, rd2);
+#endif
+    leaf_rd_scalar(t, q, position, 0, n, d2, rd0, rd1, rd2);
+}
+
+// weight_value(W, t) with the weight known at compile time (the same arithmetic), for loops over
+// many points
+template <Weight W>
+inline double weight_at(double t) {
+    if (t >= 1.0) return 1.0;
+    if (t <= 0.0) return 0.0;
+    if constexpr (W == Weight::Smoothstep) return t * t * (3.0 - 2.0 * t);
+    else if constexpr (W == Weight::Smootherstep) return t * t * t * (t * (6.0 * t - 15.0) + 10.0);
+    else return 0.0;
+}
 
 // Moments of the cloud's summed irradiance inside the disk about E(x), each point
 // weighted by v = 1 - w (the local term's share): enough for the weighted
@@ -206,10 +308,26 @@ struct DiskPoints {
     std::vector<double> w;
     size_t n = 0, n_inside = 0;
     double selected = -1.0;  // the radius of inside and w
+    // per candidate, the selection of its reach (keep), for its moments
+    std::vector<size_t> kept_inside[kMaxCandidates];
+    std::vector<double> kept_w[kMaxCandidates];
+    size_t kept_n[kMaxCandidates] = {};
+    double kept_radius[kMaxCandidates] = {};
 
     void clear() {
         n = n_inside = 0;
         selected = -1.0;
+        for (double &k : kept_radius) k = -1.0;
+    }
+    // Keep the current selection as candidate j's (by swapping buffers: the next select recomputes)
+    void keep(int j) {
+        std::swap(inside, kept_inside[j]);
+        std::swap(w, kept_w[j]);
+        kept_n[j] = n_inside;
+        kept_radius[j] = selected;
+        selected = -1.0;
+        if (inside.size() < d2.size()) inside.resize(d2.size());
+        if (w.size() < d2.size()) w.resize(d2.size());
     }
     void push(const double q[3], const float *position, double area, const float *irradiance, double dist2,
               const double rd_p[3], const double rp_p[3]) {
@@ -241,7 +359,15 @@ struct DiskPoints {
             m += d2[i] < ac2 ? 1 : 0;
         }
         n_inside = m;
-        for (size_t k = 0; k < m; ++k) w[k] = weight_value(weight, r[inside[k]] / ac);
+        switch (weight) {
+            case Weight::Smoothstep: fill_weights<Weight::Smoothstep>(ac); break;
+            case Weight::Smootherstep: fill_weights<Weight::Smootherstep>(ac); break;
+            default: fill_weights<Weight::None>(ac); break;
+        }
+    }
+    template <Weight W>
+    void fill_weights(double ac) {
+        for (size_t k = 0; k < n_inside; ++k) w[k] = weight_at<W>(r[inside[k]] / ac);
     }
 };
 
@@ -255,6 +381,9 @@ struct Traversal {
     std::vector<double> knn_dist;
     std::vector<int64_t> knn_index;
     DiskPoints disk_points;
+    // a leaf's distances and Rd per channel (add_leaf_table)
+    std::vector<double> leaf_d2;
+    std::vector<double> leaf_rd_c[3];
 
     // A node's contribution: its area times its irradiance times the mean of
     // Rd over its points, to second order about the centroid with the points
@@ -316,6 +445,53 @@ struct Traversal {
     // largest disk (a2 = its radius squared) also into disk_points, for the candidates' sums.
     void add_leaf(const double q[3], int32_t g, int64_t b, int64_t e, double s_max, double a2, bool disk,
                   double sum[3]) {
+        // a Profile's table by value (RdTable: the same lookup), so that the loop holds it in registers
+        if constexpr (std::is_same_v<ProfileT, Profile>) add_leaf_table(q, g, b, e, s_max, a2, disk, sum);
+        else add_leaf_points(q, g, b, e, s_max, a2, disk, sum, profile);
+    }
+
+    // add_leaf for a Profile: every point's distance and Rd first (leaf_rd, vectorised), then the
+    // points' sums in order, as add_leaf_points (the same values: outputs bit-identical)
+    POINTSSS_NOINLINE void add_leaf_table(const double q[3], int32_t g, int64_t b, int64_t e, double s_max,
+                                                  double a2, bool disk, double sum[3]) {
+        const int64_t n = e - b;
+        if (int64_t(leaf_d2.size()) < n) {
+            leaf_d2.resize(size_t(n));
+            for (auto &v : leaf_rd_c) v.resize(size_t(n));
+        }
+        double *d2s = leaf_d2.data(), *rd0 = leaf_rd_c[0].data(), *rd1 = leaf_rd_c[1].data(), *rd2 = leaf_rd_c[2].data();
+        leaf_rd(profile.rd_table(), q, tree.position.data() + 3 * b, n, d2s, rd0, rd1, rd2);
+        double sum0 = sum[0], sum1 = sum[1], sum2 = sum[2];
+        const float *position = tree.position.data(), *area = tree.area.data(), *irradiance = tree.irradiance.data();
+        const int32_t *group = tree.group.data();
+        for (int64_t k = 0; k < n; ++k) {
+            const int64_t p = b + k;
+            if (g >= 0 && group[p] != g) continue;
+            const double a = area[p];
+            if (!(a > 0.0)) continue;
+            const double d2 = d2s[k];
+            if (d2 >= s_max) continue;
+            double rd[3] = {rd0[k], rd1[k], rd2[k]};
+            if (!(d2 < s_max)) rd[0] = rd[1] = rd[2] = 0.0;  // NaN: Profile::rd_fast's 0
+            double rp[3] = {rd[0], rd[1], rd[2]};
+            if (d2 * kPi < a)
+                for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
+            const float *e_p = &irradiance[3 * p];
+            sum0 += rp[0] * double(e_p[0]) * a;
+            sum1 += rp[1] * double(e_p[1]) * a;
+            sum2 += rp[2] * double(e_p[2]) * a;
+            if (disk && d2 < a2) disk_points.push(q, &position[3 * p], a, e_p, d2, rd, rp);
+        }
+        sum[0] = sum0;
+        sum[1] = sum1;
+        sum[2] = sum2;
+    }
+
+    // add_leaf with the profile's own rd_fast (a per-point profile); the sums in locals (through the
+    // pointer they would go through memory on every point: disk_points' stores may alias them)
+    void add_leaf_points(const double q[3], int32_t g, int64_t b, int64_t e, double s_max, double a2, bool disk,
+                         double sum[3], const ProfileT &lookup) {
+        double sum0 = sum[0], sum1 = sum[1], sum2 = sum[2];
         const float *position = tree.position.data(), *area = tree.area.data(), *irradiance = tree.irradiance.data();
         const int32_t *group = tree.group.data();
         for (int64_t p = b; p < e; ++p) {
@@ -325,7 +501,7 @@ struct Traversal {
             const double d2 = dist2(q, &position[3 * p]);
             if (d2 >= s_max) continue;
             double rd[3];
-            profile.rd_fast(d2, rd);
+            lookup.rd_fast(d2, rd);
             // inside the sample's own disk: its mean Rd, where the weight is 1. Not inside the
             // local term's disk, where w already tames Rd at r -> 0 and the mean (dominated by
             // r ~ 0, where w ~ 0) would overcount w Rd.
@@ -333,9 +509,14 @@ struct Traversal {
             if (d2 * kPi < a)
                 for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
             const float *e_p = &irradiance[3 * p];
-            for (int c = 0; c < 3; ++c) sum[c] += rp[c] * double(e_p[c]) * a;
+            sum0 += rp[0] * double(e_p[0]) * a;
+            sum1 += rp[1] * double(e_p[1]) * a;
+            sum2 += rp[2] * double(e_p[2]) * a;
             if (disk && d2 < a2) disk_points.push(q, &position[3 * p], a, e_p, d2, rd, rp);
         }
+        sum[0] = sum0;
+        sum[1] = sum1;
+        sum[2] = sum2;
     }
 
     // global term for query q (relative to origin) of group g: sum (points beyond the largest disk,
@@ -450,39 +631,71 @@ struct Traversal {
             for (int c = 0; c < 3; ++c)
                 for (int x = 0; x < 3; ++x) cd.fb[c][x] += fb[c][x];
         }
-        for (int j = 0; j < cd.n; ++j)
+        for (int j = 0; j < cd.n; ++j) {
+            // channels of the same radius share its points and weights: one pass for each radius over
+            // its channels (each channel's sums in the same order as alone)
+            const double *alpha = cd.alpha[j];
+            bool done[3] = {false, false, false};
             for (int c = 0; c < 3; ++c) {
-                // channels of the same radius share its points and weights
-                dp.select(cd.alpha[j][c], settings.weight);
-                if (cd.n > 1) add_candidate<true>(cd, j, c, ex);
-                else add_candidate<false>(cd, j, c, ex);
-                if (cd.n > 1 && settings.curvature > 0) add_curvature(cd.curvature[j][c], c, ex);
-            }
-    }
-
-    // Candidate j's sums of channel c over the points that dp.select chose (inside its disk; outside,
-    // w = 1: counted in sum). errors: also the local term's error estimate (AlphaRule::Channel).
-    template <bool errors>
-    void add_candidate(Candidates &cd, int j, int c, const float *ex) const {
-        const DiskPoints &dp = disk_points;
-        double inner = 0.0, s0 = 0.0, cover = 0.0, s1[3] = {0.0, 0.0, 0.0};
-        const double ex_c = double(ex[c]);
-        for (size_t m = 0; m < dp.n_inside; ++m) {
-            const size_t i = dp.inside[m];
-            const double a = dp.a[i], e_pc = dp.e[3 * i + c], w = dp.w[m];
-            const double rd = dp.rd[3 * i + c];
-            inner += (w * rd - dp.rp[3 * i + c]) * e_pc * a;
-            if (errors) {
-                const double v = (1.0 - w) * rd * a;
-                s0 += v * (e_pc - ex_c);
-                cover += (1.0 - w) * a;
-                for (int x = 0; x < 3; ++x) s1[x] += v * dp.dt[3 * i + x];
+                if (done[c]) continue;
+                int ch[3], m = 0;
+                for (int c2 = c; c2 < 3; ++c2)
+                    if (!done[c2] && alpha[c2] == alpha[c]) {
+                        ch[m++] = c2;
+                        done[c2] = true;
+                    }
+                dp.select(alpha[c], settings.weight);
+                if (cd.n > 1) add_candidate_channels<true>(cd, j, ch, m, ex);
+                else add_candidate_channels<false>(cd, j, ch, m, ex);
+                if (cd.n > 1 && settings.curvature > 0)
+                    for (int k = 0; k < m; ++k) add_curvature(cd.curvature[j][ch[k]], ch[k], ex);
+                if (alpha[c] == cd.reach[j]) dp.keep(j);  // for moments, should j be chosen
             }
         }
-        cd.inner[j][c] += inner;
-        cd.s0[j][c] += s0;
-        cd.cover[j][c] += cover;
-        for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += s1[x];
+    }
+
+    template <bool errors>
+    void add_candidate_channels(Candidates &cd, int j, const int *ch, int m, const float *ex) const {
+        if (m == 3) add_candidates<errors, 3>(cd, j, ch, ex);
+        else if (m == 2) add_candidates<errors, 2>(cd, j, ch, ex);
+        else add_candidates<errors, 1>(cd, j, ch, ex);
+    }
+
+    // Candidate j's sums of the N channels ch, which share its radius, over the points that dp.select
+    // chose (inside its disk; outside, w = 1: counted in sum), in one pass. errors: also the local term's
+    // error estimate (AlphaRule::Channel).
+    template <bool errors, int N>
+    void add_candidates(Candidates &cd, int j, const int *ch, const float *ex) const {
+        const DiskPoints &dp = disk_points;
+        double inner[N], s0[N], s1[N][3], ex_c[N], cover = 0.0;
+        int cc[N];
+        for (int k = 0; k < N; ++k) {
+            cc[k] = ch[k];
+            inner[k] = s0[k] = s1[k][0] = s1[k][1] = s1[k][2] = 0.0;
+            ex_c[k] = double(ex[cc[k]]);
+        }
+        for (size_t m = 0; m < dp.n_inside; ++m) {
+            const size_t i = dp.inside[m];
+            const double a = dp.a[i], w = dp.w[m];
+            const double *e_p = &dp.e[3 * i], *rd_p = &dp.rd[3 * i], *rp_p = &dp.rp[3 * i];
+            for (int k = 0; k < N; ++k) inner[k] += (w * rd_p[cc[k]] - rp_p[cc[k]]) * e_p[cc[k]] * a;
+            if (errors) {
+                cover += (1.0 - w) * a;
+                const double *dt = &dp.dt[3 * i];
+                for (int k = 0; k < N; ++k) {
+                    const double v = (1.0 - w) * rd_p[cc[k]] * a;
+                    s0[k] += v * (e_p[cc[k]] - ex_c[k]);
+                    for (int x = 0; x < 3; ++x) s1[k][x] += v * dt[x];
+                }
+            }
+        }
+        for (int k = 0; k < N; ++k) {
+            const int c = cc[k];
+            cd.inner[j][c] += inner[k];
+            cd.s0[j][c] += s0[k];
+            cd.cover[j][c] += cover;
+            for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += s1[k][x];
+        }
     }
 
     // The curvature sums of channel c over the points that dp.select chose (IntegratorSettings::curvature).
@@ -540,15 +753,28 @@ struct Traversal {
         double reach2 = std::numeric_limits<double>::infinity();
         for (int m = 0; m <= j; ++m) reach2 = std::min(reach2, cd.reach[m] * cd.reach[m]);
         const double reach = cd.reach[j];
-        for (size_t i = 0; i < dp.n; ++i) {
-            if (!(dp.d2[i] < reach2)) continue;
+        // in locals: through cd they would go through memory on every point
+        double spread = cd.spread;
+        DiskMoments moments = cd.moments;
+        auto add = [&](size_t i, double weight) {
             const double *e_p = &dp.e[3 * i];
             const double e_sum = e_p[0] + e_p[1] + e_p[2];
             const double top = std::max(e_sum, ex_sum);
             const double strays = top > 0.0 ? std::fabs(e_sum - ex_sum) / top : 0.0;
-            cd.spread = std::max(cd.spread, strays);
-            cd.moments.add(&dp.d[3 * i], e_sum - ex_sum, 1.0 - weight_value(settings.weight, dp.r[i] / reach));
+            spread = std::max(spread, strays);
+            moments.add(&dp.d[3 * i], e_sum - ex_sum, weight);
+        };
+        if (j < kMaxCandidates && dp.kept_radius[j] == reach && reach2 == reach * reach) {
+            // the points and weights that candidate_sums selected for this radius: the same ones
+            const size_t *inside = dp.kept_inside[j].data();
+            const double *w = dp.kept_w[j].data();
+            for (size_t k = 0; k < dp.kept_n[j]; ++k) add(inside[k], 1.0 - w[k]);
+        } else {
+            for (size_t i = 0; i < dp.n; ++i)
+                if (dp.d2[i] < reach2) add(i, 1.0 - weight_value(settings.weight, dp.r[i] / reach));
         }
+        cd.spread = spread;
+        cd.moments = moments;
     }
 };
 
@@ -740,11 +966,21 @@ void integrate(const PointTree &tree, const Profile &profile, const IntegratorSe
                const Queries &queries, const Results &out) {
     const int k = std::max(1, settings.k);
     parallel_for(queries.m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
-        Traversal<Profile> tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}};
+        Traversal<Profile> tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}, {}, {}};
         tr.stack.reserve(256);
         std::vector<double> density;
         integrate_block(tr, profile, tree, settings, queries, out, k, b, e, density, [](int64_t) {});
     });
+}
+
+void set_leaf_simd(bool enabled) { leaf_simd_enabled_.store(enabled); }
+
+bool leaf_simd() {
+#ifdef POINTSSS_LEAF_AVX2
+    return leaf_simd_enabled() && __builtin_cpu_supports("avx2");
+#else
+    return false;
+#endif
 }
 
 void brute_force(const PointTree &tree, const Profile &profile, const Queries &queries, double *exitance,
@@ -798,7 +1034,7 @@ void integrate_varying(const PointTree &tree, const ProfileTable &table, const I
     const int k = std::max(1, settings.k);
     parallel_for(queries.m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
         CurrentProfile current;
-        Traversal<CurrentProfile> tr{tree, current, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}};
+        Traversal<CurrentProfile> tr{tree, current, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}, {}, {}};
         tr.stack.reserve(256);
         std::vector<PointProfile> profiles;
         profiles.reserve(size_t(e - b));
