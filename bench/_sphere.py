@@ -268,10 +268,27 @@ def exact_exitance(profile: Any, scene: SphereScene, thetas: np.ndarray, *, psi_
     return np.einsum("tg,g,gc->tc", ring, weight, rd)
 
 
+def own_reflection_factor(albedo: float, scene: SphereScene, cos: np.ndarray, nodes: int = 256) -> np.ndarray:
+    """The mc profile's reflection factor kappa (pointsss.hfunction) averaged over a point's own light, weighted by
+    its incidence-weighted irradiance, as the evaluation applies it, at points whose normal makes cosine ``cos``
+    with the light and the eye (the camera looks along the light): kappa(cos, cos) under the distant light; under
+    the uniform dome the cosine-weighted means of exact_incidence_factor over incidence_factor."""
+    from pointsss.hfunction import exact_incidence_factor, incidence_factor, reflection_factor
+
+    if scene.light != "dome":
+        return np.where(cos > 0, reflection_factor(albedo, cos, cos), 1.0)
+    x, w = np.polynomial.legendre.leggauss(nodes)
+    mu0, w = 0.5 * (x + 1.0), 0.5 * w
+    flat = np.asarray(cos, np.float64).reshape(-1, 1)
+    num = (w * mu0 * exact_incidence_factor(albedo, mu0[None, :], flat)).sum(axis=1)
+    return (num / (w * mu0 * incidence_factor(albedo, mu0)).sum()).reshape(np.shape(cos))
+
+
 def exact_image(profile: Any, scene: SphereScene, *, table: int = 181) -> np.ndarray:
     """(H, W, 3) radiance L = F_t(eta, cos_o) / pi * M of pointsss's model at every pixel centre on the disk
     (0 elsewhere); the camera looks along the light, so the view angle is the light angle. The mc profile's
-    model has its angular factors: E weighted by incidence, L by exit (pointsss.hfunction)."""
+    model has its angular factors: E weighted by incidence, L by exit and by the reflection factor of the
+    point's own light (pointsss.hfunction)."""
     thetas = np.linspace(0.0, 0.5 * math.pi, table)
     m = exact_exitance(profile, scene, thetas)
     cos = view_cosine(scene)
@@ -283,7 +300,9 @@ def exact_image(profile: Any, scene: SphereScene, *, table: int = 181) -> np.nda
     if getattr(profile, "kind", "") == "mc":  # the half-space's exit distribution (pointsss.hfunction)
         from pointsss.hfunction import exit_factor
 
-        radiance *= np.stack([exit_factor(float(a), np.clip(cos, 0.0, 1.0)) for a in profile.albedo], axis=-1)
+        c = np.clip(cos, 0.0, 1.0)
+        radiance *= np.stack([exit_factor(float(a), c) * own_reflection_factor(float(a), scene, c)
+                              for a in profile.albedo], axis=-1)
     radiance[~on] = 0.0
     return radiance
 

@@ -13,7 +13,7 @@ from scipy import integrate, stats
 from pointsss import random_walk
 from pointsss.errors import InputError
 from pointsss.hfunction import (directional_reflectance, exit_factor, h_function, incidence_factor,
-                                single_scattering_albedo)
+                                reflection_factor, single_scattering_albedo)
 from pointsss.lighting.lights import Light, LightRig
 
 ALPHAS = (0.3, 0.8, 0.95, 0.999)
@@ -241,7 +241,7 @@ def _plane_render(tmp_path, profile: str, deg: float, name: str):
 
 def test_lit_plane_at_60_degrees_reflects_the_oblique_total(tmp_path):
     """The baked E is the normal-incidence equivalent E cos(60) f_in, so the exitance is A(mu0) x 2 cos 60
-    and the radiance that times the exit factor over pi."""
+    and the radiance that times the exit and the reflection factor over pi."""
     prof, img = _plane_render(tmp_path, "mc", 60.0, "mc60")
     a1 = prof.total_reflectance()
     f_in = incidence_factor(a1, 0.5)
@@ -252,7 +252,9 @@ def test_lit_plane_at_60_degrees_reflects_the_oblique_total(tmp_path):
     oblique_total = a1 * f_in  # A(mu0)
     assert np.abs(m / oblique_total - 1.0).max() < 0.01
     rgb = np.stack([img[c] for c in "RGB"], -1).reshape(-1, 3)
-    ends = exit_factor(a1[None, :], np.array([[0.9], [1.0]]))
+    # the exit factor times the reflection factor of the point's own light (the half-space's exact reflection)
+    ends = exit_factor(a1[None, :], np.array([[0.9], [1.0]])) * reflection_factor(a1[None, :], 0.5,
+                                                                                  np.array([[0.9], [1.0]]))
     assert (rgb >= 0.99 * oblique_total / math.pi * ends.min(axis=0)).all()
     assert (rgb <= 1.01 * oblique_total / math.pi * ends.max(axis=0)).all()
 

@@ -25,6 +25,14 @@ grid at once) and tabulated over s = sqrt(1 - alpha) x mu in memory; the factors
 bilinearly. The product of the two is exact at normal incidence or normal exit; elsewhere
 f_r's 1 / (mu + mu0) does not factor (on the mirror diagonal mu = mu0 the product is 1.3 % high
 at 30 degrees, 2.7 % low at 60 and 22 % low at 75 for alpha 0.8).
+
+What the product misses is
+
+- ``reflection_factor(albedo, mu0, mu)`` = kappa(mu0, mu) = [H(mu0) A(1) / (A(mu0) H(1))] (1 + mu) / (mu0 + mu),
+
+the exact f_r over f_in(mu0) f_out(mu) (1 at mu0 = 1), and ``exact_incidence_factor(albedo, mu0, mu)`` =
+f_in kappa = [H(mu0) / H(1)] (1 + mu) / (mu0 + mu) is the weight that turns each light's irradiance into
+the normal-incidence light whose exit factor at mu gives the exact reflection.
 """
 
 from __future__ import annotations
@@ -42,6 +50,8 @@ QUADRATURE_NODES = 64
 S_NODES = 129
 MU_NODES = 257
 _TOLERANCE = 1e-14
+#: the smallest mu0 + mu exact_incidence_factor divides by (both cosines grazing)
+_MIN_COSINE_SUM = 1e-6
 
 
 def _quadrature() -> tuple[np.ndarray, np.ndarray]:
@@ -80,8 +90,8 @@ def h_function(alpha: Any, mu: Any) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=1)
-def _tables() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """s grid, A(1) on it (increasing as s falls), mu grid, f_in and f_out on (s, mu)."""
+def _tables() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """s grid, A(1) on it (increasing as s falls), mu grid, f_in, f_out and H(mu) / H(1) on (s, mu)."""
     s = np.linspace(0.0, 1.0, S_NODES)
     mu = np.linspace(0.0, 1.0, MU_NODES)
     alpha = 1.0 - s * s
@@ -98,12 +108,13 @@ def _tables() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarra
         single = np.where(mu > 0, 1.0 - mu * np.log1p(1.0 / np.where(mu > 0, mu, 1.0)), 1.0)
     f_in[-1] = single / single[-1]
     f_out[-1] = (1.0 / (1.0 + mu)) / (2.0 * (w * x / (1.0 + x)).sum())
-    return s, a1, mu, f_in, f_out
+    h_ratio = h / h[:, -1:]
+    return s, a1, mu, f_in, f_out, h_ratio
 
 
 def single_scattering_albedo(albedo: Any) -> np.ndarray:
     """The alpha whose half-space reflects ``albedo`` = A(1) at normal incidence (same shape)."""
-    s, a1, _, _, _ = _tables()
+    s, a1 = _tables()[:2]
     a = _checked_albedo(albedo)
     ss = np.interp(a, a1[::-1], s[::-1])
     return 1.0 - ss * ss
@@ -118,7 +129,7 @@ def _checked_albedo(albedo: Any) -> np.ndarray:
 
 def _lookup(table: np.ndarray, albedo: Any, mu: Any) -> np.ndarray:
     """Bilinear in (s, mu); the albedo's position along s is found once per albedo, not per cosine."""
-    s, a1, mus, _, _ = _tables()
+    s, a1, mus = _tables()[:3]
     a = _checked_albedo(albedo)
     m = np.clip(np.nan_to_num(np.asarray(mu, np.float64), nan=0.0), 0.0, 1.0)
     # fractional index along s (A(1) falls as s rises) and along mu
@@ -145,10 +156,34 @@ def exit_factor(albedo: Any, mu: Any) -> np.ndarray:
     return _lookup(_tables()[4], albedo, mu)
 
 
+def _cosines(mu0: Any, mu: Any) -> tuple[np.ndarray, np.ndarray]:
+    m0 = np.clip(np.nan_to_num(np.asarray(mu0, np.float64), nan=0.0), 0.0, 1.0)
+    m = np.clip(np.nan_to_num(np.asarray(mu, np.float64), nan=0.0), 0.0, 1.0)
+    return m0, m
+
+
+def exact_incidence_factor(albedo: Any, mu0: Any, mu: Any) -> np.ndarray:
+    """[H(mu0) / H(1)] (1 + mu) / (mu0 + mu) (broadcast): light arriving at cosine ``mu0`` weighted so
+    that, times exit_factor(albedo, mu), it reflects the half-space's exact radiance towards cosine ``mu``
+    (incidence_factor x reflection_factor). Where mu0 and mu both vanish it takes mu0 + mu = 1e-6."""
+    m0, m = _cosines(mu0, mu)
+    return _lookup(_tables()[5], albedo, m0) * (1.0 + m) / np.maximum(m0 + m, _MIN_COSINE_SUM)
+
+
+def reflection_factor(albedo: Any, mu0: Any, mu: Any) -> np.ndarray:
+    """kappa(mu0, mu) (broadcast): the half-space's exact reflection over the product
+    incidence_factor(albedo, mu0) x exit_factor(albedo, mu); 1 at mu0 = 1."""
+    m0, _ = _cosines(mu0, mu)
+    f_in = incidence_factor(albedo, m0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(f_in > 0, exact_incidence_factor(albedo, mu0, mu) / np.where(f_in > 0, f_in, 1.0), 1.0)
+
+
 def directional_reflectance(alpha: Any, mu0: Any) -> np.ndarray:
     """A(alpha, mu0) = 1 - H(alpha, mu0) sqrt(1 - alpha): (len(alpha), len(mu0))."""
     a = np.atleast_1d(np.asarray(alpha, np.float64))
     return 1.0 - h_function(a, mu0) * np.sqrt(1.0 - a)[:, None]
 
 
-__all__ = ["directional_reflectance", "exit_factor", "h_function", "incidence_factor", "single_scattering_albedo"]
+__all__ = ["directional_reflectance", "exact_incidence_factor", "exit_factor", "h_function", "incidence_factor",
+           "reflection_factor", "single_scattering_albedo"]

@@ -440,7 +440,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         response = _incidence_albedo(profiles, sgroup, params)
         ls = light_samples if light_samples is not None else manifest.get("settings", {}).get("light_samples")
         irr_kw = {"samples": int(ls)} if ls else {}
+        cos_out = np.abs(np.einsum("ij,ij->i", nrm, -dirs[sidx]))
         E = np.zeros((n_sp, 3))
+        # the mc points' light weighted by the exact reflection towards the eye (LightRig.irradiance's exit_cosine)
+        E_exact = None if response is None else np.zeros((n_sp, 3))
         with rec.phase("irradiance"):
             for e in np.unique(eta):
                 sel = np.flatnonzero(eta == e)
@@ -450,6 +453,10 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
                         irr_kw["incidence_albedo"] = response[part]
                     E[part] = rig.irradiance(pos[part], nrm[part].astype(np.float32), float(e), ray_scene,
                                              receivers=mi[part], **irr_kw)
+                    if E_exact is not None:
+                        E_exact[part] = rig.irradiance(pos[part], nrm[part].astype(np.float32), float(e), ray_scene,
+                                                       receivers=mi[part], exit_cosine=np.clip(cos_out[part], 0, 1),
+                                                       **irr_kw)
                     report("irradiance", b + len(part), len(sel))
 
         result = None
@@ -489,10 +496,9 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             rec.count("edge_corrected_points", corrected)
             rec.count("edge_rays", ray_scene.rays_traced - rays0)
         total_missing = int(result["missing"])
-        cos_out = np.abs(np.einsum("ij,ij->i", nrm, -dirs[sidx]))
         L = radiance_from_exitance(result["exitance"], eta, cos_out)
         if response is not None:
-            L = L * exit_weights(response, cos_out)
+            L = L * exit_weights(response, cos_out) * _reflection_weights(E, E_exact)
         # the material's subsurface weight (standard_surface subsurface, OpenPBR subsurface_weight,
         # PxrSurface subsurfaceGain) scales the lobe; the exitance AOVs stay unweighted
         weight_of_mesh = np.array([float(getattr(m.material, "weight", 1.0)) if m.is_sss else 0.0 for m in meshes])
@@ -1033,6 +1039,17 @@ def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarra
             raise StageError(f"the SSS {name} {what} at {int(bad.any(axis=1).sum())} shading points (e.g. at "
                              f"{pos[row].tolist()}) under light(s) {lights}: check their intensity and exposure, and "
                              "the subsurface radius of the material there")
+
+
+def _reflection_weights(E: np.ndarray, E_exact: np.ndarray | None) -> np.ndarray:
+    """(n,3) the mc profile's reflection factor at each shading point, kappa (pointsss.hfunction) averaged over
+    the point's own light weighted by its (incidence-weighted) irradiance: E_exact / E; 1 where E is 0
+    (light that reached the point from elsewhere only) and for the points and channels E_exact leaves
+    unweighted (there it equals E)."""
+    if E_exact is None:
+        return np.ones_like(E)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(E > 0, np.asarray(E_exact, np.float64) / np.where(E > 0, E, 1.0), 1.0)
 
 
 def _profile_incidence(profile: Any) -> np.ndarray | None:

@@ -281,17 +281,29 @@ def _check_irradiance(e: np.ndarray, points: np.ndarray, lights: list[Light]) ->
 
 def _incidence(albedo: np.ndarray, cos_i: np.ndarray) -> np.ndarray:
     """The incidence factor A(mu0) / A(1) (pointsss.hfunction) of normal-incidence albedos
-    (..., 3) at cosines cos_i (...): (..., 3); 1 for a NaN channel (not weighted)."""
-    from pointsss.hfunction import incidence_factor
+    (..., 3) at cosines cos_i (...): (..., 3); 1 for a NaN channel (not weighted). Albedos (..., 4)
+    carry each point's exit cosine mu last and take the exact reflection's weight
+    exact_incidence_factor(albedo, mu0, mu) instead."""
+    from pointsss.hfunction import exact_incidence_factor, incidence_factor
 
-    nan = np.isnan(albedo)
-    f = incidence_factor(np.where(nan, 0.0, albedo), np.clip(cos_i, 0.0, 1.0)[..., None])
+    mu0 = np.clip(cos_i, 0.0, 1.0)[..., None]
+    if albedo.shape[-1] == 4:
+        albedo, mu = albedo[..., :3], albedo[..., 3:]
+        nan = np.isnan(albedo)
+        f = exact_incidence_factor(np.where(nan, 0.0, albedo), mu0, mu)
+    else:
+        nan = np.isnan(albedo)
+        f = incidence_factor(np.where(nan, 0.0, albedo), mu0)
     return np.where(nan, 1.0, f) if nan.any() else f
 
 
-def _checked_response(incidence_albedo: Any, m: int) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """(rows weighted (M,) bool, albedos (M,3)) of irradiance's incidence_albedo, or (None, None)."""
+def _checked_response(incidence_albedo: Any, m: int,
+                      exit_cosine: Any = None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(rows weighted (M,) bool, albedos (M,3)) of irradiance's incidence_albedo, or (None, None);
+    with exit_cosine (M,) the albedos are (M,4), each row's exit cosine last (_incidence)."""
     if incidence_albedo is None:
+        if exit_cosine is not None:
+            raise InputError("exit_cosine needs incidence_albedo: it weights the light of an mc material only")
         return None, None
     a = np.asarray(incidence_albedo, dtype=np.float64)
     if a.shape != (m, 3):
@@ -304,6 +316,15 @@ def _checked_response(incidence_albedo: Any, m: int) -> tuple[np.ndarray | None,
                          "that channel is not weighted)")
     if not rows.any():
         return None, None
+    if exit_cosine is not None:
+        mu = np.asarray(exit_cosine, dtype=np.float64)
+        if mu.shape != (m,):
+            raise InputError(f"exit_cosine must have shape ({m},), one cosine per point, got {mu.shape}")
+        bad = ~(np.isfinite(mu) & (mu >= 0) & (mu <= 1))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(f"exit_cosine[{i}] = {float(mu[i])} is not a cosine in [0, 1]")
+        a = np.column_stack([a, mu])
     return rows, a
 
 
@@ -587,7 +608,8 @@ class LightRig:
 
     def irradiance(self, points: Any, normals: Any, eta: Any = 1.0, ray_scene: Any = None, *,
                    samples: int = 16, threads: int = 0, receivers: Any = None,
-                   shadow_origins: Any = None, incidence_albedo: Any = None) -> np.ndarray:
+                   shadow_origins: Any = None, incidence_albedo: Any = None,
+                   exit_cosine: Any = None) -> np.ndarray:
         """Fresnel-transmitted irradiance E at surface points. (M,3) float32.
 
         points (M,3) world, normals (M,3) front-facing (normalised here),
@@ -608,6 +630,10 @@ class LightRig:
         incidence factor A(mu0) / A(1) at its cosine mu0 to the normal (pointsss.hfunction), so that E
         is the normal-incidence light that reflects what the oblique light does. Rows of NaN (and the
         default None) are not weighted.
+        exit_cosine (M,): with incidence_albedo, each point's cosine mu to the eye: every direction
+        sample is weighted by exact_incidence_factor(albedo, mu0, mu) instead (pointsss.hfunction), so
+        that E times exit_factor(albedo, mu) is the half-space's exact reflection towards the eye, not
+        the product of the incidence and the exit factor.
         """
         p = np.asarray(points, dtype=np.float64)
         if p.ndim != 2 or p.shape[1] != 3:
@@ -637,7 +663,7 @@ class LightRig:
         samples = int(samples)
         if samples < 1:
             raise InputError(f"samples must be >= 1, got {samples}")
-        resp, albedo = _checked_response(incidence_albedo, m)
+        resp, albedo = _checked_response(incidence_albedo, m, exit_cosine)
         recv, scenes = self._links(m, receivers, ray_scene)
         out = np.zeros((m, 3), dtype=np.float32)
 
