@@ -261,8 +261,14 @@ def exact_exitance(profile: Any, scene: SphereScene, thetas: np.ndarray, *, psi_
         from pointsss.hfunction import incidence_factor
 
         e = irradiance_of_cosine(scene, cos_src)
-        ring3 = np.stack([(e * incidence_factor(float(a), np.clip(cos_src, 0.0, 1.0))).mean(axis=2)
-                          for a in profile.albedo], axis=-1) * (2.0 * math.pi)  # (T, G, 3)
+        if scene.light == "dome":  # every x' sees the whole uniform sky: the cosine-weighted mean factor
+            x, w = np.polynomial.legendre.leggauss(256)
+            mu0 = 0.5 * (x + 1.0)
+            mean = [float((w * mu0 * incidence_factor(float(a), mu0)).sum()) for a in profile.albedo]
+            ring3 = np.stack([e.mean(axis=2) * m for m in mean], axis=-1) * (2.0 * math.pi)
+        else:
+            ring3 = np.stack([(e * incidence_factor(float(a), np.clip(cos_src, 0.0, 1.0))).mean(axis=2)
+                              for a in profile.albedo], axis=-1) * (2.0 * math.pi)  # (T, G, 3)
         return np.einsum("tgc,g,gc->tc", ring3, weight, rd)
     ring = irradiance_of_cosine(scene, cos_src).mean(axis=2) * (2.0 * math.pi)  # (T, G)
     return np.einsum("tg,g,gc->tc", ring, weight, rd)

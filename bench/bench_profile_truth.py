@@ -4,16 +4,17 @@ converged volumetric path tracing (``volpathmis``, volpath with spectral MIS; se
 same skin1 sphere (bench/_sphere.py, bench/_mitsuba.py).
 
     .venv/bin/python bench/bench_profile_truth.py [--profiles dipole burley [KIND ...]] [--eta 1 1.3]
-        [--resolution 256] [--mitsuba-spp 1024] [--samples-per-mfp 3] [--cache DIR] [--variant llvm_ad_rgb]
+        [--light auto|distant|dome] [--resolution 256] [--mitsuba-spp 1024] [--samples-per-mfp 3]
+        [--cache DIR] [--variant llvm_ad_rgb]
 
 Needs the optional benchmark dependencies (``pip install -e ".[bench]"``: Mitsuba 3).
 
 The scene: a sphere of radius 20 mm of skin1 (Jensen et al. 2001, per mm; for Mitsuba sigma_s = sigma_s'
 with an isotropic phase function, the diffusion's medium), an orthographic camera looking along the
-light. At eta = 1 (a ``null``, index-matched boundary) the light is a distant one; at eta > 1 (a smooth
-``dielectric``) it is a uniform dome, because a path tracer never reaches a delta light through a smooth
-refracting boundary, and Mitsuba's image is taken less what the boundary reflects of the dome (computed
-exactly, pointsss renders no specular). The profile is picked by naming its kind: the bench authors
+light. At eta = 1 (a ``null``, index-matched boundary) the light is a distant one (``--light dome``: a
+uniform dome); at eta > 1 (a smooth ``dielectric``) it is a uniform dome, because a path tracer never
+reaches a delta light through a smooth refracting boundary, and Mitsuba's image is taken less what the
+boundary reflects of the dome (computed exactly, pointsss renders no specular). The profile is picked by naming its kind: the bench authors
 ``pointsss:profile`` = KIND on the material, so any kind pointsss reads can be measured.
 
 pointsss renders through its real flow (``pointsss bake`` and ``pointsss evaluate`` processes) at a
@@ -53,8 +54,14 @@ BAND_PX = {0.0: 4.0}
 DEFAULT_BAND_PX = 1.5
 
 
-def scene_for(eta: float, resolution: int) -> SphereScene:
-    return SphereScene(eta=eta, light="distant" if eta == 1.0 else "dome", resolution=resolution)
+def scene_for(eta: float, resolution: int, light: str = "auto") -> SphereScene:
+    """The sphere at ``eta``: lit by ``light``, or by "auto": a distant light at eta 1, a dome above (a path
+    tracer never reaches a delta light through a smooth refracting boundary)."""
+    if light == "auto":
+        light = "distant" if eta == 1.0 else "dome"
+    if light == "distant" and eta != 1.0:
+        raise SystemExit(f"a distant light needs eta 1 (index-matched): got eta {eta:g}; use --light dome")
+    return SphereScene(eta=eta, light=light, resolution=resolution)
 
 
 def mitsuba_reference(mi, scene: SphereScene, spp: int, cache: Path, integrator: str) -> dict:
@@ -109,6 +116,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="profile kinds as pointsss:profile names them (default: dipole burley)")
     ap.add_argument("--eta", nargs="+", type=float, default=[1.0, 1.3],
                     help="boundary indices (1: distant light; above 1: a uniform dome)")
+    ap.add_argument("--light", choices=("auto", "distant", "dome"), default="auto",
+                    help="the light: auto is a distant light at eta 1 and a uniform dome above")
     ap.add_argument("--resolution", type=int, default=256)
     ap.add_argument("--mitsuba-spp", type=int, default=1024, help="samples per pixel of Mitsuba's reference")
     ap.add_argument("--samples-per-mfp", type=float, default=3.0, help="pointsss bake density (its default is 1)")
@@ -133,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
              "|" + "---|" * (5 + len(QUOTED_ANGLES_DEG))]
     try:
         for eta in args.eta:
-            scene = scene_for(eta, args.resolution)
+            scene = scene_for(eta, args.resolution, args.light)
             _mitsuba.warm_up(mi, scene, args.integrator)
             truth = mitsuba_reference(mi, scene, args.mitsuba_spp, cache, args.integrator)["image"]
             for kind in args.profiles:
