@@ -14,8 +14,9 @@ with an isotropic phase function, the diffusion's medium), an orthographic camer
 light. At eta = 1 (a ``null``, index-matched boundary) the light is a distant one (``--light dome``: a
 uniform dome); at eta > 1 (a smooth ``dielectric``) it is a uniform dome, because a path tracer never
 reaches a delta light through a smooth refracting boundary, and Mitsuba's image is taken less what the
-boundary reflects of the dome (computed exactly, pointsss renders no specular). The profile is picked by naming its kind: the bench authors
-``pointsss:profile`` = KIND on the material, so any kind pointsss reads can be measured.
+boundary reflects of the dome (computed exactly, pointsss renders no specular). The profile is picked by
+naming its kind: the bench authors ``pointsss:profile`` = KIND on the material, so any kind pointsss reads
+can be measured.
 
 pointsss renders through its real flow (``pointsss bake`` and ``pointsss evaluate`` processes) at a
 cloud dense enough (``--samples-per-mfp``) that its own integration error, printed against the exact
