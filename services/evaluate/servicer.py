@@ -207,7 +207,9 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
                     cos = np.einsum("ij,ij->i", normals[sel].astype(np.float64), directions[sel].astype(np.float64))
                     exitance = radiance_from_exitance(exitance, np.full(sel.size, eta), cos)
                     prof = entry["profiles"][int(group)]
-                    if getattr(prof, "kind", "") == "mc":  # the half-space's exit distribution
+                    # the half-space's exit distribution; not its reflection factor, which needs each point's
+                    # own lights (evaluate_tile), and the caller hands this call irradiance alone
+                    if getattr(prof, "kind", "") == "mc":
                         albedo = np.where(prof.local, np.nan, np.asarray(prof.albedo, np.float64))
                         exitance = exitance * exit_weights(np.tile(albedo, (sel.size, 1)), cos)
                 values[sel] = exitance
