@@ -274,6 +274,21 @@ def exact_exitance(profile: Any, scene: SphereScene, thetas: np.ndarray, *, psi_
     return np.einsum("tg,g,gc->tc", ring, weight, rd)
 
 
+def own_irradiance(profile: Any, scene: SphereScene, cos: np.ndarray, nodes: int = 256) -> np.ndarray:
+    """(..., 3) the incidence-weighted irradiance of the mc profile (pointsss.hfunction) at points whose normal
+    makes cosine ``cos`` with the light: E f_in(cos) under the distant light, E times the cosine-weighted
+    mean of f_in under the uniform dome."""
+    from pointsss.hfunction import incidence_factor
+
+    e = irradiance_of_cosine(scene, cos)
+    if scene.light != "dome":
+        return np.stack([e * incidence_factor(float(a), np.clip(cos, 0.0, 1.0)) for a in profile.albedo], axis=-1)
+    x, w = np.polynomial.legendre.leggauss(nodes)
+    mu0 = 0.5 * (x + 1.0)
+    return np.stack([e * float((w * mu0 * incidence_factor(float(a), mu0)).sum()) for a in profile.albedo],
+                    axis=-1)
+
+
 def own_reflection_factor(albedo: float, scene: SphereScene, cos: np.ndarray, nodes: int = 256) -> np.ndarray:
     """The mc profile's reflection factor kappa (pointsss.hfunction) averaged over a point's own light, weighted by
     its incidence-weighted irradiance, as the evaluation applies it, at points whose normal makes cosine ``cos``
@@ -307,8 +322,13 @@ def exact_image(profile: Any, scene: SphereScene, *, table: int = 181) -> np.nda
         from pointsss.hfunction import exit_factor
 
         c = np.clip(cos, 0.0, 1.0)
-        radiance *= np.stack([exit_factor(float(a), c) * own_reflection_factor(float(a), scene, c)
-                              for a in profile.albedo], axis=-1)
+        # the reflection factor on the share of M that the point's own light accounts for, A(1) E / M
+        own = np.asarray(profile.albedo, np.float64) * own_irradiance(profile, scene, c)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            share = np.where(img > 0, np.clip(own / np.where(img > 0, img, 1.0), 0.0, 1.0), 1.0)
+        kappa = np.stack([own_reflection_factor(float(a), scene, c) for a in profile.albedo], axis=-1)
+        f_out = np.stack([exit_factor(float(a), c) for a in profile.albedo], axis=-1)
+        radiance *= f_out * (1.0 + (kappa - 1.0) * share)
     radiance[~on] = 0.0
     return radiance
 

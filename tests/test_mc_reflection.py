@@ -76,11 +76,17 @@ def test_exact_incidence_factor_is_incidence_times_reflection():
     assert np.isfinite(exact_incidence_factor(0.5, 0.0, 0.0))  # both grazing: finite
 
 
-def test_points_without_their_own_light_keep_the_factor_one():
-    e = np.array([[0.0, 0.0, 0.0], [2.0, 1.0, 0.5]])
-    got = _reflection_weights(e, np.array([[0.0, 0.0, 0.0], [3.0, 1.0, 0.25]]))
-    np.testing.assert_array_equal(got, [[1.0, 1.0, 1.0], [1.5, 1.0, 0.5]])
-    np.testing.assert_array_equal(_reflection_weights(e, None), np.ones((2, 3)))
+def test_the_factor_takes_the_share_of_the_exitance_of_the_points_own_light():
+    albedo = np.array([[0.5, 0.5, 0.5], [0.5, 0.5, np.nan], [0.5, 0.5, 0.5]])
+    e = np.array([[0.0, 0.0, 0.0], [2.0, 1.0, 0.5], [2.0, 2.0, 2.0]])
+    e_exact = np.array([[0.0, 0.0, 0.0], [3.0, 0.5, 0.5], [3.0, 3.0, 3.0]])
+    # M = A(1) E (a uniformly lit plane), twice that (half from elsewhere), none of its own (E = 0)
+    m = np.array([[0.7, 0.7, 0.7], [1.0, 0.5, 0.3], [2.0, 4.0, 0.0]])
+    got = _reflection_weights(e, e_exact, albedo, m)
+    np.testing.assert_allclose(got, [[1.0, 1.0, 1.0], [1.5, 0.5, 1.0], [1.25, 1.125, 1.5]], rtol=1e-12)
+    np.testing.assert_array_equal(_reflection_weights(e, None, None, m), np.ones((3, 3)))
+    # a channel left unweighted (NaN albedo, E_exact = E) gets exactly 1
+    assert got[1, 2] == 1.0
 
 
 # --- the lights ----------------------------------------------------------------------------------------

@@ -498,7 +498,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
         total_missing = int(result["missing"])
         L = radiance_from_exitance(result["exitance"], eta, cos_out)
         if response is not None:
-            L = L * exit_weights(response, cos_out) * _reflection_weights(E, E_exact)
+            L = L * exit_weights(response, cos_out) * _reflection_weights(E, E_exact, response, result["exitance"])
         # the material's subsurface weight (standard_surface subsurface, OpenPBR subsurface_weight,
         # PxrSurface subsurfaceGain) scales the lobe; the exitance AOVs stay unweighted
         weight_of_mesh = np.array([float(getattr(m.material, "weight", 1.0)) if m.is_sss else 0.0 for m in meshes])
@@ -1041,15 +1041,23 @@ def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarra
                              "the subsurface radius of the material there")
 
 
-def _reflection_weights(E: np.ndarray, E_exact: np.ndarray | None) -> np.ndarray:
-    """(n,3) the mc profile's reflection factor at each shading point, kappa (pointsss.hfunction) averaged over
-    the point's own light weighted by its (incidence-weighted) irradiance: E_exact / E; 1 where E is 0
-    (light that reached the point from elsewhere only) and for the points and channels E_exact leaves
-    unweighted (there it equals E)."""
-    if E_exact is None:
-        return np.ones_like(E)
+def _reflection_weights(E: np.ndarray, E_exact: np.ndarray | None, albedo: np.ndarray | None,
+                        exitance: np.ndarray) -> np.ndarray:
+    """(n,3) the mc profile's reflection factor at each shading point (pointsss.hfunction): kappa averaged over
+    the point's own light, weighted by its incidence-weighted irradiance (E_exact / E), taken on the share of
+    the exitance M that its own light accounts for, A(1) E / M (at most 1); the rest, light that reached the
+    point from elsewhere through the medium, keeps 1, as does a point with no light of its own (E = 0) and
+    the points and channels E_exact leaves unweighted (there it equals E, and the albedo is NaN). A uniformly
+    lit plane, whose M is A(1) E, takes the whole factor."""
+    if E_exact is None or albedo is None:
+        return np.ones_like(E, dtype=np.float64)
+    e = np.asarray(E, np.float64)
+    m = np.asarray(exitance, np.float64)
+    a = np.nan_to_num(np.asarray(albedo, np.float64), nan=0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(E > 0, np.asarray(E_exact, np.float64) / np.where(E > 0, E, 1.0), 1.0)
+        kappa = np.where(e > 0, np.asarray(E_exact, np.float64) / np.where(e > 0, e, 1.0), 1.0)
+        share = np.where(m > 0, np.clip(a * e / np.where(m > 0, m, 1.0), 0.0, 1.0), 1.0)
+    return 1.0 + (kappa - 1.0) * share
 
 
 def _profile_incidence(profile: Any) -> np.ndarray | None:
