@@ -261,17 +261,55 @@ def exact_exitance(profile: Any, scene: SphereScene, thetas: np.ndarray, *, psi_
         from pointsss.hfunction import incidence_factor
 
         e = irradiance_of_cosine(scene, cos_src)
-        ring3 = np.stack([(e * incidence_factor(float(a), np.clip(cos_src, 0.0, 1.0))).mean(axis=2)
-                          for a in profile.albedo], axis=-1) * (2.0 * math.pi)  # (T, G, 3)
+        if scene.light == "dome":  # every x' sees the whole uniform sky: the cosine-weighted mean factor
+            x, w = np.polynomial.legendre.leggauss(256)
+            mu0 = 0.5 * (x + 1.0)
+            mean = [float((w * mu0 * incidence_factor(float(a), mu0)).sum()) for a in profile.albedo]
+            ring3 = np.stack([e.mean(axis=2) * m for m in mean], axis=-1) * (2.0 * math.pi)
+        else:
+            ring3 = np.stack([(e * incidence_factor(float(a), np.clip(cos_src, 0.0, 1.0))).mean(axis=2)
+                              for a in profile.albedo], axis=-1) * (2.0 * math.pi)  # (T, G, 3)
         return np.einsum("tgc,g,gc->tc", ring3, weight, rd)
     ring = irradiance_of_cosine(scene, cos_src).mean(axis=2) * (2.0 * math.pi)  # (T, G)
     return np.einsum("tg,g,gc->tc", ring, weight, rd)
 
 
+def own_irradiance(profile: Any, scene: SphereScene, cos: np.ndarray, nodes: int = 256) -> np.ndarray:
+    """(..., 3) the incidence-weighted irradiance of the mc profile (pointsss.hfunction) at points whose normal
+    makes cosine ``cos`` with the light: E f_in(cos) under the distant light, E times the cosine-weighted
+    mean of f_in under the uniform dome."""
+    from pointsss.hfunction import incidence_factor
+
+    e = irradiance_of_cosine(scene, cos)
+    if scene.light != "dome":
+        return np.stack([e * incidence_factor(float(a), np.clip(cos, 0.0, 1.0)) for a in profile.albedo], axis=-1)
+    x, w = np.polynomial.legendre.leggauss(nodes)
+    mu0 = 0.5 * (x + 1.0)
+    return np.stack([e * float((w * mu0 * incidence_factor(float(a), mu0)).sum()) for a in profile.albedo],
+                    axis=-1)
+
+
+def own_reflection_factor(albedo: float, scene: SphereScene, cos: np.ndarray, nodes: int = 256) -> np.ndarray:
+    """The mc profile's reflection factor kappa (pointsss.hfunction) averaged over a point's own light, weighted by
+    its incidence-weighted irradiance, as the evaluation applies it, at points whose normal makes cosine ``cos``
+    with the light and the eye (the camera looks along the light): kappa(cos, cos) under the distant light; under
+    the uniform dome the cosine-weighted means of exact_incidence_factor over incidence_factor."""
+    from pointsss.hfunction import exact_incidence_factor, incidence_factor, reflection_factor
+
+    if scene.light != "dome":
+        return np.where(cos > 0, reflection_factor(albedo, cos, cos), 1.0)
+    x, w = np.polynomial.legendre.leggauss(nodes)
+    mu0, w = 0.5 * (x + 1.0), 0.5 * w
+    flat = np.asarray(cos, np.float64).reshape(-1, 1)
+    num = (w * mu0 * exact_incidence_factor(albedo, mu0[None, :], flat)).sum(axis=1)
+    return (num / (w * mu0 * incidence_factor(albedo, mu0)).sum()).reshape(np.shape(cos))
+
+
 def exact_image(profile: Any, scene: SphereScene, *, table: int = 181) -> np.ndarray:
     """(H, W, 3) radiance L = F_t(eta, cos_o) / pi * M of pointsss's model at every pixel centre on the disk
     (0 elsewhere); the camera looks along the light, so the view angle is the light angle. The mc profile's
-    model has its angular factors: E weighted by incidence, L by exit (pointsss.hfunction)."""
+    model has its angular factors: E weighted by incidence, L by exit and by the reflection factor of the
+    point's own light (pointsss.hfunction)."""
     thetas = np.linspace(0.0, 0.5 * math.pi, table)
     m = exact_exitance(profile, scene, thetas)
     cos = view_cosine(scene)
@@ -283,7 +321,14 @@ def exact_image(profile: Any, scene: SphereScene, *, table: int = 181) -> np.nda
     if getattr(profile, "kind", "") == "mc":  # the half-space's exit distribution (pointsss.hfunction)
         from pointsss.hfunction import exit_factor
 
-        radiance *= np.stack([exit_factor(float(a), np.clip(cos, 0.0, 1.0)) for a in profile.albedo], axis=-1)
+        c = np.clip(cos, 0.0, 1.0)
+        # the reflection factor on the share of M that the point's own light accounts for, A(1) E / M
+        own = np.asarray(profile.albedo, np.float64) * own_irradiance(profile, scene, c)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            share = np.where(img > 0, np.clip(own / np.where(img > 0, img, 1.0), 0.0, 1.0), 1.0)
+        kappa = np.stack([own_reflection_factor(float(a), scene, c) for a in profile.albedo], axis=-1)
+        f_out = np.stack([exit_factor(float(a), c) for a in profile.albedo], axis=-1)
+        radiance *= f_out * (1.0 + (kappa - 1.0) * share)
     radiance[~on] = 0.0
     return radiance
 
