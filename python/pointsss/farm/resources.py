@@ -3,8 +3,16 @@
 The estimate is made at submit time from what is known then, for the first
 frame of the job:
 
-    T  triangles the shot reads (the cages, times 4 per subdivision level the
-       density plan chooses)
+    T  triangles the shot holds: the cages, times 4 per subdivision level the
+       density plan chooses, each refined prototype once however many times it
+       is placed (native instances and PointInstancer instances of one
+       prototype at one level share its arrays and its Embree scene; the
+       prototype identity is the scene reader's, MeshInstance.prototype)
+    K  placements beyond each prototype's first
+    C  triangles of those placements that have subsurface: the bake samples and
+       lights them and a tile shades them, which makes world copies of the
+       prototype's points and corner normals (an occluder's placements make
+       none: rays and shading read the triangles they hit)
     N  cloud points: the manifest's count when the output folder already has
        a cloud of that frame (a resubmission), else the SSS area of each group
        over its spacing squared (the bake's density plan)
@@ -16,8 +24,8 @@ frame of the job:
     P  shading points of the largest tile: its pixels x spp
     W x H  the image
 
-    bake     = BASE + 400 T + 7.0 B N
-    evaluate = BASE + 500 T + 2.5 B N + 512 P
+    bake     = BASE + 400 T + 96 C + 16 KiB K + 7.0 B N
+    evaluate = BASE + 500 T + 96 C + 16 KiB K + 2.5 B N + 512 P
     assemble = BASE + 180 W H                 (every layer of the tiles and the frame)
     task     = max(bake, evaluate, assemble)
     memory requirement = HEADROOM x task, rounded up to a multiple of 64 MiB
@@ -28,6 +36,14 @@ tasks of planes from 200 to 80 000 triangles and 6 400 to 640 000 points; a
 test checks the requirement against the peak RSS of a small render: at least
 the peak and at most 3 times it. HEADROOM (1.5) covers what the small shots
 did not show (allocator slack, larger stages).
+
+A shot without repeated prototypes has K = C = 0, and the formula is the
+one the planes were fitted with. A world copy is 24 bytes per vertex (float64
+points) and 36 per triangle (float32 corner normals), about 48 bytes per
+triangle of a closed mesh: 96 leaves room for the areas and samples made from
+it. The per-placement term covers a placement's mesh record, transform and
+Embree instance. Instanced chess shots (bench/bench_shot.py) measure at or
+below the estimate; docs/farm.md has the figures.
 """
 
 from __future__ import annotations
@@ -46,11 +62,27 @@ BAKE_CLOUD_FACTOR = 7.0
 TILE_CLOUD_FACTOR = 2.5
 BYTES_PER_SHADING_POINT = 512
 ASSEMBLE_BYTES_PER_PIXEL = 180
+# a placement of a prototype beyond its first: world points and corner normals it may make
+COPY_BYTES_PER_TRIANGLE = 96
+# a placement's own record, transform and ray-scene instance
+PLACEMENT_BYTES = 16 << 10
 DEFAULT_BYTES_PER_POINT = 48.0
 # one chunk-tree node in memory: box, centroid and irradiance (3 float32 each), area, group
 NODE_BYTES = 56
 HEADROOM = 1.5
 ROUND_MIB = 64
+
+
+@dataclass
+class Geometry:
+    """The triangles a task holds (module docstring): ``held`` T, each refined prototype once;
+    ``traced`` every placement's; ``placements`` K beyond each prototype's first; ``copies`` C, the
+    triangles of those placements that have subsurface (and make world copies)."""
+
+    held: int = 0
+    traced: int = 0
+    placements: int = 0
+    copies: int = 0
 
 
 @dataclass
@@ -64,26 +96,36 @@ class MemoryEstimate:
     shading_points: int
     pixels: int
     from_cloud: str = ""
+    geometry: Geometry | None = None
 
     @property
     def task_bytes(self) -> dict[str, float]:
-        return task_bytes(self.triangles, self.points, self.bytes_per_point, self.shading_points, self.pixels)
+        return task_bytes(self.triangles, self.points, self.bytes_per_point, self.shading_points, self.pixels,
+                          geometry=self.geometry)
 
     def line(self) -> str:
         """The one line submit prints."""
         source = f"the cloud {self.from_cloud}" if self.from_cloud else "the density plan"
-        return (f"memory per task: {self.memory_mib} MiB estimated ({self.triangles:,} triangles, "
+        g = self.geometry
+        shared = ""
+        if g is not None and g.placements:
+            shared = f" held once of {g.traced:,} traced over {g.placements:,} more placements"
+        return (f"memory per task: {self.memory_mib} MiB estimated ({self.triangles:,} triangles{shared}, "
                 f"{self.points:,} points at {self.bytes_per_point:.0f} B from {source}, "
                 f"{self.shading_points:,} shading points per tile; --memory-mib overrides)")
 
 
 def task_bytes(triangles: int, points: int, bytes_per_point: float, shading_points: int,
-               pixels: int) -> dict[str, float]:
-    """Bytes each kind of task peaks at, by the formula of this module."""
+               pixels: int, geometry: Geometry | None = None) -> dict[str, float]:
+    """Bytes each kind of task peaks at, by the formula of this module: ``triangles`` held (T), and the
+    placements beyond each prototype's first in ``geometry`` (none when it is None)."""
     cloud = bytes_per_point * points
-    return {"bake": BASE_BYTES + BAKE_BYTES_PER_TRIANGLE * triangles + BAKE_CLOUD_FACTOR * cloud,
-            "evaluate": BASE_BYTES + TILE_BYTES_PER_TRIANGLE * triangles + TILE_CLOUD_FACTOR * cloud
-            + BYTES_PER_SHADING_POINT * shading_points,
+    g = geometry or Geometry()
+    placed = PLACEMENT_BYTES * g.placements
+    return {"bake": BASE_BYTES + BAKE_BYTES_PER_TRIANGLE * triangles + COPY_BYTES_PER_TRIANGLE * g.copies
+            + placed + BAKE_CLOUD_FACTOR * cloud,
+            "evaluate": BASE_BYTES + TILE_BYTES_PER_TRIANGLE * triangles + COPY_BYTES_PER_TRIANGLE * g.copies
+            + placed + TILE_CLOUD_FACTOR * cloud + BYTES_PER_SHADING_POINT * shading_points,
             "assemble": BASE_BYTES + ASSEMBLE_BYTES_PER_PIXEL * pixels}
 
 
@@ -117,22 +159,40 @@ def existing_cloud(cloud: Path) -> tuple[int, float] | None:
     return points, size / points
 
 
-def _planned_points(cages: Any, camera: Any, settings: dict[str, Any]) -> tuple[int, int]:
-    """(points, triangles) the bake's density plan makes of the cages."""
+def held_geometry(meshes: Any, levels: dict[str, int]) -> Geometry:
+    """The triangles ``meshes`` (a scene's cages) hold once refined to ``levels`` (a mesh prim's path ->
+    its subdivision level, 0 where absent): a placement of a prototype the scene reader has already
+    seen at the same level adds its record and the world copies it may make, not its triangles."""
+    g = Geometry()
+    seen: set[tuple[int, int]] = set()
+    for m in meshes:
+        level = int(levels.get(str(m.info.get("source_prim", m.prim_path)), 0))
+        n = len(m.triangles) * 4 ** level
+        g.traced += n
+        key = None if m.prototype is None else (int(m.prototype), level)
+        if key is None or key not in seen:
+            if key is not None:
+                seen.add(key)
+            g.held += n
+            continue
+        g.placements += 1
+        if m.material is not None:
+            g.copies += n
+    return g
+
+
+def _planned_points(cages: Any, camera: Any, settings: dict[str, Any]) -> tuple[int, Geometry]:
+    """(points, geometry) the bake's density plan makes of the cages."""
     from ..bake.density import plan_density
 
     plan = plan_density(cages, camera, spacing=settings.get("spacing"),
                         samples_per_mfp=settings.get("samples_per_mfp"))
-    levels = dict(plan.levels or {})
-    triangles = 0
-    for m in cages.meshes:
-        level = int(levels.get(str(m.info.get("source_prim", m.prim_path)), 0))
-        triangles += len(m.triangles) * 4 ** level
+    geometry = held_geometry(cages.meshes, dict(plan.levels or {}))
     points = 0.0
     for m in cages.sss_meshes:
         spacing = plan.spacing(m.group)
         points += float(m.triangle_areas().sum()) / (spacing * spacing)
-    return int(math.ceil(points)), triangles
+    return int(math.ceil(points)), geometry
 
 
 def estimate_memory(stage: Any, frame: float, camera: Any, tiles: tuple[int, int], settings: dict[str, Any],
@@ -143,7 +203,7 @@ def estimate_memory(stage: Any, frame: float, camera: Any, tiles: tuple[int, int
     from ..scene import load_scene
 
     cages = load_scene(stage, frame, subdiv_level=0)
-    points, triangles = _planned_points(cages, camera, settings)
+    points, geometry = _planned_points(cages, camera, settings)
     bytes_per_point, source = DEFAULT_BYTES_PER_POINT, ""
     found = existing_cloud(Path(cloud)) if cloud is not None else None
     if found is not None:
@@ -153,10 +213,10 @@ def estimate_memory(stage: Any, frame: float, camera: Any, tiles: tuple[int, int
     cols, rows = tiles
     spp = int(settings.get("spp") or 1)
     shading = -(-width // cols) * -(-height // rows) * spp
-    peak = max(task_bytes(triangles, points, bytes_per_point, shading, width * height).values())
-    return MemoryEstimate(memory_mib=requirement_mib(peak), triangles=triangles, points=points,
+    peak = max(task_bytes(geometry.held, points, bytes_per_point, shading, width * height, geometry).values())
+    return MemoryEstimate(memory_mib=requirement_mib(peak), triangles=geometry.held, points=points,
                           bytes_per_point=bytes_per_point, shading_points=shading, pixels=width * height,
-                          from_cloud=source)
+                          from_cloud=source, geometry=geometry)
 
 
-__all__ = ["MemoryEstimate", "estimate_memory", "requirement_mib", "task_bytes"]
+__all__ = ["Geometry", "MemoryEstimate", "estimate_memory", "held_geometry", "requirement_mib", "task_bytes"]
