@@ -13,13 +13,13 @@ import sys
 from pathlib import Path
 
 import pytest
-from pxr import Gf, Sdf, Vt, UsdGeom
+from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 from pointsss.farm import JobSpec
 from pointsss.farm.resources import (COPY_BYTES_PER_TRIANGLE, MIB, PLACEMENT_BYTES, estimate_memory,
                                      requirement_mib, task_bytes)
 from scenes import (_set_translate, add_camera, add_distant_light, add_plane, add_sphere, add_sss_material,
-                    make_plane_stage, make_stage)
+                    make_plane_stage, make_stage, make_subdiv_cube_stage)
 
 SETTINGS = {"resolution": "64x48", "camera": "/World/Camera", "spacing": 0.05}
 ROCK_LAT, ROCK_LON = 80, 160  # the occluder prototype: 2 x 80 x 160 triangles, less the poles'
@@ -123,6 +123,23 @@ def test_the_instanced_estimate_covers_the_measured_bake_and_tile_peaks(tmp_path
                 for name in ("bake.stats.json", "tile.0.stats.json")]
     assert max(recorded) <= measured * 1.01
     estimated = est.task_bytes
-    # each task's own estimate (before the headroom) covers its peak, and the requirement covers both
-    assert estimated["bake"] >= bake and estimated["evaluate"] >= tile, (est.line(), bake, tile)
+    # each task's own requirement covers its peak, and the job's covers both
+    assert requirement_mib(estimated["bake"]) * MIB >= bake, (est.line(), bake, tile)
+    assert requirement_mib(estimated["evaluate"]) * MIB >= tile, (est.line(), bake, tile)
     assert measured <= est.memory_mib * MIB <= 3 * measured, (est.line(), bake, tile)
+
+
+def test_subdivision_meshes_are_counted_at_the_level_the_bake_refines_them_to(tmp_path):
+    """The density plan's levels come from the cages' statistics; a job's subdiv_level fixes them."""
+    stage = make_subdiv_cube_stage(tmp_path / "cube.usda")
+    opened = Usd.Stage.Open(stage)
+    add_camera(opened, "/World/Camera", position=(0.0, 0.0, 8.0))
+    opened.GetRootLayer().Save()
+    spec = JobSpec(stage=stage, frames=[1], tiles=(1, 1), output_dir=tmp_path / "o",
+                   settings={"resolution": "64x48", "camera": "/World/Camera", "spacing": 0.05})
+    shot = spec.check_shot()
+    cage = 6 * 2  # six quads
+    planned = estimate_memory(shot.stage, 1.0, shot.camera, (1, 1), {"spacing": 0.05})
+    assert planned.triangles >= cage * 4 ** 2
+    fixed = estimate_memory(shot.stage, 1.0, shot.camera, (1, 1), {"spacing": 0.05, "subdiv_level": 1})
+    assert fixed.triangles == cage * 4

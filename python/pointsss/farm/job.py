@@ -166,7 +166,7 @@ class JobSpec:
         from ..resume import Layout
         from .resources import estimate_memory
 
-        bake_keys = {k: v for k, v in self.settings.items() if k in ("spacing", "samples_per_mfp", "spp")}
+        bake_keys = {k: v for k, v in self.settings.items() if k in ("spacing", "samples_per_mfp", "spp", "subdiv_level")}
         estimate = estimate_memory(shot.stage, float(self.frames[0]), shot.camera, self.tiles, bake_keys,
                                    cloud=Layout(self.output_dir, str(self.stage), self.frames[0]).cloud)
         if self.memory_mib is None:

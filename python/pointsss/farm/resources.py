@@ -4,7 +4,7 @@ The estimate is made at submit time from what is known then, for the first
 frame of the job:
 
     T  triangles the shot holds: the cages, times 4 per subdivision level the
-       density plan chooses, each refined prototype once however many times it
+       density plan chooses (or the job's subdiv_level), each refined prototype once however many times it
        is placed (native instances and PointInstancer instances of one
        prototype at one level share its arrays and its Embree scene; the
        prototype identity is the scene reader's, MeshInstance.prototype)
@@ -24,7 +24,7 @@ frame of the job:
     P  shading points of the largest tile: its pixels x spp
     W x H  the image
 
-    bake     = BASE + 400 T + 96 C + 16 KiB K + 7.0 B N
+    bake     = BASE + 600 T + 96 C + 16 KiB K + 7.0 B N
     evaluate = BASE + 500 T + 96 C + 16 KiB K + 2.5 B N + 512 P
     assemble = BASE + 180 W H                 (every layer of the tiles and the frame)
     task     = max(bake, evaluate, assemble)
@@ -32,9 +32,12 @@ frame of the job:
 
 BASE is the interpreter with USD, numpy and the core loaded (about 175 MB
 measured). The coefficients were measured as the peak RSS of bake and tile
-tasks of planes from 200 to 80 000 triangles and 6 400 to 640 000 points; a
-test checks the requirement against the peak RSS of a small render: at least
-the peak and at most 3 times it. HEADROOM (1.5) covers what the small shots
+tasks of planes from 200 to 80 000 triangles and 6 400 to 640 000 points; the
+bake's per triangle was raised from 400 to 600 when a 320 000-triangle plane, a
+359 000-triangle sphere and an SSS plane beside a 359 000-triangle occluder
+measured 520 to 570 bytes per triangle over the base (the tile: 290 to 350,
+under its 500). Tests check the requirement against the peak RSS of small
+renders, instanced and not: at least the peak and at most 3 times it. HEADROOM (1.5) covers what the small shots
 did not show (allocator slack, larger stages).
 
 A shot without repeated prototypes has K = C = 0, and the formula is the
@@ -56,7 +59,7 @@ from typing import Any
 
 MIB = 1 << 20
 BASE_BYTES = 180 * MIB
-BAKE_BYTES_PER_TRIANGLE = 400
+BAKE_BYTES_PER_TRIANGLE = 600
 TILE_BYTES_PER_TRIANGLE = 500
 BAKE_CLOUD_FACTOR = 7.0
 TILE_CLOUD_FACTOR = 2.5
@@ -187,7 +190,10 @@ def _planned_points(cages: Any, camera: Any, settings: dict[str, Any]) -> tuple[
 
     plan = plan_density(cages, camera, spacing=settings.get("spacing"),
                         samples_per_mfp=settings.get("samples_per_mfp"))
-    geometry = held_geometry(cages.meshes, dict(plan.levels or {}))
+    levels = dict(plan.levels or {})
+    if settings.get("subdiv_level") is not None:  # the bake's fixed level, for every subdivision mesh
+        levels = dict.fromkeys(levels, int(settings["subdiv_level"]))
+    geometry = held_geometry(cages.meshes, levels)
     points = 0.0
     for m in cages.sss_meshes:
         spacing = plan.spacing(m.group)
@@ -202,7 +208,7 @@ def estimate_memory(stage: Any, frame: float, camera: Any, tiles: tuple[int, int
     cloud would be (a resubmission reads its manifest)."""
     from ..scene import load_scene
 
-    cages = load_scene(stage, frame, subdiv_level=0)
+    cages = load_scene(stage, frame, subdiv_level=0, cage_stats=True)  # the plan refines from the cage stats
     points, geometry = _planned_points(cages, camera, settings)
     bytes_per_point, source = DEFAULT_BYTES_PER_POINT, ""
     found = existing_cloud(Path(cloud)) if cloud is not None else None
