@@ -939,9 +939,13 @@ def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.
         got = mi >= 0
         own = np.flatnonzero(got & (mesh_group[np.where(got, mi, len(meshes))] == group))
         valid |= got
-        # where the ray met the surface, from the float64 triangle: within h of p along its normal, it is p's
+        # where the ray met the surface, from the float64 triangle: within h of p along its normal, and
+        # met no more than 2h before p along the ray (as tfar lets it run 2h past), it is p's; a hit far
+        # before p is the group's own body between p and the light (a sphere's lit side, seen from a
+        # point past its terminator, lies within h along that point's normal yet shadows it)
         zp = hit_positions_on_triangles(meshes, mi[own], hit["prim"][own], hit["u"][own], hit["v"][own])
-        near = np.abs(np.einsum("ij,ij->i", zp - p[own], n[own])) <= h[own]
+        before = np.einsum("ij,ij->i", p[own] - zp, dirs[own])
+        near = (np.abs(np.einsum("ij,ij->i", zp - p[own], n[own])) <= h[own]) & (before <= 2.0 * h[own])
         lit, zp = own[near], zp[near]
         if receives is not None and receivers is not None:
             mine = receives[receivers[lit]]
