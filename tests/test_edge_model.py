@@ -276,7 +276,10 @@ def test_a_terminator_is_a_ramp_and_gets_the_line_model_of_the_hard_lights(tmp_p
     a = evaluate_tile(stage, 1, tmp_path / "cloud", 0, (1, 1), tmp_path / "a.exr", **kw)
     b = evaluate_tile(stage, 1, tmp_path / "cloud", 0, (1, 1), tmp_path / "b.exr", edge_method="line",
                       edge_samples=14, **kw)
-    assert a["counts"]["edge_corrected_points"] == b["counts"]["edge_corrected_points"] > 0
+    # the line model counts every flagged point; the step model only those whose chord reaches light
+    # unlike theirs: a flagged point on the dark side whose chord ends in the sphere's own shadow keeps
+    # its disk (measured: 16 of 27)
+    assert 0 < a["counts"]["edge_corrected_points"] <= b["counts"]["edge_corrected_points"]
     for c in "RGB":
         got, want = read_exr(tmp_path / "a.exr").channels[c], read_exr(tmp_path / "b.exr").channels[c]
         # a point at the edge of the terminator band may see a step in its (per-channel) disk where the line

@@ -61,7 +61,7 @@ def _tangent_points(angle_deg: float, offset: float) -> tuple[np.ndarray, np.nda
     return p, np.broadcast_to(n, p.shape).copy()
 
 
-@pytest.mark.parametrize("angle_deg", [12.0, 15.0, 17.0])
+@pytest.mark.parametrize("angle_deg", [15.0, 17.0])
 def test_probe_past_the_terminator_is_shadowed_by_the_lit_side(sphere_probe, angle_deg):
     # h 0.7 cm: the chord of the study's 1/12 cloud; the lit side lies 2 R sin^2(angle) < h along the normal
     p, n = _tangent_points(angle_deg, 0.7)

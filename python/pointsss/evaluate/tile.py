@@ -939,16 +939,16 @@ def _lit_from_the_lights(p: np.ndarray, n: np.ndarray, h: np.ndarray, group: np.
         got = mi >= 0
         own = np.flatnonzero(got & (mesh_group[np.where(got, mi, len(meshes))] == group))
         valid |= got
-        # where the ray met the surface, from the float64 triangle: within h of p along its normal it is
-        # p's, unless the ray met it before reaching p where p's normal faces away from the light, or more
-        # than 2h before p (as tfar lets it run 2h past): that is the group's own body between p and the
-        # light (a sphere's lit side, seen from a point past its terminator, lies within h along that
-        # point's normal yet shadows it)
+        # where the ray met the surface, from the float64 triangle: within h of p along its normal, and
+        # met no more than 2h before p along the ray (as tfar lets it run 2h past), it is p's. A hit
+        # further before p is the group's own body between p and the light: a sphere's lit side, seen
+        # from a point a little past its terminator, lies within h along that point's normal (the light
+        # runs nearly along the surface there) yet shadows it. The surface truly under p lies within
+        # delta / cos of p along the ray (delta its offset along the normal), so the bound only drops
+        # light at cos < delta / 2h, next to nothing.
         zp = hit_positions_on_triangles(meshes, mi[own], hit["prim"][own], hit["u"][own], hit["v"][own])
         before = np.einsum("ij,ij->i", p[own] - zp, dirs[own])
-        away = np.einsum("ij,ij->i", n[own], dirs[own]) >= 0.0
-        body = (before > 2.0 * h[own]) | ((before > 0.0) & away)
-        near = (np.abs(np.einsum("ij,ij->i", zp - p[own], n[own])) <= h[own]) & ~body
+        near = (np.abs(np.einsum("ij,ij->i", zp - p[own], n[own])) <= h[own]) & (before <= 2.0 * h[own])
         lit, zp = own[near], zp[near]
         if receives is not None and receivers is not None:
             mine = receives[receivers[lit]]
