@@ -99,7 +99,7 @@ def test_a_stage_without_repeated_prototypes_keeps_its_formula(tmp_path):
 
 
 def _peak_rss(args: list[str], log: Path) -> int:
-    """Peak RSS in bytes of one fresh process (its own rusage, from wait4)."""
+    """Run one fresh process; its ru_maxrss in bytes (wait4), which also counts the pages it was forked with."""
     with open(log, "wb") as f:
         proc = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT)
         _, status, usage = os.wait4(proc.pid, 0)
@@ -116,12 +116,14 @@ def test_the_instanced_estimate_covers_the_measured_bake_and_tile_peaks(tmp_path
     common = ["--stage", stage, "--frame", "1", "--tiles", "1x1", "--out-dir", str(out),
               "--settings", json.dumps(SETTINGS)]
     task = [sys.executable, "-m", "pointsss.farm.task"]
-    bake = _peak_rss(task + ["bake", *common], tmp_path / "bake.log")
-    tile = _peak_rss(task + ["evaluate", *common, "--tile", "0"], tmp_path / "tile.log")
+    # wait4's ru_maxrss of a child also counts the parent's pages it was forked with (a whole test
+    # session's, in a full suite): each task's own VmHWM, which its Stats.1 record keeps, is the peak
+    forked = [_peak_rss(task + ["bake", *common], tmp_path / "bake.log"),
+              _peak_rss(task + ["evaluate", *common, "--tile", "0"], tmp_path / "tile.log")]
+    bake, tile = (json.loads((out / "stats" / "0001" / name).read_text())["memory"]["peak_rss_bytes"]
+                  for name in ("bake.stats.json", "tile.0.stats.json"))
+    assert 0 < bake <= forked[0] and 0 < tile <= forked[1]
     measured = max(bake, tile)
-    recorded = [json.loads((out / "stats" / "0001" / name).read_text())["memory"]["peak_rss_bytes"]
-                for name in ("bake.stats.json", "tile.0.stats.json")]
-    assert max(recorded) <= measured * 1.01
     estimated = est.task_bytes
     # each task's own requirement covers its peak, and the job's covers both
     assert requirement_mib(estimated["bake"]) * MIB >= bake, (est.line(), bake, tile)
