@@ -244,10 +244,12 @@ def test_a_usdc_with_a_patched_array_count_is_a_stage_error(tmp_path, attr, coun
 def test_a_patched_usdc_through_the_cli_exits_3_with_little_memory(tmp_path):
     path = _usdc_with_patched_count(tmp_path, "points", 2**40)
     # the command in a fresh process that reports its own peak resident memory last
-    code = ("import resource, sys\n"
+    # (its own high-water mark, VmHWM: ru_maxrss would also count the test session it was forked from)
+    code = ("import sys\n"
             "from pointsss.cli.main import main\n"
+            "from pointsss.stats.record import peak_rss_bytes\n"
             "rc = main(sys.argv[1:])\n"
-            "print('peak_kib', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
+            "print('peak_kib', peak_rss_bytes() // 1024, file=sys.stderr)\n"
             "sys.exit(rc)\n")
     r = subprocess.run([sys.executable, "-c", code, "bake", str(path), "--frame", "1", "--out",
                         str(tmp_path / "cloud"), "--spacing", "0.1", "--quiet"], capture_output=True, text=True,
