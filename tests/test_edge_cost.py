@@ -124,10 +124,9 @@ def lit_sphere(tmp_path_factory):
     return stage, d / "cloud"
 
 
-@pytest.mark.parametrize("rule", ["channel", "scale"])
-def test_a_terminators_points_are_not_integrated_again(lit_sphere, tmp_path, monkeypatch, rule):
-    stage, cloud = lit_sphere
-    widened = []
+def _count_widened(monkeypatch) -> list[int]:
+    """The sizes of the point sets that the tile integrates again on the edge disk (_widen_disks), as it runs."""
+    widened: list[int] = []
     real = tile_module._widen_disks
 
     def counting(result, cloud, profiles, ikw, pos, nrm, E, sgroup, sel, *args):
@@ -135,6 +134,13 @@ def test_a_terminators_points_are_not_integrated_again(lit_sphere, tmp_path, mon
         return real(result, cloud, profiles, ikw, pos, nrm, E, sgroup, sel, *args)
 
     monkeypatch.setattr(tile_module, "_widen_disks", counting)
+    return widened
+
+
+@pytest.mark.parametrize("rule", ["channel", "scale"])
+def test_a_terminators_points_are_not_integrated_again(lit_sphere, tmp_path, monkeypatch, rule):
+    stage, cloud = lit_sphere
+    widened = _count_widened(monkeypatch)
     rec = evaluate_tile(stage, 1, cloud, 0, (1, 1), tmp_path / "one.exr", camera="/World/Camera",
                         resolution=(64, 64), time_metadata=False, disk_rule=rule)
     corrected = rec["counts"]["edge_corrected_points"]
@@ -168,14 +174,7 @@ def test_ramps_and_steps_together_tile_bit_for_bit(shadowed_terminator, tmp_path
     from pointsss.evaluate.exr import CHANNELS, read_exr
 
     stage, cloud = shadowed_terminator
-    widened = []
-    real = tile_module._widen_disks
-
-    def counting(result, cloud, profiles, ikw, pos, nrm, E, sgroup, sel, *args):
-        widened.append(len(sel))
-        return real(result, cloud, profiles, ikw, pos, nrm, E, sgroup, sel, *args)
-
-    monkeypatch.setattr(tile_module, "_widen_disks", counting)
+    widened = _count_widened(monkeypatch)
     kw = dict(camera="/World/Camera", resolution=(48, 48), time_metadata=False, disk_rule=rule)
     one = evaluate_tile(stage, 1, cloud, 0, (1, 1), tmp_path / "one.exr", **kw)
     # both kinds are in view: some points take the edge disk (steps), more keep their own (the terminator)
