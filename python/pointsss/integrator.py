@@ -55,6 +55,13 @@ DEFAULT_CURVATURE = True
 NOISE_CONSTANT = 0.004
 # neighbours per shading point: a larger k is refused before the core allocates k per point
 MAX_K = 1024
+#: shading points per packet that share the tree's far field (docs/defaults.md, "Packets"): runs of
+#: consecutive shading points of one group, within 2 x their disk radius of each other, traverse the tree's
+#: upper part once and take the nodes that every one of them may take as a second-order expansion about the
+#: packet's centre; 0 or 1: each traverses the whole tree. Pass shading points in a coherent order (a tile's
+#: pixels, a cloud's order) for packets to form. At most MAX_PACKET (the core's block of work).
+DEFAULT_PACKET = 64
+MAX_PACKET = 64
 
 
 class Integrator:
@@ -83,8 +90,10 @@ class Integrator:
     the disk into account, c x the disk's second moment of (1 - w) Rd, c from
     the least-squares fit E - E(x) ~ g.t + c r^2 of the cloud inside it (on a
     sphere under a distant light, exact); the choice of radius then weighs
-    the error that is left. False: the constant-E local term of eq. (2). threads: 0 = all
-    cores. Results do not depend on the thread count.
+    the error that is left. False: the constant-E local term of eq. (2). packet:
+    shading points per packet sharing the far field (DEFAULT_PACKET; 0 or 1:
+    none; per-point profiles never share). threads: 0 = all cores. Results do
+    not depend on the thread count.
     """
 
     def __init__(self, cloud: PointCloud, profile: Profile, disk: bool = True, k: int = DEFAULT_K,
@@ -92,7 +101,7 @@ class Integrator:
                  weight: str = "smoothstep", threads: int = 0, alpha: str = DEFAULT_ALPHA,
                  alpha_rule: str = DEFAULT_ALPHA_RULE, candidates: int = DEFAULT_CANDIDATES,
                  criterion: str | None = None, max_error: float | None = None,
-                 curvature: bool = DEFAULT_CURVATURE) -> None:
+                 curvature: bool = DEFAULT_CURVATURE, packet: int = DEFAULT_PACKET) -> None:
         if not isinstance(cloud, PointCloud):
             raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
         if not isinstance(profile, Profile):
@@ -108,6 +117,8 @@ class Integrator:
             raise InputError(f"candidates must be an integer from 1 to {_core.MAX_CANDIDATES}, got {candidates!r}")
         if not isinstance(curvature, (bool, np.bool_)):
             raise InputError(f"curvature must be True or False, got {curvature!r}")
+        if isinstance(packet, bool) or not isinstance(packet, (int, np.integer)) or not 0 <= int(packet) <= MAX_PACKET:
+            raise InputError(f"packet must be an integer from 0 to {MAX_PACKET}, got {packet!r}")
         kk = int(k)
         if not 1 <= kk <= MAX_K:
             raise InputError(f"k must be between 1 and {MAX_K}, got {kk}")
@@ -147,6 +158,8 @@ class Integrator:
         # the correction needs the candidates' sums, which the channel rule gathers
         self.curvature = bool(curvature) and alpha_rule == "channel" and self.disk
         s.curvature = 2 if self.curvature else 0
+        self.packet = int(packet)
+        s.packet = self.packet
         s.threads = self.threads
         self._settings = s
 
@@ -156,7 +169,7 @@ class Integrator:
                 "criterion": self.criterion, "max_solid_angle": self.max_solid_angle,
                 "max_error": self.max_error, "weight": self.weight, "alpha": self.alpha,
                 "alpha_rule": self.alpha_rule, "candidates": self.candidates,
-                "curvature": self.curvature}
+                "curvature": self.curvature, "packet": self.packet}
 
     def exitance_terms(self, points: Any, normals: Any, irradiance: Any, groups: Any = None, *,
                        timing: bool = False, albedo: Any = None, mfp: Any = None) -> dict[str, np.ndarray]:

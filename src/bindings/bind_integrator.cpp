@@ -63,6 +63,13 @@ void bind_integrator(nb::module_ &m) {
                 if (n < 1 || n > kMaxCandidates) throw std::invalid_argument("candidates out of range");
                 s.candidates = n;
             })
+        .def_prop_rw(
+            "packet", [](const IntegratorSettings &s) { return s.packet; },
+            [](IntegratorSettings &s, int n) {
+                if (n < 0) throw std::invalid_argument("packet must be >= 0");
+                s.packet = n;
+            })
+        .def_rw("packet_extent", &IntegratorSettings::packet_extent)
         .def_rw("threads", &IntegratorSettings::threads);
     m.attr("MAX_CANDIDATES") = kMaxCandidates;
 

@@ -384,6 +384,8 @@ struct Traversal {
     // a leaf's distances and Rd per channel (add_leaf_table)
     std::vector<double> leaf_d2;
     std::vector<double> leaf_rd_c[3];
+    // the nodes to start from (a packet's seed, packet_far_field), or null: the root
+    const std::vector<int64_t> *seed = nullptr;
 
     // A node's contribution: its area times its irradiance times the mean of
     // Rd over its points, to second order about the centroid with the points
@@ -547,7 +549,8 @@ struct Traversal {
         double acc[3] = {sum[0], sum[1], sum[2]};
         disk_points.clear();
         stack.clear();
-        if (admissible(tree.top.group[0])) stack.push_back(0);
+        if (seed) stack.assign(seed->rbegin(), seed->rend());  // admissible for g: the packet's group
+        else if (admissible(tree.top.group[0])) stack.push_back(0);
         while (!stack.empty()) {
             const int64_t id = stack.back();
             stack.pop_back();
@@ -876,20 +879,170 @@ inline void query_point(const PointTree &tree, const Queries &queries, int64_t i
     g = queries.groups ? queries.groups[i] : -1;
 }
 
+// The far field of a packet of queries (IntegratorSettings::packet): the nodes that the tree's criterion
+// accepts for every point of the packet's box, each as the second-order expansion about the box's centre
+// x0 of its add_node value, F(|c - x|^2) with F(s) = Rd(sqrt s): about x0 + t, F - 2 F' d.t + 2 F'' (d.t)^2
+// + F' |t|^2, d = c - x0 (the node's own spread correction taken at x0).
+struct FarField {
+    double x0[3] = {0, 0, 0};
+    double v[3] = {0, 0, 0};
+    double g[3][3] = {};  // per channel, the gradient in t
+    double h[3][6] = {};  // per channel, half the Hessian in t (xx, xy, xz, yy, yz, zz)
+
+    template <class ProfileT>
+    void add(const ProfileT &profile, const NodeArrays &na, int64_t j) {
+        double d[3], s0 = 0.0, tr = 0.0, dcd = 0.0;
+        for (int a = 0; a < 3; ++a) {
+            d[a] = double(na.centroid[3 * j + a]) - x0[a];
+            s0 += d[a] * d[a];
+            const double ext = double(na.hi[3 * j + a]) - double(na.lo[3 * j + a]);
+            const double var = ext * ext * (1.0 / 12.0);
+            tr += var;
+            dcd += d[a] * d[a] * var;
+        }
+        double f[3], df[3], ddf[3];
+        profile.rd_fast_derivatives(s0, f, df, ddf);
+        const double area = na.area[j];
+        for (int c = 0; c < 3; ++c) {
+            const double power = double(na.irradiance[3 * j + c]) * area;
+            const double corr = std::max(-f[c], std::min(f[c], df[c] * tr + 2.0 * ddf[c] * dcd));
+            v[c] += (f[c] + corr) * power;
+            const double g1 = -2.0 * df[c] * power, h2 = 2.0 * ddf[c] * power, h0 = df[c] * power;
+            for (int a = 0; a < 3; ++a) g[c][a] += g1 * d[a];
+            h[c][0] += h2 * d[0] * d[0] + h0;
+            h[c][1] += 2.0 * h2 * d[0] * d[1];
+            h[c][2] += 2.0 * h2 * d[0] * d[2];
+            h[c][3] += h2 * d[1] * d[1] + h0;
+            h[c][4] += 2.0 * h2 * d[1] * d[2];
+            h[c][5] += h2 * d[2] * d[2] + h0;
+        }
+    }
+
+    // the sum at q (relative to the origin), never below 0 (a sum of energies)
+    void at(const double q[3], double out[3]) const {
+        const double t[3] = {q[0] - x0[0], q[1] - x0[1], q[2] - x0[2]};
+        const double tt[6] = {t[0] * t[0], t[0] * t[1], t[0] * t[2], t[1] * t[1], t[1] * t[2], t[2] * t[2]};
+        for (int c = 0; c < 3; ++c) {
+            double s = v[c] + g[c][0] * t[0] + g[c][1] * t[1] + g[c][2] * t[2];
+            for (int x = 0; x < 6; ++x) s += h[c][x] * tt[x];
+            out[c] = std::max(0.0, s);
+        }
+    }
+};
+
+// A packet: queries [b, e) of one group g, their box [lo, hi] (relative to the origin), and what the tree's
+// criterion must hold for all of them: the largest disk (a2: its radius squared), the least tolerance and
+// the least reference (Traversal::run's, per channel).
+struct Packet {
+    int64_t b = 0, e = 0;
+    int32_t g = -1;
+    double lo[3], hi[3];
+    double a2 = 0.0;
+    double tolerance[3], reference[3];
+};
+
+// Traverses the tree once for packet p: the nodes that every point of its box may take as they stand (culled,
+// or accepted: outside every disk, passing the solid angle and the error bound between the nearest and the
+// farthest pair of points of the two boxes, and subtending from the box no more than a node may) go into far;
+// leaves, and nodes no larger than the box, that some query must decide for itself go into seed, for each
+// query's own traversal to start from. Returns the nodes visited.
+template <class ProfileT>
+int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const IntegratorSettings &settings,
+                         const Packet &p, FarField &far, std::vector<int64_t> &seed, std::vector<int64_t> &stack) {
+    const int64_t top_count = 2 * tree.top_leaves - 1;
+    const int64_t K = tree.nodes_per_chunk;
+    const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
+    const int level_bits = tree.depth + 1;
+    const double radius = profile.max_radius(), r2_cull = radius * radius;
+    double extent = 0.0, diag2 = 0.0;
+    for (int a = 0; a < 3; ++a) {
+        far.x0[a] = 0.5 * (p.lo[a] + p.hi[a]);
+        extent = std::max(extent, p.hi[a] - p.lo[a]);
+        diag2 += (p.hi[a] - p.lo[a]) * (p.hi[a] - p.lo[a]);
+    }
+    auto admissible = [&](int32_t ng) { return ng != kGroupEmpty && (p.g < 0 || ng == kGroupMixed || ng == p.g); };
+    int64_t visited = 0;
+    seed.clear();
+    stack.clear();
+    if (admissible(tree.top.group[0])) stack.push_back(0);
+    while (!stack.empty()) {
+        const int64_t id = stack.back();
+        stack.pop_back();
+        const bool is_top = id < top_count;
+        const NodeArrays &na = is_top ? tree.top : tree.nodes;
+        const int64_t gj = id - top_count;
+        const int64_t j = is_top ? id : (gj >> level_bits) * K + (gj & K);
+        ++visited;
+        // the nearest and the farthest pair of points of the packet's box and the node's
+        double near2 = 0.0, far2 = 0.0, node_extent = 0.0;
+        for (int a = 0; a < 3; ++a) {
+            const double lo = double(na.lo[3 * j + a]), hi = double(na.hi[3 * j + a]);
+            const double gap = std::max(0.0, std::max(lo - p.hi[a], p.lo[a] - hi));
+            const double span = std::max(hi - p.lo[a], p.hi[a] - lo);
+            near2 += gap * gap;
+            far2 += span * span;
+            node_extent = std::max(node_extent, hi - lo);
+        }
+        if (near2 > r2_cull) continue;  // beyond the profile's radius from every query
+        const int32_t ng = na.group[j];
+        if ((p.g < 0 || ng == p.g) && near2 > p.a2 && near2 > 0.0) {
+            const double area = na.area[j];
+            bool accept = area < settings.max_solid_angle * near2 && diag2 < settings.max_solid_angle * near2;
+            if (accept && settings.criterion == TreeCriterion::Error) {
+                double near_rd[3], far_rd[3];
+                profile.rd_fast(near2, near_rd);
+                profile.rd_fast(far2, far_rd);
+                for (int c = 0; c < 3 && accept; ++c) {
+                    if (profile.is_local(c)) continue;
+                    const double power = area * double(na.irradiance[3 * j + c]);
+                    const double budget = p.tolerance[c] * std::max(p.reference[c], far.v[c]);
+                    accept = near_rd[c] * power <= budget || std::fabs(near_rd[c] - far_rd[c]) * power <= budget;
+                }
+            }
+            if (accept) {
+                far.add(profile, na, j);
+                continue;
+            }
+        }
+        if (is_top) {
+            if (id >= tree.top_leaves - 1) {
+                const int64_t chunk = id - (tree.top_leaves - 1);
+                const int64_t s = chunk < tree.n_chunks ? tree.chunk_slot[chunk] : -1;
+                if (s < 0) seed.push_back(id);  // each query counts it missing (or culls it)
+                else stack.push_back(top_count + (s << level_bits));
+            } else {
+                for (int64_t child = 2 * id + 1; child <= 2 * id + 2; ++child)
+                    if (admissible(tree.top.group[child])) stack.push_back(child);
+            }
+            continue;
+        }
+        const int64_t s = gj >> level_bits, local = gj & K;
+        if (local >= first_leaf || node_extent <= extent) {
+            seed.push_back(id);
+            continue;
+        }
+        for (int64_t child = 2 * local + 1; child <= 2 * local + 2; ++child)
+            if (admissible(tree.nodes.group[s * K + child])) stack.push_back(top_count + (s << level_bits) + child);
+    }
+    return visited;
+}
+
 // One query of the disk-corrected sum, its density's scale known: each channel's candidate radii,
 // the traversal, the choice per channel and the outputs of row i. ProfileT: a Profile, or the
 // shading point's own (integrate_varying).
 template <class ProfileT>
 void integrate_query(Traversal<ProfileT> &tr, const ProfileT &profile, const PointTree &tree,
                      const IntegratorSettings &settings, const Queries &queries, const Results &out,
-                     double density, int64_t i) {
+                     double density, int64_t i, const double *far = nullptr, int64_t shared_visits = 0) {
     double q[3];
     int32_t g;
     query_point(tree, queries, i, q, g);
     Candidates cd;
     if (settings.disk) candidate_radii(settings, profile, density, cd);
-    int64_t visited = 0, missing = 0;
+    int64_t visited = shared_visits, missing = 0;
     double outer[3] = {0, 0, 0};
+    if (far)
+        for (int c = 0; c < 3; ++c) outer[c] = far[c];
     const float *ex = &queries.irradiance[3 * i];
     tr.run(q, g, cd, queries.normals ? &queries.normals[3 * i] : nullptr, ex, density, outer, visited, missing);
     int widest = cd.n - 1;  // the candidate of the largest disk chosen: its spread and moments
@@ -930,6 +1083,97 @@ void integrate_query(Traversal<ProfileT> &tr, const ProfileT &profile, const Poi
         for (int a = 0; a < 3; ++a) out.gradient[3 * i + a] = gradient[a];
 }
 
+// Packets share the far field (IntegratorSettings::packet) under one profile for every query.
+template <class ProfileT>
+bool shares_far_field(const IntegratorSettings &settings, const ProfileT &) {
+    return std::is_same_v<ProfileT, Profile> && settings.packet > 1;
+}
+
+// Rows [b, e), their density's scales known, in packets: runs of consecutive rows of one group, inside one
+// block of kQueryBlock rows, whose box stays within packet_extent x the smallest of their largest disk radii
+// (without the disk: x the profile's shortest radius / 5), at most settings.packet rows. A packet of one row
+// traverses alone.
+template <class ProfileT>
+void integrate_packets(Traversal<ProfileT> &tr, const ProfileT &profile, const PointTree &tree,
+                       const IntegratorSettings &settings, const Queries &queries, const Results &out, int64_t b,
+                       int64_t e, const std::vector<double> &density) {
+    double shortest = std::numeric_limits<double>::infinity();
+    for (int c = 0; c < 3; ++c)
+        if (!profile.is_local(c)) shortest = std::min(shortest, profile.radius(c));
+    const int64_t m = e - b;
+    std::vector<double> reach(size_t(m), 0.0);
+    std::vector<double> q(size_t(3 * m));
+    std::vector<int32_t> group(static_cast<size_t>(m), -1);
+    Candidates cd;
+    for (int64_t i = b; i < e; ++i) {
+        const size_t r = size_t(i - b);
+        query_point(tree, queries, i, &q[3 * r], group[r]);
+        if (settings.disk) {
+            candidate_radii(settings, profile, density[r], cd);
+            reach[r] = cd.open;
+        }
+    }
+    FarField far;
+    std::vector<int64_t> seed, stack;
+    int64_t i = b;
+    while (i < e) {
+        Packet p;
+        p.b = i;
+        p.g = group[size_t(i - b)];
+        const double *q0 = &q[3 * size_t(i - b)];
+        for (int a = 0; a < 3; ++a) p.lo[a] = p.hi[a] = q0[a];
+        double smallest = settings.disk ? reach[size_t(i - b)] : 0.2 * shortest;
+        int64_t j = i + 1;
+        for (; j < e && j - i < settings.packet; ++j) {
+            const size_t r = size_t(j - b);
+            // packets never cross a block's boundary (one thread runs every block at once): results do not
+            // depend on the thread count
+            if (group[r] != p.g || j % kQueryBlock == 0) break;
+            const double limit = settings.packet_extent * std::min(smallest, settings.disk ? reach[r] : smallest);
+            double lo[3], hi[3], diag2 = 0.0;
+            for (int a = 0; a < 3; ++a) {
+                lo[a] = std::min(p.lo[a], q[3 * r + a]);
+                hi[a] = std::max(p.hi[a], q[3 * r + a]);
+                diag2 += (hi[a] - lo[a]) * (hi[a] - lo[a]);
+            }
+            if (!(diag2 <= limit * limit)) break;
+            for (int a = 0; a < 3; ++a) {
+                p.lo[a] = lo[a];
+                p.hi[a] = hi[a];
+            }
+            smallest = std::min(smallest, settings.disk ? reach[r] : smallest);
+        }
+        p.e = j;
+        if (p.e - p.b < 2) {
+            integrate_query(tr, profile, tree, settings, queries, out, density[size_t(i - b)], i);
+            i = j;
+            continue;
+        }
+        double scale = std::numeric_limits<double>::infinity();
+        for (int c = 0; c < 3; ++c) p.reference[c] = std::numeric_limits<double>::infinity();
+        for (int64_t k = p.b; k < p.e; ++k) {
+            const size_t r = size_t(k - b);
+            p.a2 = std::max(p.a2, reach[r] * reach[r]);
+            scale = std::min(scale, density[r]);
+            for (int c = 0; c < 3; ++c)
+                p.reference[c] = std::min(p.reference[c], double(queries.irradiance[3 * k + c]) * profile.total(c));
+        }
+        for (int c = 0; c < 3; ++c)
+            p.tolerance[c] = settings.max_error * (settings.disk && scale > 0.0 ? std::min(1.0, scale / profile.radius(c)) : 1.0);
+        far = FarField();
+        const int64_t shared = packet_far_field(tree, profile, settings, p, far, seed, stack);
+        tr.seed = &seed;
+        for (int64_t k = p.b; k < p.e; ++k) {
+            double start[3];
+            far.at(&q[3 * size_t(k - b)], start);
+            integrate_query(tr, profile, tree, settings, queries, out, density[size_t(k - b)], k, start,
+                            shared / (p.e - p.b));
+        }
+        tr.seed = nullptr;
+        i = j;
+    }
+}
+
 // Rows [b, e) in two passes, the k-NN searches first, then the traversals: one clock reading per
 // pass, not per query. Each row's knn_seconds and query_seconds are its even share of the block's
 // (their sums over rows stay the time spent). set_profile(i) makes row i's profile current.
@@ -948,9 +1192,13 @@ void integrate_block(Traversal<ProfileT> &tr, const ProfileT &profile, const Poi
             density[size_t(i - b)] = density_scale(tr, tree, settings, q, g, k);
         }
     const auto t1 = Clock::now();
-    for (int64_t i = b; i < e; ++i) {
-        set_profile(i);
-        integrate_query(tr, profile, tree, settings, queries, out, density[size_t(i - b)], i);
+    if (shares_far_field(settings, profile)) {
+        integrate_packets(tr, profile, tree, settings, queries, out, b, e, density);
+    } else {
+        for (int64_t i = b; i < e; ++i) {
+            set_profile(i);
+            integrate_query(tr, profile, tree, settings, queries, out, density[size_t(i - b)], i);
+        }
     }
     const auto t2 = Clock::now();
     const double rows = double(e - b);
