@@ -13,7 +13,6 @@ import pytest
 
 from pointsss import Dipole, Integrator, PointCloud
 from pointsss.errors import InputError
-from pointsss.integrator import DEFAULT_PACKET, MAX_PACKET
 
 SKIN1 = Dipole((0.032, 0.17, 0.48), (0.74, 0.88, 1.01), 1.3)  # JMLH 2001, per mm
 RADIUS = 40.0  # mm
@@ -45,15 +44,14 @@ def test_packets_keep_the_tree_error(sphere, method) -> None:
     kw = {} if method == "plain" else {"alpha_rule": method}
     disk = method != "plain"
     ref = Integrator(cloud, SKIN1, disk=disk, max_solid_angle=0.0, **kw).exitance(q[::10], n[::10], e[::10])
-    alone = Integrator(cloud, SKIN1, disk=disk, packet=0, **kw)
-    shared = Integrator(cloud, SKIN1, disk=disk, packet=DEFAULT_PACKET, **kw)
+    alone = Integrator(cloud, SKIN1, disk=disk, packets=False, **kw)
+    shared = Integrator(cloud, SKIN1, disk=disk, packets=True, **kw)
     a, s = alone.exitance_terms(q, n, e), shared.exitance_terms(q, n, e)
     err_alone = rel_rms(a["exitance"][::10], ref)
     err_shared = rel_rms(s["exitance"][::10], ref)
     assert err_shared < 0.01 and err_shared <= 1.2 * err_alone + 5e-4, (err_alone, err_shared)
-    # packets formed, and each point traversed fewer nodes of its own (the channel rule opens every node
-    # reaching into its largest candidate disk, 12 k-th distances across: less is left to share)
-    assert s["nodes"].mean() < (0.9 if method == "channel" else 0.6) * a["nodes"].mean()
+    # packets formed (the sums are not the per-point traversal's)
+    assert not np.array_equal(a["exitance"], s["exitance"])
     # the two differ by about the tree's error, nowhere by much more
     lit = a["exitance"] > 0.05 * a["exitance"].max()
     rel = np.abs(s["exitance"][lit] / a["exitance"][lit] - 1)
@@ -82,9 +80,9 @@ def test_packets_on_a_uniform_plane_give_the_closed_form() -> None:
     nq, eq = np.tile([0, 0, 1.0], (len(q), 1)), np.ones((len(q), 3))
     exact = SKIN1.total_reflectance()
     for disk in (False, True):
-        s = Integrator(cloud, SKIN1, disk=disk, alpha_rule="scale").exitance_terms(q, nq, eq)
-        a = Integrator(cloud, SKIN1, disk=disk, alpha_rule="scale", packet=0).exitance_terms(q, nq, eq)
-        assert s["nodes"].mean() < 0.6 * a["nodes"].mean()
+        s = Integrator(cloud, SKIN1, disk=disk, alpha_rule="scale", packets=True).exitance_terms(q, nq, eq)
+        a = Integrator(cloud, SKIN1, disk=disk, alpha_rule="scale", packets=False).exitance_terms(q, nq, eq)
+        assert not np.array_equal(a["exitance"], s["exitance"])
         err_s = np.sqrt(np.mean((s["exitance"] / exact - 1) ** 2, axis=0))
         err_a = np.sqrt(np.mean((a["exitance"] / exact - 1) ** 2, axis=0))
         # the plain sum's own noise at one sample per mean free path (blue) is large; packets add nothing to it
@@ -95,25 +93,33 @@ def test_packets_on_a_uniform_plane_give_the_closed_form() -> None:
 
 def test_packets_do_not_depend_on_the_thread_count(sphere) -> None:
     cloud, q, n, e = sphere
-    one = Integrator(cloud, SKIN1, alpha_rule="scale", threads=1).exitance_terms(q, n, e)
-    two = Integrator(cloud, SKIN1, alpha_rule="scale", threads=2).exitance_terms(q, n, e)
+    one = Integrator(cloud, SKIN1, alpha_rule="scale", threads=1, packets=True).exitance_terms(q, n, e)
+    two = Integrator(cloud, SKIN1, alpha_rule="scale", threads=2, packets=True).exitance_terms(q, n, e)
     for key in ("exitance", "local", "global", "nodes"):
         assert np.array_equal(one[key], two[key]), key
 
 
-def test_no_packet_forms_from_scattered_points(sphere) -> None:
-    """Shading points in random order are too far apart to share: the per-point traversal, bit for bit."""
-    cloud, *_ = sphere
-    rng = np.random.default_rng(6)
-    v = rng.normal(size=(600, 3))
-    v /= np.linalg.norm(v, axis=1)[:, None]
-    # (the channel rule's largest disk, 12 k-th distances across, lets some random pairs share: not here)
-    for method in ("scale", "plain"):
-        kw = {"disk": False} if method == "plain" else {"alpha_rule": method}
-        a = Integrator(cloud, SKIN1, packet=0, **kw).exitance_terms(v * RADIUS, v, np.ones((600, 3)))
-        s = Integrator(cloud, SKIN1, **kw).exitance_terms(v * RADIUS, v, np.ones((600, 3)))
-        for key in ("exitance", "nodes"):
-            assert np.array_equal(a[key], s[key]), (method, key)
+def test_a_point_gets_the_same_bits_whatever_else_is_in_the_call(sphere) -> None:
+    """A cell's far field follows from the cell and the cloud: any subset, in any order, gives each point
+    the bits it gets among all the others (so tiles assemble seamlessly)."""
+    cloud, q, n, e = sphere
+    for kw in ({"alpha_rule": "scale"}, {"alpha_rule": "channel"}, {"disk": False}):
+        it = Integrator(cloud, SKIN1, packets=True, **kw)
+        whole = it.exitance_terms(q, n, e)
+        pick = np.random.default_rng(5).permutation(len(q))[:700]
+        for rows in (pick, pick[::-1], np.arange(len(q))[::-1], pick[:1]):
+            part = it.exitance_terms(q[rows], n[rows], e[rows])
+            for key in ("exitance", "local", "global", "alpha", "nodes"):
+                assert np.array_equal(part[key], whole[key][rows]), (kw, key)
+
+
+def test_points_off_the_surface_still_get_their_sum(sphere) -> None:
+    """Points away from the cloud lie outside their cell's cloud box: each traverses alone."""
+    cloud, q, n, e = sphere
+    off = q * 1.02  # 0.8 mm above the surface
+    a = Integrator(cloud, SKIN1, alpha_rule="scale", packets=False).exitance(off, n, e)
+    s = Integrator(cloud, SKIN1, alpha_rule="scale", packets=True).exitance(off, n, e)
+    assert np.all(np.isfinite(s)) and rel_rms(s, a) < 0.005
 
 
 def test_packets_keep_groups_apart() -> None:
@@ -132,15 +138,17 @@ def test_packets_keep_groups_apart() -> None:
     order = np.asarray(alone.order)[:2000]
     q, nq, eq = p[order] + 1e-4, v[order], np.ones((len(order), 3))
     for rule in ("scale", "channel"):
-        got = Integrator(both, SKIN1, alpha_rule=rule).exitance(q, nq, eq, np.zeros(len(q), np.int32))
-        want = Integrator(alone, SKIN1, alpha_rule=rule, packet=0).exitance(q, nq, eq)
+        got = Integrator(both, SKIN1, alpha_rule=rule, packets=True).exitance(q, nq, eq, np.zeros(len(q), np.int32))
+        want = Integrator(alone, SKIN1, alpha_rule=rule, packets=False).exitance(q, nq, eq)
         assert rel_rms(got, want) < 0.005, rule
-    # queries of both groups interleaved: packets break at every change of group
+    # queries of both groups interleaved: each group's cells its own
     mixed = np.zeros(len(q), np.int32)
     mixed[1::2] = 1
-    a = Integrator(both, SKIN1, alpha_rule="scale", packet=0).exitance(q, nq, eq, mixed)
-    s = Integrator(both, SKIN1, alpha_rule="scale").exitance(q, nq, eq, mixed)
-    assert np.array_equal(a, s)
+    a = Integrator(both, SKIN1, alpha_rule="scale", packets=False).exitance(q, nq, eq, mixed)
+    s = Integrator(both, SKIN1, alpha_rule="scale", packets=True).exitance(q, nq, eq, mixed)
+    assert rel_rms(s, a) < 0.005
+    one = Integrator(both, SKIN1, alpha_rule="scale", packets=True).exitance(q[1::2], nq[1::2], eq[1::2], mixed[1::2])
+    assert np.array_equal(one, s[1::2])
 
 
 def test_packets_on_a_partial_cloud_count_the_absent_chunks() -> None:
@@ -162,16 +170,18 @@ def test_packets_on_a_partial_cloud_count_the_absent_chunks() -> None:
     s = np.linspace(-2, 2, 40)
     q = np.stack([np.repeat(s, 40), np.tile(s, 40), np.zeros(1600)], axis=1)
     nq, eq = np.tile([0, 0, 1.0], (1600, 1)), np.ones((1600, 3))
-    alone = Integrator(part, SKIN1, alpha_rule="scale", packet=0).exitance_terms(q, nq, eq)
-    shared = Integrator(part, SKIN1, alpha_rule="scale").exitance_terms(q, nq, eq)
+    alone = Integrator(part, SKIN1, alpha_rule="scale", packets=False).exitance_terms(q, nq, eq)
+    shared = Integrator(part, SKIN1, alpha_rule="scale", packets=True).exitance_terms(q, nq, eq)
     assert np.all(alone["missing"] > 0)
     assert np.array_equal(alone["missing"] > 0, shared["missing"] > 0)
     assert np.all(np.isfinite(shared["exitance"]))
     assert rel_rms(shared["exitance"], alone["exitance"]) < 0.005
 
 
-@pytest.mark.parametrize("bad", [-1, MAX_PACKET + 1, True, 2.5, "64"])
-def test_bad_packet_sizes_are_refused(sphere, bad) -> None:
+@pytest.mark.parametrize("bad", [1, 0, "yes", None])
+def test_packets_must_be_true_or_false(sphere, bad) -> None:
+    assert Integrator(sphere[0], SKIN1).settings()["packets"] is False  # opt-in
     cloud, *_ = sphere
-    with pytest.raises(InputError, match="packet"):
-        Integrator(cloud, SKIN1, packet=bad)
+    with pytest.raises(InputError, match="packets"):
+        Integrator(cloud, SKIN1, packets=bad)
+

@@ -62,14 +62,17 @@ struct IntegratorSettings {
     TreeCriterion criterion = TreeCriterion::Error;
     double max_solid_angle = 0.3;  // accept a node only when area / d_box^2 < this (steradians), either criterion
     double max_error = 0.25;       // TreeCriterion::Error: the target (see TreeCriterion::Error)
-    // Queries per packet that share the far field (docs/defaults.md, "Packets"): consecutive queries of one
-    // group (at most 64, never across a block of 64) whose box stays within packet_extent x their smallest
-    // largest-disk radius (without the disk: x a fifth of the profile's shortest radius) traverse the tree's upper
-    // part once; a node that the tree's criterion accepts for every point of the packet's box, outside every
-    // disk, adds its second-order expansion about the packet's centre, and each query traverses only what is
-    // left. 0 or 1: every query traverses the whole tree (the per-point profile path always does).
-    int packet = 0;
-    double packet_extent = 2.0;
+    // Packets (docs/defaults.md, "Packets"): the queries of one group inside one cell of space (a cube of side
+    // 2^l, the largest whose diagonal is at most packet_extent x the query's largest disk radius, l also
+    // classing that radius by octave; without the disk, x a fifth of the profile's shortest radius), and inside
+    // the box of the cloud's points there, share the far field: the tree's upper part is traversed once per
+    // cell, a node that the tree's criterion accepts for every point of that box, outside every disk its
+    // queries can have, adds its second-order expansion about the box's centre, and each query traverses only
+    // what is left. A cell's far field follows from the cell and the cloud alone, so a query's result does not
+    // depend on the others in the call. false: every query traverses the whole tree (the per-point profile path
+    // always does).
+    bool packets = false;
+    double packet_extent = 3.0;
     Weight weight = Weight::Smoothstep;
     AlphaMode alpha_mode = AlphaMode::KthDistance;
     int threads = 0;

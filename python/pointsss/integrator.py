@@ -55,13 +55,15 @@ DEFAULT_CURVATURE = True
 NOISE_CONSTANT = 0.004
 # neighbours per shading point: a larger k is refused before the core allocates k per point
 MAX_K = 1024
-#: shading points per packet that share the tree's far field (docs/defaults.md, "Packets"): runs of
-#: consecutive shading points of one group, within 2 x their disk radius of each other, traverse the tree's
-#: upper part once and take the nodes that every one of them may take as a second-order expansion about the
-#: packet's centre; 0 or 1: each traverses the whole tree. Pass shading points in a coherent order (a tile's
-#: pixels, a cloud's order) for packets to form. At most MAX_PACKET (the core's block of work).
-DEFAULT_PACKET = 64
-MAX_PACKET = 64
+#: packets (docs/defaults.md, "Packets"): the shading points of one group inside one cell of space (a cube
+#: whose diagonal is at most PACKET_EXTENT x their largest disk radius, in the box of the cloud's points there)
+#: traverse the tree's upper part once and take the nodes that every point of the cell may take as a
+#: second-order expansion about its centre. A cell's far field follows from the cell and the cloud alone: a
+#: point's result does not depend on the others in the call, nor on their order. Off by default: with it on, a
+#: tile's image channels are the same bits in any tiling, but its nodes AOV (the traversal's own visits) is not
+#: (docs/performance.md, "Packets").
+DEFAULT_PACKETS = False
+PACKET_EXTENT = 3.0
 
 
 class Integrator:
@@ -90,10 +92,11 @@ class Integrator:
     the disk into account, c x the disk's second moment of (1 - w) Rd, c from
     the least-squares fit E - E(x) ~ g.t + c r^2 of the cloud inside it (on a
     sphere under a distant light, exact); the choice of radius then weighs
-    the error that is left. False: the constant-E local term of eq. (2). packet:
-    shading points per packet sharing the far field (DEFAULT_PACKET; 0 or 1:
-    none; per-point profiles never share). threads: 0 = all cores. Results do
-    not depend on the thread count.
+    the error that is left. False: the constant-E local term of eq. (2). packets:
+    shading points in one cell of space share the tree's far field
+    (DEFAULT_PACKETS; per-point profiles never do). threads: 0 = all cores.
+    Results do not depend on the thread count, nor on the other points of
+    the call.
     """
 
     def __init__(self, cloud: PointCloud, profile: Profile, disk: bool = True, k: int = DEFAULT_K,
@@ -101,7 +104,7 @@ class Integrator:
                  weight: str = "smoothstep", threads: int = 0, alpha: str = DEFAULT_ALPHA,
                  alpha_rule: str = DEFAULT_ALPHA_RULE, candidates: int = DEFAULT_CANDIDATES,
                  criterion: str | None = None, max_error: float | None = None,
-                 curvature: bool = DEFAULT_CURVATURE, packet: int = DEFAULT_PACKET) -> None:
+                 curvature: bool = DEFAULT_CURVATURE, packets: bool = DEFAULT_PACKETS) -> None:
         if not isinstance(cloud, PointCloud):
             raise InputError(f"cloud must be a pointsss.PointCloud, got {type(cloud).__name__}")
         if not isinstance(profile, Profile):
@@ -117,8 +120,8 @@ class Integrator:
             raise InputError(f"candidates must be an integer from 1 to {_core.MAX_CANDIDATES}, got {candidates!r}")
         if not isinstance(curvature, (bool, np.bool_)):
             raise InputError(f"curvature must be True or False, got {curvature!r}")
-        if isinstance(packet, bool) or not isinstance(packet, (int, np.integer)) or not 0 <= int(packet) <= MAX_PACKET:
-            raise InputError(f"packet must be an integer from 0 to {MAX_PACKET}, got {packet!r}")
+        if not isinstance(packets, (bool, np.bool_)):
+            raise InputError(f"packets must be True or False, got {packets!r}")
         kk = int(k)
         if not 1 <= kk <= MAX_K:
             raise InputError(f"k must be between 1 and {MAX_K}, got {kk}")
@@ -158,8 +161,9 @@ class Integrator:
         # the correction needs the candidates' sums, which the channel rule gathers
         self.curvature = bool(curvature) and alpha_rule == "channel" and self.disk
         s.curvature = 2 if self.curvature else 0
-        self.packet = int(packet)
-        s.packet = self.packet
+        self.packets = bool(packets)
+        s.packets = self.packets
+        s.packet_extent = PACKET_EXTENT
         s.threads = self.threads
         self._settings = s
 
@@ -169,7 +173,7 @@ class Integrator:
                 "criterion": self.criterion, "max_solid_angle": self.max_solid_angle,
                 "max_error": self.max_error, "weight": self.weight, "alpha": self.alpha,
                 "alpha_rule": self.alpha_rule, "candidates": self.candidates,
-                "curvature": self.curvature, "packet": self.packet}
+                "curvature": self.curvature, "packets": self.packets}
 
     def exitance_terms(self, points: Any, normals: Any, irradiance: Any, groups: Any = None, *,
                        timing: bool = False, albedo: Any = None, mfp: Any = None) -> dict[str, np.ndarray]:
@@ -327,3 +331,4 @@ def brute_force_exitance(cloud: PointCloud, profile: Profile, points: Any, group
 
 
 __all__ = ["ALPHA_RULES", "CANDIDATE_TOP", "CRITERIA", "DEFAULT_CRITERION", "DEFAULT_MAX_ERROR", "DEFAULT_ALPHA_RULE", "DEFAULT_CANDIDATES", "DEFAULT_CURVATURE", "NOISE_CONSTANT", "DEFAULT_DISK_SCALE", "DEFAULT_K", "DEFAULT_MAX_SOLID_ANGLE", "Integrator", "brute_force_exitance"]
+

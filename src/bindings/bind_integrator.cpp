@@ -3,6 +3,7 @@
 #include <nanobind/ndarray.h>
 #include <nanobind/stl/optional.h>
 
+#include <cmath>
 #include <optional>
 #include <stdexcept>
 
@@ -63,13 +64,13 @@ void bind_integrator(nb::module_ &m) {
                 if (n < 1 || n > kMaxCandidates) throw std::invalid_argument("candidates out of range");
                 s.candidates = n;
             })
+        .def_rw("packets", &IntegratorSettings::packets)
         .def_prop_rw(
-            "packet", [](const IntegratorSettings &s) { return s.packet; },
-            [](IntegratorSettings &s, int n) {
-                if (n < 0) throw std::invalid_argument("packet must be >= 0");
-                s.packet = n;
+            "packet_extent", [](const IntegratorSettings &s) { return s.packet_extent; },
+            [](IntegratorSettings &s, double x) {
+                if (!(x > 0.0) || !std::isfinite(x)) throw std::invalid_argument("packet_extent must be > 0");
+                s.packet_extent = x;
             })
-        .def_rw("packet_extent", &IntegratorSettings::packet_extent)
         .def_rw("threads", &IntegratorSettings::threads);
     m.attr("MAX_CANDIDATES") = kMaxCandidates;
 

@@ -930,15 +930,16 @@ struct FarField {
     }
 };
 
-// A packet: queries [b, e) of one group g, their box [lo, hi] (relative to the origin), and what the tree's
-// criterion must hold for all of them: the largest disk (a2: its radius squared), the least tolerance and
-// the least reference (Traversal::run's, per channel).
+// A packet: a cell of space, [lo, hi] (relative to the origin), of group g, and what the tree's criterion must
+// hold for every query it may hold: the largest disk (a2: its radius squared) and the least tolerance
+// (Traversal::run's, per channel). Its reference (run's E(x) x total) is the cloud's: the irradiance of the
+// smallest node seen that holds the whole cell, times the total.
 struct Packet {
-    int64_t b = 0, e = 0;
     int32_t g = -1;
     double lo[3], hi[3];
     double a2 = 0.0;
-    double tolerance[3], reference[3];
+    double tolerance[3];
+    double margin = 0.0;  // narrow_to_cloud's: the least density scale of the cell's queries / 4
 };
 
 // Traverses the tree once for packet p: the nodes that every point of its box may take as they stand (culled,
@@ -961,6 +962,8 @@ int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const I
         diag2 += (p.hi[a] - p.lo[a]) * (p.hi[a] - p.lo[a]);
     }
     auto admissible = [&](int32_t ng) { return ng != kGroupEmpty && (p.g < 0 || ng == kGroupMixed || ng == p.g); };
+    double reference[3] = {0.0, 0.0, 0.0};
+    const double inner = std::max(0.0, radius - std::sqrt(diag2)), inner2 = inner * inner;
     int64_t visited = 0;
     seed.clear();
     stack.clear();
@@ -975,6 +978,7 @@ int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const I
         ++visited;
         // the nearest and the farthest pair of points of the packet's box and the node's
         double near2 = 0.0, far2 = 0.0, node_extent = 0.0;
+        bool holds = true;  // the node's box holds the whole cell
         for (int a = 0; a < 3; ++a) {
             const double lo = double(na.lo[3 * j + a]), hi = double(na.hi[3 * j + a]);
             const double gap = std::max(0.0, std::max(lo - p.hi[a], p.lo[a] - hi));
@@ -982,8 +986,18 @@ int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const I
             near2 += gap * gap;
             far2 += span * span;
             node_extent = std::max(node_extent, hi - lo);
+            holds = holds && lo <= p.lo[a] && hi >= p.hi[a];
         }
         if (near2 > r2_cull) continue;  // beyond the profile's radius from every query
+        // A node that may lie beyond some query's radius (within the box's diagonal of the profile's) is left to
+        // the queries: what the packet takes then lies within every query's radius, in chunks that every load
+        // of the cloud holding its queries' reach has, so a tile's far field is the same in any tiling.
+        if (near2 > inner2) {
+            seed.push_back(id);
+            continue;
+        }
+        if (holds && na.area[j] > 0.0f)
+            for (int c = 0; c < 3; ++c) reference[c] = double(na.irradiance[3 * j + c]) * profile.total(c);
         const int32_t ng = na.group[j];
         if ((p.g < 0 || ng == p.g) && near2 > p.a2 && near2 > 0.0) {
             const double area = na.area[j];
@@ -995,7 +1009,7 @@ int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const I
                 for (int c = 0; c < 3 && accept; ++c) {
                     if (profile.is_local(c)) continue;
                     const double power = area * double(na.irradiance[3 * j + c]);
-                    const double budget = p.tolerance[c] * std::max(p.reference[c], far.v[c]);
+                    const double budget = p.tolerance[c] * std::max(reference[c], far.v[c]);
                     accept = near_rd[c] * power <= budget || std::fabs(near_rd[c] - far_rd[c]) * power <= budget;
                 }
             }
@@ -1083,97 +1097,6 @@ void integrate_query(Traversal<ProfileT> &tr, const ProfileT &profile, const Poi
         for (int a = 0; a < 3; ++a) out.gradient[3 * i + a] = gradient[a];
 }
 
-// Packets share the far field (IntegratorSettings::packet) under one profile for every query.
-template <class ProfileT>
-bool shares_far_field(const IntegratorSettings &settings, const ProfileT &) {
-    return std::is_same_v<ProfileT, Profile> && settings.packet > 1;
-}
-
-// Rows [b, e), their density's scales known, in packets: runs of consecutive rows of one group, inside one
-// block of kQueryBlock rows, whose box stays within packet_extent x the smallest of their largest disk radii
-// (without the disk: x the profile's shortest radius / 5), at most settings.packet rows. A packet of one row
-// traverses alone.
-template <class ProfileT>
-void integrate_packets(Traversal<ProfileT> &tr, const ProfileT &profile, const PointTree &tree,
-                       const IntegratorSettings &settings, const Queries &queries, const Results &out, int64_t b,
-                       int64_t e, const std::vector<double> &density) {
-    double shortest = std::numeric_limits<double>::infinity();
-    for (int c = 0; c < 3; ++c)
-        if (!profile.is_local(c)) shortest = std::min(shortest, profile.radius(c));
-    const int64_t m = e - b;
-    std::vector<double> reach(size_t(m), 0.0);
-    std::vector<double> q(size_t(3 * m));
-    std::vector<int32_t> group(static_cast<size_t>(m), -1);
-    Candidates cd;
-    for (int64_t i = b; i < e; ++i) {
-        const size_t r = size_t(i - b);
-        query_point(tree, queries, i, &q[3 * r], group[r]);
-        if (settings.disk) {
-            candidate_radii(settings, profile, density[r], cd);
-            reach[r] = cd.open;
-        }
-    }
-    FarField far;
-    std::vector<int64_t> seed, stack;
-    int64_t i = b;
-    while (i < e) {
-        Packet p;
-        p.b = i;
-        p.g = group[size_t(i - b)];
-        const double *q0 = &q[3 * size_t(i - b)];
-        for (int a = 0; a < 3; ++a) p.lo[a] = p.hi[a] = q0[a];
-        double smallest = settings.disk ? reach[size_t(i - b)] : 0.2 * shortest;
-        int64_t j = i + 1;
-        for (; j < e && j - i < settings.packet; ++j) {
-            const size_t r = size_t(j - b);
-            // packets never cross a block's boundary (one thread runs every block at once): results do not
-            // depend on the thread count
-            if (group[r] != p.g || j % kQueryBlock == 0) break;
-            const double limit = settings.packet_extent * std::min(smallest, settings.disk ? reach[r] : smallest);
-            double lo[3], hi[3], diag2 = 0.0;
-            for (int a = 0; a < 3; ++a) {
-                lo[a] = std::min(p.lo[a], q[3 * r + a]);
-                hi[a] = std::max(p.hi[a], q[3 * r + a]);
-                diag2 += (hi[a] - lo[a]) * (hi[a] - lo[a]);
-            }
-            if (!(diag2 <= limit * limit)) break;
-            for (int a = 0; a < 3; ++a) {
-                p.lo[a] = lo[a];
-                p.hi[a] = hi[a];
-            }
-            smallest = std::min(smallest, settings.disk ? reach[r] : smallest);
-        }
-        p.e = j;
-        if (p.e - p.b < 2) {
-            integrate_query(tr, profile, tree, settings, queries, out, density[size_t(i - b)], i);
-            i = j;
-            continue;
-        }
-        double scale = std::numeric_limits<double>::infinity();
-        for (int c = 0; c < 3; ++c) p.reference[c] = std::numeric_limits<double>::infinity();
-        for (int64_t k = p.b; k < p.e; ++k) {
-            const size_t r = size_t(k - b);
-            p.a2 = std::max(p.a2, reach[r] * reach[r]);
-            scale = std::min(scale, density[r]);
-            for (int c = 0; c < 3; ++c)
-                p.reference[c] = std::min(p.reference[c], double(queries.irradiance[3 * k + c]) * profile.total(c));
-        }
-        for (int c = 0; c < 3; ++c)
-            p.tolerance[c] = settings.max_error * (settings.disk && scale > 0.0 ? std::min(1.0, scale / profile.radius(c)) : 1.0);
-        far = FarField();
-        const int64_t shared = packet_far_field(tree, profile, settings, p, far, seed, stack);
-        tr.seed = &seed;
-        for (int64_t k = p.b; k < p.e; ++k) {
-            double start[3];
-            far.at(&q[3 * size_t(k - b)], start);
-            integrate_query(tr, profile, tree, settings, queries, out, density[size_t(k - b)], k, start,
-                            shared / (p.e - p.b));
-        }
-        tr.seed = nullptr;
-        i = j;
-    }
-}
-
 // Rows [b, e) in two passes, the k-NN searches first, then the traversals: one clock reading per
 // pass, not per query. Each row's knn_seconds and query_seconds are its even share of the block's
 // (their sums over rows stay the time spent). set_profile(i) makes row i's profile current.
@@ -1192,13 +1115,9 @@ void integrate_block(Traversal<ProfileT> &tr, const ProfileT &profile, const Poi
             density[size_t(i - b)] = density_scale(tr, tree, settings, q, g, k);
         }
     const auto t1 = Clock::now();
-    if (shares_far_field(settings, profile)) {
-        integrate_packets(tr, profile, tree, settings, queries, out, b, e, density);
-    } else {
-        for (int64_t i = b; i < e; ++i) {
-            set_profile(i);
-            integrate_query(tr, profile, tree, settings, queries, out, density[size_t(i - b)], i);
-        }
+    for (int64_t i = b; i < e; ++i) {
+        set_profile(i);
+        integrate_query(tr, profile, tree, settings, queries, out, density[size_t(i - b)], i);
     }
     const auto t2 = Clock::now();
     const double rows = double(e - b);
@@ -1210,9 +1129,270 @@ void integrate_block(Traversal<ProfileT> &tr, const ProfileT &profile, const Poi
     }
 }
 
+// The cell of space whose packet a query joins (IntegratorSettings::packets), for a reach R (the query's largest
+// disk radius; without the disk a fifth of the profile's shortest radius): its class, the l with 2^(l/n) <=
+// packet_extent x R / sqrt(3) < 2^((l+1)/n) (n = kCellClassesPerOctave), and in it a cube of side 2^floor(l/n), at
+// integer coordinates relative to the tree's origin, so that its diagonal is at most packet_extent x R. A finer
+// class bounds R more tightly but splits neighbours whose k-th distances differ. A query without one (no disk
+// radius, no transport, coordinates beyond range) traverses alone. Everything about a cell follows from its key,
+// so a query's result does not depend on which others share its cell.
+struct CellKey {
+    bool has = false;
+    int32_t g = -1;
+    int32_t level = 0;
+    int64_t x = 0, y = 0, z = 0;
+    int64_t row = 0;
+    bool same_cell(const CellKey &o) const {
+        return has && o.has && g == o.g && level == o.level && x == o.x && y == o.y && z == o.z;
+    }
+    bool operator<(const CellKey &o) const {
+        if (has != o.has) return has < o.has;
+        if (g != o.g) return g < o.g;
+        if (level != o.level) return level < o.level;
+        if (x != o.x) return x < o.x;
+        if (y != o.y) return y < o.y;
+        if (z != o.z) return z < o.z;
+        return row < o.row;
+    }
+};
+
+constexpr double kSqrt3 = 1.7320508075688772;
+constexpr int kCellClassesPerOctave = 1;  // 2 and 4 measured slower (docs/performance.md)
+
+double cell_size(int32_t level) {
+    const int32_t octave = level >= 0 ? level / kCellClassesPerOctave : -((-level + kCellClassesPerOctave - 1) / kCellClassesPerOctave);
+    return std::ldexp(1.0, octave);
+}
+
+CellKey cell_key(const IntegratorSettings &settings, double reach, const double q[3], int32_t g, int64_t row) {
+    CellKey key;
+    key.row = row;
+    key.g = g;
+    const double side = settings.packet_extent * reach / kSqrt3;
+    if (!(side > 0.0) || !std::isfinite(side)) return key;
+    const double l = std::floor(std::log2(side) * kCellClassesPerOctave);
+    if (!(std::fabs(l) < 4000.0)) return key;
+    const int level = int(l);
+    const double size = cell_size(level);
+    int64_t c[3];
+    for (int a = 0; a < 3; ++a) {
+        const double v = std::floor(q[a] / size);
+        if (!(std::fabs(v) < 4.0e18)) return key;
+        c[a] = int64_t(v);
+    }
+    key.has = true;
+    key.level = level;
+    key.x = c[0];
+    key.y = c[1];
+    key.z = c[2];
+    return key;
+}
+
+// The packet of cell key: its box, and bounds that hold for every query that cell_key could put there: each
+// one's largest disk radius R is below sqrt(3) 2^((l+1)/n) / packet_extent, and its density scale at least
+// sqrt(3) 2^(l/n) / (packet_extent x disk_scale x the largest candidate's factor).
+Packet cell_packet(const IntegratorSettings &settings, const Profile &profile, const CellKey &key) {
+    Packet p;
+    p.g = key.g;
+    const double size = cell_size(key.level);
+    const int64_t c[3] = {key.x, key.y, key.z};
+    for (int a = 0; a < 3; ++a) {
+        p.lo[a] = double(c[a]) * size;
+        p.hi[a] = double(c[a] + 1) * size;
+    }
+    const double least = kSqrt3 * std::exp2(double(key.level) / kCellClassesPerOctave) / settings.packet_extent;
+    const double largest = kSqrt3 * std::exp2(double(key.level + 1) / kCellClassesPerOctave) / settings.packet_extent *
+                           (1.0 + 1e-9);
+    p.a2 = settings.disk ? largest * largest : 0.0;
+    const double top = settings.alpha_rule == AlphaRule::Channel && settings.candidates > 1 ? settings.candidate_top : 1.0;
+    const double scale = least * (1.0 - 1e-9) / (settings.disk_scale * top);
+    p.margin = settings.disk ? 0.25 * scale : 0.05 * least;
+    for (int c2 = 0; c2 < 3; ++c2)
+        p.tolerance[c2] = settings.max_error * (settings.disk ? std::min(1.0, scale / profile.radius(c2)) : 1.0);
+    return p;
+}
+
+// The box of the cloud's points of group g (g < 0: any) inside the box [lo, hi], into [out_lo, out_hi]; false
+// where none lies there.
+bool cloud_box_within(const PointTree &tree, const double lo[3], const double hi[3], int32_t g, double out_lo[3],
+                      double out_hi[3]) {
+    const int64_t top_count = 2 * tree.top_leaves - 1;
+    const int64_t K = tree.nodes_per_chunk;
+    const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
+    const int level_bits = tree.depth + 1;
+    for (int a = 0; a < 3; ++a) {
+        out_lo[a] = std::numeric_limits<double>::infinity();
+        out_hi[a] = -std::numeric_limits<double>::infinity();
+    }
+    bool any = false;
+    auto take = [&](const float *blo, const float *bhi) {
+        for (int a = 0; a < 3; ++a) {
+            out_lo[a] = std::min(out_lo[a], double(blo[a]));
+            out_hi[a] = std::max(out_hi[a], double(bhi[a]));
+        }
+        any = true;
+    };
+    auto admissible = [&](int32_t ng) { return ng != kGroupEmpty && (g < 0 || ng == kGroupMixed || ng == g); };
+    std::vector<int64_t> stack;
+    if (admissible(tree.top.group[0])) stack.push_back(0);
+    while (!stack.empty()) {
+        const int64_t id = stack.back();
+        stack.pop_back();
+        const bool is_top = id < top_count;
+        const NodeArrays &na = is_top ? tree.top : tree.nodes;
+        const int64_t gj = id - top_count;
+        const int64_t j = is_top ? id : (gj >> level_bits) * K + (gj & K);
+        bool meets = true, within = true;
+        for (int a = 0; a < 3; ++a) {
+            const double nlo = double(na.lo[3 * j + a]), nhi = double(na.hi[3 * j + a]);
+            meets = meets && nlo <= hi[a] && nhi >= lo[a];
+            within = within && nlo >= lo[a] && nhi <= hi[a];
+        }
+        if (!meets) continue;
+        if (within && (g < 0 || na.group[j] == g)) {
+            take(&na.lo[3 * j], &na.hi[3 * j]);
+            continue;
+        }
+        if (is_top) {
+            if (id >= tree.top_leaves - 1) {
+                const int64_t chunk = id - (tree.top_leaves - 1);
+                const int64_t s = chunk < tree.n_chunks ? tree.chunk_slot[chunk] : -1;
+                if (s >= 0) stack.push_back(top_count + (s << level_bits));
+            } else {
+                for (int64_t child = 2 * id + 1; child <= 2 * id + 2; ++child)
+                    if (admissible(tree.top.group[child])) stack.push_back(child);
+            }
+            continue;
+        }
+        const int64_t s = gj >> level_bits, local = gj & K;
+        if (local >= first_leaf) {
+            const int64_t l = local - first_leaf;
+            const int64_t count = tree.chunk_count(tree.slot_chunk[s]);
+            const int64_t b = tree.slot_offset[s] + l * tree.leaf_size;
+            const int64_t e = tree.slot_offset[s] + std::min((l + 1) * tree.leaf_size, count);
+            for (int64_t p = b; p < e; ++p) {
+                if (g >= 0 && tree.group[p] != g) continue;
+                const float *x = &tree.position[3 * p];
+                bool in = true;
+                for (int a = 0; a < 3; ++a) in = in && double(x[a]) >= lo[a] && double(x[a]) <= hi[a];
+                if (in) take(x, x);
+            }
+            continue;
+        }
+        for (int64_t child = 2 * local + 1; child <= 2 * local + 2; ++child)
+            if (admissible(tree.nodes.group[s * K + child])) stack.push_back(top_count + (s << level_bits) + child);
+    }
+    return any;
+}
+
+// Narrows packet p's box to the cloud's points inside it, grown by margin (clipped to the cell): shading
+// points lie on the surface the cloud samples, and a flat box lets nearer nodes stand for their points.
+void narrow_to_cloud(const PointTree &tree, double margin, Packet &p) {
+    double lo[3], hi[3];
+    if (!cloud_box_within(tree, p.lo, p.hi, p.g, lo, hi)) return;
+    for (int a = 0; a < 3; ++a) {
+        p.lo[a] = std::max(p.lo[a], lo[a] - margin);
+        p.hi[a] = std::min(p.hi[a], hi[a] + margin);
+    }
+}
+
+inline bool inside(const Packet &p, const double q[3]) {
+    return q[0] >= p.lo[0] && q[0] <= p.hi[0] && q[1] >= p.lo[1] && q[1] <= p.hi[1] && q[2] >= p.lo[2] &&
+           q[2] <= p.hi[2];
+}
+
+// integrate with packets (IntegratorSettings::packets): the k-NN searches of every row first, then the rows
+// by cell, each cell's far field traversed once for the rows it holds.
+void integrate_cells(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,
+                     const Queries &queries, const Results &out) {
+    using Clock = std::chrono::steady_clock;
+    const int k = std::max(1, settings.k);
+    const int64_t m = queries.m;
+    std::vector<double> density(size_t(m), 0.0);
+    parallel_for(m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
+        Traversal<Profile> tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}, {}, {}};
+        const auto t0 = Clock::now();
+        for (int64_t i = b; i < e; ++i) {
+            double q[3];
+            int32_t g;
+            query_point(tree, queries, i, q, g);
+            density[size_t(i)] = density_scale(tr, tree, settings, q, g, k);
+        }
+        const double share = settings.disk ? std::chrono::duration<double>(Clock::now() - t0).count() / double(e - b) : 0.0;
+        for (int64_t i = b; i < e; ++i) {
+            if (out.knn_seconds) out.knn_seconds[i] = share;
+            if (out.query_seconds) out.query_seconds[i] = share;
+        }
+    });
+    double shortest = std::numeric_limits<double>::infinity();
+    for (int c = 0; c < 3; ++c)
+        if (!profile.is_local(c)) shortest = std::min(shortest, profile.radius(c));
+    std::vector<CellKey> keys(static_cast<size_t>(m));
+    {
+        Candidates cd;
+        for (int64_t i = 0; i < m; ++i) {
+            double q[3];
+            int32_t g;
+            query_point(tree, queries, i, q, g);
+            double reach = 0.2 * shortest;
+            if (settings.disk) {
+                candidate_radii(settings, profile, density[size_t(i)], cd);
+                reach = cd.open;
+            }
+            keys[size_t(i)] = cell_key(settings, reach, q, g, i);
+        }
+    }
+    std::sort(keys.begin(), keys.end());
+    std::vector<int64_t> runs;  // the first key of each cell (a row without a cell: a run of its own)
+    for (int64_t i = 0; i < m; ++i)
+        if (i == 0 || !keys[size_t(i)].same_cell(keys[size_t(i - 1)])) runs.push_back(i);
+    runs.push_back(m);
+    const int64_t n_runs = int64_t(runs.size()) - 1;
+    parallel_for(n_runs, 4, settings.threads, [&](int64_t rb, int64_t re) {
+        Traversal<Profile> tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}, {}, {}};
+        tr.stack.reserve(256);
+        FarField far;
+        std::vector<int64_t> seed, stack;
+        for (int64_t r = rb; r < re; ++r) {
+            const auto t0 = Clock::now();
+            const CellKey &first = keys[size_t(runs[size_t(r)])];
+            Packet p;
+            if (first.has) {
+                p = cell_packet(settings, profile, first);
+                narrow_to_cloud(tree, p.margin, p);
+                far = FarField();
+                // its visits are not counted in any row's nodes: shared by the rows of the cell in this call
+                packet_far_field(tree, profile, settings, p, far, seed, stack);
+            }
+            for (int64_t s = runs[size_t(r)]; s < runs[size_t(r) + 1]; ++s) {
+                const int64_t i = keys[size_t(s)].row;
+                double q[3];
+                int32_t g;
+                query_point(tree, queries, i, q, g);
+                if (first.has && inside(p, q)) {
+                    double start[3];
+                    tr.seed = &seed;
+                    far.at(q, start);
+                    integrate_query(tr, profile, tree, settings, queries, out, density[size_t(i)], i, start);
+                } else {
+                    // beyond the cloud's part of its cell (off the surface): alone
+                    tr.seed = nullptr;
+                    integrate_query(tr, profile, tree, settings, queries, out, density[size_t(i)], i);
+                }
+            }
+            tr.seed = nullptr;
+            const int64_t rows = runs[size_t(r) + 1] - runs[size_t(r)];
+            const double share = std::chrono::duration<double>(Clock::now() - t0).count() / double(rows);
+            if (out.query_seconds)
+                for (int64_t s = runs[size_t(r)]; s < runs[size_t(r) + 1]; ++s) out.query_seconds[keys[size_t(s)].row] += share;
+        }
+    });
+}
+
 void integrate(const PointTree &tree, const Profile &profile, const IntegratorSettings &settings,
                const Queries &queries, const Results &out) {
     const int k = std::max(1, settings.k);
+    if (settings.packets) return integrate_cells(tree, profile, settings, queries, out);
     parallel_for(queries.m, kQueryBlock, settings.threads, [&](int64_t b, int64_t e) {
         Traversal<Profile> tr{tree, profile, settings, {}, std::vector<double>(k), std::vector<int64_t>(k), {}, {}, {}};
         tr.stack.reserve(256);
