@@ -1,4 +1,4 @@
-"""Packets of coherent shading points sharing the tree's far field (Integrator(packet=...)).
+"""Packets of coherent shading points sharing the tree's far field (Integrator(packets=True)).
 
 The far field of a packet is the second-order expansion of the nodes that every point of its box may
 take; each shading point traverses the rest alone. Checked: against the same method with every node
