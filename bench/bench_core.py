@@ -210,16 +210,20 @@ def perf(args) -> None:
         for rule in args.alpha_rules:
             refs[rule] = Integrator(cloud, SKIN1, max_solid_angle=0.0, alpha_rule=rule).exitance(
                 cq, nrm[check], e[check])
+        variants = [(m, False) for m in ["plain", *args.alpha_rules]]
+        if args.packets:
+            variants += [(m, True) for m in ["plain", *args.alpha_rules]]
         for t in args.threads:
-            for method in ["plain", *args.alpha_rules]:
+            for method, packets in variants:
                 disk = method != "plain"
-                it = Integrator(cloud, SKIN1, disk=disk, threads=t, **({"alpha_rule": method} if disk else {}))
+                it = Integrator(cloud, SKIN1, disk=disk, threads=t, packets=packets,
+                                **({"alpha_rule": method} if disk else {}))
                 it.exitance(q[:1000], qn[:1000], qe[:1000])  # warm
                 cpu0, t0 = time.process_time(), time.perf_counter()
                 out = it.exitance_terms(q, qn, qe)
                 wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
                 err = rel_rms(it.exitance(cq, nrm[check], e[check]), refs[method])
-                label = f"disk, alpha_rule {method}" if disk else "plain"
+                label = (f"disk, alpha_rule {method}" if disk else "plain") + (", packets" if packets else "")
                 rows.append(f"{n:.0e} | {t} | {label} | {m:,} | {cpu:.2f} | {m / wall:,.0f} | {m / cpu * t:,.0f} | "
                             f"{err:.4f} | {out['nodes'].mean():.0f}")
         if args.random_order:
@@ -246,6 +250,8 @@ def main() -> None:
     pp.add_argument("--queries", type=int, default=200000)
     pp.add_argument("--check", type=int, default=200, help="queries checked against brute force")
     pp.add_argument("--random-order", action="store_true", help="also time shading points in random order")
+    pp.add_argument("--packets", action="store_true",
+                    help="also time each method with packets (Integrator(packets=True)), against the same references")
     pp.add_argument("--alpha-rules", nargs="+", default=["scale", "channel"], choices=["scale", "channel"],
                     help="the disk methods timed, by alpha_rule (each against its own every-node-opened sum)")
     args = ap.parse_args()
