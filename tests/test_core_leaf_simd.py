@@ -1,6 +1,8 @@
-"""The leaf loop's vector path (AVX2: four points' distances and Rd at a time, chosen at run time)
-against the scalar path it replaces: the same bits in every output, whatever the profile, rule,
-weight, groups, leaf size or thread count; and against the closed form of a uniformly lit plane."""
+"""The per-point loops' vector path (AVX2 with FMA, chosen at run time: the leaf's distances and Rd four
+points at a time, and the candidates' sums over the points inside the disk four points at a time)
+against the baseline path: the same candidate, node count and density scale for every shading point and
+outputs equal to rounding, whatever the profile, rule, weight, groups, leaf size or thread count; the
+same bits for any thread count; and the closed form of a uniformly lit plane."""
 
 from __future__ import annotations
 
@@ -53,6 +55,28 @@ def assert_same_bits(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None
         assert np.array_equal(a[k], b[k]), (k, max_relative_difference({k: a[k]}, {k: b[k]}))
 
 
+# the choices: exactly the same on both paths
+EXACT = ("alpha", "scale", "nodes", "missing")
+# each value to this relative difference (the two paths add in the same order; FMA rounds once)
+TERMS = ("exitance", "local", "global")
+ROUNDING = 1e-9
+
+
+def assert_same_to_rounding(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
+    """The same choices, the terms to ROUNDING relative to each value, and the diagnostics (spread,
+    residuals, gradient: differences of sums, which cancel) to ROUNDING relative to their largest value."""
+    assert a.keys() == b.keys()
+    for k in a:
+        if k in EXACT:
+            assert np.array_equal(a[k], b[k]), k
+        elif k in TERMS:
+            assert max_relative_difference({k: a[k]}, {k: b[k]}) < ROUNDING, k
+        else:
+            scale = float(np.max(np.abs(a[k]), initial=0.0))
+            assert float(np.max(np.abs(a[k] - b[k]), initial=0.0)) <= ROUNDING * scale, k
+    assert np.all(np.isfinite(a["exitance"])) and np.all(np.isfinite(b["exitance"]))
+
+
 @pytest.fixture(scope="module")
 def sphere():
     rng = np.random.default_rng(21)
@@ -77,20 +101,21 @@ def test_vector_path_is_on_where_the_processor_has_it() -> None:
 
 @pytest.mark.parametrize("leaf_size", [16, 7, 1])
 @pytest.mark.parametrize("rule", ["scale", "channel"])
-def test_vector_and_scalar_paths_give_the_same_bits(sphere, leaf_size: int, rule: str) -> None:
+def test_vector_and_scalar_paths_agree_to_rounding(sphere, leaf_size: int, rule: str) -> None:
     p, n, a, e, q, qn, qe = sphere
     # leaf sizes not a multiple of 4 take the scalar tail after the vector loop
     cloud = PointCloud(p, n, a, e, leaf_size=leaf_size)
     it = Integrator(cloud, SKIN1, alpha_rule=rule)
     vec, scalar = terms(it, q, qn, qe, True), terms(it, q, qn, qe, False)
-    assert max_relative_difference(vec, scalar) == 0.0
-    assert_same_bits(vec, scalar)
+    assert_same_to_rounding(vec, scalar)
+    # the disk's terms are there to compare: every shading point has points inside its disk
+    assert np.all(vec["spread"] >= 0) and np.any(vec["local"] > 0) and np.any(vec["residual"] > 0)
     plain = Integrator(cloud, SKIN1, disk=False)
-    assert_same_bits(terms(plain, q, qn, qe, True), terms(plain, q, qn, qe, False))
+    assert_same_to_rounding(terms(plain, q, qn, qe, True), terms(plain, q, qn, qe, False))
 
 
 @pytest.mark.parametrize("weight", ["smoothstep", "smootherstep"])
-def test_same_bits_with_burley_groups_and_radii_per_channel(weight: str) -> None:
+def test_paths_agree_with_burley_groups_and_radii_per_channel(weight: str) -> None:
     rng = np.random.default_rng(22)
     p, n, a, e = lit_sphere(30000, 8.0, rng)
     groups = (p[:, 2] > 0).astype(np.int32)
@@ -104,20 +129,20 @@ def test_same_bits_with_burley_groups_and_radii_per_channel(weight: str) -> None
     for rule in ("scale", "channel"):
         it = Integrator(cloud, burley, alpha_rule=rule, weight=weight)
         vec = terms(it, q, n[sel], e[sel], True, groups=groups[sel])
-        assert_same_bits(vec, terms(it, q, n[sel], e[sel], False, groups=groups[sel]))
-        assert np.all(np.isfinite(vec["exitance"]))
+        assert_same_to_rounding(vec, terms(it, q, n[sel], e[sel], False, groups=groups[sel]))
     alpha = Integrator(cloud, burley).exitance_terms(q, n[sel], e[sel], groups=groups[sel])["alpha"]
     assert np.any(alpha[:, 0] != alpha[:, 2])
 
 
-def test_per_point_profiles_give_the_same_bits(sphere) -> None:
+def test_per_point_profiles_agree_to_rounding(sphere) -> None:
     p, n, a, e, q, qn, qe = sphere
     cloud = PointCloud(p, n, a, e)
     rng = np.random.default_rng(23)
     albedo, mfp = rng.uniform(0.3, 0.8, (len(q), 3)), rng.uniform(0.5, 3.0, (len(q), 3))
-    it = Integrator(cloud, Burley((0.5, 0.5, 0.5), (1.0, 2.0, 3.0)))
-    assert_same_bits(terms(it, q, qn, qe, True, albedo=albedo, mfp=mfp),
-                     terms(it, q, qn, qe, False, albedo=albedo, mfp=mfp))
+    for rule in ("scale", "channel"):
+        it = Integrator(cloud, Burley((0.5, 0.5, 0.5), (1.0, 2.0, 3.0)), alpha_rule=rule)
+        assert_same_to_rounding(terms(it, q, qn, qe, True, albedo=albedo, mfp=mfp),
+                                terms(it, q, qn, qe, False, albedo=albedo, mfp=mfp))
 
 
 @pytest.mark.parametrize("rule", ["scale", "channel"])
@@ -144,5 +169,7 @@ def test_vector_path_matches_the_uniform_plane_closed_form(rule: str) -> None:
     it = Integrator(cloud, SKIN1, alpha_rule=rule)
     vec = terms(it, q, np.tile(UP, (300, 1)), np.ones((300, 3)), True)
     exact = SKIN1.total_reflectance()[BLUE]
-    assert float(np.sqrt(np.mean((vec["exitance"][:, BLUE] / exact - 1) ** 2))) < 0.015
-    assert_same_bits(vec, terms(it, q, np.tile(UP, (300, 1)), np.ones((300, 3)), False))
+    scalar = terms(it, q, np.tile(UP, (300, 1)), np.ones((300, 3)), False)
+    for out in (vec, scalar):
+        assert float(np.sqrt(np.mean((out["exitance"][:, BLUE] / exact - 1) ** 2))) < 0.015
+    assert_same_to_rounding(vec, scalar)

@@ -119,9 +119,10 @@ void integrate_varying(const PointTree &tree, const ProfileTable &table, const I
 void brute_force_varying(const PointTree &tree, const ProfileTable &table, const Queries &queries,
                          const PointParams &params, double *exitance, int threads);
 
-// The leaf loop's vector path (AVX2: four points' distances and Rd at a time) where the processor
-// has it: on by default; off, the scalar path, which gives the same bits (for tests). leaf_simd: whether
-// it runs, i.e. enabled and supported.
+// The per-point loops' vector path (AVX2: a leaf's distances and Rd four points at a time; with FMA
+// as well, the candidates' sums over the points inside the disk) where the processor has it: on by
+// default; off, the baseline path, which agrees to rounding (for tests). leaf_simd: whether the leaf's
+// vector path runs, i.e. enabled and supported.
 void set_leaf_simd(bool enabled);
 bool leaf_simd();
 

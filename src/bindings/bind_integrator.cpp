@@ -110,7 +110,7 @@ void bind_integrator(nb::module_ &m) {
         nb::arg("tree"), nb::arg("profile"), nb::arg("points"), nb::arg("groups").none(), nb::arg("exitance"),
         nb::arg("threads"), nb::arg("irradiance").none() = nb::none());
 
-    // for tests: the leaf loop's vector path (AVX2, where the processor has it) on or off
+    // for tests: the per-point loops' vector path (AVX2, where the processor has it) on or off
     m.def("_set_leaf_simd", &set_leaf_simd, nb::arg("enabled"));
     m.def("_leaf_simd", &leaf_simd);
 }

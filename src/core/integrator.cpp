@@ -5,6 +5,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <functional>
 #include <limits>
 #include <type_traits>
 #include <vector>
@@ -125,17 +126,6 @@ void leaf_rd(const RdTable &t, const double q[3], const float *position, int64_t
     if (avx2 && leaf_simd_enabled()) return leaf_rd_avx2(t, q, position, n, d2, rd0, rd1, rd2);
 #endif
     leaf_rd_scalar(t, q, position, 0, n, d2, rd0, rd1, rd2);
-}
-
-// weight_value(W, t) with the weight known at compile time (the same arithmetic), for loops over
-// many points
-template <Weight W>
-inline double weight_at(double t) {
-    if (t >= 1.0) return 1.0;
-    if (t <= 0.0) return 0.0;
-    if constexpr (W == Weight::Smoothstep) return t * t * (3.0 - 2.0 * t);
-    else if constexpr (W == Weight::Smootherstep) return t * t * t * (t * (6.0 * t - 15.0) + 10.0);
-    else return 0.0;
 }
 
 // Moments of the cloud's summed irradiance inside the disk about E(x), each point
@@ -294,82 +284,526 @@ struct Candidates {
     double fb[3][3] = {};
 };
 
-// The cloud points inside the largest disk, in traversal order (structure of arrays): the
-// traversal only gathers them, and the candidates' sums run over them afterwards, one tight loop
-// per sum, each adding in the traversal's order (so the sums are those of a single pass).
+// Four doubles side by side (Lanes): the per-point loops over the points inside the disk add four
+// points at a time into four partial sums each. One source serves both builds of those loops: the
+// AVX2 one (one ymm register per Lanes; the compiler may fuse multiply-adds), chosen at run time,
+// and the baseline x86-64 one (two SSE2 registers), which adds in the same order.
+#if defined(__GNUC__) || defined(__clang__)
+#define POINTSSS_LANES_INLINE inline __attribute__((always_inline))
+#define POINTSSS_BODY_INLINE __attribute__((always_inline))
+#pragma GCC diagnostic push
+// the lane helpers are always inlined: no call passes a 32-byte vector
+#pragma GCC diagnostic ignored "-Wpsabi"
+using Lanes = double __attribute__((vector_size(32)));
+using LaneMask = long long __attribute__((vector_size(32)));
+POINTSSS_LANES_INLINE Lanes lanes_load(const double *p) {
+    Lanes v;
+    __builtin_memcpy(&v, p, sizeof v);
+    return v;
+}
+POINTSSS_LANES_INLINE void lanes_store(double *p, Lanes v) { __builtin_memcpy(p, &v, sizeof v); }
+POINTSSS_LANES_INLINE Lanes lanes_splat(double x) { return Lanes{x, x, x, x}; }
+POINTSSS_LANES_INLINE LaneMask lanes_less(Lanes a, Lanes b) { return a < b; }
+POINTSSS_LANES_INLINE Lanes lanes_select(LaneMask m, Lanes a, Lanes b) {
+    return (Lanes)(((LaneMask)a & m) | ((LaneMask)b & ~m));
+}
+// lanes [0, k) set
+POINTSSS_LANES_INLINE LaneMask lanes_first(size_t k) {
+    const long long kk = (long long)k;
+    return LaneMask{0, 1, 2, 3} < LaneMask{kk, kk, kk, kk};
+}
+POINTSSS_LANES_INLINE LaneMask lanes_and(LaneMask a, LaneMask b) { return a & b; }
+POINTSSS_LANES_INLINE double lanes_sum(Lanes v) { return (v[0] + v[1]) + (v[2] + v[3]); }
+POINTSSS_LANES_INLINE double lanes_lowest(Lanes v) { return std::min(std::min(v[0], v[1]), std::min(v[2], v[3])); }
+POINTSSS_LANES_INLINE double lanes_highest(Lanes v) { return std::max(std::max(v[0], v[1]), std::max(v[2], v[3])); }
+#else
+#define POINTSSS_LANES_INLINE inline
+#define POINTSSS_BODY_INLINE
+struct Lanes {
+    double v[4];
+};
+struct LaneMask {
+    bool m[4];
+};
+#define POINTSSS_LANES_OP(op)                                                                        \
+    inline Lanes operator op(Lanes a, Lanes b) {                                                     \
+        return Lanes{{a.v[0] op b.v[0], a.v[1] op b.v[1], a.v[2] op b.v[2], a.v[3] op b.v[3]}};      \
+    }                                                                                                \
+    inline Lanes &operator op##=(Lanes &a, Lanes b) { return a = a op b; }
+POINTSSS_LANES_OP(+)
+POINTSSS_LANES_OP(-)
+POINTSSS_LANES_OP(*)
+POINTSSS_LANES_OP(/)
+#undef POINTSSS_LANES_OP
+inline Lanes lanes_load(const double *p) { return Lanes{{p[0], p[1], p[2], p[3]}}; }
+inline void lanes_store(double *p, Lanes v) { std::memcpy(p, v.v, sizeof v.v); }
+inline Lanes lanes_splat(double x) { return Lanes{{x, x, x, x}}; }
+inline LaneMask lanes_less(Lanes a, Lanes b) {
+    return LaneMask{{a.v[0] < b.v[0], a.v[1] < b.v[1], a.v[2] < b.v[2], a.v[3] < b.v[3]}};
+}
+inline Lanes lanes_select(LaneMask m, Lanes a, Lanes b) {
+    return Lanes{{m.m[0] ? a.v[0] : b.v[0], m.m[1] ? a.v[1] : b.v[1], m.m[2] ? a.v[2] : b.v[2], m.m[3] ? a.v[3] : b.v[3]}};
+}
+inline LaneMask lanes_first(size_t k) { return LaneMask{{0 < k, 1 < k, 2 < k, 3 < k}}; }
+inline LaneMask lanes_and(LaneMask a, LaneMask b) {
+    return LaneMask{{a.m[0] && b.m[0], a.m[1] && b.m[1], a.m[2] && b.m[2], a.m[3] && b.m[3]}};
+}
+inline double lanes_sum(Lanes v) { return (v.v[0] + v.v[1]) + (v.v[2] + v.v[3]); }
+inline double lanes_lowest(Lanes v) { return std::min(std::min(v.v[0], v.v[1]), std::min(v.v[2], v.v[3])); }
+inline double lanes_highest(Lanes v) { return std::max(std::max(v.v[0], v.v[1]), std::max(v.v[2], v.v[3])); }
+#endif
+POINTSSS_LANES_INLINE Lanes lanes_min(Lanes a, Lanes b) { return lanes_select(lanes_less(a, b), a, b); }
+POINTSSS_LANES_INLINE Lanes lanes_max(Lanes a, Lanes b) { return lanes_select(lanes_less(b, a), a, b); }
+POINTSSS_LANES_INLINE Lanes lanes_abs(Lanes a) { return lanes_max(a, lanes_splat(0.0) - a); }
+
+// weight_value(W, t), W known at compile time, four at a time: t clamped to [0, 1] gives its 0 and 1 exactly
+template <Weight W>
+POINTSSS_LANES_INLINE Lanes lanes_weight(Lanes t) {
+    const Lanes zero = lanes_splat(0.0), one = lanes_splat(1.0);
+    if constexpr (W == Weight::None) return lanes_select(lanes_less(t, one), zero, one);
+    const Lanes c = lanes_min(lanes_max(t, zero), one);
+    if constexpr (W == Weight::Smoothstep) return c * c * (lanes_splat(3.0) - lanes_splat(2.0) * c);
+    else return c * c * c * (c * (lanes_splat(6.0) * c - lanes_splat(15.0)) + lanes_splat(10.0));
+}
+
+inline size_t round_up4(size_t n) { return (n + 3) & ~size_t(3); }
+
+// The cloud points inside the largest disk (structure of arrays, one array per field), gathered in
+// traversal order: the sums of the largest radius run over them as they are. For the query's smaller
+// candidate radii the points inside the second largest are copied (compact) in order from the innermost
+// radius outwards, so that the points inside any of those radii are a prefix of that copy. Every sum
+// runs over contiguous memory, four points at a time, without a test per point. Every array holds zeros
+// past its last point up to a multiple of four.
 struct DiskPoints {
-    std::vector<double> d2, r;    // squared distance and distance to the query
-    std::vector<double> a;        // area
-    std::vector<double> e, d;     // 3 per point: irradiance, and the offset p - x
-    std::vector<double> rd, rp;   // 3 per point: Rd, and the point's Rd (its own-disk mean inside it)
-    std::vector<double> dt;       // 3 per point: the offset in the query's tangent plane
-    // one radius's points (select): their positions in the arrays above, in order, and weights
-    std::vector<size_t> inside;
-    std::vector<double> w;
-    size_t n = 0, n_inside = 0;
-    double selected = -1.0;  // the radius of inside and w
-    // per candidate, the selection of its reach (keep), for its moments
-    std::vector<size_t> kept_inside[kMaxCandidates];
-    std::vector<double> kept_w[kMaxCandidates];
-    size_t kept_n[kMaxCandidates] = {};
-    double kept_radius[kMaxCandidates] = {};
+    // the fields pushed per point: squared distance, area, irradiance (3), offset p - x (3), Rd (3),
+    // and the point's Rd (3: its own-disk mean inside it)
+    enum : int { kD2 = 0, kA = 1, kE = 2, kD = 5, kRd = 8, kRp = 11, kPushed = 14 };
+    // computed afterwards: the distance, the offset in the query's tangent plane (3), and the weights of
+    // the radius being summed (one array for both views)
+    enum : int { kR = kPushed, kT = kPushed + 1, kW = kPushed + 4, kFields = kPushed + 5 };
+    static constexpr int kMaxRadii = 3 * kMaxCandidates + 1;
+
+    // one array per field (each under malloc's threshold for fresh pages: a Traversal lives for one block
+    // of queries), 8 doubles longer than the capacity, so that consecutive arrays do not start at the
+    // same place of the cache (a power-of-two distance would put every field of a point into one set)
+    std::vector<double> pushed[kFields], compacted[kFields - 1];
+    double *field[kPushed] = {};  // pushed's arrays
+    std::vector<uint8_t> bin;     // per point: how many of the radii it lies inside
+    std::vector<uint32_t> slot, place;  // the copy's points: where from, where to
+    size_t n = 0, cap = 0;
+    // the two views' fields (0: all the points in traversal order; 1: the copy) and their lengths
+    double *col[2][kFields] = {};
+    size_t count[2] = {};
+    // the query's radii, largest first, and how many points lie inside each
+    int n_radii = 0;
+    double radii[kMaxRadii] = {};
+    size_t prefix[kMaxRadii] = {};
 
     void clear() {
-        n = n_inside = 0;
-        selected = -1.0;
-        for (double &k : kept_radius) k = -1.0;
-    }
-    // Keep the current selection as candidate j's (by swapping buffers: the next select recomputes)
-    void keep(int j) {
-        std::swap(inside, kept_inside[j]);
-        std::swap(w, kept_w[j]);
-        kept_n[j] = n_inside;
-        kept_radius[j] = selected;
-        selected = -1.0;
-        if (inside.size() < d2.size()) inside.resize(d2.size());
-        if (w.size() < d2.size()) w.resize(d2.size());
+        n = 0;
+        n_radii = 0;
     }
     void push(const double q[3], const float *position, double area, const float *irradiance, double dist2,
               const double rd_p[3], const double rp_p[3]) {
-        if (n == d2.size()) grow();
-        d2[n] = dist2;
-        a[n] = area;
+        if (n + 4 > cap) grow();
+        field[kD2][n] = dist2;
+        field[kA][n] = area;
         for (int c = 0; c < 3; ++c) {
-            e[3 * n + c] = double(irradiance[c]);
-            d[3 * n + c] = double(position[c]) - q[c];
-            rd[3 * n + c] = rd_p[c];
-            rp[3 * n + c] = rp_p[c];
+            field[kE + c][n] = double(irradiance[c]);
+            field[kD + c][n] = double(position[c]) - q[c];
+            field[kRd + c][n] = rd_p[c];
+            field[kRp + c][n] = rp_p[c];
         }
         ++n;
     }
     void grow() {
-        const size_t m = std::max<size_t>(256, 2 * d2.size());
-        for (auto *v : {&d2, &r, &a, &w}) v->resize(m);
-        for (auto *v : {&e, &d, &rd, &rp, &dt}) v->resize(3 * m);
-        inside.resize(m);
+        cap = std::max<size_t>(256, 2 * cap);
+        for (auto &v : pushed) v.resize(cap + 8);
+        for (auto &v : compacted) v.resize(cap + 8);
+        for (int f = 0; f < kPushed; ++f) field[f] = pushed[f].data();
+        bin.resize(cap);
+        slot.resize(cap);
+        place.resize(cap);
     }
-    // The points inside radius ac (without a branch per point) and their weights w(r / ac).
-    void select(double ac, Weight weight) {
-        if (ac == selected) return;
-        selected = ac;
-        const double ac2 = ac * ac;
-        size_t m = 0;
+    // The view and the number of its first points that lie inside radius ac (one of radii; else all)
+    int view_of(double ac, size_t &m) const {
+        for (int k = 1; k < n_radii; ++k)
+            if (radii[k] == ac) {
+                m = prefix[k];
+                return 1;
+            }
+        m = n;
+        return 0;
+    }
+    // The query's radii r (m of them, distinct, largest first; every point lies inside the first), and
+    // view 0: the points as pushed
+    void set_radii(const double *r, int m) {
+        if (cap == 0) grow();
+        n_radii = m;
+        for (int k = 0; k < m; ++k) radii[k] = r[k];
+        for (int f = 0; f < kFields; ++f) col[0][f] = pushed[f].data();
+        count[0] = n;
+        prefix[0] = n;
+        for (int f = 0; f < kFields; ++f)
+            for (size_t i = n; i < round_up4(n); ++i) col[0][f][i] = 0.0;
+    }
+    // View 1 (m > 1): the points inside the second radius, those inside all the radii first, then those
+    // inside all but the last, ...; within each band in traversal order. Copies every field but kW
+    // (view 0's kR and kT as they are now).
+    void compact() {
+        const int m = n_radii;
+        if (m < 2) return;
+        double r2[kMaxRadii];
+        for (int k = 0; k < m; ++k) r2[k] = radii[k] * radii[k];
+        const double *d2 = field[kD2];
+        size_t band[kMaxRadii + 1] = {};
         for (size_t i = 0; i < n; ++i) {
-            inside[m] = i;
-            m += d2[i] < ac2 ? 1 : 0;
+            int b = 0;
+            for (int k = 0; k < m; ++k) b += d2[i] < r2[k] ? 1 : 0;
+            bin[i] = uint8_t(b);
+            ++band[b];
         }
-        n_inside = m;
-        switch (weight) {
-            case Weight::Smoothstep: fill_weights<Weight::Smoothstep>(ac); break;
-            case Weight::Smootherstep: fill_weights<Weight::Smootherstep>(ac); break;
-            default: fill_weights<Weight::None>(ac); break;
+        // band b (inside b radii) starts after the bands inside more; radius k's points: the bands b > k
+        size_t start[kMaxRadii + 1];
+        start[m] = 0;
+        for (int b = m - 1; b >= 1; --b) start[b] = start[b + 1] + band[b + 1];
+        for (int k = 1; k < m; ++k) prefix[k] = start[k];
+        const size_t inside = start[1];
+        size_t k = 0;
+        for (size_t i = 0; i < n; ++i) {  // the points inside the second radius, in order
+            slot[k] = uint32_t(i);
+            k += bin[i] >= 2 ? 1 : 0;
         }
-    }
-    template <Weight W>
-    void fill_weights(double ac) {
-        for (size_t k = 0; k < n_inside; ++k) w[k] = weight_at<W>(r[inside[k]] / ac);
+        for (size_t t = 0; t < inside; ++t) place[t] = uint32_t(start[bin[slot[t]]]++);
+        for (int f = 0; f < kFields - 1; ++f) {
+            const double *src = col[0][f];
+            double *dst = compacted[f].data();
+            for (size_t t = 0; t < inside; ++t) dst[place[t]] = src[slot[t]];
+            for (size_t t = inside; t < round_up4(inside); ++t) dst[t] = 0.0;
+            col[1][f] = dst;
+        }
+        col[1][kW] = col[0][kW];
+        count[1] = inside;
     }
 };
+
+// Lanes i..i+3 of the loops below: body(i, mask) for every full group of four, then the last,
+// partial one with its lanes past n masked off (their inputs are the zeros past the last point,
+// or points outside the radius: the body selects its terms to 0 there)
+template <class Body>
+POINTSSS_LANES_INLINE void for_lanes(size_t n, Body &&body) {
+    size_t i = 0;
+    for (; i + 4 <= n; i += 4) body(i, std::false_type{}, lanes_first(4));
+    if (i < n) body(i, std::true_type{}, lanes_first(n - i));
+}
+
+// The tangent gradient's fit (AlphaRule::Channel) over all the points, weights u = 1 - w(r / open), and
+// the offsets in the tangent plane (normal: the query's, or null: the offsets as they are) into kT
+template <Weight W>
+POINTSSS_LANES_INLINE void tangent_fit_lanes(double *const *col, size_t n, Candidates &cd, const float *normal,
+                                             const float *ex) {
+    const double *dx = col[DiskPoints::kD], *dy = col[DiskPoints::kD + 1], *dz = col[DiskPoints::kD + 2];
+    const double *r = col[DiskPoints::kR];
+    const double *e[3] = {col[DiskPoints::kE], col[DiskPoints::kE + 1], col[DiskPoints::kE + 2]};
+    double *t[3] = {col[DiskPoints::kT], col[DiskPoints::kT + 1], col[DiskPoints::kT + 2]};
+    const Lanes n0 = lanes_splat(normal ? double(normal[0]) : 0.0), n1 = lanes_splat(normal ? double(normal[1]) : 0.0),
+                n2 = lanes_splat(normal ? double(normal[2]) : 0.0);
+    const Lanes radius = lanes_splat(cd.open), one = lanes_splat(1.0), zero = lanes_splat(0.0);
+    const Lanes exc[3] = {lanes_splat(double(ex[0])), lanes_splat(double(ex[1])), lanes_splat(double(ex[2]))};
+    Lanes fa[6], fb[3][3];
+    for (auto &v : fa) v = zero;
+    for (auto &row : fb)
+        for (auto &v : row) v = zero;
+    for_lanes(n, [&](size_t i, auto masked, LaneMask valid) POINTSSS_BODY_INLINE {
+        Lanes u = one - lanes_weight<W>(lanes_load(&r[i]) / radius);
+        if constexpr (decltype(masked)::value) u = lanes_select(valid, u, zero);
+        const Lanes d0 = lanes_load(&dx[i]), d1 = lanes_load(&dy[i]), d2 = lanes_load(&dz[i]);
+        // on a curved surface the offset along the normal grows as r^2 and would absorb the
+        // irradiance's curvature into the gradient
+        const Lanes dn = d0 * n0 + d1 * n1 + d2 * n2;
+        const Lanes tt[3] = {d0 - dn * n0, d1 - dn * n1, d2 - dn * n2};
+        for (int x = 0; x < 3; ++x) lanes_store(&t[x][i], tt[x]);
+        const Lanes ut[3] = {u * tt[0], u * tt[1], u * tt[2]};
+        fa[0] += ut[0] * tt[0];
+        fa[1] += ut[0] * tt[1];
+        fa[2] += ut[0] * tt[2];
+        fa[3] += ut[1] * tt[1];
+        fa[4] += ut[1] * tt[2];
+        fa[5] += ut[2] * tt[2];
+        for (int c = 0; c < 3; ++c) {
+            const Lanes de = lanes_load(&e[c][i]) - exc[c];
+            for (int x = 0; x < 3; ++x) fb[c][x] += ut[x] * de;
+        }
+    });
+    for (int x = 0; x < 6; ++x) cd.fa[x] += lanes_sum(fa[x]);
+    for (int c = 0; c < 3; ++c)
+        for (int x = 0; x < 3; ++x) cd.fb[c][x] += lanes_sum(fb[c][x]);
+}
+
+// The weights w(r / ac) of the first m points (those inside radius ac) into kW; returns their sum of
+// (1 - w) A (Candidates::cover)
+template <Weight W>
+POINTSSS_LANES_INLINE double fill_weights_lanes(double *const *col, size_t m, double ac) {
+    const double *r = col[DiskPoints::kR], *a = col[DiskPoints::kA];
+    double *w = col[DiskPoints::kW];
+    const Lanes radius = lanes_splat(ac), one = lanes_splat(1.0), zero = lanes_splat(0.0);
+    Lanes cover = zero;
+    for_lanes(m, [&](size_t i, auto masked, LaneMask valid) POINTSSS_BODY_INLINE {
+        const Lanes wi = lanes_weight<W>(lanes_load(&r[i]) / radius);
+        lanes_store(&w[i], wi);
+        Lanes v = (one - wi) * lanes_load(&a[i]);
+        if constexpr (decltype(masked)::value) v = lanes_select(valid, v, zero);
+        cover += v;
+    });
+    return lanes_sum(cover);
+}
+
+// Candidate j's sums of channel c over the first m points (inside its radius, weights in kW; outside,
+// w = 1: counted in the point sum): what the weight takes back from the point sum (inner), and with
+// errors (AlphaRule::Channel) the local term's error estimate, with curvature its curvature sums.
+template <bool errors, bool curvature>
+POINTSSS_LANES_INLINE void channel_sums_lanes(double *const *col, size_t m, Candidates &cd, int j, int c,
+                                              double ex_c) {
+    const double *w = col[DiskPoints::kW], *a = col[DiskPoints::kA], *d2 = col[DiskPoints::kD2];
+    const double *e = col[DiskPoints::kE + c], *rd = col[DiskPoints::kRd + c], *rp = col[DiskPoints::kRp + c];
+    const double *t[3] = {col[DiskPoints::kT], col[DiskPoints::kT + 1], col[DiskPoints::kT + 2]};
+    const Lanes zero = lanes_splat(0.0), one = lanes_splat(1.0), exl = lanes_splat(ex_c);
+    const Lanes inf = lanes_splat(std::numeric_limits<double>::infinity());
+    // s0 and s1 of the error estimate are the curvature's e1 and t1 (the same weights)
+    Lanes inner = zero, u1 = zero, r1 = zero, e1 = zero, t1[3] = {zero, zero, zero}, tt[6], tr[3] = {zero, zero, zero},
+          te[3] = {zero, zero, zero}, rr = zero, re = zero, lo = inf, hi = zero - inf;
+    for (auto &v : tt) v = zero;
+    for_lanes(m, [&](size_t i, auto masked, LaneMask valid) POINTSSS_BODY_INLINE {
+        const Lanes wi = lanes_load(&w[i]), ai = lanes_load(&a[i]), rdi = lanes_load(&rd[i]), ei = lanes_load(&e[i]);
+        Lanes in = (wi * rdi - lanes_load(&rp[i])) * ei * ai;
+        if constexpr (decltype(masked)::value) in = lanes_select(valid, in, zero);
+        inner += in;
+        if constexpr (errors) {
+            Lanes u = (one - wi) * rdi * ai;
+            if constexpr (decltype(masked)::value) u = lanes_select(valid, u, zero);
+            const Lanes de = ei - exl;
+            const Lanes ti[3] = {lanes_load(&t[0][i]), lanes_load(&t[1][i]), lanes_load(&t[2][i])};
+            const Lanes ut[3] = {u * ti[0], u * ti[1], u * ti[2]};
+            e1 += u * de;
+            for (int x = 0; x < 3; ++x) t1[x] += ut[x];
+            if constexpr (curvature) {
+                const Lanes r2 = lanes_load(&d2[i]), ur2 = u * r2;
+                Lanes de_lo = de, de_hi = de;
+                if constexpr (decltype(masked)::value) {
+                    de_lo = lanes_select(valid, de, inf);
+                    de_hi = lanes_select(valid, de, zero - inf);
+                }
+                lo = lanes_min(lo, de_lo);
+                hi = lanes_max(hi, de_hi);
+                u1 += u;
+                r1 += ur2;
+                tt[0] += ut[0] * ti[0];
+                tt[1] += ut[0] * ti[1];
+                tt[2] += ut[0] * ti[2];
+                tt[3] += ut[1] * ti[1];
+                tt[4] += ut[1] * ti[2];
+                tt[5] += ut[2] * ti[2];
+                for (int x = 0; x < 3; ++x) {
+                    tr[x] += ut[x] * r2;
+                    te[x] += ut[x] * de;
+                }
+                rr += ur2 * r2;
+                re += ur2 * de;
+            }
+        }
+    });
+    cd.inner[j][c] += lanes_sum(inner);
+    if constexpr (errors) {
+        cd.s0[j][c] += lanes_sum(e1);
+        for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += lanes_sum(t1[x]);
+    }
+    if constexpr (curvature) {
+        CurvatureSums &cs = cd.curvature[j][c];
+        cs.u += lanes_sum(u1);
+        cs.r1 += lanes_sum(r1);
+        cs.q += lanes_sum(r1);  // sum (1 - w) Rd A r^2: the same sum
+        cs.e1 += lanes_sum(e1);
+        for (int x = 0; x < 6; ++x) cs.tt[x] += lanes_sum(tt[x]);
+        for (int x = 0; x < 3; ++x) {
+            cs.t1[x] += lanes_sum(t1[x]);
+            cs.tr[x] += lanes_sum(tr[x]);
+            cs.te[x] += lanes_sum(te[x]);
+        }
+        cs.rr += lanes_sum(rr);
+        cs.re += lanes_sum(re);
+        cs.lo = std::min(cs.lo, lanes_lowest(lo));
+        cs.hi = std::max(cs.hi, lanes_highest(hi));
+    }
+}
+
+// The candidates' sums over the points inside the largest disk (Traversal::candidate_sums): every
+// distinct radius once, over the channels of each candidate that share it.
+template <Weight W>
+POINTSSS_LANES_INLINE void disk_sums_lanes(DiskPoints &dp, Candidates &cd, const float *normal, const float *ex,
+                                           bool curvature) {
+    // the radii, largest first
+    double radii[DiskPoints::kMaxRadii];
+    int m = 0;
+    radii[m++] = cd.open;
+    for (int j = 0; j < cd.n; ++j)
+        for (int c = 0; c < 3; ++c)
+            if (std::find(radii, radii + m, cd.alpha[j][c]) == radii + m) radii[m++] = cd.alpha[j][c];
+    std::sort(radii, radii + m, std::greater<double>());
+    dp.set_radii(radii, m);
+    double *const *all = dp.col[0];
+    const double *d2 = all[DiskPoints::kD2];
+    double *r = all[DiskPoints::kR];
+    for (size_t i = 0; i < round_up4(dp.n); ++i) r[i] = std::sqrt(d2[i]);
+    const bool errors = cd.n > 1;
+    if (errors) tangent_fit_lanes<W>(all, dp.n, cd, normal, ex);
+    dp.compact();
+    for (int j = 0; j < cd.n; ++j) {
+        const double *alpha = cd.alpha[j];
+        bool done[3] = {false, false, false};
+        for (int c = 0; c < 3; ++c) {
+            if (done[c]) continue;
+            size_t inside = 0;
+            double *const *col = dp.col[dp.view_of(alpha[c], inside)];
+            const double cover = fill_weights_lanes<W>(col, inside, alpha[c]);
+            for (int c2 = c; c2 < 3; ++c2) {
+                if (done[c2] || alpha[c2] != alpha[c]) continue;
+                done[c2] = true;
+                if (!errors) channel_sums_lanes<false, false>(col, inside, cd, j, c2, double(ex[c2]));
+                else if (curvature) channel_sums_lanes<true, true>(col, inside, cd, j, c2, double(ex[c2]));
+                else channel_sums_lanes<true, false>(col, inside, cd, j, c2, double(ex[c2]));
+                if (errors) cd.cover[j][c2] += cover;
+            }
+        }
+    }
+}
+
+// The spread and the moments (Traversal::moments) over the points inside radius sqrt(reach2), weights
+// 1 - w(r / reach)
+template <Weight W>
+POINTSSS_LANES_INLINE void disk_moments_lanes(const DiskPoints &dp, double reach2, double reach, const float *ex,
+                                              double &spread, DiskMoments &mo) {
+    size_t m = dp.n;
+    int view = 0;
+    for (int k = 1; k < dp.n_radii; ++k)
+        if (dp.radii[k] * dp.radii[k] == reach2) {
+            m = dp.prefix[k];
+            view = 1;
+        }
+    double *const *col = dp.col[view];
+    const double *d2 = col[DiskPoints::kD2], *r = col[DiskPoints::kR];
+    const double *e[3] = {col[DiskPoints::kE], col[DiskPoints::kE + 1], col[DiskPoints::kE + 2]};
+    const double *d[3] = {col[DiskPoints::kD], col[DiskPoints::kD + 1], col[DiskPoints::kD + 2]};
+    const Lanes zero = lanes_splat(0.0), one = lanes_splat(1.0), radius = lanes_splat(reach), r2max = lanes_splat(reach2);
+    const Lanes ex_sum = lanes_splat(double(ex[0]) + double(ex[1]) + double(ex[2]));
+    Lanes sp = zero, v = zero, e1 = zero, ee = zero, d1[3] = {zero, zero, zero}, dd[6], de[3] = {zero, zero, zero};
+    for (auto &x : dd) x = zero;
+    for_lanes(m, [&](size_t i, auto, LaneMask valid) POINTSSS_BODY_INLINE {
+        // the prefix is the points inside the radius: the test only keeps what is not (none)
+        const LaneMask in = lanes_and(valid, lanes_less(lanes_load(&d2[i]), r2max));
+        const Lanes wt = lanes_select(in, one - lanes_weight<W>(lanes_load(&r[i]) / radius), zero);
+        const Lanes e_sum = lanes_load(&e[0][i]) + lanes_load(&e[1][i]) + lanes_load(&e[2][i]);
+        const Lanes dex = e_sum - ex_sum;
+        const Lanes top = lanes_max(e_sum, ex_sum);
+        const Lanes strays = lanes_select(lanes_and(in, lanes_less(zero, top)), lanes_abs(dex) / top, zero);
+        sp = lanes_max(sp, strays);
+        const Lanes di[3] = {lanes_load(&d[0][i]), lanes_load(&d[1][i]), lanes_load(&d[2][i])};
+        const Lanes wd[3] = {wt * di[0], wt * di[1], wt * di[2]};
+        v += wt;
+        e1 += wt * dex;
+        ee += wt * dex * dex;
+        for (int x = 0; x < 3; ++x) {
+            d1[x] += wd[x];
+            de[x] += wd[x] * dex;
+        }
+        dd[0] += wd[0] * di[0];
+        dd[1] += wd[0] * di[1];
+        dd[2] += wd[0] * di[2];
+        dd[3] += wd[1] * di[1];
+        dd[4] += wd[1] * di[2];
+        dd[5] += wd[2] * di[2];
+    });
+    spread = std::max(spread, lanes_highest(sp));
+    mo.v += lanes_sum(v);
+    mo.e1 += lanes_sum(e1);
+    mo.ee += lanes_sum(ee);
+    for (int x = 0; x < 3; ++x) {
+        mo.d1[x] += lanes_sum(d1[x]);
+        mo.de[x] += lanes_sum(de[x]);
+    }
+    for (int x = 0; x < 6; ++x) mo.dd[x] += lanes_sum(dd[x]);
+}
+
+// The two builds of the disk loops: AVX2 (with FMA) where the processor has it, else baseline x86-64
+// (the same order of additions; multiply-adds not fused). leaf_simd_enabled() off forces the baseline.
+#ifdef POINTSSS_LEAF_AVX2
+template <Weight W>
+__attribute__((target("avx2,fma"))) void disk_sums_avx2(DiskPoints &dp, Candidates &cd, const float *normal,
+                                                        const float *ex, bool curvature) {
+    disk_sums_lanes<W>(dp, cd, normal, ex, curvature);
+    _mm256_zeroupper();  // back to SSE code (see leaf_rd_avx2)
+}
+template <Weight W>
+__attribute__((target("avx2,fma"))) void disk_moments_avx2(const DiskPoints &dp, double reach2, double reach,
+                                                           const float *ex, double &spread, DiskMoments &mo) {
+    disk_moments_lanes<W>(dp, reach2, reach, ex, spread, mo);
+    _mm256_zeroupper();
+}
+#endif
+template <Weight W>
+void disk_sums_baseline(DiskPoints &dp, Candidates &cd, const float *normal, const float *ex, bool curvature) {
+    disk_sums_lanes<W>(dp, cd, normal, ex, curvature);
+}
+template <Weight W>
+void disk_moments_baseline(const DiskPoints &dp, double reach2, double reach, const float *ex, double &spread,
+                           DiskMoments &mo) {
+    disk_moments_lanes<W>(dp, reach2, reach, ex, spread, mo);
+}
+
+inline bool disk_avx2() {
+#ifdef POINTSSS_LEAF_AVX2
+    static const bool avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+    return avx2 && leaf_simd_enabled();
+#else
+    return false;
+#endif
+}
+
+template <Weight W>
+void disk_sums_of(DiskPoints &dp, Candidates &cd, const float *normal, const float *ex, bool curvature) {
+#ifdef POINTSSS_LEAF_AVX2
+    if (disk_avx2()) return disk_sums_avx2<W>(dp, cd, normal, ex, curvature);
+#endif
+    disk_sums_baseline<W>(dp, cd, normal, ex, curvature);
+}
+
+void disk_sums(Weight w, DiskPoints &dp, Candidates &cd, const float *normal, const float *ex, bool curvature) {
+    switch (w) {
+        case Weight::Smoothstep: return disk_sums_of<Weight::Smoothstep>(dp, cd, normal, ex, curvature);
+        case Weight::Smootherstep: return disk_sums_of<Weight::Smootherstep>(dp, cd, normal, ex, curvature);
+        default: return disk_sums_of<Weight::None>(dp, cd, normal, ex, curvature);
+    }
+}
+
+template <Weight W>
+void disk_moments_of(const DiskPoints &dp, double reach2, double reach, const float *ex, double &spread,
+                     DiskMoments &mo) {
+#ifdef POINTSSS_LEAF_AVX2
+    if (disk_avx2()) return disk_moments_avx2<W>(dp, reach2, reach, ex, spread, mo);
+#endif
+    disk_moments_baseline<W>(dp, reach2, reach, ex, spread, mo);
+}
+
+void disk_moments(Weight w, const DiskPoints &dp, double reach2, double reach, const float *ex, double &spread,
+                  DiskMoments &mo) {
+    switch (w) {
+        case Weight::Smoothstep: return disk_moments_of<Weight::Smoothstep>(dp, reach2, reach, ex, spread, mo);
+        case Weight::Smootherstep: return disk_moments_of<Weight::Smootherstep>(dp, reach2, reach, ex, spread, mo);
+        default: return disk_moments_of<Weight::None>(dp, reach2, reach, ex, spread, mo);
+    }
+}
+#if defined(__GNUC__) || defined(__clang__)
+#pragma GCC diagnostic pop
+#endif
 
 // ProfileT: a Profile, or a per-point profile with the same interface (integrate_varying)
 template <class ProfileT>
@@ -596,185 +1030,22 @@ struct Traversal {
         if (disk) candidate_sums(cd, normal, ex);
     }
 
-    // The candidates' sums over disk_points: for AlphaRule::Channel the tangent gradient's fit (weights
-    // u = 1 - w(r / open)) and the offsets in the tangent plane; per candidate and channel, what its
-    // weight takes back from the point sum (inner) and the local term's error estimate.
+    // The candidates' sums over disk_points (disk_sums): for AlphaRule::Channel the tangent gradient's fit
+    // (weights u = 1 - w(r / open)) and the offsets in the tangent plane; per candidate and channel, what
+    // its weight takes back from the point sum (inner) and the local term's error estimate.
     void candidate_sums(Candidates &cd, const float *normal, const float *ex) {
-        DiskPoints &dp = disk_points;
-        const size_t n = dp.n;
-        for (size_t i = 0; i < n; ++i) dp.r[i] = std::sqrt(dp.d2[i]);
-        // every point lies inside the largest disk: the weights of its radius, u = 1 - w(r / open)
-        dp.select(cd.open, settings.weight);
-        if (cd.n > 1) {
-            double fa[6] = {}, fb[3][3] = {};
-            for (size_t i = 0; i < n; ++i) {
-                const double *d = &dp.d[3 * i], *e_p = &dp.e[3 * i];
-                const double u = 1.0 - dp.w[i];
-                // the offset in the query's tangent plane: on a curved surface the offset along the
-                // normal grows as r^2 and would absorb the irradiance's curvature into the gradient
-                double *dt = &dp.dt[3 * i];
-                for (int x = 0; x < 3; ++x) dt[x] = d[x];
-                if (normal) {
-                    const double dn = d[0] * normal[0] + d[1] * normal[1] + d[2] * normal[2];
-                    for (int x = 0; x < 3; ++x) dt[x] -= dn * double(normal[x]);
-                }
-                fa[0] += u * dt[0] * dt[0];
-                fa[1] += u * dt[0] * dt[1];
-                fa[2] += u * dt[0] * dt[2];
-                fa[3] += u * dt[1] * dt[1];
-                fa[4] += u * dt[1] * dt[2];
-                fa[5] += u * dt[2] * dt[2];
-                for (int c = 0; c < 3; ++c)
-                    for (int x = 0; x < 3; ++x) fb[c][x] += u * dt[x] * (e_p[c] - double(ex[c]));
-            }
-            for (int x = 0; x < 6; ++x) cd.fa[x] += fa[x];
-            for (int c = 0; c < 3; ++c)
-                for (int x = 0; x < 3; ++x) cd.fb[c][x] += fb[c][x];
-        }
-        for (int j = 0; j < cd.n; ++j) {
-            // channels of the same radius share its points and weights: one pass for each radius over
-            // its channels (each channel's sums in the same order as alone)
-            const double *alpha = cd.alpha[j];
-            bool done[3] = {false, false, false};
-            for (int c = 0; c < 3; ++c) {
-                if (done[c]) continue;
-                int ch[3], m = 0;
-                for (int c2 = c; c2 < 3; ++c2)
-                    if (!done[c2] && alpha[c2] == alpha[c]) {
-                        ch[m++] = c2;
-                        done[c2] = true;
-                    }
-                dp.select(alpha[c], settings.weight);
-                if (cd.n > 1) add_candidate_channels<true>(cd, j, ch, m, ex);
-                else add_candidate_channels<false>(cd, j, ch, m, ex);
-                if (cd.n > 1 && settings.curvature > 0)
-                    for (int k = 0; k < m; ++k) add_curvature(cd.curvature[j][ch[k]], ch[k], ex);
-                if (alpha[c] == cd.reach[j]) dp.keep(j);  // for moments, should j be chosen
-            }
-        }
-    }
-
-    template <bool errors>
-    void add_candidate_channels(Candidates &cd, int j, const int *ch, int m, const float *ex) const {
-        if (m == 3) add_candidates<errors, 3>(cd, j, ch, ex);
-        else if (m == 2) add_candidates<errors, 2>(cd, j, ch, ex);
-        else add_candidates<errors, 1>(cd, j, ch, ex);
-    }
-
-    // Candidate j's sums of the N channels ch, which share its radius, over the points that dp.select
-    // chose (inside its disk; outside, w = 1: counted in sum), in one pass. errors: also the local term's
-    // error estimate (AlphaRule::Channel).
-    template <bool errors, int N>
-    void add_candidates(Candidates &cd, int j, const int *ch, const float *ex) const {
-        const DiskPoints &dp = disk_points;
-        double inner[N], s0[N], s1[N][3], ex_c[N], cover = 0.0;
-        int cc[N];
-        for (int k = 0; k < N; ++k) {
-            cc[k] = ch[k];
-            inner[k] = s0[k] = s1[k][0] = s1[k][1] = s1[k][2] = 0.0;
-            ex_c[k] = double(ex[cc[k]]);
-        }
-        for (size_t m = 0; m < dp.n_inside; ++m) {
-            const size_t i = dp.inside[m];
-            const double a = dp.a[i], w = dp.w[m];
-            const double *e_p = &dp.e[3 * i], *rd_p = &dp.rd[3 * i], *rp_p = &dp.rp[3 * i];
-            for (int k = 0; k < N; ++k) inner[k] += (w * rd_p[cc[k]] - rp_p[cc[k]]) * e_p[cc[k]] * a;
-            if (errors) {
-                cover += (1.0 - w) * a;
-                const double *dt = &dp.dt[3 * i];
-                for (int k = 0; k < N; ++k) {
-                    const double v = (1.0 - w) * rd_p[cc[k]] * a;
-                    s0[k] += v * (e_p[cc[k]] - ex_c[k]);
-                    for (int x = 0; x < 3; ++x) s1[k][x] += v * dt[x];
-                }
-            }
-        }
-        for (int k = 0; k < N; ++k) {
-            const int c = cc[k];
-            cd.inner[j][c] += inner[k];
-            cd.s0[j][c] += s0[k];
-            cd.cover[j][c] += cover;
-            for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += s1[k][x];
-        }
-    }
-
-    // The curvature sums of channel c over the points that dp.select chose (IntegratorSettings::curvature).
-    void add_curvature(CurvatureSums &cs, int c, const float *ex) const {
-        const DiskPoints &dp = disk_points;
-        const double ex_c = double(ex[c]);
-        CurvatureSums s;
-        for (size_t m = 0; m < dp.n_inside; ++m) {
-            const size_t i = dp.inside[m];
-            const double *t = &dp.dt[3 * i];
-            const double u = (1.0 - dp.w[m]) * dp.rd[3 * i + c] * dp.a[i], r2 = dp.d2[i], de = dp.e[3 * i + c] - ex_c;
-            s.lo = std::min(s.lo, de);
-            s.hi = std::max(s.hi, de);
-            s.u += u;
-            s.r1 += u * r2;
-            s.e1 += u * de;
-            s.tt[0] += u * t[0] * t[0];
-            s.tt[1] += u * t[0] * t[1];
-            s.tt[2] += u * t[0] * t[2];
-            s.tt[3] += u * t[1] * t[1];
-            s.tt[4] += u * t[1] * t[2];
-            s.tt[5] += u * t[2] * t[2];
-            for (int x = 0; x < 3; ++x) {
-                s.t1[x] += u * t[x];
-                s.tr[x] += u * t[x] * r2;
-                s.te[x] += u * t[x] * de;
-            }
-            s.rr += u * r2 * r2;
-            s.re += u * r2 * de;
-            s.q += u * r2;
-        }
-        for (int x = 0; x < 6; ++x) cs.tt[x] += s.tt[x];
-        cs.u += s.u;
-        cs.r1 += s.r1;
-        cs.e1 += s.e1;
-        for (int x = 0; x < 3; ++x) {
-            cs.t1[x] += s.t1[x];
-            cs.tr[x] += s.tr[x];
-            cs.te[x] += s.te[x];
-        }
-        cs.rr += s.rr;
-        cs.re += s.re;
-        cs.q += s.q;
-        cs.lo = std::min(cs.lo, s.lo);
-        cs.hi = std::max(cs.hi, s.hi);
+        disk_sums(settings.weight, disk_points, cd, normal, ex, cd.n > 1 && settings.curvature > 0);
     }
 
     // The spread and the moments of candidate j (its largest channel's disk, cd.reach[j]) over the
     // points of disk_points, into cd: how far the irradiance inside the disk strays from E(x) (where
     // it does, the local term's constant-E assumption does not hold), and the moments of Results.
     void moments(int j, Candidates &cd, const float *ex) const {
-        const DiskPoints &dp = disk_points;
-        const double ex_sum = double(ex[0]) + double(ex[1]) + double(ex[2]);
+        if (disk_points.n == 0) return;
         // a point counts for candidate j when it lies inside every reach up to j's
         double reach2 = std::numeric_limits<double>::infinity();
         for (int m = 0; m <= j; ++m) reach2 = std::min(reach2, cd.reach[m] * cd.reach[m]);
-        const double reach = cd.reach[j];
-        // in locals: through cd they would go through memory on every point
-        double spread = cd.spread;
-        DiskMoments moments = cd.moments;
-        auto add = [&](size_t i, double weight) {
-            const double *e_p = &dp.e[3 * i];
-            const double e_sum = e_p[0] + e_p[1] + e_p[2];
-            const double top = std::max(e_sum, ex_sum);
-            const double strays = top > 0.0 ? std::fabs(e_sum - ex_sum) / top : 0.0;
-            spread = std::max(spread, strays);
-            moments.add(&dp.d[3 * i], e_sum - ex_sum, weight);
-        };
-        if (j < kMaxCandidates && dp.kept_radius[j] == reach && reach2 == reach * reach) {
-            // the points and weights that candidate_sums selected for this radius: the same ones
-            const size_t *inside = dp.kept_inside[j].data();
-            const double *w = dp.kept_w[j].data();
-            for (size_t k = 0; k < dp.kept_n[j]; ++k) add(inside[k], 1.0 - w[k]);
-        } else {
-            for (size_t i = 0; i < dp.n; ++i)
-                if (dp.d2[i] < reach2) add(i, 1.0 - weight_value(settings.weight, dp.r[i] / reach));
-        }
-        cd.spread = spread;
-        cd.moments = moments;
+        disk_moments(settings.weight, disk_points, reach2, cd.reach[j], ex, cd.spread, cd.moments);
     }
 };
 
