@@ -117,6 +117,92 @@ __attribute__((target("avx2"))) void leaf_rd_avx2(const RdTable &t, const double
     _mm256_zeroupper();
     leaf_rd_scalar(t, q, position, k, n, d2, rd0, rd1, rd2);
 }
+// The leaf's vector sums (AVX2, four points at a time): leaf_rd_avx2's distances and Rd into d2 and
+// rd0..rd2, and into sum the points' Rd E A of those that count (of group g where g >= 0, area > 0,
+// d2 < s_max) and are not inside their own disk, in four partial sums per channel. Those of them inside
+// the largest disk (disk, d2 < a2) go to pushed (their indices, in order; *n_pushed of them), for the
+// caller to keep; those inside their own disk (d2 pi < A: their mean Rd) go to special for the caller
+// to take one by one, and so do the last n % 4 points. Returns how many are in special.
+__attribute__((target("avx2"))) int64_t leaf_sums_avx2(const RdTable &t, const double q[3], const float *position,
+                                                        const float *area, const float *irradiance,
+                                                        const int32_t *group, int32_t g, int64_t n, double s_max,
+                                                        double a2, bool disk, double *d2, double *rd0, double *rd1,
+                                                        double *rd2, double sum[3], int32_t *special,
+                                                        int32_t *pushed, int64_t *n_pushed) {
+    const __m256d q0 = _mm256_set1_pd(q[0]), q1 = _mm256_set1_pd(q[1]), q2 = _mm256_set1_pd(q[2]);
+    const __m128i bits0 = _mm_set1_epi32(int32_t(t.bits0)), last = _mm_set1_epi32(int32_t(t.n - 2));
+    const __m128i zero = _mm_setzero_si128(), one = _mm_set1_epi32(int32_t(1) << RdTable::kShift);
+    const __m256d step = _mm256_set1_pd(1.0 / double(int64_t(1) << RdTable::kShift));
+    const __m256d smax = _mm256_set1_pd(s_max), disk2 = _mm256_set1_pd(disk ? a2 : -1.0), pi = _mm256_set1_pd(kPi);
+    const __m256d zero_d = _mm256_setzero_pd();
+    const __m128i gv = _mm_set1_epi32(g);
+    __m256d acc0 = zero_d, acc1 = zero_d, acc2 = zero_d;
+    int64_t m = 0, k = 0, np = 0;
+    for (; k + 4 <= n; k += 4) {
+        const float *p = &position[3 * k];
+        const __m256d dx = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[0], p[3], p[6], p[9])), q0);
+        const __m256d dy = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[1], p[4], p[7], p[10])), q1);
+        const __m256d dz = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[2], p[5], p[8], p[11])), q2);
+        const __m256d s = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)),
+                                        _mm256_mul_pd(dz, dz));
+        _mm256_storeu_pd(&d2[k], s);
+        const __m128i u = _mm_max_epi32(_mm_sub_epi32(_mm_castps_si128(_mm256_cvtpd_ps(s)), bits0), zero);
+        const __m128i node = _mm_min_epi32(_mm_srli_epi32(u, RdTable::kShift), last);
+        const __m128i rem = _mm_min_epi32(_mm_sub_epi32(u, _mm_slli_epi32(node, RdTable::kShift)), one);
+        const __m256d w = _mm256_mul_pd(_mm256_cvtepi32_pd(rem), step);
+        alignas(16) int32_t row[4];
+        _mm_store_si128(reinterpret_cast<__m128i *>(row), node);
+        const float *r0 = t.f + 3 * int64_t(row[0]), *r1 = t.f + 3 * int64_t(row[1]), *r2 = t.f + 3 * int64_t(row[2]),
+                    *r3 = t.f + 3 * int64_t(row[3]);
+        __m128 a0 = _mm_loadu_ps(r0), a1 = _mm_loadu_ps(r1), a2v = _mm_loadu_ps(r2), a3 = _mm_loadu_ps(r3);
+        __m128 b0 = _mm_loadu_ps(r0 + 2), b1 = _mm_loadu_ps(r1 + 2), b2 = _mm_loadu_ps(r2 + 2), b3 = _mm_loadu_ps(r3 + 2);
+        _MM_TRANSPOSE4_PS(a0, a1, a2v, a3);
+        _MM_TRANSPOSE4_PS(b0, b1, b2, b3);
+        const __m256d f0 = _mm256_add_pd(_mm256_cvtps_pd(a0), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b1, a0))));
+        const __m256d f1 = _mm256_add_pd(_mm256_cvtps_pd(a1), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b2, a1))));
+        const __m256d f2 = _mm256_add_pd(_mm256_cvtps_pd(a2v), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b3, a2v))));
+        _mm256_storeu_pd(&rd0[k], f0);
+        _mm256_storeu_pd(&rd1[k], f1);
+        _mm256_storeu_pd(&rd2[k], f2);
+        // which points count: the group, area > 0 (not NaN), d2 < s_max (not NaN)
+        const __m256d a = _mm256_cvtps_pd(_mm_loadu_ps(&area[k]));
+        __m256d counts = _mm256_and_pd(_mm256_cmp_pd(a, zero_d, _CMP_GT_OQ), _mm256_cmp_pd(s, smax, _CMP_LT_OQ));
+        if (g >= 0) {
+            const __m128i same = _mm_cmpeq_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i *>(&group[k])), gv);
+            counts = _mm256_and_pd(counts, _mm256_castsi256_pd(_mm256_cvtepi32_epi64(same)));
+        }
+        // which of them the caller takes: inside their own disk; and which it keeps: inside the largest disk
+        const __m256d own = _mm256_cmp_pd(_mm256_mul_pd(s, pi), a, _CMP_LT_OQ);
+        const int taken = _mm256_movemask_pd(_mm256_and_pd(counts, own));
+        const __m256d plain = _mm256_andnot_pd(own, counts);
+        const int kept = _mm256_movemask_pd(_mm256_and_pd(plain, _mm256_cmp_pd(s, disk2, _CMP_LT_OQ)));
+        const float *e = &irradiance[3 * k];
+        const __m256d e0 = _mm256_cvtps_pd(_mm_setr_ps(e[0], e[3], e[6], e[9]));
+        const __m256d e1 = _mm256_cvtps_pd(_mm_setr_ps(e[1], e[4], e[7], e[10]));
+        const __m256d e2 = _mm256_cvtps_pd(_mm_setr_ps(e[2], e[5], e[8], e[11]));
+        // rd E A as the one-by-one sum has it, (rd E) A; the others' lanes 0 (a NaN of theirs too)
+        acc0 = _mm256_add_pd(acc0, _mm256_and_pd(plain, _mm256_mul_pd(_mm256_mul_pd(f0, e0), a)));
+        acc1 = _mm256_add_pd(acc1, _mm256_and_pd(plain, _mm256_mul_pd(_mm256_mul_pd(f1, e1), a)));
+        acc2 = _mm256_add_pd(acc2, _mm256_and_pd(plain, _mm256_mul_pd(_mm256_mul_pd(f2, e2), a)));
+        if (taken | kept)
+            for (int l = 0; l < 4; ++l) {
+                if (taken >> l & 1) special[m++] = int32_t(k + l);
+                if (kept >> l & 1) pushed[np++] = int32_t(k + l);
+            }
+    }
+    *n_pushed = np;
+    // (lane 0 + lane 1) + (lane 2 + lane 3) of each channel, in registers
+    const __m128d s0 = _mm_add_pd(_mm256_castpd256_pd128(acc0), _mm256_extractf128_pd(acc0, 1));
+    const __m128d s1 = _mm_add_pd(_mm256_castpd256_pd128(acc1), _mm256_extractf128_pd(acc1, 1));
+    const __m128d s2 = _mm_add_pd(_mm256_castpd256_pd128(acc2), _mm256_extractf128_pd(acc2, 1));
+    _mm256_zeroupper();  // see leaf_rd_avx2
+    sum[0] += _mm_cvtsd_f64(_mm_add_sd(s0, _mm_unpackhi_pd(s0, s0)));
+    sum[1] += _mm_cvtsd_f64(_mm_add_sd(s1, _mm_unpackhi_pd(s1, s1)));
+    sum[2] += _mm_cvtsd_f64(_mm_add_sd(s2, _mm_unpackhi_pd(s2, s2)));
+    leaf_rd_scalar(t, q, position, k, n, d2, rd0, rd1, rd2);
+    for (; k < n; ++k) special[m++] = int32_t(k);
+    return m;
+}
 #endif
 
 void leaf_rd(const RdTable &t, const double q[3], const float *position, int64_t n, double *d2, double *rd0,
@@ -884,27 +970,27 @@ struct Traversal {
         else add_leaf_points(q, g, b, e, s_max, a2, disk, sum, profile);
     }
 
-    // add_leaf for a Profile: every point's distance and Rd first (leaf_rd, vectorised), then the
-    // points' sums in order, as add_leaf_points (the same values: outputs bit-identical)
+    // add_leaf for a Profile: every point's distance and Rd first (vectorised), then the points' sums as
+    // add_leaf_points (the same values): with AVX2 the sums of the points that need nothing else in the
+    // vector loop too (leaf_sums_avx2; in another order: the same to rounding), the others one by one
     POINTSSS_NOINLINE void add_leaf_table(const double q[3], int32_t g, int64_t b, int64_t e, double s_max,
-                                                  double a2, bool disk, double sum[3]) {
+                                          double a2, bool disk, double sum[3]) {
         const int64_t n = e - b;
         if (int64_t(leaf_d2.size()) < n) {
             leaf_d2.resize(size_t(n));
             for (auto &v : leaf_rd_c) v.resize(size_t(n));
         }
         double *d2s = leaf_d2.data(), *rd0 = leaf_rd_c[0].data(), *rd1 = leaf_rd_c[1].data(), *rd2 = leaf_rd_c[2].data();
-        leaf_rd(profile.rd_table(), q, tree.position.data() + 3 * b, n, d2s, rd0, rd1, rd2);
         double sum0 = sum[0], sum1 = sum[1], sum2 = sum[2];
         const float *position = tree.position.data(), *area = tree.area.data(), *irradiance = tree.irradiance.data();
         const int32_t *group = tree.group.data();
-        for (int64_t k = 0; k < n; ++k) {
+        auto point = [&](int64_t k) {
             const int64_t p = b + k;
-            if (g >= 0 && group[p] != g) continue;
+            if (g >= 0 && group[p] != g) return;
             const double a = area[p];
-            if (!(a > 0.0)) continue;
+            if (!(a > 0.0)) return;
             const double d2 = d2s[k];
-            if (d2 >= s_max) continue;
+            if (d2 >= s_max) return;
             double rd[3] = {rd0[k], rd1[k], rd2[k]};
             if (!(d2 < s_max)) rd[0] = rd[1] = rd[2] = 0.0;  // NaN: Profile::rd_fast's 0
             double rp[3] = {rd[0], rd[1], rd[2]};
@@ -915,7 +1001,34 @@ struct Traversal {
             sum1 += rp[1] * double(e_p[1]) * a;
             sum2 += rp[2] * double(e_p[2]) * a;
             if (disk && d2 < a2) disk_points.push(q, &position[3 * p], a, e_p, d2, rd, rp);
+        };
+#ifdef POINTSSS_LEAF_AVX2
+        static const bool avx2 = __builtin_cpu_supports("avx2");
+        constexpr int64_t kMaxLeaf = 1024;  // the largest leaf_size
+        if (avx2 && leaf_simd_enabled() && n <= kMaxLeaf) {
+            int32_t special[kMaxLeaf], pushed[kMaxLeaf];
+            double vec[3] = {0.0, 0.0, 0.0};
+            int64_t n_pushed = 0;
+            const int64_t m = leaf_sums_avx2(profile.rd_table(), q, position + 3 * b, area + b, irradiance + 3 * b,
+                                             group + b, g, n, s_max, a2, disk, d2s, rd0, rd1, rd2, vec, special,
+                                             pushed, &n_pushed);
+            sum0 += vec[0];
+            sum1 += vec[1];
+            sum2 += vec[2];
+            for (int64_t i = 0; i < n_pushed; ++i) {
+                const int64_t k = pushed[i], p = b + k;
+                const double rd[3] = {rd0[k], rd1[k], rd2[k]};
+                disk_points.push(q, &position[3 * p], area[p], &irradiance[3 * p], d2s[k], rd, rd);
+            }
+            for (int64_t i = 0; i < m; ++i) point(special[i]);
+            sum[0] = sum0;
+            sum[1] = sum1;
+            sum[2] = sum2;
+            return;
         }
+#endif
+        leaf_rd(profile.rd_table(), q, position + 3 * b, n, d2s, rd0, rd1, rd2);
+        for (int64_t k = 0; k < n; ++k) point(k);
         sum[0] = sum0;
         sum[1] = sum1;
         sum[2] = sum2;
