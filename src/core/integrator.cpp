@@ -117,18 +117,49 @@ __attribute__((target("avx2"))) void leaf_rd_avx2(const RdTable &t, const double
     _mm256_zeroupper();
     leaf_rd_scalar(t, q, position, k, n, d2, rd0, rd1, rd2);
 }
+// The fields of the points inside the largest disk (DiskPoints, which leaf_sums_avx2 appends to): squared
+// distance, area, irradiance (3), offset p - x (3), Rd (3), and the point's Rd (3: its own-disk mean inside it)
+enum : int { kDiskD2 = 0, kDiskA = 1, kDiskE = 2, kDiskD = 5, kDiskRd = 8, kDiskRp = 11, kDiskPushed = 14 };
+
+// For each mask of four lanes, the 32-bit lane indices that move its set double lanes to the front, in order
+struct PackLanes {
+    int32_t index[16][8] = {};
+    constexpr PackLanes() {
+        for (int m = 0; m < 16; ++m) {
+            int j = 0;
+            for (int l = 0; l < 4; ++l)
+                if (m >> l & 1) {
+                    index[m][2 * j] = 2 * l;
+                    index[m][2 * j + 1] = 2 * l + 1;
+                    ++j;
+                }
+            for (; j < 4; ++j) {
+                index[m][2 * j] = 0;
+                index[m][2 * j + 1] = 1;
+            }
+        }
+    }
+};
+constexpr PackLanes kPackLanes{};
+
+// the lanes of v that perm selects, packed, at dst (all four written: the room past them is the caller's)
+__attribute__((target("avx2"), always_inline)) inline void pack_store(double *dst, __m256d v, __m256i perm) {
+    _mm256_storeu_pd(dst, _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v), perm)));
+}
+
 // The leaf's vector sums (AVX2, four points at a time): leaf_rd_avx2's distances and Rd into d2 and
 // rd0..rd2, and into sum the points' Rd E A of those that count (of group g where g >= 0, area > 0,
 // d2 < s_max) and are not inside their own disk, in four partial sums per channel. Those of them inside
-// the largest disk (disk, d2 < a2) go to pushed (their indices, in order; *n_pushed of them), for the
-// caller to keep; those inside their own disk (d2 pi < A: their mean Rd) go to special for the caller
-// to take one by one, and so do the last n % 4 points. Returns how many are in special.
+// the largest disk (disk, d2 < a2) are appended to the disk's points (keep: DiskPoints::field's arrays,
+// with room for n more; *kept_n of them there); those inside their own disk (d2 pi < A: their mean Rd)
+// go to special for the caller to take one by one, and so do the last n % 4 points. Returns how many
+// are in special.
 __attribute__((target("avx2"))) int64_t leaf_sums_avx2(const RdTable &t, const double q[3], const float *position,
                                                         const float *area, const float *irradiance,
                                                         const int32_t *group, int32_t g, int64_t n, double s_max,
                                                         double a2, bool disk, double *d2, double *rd0, double *rd1,
                                                         double *rd2, double sum[3], int32_t *special,
-                                                        int32_t *pushed, int64_t *n_pushed) {
+                                                        double *const *keep, size_t *kept_n) {
     const __m256d q0 = _mm256_set1_pd(q[0]), q1 = _mm256_set1_pd(q[1]), q2 = _mm256_set1_pd(q[2]);
     const __m128i bits0 = _mm_set1_epi32(int32_t(t.bits0)), last = _mm_set1_epi32(int32_t(t.n - 2));
     const __m128i zero = _mm_setzero_si128(), one = _mm_set1_epi32(int32_t(1) << RdTable::kShift);
@@ -137,7 +168,8 @@ __attribute__((target("avx2"))) int64_t leaf_sums_avx2(const RdTable &t, const d
     const __m256d zero_d = _mm256_setzero_pd();
     const __m128i gv = _mm_set1_epi32(g);
     __m256d acc0 = zero_d, acc1 = zero_d, acc2 = zero_d;
-    int64_t m = 0, k = 0, np = 0;
+    int64_t m = 0, k = 0;
+    size_t at = *kept_n;
     for (; k + 4 <= n; k += 4) {
         const float *p = &position[3 * k];
         const __m256d dx = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[0], p[3], p[6], p[9])), q0);
@@ -184,13 +216,31 @@ __attribute__((target("avx2"))) int64_t leaf_sums_avx2(const RdTable &t, const d
         acc0 = _mm256_add_pd(acc0, _mm256_and_pd(plain, _mm256_mul_pd(_mm256_mul_pd(f0, e0), a)));
         acc1 = _mm256_add_pd(acc1, _mm256_and_pd(plain, _mm256_mul_pd(_mm256_mul_pd(f1, e1), a)));
         acc2 = _mm256_add_pd(acc2, _mm256_and_pd(plain, _mm256_mul_pd(_mm256_mul_pd(f2, e2), a)));
-        if (taken | kept)
-            for (int l = 0; l < 4; ++l) {
+        if (taken)
+            for (int l = 0; l < 4; ++l)
                 if (taken >> l & 1) special[m++] = int32_t(k + l);
-                if (kept >> l & 1) pushed[np++] = int32_t(k + l);
-            }
+        if (kept) {
+            // DiskPoints::push's values, the kept lanes packed to the front (Rd is the point's Rd: not
+            // inside its own disk)
+            const __m256i perm = _mm256_loadu_si256(reinterpret_cast<const __m256i *>(kPackLanes.index[kept]));
+            pack_store(keep[kDiskD2] + at, s, perm);
+            pack_store(keep[kDiskA] + at, a, perm);
+            pack_store(keep[kDiskE] + at, e0, perm);
+            pack_store(keep[kDiskE + 1] + at, e1, perm);
+            pack_store(keep[kDiskE + 2] + at, e2, perm);
+            pack_store(keep[kDiskD] + at, dx, perm);
+            pack_store(keep[kDiskD + 1] + at, dy, perm);
+            pack_store(keep[kDiskD + 2] + at, dz, perm);
+            pack_store(keep[kDiskRd] + at, f0, perm);
+            pack_store(keep[kDiskRd + 1] + at, f1, perm);
+            pack_store(keep[kDiskRd + 2] + at, f2, perm);
+            pack_store(keep[kDiskRp] + at, f0, perm);
+            pack_store(keep[kDiskRp + 1] + at, f1, perm);
+            pack_store(keep[kDiskRp + 2] + at, f2, perm);
+            at += size_t(__builtin_popcount(unsigned(kept)));
+        }
     }
-    *n_pushed = np;
+    *kept_n = at;
     // (lane 0 + lane 1) + (lane 2 + lane 3) of each channel, in registers
     const __m128d s0 = _mm_add_pd(_mm256_castpd256_pd128(acc0), _mm256_extractf128_pd(acc0, 1));
     const __m128d s1 = _mm_add_pd(_mm256_castpd256_pd128(acc1), _mm256_extractf128_pd(acc1, 1));
@@ -463,7 +513,7 @@ inline size_t round_up4(size_t n) { return (n + 3) & ~size_t(3); }
 struct DiskPoints {
     // the fields pushed per point: squared distance, area, irradiance (3), offset p - x (3), Rd (3),
     // and the point's Rd (3: its own-disk mean inside it)
-    enum : int { kD2 = 0, kA = 1, kE = 2, kD = 5, kRd = 8, kRp = 11, kPushed = 14 };
+    enum : int { kD2 = kDiskD2, kA = kDiskA, kE = kDiskE, kD = kDiskD, kRd = kDiskRd, kRp = kDiskRp, kPushed = kDiskPushed };
     // computed afterwards: the distance, the offset in the query's tangent plane (3), and the weights of
     // the radius being summed (one array for both views)
     enum : int { kR = kPushed, kT = kPushed + 1, kW = kPushed + 4, kFields = kPushed + 5 };
@@ -488,6 +538,10 @@ struct DiskPoints {
     void clear() {
         n = 0;
         n_radii = 0;
+    }
+    // room for k more points (and the zeros past them)
+    void reserve(size_t k) {
+        while (n + k + 4 > cap) grow();
     }
     void push(const double q[3], const float *position, double area, const float *irradiance, double dist2,
               const double rd_p[3], const double rp_p[3]) {
@@ -1006,20 +1060,15 @@ struct Traversal {
         static const bool avx2 = __builtin_cpu_supports("avx2");
         constexpr int64_t kMaxLeaf = 1024;  // the largest leaf_size
         if (avx2 && leaf_simd_enabled() && n <= kMaxLeaf) {
-            int32_t special[kMaxLeaf], pushed[kMaxLeaf];
+            int32_t special[kMaxLeaf];
             double vec[3] = {0.0, 0.0, 0.0};
-            int64_t n_pushed = 0;
+            if (disk) disk_points.reserve(size_t(n));
             const int64_t m = leaf_sums_avx2(profile.rd_table(), q, position + 3 * b, area + b, irradiance + 3 * b,
                                              group + b, g, n, s_max, a2, disk, d2s, rd0, rd1, rd2, vec, special,
-                                             pushed, &n_pushed);
+                                             disk_points.field, &disk_points.n);
             sum0 += vec[0];
             sum1 += vec[1];
             sum2 += vec[2];
-            for (int64_t i = 0; i < n_pushed; ++i) {
-                const int64_t k = pushed[i], p = b + k;
-                const double rd[3] = {rd0[k], rd1[k], rd2[k]};
-                disk_points.push(q, &position[3 * p], area[p], &irradiance[3 * p], d2s[k], rd, rd);
-            }
             for (int64_t i = 0; i < m; ++i) point(special[i]);
             sum[0] = sum0;
             sum[1] = sum1;
