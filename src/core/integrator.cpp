@@ -596,11 +596,19 @@ struct DiskPoints {
         double r2[kMaxRadii];
         for (int k = 0; k < m; ++k) r2[k] = radii[k] * radii[k];
         const double *d2 = field[kD2];
-        size_t band[kMaxRadii + 1] = {};
+        // the points inside the second radius, in order
+        size_t inside = 0;
         for (size_t i = 0; i < n; ++i) {
-            int b = 0;
-            for (int k = 0; k < m; ++k) b += d2[i] < r2[k] ? 1 : 0;
-            bin[i] = uint8_t(b);
+            slot[inside] = uint32_t(i);
+            inside += d2[i] < r2[1] ? 1 : 0;
+        }
+        // how many of the radii each lies inside, and the bands' sizes
+        size_t band[kMaxRadii + 1] = {};
+        for (size_t t = 0; t < inside; ++t) {
+            const double x = d2[slot[t]];
+            int b = 2;
+            for (int k = 2; k < m; ++k) b += x < r2[k] ? 1 : 0;
+            bin[t] = uint8_t(b);
             ++band[b];
         }
         // band b (inside b radii) starts after the bands inside more; radius k's points: the bands b > k
@@ -608,13 +616,7 @@ struct DiskPoints {
         start[m] = 0;
         for (int b = m - 1; b >= 1; --b) start[b] = start[b + 1] + band[b + 1];
         for (int k = 1; k < m; ++k) prefix[k] = start[k];
-        const size_t inside = start[1];
-        size_t k = 0;
-        for (size_t i = 0; i < n; ++i) {  // the points inside the second radius, in order
-            slot[k] = uint32_t(i);
-            k += bin[i] >= 2 ? 1 : 0;
-        }
-        for (size_t t = 0; t < inside; ++t) place[t] = uint32_t(start[bin[slot[t]]]++);
+        for (size_t t = 0; t < inside; ++t) place[t] = uint32_t(start[bin[t]]++);
         for (int f = 0; f < kFields - 1; ++f) {
             const double *src = col[0][f];
             double *dst = compacted[f].data();
@@ -780,7 +782,7 @@ POINTSSS_LANES_INLINE void channel_sums_lanes(double *const *col, size_t m, Cand
 // distinct radius once, over the channels of each candidate that share it.
 template <Weight W>
 POINTSSS_LANES_INLINE void disk_sums_lanes(DiskPoints &dp, Candidates &cd, const float *normal, const float *ex,
-                                           bool curvature) {
+                                           bool curvature, bool distances) {
     // the radii, largest first
     double radii[DiskPoints::kMaxRadii];
     int m = 0;
@@ -793,7 +795,8 @@ POINTSSS_LANES_INLINE void disk_sums_lanes(DiskPoints &dp, Candidates &cd, const
     double *const *all = dp.col[0];
     const double *d2 = all[DiskPoints::kD2];
     double *r = all[DiskPoints::kR];
-    for (size_t i = 0; i < round_up4(dp.n); ++i) r[i] = std::sqrt(d2[i]);
+    if (!distances)
+        for (size_t i = 0; i < dp.n; ++i) r[i] = std::sqrt(d2[i]);
     const bool errors = cd.n > 1;
     if (errors) tangent_fit_lanes<W>(all, dp.n, cd, normal, ex);
     dp.compact();
@@ -879,7 +882,13 @@ POINTSSS_LANES_INLINE void disk_moments_lanes(const DiskPoints &dp, double reach
 template <Weight W>
 __attribute__((target("avx2,fma"))) void disk_sums_avx2(DiskPoints &dp, Candidates &cd, const float *normal,
                                                         const float *ex, bool curvature) {
-    disk_sums_lanes<W>(dp, cd, normal, ex, curvature);
+    // the distances (kR) four at a time
+    const double *d2 = dp.field[DiskPoints::kD2];
+    double *r = dp.pushed[DiskPoints::kR].data();
+    size_t i = 0;
+    for (; i + 4 <= dp.n; i += 4) _mm256_storeu_pd(&r[i], _mm256_sqrt_pd(_mm256_loadu_pd(&d2[i])));
+    for (; i < dp.n; ++i) r[i] = std::sqrt(d2[i]);
+    disk_sums_lanes<W>(dp, cd, normal, ex, curvature, true);
     _mm256_zeroupper();  // back to SSE code (see leaf_rd_avx2)
 }
 template <Weight W>
@@ -891,7 +900,7 @@ __attribute__((target("avx2,fma"))) void disk_moments_avx2(const DiskPoints &dp,
 #endif
 template <Weight W>
 void disk_sums_baseline(DiskPoints &dp, Candidates &cd, const float *normal, const float *ex, bool curvature) {
-    disk_sums_lanes<W>(dp, cd, normal, ex, curvature);
+    disk_sums_lanes<W>(dp, cd, normal, ex, curvature, false);
 }
 template <Weight W>
 void disk_moments_baseline(const DiskPoints &dp, double reach2, double reach, const float *ex, double &spread,
