@@ -633,10 +633,14 @@ struct DiskPoints {
 // partial one with its lanes past n masked off (their inputs are the zeros past the last point,
 // or points outside the radius: the body selects its terms to 0 there)
 template <class Body>
+POINTSSS_LANES_INLINE void for_lanes(size_t begin, size_t end, Body &&body) {
+    size_t i = begin;
+    for (; i + 4 <= end; i += 4) body(i, std::false_type{}, lanes_first(4));
+    if (i < end) body(i, std::true_type{}, lanes_first(end - i));
+}
+template <class Body>
 POINTSSS_LANES_INLINE void for_lanes(size_t n, Body &&body) {
-    size_t i = 0;
-    for (; i + 4 <= n; i += 4) body(i, std::false_type{}, lanes_first(4));
-    if (i < n) body(i, std::true_type{}, lanes_first(n - i));
+    for_lanes(0, n, std::forward<Body>(body));
 }
 
 // The tangent gradient's fit (AlphaRule::Channel) over all the points, weights u = 1 - w(r / open), and
@@ -715,19 +719,23 @@ POINTSSS_LANES_INLINE void channel_sums_lanes(double *const *col, size_t m, Cand
     Lanes inner = zero, u1 = zero, r1 = zero, e1 = zero, t1[3] = {zero, zero, zero}, tt[6], tr[3] = {zero, zero, zero},
           te[3] = {zero, zero, zero}, rr = zero, re = zero, lo = inf, hi = zero - inf;
     for (auto &v : tt) v = zero;
-    for_lanes(m, [&](size_t i, auto masked, LaneMask valid) POINTSSS_BODY_INLINE {
-        const Lanes wi = lanes_load(&w[i]), ai = lanes_load(&a[i]), rdi = lanes_load(&rd[i]), ei = lanes_load(&e[i]);
-        Lanes in = (wi * rdi - lanes_load(&rp[i])) * ei * ai;
+    // the weights u = (1 - w) Rd A of the local term's error, 0 past the last point
+    auto weights = [&](size_t i, auto masked, LaneMask valid) POINTSSS_BODY_INLINE {
+        Lanes u = (one - lanes_load(&w[i])) * lanes_load(&rd[i]) * lanes_load(&a[i]);
+        if constexpr (decltype(masked)::value) u = lanes_select(valid, u, zero);
+        return u;
+    };
+    // what the weight takes back from the point sum, and the sums of the error estimate: inner, e1, t1;
+    // with curvature also u1, r1, rr, re, lo and hi
+    auto first = [&](size_t i, auto masked, LaneMask valid) POINTSSS_BODY_INLINE {
+        const Lanes ei = lanes_load(&e[i]);
+        Lanes in = (lanes_load(&w[i]) * lanes_load(&rd[i]) - lanes_load(&rp[i])) * ei * lanes_load(&a[i]);
         if constexpr (decltype(masked)::value) in = lanes_select(valid, in, zero);
         inner += in;
         if constexpr (errors) {
-            Lanes u = (one - wi) * rdi * ai;
-            if constexpr (decltype(masked)::value) u = lanes_select(valid, u, zero);
-            const Lanes de = ei - exl;
-            const Lanes ti[3] = {lanes_load(&t[0][i]), lanes_load(&t[1][i]), lanes_load(&t[2][i])};
-            const Lanes ut[3] = {u * ti[0], u * ti[1], u * ti[2]};
+            const Lanes u = weights(i, masked, valid), de = ei - exl;
             e1 += u * de;
-            for (int x = 0; x < 3; ++x) t1[x] += ut[x];
+            for (int x = 0; x < 3; ++x) t1[x] += u * lanes_load(&t[x][i]);
             if constexpr (curvature) {
                 const Lanes r2 = lanes_load(&d2[i]), ur2 = u * r2;
                 Lanes de_lo = de, de_hi = de;
@@ -739,21 +747,41 @@ POINTSSS_LANES_INLINE void channel_sums_lanes(double *const *col, size_t m, Cand
                 hi = lanes_max(hi, de_hi);
                 u1 += u;
                 r1 += ur2;
-                tt[0] += ut[0] * ti[0];
-                tt[1] += ut[0] * ti[1];
-                tt[2] += ut[0] * ti[2];
-                tt[3] += ut[1] * ti[1];
-                tt[4] += ut[1] * ti[2];
-                tt[5] += ut[2] * ti[2];
-                for (int x = 0; x < 3; ++x) {
-                    tr[x] += ut[x] * r2;
-                    te[x] += ut[x] * de;
-                }
                 rr += ur2 * r2;
                 re += ur2 * de;
             }
         }
-    });
+    };
+    // the curvature's sums over the tangent offsets: tt, tr, te
+    auto second = [&](size_t i, auto masked, LaneMask valid) POINTSSS_BODY_INLINE {
+        const Lanes u = weights(i, masked, valid), de = lanes_load(&e[i]) - exl, r2 = lanes_load(&d2[i]);
+        const Lanes t0 = lanes_load(&t[0][i]), t1i = lanes_load(&t[1][i]), t2 = lanes_load(&t[2][i]);
+        const Lanes ut0 = u * t0, ut1 = u * t1i, ut2 = u * t2;
+        tt[0] += ut0 * t0;
+        tt[1] += ut0 * t1i;
+        tt[2] += ut0 * t2;
+        tt[3] += ut1 * t1i;
+        tt[4] += ut1 * t2;
+        tt[5] += ut2 * t2;
+        tr[0] += ut0 * r2;
+        tr[1] += ut1 * r2;
+        tr[2] += ut2 * r2;
+        te[0] += ut0 * de;
+        te[1] += ut1 * de;
+        te[2] += ut2 * de;
+    };
+    if constexpr (curvature) {
+        // two passes of fewer partial sums each (one pass's would not fit the registers), block by block
+        // so that the second reads what the first brought into the cache
+        constexpr size_t kBlock = 256;
+        for (size_t b = 0; b < m; b += kBlock) {
+            const size_t end = std::min(m, b + kBlock);
+            for_lanes(b, end, first);
+            for_lanes(b, end, second);
+        }
+    } else {
+        for_lanes(m, first);
+    }
     cd.inner[j][c] += lanes_sum(inner);
     if constexpr (errors) {
         cd.s0[j][c] += lanes_sum(e1);
