@@ -142,9 +142,10 @@ struct PackLanes {
 };
 constexpr PackLanes kPackLanes{};
 
-// the lanes of v that perm selects, packed, at dst (all four written: the room past them is the caller's)
-__attribute__((target("avx2"), always_inline)) inline void pack_store(double *dst, __m256d v, __m256i perm) {
-    _mm256_storeu_pd(dst, _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v), perm)));
+// the lanes of v that perm selects, packed, at dst (all four written: the room past them is the caller's);
+// all four lanes (all): v as it is
+__attribute__((target("avx2"), always_inline)) inline void pack_store(double *dst, __m256d v, __m256i perm, bool all) {
+    _mm256_storeu_pd(dst, all ? v : _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v), perm)));
 }
 
 // The leaf's vector sums (AVX2, four points at a time): leaf_rd_avx2's distances and Rd into d2 and
@@ -223,20 +224,21 @@ __attribute__((target("avx2"))) int64_t leaf_sums_avx2(const RdTable &t, const d
             // DiskPoints::push's values, the kept lanes packed to the front (Rd is the point's Rd: not
             // inside its own disk)
             const __m256i perm = _mm256_loadu_si256(reinterpret_cast<const __m256i *>(kPackLanes.index[kept]));
-            pack_store(keep[kDiskD2] + at, s, perm);
-            pack_store(keep[kDiskA] + at, a, perm);
-            pack_store(keep[kDiskE] + at, e0, perm);
-            pack_store(keep[kDiskE + 1] + at, e1, perm);
-            pack_store(keep[kDiskE + 2] + at, e2, perm);
-            pack_store(keep[kDiskD] + at, dx, perm);
-            pack_store(keep[kDiskD + 1] + at, dy, perm);
-            pack_store(keep[kDiskD + 2] + at, dz, perm);
-            pack_store(keep[kDiskRd] + at, f0, perm);
-            pack_store(keep[kDiskRd + 1] + at, f1, perm);
-            pack_store(keep[kDiskRd + 2] + at, f2, perm);
-            pack_store(keep[kDiskRp] + at, f0, perm);
-            pack_store(keep[kDiskRp + 1] + at, f1, perm);
-            pack_store(keep[kDiskRp + 2] + at, f2, perm);
+            const bool all = kept == 15;
+            pack_store(keep[kDiskD2] + at, s, perm, all);
+            pack_store(keep[kDiskA] + at, a, perm, all);
+            pack_store(keep[kDiskE] + at, e0, perm, all);
+            pack_store(keep[kDiskE + 1] + at, e1, perm, all);
+            pack_store(keep[kDiskE + 2] + at, e2, perm, all);
+            pack_store(keep[kDiskD] + at, dx, perm, all);
+            pack_store(keep[kDiskD + 1] + at, dy, perm, all);
+            pack_store(keep[kDiskD + 2] + at, dz, perm, all);
+            pack_store(keep[kDiskRd] + at, f0, perm, all);
+            pack_store(keep[kDiskRd + 1] + at, f1, perm, all);
+            pack_store(keep[kDiskRd + 2] + at, f2, perm, all);
+            pack_store(keep[kDiskRp] + at, f0, perm, all);
+            pack_store(keep[kDiskRp + 1] + at, f1, perm, all);
+            pack_store(keep[kDiskRp + 2] + at, f2, perm, all);
             at += size_t(__builtin_popcount(unsigned(kept)));
         }
     }
