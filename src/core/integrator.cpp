@@ -243,7 +243,7 @@ __attribute__((target("avx2"))) int64_t leaf_sums_avx2(const RdTable &t, const d
         }
     }
     *kept_n = at;
-    // (lane 0 + lane 1) + (lane 2 + lane 3) of each channel, in registers
+    // (lane 0 + lane 2) + (lane 1 + lane 3) of each channel, in registers
     const __m128d s0 = _mm_add_pd(_mm256_castpd256_pd128(acc0), _mm256_extractf128_pd(acc0, 1));
     const __m128d s1 = _mm_add_pd(_mm256_castpd256_pd128(acc1), _mm256_extractf128_pd(acc1, 1));
     const __m128d s2 = _mm_add_pd(_mm256_castpd256_pd128(acc2), _mm256_extractf128_pd(acc2, 1));
