@@ -5,6 +5,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <functional>
 #include <limits>
 #include <type_traits>
 #include <vector>
@@ -116,6 +117,144 @@ __attribute__((target("avx2"))) void leaf_rd_avx2(const RdTable &t, const double
     _mm256_zeroupper();
     leaf_rd_scalar(t, q, position, k, n, d2, rd0, rd1, rd2);
 }
+// The fields of the points inside the largest disk (DiskPoints, which leaf_sums_avx2 appends to): squared
+// distance, area, irradiance (3), offset p - x (3), Rd (3), and the point's Rd (3: its own-disk mean inside it)
+enum : int { kDiskD2 = 0, kDiskA = 1, kDiskE = 2, kDiskD = 5, kDiskRd = 8, kDiskRp = 11, kDiskPushed = 14 };
+
+// For each mask of four lanes, the 32-bit lane indices that move its set double lanes to the front, in order
+struct PackLanes {
+    int32_t index[16][8] = {};
+    constexpr PackLanes() {
+        for (int m = 0; m < 16; ++m) {
+            int j = 0;
+            for (int l = 0; l < 4; ++l)
+                if (m >> l & 1) {
+                    index[m][2 * j] = 2 * l;
+                    index[m][2 * j + 1] = 2 * l + 1;
+                    ++j;
+                }
+            for (; j < 4; ++j) {
+                index[m][2 * j] = 0;
+                index[m][2 * j + 1] = 1;
+            }
+        }
+    }
+};
+constexpr PackLanes kPackLanes{};
+
+// the lanes of v that perm selects, packed, at dst (all four written: the room past them is the caller's);
+// all four lanes (all): v as it is
+__attribute__((target("avx2"), always_inline)) inline void pack_store(double *dst, __m256d v, __m256i perm, bool all) {
+    _mm256_storeu_pd(dst, all ? v : _mm256_castps_pd(_mm256_permutevar8x32_ps(_mm256_castpd_ps(v), perm)));
+}
+
+// The leaf's vector sums (AVX2, four points at a time): leaf_rd_avx2's distances and Rd into d2 and
+// rd0..rd2, and into sum the points' Rd E A of those that count (of group g where g >= 0, area > 0,
+// d2 < s_max) and are not inside their own disk, in four partial sums per channel. Those of them inside
+// the largest disk (disk, d2 < a2) are appended to the disk's points (keep: DiskPoints::field's arrays,
+// with room for n more; *kept_n of them there); those inside their own disk (d2 pi < A: their mean Rd)
+// go to special for the caller to take one by one, and so do the last n % 4 points. Returns how many
+// are in special.
+__attribute__((target("avx2"))) int64_t leaf_sums_avx2(const RdTable &t, const double q[3], const float *position,
+                                                        const float *area, const float *irradiance,
+                                                        const int32_t *group, int32_t g, int64_t n, double s_max,
+                                                        double a2, bool disk, double *d2, double *rd0, double *rd1,
+                                                        double *rd2, double sum[3], int32_t *special,
+                                                        double *const *keep, size_t *kept_n) {
+    const __m256d q0 = _mm256_set1_pd(q[0]), q1 = _mm256_set1_pd(q[1]), q2 = _mm256_set1_pd(q[2]);
+    const __m128i bits0 = _mm_set1_epi32(int32_t(t.bits0)), last = _mm_set1_epi32(int32_t(t.n - 2));
+    const __m128i zero = _mm_setzero_si128(), one = _mm_set1_epi32(int32_t(1) << RdTable::kShift);
+    const __m256d step = _mm256_set1_pd(1.0 / double(int64_t(1) << RdTable::kShift));
+    const __m256d smax = _mm256_set1_pd(s_max), disk2 = _mm256_set1_pd(disk ? a2 : -1.0), pi = _mm256_set1_pd(kPi);
+    const __m256d zero_d = _mm256_setzero_pd();
+    const __m128i gv = _mm_set1_epi32(g);
+    __m256d acc0 = zero_d, acc1 = zero_d, acc2 = zero_d;
+    int64_t m = 0, k = 0;
+    size_t at = *kept_n;
+    for (; k + 4 <= n; k += 4) {
+        const float *p = &position[3 * k];
+        const __m256d dx = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[0], p[3], p[6], p[9])), q0);
+        const __m256d dy = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[1], p[4], p[7], p[10])), q1);
+        const __m256d dz = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[2], p[5], p[8], p[11])), q2);
+        const __m256d s = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)),
+                                        _mm256_mul_pd(dz, dz));
+        _mm256_storeu_pd(&d2[k], s);
+        const __m128i u = _mm_max_epi32(_mm_sub_epi32(_mm_castps_si128(_mm256_cvtpd_ps(s)), bits0), zero);
+        const __m128i node = _mm_min_epi32(_mm_srli_epi32(u, RdTable::kShift), last);
+        const __m128i rem = _mm_min_epi32(_mm_sub_epi32(u, _mm_slli_epi32(node, RdTable::kShift)), one);
+        const __m256d w = _mm256_mul_pd(_mm256_cvtepi32_pd(rem), step);
+        alignas(16) int32_t row[4];
+        _mm_store_si128(reinterpret_cast<__m128i *>(row), node);
+        const float *r0 = t.f + 3 * int64_t(row[0]), *r1 = t.f + 3 * int64_t(row[1]), *r2 = t.f + 3 * int64_t(row[2]),
+                    *r3 = t.f + 3 * int64_t(row[3]);
+        __m128 a0 = _mm_loadu_ps(r0), a1 = _mm_loadu_ps(r1), a2v = _mm_loadu_ps(r2), a3 = _mm_loadu_ps(r3);
+        __m128 b0 = _mm_loadu_ps(r0 + 2), b1 = _mm_loadu_ps(r1 + 2), b2 = _mm_loadu_ps(r2 + 2), b3 = _mm_loadu_ps(r3 + 2);
+        _MM_TRANSPOSE4_PS(a0, a1, a2v, a3);
+        _MM_TRANSPOSE4_PS(b0, b1, b2, b3);
+        const __m256d f0 = _mm256_add_pd(_mm256_cvtps_pd(a0), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b1, a0))));
+        const __m256d f1 = _mm256_add_pd(_mm256_cvtps_pd(a1), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b2, a1))));
+        const __m256d f2 = _mm256_add_pd(_mm256_cvtps_pd(a2v), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b3, a2v))));
+        _mm256_storeu_pd(&rd0[k], f0);
+        _mm256_storeu_pd(&rd1[k], f1);
+        _mm256_storeu_pd(&rd2[k], f2);
+        // which points count: the group, area > 0 (not NaN), d2 < s_max (not NaN)
+        const __m256d a = _mm256_cvtps_pd(_mm_loadu_ps(&area[k]));
+        __m256d counts = _mm256_and_pd(_mm256_cmp_pd(a, zero_d, _CMP_GT_OQ), _mm256_cmp_pd(s, smax, _CMP_LT_OQ));
+        if (g >= 0) {
+            const __m128i same = _mm_cmpeq_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i *>(&group[k])), gv);
+            counts = _mm256_and_pd(counts, _mm256_castsi256_pd(_mm256_cvtepi32_epi64(same)));
+        }
+        // which of them the caller takes: inside their own disk; and which it keeps: inside the largest disk
+        const __m256d own = _mm256_cmp_pd(_mm256_mul_pd(s, pi), a, _CMP_LT_OQ);
+        const int taken = _mm256_movemask_pd(_mm256_and_pd(counts, own));
+        const __m256d plain = _mm256_andnot_pd(own, counts);
+        const int kept = _mm256_movemask_pd(_mm256_and_pd(plain, _mm256_cmp_pd(s, disk2, _CMP_LT_OQ)));
+        const float *e = &irradiance[3 * k];
+        const __m256d e0 = _mm256_cvtps_pd(_mm_setr_ps(e[0], e[3], e[6], e[9]));
+        const __m256d e1 = _mm256_cvtps_pd(_mm_setr_ps(e[1], e[4], e[7], e[10]));
+        const __m256d e2 = _mm256_cvtps_pd(_mm_setr_ps(e[2], e[5], e[8], e[11]));
+        // rd E A as the one-by-one sum has it, (rd E) A; the others' lanes 0 (a NaN of theirs too)
+        acc0 = _mm256_add_pd(acc0, _mm256_and_pd(plain, _mm256_mul_pd(_mm256_mul_pd(f0, e0), a)));
+        acc1 = _mm256_add_pd(acc1, _mm256_and_pd(plain, _mm256_mul_pd(_mm256_mul_pd(f1, e1), a)));
+        acc2 = _mm256_add_pd(acc2, _mm256_and_pd(plain, _mm256_mul_pd(_mm256_mul_pd(f2, e2), a)));
+        if (taken)
+            for (int l = 0; l < 4; ++l)
+                if (taken >> l & 1) special[m++] = int32_t(k + l);
+        if (kept) {
+            // DiskPoints::push's values, the kept lanes packed to the front (Rd is the point's Rd: not
+            // inside its own disk)
+            const __m256i perm = _mm256_loadu_si256(reinterpret_cast<const __m256i *>(kPackLanes.index[kept]));
+            const bool all = kept == 15;
+            pack_store(keep[kDiskD2] + at, s, perm, all);
+            pack_store(keep[kDiskA] + at, a, perm, all);
+            pack_store(keep[kDiskE] + at, e0, perm, all);
+            pack_store(keep[kDiskE + 1] + at, e1, perm, all);
+            pack_store(keep[kDiskE + 2] + at, e2, perm, all);
+            pack_store(keep[kDiskD] + at, dx, perm, all);
+            pack_store(keep[kDiskD + 1] + at, dy, perm, all);
+            pack_store(keep[kDiskD + 2] + at, dz, perm, all);
+            pack_store(keep[kDiskRd] + at, f0, perm, all);
+            pack_store(keep[kDiskRd + 1] + at, f1, perm, all);
+            pack_store(keep[kDiskRd + 2] + at, f2, perm, all);
+            pack_store(keep[kDiskRp] + at, f0, perm, all);
+            pack_store(keep[kDiskRp + 1] + at, f1, perm, all);
+            pack_store(keep[kDiskRp + 2] + at, f2, perm, all);
+            at += size_t(__builtin_popcount(unsigned(kept)));
+        }
+    }
+    *kept_n = at;
+    // (lane 0 + lane 2) + (lane 1 + lane 3) of each channel, in registers
+    const __m128d s0 = _mm_add_pd(_mm256_castpd256_pd128(acc0), _mm256_extractf128_pd(acc0, 1));
+    const __m128d s1 = _mm_add_pd(_mm256_castpd256_pd128(acc1), _mm256_extractf128_pd(acc1, 1));
+    const __m128d s2 = _mm_add_pd(_mm256_castpd256_pd128(acc2), _mm256_extractf128_pd(acc2, 1));
+    _mm256_zeroupper();  // see leaf_rd_avx2
+    sum[0] += _mm_cvtsd_f64(_mm_add_sd(s0, _mm_unpackhi_pd(s0, s0)));
+    sum[1] += _mm_cvtsd_f64(_mm_add_sd(s1, _mm_unpackhi_pd(s1, s1)));
+    sum[2] += _mm_cvtsd_f64(_mm_add_sd(s2, _mm_unpackhi_pd(s2, s2)));
+    leaf_rd_scalar(t, q, position, k, n, d2, rd0, rd1, rd2);
+    for (; k < n; ++k) special[m++] = int32_t(k);
+    return m;
+}
 #endif
 
 void leaf_rd(const RdTable &t, const double q[3], const float *position, int64_t n, double *d2, double *rd0,
@@ -125,17 +264,6 @@ void leaf_rd(const RdTable &t, const double q[3], const float *position, int64_t
     if (avx2 && leaf_simd_enabled()) return leaf_rd_avx2(t, q, position, n, d2, rd0, rd1, rd2);
 #endif
     leaf_rd_scalar(t, q, position, 0, n, d2, rd0, rd1, rd2);
-}
-
-// weight_value(W, t) with the weight known at compile time (the same arithmetic), for loops over
-// many points
-template <Weight W>
-inline double weight_at(double t) {
-    if (t >= 1.0) return 1.0;
-    if (t <= 0.0) return 0.0;
-    if constexpr (W == Weight::Smoothstep) return t * t * (3.0 - 2.0 * t);
-    else if constexpr (W == Weight::Smootherstep) return t * t * t * (t * (6.0 * t - 15.0) + 10.0);
-    else return 0.0;
 }
 
 // Moments of the cloud's summed irradiance inside the disk about E(x), each point
@@ -294,82 +422,567 @@ struct Candidates {
     double fb[3][3] = {};
 };
 
-// The cloud points inside the largest disk, in traversal order (structure of arrays): the
-// traversal only gathers them, and the candidates' sums run over them afterwards, one tight loop
-// per sum, each adding in the traversal's order (so the sums are those of a single pass).
+// Four doubles side by side (Lanes): the per-point loops over the points inside the disk add four
+// points at a time into four partial sums each. One source serves both builds of those loops: the
+// AVX2 one (one ymm register per Lanes; the compiler may fuse multiply-adds), chosen at run time,
+// and the baseline x86-64 one (two SSE2 registers), which adds in the same order.
+#if defined(__GNUC__) || defined(__clang__)
+#define POINTSSS_LANES_INLINE inline __attribute__((always_inline))
+#define POINTSSS_BODY_INLINE __attribute__((always_inline))
+#pragma GCC diagnostic push
+// the lane helpers are always inlined: no call passes a 32-byte vector
+#pragma GCC diagnostic ignored "-Wpsabi"
+using Lanes = double __attribute__((vector_size(32)));
+using LaneMask = long long __attribute__((vector_size(32)));
+POINTSSS_LANES_INLINE Lanes lanes_load(const double *p) {
+    Lanes v;
+    __builtin_memcpy(&v, p, sizeof v);
+    return v;
+}
+POINTSSS_LANES_INLINE void lanes_store(double *p, Lanes v) { __builtin_memcpy(p, &v, sizeof v); }
+POINTSSS_LANES_INLINE Lanes lanes_splat(double x) { return Lanes{x, x, x, x}; }
+POINTSSS_LANES_INLINE LaneMask lanes_less(Lanes a, Lanes b) { return a < b; }
+POINTSSS_LANES_INLINE Lanes lanes_select(LaneMask m, Lanes a, Lanes b) {
+    return (Lanes)(((LaneMask)a & m) | ((LaneMask)b & ~m));
+}
+// lanes [0, k) set
+POINTSSS_LANES_INLINE LaneMask lanes_first(size_t k) {
+    const long long kk = (long long)k;
+    return LaneMask{0, 1, 2, 3} < LaneMask{kk, kk, kk, kk};
+}
+POINTSSS_LANES_INLINE LaneMask lanes_and(LaneMask a, LaneMask b) { return a & b; }
+POINTSSS_LANES_INLINE double lanes_sum(Lanes v) { return (v[0] + v[1]) + (v[2] + v[3]); }
+POINTSSS_LANES_INLINE double lanes_lowest(Lanes v) { return std::min(std::min(v[0], v[1]), std::min(v[2], v[3])); }
+POINTSSS_LANES_INLINE double lanes_highest(Lanes v) { return std::max(std::max(v[0], v[1]), std::max(v[2], v[3])); }
+#else
+#define POINTSSS_LANES_INLINE inline
+#define POINTSSS_BODY_INLINE
+struct Lanes {
+    double v[4];
+};
+struct LaneMask {
+    bool m[4];
+};
+#define POINTSSS_LANES_OP(op)                                                                        \
+    inline Lanes operator op(Lanes a, Lanes b) {                                                     \
+        return Lanes{{a.v[0] op b.v[0], a.v[1] op b.v[1], a.v[2] op b.v[2], a.v[3] op b.v[3]}};      \
+    }                                                                                                \
+    inline Lanes &operator op##=(Lanes &a, Lanes b) { return a = a op b; }
+POINTSSS_LANES_OP(+)
+POINTSSS_LANES_OP(-)
+POINTSSS_LANES_OP(*)
+POINTSSS_LANES_OP(/)
+#undef POINTSSS_LANES_OP
+inline Lanes lanes_load(const double *p) { return Lanes{{p[0], p[1], p[2], p[3]}}; }
+inline void lanes_store(double *p, Lanes v) { std::memcpy(p, v.v, sizeof v.v); }
+inline Lanes lanes_splat(double x) { return Lanes{{x, x, x, x}}; }
+inline LaneMask lanes_less(Lanes a, Lanes b) {
+    return LaneMask{{a.v[0] < b.v[0], a.v[1] < b.v[1], a.v[2] < b.v[2], a.v[3] < b.v[3]}};
+}
+inline Lanes lanes_select(LaneMask m, Lanes a, Lanes b) {
+    return Lanes{{m.m[0] ? a.v[0] : b.v[0], m.m[1] ? a.v[1] : b.v[1], m.m[2] ? a.v[2] : b.v[2], m.m[3] ? a.v[3] : b.v[3]}};
+}
+inline LaneMask lanes_first(size_t k) { return LaneMask{{0 < k, 1 < k, 2 < k, 3 < k}}; }
+inline LaneMask lanes_and(LaneMask a, LaneMask b) {
+    return LaneMask{{a.m[0] && b.m[0], a.m[1] && b.m[1], a.m[2] && b.m[2], a.m[3] && b.m[3]}};
+}
+inline double lanes_sum(Lanes v) { return (v.v[0] + v.v[1]) + (v.v[2] + v.v[3]); }
+inline double lanes_lowest(Lanes v) { return std::min(std::min(v.v[0], v.v[1]), std::min(v.v[2], v.v[3])); }
+inline double lanes_highest(Lanes v) { return std::max(std::max(v.v[0], v.v[1]), std::max(v.v[2], v.v[3])); }
+#endif
+POINTSSS_LANES_INLINE Lanes lanes_min(Lanes a, Lanes b) { return lanes_select(lanes_less(a, b), a, b); }
+POINTSSS_LANES_INLINE Lanes lanes_max(Lanes a, Lanes b) { return lanes_select(lanes_less(b, a), a, b); }
+POINTSSS_LANES_INLINE Lanes lanes_abs(Lanes a) { return lanes_max(a, lanes_splat(0.0) - a); }
+
+// weight_value(W, t), W known at compile time, four at a time: t clamped to [0, 1] gives its 0 and 1 exactly
+template <Weight W>
+POINTSSS_LANES_INLINE Lanes lanes_weight(Lanes t) {
+    const Lanes zero = lanes_splat(0.0), one = lanes_splat(1.0);
+    if constexpr (W == Weight::None) return lanes_select(lanes_less(t, one), zero, one);
+    const Lanes c = lanes_min(lanes_max(t, zero), one);
+    if constexpr (W == Weight::Smoothstep) return c * c * (lanes_splat(3.0) - lanes_splat(2.0) * c);
+    else return c * c * c * (c * (lanes_splat(6.0) * c - lanes_splat(15.0)) + lanes_splat(10.0));
+}
+
+inline size_t round_up4(size_t n) { return (n + 3) & ~size_t(3); }
+
+// The cloud points inside the largest disk (structure of arrays, one array per field), gathered in
+// traversal order: the sums of the largest radius run over them as they are. For the query's smaller
+// candidate radii the points inside the second largest are copied (compact) in order from the innermost
+// radius outwards, so that the points inside any of those radii are a prefix of that copy. Every sum
+// runs over contiguous memory, four points at a time, without a test per point. Every array holds zeros
+// past its last point up to a multiple of four.
 struct DiskPoints {
-    std::vector<double> d2, r;    // squared distance and distance to the query
-    std::vector<double> a;        // area
-    std::vector<double> e, d;     // 3 per point: irradiance, and the offset p - x
-    std::vector<double> rd, rp;   // 3 per point: Rd, and the point's Rd (its own-disk mean inside it)
-    std::vector<double> dt;       // 3 per point: the offset in the query's tangent plane
-    // one radius's points (select): their positions in the arrays above, in order, and weights
-    std::vector<size_t> inside;
-    std::vector<double> w;
-    size_t n = 0, n_inside = 0;
-    double selected = -1.0;  // the radius of inside and w
-    // per candidate, the selection of its reach (keep), for its moments
-    std::vector<size_t> kept_inside[kMaxCandidates];
-    std::vector<double> kept_w[kMaxCandidates];
-    size_t kept_n[kMaxCandidates] = {};
-    double kept_radius[kMaxCandidates] = {};
+    // the fields pushed per point: squared distance, area, irradiance (3), offset p - x (3), Rd (3),
+    // and the point's Rd (3: its own-disk mean inside it)
+    enum : int { kD2 = kDiskD2, kA = kDiskA, kE = kDiskE, kD = kDiskD, kRd = kDiskRd, kRp = kDiskRp, kPushed = kDiskPushed };
+    // computed afterwards: the distance, the offset in the query's tangent plane (3), and the weights of
+    // the radius being summed (one array for both views)
+    enum : int { kR = kPushed, kT = kPushed + 1, kW = kPushed + 4, kFields = kPushed + 5 };
+    static constexpr int kMaxRadii = 3 * kMaxCandidates + 1;
+
+    // one array per field (each under malloc's threshold for fresh pages: a Traversal lives for one block
+    // of queries), 8 doubles longer than the capacity, so that consecutive arrays do not start at the
+    // same place of the cache (a power-of-two distance would put every field of a point into one set)
+    std::vector<double> pushed[kFields], compacted[kFields - 1];
+    double *field[kPushed] = {};  // pushed's arrays
+    std::vector<uint8_t> bin;     // per point: how many of the radii it lies inside
+    std::vector<uint32_t> slot, place;  // the copy's points: where from, where to
+    size_t n = 0, cap = 0;
+    // the two views' fields (0: all the points in traversal order; 1: the copy) and their lengths
+    double *col[2][kFields] = {};
+    size_t count[2] = {};
+    // the query's radii, largest first, and how many points lie inside each
+    int n_radii = 0;
+    double radii[kMaxRadii] = {};
+    size_t prefix[kMaxRadii] = {};
 
     void clear() {
-        n = n_inside = 0;
-        selected = -1.0;
-        for (double &k : kept_radius) k = -1.0;
+        n = 0;
+        n_radii = 0;
     }
-    // Keep the current selection as candidate j's (by swapping buffers: the next select recomputes)
-    void keep(int j) {
-        std::swap(inside, kept_inside[j]);
-        std::swap(w, kept_w[j]);
-        kept_n[j] = n_inside;
-        kept_radius[j] = selected;
-        selected = -1.0;
-        if (inside.size() < d2.size()) inside.resize(d2.size());
-        if (w.size() < d2.size()) w.resize(d2.size());
+    // room for k more points (and the zeros past them)
+    void reserve(size_t k) {
+        while (n + k + 4 > cap) grow();
     }
     void push(const double q[3], const float *position, double area, const float *irradiance, double dist2,
               const double rd_p[3], const double rp_p[3]) {
-        if (n == d2.size()) grow();
-        d2[n] = dist2;
-        a[n] = area;
+        if (n + 4 > cap) grow();
+        field[kD2][n] = dist2;
+        field[kA][n] = area;
         for (int c = 0; c < 3; ++c) {
-            e[3 * n + c] = double(irradiance[c]);
-            d[3 * n + c] = double(position[c]) - q[c];
-            rd[3 * n + c] = rd_p[c];
-            rp[3 * n + c] = rp_p[c];
+            field[kE + c][n] = double(irradiance[c]);
+            field[kD + c][n] = double(position[c]) - q[c];
+            field[kRd + c][n] = rd_p[c];
+            field[kRp + c][n] = rp_p[c];
         }
         ++n;
     }
     void grow() {
-        const size_t m = std::max<size_t>(256, 2 * d2.size());
-        for (auto *v : {&d2, &r, &a, &w}) v->resize(m);
-        for (auto *v : {&e, &d, &rd, &rp, &dt}) v->resize(3 * m);
-        inside.resize(m);
+        cap = std::max<size_t>(256, 2 * cap);
+        for (auto &v : pushed) v.resize(cap + 8);
+        for (auto &v : compacted) v.resize(cap + 8);
+        for (int f = 0; f < kPushed; ++f) field[f] = pushed[f].data();
+        bin.resize(cap);
+        slot.resize(cap);
+        place.resize(cap);
     }
-    // The points inside radius ac (without a branch per point) and their weights w(r / ac).
-    void select(double ac, Weight weight) {
-        if (ac == selected) return;
-        selected = ac;
-        const double ac2 = ac * ac;
-        size_t m = 0;
+    // The view and the number of its first points that lie inside radius ac (one of radii; else all)
+    int view_of(double ac, size_t &m) const {
+        for (int k = 1; k < n_radii; ++k)
+            if (radii[k] == ac) {
+                m = prefix[k];
+                return 1;
+            }
+        m = n;
+        return 0;
+    }
+    // The query's radii r (m of them, distinct, largest first; every point lies inside the first), and
+    // view 0: the points as pushed
+    void set_radii(const double *r, int m) {
+        if (cap == 0) grow();
+        n_radii = m;
+        for (int k = 0; k < m; ++k) radii[k] = r[k];
+        for (int f = 0; f < kFields; ++f) col[0][f] = pushed[f].data();
+        count[0] = n;
+        prefix[0] = n;
+        for (int f = 0; f < kFields; ++f)
+            for (size_t i = n; i < round_up4(n); ++i) col[0][f][i] = 0.0;
+    }
+    // View 1 (m > 1): the points inside the second radius, those inside all the radii first, then those
+    // inside all but the last, ...; within each band in traversal order. Copies every field but kW
+    // (view 0's kR and kT as they are now).
+    void compact() {
+        const int m = n_radii;
+        if (m < 2) return;
+        double r2[kMaxRadii];
+        for (int k = 0; k < m; ++k) r2[k] = radii[k] * radii[k];
+        const double *d2 = field[kD2];
+        // the points inside the second radius, in order
+        size_t inside = 0;
         for (size_t i = 0; i < n; ++i) {
-            inside[m] = i;
-            m += d2[i] < ac2 ? 1 : 0;
+            slot[inside] = uint32_t(i);
+            inside += d2[i] < r2[1] ? 1 : 0;
         }
-        n_inside = m;
-        switch (weight) {
-            case Weight::Smoothstep: fill_weights<Weight::Smoothstep>(ac); break;
-            case Weight::Smootherstep: fill_weights<Weight::Smootherstep>(ac); break;
-            default: fill_weights<Weight::None>(ac); break;
+        // how many of the radii each lies inside, and the bands' sizes
+        size_t band[kMaxRadii + 1] = {};
+        for (size_t t = 0; t < inside; ++t) {
+            const double x = d2[slot[t]];
+            int b = 2;
+            for (int k = 2; k < m; ++k) b += x < r2[k] ? 1 : 0;
+            bin[t] = uint8_t(b);
+            ++band[b];
         }
-    }
-    template <Weight W>
-    void fill_weights(double ac) {
-        for (size_t k = 0; k < n_inside; ++k) w[k] = weight_at<W>(r[inside[k]] / ac);
+        // band b (inside b radii) starts after the bands inside more; radius k's points: the bands b > k
+        size_t start[kMaxRadii + 1];
+        start[m] = 0;
+        for (int b = m - 1; b >= 1; --b) start[b] = start[b + 1] + band[b + 1];
+        for (int k = 1; k < m; ++k) prefix[k] = start[k];
+        for (size_t t = 0; t < inside; ++t) place[t] = uint32_t(start[bin[t]]++);
+        for (int f = 0; f < kFields - 1; ++f) {
+            const double *src = col[0][f];
+            double *dst = compacted[f].data();
+            for (size_t t = 0; t < inside; ++t) dst[place[t]] = src[slot[t]];
+            for (size_t t = inside; t < round_up4(inside); ++t) dst[t] = 0.0;
+            col[1][f] = dst;
+        }
+        col[1][kW] = col[0][kW];
+        count[1] = inside;
     }
 };
+
+// Lanes i..i+3 of the loops below: body(i, mask) for every full group of four, then the last,
+// partial one with its lanes past n masked off (their inputs are the zeros past the last point,
+// or points outside the radius: the body selects its terms to 0 there)
+template <class Body>
+POINTSSS_LANES_INLINE void for_lanes(size_t begin, size_t end, Body &&body) {
+    size_t i = begin;
+    for (; i + 4 <= end; i += 4) body(i, std::false_type{}, lanes_first(4));
+    if (i < end) body(i, std::true_type{}, lanes_first(end - i));
+}
+template <class Body>
+POINTSSS_LANES_INLINE void for_lanes(size_t n, Body &&body) {
+    for_lanes(0, n, std::forward<Body>(body));
+}
+
+// The tangent gradient's fit (AlphaRule::Channel) over all the points, weights u = 1 - w(r / open), and
+// the offsets in the tangent plane (normal: the query's, or null: the offsets as they are) into kT
+template <Weight W>
+POINTSSS_LANES_INLINE void tangent_fit_lanes(double *const *col, size_t n, Candidates &cd, const float *normal,
+                                             const float *ex) {
+    const double *dx = col[DiskPoints::kD], *dy = col[DiskPoints::kD + 1], *dz = col[DiskPoints::kD + 2];
+    const double *r = col[DiskPoints::kR];
+    const double *e[3] = {col[DiskPoints::kE], col[DiskPoints::kE + 1], col[DiskPoints::kE + 2]};
+    double *t[3] = {col[DiskPoints::kT], col[DiskPoints::kT + 1], col[DiskPoints::kT + 2]};
+    const Lanes n0 = lanes_splat(normal ? double(normal[0]) : 0.0), n1 = lanes_splat(normal ? double(normal[1]) : 0.0),
+                n2 = lanes_splat(normal ? double(normal[2]) : 0.0);
+    const Lanes radius = lanes_splat(cd.open), one = lanes_splat(1.0), zero = lanes_splat(0.0);
+    const Lanes exc[3] = {lanes_splat(double(ex[0])), lanes_splat(double(ex[1])), lanes_splat(double(ex[2]))};
+    Lanes fa[6], fb[3][3];
+    for (auto &v : fa) v = zero;
+    for (auto &row : fb)
+        for (auto &v : row) v = zero;
+    for_lanes(n, [&](size_t i, auto masked, LaneMask valid) POINTSSS_BODY_INLINE {
+        Lanes u = one - lanes_weight<W>(lanes_load(&r[i]) / radius);
+        if constexpr (decltype(masked)::value) u = lanes_select(valid, u, zero);
+        const Lanes d0 = lanes_load(&dx[i]), d1 = lanes_load(&dy[i]), d2 = lanes_load(&dz[i]);
+        // on a curved surface the offset along the normal grows as r^2 and would absorb the
+        // irradiance's curvature into the gradient
+        const Lanes dn = d0 * n0 + d1 * n1 + d2 * n2;
+        const Lanes tt[3] = {d0 - dn * n0, d1 - dn * n1, d2 - dn * n2};
+        for (int x = 0; x < 3; ++x) lanes_store(&t[x][i], tt[x]);
+        const Lanes ut[3] = {u * tt[0], u * tt[1], u * tt[2]};
+        fa[0] += ut[0] * tt[0];
+        fa[1] += ut[0] * tt[1];
+        fa[2] += ut[0] * tt[2];
+        fa[3] += ut[1] * tt[1];
+        fa[4] += ut[1] * tt[2];
+        fa[5] += ut[2] * tt[2];
+        for (int c = 0; c < 3; ++c) {
+            const Lanes de = lanes_load(&e[c][i]) - exc[c];
+            for (int x = 0; x < 3; ++x) fb[c][x] += ut[x] * de;
+        }
+    });
+    for (int x = 0; x < 6; ++x) cd.fa[x] += lanes_sum(fa[x]);
+    for (int c = 0; c < 3; ++c)
+        for (int x = 0; x < 3; ++x) cd.fb[c][x] += lanes_sum(fb[c][x]);
+}
+
+// The weights w(r / ac) of the first m points (those inside radius ac) into kW; returns their sum of
+// (1 - w) A (Candidates::cover)
+template <Weight W>
+POINTSSS_LANES_INLINE double fill_weights_lanes(double *const *col, size_t m, double ac) {
+    const double *r = col[DiskPoints::kR], *a = col[DiskPoints::kA];
+    double *w = col[DiskPoints::kW];
+    const Lanes radius = lanes_splat(ac), one = lanes_splat(1.0), zero = lanes_splat(0.0);
+    Lanes cover = zero;
+    for_lanes(m, [&](size_t i, auto masked, LaneMask valid) POINTSSS_BODY_INLINE {
+        const Lanes wi = lanes_weight<W>(lanes_load(&r[i]) / radius);
+        lanes_store(&w[i], wi);
+        Lanes v = (one - wi) * lanes_load(&a[i]);
+        if constexpr (decltype(masked)::value) v = lanes_select(valid, v, zero);
+        cover += v;
+    });
+    return lanes_sum(cover);
+}
+
+// Candidate j's sums of channel c over the first m points (inside its radius, weights in kW; outside,
+// w = 1: counted in the point sum): what the weight takes back from the point sum (inner), and with
+// errors (AlphaRule::Channel) the local term's error estimate, with curvature its curvature sums.
+template <bool errors, bool curvature>
+POINTSSS_LANES_INLINE void channel_sums_lanes(double *const *col, size_t m, Candidates &cd, int j, int c,
+                                              double ex_c) {
+    const double *w = col[DiskPoints::kW], *a = col[DiskPoints::kA], *d2 = col[DiskPoints::kD2];
+    const double *e = col[DiskPoints::kE + c], *rd = col[DiskPoints::kRd + c], *rp = col[DiskPoints::kRp + c];
+    const double *t[3] = {col[DiskPoints::kT], col[DiskPoints::kT + 1], col[DiskPoints::kT + 2]};
+    const Lanes zero = lanes_splat(0.0), one = lanes_splat(1.0), exl = lanes_splat(ex_c);
+    const Lanes inf = lanes_splat(std::numeric_limits<double>::infinity());
+    // s0 and s1 of the error estimate are the curvature's e1 and t1 (the same weights)
+    Lanes inner = zero, u1 = zero, r1 = zero, e1 = zero, t1[3] = {zero, zero, zero}, tt[6], tr[3] = {zero, zero, zero},
+          te[3] = {zero, zero, zero}, rr = zero, re = zero, lo = inf, hi = zero - inf;
+    for (auto &v : tt) v = zero;
+    // the weights u = (1 - w) Rd A of the local term's error, 0 past the last point
+    auto weights = [&](size_t i, auto masked, LaneMask valid) POINTSSS_BODY_INLINE {
+        Lanes u = (one - lanes_load(&w[i])) * lanes_load(&rd[i]) * lanes_load(&a[i]);
+        if constexpr (decltype(masked)::value) u = lanes_select(valid, u, zero);
+        return u;
+    };
+    // what the weight takes back from the point sum, and the sums of the error estimate: inner, e1, t1;
+    // with curvature also u1, r1, rr, re, lo and hi
+    auto first = [&](size_t i, auto masked, LaneMask valid) POINTSSS_BODY_INLINE {
+        const Lanes ei = lanes_load(&e[i]);
+        Lanes in = (lanes_load(&w[i]) * lanes_load(&rd[i]) - lanes_load(&rp[i])) * ei * lanes_load(&a[i]);
+        if constexpr (decltype(masked)::value) in = lanes_select(valid, in, zero);
+        inner += in;
+        if constexpr (errors) {
+            const Lanes u = weights(i, masked, valid), de = ei - exl;
+            e1 += u * de;
+            for (int x = 0; x < 3; ++x) t1[x] += u * lanes_load(&t[x][i]);
+            if constexpr (curvature) {
+                const Lanes r2 = lanes_load(&d2[i]), ur2 = u * r2;
+                Lanes de_lo = de, de_hi = de;
+                if constexpr (decltype(masked)::value) {
+                    de_lo = lanes_select(valid, de, inf);
+                    de_hi = lanes_select(valid, de, zero - inf);
+                }
+                lo = lanes_min(lo, de_lo);
+                hi = lanes_max(hi, de_hi);
+                u1 += u;
+                r1 += ur2;
+                rr += ur2 * r2;
+                re += ur2 * de;
+            }
+        }
+    };
+    // the curvature's sums over the tangent offsets: tt, tr, te
+    auto second = [&](size_t i, auto masked, LaneMask valid) POINTSSS_BODY_INLINE {
+        const Lanes u = weights(i, masked, valid), de = lanes_load(&e[i]) - exl, r2 = lanes_load(&d2[i]);
+        const Lanes t0 = lanes_load(&t[0][i]), t1i = lanes_load(&t[1][i]), t2 = lanes_load(&t[2][i]);
+        const Lanes ut0 = u * t0, ut1 = u * t1i, ut2 = u * t2;
+        tt[0] += ut0 * t0;
+        tt[1] += ut0 * t1i;
+        tt[2] += ut0 * t2;
+        tt[3] += ut1 * t1i;
+        tt[4] += ut1 * t2;
+        tt[5] += ut2 * t2;
+        tr[0] += ut0 * r2;
+        tr[1] += ut1 * r2;
+        tr[2] += ut2 * r2;
+        te[0] += ut0 * de;
+        te[1] += ut1 * de;
+        te[2] += ut2 * de;
+    };
+    if constexpr (curvature) {
+        // two passes of fewer partial sums each (one pass's would not fit the registers), block by block
+        // so that the second reads what the first brought into the cache
+        constexpr size_t kBlock = 256;
+        for (size_t b = 0; b < m; b += kBlock) {
+            const size_t end = std::min(m, b + kBlock);
+            for_lanes(b, end, first);
+            for_lanes(b, end, second);
+        }
+    } else {
+        for_lanes(m, first);
+    }
+    cd.inner[j][c] += lanes_sum(inner);
+    if constexpr (errors) {
+        cd.s0[j][c] += lanes_sum(e1);
+        for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += lanes_sum(t1[x]);
+    }
+    if constexpr (curvature) {
+        CurvatureSums &cs = cd.curvature[j][c];
+        cs.u += lanes_sum(u1);
+        cs.r1 += lanes_sum(r1);
+        cs.q += lanes_sum(r1);  // sum (1 - w) Rd A r^2: the same sum
+        cs.e1 += lanes_sum(e1);
+        for (int x = 0; x < 6; ++x) cs.tt[x] += lanes_sum(tt[x]);
+        for (int x = 0; x < 3; ++x) {
+            cs.t1[x] += lanes_sum(t1[x]);
+            cs.tr[x] += lanes_sum(tr[x]);
+            cs.te[x] += lanes_sum(te[x]);
+        }
+        cs.rr += lanes_sum(rr);
+        cs.re += lanes_sum(re);
+        cs.lo = std::min(cs.lo, lanes_lowest(lo));
+        cs.hi = std::max(cs.hi, lanes_highest(hi));
+    }
+}
+
+// The candidates' sums over the points inside the largest disk (Traversal::candidate_sums): every
+// distinct radius once, over the channels of each candidate that share it.
+template <Weight W>
+POINTSSS_LANES_INLINE void disk_sums_lanes(DiskPoints &dp, Candidates &cd, const float *normal, const float *ex,
+                                           bool curvature, bool distances) {
+    // the radii, largest first
+    double radii[DiskPoints::kMaxRadii];
+    int m = 0;
+    radii[m++] = cd.open;
+    for (int j = 0; j < cd.n; ++j)
+        for (int c = 0; c < 3; ++c)
+            if (std::find(radii, radii + m, cd.alpha[j][c]) == radii + m) radii[m++] = cd.alpha[j][c];
+    std::sort(radii, radii + m, std::greater<double>());
+    dp.set_radii(radii, m);
+    double *const *all = dp.col[0];
+    const double *d2 = all[DiskPoints::kD2];
+    double *r = all[DiskPoints::kR];
+    if (!distances)
+        for (size_t i = 0; i < dp.n; ++i) r[i] = std::sqrt(d2[i]);
+    const bool errors = cd.n > 1;
+    if (errors) tangent_fit_lanes<W>(all, dp.n, cd, normal, ex);
+    dp.compact();
+    for (int j = 0; j < cd.n; ++j) {
+        const double *alpha = cd.alpha[j];
+        bool done[3] = {false, false, false};
+        for (int c = 0; c < 3; ++c) {
+            if (done[c]) continue;
+            size_t inside = 0;
+            double *const *col = dp.col[dp.view_of(alpha[c], inside)];
+            const double cover = fill_weights_lanes<W>(col, inside, alpha[c]);
+            for (int c2 = c; c2 < 3; ++c2) {
+                if (done[c2] || alpha[c2] != alpha[c]) continue;
+                done[c2] = true;
+                if (!errors) channel_sums_lanes<false, false>(col, inside, cd, j, c2, double(ex[c2]));
+                else if (curvature) channel_sums_lanes<true, true>(col, inside, cd, j, c2, double(ex[c2]));
+                else channel_sums_lanes<true, false>(col, inside, cd, j, c2, double(ex[c2]));
+                if (errors) cd.cover[j][c2] += cover;
+            }
+        }
+    }
+}
+
+// The spread and the moments (Traversal::moments) over the points inside radius sqrt(reach2), weights
+// 1 - w(r / reach)
+template <Weight W>
+POINTSSS_LANES_INLINE void disk_moments_lanes(const DiskPoints &dp, double reach2, double reach, const float *ex,
+                                              double &spread, DiskMoments &mo) {
+    size_t m = dp.n;
+    int view = 0;
+    for (int k = 1; k < dp.n_radii; ++k)
+        if (dp.radii[k] * dp.radii[k] == reach2) {
+            m = dp.prefix[k];
+            view = 1;
+        }
+    double *const *col = dp.col[view];
+    const double *d2 = col[DiskPoints::kD2], *r = col[DiskPoints::kR];
+    const double *e[3] = {col[DiskPoints::kE], col[DiskPoints::kE + 1], col[DiskPoints::kE + 2]};
+    const double *d[3] = {col[DiskPoints::kD], col[DiskPoints::kD + 1], col[DiskPoints::kD + 2]};
+    const Lanes zero = lanes_splat(0.0), one = lanes_splat(1.0), radius = lanes_splat(reach), r2max = lanes_splat(reach2);
+    const Lanes ex_sum = lanes_splat(double(ex[0]) + double(ex[1]) + double(ex[2]));
+    Lanes sp = zero, v = zero, e1 = zero, ee = zero, d1[3] = {zero, zero, zero}, dd[6], de[3] = {zero, zero, zero};
+    for (auto &x : dd) x = zero;
+    for_lanes(m, [&](size_t i, auto, LaneMask valid) POINTSSS_BODY_INLINE {
+        // the prefix is the points inside the radius: the test only keeps what is not (none)
+        const LaneMask in = lanes_and(valid, lanes_less(lanes_load(&d2[i]), r2max));
+        const Lanes wt = lanes_select(in, one - lanes_weight<W>(lanes_load(&r[i]) / radius), zero);
+        const Lanes e_sum = lanes_load(&e[0][i]) + lanes_load(&e[1][i]) + lanes_load(&e[2][i]);
+        const Lanes dex = e_sum - ex_sum;
+        const Lanes top = lanes_max(e_sum, ex_sum);
+        const Lanes strays = lanes_select(lanes_and(in, lanes_less(zero, top)), lanes_abs(dex) / top, zero);
+        sp = lanes_max(sp, strays);
+        const Lanes di[3] = {lanes_load(&d[0][i]), lanes_load(&d[1][i]), lanes_load(&d[2][i])};
+        const Lanes wd[3] = {wt * di[0], wt * di[1], wt * di[2]};
+        v += wt;
+        e1 += wt * dex;
+        ee += wt * dex * dex;
+        for (int x = 0; x < 3; ++x) {
+            d1[x] += wd[x];
+            de[x] += wd[x] * dex;
+        }
+        dd[0] += wd[0] * di[0];
+        dd[1] += wd[0] * di[1];
+        dd[2] += wd[0] * di[2];
+        dd[3] += wd[1] * di[1];
+        dd[4] += wd[1] * di[2];
+        dd[5] += wd[2] * di[2];
+    });
+    spread = std::max(spread, lanes_highest(sp));
+    mo.v += lanes_sum(v);
+    mo.e1 += lanes_sum(e1);
+    mo.ee += lanes_sum(ee);
+    for (int x = 0; x < 3; ++x) {
+        mo.d1[x] += lanes_sum(d1[x]);
+        mo.de[x] += lanes_sum(de[x]);
+    }
+    for (int x = 0; x < 6; ++x) mo.dd[x] += lanes_sum(dd[x]);
+}
+
+// The two builds of the disk loops: AVX2 (with FMA) where the processor has it, else baseline x86-64
+// (the same order of additions; multiply-adds not fused). leaf_simd_enabled() off forces the baseline.
+#ifdef POINTSSS_LEAF_AVX2
+template <Weight W>
+__attribute__((target("avx2,fma"))) void disk_sums_avx2(DiskPoints &dp, Candidates &cd, const float *normal,
+                                                        const float *ex, bool curvature) {
+    // the distances (kR) four at a time
+    const double *d2 = dp.field[DiskPoints::kD2];
+    double *r = dp.pushed[DiskPoints::kR].data();
+    size_t i = 0;
+    for (; i + 4 <= dp.n; i += 4) _mm256_storeu_pd(&r[i], _mm256_sqrt_pd(_mm256_loadu_pd(&d2[i])));
+    for (; i < dp.n; ++i) r[i] = std::sqrt(d2[i]);
+    disk_sums_lanes<W>(dp, cd, normal, ex, curvature, true);
+    _mm256_zeroupper();  // back to SSE code (see leaf_rd_avx2)
+}
+template <Weight W>
+__attribute__((target("avx2,fma"))) void disk_moments_avx2(const DiskPoints &dp, double reach2, double reach,
+                                                           const float *ex, double &spread, DiskMoments &mo) {
+    disk_moments_lanes<W>(dp, reach2, reach, ex, spread, mo);
+    _mm256_zeroupper();
+}
+#endif
+template <Weight W>
+void disk_sums_baseline(DiskPoints &dp, Candidates &cd, const float *normal, const float *ex, bool curvature) {
+    disk_sums_lanes<W>(dp, cd, normal, ex, curvature, false);
+}
+template <Weight W>
+void disk_moments_baseline(const DiskPoints &dp, double reach2, double reach, const float *ex, double &spread,
+                           DiskMoments &mo) {
+    disk_moments_lanes<W>(dp, reach2, reach, ex, spread, mo);
+}
+
+inline bool disk_avx2() {
+#ifdef POINTSSS_LEAF_AVX2
+    static const bool avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+    return avx2 && leaf_simd_enabled();
+#else
+    return false;
+#endif
+}
+
+template <Weight W>
+void disk_sums_of(DiskPoints &dp, Candidates &cd, const float *normal, const float *ex, bool curvature) {
+#ifdef POINTSSS_LEAF_AVX2
+    if (disk_avx2()) return disk_sums_avx2<W>(dp, cd, normal, ex, curvature);
+#endif
+    disk_sums_baseline<W>(dp, cd, normal, ex, curvature);
+}
+
+void disk_sums(Weight w, DiskPoints &dp, Candidates &cd, const float *normal, const float *ex, bool curvature) {
+    switch (w) {
+        case Weight::Smoothstep: return disk_sums_of<Weight::Smoothstep>(dp, cd, normal, ex, curvature);
+        case Weight::Smootherstep: return disk_sums_of<Weight::Smootherstep>(dp, cd, normal, ex, curvature);
+        default: return disk_sums_of<Weight::None>(dp, cd, normal, ex, curvature);
+    }
+}
+
+template <Weight W>
+void disk_moments_of(const DiskPoints &dp, double reach2, double reach, const float *ex, double &spread,
+                     DiskMoments &mo) {
+#ifdef POINTSSS_LEAF_AVX2
+    if (disk_avx2()) return disk_moments_avx2<W>(dp, reach2, reach, ex, spread, mo);
+#endif
+    disk_moments_baseline<W>(dp, reach2, reach, ex, spread, mo);
+}
+
+void disk_moments(Weight w, const DiskPoints &dp, double reach2, double reach, const float *ex, double &spread,
+                  DiskMoments &mo) {
+    switch (w) {
+        case Weight::Smoothstep: return disk_moments_of<Weight::Smoothstep>(dp, reach2, reach, ex, spread, mo);
+        case Weight::Smootherstep: return disk_moments_of<Weight::Smootherstep>(dp, reach2, reach, ex, spread, mo);
+        default: return disk_moments_of<Weight::None>(dp, reach2, reach, ex, spread, mo);
+    }
+}
+#if defined(__GNUC__) || defined(__clang__)
+#pragma GCC diagnostic pop
+#endif
 
 // ProfileT: a Profile, or a per-point profile with the same interface (integrate_varying)
 template <class ProfileT>
@@ -452,27 +1065,27 @@ struct Traversal {
         else add_leaf_points(q, g, b, e, s_max, a2, disk, sum, profile);
     }
 
-    // add_leaf for a Profile: every point's distance and Rd first (leaf_rd, vectorised), then the
-    // points' sums in order, as add_leaf_points (the same values: outputs bit-identical)
+    // add_leaf for a Profile: every point's distance and Rd first (vectorised), then the points' sums as
+    // add_leaf_points (the same values): with AVX2 the sums of the points that need nothing else in the
+    // vector loop too (leaf_sums_avx2; in another order: the same to rounding), the others one by one
     POINTSSS_NOINLINE void add_leaf_table(const double q[3], int32_t g, int64_t b, int64_t e, double s_max,
-                                                  double a2, bool disk, double sum[3]) {
+                                          double a2, bool disk, double sum[3]) {
         const int64_t n = e - b;
         if (int64_t(leaf_d2.size()) < n) {
             leaf_d2.resize(size_t(n));
             for (auto &v : leaf_rd_c) v.resize(size_t(n));
         }
         double *d2s = leaf_d2.data(), *rd0 = leaf_rd_c[0].data(), *rd1 = leaf_rd_c[1].data(), *rd2 = leaf_rd_c[2].data();
-        leaf_rd(profile.rd_table(), q, tree.position.data() + 3 * b, n, d2s, rd0, rd1, rd2);
         double sum0 = sum[0], sum1 = sum[1], sum2 = sum[2];
         const float *position = tree.position.data(), *area = tree.area.data(), *irradiance = tree.irradiance.data();
         const int32_t *group = tree.group.data();
-        for (int64_t k = 0; k < n; ++k) {
+        auto point = [&](int64_t k) {
             const int64_t p = b + k;
-            if (g >= 0 && group[p] != g) continue;
+            if (g >= 0 && group[p] != g) return;
             const double a = area[p];
-            if (!(a > 0.0)) continue;
+            if (!(a > 0.0)) return;
             const double d2 = d2s[k];
-            if (d2 >= s_max) continue;
+            if (d2 >= s_max) return;
             double rd[3] = {rd0[k], rd1[k], rd2[k]};
             if (!(d2 < s_max)) rd[0] = rd[1] = rd[2] = 0.0;  // NaN: Profile::rd_fast's 0
             double rp[3] = {rd[0], rd[1], rd[2]};
@@ -483,7 +1096,29 @@ struct Traversal {
             sum1 += rp[1] * double(e_p[1]) * a;
             sum2 += rp[2] * double(e_p[2]) * a;
             if (disk && d2 < a2) disk_points.push(q, &position[3 * p], a, e_p, d2, rd, rp);
+        };
+#ifdef POINTSSS_LEAF_AVX2
+        static const bool avx2 = __builtin_cpu_supports("avx2");
+        constexpr int64_t kMaxLeaf = 1024;  // the largest leaf_size
+        if (avx2 && leaf_simd_enabled() && n <= kMaxLeaf) {
+            int32_t special[kMaxLeaf];
+            double vec[3] = {0.0, 0.0, 0.0};
+            if (disk) disk_points.reserve(size_t(n));
+            const int64_t m = leaf_sums_avx2(profile.rd_table(), q, position + 3 * b, area + b, irradiance + 3 * b,
+                                             group + b, g, n, s_max, a2, disk, d2s, rd0, rd1, rd2, vec, special,
+                                             disk_points.field, &disk_points.n);
+            sum0 += vec[0];
+            sum1 += vec[1];
+            sum2 += vec[2];
+            for (int64_t i = 0; i < m; ++i) point(special[i]);
+            sum[0] = sum0;
+            sum[1] = sum1;
+            sum[2] = sum2;
+            return;
         }
+#endif
+        leaf_rd(profile.rd_table(), q, position + 3 * b, n, d2s, rd0, rd1, rd2);
+        for (int64_t k = 0; k < n; ++k) point(k);
         sum[0] = sum0;
         sum[1] = sum1;
         sum[2] = sum2;
@@ -599,185 +1234,22 @@ struct Traversal {
         if (disk) candidate_sums(cd, normal, ex);
     }
 
-    // The candidates' sums over disk_points: for AlphaRule::Channel the tangent gradient's fit (weights
-    // u = 1 - w(r / open)) and the offsets in the tangent plane; per candidate and channel, what its
-    // weight takes back from the point sum (inner) and the local term's error estimate.
+    // The candidates' sums over disk_points (disk_sums): for AlphaRule::Channel the tangent gradient's fit
+    // (weights u = 1 - w(r / open)) and the offsets in the tangent plane; per candidate and channel, what
+    // its weight takes back from the point sum (inner) and the local term's error estimate.
     void candidate_sums(Candidates &cd, const float *normal, const float *ex) {
-        DiskPoints &dp = disk_points;
-        const size_t n = dp.n;
-        for (size_t i = 0; i < n; ++i) dp.r[i] = std::sqrt(dp.d2[i]);
-        // every point lies inside the largest disk: the weights of its radius, u = 1 - w(r / open)
-        dp.select(cd.open, settings.weight);
-        if (cd.n > 1) {
-            double fa[6] = {}, fb[3][3] = {};
-            for (size_t i = 0; i < n; ++i) {
-                const double *d = &dp.d[3 * i], *e_p = &dp.e[3 * i];
-                const double u = 1.0 - dp.w[i];
-                // the offset in the query's tangent plane: on a curved surface the offset along the
-                // normal grows as r^2 and would absorb the irradiance's curvature into the gradient
-                double *dt = &dp.dt[3 * i];
-                for (int x = 0; x < 3; ++x) dt[x] = d[x];
-                if (normal) {
-                    const double dn = d[0] * normal[0] + d[1] * normal[1] + d[2] * normal[2];
-                    for (int x = 0; x < 3; ++x) dt[x] -= dn * double(normal[x]);
-                }
-                fa[0] += u * dt[0] * dt[0];
-                fa[1] += u * dt[0] * dt[1];
-                fa[2] += u * dt[0] * dt[2];
-                fa[3] += u * dt[1] * dt[1];
-                fa[4] += u * dt[1] * dt[2];
-                fa[5] += u * dt[2] * dt[2];
-                for (int c = 0; c < 3; ++c)
-                    for (int x = 0; x < 3; ++x) fb[c][x] += u * dt[x] * (e_p[c] - double(ex[c]));
-            }
-            for (int x = 0; x < 6; ++x) cd.fa[x] += fa[x];
-            for (int c = 0; c < 3; ++c)
-                for (int x = 0; x < 3; ++x) cd.fb[c][x] += fb[c][x];
-        }
-        for (int j = 0; j < cd.n; ++j) {
-            // channels of the same radius share its points and weights: one pass for each radius over
-            // its channels (each channel's sums in the same order as alone)
-            const double *alpha = cd.alpha[j];
-            bool done[3] = {false, false, false};
-            for (int c = 0; c < 3; ++c) {
-                if (done[c]) continue;
-                int ch[3], m = 0;
-                for (int c2 = c; c2 < 3; ++c2)
-                    if (!done[c2] && alpha[c2] == alpha[c]) {
-                        ch[m++] = c2;
-                        done[c2] = true;
-                    }
-                dp.select(alpha[c], settings.weight);
-                if (cd.n > 1) add_candidate_channels<true>(cd, j, ch, m, ex);
-                else add_candidate_channels<false>(cd, j, ch, m, ex);
-                if (cd.n > 1 && settings.curvature > 0)
-                    for (int k = 0; k < m; ++k) add_curvature(cd.curvature[j][ch[k]], ch[k], ex);
-                if (alpha[c] == cd.reach[j]) dp.keep(j);  // for moments, should j be chosen
-            }
-        }
-    }
-
-    template <bool errors>
-    void add_candidate_channels(Candidates &cd, int j, const int *ch, int m, const float *ex) const {
-        if (m == 3) add_candidates<errors, 3>(cd, j, ch, ex);
-        else if (m == 2) add_candidates<errors, 2>(cd, j, ch, ex);
-        else add_candidates<errors, 1>(cd, j, ch, ex);
-    }
-
-    // Candidate j's sums of the N channels ch, which share its radius, over the points that dp.select
-    // chose (inside its disk; outside, w = 1: counted in sum), in one pass. errors: also the local term's
-    // error estimate (AlphaRule::Channel).
-    template <bool errors, int N>
-    void add_candidates(Candidates &cd, int j, const int *ch, const float *ex) const {
-        const DiskPoints &dp = disk_points;
-        double inner[N], s0[N], s1[N][3], ex_c[N], cover = 0.0;
-        int cc[N];
-        for (int k = 0; k < N; ++k) {
-            cc[k] = ch[k];
-            inner[k] = s0[k] = s1[k][0] = s1[k][1] = s1[k][2] = 0.0;
-            ex_c[k] = double(ex[cc[k]]);
-        }
-        for (size_t m = 0; m < dp.n_inside; ++m) {
-            const size_t i = dp.inside[m];
-            const double a = dp.a[i], w = dp.w[m];
-            const double *e_p = &dp.e[3 * i], *rd_p = &dp.rd[3 * i], *rp_p = &dp.rp[3 * i];
-            for (int k = 0; k < N; ++k) inner[k] += (w * rd_p[cc[k]] - rp_p[cc[k]]) * e_p[cc[k]] * a;
-            if (errors) {
-                cover += (1.0 - w) * a;
-                const double *dt = &dp.dt[3 * i];
-                for (int k = 0; k < N; ++k) {
-                    const double v = (1.0 - w) * rd_p[cc[k]] * a;
-                    s0[k] += v * (e_p[cc[k]] - ex_c[k]);
-                    for (int x = 0; x < 3; ++x) s1[k][x] += v * dt[x];
-                }
-            }
-        }
-        for (int k = 0; k < N; ++k) {
-            const int c = cc[k];
-            cd.inner[j][c] += inner[k];
-            cd.s0[j][c] += s0[k];
-            cd.cover[j][c] += cover;
-            for (int x = 0; x < 3; ++x) cd.s1[j][c][x] += s1[k][x];
-        }
-    }
-
-    // The curvature sums of channel c over the points that dp.select chose (IntegratorSettings::curvature).
-    void add_curvature(CurvatureSums &cs, int c, const float *ex) const {
-        const DiskPoints &dp = disk_points;
-        const double ex_c = double(ex[c]);
-        CurvatureSums s;
-        for (size_t m = 0; m < dp.n_inside; ++m) {
-            const size_t i = dp.inside[m];
-            const double *t = &dp.dt[3 * i];
-            const double u = (1.0 - dp.w[m]) * dp.rd[3 * i + c] * dp.a[i], r2 = dp.d2[i], de = dp.e[3 * i + c] - ex_c;
-            s.lo = std::min(s.lo, de);
-            s.hi = std::max(s.hi, de);
-            s.u += u;
-            s.r1 += u * r2;
-            s.e1 += u * de;
-            s.tt[0] += u * t[0] * t[0];
-            s.tt[1] += u * t[0] * t[1];
-            s.tt[2] += u * t[0] * t[2];
-            s.tt[3] += u * t[1] * t[1];
-            s.tt[4] += u * t[1] * t[2];
-            s.tt[5] += u * t[2] * t[2];
-            for (int x = 0; x < 3; ++x) {
-                s.t1[x] += u * t[x];
-                s.tr[x] += u * t[x] * r2;
-                s.te[x] += u * t[x] * de;
-            }
-            s.rr += u * r2 * r2;
-            s.re += u * r2 * de;
-            s.q += u * r2;
-        }
-        for (int x = 0; x < 6; ++x) cs.tt[x] += s.tt[x];
-        cs.u += s.u;
-        cs.r1 += s.r1;
-        cs.e1 += s.e1;
-        for (int x = 0; x < 3; ++x) {
-            cs.t1[x] += s.t1[x];
-            cs.tr[x] += s.tr[x];
-            cs.te[x] += s.te[x];
-        }
-        cs.rr += s.rr;
-        cs.re += s.re;
-        cs.q += s.q;
-        cs.lo = std::min(cs.lo, s.lo);
-        cs.hi = std::max(cs.hi, s.hi);
+        disk_sums(settings.weight, disk_points, cd, normal, ex, cd.n > 1 && settings.curvature > 0);
     }
 
     // The spread and the moments of candidate j (its largest channel's disk, cd.reach[j]) over the
     // points of disk_points, into cd: how far the irradiance inside the disk strays from E(x) (where
     // it does, the local term's constant-E assumption does not hold), and the moments of Results.
     void moments(int j, Candidates &cd, const float *ex) const {
-        const DiskPoints &dp = disk_points;
-        const double ex_sum = double(ex[0]) + double(ex[1]) + double(ex[2]);
+        if (disk_points.n == 0) return;
         // a point counts for candidate j when it lies inside every reach up to j's
         double reach2 = std::numeric_limits<double>::infinity();
         for (int m = 0; m <= j; ++m) reach2 = std::min(reach2, cd.reach[m] * cd.reach[m]);
-        const double reach = cd.reach[j];
-        // in locals: through cd they would go through memory on every point
-        double spread = cd.spread;
-        DiskMoments moments = cd.moments;
-        auto add = [&](size_t i, double weight) {
-            const double *e_p = &dp.e[3 * i];
-            const double e_sum = e_p[0] + e_p[1] + e_p[2];
-            const double top = std::max(e_sum, ex_sum);
-            const double strays = top > 0.0 ? std::fabs(e_sum - ex_sum) / top : 0.0;
-            spread = std::max(spread, strays);
-            moments.add(&dp.d[3 * i], e_sum - ex_sum, weight);
-        };
-        if (j < kMaxCandidates && dp.kept_radius[j] == reach && reach2 == reach * reach) {
-            // the points and weights that candidate_sums selected for this radius: the same ones
-            const size_t *inside = dp.kept_inside[j].data();
-            const double *w = dp.kept_w[j].data();
-            for (size_t k = 0; k < dp.kept_n[j]; ++k) add(inside[k], 1.0 - w[k]);
-        } else {
-            for (size_t i = 0; i < dp.n; ++i)
-                if (dp.d2[i] < reach2) add(i, 1.0 - weight_value(settings.weight, dp.r[i] / reach));
-        }
-        cd.spread = spread;
-        cd.moments = moments;
+        disk_moments(settings.weight, disk_points, reach2, cd.reach[j], ex, cd.spread, cd.moments);
     }
 };
 
