@@ -1606,8 +1606,9 @@ void integrate_block(Traversal<ProfileT> &tr, const ProfileT &profile, const Poi
 // packet_extent x R / sqrt(3) < 2^((l+1)/n) (n = kCellClassesPerOctave), and in it a cube of side 2^floor(l/n), at
 // integer coordinates relative to the tree's origin, so that its diagonal is at most packet_extent x R. A finer
 // class bounds R more tightly but splits neighbours whose k-th distances differ. A query without one (no disk
-// radius, no transport, coordinates beyond range) traverses alone. Everything about a cell follows from its key,
-// so a query's result does not depend on which others share its cell.
+// radius, no transport, a cell as wide as the profile's radius, coordinates beyond range) traverses alone.
+// Everything about a cell follows from its key, so a query's result does not depend on which others share its
+// cell.
 struct CellKey {
     bool has = false;
     int32_t g = -1;
@@ -1636,10 +1637,14 @@ double cell_size(int32_t level) {
     return std::ldexp(1.0, octave);
 }
 
-CellKey cell_key(const IntegratorSettings &settings, double reach, const double q[3], int32_t g, int64_t row) {
+CellKey cell_key(const IntegratorSettings &settings, double reach, double radius, const double q[3], int32_t g,
+                 int64_t row) {
     CellKey key;
     key.row = row;
     key.g = g;
+    // a cell as wide as the profile's radius shares nothing (packet_far_field leaves every node to the points),
+    // and would reach past what a load of the cloud for its points' reach holds
+    if (!(settings.packet_extent * reach < radius)) return key;
     const double side = settings.packet_extent * reach / kSqrt3;
     if (!(side > 0.0) || !std::isfinite(side)) return key;
     const double l = std::floor(std::log2(side) * kCellClassesPerOctave);
@@ -1811,7 +1816,7 @@ void integrate_cells(const PointTree &tree, const Profile &profile, const Integr
                 candidate_radii(settings, profile, density[size_t(i)], cd);
                 reach = cd.open;
             }
-            keys[size_t(i)] = cell_key(settings, reach, q, g, i);
+            keys[size_t(i)] = cell_key(settings, reach, profile.max_radius(), q, g, i);
         }
     }
     std::sort(keys.begin(), keys.end());
