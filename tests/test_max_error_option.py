@@ -6,43 +6,20 @@ record names it, and the pixels are those of the library's Integrator."""
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
-from pointsss.cli.main import main as cli_main
+from option_parity import (FARM_SETTINGS, cli_evaluate, cli_refusal, cli_render, cli_study, farm_job, farm_tile,
+                           library_tile, option_actions, points_case, same_pixels, service_tile,
+                           shot_fixture, worker_fixture)
 from pointsss.errors import InputError
-from pointsss.evaluate import evaluate_tile
-from pointsss.evaluate.exr import read_exr
 from pointsss.limits import check_settings
-from scenes import CHANNEL_RADII_MATERIAL, make_plane_stage, plane_points
 
-RES = (24, 16)
-CAM = "/World/Camera"
 TOKEN = "max-error-token"
 TIGHT = 0.02
 
 
-@pytest.fixture(scope="module")
-def baked(tmp_path_factory):
-    from pointsss.bake import bake
-
-    root = tmp_path_factory.mktemp("max-error")
-    stage = make_plane_stage(root / "shot.usda", size=4.0, material_kwargs=CHANNEL_RADII_MATERIAL,
-                             light_direction=(0.3, 0.0, -1.0))
-    bake(stage, 1, str(root / "cloud"), spacing=0.1, camera=CAM, resolution=RES)
-    tiles = {}
-    for tol in (None, TIGHT):
-        out = root / f"lib_{tol}.exr"
-        rec = evaluate_tile(stage, 1, root / "cloud", 0, (1, 1), out, max_error=tol, camera=CAM, resolution=RES,
-                            time_metadata=False)
-        tiles[tol] = (read_exr(out).channels, rec)
-    return root, stage, tiles
-
-
-def _same_pixels(a: dict, b: dict) -> bool:
-    return all(np.array_equal(a[k], b[k]) for k in ("R", "G", "B", "sss_alpha.Y", "sss_local.B"))
+baked = shot_fixture("max-error", "max_error", (None, TIGHT))
 
 
 def test_a_tighter_target_opens_more_nodes_and_is_recorded(baked):
@@ -62,8 +39,7 @@ def test_a_tighter_target_opens_more_nodes_and_is_recorded(baked):
 def test_evaluate_tile_refuses_a_bad_target_before_writing(baked, tmp_path, bad):
     root, stage, _ = baked
     with pytest.raises(InputError, match="max_error"):
-        evaluate_tile(stage, 1, root / "cloud", 0, (1, 1), tmp_path / "x.exr", max_error=bad, camera=CAM,
-                      resolution=RES)
+        library_tile(stage, root, tmp_path / "x.exr", max_error=bad)
     assert not (tmp_path / "x.exr").exists()
 
 
@@ -75,110 +51,59 @@ def test_check_settings_takes_and_refuses_it():
 
 def test_cli_evaluate_takes_the_target(baked, tmp_path):
     root, stage, tiles = baked
-    out = tmp_path / "cli.exr"
-    code = cli_main(["evaluate", stage, "--frame", "1", "--cloud", str(root / "cloud"), "--tile", "0", "--tiles",
-                     "1x1", "--out", str(out), "--camera", CAM, "--resolution", f"{RES[0]}x{RES[1]}",
-                     "--max-error", str(TIGHT), "--no-time-metadata"])
-    assert code == 0
-    rec = json.loads(out.with_name("cli.stats.json").read_text())
+    rec, channels = cli_evaluate(stage, root, tmp_path / "cli.exr", "--max-error", str(TIGHT))
     assert rec["settings"]["max_error"] == TIGHT
-    assert _same_pixels(read_exr(out).channels, tiles[TIGHT][0])
+    assert same_pixels(channels, tiles[TIGHT][0])
 
 
 @pytest.mark.parametrize("command", ["evaluate", "render", "submit", "study"])
 def test_cli_refuses_a_bad_target_with_exit_2(baked, tmp_path, capsys, command):
     _, stage, _ = baked
-    args = {"evaluate": ["--frame", "1", "--cloud", "c", "--tile", "0", "--tiles", "1x1", "--out", "t.exr"],
-            "render": ["--frames", "1", "--out", str(tmp_path / "r")],
-            "submit": ["--frames", "1", "--out", str(tmp_path / "s")],
-            "study": ["--frame", "1", "--out", str(tmp_path / "st")]}[command]
-    try:
-        code = cli_main([command, stage, *args, "--max-error", "3"])
-    except SystemExit as stop:
-        code = stop.code
-    assert code == 2
-    err = capsys.readouterr().err
+    err = cli_refusal(command, stage, tmp_path, capsys, "--max-error", "3")
     assert "--max-error" in err and "3" in err
-    assert not any((tmp_path / d).exists() for d in ("r", "s", "st"))
 
 
 def test_cli_render_takes_the_target(baked, tmp_path):
     _, stage, tiles = baked
-    out = tmp_path / "render"
-    code = cli_main(["render", stage, "--frames", "1", "--out", str(out), "--tiles", "1x1", "--camera", CAM,
-                     "--resolution", f"{RES[0]}x{RES[1]}", "--spacing", "0.1", "--max-error", str(TIGHT),
-                     "--jobs", "1"])
-    assert code == 0
-    recs = [json.loads(p.read_text()) for p in out.rglob("*.json")]
-    tiles_recs = [r for r in recs if r.get("kind") == "tile"]
-    assert tiles_recs and all(r["settings"]["max_error"] == TIGHT for r in tiles_recs)
+    recs, frame = cli_render(stage, tmp_path / "render", "--max-error", str(TIGHT))
+    assert recs and all(r["settings"]["max_error"] == TIGHT for r in recs)
     # the same cloud (same stage, frame, spacing and seed): the frame is the library's tight tile
-    assert _same_pixels(read_exr(next(out.glob("*.exr"))).channels, tiles[TIGHT][0])
+    assert same_pixels(frame, tiles[TIGHT][0])
 
 
 def test_farm_job_carries_the_target_and_its_task_uses_it(baked, tmp_path):
-    from pointsss.farm import JobSpec
-    from pointsss.farm import task as farm_task
-
     _, stage, tiles = baked
-    common = dict(stage=stage, frames=[1], tiles=(1, 1), output_dir=tmp_path / "farm", show="test")
     with pytest.raises(InputError, match="max_error"):
-        JobSpec(settings={"max_error": -1}, **common)
-    spec = JobSpec(settings={"max_error": TIGHT, "spacing": 0.1, "camera": CAM,
-                             "resolution": f"{RES[0]}x{RES[1]}"}, **common)
-    args = ["--stage", stage, "--frame", "1", "--tiles", "1x1", "--out-dir", str(tmp_path / "farm"),
-            "--settings", spec.settings_json]
-    assert farm_task.main(["bake", *args]) == 0
-    assert farm_task.main(["evaluate", *args, "--tile", "0"]) == 0
-    tile = next((tmp_path / "farm").rglob("tile.0.exr"))
-    stats = [json.loads(p.read_text()) for p in (tmp_path / "farm").rglob("*.json")
-             if json.loads(p.read_text()).get("kind") == "tile"]
+        farm_job(stage, tmp_path / "farm", {"max_error": -1})
+    spec = farm_job(stage, tmp_path / "farm", {"max_error": TIGHT, **FARM_SETTINGS})
+    stats, tile = farm_tile(stage, tmp_path / "farm", spec.settings_json)
     assert stats and stats[0]["settings"]["max_error"] == TIGHT
-    assert _same_pixels(read_exr(tile).channels, tiles[TIGHT][0])
+    assert same_pixels(tile, tiles[TIGHT][0])
 
 
-@pytest.fixture(scope="module")
-def worker(baked):
-    from pointsss.services.local import spawn
-
-    root, _, _ = baked
-    server = spawn("evaluate", roots=[root], token=TOKEN)
-    try:
-        yield server
-    finally:
-        server.stop()
+worker = worker_fixture(TOKEN)
 
 
 def test_evaluate_service_tile_takes_the_target(baked, worker):
-    from pointsss.services.client import EvaluateClient
-
     root, stage, tiles = baked
-    out = root / "svc" / "tile.exr"
-    with EvaluateClient(worker.address, token=TOKEN) as client:
-        rec = client.evaluate_tile(stage, 1, root / "cloud", 0, (1, 1), out, max_error=TIGHT, camera=CAM,
-                                   resolution=RES, time_metadata=False)
-        assert rec["settings"]["max_error"] == TIGHT
-        assert _same_pixels(read_exr(out).channels, tiles[TIGHT][0])
-        with pytest.raises(InputError, match="integrator max_error"):
-            client.evaluate_tile(stage, 1, root / "cloud", 0, (1, 1), root / "svc" / "bad.exr", max_error=7.0,
-                                 camera=CAM, resolution=RES)
+    rec, channels = service_tile(worker.address, TOKEN, stage, root, root / "svc" / "tile.exr", max_error=TIGHT,
+                                 time_metadata=False)
+    assert rec["settings"]["max_error"] == TIGHT
+    assert same_pixels(channels, tiles[TIGHT][0])
+    with pytest.raises(InputError, match="integrator max_error"):
+        service_tile(worker.address, TOKEN, stage, root, root / "svc" / "bad.exr", max_error=7.0)
     assert not (root / "svc" / "bad.exr").exists()
 
 
 def test_evaluate_service_points_take_the_target(baked, worker):
-    from pointsss import Integrator, profile_from_dict
-    from pointsss.cloud.store import open_cloud
+    from pointsss import Integrator
     from pointsss.services.client import EvaluateClient
 
     root, _, _ = baked
-    store = open_cloud(str(root / "cloud"))
-    cloud = store.load()
-    group = store.manifest["groups"][0]
-    pos, nrm, irr, grp = plane_points(200, group["id"], seed=3)
+    cloud, profile, points = points_case(root)
     with EvaluateClient(worker.address, token=TOKEN) as client:
-        want = Integrator(cloud, profile_from_dict(group["profile"]), max_error=TIGHT).exitance_terms(
-            pos, nrm, irr, grp)
-        got = client.evaluate_points(root / "cloud", pos, nrm, irr, grp, max_error=TIGHT, terms=True)
+        want = Integrator(cloud, profile, max_error=TIGHT).exitance_terms(*points)
+        got = client.evaluate_points(root / "cloud", *points, max_error=TIGHT, terms=True)
         assert np.array_equal(got["values"], want["exitance"])
         assert np.array_equal(got["nodes"], want["nodes"].astype(np.int32))
 
@@ -190,13 +115,8 @@ def test_study_takes_the_target_for_the_disk_evaluations_only(baked, tmp_path):
     with pytest.raises(InputError, match="--max-error"):
         run_study(stage, 1, tmp_path / "bad", max_error=2.0)
     assert not (tmp_path / "bad").exists()
-    out = tmp_path / "st"
-    code = cli_main(["study", stage, "--frame", "1", "--out", str(out), "--spacing", "0.2", "--reference-density",
-                     "1", "--densities", "1", "--camera", CAM, "--resolution", f"{RES[0]}x{RES[1]}",
-                     "--max-error", str(TIGHT)])
-    assert code == 0
-    assert json.loads((out / "study.json").read_text())["options"]["max_error"] == TIGHT
-    recs = [json.loads(p.read_text()) for p in (out / "frames").rglob("*.tile.json")]
+    record, recs = cli_study(stage, tmp_path / "st", "--max-error", str(TIGHT))
+    assert record["options"]["max_error"] == TIGHT
     disk = [r for r in recs if r["settings"]["disk"]]
     plain = [r for r in recs if not r["settings"]["disk"]]
     assert disk and all(r["settings"]["max_error"] == TIGHT for r in disk)
@@ -204,11 +124,4 @@ def test_study_takes_the_target_for_the_disk_evaluations_only(baked, tmp_path):
 
 
 def test_one_definition_of_the_option_everywhere():
-    import argparse
-
-    from pointsss.cli.main import build_parser
-
-    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))  # noqa: SLF001
-    actions = [next(a for a in sub.choices[c]._actions if "--max-error" in a.option_strings)  # noqa: SLF001
-               for c in ("evaluate", "render", "submit", "study")]
-    assert len({(a.dest, a.default, a.help) for a in actions}) == 1
+    assert len({(a.dest, a.default, a.help) for a in option_actions("--max-error")}) == 1
