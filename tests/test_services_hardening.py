@@ -8,6 +8,7 @@ and shutdown with a stuck handler, and the per-call log lines.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -432,14 +433,24 @@ def _wait_for(server, text: str, count: int = 1, timeout: float = 120, errors: l
         time.sleep(0.05)
 
 
-def test_health_answers_and_extra_calls_are_refused_while_handlers_are_stuck(tmp_path):
+@contextlib.contextmanager
+def _stuck_bake_server(tmp_path: Path, calls: int, *args: str):
+    """A bake server (``args`` on its command line) whose bakes stall, with ``calls`` bake calls stuck in it:
+    (server, stage). Killed on leaving."""
     stage = make_plane_stage(tmp_path / "shot.usda", size=2.0)
-    server = spawn("bake", roots=[tmp_path], args=["--threads", "2", "--grace", "0"], env=_stalling_env(tmp_path))
+    server = spawn("bake", roots=[tmp_path], args=list(args), env=_stalling_env(tmp_path))
     try:
         errors: list[str] = []
-        for _ in range(2):
+        for _ in range(calls):
             _start_stuck_bake(server, stage, errors)
-        _wait_for(server, "stalled bake: stuck", 2, errors=errors)
+        _wait_for(server, "stalled bake: stuck", calls, errors=errors)
+        yield server, stage
+    finally:
+        server.kill()
+
+
+def test_health_answers_and_extra_calls_are_refused_while_handlers_are_stuck(tmp_path):
+    with _stuck_bake_server(tmp_path, 2, "--threads", "2", "--grace", "0") as (server, stage):
         t0 = time.monotonic()
         for _ in range(5):
             assert check(server.address, timeout_s=2)
@@ -455,21 +466,12 @@ def test_health_answers_and_extra_calls_are_refused_while_handlers_are_stuck(tmp
         while sum("RESOURCE_EXHAUSTED" in line for line in server.log) < 4:
             assert time.monotonic() < deadline, server.log[-6:]
             time.sleep(0.05)
-    finally:
-        server.kill()
 
 
 def test_first_calls_at_once_all_reach_their_work(tmp_path):
     """A fresh server's first calls arriving together each get to the bake (USD is ready before they come)."""
-    stage = make_plane_stage(tmp_path / "shot.usda", size=2.0)
-    server = spawn("bake", roots=[tmp_path], args=["--threads", "4", "--grace", "0"], env=_stalling_env(tmp_path))
-    try:
-        errors: list[str] = []
-        for _ in range(4):
-            _start_stuck_bake(server, stage, errors)
-        _wait_for(server, "stalled bake: stuck", 4, errors=errors)
-    finally:
-        server.kill()
+    with _stuck_bake_server(tmp_path, 4, "--threads", "4", "--grace", "0") as (server, _):
+        assert sum(line.count("stalled bake: stuck") for line in server.log) >= 4
 
 
 def test_prepare_usd_readies_usd_and_can_be_called_again():
@@ -483,19 +485,12 @@ def test_prepare_usd_readies_usd_and_can_be_called_again():
 
 
 def test_sigterm_with_a_stuck_handler_exits_within_the_grace(tmp_path):
-    stage = make_plane_stage(tmp_path / "shot.usda", size=2.0)
     grace = 1.0
-    server = spawn("bake", roots=[tmp_path], args=["--grace", str(grace)], env=_stalling_env(tmp_path))
-    try:
-        errors: list[str] = []
-        _start_stuck_bake(server, stage, errors)
-        _wait_for(server, "stalled bake: stuck", errors=errors)
+    with _stuck_bake_server(tmp_path, 1, "--grace", str(grace)) as (server, _):
         t0 = time.monotonic()
         server.process.send_signal(signal.SIGTERM)
         code = server.process.wait(timeout=grace + 10)
         took = time.monotonic() - t0
-    finally:
-        server.kill()
     assert took < grace + 2, took
     assert code == 1
     assert any("still running after the 1 s grace" in line for line in server.log), server.log[-5:]
