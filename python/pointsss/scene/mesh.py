@@ -160,10 +160,7 @@ class PlacedMesh(MeshInstance):
 
     @property  # type: ignore[override]
     def points(self) -> np.ndarray:
-        p = self.__dict__.get("_points")
-        if p is None:
-            p = self.__dict__["_points"] = place_points(self.local_points, self.transform)
-        return p
+        return self._world("points", keep=True)
 
     @points.setter
     def points(self, value: Any) -> None:
@@ -176,10 +173,7 @@ class PlacedMesh(MeshInstance):
 
     @property  # type: ignore[override]
     def normals(self) -> np.ndarray | None:
-        n = self.__dict__.get("_normals")
-        if n is None and self.__dict__.get("_local_normals") is not None:
-            n = self.__dict__["_normals"] = place_normals(self.local_normals, self.transform)
-        return n
+        return self._world("normals", keep=True)
 
     @normals.setter
     def normals(self, value: Any) -> None:
@@ -193,17 +187,29 @@ class PlacedMesh(MeshInstance):
     def n_points(self) -> int:
         return int(len(self.local_points))
 
+    def _world(self, name: str, *, keep: bool) -> np.ndarray | None:
+        """The world ``points`` or ``normals``: the ones kept, or else the prototype's placed by ``transform``
+        (and kept when ``keep``); normals are None where the prototype has none."""
+        kept = self.__dict__.get(f"_{name}")
+        if kept is not None:
+            return kept
+        if name == "points":
+            made = place_points(self.local_points, self.transform)
+        elif self.__dict__.get("_local_normals") is not None:
+            made = place_normals(self.local_normals, self.transform)
+        else:
+            return None
+        if keep:
+            self.__dict__[f"_{name}"] = made
+        return made
+
     def world_points(self) -> np.ndarray:
         """The world points, made for the caller without keeping them (when they are not kept already)."""
-        p = self.__dict__.get("_points")
-        return place_points(self.local_points, self.transform) if p is None else p
+        return self._world("points", keep=False)
 
     def world_normals(self) -> np.ndarray | None:
         """The world corner normals, made for the caller without keeping them (when not kept already)."""
-        n = self.__dict__.get("_normals")
-        if n is None and self.__dict__.get("_local_normals") is not None:
-            return place_normals(self.local_normals, self.transform)
-        return n
+        return self._world("normals", keep=False)
 
     def points_at(self, vertices: np.ndarray) -> np.ndarray:
         if self.__dict__.get("_points") is not None:
