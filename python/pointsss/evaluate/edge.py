@@ -291,6 +291,15 @@ def _line_directions(normals: np.ndarray, gradient: np.ndarray | None) -> np.nda
     return np.where(norm > 0, g / np.maximum(norm, 1e-300), t)
 
 
+def _chord_frames(points: np.ndarray, normals: np.ndarray, gradient: np.ndarray | None,
+                  idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The positions, unit normals and line directions u (each (K,3) float64, u along the gradient where one
+    is given) of the shading points idx, for a line or chord x + t·α·u through each."""
+    nrm = np.asarray(normals, np.float64)[idx]
+    u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
+    return np.asarray(points, np.float64)[idx], nrm, u
+
+
 def line_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals: np.ndarray,
                          e_x: np.ndarray, irradiance_at: IrradianceFn, *, gradient: np.ndarray | None = None,
                          probes: int = DEFAULT_LINE_PROBES, refine: int = DEFAULT_LINE_REFINE,
@@ -325,23 +334,12 @@ def line_edge_correction(profile, alpha: np.ndarray, points: np.ndarray, normals
     if idx.size == 0:
         return out
     a = alpha[idx]
-    p = np.asarray(points, np.float64)[idx]
-    nrm = np.asarray(normals, np.float64)[idx]
+    p, nrm, u = _chord_frames(points, normals, gradient, idx)
     ex = np.asarray(e_x, np.float64)[idx]
-    u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
     c_table = _strip_table(table, profile, a, weight)
-
-    def light(t: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """E at the surface points under x + t·α·u for rows (K,) and t (K,)."""
-        s = t * a[rows]
-        xs = p[rows] + s[:, None] * u[rows]
-        ns = nrm[rows]
-        valid = np.ones(len(rows), bool)
-        if surface_at is not None:
-            xs, ns, valid = surface_at(xs, ns, np.maximum(np.abs(s), 1e-12))
-        e = np.asarray(irradiance_at(xs, ns), np.float64)
-        return np.where(valid[:, None], e, ex[rows])
-
+    # the same light along the line as line_rows_correction's, for functions that take no shading rows
+    light = _chord_light(a, p, nrm, u, idx, ex, lambda xs, ns, _rows: irradiance_at(xs, ns),
+                         None if surface_at is None else lambda xs, ns, h, _rows: surface_at(xs, ns, h), None)
     out[idx] = _line_sum(c_table, ex, light, probes, refine)
     return np.where(np.isfinite(out), out, 0.0)
 
@@ -436,21 +434,9 @@ def line_rows_correction(tables: np.ndarray, alpha: np.ndarray, points: np.ndarr
     if idx.size == 0:
         return out
     a = widest[idx]
-    p = np.asarray(points, np.float64)[idx]
-    nrm = np.asarray(normals, np.float64)[idx]
+    p, nrm, u = _chord_frames(points, normals, gradient, idx)
     ex = np.asarray(e_x, np.float64)[idx]
-    u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
-
-    def light(t: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        s = t * a[rows]
-        xs = p[rows] + s[:, None] * u[rows]
-        ns = nrm[rows]
-        valid = np.ones(len(rows), bool)
-        if surface_at is not None:
-            xs, ns, valid = surface_at(xs, ns, np.maximum(np.abs(s), 1e-12), idx[rows])
-        e = np.asarray(light_at(xs, ns, idx[rows]), np.float64)
-        return np.where(valid[:, None], e, ex[rows])
-
+    light = _chord_light(a, p, nrm, u, idx, ex, light_at, surface_at, None)
     out[idx] = _line_sum(np.asarray(tables, np.float64)[idx], ex, light, probes, refine)
     return np.where(np.isfinite(out), out, 0.0)
 
@@ -682,9 +668,7 @@ def step_kinds(alpha: np.ndarray, points: np.ndarray, normals: np.ndarray, light
     idx = np.flatnonzero(alpha > 0)
     if idx.size == 0:
         return kind
-    p = np.asarray(points, np.float64)[idx]
-    nrm = np.asarray(normals, np.float64)[idx]
-    u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
+    p, nrm, u = _chord_frames(points, normals, gradient, idx)
     e0 = np.asarray(light_at(p, nrm, idx), np.float64)
     light = _chord_light(alpha[idx], p, nrm, u, idx, e0, light_at, surface_at, probe_at)
     rows, sign, e_end, jump = _chord_ends(len(idx), e0, light)
@@ -712,8 +696,9 @@ def step_kinds(alpha: np.ndarray, points: np.ndarray, normals: np.ndarray, light
 def _chord_light(a: np.ndarray, p: np.ndarray, nrm: np.ndarray, u: np.ndarray, idx: np.ndarray, e0: np.ndarray,
                  light_at: RowLightFn, surface_at: RowSurfaceFn | None,
                  probe_at: RowProbeFn | None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-    """light(t (K,), rows (K,)) -> (K,3): the stepping light at the surface points under x + t·α·u of the
-    chords of the points idx (rows index into them; a point off the surface is lit like x, e0)."""
+    """light(t (K,), rows (K,)) -> (K,3): the light (light_at, or probe_at where given) at the surface points
+    under x + t·α·u of the chords (the step model) or lines (the line model) of the points idx (rows index
+    into them; a point off the surface is lit like x, e0)."""
 
     def light(t: np.ndarray, rows: np.ndarray) -> np.ndarray:
         if rows.size == 0:
@@ -757,9 +742,7 @@ def _bisect_sides(wsum_all: np.ndarray, alpha: np.ndarray, points: np.ndarray, n
     if idx.size == 0:
         return None
     a = alpha[idx]
-    p = np.asarray(points, np.float64)[idx]
-    nrm = np.asarray(normals, np.float64)[idx]
-    u = _line_directions(nrm, None if gradient is None else np.asarray(gradient, np.float64)[idx])
+    p, nrm, u = _chord_frames(points, normals, gradient, idx)
     e0 = np.asarray(light_at(p, nrm, idx), np.float64)
     light = _chord_light(a, p, nrm, u, idx, e0, light_at, surface_at, probe_at)
     k = len(idx)
