@@ -5,21 +5,14 @@
 #include <limits>
 #include <stdexcept>
 
+#include "quadrature.h"
+
 namespace pointsss {
 
-namespace {
-
-constexpr double kPi = 3.14159265358979323846;
-// 8-point Gauss-Legendre rule on [-1, 1]
-constexpr int kGaussN = 8;
-constexpr double kGaussX[kGaussN] = {-0.9602898564975363, -0.7966664774136267, -0.5255324099163290,
-                                     -0.1834346424956498, 0.1834346424956498,  0.5255324099163290,
-                                     0.7966664774136267,  0.9602898564975363};
-constexpr double kGaussW[kGaussN] = {0.1012285362903763, 0.2223810344533745, 0.3137066458778873,
-                                     0.3626837833783620, 0.3626837833783620, 0.3137066458778873,
-                                     0.2223810344533745, 0.1012285362903763};
-
-}  // namespace
+using quadrature::kGaussN;
+using quadrature::kGaussW;
+using quadrature::kGaussX;
+using quadrature::kPi;
 
 double fresnel_diffuse_reflectance(double eta) {
     return -1.440 / (eta * eta) + 0.710 / eta + 0.668 + 0.0636 * eta;

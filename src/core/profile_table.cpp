@@ -4,9 +4,13 @@
 #include <cmath>
 #include <stdexcept>
 
+#include "quadrature.h"
+
 namespace pointsss {
 
 namespace {
+
+using quadrature::kPi;
 
 // Three albedos at mean free path 1, one a channel.
 Profile unit_profile(ProfileKind kind, const std::array<double, 3> &albedo, double eta,
@@ -112,7 +116,6 @@ double PointProfile::rd(double r, int c) const {
 
 double PointProfile::rd_point(double r, double area, int c) const {
     if (local_[c]) return 0.0;
-    constexpr double kPi = 3.14159265358979323846;
     if (area > 0.0 && r * r * kPi < area) return local_term(std::sqrt(area / kPi), c, Weight::None) / area;
     return rd(r, c);
 }

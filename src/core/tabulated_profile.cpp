@@ -4,18 +4,16 @@
 #include <cmath>
 #include <stdexcept>
 
+#include "quadrature.h"
+
 namespace pointsss {
 
 namespace {
 
-constexpr double kPi = 3.14159265358979323846;
-constexpr int kGaussN = 8;
-constexpr double kGaussX[kGaussN] = {-0.9602898564975363, -0.7966664774136267, -0.5255324099163290,
-                                     -0.1834346424956498, 0.1834346424956498,  0.5255324099163290,
-                                     0.7966664774136267,  0.9602898564975363};
-constexpr double kGaussW[kGaussN] = {0.1012285362903763, 0.2223810344533745, 0.3137066458778873,
-                                     0.3626837833783620, 0.3626837833783620, 0.3137066458778873,
-                                     0.2223810344533745, 0.1012285362903763};
+using quadrature::kGaussN;
+using quadrature::kGaussW;
+using quadrature::kGaussX;
+using quadrature::kPi;
 // sub-intervals per table interval in the integral (the interpolant is cubic in ln r, Rd r^2 is not)
 constexpr int kIntegralSplits = 4;
 
