@@ -188,8 +188,13 @@ class EvaluateClient(_Client):
     def evaluate_points(self, cloud_path: str | os.PathLike[str], positions: np.ndarray, normals: np.ndarray,
                         irradiance: np.ndarray, groups: np.ndarray | None = None, *, quantity: str = "exitance",
                         directions: np.ndarray | None = None, terms: bool = False,
-                        **integrator: Any) -> Any:
+                        exact_irradiance: np.ndarray | None = None, **integrator: Any) -> Any:
         """Exitance (or radiance, with ``directions``) at the caller's shading points.
+
+        ``exact_irradiance`` (M,3), for the radiance of an mc group: the points' light weighted by the exact
+        reflection towards the viewer (LightRig.irradiance with incidence_albedo and exit_cosine), with
+        ``irradiance`` the incidence-weighted one: the radiance then takes the reflection factor as
+        evaluate_tile's does.
 
         Returns an (M,3) array, or with ``terms`` a dict like
         ``Integrator.exitance_terms`` (plus ``values``).
@@ -208,6 +213,8 @@ class EvaluateClient(_Client):
             request.groups.CopyFrom(to_message(groups, "<i4"))
         if directions is not None:
             request.directions.CopyFrom(to_message(directions, "<f4"))
+        if exact_irradiance is not None:
+            request.exact_irradiance.CopyFrom(to_message(exact_irradiance, "<f4"))
         reply = self._call(self.stub.EvaluatePoints, request, f"EvaluatePoints on {_short(cloud_path)}")
         m = int(np.asarray(positions).shape[0]) if np.ndim(positions) else 0
         values = from_message(reply.values, "values", dtype=reply.values.dtype or "<f8", shape=(m, 3))

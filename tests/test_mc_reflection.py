@@ -12,7 +12,7 @@ import pytest
 from scipy import integrate
 
 from pointsss.errors import InputError
-from pointsss.evaluate.tile import _reflection_weights
+from pointsss.evaluate.shading import reflection_weights
 from pointsss.hfunction import (exact_incidence_factor, exit_factor, h_function, incidence_factor,
                                 reflection_factor, single_scattering_albedo)
 from pointsss.lighting.lights import Light, LightRig
@@ -82,9 +82,9 @@ def test_the_factor_takes_the_share_of_the_exitance_of_the_points_own_light():
     e_exact = np.array([[0.0, 0.0, 0.0], [3.0, 0.5, 0.5], [3.0, 3.0, 3.0]])
     # M = A(1) E (a uniformly lit plane), twice that (half from elsewhere), none of its own (E = 0)
     m = np.array([[0.7, 0.7, 0.7], [1.0, 0.5, 0.3], [2.0, 4.0, 0.0]])
-    got = _reflection_weights(e, e_exact, albedo, m)
+    got = reflection_weights(e, e_exact, albedo, m)
     np.testing.assert_allclose(got, [[1.0, 1.0, 1.0], [1.5, 0.5, 1.0], [1.25, 1.125, 1.5]], rtol=1e-12)
-    np.testing.assert_array_equal(_reflection_weights(e, None, None, m), np.ones((3, 3)))
+    np.testing.assert_array_equal(reflection_weights(e, None, None, m), np.ones((3, 3)))
     # a channel left unweighted (NaN albedo, E_exact = E) gets exactly 1
     assert got[1, 2] == 1.0
 

@@ -10,7 +10,7 @@ import grpc
 import numpy as np
 
 from pointsss.errors import InputError
-from pointsss.evaluate.shading import exit_weights, radiance_from_exitance
+from pointsss.evaluate.shading import point_radiance, profile_incidence
 from pointsss.limits import check, check_disk_rule, check_settings, parse_tiles
 
 from .._rpc import evaluate_pb2, evaluate_pb2_grpc
@@ -54,6 +54,20 @@ def _unproc_error(err: BaseException, folders: tuple[ConfinedDir, ...]) -> BaseE
     for folder in folders:
         folder.unproc_error(err)
     return err
+
+
+def _exact_irradiance(request: "evaluate_pb2.EvaluatePointsRequest", m: int, radiance: bool) -> np.ndarray | None:
+    """The request's exact_irradiance (M,3), checked; None when it is not set."""
+    if not request.HasField("exact_irradiance"):
+        return None
+    if not radiance:
+        raise InputError("exact_irradiance weights the radiance of an mc group: it needs quantity radiance")
+    exact = from_message(request.exact_irradiance, "exact_irradiance", dtype="<f4", shape=(m, 3))
+    bad = ~(np.isfinite(exact) & (exact >= 0)).all(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError(f"exact_irradiance[{i}] = {exact[i].tolist()} is not finite and non-negative")
+    return exact
 
 
 class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
@@ -173,6 +187,7 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
             if not request.HasField("directions"):
                 raise InputError("radiance needs directions (unit vectors towards the viewer, (M,3) float32)")
             directions = from_message(request.directions, "directions", dtype="<f4", shape=(m, 3))
+        exact = _exact_irradiance(request, m, radiance)
         settings = integrator_settings(request.integrator)
         with ConfinedDir(self.roots, path, create=False, what="cloud") as cloud_dir:
             try:
@@ -203,15 +218,14 @@ class EvaluateServicer(evaluate_pb2_grpc.EvaluateServiceServicer):
                     exitance = np.asarray(integ.exitance(*args))
                 if radiance:
                     assert directions is not None
-                    eta = float(getattr(entry["profiles"][int(group)], "eta", 1.3))
-                    cos = np.einsum("ij,ij->i", normals[sel].astype(np.float64), directions[sel].astype(np.float64))
-                    exitance = radiance_from_exitance(exitance, np.full(sel.size, eta), cos)
                     prof = entry["profiles"][int(group)]
-                    # the half-space's exit distribution; not its reflection factor, which needs each point's
-                    # own lights (evaluate_tile), and the caller hands this call irradiance alone
-                    if getattr(prof, "kind", "") == "mc":
-                        albedo = np.where(prof.local, np.nan, np.asarray(prof.albedo, np.float64))
-                        exitance = exitance * exit_weights(np.tile(albedo, (sel.size, 1)), cos)
+                    cos = np.einsum("ij,ij->i", normals[sel].astype(np.float64), directions[sel].astype(np.float64))
+                    # an mc group's exit factor, and its reflection factor where the caller sent exact_irradiance,
+                    # as evaluate_tile shades its points
+                    albedo = profile_incidence(prof)
+                    exitance = point_radiance(exitance, np.full(sel.size, float(getattr(prof, "eta", 1.3))), cos,
+                                              None if albedo is None else np.tile(albedo, (sel.size, 1)),
+                                              irradiance[sel], None if exact is None else exact[sel])
                 values[sel] = exitance
         response = evaluate_pb2.EvaluatePointsResponse(values=to_message(values),
                                                        manifest_id=str(entry["manifest"].get("id", "")))

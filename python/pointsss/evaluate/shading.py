@@ -77,6 +77,45 @@ def exit_weights(albedo: np.ndarray, cos_out: np.ndarray) -> np.ndarray:
     return np.where(nan, 1.0, exit_factor(np.where(nan, 0.0, a), cos))
 
 
+def profile_incidence(profile: Any) -> np.ndarray | None:
+    """(3,) the incidence albedo of an mc profile (its albedo; NaN for a local channel), None for the others."""
+    if getattr(profile, "kind", "") != "mc":
+        return None
+    return np.where(profile.local, np.nan, np.asarray(profile.albedo, np.float64))
+
+
+def reflection_weights(E: np.ndarray, E_exact: np.ndarray | None, albedo: np.ndarray | None,
+                       exitance: np.ndarray) -> np.ndarray:
+    """(n,3) the mc profile's reflection factor at each shading point (pointsss.hfunction): kappa averaged over
+    the point's own light, weighted by its incidence-weighted irradiance (E_exact / E), taken on the share of
+    the exitance M that its own light accounts for, A(1) E / M (at most 1); the rest, light that reached the
+    point from elsewhere through the medium, keeps 1, as does a point with no light of its own (E = 0) and
+    the points and channels E_exact leaves unweighted (there it equals E, and the albedo is NaN). A uniformly
+    lit plane, whose M is A(1) E, takes the whole factor."""
+    if E_exact is None or albedo is None:
+        return np.ones_like(E, dtype=np.float64)
+    e = np.asarray(E, np.float64)
+    m = np.asarray(exitance, np.float64)
+    a = np.nan_to_num(np.asarray(albedo, np.float64), nan=0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kappa = np.where(e > 0, np.asarray(E_exact, np.float64) / np.where(e > 0, e, 1.0), 1.0)
+        share = np.where(m > 0, np.clip(a * e / np.where(m > 0, m, 1.0), 0.0, 1.0), 1.0)
+    return 1.0 + (kappa - 1.0) * share
+
+
+def point_radiance(exitance: np.ndarray, eta: np.ndarray, cos_out: np.ndarray, albedo: np.ndarray | None = None,
+                   E: np.ndarray | None = None, E_exact: np.ndarray | None = None) -> np.ndarray:
+    """(n,3) the radiance towards the eye of shading points from their exitance M (n,3): F_t/pi M
+    (radiance_from_exitance), and where ``albedo`` (n,3, the mc points' incidence albedo, NaN elsewhere) is
+    given, times the exit factor (exit_weights) and the reflection factor of the points' own light E
+    (incidence-weighted) and E_exact (weighted by the exact reflection towards the eye; None: factor 1)
+    (reflection_weights). What evaluate_tile shades its points with, and EvaluatePoints its radiance."""
+    L = radiance_from_exitance(exitance, eta, cos_out)
+    if albedo is None:
+        return L
+    return L * exit_weights(albedo, cos_out) * reflection_weights(E, E_exact, albedo, exitance)
+
+
 def filter_to_pixels(pixel: np.ndarray, weights: np.ndarray, values: np.ndarray, n_pixels: int) -> np.ndarray:
     """Box-filter sample values into pixels: Σ w·value per pixel, float64.
 

@@ -28,7 +28,7 @@ from .edge import (DEFAULT_EDGE_LIGHT_SAMPLES, DEFAULT_EDGE_METHOD, DEFAULT_EDGE
                    line_rows_correction, line_tables, local_edge_correction, step_edge_correction, step_kinds,
                    step_lights, step_tables, STEP_RAMP)
 from .exr import CHANNELS, COMPRESSIONS, DEFAULT_COMPRESSION, write_exr
-from .shading import (exit_weights, filter_to_pixels, hit_positions_on_triangles, radiance_from_exitance,
+from .shading import (filter_to_pixels, hit_positions_on_triangles, point_radiance, profile_incidence,
                       shading_normals)
 
 #: Shading points handed to the integrator at once: bounds the per-batch
@@ -496,9 +496,7 @@ def evaluate_tile(stage_path: str | os.PathLike[str], frame: float, cloud_path: 
             rec.count("edge_corrected_points", corrected)
             rec.count("edge_rays", ray_scene.rays_traced - rays0)
         total_missing = int(result["missing"])
-        L = radiance_from_exitance(result["exitance"], eta, cos_out)
-        if response is not None:
-            L = L * exit_weights(response, cos_out) * _reflection_weights(E, E_exact, response, result["exitance"])
+        L = point_radiance(result["exitance"], eta, cos_out, response, E, E_exact)
         # the material's subsurface weight (standard_surface subsurface, OpenPBR subsurface_weight,
         # PxrSurface subsurfaceGain) scales the lobe; the exitance AOVs stay unweighted
         weight_of_mesh = np.array([float(getattr(m.material, "weight", 1.0)) if m.is_sss else 0.0 for m in meshes])
@@ -646,7 +644,7 @@ def _correct_along(result: dict[str, np.ndarray], profiles: dict[int, Any], pos:
             sel = np.flatnonzero(flagged & (sgroup == g) & (eta == e))
             for part, receiver in _batches(sel, batch, point_mesh, rig.linked):
 
-                resp_g = _profile_incidence(prof)
+                resp_g = profile_incidence(prof)
 
                 def irradiance_at(p: np.ndarray, n: np.ndarray, _e: float = float(e), _r: int = receiver,
                                   _a: np.ndarray | None = resp_g) -> np.ndarray:
@@ -1048,32 +1046,6 @@ def _check_radiance(L: np.ndarray, result: dict[str, np.ndarray], pos: np.ndarra
                              "the subsurface radius of the material there")
 
 
-def _reflection_weights(E: np.ndarray, E_exact: np.ndarray | None, albedo: np.ndarray | None,
-                        exitance: np.ndarray) -> np.ndarray:
-    """(n,3) the mc profile's reflection factor at each shading point (pointsss.hfunction): kappa averaged over
-    the point's own light, weighted by its incidence-weighted irradiance (E_exact / E), taken on the share of
-    the exitance M that its own light accounts for, A(1) E / M (at most 1); the rest, light that reached the
-    point from elsewhere through the medium, keeps 1, as does a point with no light of its own (E = 0) and
-    the points and channels E_exact leaves unweighted (there it equals E, and the albedo is NaN). A uniformly
-    lit plane, whose M is A(1) E, takes the whole factor."""
-    if E_exact is None or albedo is None:
-        return np.ones_like(E, dtype=np.float64)
-    e = np.asarray(E, np.float64)
-    m = np.asarray(exitance, np.float64)
-    a = np.nan_to_num(np.asarray(albedo, np.float64), nan=0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        kappa = np.where(e > 0, np.asarray(E_exact, np.float64) / np.where(e > 0, e, 1.0), 1.0)
-        share = np.where(m > 0, np.clip(a * e / np.where(m > 0, m, 1.0), 0.0, 1.0), 1.0)
-    return 1.0 + (kappa - 1.0) * share
-
-
-def _profile_incidence(profile: Any) -> np.ndarray | None:
-    """(3,) the incidence albedo of an mc profile (its albedo; NaN for a local channel), None for the others."""
-    if getattr(profile, "kind", "") != "mc":
-        return None
-    return np.where(profile.local, np.nan, np.asarray(profile.albedo, np.float64))
-
-
 def _incidence_albedo(profiles: dict[int, Any], sgroup: np.ndarray,
                       params: dict[str, np.ndarray] | None) -> np.ndarray | None:
     """(n,3) per shading point the albedo that weights its light by incidence and its radiance by exit
@@ -1081,7 +1053,7 @@ def _incidence_albedo(profiles: dict[int, Any], sgroup: np.ndarray,
     NaN for the other groups' points and for local channels; None without an mc group."""
     from ..profiles import MAX_ALBEDO
 
-    mc = {g: a for g, prof in profiles.items() if (a := _profile_incidence(prof)) is not None}
+    mc = {g: a for g, prof in profiles.items() if (a := profile_incidence(prof)) is not None}
     if not mc:
         return None
     out = np.full((len(sgroup), 3), np.nan)
