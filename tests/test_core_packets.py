@@ -180,7 +180,7 @@ def test_packets_on_a_partial_cloud_count_the_absent_chunks() -> None:
 
 @pytest.mark.parametrize("bad", [1, 0, "yes", None])
 def test_packets_must_be_true_or_false(sphere, bad) -> None:
-    assert Integrator(sphere[0], SKIN1).settings()["packets"] is False  # opt-in
+    assert Integrator(sphere[0], SKIN1).settings()["packets"] is True  # the default
     cloud, *_ = sphere
     with pytest.raises(InputError, match="packets"):
         Integrator(cloud, SKIN1, packets=bad)

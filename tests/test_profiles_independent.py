@@ -109,7 +109,9 @@ def test_integrator_rd_table_matches_the_reference_through_a_one_point_cloud(kin
     area = 1e-10
     irradiance = np.array([[1.0, 2.0, 4.0]])
     cloud = PointCloud(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.array([area]), irradiance)
-    integ = Integrator(cloud, profile, disk=False)
+    # each point's own traversal (no packets: a packet would take the point as a node of its far field's
+    # expansion, which is not the table's value)
+    integ = Integrator(cloud, profile, disk=False, packets=False)
     r = np.geomspace(1e-3, 8.0, 40)  # below the culling radius of every channel
     points = np.stack([r, np.zeros_like(r), np.zeros_like(r)], axis=1)
     normals = np.tile([0.0, 0.0, 1.0], (r.size, 1))

@@ -59,10 +59,9 @@ MAX_K = 1024
 #: whose diagonal is at most PACKET_EXTENT x their largest disk radius, in the box of the cloud's points there)
 #: traverse the tree's upper part once and take the nodes that every point of the cell may take as a
 #: second-order expansion about its centre. A cell's far field follows from the cell and the cloud alone: a
-#: point's result does not depend on the others in the call, nor on their order. Off by default: with it on, a
-#: tile's image channels are the same bits in any tiling, but its nodes AOV (the traversal's own visits) is not
-#: (docs/performance.md, "Packets").
-DEFAULT_PACKETS = False
+#: point's result does not depend on the others in the call, nor on their order, and a tiled frame is the one-tile
+#: frame bit for bit.
+DEFAULT_PACKETS = True
 PACKET_EXTENT = 3.0
 
 

@@ -76,41 +76,72 @@ void leaf_rd_scalar(const RdTable &t, const double q[3], const float *position, 
 
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
 #define POINTSSS_LEAF_AVX2 1
+// RdTable::lookup's constants, four lanes wide
+struct RdLanes {
+    __m256d q0, q1, q2;  // the query
+    __m128i bits0, last, zero, one;
+    __m256d step;
+};
+
+__attribute__((target("avx2"), always_inline)) inline RdLanes rd_lanes(const RdTable &t, const double q[3]) {
+    RdLanes c;
+    c.q0 = _mm256_set1_pd(q[0]);
+    c.q1 = _mm256_set1_pd(q[1]);
+    c.q2 = _mm256_set1_pd(q[2]);
+    // s >= 0: its float bits are below 2^31, so bits - bits0 in int32 is RdTable::lookup's int64 difference
+    c.bits0 = _mm_set1_epi32(int32_t(t.bits0));
+    c.last = _mm_set1_epi32(int32_t(t.n - 2));
+    c.zero = _mm_setzero_si128();
+    c.one = _mm_set1_epi32(int32_t(1) << RdTable::kShift);
+    c.step = _mm256_set1_pd(1.0 / double(int64_t(1) << RdTable::kShift));
+    return c;
+}
+
+// Four points (positions p, 3 floats each): their offsets to the query, squared distances (dist2's
+// arithmetic) and Rd of the three channels (RdTable::lookup's)
+struct Rd4 {
+    __m256d dx, dy, dz, s, f0, f1, f2;
+};
+
+__attribute__((target("avx2"), always_inline)) inline Rd4 rd4(const RdTable &t, const RdLanes &c, const float *p) {
+    Rd4 r;
+    r.dx = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[0], p[3], p[6], p[9])), c.q0);
+    r.dy = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[1], p[4], p[7], p[10])), c.q1);
+    r.dz = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[2], p[5], p[8], p[11])), c.q2);
+    // dist2: ((0 + dx^2) + dy^2) + dz^2, and 0 + dx^2 is dx^2
+    r.s = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(r.dx, r.dx), _mm256_mul_pd(r.dy, r.dy)),
+                        _mm256_mul_pd(r.dz, r.dz));
+    const __m128i u = _mm_max_epi32(_mm_sub_epi32(_mm_castps_si128(_mm256_cvtpd_ps(r.s)), c.bits0), c.zero);
+    const __m128i node = _mm_min_epi32(_mm_srli_epi32(u, RdTable::kShift), c.last);
+    // past the last node the weight is 1 (2^kShift x step)
+    const __m128i rem = _mm_min_epi32(_mm_sub_epi32(u, _mm_slli_epi32(node, RdTable::kShift)), c.one);
+    const __m256d w = _mm256_mul_pd(_mm256_cvtepi32_pd(rem), c.step);
+    alignas(16) int32_t row[4];
+    _mm_store_si128(reinterpret_cast<__m128i *>(row), node);
+    const float *r0 = t.f + 3 * int64_t(row[0]), *r1 = t.f + 3 * int64_t(row[1]), *r2 = t.f + 3 * int64_t(row[2]),
+                *r3 = t.f + 3 * int64_t(row[3]);
+    // each row's F0..F2 of its node and of the next: [0, 4) and [2, 6), transposed to columns
+    __m128 a0 = _mm_loadu_ps(r0), a1 = _mm_loadu_ps(r1), a2 = _mm_loadu_ps(r2), a3 = _mm_loadu_ps(r3);
+    __m128 b0 = _mm_loadu_ps(r0 + 2), b1 = _mm_loadu_ps(r1 + 2), b2 = _mm_loadu_ps(r2 + 2), b3 = _mm_loadu_ps(r3 + 2);
+    _MM_TRANSPOSE4_PS(a0, a1, a2, a3);  // a0..a2: F0..F2 of the node
+    _MM_TRANSPOSE4_PS(b0, b1, b2, b3);  // b1..b3: F0..F2 of the next node
+    // lookup: t[c] + w * (t[3 + c] - t[c]), the difference in float
+    r.f0 = _mm256_add_pd(_mm256_cvtps_pd(a0), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b1, a0))));
+    r.f1 = _mm256_add_pd(_mm256_cvtps_pd(a1), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b2, a1))));
+    r.f2 = _mm256_add_pd(_mm256_cvtps_pd(a2), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b3, a2))));
+    return r;
+}
+
 __attribute__((target("avx2"))) void leaf_rd_avx2(const RdTable &t, const double q[3], const float *position,
                                                   int64_t n, double *d2, double *rd0, double *rd1, double *rd2) {
-    const __m256d q0 = _mm256_set1_pd(q[0]), q1 = _mm256_set1_pd(q[1]), q2 = _mm256_set1_pd(q[2]);
-    // s >= 0: its float bits are below 2^31, so bits - bits0 in int32 is RdTable::lookup's int64 difference
-    const __m128i bits0 = _mm_set1_epi32(int32_t(t.bits0)), last = _mm_set1_epi32(int32_t(t.n - 2));
-    const __m128i zero = _mm_setzero_si128(), one = _mm_set1_epi32(int32_t(1) << RdTable::kShift);
-    const __m256d step = _mm256_set1_pd(1.0 / double(int64_t(1) << RdTable::kShift));
+    const RdLanes c = rd_lanes(t, q);
     int64_t k = 0;
     for (; k + 4 <= n; k += 4) {
-        const float *p = &position[3 * k];
-        const __m256d dx = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[0], p[3], p[6], p[9])), q0);
-        const __m256d dy = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[1], p[4], p[7], p[10])), q1);
-        const __m256d dz = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[2], p[5], p[8], p[11])), q2);
-        // dist2: ((0 + dx^2) + dy^2) + dz^2, and 0 + dx^2 is dx^2
-        const __m256d s = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)),
-                                        _mm256_mul_pd(dz, dz));
-        _mm256_storeu_pd(&d2[k], s);
-        const __m128i u = _mm_max_epi32(_mm_sub_epi32(_mm_castps_si128(_mm256_cvtpd_ps(s)), bits0), zero);
-        const __m128i node = _mm_min_epi32(_mm_srli_epi32(u, RdTable::kShift), last);
-        // past the last node the weight is 1 (2^kShift x step)
-        const __m128i rem = _mm_min_epi32(_mm_sub_epi32(u, _mm_slli_epi32(node, RdTable::kShift)), one);
-        const __m256d w = _mm256_mul_pd(_mm256_cvtepi32_pd(rem), step);
-        alignas(16) int32_t row[4];
-        _mm_store_si128(reinterpret_cast<__m128i *>(row), node);
-        const float *r0 = t.f + 3 * int64_t(row[0]), *r1 = t.f + 3 * int64_t(row[1]), *r2 = t.f + 3 * int64_t(row[2]),
-                    *r3 = t.f + 3 * int64_t(row[3]);
-        // each row's F0..F2 of its node and of the next: [0, 4) and [2, 6), transposed to columns
-        __m128 a0 = _mm_loadu_ps(r0), a1 = _mm_loadu_ps(r1), a2 = _mm_loadu_ps(r2), a3 = _mm_loadu_ps(r3);
-        __m128 b0 = _mm_loadu_ps(r0 + 2), b1 = _mm_loadu_ps(r1 + 2), b2 = _mm_loadu_ps(r2 + 2), b3 = _mm_loadu_ps(r3 + 2);
-        _MM_TRANSPOSE4_PS(a0, a1, a2, a3);  // a0..a2: F0..F2 of the node
-        _MM_TRANSPOSE4_PS(b0, b1, b2, b3);  // b1..b3: F0..F2 of the next node
-        // lookup: t[c] + w * (t[3 + c] - t[c]), the difference in float
-        _mm256_storeu_pd(&rd0[k], _mm256_add_pd(_mm256_cvtps_pd(a0), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b1, a0)))));
-        _mm256_storeu_pd(&rd1[k], _mm256_add_pd(_mm256_cvtps_pd(a1), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b2, a1)))));
-        _mm256_storeu_pd(&rd2[k], _mm256_add_pd(_mm256_cvtps_pd(a2), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b3, a2)))));
+        const Rd4 r = rd4(t, c, &position[3 * k]);
+        _mm256_storeu_pd(&d2[k], r.s);
+        _mm256_storeu_pd(&rd0[k], r.f0);
+        _mm256_storeu_pd(&rd1[k], r.f1);
+        _mm256_storeu_pd(&rd2[k], r.f2);
     }
     // the callers are SSE code: with the upper halves of the ymm registers left dirty each of their
     // instructions would pay for the transition (the compiler does not insert this here)
@@ -161,10 +192,7 @@ __attribute__((target("avx2"))) int64_t leaf_sums_avx2(const RdTable &t, const d
                                                         double a2, bool disk, double *d2, double *rd0, double *rd1,
                                                         double *rd2, double sum[3], int32_t *special,
                                                         double *const *keep, size_t *kept_n) {
-    const __m256d q0 = _mm256_set1_pd(q[0]), q1 = _mm256_set1_pd(q[1]), q2 = _mm256_set1_pd(q[2]);
-    const __m128i bits0 = _mm_set1_epi32(int32_t(t.bits0)), last = _mm_set1_epi32(int32_t(t.n - 2));
-    const __m128i zero = _mm_setzero_si128(), one = _mm_set1_epi32(int32_t(1) << RdTable::kShift);
-    const __m256d step = _mm256_set1_pd(1.0 / double(int64_t(1) << RdTable::kShift));
+    const RdLanes c = rd_lanes(t, q);
     const __m256d smax = _mm256_set1_pd(s_max), disk2 = _mm256_set1_pd(disk ? a2 : -1.0), pi = _mm256_set1_pd(kPi);
     const __m256d zero_d = _mm256_setzero_pd();
     const __m128i gv = _mm_set1_epi32(g);
@@ -172,28 +200,9 @@ __attribute__((target("avx2"))) int64_t leaf_sums_avx2(const RdTable &t, const d
     int64_t m = 0, k = 0;
     size_t at = *kept_n;
     for (; k + 4 <= n; k += 4) {
-        const float *p = &position[3 * k];
-        const __m256d dx = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[0], p[3], p[6], p[9])), q0);
-        const __m256d dy = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[1], p[4], p[7], p[10])), q1);
-        const __m256d dz = _mm256_sub_pd(_mm256_cvtps_pd(_mm_setr_ps(p[2], p[5], p[8], p[11])), q2);
-        const __m256d s = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)),
-                                        _mm256_mul_pd(dz, dz));
+        const Rd4 r = rd4(t, c, &position[3 * k]);
+        const __m256d dx = r.dx, dy = r.dy, dz = r.dz, s = r.s, f0 = r.f0, f1 = r.f1, f2 = r.f2;
         _mm256_storeu_pd(&d2[k], s);
-        const __m128i u = _mm_max_epi32(_mm_sub_epi32(_mm_castps_si128(_mm256_cvtpd_ps(s)), bits0), zero);
-        const __m128i node = _mm_min_epi32(_mm_srli_epi32(u, RdTable::kShift), last);
-        const __m128i rem = _mm_min_epi32(_mm_sub_epi32(u, _mm_slli_epi32(node, RdTable::kShift)), one);
-        const __m256d w = _mm256_mul_pd(_mm256_cvtepi32_pd(rem), step);
-        alignas(16) int32_t row[4];
-        _mm_store_si128(reinterpret_cast<__m128i *>(row), node);
-        const float *r0 = t.f + 3 * int64_t(row[0]), *r1 = t.f + 3 * int64_t(row[1]), *r2 = t.f + 3 * int64_t(row[2]),
-                    *r3 = t.f + 3 * int64_t(row[3]);
-        __m128 a0 = _mm_loadu_ps(r0), a1 = _mm_loadu_ps(r1), a2v = _mm_loadu_ps(r2), a3 = _mm_loadu_ps(r3);
-        __m128 b0 = _mm_loadu_ps(r0 + 2), b1 = _mm_loadu_ps(r1 + 2), b2 = _mm_loadu_ps(r2 + 2), b3 = _mm_loadu_ps(r3 + 2);
-        _MM_TRANSPOSE4_PS(a0, a1, a2v, a3);
-        _MM_TRANSPOSE4_PS(b0, b1, b2, b3);
-        const __m256d f0 = _mm256_add_pd(_mm256_cvtps_pd(a0), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b1, a0))));
-        const __m256d f1 = _mm256_add_pd(_mm256_cvtps_pd(a1), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b2, a1))));
-        const __m256d f2 = _mm256_add_pd(_mm256_cvtps_pd(a2v), _mm256_mul_pd(w, _mm256_cvtps_pd(_mm_sub_ps(b3, a2v))));
         _mm256_storeu_pd(&rd0[k], f0);
         _mm256_storeu_pd(&rd1[k], f1);
         _mm256_storeu_pd(&rd2[k], f2);
