@@ -993,6 +993,62 @@ void disk_moments(Weight w, const DiskPoints &dp, double reach2, double reach, c
 #pragma GCC diagnostic pop
 #endif
 
+// The tree's node ids as the traversals number them: top nodes 0 .. top_count - 1, then each present chunk's
+// nodes at top_count + slot * 2^(depth+1) + local, so that slot and local index come from a shift and a mask.
+struct NodeIds {
+    int64_t top_count, K, first_leaf;
+    int level_bits;  // K + 1 == 1 << level_bits
+    explicit NodeIds(const PointTree &tree)
+        : top_count(2 * tree.top_leaves - 1), K(tree.nodes_per_chunk), first_leaf((int64_t(1) << tree.depth) - 1),
+          level_bits(tree.depth + 1) {}
+    bool is_top(int64_t id) const { return id < top_count; }
+    // the arrays that hold node id, and its index in them
+    const NodeArrays &arrays(const PointTree &tree, int64_t id, int64_t &j) const {
+        if (id < top_count) {
+            j = id;
+            return tree.top;
+        }
+        const int64_t gj = id - top_count;
+        j = (gj >> level_bits) * K + (gj & K);
+        return tree.nodes;
+    }
+    // a chunk's leaf (not a top node)
+    bool is_leaf(int64_t id) const { return id >= top_count && ((id - top_count) & K) >= first_leaf; }
+};
+
+enum class Opened { Children, Missing, Leaf };
+
+// Opens node id: pushes its admissible children (a top leaf: its chunk's root) and says Children; a top leaf
+// whose chunk is absent: Missing; a chunk's leaf: Leaf, its points [b, e).
+template <class Admissible, class Push>
+inline Opened open_node(const PointTree &tree, const NodeIds &ids, int64_t id, Admissible &&admissible, Push &&push,
+                        int64_t &b, int64_t &e) {
+    if (ids.is_top(id)) {
+        if (id >= tree.top_leaves - 1) {
+            const int64_t chunk = id - (tree.top_leaves - 1);
+            const int64_t s = chunk < tree.n_chunks ? tree.chunk_slot[chunk] : -1;
+            if (s < 0) return Opened::Missing;
+            push(ids.top_count + (s << ids.level_bits));
+        } else {
+            for (int64_t child = 2 * id + 1; child <= 2 * id + 2; ++child)
+                if (admissible(tree.top.group[child])) push(child);
+        }
+        return Opened::Children;
+    }
+    const int64_t gj = id - ids.top_count;
+    const int64_t s = gj >> ids.level_bits, local = gj & ids.K;
+    if (local >= ids.first_leaf) {
+        const int64_t l = local - ids.first_leaf;
+        const int64_t count = tree.chunk_count(tree.slot_chunk[s]);
+        b = tree.slot_offset[s] + l * tree.leaf_size;
+        e = tree.slot_offset[s] + std::min((l + 1) * tree.leaf_size, count);
+        return Opened::Leaf;
+    }
+    for (int64_t child = 2 * local + 1; child <= 2 * local + 2; ++child)
+        if (admissible(tree.nodes.group[s * ids.K + child])) push(ids.top_count + (s << ids.level_bits) + child);
+    return Opened::Children;
+}
+
 // ProfileT: a Profile, or a per-point profile with the same interface (integrate_varying)
 template <class ProfileT>
 struct Traversal {
@@ -1170,10 +1226,7 @@ struct Traversal {
     // E(x); scale: the density's scale (0: none). The points inside the largest disk stay in disk_points for moments().
     void run(const double q[3], int32_t g, Candidates &cd, const float *normal, const float *ex, double scale,
              double sum[3], int64_t &visited, int64_t &missing) {
-        const int64_t top_count = 2 * tree.top_leaves - 1;
-        const int64_t K = tree.nodes_per_chunk;
-        const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
-        const int level_bits = tree.depth + 1;  // K + 1 == 1 << level_bits
+        const NodeIds ids(tree);
         const double radius = profile.max_radius();
         const double r2_cull = radius * radius;
         const double s_max = profile.rd_s_max();
@@ -1198,12 +1251,8 @@ struct Traversal {
         while (!stack.empty()) {
             const int64_t id = stack.back();
             stack.pop_back();
-            const bool is_top = id < top_count;
-            const NodeArrays &na = is_top ? tree.top : tree.nodes;
-            // chunk nodes are numbered top_count + slot * 2^(depth+1) + local, so
-            // that slot and local index come from a shift and a mask
-            const int64_t gj = id - top_count;
-            const int64_t j = is_top ? id : (gj >> level_bits) * K + (gj & K);
+            int64_t j;
+            const NodeArrays &na = ids.arrays(tree, id, j);
             ++visited;
             const double bd2 = box_dist2(q, &na.lo[3 * j], &na.hi[3 * j]);
             if (bd2 > r2_cull) continue;  // all of it beyond the profile's radius
@@ -1215,29 +1264,12 @@ struct Traversal {
                 add_node(q, na, j, dist2(q, &na.centroid[3 * j]), acc);
                 continue;
             }
-            if (is_top) {
-                if (id >= tree.top_leaves - 1) {
-                    const int64_t chunk = id - (tree.top_leaves - 1);
-                    const int64_t s = chunk < tree.n_chunks ? tree.chunk_slot[chunk] : -1;
-                    if (s < 0) { ++missing; continue; }
-                    stack.push_back(top_count + (s << level_bits));
-                } else {
-                    for (int64_t child = 2 * id + 1; child <= 2 * id + 2; ++child)
-                        if (admissible(tree.top.group[child])) stack.push_back(child);
-                }
-                continue;
+            int64_t b = 0, e = 0;
+            switch (open_node(tree, ids, id, admissible, [&](int64_t child) { stack.push_back(child); }, b, e)) {
+                case Opened::Missing: ++missing; break;
+                case Opened::Leaf: add_leaf(q, g, b, e, s_max, a2, disk, acc); break;
+                case Opened::Children: break;
             }
-            const int64_t s = gj >> level_bits, local = gj & K;
-            if (local >= first_leaf) {
-                const int64_t l = local - first_leaf;
-                const int64_t count = tree.chunk_count(tree.slot_chunk[s]);
-                const int64_t b = tree.slot_offset[s] + l * tree.leaf_size;
-                const int64_t e = tree.slot_offset[s] + std::min((l + 1) * tree.leaf_size, count);
-                add_leaf(q, g, b, e, s_max, a2, disk, acc);
-                continue;
-            }
-            for (int64_t child = 2 * local + 1; child <= 2 * local + 2; ++child)
-                if (admissible(tree.nodes.group[s * K + child])) stack.push_back(top_count + (s << level_bits) + child);
         }
         for (int c = 0; c < 3; ++c) sum[c] = acc[c];
         if (disk) candidate_sums(cd, normal, ex);
@@ -1431,10 +1463,7 @@ struct Packet {
 template <class ProfileT>
 int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const IntegratorSettings &settings,
                          const Packet &p, FarField &far, std::vector<int64_t> &seed, std::vector<int64_t> &stack) {
-    const int64_t top_count = 2 * tree.top_leaves - 1;
-    const int64_t K = tree.nodes_per_chunk;
-    const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
-    const int level_bits = tree.depth + 1;
+    const NodeIds ids(tree);
     const double radius = profile.max_radius(), r2_cull = radius * radius;
     double extent = 0.0, diag2 = 0.0;
     for (int a = 0; a < 3; ++a) {
@@ -1452,10 +1481,8 @@ int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const I
     while (!stack.empty()) {
         const int64_t id = stack.back();
         stack.pop_back();
-        const bool is_top = id < top_count;
-        const NodeArrays &na = is_top ? tree.top : tree.nodes;
-        const int64_t gj = id - top_count;
-        const int64_t j = is_top ? id : (gj >> level_bits) * K + (gj & K);
+        int64_t j;
+        const NodeArrays &na = ids.arrays(tree, id, j);
         ++visited;
         // the nearest and the farthest pair of points of the packet's box and the node's
         double near2 = 0.0, far2 = 0.0, node_extent = 0.0;
@@ -1499,25 +1526,15 @@ int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const I
                 continue;
             }
         }
-        if (is_top) {
-            if (id >= tree.top_leaves - 1) {
-                const int64_t chunk = id - (tree.top_leaves - 1);
-                const int64_t s = chunk < tree.n_chunks ? tree.chunk_slot[chunk] : -1;
-                if (s < 0) seed.push_back(id);  // each query counts it missing (or culls it)
-                else stack.push_back(top_count + (s << level_bits));
-            } else {
-                for (int64_t child = 2 * id + 1; child <= 2 * id + 2; ++child)
-                    if (admissible(tree.top.group[child])) stack.push_back(child);
-            }
-            continue;
-        }
-        const int64_t s = gj >> level_bits, local = gj & K;
-        if (local >= first_leaf || node_extent <= extent) {
+        // a chunk's leaf, or a chunk node no larger than the box: each query decides for itself
+        if (!ids.is_top(id) && (ids.is_leaf(id) || node_extent <= extent)) {
             seed.push_back(id);
             continue;
         }
-        for (int64_t child = 2 * local + 1; child <= 2 * local + 2; ++child)
-            if (admissible(tree.nodes.group[s * K + child])) stack.push_back(top_count + (s << level_bits) + child);
+        int64_t b = 0, e = 0;
+        if (open_node(tree, ids, id, admissible, [&](int64_t child) { stack.push_back(child); }, b, e) ==
+            Opened::Missing)
+            seed.push_back(id);  // each query counts it missing (or culls it)
     }
     return visited;
 }
@@ -1702,10 +1719,7 @@ Packet cell_packet(const IntegratorSettings &settings, const Profile &profile, c
 // where none lies there.
 bool cloud_box_within(const PointTree &tree, const double lo[3], const double hi[3], int32_t g, double out_lo[3],
                       double out_hi[3]) {
-    const int64_t top_count = 2 * tree.top_leaves - 1;
-    const int64_t K = tree.nodes_per_chunk;
-    const int64_t first_leaf = (int64_t(1) << tree.depth) - 1;
-    const int level_bits = tree.depth + 1;
+    const NodeIds ids(tree);
     for (int a = 0; a < 3; ++a) {
         out_lo[a] = std::numeric_limits<double>::infinity();
         out_hi[a] = -std::numeric_limits<double>::infinity();
@@ -1724,10 +1738,8 @@ bool cloud_box_within(const PointTree &tree, const double lo[3], const double hi
     while (!stack.empty()) {
         const int64_t id = stack.back();
         stack.pop_back();
-        const bool is_top = id < top_count;
-        const NodeArrays &na = is_top ? tree.top : tree.nodes;
-        const int64_t gj = id - top_count;
-        const int64_t j = is_top ? id : (gj >> level_bits) * K + (gj & K);
+        int64_t j;
+        const NodeArrays &na = ids.arrays(tree, id, j);
         bool meets = true, within = true;
         for (int a = 0; a < 3; ++a) {
             const double nlo = double(na.lo[3 * j + a]), nhi = double(na.hi[3 * j + a]);
@@ -1739,23 +1751,9 @@ bool cloud_box_within(const PointTree &tree, const double lo[3], const double hi
             take(&na.lo[3 * j], &na.hi[3 * j]);
             continue;
         }
-        if (is_top) {
-            if (id >= tree.top_leaves - 1) {
-                const int64_t chunk = id - (tree.top_leaves - 1);
-                const int64_t s = chunk < tree.n_chunks ? tree.chunk_slot[chunk] : -1;
-                if (s >= 0) stack.push_back(top_count + (s << level_bits));
-            } else {
-                for (int64_t child = 2 * id + 1; child <= 2 * id + 2; ++child)
-                    if (admissible(tree.top.group[child])) stack.push_back(child);
-            }
-            continue;
-        }
-        const int64_t s = gj >> level_bits, local = gj & K;
-        if (local >= first_leaf) {
-            const int64_t l = local - first_leaf;
-            const int64_t count = tree.chunk_count(tree.slot_chunk[s]);
-            const int64_t b = tree.slot_offset[s] + l * tree.leaf_size;
-            const int64_t e = tree.slot_offset[s] + std::min((l + 1) * tree.leaf_size, count);
+        int64_t b = 0, e = 0;
+        if (open_node(tree, ids, id, admissible, [&](int64_t child) { stack.push_back(child); }, b, e) ==
+            Opened::Leaf) {
             for (int64_t p = b; p < e; ++p) {
                 if (g >= 0 && tree.group[p] != g) continue;
                 const float *x = &tree.position[3 * p];
@@ -1763,10 +1761,7 @@ bool cloud_box_within(const PointTree &tree, const double lo[3], const double hi
                 for (int a = 0; a < 3; ++a) in = in && double(x[a]) >= lo[a] && double(x[a]) <= hi[a];
                 if (in) take(x, x);
             }
-            continue;
         }
-        for (int64_t child = 2 * local + 1; child <= 2 * local + 2; ++child)
-            if (admissible(tree.nodes.group[s * K + child])) stack.push_back(top_count + (s << level_bits) + child);
     }
     return any;
 }
