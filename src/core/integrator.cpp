@@ -234,20 +234,10 @@ __attribute__((target("avx2"))) int64_t leaf_sums_avx2(const RdTable &t, const d
             // inside its own disk)
             const __m256i perm = _mm256_loadu_si256(reinterpret_cast<const __m256i *>(kPackLanes.index[kept]));
             const bool all = kept == 15;
-            pack_store(keep[kDiskD2] + at, s, perm, all);
-            pack_store(keep[kDiskA] + at, a, perm, all);
-            pack_store(keep[kDiskE] + at, e0, perm, all);
-            pack_store(keep[kDiskE + 1] + at, e1, perm, all);
-            pack_store(keep[kDiskE + 2] + at, e2, perm, all);
-            pack_store(keep[kDiskD] + at, dx, perm, all);
-            pack_store(keep[kDiskD + 1] + at, dy, perm, all);
-            pack_store(keep[kDiskD + 2] + at, dz, perm, all);
-            pack_store(keep[kDiskRd] + at, f0, perm, all);
-            pack_store(keep[kDiskRd + 1] + at, f1, perm, all);
-            pack_store(keep[kDiskRd + 2] + at, f2, perm, all);
-            pack_store(keep[kDiskRp] + at, f0, perm, all);
-            pack_store(keep[kDiskRp + 1] + at, f1, perm, all);
-            pack_store(keep[kDiskRp + 2] + at, f2, perm, all);
+            // in the fields' order: d2, area, irradiance, offset, Rd, the point's Rd
+            const __m256d field[kDiskPushed] = {s, a, e0, e1, e2, dx, dy, dz, f0, f1, f2, f0, f1, f2};
+            static_assert(kDiskA == 1 && kDiskE == 2 && kDiskD == 5 && kDiskRd == 8 && kDiskRp == 11, "field order");
+            for (int f = 0; f < kDiskPushed; ++f) pack_store(keep[f] + at, field[f], perm, all);
             at += size_t(__builtin_popcount(unsigned(kept)));
         }
     }
