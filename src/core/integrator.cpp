@@ -1382,7 +1382,7 @@ inline void query_point(const PointTree &tree, const Queries &queries, int64_t i
     g = queries.groups ? queries.groups[i] : -1;
 }
 
-// The far field of a packet of queries (IntegratorSettings::packet): the nodes that the tree's criterion
+// The far field of a packet of queries (IntegratorSettings::packets): the nodes that the tree's criterion
 // accepts for every point of the packet's box, each as the second-order expansion about the box's centre
 // x0 of its add_node value, F(|c - x|^2) with F(s) = Rd(sqrt s): about x0 + t, F - 2 F' d.t + 2 F'' (d.t)^2
 // + F' |t|^2, d = c - x0 (the node's own spread correction taken at x0).
