@@ -2,6 +2,7 @@
 
     python bench/bench_core.py defaults            # the study behind docs/defaults.md
     python bench/bench_core.py perf --sizes 1e5 1e6 1e7 [--threads 1 2]
+    python bench/bench_core.py packets --extents 1 2 3 4      # the packets' cell size against its cost and error
 
 Prints its figures, the machine and the command. Speed figures always come
 with their error against the brute-force sum (on a subsample).
@@ -238,6 +239,39 @@ def perf(args) -> None:
         print(r)
 
 
+def packets(args) -> None:
+    """The packets' cell diagonal (its factor over the disk radius) against speed and tree error: one thread,
+    coherent shading points of a lit patch of the bench sphere, lowest CPU of --repeats."""
+    header()
+    rng = np.random.default_rng(2)
+    n = int(float(args.size))
+    p, nrm, area, e = lit_sphere(n, 100.0, rng)
+    cloud = PointCloud(p, nrm, area, e, threads=1)
+    order = np.asarray(cloud.order)
+    start = int(np.argmax(p[order, 0] > 70.0))  # a lit patch, in tree order
+    idx = order[start:start + args.queries]
+    q = p[idx] + rng.normal(scale=1e-3, size=(idx.size, 3))
+    step = max(1, idx.size // args.check)
+    cq, ci = q[::step], idx[::step]
+    print(f"# {n:.0e} cloud points, {idx.size} coherent shading points, 1 thread; tree error: relative RMS over"
+          f" {cq.shape[0]} of them against the same method with every node opened")
+    print("rule | packets | extent | shading pts/s (CPU) | tree error | nodes/query")
+    for rule in args.alpha_rules:
+        ref = Integrator(cloud, SKIN1, alpha_rule=rule, threads=1, max_solid_angle=0.0).exitance(cq, nrm[ci], e[ci])
+        for extent in [None, *args.extents]:
+            it = Integrator(cloud, SKIN1, alpha_rule=rule, threads=1, packets=extent is not None)
+            if extent is not None:
+                it._settings.packet_extent = extent
+            best = math.inf
+            for _ in range(args.repeats):
+                cpu0 = time.process_time()
+                out = it.exitance_terms(q, nrm[idx], e[idx])
+                best = min(best, time.process_time() - cpu0)
+            err = rel_rms(it.exitance(cq, nrm[ci], e[ci]), ref)
+            print(f"{rule} | {'on' if extent else 'off'} | {extent if extent else '-'} | {idx.size / best:,.0f} | "
+                  f"{err:.4f} | {out['nodes'].mean():.0f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -252,8 +286,15 @@ def main() -> None:
                     help="also time each method with packets (Integrator(packets=True)), against the same references")
     pp.add_argument("--alpha-rules", nargs="+", default=["scale", "channel"], choices=["scale", "channel"],
                     help="the disk methods timed, by alpha_rule (each against its own every-node-opened sum)")
+    kp = sub.add_parser("packets")
+    kp.add_argument("--size", default="1e6")
+    kp.add_argument("--queries", type=int, default=20000)
+    kp.add_argument("--check", type=int, default=300, help="shading points checked against every node opened")
+    kp.add_argument("--extents", nargs="+", type=float, default=[1.0, 2.0, 3.0, 4.0])
+    kp.add_argument("--repeats", type=int, default=3)
+    kp.add_argument("--alpha-rules", nargs="+", default=["scale"], choices=["scale", "channel"])
     args = ap.parse_args()
-    {"defaults": study_defaults, "perf": perf}[args.what](args)
+    {"defaults": study_defaults, "perf": perf, "packets": packets}[args.what](args)
 
 
 if __name__ == "__main__":

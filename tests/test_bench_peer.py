@@ -7,13 +7,14 @@ None of these needs Mitsuba; the one test that renders with it skips where it is
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from script_module import load_script
 
 BENCH = Path(__file__).resolve().parents[1] / "bench"
 sys.path.insert(0, str(BENCH))
@@ -247,10 +248,7 @@ def test_pointsss_flow_matches_the_exact_quadrature_of_its_model(tmp_path):
 
 
 def test_bench_scripts_name_an_unknown_profile_kind(capsys):
-    spec = importlib.util.spec_from_file_location("pointsss_bench_truth", BENCH / "bench_profile_truth.py")
-    module = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
+    module = load_script(BENCH / "bench_profile_truth.py", "pointsss_bench_truth")
     with pytest.raises(SystemExit, match="profile kind\\(s\\) gaussian unknown to pointsss"):
         module.main(["--profiles", "dipole", "gaussian"])
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import json
 import subprocess
 import sys
@@ -20,17 +19,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from script_module import load_script
+
 ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("matplotlib", "grpc", "pxr", "zarr")
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("pointsss_bench_shot", ROOT / "bench" / "bench_shot.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
-    return module
+    return load_script(ROOT / "bench" / "bench_shot.py", "pointsss_bench_shot")
 
 
 # --------------------------------------------------------------------------- the shot

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import io
 import math
 import subprocess
@@ -11,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from script_module import load_script
 
 from pointsss.shot.render import render
 from pointsss.stats.images import read_exr_channels
@@ -22,10 +23,7 @@ NAMES = ("lit_plane", "shadow_edge", "sphere", "multi_group")
 
 
 def _generator():
-    spec = importlib.util.spec_from_file_location("make_examples", EXAMPLES / "make_examples.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(EXAMPLES / "make_examples.py", "make_examples")
 
 
 def test_committed_examples_are_what_the_generator_writes(tmp_path: Path) -> None:

@@ -5,14 +5,14 @@ the same bytes whichever way the meshes come."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from script_module import load_script
 
 import pointsss
 from pointsss.cloud.scene_cache import POINTS, RECORDS, TRIANGLES, read_scene
@@ -28,12 +28,7 @@ RES = (96, 54)
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("pointsss_bench_shot_memory", ROOT / "bench" / "bench_shot.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
-    return module
+    return load_script(ROOT / "bench" / "bench_shot.py", "pointsss_bench_shot_memory")
 
 
 def _chess(directory: Path, *, captured: int = 4) -> dict:

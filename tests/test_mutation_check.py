@@ -9,15 +9,13 @@ from pathlib import Path
 
 import pytest
 
+from script_module import load_script
+
 HERE = Path(__file__).resolve().parent
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location("mutation_check", HERE / "mutation_check.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["mutation_check"] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script(HERE / "mutation_check.py", "mutation_check")
 
 
 def test_every_mutation_applies_once_to_the_installed_source():

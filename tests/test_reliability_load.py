@@ -10,11 +10,11 @@ the same driver; this test asserts correctness only.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import psutil
+
+from script_module import load_script
 
 from pointsss.services.local import spawn
 
@@ -22,13 +22,7 @@ CLIENTS, CALLS_PER_ROUND, ROUNDS, POINTS, BAKES = 8, 100, 2, 64, 2
 
 
 def _driver():
-    path = Path(__file__).resolve().parents[1] / "bench" / "bench_load.py"
-    spec = importlib.util.spec_from_file_location("pointsss_bench_load", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
-    return module
+    return load_script(Path(__file__).resolve().parents[1] / "bench" / "bench_load.py", "pointsss_bench_load")
 
 
 def test_eight_clients_and_two_bakes_nothing_lost_twice_or_crossed_and_memory_flat(tmp_path):

@@ -16,6 +16,11 @@ namespace pointsss {
 constexpr int32_t kGroupMixed = -1;
 constexpr int32_t kGroupEmpty = -2;
 
+// May a node of group node_group hold points of group g (g < 0: any)? Not when it is empty.
+inline bool group_admits(int32_t node_group, int32_t g) {
+    return node_group != kGroupEmpty && (g < 0 || node_group == kGroupMixed || node_group == g);
+}
+
 // Aggregates of a set of nodes (structure of arrays).
 struct NodeArrays {
     std::vector<float> lo, hi, centroid;  // 3 per node, relative to origin

@@ -185,8 +185,8 @@ class Integrator:
         each channel's disk radius in scene units (0 for the plain method);
         scale (M,) float64, the density's scale those radii follow (the k-th
         neighbour's distance, or the neighbours' area radius; 0 for the plain
-        method); nodes (M,) int64 visited;
-        missing (M,) int64 absent chunks that the traversal needed; spread (M,)
+        method); nodes (M,) int64 visited (with packets, by the point's own
+        traversal, not its cell's shared one); missing (M,) int64 absent chunks that the traversal needed; spread (M,)
         float64 in [0, 1], how far the cloud's irradiance inside the disk strays
         from E(x) (max of |sum E_i - sum E(x)| / max of the two; 0 for the plain
         method), which flags disks whose constant-E local term is off;

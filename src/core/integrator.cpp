@@ -492,6 +492,15 @@ inline double lanes_highest(Lanes v) { return std::max(std::max(v.v[0], v.v[1]),
 POINTSSS_LANES_INLINE Lanes lanes_min(Lanes a, Lanes b) { return lanes_select(lanes_less(a, b), a, b); }
 POINTSSS_LANES_INLINE Lanes lanes_max(Lanes a, Lanes b) { return lanes_select(lanes_less(b, a), a, b); }
 POINTSSS_LANES_INLINE Lanes lanes_abs(Lanes a) { return lanes_max(a, lanes_splat(0.0) - a); }
+// acc (xx, xy, xz, yy, yz, zz) += the upper triangle of a b^T, a moment matrix's sum
+POINTSSS_LANES_INLINE void lanes_add_upper(Lanes acc[6], const Lanes a[3], const Lanes b[3]) {
+    acc[0] += a[0] * b[0];
+    acc[1] += a[0] * b[1];
+    acc[2] += a[0] * b[2];
+    acc[3] += a[1] * b[1];
+    acc[4] += a[1] * b[2];
+    acc[5] += a[2] * b[2];
+}
 
 // weight_value(W, t), W known at compile time, four at a time: t clamped to [0, 1] gives its 0 and 1 exactly
 template <Weight W>
@@ -671,12 +680,7 @@ POINTSSS_LANES_INLINE void tangent_fit_lanes(double *const *col, size_t n, Candi
         const Lanes tt[3] = {d0 - dn * n0, d1 - dn * n1, d2 - dn * n2};
         for (int x = 0; x < 3; ++x) lanes_store(&t[x][i], tt[x]);
         const Lanes ut[3] = {u * tt[0], u * tt[1], u * tt[2]};
-        fa[0] += ut[0] * tt[0];
-        fa[1] += ut[0] * tt[1];
-        fa[2] += ut[0] * tt[2];
-        fa[3] += ut[1] * tt[1];
-        fa[4] += ut[1] * tt[2];
-        fa[5] += ut[2] * tt[2];
+        lanes_add_upper(fa, ut, tt);
         for (int c = 0; c < 3; ++c) {
             const Lanes de = lanes_load(&e[c][i]) - exc[c];
             for (int x = 0; x < 3; ++x) fb[c][x] += ut[x] * de;
@@ -758,12 +762,8 @@ POINTSSS_LANES_INLINE void channel_sums_lanes(double *const *col, size_t m, Cand
         const Lanes u = weights(i, masked, valid), de = lanes_load(&e[i]) - exl, r2 = lanes_load(&d2[i]);
         const Lanes t0 = lanes_load(&t[0][i]), t1i = lanes_load(&t[1][i]), t2 = lanes_load(&t[2][i]);
         const Lanes ut0 = u * t0, ut1 = u * t1i, ut2 = u * t2;
-        tt[0] += ut0 * t0;
-        tt[1] += ut0 * t1i;
-        tt[2] += ut0 * t2;
-        tt[3] += ut1 * t1i;
-        tt[4] += ut1 * t2;
-        tt[5] += ut2 * t2;
+        const Lanes ti[3] = {t0, t1i, t2}, uti[3] = {ut0, ut1, ut2};
+        lanes_add_upper(tt, uti, ti);
         tr[0] += ut0 * r2;
         tr[1] += ut1 * r2;
         tr[2] += ut2 * r2;
@@ -887,12 +887,7 @@ POINTSSS_LANES_INLINE void disk_moments_lanes(const DiskPoints &dp, double reach
             d1[x] += wd[x];
             de[x] += wd[x] * dex;
         }
-        dd[0] += wd[0] * di[0];
-        dd[1] += wd[0] * di[1];
-        dd[2] += wd[0] * di[2];
-        dd[3] += wd[1] * di[1];
-        dd[4] += wd[1] * di[2];
-        dd[5] += wd[2] * di[2];
+        lanes_add_upper(dd, wd, di);
     });
     spread = std::max(spread, lanes_highest(sp));
     mo.v += lanes_sum(v);
@@ -1111,6 +1106,22 @@ struct Traversal {
         return true;
     }
 
+    // Cloud point p (area a > 0, d2 < s_max from q, rd its Rd there) as if beyond the disks (w = 1) into sum0..2:
+    // inside the sample's own disk its mean Rd, where the weight is 1. Not inside the local term's disk, where w
+    // already tames Rd at r -> 0 and the mean (dominated by r ~ 0, where w ~ 0) would overcount w Rd. Inside the
+    // largest disk (disk, a2 = its radius squared) also into disk_points, for the candidates' sums.
+    inline void add_point(const double q[3], int64_t p, double a, double d2, const double rd[3], double a2, bool disk,
+                          double &sum0, double &sum1, double &sum2) {
+        double rp[3] = {rd[0], rd[1], rd[2]};
+        if (d2 * kPi < a)
+            for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
+        const float *e_p = &tree.irradiance[3 * p];
+        sum0 += rp[0] * double(e_p[0]) * a;
+        sum1 += rp[1] * double(e_p[1]) * a;
+        sum2 += rp[2] * double(e_p[2]) * a;
+        if (disk && d2 < a2) disk_points.push(q, &tree.position[3 * p], a, e_p, d2, rd, rp);
+    }
+
     // A leaf's points [b, e): each as if beyond the disks (w = 1) into sum; those inside the
     // largest disk (a2 = its radius squared) also into disk_points, for the candidates' sums.
     void add_leaf(const double q[3], int32_t g, int64_t b, int64_t e, double s_max, double a2, bool disk,
@@ -1132,7 +1143,7 @@ struct Traversal {
         }
         double *d2s = leaf_d2.data(), *rd0 = leaf_rd_c[0].data(), *rd1 = leaf_rd_c[1].data(), *rd2 = leaf_rd_c[2].data();
         double sum0 = sum[0], sum1 = sum[1], sum2 = sum[2];
-        const float *position = tree.position.data(), *area = tree.area.data(), *irradiance = tree.irradiance.data();
+        const float *position = tree.position.data(), *area = tree.area.data();
         const int32_t *group = tree.group.data();
         auto point = [&](int64_t k) {
             const int64_t p = b + k;
@@ -1143,14 +1154,7 @@ struct Traversal {
             if (d2 >= s_max) return;
             double rd[3] = {rd0[k], rd1[k], rd2[k]};
             if (!(d2 < s_max)) rd[0] = rd[1] = rd[2] = 0.0;  // NaN: Profile::rd_fast's 0
-            double rp[3] = {rd[0], rd[1], rd[2]};
-            if (d2 * kPi < a)
-                for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
-            const float *e_p = &irradiance[3 * p];
-            sum0 += rp[0] * double(e_p[0]) * a;
-            sum1 += rp[1] * double(e_p[1]) * a;
-            sum2 += rp[2] * double(e_p[2]) * a;
-            if (disk && d2 < a2) disk_points.push(q, &position[3 * p], a, e_p, d2, rd, rp);
+            add_point(q, p, a, d2, rd, a2, disk, sum0, sum1, sum2);
         };
 #ifdef POINTSSS_LEAF_AVX2
         static const bool avx2 = __builtin_cpu_supports("avx2");
@@ -1159,9 +1163,9 @@ struct Traversal {
             int32_t special[kMaxLeaf];
             double vec[3] = {0.0, 0.0, 0.0};
             if (disk) disk_points.reserve(size_t(n));
-            const int64_t m = leaf_sums_avx2(profile.rd_table(), q, position + 3 * b, area + b, irradiance + 3 * b,
-                                             group + b, g, n, s_max, a2, disk, d2s, rd0, rd1, rd2, vec, special,
-                                             disk_points.field, &disk_points.n);
+            const int64_t m = leaf_sums_avx2(profile.rd_table(), q, position + 3 * b, area + b,
+                                             tree.irradiance.data() + 3 * b, group + b, g, n, s_max, a2, disk, d2s,
+                                             rd0, rd1, rd2, vec, special, disk_points.field, &disk_points.n);
             sum0 += vec[0];
             sum1 += vec[1];
             sum2 += vec[2];
@@ -1184,7 +1188,7 @@ struct Traversal {
     void add_leaf_points(const double q[3], int32_t g, int64_t b, int64_t e, double s_max, double a2, bool disk,
                          double sum[3], const ProfileT &lookup) {
         double sum0 = sum[0], sum1 = sum[1], sum2 = sum[2];
-        const float *position = tree.position.data(), *area = tree.area.data(), *irradiance = tree.irradiance.data();
+        const float *position = tree.position.data(), *area = tree.area.data();
         const int32_t *group = tree.group.data();
         for (int64_t p = b; p < e; ++p) {
             if (g >= 0 && group[p] != g) continue;
@@ -1194,17 +1198,7 @@ struct Traversal {
             if (d2 >= s_max) continue;
             double rd[3];
             lookup.rd_fast(d2, rd);
-            // inside the sample's own disk: its mean Rd, where the weight is 1. Not inside the
-            // local term's disk, where w already tames Rd at r -> 0 and the mean (dominated by
-            // r ~ 0, where w ~ 0) would overcount w Rd.
-            double rp[3] = {rd[0], rd[1], rd[2]};
-            if (d2 * kPi < a)
-                for (int c = 0; c < 3; ++c) rp[c] = profile.rd_point(std::sqrt(d2), a, c);
-            const float *e_p = &irradiance[3 * p];
-            sum0 += rp[0] * double(e_p[0]) * a;
-            sum1 += rp[1] * double(e_p[1]) * a;
-            sum2 += rp[2] * double(e_p[2]) * a;
-            if (disk && d2 < a2) disk_points.push(q, &position[3 * p], a, e_p, d2, rd, rp);
+            add_point(q, p, a, d2, rd, a2, disk, sum0, sum1, sum2);
         }
         sum[0] = sum0;
         sum[1] = sum1;
@@ -1230,9 +1224,7 @@ struct Traversal {
             // tree's budget (the whole target where no density scale is known: the plain method)
             tolerance[c] = settings.max_error * (scale > 0.0 ? std::min(1.0, scale / profile.radius(c)) : 1.0);
         }
-        auto admissible = [&](int32_t ng) {
-            return ng != kGroupEmpty && (g < 0 || ng == kGroupMixed || ng == g);
-        };
+        auto admissible = [&](int32_t ng) { return group_admits(ng, g); };
         double acc[3] = {sum[0], sum[1], sum[2]};
         disk_points.clear();
         stack.clear();
@@ -1449,9 +1441,9 @@ struct Packet {
 // or accepted: outside every disk, passing the solid angle and the error bound between the nearest and the
 // farthest pair of points of the two boxes, and subtending from the box no more than a node may) go into far;
 // leaves, and nodes no larger than the box, that some query must decide for itself go into seed, for each
-// query's own traversal to start from. Returns the nodes visited.
+// query's own traversal to start from.
 template <class ProfileT>
-int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const IntegratorSettings &settings,
+void packet_far_field(const PointTree &tree, const ProfileT &profile, const IntegratorSettings &settings,
                          const Packet &p, FarField &far, std::vector<int64_t> &seed, std::vector<int64_t> &stack) {
     const NodeIds ids(tree);
     const double radius = profile.max_radius(), r2_cull = radius * radius;
@@ -1461,10 +1453,9 @@ int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const I
         extent = std::max(extent, p.hi[a] - p.lo[a]);
         diag2 += (p.hi[a] - p.lo[a]) * (p.hi[a] - p.lo[a]);
     }
-    auto admissible = [&](int32_t ng) { return ng != kGroupEmpty && (p.g < 0 || ng == kGroupMixed || ng == p.g); };
+    auto admissible = [&](int32_t ng) { return group_admits(ng, p.g); };
     double reference[3] = {0.0, 0.0, 0.0};
     const double inner = std::max(0.0, radius - std::sqrt(diag2)), inner2 = inner * inner;
-    int64_t visited = 0;
     seed.clear();
     stack.clear();
     if (admissible(tree.top.group[0])) stack.push_back(0);
@@ -1473,7 +1464,6 @@ int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const I
         stack.pop_back();
         int64_t j;
         const NodeArrays &na = ids.arrays(tree, id, j);
-        ++visited;
         // the nearest and the farthest pair of points of the packet's box and the node's
         double near2 = 0.0, far2 = 0.0, node_extent = 0.0;
         bool holds = true;  // the node's box holds the whole cell
@@ -1526,7 +1516,6 @@ int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const I
             Opened::Missing)
             seed.push_back(id);  // each query counts it missing (or culls it)
     }
-    return visited;
 }
 
 // One query of the disk-corrected sum, its density's scale known: each channel's candidate radii,
@@ -1535,13 +1524,13 @@ int64_t packet_far_field(const PointTree &tree, const ProfileT &profile, const I
 template <class ProfileT>
 void integrate_query(Traversal<ProfileT> &tr, const ProfileT &profile, const PointTree &tree,
                      const IntegratorSettings &settings, const Queries &queries, const Results &out,
-                     double density, int64_t i, const double *far = nullptr, int64_t shared_visits = 0) {
+                     double density, int64_t i, const double *far = nullptr) {
     double q[3];
     int32_t g;
     query_point(tree, queries, i, q, g);
     Candidates cd;
     if (settings.disk) candidate_radii(settings, profile, density, cd);
-    int64_t visited = shared_visits, missing = 0;
+    int64_t visited = 0, missing = 0;
     double outer[3] = {0, 0, 0};
     if (far)
         for (int c = 0; c < 3; ++c) outer[c] = far[c];
@@ -1706,9 +1695,9 @@ Packet cell_packet(const IntegratorSettings &settings, const Profile &profile, c
 }
 
 // The box of the cloud's points of group g (g < 0: any) inside the box [lo, hi], into [out_lo, out_hi]; false
-// where none lies there.
+// where none lies there. stack: the caller's, for reuse.
 bool cloud_box_within(const PointTree &tree, const double lo[3], const double hi[3], int32_t g, double out_lo[3],
-                      double out_hi[3]) {
+                      double out_hi[3], std::vector<int64_t> &stack) {
     const NodeIds ids(tree);
     for (int a = 0; a < 3; ++a) {
         out_lo[a] = std::numeric_limits<double>::infinity();
@@ -1722,8 +1711,8 @@ bool cloud_box_within(const PointTree &tree, const double lo[3], const double hi
         }
         any = true;
     };
-    auto admissible = [&](int32_t ng) { return ng != kGroupEmpty && (g < 0 || ng == kGroupMixed || ng == g); };
-    std::vector<int64_t> stack;
+    auto admissible = [&](int32_t ng) { return group_admits(ng, g); };
+    stack.clear();
     if (admissible(tree.top.group[0])) stack.push_back(0);
     while (!stack.empty()) {
         const int64_t id = stack.back();
@@ -1758,9 +1747,9 @@ bool cloud_box_within(const PointTree &tree, const double lo[3], const double hi
 
 // Narrows packet p's box to the cloud's points inside it, grown by margin (clipped to the cell): shading
 // points lie on the surface the cloud samples, and a flat box lets nearer nodes stand for their points.
-void narrow_to_cloud(const PointTree &tree, double margin, Packet &p) {
+void narrow_to_cloud(const PointTree &tree, double margin, Packet &p, std::vector<int64_t> &stack) {
     double lo[3], hi[3];
-    if (!cloud_box_within(tree, p.lo, p.hi, p.g, lo, hi)) return;
+    if (!cloud_box_within(tree, p.lo, p.hi, p.g, lo, hi, stack)) return;
     for (int a = 0; a < 3; ++a) {
         p.lo[a] = std::max(p.lo[a], lo[a] - margin);
         p.hi[a] = std::min(p.hi[a], hi[a] + margin);
@@ -1830,7 +1819,7 @@ void integrate_cells(const PointTree &tree, const Profile &profile, const Integr
             Packet p;
             if (first.has) {
                 p = cell_packet(settings, profile, first);
-                narrow_to_cloud(tree, p.margin, p);
+                narrow_to_cloud(tree, p.margin, p, stack);
                 far = FarField();
                 // its visits are not counted in any row's nodes: shared by the rows of the cell in this call
                 packet_far_field(tree, profile, settings, p, far, seed, stack);

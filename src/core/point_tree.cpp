@@ -432,7 +432,7 @@ void PointTree::knn(const double q[3], int k, int32_t g, double *dist, int64_t *
     constexpr int kStack = 160;
     Item stack[kStack];
     int top_n = 0;
-    auto admissible = [&](int32_t ng) { return ng != kGroupEmpty && (g < 0 || ng == kGroupMixed || ng == g); };
+    auto admissible = [&](int32_t ng) { return group_admits(ng, g); };
     if (admissible(top.group[0])) stack[top_n++] = {0, box_dist2(q, &top.lo[0], &top.hi[0])};
     while (top_n > 0) {
         const Item it = stack[--top_n];
